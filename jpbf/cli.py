@@ -1,0 +1,189 @@
+"""The `jpbf` command.
+
+    jpbf run SCENE [--out FILE] [--steps N | --duration T] [--set KEY=VALUE ...]
+                   [--precision float64] [--resume FILE] [--force]
+    jpbf scenes [show NAME]
+    jpbf info FILE
+    jpbf render FILE [--frame K] [--color speed|density] --png OUT
+
+Bad input is answered with one line on stderr starting `error:` and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+EXIT_BAD_INPUT = 2
+EXIT_FAILED = 1
+EXIT_INTERRUPTED = 130
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, not argparse's usage block
+        raise UsageError(message)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="jpbf", description="Differentiable Position Based Fluids in JAX.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    run = sub.add_parser("run", help="simulate a scene into an HDF5 trajectory")
+    run.add_argument("scene", help="a built-in scene name (see `jpbf scenes`) or a TOML file")
+    run.add_argument("--out", help="trajectory file (default out/SCENE.h5)")
+    length = run.add_mutually_exclusive_group()
+    length.add_argument("--steps", type=int, help="number of steps (overrides the scene)")
+    length.add_argument("--duration", type=float, help="simulated seconds (overrides the scene)")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a scene key, e.g. --set solver.iterations=8 (repeatable)")
+    run.add_argument("--precision", choices=("float32", "float64"), default="float32")
+    run.add_argument("--resume", metavar="FILE", help="finish an interrupted trajectory")
+    run.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    run.add_argument("--quiet", action="store_true", help="no progress output")
+
+    scenes = sub.add_parser("scenes", help="list built-in scenes, or `show NAME` to print one")
+    scenes.add_argument("action", nargs="?", choices=("show",))
+    scenes.add_argument("name", nargs="?")
+
+    info = sub.add_parser("info", help="summarise a trajectory file")
+    info.add_argument("file")
+
+    render = sub.add_parser("render", help="draw a frame of a trajectory")
+    render.add_argument("file")
+    render.add_argument("--frame", type=int, default=-1, help="frame index (default: the last)")
+    render.add_argument("--color", choices=("speed", "density"), default="speed")
+    render.add_argument("--png", required=True, help="output PNG path")
+    render.add_argument("--force", action="store_true", help="overwrite an existing PNG")
+    return p
+
+
+def _overrides(args) -> dict:
+    from jpbf.scene import parse_value
+
+    out = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--set expects KEY=VALUE, got '{item}'")
+        out[key.strip()] = parse_value(value.strip())
+    if args.steps is not None:
+        out["steps"] = args.steps
+    if args.duration is not None:
+        out["duration"] = args.duration
+    return out
+
+
+def cmd_run(args) -> int:
+    from pathlib import Path
+
+    from jpbf import scene as scene_mod
+
+    scene = scene_mod.load(args.scene, _overrides(args))
+    if args.resume and args.out and Path(args.out) != Path(args.resume):
+        raise UsageError("--resume FILE continues FILE itself; drop --out")
+    out = args.resume or args.out or f"out/{scene.data['name']}.h5"
+    if not args.resume and Path(out).exists() and not args.force:
+        raise FileExistsError(f"'{out}' exists; pass --force to overwrite it")
+    from jpbf import runner
+
+    if args.precision == "float64":
+        runner.enable_float64()
+    summary = runner.run(scene, out, precision=args.precision, force=args.force,
+                         resume=bool(args.resume), progress=not args.quiet)
+    rate = summary.steps / summary.wall_seconds if summary.wall_seconds > 0 else float("nan")
+    print(
+        f"{scene.data['name']}: {summary.particles} particles ({summary.fluid_particles} fluid), "
+        f"{summary.steps} steps in {summary.wall_seconds:.1f} s ({rate:.1f} steps/s, first chunk "
+        f"with compilation {summary.compile_seconds:.1f} s), density error mean "
+        f"{summary.density_error_mean:.3%} max {summary.density_error_max:.3%}, "
+        f"{summary.frames_written} frames -> {summary.path}"
+    )
+    return 0
+
+
+def cmd_scenes(args) -> int:
+    from jpbf import scene as scene_mod
+
+    if args.action == "show":
+        if not args.name:
+            raise UsageError("scenes show needs a NAME")
+        print(scene_mod.builtin_text(args.name), end="")
+        return 0
+    if args.name:
+        raise UsageError(f"unexpected argument '{args.name}'; did you mean `jpbf scenes show {args.name}`?")
+    for name in scene_mod.builtin_names():
+        first = scene_mod.builtin_text(name).splitlines()[0].lstrip("# ")
+        print(f"{name:16s} {first}")
+    return 0
+
+
+def cmd_info(args) -> int:
+    import numpy as np
+
+    from jpbf.io import Trajectory
+
+    with Trajectory(args.file) as traj:
+        a = traj.attrs
+        static = traj.static
+        print(f"file        {args.file}")
+        print(f"scene       {a.get('scene_name', '?')}  (dim {a['dim']}, {a['precision']}, jpbf {a['jpbf_version']})")
+        print(f"particles   {static.size} ({int((~static).sum())} fluid, {int(static.sum())} static)")
+        print(f"frames      {traj.n_frames}, every {a['save_every']} steps, dt {a['dt']} s")
+        if traj.n_frames:
+            steps, times = traj.series("step"), traj.series("time")
+            print(f"steps       {steps[-1]} of {a['steps']}  (t = {times[-1]:.4g} s)")
+            mean, worst = traj.series("density_error_mean"), traj.series("density_error_max")
+            print(f"density err mean {np.mean(mean):.3%} (last {mean[-1]:.3%}), max {np.max(worst):.3%}")
+        print(f"complete    {bool(a['complete'])}" + (f"  ({a['error']})" if a.get("error") else ""))
+    return 0
+
+
+def cmd_render(args) -> int:
+    from pathlib import Path
+
+    from jpbf.io import Trajectory
+    from jpbf.render import render_frame
+
+    if Path(args.png).exists() and not args.force:
+        raise FileExistsError(f"'{args.png}' exists; pass --force to overwrite it")
+    with Trajectory(args.file) as traj:
+        path = render_frame(traj, args.frame, args.png, color=args.color)
+    print(f"wrote {path}")
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "scenes": cmd_scenes, "info": cmd_info, "render": cmd_render}
+
+
+def main(argv=None) -> int:
+    try:
+        args = _parser().parse_args(argv)
+        return COMMANDS[args.command](args)
+    except UsageError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("error: interrupted; the trajectory keeps every frame written "
+              "(finish it with `jpbf run SCENE --resume FILE`)", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as err:  # noqa: BLE001 - every failure becomes one line
+        from jpbf.io import TrajectoryError
+        from jpbf.rollout import SimulationError
+        from jpbf.scene import SceneError
+
+        message = str(err).splitlines()[0] if str(err) else err.__class__.__name__
+        if isinstance(err, SimulationError):
+            print(f"error: {message}; frames before it are kept", file=sys.stderr)
+            return EXIT_FAILED
+        if isinstance(err, (SceneError, TrajectoryError, FileExistsError, FileNotFoundError, PermissionError)):
+            print(f"error: {message}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

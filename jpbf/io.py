@@ -1,0 +1,224 @@
+"""HDF5 trajectories (layout `jpbf-trajectory`, version 1), written as the run goes.
+
+Layout (N particles, F frames, D = dim):
+
+    /                      attrs: format = "jpbf-trajectory", format_version = 1, jpbf_version,
+                           scene (the resolved scene as TOML), scene_name, dim, dt,
+                           domain_min, domain_max [D],
+                           kernel_radius, spacing, rest_density, steps (the run's target),
+                           save_every, precision, complete (bool), error ("" or why it stopped)
+    /particles/static      [N] bool
+    /particles/mass        [N] kg
+    /particles/groups/NAME [N] bool, one per named fluid/static box
+    /frames/step           [F] int64, steps since the start
+    /frames/time           [F] float64, s
+    /frames/position       [F, N, D]
+    /frames/velocity       [F, N, D]
+    /frames/density        [F, N] SPH density at the stored positions (self and static included)
+    /frames/density_error_mean, /frames/density_error_max
+                           [F] over fluid particles, of the compression max(ρ/ρ0 − 1, 0)
+    /frames/neighbor_capacity, /frames/cell_capacity
+                           [F] int, the neighbour-list capacities a frame was computed with
+
+Frame 0 is the initial state. Each frame is appended to every dataset and flushed; `step` is
+written last, so its length is the number of complete frames even after a crash mid-write.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from jpbf.rollout import Frame
+
+FORMAT = "jpbf-trajectory"
+FORMAT_VERSION = 1
+_PER_FRAME = ("time", "position", "velocity", "density", "density_error_mean",
+              "density_error_max", "neighbor_capacity", "cell_capacity")
+
+
+class TrajectoryError(ValueError):
+    """A file that is not a readable jpbf trajectory (message is one line)."""
+
+
+def _version() -> str:
+    from jpbf import __version__
+
+    return __version__
+
+
+class TrajectoryWriter:
+    """Appends frames to a trajectory file; `finish` records whether it completed."""
+
+    def __init__(self, file: h5py.File):
+        self.file = file
+
+    @classmethod
+    def create(cls, path, scene, built, precision: str, force: bool = False) -> "TrajectoryWriter":
+        path = Path(path)
+        if path.exists() and not force:
+            raise FileExistsError(f"'{path}' exists; pass --force to overwrite it")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        file = h5py.File(path, "w")
+        a = file.attrs
+        a["format"], a["format_version"], a["jpbf_version"] = FORMAT, FORMAT_VERSION, _version()
+        a["scene"], a["scene_name"] = scene.to_toml(), scene.data["name"]
+        a["dim"], a["dt"] = scene.dim, scene.dt
+        a["domain_min"], a["domain_max"] = scene.data["domain"]["min"], scene.data["domain"]["max"]
+        a["kernel_radius"], a["spacing"] = scene.kernel_radius, scene.data["particles"]["spacing"]
+        a["rest_density"] = scene.data["physics"]["rest_density"]
+        a["steps"], a["save_every"] = scene.steps, scene.save_every
+        a["precision"], a["complete"], a["error"] = precision, False, ""
+        n, dim = built.state.position.shape
+        dtype = np.dtype(precision)
+        particles = file.create_group("particles")
+        particles["static"] = np.asarray(built.state.static)
+        particles["mass"] = np.asarray(built.state.mass)
+        groups = particles.create_group("groups")
+        for name, mask in built.groups.items():
+            groups[name] = mask
+        frames = file.create_group("frames")
+
+        def series(name, shape, kind):
+            frames.create_dataset(name, (0, *shape), dtype=kind, maxshape=(None, *shape),
+                                  chunks=(1, *shape) if shape else (256,))
+
+        series("step", (), np.int64)
+        series("time", (), np.float64)
+        series("position", (n, dim), dtype)
+        series("velocity", (n, dim), dtype)
+        series("density", (n,), dtype)
+        series("density_error_mean", (), np.float64)
+        series("density_error_max", (), np.float64)
+        series("neighbor_capacity", (), np.int64)
+        series("cell_capacity", (), np.int64)
+        file.flush()
+        return cls(file)
+
+    @classmethod
+    def reopen(cls, path) -> "TrajectoryWriter":
+        """Open an incomplete trajectory to append to it; trims a half-written last frame."""
+        check(path)
+        file = h5py.File(path, "a")
+        if file.attrs["complete"]:
+            file.close()
+            raise TrajectoryError(f"'{path}' is already complete; nothing to resume")
+        frames = file["frames"]
+        count = frames["step"].shape[0]
+        if count == 0:
+            file.close()
+            raise TrajectoryError(f"'{path}' holds no frame to resume from")
+        for name in _PER_FRAME:
+            frames[name].resize(count, axis=0)
+        file.attrs["error"] = ""
+        return cls(file)
+
+    def last_frame(self):
+        """(step, position, velocity, neighbor_capacity, cell_capacity) of the last frame."""
+        frames = self.file["frames"]
+        k = frames["step"].shape[0] - 1
+        return (int(frames["step"][k]), frames["position"][k], frames["velocity"][k],
+                int(frames["neighbor_capacity"][k]), int(frames["cell_capacity"][k]))
+
+    def append(self, frame: Frame) -> None:
+        frames = self.file["frames"]
+        k = frames["step"].shape[0]
+        values = dict(
+            time=frame.time, position=frame.state.position, velocity=frame.state.velocity,
+            density=frame.density, density_error_mean=frame.density_error_mean,
+            density_error_max=frame.density_error_max,
+            neighbor_capacity=frame.neighbor_capacity, cell_capacity=frame.cell_capacity,
+        )
+        for name, value in values.items():
+            frames[name].resize(k + 1, axis=0)
+            frames[name][k] = value
+        frames["step"].resize(k + 1, axis=0)
+        frames["step"][k] = frame.step
+        self.file.flush()
+
+    def finish(self, complete: bool, error: str = "") -> None:
+        if not self.file.id.valid:
+            return
+        self.file.attrs["complete"] = bool(complete)
+        self.file.attrs["error"] = error
+        self.file.flush()
+        self.file.close()
+
+
+def check(path) -> None:
+    """Raise TrajectoryError unless `path` is a jpbf trajectory of a version we read."""
+    path = Path(path)
+    if not path.is_file():
+        raise TrajectoryError(f"trajectory file '{path}' not found")
+    if not os.access(path, os.R_OK):
+        raise TrajectoryError(f"cannot read '{path}'")
+    try:
+        with h5py.File(path, "r") as file:
+            fmt = file.attrs.get("format")
+            if isinstance(fmt, bytes):
+                fmt = fmt.decode()
+            if fmt != FORMAT:
+                raise TrajectoryError(f"'{path}' is an HDF5 file but not a jpbf trajectory")
+            version = int(file.attrs.get("format_version", -1))
+            if version != FORMAT_VERSION:
+                raise TrajectoryError(
+                    f"'{path}' has trajectory format version {version}; this jpbf reads version {FORMAT_VERSION}"
+                )
+            for name in ("particles/static", "particles/mass", "frames/step", "frames/position"):
+                if name not in file:
+                    raise TrajectoryError(f"'{path}' lacks /{name}: truncated or damaged")
+    except OSError as err:
+        raise TrajectoryError(f"'{path}' is not a readable HDF5 file ({err.__class__.__name__})") from None
+
+
+class Trajectory:
+    """Read access to a trajectory; frames are read lazily. Use as a context manager."""
+
+    def __init__(self, path):
+        check(path)
+        self.path = Path(path)
+        self.file = h5py.File(path, "r")
+        self.frames = self.file["frames"]
+        self.n_frames = int(self.frames["step"].shape[0])
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        self.file.close()
+
+    @property
+    def attrs(self) -> dict:
+        return {k: (v.decode() if isinstance(v, bytes) else v) for k, v in self.file.attrs.items()}
+
+    @property
+    def static(self) -> np.ndarray:
+        return self.file["particles/static"][()]
+
+    @property
+    def mass(self) -> np.ndarray:
+        return self.file["particles/mass"][()]
+
+    def series(self, name: str) -> np.ndarray:
+        """A per-frame dataset, trimmed to the complete frames."""
+        return self.frames[name][: self.n_frames]
+
+    def frame(self, k: int) -> dict:
+        if not -self.n_frames <= k < self.n_frames:
+            raise TrajectoryError(f"frame {k} out of range: '{self.path}' has {self.n_frames} frames")
+        k = k % self.n_frames
+        return {name: self.frames[name][k] for name in ("step", *_PER_FRAME)}
+
+
+def read(path) -> dict:
+    """The whole trajectory as NumPy arrays (attrs, static, mass and every frame series)."""
+    with Trajectory(path) as traj:
+        out = {"attrs": traj.attrs, "static": traj.static, "mass": traj.mass}
+        out.update({name: traj.series(name) for name in ("step", *_PER_FRAME)})
+        return out

@@ -1,0 +1,193 @@
+"""Rollouts: `lax.scan` over steps, in chunks checked on the host.
+
+Two ways in:
+
+* `Simulator.rollout` – a pure function of (params, state, neighbors), for `jax.grad`,
+  `jax.jacfwd` and `jax.vmap`. It returns the final neighbour list: check
+  `neighbors.overflowed` on it (a truncated list gives wrong results and wrong gradients).
+* `Simulator.frames` – the host loop behind `jpbf run`: one compiled chunk per saved frame,
+  neighbour overflow repaired by re-allocating from the chunk's start and re-running it,
+  and a NaN/Inf stopping the run with the step where it first appeared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jpbf import neighbors as nbr
+from jpbf import solver
+from jpbf.state import Config, Params, State
+
+
+class SimulationError(RuntimeError):
+    """A run that cannot go on (the message is one line)."""
+
+
+class NonFiniteError(SimulationError):
+    """A NaN or Inf appeared; `step` is the first step whose result was not finite."""
+
+    def __init__(self, step: int, time: float):
+        self.step = step
+        super().__init__(f"non-finite position or velocity at step {step} (t = {time:.6g} s)")
+
+
+class NeighborOverflowError(SimulationError):
+    pass
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """One saved frame, on the host.
+
+    Attributes:
+      step: steps done since the start of the run; time = step · dt.
+      state: the State (NumPy arrays).
+      density: [N] SPH density at the frame's positions.
+      density_error_mean, density_error_max: of max(ρ/ρ0 − 1, 0) over fluid particles.
+      neighbor_capacity, cell_capacity: capacities the chunk ran with (a resume reuses them).
+      reallocations: neighbour re-allocations the chunk needed.
+    """
+
+    step: int
+    time: float
+    state: State
+    density: np.ndarray
+    density_error_mean: float
+    density_error_max: float
+    neighbor_capacity: int
+    cell_capacity: int
+    reallocations: int = 0
+
+
+def _finite(state: State):
+    return jnp.all(jnp.isfinite(state.position)) & jnp.all(jnp.isfinite(state.velocity))
+
+
+class Simulator:
+    """The compiled functions for one `Config`; shares compilations across calls.
+
+    Each distinct chunk length (steps per frame) and neighbour capacity compiles once;
+    new `Params` values and new states of the same shape never recompile.
+    """
+
+    def __init__(self, config: Config, max_reallocations: int = 6):
+        self.config = config
+        self.search = nbr.NeighborSearch(config)
+        self.max_reallocations = max_reallocations
+        self._chunk = jax.jit(self._chunk_impl, static_argnames="steps")
+        self._diagnostics = jax.jit(self._diagnostics_impl)
+
+    # -- pure, differentiable ------------------------------------------------------
+
+    def allocate(self, state: State, capacity: int | None = None, cell_capacity: int | None = None):
+        """A neighbour list for `state` (host side, not jittable)."""
+        return self.search.allocate(state.position, capacity, cell_capacity)
+
+    def step(self, params: Params, state: State, neighbors):
+        return solver.step(params, state, neighbors, self.config, self.search)
+
+    def rollout(self, params: Params, state: State, neighbors, steps: int, checkpoint: bool = True):
+        """Advance `steps` steps; returns (final state, final neighbour list).
+
+        With `checkpoint`, each step is rematerialised in the backward pass, so reverse-mode
+        memory holds one state per step instead of every intermediate of every iteration.
+        """
+
+        def body(carry, _):
+            state, neighbors = carry
+            return self.step(params, state, neighbors), None
+
+        if checkpoint:
+            body = jax.checkpoint(body)
+        (state, neighbors), _ = jax.lax.scan(body, (state, neighbors), None, length=steps)
+        return state, neighbors
+
+    # -- host loop ---------------------------------------------------------------------
+
+    def _chunk_impl(self, params, state, neighbors, first_step, steps):
+        def body(carry, k):
+            state, neighbors, bad_step = carry
+            state, neighbors = self.step(params, state, neighbors)
+            bad_step = jnp.where((bad_step < 0) & ~_finite(state), first_step + k + 1, bad_step)
+            return (state, neighbors, bad_step), None
+
+        carry = (state, neighbors, jnp.asarray(-1, jnp.int32))
+        (state, neighbors, bad_step), _ = jax.lax.scan(body, carry, jnp.arange(steps, dtype=jnp.int32))
+        rho, neighbors = solver.frame_density(state, neighbors, self.config, self.search)
+        error = solver.density_error(rho, params.rest_density, state.dynamic)
+        return state, neighbors, rho, error, bad_step
+
+    def _diagnostics_impl(self, params, state, neighbors):
+        rho, neighbors = solver.frame_density(state, neighbors, self.config, self.search)
+        return rho, solver.density_error(rho, params.rest_density, state.dynamic), neighbors
+
+    def frame_of(self, params: Params, state: State, neighbors, step: int, reallocations: int = 0) -> Frame:
+        """The diagnostics of a state (used for a run's first frame)."""
+        rho, (mean, worst), checked = self._diagnostics(params, state, neighbors)
+        if bool(nbr.overflowed(checked)):
+            raise NeighborOverflowError("neighbour list overflowed on the initial state")
+        return self._to_frame(params, state, neighbors, rho, mean, worst, step, reallocations)
+
+    def _to_frame(self, params, state, neighbors, rho, mean, worst, step, reallocations):
+        host = jax.tree_util.tree_map(np.asarray, state)
+        return Frame(
+            step=int(step),
+            time=float(step) * float(params.dt),
+            state=host,
+            density=np.asarray(rho),
+            density_error_mean=float(mean),
+            density_error_max=float(worst),
+            neighbor_capacity=nbr.capacity(neighbors),
+            cell_capacity=nbr.cell_capacity(neighbors),
+            reallocations=reallocations,
+        )
+
+    def frames(
+        self,
+        params: Params,
+        state: State,
+        steps: int,
+        save_every: int,
+        start_step: int = 0,
+        neighbors=None,
+    ) -> Iterator[Frame]:
+        """Advance from `start_step` to `steps`, yielding a Frame every `save_every` steps
+        (and at the end). The first frame yielded is the one after the first chunk."""
+        if neighbors is None:
+            neighbors = self.allocate(state)
+        step = start_step
+        while step < steps:
+            chunk = min(save_every, steps - step)
+            reallocations = 0
+            while True:
+                new_state, new_neighbors, rho, (mean, worst), bad_step = self._chunk(
+                    params, state, neighbors, jnp.asarray(step, jnp.int32), steps=chunk
+                )
+                bad_step = int(bad_step)
+                if bad_step >= 0:
+                    raise NonFiniteError(bad_step, bad_step * float(params.dt))
+                if not bool(nbr.overflowed(new_neighbors)):
+                    break
+                # Repair: larger lists, allocated on the chunk's start state, and run again.
+                reallocations += 1
+                if reallocations > self.max_reallocations:
+                    raise NeighborOverflowError(
+                        f"neighbour list still overflows after {self.max_reallocations} "
+                        f"re-allocations at step {step} (capacity {nbr.capacity(neighbors)}); "
+                        "particles are packed far denser than the rest lattice"
+                    )
+                neighbors = self.search.grow(neighbors, state.position)
+            state, neighbors, step = new_state, new_neighbors, step + chunk
+            yield self._to_frame(params, state, neighbors, rho, mean, worst, step, reallocations)
+
+
+@functools.lru_cache(maxsize=16)
+def simulator_for(config: Config) -> Simulator:
+    """One shared Simulator (and so one set of compilations) per Config."""
+    return Simulator(config)

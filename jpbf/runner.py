@@ -1,0 +1,179 @@
+"""Running a scene to a trajectory file: what `jpbf run` does, as a library call."""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jpbf import scene as scene_mod
+from jpbf.io import TrajectoryError, TrajectoryWriter
+from jpbf.rollout import SimulationError, simulator_for
+from jpbf.state import State
+
+
+@dataclasses.dataclass
+class RunSummary:
+    path: Path
+    particles: int
+    fluid_particles: int
+    steps: int
+    frames_written: int
+    wall_seconds: float
+    compile_seconds: float
+    density_error_mean: float  # mean over frames of the per-frame mean compression
+    density_error_max: float  # max over frames of the per-frame max compression
+    reallocations: int
+
+
+def enable_float64() -> None:
+    """Switch JAX to 64-bit floats (must happen before any array is made)."""
+    jax.config.update("jax_enable_x64", True)
+
+
+def _check_precision(precision: str) -> None:
+    if precision not in ("float32", "float64"):
+        raise scene_mod.SceneError(f"precision must be float32 or float64, got {precision!r}")
+    if precision == "float64" and not jax.config.jax_enable_x64:
+        raise scene_mod.SceneError("float64 needs jax_enable_x64: call jpbf.enable_float64() first")
+
+
+@contextmanager
+def _sigterm_as_interrupt():
+    """A kill (SIGTERM) unwinds like Ctrl-C, so the file is closed with what it has."""
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+class _Progress:
+    """tqdm on a terminal, a plain line every ~10 % otherwise."""
+
+    def __init__(self, total: int, start: int, enabled: bool):
+        self.total, self.done, self.enabled = total, start, enabled
+        self.bar = None
+        self.started = time.perf_counter()
+        self.first = start
+        self.next_report = start
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=start, unit="step", dynamic_ncols=True)
+
+    def update(self, step: int, error: float) -> None:
+        if not self.enabled:
+            return
+        if self.bar is not None:
+            self.bar.update(step - self.done)
+            self.bar.set_postfix(density_error=f"{error:.2%}")
+        elif step >= self.next_report or step == self.total:
+            elapsed = time.perf_counter() - self.started
+            rate = (step - self.first) / elapsed if elapsed > 0 else float("nan")
+            left = (self.total - step) / rate if rate > 0 else float("nan")
+            print(f"step {step}/{self.total}  {rate:.1f} steps/s  {left:.0f} s left  "
+                  f"density error {error:.2%}", file=sys.stderr, flush=True)
+            self.next_report = step + max(1, self.total // 10)
+        self.done = step
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run(
+    scene: scene_mod.Scene,
+    out,
+    precision: str = "float32",
+    force: bool = False,
+    resume: bool = False,
+    progress: bool = True,
+) -> RunSummary:
+    """Simulate `scene` into the trajectory file `out`, or finish it with `resume`.
+
+    Frames are written as they come. Whatever stops the run (an error, Ctrl-C, SIGTERM)
+    leaves the file readable with every frame written so far and `complete = false`.
+    """
+    _check_precision(precision)
+    built = scene_mod.build(scene, dtype=precision)
+    sim = simulator_for(built.config)
+    params, state = built.params, built.state
+
+    if resume:
+        writer = TrajectoryWriter.reopen(out)
+        stored = writer.file.attrs["scene"]
+        stored = stored.decode() if isinstance(stored, bytes) else stored
+        if stored != scene.to_toml() or writer.file.attrs["precision"] != precision:
+            writer.file.close()
+            raise TrajectoryError(
+                f"'{out}' was written by another scene or precision; resume with the same scene, "
+                "--set options and --precision"
+            )
+        start_step, position, velocity, capacity, cell_capacity = writer.last_frame()
+        state = State(position=jnp.asarray(position), velocity=jnp.asarray(velocity),
+                      mass=state.mass, static=state.static)
+        neighbors = sim.allocate(state, capacity, cell_capacity or None)
+    else:
+        writer = TrajectoryWriter.create(out, scene, built, precision, force=force)
+        start_step = 0
+        neighbors = sim.allocate(state)
+
+    t_start = time.perf_counter()
+    bar = _Progress(scene.steps, start_step, progress)
+    errors_mean, errors_max, reallocations, written, compile_seconds = [], [], 0, 0, 0.0
+    try:
+        with _sigterm_as_interrupt():
+            if not resume:
+                first = sim.frame_of(params, state, neighbors, 0)
+                writer.append(first)
+                written += 1
+                errors_mean.append(first.density_error_mean)
+                errors_max.append(first.density_error_max)
+            t_frames = time.perf_counter()
+            for frame in sim.frames(params, state, scene.steps, scene.save_every, start_step, neighbors):
+                if written <= 1:
+                    compile_seconds = time.perf_counter() - t_frames
+                writer.append(frame)
+                written += 1
+                reallocations += frame.reallocations
+                errors_mean.append(frame.density_error_mean)
+                errors_max.append(frame.density_error_max)
+                bar.update(frame.step, frame.density_error_mean)
+    except SimulationError as err:
+        writer.finish(complete=False, error=str(err))
+        raise
+    except BaseException as err:
+        writer.finish(complete=False, error=f"interrupted: {err.__class__.__name__}")
+        raise
+    finally:
+        bar.close()
+    writer.finish(complete=True)
+    static = np.asarray(built.state.static)
+    return RunSummary(
+        path=Path(out),
+        particles=int(static.size),
+        fluid_particles=int((~static).sum()),
+        steps=scene.steps - start_step,
+        frames_written=written,
+        wall_seconds=time.perf_counter() - t_start,
+        compile_seconds=compile_seconds,
+        density_error_mean=float(np.mean(errors_mean)) if errors_mean else float("nan"),
+        density_error_max=float(np.max(errors_max)) if errors_max else float("nan"),
+        reallocations=reallocations,
+    )

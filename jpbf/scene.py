@@ -1,0 +1,505 @@
+"""Scene files: TOML in SI units, validated into a `Scene`, built into (State, Params, Config).
+
+Every key, its type, default and meaning is in `SCHEMA` (and the README's table is made from
+it). Validation happens once, on the host, before anything is compiled, and every problem is
+a `SceneError` whose message names the key.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from jpbf import kernels
+from jpbf.state import DEFAULT_RELAXATION, DEFAULT_SCORR_K, Config, Params, State, lattice_constants
+
+
+class SceneError(ValueError):
+    """Invalid scene input; the message is one line, fit for `error: ...`."""
+
+
+_REQUIRED = object()
+
+
+@dataclasses.dataclass(frozen=True)
+class Key:
+    """One scene key: its kind, default and the checks it must pass."""
+
+    kind: str  # "int", "float", "bool", "str", "vector"
+    default: Any = None
+    doc: str = ""
+    positive: bool = False
+    non_negative: bool = False
+    choices: tuple = ()
+
+
+TABLES: dict[str, dict[str, Key]] = {
+    "": {
+        "name": Key("str", "", "a short name for the scene"),
+        "description": Key("str", "", "free text"),
+        "dim": Key("int", _REQUIRED, "2 or 3", choices=(2, 3)),
+        "steps": Key("int", None, "number of steps (or give `duration`)", positive=True),
+        "duration": Key("float", None, "simulated seconds; steps = round(duration/dt)", positive=True),
+    },
+    "domain": {
+        "min": Key("vector", _REQUIRED, "lower corner of the box particles are kept in, m"),
+        "max": Key("vector", _REQUIRED, "upper corner, m"),
+    },
+    "particles": {
+        "spacing": Key("float", _REQUIRED, "lattice spacing of fluid and static particles, m", positive=True),
+        "static_mass": Key(
+            "str",
+            "lattice",
+            "how static particles' masses are set: `lattice` (static_rest_density over the "
+            "full-lattice kernel sum, like fluid) or `akinci` (static_rest_density times the "
+            "Akinci 2012 volume 1/Σ_k W_bk over static neighbours)",
+            choices=("lattice", "akinci"),
+        ),
+    },
+    "box": {  # the keys of each [[fluid]] and [[static]] entry
+        "min": Key("vector", _REQUIRED, "lower corner, m"),
+        "max": Key("vector", _REQUIRED, "upper corner, m; centres at min + spacing/2 + i·spacing"),
+        "name": Key("str", "", "a group name (used by later scene events)"),
+    },
+    "solver": {
+        "dt": Key("float", 0.005, "time step, s", positive=True),
+        "iterations": Key("int", 4, "density-constraint iterations per step", positive=True),
+        "kernel_radius": Key("float", None, "SPH support h, m (default 2 × spacing)", positive=True),
+        "relaxation": Key(
+            "float",
+            DEFAULT_RELAXATION,
+            "dimensionless ε of λ, as a fraction of a full neighbourhood's Σ|∇C|²",
+            non_negative=True,
+        ),
+        "neighbor_capacity_multiplier": Key(
+            "float", 1.25, "slack of neighbour lists over what allocation measured", positive=True
+        ),
+    },
+    "physics": {
+        "gravity": Key("vector", None, "m/s² (default −9.81 along y)"),
+        "rest_density": Key("float", 1000.0, "fluid rest density ρ0, kg/m³", positive=True),
+        "static_rest_density": Key(
+            "float", None, "rest density used for static particles' masses (default ρ0), kg/m³", positive=True
+        ),
+        "scorr_k": Key("float", DEFAULT_SCORR_K, "s_corr strength k, in units of h² (0 switches it off)", non_negative=True),
+        "scorr_n": Key("float", 4.0, "s_corr exponent n", positive=True),
+        "scorr_dq": Key("float", 0.2, "s_corr Δq as a fraction of h", positive=True),
+        "vorticity": Key("float", 0.0, "vorticity confinement ε, m/s (0 switches it off)", non_negative=True),
+        "viscosity": Key("float", 0.01, "XSPH c, dimensionless (0 switches it off)", non_negative=True),
+    },
+    "output": {
+        "save_every": Key("int", 10, "steps between saved frames", positive=True),
+    },
+}
+BOX_LISTS = ("fluid", "static")
+
+
+def _hint(name: str, valid) -> str:
+    close = difflib.get_close_matches(name, list(valid), n=1, cutoff=0.5)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def _check_value(path: str, key: Key, value, dim: int | None):
+    kind = key.kind
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SceneError(f"{path} must be an integer, got {value!r}")
+    elif kind == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SceneError(f"{path} must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise SceneError(f"{path} must be finite, got {value!r}")
+    elif kind == "bool":
+        if not isinstance(value, bool):
+            raise SceneError(f"{path} must be true or false, got {value!r}")
+    elif kind == "str":
+        if not isinstance(value, str):
+            raise SceneError(f"{path} must be a string, got {value!r}")
+    elif kind == "vector":
+        if not isinstance(value, list) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
+        ):
+            raise SceneError(f"{path} must be a list of numbers, got {value!r}")
+        if dim is not None and len(value) != dim:
+            raise SceneError(f"{path} must have {dim} components (dim = {dim}), got {len(value)}")
+        value = [float(v) for v in value]
+        if not all(math.isfinite(v) for v in value):
+            raise SceneError(f"{path} must be finite, got {value!r}")
+    if key.choices and value not in key.choices:
+        raise SceneError(f"{path} must be one of {', '.join(map(str, key.choices))}, got {value!r}")
+    if key.positive and value <= 0:
+        raise SceneError(f"{path} must be positive, got {value!r}")
+    if key.non_negative and value < 0:
+        raise SceneError(f"{path} must be non-negative, got {value!r}")
+    return value
+
+
+def _resolve_table(path: str, raw: dict, keys: dict[str, Key], dim) -> dict:
+    if not isinstance(raw, dict):
+        raise SceneError(f"{path or 'scene'} must be a table")
+    out = {}
+    for name, value in raw.items():
+        if name not in keys:
+            raise SceneError(f"unknown key '{path + '.' if path else ''}{name}'{_hint(name, keys)}")
+        out[name] = _check_value(f"{path + '.' if path else ''}{name}", keys[name], value, dim)
+    for name, key in keys.items():
+        if name not in out:
+            if key.default is _REQUIRED:
+                raise SceneError(f"missing key '{path + '.' if path else ''}{name}'")
+            out[name] = copy.deepcopy(key.default)
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """A validated scene: every key resolved, defaults filled in.
+
+    `data` is the resolved TOML tree; `to_toml()` writes it back (stored in trajectories).
+    """
+
+    data: dict
+
+    @property
+    def dim(self) -> int:
+        return self.data["dim"]
+
+    @property
+    def steps(self) -> int:
+        return self.data["steps"]
+
+    @property
+    def save_every(self) -> int:
+        return self.data["output"]["save_every"]
+
+    @property
+    def dt(self) -> float:
+        return self.data["solver"]["dt"]
+
+    @property
+    def kernel_radius(self) -> float:
+        return self.data["solver"]["kernel_radius"]
+
+    def to_toml(self) -> str:
+        return dump_toml(self.data)
+
+    def with_overrides(self, overrides: dict[str, Any]) -> "Scene":
+        return validate(apply_overrides(unresolved(self.data), overrides))
+
+
+def unresolved(data: dict) -> dict:
+    """A resolved tree as raw input again (unset optional keys dropped)."""
+    return _drop_none(copy.deepcopy(data))
+
+
+def _drop_none(tree):
+    if isinstance(tree, dict):
+        return {k: _drop_none(v) for k, v in tree.items() if v is not None}
+    if isinstance(tree, list):
+        return [_drop_none(v) for v in tree]
+    return tree
+
+
+def validate(raw: dict) -> Scene:
+    """Check a raw TOML tree and resolve every default. Raises `SceneError`."""
+    if not isinstance(raw, dict):
+        raise SceneError("a scene must be a TOML table")
+    valid_top = set(TABLES[""]) | (set(TABLES) - {"", "box"}) | set(BOX_LISTS)
+    for name in raw:
+        if name not in valid_top:
+            raise SceneError(f"unknown key '{name}'{_hint(name, valid_top)}")
+    top = {k: v for k, v in raw.items() if k in TABLES[""]}
+    if "dim" not in raw:
+        raise SceneError("missing key 'dim'")
+    dim = _check_value("dim", TABLES[""]["dim"], raw["dim"], None)
+    data = _resolve_table("", top, TABLES[""], dim)
+    for table in ("domain", "particles", "solver", "physics", "output"):
+        data[table] = _resolve_table(table, raw.get(table, {}), TABLES[table], dim)
+    for group in BOX_LISTS:
+        entries = raw.get(group, [])
+        if not isinstance(entries, list):
+            raise SceneError(f"{group} must be an array of tables: write [[{group}]]")
+        data[group] = [
+            _resolve_table(f"{group}[{i}]", entry, TABLES["box"], dim) for i, entry in enumerate(entries)
+        ]
+
+    spacing = data["particles"]["spacing"]
+    solver, physics = data["solver"], data["physics"]
+    if solver["kernel_radius"] is None:
+        solver["kernel_radius"] = 2.0 * spacing
+    if solver["kernel_radius"] <= spacing:
+        raise SceneError(
+            f"solver.kernel_radius ({solver['kernel_radius']}) must exceed particles.spacing ({spacing})"
+        )
+    if physics["gravity"] is None:
+        physics["gravity"] = [0.0, -9.81, 0.0][:dim] if dim == 3 else [0.0, -9.81]
+    if physics["static_rest_density"] is None:
+        physics["static_rest_density"] = physics["rest_density"]
+
+    if data["steps"] is None and data["duration"] is None:
+        raise SceneError("give either 'steps' or 'duration'")
+    if data["steps"] is not None and data["duration"] is not None:
+        raise SceneError("give either 'steps' or 'duration', not both")
+    if data["duration"] is not None:
+        data["steps"] = max(1, int(round(data["duration"] / solver["dt"])))
+        data["duration"] = None  # resolved into steps
+
+    lo, hi = np.asarray(data["domain"]["min"]), np.asarray(data["domain"]["max"])
+    if np.any(hi <= lo):
+        raise SceneError(f"domain.max {hi.tolist()} must exceed domain.min {lo.tolist()} on every axis")
+    if np.any(hi - lo < solver["kernel_radius"]):
+        raise SceneError("the domain must be at least one kernel radius wide on every axis")
+    tolerance = 1e-9 * float(np.max(hi - lo))
+    for group in BOX_LISTS:
+        for i, box in enumerate(data[group]):
+            bmin, bmax = np.asarray(box["min"]), np.asarray(box["max"])
+            if np.any(bmax <= bmin):
+                raise SceneError(f"{group}[{i}].max must exceed {group}[{i}].min on every axis")
+            if np.any(bmin < lo - tolerance) or np.any(bmax > hi + tolerance):
+                raise SceneError(
+                    f"{group}[{i}] [{bmin.tolist()}, {bmax.tolist()}] lies outside the domain "
+                    f"[{lo.tolist()}, {hi.tolist()}]"
+                )
+            if np.any(np.floor((bmax - bmin) / spacing + 1e-6) < 1):
+                raise SceneError(f"{group}[{i}] is thinner than one particle spacing ({spacing})")
+    if not data["fluid"] and not data["static"]:
+        raise SceneError("the scene has no particles: add a [[fluid]] box")
+    return Scene(data)
+
+
+def parse_value(text: str):
+    """A `--set` value: a TOML literal (number, bool, array, quoted string) or a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(raw: dict, overrides: dict[str, Any]) -> dict:
+    """Set dotted keys (`solver.iterations`, `fluid.0.max`) in a raw scene tree."""
+    raw = copy.deepcopy(raw)
+    for dotted, value in overrides.items():
+        parts = dotted.split(".")
+        node = raw
+        for depth, part in enumerate(parts[:-1]):
+            if isinstance(node, list):
+                if not part.isdigit() or int(part) >= len(node):
+                    raise SceneError(f"--set {dotted}: no entry {part} in '{'.'.join(parts[:depth])}'")
+                node = node[int(part)]
+            else:
+                node = node.setdefault(part, {})
+            if not isinstance(node, (dict, list)):
+                raise SceneError(f"--set {dotted}: '{'.'.join(parts[: depth + 1])}' is not a table")
+        if isinstance(node, list):
+            raise SceneError(f"--set {dotted}: name an entry of '{parts[-2]}' by its index")
+        node[parts[-1]] = value
+        if parts == ["steps"]:
+            node.pop("duration", None)
+        if parts == ["duration"]:
+            node.pop("steps", None)
+    return raw
+
+
+def builtin_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("jpbf.scenes").iterdir() if p.name.endswith(".toml"))
+
+
+def builtin_text(name: str) -> str:
+    if name not in builtin_names():
+        raise SceneError(f"no built-in scene '{name}'{_hint(name, builtin_names())}; see `jpbf scenes`")
+    return resources.files("jpbf.scenes").joinpath(f"{name}.toml").read_text()
+
+
+def read_text(source: str) -> tuple[str, str]:
+    """(scene name, TOML text) of a built-in name or a file path."""
+    path = Path(source)
+    if path.suffix == ".toml" or path.exists() or "/" in source:
+        if not path.is_file():
+            raise SceneError(f"scene file '{source}' not found")
+        try:
+            return path.stem, path.read_text()
+        except (OSError, UnicodeDecodeError) as err:
+            raise SceneError(f"cannot read scene file '{source}': {err}") from None
+    return source, builtin_text(source)
+
+
+def parse(text: str, origin: str = "scene") -> dict:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise SceneError(f"{origin}: malformed TOML: {err}") from None
+
+
+def load(source: str, overrides: dict[str, Any] | None = None) -> Scene:
+    """Read, override and validate a built-in scene or a TOML file."""
+    name, text = read_text(source)
+    raw = parse(text, source)
+    if overrides:
+        raw = apply_overrides(raw, overrides)
+    scene = validate(raw)
+    if not scene.data["name"]:
+        scene.data["name"] = name
+    return scene
+
+
+# ----------------------------------------------------------------------------- building
+
+
+def lattice_box(box_min, box_max, spacing) -> np.ndarray:
+    """Lattice points min + spacing/2 + i·spacing inside a box, float64 [M, dim]."""
+    box_min, box_max = np.asarray(box_min, float), np.asarray(box_max, float)
+    counts = np.floor((box_max - box_min) / spacing + 1e-6).astype(int)
+    axes = [box_min[d] + spacing * (0.5 + np.arange(counts[d])) for d in range(len(counts))]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(counts))
+
+
+def akinci_volumes(points: np.ndarray, kernel_radius: float) -> np.ndarray:
+    """Akinci et al. (2012) boundary volumes V_b = 1/Σ_k W(x_b − x_k) over static points."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    pairs = tree.query_pairs(kernel_radius, output_type="ndarray")
+    dim = points.shape[1]
+    w = kernels.poly6_constant(dim, kernel_radius) * (
+        kernel_radius**2 - np.sum((points[pairs[:, 0]] - points[pairs[:, 1]]) ** 2, axis=1)
+    ) ** 3
+    total = np.full(len(points), kernels.poly6_constant(dim, kernel_radius) * kernel_radius**6)
+    np.add.at(total, pairs[:, 0], w)
+    np.add.at(total, pairs[:, 1], w)
+    return 1.0 / total
+
+
+@dataclasses.dataclass(frozen=True)
+class Built:
+    """A scene made into arrays: what `rollout` needs, plus group labels for output."""
+
+    state: State
+    params: Params
+    config: Config
+    groups: dict  # name -> [N] bool mask (host NumPy)
+
+
+def build(scene: Scene, dtype: str = "float32") -> Built:
+    """Seed particles on the lattice and derive masses, Params and Config."""
+    import jax.numpy as jnp
+
+    data = scene.data
+    dim, spacing = data["dim"], data["particles"]["spacing"]
+    h = data["solver"]["kernel_radius"]
+    physics = data["physics"]
+    lattice = lattice_constants(dim, spacing, h)
+
+    static_points = [lattice_box(b["min"], b["max"], spacing) for b in data["static"]]
+    fluid_points = [lattice_box(b["min"], b["max"], spacing) for b in data["fluid"]]
+    static_all = np.concatenate(static_points) if static_points else np.zeros((0, dim))
+    if len(static_all):
+        # Where a fluid box overlaps a static one, the static particles win.
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(static_all)
+        fluid_points = [p[tree.query(p)[0] > 0.5 * spacing] if len(p) else p for p in fluid_points]
+    fluid_all = np.concatenate(fluid_points) if fluid_points else np.zeros((0, dim))
+    positions = np.concatenate([fluid_all, static_all])
+    n_fluid, n = len(fluid_all), len(positions)
+    if n == 0:
+        raise SceneError("the scene's boxes hold no particles")
+
+    fluid_mass = physics["rest_density"] / lattice.kernel_sum
+    if data["particles"]["static_mass"] == "akinci" and len(static_all):
+        static_mass = physics["static_rest_density"] * akinci_volumes(static_all, h)
+    else:
+        static_mass = np.full(len(static_all), physics["static_rest_density"] / lattice.kernel_sum)
+    mass = np.concatenate([np.full(n_fluid, fluid_mass), static_mass])
+    static = np.arange(n) >= n_fluid
+
+    groups, start = {}, 0
+    labelled = [("fluid", b, p) for b, p in zip(data["fluid"], fluid_points)]
+    labelled += [("static", b, p) for b, p in zip(data["static"], static_points)]
+    for i, (kind, box, points) in enumerate(labelled):
+        mask = np.zeros(n, bool)
+        mask[start : start + len(points)] = True
+        groups[box["name"] or f"{kind}{i}"] = mask
+        start += len(points)
+
+    solver = data["solver"]
+    config = Config(
+        dim=dim,
+        iterations=solver["iterations"],
+        kernel_radius=float(h),
+        spacing=float(spacing),
+        domain_min=tuple(data["domain"]["min"]),
+        domain_max=tuple(data["domain"]["max"]),
+        scorr=physics["scorr_k"] > 0,
+        vorticity=physics["vorticity"] > 0,
+        xsph=physics["viscosity"] > 0,
+        has_static=bool(static.any()),
+        neighbor_capacity_multiplier=solver["neighbor_capacity_multiplier"],
+        dtype=dtype,
+    )
+    as_array = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    params = Params(
+        dt=as_array(solver["dt"]),
+        gravity=as_array(physics["gravity"]),
+        rest_density=as_array(physics["rest_density"]),
+        relaxation=as_array(solver["relaxation"]),
+        scorr_k=as_array(physics["scorr_k"]),
+        scorr_n=as_array(physics["scorr_n"]),
+        scorr_dq=as_array(physics["scorr_dq"]),
+        vorticity=as_array(physics["vorticity"]),
+        viscosity=as_array(physics["viscosity"]),
+    )
+    state = State(
+        position=as_array(positions),
+        velocity=jnp.zeros((n, dim), dtype),
+        mass=as_array(mass),
+        static=jnp.asarray(static),
+    )
+    return Built(state=state, params=params, config=config, groups=groups)
+
+
+# ----------------------------------------------------------------------------- TOML out
+
+
+def _toml_scalar(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_scalar(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def dump_toml(data: dict) -> str:
+    """TOML text of a resolved scene tree (scalars, vectors, tables, arrays of tables)."""
+    lines = []
+    tables, arrays = {}, {}
+    for key, value in data.items():
+        if value is None:
+            continue
+        if isinstance(value, dict):
+            tables[key] = value
+        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+            arrays[key] = value
+        elif isinstance(value, list) and not value and key in BOX_LISTS:
+            continue
+        else:
+            lines.append(f"{key} = {_toml_scalar(value)}")
+    for key, table in tables.items():
+        lines.append(f"\n[{key}]")
+        lines.extend(f"{k} = {_toml_scalar(v)}" for k, v in table.items() if v is not None)
+    for key, entries in arrays.items():
+        for entry in entries:
+            lines.append(f"\n[[{key}]]")
+            lines.extend(f"{k} = {_toml_scalar(v)}" for k, v in entry.items() if v is not None)
+    return "\n".join(lines) + "\n"

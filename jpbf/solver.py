@@ -1,0 +1,288 @@
+"""One PBF step (Macklin & Müller 2013, Algorithm 1) as pure functions.
+
+Notation: i is a particle, j one of its neighbours (the slots of a Dense neighbour list),
+V_j = m_j/ρ0 a neighbour's volume, W the poly6 kernel, ∇W the spiky gradient, all at
+x_ij = x_i − x_j. With masses (the paper writes unit mass):
+
+    ρ_i   = m_i W(0) + Σ_j m_j W_ij
+    C_i   = ρ_i/ρ0 − 1
+    ∇_i C_i = (1/ρ0) Σ_j m_j ∇W_ij,   ∇_j C_i = −(m_j/ρ0) ∇W_ij   (static j: immovable, dropped)
+    λ_i   = −C_i / (Σ_k |∇_k C_i|² + ε)                           (static i: no constraint, λ = 0)
+    Δp_i  = (1/ρ0) Σ_j (m_j λ_i + m_i λ_j + m_j s_corr,ij) ∇W_ij
+    s_corr,ij = −k h² (W_ij / W(Δq h))^n
+
+Static particles are entries of the same arrays: they count in every density and in ∇_i C_i,
+so fluid is pushed away from them, but they carry no constraint and never move.
+
+Neighbour coordinates are gathered as scalar columns ([N+1] arrays, one per axis) rather
+than [N, K, dim] rows (2.3× faster on CPU, guide §5), and each iteration computes the pair
+geometry once for both λ and Δp.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jpbf import kernels
+from jpbf.neighbors import NeighborSearch, neighbor_indices
+from jpbf.state import Config, Params, State
+
+# Distances below this fraction of h count as coincident (direction undefined, gradient 0).
+_COINCIDENT = 1e-6
+
+
+class PairGeometry(NamedTuple):
+    """Per-slot geometry of a neighbour list at one set of positions.
+
+    Attributes:
+      j: [N, K] neighbour index, clamped into range (use with `valid`).
+      valid: [N, K] bool, a real neighbour (not padding).
+      w: [N, K] poly6 W(x_ij); 0 on padding and outside the support.
+      grad: dim arrays [N, K], components of the spiky ∇W(x_ij); 0 on padding.
+    """
+
+    j: jax.Array
+    valid: jax.Array
+    w: jax.Array
+    grad: tuple
+
+
+def _columns(values):
+    """[N, dim] → dim columns of length N+1 (the extra entry serves padded slots)."""
+    padded = jnp.concatenate([values, jnp.zeros((1, values.shape[1]), values.dtype)])
+    return tuple(padded[:, d] for d in range(values.shape[1]))
+
+
+def _coincident_direction(i, j, dim):
+    """A unit vector for a pair at r = 0, where the kernel gradient has no direction.
+
+    Taken from a hash of the unordered pair and flipped for (j, i), so the push stays
+    antisymmetric (momentum is kept) and coincident particles separate deterministically.
+    """
+    lo, hi = jnp.minimum(i, j).astype(jnp.float32), jnp.maximum(i, j).astype(jnp.float32)
+    u = jnp.sin(lo * 12.9898 + hi * 78.233) * 43758.5453
+    u = u - jnp.floor(u)
+    sign = jnp.where(i < j, 1.0, -1.0)
+    angle = 2.0 * jnp.pi * u
+    if dim == 2:
+        return (sign * jnp.cos(angle), sign * jnp.sin(angle))
+    v = jnp.sin(lo * 39.3468 + hi * 11.1353) * 23421.6313
+    z = 2.0 * (v - jnp.floor(v)) - 1.0
+    ring = jnp.sqrt(jnp.maximum(1.0 - z * z, 0.0))
+    return (sign * ring * jnp.cos(angle), sign * ring * jnp.sin(angle), sign * z)
+
+
+def pair_geometry(position, idx, config: Config) -> PairGeometry:
+    """Kernel values and gradients for every neighbour slot."""
+    h = config.kernel_radius
+    n = position.shape[0]
+    valid = idx < n
+    j = jnp.minimum(idx, n)
+    cols = _columns(position)
+    dx = tuple(position[:, d : d + 1] - cols[d][j] for d in range(config.dim))
+    r2 = sum(c * c for c in dx)
+    r2 = jnp.where(valid, r2, h * h)  # padding sits on the support's edge: W = ∇W = 0
+    tiny = _COINCIDENT * h
+    r = kernels.safe_distance(r2, tiny)
+    w = kernels.poly6(r2, h, config.dim)
+    scale = kernels.spiky_gradient_scale(r, h, config.dim)
+    apart = r2 > tiny * tiny
+    i = jnp.arange(n, dtype=idx.dtype)[:, None]
+    fallback = _coincident_direction(i, j, config.dim)
+    # At r → 0 the spiky gradient keeps its full magnitude c h²: give it a direction.
+    magnitude = -kernels.spiky_gradient_constant(config.dim, h) * h * h
+    grad = tuple(
+        jnp.where(apart, scale * c, jnp.where(valid, magnitude * f, 0.0)).astype(position.dtype)
+        for c, f in zip(dx, fallback)
+    )
+    return PairGeometry(j=j, valid=valid, w=w, grad=grad)
+
+
+def _padded(values):
+    """[N] → [N+1] with a zero for padded slots."""
+    return jnp.concatenate([values, jnp.zeros((1,), values.dtype)])
+
+
+def density(geometry: PairGeometry, mass, config: Config):
+    """SPH density ρ_i = m_i W(0) + Σ_j m_j W_ij, every neighbour counted (static too)."""
+    h = config.kernel_radius
+    self_term = mass * kernels.poly6(0.0, h, config.dim)
+    return self_term + jnp.sum(_padded(mass)[geometry.j] * geometry.w, axis=1)
+
+
+def constraint_multiplier(geometry, rho, mass, dynamic, params: Params, config: Config):
+    """λ_i = −C_i / (Σ_k |∇_k C_i|² + ε) for dynamic particles, 0 for static ones."""
+    rho0 = params.rest_density
+    volume_j = _padded(mass)[geometry.j] / rho0
+    grad_i = [jnp.sum(volume_j * g, axis=1) for g in geometry.grad]
+    norm_sq_j = volume_j * volume_j * sum(g * g for g in geometry.grad)
+    if config.has_static:
+        norm_sq_j = jnp.where(_padded(dynamic)[geometry.j], norm_sq_j, 0.0)
+    denominator = sum(g * g for g in grad_i) + jnp.sum(norm_sq_j, axis=1)
+    denominator = denominator + params.relaxation * config.lattice.gradient_norm
+    constraint = rho / rho0 - 1.0
+    # A lone particle with ε = 0 has a zero denominator: no constraint to enforce.
+    safe = denominator > 0
+    lam = jnp.where(safe, -constraint / jnp.where(safe, denominator, 1.0), 0.0)
+    if config.has_static:
+        lam = jnp.where(dynamic, lam, 0.0)
+    return lam
+
+
+def tensile_correction(geometry: PairGeometry, params: Params, config: Config):
+    """s_corr,ij = −k h² (W_ij / W(Δq h))^n (artificial pressure, paper eq. 13)."""
+    h = config.kernel_radius
+    w_dq = kernels.poly6((params.scorr_dq * h) ** 2, h, config.dim)
+    ratio = geometry.w / w_dq
+    # ratio^n written so that its derivative in n stays finite where W = 0.
+    positive = ratio > 0
+    log_ratio = jnp.log(jnp.where(positive, ratio, 1.0))
+    power = jnp.where(positive, jnp.exp(params.scorr_n * log_ratio), 0.0)
+    return -params.scorr_k * h * h * power
+
+
+def position_correction(geometry, lam, mass, dynamic, params: Params, config: Config):
+    """Δp_i = (1/ρ0) Σ_j (m_j λ_i + m_i λ_j + m_j s_corr) ∇W_ij, zero for static i."""
+    mass_j = _padded(mass)[geometry.j]
+    coefficient = mass_j * lam[:, None] + mass[:, None] * _padded(lam)[geometry.j]
+    if config.scorr:
+        coefficient = coefficient + mass_j * tensile_correction(geometry, params, config)
+    coefficient = coefficient / params.rest_density
+    delta = jnp.stack([jnp.sum(coefficient * g, axis=1) for g in geometry.grad], axis=1)
+    if config.has_static:
+        delta = jnp.where(dynamic[:, None], delta, 0.0)
+    return delta
+
+
+def collide_box(position, config: Config):
+    """Project positions into the domain box (inelastic: the normal velocity is lost)."""
+    lo = jnp.asarray(config.domain_min, position.dtype)
+    hi = jnp.asarray(config.domain_max, position.dtype)
+    return jnp.clip(position, lo, hi)
+
+
+def _cross(a, b, dim):
+    """a × b for tuples of components; in 2D the z-component of the cross product."""
+    if dim == 2:
+        return a[0] * b[1] - a[1] * b[0]
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def vorticity_confinement(geometry, velocity, mass, params: Params, config: Config):
+    """Acceleration ε (N × ω), ω_i = Σ_j V_j ∇W_ij × v_ij, N = η/|η|, η = ∇|ω| (paper §5)."""
+    dim = config.dim
+    volume_j = _padded(mass)[geometry.j] / params.rest_density
+    cols = _columns(velocity)
+    v_ij = tuple(cols[d][geometry.j] - velocity[:, d : d + 1] for d in range(dim))
+    curl = _cross(geometry.grad, v_ij, dim)
+    if dim == 2:
+        omega = jnp.sum(volume_j * curl, axis=1)
+        omega_norm = jnp.abs(omega)
+    else:
+        omega = jnp.stack([jnp.sum(volume_j * c, axis=1) for c in curl], axis=1)
+        omega_norm = kernels.safe_distance(jnp.sum(omega * omega, axis=1), 0.0)
+    d_norm = _padded(omega_norm)[geometry.j] - omega_norm[:, None]
+    eta = [jnp.sum(volume_j * d_norm * g, axis=1) for g in geometry.grad]
+    eta_norm = kernels.safe_distance(sum(e * e for e in eta), 1e-12)
+    normal = [e / eta_norm for e in eta]
+    if dim == 2:
+        force = (normal[1] * omega, -normal[0] * omega)
+    else:
+        force = _cross(normal, tuple(omega[:, d] for d in range(3)), 3)
+    return params.vorticity * jnp.stack(force, axis=1)
+
+
+def xsph_viscosity(geometry, velocity, mass, dynamic, params: Params, config: Config):
+    """Velocity change c Σ_j V_j (v_j − v_i) W_ij over fluid neighbours (paper eq. 17).
+
+    Static neighbours are left out: they would act as a no-slip wall.
+    """
+    weight = _padded(mass)[geometry.j] / params.rest_density * geometry.w
+    if config.has_static:
+        weight = jnp.where(_padded(dynamic)[geometry.j], weight, 0.0)
+    cols = _columns(velocity)
+    delta = [
+        jnp.sum(weight * (cols[d][geometry.j] - velocity[:, d : d + 1]), axis=1)
+        for d in range(config.dim)
+    ]
+    return params.viscosity * jnp.stack(delta, axis=1)
+
+
+def _only_dynamic(values, state: State, config: Config):
+    if config.has_static:
+        return jnp.where(state.dynamic[:, None], values, 0.0)
+    return values
+
+
+def predict(state: State, params: Params, config: Config):
+    """Apply gravity and predict x* = x + dt v (static particles stay put)."""
+    velocity = state.velocity + _only_dynamic(params.dt * params.gravity, state, config)
+    velocity = _only_dynamic(velocity, state, config)
+    return velocity, collide_box(state.position + params.dt * velocity, config)
+
+
+def solve_density(predicted, idx, state: State, params: Params, config: Config):
+    """`config.iterations` Jacobi passes of the density constraint on x*."""
+    dynamic = state.dynamic
+
+    def iteration(_, position):
+        geometry = pair_geometry(position, idx, config)
+        rho = density(geometry, state.mass, config)
+        lam = constraint_multiplier(geometry, rho, state.mass, dynamic, params, config)
+        delta = position_correction(geometry, lam, state.mass, dynamic, params, config)
+        return collide_box(position + delta, config)
+
+    return jax.lax.fori_loop(0, config.iterations, iteration, predicted)
+
+
+def update_velocity(position, predicted, idx, state: State, params: Params, config: Config):
+    """v = (x* − x)/dt, then vorticity confinement and XSPH (each only if compiled in)."""
+    velocity = _only_dynamic((predicted - position) / params.dt, state, config)
+    if not (config.vorticity or config.xsph):
+        return velocity
+    geometry = pair_geometry(predicted, idx, config)
+    change = jnp.zeros_like(velocity)
+    if config.vorticity:
+        acceleration = vorticity_confinement(geometry, velocity, state.mass, params, config)
+        change = change + params.dt * acceleration
+    if config.xsph:
+        change = change + xsph_viscosity(
+            geometry, velocity, state.mass, state.dynamic, params, config
+        )
+    return velocity + _only_dynamic(change, state, config)
+
+
+def step(params: Params, state: State, neighbors, config: Config, search: NeighborSearch):
+    """One PBF step. Returns the new state and the neighbour list built on x*."""
+    with jax.named_scope("predict"):
+        _, predicted = predict(state, params, config)
+    with jax.named_scope("neighbors"):
+        neighbors = search.update(neighbors, predicted)
+        idx = neighbor_indices(neighbors)
+    with jax.named_scope("solve_density"):
+        predicted = solve_density(predicted, idx, state, params, config)
+    with jax.named_scope("update_velocity"):
+        velocity = update_velocity(state.position, predicted, idx, state, params, config)
+    if config.has_static:
+        # Bit-exact: static particles keep the very positions they started with.
+        predicted = jnp.where(state.dynamic[:, None], predicted, state.position)
+    new_state = State(position=predicted, velocity=velocity, mass=state.mass, static=state.static)
+    return new_state, neighbors
+
+
+def frame_density(state: State, neighbors, config: Config, search: NeighborSearch):
+    """SPH density at the state's own positions (self included, static neighbours too)."""
+    neighbors = search.update(neighbors, state.position)
+    geometry = pair_geometry(state.position, neighbor_indices(neighbors), config)
+    return density(geometry, state.mass, config), neighbors
+
+
+def density_error(rho, rest_density, dynamic):
+    """Mean and max over fluid particles of the compression max(ρ/ρ0 − 1, 0)."""
+    compression = jnp.maximum(rho / rest_density - 1.0, 0.0)
+    count = jnp.maximum(jnp.sum(dynamic), 1)
+    mean = jnp.sum(jnp.where(dynamic, compression, 0.0)) / count
+    return mean, jnp.max(jnp.where(dynamic, compression, 0.0))

@@ -1,0 +1,193 @@
+"""The three objects a simulation is made of.
+
+* `State`  – what evolves: positions and velocities, plus the per-particle constants that
+  travel with them (mass, static flag). A pytree of arrays.
+* `Params` – every number one may fit or sweep. A pytree of traced scalars/vectors: new values
+  never recompile, `jax.grad` and `jax.vmap` work over it directly.
+* `Config` – what fixes shapes, loops and which terms exist. Hashable and static: changing
+  it recompiles.
+
+Units are SI throughout; the dimensionless parameters are defined in `Params`' docstring.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jpbf import kernels
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclasses.dataclass(frozen=True)
+class State:
+    """Particle state.
+
+    Attributes:
+      position: [N, dim] positions, in metres.
+      velocity: [N, dim] velocities, in m/s (zero for static particles).
+      mass: [N] masses, in kg (fluid and static particles have their own, see `scene`).
+      static: [N] bool; static particles never move and push fluid only through the
+        density constraint.
+    """
+
+    position: jax.Array
+    velocity: jax.Array
+    mass: jax.Array
+    static: jax.Array
+
+    @property
+    def n_particles(self) -> int:
+        return self.position.shape[0]
+
+    @property
+    def dynamic(self) -> jax.Array:
+        """[N] bool, the particles the solver moves."""
+        return jnp.logical_not(self.static)
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Differentiable solver and physics parameters (all traced).
+
+    Attributes:
+      dt: time step, s.
+      gravity: [dim] acceleration, m/s².
+      rest_density: fluid rest density ρ0, kg/m³ (fluid masses are fixed when the scene is
+        built, so changing it afterwards makes the fluid expand or contract).
+      relaxation: dimensionless constraint relaxation. The ε of λ = −C/(Σ|∇C|² + ε) is
+        `relaxation × G0`, where G0 = Σ_k|∇_k C|² of a particle inside the rest lattice: it is
+        the fraction by which a full neighbourhood's λ is softened, the same at every
+        resolution (G0 scales as 1/h²).
+      scorr_k: tensile-instability strength k of s_corr = −k (W(r)/W(Δq))^n, in units of h²
+        (λ carries m²; the paper's k = 0.1 was written for h ≈ 1).
+      scorr_n: exponent n of s_corr (dimensionless).
+      scorr_dq: Δq of s_corr as a fraction of h (dimensionless).
+      vorticity: vorticity-confinement ε, in m/s: the confinement acceleration is
+        ε (N × ω) with ω in 1/s.
+      viscosity: XSPH c (dimensionless): v_i += c Σ_j (m_j/ρ0) (v_j − v_i) W_ij.
+    """
+
+    dt: jax.Array
+    gravity: jax.Array
+    rest_density: jax.Array
+    relaxation: jax.Array
+    scorr_k: jax.Array
+    scorr_n: jax.Array
+    scorr_dq: jax.Array
+    vorticity: jax.Array
+    viscosity: jax.Array
+
+    def replace(self, **changes) -> "Params":
+        """A copy with some fields changed, cast to this object's dtype."""
+        current = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name, value in changes.items():
+            if name not in current:
+                raise TypeError(f"Params has no field {name!r}")
+            current[name] = jnp.asarray(value, dtype=jnp.result_type(current[name]))
+        return Params(**current)
+
+
+NeighborBackend = Literal["jax_md"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Static configuration: fixes array shapes, loop lengths and the terms compiled in.
+
+    Attributes:
+      dim: 2 or 3.
+      iterations: density-constraint iterations per step.
+      kernel_radius: SPH support h, m (also the neighbour cut-off).
+      spacing: seeding-lattice spacing, m (sets the rest-lattice constants).
+      domain_min, domain_max: the box particles are kept in by collision response, m.
+      scorr, vorticity, xsph: whether the s_corr, vorticity-confinement and XSPH terms are
+        compiled in at all (a term switched off costs nothing).
+      has_static: whether the scene has static particles; without them the static masks are
+        not built into the step.
+      neighbor_capacity_multiplier: slack of the neighbour list over what allocation measured.
+      dtype: "float32" or "float64", used for every floating-point array.
+    """
+
+    dim: int
+    iterations: int
+    kernel_radius: float
+    spacing: float
+    domain_min: tuple[float, ...]
+    domain_max: tuple[float, ...]
+    scorr: bool = True
+    vorticity: bool = False
+    xsph: bool = True
+    has_static: bool = False
+    neighbor_backend: NeighborBackend = "jax_md"
+    neighbor_capacity_multiplier: float = 1.25
+    dtype: str = "float32"
+
+    @property
+    def jnp_dtype(self):
+        return jnp.dtype(self.dtype)
+
+    @property
+    def lattice(self) -> "LatticeConstants":
+        return lattice_constants(self.dim, self.spacing, self.kernel_radius)
+
+
+@dataclasses.dataclass(frozen=True)
+class LatticeConstants:
+    """Kernel sums over an infinite cubic lattice (float64), which calibrate the fluid.
+
+    Attributes:
+      kernel_sum: S = Σ_j W_poly6(x_j) over lattice points (self included), 1/m^dim. A fluid
+        particle of mass ρ0/S sits exactly at ρ0 inside the seeding lattice.
+      gradient_norm: G0 = Σ_k |∇_k C_i|² for a particle inside the rest lattice, 1/m².
+      neighbors: lattice points strictly inside the kernel radius, self excluded.
+    """
+
+    kernel_sum: float
+    gradient_norm: float
+    neighbors: int
+
+
+@functools.lru_cache(maxsize=64)
+def lattice_constants(dim: int, spacing: float, kernel_radius: float) -> LatticeConstants:
+    h = float(kernel_radius)
+    reach = int(math.ceil(h / spacing)) + 1
+    axis = np.arange(-reach, reach + 1, dtype=np.float64) * spacing
+    points = np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), -1).reshape(-1, dim)
+    r2 = np.sum(points**2, axis=1)
+    inside = r2 < h * h
+    kernel_sum = float(np.sum(kernels.poly6_constant(dim, h) * (h * h - r2[inside]) ** 3))
+    r = np.sqrt(r2[inside & (r2 > 0)])
+    grad = kernels.spiky_gradient_constant(dim, h) * (h - r) ** 2
+    volume = 1.0 / kernel_sum
+    gradient_norm = float(volume**2 * np.sum(grad**2))
+    return LatticeConstants(kernel_sum, gradient_norm, int(np.count_nonzero(inside)) - 1)
+
+
+def default_params(dim: int, dtype="float32", **overrides) -> Params:
+    """Params with jpbf's documented defaults (see the README's scene-file section)."""
+    values = dict(
+        dt=0.005,
+        gravity=[0.0, -9.81, 0.0][:dim] if dim == 3 else [0.0, -9.81],
+        rest_density=1000.0,
+        relaxation=DEFAULT_RELAXATION,
+        scorr_k=DEFAULT_SCORR_K,
+        scorr_n=4.0,
+        scorr_dq=0.2,
+        vorticity=0.0,
+        viscosity=0.01,
+    )
+    values.update(overrides)
+    return Params(**{k: jnp.asarray(v, dtype=dtype) for k, v in values.items()})
+
+
+# Defaults chosen by measurement; see experiments/defaults.py and the README.
+DEFAULT_RELAXATION = 0.1
+DEFAULT_SCORR_K = 0.01

@@ -156,7 +156,7 @@ def check(path) -> None:
     if not os.access(path, os.R_OK):
         raise TrajectoryError(f"cannot read '{path}'")
     try:
-        with h5py.File(path, "r") as file:
+        with h5py.File(path, "r", locking=False) as file:
             fmt = file.attrs.get("format")
             if isinstance(fmt, bytes):
                 fmt = fmt.decode()
@@ -180,7 +180,8 @@ class Trajectory:
     def __init__(self, path):
         check(path)
         self.path = Path(path)
-        self.file = h5py.File(path, "r")
+        # No lock: `jpbf info` may look at a file a running simulation is still writing.
+        self.file = h5py.File(path, "r", locking=False)
         self.frames = self.file["frames"]
         self.n_frames = int(self.frames["step"].shape[0])
 

@@ -57,11 +57,11 @@ TABLES: dict[str, dict[str, Key]] = {
         "spacing": Key("float", _REQUIRED, "lattice spacing of fluid and static particles, m", positive=True),
         "static_mass": Key(
             "str",
-            "lattice",
+            "akinci",
             "how static particles' masses are set: `lattice` (static_rest_density over the "
             "full-lattice kernel sum, like fluid) or `akinci` (static_rest_density times the "
             "Akinci 2012 volume 1/Σ_k W_bk over static neighbours)",
-            choices=("lattice", "akinci"),
+            choices=("akinci", "lattice"),
         ),
     },
     "box": {  # the keys of each [[fluid]] and [[static]] entry
@@ -78,6 +78,13 @@ TABLES: dict[str, dict[str, Key]] = {
             DEFAULT_RELAXATION,
             "dimensionless ε of λ, as a fraction of a full neighbourhood's Σ|∇C|²",
             non_negative=True,
+        ),
+        "constraint": Key(
+            "str",
+            "unilateral",
+            "`unilateral` (resist compression only: C = max(ρ/ρ0 − 1, 0)) or `bilateral` "
+            "(the paper's C = ρ/ρ0 − 1, which also pulls an under-dense surface together)",
+            choices=("unilateral", "bilateral"),
         ),
         "neighbor_capacity_multiplier": Key(
             "float", 1.25, "slack of neighbour lists over what allocation measured", positive=True
@@ -441,6 +448,7 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         vorticity=physics["vorticity"] > 0,
         xsph=physics["viscosity"] > 0,
         has_static=bool(static.any()),
+        unilateral=solver["constraint"] == "unilateral",
         neighbor_capacity_multiplier=solver["neighbor_capacity_multiplier"],
         dtype=dtype,
     )

@@ -5,7 +5,7 @@ V_j = m_j/ρ0 a neighbour's volume, W the poly6 kernel, ∇W the spiky gradient,
 x_ij = x_i − x_j. With masses (the paper writes unit mass):
 
     ρ_i   = m_i W(0) + Σ_j m_j W_ij
-    C_i   = ρ_i/ρ0 − 1
+    C_i   = ρ_i/ρ0 − 1               (unilateral, the default: max(ρ_i/ρ0 − 1, 0))
     ∇_i C_i = (1/ρ0) Σ_j m_j ∇W_ij,   ∇_j C_i = −(m_j/ρ0) ∇W_ij   (static j: immovable, dropped)
     λ_i   = −C_i / (Σ_k |∇_k C_i|² + ε)                           (static i: no constraint, λ = 0)
     Δp_i  = (1/ρ0) Σ_j (m_j λ_i + m_i λ_j + m_j s_corr,ij) ∇W_ij
@@ -124,6 +124,9 @@ def constraint_multiplier(geometry, rho, mass, dynamic, params: Params, config: 
     denominator = sum(g * g for g in grad_i) + jnp.sum(norm_sq_j, axis=1)
     denominator = denominator + params.relaxation * config.lattice.gradient_norm
     constraint = rho / rho0 - 1.0
+    if config.unilateral:
+        # Only compression is resisted: an under-dense free surface is not pulled together.
+        constraint = jnp.maximum(constraint, 0.0)
     # A lone particle with ε = 0 has a zero denominator: no constraint to enforce.
     safe = denominator > 0
     lam = jnp.where(safe, -constraint / jnp.where(safe, denominator, 1.0), 0.0)
@@ -226,7 +229,7 @@ def predict(state: State, params: Params, config: Config):
 
 def solve_density(predicted, idx, state: State, params: Params, config: Config):
     """`config.iterations` Jacobi passes of the density constraint on x*."""
-    dynamic = state.dynamic
+    dynamic = state.dynamic if config.has_static else None
 
     def iteration(_, position):
         geometry = pair_geometry(position, idx, config)
@@ -249,9 +252,8 @@ def update_velocity(position, predicted, idx, state: State, params: Params, conf
         acceleration = vorticity_confinement(geometry, velocity, state.mass, params, config)
         change = change + params.dt * acceleration
     if config.xsph:
-        change = change + xsph_viscosity(
-            geometry, velocity, state.mass, state.dynamic, params, config
-        )
+        dynamic = state.dynamic if config.has_static else None
+        change = change + xsph_viscosity(geometry, velocity, state.mass, dynamic, params, config)
     return velocity + _only_dynamic(change, state, config)
 
 

@@ -112,6 +112,8 @@ class Config:
         compiled in at all (a term switched off costs nothing).
       has_static: whether the scene has static particles; without them the static masks are
         not built into the step.
+      unilateral: resist compression only, C = max(ρ/ρ0 − 1, 0) (measured calmer at rest than
+        the paper's bilateral C; see experiments/static_boundary.py).
       neighbor_capacity_multiplier: slack of the neighbour list over what allocation measured.
       dtype: "float32" or "float64", used for every floating-point array.
     """
@@ -126,6 +128,7 @@ class Config:
     vorticity: bool = False
     xsph: bool = True
     has_static: bool = False
+    unilateral: bool = True
     neighbor_backend: NeighborBackend = "jax_md"
     neighbor_capacity_multiplier: float = 1.25
     dtype: str = "float32"

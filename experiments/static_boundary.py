@@ -1,0 +1,80 @@
+"""How static particles' masses should be set: fluid at rest on a static floor.
+
+A 2D tank (static floor and side walls, `layers` particles thick) holds water 0.3 m deep.
+After settling we measure, for each way of setting static masses:
+  gap      – distance from the top static layer to the lowest fluid layer, in spacings
+             (1.0 is the lattice continued: neither sinking nor floating);
+  wall ρ   – mean ρ/ρ0 of fluid within one kernel radius of a static particle (a density
+             hole at the wall shows as < 1);
+  bulk ρ   – mean ρ/ρ0 of the other fluid particles;
+  leaked   – fluid particles found below the floor's top or beyond the walls;
+  v max    – the largest fluid speed at the end (water at rest should be still).
+
+    python experiments/static_boundary.py          # prints a table, writes results/static_boundary.json
+"""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import jpbf
+
+S = 0.01
+
+
+def tank(layers: int, static_mass: str, seconds: float = 1.5) -> dict:
+    t = layers * S
+    scene = {
+        "dim": 2, "duration": seconds,
+        "domain": {"min": [0.0, 0.0], "max": [0.3 + 2 * t, 0.5]},
+        "particles": {"spacing": S, "static_mass": static_mass},
+        "fluid": [{"min": [t, t], "max": [t + 0.3, t + 0.3]}],
+        "static": [
+            {"min": [0.0, 0.0], "max": [0.3 + 2 * t, t]},
+            {"min": [0.0, t], "max": [t, 0.5]},
+            {"min": [0.3 + t, t], "max": [0.3 + 2 * t, 0.5]},
+        ],
+        "solver": {"dt": 0.004, "iterations": 4},
+        "output": {"save_every": 25},
+    }
+    built = jpbf.build(jpbf.validate(scene))
+    sim = jpbf.Simulator(built.config)
+    frames = list(sim.frames(built.params, built.state, jpbf.validate(scene).steps, 25))
+    last = frames[-1]
+    x, v, rho = last.state.position, last.state.velocity, last.density / 1000.0
+    static = last.state.static
+    fluid = ~static
+    from scipy.spatial import cKDTree
+
+    near = cKDTree(x[static]).query(x[fluid])[0] < built.config.kernel_radius
+    lowest = np.sort(x[fluid][:, 1])[: int(0.3 / S)].mean()
+    top_static = t - S / 2
+    leaked = np.sum((x[fluid][:, 1] < t - 0.25 * S) | (x[fluid][:, 0] < t - 0.25 * S)
+                    | (x[fluid][:, 0] > 0.3 + t + 0.25 * S))
+    return {
+        "layers": layers, "static_mass": static_mass,
+        "gap_spacings": float((lowest - top_static) / S),
+        "wall_density": float(rho[fluid][near].mean()),
+        "bulk_density": float(rho[fluid][~near].mean()),
+        "leaked": int(leaked),
+        "v_max": float(np.linalg.norm(v[fluid], axis=1).max()),
+        "error_mean_last": last.density_error_mean,
+        "error_max_last": last.density_error_max,
+    }
+
+
+def main():
+    rows = [tank(layers, mode) for layers in (1, 3) for mode in ("lattice", "akinci")]
+    print(f"{'layers':>6} {'mass':>8} {'gap/s':>7} {'wall ρ':>7} {'bulk ρ':>7} {'leaked':>6} {'v max':>7}")
+    for r in rows:
+        print(f"{r['layers']:6d} {r['static_mass']:>8} {r['gap_spacings']:7.3f} {r['wall_density']:7.3f} "
+              f"{r['bulk_density']:7.3f} {r['leaked']:6d} {r['v_max']:7.3f}")
+    out = Path(__file__).parent / "results" / "static_boundary.json"
+    out.parent.mkdir(exist_ok=True)
+    out.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

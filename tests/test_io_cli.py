@@ -1,0 +1,165 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+import jpbf
+from jpbf import cli
+
+from conftest import box_scene
+
+
+@pytest.fixture(scope="module")
+def small_scene():
+    raw = box_scene(2)
+    raw["steps"] = 60
+    return jpbf.validate(raw)
+
+
+@pytest.fixture(scope="module")
+def complete_run(small_scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "full.h5"
+    summary = jpbf.run(small_scene, out, precision="float64", progress=False)
+    return out, summary
+
+
+def test_trajectory_layout(complete_run, small_scene):
+    out, summary = complete_run
+    with h5py.File(out, "r") as f:
+        a = f.attrs
+        assert a["format"] == "jpbf-trajectory" and a["format_version"] == 1
+        assert a["jpbf_version"] == jpbf.__version__
+        assert jpbf.validate(jpbf.scene.parse(a["scene"])).data == small_scene.data
+        assert a["dim"] == 2 and a["dt"] == small_scene.dt and a["complete"]
+        assert a["kernel_radius"] == small_scene.kernel_radius and a["rest_density"] == 1000.0
+        n = f["particles/static"].shape[0]
+        assert f["particles/static"].dtype == bool and f["particles/mass"].shape == (n,)
+        frames = f["frames"]
+        count = 1 + 60 // 10
+        assert list(frames["step"][:]) == list(range(0, 61, 10))
+        np.testing.assert_allclose(frames["time"][:], frames["step"][:] * small_scene.dt)
+        assert frames["position"].shape == (count, n, 2) and frames["velocity"].shape == (count, n, 2)
+        assert frames["density"].shape == (count, n)
+        assert frames["density_error_mean"].shape == (count,) == frames["density_error_max"].shape
+        assert summary.frames_written == count
+
+
+def test_stored_density_is_the_sph_density_of_the_stored_positions(complete_run):
+    out, _ = complete_run
+    import reference
+
+    data = jpbf.read(out)
+    x, rho = data["position"][-1], data["density"][-1]
+    d2 = np.sum((x[:, None] - x[None]) ** 2, -1)
+    brute = np.sum(data["mass"][None] * reference.poly6(d2, data["attrs"]["kernel_radius"], 2), 1)
+    np.testing.assert_allclose(rho, brute, rtol=1e-10)
+    fluid = ~data["static"]
+    compression = np.maximum(brute[fluid] / 1000.0 - 1, 0)
+    assert data["density_error_mean"][-1] == pytest.approx(compression.mean(), rel=1e-8)
+    assert data["density_error_max"][-1] == pytest.approx(compression.max(), rel=1e-8)
+
+
+def test_existing_output_is_never_overwritten_without_force(complete_run, small_scene, capsys):
+    out, _ = complete_run
+    before = out.read_bytes()
+    with pytest.raises(FileExistsError):
+        jpbf.run(small_scene, out, precision="float64", progress=False)
+    code = cli.main(["run", "dam_break_2d", "--out", str(out)])
+    assert code == 2 and "--force" in capsys.readouterr().err
+    assert out.read_bytes() == before
+
+
+def test_info_and_render(complete_run, tmp_path, capsys):
+    out, _ = complete_run
+    assert cli.main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "complete    True" in text and "frames      7" in text
+    png = tmp_path / "frame.png"
+    assert cli.main(["render", str(out), "--png", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert cli.main(["render", str(out), "--frame", "99", "--png", str(tmp_path / "no.png")]) == 2
+
+
+def _interrupt_at_append(monkeypatch, n):
+    """Make the n-th frame write raise KeyboardInterrupt (as Ctrl-C would, mid-run)."""
+    append = jpbf.TrajectoryWriter.append
+    calls = {"n": 0}
+
+    def interrupting(self, frame):
+        calls["n"] += 1
+        if calls["n"] == n:
+            raise KeyboardInterrupt
+        append(self, frame)
+
+    monkeypatch.setattr(jpbf.TrajectoryWriter, "append", interrupting)
+    return lambda: monkeypatch.setattr(jpbf.TrajectoryWriter, "append", append)
+
+
+def test_interrupted_run_resumes_to_the_uninterrupted_result(complete_run, small_scene, tmp_path, monkeypatch):
+    full, _ = complete_run
+    out = tmp_path / "part.h5"
+    restore = _interrupt_at_append(monkeypatch, 4)
+    with pytest.raises(KeyboardInterrupt):
+        jpbf.run(small_scene, out, precision="float64", progress=False)
+    restore()
+    partial = jpbf.read(out)
+    assert partial["attrs"]["complete"] == False and list(partial["step"]) == [0, 10, 20]  # noqa: E712
+    jpbf.run(small_scene, out, precision="float64", progress=False, resume=True)
+    resumed, reference = jpbf.read(out), jpbf.read(full)
+    assert resumed["attrs"]["complete"]
+    assert list(resumed["step"]) == list(reference["step"])
+    for name in ("position", "velocity", "density"):
+        np.testing.assert_array_equal(resumed[name], reference[name])
+
+
+def test_resume_refuses_another_scene(small_scene, tmp_path, monkeypatch):
+    out = tmp_path / "other.h5"
+    raw = box_scene(2)
+    raw["steps"] = 60
+    raw["solver"]["iterations"] = 2
+    restore = _interrupt_at_append(monkeypatch, 3)
+    with pytest.raises(KeyboardInterrupt):
+        jpbf.run(jpbf.validate(raw), out, precision="float64", progress=False)
+    restore()
+    with pytest.raises(jpbf.TrajectoryError, match="another scene"):
+        jpbf.run(small_scene, out, precision="float64", progress=False, resume=True)
+
+
+def _cli(*args, **kwargs):
+    return subprocess.Popen([sys.executable, "-m", "jpbf.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM])
+def test_killed_cli_run_leaves_a_readable_file_that_resumes(tmp_path, sig):
+    out = tmp_path / "killed.h5"
+    args = ["run", "dam_break_2d", "--steps", "250", "--out", str(out)]
+    proc = _cli(*args)
+    deadline = time.time() + 240
+    seen = ""
+    while time.time() < deadline:  # wait for the progress line of step 50 (a few frames in)
+        line = proc.stderr.readline()
+        seen += line
+        if line.startswith("step ") and int(line.split()[1].split("/")[0]) >= 50:
+            break
+        if proc.poll() is not None:
+            break
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, seen + err
+    assert "interrupted" in err
+    info = subprocess.run([sys.executable, "-m", "jpbf.cli", "info", str(out)], capture_output=True, text=True)
+    assert info.returncode == 0 and "complete    False" in info.stdout
+    partial = jpbf.read(out)
+    assert 50 <= partial["step"][-1] < 250
+    done = subprocess.run([sys.executable, "-m", "jpbf.cli", *args[:-2], "--resume", str(out)],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    final = jpbf.read(out)
+    assert final["attrs"]["complete"] and final["step"][-1] == 250
+    np.testing.assert_array_equal(final["position"][: len(partial["step"])], partial["position"])

@@ -1,0 +1,72 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jpbf import neighbors as nbr
+from jpbf.state import Config
+
+H = 0.05
+
+
+def _config(dim, dtype="float64"):
+    return Config(dim=dim, iterations=1, kernel_radius=H, spacing=H / 2,
+                  domain_min=(-0.2,) * dim, domain_max=(0.3,) * dim, dtype=dtype)
+
+
+def _brute_force(x, h):
+    d = np.sqrt(np.sum((x[:, None] - x[None]) ** 2, axis=-1))
+    return [set(np.flatnonzero((d[i] < h) & (np.arange(len(x)) != i))) for i in range(len(x))]
+
+
+def _as_sets(idx, n):
+    return [set(int(j) for j in row if j < n) for row in np.asarray(idx)]
+
+
+def _points(dim, n, seed):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-0.2, 0.3, (n, dim))
+    x[:10] = rng.choice([-0.2, 0.3], (10, dim))  # some exactly on the domain's faces
+    return x
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_neighbor_list_equals_brute_force(dim):
+    x = _points(dim, 700 if dim == 3 else 400, seed=dim)
+    search = nbr.NeighborSearch(_config(dim))
+    neighbors = search.allocate(jnp.asarray(x))
+    assert not bool(nbr.overflowed(neighbors))
+    assert _as_sets(nbr.neighbor_indices(neighbors), len(x)) == _brute_force(x, H)
+    # The jitted update on other positions agrees too.
+    y = _points(dim, len(x), seed=10 + dim)
+    updated = jax.jit(search.update)(neighbors, jnp.asarray(y))
+    if not bool(nbr.overflowed(updated)):
+        assert _as_sets(nbr.neighbor_indices(updated), len(y)) == _brute_force(y, H)
+
+
+def test_overflow_is_flagged_and_grow_repairs_it():
+    dim = 2
+    x = _points(dim, 300, seed=3)
+    search = nbr.NeighborSearch(_config(dim))
+    neighbors = search.allocate(jnp.asarray(x))
+    # Pack everything into a small corner: far more neighbours than allocated.
+    dense = jnp.asarray(-0.2 + 0.25 * (x + 0.2))
+    packed = jax.jit(search.update)(neighbors, dense)
+    assert bool(nbr.overflowed(packed))
+    grown = neighbors
+    for _ in range(8):
+        grown = search.grow(grown, dense)
+        if not bool(nbr.overflowed(search.update(grown, dense))):
+            break
+    repaired = search.update(grown, dense)
+    assert not bool(nbr.overflowed(repaired))
+    assert nbr.capacity(repaired) > nbr.capacity(neighbors)
+    assert _as_sets(nbr.neighbor_indices(repaired), len(x)) == _brute_force(np.asarray(dense), H)
+
+
+def test_requested_capacities_are_kept():
+    x = jnp.asarray(_points(3, 200, seed=5))
+    search = nbr.NeighborSearch(_config(3))
+    neighbors = search.allocate(x, capacity=37, cell_capacity=21)
+    assert nbr.capacity(neighbors) == 37 and nbr.cell_capacity(neighbors) == 21
+    assert nbr.capacity(search.update(neighbors, x * 0.9)) == 37

@@ -1,0 +1,195 @@
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jpbf
+from jpbf import neighbors as nbr
+from jpbf.state import State
+
+from conftest import box_scene, tank_scene
+
+
+def test_water_at_rest_settles(settled_tank2d):
+    built, frames = settled_tank2d
+    config = built.config
+    fluid = ~np.asarray(built.state.static)
+    speeds = [np.linalg.norm(f.state.velocity[fluid], axis=1) for f in frames]
+    # Velocities die down: after 2 s the settling wave has decayed (measured: mean 0.007,
+    # max 0.024 m/s, against 0.08 m/s mean in the first 0.1 s).
+    assert np.mean(speeds[-1]) < 0.015 and np.max(speeds[-1]) < 0.1
+    assert np.mean(speeds[-1]) < 0.25 * np.mean(speeds[0])
+    # Low compression (4 iterations, 20 particles deep).
+    assert frames[-1].density_error_mean < 0.03
+    # No particle lost or outside the box, none inside the walls.
+    x = frames[-1].state.position
+    assert x.shape == np.asarray(built.state.position).shape
+    assert np.all(np.isfinite(x))
+    assert np.all(x >= np.asarray(config.domain_min)) and np.all(x <= np.asarray(config.domain_max))
+    t = 3 * config.spacing
+    inner = x[fluid]
+    assert inner[:, 1].min() > t - 0.5 * config.spacing
+    assert inner[:, 0].min() > t - 0.5 * config.spacing
+    # The free surface stays near the filled height (0.2 m above the floor).
+    top = np.sort(inner[:, 1])[-10:].mean() - t
+    assert top == pytest.approx(0.2, abs=0.02)
+
+
+def test_static_particles_never_move(settled_tank2d):
+    built, frames = settled_tank2d
+    static = np.asarray(built.state.static)
+    start = np.asarray(built.state.position)[static]
+    for frame in frames:
+        assert np.array_equal(frame.state.position[static], start)  # bit-exact
+        assert not np.any(frame.state.velocity[static])
+
+
+def test_fluid_neither_sinks_into_nor_floats_above_static_floor(settled_tank2d):
+    built, frames = settled_tank2d
+    s = built.config.spacing
+    x = frames[-1].state.position[~np.asarray(built.state.static)]
+    columns = int(round(0.2 / s))
+    lowest = np.sort(x[:, 1])[:columns].mean()
+    top_static = 3 * s - s / 2
+    assert (lowest - top_static) / s == pytest.approx(1.0, abs=0.15)
+    # No density hole at the wall: fluid next to static particles is as dense as the interior
+    # (interior: away from the walls and at least one kernel radius below the free surface).
+    from scipy.spatial import cKDTree
+
+    h = built.config.kernel_radius
+    rho = frames[-1].density[~np.asarray(built.state.static)] / 1000.0
+    walls = frames[-1].state.position[np.asarray(built.state.static)]
+    submerged = x[:, 1] < np.sort(x[:, 1])[-columns:].mean() - h
+    near = (cKDTree(walls).query(x)[0] < h) & submerged
+    interior = ~near & submerged
+    assert near.sum() > 20 and interior.sum() > 20
+    assert rho[near].mean() == pytest.approx(rho[interior].mean(), abs=0.01)
+
+
+@pytest.fixture(scope="module")
+def drop2d():
+    scene = jpbf.validate(box_scene(2, fluid=None) | {
+        "fluid": [{"min": [0.0, 0.0], "max": [0.6, 0.08]}, {"min": [0.25, 0.2], "max": [0.35, 0.3]}],
+    })
+    return scene, jpbf.build(scene, dtype="float64")
+
+
+def test_density_error_falls_as_iterations_grow(drop2d):
+    scene, built = drop2d
+    errors = []
+    for iterations in (1, 3, 9):
+        config = dataclasses.replace(built.config, iterations=iterations)
+        sim = jpbf.Simulator(config)
+        frames = list(sim.frames(built.params, built.state, 40, 40))
+        errors.append(frames[-1].density_error_mean)
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[2] < 0.5 * errors[0]
+
+
+def test_overflow_is_detected_and_repaired(drop2d):
+    scene, built = drop2d
+    sim = jpbf.simulator_for(built.config)
+    ample = list(sim.frames(built.params, built.state, 40, 10))
+    tiny = sim.allocate(built.state, capacity=3, cell_capacity=4)
+    repaired = list(sim.frames(built.params, built.state, 40, 10, neighbors=tiny))
+    assert sum(f.reallocations for f in repaired) >= 1
+    assert repaired[-1].neighbor_capacity > 3
+    np.testing.assert_allclose(repaired[-1].state.position, ample[-1].state.position, atol=1e-12)
+
+
+def test_overflow_is_never_silent_in_the_pure_rollout(drop2d):
+    scene, built = drop2d
+    sim = jpbf.simulator_for(built.config)
+    tiny = sim.allocate(built.state, capacity=3, cell_capacity=4)
+    _, neighbors = jax.jit(sim.rollout, static_argnames="steps")(built.params, built.state, tiny, steps=5)
+    assert bool(nbr.overflowed(neighbors))
+
+
+def test_nan_is_reported_with_its_step(drop2d, tmp_path):
+    scene, built = drop2d
+    sim = jpbf.simulator_for(built.config)
+    good = list(sim.frames(built.params, built.state, 30, 10))[-1]
+    poisoned = dataclasses.replace(good.state, velocity=good.state.velocity.copy())
+    poisoned.velocity[5, 0] = np.nan  # position becomes NaN on the next step
+    state = jax.tree_util.tree_map(jnp.asarray, poisoned)
+    with pytest.raises(jpbf.NonFiniteError, match="at step 31") as info:
+        list(sim.frames(built.params, state, 60, 10, start_step=30))
+    assert info.value.step == 31
+
+
+def test_nan_run_keeps_every_frame_before_it(tmp_path, monkeypatch):
+    # Fault injection: the velocities turn NaN after step 20 of the run.
+    scene = jpbf.validate(box_scene(2))
+    built = jpbf.build(scene, dtype="float64")
+    sim = jpbf.Simulator(built.config)
+    chunk = sim._chunk
+
+    def faulty(params, state, neighbors, first_step, steps):
+        if int(first_step) >= 20:
+            state = dataclasses.replace(state, velocity=state.velocity.at[3, 1].set(jnp.nan))
+        return chunk(params, state, neighbors, first_step, steps=steps)
+
+    sim._chunk = faulty
+    monkeypatch.setattr(jpbf.runner, "simulator_for", lambda config: sim)
+    out = tmp_path / "nan.h5"
+    with pytest.raises(jpbf.NonFiniteError, match="at step 21"):
+        jpbf.run(scene, out, precision="float64", progress=False)
+    data = jpbf.read(out)
+    assert data["attrs"]["complete"] == False  # noqa: E712
+    assert "step 21" in data["attrs"]["error"]
+    assert list(data["step"]) == [0, 10, 20]
+    assert np.all(np.isfinite(data["position"]))
+
+
+def test_float32_and_float64_agree(tank2d):
+    scene, built64 = tank2d
+    built32 = jpbf.build(scene, dtype="float32")
+    finals = []
+    for built in (built32, built64):
+        sim = jpbf.Simulator(built.config)
+        frames = list(sim.frames(built.params, built.state, 50, 50))
+        finals.append(frames[-1])
+    assert finals[0].state.position.dtype == np.float32
+    assert finals[1].state.position.dtype == np.float64
+    # 50 steps of a settling tank: the trajectories agree to well under a particle spacing.
+    diff = np.abs(finals[0].state.position - finals[1].state.position)
+    assert np.max(diff) < 0.05 * built64.config.spacing
+    assert finals[0].density_error_mean == pytest.approx(finals[1].density_error_mean, abs=2e-3)
+
+
+def test_chunks_and_new_parameter_values_do_not_recompile(drop2d):
+    scene, built = drop2d
+    sim = jpbf.Simulator(built.config)
+    ample = sim.allocate(built.state, capacity=40, cell_capacity=24)  # no re-allocation (that would recompile)
+    frames = list(sim.frames(built.params, built.state, 20, 10, neighbors=ample))
+    assert sum(f.reallocations for f in frames) == 0
+    assert sim._chunk._cache_size() == 1
+    for viscosity, relaxation in ((0.02, 0.2), (0.05, 0.05)):
+        params = built.params.replace(viscosity=viscosity, relaxation=relaxation)
+        frames = list(sim.frames(params, built.state, 30, 10, neighbors=ample))
+        assert sum(f.reallocations for f in frames) == 0
+    assert sim._chunk._cache_size() == 1
+
+
+def test_grad_of_a_rollout_loss_is_finite_and_nonzero(drop2d):
+    scene, built = drop2d
+    sim = jpbf.simulator_for(built.config)
+    neighbors = sim.allocate(built.state)
+
+    def loss(params):
+        final, _ = sim.rollout(params, built.state, neighbors, steps=8)
+        fluid = ~built.state.static
+        return jnp.sum(jnp.where(fluid, final.position[:, 1], 0.0)) / jnp.sum(fluid)
+
+    grads = jax.jit(jax.grad(loss))(built.params)
+    leaves = {k: np.asarray(getattr(grads, k)) for k in ("dt", "gravity", "relaxation", "scorr_k", "viscosity")}
+    for name, value in leaves.items():
+        assert np.all(np.isfinite(value)), name
+    assert leaves["gravity"][1] > 0  # stronger (less negative) gravity raises the mean height
+    # A finite-difference check of one component, in float64.
+    eps = 1e-4
+    up = loss(built.params.replace(gravity=built.params.gravity + jnp.asarray([0.0, eps])))
+    down = loss(built.params.replace(gravity=built.params.gravity - jnp.asarray([0.0, eps])))
+    assert leaves["gravity"][1] == pytest.approx(float(up - down) / (2 * eps), rel=1e-4)

@@ -1,0 +1,168 @@
+import jax
+import jax.extend
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jpbf
+from jpbf import neighbors as nbr
+from jpbf import solver
+from jpbf.state import Config, State, default_params
+
+from conftest import box_scene, random_state
+import reference
+
+SPACING = 0.02
+H = 2 * SPACING
+
+
+def _setup(dim, **flags):
+    x, v, static = random_state(dim, n=80 if dim == 3 else 60, spacing=SPACING)
+    config = Config(dim=dim, iterations=1, kernel_radius=H, spacing=SPACING,
+                    domain_min=(0.0,) * dim, domain_max=(0.5,) * dim, dtype="float64",
+                    has_static=True, **flags)
+    # Fluid 10 % heavier than the lattice mass, so the jittered lattice is partly compressed.
+    lattice_mass = 1000.0 / config.lattice.kernel_sum
+    mass = np.where(static, 1.3, 1.1) * lattice_mass
+    params = default_params(dim, "float64", vorticity=0.3, viscosity=0.05, scorr_k=0.05)
+    state = State(jnp.asarray(x), jnp.asarray(v), jnp.asarray(mass), jnp.asarray(static))
+    search = nbr.NeighborSearch(config)
+    neighbors = search.allocate(state.position)
+    return config, params, state, nbr.neighbor_indices(neighbors)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("unilateral", [True, False])
+def test_one_iteration_equals_numpy_brute_force(dim, unilateral):
+    config, params, state, idx = _setup(dim, unilateral=unilateral)
+    x, m, static = (np.asarray(a) for a in (state.position, state.mass, state.static))
+    geometry = solver.pair_geometry(state.position, idx, config)
+    rho = solver.density(geometry, state.mass, config)
+    lam = solver.constraint_multiplier(geometry, rho, state.mass, state.dynamic, params, config)
+    dp = solver.position_correction(geometry, lam, state.mass, state.dynamic, params, config)
+    eps = float(params.relaxation) * config.lattice.gradient_norm
+    ref_rho, ref_lam, ref_dp = reference.iteration(
+        x, m, static, H, dim, 1000.0, eps, float(params.scorr_k), 4.0, 0.2, unilateral)
+    np.testing.assert_allclose(rho, ref_rho, rtol=1e-12)
+    np.testing.assert_allclose(lam, ref_lam, rtol=1e-10, atol=1e-16)
+    np.testing.assert_allclose(dp, ref_dp, rtol=1e-9, atol=1e-14)
+    assert np.any(np.abs(ref_lam) > 0) and np.any(np.abs(ref_dp) > 0)  # not a vacuous match
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_velocity_update_equals_numpy_brute_force(dim):
+    config, params, state, idx = _setup(dim, vorticity=True, xsph=True)
+    dt = float(params.dt)
+    # v = (x* − x)/dt must reproduce state.velocity: take x = x* − dt v.
+    before = state.position - dt * state.velocity
+    v = solver.update_velocity(before, state.position, idx, state, params, config)
+    ref = reference.xsph_and_vorticity(
+        *(np.asarray(a) for a in (state.position, state.velocity, state.mass, state.static)),
+        H, dim, 1000.0, float(params.viscosity), float(params.vorticity), dt)
+    np.testing.assert_allclose(v, ref, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_seeding_lattice_sits_at_rest_density(dim):
+    scene = jpbf.validate(box_scene(dim, spacing=0.01 if dim == 2 else 0.01))
+    built = jpbf.build(scene, dtype="float64")
+    config, state = built.config, built.state
+    idx = nbr.neighbor_indices(nbr.NeighborSearch(config).allocate(state.position))
+    rho = np.asarray(solver.density(solver.pair_geometry(state.position, idx, config), state.mass, config))
+    x = np.asarray(state.position)
+    lo, hi = x.min(0) + config.kernel_radius, x.max(0) - config.kernel_radius
+    interior = np.all((x > lo) & (x < hi), axis=1)
+    assert interior.sum() > 20
+    np.testing.assert_allclose(rho[interior], 1000.0, rtol=1e-12)
+
+
+def test_lone_particle_and_zero_relaxation_stay_finite():
+    config = Config(dim=2, iterations=3, kernel_radius=H, spacing=SPACING,
+                    domain_min=(0.0, 0.0), domain_max=(0.5, 0.5), dtype="float64")
+    params = default_params(2, "float64", relaxation=0.0)
+    state = State(jnp.asarray([[0.1, 0.1], [0.4, 0.4]]), jnp.zeros((2, 2)), jnp.full(2, 0.1),
+                  jnp.zeros(2, bool))
+    search = nbr.NeighborSearch(config)
+    new, _ = solver.step(params, state, search.allocate(state.position), config, search)
+    assert np.all(np.isfinite(new.position)) and np.all(np.isfinite(new.velocity))
+
+
+def test_coincident_particles_separate():
+    config = Config(dim=2, iterations=4, kernel_radius=H, spacing=SPACING,
+                    domain_min=(0.0, 0.0), domain_max=(0.5, 0.5), dtype="float64")
+    params = default_params(2, "float64", gravity=[0.0, 0.0])
+    x = jnp.asarray([[0.2, 0.2]] * 3 + [[0.21, 0.2]])
+    mass = jnp.full(4, 1000.0 / config.lattice.kernel_sum)
+    state = State(x, jnp.zeros((4, 2)), mass, jnp.zeros(4, bool))
+    search = nbr.NeighborSearch(config)
+    new, _ = solver.step(params, state, search.allocate(state.position), config, search)
+    p = np.asarray(new.position)
+    assert np.all(np.isfinite(p))
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    assert np.min(d[~np.eye(4, dtype=bool)]) > 1e-4
+    # Momentum is kept: the pushes are antisymmetric.
+    np.testing.assert_allclose(p.mean(0), np.asarray(x).mean(0), atol=1e-12)
+
+
+def _primitives(fn, *args):
+    jaxpr = jax.make_jaxpr(fn)(*args)
+    names = []
+
+    def walk(jp):
+        for eqn in jp.eqns:
+            names.append(eqn.primitive.name)
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(jaxpr.jaxpr)
+    return names
+
+
+def _step_fn(config):
+    search = nbr.NeighborSearch(config)
+    return search, lambda p, s, n: solver.step(p, s, n, config, search)
+
+
+def test_switched_off_terms_are_not_in_the_compiled_step():
+    x, v, static = random_state(2, n=40, n_static=0)
+    state = State(jnp.asarray(x), jnp.asarray(v), jnp.full(40, 0.1), jnp.asarray(static))
+    params = default_params(2, "float64", vorticity=0.1)
+    base = dict(dim=2, iterations=2, kernel_radius=H, spacing=SPACING, domain_min=(0.0, 0.0),
+                domain_max=(0.5, 0.5), dtype="float64")
+    counts = {}
+    for name, flags in {
+        "all": dict(scorr=True, vorticity=True, xsph=True),
+        "no_scorr": dict(scorr=False, vorticity=True, xsph=True),
+        "no_vorticity": dict(scorr=True, vorticity=False, xsph=True),
+        "none": dict(scorr=False, vorticity=False, xsph=False),
+    }.items():
+        config = Config(**base, **flags)
+        search, fn = _step_fn(config)
+        counts[name] = _primitives(fn, params, state, search.allocate(state.position))
+    # s_corr is the only user of log/exp (its power W^n); vorticity the only cross products'
+    # normalisation, which adds sqrt; XSPH and vorticity share the final geometry pass.
+    assert "log" in counts["all"] and "log" not in counts["no_scorr"]
+    assert counts["all"].count("sqrt") > counts["no_vorticity"].count("sqrt")
+    assert len(counts["none"]) < len(counts["no_scorr"]) < len(counts["all"])
+    assert len(counts["no_vorticity"]) < len(counts["all"])
+
+
+def test_scene_without_static_particles_never_reads_the_static_mask():
+    x, v, static = random_state(2, n=40, n_static=0)
+    config = Config(dim=2, iterations=2, kernel_radius=H, spacing=SPACING, domain_min=(0.0, 0.0),
+                    domain_max=(0.5, 0.5), dtype="float64", has_static=False)
+    search, fn = _step_fn(config)
+    state = State(jnp.asarray(x), jnp.asarray(v), jnp.full(40, 0.1), jnp.asarray(static))
+    neighbors = search.allocate(state.position)
+    jaxpr = jax.make_jaxpr(fn)(default_params(2, "float64"), state, neighbors)
+    flat = jax.tree_util.tree_leaves((default_params(2, "float64"), state, neighbors))
+    static_var = jaxpr.jaxpr.invars[[i for i, a in enumerate(flat) if a is state.static][0]]
+    used = {v for eqn in jaxpr.jaxpr.eqns for v in eqn.invars if not isinstance(v, jax.extend.core.Literal)}
+    assert static_var not in used
+    # ... while a scene with static particles does use it.
+    config_static = Config(**{**config.__dict__, "has_static": True})
+    search, fn = _step_fn(config_static)
+    jaxpr = jax.make_jaxpr(fn)(default_params(2, "float64"), state, neighbors)
+    static_var = jaxpr.jaxpr.invars[[i for i, a in enumerate(flat) if a is state.static][0]]
+    used = {v for eqn in jaxpr.jaxpr.eqns for v in eqn.invars if not isinstance(v, jax.extend.core.Literal)}
+    assert static_var in used

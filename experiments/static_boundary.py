@@ -24,7 +24,7 @@ import jpbf
 S = 0.01
 
 
-def tank(layers: int, static_mass: str, seconds: float = 1.5) -> dict:
+def tank(layers: int, static_mass: str, seconds: float = 1.5, constraint: str = "unilateral") -> dict:
     t = layers * S
     scene = {
         "dim": 2, "duration": seconds,
@@ -36,7 +36,7 @@ def tank(layers: int, static_mass: str, seconds: float = 1.5) -> dict:
             {"min": [0.0, t], "max": [t, 0.5]},
             {"min": [0.3 + t, t], "max": [0.3 + 2 * t, 0.5]},
         ],
-        "solver": {"dt": 0.004, "iterations": 4},
+        "solver": {"dt": 0.004, "iterations": 4, "constraint": constraint},
         "output": {"save_every": 25},
     }
     built = jpbf.build(jpbf.validate(scene))
@@ -54,7 +54,7 @@ def tank(layers: int, static_mass: str, seconds: float = 1.5) -> dict:
     leaked = np.sum((x[fluid][:, 1] < t - 0.25 * S) | (x[fluid][:, 0] < t - 0.25 * S)
                     | (x[fluid][:, 0] > 0.3 + t + 0.25 * S))
     return {
-        "layers": layers, "static_mass": static_mass,
+        "layers": layers, "static_mass": static_mass, "constraint": constraint,
         "gap_spacings": float((lowest - top_static) / S),
         "wall_density": float(rho[fluid][near].mean()),
         "bulk_density": float(rho[fluid][~near].mean()),
@@ -66,10 +66,11 @@ def tank(layers: int, static_mass: str, seconds: float = 1.5) -> dict:
 
 
 def main():
-    rows = [tank(layers, mode) for layers in (1, 3) for mode in ("lattice", "akinci")]
-    print(f"{'layers':>6} {'mass':>8} {'gap/s':>7} {'wall ρ':>7} {'bulk ρ':>7} {'leaked':>6} {'v max':>7}")
+    rows = [tank(layers, mode, constraint=c) for c in ("unilateral", "bilateral")
+            for layers in (1, 3) for mode in ("lattice", "akinci")]
+    print(f"{'constraint':>10} {'layers':>6} {'mass':>8} {'gap/s':>7} {'wall ρ':>7} {'bulk ρ':>7} {'leaked':>6} {'v max':>7}")
     for r in rows:
-        print(f"{r['layers']:6d} {r['static_mass']:>8} {r['gap_spacings']:7.3f} {r['wall_density']:7.3f} "
+        print(f"{r['constraint']:>10} {r['layers']:6d} {r['static_mass']:>8} {r['gap_spacings']:7.3f} {r['wall_density']:7.3f} "
               f"{r['bulk_density']:7.3f} {r['leaked']:6d} {r['v_max']:7.3f}")
     out = Path(__file__).parent / "results" / "static_boundary.json"
     out.parent.mkdir(exist_ok=True)

@@ -89,6 +89,19 @@ class Simulator:
         """A neighbour list for `state` (host side, not jittable)."""
         return self.search.allocate(state.position, capacity, cell_capacity)
 
+    def allocate_for(self, params: Params, state: State, steps: int, save_every: int = 50):
+        """A neighbour list for `state` big enough for the whole `steps`-step rollout.
+
+        Runs the rollout forward once on the host (repairing overflow as `frames` does) and
+        allocates, on the initial state, the largest capacities that run needed. Use it
+        before differentiating `rollout`, whose lists cannot grow inside the trace.
+        """
+        neighbors = self.allocate(state)
+        slots, cells = nbr.capacity(neighbors), nbr.cell_capacity(neighbors)
+        for frame in self.frames(params, state, steps, save_every, neighbors=neighbors):
+            slots, cells = max(slots, frame.neighbor_capacity), max(cells, frame.cell_capacity)
+        return self.allocate(state, slots, cells or None)
+
     def step(self, params: Params, state: State, neighbors):
         return solver.step(params, state, neighbors, self.config, self.search)
 

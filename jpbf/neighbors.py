@@ -1,4 +1,13 @@
-"""Neighbour search over jax-md cell lists (Dense format), with overflow made visible.
+"""Neighbour search behind one interface, with overflow made visible.
+
+Backends (`Config.neighbor_backend`):
+
+* `jax_md` – jax-md's cell list and Dense neighbour list; the reference.
+* `grid`   – an own sorted cell grid: particles sorted by cell, and each particle's candidates
+  read as 3^(dim−1) contiguous runs of the sorted order (a row of three cells along x is one
+  run), then compacted into the Dense slots. No per-cell capacity: only a per-row one.
+
+Both return Dense [N, K] index arrays padded with N and keep a sticky overflow flag.
 
 jax-md's lists have static capacities: `allocate` runs on the host and fixes them, `update`
 runs inside jit/scan/grad/vmap. Overflow never raises there: it sets a sticky error flag, and
@@ -12,8 +21,11 @@ out-of-range gather to N − 1, which would make the last particle its own neigh
 from __future__ import annotations
 
 import dataclasses
+import functools
+import itertools
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -70,20 +82,188 @@ class NeighborSearch:
             return neighbors
         return _resized(neighbors, grid_position, capacity, cell_capacity)
 
-    def grow(self, neighbors, position, factor: float = 1.5):
-        """A list re-allocated on `position` with capacities grown at least `factor`-fold."""
+    def grow(self, neighbors, position, failed=None, factor: float = 1.5):
+        """A list re-allocated on `position`, the capacity that overflowed grown `factor`-fold.
+
+        `failed` is the list that reported the overflow (its error code says whether the
+        neighbour slots or the cell list ran out); without it both grow. Growing only what
+        overflowed matters: cell capacity multiplies every particle's candidate count.
+        """
+        partition, _ = _jax_md()
+        code = int(failed.error.code) if failed is not None else -1
+        grow_slots = code < 0 or bool(code & partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW)
+        grow_cells = code < 0 or bool(code & partition.PartitionErrorCode.CELL_LIST_OVERFLOW)
         fresh = self.allocate(position)
+        grown = lambda old, yes: int(math.ceil(factor * old)) if yes else old  # noqa: E731
         old_cell = neighbors.cell_list_capacity
-        grown = lambda old: int(math.ceil(factor * old))  # noqa: E731
         return self.allocate(
             position,
-            capacity=max(capacity(fresh), grown(capacity(neighbors))),
-            cell_capacity=None if old_cell is None else max(fresh.cell_list_capacity, grown(old_cell)),
+            capacity=max(capacity(fresh), grown(capacity(neighbors), grow_slots)),
+            cell_capacity=None if old_cell is None
+            else max(fresh.cell_list_capacity, grown(old_cell, grow_cells)),
         )
 
     def update(self, neighbors, position):
         """Rebuild the list on new positions with the allocated capacity (jittable)."""
         return neighbors.update(position - self._grid_origin)
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["idx", "slots_overflowed", "rows_overflowed"],
+    meta_fields=["row_capacity"],
+)
+@dataclasses.dataclass(frozen=True)
+class GridNeighbors:
+    """Dense neighbour list of the `grid` backend.
+
+    Attributes:
+      idx: [N, K] neighbour indices, padded with N.
+      slots_overflowed: a particle had more than K neighbours (sticky).
+      rows_overflowed: a row of three cells held more than `row_capacity` particles (sticky).
+      row_capacity: candidate slots per row (static).
+    """
+
+    idx: jax.Array
+    slots_overflowed: jax.Array
+    rows_overflowed: jax.Array
+    row_capacity: int
+
+    # The names jax-md's NeighborList uses, so the helpers below serve both backends.
+    @property
+    def did_buffer_overflow(self):
+        return self.slots_overflowed | self.rows_overflowed
+
+    @property
+    def cell_list_capacity(self):
+        return self.row_capacity
+
+
+@dataclasses.dataclass(frozen=True)
+class GridSearch:
+    """The `grid` backend. Cells are at least h wide, so 3^dim cells hold every neighbour."""
+
+    config: Config
+
+    @property
+    def _cells(self):
+        cfg = self.config
+        extent = np.asarray(cfg.domain_max, float) - np.asarray(cfg.domain_min, float)
+        counts = np.maximum(np.floor(extent / cfg.kernel_radius).astype(int), 1)
+        return counts, extent / counts
+
+    def _cell_coordinates(self, position):
+        counts, size = self._cells
+        lo = jnp.asarray(self.config.domain_min, position.dtype)
+        cell = jnp.floor((position - lo) / jnp.asarray(size, position.dtype)).astype(jnp.int32)
+        return jnp.clip(cell, 0, jnp.asarray(counts - 1, jnp.int32))
+
+    def _rows(self, position):
+        """Sorted order and, per particle, the [start, end) of each of its candidate rows."""
+        counts, _ = self._cells
+        dim = self.config.dim
+        cell = self._cell_coordinates(position)
+        strides = np.cumprod(np.concatenate([[1], counts[:-1]])).astype(np.int32)
+        linear = jnp.sum(cell * jnp.asarray(strides), axis=1)
+        order = jnp.argsort(linear, stable=True).astype(jnp.int32)
+        n_cells = int(np.prod(counts))
+        cell_start = jnp.searchsorted(linear[order], jnp.arange(n_cells + 1, dtype=jnp.int32)).astype(jnp.int32)
+        x_lo = jnp.maximum(cell[:, 0] - 1, 0)
+        x_hi = jnp.minimum(cell[:, 0] + 1, counts[0] - 1)
+        starts, ends = [], []
+        for offset in itertools.product((-1, 0, 1), repeat=dim - 1):
+            other = cell[:, 1:] + jnp.asarray(offset, jnp.int32)
+            inside = jnp.all((other >= 0) & (other < jnp.asarray(counts[1:], jnp.int32)), axis=1)
+            base = jnp.sum(jnp.clip(other, 0, None) * jnp.asarray(strides[1:]), axis=1)
+            start = cell_start[base + x_lo]
+            end = cell_start[base + x_hi + 1]
+            starts.append(start)
+            ends.append(jnp.where(inside, end, start))
+        return order, jnp.stack(starts, 1), jnp.stack(ends, 1)
+
+    def _build(self, position, slots: int, row_capacity: int):
+        n = position.shape[0]
+        h2 = self.config.kernel_radius ** 2
+        order, starts, ends = self._rows(position)
+        k = jnp.arange(row_capacity, dtype=jnp.int32)
+        sorted_slot = starts[:, :, None] + k  # [N, rows, R]
+        in_row = sorted_slot < ends[:, :, None]
+        candidate = order[jnp.minimum(sorted_slot, n - 1)].reshape(n, -1)
+        in_row = in_row.reshape(n, -1)
+        d2 = sum((position[:, d : d + 1] - position[candidate, d]) ** 2 for d in range(self.config.dim))
+        me = jnp.arange(n, dtype=jnp.int32)[:, None]
+        is_neighbor = in_row & (d2 < h2) & (candidate != me)
+        count = _running_count(is_neighbor)  # [N, C], non-decreasing along each row
+        # Compaction by gathers, not scatters: slot k holds the first candidate whose running
+        # count reaches k + 1, found by binary search in each row (XLA CPU scatters are slow).
+        targets = jnp.arange(1, slots + 1, dtype=jnp.int32)
+        column = jax.vmap(lambda row: jnp.searchsorted(row, targets, side="left"))(count)
+        filled = targets[None, :] <= count[:, -1:]
+        column = jnp.minimum(column, candidate.shape[1] - 1)
+        idx = jnp.where(filled, jnp.take_along_axis(candidate, column, axis=1), n).astype(jnp.int32)
+        slots_overflowed = jnp.any(count[:, -1] > slots)
+        rows_overflowed = jnp.any(ends - starts > row_capacity)
+        return idx, slots_overflowed, rows_overflowed
+
+    def allocate(self, position, capacity: int | None = None, cell_capacity: int | None = None):
+        """Host-side allocation: capacities measured on `position` times the slack."""
+        position = jnp.asarray(position)
+        n = position.shape[0]
+        multiplier = self.config.neighbor_capacity_multiplier
+        if cell_capacity is None:
+            _, starts, ends = jax.jit(self._rows)(position)
+            cell_capacity = max(1, int(math.ceil(multiplier * int(jnp.max(ends - starts)))))
+        if capacity is None:
+            widest = (3 ** (self.config.dim - 1)) * int(cell_capacity)
+            idx, _, _ = jax.jit(self._build, static_argnums=(1, 2))(position, widest, int(cell_capacity))
+            measured = int(jnp.max(jnp.sum(idx < n, axis=1)))
+            capacity = max(1, int(math.ceil(multiplier * measured)))
+        capacity = min(int(capacity), max(n - 1, 1))
+        return self.update(
+            GridNeighbors(jnp.zeros((n, capacity), jnp.int32), jnp.asarray(False),
+                          jnp.asarray(False), int(cell_capacity)),
+            position,
+        )
+
+    def update(self, neighbors: GridNeighbors, position):
+        """Rebuild on new positions with the allocated capacities (jittable)."""
+        idx, slots_over, rows_over = self._build(position, neighbors.idx.shape[1], neighbors.row_capacity)
+        return GridNeighbors(idx, neighbors.slots_overflowed | slots_over,
+                             neighbors.rows_overflowed | rows_over, neighbors.row_capacity)
+
+    def grow(self, neighbors: GridNeighbors, position, failed=None, factor: float = 1.5):
+        """Re-allocate on `position`, growing the capacity that overflowed `factor`-fold."""
+        grow_slots = failed is None or bool(failed.slots_overflowed)
+        grow_rows = failed is None or bool(failed.rows_overflowed)
+        fresh = self.allocate(position)
+        grown = lambda old, yes: int(math.ceil(factor * old)) if yes else old  # noqa: E731
+        return self.allocate(
+            position,
+            capacity=max(capacity(fresh), grown(capacity(neighbors), grow_slots)),
+            cell_capacity=max(fresh.row_capacity, grown(neighbors.row_capacity, grow_rows)),
+        )
+
+
+def _running_count(mask, block: int = 16):
+    """Inclusive running count along axis 1, as int32, in blocks: a cumsum within blocks of
+    16 and one over the block totals (measured 2× faster than `associative_scan` here, and
+    faster than one plain cumsum, which XLA CPU lowers to a reduce-window)."""
+    n, width = mask.shape
+    pad = (-width) % block
+    counts = jnp.pad(mask.astype(jnp.int32), ((0, 0), (0, pad))).reshape(n, -1, block)
+    inner = jnp.cumsum(counts, axis=2)
+    totals = inner[:, :, -1]
+    before = jnp.cumsum(totals, axis=1) - totals
+    return (inner + before[:, :, None]).reshape(n, -1)[:, :width]
+
+
+def make_search(config: Config):
+    """The neighbour search of `config.neighbor_backend`."""
+    if config.neighbor_backend == "grid":
+        return GridSearch(config)
+    if config.neighbor_backend == "jax_md":
+        return NeighborSearch(config)
+    raise ValueError(f"unknown neighbour backend {config.neighbor_backend!r} (grid or jax_md)")
 
 
 def _resized(neighbors, grid_position, slots, cell_slots):

@@ -78,7 +78,7 @@ class Simulator:
 
     def __init__(self, config: Config, max_reallocations: int = 6):
         self.config = config
-        self.search = nbr.NeighborSearch(config)
+        self.search = nbr.make_search(config)
         self.max_reallocations = max_reallocations
         self._chunk = jax.jit(self._chunk_impl, static_argnames="steps")
         self._diagnostics = jax.jit(self._diagnostics_impl)
@@ -195,7 +195,7 @@ class Simulator:
                         f"re-allocations at step {step} (capacity {nbr.capacity(neighbors)}); "
                         "particles are packed far denser than the rest lattice"
                     )
-                neighbors = self.search.grow(neighbors, state.position)
+                neighbors = self.search.grow(neighbors, state.position, failed=new_neighbors)
             state, neighbors, step = new_state, new_neighbors, step + chunk
             yield self._to_frame(params, state, neighbors, rho, mean, worst, step, reallocations)
 

@@ -86,6 +86,13 @@ TABLES: dict[str, dict[str, Key]] = {
             "(the paper's C = ρ/ρ0 − 1, which also pulls an under-dense surface together)",
             choices=("unilateral", "bilateral"),
         ),
+        "neighbor_backend": Key(
+            "str",
+            "grid",
+            "`grid` (own sorted cell grid, fastest here) or `jax_md` (jax-md's cell and "
+            "neighbour lists, the reference); both give the same neighbours",
+            choices=("grid", "jax_md"),
+        ),
         "neighbor_capacity_multiplier": Key(
             "float", 1.25, "slack of neighbour lists over what allocation measured", positive=True
         ),
@@ -428,12 +435,13 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
     static = np.arange(n) >= n_fluid
 
     groups, start = {}, 0
-    labelled = [("fluid", b, p) for b, p in zip(data["fluid"], fluid_points)]
-    labelled += [("static", b, p) for b, p in zip(data["static"], static_points)]
-    for i, (kind, box, points) in enumerate(labelled):
-        mask = np.zeros(n, bool)
+    labelled = [(f"fluid{i}", b, p) for i, (b, p) in enumerate(zip(data["fluid"], fluid_points))]
+    labelled += [(f"static{i}", b, p) for i, (b, p) in enumerate(zip(data["static"], static_points))]
+    for default_name, box, points in labelled:
+        name = box["name"] or default_name
+        mask = groups.get(name, np.zeros(n, bool))  # boxes sharing a name form one group
         mask[start : start + len(points)] = True
-        groups[box["name"] or f"{kind}{i}"] = mask
+        groups[name] = mask
         start += len(points)
 
     solver = data["solver"]
@@ -449,6 +457,7 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         xsph=physics["viscosity"] > 0,
         has_static=bool(static.any()),
         unilateral=solver["constraint"] == "unilateral",
+        neighbor_backend=solver["neighbor_backend"],
         neighbor_capacity_multiplier=solver["neighbor_capacity_multiplier"],
         dtype=dtype,
     )

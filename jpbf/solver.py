@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from jpbf import kernels
-from jpbf.neighbors import NeighborSearch, neighbor_indices
+from jpbf.neighbors import neighbor_indices
 from jpbf.state import Config, Params, State
 
 # Distances below this fraction of h count as coincident (direction undefined, gradient 0).
@@ -257,7 +257,7 @@ def update_velocity(position, predicted, idx, state: State, params: Params, conf
     return velocity + _only_dynamic(change, state, config)
 
 
-def step(params: Params, state: State, neighbors, config: Config, search: NeighborSearch):
+def step(params: Params, state: State, neighbors, config: Config, search):
     """One PBF step. Returns the new state and the neighbour list built on x*."""
     with jax.named_scope("predict"):
         _, predicted = predict(state, params, config)
@@ -275,7 +275,7 @@ def step(params: Params, state: State, neighbors, config: Config, search: Neighb
     return new_state, neighbors
 
 
-def frame_density(state: State, neighbors, config: Config, search: NeighborSearch):
+def frame_density(state: State, neighbors, config: Config, search):
     """SPH density at the state's own positions (self included, static neighbours too)."""
     neighbors = search.update(neighbors, state.position)
     geometry = pair_geometry(state.position, neighbor_indices(neighbors), config)

@@ -95,7 +95,7 @@ class Params:
         return Params(**current)
 
 
-NeighborBackend = Literal["jax_md"]
+NeighborBackend = Literal["grid", "jax_md"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +114,8 @@ class Config:
         not built into the step.
       unilateral: resist compression only, C = max(ρ/ρ0 − 1, 0) (measured calmer at rest than
         the paper's bilateral C; see experiments/static_boundary.py).
+      neighbor_backend: "grid" (own sorted cell grid, the default: measured 2.3× faster than
+        jax-md's update at 20k particles) or "jax_md" (the reference); see `neighbors`.
       neighbor_capacity_multiplier: slack of the neighbour list over what allocation measured.
       dtype: "float32" or "float64", used for every floating-point array.
     """
@@ -129,7 +131,7 @@ class Config:
     xsph: bool = True
     has_static: bool = False
     unilateral: bool = True
-    neighbor_backend: NeighborBackend = "jax_md"
+    neighbor_backend: NeighborBackend = "grid"
     neighbor_capacity_multiplier: float = 1.25
     dtype: str = "float32"
 

@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,11 +9,13 @@ from jpbf import neighbors as nbr
 from jpbf.state import Config
 
 H = 0.05
+BACKENDS = ["grid", "jax_md"]
 
 
-def _config(dim, dtype="float64"):
+def _config(dim, backend, dtype="float64"):
     return Config(dim=dim, iterations=1, kernel_radius=H, spacing=H / 2,
-                  domain_min=(-0.2,) * dim, domain_max=(0.3,) * dim, dtype=dtype)
+                  domain_min=(-0.2,) * dim, domain_max=(0.3,) * dim, dtype=dtype,
+                  neighbor_backend=backend)
 
 
 def _brute_force(x, h):
@@ -27,13 +31,15 @@ def _points(dim, n, seed):
     rng = np.random.default_rng(seed)
     x = rng.uniform(-0.2, 0.3, (n, dim))
     x[:10] = rng.choice([-0.2, 0.3], (10, dim))  # some exactly on the domain's faces
+    x[10:13] = x[13]  # and a few coincident
     return x
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("dim", [2, 3])
-def test_neighbor_list_equals_brute_force(dim):
+def test_neighbor_list_equals_brute_force(dim, backend):
     x = _points(dim, 700 if dim == 3 else 400, seed=dim)
-    search = nbr.NeighborSearch(_config(dim))
+    search = nbr.make_search(_config(dim, backend))
     neighbors = search.allocate(jnp.asarray(x))
     assert not bool(nbr.overflowed(neighbors))
     assert _as_sets(nbr.neighbor_indices(neighbors), len(x)) == _brute_force(x, H)
@@ -44,29 +50,50 @@ def test_neighbor_list_equals_brute_force(dim):
         assert _as_sets(nbr.neighbor_indices(updated), len(y)) == _brute_force(y, H)
 
 
-def test_overflow_is_flagged_and_grow_repairs_it():
+def test_grid_and_jax_md_agree_in_float32():
+    x = jnp.asarray(_points(3, 900, seed=7), jnp.float32)
+    sets = []
+    for backend in BACKENDS:
+        search = nbr.make_search(_config(3, backend, "float32"))
+        sets.append(_as_sets(nbr.neighbor_indices(search.allocate(x)), len(x)))
+    assert sets[0] == sets[1]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_overflow_is_flagged_and_grow_repairs_it(backend):
     dim = 2
     x = _points(dim, 300, seed=3)
-    search = nbr.NeighborSearch(_config(dim))
+    search = nbr.make_search(_config(dim, backend))
     neighbors = search.allocate(jnp.asarray(x))
     # Pack everything into a small corner: far more neighbours than allocated.
     dense = jnp.asarray(-0.2 + 0.25 * (x + 0.2))
     packed = jax.jit(search.update)(neighbors, dense)
     assert bool(nbr.overflowed(packed))
-    grown = neighbors
-    for _ in range(8):
-        grown = search.grow(grown, dense)
-        if not bool(nbr.overflowed(search.update(grown, dense))):
+    grown, failed = neighbors, packed
+    for _ in range(12):
+        grown = search.grow(grown, dense, failed=failed)
+        failed = search.update(grown, dense)
+        if not bool(nbr.overflowed(failed)):
             break
-    repaired = search.update(grown, dense)
-    assert not bool(nbr.overflowed(repaired))
-    assert nbr.capacity(repaired) > nbr.capacity(neighbors)
-    assert _as_sets(nbr.neighbor_indices(repaired), len(x)) == _brute_force(np.asarray(dense), H)
+    assert not bool(nbr.overflowed(failed))
+    assert nbr.capacity(failed) > nbr.capacity(neighbors)
+    assert _as_sets(nbr.neighbor_indices(failed), len(x)) == _brute_force(np.asarray(dense), H)
 
 
-def test_requested_capacities_are_kept():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_overflow_flag_is_sticky(backend):
+    x = _points(2, 300, seed=4)
+    search = nbr.make_search(_config(2, backend))
+    neighbors = search.allocate(jnp.asarray(x))
+    packed = search.update(neighbors, jnp.asarray(-0.2 + 0.25 * (x + 0.2)))
+    relaxed = search.update(packed, jnp.asarray(x))
+    assert bool(nbr.overflowed(packed)) and bool(nbr.overflowed(relaxed))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_requested_capacities_are_kept(backend):
     x = jnp.asarray(_points(3, 200, seed=5))
-    search = nbr.NeighborSearch(_config(3))
+    search = nbr.make_search(_config(3, backend))
     neighbors = search.allocate(x, capacity=37, cell_capacity=21)
     assert nbr.capacity(neighbors) == 37 and nbr.cell_capacity(neighbors) == 21
     assert nbr.capacity(search.update(neighbors, x * 0.9)) == 37

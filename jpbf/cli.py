@@ -179,7 +179,7 @@ def main(argv=None) -> int:
         if isinstance(err, SimulationError):
             print(f"error: {message}; frames before it are kept", file=sys.stderr)
             return EXIT_FAILED
-        if isinstance(err, (SceneError, TrajectoryError, FileExistsError, FileNotFoundError, PermissionError)):
+        if isinstance(err, (SceneError, TrajectoryError, OSError)):  # OSError: files, h5py
             print(f"error: {message}", file=sys.stderr)
             return EXIT_BAD_INPUT
         raise

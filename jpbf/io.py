@@ -102,16 +102,20 @@ class TrajectoryWriter:
     def reopen(cls, path) -> "TrajectoryWriter":
         """Open an incomplete trajectory to append to it; trims a half-written last frame."""
         check(path)
-        file = h5py.File(path, "a")
+        try:
+            file = h5py.File(path, "a")
+        except OSError as err:
+            raise TrajectoryError(f"cannot open '{path}' for writing ({err.__class__.__name__}); "
+                                  "is another run still writing it?") from None
         if file.attrs["complete"]:
             file.close()
             raise TrajectoryError(f"'{path}' is already complete; nothing to resume")
         frames = file["frames"]
-        count = frames["step"].shape[0]
+        count = complete_frames(file)
         if count == 0:
             file.close()
             raise TrajectoryError(f"'{path}' holds no frame to resume from")
-        for name in _PER_FRAME:
+        for name in ("step", *_PER_FRAME):
             frames[name].resize(count, axis=0)
         file.attrs["error"] = ""
         return cls(file)
@@ -148,6 +152,22 @@ class TrajectoryWriter:
         self.file.close()
 
 
+_ATTRS = ("format", "format_version", "jpbf_version", "scene", "dim", "dt", "kernel_radius",
+          "rest_density", "steps", "save_every", "precision", "complete", "error")
+_DATASETS = ("particles/static", "particles/mass", *(f"frames/{n}" for n in ("step", *_PER_FRAME)))
+
+
+def complete_frames(file: h5py.File) -> int:
+    """Frames whose every dataset was written: `step` is written last, and a frame whose step
+    is not larger than the one before (a resize not yet filled) is not counted."""
+    frames = file["frames"]
+    count = min(frames[name].shape[0] for name in ("step", *_PER_FRAME))
+    steps = frames["step"][:count]
+    while count > 1 and steps[count - 1] <= steps[count - 2]:
+        count -= 1
+    return count
+
+
 def check(path) -> None:
     """Raise TrajectoryError unless `path` is a jpbf trajectory of a version we read."""
     path = Path(path)
@@ -167,11 +187,23 @@ def check(path) -> None:
                 raise TrajectoryError(
                     f"'{path}' has trajectory format version {version}; this jpbf reads version {FORMAT_VERSION}"
                 )
-            for name in ("particles/static", "particles/mass", "frames/step", "frames/position"):
+            for name in _ATTRS:
+                if name not in file.attrs:
+                    raise TrajectoryError(f"'{path}' lacks the attribute '{name}': truncated or damaged")
+            for name in _DATASETS:
                 if name not in file:
                     raise TrajectoryError(f"'{path}' lacks /{name}: truncated or damaged")
     except OSError as err:
         raise TrajectoryError(f"'{path}' is not a readable HDF5 file ({err.__class__.__name__})") from None
+
+
+def stored_run(path) -> tuple[str, str]:
+    """(scene TOML, precision) a trajectory was written with, read without changing it."""
+    check(path)
+    with h5py.File(path, "r", locking=False) as file:
+        scene, precision = file.attrs["scene"], file.attrs["precision"]
+    decode = lambda v: v.decode() if isinstance(v, bytes) else str(v)  # noqa: E731
+    return decode(scene), decode(precision)
 
 
 class Trajectory:
@@ -183,7 +215,7 @@ class Trajectory:
         # No lock: `jpbf info` may look at a file a running simulation is still writing.
         self.file = h5py.File(path, "r", locking=False)
         self.frames = self.file["frames"]
-        self.n_frames = int(self.frames["step"].shape[0])
+        self.n_frames = complete_frames(self.file)
 
     def __enter__(self):
         return self

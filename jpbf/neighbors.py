@@ -149,7 +149,9 @@ class GridSearch:
     def _cells(self):
         cfg = self.config
         extent = np.asarray(cfg.domain_max, float) - np.asarray(cfg.domain_min, float)
-        counts = np.maximum(np.floor(extent / cfg.kernel_radius).astype(int), 1)
+        # Cells a hair wider than h, so float rounding of a cell index can never put a pair
+        # closer than h two cells apart.
+        counts = np.maximum(np.floor(extent / (cfg.kernel_radius * (1 + 1e-4))).astype(int), 1)
         return counts, extent / counts
 
     def _cell_coordinates(self, position):

@@ -182,10 +182,11 @@ class Simulator:
                 new_state, new_neighbors, rho, (mean, worst), bad_step = self._chunk(
                     params, state, neighbors, jnp.asarray(step, jnp.int32), steps=chunk
                 )
-                bad_step = int(bad_step)
-                if bad_step >= 0:
-                    raise NonFiniteError(bad_step, bad_step * float(params.dt))
+                # Overflow first: a chunk run on truncated lists may blow up because of them.
                 if not bool(nbr.overflowed(new_neighbors)):
+                    bad_step = int(bad_step)
+                    if bad_step >= 0:
+                        raise NonFiniteError(bad_step, bad_step * float(params.dt))
                     break
                 # Repair: larger lists, allocated on the chunk's start state, and run again.
                 reallocations += 1

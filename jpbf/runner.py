@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpbf import scene as scene_mod
-from jpbf.io import TrajectoryError, TrajectoryWriter
+from jpbf.io import TrajectoryError, TrajectoryWriter, stored_run
 from jpbf.rollout import SimulationError, simulator_for
 from jpbf.state import State
 
@@ -45,22 +45,43 @@ def _check_precision(precision: str) -> None:
         raise scene_mod.SceneError("float64 needs jax_enable_x64: call jpbf.enable_float64() first")
 
 
-@contextmanager
-def _sigterm_as_interrupt():
-    """A kill (SIGTERM) unwinds like Ctrl-C, so the file is closed with what it has."""
+class _Interrupts:
+    """Ctrl-C and SIGTERM unwind the run as KeyboardInterrupt, so the file is closed with what
+    it has, but never in the middle of writing a frame: inside `frame_write()` the signal is
+    held and raised as soon as the frame is complete."""
 
-    def handler(signum, frame):
+    def __init__(self):
+        self.writing = False
+        self.pending = None
+
+    def _handler(self, signum, frame):
+        if self.writing:
+            self.pending = signum
+            return
         raise KeyboardInterrupt(f"signal {signum}")
 
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    @contextmanager
+    def installed(self):
+        try:
+            previous = {sig: signal.signal(sig, self._handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        except ValueError:  # not the main thread: leave signals alone
+            yield
+            return
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+    @contextmanager
+    def frame_write(self):
+        self.writing = True
+        try:
+            yield
+        finally:
+            self.writing = False
+        if self.pending is not None:
+            raise KeyboardInterrupt(f"signal {self.pending}")
 
 
 class _Progress:
@@ -116,15 +137,13 @@ def run(
     params, state = built.params, built.state
 
     if resume:
-        writer = TrajectoryWriter.reopen(out)
-        stored = writer.file.attrs["scene"]
-        stored = stored.decode() if isinstance(stored, bytes) else stored
-        if stored != scene.to_toml() or writer.file.attrs["precision"] != precision:
-            writer.file.close()
+        stored_scene, stored_precision = stored_run(out)  # compare before touching the file
+        if stored_scene != scene.to_toml() or stored_precision != precision:
             raise TrajectoryError(
                 f"'{out}' was written by another scene or precision; resume with the same scene, "
                 "--set options and --precision"
             )
+        writer = TrajectoryWriter.reopen(out)
         start_step, position, velocity, capacity, cell_capacity = writer.last_frame()
         state = State(position=jnp.asarray(position), velocity=jnp.asarray(velocity),
                       mass=state.mass, static=state.static)
@@ -136,24 +155,27 @@ def run(
 
     t_start = time.perf_counter()
     bar = _Progress(scene.steps, start_step, progress)
-    errors_mean, errors_max, reallocations, written, compile_seconds = [], [], 0, 0, 0.0
+    errors_mean, errors_max, reallocations, written, compile_seconds = [], [], 0, 0, None
+    interrupts = _Interrupts()
+
+    def record(frame):
+        nonlocal written, reallocations
+        with interrupts.frame_write():
+            writer.append(frame)
+        written += 1
+        reallocations += frame.reallocations
+        errors_mean.append(frame.density_error_mean)
+        errors_max.append(frame.density_error_max)
+
     try:
-        with _sigterm_as_interrupt():
+        with interrupts.installed():
             if not resume:
-                first = sim.frame_of(params, state, neighbors, 0)
-                writer.append(first)
-                written += 1
-                errors_mean.append(first.density_error_mean)
-                errors_max.append(first.density_error_max)
-            t_frames = time.perf_counter()
+                record(sim.frame_of(params, state, neighbors, 0))
+            t_chunk = time.perf_counter()
             for frame in sim.frames(params, state, scene.steps, scene.save_every, start_step, neighbors):
-                if written <= 1:
-                    compile_seconds = time.perf_counter() - t_frames
-                writer.append(frame)
-                written += 1
-                reallocations += frame.reallocations
-                errors_mean.append(frame.density_error_mean)
-                errors_max.append(frame.density_error_max)
+                if compile_seconds is None:
+                    compile_seconds = time.perf_counter() - t_chunk
+                record(frame)
                 bar.update(frame.step, frame.density_error_mean)
     except SimulationError as err:
         writer.finish(complete=False, error=str(err))
@@ -172,7 +194,7 @@ def run(
         steps=scene.steps - start_step,
         frames_written=written,
         wall_seconds=time.perf_counter() - t_start,
-        compile_seconds=compile_seconds,
+        compile_seconds=compile_seconds or 0.0,
         density_error_mean=float(np.mean(errors_mean)) if errors_mean else float("nan"),
         density_error_max=float(np.max(errors_max)) if errors_max else float("nan"),
         reallocations=reallocations,

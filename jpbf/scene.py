@@ -117,7 +117,7 @@ BOX_LISTS = ("fluid", "static")
 
 
 def _hint(name: str, valid) -> str:
-    close = difflib.get_close_matches(name, list(valid), n=1, cutoff=0.5)
+    close = difflib.get_close_matches(name, list(valid), n=1, cutoff=0.0)
     return f" (did you mean '{close[0]}'?)" if close else ""
 
 

@@ -186,7 +186,8 @@ def vorticity_confinement(geometry, velocity, mass, params: Params, config: Conf
         omega_norm = jnp.abs(omega)
     else:
         omega = jnp.stack([jnp.sum(volume_j * c, axis=1) for c in curl], axis=1)
-        omega_norm = kernels.safe_distance(jnp.sum(omega * omega, axis=1), 0.0)
+        # tiny > 0: |ω| at ω = 0 (fluid at rest) must have a finite derivative.
+        omega_norm = kernels.safe_distance(jnp.sum(omega * omega, axis=1), 1e-6)
     d_norm = _padded(omega_norm)[geometry.j] - omega_norm[:, None]
     eta = [jnp.sum(volume_j * d_norm * g, axis=1) for g in geometry.grad]
     eta_norm = kernels.safe_distance(sum(e * e for e in eta), 1e-12)
@@ -221,10 +222,9 @@ def _only_dynamic(values, state: State, config: Config):
 
 
 def predict(state: State, params: Params, config: Config):
-    """Apply gravity and predict x* = x + dt v (static particles stay put)."""
-    velocity = state.velocity + _only_dynamic(params.dt * params.gravity, state, config)
-    velocity = _only_dynamic(velocity, state, config)
-    return velocity, collide_box(state.position + params.dt * velocity, config)
+    """Apply gravity and predict x* = x + dt v, projected into the box (static stay put)."""
+    velocity = _only_dynamic(state.velocity + params.dt * params.gravity, state, config)
+    return collide_box(state.position + params.dt * velocity, config)
 
 
 def solve_density(predicted, idx, state: State, params: Params, config: Config):
@@ -260,7 +260,7 @@ def update_velocity(position, predicted, idx, state: State, params: Params, conf
 def step(params: Params, state: State, neighbors, config: Config, search):
     """One PBF step. Returns the new state and the neighbour list built on x*."""
     with jax.named_scope("predict"):
-        _, predicted = predict(state, params, config)
+        predicted = predict(state, params, config)
     with jax.named_scope("neighbors"):
         neighbors = search.update(neighbors, predicted)
         idx = neighbor_indices(neighbors)

@@ -73,6 +73,10 @@ class Params:
       vorticity: vorticity-confinement ε, in m/s: the confinement acceleration is
         ε (N × ω) with ω in 1/s.
       viscosity: XSPH c (dimensionless): v_i += c Σ_j (m_j/ρ0) (v_j − v_i) W_ij.
+
+    A term whose scene value is 0 is compiled out (`Config.scorr/vorticity/xsph` false): its
+    field here then has no effect and a zero gradient. To fit or sweep such a term, build the
+    scene with a non-zero value (or set the Config flag) so that it is compiled in.
     """
 
     dt: jax.Array

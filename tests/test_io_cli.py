@@ -163,3 +163,30 @@ def test_killed_cli_run_leaves_a_readable_file_that_resumes(tmp_path, sig):
     final = jpbf.read(out)
     assert final["attrs"]["complete"] and final["step"][-1] == 250
     np.testing.assert_array_equal(final["position"][: len(partial["step"])], partial["position"])
+
+
+def test_half_written_frame_is_not_counted_and_resume_trims_it(complete_run, tmp_path, small_scene):
+    import shutil
+
+    out = tmp_path / "torn.h5"
+    shutil.copy(complete_run[0], out)
+    with h5py.File(out, "a") as f:
+        f.attrs["complete"] = False
+        f.attrs["steps"] = 80
+        frames = f["frames"]
+        k = frames["step"].shape[0]
+        for name in frames:  # a frame interrupted after every resize, before `step` was set
+            frames[name].resize(k + 1, axis=0)
+    with jpbf.Trajectory(out) as traj:
+        assert traj.n_frames == k
+    writer = jpbf.TrajectoryWriter.reopen(out)
+    assert writer.file["frames/position"].shape[0] == k and writer.last_frame()[0] == 60
+    writer.finish(complete=False)
+
+
+def test_cli_output_that_cannot_be_written_is_one_error_line(tmp_path, capsys):
+    target = tmp_path / "a_directory.h5"
+    target.mkdir()
+    code = cli.main(["run", "dam_break_2d", "--steps", "1", "--out", str(target), "--force", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("error:")

@@ -43,11 +43,13 @@ def test_neighbor_list_equals_brute_force(dim, backend):
     neighbors = search.allocate(jnp.asarray(x))
     assert not bool(nbr.overflowed(neighbors))
     assert _as_sets(nbr.neighbor_indices(neighbors), len(x)) == _brute_force(x, H)
-    # The jitted update on other positions agrees too.
+    # The jitted update on other positions agrees too (capacities with room to spare).
     y = _points(dim, len(x), seed=10 + dim)
-    updated = jax.jit(search.update)(neighbors, jnp.asarray(y))
-    if not bool(nbr.overflowed(updated)):
-        assert _as_sets(nbr.neighbor_indices(updated), len(y)) == _brute_force(y, H)
+    roomy = search.allocate(jnp.asarray(x), capacity=2 * nbr.capacity(neighbors),
+                            cell_capacity=2 * nbr.cell_capacity(neighbors))
+    updated = jax.jit(search.update)(roomy, jnp.asarray(y))
+    assert not bool(nbr.overflowed(updated))
+    assert _as_sets(nbr.neighbor_indices(updated), len(y)) == _brute_force(y, H)
 
 
 def test_grid_and_jax_md_agree_in_float32():
@@ -96,4 +98,7 @@ def test_requested_capacities_are_kept(backend):
     search = nbr.make_search(_config(3, backend))
     neighbors = search.allocate(x, capacity=37, cell_capacity=21)
     assert nbr.capacity(neighbors) == 37 and nbr.cell_capacity(neighbors) == 21
+    assert not bool(nbr.overflowed(neighbors))
+    # The resized list is filled in at once (not left as padding until the next update).
+    assert _as_sets(nbr.neighbor_indices(neighbors), len(x)) == _brute_force(np.asarray(x), H)
     assert nbr.capacity(search.update(neighbors, x * 0.9)) == 37

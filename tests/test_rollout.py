@@ -193,3 +193,43 @@ def test_grad_of_a_rollout_loss_is_finite_and_nonzero(drop2d):
     up = loss(built.params.replace(gravity=built.params.gravity + jnp.asarray([0.0, eps])))
     down = loss(built.params.replace(gravity=built.params.gravity - jnp.asarray([0.0, eps])))
     assert leaves["gravity"][1] == pytest.approx(float(up - down) / (2 * eps), rel=1e-4)
+
+
+def test_grad_in_3d_with_every_term_on_is_finite_for_every_parameter():
+    raw = box_scene(3, spacing=0.025)
+    raw["physics"] = {"vorticity": 0.05, "viscosity": 0.02}
+    built = jpbf.build(jpbf.validate(raw), dtype="float64")
+    assert built.config.vorticity and built.config.xsph and built.config.scorr
+    sim = jpbf.simulator_for(built.config)
+    steps = 6
+    neighbors = sim.allocate_for(built.params, built.state, steps)
+
+    def loss(params, position):
+        state = dataclasses.replace(built.state, position=position)
+        final, nbrs = sim.rollout(params, state, neighbors, steps=steps)
+        return jnp.mean(final.position[:, 1]) + 0.1 * jnp.mean(final.velocity ** 2), nbrs
+
+    (value, nbrs), (g_params, g_position) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(
+        built.params, built.state.position)
+    assert not bool(nbr.overflowed(nbrs))
+    for name in ("dt", "gravity", "rest_density", "relaxation", "scorr_k", "scorr_n", "scorr_dq",
+                 "vorticity", "viscosity"):
+        assert np.all(np.isfinite(np.asarray(getattr(g_params, name)))), name
+    assert np.all(np.isfinite(np.asarray(g_position)))
+    assert float(jnp.abs(g_params.vorticity)) > 0 and float(jnp.abs(g_params.viscosity)) > 0
+
+
+def test_small_3d_tank_keeps_its_walls_and_its_water():
+    raw = tank_scene(3, spacing=0.025, depth=0.1, width=0.1)
+    built = jpbf.build(jpbf.validate(raw))  # float32, the default precision
+    sim = jpbf.simulator_for(built.config)
+    frames = list(sim.frames(built.params, built.state, 150, 50))
+    static = np.asarray(built.state.static)
+    x = frames[-1].state.position
+    assert np.array_equal(x[static], np.asarray(built.state.position)[static])
+    t = 3 * 0.025
+    fluid = x[~static]
+    assert np.all(np.isfinite(fluid))
+    assert fluid[:, 1].min() > t - 0.5 * 0.025 and fluid[:, 0].min() > t - 0.5 * 0.025
+    assert fluid[:, 2].min() > t - 0.5 * 0.025 and fluid[:, 0].max() < t + 0.1 + 0.5 * 0.025
+    assert frames[-1].density_error_mean < 0.03

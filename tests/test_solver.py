@@ -16,25 +16,25 @@ SPACING = 0.02
 H = 2 * SPACING
 
 
-def _setup(dim, **flags):
+def _setup(dim, backend="grid", **flags):
     x, v, static = random_state(dim, n=80 if dim == 3 else 60, spacing=SPACING)
     config = Config(dim=dim, iterations=1, kernel_radius=H, spacing=SPACING,
                     domain_min=(0.0,) * dim, domain_max=(0.5,) * dim, dtype="float64",
-                    has_static=True, **flags)
+                    has_static=True, neighbor_backend=backend, **flags)
     # Fluid 10 % heavier than the lattice mass, so the jittered lattice is partly compressed.
     lattice_mass = 1000.0 / config.lattice.kernel_sum
     mass = np.where(static, 1.3, 1.1) * lattice_mass
     params = default_params(dim, "float64", vorticity=0.3, viscosity=0.05, scorr_k=0.05)
     state = State(jnp.asarray(x), jnp.asarray(v), jnp.asarray(mass), jnp.asarray(static))
-    search = nbr.NeighborSearch(config)
+    search = nbr.make_search(config)
     neighbors = search.allocate(state.position)
     return config, params, state, nbr.neighbor_indices(neighbors)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize("unilateral", [True, False])
-def test_one_iteration_equals_numpy_brute_force(dim, unilateral):
-    config, params, state, idx = _setup(dim, unilateral=unilateral)
+@pytest.mark.parametrize("unilateral,backend", [(True, "grid"), (False, "grid"), (True, "jax_md")])
+def test_one_iteration_equals_numpy_brute_force(dim, unilateral, backend):
+    config, params, state, idx = _setup(dim, backend, unilateral=unilateral)
     x, m, static = (np.asarray(a) for a in (state.position, state.mass, state.static))
     geometry = solver.pair_geometry(state.position, idx, config)
     rho = solver.density(geometry, state.mass, config)
@@ -67,7 +67,7 @@ def test_seeding_lattice_sits_at_rest_density(dim):
     scene = jpbf.validate(box_scene(dim, spacing=0.01 if dim == 2 else 0.01))
     built = jpbf.build(scene, dtype="float64")
     config, state = built.config, built.state
-    idx = nbr.neighbor_indices(nbr.NeighborSearch(config).allocate(state.position))
+    idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
     rho = np.asarray(solver.density(solver.pair_geometry(state.position, idx, config), state.mass, config))
     x = np.asarray(state.position)
     lo, hi = x.min(0) + config.kernel_radius, x.max(0) - config.kernel_radius
@@ -82,7 +82,7 @@ def test_lone_particle_and_zero_relaxation_stay_finite():
     params = default_params(2, "float64", relaxation=0.0)
     state = State(jnp.asarray([[0.1, 0.1], [0.4, 0.4]]), jnp.zeros((2, 2)), jnp.full(2, 0.1),
                   jnp.zeros(2, bool))
-    search = nbr.NeighborSearch(config)
+    search = nbr.make_search(config)
     new, _ = solver.step(params, state, search.allocate(state.position), config, search)
     assert np.all(np.isfinite(new.position)) and np.all(np.isfinite(new.velocity))
 
@@ -94,7 +94,7 @@ def test_coincident_particles_separate():
     x = jnp.asarray([[0.2, 0.2]] * 3 + [[0.21, 0.2]])
     mass = jnp.full(4, 1000.0 / config.lattice.kernel_sum)
     state = State(x, jnp.zeros((4, 2)), mass, jnp.zeros(4, bool))
-    search = nbr.NeighborSearch(config)
+    search = nbr.make_search(config)
     new, _ = solver.step(params, state, search.allocate(state.position), config, search)
     p = np.asarray(new.position)
     assert np.all(np.isfinite(p))
@@ -119,7 +119,7 @@ def _primitives(fn, *args):
 
 
 def _step_fn(config):
-    search = nbr.NeighborSearch(config)
+    search = nbr.make_search(config)
     return search, lambda p, s, n: solver.step(p, s, n, config, search)
 
 

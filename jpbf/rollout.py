@@ -105,21 +105,42 @@ class Simulator:
     def step(self, params: Params, state: State, neighbors):
         return solver.step(params, state, neighbors, self.config, self.search)
 
-    def rollout(self, params: Params, state: State, neighbors, steps: int, checkpoint: bool = True):
+    def rollout(self, params: Params, state: State, neighbors, steps: int,
+                checkpoint: bool | str = "step", chunk: int | None = None):
         """Advance `steps` steps; returns (final state, final neighbour list).
 
-        With `checkpoint`, each step is rematerialised in the backward pass, so reverse-mode
-        memory holds one state per step instead of every intermediate of every iteration.
+        `checkpoint` bounds reverse-mode memory by recomputing the forward pass:
+          None/False – store every intermediate (fastest backward, memory ∝ steps × work);
+          "step" (or True) – remat each step: one stored state per step;
+          "nested" – remat chunks of `chunk` steps (default √steps) and each step inside
+            them: about steps/chunk + chunk stored states, for one more forward pass.
         """
 
         def body(carry, _):
             state, neighbors = carry
             return self.step(params, state, neighbors), None
 
-        if checkpoint:
-            body = jax.checkpoint(body)
-        (state, neighbors), _ = jax.lax.scan(body, (state, neighbors), None, length=steps)
-        return state, neighbors
+        carry = (state, neighbors)
+        if checkpoint in (None, False, "none"):
+            carry, _ = jax.lax.scan(body, carry, None, length=steps)
+        elif checkpoint in (True, "step"):
+            carry, _ = jax.lax.scan(jax.checkpoint(body), carry, None, length=steps)
+        elif checkpoint == "nested":
+            chunk = chunk or max(1, int(round(steps ** 0.5)))
+            inner = jax.checkpoint(body)
+
+            @jax.checkpoint
+            def outer(carry, _):
+                carry, _ = jax.lax.scan(inner, carry, None, length=chunk)
+                return carry, None
+
+            chunks, rest = divmod(steps, chunk)
+            carry, _ = jax.lax.scan(outer, carry, None, length=chunks)
+            if rest:
+                carry, _ = jax.lax.scan(inner, carry, None, length=rest)
+        else:
+            raise ValueError(f"checkpoint must be None, 'step' or 'nested', got {checkpoint!r}")
+        return carry
 
     # -- host loop ---------------------------------------------------------------------
 

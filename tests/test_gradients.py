@@ -1,0 +1,93 @@
+"""Gradients through the whole rollout, constraint projection included, against central
+finite differences in float64 (a small 2D tank with static walls, every term on)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jpbf
+from jpbf import neighbors as nbr
+
+from conftest import tank_scene
+
+STEPS = 10
+
+
+@pytest.fixture(scope="module")
+def problem():
+    raw = tank_scene(2, spacing=0.02, depth=0.1, width=0.12)
+    raw["physics"] = {"vorticity": 0.05, "viscosity": 0.02}
+    built = jpbf.build(jpbf.validate(raw), dtype="float64")
+    # Start in motion, so that every term has something to act on.
+    rng = np.random.default_rng(0)
+    fluid = ~np.asarray(built.state.static)
+    velocity = np.where(fluid[:, None], rng.normal(0, 0.2, built.state.velocity.shape), 0.0)
+    state = dataclasses.replace(built.state, velocity=jnp.asarray(velocity))
+    sim = jpbf.simulator_for(built.config)
+    neighbors = sim.allocate_for(built.params, state, STEPS)
+
+    def loss(params, velocity, checkpoint="step"):
+        start = dataclasses.replace(state, velocity=velocity)
+        final, nbrs = sim.rollout(params, start, neighbors, STEPS, checkpoint=checkpoint)
+        w = jnp.asarray(fluid, final.position.dtype)
+        value = jnp.sum(w * final.position[:, 1] ** 2) + 0.01 * jnp.sum(w[:, None] * final.velocity ** 2)
+        return value, nbrs
+
+    return built, state, loss
+
+
+PARAMS = ["relaxation", "scorr_k", "scorr_n", "scorr_dq", "vorticity", "viscosity", "rest_density", "dt"]
+
+
+@pytest.fixture(scope="module")
+def reverse(problem):
+    built, state, loss = problem
+    (value, nbrs), grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(
+        built.params, state.velocity)
+    assert not bool(nbr.overflowed(nbrs))
+    return grads
+
+
+def _central(f, x, h):
+    return (f(x + h) - f(x - h)) / (2 * h)
+
+
+@pytest.mark.parametrize("name", PARAMS)
+def test_parameter_gradients_match_central_differences(problem, reverse, name):
+    built, state, loss = problem
+    f = jax.jit(lambda p: loss(p, state.velocity)[0])
+    base = float(getattr(built.params, name))
+    h = 1e-6 * max(abs(base), 1e-3)
+    fd = _central(lambda v: f(built.params.replace(**{name: v})), base, h)
+    ad = float(getattr(reverse[0], name))
+    assert np.isfinite(ad)
+    assert ad == pytest.approx(float(fd), rel=2e-4, abs=1e-9 * max(1.0, abs(float(fd))))
+
+
+def test_gravity_and_initial_velocity_gradients_match_central_differences(problem, reverse):
+    built, state, loss = problem
+    f = jax.jit(lambda p, v: loss(p, v)[0])
+    g = built.params.gravity
+    for axis in range(2):
+        e = jnp.zeros(2).at[axis].set(1.0)
+        fd = _central(lambda t: f(built.params.replace(gravity=g + t * e), state.velocity), 0.0, 1e-5)
+        assert float(reverse[0].gravity[axis]) == pytest.approx(float(fd), rel=2e-4, abs=1e-10)
+    direction = jnp.asarray(np.random.default_rng(1).normal(size=state.velocity.shape))
+    direction = jnp.where(state.static[:, None], 0.0, direction)
+    fd = _central(lambda t: f(built.params, state.velocity + t * direction), 0.0, 1e-6)
+    assert float(jnp.sum(reverse[1] * direction)) == pytest.approx(float(fd), rel=2e-4)
+
+
+def test_checkpointing_modes_and_forward_mode_agree(problem, reverse):
+    built, state, loss = problem
+    for mode in (None, "nested"):
+        grads = jax.jit(jax.grad(lambda p: loss(p, state.velocity, mode)[0]))(built.params)
+        for name in PARAMS:
+            np.testing.assert_allclose(getattr(grads, name), getattr(reverse[0], name), rtol=1e-9)
+    # Forward mode (jvp) along viscosity equals the reverse-mode component.
+    tangent = jax.tree_util.tree_map(jnp.zeros_like, built.params).replace(viscosity=1.0)
+    _, jvp = jax.jit(lambda p, t: jax.jvp(lambda q: loss(q, state.velocity)[0], (p,), (t,)))(built.params, tangent)
+    assert float(jvp) == pytest.approx(float(reverse[0].viscosity), rel=1e-9)

@@ -135,7 +135,7 @@ def _cli(*args, **kwargs):
                             stderr=subprocess.PIPE, text=True, **kwargs)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
 def test_killed_cli_run_leaves_a_readable_file_that_resumes(tmp_path, sig):
     out = tmp_path / "killed.h5"
     args = ["run", "dam_break_2d", "--steps", "250", "--out", str(out)]
@@ -151,8 +151,11 @@ def test_killed_cli_run_leaves_a_readable_file_that_resumes(tmp_path, sig):
             break
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, seen + err
-    assert "interrupted" in err
+    if sig == signal.SIGKILL:  # no handler runs: the file holds what the last flush wrote
+        assert proc.returncode == -signal.SIGKILL
+    else:
+        assert proc.returncode == 130, seen + err
+        assert "interrupted" in err
     info = subprocess.run([sys.executable, "-m", "jpbf.cli", "info", str(out)], capture_output=True, text=True)
     assert info.returncode == 0 and "complete    False" in info.stdout
     partial = jpbf.read(out)

@@ -1,0 +1,100 @@
+"""Losses against brute-force references, and parameter identification from synthetic targets."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jpbf
+from jpbf import fit, losses
+
+from conftest import box_scene
+
+
+def test_occupancy_grid_conserves_mass_and_matches_a_direct_sum():
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.uniform(0.2, 0.8, (50, 2)))
+    static = jnp.zeros(50, bool).at[:5].set(True)
+    grid = losses.occupancy_grid(x, static, [0.0, 0.0], [1.0, 1.0], (20, 10), 0.05)
+    assert float(jnp.sum(grid)) == pytest.approx(45.0, rel=1e-9)
+    cx = (np.arange(20) + 0.5) / 20
+    cy = (np.arange(10) + 0.5) / 10
+    fx = np.exp(-0.5 * ((np.asarray(x)[:, :1] - cx) / 0.05) ** 2)
+    fy = np.exp(-0.5 * ((np.asarray(x)[:, 1:] - cy) / 0.05) ** 2)
+    fx /= fx.sum(1, keepdims=True)
+    fy /= fy.sum(1, keepdims=True)
+    direct = np.einsum("na,nb->ab", fx[5:], fy[5:])
+    np.testing.assert_allclose(grid, direct, rtol=1e-10)
+
+
+def test_surge_front_and_height_field_approach_the_hard_values():
+    x = jnp.asarray([[0.1, 0.2], [0.5, 0.3], [0.52, 0.1], [0.9, 0.05]])
+    static = jnp.zeros(4, bool)
+    assert float(losses.surge_front(x, static, sharpness=1e4)) == pytest.approx(0.9, abs=1e-3)
+    # Columns centred at 0.25 and 0.75, members within 0.2 of a centre: x = 0.1 in the first,
+    # x = 0.9 in the second; x = 0.5 and 0.52 in neither.
+    heights = losses.height_field(x, static, [0.0, 0.0], [1.0, 1.0], (2,), 0.2, sharpness=1e4)
+    assert np.asarray(heights) == pytest.approx([0.2, 0.05], abs=2e-3)
+    wide = losses.height_field(x, static, [0.0, 0.0], [1.0, 1.0], (2,), 0.3, sharpness=1e4)
+    assert np.asarray(wide) == pytest.approx([0.3, 0.3], abs=2e-3)  # x = 0.5 now in both
+    empty = losses.height_field(x, static, [0.0, 0.0], [1.0, 1.0], (4,), 0.05)
+    assert float(empty[2]) == 0.0 and np.all(np.isfinite(np.asarray(empty)))  # no particle near 0.625
+    grad = jax.grad(lambda p: jnp.sum(losses.height_field(p, static, [0.0, 0.0], [1.0, 1.0], (4,), 0.2)))(x)
+    assert np.all(np.isfinite(np.asarray(grad)))
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    raw = box_scene(2, spacing=0.02)
+    raw["fluid"] = [{"min": [0.0, 0.0], "max": [0.12, 0.16]}]
+    built = jpbf.build(jpbf.validate(raw), dtype="float64")
+    sim = jpbf.simulator_for(built.config)
+    steps = 25
+    hidden = built.params.replace(viscosity=0.08)
+    neighbors = sim.allocate_for(hidden, built.state, steps)
+    target, _ = jax.jit(lambda p: sim.rollout(p, built.state, neighbors, steps))(hidden)
+    return built, sim, neighbors, steps, target
+
+
+def test_fit_recovers_xsph_viscosity_from_positions(synthetic):
+    built, sim, neighbors, steps, target = synthetic
+
+    def loss(params):
+        final, _ = sim.rollout(params, built.state, neighbors, steps)
+        return losses.position_loss(final.position, target.position, built.state.static) * 1e6
+
+    reports = []
+    result = fit.fit(loss, built.params.replace(viscosity=0.03), ["viscosity"],
+                     bounds={"viscosity": (1e-4, 1.0)}, max_iterations=30,
+                     report=lambda *a: reports.append(a))
+    assert result.values["viscosity"] == pytest.approx(0.08, rel=0.02)
+    assert result.loss_history[-1] < 1e-3 * result.loss_history[0]
+    assert len(reports) == len(result.loss_history) > 0
+
+
+def test_fit_recovers_gravity_from_occupancy_without_correspondence(synthetic):
+    built, sim, neighbors, steps, _ = synthetic
+    hidden = built.params.replace(gravity=[0.5, -7.0])
+    target, _ = jax.jit(lambda p: sim.rollout(p, built.state, neighbors, steps))(hidden)
+    lo, hi = built.config.domain_min, built.config.domain_max
+
+    def loss(params):
+        final, _ = sim.rollout(params, built.state, neighbors, steps)
+        return losses.occupancy_loss(final.position, target.position, built.state.static,
+                                     lo, hi, (30, 20), 0.02) * 1e3
+
+    result = fit.fit(loss, built.params.replace(gravity=[0.0, -9.81]), ["gravity"], max_iterations=40)
+    np.testing.assert_allclose(result.values["gravity"], [0.5, -7.0], atol=0.15)
+
+
+def test_surge_front_loss_has_the_right_gradient_sign(synthetic):
+    built, sim, neighbors, steps, target = synthetic
+    # A front further ahead than the target's: stronger +x gravity must increase the loss.
+    def loss(gx):
+        p = built.params.replace(gravity=jnp.stack([gx, built.params.gravity[1]]))
+        final, _ = sim.rollout(p, built.state, neighbors, steps)
+        return losses.surge_front_loss(final.position, target.position, built.state.static)
+
+    assert float(jax.grad(loss)(jnp.asarray(0.5))) > 0

@@ -5,6 +5,7 @@
     jpbf scenes [show NAME]
     jpbf info FILE
     jpbf render FILE [--frame K] [--color speed|density] --png OUT
+    jpbf fit TARGET.h5 --scene SCENE --params KEY,KEY [--loss NAME] [--steps N] --out FIT.json
 
 Bad input is answered with one line on stderr starting `error:` and exit status 2.
 """
@@ -58,7 +59,69 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--color", choices=("speed", "density"), default="speed")
     render.add_argument("--png", required=True, help="output PNG path")
     render.add_argument("--force", action="store_true", help="overwrite an existing PNG")
+    fit = sub.add_parser("fit", help="fit scene parameters to a target trajectory")
+    fit.add_argument("target", help="a jpbf trajectory (HDF5) to match")
+    fit.add_argument("--scene", required=True, help="the scene to simulate (name or TOML path)")
+    fit.add_argument("--params", required=True,
+                     help="comma-separated scene keys, e.g. physics.vorticity,physics.viscosity")
+    fit.add_argument("--loss", default="positions", choices=("positions", "occupancy", "height", "front"))
+    fit.add_argument("--steps", type=int, help="fit over the first N steps of the target")
+    fit.add_argument("--iterations", type=int, default=30, help="L-BFGS-B iterations at most")
+    fit.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a scene key (e.g. the starting values)")
+    fit.add_argument("--out", required=True, help="JSON file for the fitted values and histories")
+    fit.add_argument("--force", action="store_true", help="overwrite an existing --out")
     return p
+
+
+def cmd_fit(args) -> int:
+    import json
+    import os
+    from pathlib import Path
+
+    from jpbf import fit as fit_mod
+    from jpbf import scene as scene_mod
+    from jpbf.io import check, stored_run
+
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise FileExistsError(f"'{out}' exists; pass --force to overwrite it")
+    check(args.target)
+    if stored_run(args.target)[1] == "float64":
+        from jpbf.runner import enable_float64
+
+        enable_float64()
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--set expects KEY=VALUE, got '{item}'")
+        overrides[key.strip()] = scene_mod.parse_value(value.strip())
+    scene = scene_mod.load(args.scene, overrides)
+    keys = [k.strip() for k in args.params.split(",") if k.strip()]
+
+    def report(iteration, loss, values, grad_norm):
+        shown = ", ".join(f"{k}={v}" for k, v in zip(keys, values.values()))
+        print(f"iteration {iteration}: loss {loss:.6g}  {shown}  |grad| {grad_norm:.3g}", flush=True)
+
+    result, info = fit_mod.fit_trajectory(args.target, scene, keys, args.loss, args.steps,
+                                          args.iterations, report)
+    document = {
+        "target": str(args.target), "scene": scene.data["name"], "loss": args.loss, **info,
+        "values": dict(zip(keys, result.values.values())),
+        "loss_history": result.loss_history, "grad_norm_history": result.grad_norm_history,
+        "success": result.success, "message": result.message, "evaluations": result.evaluations,
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(document, indent=1))
+    os.replace(tmp, out)  # atomic: a reader never sees half a file
+    print(f"fitted {document['values']} -> {out}")
+    if info["neighbors_overflowed"]:
+        print("error: the neighbour list overflowed at the fitted values; the fit is not trustworthy",
+              file=sys.stderr)
+        return EXIT_FAILED
+    return 0
 
 
 def _overrides(args) -> dict:
@@ -156,7 +219,8 @@ def cmd_render(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "scenes": cmd_scenes, "info": cmd_info, "render": cmd_render}
+COMMANDS = {"run": cmd_run, "scenes": cmd_scenes, "info": cmd_info, "render": cmd_render,
+            "fit": cmd_fit}
 
 
 def main(argv=None) -> int:

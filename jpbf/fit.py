@@ -118,3 +118,85 @@ def fit(
         message=str(result.message),
         evaluations=evaluations[0],
     )
+
+
+# ----------------------------------------------------------------------------- jpbf fit
+
+# Scene keys that name a Params field.
+SCENE_KEYS = {
+    "solver.dt": "dt", "solver.relaxation": "relaxation", "physics.gravity": "gravity",
+    "physics.rest_density": "rest_density", "physics.scorr_k": "scorr_k",
+    "physics.scorr_n": "scorr_n", "physics.scorr_dq": "scorr_dq",
+    "physics.vorticity": "vorticity", "physics.viscosity": "viscosity",
+}
+LOSSES = ("positions", "occupancy", "height", "front")
+
+
+def fit_trajectory(target_path, scene, keys, loss_name="positions", steps=None, max_iterations=30,
+                   report=None):
+    """Fit the scene keys `keys` so that the scene's rollout, started from the target's first
+    frame, matches the target's saved frames (any jpbf trajectory). Returns (FitResult, info)."""
+    import difflib
+
+    from jpbf import losses as L
+    from jpbf import scene as scene_mod
+    from jpbf.io import Trajectory
+    from jpbf.neighbors import overflowed
+    from jpbf.rollout import simulator_for
+    from jpbf.scene import SceneError
+
+    for key in keys:
+        if key not in SCENE_KEYS:
+            close = difflib.get_close_matches(key, list(SCENE_KEYS), n=1, cutoff=0.0)
+            raise SceneError(f"cannot fit '{key}' (did you mean '{close[0]}'?); fittable: {', '.join(SCENE_KEYS)}")
+        section, name = key.split(".")
+        value = scene.data[section][name]
+        if SCENE_KEYS[key] not in SIGNED and value <= 0:
+            raise SceneError(f"{key} is {value} in the scene: give a positive starting value with --set {key}=...")
+    if loss_name not in LOSSES:
+        raise SceneError(f"unknown loss '{loss_name}'; choose one of {', '.join(LOSSES)}")
+    with Trajectory(target_path) as traj:
+        steps_saved = traj.series("step")
+        target = traj.series("position")
+        velocity0 = traj.series("velocity")[0]
+        static, mass = traj.static, traj.mass
+        precision = traj.attrs["precision"]
+    every = int(steps_saved[1] - steps_saved[0]) if len(steps_saved) > 1 else 0
+    if every <= 0 or np.any(np.diff(steps_saved) != every):
+        raise SceneError(f"'{target_path}' needs at least two frames saved at a fixed interval")
+    frames = len(steps_saved) - 1 if steps is None else min(len(steps_saved) - 1, max(1, steps // every))
+    built = scene_mod.build(scene, dtype=precision)
+    if built.state.n_particles != len(static) or not np.array_equal(np.asarray(built.state.static), static):
+        raise SceneError(f"scene and '{target_path}' differ in their particles ({built.state.n_particles} "
+                         f"against {len(static)}); fit with the scene the target was made from")
+    sim = simulator_for(built.config)
+    dtype = built.config.jnp_dtype
+    state = dataclasses.replace(built.state, position=jnp.asarray(target[0], dtype),
+                                velocity=jnp.asarray(velocity0, dtype), mass=jnp.asarray(mass, dtype))
+    neighbors = sim.allocate_for(built.params, state, frames * every)
+    observed = jnp.asarray(target[1 : frames + 1], dtype)
+    lo, hi = np.asarray(built.config.domain_min), np.asarray(built.config.domain_max)
+    h = built.config.kernel_radius
+    cells = tuple(int(max(2, round((hi[d] - lo[d]) / h))) for d in range(built.config.dim))
+    up = int(np.argmax(np.abs(np.asarray(built.params.gravity)))) if np.any(np.asarray(built.params.gravity)) else 1
+
+    def frame_loss(x, y):
+        if loss_name == "positions":
+            return L.position_loss(x, y, state.static) / h**2
+        if loss_name == "occupancy":
+            return L.occupancy_loss(x, y, state.static, lo, hi, cells, h)
+        if loss_name == "height":
+            columns = tuple(c for d, c in enumerate(cells) if d != up)
+            return L.height_field_loss(x, y, state.static, lo, hi, columns, h, up) / h**2
+        return L.surge_front_loss(x, y, state.static, axis=0) / h**2
+
+    def loss(params):
+        positions, _ = sim.trajectory(params, state, neighbors, frames, every)
+        return jnp.mean(jax.vmap(frame_loss)(positions, observed))
+
+    names = [SCENE_KEYS[k] for k in keys]
+    result = fit(loss, built.params, names, max_iterations=max_iterations, report=report)
+    _, final_neighbors = jax.jit(lambda p: sim.trajectory(p, state, neighbors, frames, every))(result.params)
+    info = {"frames": frames, "steps": frames * every, "loss": loss_name,
+            "neighbors_overflowed": bool(overflowed(final_neighbors))}
+    return result, info

@@ -142,6 +142,22 @@ class Simulator:
             raise ValueError(f"checkpoint must be None, 'step' or 'nested', got {checkpoint!r}")
         return carry
 
+    def trajectory(self, params: Params, state: State, neighbors, frames: int, every: int,
+                   checkpoint: bool | str = "step"):
+        """Positions after each of `frames` chunks of `every` steps: [frames, N, dim].
+
+        Also returns the final neighbour list (check `overflowed` on it). One compiled scan
+        over frames, each a checkpointed `rollout`, so memory grows with frames, not steps.
+        """
+
+        def frame(carry, _):
+            state, neighbors = self.rollout(params, *carry, every, checkpoint=checkpoint)
+            return (state, neighbors), state.position
+
+        (state, neighbors), positions = jax.lax.scan(jax.checkpoint(frame), (state, neighbors),
+                                                     None, length=frames)
+        return positions, neighbors
+
     # -- host loop ---------------------------------------------------------------------
 
     def _chunk_impl(self, params, state, neighbors, first_step, steps):

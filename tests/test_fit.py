@@ -98,3 +98,37 @@ def test_surge_front_loss_has_the_right_gradient_sign(synthetic):
         return losses.surge_front_loss(final.position, target.position, built.state.static)
 
     assert float(jax.grad(loss)(jnp.asarray(0.5))) > 0
+
+
+def test_jpbf_fit_recovers_viscosity_from_a_trajectory_file(tmp_path, capsys):
+    import json
+
+    from jpbf import cli
+    from jpbf import scene as sc
+
+    raw = box_scene(2, spacing=0.02)
+    raw["fluid"] = [{"min": [0.0, 0.0], "max": [0.12, 0.16]}]
+    raw["steps"] = 30
+    raw["physics"] = {"viscosity": 0.08}
+    raw["output"] = {"save_every": 10}
+    scene_file = tmp_path / "scene.toml"
+    scene_file.write_text(sc.dump_toml(raw))
+    target = tmp_path / "target.h5"
+    assert cli.main(["run", str(scene_file), "--out", str(target), "--precision", "float64", "--quiet"]) == 0
+    out = tmp_path / "fit.json"
+    code = cli.main(["fit", str(target), "--scene", str(scene_file), "--params", "physics.viscosity",
+                     "--set", "physics.viscosity=0.03", "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    assert "iteration 1: loss" in printed
+    document = json.loads(out.read_text())
+    assert document["values"]["physics.viscosity"] == pytest.approx(0.08, rel=0.02)
+    assert document["loss_history"][-1] < document["loss_history"][0]
+    assert len(document["grad_norm_history"]) == len(document["loss_history"])
+    # Bad input: a key that cannot be fitted, and a starting value of 0 in log space.
+    assert cli.main(["fit", str(target), "--scene", str(scene_file), "--params", "physics.viscosty",
+                     "--out", str(tmp_path / "x.json")]) == 2
+    assert "did you mean 'physics.viscosity'" in capsys.readouterr().err
+    assert cli.main(["fit", str(target), "--scene", str(scene_file), "--params", "physics.vorticity",
+                     "--out", str(tmp_path / "x.json")]) == 2
+    assert "positive starting value" in capsys.readouterr().err

@@ -16,9 +16,11 @@ from conftest import tank_scene
 STEPS = 10
 
 
-@pytest.fixture(scope="module")
-def problem():
+@pytest.fixture(scope="module", params=["static_walls", "box_only"])
+def problem(request):
     raw = tank_scene(2, spacing=0.02, depth=0.1, width=0.12)
+    if request.param == "box_only":  # no static particles: the domain box is the only wall
+        raw.pop("static")
     raw["physics"] = {"vorticity": 0.05, "viscosity": 0.02}
     built = jpbf.build(jpbf.validate(raw), dtype="float64")
     # Start in motion, so that every term has something to act on.
@@ -67,6 +69,21 @@ def test_parameter_gradients_match_central_differences(problem, reverse, name):
     assert ad == pytest.approx(float(fd), rel=2e-4, abs=1e-9 * max(1.0, abs(float(fd))))
 
 
+def test_gradients_match_at_nearby_parameter_values(problem):
+    # A single point can hide a kink: check every parameter again at ±3 % of its value.
+    built, state, loss = problem
+    f = jax.jit(lambda p: loss(p, state.velocity)[0])
+    g = jax.jit(jax.grad(lambda p: loss(p, state.velocity)[0]))
+    for scale in (0.97, 1.03):
+        moved = built.params.replace(**{n: float(getattr(built.params, n)) * scale for n in PARAMS})
+        grads = g(moved)
+        for name in PARAMS:
+            base = float(getattr(moved, name))
+            h = 1e-6 * max(abs(base), 1e-3)
+            fd = float(_central(lambda v: f(moved.replace(**{name: v})), base, h))
+            assert float(getattr(grads, name)) == pytest.approx(fd, rel=5e-4, abs=1e-9 * max(1.0, abs(fd))), (scale, name)
+
+
 def test_gravity_and_initial_velocity_gradients_match_central_differences(problem, reverse):
     built, state, loss = problem
     f = jax.jit(lambda p, v: loss(p, v)[0])
@@ -87,7 +104,7 @@ def test_checkpointing_modes_and_forward_mode_agree(problem, reverse):
         grads = jax.jit(jax.grad(lambda p: loss(p, state.velocity, mode)[0]))(built.params)
         for name in PARAMS:
             np.testing.assert_allclose(getattr(grads, name), getattr(reverse[0], name), rtol=1e-9)
-    # Forward mode (jvp) along viscosity equals the reverse-mode component.
-    tangent = jax.tree_util.tree_map(jnp.zeros_like, built.params).replace(viscosity=1.0)
-    _, jvp = jax.jit(lambda p, t: jax.jvp(lambda q: loss(q, state.velocity)[0], (p,), (t,)))(built.params, tangent)
-    assert float(jvp) == pytest.approx(float(reverse[0].viscosity), rel=1e-9)
+    # Forward mode (jacfwd over every field) equals reverse mode.
+    forward = jax.jit(jax.jacfwd(lambda p: loss(p, state.velocity)[0]))(built.params)
+    for name in PARAMS + ["gravity"]:
+        np.testing.assert_allclose(getattr(forward, name), getattr(reverse[0], name), rtol=1e-8)

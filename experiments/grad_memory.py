@@ -32,20 +32,24 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--particles", type=int, default=5000)
     parser.add_argument("--steps", type=int, nargs="+", default=[10, 50, 200])
+    parser.add_argument("--modes", nargs="+", default=["none", "step", "nested"])
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "grad_memory.json"))
     args = parser.parse_args()
     spacing = (0.4 * 0.8 * 0.6 / args.particles) ** (1 / 3)
     built = jpbf.build(jpbf.load("dam_break", {"particles.spacing": spacing}))
     sim = jpbf.Simulator(built.config)
     neighbors = sim.allocate(built.state)
     rows = []
-    print(f"{'steps':>6} {'none MiB':>9} {'step MiB':>9} {'nested MiB':>11}")
+    print(f"{built.state.n_particles} particles; MiB of the compiled gradient per mode")
+    print(f"{'steps':>6} " + " ".join(f"{m:>8}" for m in args.modes))
     for steps in args.steps:
         row = {"steps": steps, "particles": built.state.n_particles}
-        for mode in (None, "step", "nested"):
-            row[str(mode)] = compiled_bytes(sim, built.params, built.state, neighbors, steps, mode) / 2**20
+        for mode in args.modes:
+            row[mode] = compiled_bytes(sim, built.params, built.state, neighbors, steps,
+                                       None if mode == "none" else mode) / 2**20
         rows.append(row)
-        print(f"{steps:6d} {row['None']:9.0f} {row['step']:9.0f} {row['nested']:11.0f}", flush=True)
-    out = Path(__file__).parent / "results" / "grad_memory.json"
+        print(f"{steps:6d} " + " ".join(f"{row[m]:8.0f}" for m in args.modes), flush=True)
+    out = Path(args.out)
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(rows, indent=1))
 

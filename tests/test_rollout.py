@@ -233,3 +233,22 @@ def test_small_3d_tank_keeps_its_walls_and_its_water():
     assert fluid[:, 1].min() > t - 0.5 * 0.025 and fluid[:, 0].min() > t - 0.5 * 0.025
     assert fluid[:, 2].min() > t - 0.5 * 0.025 and fluid[:, 0].max() < t + 0.1 + 0.5 * 0.025
     assert frames[-1].density_error_mean < 0.03
+
+
+@pytest.mark.slow
+def test_builtin_3d_hydrostatic_tank_settles():
+    scene = jpbf.load("hydrostatic")
+    built = jpbf.build(scene)
+    sim = jpbf.simulator_for(built.config)
+    frames = list(sim.frames(built.params, built.state, scene.steps, 50))
+    static = np.asarray(built.state.static)
+    last = frames[-1]
+    assert np.array_equal(last.state.position[static], np.asarray(built.state.position)[static])
+    fluid = last.state.position[~static]
+    s, t = 0.02, 0.06
+    assert np.all(np.isfinite(fluid))
+    assert np.all(fluid[:, [0, 1, 2]].min(axis=0) > t - 0.5 * s)
+    assert fluid[:, 0].max() < 0.34 + 0.5 * s and fluid[:, 2].max() < 0.34 + 0.5 * s
+    assert last.density_error_mean < 0.03
+    speeds = np.linalg.norm(last.state.velocity[~static], axis=1)
+    assert np.mean(speeds) < np.mean(np.linalg.norm(frames[0].state.velocity[~static], axis=1))

@@ -1,79 +1,145 @@
-"""Milliseconds per step of the 3D dam break, compile time apart, and peak memory.
+"""Milliseconds per step of issue 7's 3D dam break for each neighbour backend, side by side.
 
-    python experiments/bench_step.py [--sizes 5000 20000 80000] [--steps 20] [--repeats 3]
+    python experiments/bench_step.py [--spacings 0.05 0.0294117647] [--backends native grid jax_md]
+                                     [--steps 20] [--repeats 3] [--settle 50] [--profile]
 
-Each size and neighbour backend runs in its own process (so peak RSS is that run's alone),
-one after the other, so their ratio is measured side by side: the built-in
-`dam_break` scene with the spacing chosen to give about N fluid particles, float32,
-4 iterations, dt 0.005, XSPH 0.01. The column first collapses for --settle untimed steps
-(t = 0.25 s by default, so the density error means something); then the timed chunk, the
-same compiled `lax.scan` that `jpbf run` uses (steps per chunk = --steps), runs after one
-untimed warm-up; the best of --repeats is reported. Writes results/bench_step.json.
+The scene (`tank_scene`): tank 3 × 2 × 1 m, a fluid block 1 × 1.25 × 1 m in a corner
+(10 000 particles at spacing 0.05, 48 552 at 1/34), h = 2 × spacing, dt 0.005, 4 iterations,
+XSPH 0.01, s_corr on (jpbf's defaults), float32. The block first collapses for --settle untimed
+steps (t = 0.25 s by default, so the density error means something) on the fastest backend;
+that state is shared by every backend. Each backend then runs in its own process (so peak RSS
+is that run's alone), one after the other: the same compiled `lax.scan` chunk that `jpbf run`
+uses (--steps steps, ending with one density diagnostic), one untimed warm-up, best of
+--repeats. Compile time is measured apart.
+
+--profile also times, inside the same compiled chunk, the step with the neighbour list frozen
+(no search) and with frozen lists and no constraint iterations, which splits a step into
+search, the 4 constraint iterations, and the rest (prediction, XSPH, bookkeeping).
+
+Writes results/bench_step.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-FLUID_VOLUME = 0.4 * 0.8 * 0.6  # the dam_break column, m³
+TANK = (3.0, 2.0, 1.0)
+BLOCK = (1.0, 1.25, 1.0)  # 20 × 25 × 20 = 10 000 particles at spacing 0.05
 
 
-def one(n: int, steps: int, repeats: int, settle: int, backend: str) -> dict:
+def tank_scene(spacing: float, backend: str = "auto", iterations: int = 4):
+    """Issue 7's dam break at `spacing` (a jpbf Scene)."""
+    import jpbf
+
+    return jpbf.validate({
+        "name": "tank_dam_break", "dim": 3, "steps": 200,
+        "domain": {"min": [0.0, 0.0, 0.0], "max": list(TANK)},
+        "particles": {"spacing": spacing},
+        "fluid": [{"name": "block", "min": [0.0, 0.0, 0.0], "max": list(BLOCK)}],
+        "solver": {"dt": 0.005, "iterations": iterations, "neighbor_backend": backend},
+        "physics": {"viscosity": 0.01},
+    })
+
+
+def spacing_for(n: int) -> float:
+    """The spacing that seeds about n particles in the block."""
+    volume = BLOCK[0] * BLOCK[1] * BLOCK[2]
+    return (volume / n) ** (1 / 3)
+
+
+class FrozenSearch:
+    """A search whose update keeps the list it is given: a step without neighbour search."""
+
+    def __init__(self, search):
+        self.search = search
+
+    def update(self, neighbors, position):
+        return neighbors
+
+
+def settled_state(spacing: float, settle: int, path: Path):
+    """Run `settle` steps on the default backend and save the state (positions, velocities)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jpbf
+
+    built = jpbf.build(tank_scene(spacing), dtype="float32")
+    sim = jpbf.Simulator(built.config)
+    frame = None
+    for frame in sim.frames(built.params, built.state, settle, settle):
+        pass
+    state = frame.state if frame is not None else built.state
+    np.savez(path, position=np.asarray(state.position), velocity=np.asarray(state.velocity),
+             capacity=frame.neighbor_capacity if frame else 0)
+    return jnp.asarray(state.position)
+
+
+def _time_chunk(sim, params, state, neighbors, steps, repeats):
+    """(compile s, best ms per step, all ms per step, last output) of one compiled chunk."""
     import jax
     import jax.numpy as jnp
 
-    import jpbf
     from jpbf import neighbors as nbr
 
-    spacing = (FLUID_VOLUME / n) ** (1 / 3)
-    scene = jpbf.load("dam_break", {"particles.spacing": spacing, "solver.iterations": 4,
-                                    "solver.neighbor_backend": backend})
-    built = jpbf.build(scene, dtype="float32")
-    sim = jpbf.Simulator(built.config)
-    params, state = built.params, built.state
-    # Start from the collapsing column (t = settle·dt), not the resting lattice.
-    for frame in sim.frames(params, state, settle, settle):
-        pass
-    state = jax.tree_util.tree_map(jnp.asarray, frame.state)
-    neighbors = sim.allocate(state, frame.neighbor_capacity, frame.cell_capacity or None)
     start = jnp.asarray(0, jnp.int32)
-
     t0 = time.perf_counter()
     compiled = sim._chunk.lower(params, state, neighbors, start, steps=steps).compile()
     compile_s = time.perf_counter() - t0
 
-    def run_chunk(s, nb):
-        out = compiled(params, s, nb, start)
+    def run(nb):
+        out = compiled(params, state, nb, start)
         jax.block_until_ready(out)
         return out
 
-    out = run_chunk(state, neighbors)  # warm-up
+    out = run(neighbors)  # warm-up
     while bool(nbr.overflowed(out[1])):
         neighbors = sim.search.grow(neighbors, state.position, failed=out[1])
         compiled = sim._chunk.lower(params, state, neighbors, start, steps=steps).compile()
-        out = run_chunk(state, neighbors)
+        out = run(neighbors)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        out = run_chunk(state, neighbors)
+        out = run(neighbors)
         times.append(time.perf_counter() - t0)
-    _, final_neighbors, _, (err_mean, err_max), bad = out
-    return {
+    per_step = [1000 * t / steps for t in times]
+    return compile_s, min(per_step), per_step, out, neighbors
+
+
+def one(spacing: float, steps: int, repeats: int, backend: str, state_path: Path, profile: bool) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jpbf
+    from jpbf import neighbors as nbr
+
+    built = jpbf.build(tank_scene(spacing, backend), dtype="float32")
+    saved = np.load(state_path)
+    state = dataclasses.replace(built.state, position=jnp.asarray(saved["position"]),
+                                velocity=jnp.asarray(saved["velocity"]))
+    params = built.params
+    sim = jpbf.Simulator(built.config)
+    neighbors = sim.allocate(state, int(saved["capacity"]) or None)
+    compile_s, best, all_ms, out, neighbors = _time_chunk(sim, params, state, neighbors, steps, repeats)
+    _, final_neighbors, _, (err_mean, err_max), _ = out
+    row = {
         "particles": int(state.n_particles),
-        "backend_neighbors": backend,
+        "backend_neighbors": nbr.resolve_backend(backend),
         "spacing": spacing,
         "steps_per_chunk": steps,
-        "start_step": settle,
-        "ms_per_step": 1000 * min(times) / steps,
-        "ms_per_step_all": [1000 * t / steps for t in times],
+        "ms_per_step": best,
+        "ms_per_step_all": all_ms,
         "compile_s": compile_s,
         "neighbor_capacity": nbr.capacity(neighbors),
         "overflowed": bool(nbr.overflowed(final_neighbors)),
@@ -82,39 +148,74 @@ def one(n: int, steps: int, repeats: int, settle: int, backend: str) -> dict:
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "backend": jax.default_backend(),
     }
+    if profile:
+        frozen = jpbf.Simulator(built.config)
+        frozen.search = FrozenSearch(frozen.search)
+        _, row["ms_no_search"], _, _, _ = _time_chunk(frozen, params, state, neighbors, steps, repeats)
+        bare_config = dataclasses.replace(built.config, iterations=0)
+        bare = jpbf.Simulator(bare_config)
+        bare.search = FrozenSearch(bare.search)
+        _, row["ms_no_search_no_iterations"], _, _, _ = _time_chunk(bare, params, state, neighbors,
+                                                                    steps, repeats)
+    return row
+
+
+def _run_one(args, spacing, steps, backend, state_path):
+    command = [sys.executable, __file__, "--one", repr(spacing), "--steps", str(steps),
+               "--repeats", str(args.repeats), "--backends", backend, "--state", str(state_path)]
+    if args.profile:
+        command.append("--profile")
+    proc = subprocess.run(command, capture_output=True, text=True, env=os.environ.copy())
+    if proc.returncode:
+        print(proc.stderr, file=sys.stderr)
+        raise SystemExit(f"spacing {spacing} ({backend}) failed")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def print_rows(rows):
+    print(f"{'particles':>9} {'neighbours':>10} {'ms/step':>8} {'compile s':>9} {'K':>4} "
+          f"{'peak MiB':>8} {'err mean':>8} {'err max':>8} {'no search':>9} {'no iter':>8}")
+    for r in rows:
+        extra = (f" {r['ms_no_search']:9.1f} {r['ms_no_search_no_iterations']:8.1f}"
+                 if "ms_no_search" in r else "")
+        print(f"{r['particles']:9d} {r['backend_neighbors']:>10} {r['ms_per_step']:8.1f} "
+              f"{r['compile_s']:9.1f} {r['neighbor_capacity']:4d} {r['peak_rss_mib']:8.0f} "
+              f"{r['density_error_mean']:8.4f} {r['density_error_max']:8.4f}{extra}")
 
 
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000, 80000])
-    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--spacings", type=float, nargs="+", default=[0.05, 1 / 34])
+    parser.add_argument("--steps", type=int, default=20, help="steps per timed chunk at 10k "
+                        "(scaled down as 1/N above)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--settle", type=int, default=50, help="untimed steps before timing")
-    parser.add_argument("--backends", nargs="+", default=["grid", "jax_md"], help="neighbour backends")
-    parser.add_argument("--one", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--backends", nargs="+", default=["native", "grid", "jax_md"])
+    parser.add_argument("--profile", action="store_true", help="also time without search/iterations")
+    parser.add_argument("--one", type=float, help=argparse.SUPPRESS)
+    parser.add_argument("--state", help=argparse.SUPPRESS)
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_step.json"))
     args = parser.parse_args()
     if args.one:
-        print(json.dumps(one(args.one, args.steps, args.repeats, args.settle, args.backends[0])))
+        print(json.dumps(one(args.one, args.steps, args.repeats, args.backends[0], Path(args.state),
+                             args.profile)))
         return
     rows = []
-    for n in args.sizes:
-        for backend in args.backends:  # side by side, one size at a time
-            steps = max(2, args.steps * 5000 // max(n, 5000)) if n > 5000 else args.steps
-            proc = subprocess.run(
-                [sys.executable, __file__, "--one", str(n), "--steps", str(steps), "--repeats",
-                 str(args.repeats), "--settle", str(args.settle), "--backends", backend],
-                capture_output=True, text=True, env=os.environ.copy(),
-            )
-            if proc.returncode:
-                print(proc.stderr, file=sys.stderr)
-                raise SystemExit(f"size {n} ({backend}) failed")
-            rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-    print(f"{'particles':>9} {'neighbours':>10} {'ms/step':>9} {'compile s':>9} {'K':>4} {'peak MiB':>9} {'err mean':>9} {'err max':>8}")
-    for r in rows:
-        print(f"{r['particles']:9d} {r['backend_neighbors']:>10} {r['ms_per_step']:9.1f} {r['compile_s']:9.1f} {r['neighbor_capacity']:4d} "
-              f"{r['peak_rss_mib']:9.0f} {r['density_error_mean']:9.4f} {r['density_error_max']:8.4f}")
-    meta = {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version()}
+    with tempfile.TemporaryDirectory() as tmp:
+        for spacing in args.spacings:
+            state_path = Path(tmp) / f"settled_{spacing:.6f}.npz"
+            subprocess.run([sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); "
+                            "import bench_step as b; from pathlib import Path; "
+                            "b.settled_state(float(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4]))",
+                            str(Path(__file__).parent), repr(spacing), str(args.settle),
+                            str(state_path)], check=True)
+            n_estimate = BLOCK[0] * BLOCK[1] * BLOCK[2] / spacing ** 3
+            steps = max(2, int(args.steps * 10000 / max(n_estimate, 10000)))
+            for backend in args.backends:  # side by side, one size at a time
+                rows.append(_run_one(args, spacing, steps, backend, state_path))
+    print_rows(rows)
+    meta = {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
+            "settle_steps": args.settle, "scene": "tank 3x2x1 m, block 1x1.25x1 m, h = 2 spacing"}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")

@@ -6,8 +6,12 @@ Backends (`Config.neighbor_backend`):
 * `grid`   – an own sorted cell grid: particles sorted by cell, and each particle's candidates
   read as 3^(dim−1) contiguous runs of the sorted order (a row of three cells along x is one
   run), then compacted into the Dense slots. No per-cell capacity: only a per-row one.
+* `native` – the same cell grid in C++ (`jpbf/native`, built at install time), called through
+  `jax.ffi` on CPU: a counting sort and a search on all cores. CPU only.
+* `auto`   – the default: `native` on CPU where it was built, else `grid` (see
+  `resolve_backend`; measured in experiments/bench_step.py).
 
-Both return Dense [N, K] index arrays padded with N and keep a sticky overflow flag.
+All return Dense [N, K] index arrays padded with N and keep a sticky overflow flag.
 
 jax-md's lists have static capacities: `allocate` runs on the host and fixes them, `update`
 runs inside jit/scan/grad/vmap. Overflow never raises there: it sets a sticky error flag, and
@@ -29,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jpbf import native
 from jpbf.state import Config
 
 
@@ -147,12 +152,7 @@ class GridSearch:
 
     @property
     def _cells(self):
-        cfg = self.config
-        extent = np.asarray(cfg.domain_max, float) - np.asarray(cfg.domain_min, float)
-        # Cells a hair wider than h, so float rounding of a cell index can never put a pair
-        # closer than h two cells apart.
-        counts = np.maximum(np.floor(extent / (cfg.kernel_radius * (1 + 1e-4))).astype(int), 1)
-        return counts, extent / counts
+        return _cell_grid(self.config)
 
     def _cell_coordinates(self, position):
         counts, size = self._cells
@@ -246,6 +246,85 @@ class GridSearch:
         )
 
 
+def _cell_grid(config: Config):
+    """Cell counts and sizes covering the domain, cells at least h wide."""
+    extent = np.asarray(config.domain_max, float) - np.asarray(config.domain_min, float)
+    # Cells a hair wider than h, so float rounding of a cell index can never put a pair
+    # closer than h two cells apart.
+    counts = np.maximum(np.floor(extent / (config.kernel_radius * (1 + 1e-4))).astype(int), 1)
+    return counts, extent / counts
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["idx", "overflowed", "max_count"],
+    meta_fields=[],
+)
+@dataclasses.dataclass(frozen=True)
+class NativeNeighbors:
+    """Dense neighbour list of the `native` backend.
+
+    Attributes:
+      idx: [N, K] neighbour indices, padded with N.
+      overflowed: a particle had more than K neighbours (sticky).
+      max_count: the most neighbours any particle had over all updates (sticky), so that
+        `grow` can size the repaired list from what the failed run needed.
+    """
+
+    idx: jax.Array
+    overflowed: jax.Array
+    max_count: jax.Array
+
+    @property
+    def did_buffer_overflow(self):
+        return self.overflowed
+
+    @property
+    def cell_list_capacity(self):
+        return None  # no per-cell or per-row capacity: only the K slots
+
+
+@dataclasses.dataclass(frozen=True)
+class NativeSearch:
+    """The `native` backend: the `grid` backend's cells, searched by compiled code."""
+
+    config: Config
+
+    def _search(self, position, slots: int):
+        counts, size = _cell_grid(self.config)
+        # Indices carry no gradient, and the FFI call has no derivative rule.
+        position = jax.lax.stop_gradient(position)
+        return native.search(position, slots, self.config.domain_min, size, counts,
+                             self.config.kernel_radius ** 2)
+
+    def allocate(self, position, capacity: int | None = None, cell_capacity: int | None = None):
+        """Host-side allocation: K measured on `position` times the slack (no cell capacity)."""
+        position = jnp.asarray(position)
+        n = position.shape[0]
+        if capacity is None:
+            _, most = self._search(position, 1)
+            capacity = max(1, int(math.ceil(self.config.neighbor_capacity_multiplier * int(most))))
+        capacity = min(int(capacity), max(n - 1, 1))
+        empty = NativeNeighbors(jnp.zeros((n, capacity), jnp.int32), jnp.asarray(False),
+                                jnp.asarray(0, jnp.int32))
+        return self.update(empty, position)
+
+    def update(self, neighbors: NativeNeighbors, position):
+        """Rebuild on new positions with the allocated K (jittable, vmappable)."""
+        idx, most = self._search(position, neighbors.idx.shape[-1])
+        return NativeNeighbors(idx, neighbors.overflowed | (most > idx.shape[-1]),
+                               jnp.maximum(neighbors.max_count, most))
+
+    def grow(self, neighbors: NativeNeighbors, position, failed=None, factor: float = 1.5):
+        """Re-allocate on `position` with K grown `factor`-fold, and at least the slack over
+        the most neighbours the failed list saw."""
+        needed = int(np.max(failed.max_count)) if failed is not None else 0
+        fresh = self.allocate(position)
+        slack = int(math.ceil(self.config.neighbor_capacity_multiplier * needed))
+        return self.allocate(position, capacity=max(capacity(fresh), slack,
+                                                    int(math.ceil(factor * capacity(neighbors)))))
+
+
 def _running_count(mask, block: int = 16):
     """Inclusive running count along axis 1, as int32, in blocks: a cumsum within blocks of
     16 and one over the block totals (measured 2× faster than `associative_scan` here, and
@@ -259,13 +338,36 @@ def _running_count(mask, block: int = 16):
     return (inner + before[:, :, None]).reshape(n, -1)[:, :width]
 
 
+BACKENDS = ("auto", "native", "grid", "jax_md")
+
+
+def resolve_backend(name: str, platform: str | None = None) -> str:
+    """The backend `name` stands for on `platform` (default: JAX's default backend).
+
+    "auto" is the fastest valid one: `native` on CPU where it was built (measured faster
+    than `grid` at every size in experiments/bench_step.py), else `grid`.
+    """
+    platform = platform or jax.default_backend()
+    if name == "auto":
+        return "native" if platform == "cpu" and native.available() else "grid"
+    if name == "native":
+        if platform != "cpu":
+            raise ValueError(f"the native neighbour backend runs on CPU only, not {platform}; use grid")
+        if not native.available():
+            raise RuntimeError(native.unavailable_reason())
+    elif name not in BACKENDS:
+        raise ValueError(f"unknown neighbour backend {name!r} ({', '.join(BACKENDS)})")
+    return name
+
+
 def make_search(config: Config):
     """The neighbour search of `config.neighbor_backend`."""
-    if config.neighbor_backend == "grid":
+    backend = resolve_backend(config.neighbor_backend)
+    if backend == "native":
+        return NativeSearch(config)
+    if backend == "grid":
         return GridSearch(config)
-    if config.neighbor_backend == "jax_md":
-        return NeighborSearch(config)
-    raise ValueError(f"unknown neighbour backend {config.neighbor_backend!r} (grid or jax_md)")
+    return NeighborSearch(config)
 
 
 def _resized(neighbors, grid_position, slots, cell_slots):

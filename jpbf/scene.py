@@ -88,10 +88,12 @@ TABLES: dict[str, dict[str, Key]] = {
         ),
         "neighbor_backend": Key(
             "str",
-            "grid",
-            "`grid` (own sorted cell grid, fastest here) or `jax_md` (jax-md's cell and "
-            "neighbour lists, the reference); both give the same neighbours",
-            choices=("grid", "jax_md"),
+            "auto",
+            "`auto` (the fastest valid one: `native` on CPU where it was built, else `grid`), "
+            "`native` (compiled C++ cell grid through jax.ffi, CPU only), `grid` (own sorted "
+            "cell grid in JAX) or `jax_md` (jax-md's lists, the reference); all give the same "
+            "neighbours",
+            choices=("auto", "native", "grid", "jax_md"),
         ),
         "neighbor_capacity_multiplier": Key(
             "float", 1.25, "slack of neighbour lists over what allocation measured", positive=True

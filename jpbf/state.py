@@ -99,7 +99,7 @@ class Params:
         return Params(**current)
 
 
-NeighborBackend = Literal["grid", "jax_md"]
+NeighborBackend = Literal["auto", "native", "grid", "jax_md"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,8 +118,10 @@ class Config:
         not built into the step.
       unilateral: resist compression only, C = max(ρ/ρ0 − 1, 0) (measured calmer at rest than
         the paper's bilateral C; see experiments/static_boundary.py).
-      neighbor_backend: "grid" (own sorted cell grid, the default: measured 2.3× faster than
-        jax-md's update at 20k particles) or "jax_md" (the reference); see `neighbors`.
+      neighbor_backend: "auto" (the default: the fastest valid backend, `native` on CPU where
+        it was built, else `grid`), "native" (compiled C++ cell grid through jax.ffi, CPU
+        only), "grid" (own sorted cell grid in JAX) or "jax_md" (the reference); see
+        `neighbors.resolve_backend`.
       neighbor_capacity_multiplier: slack of the neighbour list over what allocation measured.
       dtype: "float32" or "float64", used for every floating-point array.
     """
@@ -135,7 +137,7 @@ class Config:
     xsph: bool = True
     has_static: bool = False
     unilateral: bool = True
-    neighbor_backend: NeighborBackend = "grid"
+    neighbor_backend: NeighborBackend = "auto"
     neighbor_capacity_multiplier: float = 1.25
     dtype: str = "float32"
 

@@ -1,0 +1,197 @@
+// Cell-grid neighbour search for jpbf, called from JAX through the XLA FFI (CPU).
+//
+// In:  positions [B..., N, dim] (f32 or f64); attributes: lo, cell_size (dim doubles),
+//      counts (dim int64 cell counts), h2 (squared kernel radius).
+// Out: idx [B..., N, K] int32, each row the neighbours j != i with |x_i - x_j|^2 < h2,
+//      padded with N; max_count [B...] int32, the most neighbours any particle had (a value
+//      above K means rows were truncated: the caller's overflow flag).
+//
+// Particles are counting-sorted into cells (x fastest), so the 3 cells along x next to a
+// particle are one contiguous run of the sorted order: 3^(dim-1) runs per particle. The
+// search runs over the sorted order (neighbouring particles share cache lines) on several
+// threads; the sort itself is one O(N + cells) pass.
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstdlib>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+struct Grid {
+  int dim;
+  double lo[3];
+  double size[3];
+  int64_t counts[3];
+};
+
+// Clamped cell coordinate; positions outside the domain (or NaN) land in a border cell,
+// which keeps |cell_i - cell_j| <= 1 for every pair closer than a cell width.
+inline int64_t CellCoordinate(double x, double lo, double size, int64_t count) {
+  double c = std::floor((x - lo) / size);
+  if (!(c >= 0.0)) return 0;
+  if (c > static_cast<double>(count - 1)) return count - 1;
+  return static_cast<int64_t>(c);
+}
+
+int WorkerCount(int64_t n) {
+  static const int configured = [] {
+    const char* env = std::getenv("JPBF_NATIVE_THREADS");
+    int value = env ? std::atoi(env) : 0;
+    if (value <= 0) value = static_cast<int>(std::thread::hardware_concurrency());
+    return std::max(1, value);
+  }();
+  // Below a few thousand particles a thread costs more than it saves.
+  int64_t useful = std::max<int64_t>(1, n / 2048);
+  return static_cast<int>(std::min<int64_t>(configured, useful));
+}
+
+template <typename T>
+int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int32_t* idx) {
+  const int dim = grid.dim;
+  const int64_t cx = grid.counts[0];
+  const int64_t cy = dim > 1 ? grid.counts[1] : 1;
+  const int64_t cz = dim > 2 ? grid.counts[2] : 1;
+  const int64_t n_cells = cx * cy * cz;
+
+  // Counting sort by linear cell index (stable: equal cells keep index order).
+  std::vector<int64_t> cell(n);
+  std::vector<int64_t> start(n_cells + 1, 0);
+  for (int64_t i = 0; i < n; ++i) {
+    int64_t linear = 0, stride = 1;
+    for (int d = 0; d < dim; ++d) {
+      linear += stride * CellCoordinate(x[i * dim + d], grid.lo[d], grid.size[d], grid.counts[d]);
+      stride *= grid.counts[d];
+    }
+    cell[i] = linear;
+    ++start[linear + 1];
+  }
+  for (int64_t c = 0; c < n_cells; ++c) start[c + 1] += start[c];
+  std::vector<int64_t> fill(start.begin(), start.end() - 1);
+  std::vector<int32_t> order(n);
+  std::vector<T> sorted(n * dim);
+  for (int64_t i = 0; i < n; ++i) {
+    int64_t slot = fill[cell[i]]++;
+    order[slot] = static_cast<int32_t>(i);
+    for (int d = 0; d < dim; ++d) sorted[slot * dim + d] = x[i * dim + d];
+  }
+
+  const int32_t pad = static_cast<int32_t>(n);
+  auto search = [&](int64_t first, int64_t last, int32_t* most) {
+    int32_t local_most = 0;
+    for (int64_t p = first; p < last; ++p) {
+      const int32_t i = order[p];
+      const int64_t linear = cell[i];
+      const int64_t ix = linear % cx;
+      const int64_t iy = (linear / cx) % cy;
+      const int64_t iz = linear / (cx * cy);
+      const T* xi = &sorted[p * dim];
+      int32_t* row = idx + static_cast<int64_t>(i) * k;
+      int32_t count = 0;
+      const int64_t x_lo = std::max<int64_t>(ix - 1, 0), x_hi = std::min<int64_t>(ix + 1, cx - 1);
+      for (int64_t z = std::max<int64_t>(iz - 1, 0); z <= std::min<int64_t>(iz + 1, cz - 1); ++z) {
+        for (int64_t y = std::max<int64_t>(iy - 1, 0); y <= std::min<int64_t>(iy + 1, cy - 1); ++y) {
+          const int64_t base = (z * cy + y) * cx;
+          const int64_t run_end = start[base + x_hi + 1];
+          for (int64_t q = start[base + x_lo]; q < run_end; ++q) {
+            if (q == p) continue;
+            const T* xj = &sorted[q * dim];
+            // Same arithmetic as the JAX backends (sum of squared differences in T), so a
+            // pair on the cut-off is decided the same way.
+            T d2 = 0;
+            for (int d = 0; d < dim; ++d) {
+              T delta = xi[d] - xj[d];
+              d2 += delta * delta;
+            }
+            if (d2 < h2) {
+              if (count < k) row[count] = order[q];
+              ++count;
+            }
+          }
+        }
+      }
+      for (int64_t s = count; s < k; ++s) row[s] = pad;
+      local_most = std::max(local_most, count);
+    }
+    *most = local_most;
+  };
+
+  const int workers = WorkerCount(n);
+  std::vector<int32_t> most(workers, 0);
+  if (workers == 1) {
+    search(0, n, &most[0]);
+  } else {
+    std::vector<std::thread> threads;
+    for (int w = 1; w < workers; ++w) {
+      threads.emplace_back(search, n * w / workers, n * (w + 1) / workers, &most[w]);
+    }
+    search(0, n / workers, &most[0]);
+    for (auto& t : threads) t.join();
+  }
+  return *std::max_element(most.begin(), most.end());
+}
+
+template <typename T>
+ffi::Error SearchBatch(const T* x, int64_t batch, int64_t n, int64_t k, const Grid& grid,
+                       double h2, int32_t* idx, int32_t* max_count) {
+  for (int64_t b = 0; b < batch; ++b) {
+    max_count[b] = SearchOne<T>(x + b * n * grid.dim, n, k, grid, static_cast<T>(h2),
+                                idx + b * n * k);
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error NeighborsImpl(ffi::AnyBuffer position, ffi::Span<const double> lo,
+                         ffi::Span<const double> cell_size, ffi::Span<const int64_t> counts,
+                         double h2, ffi::Result<ffi::Buffer<ffi::S32>> idx,
+                         ffi::Result<ffi::Buffer<ffi::S32>> max_count) {
+  auto dims = position.dimensions();
+  if (dims.size() < 2) return ffi::Error::InvalidArgument("positions must be [..., N, dim]");
+  const int64_t dim = dims.back();
+  const int64_t n = dims[dims.size() - 2];
+  if (dim < 1 || dim > 3 || lo.size() != static_cast<size_t>(dim) ||
+      cell_size.size() != static_cast<size_t>(dim) || counts.size() != static_cast<size_t>(dim)) {
+    return ffi::Error::InvalidArgument("grid attributes must have one entry per dimension (1-3)");
+  }
+  const int64_t k = idx->dimensions().back();
+  const int64_t batch = n > 0 ? position.element_count() / (n * dim) : 0;
+  Grid grid{static_cast<int>(dim), {0, 0, 0}, {1, 1, 1}, {1, 1, 1}};
+  for (int64_t d = 0; d < dim; ++d) {
+    if (counts[d] < 1 || !(cell_size[d] > 0)) {
+      return ffi::Error::InvalidArgument("cell counts and sizes must be positive");
+    }
+    grid.lo[d] = lo[d];
+    grid.size[d] = cell_size[d];
+    grid.counts[d] = counts[d];
+  }
+  if (n == 0 || batch == 0) return ffi::Error::Success();
+  switch (position.element_type()) {
+    case ffi::F32:
+      return SearchBatch<float>(position.typed_data<float>(), batch, n, k, grid, h2,
+                                idx->typed_data(), max_count->typed_data());
+    case ffi::F64:
+      return SearchBatch<double>(position.typed_data<double>(), batch, n, k, grid, h2,
+                                 idx->typed_data(), max_count->typed_data());
+    default:
+      return ffi::Error::InvalidArgument("positions must be float32 or float64");
+  }
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfNeighbors, NeighborsImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Attr<ffi::Span<const double>>("lo")
+                                  .Attr<ffi::Span<const double>>("cell_size")
+                                  .Attr<ffi::Span<const int64_t>>("counts")
+                                  .Attr<double>("h2")
+                                  .Ret<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>());

@@ -1,0 +1,61 @@
+"""Builds jpbf's compiled neighbour search (jpbf/native/neighbors.cc) at install time.
+
+Everything else is declared in pyproject.toml. The library is a plain shared object loaded
+with ctypes and registered with `jax.ffi`; it needs only the XLA FFI headers, which jaxlib
+ships (a build requirement). Without a C++ compiler or the headers the build is skipped
+with a warning and jpbf falls back to its pure-JAX neighbour search.
+"""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
+
+
+def ffi_include_dir() -> str | None:
+    """jaxlib's include folder (what `jax.ffi.include_dir()` returns), without importing jax."""
+    spec = importlib.util.find_spec("jaxlib")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    include = Path(list(spec.submodule_search_locations)[0]) / "include"
+    return str(include) if (include / "xla" / "ffi" / "api" / "ffi.h").is_file() else None
+
+
+class OptionalBuildExt(build_ext):
+    """A failed or impossible native build warns instead of failing the install."""
+
+    def run(self):
+        if ffi_include_dir() is None:
+            self._skip("jaxlib's XLA FFI headers were not found")
+            return
+        super().run()
+
+    def build_extension(self, ext):
+        try:
+            super().build_extension(ext)
+        except Exception as error:  # compiler missing or failing: keep the pure-JAX install
+            self._skip(f"{type(error).__name__}: {error}")
+
+    def get_export_symbols(self, ext):
+        return []  # loaded with ctypes, not imported: no PyInit_ symbol
+
+    @staticmethod
+    def _skip(why: str):
+        print(f"warning: jpbf's native neighbour search not built ({why}); "
+              "the pure-JAX backends still work", file=sys.stderr)
+
+
+include = ffi_include_dir()
+native = Extension(
+    "jpbf.native._jpbf_neighbors",
+    sources=["jpbf/native/neighbors.cc"],
+    language="c++",
+    # -O3 but no -march: the wheel or editable build may run on another CPU.
+    extra_compile_args=["-O3", "-std=c++17", "-pthread"]
+    + (["-isystem", include] if include else []),
+    extra_link_args=["-pthread"],
+)
+
+setup(ext_modules=[native], cmdclass={"build_ext": OptionalBuildExt})

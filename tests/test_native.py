@@ -1,0 +1,167 @@
+"""The compiled (`native`) neighbour search against brute force, jax-md and the grid backend;
+its overflow repair, vmap and gradients through a rollout that uses it."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jpbf
+from jpbf import native
+from jpbf import neighbors as nbr
+from jpbf.state import Config
+
+from conftest import box_scene
+from test_neighbors import H, _as_sets, _points
+
+if not native.available():
+    print(f"native neighbour search unavailable: {native.unavailable_reason()}")
+pytestmark = pytest.mark.skipif(not native.available(), reason=str(native.unavailable_reason()))
+
+
+def _config(dim, backend="native", dtype="float64"):
+    return Config(dim=dim, iterations=1, kernel_radius=H, spacing=H / 2,
+                  domain_min=(-0.2,) * dim, domain_max=(0.3,) * dim, dtype=dtype,
+                  neighbor_backend=backend)
+
+
+def _hard_points(dim, n, seed, dtype):
+    """Random points plus ones on the domain's faces, coincident, on cell borders and outside."""
+    x = _points(dim, n, seed)
+    counts, size = nbr._cell_grid(_config(dim))
+    rng = np.random.default_rng(seed)
+    border = rng.integers(0, counts + 1, (20, dim)) * size - 0.2
+    outside = rng.uniform(-0.3, 0.4, (20, dim))
+    return np.concatenate([x, border, outside]).astype(dtype)
+
+
+def _brute_force_in(x, h):
+    """Brute force in x's own precision, summing squares in the backends' order."""
+    h2 = x.dtype.type(h * h)
+    d2 = sum((x[:, None, d] - x[None, :, d]) ** 2 for d in range(x.shape[1]))
+    return [set(np.flatnonzero((d2[i] < h2) & (np.arange(len(x)) != i))) for i in range(len(x))]
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_native_equals_brute_force(dim, dtype):
+    x = _hard_points(dim, 600 if dim == 3 else 400, seed=dim, dtype=dtype)
+    search = nbr.make_search(_config(dim, dtype=dtype))
+    neighbors = search.allocate(jnp.asarray(x))
+    assert neighbors.idx.dtype == jnp.int32 and not bool(nbr.overflowed(neighbors))
+    assert _as_sets(nbr.neighbor_indices(neighbors), len(x)) == _brute_force_in(x, H)
+    # K is what the densest particle needs, times the slack.
+    most = max(len(s) for s in _brute_force_in(x, H))
+    assert nbr.capacity(neighbors) == int(np.ceil(1.25 * most))
+
+
+def test_native_grid_and_jax_md_agree_in_float32():
+    x = jnp.asarray(_hard_points(3, 400, seed=7, dtype="float32"))
+    sets = [_as_sets(nbr.neighbor_indices(nbr.make_search(_config(3, b, "float32")).allocate(x)), len(x))
+            for b in ("native", "grid", "jax_md")]
+    assert sets[0] == sets[1] == sets[2]
+
+
+def test_overflow_is_flagged_sticky_and_grow_sizes_from_the_failure():
+    x = _points(2, 300, seed=3)
+    search = nbr.make_search(_config(2))
+    neighbors = search.allocate(jnp.asarray(x))
+    dense = jnp.asarray(-0.2 + 0.25 * (x + 0.2))
+    packed = jax.jit(search.update)(neighbors, dense)
+    assert bool(nbr.overflowed(packed))
+    assert bool(nbr.overflowed(search.update(packed, jnp.asarray(x))))  # sticky
+    grown = search.grow(neighbors, dense, failed=packed)
+    repaired = search.update(grown, dense)
+    assert not bool(nbr.overflowed(repaired))  # one repair: K comes from the failed count
+    assert _as_sets(repaired.idx, len(x)) == _brute_force_in(np.asarray(dense), H)
+
+
+@pytest.fixture(scope="module")
+def drop2d():
+    scene = jpbf.validate(box_scene(2, solver={"neighbor_backend": "native"}) | {
+        "fluid": [{"min": [0.0, 0.0], "max": [0.6, 0.08]}, {"min": [0.25, 0.2], "max": [0.35, 0.3]}],
+    })
+    return jpbf.build(scene, dtype="float64")
+
+
+def test_overflow_is_repaired_through_a_rollout(drop2d):
+    built = drop2d
+    sim = jpbf.simulator_for(built.config)
+    assert isinstance(sim.search, nbr.NativeSearch)
+    ample = list(sim.frames(built.params, built.state, 30, 10))
+    tiny = sim.allocate(built.state, capacity=3)
+    repaired = list(sim.frames(built.params, built.state, 30, 10, neighbors=tiny))
+    assert sum(f.reallocations for f in repaired) >= 1
+    assert repaired[-1].neighbor_capacity > 3
+    np.testing.assert_allclose(repaired[-1].state.position, ample[-1].state.position, atol=1e-12)
+
+
+def test_vmap_over_positions_equals_each_member():
+    x = _hard_points(3, 500, seed=11, dtype="float64")
+    search = nbr.make_search(_config(3))
+    neighbors = search.allocate(jnp.asarray(x))
+    rng = np.random.default_rng(0)
+    batch = jnp.asarray(np.stack([x, x + rng.normal(0, 0.01, x.shape), 0.3 * x]))
+    batched = jax.jit(jax.vmap(search.update, in_axes=(None, 0)))(neighbors, batch)
+    assert batched.idx.shape == (3,) + neighbors.idx.shape
+    for member in range(3):
+        alone = search.update(neighbors, batch[member])
+        np.testing.assert_array_equal(batched.idx[member], alone.idx)
+        assert bool(batched.overflowed[member]) == bool(alone.overflowed)
+    assert bool(batched.overflowed[2]) and not bool(batched.overflowed[0])  # per member
+
+
+def test_vmapped_rollout_equals_each_member(drop2d):
+    built = drop2d
+    sim = jpbf.simulator_for(built.config)
+    neighbors = sim.allocate(built.state, capacity=2 * nbr.capacity(sim.allocate(built.state)))
+    speeds = jnp.asarray([0.0, 0.3])
+    run = jax.jit(lambda v: sim.rollout(built.params, dataclasses.replace(
+        built.state, velocity=built.state.velocity + v), neighbors, 4, checkpoint=None))
+    finals, nbrs = jax.vmap(run)(speeds)
+    assert not bool(jnp.any(nbrs.overflowed))
+    for member, v in enumerate(speeds):
+        np.testing.assert_allclose(finals.position[member], run(v)[0].position, atol=1e-12)
+
+
+def test_gradient_through_a_rollout_equals_the_grid_backend():
+    raw = box_scene(2, spacing=0.04, physics={"viscosity": 0.02})
+    grads = []
+    for backend in ("native", "grid"):
+        raw["solver"]["neighbor_backend"] = backend
+        built = jpbf.build(jpbf.validate(raw), dtype="float64")
+        sim = jpbf.Simulator(built.config)
+        # Room for every pair (a few dozen particles): no overflow, and no host loop to compile.
+        neighbors = sim.allocate(built.state, capacity=built.state.n_particles - 1)
+
+        def loss(params, velocity):
+            start = dataclasses.replace(built.state, velocity=velocity)
+            final, nbrs = sim.rollout(params, start, neighbors, 4, checkpoint=None)
+            return jnp.sum(final.position[:, 1] ** 2) + jnp.sum(final.velocity ** 2), nbrs
+
+        (g_params, g_velocity), nbrs = jax.jit(jax.grad(loss, argnums=(0, 1), has_aux=True))(
+            built.params, built.state.velocity)
+        assert not bool(nbr.overflowed(nbrs))
+        grads.append((g_params.viscosity, g_params.relaxation, g_velocity))
+    for native_grad, grid_grad in zip(*grads):
+        assert np.all(np.isfinite(native_grad)) and np.any(native_grad != 0)
+        np.testing.assert_allclose(native_grad, grid_grad, rtol=1e-7, atol=1e-12)
+
+
+def test_auto_prefers_native_on_cpu_and_explicit_choices_fail_clearly(monkeypatch):
+    assert nbr.resolve_backend("auto", "cpu") == "native"
+    assert nbr.resolve_backend("auto", "gpu") == "grid"
+    with pytest.raises(ValueError, match="CPU only"):
+        nbr.resolve_backend("native", "gpu")
+    with pytest.raises(ValueError, match="unknown neighbour backend"):
+        nbr.resolve_backend("octree", "cpu")
+    monkeypatch.setattr(native, "library_path", lambda: None)
+    reason = native._load.__wrapped__()  # a checkout without the built library
+    assert "not built" in reason
+    monkeypatch.setattr(native, "available", lambda: False)
+    monkeypatch.setattr(native, "unavailable_reason", lambda: reason)
+    assert nbr.resolve_backend("auto", "cpu") == "grid"
+    with pytest.raises(RuntimeError, match="not built"):
+        nbr.resolve_backend("native", "cpu")

@@ -5,7 +5,7 @@
     jpbf scenes [show NAME]
     jpbf info FILE
     jpbf render FILE [--frame K] [--color speed|density] --png OUT
-    jpbf fit TARGET.h5 --scene SCENE --params KEY,KEY [--loss NAME] [--steps N] --out FIT.json
+    jpbf fit TARGET.h5 --scene SCENE --params KEY,KEY [--loss NAME] [--steps N] [--window F] --out FIT.json
 
 Bad input is answered with one line on stderr starting `error:` and exit status 2.
 """
@@ -67,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--loss", default="positions", choices=("positions", "occupancy", "height", "front"))
     fit.add_argument("--steps", type=int, help="fit over the first N steps of the target")
     fit.add_argument("--iterations", type=int, default=30, help="L-BFGS-B iterations at most")
+    fit.add_argument("--window", type=int, metavar="FRAMES",
+                     help="multiple shooting: restart from the target's frame every FRAMES frames "
+                          "(bounds the gradient of long horizons)")
     fit.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scene key (e.g. the starting values)")
     fit.add_argument("--out", required=True, help="JSON file for the fitted values and histories")
@@ -105,7 +108,7 @@ def cmd_fit(args) -> int:
         print(f"iteration {iteration}: loss {loss:.6g}  {shown}  |grad| {grad_norm:.3g}", flush=True)
 
     result, info = fit_mod.fit_trajectory(args.target, scene, keys, args.loss, args.steps,
-                                          args.iterations, report)
+                                          args.iterations, report, window=args.window)
     document = {
         "target": str(args.target), "scene": scene.data["name"], "loss": args.loss, **info,
         "values": dict(zip(keys, result.values.values())),

@@ -2,6 +2,16 @@
 
 Positive parameters (everything but gravity) are optimised in log space, so a step can never
 make them negative and relative changes are what the optimiser sees.
+
+A gradient is only as good as the rollout behind it: a truncated neighbour list or a NaN
+gives a wrong one without a sign. `checked_value_and_grad` returns flags for both with the
+value, and `fit` never hands a flagged evaluation to the optimiser (it raises
+`GradientError`; `fit_trajectory` repairs overflow by re-allocating and carrying on).
+
+Long horizons: the gradient of a rollout loss grows roughly geometrically with the horizon
+(measured in `experiments/identify.py`). `shooting_loss` cuts the observed frames into
+windows, each rolled out from the observed state at its start (multiple shooting), all
+windows in one `vmap`.
 """
 
 from __future__ import annotations
@@ -13,9 +23,53 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf.state import Params
+from jpbf.neighbors import overflowed
+from jpbf.rollout import SimulationError
+from jpbf.state import Params, State
 
 SIGNED = {"gravity"}  # every other Params field is positive
+
+
+class GradientError(SimulationError):
+    """A loss or gradient that cannot be trusted. `reason` is "overflowed" (a neighbour list
+    ran out of slots, so neighbours were lost) or "non_finite"; `params` is where it happened."""
+
+    def __init__(self, reason: str, params, message: str):
+        self.reason, self.params = reason, params
+        super().__init__(message)
+
+
+def checked_value_and_grad(loss, argnums=0):
+    """`jax.value_and_grad` of `loss(...) -> (value, final_neighbors)`, with flags.
+
+    Returns f(...) -> (value, grads, flags); `flags` holds JAX bools "overflowed" (any
+    neighbour list in the final pytree overflowed: value and gradient are wrong) and
+    "non_finite" (the value or any gradient entry is NaN/Inf). Works under jit and vmap;
+    check the flags on the host with `raise_if_flagged`.
+    """
+    value_and_grad = jax.value_and_grad(loss, argnums=argnums, has_aux=True)
+
+    def checked(*args):
+        (value, neighbors), grads = value_and_grad(*args)
+        finite = jnp.all(jnp.isfinite(value))
+        for leaf in jax.tree_util.tree_leaves(grads):
+            finite &= jnp.all(jnp.isfinite(leaf))
+        return value, grads, {"overflowed": jnp.asarray(False) if neighbors is None else jnp.any(overflowed(neighbors)),
+                              "non_finite": ~finite}
+
+    return checked
+
+
+def raise_if_flagged(flags, params=None, where: str = ""):
+    """Raise `GradientError` if `flags` (from `checked_value_and_grad`) flag anything."""
+    at = f" at {where}" if where else ""
+    if bool(flags["overflowed"]):
+        # First, as in the rollout: lost neighbours can themselves make the values blow up.
+        also = " (and values were not finite)" if bool(flags["non_finite"]) else ""
+        raise GradientError("overflowed", params, f"neighbour list overflowed{at}{also}: the loss "
+                            "and its gradient lost neighbours; allocate larger lists (Simulator.allocate_for)")
+    if bool(flags["non_finite"]):
+        raise GradientError("non_finite", params, f"loss or gradient not finite{at}")
 
 
 @dataclasses.dataclass
@@ -61,20 +115,26 @@ def fit(
     max_iterations: int = 50,
     tolerance: float = 1e-10,
     report: Callable[[int, float, dict, float], None] | None = None,
+    has_aux: bool = False,
 ) -> FitResult:
     """Minimise `loss(params)` over the Params fields `names`, starting at `initial`.
 
     `bounds` maps a name to (low, high) in the parameter's own units (None for open).
     `report(iteration, loss, values, grad_norm)` is called after each L-BFGS-B iteration.
+    With `has_aux`, `loss` returns (value, final neighbour lists) and an evaluation whose lists
+    overflowed raises `GradientError` (reason "overflowed"); a non-finite loss or gradient
+    raises it in either case (reason "non_finite"), naming the values.
     """
     from scipy.optimize import minimize
 
     x0, shapes = _flatten(initial, names)
     dtype = jnp.result_type(initial.dt)
 
-    @jax.jit
-    def value_and_grad(x):
-        return jax.value_and_grad(lambda y: loss(_unflatten(y, initial, names, shapes)))(x)
+    def of_x(y):
+        out = loss(_unflatten(y, initial, names, shapes))
+        return out if has_aux else (out, None)
+
+    checked = jax.jit(checked_value_and_grad(of_x))
 
     box = []
     for name, shape in zip(names, shapes):
@@ -88,11 +148,11 @@ def fit(
     last = {}
 
     def fun(x):
-        value, grad = value_and_grad(jnp.asarray(x, dtype))
+        value, grad, flags = checked(jnp.asarray(x, dtype))
         evaluations[0] += 1
+        raise_if_flagged(flags, _unflatten(jnp.asarray(x, dtype), initial, names, shapes),
+                         where=str(values_of(x)))
         value, grad = float(value), np.asarray(grad, float)
-        if not np.isfinite(value) or not np.all(np.isfinite(grad)):
-            raise FloatingPointError(f"loss or gradient not finite at {dict(zip(names, x))}")
         last.update(value=value, grad_norm=float(np.linalg.norm(grad)))
         return value, grad
 
@@ -106,8 +166,20 @@ def fit(
         if report is not None:
             report(len(history), last["value"], values_of(x), last["grad_norm"])
 
-    result = minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=box, callback=callback,
-                      options={"maxiter": max_iterations, "ftol": tolerance, "gtol": tolerance})
+    accepted = [x0]
+
+    def on_iteration(x):
+        accepted[0] = np.array(x)
+        callback(x)
+
+    try:
+        result = minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=box, callback=on_iteration,
+                          options={"maxiter": max_iterations, "ftol": tolerance, "gtol": tolerance})
+    except GradientError as err:
+        # What was done before the flagged evaluation, so a caller can repair and carry on.
+        err.last_accepted = _unflatten(jnp.asarray(accepted[0], dtype), initial, names, shapes)
+        err.loss_history, err.grad_norm_history, err.evaluations = history, grad_norms, evaluations[0]
+        raise
     fitted = _unflatten(jnp.asarray(result.x, dtype), initial, names, shapes)
     return FitResult(
         values=values_of(result.x),
@@ -132,16 +204,51 @@ SCENE_KEYS = {
 LOSSES = ("positions", "occupancy", "height", "front")
 
 
+def shooting_loss(sim, frame_loss, starts: State, neighbors, observed, every: int):
+    """Multiple shooting: loss(params) -> (mean frame loss, final neighbour lists).
+
+    `starts` is a State batched over windows (the observed state at each window's start),
+    `neighbors` lists batched the same way (`allocate_windows`), `observed` [windows, W, N, dim]
+    the positions to match after each of the W frames of `every` steps in each window. One
+    window holding every frame is the plain rollout loss. Windows run in one `vmap`, so the
+    gradient's memory grows with the number of windows and its size with W, not the horizon.
+    """
+    window = observed.shape[1]
+
+    def loss(params):
+        run = lambda s, n: sim.trajectory(params, s, n, window, every)  # noqa: E731
+        positions, final = jax.vmap(run)(starts, neighbors)
+        return jnp.mean(jax.vmap(jax.vmap(frame_loss))(positions, observed)), final
+
+    return loss
+
+
+def allocate_windows(sim, params, starts: list[State], steps: int, grow: float = 1.0):
+    """Neighbour lists for each window start, all with the largest capacities any window's
+    forward run needed (times `grow`), stacked for `shooting_loss`'s vmap."""
+    from jpbf.neighbors import capacity, cell_capacity
+
+    sized = [sim.allocate_for(params, s, steps) for s in starts]
+    slots = int(np.ceil(grow * max(capacity(n) for n in sized)))
+    cells = int(np.ceil(grow * max(cell_capacity(n) for n in sized))) or None
+    lists = [sim.allocate(s, slots, cells) for s in starts]
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *lists)
+
+
 def fit_trajectory(target_path, scene, keys, loss_name="positions", steps=None, max_iterations=30,
-                   report=None):
+                   report=None, window=None):
     """Fit the scene keys `keys` so that the scene's rollout, started from the target's first
-    frame, matches the target's saved frames (any jpbf trajectory). Returns (FitResult, info)."""
+    frame, matches the target's saved frames (any jpbf trajectory). Returns (FitResult, info).
+
+    `window` (frames): multiple shooting, each window of that many frames restarted from the
+    target's stored positions and velocities at its start. Overflow during the fit is repaired
+    (lists grown 1.5×, the fit carried on from the last values) and counted in info.
+    """
     import difflib
 
     from jpbf import losses as L
     from jpbf import scene as scene_mod
     from jpbf.io import Trajectory
-    from jpbf.neighbors import overflowed
     from jpbf.rollout import simulator_for
     from jpbf.scene import SceneError
 
@@ -155,48 +262,72 @@ def fit_trajectory(target_path, scene, keys, loss_name="positions", steps=None, 
             raise SceneError(f"{key} is {value} in the scene: give a positive starting value with --set {key}=...")
     if loss_name not in LOSSES:
         raise SceneError(f"unknown loss '{loss_name}'; choose one of {', '.join(LOSSES)}")
+    if window is not None and window < 1:
+        raise SceneError(f"--window must be at least 1 frame, got {window}")
     with Trajectory(target_path) as traj:
         steps_saved = traj.series("step")
         target = traj.series("position")
-        velocity0 = traj.series("velocity")[0]
+        velocity = traj.series("velocity")
         static, mass = traj.static, traj.mass
         precision = traj.attrs["precision"]
     every = int(steps_saved[1] - steps_saved[0]) if len(steps_saved) > 1 else 0
     if every <= 0 or np.any(np.diff(steps_saved) != every):
         raise SceneError(f"'{target_path}' needs at least two frames saved at a fixed interval")
     frames = len(steps_saved) - 1 if steps is None else min(len(steps_saved) - 1, max(1, steps // every))
+    window = frames if window is None else min(window, frames)
+    windows = frames // window
+    frames = windows * window  # a last partial window is left out (said in info)
     built = scene_mod.build(scene, dtype=precision)
     if built.state.n_particles != len(static) or not np.array_equal(np.asarray(built.state.static), static):
         raise SceneError(f"scene and '{target_path}' differ in their particles ({built.state.n_particles} "
                          f"against {len(static)}); fit with the scene the target was made from")
     sim = simulator_for(built.config)
     dtype = built.config.jnp_dtype
-    state = dataclasses.replace(built.state, position=jnp.asarray(target[0], dtype),
-                                velocity=jnp.asarray(velocity0, dtype), mass=jnp.asarray(mass, dtype))
-    neighbors = sim.allocate_for(built.params, state, frames * every)
-    observed = jnp.asarray(target[1 : frames + 1], dtype)
+    starts = [dataclasses.replace(built.state, position=jnp.asarray(target[k], dtype),
+                                  velocity=jnp.asarray(velocity[k], dtype), mass=jnp.asarray(mass, dtype))
+              for k in range(0, frames, window)]
+    batched_starts = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *starts)
+    observed = jnp.asarray(target[1 : frames + 1], dtype).reshape(windows, window, *target.shape[1:])
     lo, hi = np.asarray(built.config.domain_min), np.asarray(built.config.domain_max)
     h = built.config.kernel_radius
     cells = tuple(int(max(2, round((hi[d] - lo[d]) / h))) for d in range(built.config.dim))
     up = int(np.argmax(np.abs(np.asarray(built.params.gravity)))) if np.any(np.asarray(built.params.gravity)) else 1
+    fluid_static = built.state.static
 
     def frame_loss(x, y):
         if loss_name == "positions":
-            return L.position_loss(x, y, state.static) / h**2
+            return L.position_loss(x, y, fluid_static) / h**2
         if loss_name == "occupancy":
-            return L.occupancy_loss(x, y, state.static, lo, hi, cells, h)
+            return L.occupancy_loss(x, y, fluid_static, lo, hi, cells, h)
         if loss_name == "height":
             columns = tuple(c for d, c in enumerate(cells) if d != up)
-            return L.height_field_loss(x, y, state.static, lo, hi, columns, h, up) / h**2
-        return L.surge_front_loss(x, y, state.static, axis=0) / h**2
-
-    def loss(params):
-        positions, _ = sim.trajectory(params, state, neighbors, frames, every)
-        return jnp.mean(jax.vmap(frame_loss)(positions, observed))
+            return L.height_field_loss(x, y, fluid_static, lo, hi, columns, h, up) / h**2
+        return L.surge_front_loss(x, y, fluid_static, axis=0) / h**2
 
     names = [SCENE_KEYS[k] for k in keys]
-    result = fit(loss, built.params, names, max_iterations=max_iterations, report=report)
-    _, final_neighbors = jax.jit(lambda p: sim.trajectory(p, state, neighbors, frames, every))(result.params)
-    info = {"frames": frames, "steps": frames * every, "loss": loss_name,
-            "neighbors_overflowed": bool(overflowed(final_neighbors))}
+    params, grow, reallocations = built.params, 1.0, 0
+    history, grad_norms, evaluations = [], [], 0
+    while True:
+        neighbors = allocate_windows(sim, params, starts, window * every, grow)
+        loss = shooting_loss(sim, frame_loss, batched_starts, neighbors, observed, every)
+        try:
+            result = fit(loss, params, names, max_iterations=max(1, max_iterations - len(history)),
+                         report=None if report is None else
+                         (lambda i, *rest: report(len(history) + i, *rest)), has_aux=True)
+        except GradientError as err:
+            if err.reason != "overflowed" or reallocations >= 6:
+                raise
+            # Repair: lists 1.5× larger, and carry on from the last accepted values.
+            history += err.loss_history
+            grad_norms += err.grad_norm_history
+            evaluations += err.evaluations
+            params, grow, reallocations = err.last_accepted, grow * 1.5, reallocations + 1
+            continue
+        break
+    result.loss_history[:0], result.grad_norm_history[:0] = history, grad_norms
+    result.evaluations += evaluations
+    _, final = jax.jit(loss)(result.params)
+    info = {"frames": frames, "steps": frames * every, "loss": loss_name, "window": window,
+            "windows": windows, "reallocations": reallocations,
+            "neighbors_overflowed": bool(jnp.any(overflowed(final)))}
     return result, info

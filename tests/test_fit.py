@@ -100,7 +100,7 @@ def test_surge_front_loss_has_the_right_gradient_sign(synthetic):
     assert float(jax.grad(loss)(jnp.asarray(0.5))) > 0
 
 
-def test_jpbf_fit_recovers_viscosity_from_a_trajectory_file(tmp_path, capsys):
+def test_jpbf_fit_recovers_viscosity_from_a_trajectory_file(tmp_path, capsys, monkeypatch):
     import json
 
     from jpbf import cli
@@ -125,6 +125,33 @@ def test_jpbf_fit_recovers_viscosity_from_a_trajectory_file(tmp_path, capsys):
     assert document["values"]["physics.viscosity"] == pytest.approx(0.08, rel=0.02)
     assert document["loss_history"][-1] < document["loss_history"][0]
     assert len(document["grad_norm_history"]) == len(document["loss_history"])
+    assert document["windows"] == 1 and document["reallocations"] == 0
+
+    # Multiple shooting: three one-frame windows, each restarted from the stored frame.
+    code = cli.main(["fit", str(target), "--scene", str(scene_file), "--params", "physics.viscosity",
+                     "--set", "physics.viscosity=0.03", "--window", "1", "--out", str(out), "--force"])
+    assert code == 0, capsys.readouterr().err
+    windowed = json.loads(out.read_text())
+    assert windowed["windows"] == 3 and windowed["window"] == 1
+    assert windowed["values"]["physics.viscosity"] == pytest.approx(0.08, rel=0.02)
+
+    # Overflow during a fit is repaired: lists that are too small the first time are grown.
+    sizes = []
+    real = fit.allocate_windows
+
+    def too_small_at_first(sim, params, starts, steps, grow=1.0):
+        lists = real(sim, params, starts, steps, grow)
+        sizes.append(lists.idx.shape[-1])
+        if len(sizes) == 1:
+            lists = real(sim, params, starts, steps, 0.2)
+        return lists
+
+    monkeypatch.setattr(fit, "allocate_windows", too_small_at_first)
+    capsys.readouterr()
+    scene = sc.load(str(scene_file), {"physics.viscosity": 0.03})
+    result, info = fit.fit_trajectory(target, scene, ["physics.viscosity"], window=1)
+    assert info["reallocations"] == 1 and len(sizes) == 2 and not info["neighbors_overflowed"]
+    assert result.values["viscosity"] == pytest.approx(0.08, rel=0.02)
     # Bad input: a key that cannot be fitted, and a starting value of 0 in log space.
     assert cli.main(["fit", str(target), "--scene", str(scene_file), "--params", "physics.viscosty",
                      "--out", str(tmp_path / "x.json")]) == 2
@@ -132,3 +159,66 @@ def test_jpbf_fit_recovers_viscosity_from_a_trajectory_file(tmp_path, capsys):
     assert cli.main(["fit", str(target), "--scene", str(scene_file), "--params", "physics.vorticity",
                      "--out", str(tmp_path / "x.json")]) == 2
     assert "positive starting value" in capsys.readouterr().err
+
+
+def test_checked_gradient_flags_overflow_and_non_finite_values(synthetic):
+    built, sim, neighbors, steps, target = synthetic
+
+    def loss(params, nbrs):
+        final, nbrs = sim.rollout(params, built.state, nbrs, 5)
+        return losses.position_loss(final.position, target.position, built.state.static), nbrs
+
+    checked = jax.jit(fit.checked_value_and_grad(loss))
+    value, grads, flags = checked(built.params, neighbors)
+    assert not bool(flags["overflowed"]) and not bool(flags["non_finite"])
+    assert np.isfinite(float(grads.viscosity))
+    fit.raise_if_flagged(flags)  # nothing flagged: no error
+
+    truncated = sim.allocate(built.state, capacity=3)
+    _, _, flags = checked(built.params, truncated)
+    assert bool(flags["overflowed"])
+    with pytest.raises(fit.GradientError, match="overflowed") as info:
+        fit.raise_if_flagged(flags)
+    assert info.value.reason == "overflowed"
+
+    # A NaN time step: the particles go to NaN, and so do the cells they are sorted into.
+    _, _, flags = checked(built.params.replace(dt=jnp.nan), neighbors)
+    assert bool(flags["non_finite"])
+    with pytest.raises(fit.GradientError, match="values were not finite"):
+        fit.raise_if_flagged(flags)
+    # A loss that is NaN with the lists intact.
+    nan_loss = lambda p, n: (loss(p, n)[0] + jnp.sqrt(-p.viscosity), n)  # noqa: E731
+    _, _, flags = jax.jit(fit.checked_value_and_grad(nan_loss))(built.params, neighbors)
+    assert bool(flags["non_finite"]) and not bool(flags["overflowed"])
+    with pytest.raises(fit.GradientError, match="not finite") as info:
+        fit.raise_if_flagged(flags)
+    assert info.value.reason == "non_finite"
+
+    # `fit` refuses to hand a flagged evaluation to the optimiser.
+    with pytest.raises(fit.GradientError) as info:
+        fit.fit(lambda p: loss(p, truncated), built.params.replace(viscosity=0.03), ["viscosity"],
+                max_iterations=2, has_aux=True)
+    assert info.value.reason == "overflowed" and info.value.evaluations == 1
+
+
+def test_shooting_windows_equal_separate_rollouts(synthetic):
+    """A windowed loss is the mean over windows of plain rollout losses from each start."""
+    built, sim, neighbors, steps, target = synthetic
+    params = built.params
+    every, window = 5, 2
+    run = jax.jit(lambda p, s: sim.rollout(p, s, neighbors, every))
+    states, s = [built.state], built.state
+    for _ in range(2 * window):
+        s, _ = run(params, s)
+        states.append(s)
+    observed = jnp.stack([st.position for st in states[1:]]).reshape(2, window, *built.state.position.shape)
+    observed = observed + 1e-3  # a non-zero loss
+    starts = [states[0], states[window]]
+    batched = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *starts)
+    lists = fit.allocate_windows(sim, params, starts, window * every)
+    frame_loss = lambda x, y: losses.position_loss(x, y, built.state.static)  # noqa: E731
+    value, final = jax.jit(fit.shooting_loss(sim, frame_loss, batched, lists, observed, every))(params)
+    assert not bool(jnp.any(jpbf.neighbors.overflowed(final)))
+    expected = np.mean([float(frame_loss(states[1 + w * window + f].position, observed[w, f]))
+                        for w in range(2) for f in range(window)])
+    assert float(value) == pytest.approx(expected, rel=1e-9)

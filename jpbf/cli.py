@@ -5,6 +5,7 @@
     jpbf scenes [show NAME]
     jpbf info FILE
     jpbf render FILE [--frame K] [--color speed|density] --png OUT
+    jpbf sweep SCENE --grid KEY=V1,V2 [--grid ...] [--reference KEY=VALUE] --out DIR
     jpbf fit TARGET.h5 --scene SCENE --params KEY,KEY [--loss NAME] [--steps N] [--window F] --out FIT.json
 
 Bad input is answered with one line on stderr starting `error:` and exit status 2.
@@ -45,6 +46,22 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", metavar="FILE", help="finish an interrupted trajectory")
     run.add_argument("--force", action="store_true", help="overwrite an existing output file")
     run.add_argument("--quiet", action="store_true", help="no progress output")
+
+    sweep = sub.add_parser("sweep", help="run a grid of scene-key values as batched members")
+    sweep.add_argument("scene", help="a built-in scene name or a TOML file")
+    sweep.add_argument("--grid", action="append", required=True, metavar="KEY=V1,V2,...",
+                       help="values of one scene key (repeatable; members are the product)")
+    sweep.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a scene key for every member")
+    sweep.add_argument("--steps", type=int, help="number of steps (overrides the scene)")
+    sweep.add_argument("--duration", type=float, help="simulated seconds (overrides the scene)")
+    sweep.add_argument("--reference", action="append", default=None, metavar="KEY=VALUE",
+                       help="settings of a converged reference run (e.g. solver.iterations=40); "
+                            "adds each member's distance to it")
+    sweep.add_argument("--precision", choices=("float32", "float64"), default="float32")
+    sweep.add_argument("--out", required=True, help="directory for sweep.csv and sweep.h5")
+    sweep.add_argument("--force", action="store_true", help="overwrite existing results")
+    sweep.add_argument("--quiet", action="store_true", help="no progress output")
 
     scenes = sub.add_parser("scenes", help="list built-in scenes, or `show NAME` to print one")
     scenes.add_argument("action", nargs="?", choices=("show",))
@@ -171,6 +188,43 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from pathlib import Path
+
+    from jpbf import sweep as sweep_mod
+
+    out = Path(args.out)
+    for name in ("sweep.csv", "sweep.h5"):
+        if (out / name).exists() and not args.force:
+            raise FileExistsError(f"'{out / name}' exists; pass --force to overwrite it")
+    grid = sweep_mod.parse_grid(args.grid)
+    reference = None
+    if args.reference is not None:
+        reference = _overrides(argparse.Namespace(set=args.reference, steps=None, duration=None))
+    if args.precision == "float64":
+        from jpbf.runner import enable_float64
+
+        enable_float64()
+
+    def progress(group, groups, step, steps):
+        if not args.quiet:
+            print(f"group {group + 1}/{groups}: step {step}/{steps}", file=sys.stderr, flush=True)
+
+    results = sweep_mod.sweep(args.scene, grid, _overrides(args), args.precision, reference,
+                              progress=progress)
+    csv_path, h5_path = sweep_mod.write_results(results, grid, out, force=args.force)
+    keys = [k for k, _ in grid]
+    print(" ".join(f"{k:>18}" for k in keys) + f" {'status':>10} {'s/sim s':>9} {'err mean':>9} "
+          f"{'err max':>9} {'ref dist':>9} {'front':>7}")
+    for r in results:
+        print(" ".join(f"{str(r.values[k]):>18}" for k in keys) + f" {r.status:>10} "
+              f"{r.wall_seconds_per_simulated_second:9.3g} {r.density_error_mean:9.3%} "
+              f"{r.density_error_max:9.3%} {r.reference_distance:9.3g} {r.front_error:7.3g}")
+    failed = sum(r.status != "ok" for r in results)
+    print(f"{len(results)} members ({failed} failed) -> {csv_path}, {h5_path}")
+    return 0
+
+
 def cmd_scenes(args) -> int:
     from jpbf import scene as scene_mod
 
@@ -223,7 +277,7 @@ def cmd_render(args) -> int:
 
 
 COMMANDS = {"run": cmd_run, "scenes": cmd_scenes, "info": cmd_info, "render": cmd_render,
-            "fit": cmd_fit}
+            "fit": cmd_fit, "sweep": cmd_sweep}
 
 
 def main(argv=None) -> int:

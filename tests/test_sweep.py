@@ -1,0 +1,154 @@
+"""Batched sweeps: members equal their own runs, padding is inert, failures stay with their member."""
+
+import json
+import os
+import subprocess
+import sys
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jpbf
+from jpbf import scene as sc
+from jpbf import sweep
+
+from conftest import box_scene
+
+STEPS, EVERY = 20, 10
+
+
+def solo(scene):
+    """A member run on its own: the reference for the batched one."""
+    built = jpbf.build(scene, dtype="float64")
+    sim = jpbf.simulator_for(built.config)
+    frames = list(sim.frames(built.params, built.state, scene.steps, scene.save_every))
+    return frames[-1].state, frames
+
+
+@pytest.fixture(scope="module")
+def scene_file(tmp_path_factory):
+    raw = box_scene(2, spacing=0.025)
+    raw["steps"] = STEPS
+    raw["output"] = {"save_every": EVERY}
+    path = tmp_path_factory.mktemp("sweep") / "box.toml"
+    path.write_text(sc.dump_toml(raw))
+    return str(path)
+
+
+def test_grid_parsing_and_members():
+    grid = sweep.parse_grid(["solver.iterations=1,2", "physics.gravity=[0,-9.81],[1.5,-9.81]"])
+    assert grid == [("solver.iterations", [1, 2]), ("physics.gravity", [[0, -9.81], [1.5, -9.81]])]
+    assert len(sweep.members(grid)) == 4
+    assert sweep.members(grid)[1] == {"solver.iterations": 1, "physics.gravity": [1.5, -9.81]}
+    for bad in (["solver.dt"], ["=1,2"], ["solver.dt=1", "solver.dt=2"]):
+        with pytest.raises(sc.SceneError):
+            sweep.parse_grid(bad)
+
+
+def test_batched_members_equal_their_own_runs_and_padding_is_inert(scene_file):
+    # Viscosity values (non-zero: 0 switches XSPH off, another Config) share one compilation; the second fluid box has fewer particles, so
+    # that member is padded with inert entries to the group's size.
+    grid = sweep.parse_grid(["physics.viscosity=0.05,0.2", "fluid.0.max=[0.2,0.2],[0.2,0.15]"])
+    results = sweep.sweep(scene_file, grid, precision="float64")
+    assert [r.status for r in results] == ["ok"] * 4
+    assert len({r.group for r in results}) == 1
+    counts = {r.particles for r in results}
+    assert len(counts) == 2
+    for r in results:
+        final, frames = solo(sc.load(scene_file, r.values))
+        n = final.position.shape[0]
+        np.testing.assert_allclose(r.final_state.position[:n], final.position, atol=1e-10)
+        np.testing.assert_allclose(r.final_state.velocity[:n], final.velocity, atol=1e-9)
+        # The pads never moved and carry no mass.
+        pads = np.asarray(r.final_state.static)[n:]
+        assert pads.all() and np.all(np.asarray(r.final_state.mass)[n:] == 0)
+        assert r.density_error_mean == pytest.approx(np.mean([f.density_error_mean for f in frames]), rel=1e-6)
+        assert r.steps == STEPS and r.wall_seconds_per_simulated_second > 0
+    # Viscosity changed the outcome (a sweep that ignored its values would fail here).
+    assert not np.allclose(results[0].final_state.position, results[2].final_state.position)
+
+
+def test_a_failed_member_is_marked_and_the_others_go_on(scene_file):
+    built = jpbf.build(sc.load(scene_file), dtype="float64")
+    params = [built.params, built.params.replace(dt=jnp.nan), built.params.replace(viscosity=0.1)]
+    outs = sweep.run_group(built.config, params, [built.state] * 3, STEPS, EVERY)
+    assert [o["status"] for o in outs] == ["ok", "non_finite", "ok"]
+    assert outs[1]["failed_step"] == 1
+    assert np.isnan(outs[1]["density_error_mean"]) and np.isfinite(outs[0]["density_error_mean"])
+    good, _ = solo(sc.load(scene_file))
+    np.testing.assert_allclose(outs[0]["final_state"].position, good.position, atol=1e-10)
+    # The failed member keeps its last finite state.
+    assert np.all(np.isfinite(outs[1]["final_state"].position))
+
+
+def test_front_error_against_an_exact_curve():
+    data = np.array([[0.5, 1.4], [1.0, 1.8], [2.0, 2.6], [9.0, 9.0]])
+    a, g, dt = 0.1, 9.81, 0.01
+    scale = np.sqrt(2 * g / a)
+    steps = np.arange(1, 30)
+    T = steps * dt * scale
+    x = a * (1 + 0.8 * T)  # Z = 1 + 0.8 T: hits the first three points exactly ...
+    front = np.stack([steps, x], 1)
+    assert sweep.front_error(front, dt, a, g, 0.0, data[:3]) == pytest.approx(0.0, abs=1e-12)
+    # ... and a shifted curve is off by the shift; points past the far wall are left out.
+    assert sweep.front_error(front + [0, 0.05 * a], dt, a, g, 0.0, data) == pytest.approx(0.05, rel=1e-9)
+    assert np.isnan(sweep.front_error(front, dt, a, g, 0.0, data, x_end=a * 1.3))  # wall before any point
+
+
+def test_jpbf_sweep_writes_one_row_per_member(scene_file, tmp_path, capsys):
+    from jpbf import cli
+
+    out = tmp_path / "sweep"
+    args = ["sweep", scene_file, "--grid", "solver.iterations=1,3", "--grid", "solver.dt=0.004,0.008",
+            "--reference", "solver.iterations=12", "--precision", "float64", "--quiet", "--out", str(out)]
+    assert cli.main(args) == 0, capsys.readouterr().err
+    text = (out / "sweep.csv").read_text().splitlines()
+    assert text[0].startswith("member,solver.iterations,solver.dt,group,status")
+    assert len(text) == 5
+    with h5py.File(out / "sweep.h5") as f:
+        assert f.attrs["format"] == "jpbf-sweep"
+        assert list(f["solver.iterations"][:]) == [1, 1, 3, 3]
+        assert [s.decode() for s in f["status"][:]] == ["ok"] * 4
+        err = f["density_error_mean"][:]
+        dist = f["reference_distance"][:]
+        groups = f["group"][:]
+    assert list(groups) == [0, 0, 1, 1]  # iterations change the Config; dt is a traced value
+    assert err[2] < err[0] and err[3] < err[1]  # more iterations, less compression
+    assert np.all(np.isfinite(dist[[0, 2]]))  # same dt as the reference (the scene's own)
+    assert np.all(np.isnan(dist[[1, 3]]))     # other dt, other end time (fixed steps): not compared
+    # Never overwritten without --force; bad keys are one-line errors.
+    assert cli.main(args) == 2
+    assert "pass --force" in capsys.readouterr().err
+    assert cli.main(["sweep", scene_file, "--grid", "solver.iteratons=1", "--out", str(tmp_path / "x")]) == 2
+    assert "did you mean" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="XLA host device flag")
+def test_sharded_across_four_host_devices_equals_one_device(scene_file, tmp_path):
+    script = tmp_path / "sharded.py"
+    script.write_text(f"""
+import json, jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+from jpbf import sweep, scene as sc
+import jpbf
+assert len(jax.devices()) == 4
+built = jpbf.build(sc.load({scene_file!r}), dtype="float64")
+params = [built.params.replace(viscosity=v) for v in (0.0, 0.05, 0.1)]
+placed = sweep._shard(sweep._stack(params + params[:1]), jax.devices())
+devices = len(placed.viscosity.sharding.device_set)
+four = sweep.run_group(built.config, params, [built.state] * 3, {STEPS}, {EVERY})
+one = sweep.run_group(built.config, params, [built.state] * 3, {STEPS}, {EVERY}, devices=jax.devices()[:1])
+diff = max(float(np.max(np.abs(a["final_state"].position - b["final_state"].position))) for a, b in zip(four, one))
+print(json.dumps({{"devices": devices, "diff": diff, "status": [o["status"] for o in four]}}))
+""")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report["devices"] == 4
+    assert report["status"] == ["ok"] * 3
+    assert report["diff"] < 1e-12

@@ -98,6 +98,14 @@ TABLES: dict[str, dict[str, Key]] = {
         "neighbor_capacity_multiplier": Key(
             "float", 1.25, "slack of neighbour lists over what allocation measured", positive=True
         ),
+        "substeps": Key(
+            "int", 1, "split each step into this many PBF steps of dt/substeps (against tunnelling)",
+            positive=True,
+        ),
+        "max_speed": Key(
+            "float", 0.0, "largest predicted move per (sub)step, in kernel radii (0: no limit)",
+            non_negative=True,
+        ),
     },
     "physics": {
         "gravity": Key("vector", None, "m/s² (default −9.81 along y)"),
@@ -288,7 +296,34 @@ def validate(raw: dict) -> Scene:
                 raise SceneError(f"{group}[{i}] is thinner than one particle spacing ({spacing})")
     if not data["fluid"] and not data["static"]:
         raise SceneError("the scene has no particles: add a [[fluid]] box")
+    seeded = sum(_lattice_count(b, spacing) for group in BOX_LISTS for b in data[group])
+    if seeded > MAX_PARTICLES:
+        raise SceneError(f"the boxes would seed {seeded:.3g} particles (at most {MAX_PARTICLES:.0e}): "
+                         "raise particles.spacing or shrink the boxes")
     return Scene(data)
+
+
+# Far beyond what fits in memory here; checked before any array is made.
+MAX_PARTICLES = 100_000_000
+
+
+def _lattice_count(box, spacing) -> int:
+    counts = np.floor((np.asarray(box["max"]) - np.asarray(box["min"])) / spacing + 1e-6)
+    return int(np.prod(counts.astype(float)))
+
+
+def check_resolution(data: dict, dtype: str) -> None:
+    """Refuse a domain so far from the origin that `dtype` cannot resolve positions to 10⁻³
+    spacings: float32 at 10⁴ m rounds a step's motion away (the fluid freezes, no error)."""
+    magnitude = float(np.max(np.abs([data["domain"]["min"], data["domain"]["max"]])))
+    resolution = float(np.finfo(dtype).eps) * magnitude
+    spacing = data["particles"]["spacing"]
+    if resolution > 1e-3 * spacing:
+        raise SceneError(
+            f"{dtype} resolves positions near {magnitude:.3g} m only to {resolution:.2g} m "
+            f"({resolution / spacing:.2%} of the spacing): use --precision float64 or move the "
+            "domain near the origin"
+        )
 
 
 def parse_value(text: str):
@@ -408,6 +443,7 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
     import jax.numpy as jnp
 
     data = scene.data
+    check_resolution(data, dtype)
     dim, spacing = data["dim"], data["particles"]["spacing"]
     h = data["solver"]["kernel_radius"]
     physics = data["physics"]
@@ -462,6 +498,8 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         neighbor_backend=solver["neighbor_backend"],
         neighbor_capacity_multiplier=solver["neighbor_capacity_multiplier"],
         dtype=dtype,
+        substeps=solver["substeps"],
+        max_speed=solver["max_speed"],
     )
     as_array = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     params = Params(

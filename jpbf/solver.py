@@ -221,9 +221,21 @@ def _only_dynamic(values, state: State, config: Config):
     return values
 
 
+def limit_speed(velocity, params: Params, config: Config):
+    """Scale velocities down to at most max_speed·h/dt: a particle predicted to jump further
+    than a thin wall's thickness lands behind it and is pushed on through (tunnelling)."""
+    limit = config.max_speed * config.kernel_radius / params.dt
+    speed_sq = jnp.sum(velocity * velocity, axis=1, keepdims=True)
+    tiny = jnp.finfo(velocity.dtype).tiny  # at rest: scale 1, finite gradient
+    return velocity * jnp.minimum(1.0, limit * jax.lax.rsqrt(jnp.maximum(speed_sq, tiny)))
+
+
 def predict(state: State, params: Params, config: Config):
     """Apply gravity and predict x* = x + dt v, projected into the box (static stay put)."""
-    velocity = _only_dynamic(state.velocity + params.dt * params.gravity, state, config)
+    velocity = state.velocity + params.dt * params.gravity
+    if config.max_speed > 0:
+        velocity = limit_speed(velocity, params, config)
+    velocity = _only_dynamic(velocity, state, config)
     return collide_box(state.position + params.dt * velocity, config)
 
 
@@ -258,7 +270,19 @@ def update_velocity(position, predicted, idx, state: State, params: Params, conf
 
 
 def step(params: Params, state: State, neighbors, config: Config, search):
-    """One PBF step. Returns the new state and the neighbour list built on x*."""
+    """One PBF step (or `config.substeps` steps of dt/substeps). Returns the new state and
+    the neighbour list built on the last x*."""
+    if config.substeps == 1:
+        return _single_step(params, state, neighbors, config, search)
+    sub = params.replace(dt=params.dt / config.substeps)
+
+    def substep(_, carry):
+        return _single_step(sub, *carry, config, search)
+
+    return jax.lax.fori_loop(0, config.substeps, substep, (state, neighbors))
+
+
+def _single_step(params: Params, state: State, neighbors, config: Config, search):
     with jax.named_scope("predict"):
         predicted = predict(state, params, config)
     with jax.named_scope("neighbors"):

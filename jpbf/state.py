@@ -124,6 +124,10 @@ class Config:
         `neighbors.resolve_backend`.
       neighbor_capacity_multiplier: slack of the neighbour list over what allocation measured.
       dtype: "float32" or "float64", used for every floating-point array.
+      substeps: each step is `substeps` full PBF steps of dt/substeps (1: off). Against
+        tunnelling through thin static walls; see experiments/stability.py.
+      max_speed: largest predicted move per (sub)step, in kernel radii: velocities are scaled
+        down to at most max_speed·h/dt before prediction (0: no limit, not compiled in).
     """
 
     dim: int
@@ -140,6 +144,8 @@ class Config:
     neighbor_backend: NeighborBackend = "auto"
     neighbor_capacity_multiplier: float = 1.25
     dtype: str = "float32"
+    substeps: int = 1
+    max_speed: float = 0.0
 
     @property
     def jnp_dtype(self):

@@ -4,9 +4,10 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-slow bench clean
+.PHONY: install demo test test-slow bench bench-peers scaling clean
 
-$(STAMP): pyproject.toml
+# setup.py builds the compiled neighbour search: a changed source reinstalls.
+$(STAMP): pyproject.toml setup.py jpbf/native/neighbors.cc
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[test]"
@@ -27,6 +28,19 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) experiments/bench_step.py
+
+scaling: $(STAMP)
+	$(PY) experiments/scaling.py
+
+# Peers live in their own venv, never in jpbf's dependencies.
+PEERS_VENV ?= .venv-peers
+$(PEERS_VENV)/.installed:
+	$(PYTHON) -m venv $(PEERS_VENV)
+	$(PEERS_VENV)/bin/python -m pip install --quiet "pysplishsplash==2.19" numpy
+	touch $@
+
+bench-peers: $(STAMP) $(PEERS_VENV)/.installed
+	$(PY) experiments/bench_peers.py --peer-python $(PEERS_VENV)/bin/python
 
 clean:
 	rm -rf out .pytest_cache

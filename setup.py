@@ -7,6 +7,8 @@ with a warning and jpbf falls back to its pure-JAX neighbour search.
 """
 
 import importlib.util
+import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -27,9 +29,10 @@ class OptionalBuildExt(build_ext):
     """A failed or impossible native build warns instead of failing the install."""
 
     def run(self):
+        self._failed = set()
         if ffi_include_dir() is None:
             self._skip("jaxlib's XLA FFI headers were not found")
-            return
+            self.extensions = []
         super().run()
 
     def build_extension(self, ext):
@@ -37,6 +40,33 @@ class OptionalBuildExt(build_ext):
             super().build_extension(ext)
         except Exception as error:  # compiler missing or failing: keep the pure-JAX install
             self._skip(f"{type(error).__name__}: {error}")
+            self._failed.add(ext.name)
+
+    # What the install copies (in place for editable installs): only what was built.
+    def _built_only(self):
+        self.extensions = [e for e in self.extensions if e.name not in getattr(self, "_failed", ())]
+
+    def copy_extensions_to_source(self):
+        """In-place copy for editable installs, by rename: a process that has the old library
+        loaded keeps its (unchanged) file instead of seeing it rewritten under it."""
+        self._built_only()
+        build_py = self.get_finalized_command("build_py")
+        for ext in self.extensions:
+            filename = self.get_ext_filename(self.get_ext_fullname(ext.name))
+            package = ".".join(ext.name.split(".")[:-1])
+            dest = Path(build_py.get_package_dir(package)) / Path(filename).name
+            staged = dest.with_name(dest.name + ".tmp")
+            shutil.copyfile(Path(self.build_lib) / filename, staged)
+            staged.chmod(0o755)
+            os.replace(staged, dest)
+
+    def get_outputs(self):
+        self._built_only()
+        return super().get_outputs()
+
+    def get_output_mapping(self):
+        self._built_only()
+        return super().get_output_mapping()
 
     def get_export_symbols(self, ext):
         return []  # loaded with ctypes, not imported: no PyInit_ symbol
@@ -53,7 +83,7 @@ native = Extension(
     sources=["jpbf/native/neighbors.cc"],
     language="c++",
     # -O3 but no -march: the wheel or editable build may run on another CPU.
-    extra_compile_args=["-O3", "-std=c++17", "-pthread"]
+    extra_compile_args=["-O3", "-g0", "-std=c++17", "-pthread"]
     + (["-isystem", include] if include else []),
     extra_link_args=["-pthread"],
 )

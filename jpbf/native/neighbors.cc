@@ -53,12 +53,11 @@ int WorkerCount(int64_t n) {
   return static_cast<int>(std::min<int64_t>(configured, useful));
 }
 
-template <typename T>
+template <typename T, int DIM>
 int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int32_t* idx) {
-  const int dim = grid.dim;
   const int64_t cx = grid.counts[0];
-  const int64_t cy = dim > 1 ? grid.counts[1] : 1;
-  const int64_t cz = dim > 2 ? grid.counts[2] : 1;
+  const int64_t cy = DIM > 1 ? grid.counts[1] : 1;
+  const int64_t cz = DIM > 2 ? grid.counts[2] : 1;
   const int64_t n_cells = cx * cy * cz;
 
   // Counting sort by linear cell index (stable: equal cells keep index order).
@@ -66,8 +65,8 @@ int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int3
   std::vector<int64_t> start(n_cells + 1, 0);
   for (int64_t i = 0; i < n; ++i) {
     int64_t linear = 0, stride = 1;
-    for (int d = 0; d < dim; ++d) {
-      linear += stride * CellCoordinate(x[i * dim + d], grid.lo[d], grid.size[d], grid.counts[d]);
+    for (int d = 0; d < DIM; ++d) {
+      linear += stride * CellCoordinate(x[i * DIM + d], grid.lo[d], grid.size[d], grid.counts[d]);
       stride *= grid.counts[d];
     }
     cell[i] = linear;
@@ -76,48 +75,59 @@ int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int3
   for (int64_t c = 0; c < n_cells; ++c) start[c + 1] += start[c];
   std::vector<int64_t> fill(start.begin(), start.end() - 1);
   std::vector<int32_t> order(n);
-  std::vector<T> sorted(n * dim);
+  std::vector<T> sorted[DIM];  // one column per axis: the candidate loop vectorises
+  for (int d = 0; d < DIM; ++d) sorted[d].resize(n);
   for (int64_t i = 0; i < n; ++i) {
     int64_t slot = fill[cell[i]]++;
     order[slot] = static_cast<int32_t>(i);
-    for (int d = 0; d < dim; ++d) sorted[slot * dim + d] = x[i * dim + d];
+    for (int d = 0; d < DIM; ++d) sorted[d][slot] = x[i * DIM + d];
   }
 
   const int32_t pad = static_cast<int32_t>(n);
   auto search = [&](int64_t first, int64_t last, int32_t* most) {
     int32_t local_most = 0;
+    std::vector<int32_t> hits;  // sorted slots of accepted candidates, before truncation to K
     for (int64_t p = first; p < last; ++p) {
       const int32_t i = order[p];
       const int64_t linear = cell[i];
       const int64_t ix = linear % cx;
       const int64_t iy = (linear / cx) % cy;
       const int64_t iz = linear / (cx * cy);
-      const T* xi = &sorted[p * dim];
-      int32_t* row = idx + static_cast<int64_t>(i) * k;
-      int32_t count = 0;
+      T xi[DIM];
+      for (int d = 0; d < DIM; ++d) xi[d] = sorted[d][p];
       const int64_t x_lo = std::max<int64_t>(ix - 1, 0), x_hi = std::min<int64_t>(ix + 1, cx - 1);
+      int64_t runs[9][2];
+      int n_runs = 0;
+      int64_t candidates = 0;
       for (int64_t z = std::max<int64_t>(iz - 1, 0); z <= std::min<int64_t>(iz + 1, cz - 1); ++z) {
         for (int64_t y = std::max<int64_t>(iy - 1, 0); y <= std::min<int64_t>(iy + 1, cy - 1); ++y) {
           const int64_t base = (z * cy + y) * cx;
-          const int64_t run_end = start[base + x_hi + 1];
-          for (int64_t q = start[base + x_lo]; q < run_end; ++q) {
-            if (q == p) continue;
-            const T* xj = &sorted[q * dim];
-            // Same arithmetic as the JAX backends (sum of squared differences in T), so a
-            // pair on the cut-off is decided the same way.
-            T d2 = 0;
-            for (int d = 0; d < dim; ++d) {
-              T delta = xi[d] - xj[d];
-              d2 += delta * delta;
-            }
-            if (d2 < h2) {
-              if (count < k) row[count] = order[q];
-              ++count;
-            }
-          }
+          runs[n_runs][0] = start[base + x_lo];
+          runs[n_runs][1] = start[base + x_hi + 1];
+          candidates += runs[n_runs][1] - runs[n_runs][0];
+          ++n_runs;
         }
       }
-      for (int64_t s = count; s < k; ++s) row[s] = pad;
+      if (static_cast<int64_t>(hits.size()) < candidates) hits.resize(candidates);
+      int32_t* hit = hits.data();
+      int32_t count = 0;
+      for (int r = 0; r < n_runs; ++r) {
+        for (int64_t q = runs[r][0]; q < runs[r][1]; ++q) {
+          // Same arithmetic as the JAX backends (sum of squared differences in T), so a
+          // pair on the cut-off is decided the same way. Branch-free: most candidates fail.
+          T d2 = 0;
+          for (int d = 0; d < DIM; ++d) {
+            T delta = xi[d] - sorted[d][q];
+            d2 += delta * delta;
+          }
+          hit[count] = static_cast<int32_t>(q);
+          count += (d2 < h2) & (q != p);
+        }
+      }
+      int32_t* row = idx + static_cast<int64_t>(i) * k;
+      const int64_t kept = std::min<int64_t>(count, k);
+      for (int64_t s = 0; s < kept; ++s) row[s] = order[hit[s]];
+      for (int64_t s = kept; s < k; ++s) row[s] = pad;
       local_most = std::max(local_most, count);
     }
     *most = local_most;
@@ -141,9 +151,9 @@ int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int3
 template <typename T>
 ffi::Error SearchBatch(const T* x, int64_t batch, int64_t n, int64_t k, const Grid& grid,
                        double h2, int32_t* idx, int32_t* max_count) {
+  auto one = grid.dim == 1 ? SearchOne<T, 1> : grid.dim == 2 ? SearchOne<T, 2> : SearchOne<T, 3>;
   for (int64_t b = 0; b < batch; ++b) {
-    max_count[b] = SearchOne<T>(x + b * n * grid.dim, n, k, grid, static_cast<T>(h2),
-                                idx + b * n * k);
+    max_count[b] = one(x + b * n * grid.dim, n, k, grid, static_cast<T>(h2), idx + b * n * k);
   }
   return ffi::Error::Success();
 }

@@ -145,8 +145,9 @@ def run(
             )
         writer = TrajectoryWriter.reopen(out)
         start_step, position, velocity, capacity, cell_capacity = writer.last_frame()
-        state = State(position=jnp.asarray(position), velocity=jnp.asarray(velocity),
-                      mass=state.mass, static=state.static)
+        from jpbf import events
+
+        state = events.resumed(state, position, velocity, start_step, built.config)
         neighbors = sim.allocate(state, capacity, cell_capacity or None)
     else:
         writer = TrajectoryWriter.create(out, scene, built, precision, force=force)

@@ -125,6 +125,34 @@ TABLES: dict[str, dict[str, Key]] = {
 }
 BOX_LISTS = ("fluid", "static")
 
+# Arrays of tables for meshes, events and gravity keyframes (see `geometry` and `events`).
+# A resolved scene holds them only where they are given, so older scenes resolve (and store
+# their TOML) exactly as before.
+LISTS: dict[str, dict[str, Key]] = {
+    "mesh": {
+        "file": Key("str", _REQUIRED, "OBJ/PLY/STL path, relative to the scene file, or a packaged mesh (`bunny.ply`, `rabbit.obj`, `wine_bottle.obj`)"),
+        "role": Key("str", _REQUIRED, "`container` (closed shell of static particles around the inside), `obstacle` (static skin inside the surface) or `fluid` (the inside filled)", choices=("container", "obstacle", "fluid")),
+        "name": Key("str", "", "group name (default mesh0, mesh1, …)"),
+        "scale": Key("float", 1.0, "uniform scale, applied first", positive=True),
+        "rotation": Key("vector", None, "Euler angles in degrees about the fixed x, then y, then z axes (default none)"),
+        "translation": Key("vector", None, "m, applied last (default none)"),
+        "object": Key("str", "", "use only this object of a file with several (default: all)"),
+        "split": Key("bool", False, "one group per object of the file, named NAME.OBJECT (default: one group, merged)"),
+        "thickness": Key("float", None, "shell thickness of a container or obstacle, m (default the kernel radius)", positive=True),
+        "clip_min": Key("vector", None, "keep only particles above this corner, m (e.g. fill a container part way)"),
+        "clip_max": Key("vector", None, "keep only particles below this corner, m"),
+    },
+    "events": {
+        "t": Key("float", _REQUIRED, "time, s (applies from the first step starting at or after it)", non_negative=True),
+        "action": Key("str", _REQUIRED, "`unlock` (static group becomes fluid), `disable` (group leaves the physics, held in place) or `enable`", choices=("unlock", "enable", "disable")),
+        "group": Key("str", _REQUIRED, "a group name (of a box or mesh)"),
+    },
+    "gravity_keys": {
+        "t": Key("float", _REQUIRED, "time of the key, s (keys in increasing time)", non_negative=True),
+        "value": Key("vector", _REQUIRED, "gravity at that time, m/s²: magnitude interpolated linearly, direction turned at a constant rate"),
+    },
+}
+
 
 def _hint(name: str, valid) -> str:
     close = difflib.get_close_matches(name, list(valid), n=1, cutoff=0.0)
@@ -236,7 +264,7 @@ def validate(raw: dict) -> Scene:
     """Check a raw TOML tree and resolve every default. Raises `SceneError`."""
     if not isinstance(raw, dict):
         raise SceneError("a scene must be a TOML table")
-    valid_top = set(TABLES[""]) | (set(TABLES) - {"", "box"}) | set(BOX_LISTS)
+    valid_top = set(TABLES[""]) | (set(TABLES) - {"", "box"}) | set(BOX_LISTS) | set(LISTS)
     for name in raw:
         if name not in valid_top:
             raise SceneError(f"unknown key '{name}'{_hint(name, valid_top)}")
@@ -254,6 +282,13 @@ def validate(raw: dict) -> Scene:
         data[group] = [
             _resolve_table(f"{group}[{i}]", entry, TABLES["box"], dim) for i, entry in enumerate(entries)
         ]
+    for group, keys in LISTS.items():
+        entries = raw.get(group, [])
+        if not isinstance(entries, list):
+            raise SceneError(f"{group} must be an array of tables: write [[{group}]]")
+        if entries:
+            data[group] = [_resolve_table(f"{group}[{i}]", e, keys, dim) for i, e in enumerate(entries)]
+    _check_lists(data, dim)
 
     spacing = data["particles"]["spacing"]
     solver, physics = data["solver"], data["physics"]
@@ -294,7 +329,7 @@ def validate(raw: dict) -> Scene:
                 )
             if np.any(np.floor((bmax - bmin) / spacing + 1e-6) < 1):
                 raise SceneError(f"{group}[{i}] is thinner than one particle spacing ({spacing})")
-    if not data["fluid"] and not data["static"]:
+    if not data["fluid"] and not data["static"] and not data.get("mesh"):
         raise SceneError("the scene has no particles: add a [[fluid]] box")
     seeded = sum(_lattice_count(b, spacing) for group in BOX_LISTS for b in data[group])
     if seeded > MAX_PARTICLES:
@@ -310,6 +345,19 @@ MAX_PARTICLES = 100_000_000
 def _lattice_count(box, spacing) -> int:
     counts = np.floor((np.asarray(box["max"]) - np.asarray(box["min"])) / spacing + 1e-6)
     return int(np.prod(counts.astype(float)))
+
+
+def _check_lists(data: dict, dim: int) -> None:
+    """Checks of `[[mesh]]`, `[[events]]` and `[[gravity_keys]]` that need the whole scene."""
+    for i, entry in enumerate(data.get("mesh", [])):
+        if dim != 3:
+            raise SceneError(f"mesh[{i}]: meshes need dim = 3")
+        entry["rotation"] = entry["rotation"] or [0.0, 0.0, 0.0]
+        entry["translation"] = entry["translation"] or [0.0, 0.0, 0.0]
+    keys = data.get("gravity_keys", [])
+    for i in range(1, len(keys)):
+        if keys[i]["t"] <= keys[i - 1]["t"]:
+            raise SceneError(f"gravity_keys[{i}].t ({keys[i]['t']}) must be later than gravity_keys[{i - 1}].t")
 
 
 def check_resolution(data: dict, dtype: str) -> None:
@@ -373,6 +421,8 @@ def read_text(source: str) -> tuple[str, str]:
     """(scene name, TOML text) of a built-in name or a file path."""
     path = Path(source)
     if path.suffix == ".toml" or path.exists() or "/" in source:
+        if path.is_dir():
+            raise SceneError(f"scene file '{source}' is a directory")
         if not path.is_file():
             raise SceneError(f"scene file '{source}' not found")
         try:
@@ -398,6 +448,11 @@ def load(source: str, overrides: dict[str, Any] | None = None) -> Scene:
     scene = validate(raw)
     if not scene.data["name"]:
         scene.data["name"] = name
+    if Path(source).is_file():  # mesh files are relative to the scene file's folder
+        for entry in scene.data.get("mesh", []):
+            candidate = Path(source).parent / entry["file"]
+            if not Path(entry["file"]).is_absolute() and candidate.is_file():
+                entry["file"] = str(candidate.resolve())
     return scene
 
 
@@ -451,13 +506,21 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
 
     static_points = [lattice_box(b["min"], b["max"], spacing) for b in data["static"]]
     fluid_points = [lattice_box(b["min"], b["max"], spacing) for b in data["fluid"]]
+    mesh_static, mesh_fluid = [], []
+    if data.get("mesh"):
+        from jpbf.geometry import scene_mesh_points
+
+        mesh_static, mesh_fluid = scene_mesh_points(data)
+        static_points += [p for _, p in mesh_static]
+        fluid_points += [p for _, p in mesh_fluid]
     static_all = np.concatenate(static_points) if static_points else np.zeros((0, dim))
     if len(static_all):
         # Where a fluid box overlaps a static one, the static particles win.
         from scipy.spatial import cKDTree
 
         tree = cKDTree(static_all)
-        fluid_points = [p[tree.query(p)[0] > 0.5 * spacing] if len(p) else p for p in fluid_points]
+        gap = 0.99 * spacing if data.get("mesh") else 0.5 * spacing  # meshes: no fluid within a spacing
+        fluid_points = [p[tree.query(p)[0] > gap] if len(p) else p for p in fluid_points]
     fluid_all = np.concatenate(fluid_points) if fluid_points else np.zeros((0, dim))
     positions = np.concatenate([fluid_all, static_all])
     n_fluid, n = len(fluid_all), len(positions)
@@ -474,7 +537,9 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
 
     groups, start = {}, 0
     labelled = [(f"fluid{i}", b, p) for i, (b, p) in enumerate(zip(data["fluid"], fluid_points))]
+    labelled += [(g, {"name": g}, p) for (g, _), p in zip(mesh_fluid, fluid_points[len(data["fluid"]):])]
     labelled += [(f"static{i}", b, p) for i, (b, p) in enumerate(zip(data["static"], static_points))]
+    labelled += [(g, {"name": g}, p) for (g, _), p in zip(mesh_static, static_points[len(data["static"]):])]
     for default_name, box, points in labelled:
         name = box["name"] or default_name
         mask = groups.get(name, np.zeros(n, bool))  # boxes sharing a name form one group
@@ -493,7 +558,9 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         scorr=physics["scorr_k"] > 0,
         vorticity=physics["vorticity"] > 0,
         xsph=physics["viscosity"] > 0,
-        has_static=bool(static.any()),
+        has_static=bool(static.any()) or bool(data.get("events")),
+        events=bool(data.get("events")),
+        gravity_keys=bool(data.get("gravity_keys")),
         unilateral=solver["constraint"] == "unilateral",
         neighbor_backend=solver["neighbor_backend"],
         neighbor_capacity_multiplier=solver["neighbor_capacity_multiplier"],
@@ -519,6 +586,11 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         mass=as_array(mass),
         static=jnp.asarray(static),
     )
+    if data.get("events") or data.get("gravity_keys"):
+        from jpbf import events
+
+        state, params = events.attach(state, params, data, groups, fluid_mass, dtype,
+                                      getattr(config, "substeps", 1))
     return Built(state=state, params=params, config=config, groups=groups)
 
 

@@ -26,7 +26,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jpbf import kernels
+from jpbf import events, kernels
 from jpbf.neighbors import neighbor_indices
 from jpbf.state import Config, Params, State
 
@@ -232,7 +232,7 @@ def limit_speed(velocity, params: Params, config: Config):
 
 def predict(state: State, params: Params, config: Config):
     """Apply gravity and predict x* = x + dt v, projected into the box (static stay put)."""
-    velocity = state.velocity + params.dt * params.gravity
+    velocity = state.velocity + params.dt * events.gravity(params, state, config)
     if config.max_speed > 0:
         velocity = limit_speed(velocity, params, config)
     velocity = _only_dynamic(velocity, state, config)
@@ -283,6 +283,8 @@ def step(params: Params, state: State, neighbors, config: Config, search):
 
 
 def _single_step(params: Params, state: State, neighbors, config: Config, search):
+    if config.events:
+        state = events.current(state, config)  # static flags and masses at this step
     with jax.named_scope("predict"):
         predicted = predict(state, params, config)
     with jax.named_scope("neighbors"):
@@ -295,7 +297,7 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
     if config.has_static:
         # Bit-exact: static particles keep the very positions they started with.
         predicted = jnp.where(state.dynamic[:, None], predicted, state.position)
-    new_state = State(position=predicted, velocity=velocity, mass=state.mass, static=state.static)
+    new_state = events.advance(state, predicted, velocity)
     return new_state, neighbors
 
 

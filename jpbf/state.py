@@ -35,12 +35,18 @@ class State:
       mass: [N] masses, in kg (fluid and static particles have their own, see `scene`).
       static: [N] bool; static particles never move and push fluid only through the
         density constraint.
+      step: [] int32, solver steps done (only in scenes with events or gravity keyframes,
+        which need the time t = step·dt; None otherwise).
+      schedule: `events.Schedule` of the scene's events (None without events); `static` and
+        `mass` are then the values the schedule gives for `step`.
     """
 
     position: jax.Array
     velocity: jax.Array
     mass: jax.Array
     static: jax.Array
+    step: jax.Array | None = None
+    schedule: "object | None" = None
 
     @property
     def n_particles(self) -> int:
@@ -73,6 +79,8 @@ class Params:
       vorticity: vorticity-confinement ε, in m/s: the confinement acceleration is
         ε (N × ω) with ω in 1/s.
       viscosity: XSPH c (dimensionless): v_i += c Σ_j (m_j/ρ0) (v_j − v_i) W_ij.
+      gravity_times, gravity_values: [K] s and [K, dim] m/s², gravity keyframes (only with
+        `Config.gravity_keys`; None otherwise, and `gravity` is then constant). See `events`.
 
     A term whose scene value is 0 is compiled out (`Config.scorr/vorticity/xsph` false): its
     field here then has no effect and a zero gradient. To fit or sweep such a term, build the
@@ -88,6 +96,8 @@ class Params:
     scorr_dq: jax.Array
     vorticity: jax.Array
     viscosity: jax.Array
+    gravity_times: jax.Array | None = None
+    gravity_values: jax.Array | None = None
 
     def replace(self, **changes) -> "Params":
         """A copy with some fields changed, cast to this object's dtype."""
@@ -116,6 +126,8 @@ class Config:
         compiled in at all (a term switched off costs nothing).
       has_static: whether the scene has static particles; without them the static masks are
         not built into the step.
+      events: whether the scene has `[[events]]` (State then carries `step` and `schedule`).
+      gravity_keys: whether gravity follows keyframes (`Params.gravity_times/values`).
       unilateral: resist compression only, C = max(ρ/ρ0 − 1, 0) (measured calmer at rest than
         the paper's bilateral C; see experiments/static_boundary.py).
       neighbor_backend: "auto" (the default: the fastest valid backend, `native` on CPU where
@@ -140,6 +152,8 @@ class Config:
     vorticity: bool = False
     xsph: bool = True
     has_static: bool = False
+    events: bool = False
+    gravity_keys: bool = False
     unilateral: bool = True
     neighbor_backend: NeighborBackend = "auto"
     neighbor_capacity_multiplier: float = 1.25

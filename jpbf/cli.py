@@ -103,9 +103,7 @@ def cmd_fit(args) -> int:
     from jpbf import scene as scene_mod
     from jpbf.io import check, stored_run
 
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        raise FileExistsError(f"'{out}' exists; pass --force to overwrite it")
+    out = writable_output(args.out, args.force)  # checked before the fit: nothing is lost
     check(args.target)
     if stored_run(args.target)[1] == "float64":
         from jpbf.runner import enable_float64
@@ -169,8 +167,8 @@ def cmd_run(args) -> int:
     if args.resume and args.out and Path(args.out) != Path(args.resume):
         raise UsageError("--resume FILE continues FILE itself; drop --out")
     out = args.resume or args.out or f"out/{scene.data['name']}.h5"
-    if not args.resume and Path(out).exists() and not args.force:
-        raise FileExistsError(f"'{out}' exists; pass --force to overwrite it")
+    if not args.resume:
+        writable_output(out, args.force)
     from jpbf import runner
 
     if args.precision == "float64":
@@ -268,8 +266,7 @@ def cmd_render(args) -> int:
     from jpbf.io import Trajectory
     from jpbf.render import render_frame
 
-    if Path(args.png).exists() and not args.force:
-        raise FileExistsError(f"'{args.png}' exists; pass --force to overwrite it")
+    writable_output(args.png, args.force, ".png")  # matplotlib would append .png silently
     with Trajectory(args.file) as traj:
         path = render_frame(traj, args.frame, args.png, color=args.color)
     print(f"wrote {path}")
@@ -278,6 +275,28 @@ def cmd_render(args) -> int:
 
 COMMANDS = {"run": cmd_run, "scenes": cmd_scenes, "info": cmd_info, "render": cmd_render,
             "fit": cmd_fit, "sweep": cmd_sweep}
+
+
+def writable_output(path, force: bool, suffix: str | None = None):
+    """`path` as a Path, once it is sure the command may write it: not a directory, the right
+    suffix, not overwritten without --force, and its directory made and writable."""
+    import os
+    from pathlib import Path
+
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"'{path}' is a directory; name a file")
+    if suffix and path.suffix.lower() != suffix:
+        raise UsageError(f"'{path}' must end in {suffix}")
+    if path.exists() and not force:
+        raise FileExistsError(f"'{path}' exists; pass --force to overwrite it")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UsageError(f"cannot make the directory of '{path}': {err.strerror or err}") from None
+    if not os.access(path.parent, os.W_OK):
+        raise UsageError(f"cannot write to '{path.parent}': permission denied")
+    return path
 
 
 def main(argv=None) -> int:

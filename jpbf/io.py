@@ -171,6 +171,8 @@ def complete_frames(file: h5py.File) -> int:
 def check(path) -> None:
     """Raise TrajectoryError unless `path` is a jpbf trajectory of a version we read."""
     path = Path(path)
+    if path.is_dir():
+        raise TrajectoryError(f"'{path}' is a directory, not a trajectory file")
     if not path.is_file():
         raise TrajectoryError(f"trajectory file '{path}' not found")
     if not os.access(path, os.R_OK):
@@ -182,8 +184,8 @@ def check(path) -> None:
                 fmt = fmt.decode()
             if fmt != FORMAT:
                 raise TrajectoryError(f"'{path}' is an HDF5 file but not a jpbf trajectory")
-            version = int(file.attrs.get("format_version", -1))
-            if version != FORMAT_VERSION:
+            version = file.attrs.get("format_version", -1)
+            if not isinstance(version, (int, np.integer)) or version != FORMAT_VERSION:
                 raise TrajectoryError(
                     f"'{path}' has trajectory format version {version}; this jpbf reads version {FORMAT_VERSION}"
                 )
@@ -193,8 +195,22 @@ def check(path) -> None:
             for name in _DATASETS:
                 if name not in file:
                     raise TrajectoryError(f"'{path}' lacks /{name}: truncated or damaged")
+            _check_shapes(file, path)
     except OSError as err:
         raise TrajectoryError(f"'{path}' is not a readable HDF5 file ({err.__class__.__name__})") from None
+
+
+def _check_shapes(file: h5py.File, path) -> None:
+    """Every dataset sized for the same particles and dimension (else render/resume would fail
+    deep inside with an index error)."""
+    n = file["particles/static"].shape
+    dim = file.attrs["dim"]
+    expected = {"particles/mass": n, "frames/position": (*n, dim), "frames/velocity": (*n, dim),
+                "frames/density": n}
+    for name, shape in expected.items():
+        if tuple(file[name].shape[1:] if name.startswith("frames") else file[name].shape) != tuple(shape):
+            raise TrajectoryError(f"'{path}' has /{name} of shape {file[name].shape}, not matching "
+                                  f"{n[0] if n else '?'} particles in {dim}D: damaged")
 
 
 def stored_run(path) -> tuple[str, str]:

@@ -193,3 +193,116 @@ def test_cli_output_that_cannot_be_written_is_one_error_line(tmp_path, capsys):
     code = cli.main(["run", "dam_break_2d", "--steps", "1", "--out", str(target), "--force", "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and err[0].startswith("error:")
+
+
+@pytest.fixture(scope="module")
+def bad_files(complete_run, tmp_path_factory):
+    """Damaged, foreign and misplaced inputs, made from a good trajectory."""
+    import shutil
+
+    d = tmp_path_factory.mktemp("bad")
+    good = complete_run[0]
+    (d / "malformed.toml").write_text("dim = 2\n[domain\n")
+    (d / "unknown.toml").write_text("dim = 2\nsteps = 3\nfoo = 1\n")
+    (d / "wrongtype.toml").write_text('dim = "two"\n')
+    (d / "binary.toml").write_bytes(b"\xff\xfe\x00garbage")
+    (d / "notes.txt").write_text("not HDF5")
+    (d / "empty.h5").write_bytes(b"")
+    (d / "dir.h5").mkdir()
+    (d / "dir.toml").mkdir()
+    (d / "afile").write_text("x")
+    data = good.read_bytes()
+    (d / "truncated.h5").write_bytes(data[: len(data) // 2])
+    with h5py.File(d / "foreign.h5", "w") as f:
+        f["x"] = 1
+
+    def altered(name, change):
+        shutil.copy(good, d / name)
+        with h5py.File(d / name, "a") as f:
+            change(f)
+
+    altered("v2.h5", lambda f: f.attrs.__setitem__("format_version", 2))
+    altered("vtext.h5", lambda f: f.attrs.__setitem__("format_version", "one"))
+    altered("nomass.h5", lambda f: f.__delitem__("particles/mass"))
+
+    def reshape(f):
+        del f["frames/position"]
+        f["frames/position"] = np.zeros((3, 2))
+
+    altered("reshaped.h5", reshape)
+    return d
+
+
+BAD_INPUT = [  # (argv with {d} for the folder of bad files and {good} a good trajectory, stderr part)
+    (["run", "no_such_scene"], "no built-in scene"),
+    (["run", "{d}/malformed.toml"], "malformed TOML"),
+    (["run", "{d}/unknown.toml"], "unknown key 'foo'"),
+    (["run", "{d}/wrongtype.toml"], "must be an integer"),
+    (["run", "{d}/binary.toml"], "cannot read scene file"),
+    (["run", "{d}/missing.toml"], "not found"),
+    (["run", "{d}/dir.toml"], "is a directory"),
+    (["run", "dam_break_2d", "--set", "domain.min=[0]"], "must have 2 components"),
+    (["run", "dam_break_2d", "--set", "solver.iterations=four"], "must be an integer"),
+    (["run", "dam_break_2d", "--set", "solver.iteratons=4"], "did you mean 'iterations'"),
+    (["run", "dam_break_2d", "--set", "fluid.3.min=[0,0]"], "no entry 3"),
+    (["run", "dam_break_2d", "--set", "novalue"], "KEY=VALUE"),
+    (["run", "dam_break_2d", "--steps", "-3"], "must be positive"),
+    (["run", "dam_break_2d", "--steps", "many"], "invalid int"),
+    (["run", "dam_break_2d", "--set", "particles.spacing=1e-7"], "would seed"),
+    (["run", "dam_break_2d", "--set", "domain.min=[1e4,1e4]", "--set", "domain.max=[10001.0,10001.0]",
+      "--set", "fluid.0.min=[1e4,1e4]", "--set", "fluid.0.max=[10000.25,10000.5]"], "float64"),
+    (["run", "dam_break_2d", "--out", "{d}/dir.h5"], "is a directory"),
+    (["run", "dam_break_2d", "--out", "{d}/afile/x.h5"], "cannot make the directory"),
+    (["run", "dam_break_2d", "--resume", "{d}/missing.h5"], "not found"),
+    (["run", "dam_break_2d", "--resume", "{d}/notes.txt"], "not a readable HDF5 file"),
+    (["run", "dam_break_2d", "--resume", "{good}"], "another scene"),
+    (["run", "dam_break_2d", "--resume", "{d}/truncated.h5"], "not a readable HDF5 file"),
+    (["info", "{d}/missing.h5"], "not found"),
+    (["info", "{d}"], "is a directory"),
+    (["info", "{d}/notes.txt"], "not a readable HDF5 file"),
+    (["info", "{d}/empty.h5"], "not a readable HDF5 file"),
+    (["info", "{d}/truncated.h5"], "not a readable HDF5 file"),
+    (["info", "{d}/foreign.h5"], "not a jpbf trajectory"),
+    (["info", "{d}/v2.h5"], "format version 2"),
+    (["info", "{d}/vtext.h5"], "format version one"),
+    (["info", "{d}/nomass.h5"], "lacks /particles/mass"),
+    (["info", "{d}/reshaped.h5"], "damaged"),
+    (["render", "{d}/reshaped.h5", "--png", "{d}/r.png"], "damaged"),
+    (["render", "{d}/truncated.h5", "--png", "{d}/r.png"], "not a readable HDF5 file"),
+    (["render", "{good}", "--png", "{d}/r.txt"], "must end in .png"),
+    (["render", "{good}", "--png", "{d}/dir.h5", "--force"], "is a directory"),
+    (["render", "{good}", "--png", "{d}/afile/r.png"], "cannot make the directory"),
+    (["render", "{good}", "--frame", "99", "--png", "{d}/r.png"], "out of range"),
+    (["scenes", "show", "no_such_scene"], "no built-in scene"),
+    (["fit", "{d}/missing.h5", "--scene", "dam_break_2d", "--params", "physics.viscosity",
+      "--out", "{d}/f.json"], "not found"),
+    (["fit", "{good}", "--scene", "dam_break_2d", "--params", "physics.viscosity",
+      "--out", "{d}/afile/f.json"], "cannot make the directory"),  # refused before fitting
+    (["fit", "{good}", "--scene", "dam_break_2d", "--params", "physics.viscosity",
+      "--out", "{d}/dir.h5", "--force"], "is a directory"),
+    (["fit", "{d}/foreign.h5", "--scene", "dam_break_2d", "--params", "physics.viscosity",
+      "--out", "{d}/f.json"], "not a jpbf trajectory"),
+]
+
+
+@pytest.mark.parametrize("argv, expected", BAD_INPUT, ids=[" ".join(a[:2]) + f" [{i}]" for i, (a, _) in enumerate(BAD_INPUT)])
+def test_bad_input_is_one_error_line_and_exit_2(bad_files, complete_run, capsys, argv, expected):
+    argv = [a.format(d=bad_files, good=complete_run[0]) for a in argv]
+    before = sorted(p.name for p in bad_files.iterdir())
+    code = cli.main(argv)
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error:"), captured.err
+    assert expected in lines[0]
+    assert "iteration" not in captured.out  # refused before any work
+    assert sorted(p.name for p in bad_files.iterdir()) == before  # nothing written or removed
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write anywhere")
+def test_output_directory_without_permission_is_one_error_line(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    code = cli.main(["run", "dam_break_2d", "--steps", "1", "--out", str(locked / "x.h5"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "permission denied" in err[0]

@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-slow bench bench-peers scaling clean
+.PHONY: install demo test test-slow bench bench-peers scaling docs clean
 
 # setup.py builds the compiled neighbour search: a changed source reinstalls.
 $(STAMP): pyproject.toml setup.py jpbf/native/neighbors.cc
@@ -25,6 +25,9 @@ test: $(STAMP)
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
+
+docs: $(STAMP)
+	$(VENV)/bin/mkdocs build --strict --site-dir out/site
 
 bench: $(STAMP)
 	$(PY) experiments/bench_step.py

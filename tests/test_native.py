@@ -126,6 +126,29 @@ def test_vmapped_rollout_equals_each_member(drop2d):
         np.testing.assert_allclose(finals.position[member], run(v)[0].position, atol=1e-12)
 
 
+def test_gradient_through_a_step_equals_the_grid_backend():
+    """jax.grad through the search call (no derivative rule: positions are stop_gradient'ed)
+    and the step on its list: the same as with the grid backend."""
+    raw = box_scene(2, spacing=0.04, physics={"viscosity": 0.02})
+    grads = []
+    for backend in ("native", "grid"):
+        raw["solver"]["neighbor_backend"] = backend
+        built = jpbf.build(jpbf.validate(raw), dtype="float64")
+        sim = jpbf.Simulator(built.config)
+        neighbors = sim.allocate(built.state, capacity=built.state.n_particles - 1)
+
+        def loss(params, position):
+            start = dataclasses.replace(built.state, position=position)
+            final, _ = sim.step(params, start, neighbors)
+            return jnp.sum(final.position[:, 1] ** 2) + jnp.sum(final.velocity ** 2)
+
+        grads.append(jax.jit(jax.grad(loss, argnums=(0, 1)))(built.params, built.state.position))
+    for native_grad, grid_grad in zip(jax.tree_util.tree_leaves(grads[0]), jax.tree_util.tree_leaves(grads[1])):
+        assert np.all(np.isfinite(native_grad))
+        np.testing.assert_allclose(native_grad, grid_grad, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.slow
 def test_gradient_through_a_rollout_equals_the_grid_backend():
     raw = box_scene(2, spacing=0.04, physics={"viscosity": 0.02})
     grads = []

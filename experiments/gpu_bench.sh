@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Milliseconds per step on a GPU from 10k to 1M particles (issue 7's 3D dam break, float32,
+# 4 iterations, dt 0.005, XSPH 0.01, the default neighbour backend: `grid` on GPU, since the
+# compiled `native` search is CPU only). Installs nothing: uses the venv's python (override
+# with PYTHON=...), which must have jax with CUDA (`pip install -e ".[cuda]"`). Under 5 minutes
+# on an H100: few settle steps, one compilation per size, about 2M particle-steps per timing.
+#
+#     experiments/gpu_bench.sh                 # SIZES="10000 50000 200000 1000000" by default
+#     SIZES="10000 100000" experiments/gpu_bench.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-.venv/bin/python}
+SIZES=${SIZES:-"10000 50000 200000 1000000"}
+"$PY" - <<'PY'
+import jax
+device = jax.devices()[0]
+print(f"jax {jax.__version__}, {jax.default_backend()}: {getattr(device, 'device_kind', device)}")
+if jax.default_backend() == "cpu":
+    print("warning: no GPU visible to JAX; timing the CPU")
+PY
+# shellcheck disable=SC2086
+exec timeout "${TIMEOUT:-290}" "$PY" experiments/scaling.py --sizes $SIZES --settle 10 --repeats 3 \
+    --steps-budget 2000000 --out experiments/results/gpu_scaling

@@ -37,7 +37,7 @@ from jpbf.state import State
 
 MAX_REALLOCATIONS = 6
 COLUMNS = ("member", "group", "status", "failed_step", "particles", "steps", "simulated_seconds",
-           "wall_seconds_per_simulated_second", "compile_seconds", "group_memory_mib",
+           "wall_seconds_per_simulated_second", "cpu_seconds_per_simulated_second", "compile_seconds", "group_memory_mib",
            "density_error_mean", "density_error_max", "reference_distance", "front_error")
 
 
@@ -87,6 +87,7 @@ class MemberResult:
     steps: int = 0
     simulated_seconds: float = 0.0
     wall_seconds_per_simulated_second: float = float("nan")
+    cpu_seconds_per_simulated_second: float = float("nan")  # process CPU time: robust to a busy machine
     compile_seconds: float = float("nan")
     group_memory_mib: float = float("nan")
     density_error_mean: float = float("nan")
@@ -170,22 +171,31 @@ def run_group(config, params_list, states, steps: int, save_every: int, devices=
     sim = simulator_for(config)
     neighbors = _shard(_allocate_batch(sim, [states[i] for i in order]), devices)
 
-    chunk_fns = {}
+    chunk_fns, compiled = {}, set()
+    timing = {"compile": 0.0, "wall": 0.0, "cpu": 0.0, "memory": float("nan")}
 
-    def chunk_fn(length):
+    def run_chunk(length, params, state, neighbors, first):
+        """One batched chunk. A new shape (chunk length, capacities after a repair) is compiled
+        first and apart, so the run's wall and CPU time hold execution only."""
         if length not in chunk_fns:
-            f = lambda p, s, n, first: sim._chunk_impl(p, s, n, first, length)  # noqa: E731
+            f = lambda p, s, n, k: sim._chunk_impl(p, s, n, k, length)  # noqa: E731
             chunk_fns[length] = jax.jit(jax.vmap(f, in_axes=(0, 0, 0, None)))
-        return chunk_fns[length]
-
-    # Compile apart from the run, and read the compiled program's memory.
-    first = min(save_every, steps)
-    t0 = time.perf_counter()
-    compiled = chunk_fn(first).lower(params, state, neighbors, jnp.asarray(0, jnp.int32)).compile()
-    compile_seconds = time.perf_counter() - t0
-    memory = compiled.memory_analysis()
-    memory_mib = (memory.temp_size_in_bytes + memory.argument_size_in_bytes
-                  + memory.output_size_in_bytes) / 2**20 if memory is not None else float("nan")
+        args = (params, state, neighbors, jnp.asarray(first, jnp.int32))
+        signature = (length, tuple(x.shape for x in jax.tree_util.tree_leaves(neighbors)))
+        if signature not in compiled:
+            t0 = time.perf_counter()
+            executable = chunk_fns[length].lower(*args).compile()
+            timing["compile"] += time.perf_counter() - t0
+            compiled.add(signature)
+            memory = executable.memory_analysis()
+            if memory is not None and not np.isfinite(timing["memory"]):
+                timing["memory"] = (memory.temp_size_in_bytes + memory.argument_size_in_bytes
+                                    + memory.output_size_in_bytes) / 2**20
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = jax.block_until_ready(chunk_fns[length](*args))
+        timing["wall"] += time.perf_counter() - t0
+        timing["cpu"] += time.process_time() - c0
+        return out
 
     alive = np.ones(size, bool)
     failed_step = np.full(size, -1)
@@ -194,12 +204,10 @@ def run_group(config, params_list, states, steps: int, save_every: int, devices=
     fluid = ~np.asarray(state.static)  # [B, N]
     fronts = [[] for _ in range(size)]
     step = 0
-    t_run = time.perf_counter()
     while step < steps:
         length = min(save_every, steps - step)
         for attempt in range(MAX_REALLOCATIONS + 1):
-            new_state, new_nbrs, _, (mean, worst), bad = chunk_fn(length)(
-                params, state, neighbors, jnp.asarray(step, jnp.int32))
+            new_state, new_nbrs, _, (mean, worst), bad = run_chunk(length, params, state, neighbors, step)
             over = np.asarray(nbr.overflowed(new_nbrs)).reshape(size) & alive
             if not over.any() or attempt == MAX_REALLOCATIONS:
                 break
@@ -231,14 +239,13 @@ def run_group(config, params_list, states, steps: int, save_every: int, devices=
             fronts[i].append((step, float(np.max(np.where(fluid[i], x[i], -np.inf), initial=-np.inf))))
         if progress is not None:
             progress(step, steps)
-    jax.block_until_ready(state.position)
-    wall = time.perf_counter() - t_run
     results = []
     for i in range(members_n):
         results.append(dict(
             status=str(status[i]), failed_step=int(failed_step[i]), steps=steps,
-            compile_seconds=compile_seconds, group_memory_mib=memory_mib,
-            wall_seconds=wall / members_n,  # the batch's time shared among its members
+            compile_seconds=timing["compile"], group_memory_mib=timing["memory"],
+            wall_seconds=timing["wall"] / members_n,  # the batch's time shared among its members
+            cpu_seconds=timing["cpu"] / members_n,
             density_error_mean=err_sum[i] / max(frames, 1) if status[i] == "ok" else float("nan"),
             density_error_max=err_max[i] if status[i] == "ok" else float("nan"),
             final_state=jax.tree_util.tree_map(np.asarray, _member(state, i)),
@@ -296,20 +303,22 @@ def front_error(front: np.ndarray, dt: float, a: float, g: float, x0: float, dat
 
 
 def occupancy_distance(a_state, b_state, config) -> float:
-    """Relative L1 distance of the fluid occupancy grids (cells of h) of two states: a
-    correspondence-free distance, valid across resolutions and time steps."""
+    """Relative L1 distance (0 to 2) of the fluid occupancy fields of two states, each particle
+    splatted as a Gaussian of width h on cells of h (`jpbf.losses.occupancy_grid`): a
+    correspondence-free distance, valid across resolutions and time steps. The splat keeps
+    the lattice's discreteness (a particle moving to the next cell) from dominating it."""
+    from jpbf.losses import occupancy_grid
+
     lo, hi = np.asarray(config.domain_min, float), np.asarray(config.domain_max, float)
-    bins = [max(1, int(round((hi[d] - lo[d]) / config.kernel_radius))) for d in range(config.dim)]
+    cells = tuple(max(1, int(round((hi[d] - lo[d]) / config.kernel_radius))) for d in range(config.dim))
 
-    def grid(state):
-        fluid = ~np.asarray(state.static)
-        pos = np.asarray(state.position)[fluid]
-        mass = np.asarray(state.mass)[fluid]
-        counts, _ = np.histogramdd(pos, bins=bins, range=list(zip(lo, hi)), weights=mass)
-        return counts / max(mass.sum(), 1e-30)
+    def field(state):
+        grid = np.asarray(occupancy_grid(jnp.asarray(state.position, jnp.float64 if jax.config.jax_enable_x64
+                                                     else jnp.float32),
+                                         jnp.asarray(state.static), lo, hi, cells, config.kernel_radius))
+        return grid / max(grid.sum(), 1e-30)
 
-    ga, gb = grid(a_state), grid(b_state)
-    return float(np.abs(ga - gb).sum())
+    return float(np.abs(field(a_state) - field(b_state)).sum())
 
 
 # ----------------------------------------------------------------------------- the sweep
@@ -349,6 +358,7 @@ def sweep(scene_source: str, grid: list[tuple[str, list]], overrides: dict | Non
                              failed_step=out["failed_step"], particles=built.state.n_particles,
                              steps=steps, simulated_seconds=steps * dt,
                              wall_seconds_per_simulated_second=out["wall_seconds"] / (steps * dt),
+                             cpu_seconds_per_simulated_second=out["cpu_seconds"] / (steps * dt),
                              compile_seconds=out["compile_seconds"], group_memory_mib=out["group_memory_mib"],
                              density_error_mean=out["density_error_mean"],
                              density_error_max=out["density_error_max"],

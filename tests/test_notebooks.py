@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -115,4 +116,5 @@ def test_outputs_stripped(path):
 def test_notebook_runs(path, executed):
     seconds, error = executed[path.stem]
     if error is not None:
-        pytest.fail(f"{path.name} failed after {seconds:.0f} s:\n{error}", pytrace=False)
+        plain = re.sub(r"\x1b\[[0-9;]*m", "", str(error))  # the kernel's traceback, without colours
+        pytest.fail(f"{path.name} failed after {seconds:.0f} s:\n{plain}", pytrace=False)

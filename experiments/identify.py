@@ -6,7 +6,7 @@ A 2D dam break (≈ 200 particles, float64) is run with hidden values of relaxat
 s_corr k, vorticity ε and XSPH c; every 10 steps is observed. Then, for each loss
 (positions, occupancy, height field, surge front), each parameter is fitted alone from a
 wrong start (the others at their hidden values) with L-BFGS-B, and its relative error is
-reported. Also: 1D loss landscapes of each parameter, a 2D landscape (vorticity × XSPH c),
+reported; then joint fits (vorticity and XSPH c together, and all four at once). Also: 1D loss landscapes of each parameter, a 2D landscape (vorticity × XSPH c),
 and the gradient norm against the horizon for the full rollout and for windowed
 (multiple-shooting) losses that restart every window from the observed frame.
 Writes results/identify.json and results/identify_*.png.
@@ -124,6 +124,19 @@ def main():
                       if result.loss_history else None}
         report["recovery"][name] = row
         print(f"{name:>10} " + " ".join(f"{row[p]['relative_error']:11.2%}" for p in HIDDEN), flush=True)
+
+    # Joint fits: several parameters at once, all from wrong starts.
+    report["joint"] = {}
+    for name, group in (("positions", ["vorticity", "viscosity"]), ("occupancy", ["vorticity", "viscosity"]),
+                        ("positions", list(HIDDEN))):
+        loss = loss_fn(name, built, sim, neighbors, observed, frames)
+        start = hidden.replace(**{p: START[p] for p in group})
+        result = fit.fit(loss, start, group, max_iterations=40)
+        errors = {p: abs(result.values[p] / HIDDEN[p] - 1) for p in group}
+        label = f"{name}: {'+'.join(group)}"
+        report["joint"][label] = {"values": result.values, "relative_error": errors,
+                                  "iterations": len(result.loss_history)}
+        print(f"joint {label}: " + ", ".join(f"{p} {e:.2%}" for p, e in errors.items()), flush=True)
 
     # 1D landscapes (positions and occupancy).
     import matplotlib

@@ -4,7 +4,10 @@
                    [--precision float64] [--resume FILE] [--force]
     jpbf scenes [show NAME]
     jpbf info FILE
-    jpbf render FILE [--frame K] [--color speed|density] --png OUT
+    jpbf render FILE [--frame K] [--color speed|density] [--surface] --png OUT
+    jpbf render FILE [--frames SPEC] [--fps N] [--color ...] [--surface] --mp4 OUT
+    jpbf mesh FILE [--frames SPEC] [--method sph|distance] [--format ply|obj] --out DIR
+    jpbf view SCENE
     jpbf sweep SCENE --grid KEY=V1,V2 [--grid ...] [--reference KEY=VALUE] --out DIR
     jpbf fit TARGET.h5 --scene SCENE --params KEY,KEY [--loss NAME] [--steps N] [--window F] --out FIT.json
 
@@ -74,8 +77,26 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("file")
     render.add_argument("--frame", type=int, default=-1, help="frame index (default: the last)")
     render.add_argument("--color", choices=("speed", "density"), default="speed")
-    render.add_argument("--png", required=True, help="output PNG path")
-    render.add_argument("--force", action="store_true", help="overwrite an existing PNG")
+    render.add_argument("--png", help="output PNG path (one frame, --frame)")
+    render.add_argument("--mp4", help="output MP4 path (the frames of --frames)")
+    render.add_argument("--frames", help="frames of the video: all (default), K, A,B,C or START:STOP[:STEP]")
+    render.add_argument("--fps", type=int, default=20, help="video frames per second")
+    render.add_argument("--surface", action="store_true", help="draw the fluid's surface (3D)")
+    render.add_argument("--camera", metavar="ELEV,AZIM", help="3D camera angles in degrees (default 22,-60)")
+    render.add_argument("--force", action="store_true", help="overwrite an existing output")
+    mesh = sub.add_parser("mesh", help="surface meshes of a trajectory's frames (marching cubes)")
+    mesh.add_argument("file")
+    mesh.add_argument("--frames", help="all (default), K, A,B,C or START:STOP[:STEP]")
+    mesh.add_argument("--method", choices=("sph", "distance"), default="sph",
+                      help="sph: colour field (default); distance: distance to the nearest particle")
+    mesh.add_argument("--format", choices=("ply", "obj"), default="ply")
+    mesh.add_argument("--out", required=True, help="directory for frame_KKKKK.ply files")
+    mesh.add_argument("--force", action="store_true", help="overwrite existing mesh files")
+    view = sub.add_parser("view", help="a live window (needs a display and polyscope): slider turns gravity, g unlocks")
+    view.add_argument("scene")
+    view.add_argument("--frames", type=int, help="close after this many frames (scripted runs)")
+    view.add_argument("--screenshot", help="save the last frame as PNG (with --frames)")
+    view.add_argument("--unlock-at", type=int, help="press 'g' (unlock static groups) at this frame")
     fit = sub.add_parser("fit", help="fit scene parameters to a target trajectory")
     fit.add_argument("target", help="a jpbf trajectory (HDF5) to match")
     fit.add_argument("--scene", required=True, help="the scene to simulate (name or TOML path)")
@@ -266,15 +287,82 @@ def cmd_render(args) -> int:
     from jpbf.io import Trajectory
     from jpbf.render import render_frame
 
-    writable_output(args.png, args.force, ".png")  # matplotlib would append .png silently
+    from jpbf.render import render_video
+    from jpbf.surface import parse_frames
+
+    if bool(args.png) == bool(args.mp4):
+        raise UsageError("give one of --png OUT or --mp4 OUT")
+    camera = None
+    if args.camera:
+        try:
+            camera = tuple(float(v) for v in args.camera.split(","))
+            assert len(camera) == 2
+        except (ValueError, AssertionError):
+            raise UsageError(f"--camera expects ELEV,AZIM in degrees, got '{args.camera}'") from None
+    if args.fps <= 0:
+        raise UsageError("--fps must be positive")
+    if args.png:
+        writable_output(args.png, args.force, ".png")  # matplotlib would append .png silently
+        with Trajectory(args.file) as traj:
+            path = render_frame(traj, args.frame, args.png, color=args.color, surface=args.surface,
+                                camera=camera)
+        print(f"wrote {path}")
+        return 0
+    writable_output(args.mp4, args.force, ".mp4")
     with Trajectory(args.file) as traj:
-        path = render_frame(traj, args.frame, args.png, color=args.color)
-    print(f"wrote {path}")
+        try:
+            frames = parse_frames(args.frames, traj.n_frames)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+        if not frames:
+            raise UsageError("--frames selects no frame")
+        path = render_video(traj, frames, args.mp4, color=args.color, surface=args.surface,
+                            camera=camera, fps=args.fps)
+    print(f"wrote {path} ({len(frames)} frames at {args.fps} fps)")
+    return 0
+
+
+def cmd_mesh(args) -> int:
+    from jpbf.surface import write_meshes
+
+    def report(k, path, surface):
+        m = surface.mesh
+        print(f"frame {k}: {len(m.vertices)} vertices, {len(m.faces)} faces, "
+              f"{'watertight' if m.is_watertight else 'not watertight'}, volume "
+              f"{m.volume if m.is_watertight else float('nan'):.4g} m³, {surface.seconds:.2f} s -> {path}",
+              flush=True)
+
+    try:
+        written = write_meshes(args.file, args.out, args.frames, args.method, args.format,
+                               force=args.force, report=report)
+    except ValueError as err:
+        from jpbf.io import TrajectoryError
+
+        if isinstance(err, TrajectoryError):
+            raise
+        raise UsageError(str(err)) from None
+    print(f"wrote {len(written)} meshes to {args.out}")
+    return 0
+
+
+def cmd_view(args) -> int:
+    from jpbf import scene as scene_mod
+    from jpbf.view import ViewError, view
+
+    scene = scene_mod.load(args.scene)
+    if args.frames is not None and args.frames <= 0:
+        raise UsageError("--frames must be positive")
+    try:
+        drawn = view(scene, frames=args.frames, screenshot=args.screenshot, unlock_at=args.unlock_at)
+    except ViewError as err:
+        raise UsageError(str(err)) from None
+    if args.screenshot:
+        print(f"{drawn} frames drawn; wrote {args.screenshot}")
     return 0
 
 
 COMMANDS = {"run": cmd_run, "scenes": cmd_scenes, "info": cmd_info, "render": cmd_render,
-            "fit": cmd_fit, "sweep": cmd_sweep}
+            "fit": cmd_fit, "sweep": cmd_sweep, "mesh": cmd_mesh, "view": cmd_view}
 
 
 def writable_output(path, force: bool, suffix: str | None = None):

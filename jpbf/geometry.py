@@ -449,14 +449,15 @@ def mesh_particles(mesh, role: str, spacing: float, origin, thickness: float,
 # ----------------------------------------------------------------------------- shapes
 
 
-def bottle_profiles(height=0.6, radius=0.09, neck_radius=0.045, neck_length=0.15,
-                    wall=0.02, base=0.02, shoulder_height=0.09, segments=24):
+def bottle_profiles(height=0.6, radius=0.1, neck_radius=0.05, neck_length=0.15,
+                    wall=0.03, base=0.03, shoulder_height=0.09, segments=24):
     """(glass, cavity) profiles of a wine bottle in the (r, y) plane, y up from 0, in metres.
 
     The glass profile runs up the outside, over the lip and down the inside, so revolving
     it gives a closed solid wall `wall` thick (open at the neck); the cavity profile is the
     inside up to the shoulder, closed, for filling with wine. The defaults suit a lattice
-    spacing of 0.01 m (wall = kernel radius, neck 2.5 spacings wide inside).
+    spacing of 0.01 m: the wall is three lattice layers (with two, wine pressed sideways
+    against it leaked: 7 of 4368 particles in the pour), the neck 4 spacings wide inside.
     """
     shoulder = height - neck_length
     r_in, neck_in = radius - wall, neck_radius - wall

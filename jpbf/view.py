@@ -1,0 +1,110 @@
+"""`jpbf view SCENE`: a live window (polyscope) running the scene as it is drawn.
+
+Controls (the seed's, in a polyscope window): the "gravity angle" slider turns gravity about
+the z axis (the mouse drags it), `g` (or the button) unlocks every static group so it falls
+and becomes fluid, space pauses. Gravity and the static mask are traced arrays, so neither
+recompiles the step. polyscope is optional (`pip install polyscope`); without it, or
+without a display, the command answers with one error line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+
+import numpy as np
+
+
+class ViewError(RuntimeError):
+    """The viewer cannot start here (one line)."""
+
+
+def _polyscope():
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ViewError("jpbf view needs a display (DISPLAY is not set); on a headless machine use "
+                        "`jpbf render --mp4`, or run it under xvfb-run")
+    try:
+        import polyscope as ps
+        import polyscope.imgui as psim
+    except ImportError:
+        raise ViewError("jpbf view needs polyscope: pip install polyscope") from None
+    return ps, psim
+
+
+def view(scene, frames: int | None = None, screenshot=None, steps_per_frame: int = 2,
+         unlock_at: int | None = None) -> int:
+    """Run `scene` in a window; `frames` stops after that many drawn frames (for tests),
+    `screenshot` saves the last one as PNG, `unlock_at` presses `g` at that frame."""
+    ps, psim = _polyscope()
+    import jax.numpy as jnp
+
+    from jpbf import scene as scene_mod
+    from jpbf.rollout import simulator_for
+
+    built = scene_mod.build(scene)
+    if built.config.dim != 3:
+        raise ViewError("jpbf view shows 3D scenes; render 2D ones with `jpbf render`")
+    try:
+        ps.init()
+    except Exception as err:  # noqa: BLE001 - GL context failures come as RuntimeError
+        raise ViewError(f"cannot open a window: {str(err).splitlines()[0] if str(err) else err}") from None
+    ps.set_up_dir("y_up")
+    ps.set_ground_plane_mode("none")
+    sim = simulator_for(built.config)
+    params, state = built.params, built.state
+    neighbors = sim.allocate(state)
+    import jax
+
+    step = jax.jit(sim.step)
+    g0 = np.asarray(params.gravity, float)
+    magnitude = float(np.linalg.norm(g0)) or 9.81
+    ui = {"angle": 0.0, "paused": False, "frame": 0, "state": state, "neighbors": neighbors,
+          "params": params, "unlocked": False}
+
+    def clouds():
+        x = np.asarray(ui["state"].position)
+        static = np.asarray(ui["state"].static)
+        fluid = ps.register_point_cloud("fluid", x[~static], radius=0.004, color=(0.15, 0.45, 0.95))
+        speed = np.linalg.norm(np.asarray(ui["state"].velocity)[~static], axis=1)
+        fluid.add_scalar_quantity("speed", speed, enabled=True, cmap="viridis")
+        if static.any():
+            ps.register_point_cloud("static", x[static], radius=0.003, color=(0.6, 0.6, 0.6),
+                                    transparency=0.35)
+        elif ps.has_point_cloud("static"):
+            ps.remove_point_cloud("static")
+
+    def unlock():
+        ui["state"] = dataclasses.replace(ui["state"], static=jnp.zeros_like(ui["state"].static))
+        ui["unlocked"] = True
+
+    def callback():
+        changed, ui["angle"] = psim.SliderFloat("gravity angle (deg)", ui["angle"], -180.0, 180.0)
+        if changed:
+            a = math.radians(ui["angle"])
+            g = magnitude * np.array([math.sin(a), -math.cos(a), 0.0])
+            ui["params"] = dataclasses.replace(ui["params"], gravity=jnp.asarray(g, params.gravity.dtype))
+        if psim.Button("unlock static (g)") or psim.IsKeyPressed(psim.ImGuiKey_G) or ui["frame"] == unlock_at:
+            unlock()
+        if psim.IsKeyPressed(psim.ImGuiKey_Space):
+            ui["paused"] = not ui["paused"]
+        if not ui["paused"]:
+            for _ in range(steps_per_frame):
+                ui["state"], ui["neighbors"] = step(ui["params"], ui["state"], ui["neighbors"])
+            from jpbf.neighbors import overflowed
+
+            if bool(overflowed(ui["neighbors"])):
+                ui["neighbors"] = sim.allocate(ui["state"])
+        clouds()
+        ui["frame"] += 1
+
+    clouds()
+    ps.set_user_callback(callback)
+    if frames is None:
+        ps.show()
+        return ui["frame"]
+    for _ in range(frames):
+        ps.frame_tick()
+    if screenshot:
+        ps.screenshot(str(screenshot), transparent_bg=False)
+    return ui["frame"]

@@ -1,0 +1,123 @@
+"""Surfaces (marching cubes on particle fields), `jpbf mesh`, and `jpbf render --png/--mp4`."""
+
+import numpy as np
+import pytest
+import trimesh
+
+import jpbf
+from jpbf import cli
+from jpbf import surface as sf
+
+from conftest import box_scene
+
+
+def _lattice(n, spacing):
+    axis = spacing * (0.5 + np.arange(n))
+    return np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+
+
+@pytest.mark.parametrize("method", sf.METHODS)
+def test_a_block_of_particles_gives_a_closed_box_of_its_volume(method):
+    spacing = 0.02
+    points = _lattice(8, spacing)
+    mesh = sf.reconstruct(points, spacing, method).mesh
+    assert mesh.is_watertight
+    # Each particle stands for spacing³ of water: the block is (8·spacing)³. The colour
+    # field's c = 1/2 surface rounds the edges and corners (measured 4 % short at n = 10);
+    # the distance surface lies 0.75 spacing beyond the outer centres, a quarter spacing more
+    # than the lattice volume's faces (measured 10 % over).
+    assert abs(mesh.volume / (8 * spacing) ** 3 - 1) < (0.10 if method == "sph" else 0.15)
+    lo, hi = mesh.bounds
+    np.testing.assert_allclose(hi - lo, 8 * spacing, rtol=0.12)
+
+
+def test_a_ball_of_particles_gives_a_ball():
+    spacing = 0.01
+    points = _lattice(20, spacing) - 0.1
+    points = points[np.linalg.norm(points, axis=1) < 0.08]
+    mesh = sf.reconstruct(points, spacing).mesh
+    assert mesh.is_watertight and abs(mesh.volume / (4 / 3 * np.pi * 0.08**3) - 1) < 0.10
+    radius = np.linalg.norm(mesh.vertices, axis=1)
+    assert radius.std() < 0.1 * spacing * 4  # round, not blocky
+    assert abs(radius.mean() - 0.08) < spacing
+
+
+def test_frames_spec():
+    assert sf.parse_frames(None, 4) == [0, 1, 2, 3]
+    assert sf.parse_frames("1,-1", 4) == [1, 3]
+    assert sf.parse_frames("::2", 5) == [0, 2, 4]
+    with pytest.raises(ValueError, match="out of range"):
+        sf.parse_frames("7", 4)
+
+
+@pytest.fixture(scope="module")
+def run3d(tmp_path_factory):
+    raw = box_scene(3, spacing=0.02)
+    raw["steps"] = 30
+    out = tmp_path_factory.mktemp("surf") / "box.h5"
+    jpbf.run(jpbf.validate(raw), out, precision="float64", progress=False)
+    return out
+
+
+def test_mesh_command_writes_a_closed_surface_per_frame(run3d, tmp_path, capsys):
+    assert cli.main(["mesh", str(run3d), "--frames", "0,-1", "--out", str(tmp_path / "m")]) == 0
+    files = sorted((tmp_path / "m").glob("*.ply"))
+    assert [f.name for f in files] == ["frame_00000.ply", "frame_00003.ply"]
+    with jpbf.Trajectory(run3d) as traj:
+        n_fluid = int((~traj.static).sum())
+        spacing = float(traj.attrs["spacing"])
+    for f in files:
+        mesh = trimesh.load(f)
+        assert mesh.is_watertight
+        assert 0.8 < mesh.volume / (n_fluid * spacing**3) < 1.25
+    assert "watertight" in capsys.readouterr().out
+    # Existing files are not overwritten; bad input is one line and exit 2.
+    assert cli.main(["mesh", str(run3d), "--frames", "0", "--out", str(tmp_path / "m")]) == 2
+    assert cli.main(["mesh", str(run3d), "--frames", "x", "--out", str(tmp_path / "m2")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("error:") for line in err)
+    assert cli.main(["mesh", str(run3d), "--frames", "-1", "--format", "obj", "--method", "distance",
+                     "--out", str(tmp_path / "o")]) == 0
+    assert trimesh.load(tmp_path / "o" / "frame_00003.obj").is_watertight
+
+
+def test_render_mp4_has_one_video_frame_per_trajectory_frame(run3d, tmp_path):
+    import imageio.v3 as iio
+
+    out = tmp_path / "v.mp4"
+    assert cli.main(["render", str(run3d), "--mp4", str(out), "--frames", "0:4", "--fps", "10"]) == 0
+    video = iio.imread(out, index=None)
+    assert video.shape[0] == 4 and video.ndim == 4 and video.shape[-1] == 3
+    # Not blank: the picture changes between the first and the last frame (the block falls).
+    assert np.abs(video[0].astype(int) - video[-1].astype(int)).mean() > 0.5
+
+
+def test_render_png_with_surface_and_bad_options(run3d, tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    png = tmp_path / "s.png"
+    assert cli.main(["render", str(run3d), "--png", str(png), "--surface", "--camera", "30,-45"]) == 0
+    assert png.stat().st_size > 10_000
+    assert cli.main(["render", str(run3d)]) == 2
+    assert cli.main(["render", str(run3d), "--png", str(tmp_path / "x.png"), "--camera", "up"]) == 2
+    assert cli.main(["view", "dam_break"]) == 2  # no display here: one line, no traceback
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("error:") for line in err)
+
+
+@pytest.mark.skipif(not __import__("shutil").which("xvfb-run") or
+                    __import__("importlib").util.find_spec("polyscope") is None,
+                    reason="needs xvfb-run and polyscope (optional: pip install jpbf[view])")
+def test_view_opens_a_window_under_xvfb_and_unlocks(tmp_path):
+    import subprocess
+    import sys
+
+    shot = tmp_path / "view.png"
+    run = subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 800x600x24", sys.executable, "-m", "jpbf.cli",
+                          "view", "drop", "--frames", "6", "--unlock-at", "2", "--screenshot", str(shot)],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    import imageio.v3 as iio
+
+    image = iio.imread(shot)
+    assert image.shape[0] > 100 and image[..., :3].std() > 5  # something was drawn

@@ -105,6 +105,7 @@ def test_render_png_with_surface_and_bad_options(run3d, tmp_path, capsys, monkey
     assert len(err) == 3 and all(line.startswith("error:") for line in err)
 
 
+@pytest.mark.slow  # 20 s: a fresh process, a compile and a software-GL window
 @pytest.mark.skipif(not __import__("shutil").which("xvfb-run") or
                     __import__("importlib").util.find_spec("polyscope") is None,
                     reason="needs xvfb-run and polyscope (optional: pip install jpbf[view])")

@@ -165,8 +165,7 @@ def test_fluid_in_a_container_never_overlaps_static_particles():
     assert built.groups["water"].sum() > 500 and built.groups["bunny"].sum() > 500
 
 
-@pytest.mark.slow
-def test_no_fluid_leaves_a_closed_container_after_settling():
+def test_no_fluid_leaves_a_closed_container_after_settling():  # about 15 s
     """Water fills a sphere container whose mesh has a hole in its bottom; after 0.4 s of
     settling every fluid particle is still inside the sphere."""
     _, holed = _holed_sphere(radius=0.06)

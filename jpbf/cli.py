@@ -1,6 +1,6 @@
 """The `jpbf` command.
 
-    jpbf run SCENE [--out FILE] [--steps N | --duration T] [--set KEY=VALUE ...]
+    jpbf run SCENE [--out FILE] [--steps N | --duration T] [--set KEY=VALUE ...] [--preset NAME]
                    [--precision float64] [--resume FILE] [--force]
     jpbf scenes [show NAME]
     jpbf info FILE
@@ -45,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
     length.add_argument("--duration", type=float, help="simulated seconds (overrides the scene)")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scene key, e.g. --set solver.iterations=8 (repeatable)")
+    run.add_argument("--preset", help="solver preset from the speed-accuracy measurement "
+                                      "(fast, balanced, accurate); --set overrides it")
     run.add_argument("--precision", choices=("float32", "float64"), default="float32")
     run.add_argument("--resume", metavar="FILE", help="finish an interrupted trajectory")
     run.add_argument("--force", action="store_true", help="overwrite an existing output file")
@@ -56,6 +58,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="values of one scene key (repeatable; members are the product)")
     sweep.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a scene key for every member")
+    sweep.add_argument("--preset", help="solver preset applied to every member before --set and --grid")
     sweep.add_argument("--steps", type=int, help="number of steps (overrides the scene)")
     sweep.add_argument("--duration", type=float, help="simulated seconds (overrides the scene)")
     sweep.add_argument("--reference", action="append", default=None, metavar="KEY=VALUE",
@@ -167,6 +170,10 @@ def _overrides(args) -> dict:
     from jpbf.scene import parse_value
 
     out = {}
+    if getattr(args, "preset", None):
+        from jpbf.presets import preset_overrides
+
+        out.update(preset_overrides(args.preset))
     for item in args.set:
         key, sep, value = item.partition("=")
         if not sep or not key:

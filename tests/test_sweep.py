@@ -152,3 +152,22 @@ print(json.dumps({{"devices": devices, "diff": diff, "status": [o["status"] for 
     assert report["devices"] == 4
     assert report["status"] == ["ok"] * 3
     assert report["diff"] < 1e-12
+
+
+def test_presets_are_measured_and_applied_before_set(capsys):
+    from jpbf import cli, presets
+
+    known = presets.presets()
+    assert {"fast", "balanced", "accurate"} <= set(known)
+    for name, preset in known.items():
+        # Each preset's own measurement meets the targets it was chosen for.
+        for key, bound in preset["targets"].items():
+            assert preset["measured"][key] <= bound, (name, key)
+    cost = {n: p["measured"]["cpu_seconds_per_simulated_second"] for n, p in known.items()}
+    assert cost["fast"] <= cost["balanced"] <= cost["accurate"]
+    args = cli._parser().parse_args(["run", "dam_break_2d", "--preset", "fast", "--set", "solver.dt=0.001"])
+    overrides = cli._overrides(args)
+    assert overrides["solver.iterations"] == known["fast"]["keys"]["solver.iterations"]
+    assert overrides["solver.dt"] == 0.001  # --set wins over the preset
+    assert cli.main(["run", "dam_break_2d", "--preset", "quick"]) == 2
+    assert "unknown preset 'quick'" in capsys.readouterr().err

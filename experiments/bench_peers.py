@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
@@ -42,9 +43,9 @@ DT = 0.005
 
 
 def _splishsplash_scene(spacing: float, models: Path, stop_at: float) -> dict:
-    # SPlisHSPlasH fills a block with particles at least a radius inside its faces: extend it
-    # by one spacing so that it seeds the same lattice as jpbf (20 × 25 × 20 at 0.05).
-    end = [b + spacing for b in BLOCK]
+    # SPlisHSPlasH seeds floor(length / spacing) − 1 particles along an edge (one radius in
+    # from each face): a block (n + 1/2) spacings long seeds jpbf's n = floor(length / spacing).
+    end = [(math.floor(b / spacing + 1e-6) + 0.5) * spacing for b in BLOCK]
     return {
         "Configuration": {
             "particleRadius": spacing / 2, "simulationMethod": 2, "gravitation": [0, -9.81, 0],
@@ -79,6 +80,10 @@ def splishsplash_worker(spacing: float, settle: int, steps: int, repeats: int) -
         stamps = []
         base.setTimeStepCB(lambda: stamps.append(time.perf_counter()))
         base.initSimulation()
+        # The scene loader does not read the XSPH coefficient from the material: set it here.
+        fluid = sph.Simulation.getCurrent().getFluidModel(0)
+        fluid.getXSPH().setValueFloat(sph.XSPH.FLUID_COEFFICIENT, 0.01)
+        fluid.getXSPH().setValueFloat(sph.XSPH.BOUNDARY_COEFFICIENT, 0.0)
         start = time.perf_counter()
         base.runSimulation()
         simulation = sph.Simulation.getCurrent()

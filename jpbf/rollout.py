@@ -106,7 +106,7 @@ class Simulator:
         return solver.step(params, state, neighbors, self.config, self.search)
 
     def rollout(self, params: Params, state: State, neighbors, steps: int,
-                checkpoint: bool | str = "step", chunk: int | None = None):
+                checkpoint: bool | str = "step", chunk: int | None = None, clip=None):
         """Advance `steps` steps; returns (final state, final neighbour list).
 
         `checkpoint` bounds reverse-mode memory by recomputing the forward pass:
@@ -114,10 +114,14 @@ class Simulator:
           "step" (or True) – remat each step: one stored state per step;
           "nested" – remat chunks of `chunk` steps (default √steps) and each step inside
             them: about steps/chunk + chunk stored states, for one more forward pass.
+        `clip` (None: off, not compiled in): the gradient flowing back into the state before
+        each step is scaled down to a norm of at most `clip` (see `clip_gradient`).
         """
 
         def body(carry, _):
             state, neighbors = carry
+            if clip is not None:
+                state = clip_gradient(state, jnp.asarray(clip, state.position.dtype))
             return self.step(params, state, neighbors), None
 
         carry = (state, neighbors)
@@ -236,6 +240,32 @@ class Simulator:
                 neighbors = self.search.grow(neighbors, state.position, failed=new_neighbors)
             state, neighbors, step = new_state, new_neighbors, step + chunk
             yield self._to_frame(params, state, neighbors, rho, mean, worst, step, reallocations)
+
+
+@jax.custom_vjp
+def clip_gradient(tree, max_norm):
+    """The identity, whose reverse-mode gradient is scaled down to a global norm ≤ `max_norm`.
+
+    Over long horizons the gradient through many steps grows (README: |dL/dc| ×4000 from 10
+    to 50 steps); clipping it at every step bounds that growth, at the price of no longer being
+    the exact gradient. Integer and bool leaves pass untouched; `max_norm` gets no gradient.
+    """
+    return tree
+
+
+def _clip_forward(tree, max_norm):
+    return tree, max_norm
+
+
+def _clip_backward(max_norm, g):
+    floats = [x for x in jax.tree_util.tree_leaves(g) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    norm = jnp.sqrt(sum(jnp.sum(x * x) for x in floats))
+    scale = jnp.minimum(1.0, max_norm / jnp.maximum(norm, jnp.finfo(max_norm.dtype).tiny))
+    scaled = jax.tree_util.tree_map(lambda x: x * scale if jnp.issubdtype(x.dtype, jnp.inexact) else x, g)
+    return scaled, jnp.zeros_like(max_norm)
+
+
+clip_gradient.defvjp(_clip_forward, _clip_backward)
 
 
 @functools.lru_cache(maxsize=16)

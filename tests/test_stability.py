@@ -346,3 +346,71 @@ def test_switched_off_remedies_are_not_in_the_compiled_step():
     loops = lambda names: sum(n in ("while", "scan") for n in names)  # noqa: E731
     assert loops(counts["substeps"]) == loops(counts["off"]) + 1
     assert "rsqrt" not in counts["substeps"]
+
+
+# ------------------------------------------------------------------ gradients at the extremes
+
+GRAD_STEPS = 6
+
+
+@pytest.fixture(scope="module")
+def awkward():
+    """The tank with particle 1 on particle 0, the top particle on a floor particle and one
+    particle exactly in the domain's corner, started in motion; and a jitted gradient of a
+    rollout loss (clip passed as an argument: one compilation for every clip value)."""
+    built = built_tank((("physics.vorticity", 0.1),))
+    static = np.asarray(built.state.static)
+    x0 = np.asarray(built.state.position)
+    wall = np.flatnonzero(static & (x0[:, 1] < S) & (x0[:, 0] > 0.3))[0]
+    fluid = np.flatnonzero(~static)
+    top = fluid[np.argmax(x0[fluid, 1])]
+    state = _moved(built, p1=x0[0], **{f"p{top}": x0[wall], f"p{fluid[-2]}": [0.0, 0.0]})
+    velocity = np.where(static[:, None], 0.0, np.random.default_rng(0).normal(0, 0.5, x0.shape))
+    state = dataclasses.replace(state, velocity=jnp.asarray(velocity, jnp.float32))
+    sim = jpbf.simulator_for(built.config)
+    neighbors = sim.allocate(state, capacity=CAPACITY, cell_capacity=CAPACITY)
+    w = jnp.asarray(~static, jnp.float32)
+
+    def loss(params, position, velocity, clip):
+        start = dataclasses.replace(state, position=position, velocity=velocity)
+        final, nbrs = sim.rollout(params, start, neighbors, GRAD_STEPS, clip=clip)
+        return jnp.sum(w * final.position[:, 1] ** 2) + jnp.sum(w[:, None] * final.velocity ** 2), nbrs
+
+    grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))
+    return built, state, grad, loss
+
+
+def test_gradients_are_finite_at_coincident_particles_and_walls(awkward):
+    built, state, grad, _ = awkward
+    (value, nbrs), (g_params, g_x, g_v) = grad(built.params, state.position, state.velocity, 1e30)
+    assert not bool(nbr.overflowed(nbrs)) and np.isfinite(float(value))
+    for name in ("dt", "gravity", "rest_density", "relaxation", "scorr_k", "scorr_n", "scorr_dq",
+                 "vorticity", "viscosity"):
+        assert np.all(np.isfinite(np.asarray(getattr(g_params, name)))), name
+    assert np.all(np.isfinite(np.asarray(g_x))) and np.all(np.isfinite(np.asarray(g_v)))
+    assert float(jnp.abs(g_params.viscosity)) > 0 and float(jnp.linalg.norm(g_v)) > 0
+
+
+def test_clipped_gradient_is_bounded_and_a_huge_clip_changes_nothing(awkward):
+    built, state, grad, loss = awkward
+    (value, _), huge = grad(built.params, state.position, state.velocity, 1e30)
+    unclipped = jax.jit(jax.grad(lambda p, x, v: loss(p, x, v, None)[0], argnums=(0, 1, 2)))
+    exact = unclipped(built.params, state.position, state.velocity)
+    np.testing.assert_allclose(np.asarray(huge[2]), np.asarray(exact[2]), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(huge[0].viscosity), np.asarray(exact[0].viscosity), rtol=1e-5)
+    state_norm = lambda g: float(jnp.sqrt(jnp.sum(g[1] ** 2) + jnp.sum(g[2] ** 2)))  # noqa: E731
+    bound = 0.1 * state_norm(exact)
+    (clipped_value, _), clipped = grad(built.params, state.position, state.velocity, bound)
+    assert float(clipped_value) == float(value)  # the forward pass is untouched
+    # The initial state enters step 0 through the clip: its gradient's norm is at most the bound
+    # (the global norm also counts the masses' cotangent).
+    assert 0 < state_norm(clipped) <= bound * (1 + 1e-5)
+
+
+def test_switched_off_clip_is_not_in_the_rollout():
+    built = built_tank()
+    sim = jpbf.simulator_for(built.config)
+    neighbors = sim.allocate(built.state, capacity=CAPACITY, cell_capacity=CAPACITY)
+    off = _primitives(lambda p: sim.rollout(p, built.state, neighbors, 2)[0].position, built.params)
+    on = _primitives(lambda p: sim.rollout(p, built.state, neighbors, 2, clip=1.0)[0].position, built.params)
+    assert not any("custom_vjp" in n for n in off) and any("custom_vjp" in n for n in on)

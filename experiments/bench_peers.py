@@ -43,9 +43,10 @@ DT = 0.005
 
 
 def _splishsplash_scene(spacing: float, models: Path, stop_at: float) -> dict:
-    # SPlisHSPlasH seeds floor(length / spacing) − 1 particles along an edge (one radius in
-    # from each face): a block (n + 1/2) spacings long seeds jpbf's n = floor(length / spacing).
-    end = [(math.floor(b / spacing + 1e-6) + 0.5) * spacing for b in BLOCK]
+    # SPlisHSPlasH seeds about (length − radius) / spacing particles along an edge (measured:
+    # 20.5 spacings gave 20 at 0.05, 10.5 gave 9 at 0.1): a block (n + 3/4) spacings long
+    # seeds jpbf's n = floor(length / spacing) away from the rounding edge.
+    end = [(math.floor(b / spacing + 1e-6) + 0.75) * spacing for b in BLOCK]
     return {
         "Configuration": {
             "particleRadius": spacing / 2, "simulationMethod": 2, "gravitation": [0, -9.81, 0],
@@ -128,9 +129,11 @@ def run_splishsplash(peer_python: Path, spacing: float, args, positions_path: Pa
     gl = _gl_dispatch()
     if gl:
         env["LD_PRELOAD"] = gl
-    command = [str(peer_python), __file__, "--peer-worker", repr(spacing), "--settle", str(args.settle),
+    command = [str(peer_python), str(Path(__file__).resolve()), "--peer-worker", repr(spacing), "--settle", str(args.settle),
                "--steps", str(args.steps_at(spacing)), "--repeats", str(args.repeats)]
-    proc = subprocess.run(command, capture_output=True, text=True, env=env)
+    # In a scratch folder: the peer leaves imgui.ini and .polyscope.ini in its working folder.
+    with tempfile.TemporaryDirectory() as scratch:
+        proc = subprocess.run(command, capture_output=True, text=True, env=env, cwd=scratch)
     if proc.returncode:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
         return f"SPlisHSPlasH failed (exit {proc.returncode}): {tail[0]}"

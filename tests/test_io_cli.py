@@ -135,7 +135,7 @@ def _cli(*args, **kwargs):
                             stderr=subprocess.PIPE, text=True, **kwargs)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
 def test_killed_cli_run_leaves_a_readable_file_that_resumes(tmp_path, sig):
     out = tmp_path / "killed.h5"
     args = ["run", "dam_break_2d", "--steps", "250", "--out", str(out)]

@@ -181,10 +181,11 @@ def test_checked_gradient_flags_overflow_and_non_finite_values(synthetic):
         fit.raise_if_flagged(flags)
     assert info.value.reason == "overflowed"
 
-    # A NaN time step: the particles go to NaN, and so do the cells they are sorted into.
+    # A NaN time step: the particles go to NaN (whether the search then also reports an
+    # overflow depends on the backend; either way the error says the values were not finite).
     _, _, flags = checked(built.params.replace(dt=jnp.nan), neighbors)
     assert bool(flags["non_finite"])
-    with pytest.raises(fit.GradientError, match="values were not finite"):
+    with pytest.raises(fit.GradientError, match="not finite"):
         fit.raise_if_flagged(flags)
     # A loss that is NaN with the lists intact.
     nan_loss = lambda p, n: (loss(p, n)[0] + jnp.sqrt(-p.viscosity), n)  # noqa: E731

@@ -107,6 +107,10 @@ def pad_state(state: State, n: int, config) -> State:
     extra = n - state.n_particles
     if extra <= 0:
         return state
+    if getattr(state, "schedule", None) is not None:
+        # An event schedule holds per-particle group data that padding would have to extend.
+        raise SceneError("members of a scene with [[events]] must have equal particle counts to be "
+                         "swept together (padding scenes with events is not supported)")
     lo, hi = np.asarray(config.domain_min, float), np.asarray(config.domain_max, float)
     step = config.kernel_radius * 1.01
     axes = [lo[d] + step / 2 + step * np.arange(max(1, int((hi[d] - lo[d]) // step))) for d in range(config.dim)]

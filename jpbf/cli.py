@@ -220,9 +220,10 @@ def cmd_sweep(args) -> int:
     from jpbf import sweep as sweep_mod
 
     out = Path(args.out)
-    for name in ("sweep.csv", "sweep.h5"):
-        if (out / name).exists() and not args.force:
-            raise FileExistsError(f"'{out / name}' exists; pass --force to overwrite it")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out '{out}' is a file; name a directory for sweep.csv and sweep.h5")
+    for name in ("sweep.csv", "sweep.h5"):  # checked before any work, so no result is lost
+        writable_output(out / name, args.force)
     grid = sweep_mod.parse_grid(args.grid)
     reference = None
     if args.reference is not None:

@@ -124,6 +124,15 @@ def test_jpbf_sweep_writes_one_row_per_member(scene_file, tmp_path, capsys):
     assert "pass --force" in capsys.readouterr().err
     assert cli.main(["sweep", scene_file, "--grid", "solver.iteratons=1", "--out", str(tmp_path / "x")]) == 2
     assert "did you mean" in capsys.readouterr().err
+    a_file = tmp_path / "a_file"
+    a_file.write_text("keep me")
+    assert cli.main(["sweep", scene_file, "--grid", "solver.dt=0.004", "--out", str(a_file)]) == 2
+    assert "is a file" in capsys.readouterr().err and a_file.read_text() == "keep me"
+    for bad in ("solver.dt", "solver.dt=-1", "solver.dt=abc", "fluid.5.max=[1,1]"):
+        assert cli.main(["sweep", scene_file, "--grid", bad, "--out", str(tmp_path / "y")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error:") and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "y").exists() or not any((tmp_path / "y").iterdir())
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="XLA host device flag")

@@ -115,6 +115,5 @@ def test_outputs_stripped(path):
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_runs(path, executed):
     seconds, error = executed[path.stem]
-    if error is not None:
-        plain = re.sub(r"\x1b\[[0-9;]*m", "", str(error))  # the kernel's traceback, without colours
-        pytest.fail(f"{path.name} failed after {seconds:.0f} s:\n{plain}", pytrace=False)
+    plain = re.sub(r"\x1b\[[0-9;]*m", "", str(error))  # the kernel's traceback, without colours
+    assert error is None, f"{path.name} failed after {seconds:.0f} s:\n{plain}"

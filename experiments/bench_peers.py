@@ -211,7 +211,8 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         for spacing in args.spacings:
             positions = Path(tmp) / "peer_positions.npy"
-            peer = run_splishsplash(Path(args.peer_python), spacing, args, positions)
+            # Absolute: the peer runs in a scratch folder of its own.
+            peer = run_splishsplash(Path(os.path.abspath(args.peer_python)), spacing, args, positions)
             mine = run_jpbf(spacing, args)
             row = {"spacing": spacing, "jpbf": mine}
             if isinstance(peer, dict):

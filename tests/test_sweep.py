@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import textwrap
 
 import h5py
 import jax
@@ -138,22 +139,22 @@ def test_jpbf_sweep_writes_one_row_per_member(scene_file, tmp_path, capsys):
 @pytest.mark.skipif(sys.platform == "win32", reason="XLA host device flag")
 def test_sharded_across_four_host_devices_equals_one_device(scene_file, tmp_path):
     script = tmp_path / "sharded.py"
-    script.write_text(f"""
-import json, jax
-jax.config.update("jax_enable_x64", True)
-import numpy as np
-from jpbf import sweep, scene as sc
-import jpbf
-assert len(jax.devices()) == 4
-built = jpbf.build(sc.load({scene_file!r}), dtype="float64")
-params = [built.params.replace(viscosity=v) for v in (0.0, 0.05, 0.1)]
-placed = sweep._shard(sweep._stack(params + params[:1]), jax.devices())
-devices = len(placed.viscosity.sharding.device_set)
-four = sweep.run_group(built.config, params, [built.state] * 3, {STEPS}, {EVERY})
-one = sweep.run_group(built.config, params, [built.state] * 3, {STEPS}, {EVERY}, devices=jax.devices()[:1])
-diff = max(float(np.max(np.abs(a["final_state"].position - b["final_state"].position))) for a, b in zip(four, one))
-print(json.dumps({{"devices": devices, "diff": diff, "status": [o["status"] for o in four]}}))
-""")
+    script.write_text(textwrap.dedent(f"""
+        import json, jax
+        jax.config.update("jax_enable_x64", True)
+        import numpy as np
+        from jpbf import sweep, scene as sc
+        import jpbf
+        assert len(jax.devices()) == 4
+        built = jpbf.build(sc.load({scene_file!r}), dtype="float64")
+        params = [built.params.replace(viscosity=v) for v in (0.0, 0.05, 0.1)]
+        placed = sweep._shard(sweep._stack(params + params[:1]), jax.devices())
+        devices = len(placed.viscosity.sharding.device_set)
+        four = sweep.run_group(built.config, params, [built.state] * 3, {STEPS}, {EVERY})
+        one = sweep.run_group(built.config, params, [built.state] * 3, {STEPS}, {EVERY}, devices=jax.devices()[:1])
+        diff = max(float(np.max(np.abs(a["final_state"].position - b["final_state"].position))) for a, b in zip(four, one))
+        print(json.dumps({{"devices": devices, "diff": diff, "status": [o["status"] for o in four]}}))
+        """))
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpbf.neighbors import overflowed
-from jpbf.rollout import SimulationError
+from jpbf.rollout import SimulationError, stack
 from jpbf.state import Params, State
 
 SIGNED = {"gravity"}  # every other Params field is positive
@@ -231,8 +231,7 @@ def allocate_windows(sim, params, starts: list[State], steps: int, grow: float =
     sized = [sim.allocate_for(params, s, steps) for s in starts]
     slots = int(np.ceil(grow * max(capacity(n) for n in sized)))
     cells = int(np.ceil(grow * max(cell_capacity(n) for n in sized))) or None
-    lists = [sim.allocate(s, slots, cells) for s in starts]
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *lists)
+    return stack([sim.allocate(s, slots, cells) for s in starts])  # exactly these capacities
 
 
 def fit_trajectory(target_path, scene, keys, loss_name="positions", steps=None, max_iterations=30,
@@ -286,7 +285,7 @@ def fit_trajectory(target_path, scene, keys, loss_name="positions", steps=None, 
     starts = [dataclasses.replace(built.state, position=jnp.asarray(target[k], dtype),
                                   velocity=jnp.asarray(velocity[k], dtype), mass=jnp.asarray(mass, dtype))
               for k in range(0, frames, window)]
-    batched_starts = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *starts)
+    batched_starts = stack(starts)
     observed = jnp.asarray(target[1 : frames + 1], dtype).reshape(windows, window, *target.shape[1:])
     lo, hi = np.asarray(built.config.domain_min), np.asarray(built.config.domain_max)
     h = built.config.kernel_radius

@@ -89,6 +89,15 @@ class Simulator:
         """A neighbour list for `state` (host side, not jittable)."""
         return self.search.allocate(state.position, capacity, cell_capacity)
 
+    def allocate_batch(self, states: list[State], capacity: int | None = None,
+                       cell_capacity: int | None = None):
+        """Lists for every state of a batch, all with the largest capacities any of them needs
+        (and at least those given), stacked along a leading axis for `vmap`."""
+        fresh = [self.allocate(s) for s in states]
+        slots = max([nbr.capacity(f) for f in fresh] + [capacity or 0])
+        cells = max([nbr.cell_capacity(f) for f in fresh] + [cell_capacity or 0]) or None
+        return stack([self.allocate(s, slots, cells) for s in states])
+
     def allocate_for(self, params: Params, state: State, steps: int, save_every: int = 50):
         """A neighbour list for `state` big enough for the whole `steps`-step rollout.
 
@@ -266,6 +275,11 @@ def _clip_backward(max_norm, g):
 
 
 clip_gradient.defvjp(_clip_forward, _clip_backward)
+
+
+def stack(trees):
+    """Pytrees of equal structure stacked leaf by leaf along a new leading (batch) axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
 @functools.lru_cache(maxsize=16)

@@ -31,7 +31,7 @@ import numpy as np
 
 from jpbf import neighbors as nbr
 from jpbf import scene as scene_mod
-from jpbf.rollout import Simulator, simulator_for
+from jpbf.rollout import simulator_for, stack
 from jpbf.scene import SceneError
 from jpbf.state import State
 
@@ -137,20 +137,8 @@ def pad_state(state: State, n: int, config) -> State:
 # ----------------------------------------------------------------------------- one group
 
 
-def _stack(trees):
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
-
-
 def _member(tree, i):
     return jax.tree_util.tree_map(lambda x: x[i], tree)
-
-
-def _allocate_batch(sim: Simulator, states: list[State], slots=None, cells=None):
-    """Lists for every member, all with the largest capacities any member needs."""
-    fresh = [sim.allocate(s) for s in states]
-    slots = max([nbr.capacity(f) for f in fresh] + [slots or 0])
-    cells = max([nbr.cell_capacity(f) for f in fresh] + [cells or 0]) or None
-    return _stack([sim.allocate(s, slots, cells) for s in states])
 
 
 def _shard(tree, devices):
@@ -170,10 +158,10 @@ def run_group(config, params_list, states, steps: int, save_every: int, devices=
     members_n = len(params_list)
     size = int(math.ceil(members_n / len(devices)) * len(devices))
     order = list(range(members_n)) + [members_n - 1] * (size - members_n)  # pad with copies
-    params = _shard(_stack([params_list[i] for i in order]), devices)
-    state = _shard(_stack([states[i] for i in order]), devices)
+    params = _shard(stack([params_list[i] for i in order]), devices)
+    state = _shard(stack([states[i] for i in order]), devices)
     sim = simulator_for(config)
-    neighbors = _shard(_allocate_batch(sim, [states[i] for i in order]), devices)
+    neighbors = _shard(sim.allocate_batch([states[i] for i in order]), devices)
 
     chunk_fns, compiled = {}, set()
     timing = {"compile": 0.0, "wall": 0.0, "cpu": 0.0, "memory": float("nan")}
@@ -220,7 +208,7 @@ def run_group(config, params_list, states, steps: int, save_every: int, devices=
                                      failed=_member(new_nbrs, i)) for i in np.flatnonzero(over)]
             slots = max(nbr.capacity(g) for g in grown)
             cells = max(nbr.cell_capacity(g) for g in grown)
-            neighbors = _shard(_allocate_batch(sim, [_member(state, i) for i in range(size)], slots, cells), devices)
+            neighbors = _shard(sim.allocate_batch([_member(state, i) for i in range(size)], slots, cells), devices)
         bad = np.asarray(bad)
         newly_nan = alive & ~over & (bad >= 0)
         failed_step[newly_nan] = bad[newly_nan]

@@ -215,7 +215,7 @@ def test_shooting_windows_equal_separate_rollouts(synthetic):
     observed = jnp.stack([st.position for st in states[1:]]).reshape(2, window, *built.state.position.shape)
     observed = observed + 1e-3  # a non-zero loss
     starts = [states[0], states[window]]
-    batched = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *starts)
+    batched = jpbf.rollout.stack(starts)
     lists = fit.allocate_windows(sim, params, starts, window * every)
     frame_loss = lambda x, y: losses.position_loss(x, y, built.state.static)  # noqa: E731
     value, final = jax.jit(fit.shooting_loss(sim, frame_loss, batched, lists, observed, every))(params)

@@ -148,7 +148,7 @@ def test_sharded_across_four_host_devices_equals_one_device(scene_file, tmp_path
         assert len(jax.devices()) == 4
         built = jpbf.build(sc.load({scene_file!r}), dtype="float64")
         params = [built.params.replace(viscosity=v) for v in (0.0, 0.05, 0.1)]
-        placed = sweep._shard(sweep._stack(params + params[:1]), jax.devices())
+        placed = sweep._shard(jpbf.rollout.stack(params + params[:1]), jax.devices())
         devices = len(placed.viscosity.sharding.device_set)
         four = sweep.run_group(built.config, params, [built.state] * 3, {STEPS}, {EVERY})
         one = sweep.run_group(built.config, params, [built.state] * 3, {STEPS}, {EVERY}, devices=jax.devices()[:1])

@@ -6,8 +6,8 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install demo test test-slow bench bench-peers scaling docs clean
 
-# setup.py builds the compiled neighbour search: a changed source reinstalls.
-$(STAMP): pyproject.toml setup.py jpbf/native/neighbors.cc
+# setup.py builds the compiled kernels: a changed source reinstalls.
+$(STAMP): pyproject.toml setup.py $(wildcard jpbf/native/*.cc jpbf/native/*.h)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[test]"

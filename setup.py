@@ -1,4 +1,5 @@
-"""Builds jpbf's compiled neighbour search (jpbf/native/neighbors.cc) at install time.
+"""Builds jpbf's compiled kernels (jpbf/native/*.cc: neighbour search, density iterations)
+at install time.
 
 Everything else is declared in pyproject.toml. The library is a plain shared object loaded
 with ctypes and registered with `jax.ffi`; it needs only the XLA FFI headers, which jaxlib
@@ -79,8 +80,9 @@ class OptionalBuildExt(build_ext):
 
 include = ffi_include_dir()
 native = Extension(
-    "jpbf.native._jpbf_neighbors",
-    sources=["jpbf/native/neighbors.cc"],
+    "jpbf.native._jpbf_native",
+    sources=["jpbf/native/neighbors.cc", "jpbf/native/density.cc"],
+    depends=["jpbf/native/threads.h"],
     language="c++",
     # -O3 but no -march: the wheel or editable build may run on another CPU.
     extra_compile_args=["-O3", "-g0", "-std=c++17", "-pthread"]

@@ -95,6 +95,14 @@ TABLES: dict[str, dict[str, Key]] = {
             "neighbours",
             choices=("auto", "native", "grid", "jax_md"),
         ),
+        "pair_backend": Key(
+            "str",
+            "auto",
+            "how the density-constraint iterations run: `auto` (`native` on CPU where it was "
+            "built, else `jax`), `native` (one compiled C++ call per step through jax.ffi, CPU "
+            "only; gradients are the pure-JAX passes') or `jax`",
+            choices=("auto", "native", "jax"),
+        ),
         "neighbor_capacity_multiplier": Key(
             "float", 1.25, "slack of neighbour lists over what allocation measured", positive=True
         ),
@@ -564,6 +572,7 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         unilateral=solver["constraint"] == "unilateral",
         neighbor_backend=solver["neighbor_backend"],
         neighbor_capacity_multiplier=solver["neighbor_capacity_multiplier"],
+        pair_backend=solver["pair_backend"],
         dtype=dtype,
         substeps=solver["substeps"],
         max_speed=solver["max_speed"],

@@ -21,6 +21,7 @@ geometry once for both λ and Δp.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -240,17 +241,76 @@ def predict(state: State, params: Params, config: Config):
 
 
 def solve_density(predicted, idx, state: State, params: Params, config: Config):
-    """`config.iterations` Jacobi passes of the density constraint on x*."""
-    dynamic = state.dynamic if config.has_static else None
+    """`config.iterations` Jacobi passes of the density constraint on x*.
+
+    On the `native` pair backend the passes run as one compiled call (jpbf/native/density.cc)
+    whose derivatives are those of the pure-JAX passes below (`_native_density_passes`).
+    """
+    dynamic = state.dynamic if config.has_static else jnp.ones(state.mass.shape, bool)
+    if resolve_pair_backend(config.pair_backend) == "native":
+        return _native_density_passes(config, predicted, idx, state.mass, dynamic, params)
+    return density_passes(config, predicted, idx, state.mass, dynamic, params)
+
+
+def density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
+    """The constraint iterations in pure JAX: the reference, and the native path's derivative."""
+    dynamic = dynamic if config.has_static else None
 
     def iteration(_, position):
         geometry = pair_geometry(position, idx, config)
-        rho = density(geometry, state.mass, config)
-        lam = constraint_multiplier(geometry, rho, state.mass, dynamic, params, config)
-        delta = position_correction(geometry, lam, state.mass, dynamic, params, config)
+        rho = density(geometry, mass, config)
+        lam = constraint_multiplier(geometry, rho, mass, dynamic, params, config)
+        delta = position_correction(geometry, lam, mass, dynamic, params, config)
         return collide_box(position + delta, config)
 
     return jax.lax.fori_loop(0, config.iterations, iteration, predicted)
+
+
+PAIR_BACKENDS = ("auto", "native", "jax")
+
+
+def resolve_pair_backend(name: str, platform: str | None = None) -> str:
+    """The pair backend `name` stands for: "auto" is `native` on CPU where it was built
+    (measured faster in experiments/bench_step.py), else `jax`."""
+    from jpbf import native
+
+    platform = platform or jax.default_backend()
+    if name == "auto":
+        return "native" if platform == "cpu" and native.available() else "jax"
+    if name == "native":
+        if platform != "cpu":
+            raise ValueError(f"the native pair backend runs on CPU only, not {platform}; use jax")
+        if not native.available():
+            raise RuntimeError(native.unavailable_reason())
+    elif name not in PAIR_BACKENDS:
+        raise ValueError(f"unknown pair backend {name!r} ({', '.join(PAIR_BACKENDS)})")
+    return name
+
+
+def _native_params(params: Params, config: Config, dtype):
+    epsilon = params.relaxation * config.lattice.gradient_norm
+    return jnp.stack([params.rest_density, epsilon, params.scorr_k, params.scorr_n,
+                      params.scorr_dq]).astype(dtype)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _native_density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
+    from jpbf import native
+
+    return native.density_solve(
+        predicted, idx, mass, dynamic.astype(jnp.int8), _native_params(params, config, predicted.dtype),
+        iterations=config.iterations, h=config.kernel_radius, lo=config.domain_min,
+        hi=config.domain_max, unilateral=config.unilateral, scorr=config.scorr)
+
+
+@_native_density_passes.defjvp
+def _native_density_passes_jvp(config, primals, tangents):
+    # The compiled passes give the value; the tangent is the pure-JAX passes', linearised at
+    # the same inputs (reverse mode transposes it). Tested equal, and against finite
+    # differences, in tests/test_native_solver.py.
+    value = _native_density_passes(config, *primals)
+    _, tangent = jax.jvp(functools.partial(density_passes, config), primals, tangents)
+    return value, tangent
 
 
 def update_velocity(position, predicted, idx, state: State, params: Params, config: Config):

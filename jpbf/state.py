@@ -110,6 +110,7 @@ class Params:
 
 
 NeighborBackend = Literal["auto", "native", "grid", "jax_md"]
+PairBackend = Literal["auto", "native", "jax"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,6 +136,10 @@ class Config:
         only), "grid" (own sorted cell grid in JAX) or "jax_md" (the reference); see
         `neighbors.resolve_backend`.
       neighbor_capacity_multiplier: slack of the neighbour list over what allocation measured.
+      pair_backend: how the density-constraint iterations run: "auto" (the default: `native`
+        on CPU where it was built, else `jax`), "native" (all iterations in one compiled C++
+        call through jax.ffi, CPU only; derivatives are the pure-JAX passes') or "jax"; see
+        `solver.resolve_pair_backend`.
       dtype: "float32" or "float64", used for every floating-point array.
       substeps: each step is `substeps` full PBF steps of dt/substeps (1: off). Against
         tunnelling through thin static walls; see experiments/stability.py.
@@ -157,6 +162,7 @@ class Config:
     unilateral: bool = True
     neighbor_backend: NeighborBackend = "auto"
     neighbor_capacity_multiplier: float = 1.25
+    pair_backend: PairBackend = "auto"
     dtype: str = "float32"
     substeps: int = 1
     max_speed: float = 0.0

@@ -127,8 +127,9 @@ def test_switched_off_terms_are_not_in_the_compiled_step():
     x, v, static = random_state(2, n=40, n_static=0)
     state = State(jnp.asarray(x), jnp.asarray(v), jnp.full(40, 0.1), jnp.asarray(static))
     params = default_params(2, "float64", vorticity=0.1)
+    # The pure-JAX passes; the native ones get the same switches as attributes (test_native_solver).
     base = dict(dim=2, iterations=2, kernel_radius=H, spacing=SPACING, domain_min=(0.0, 0.0),
-                domain_max=(0.5, 0.5), dtype="float64")
+                domain_max=(0.5, 0.5), dtype="float64", pair_backend="jax")
     counts = {}
     for name, flags in {
         "all": dict(scorr=True, vorticity=True, xsph=True),

@@ -1,4 +1,5 @@
-"""The compiled neighbour search (neighbors.cc), called through `jax.ffi` on CPU.
+"""jpbf's compiled kernels, called through `jax.ffi` on CPU: the neighbour search
+(neighbors.cc) and the density-constraint iterations (density.cc).
 
 The shared library is built at install time (setup.py). Loading it is lazy and never
 raises: `available()` says whether it loaded, `unavailable_reason()` says why not.
@@ -13,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 TARGET = "jpbf_neighbors"
-_LIBRARY_GLOB = "_jpbf_neighbors*.so"
+DENSITY_TARGET = "jpbf_density_solve"
+_LIBRARY_GLOB = "_jpbf_native*.so"
 
 
 def library_path() -> Path | None:
@@ -27,15 +29,17 @@ def _load() -> str | None:
     """Load and register the FFI target once; the reason it failed, or None."""
     path = library_path()
     if path is None:
-        return ("jpbf's compiled neighbour search was not built (no C++ compiler or jaxlib "
+        return ("jpbf's compiled kernels were not built (no C++ compiler or jaxlib "
                 "headers at install time?); reinstall with `pip install -e .`")
     try:
         import jax
 
         library = ctypes.cdll.LoadLibrary(str(path))
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.JpbfNeighbors), platform="cpu")
+        jax.ffi.register_ffi_target(DENSITY_TARGET, jax.ffi.pycapsule(library.JpbfDensitySolve),
+                                    platform="cpu")
     except (OSError, AttributeError, RuntimeError, ValueError) as error:
-        return f"jpbf's compiled neighbour search at {path} could not be loaded: {error}"
+        return f"jpbf's compiled kernels at {path} could not be loaded: {error}"
     return None
 
 
@@ -73,3 +77,23 @@ def search(position, capacity: int, lo, cell_size, counts, h2: float):
         counts=np.asarray(counts, np.int64),
         h2=np.float64(h2),
     )
+
+
+def density_solve(position, idx, mass, dynamic, params, *, iterations: int, h: float, lo, hi,
+                  unilateral: bool, scorr: bool):
+    """`iterations` PBF density passes on `position` [..., N, dim] (see density.cc).
+
+    `params` is [..., 5]: (ρ0, ε, s_corr k, s_corr n, s_corr Δq/h) in the positions' dtype;
+    `dynamic` is int8. Leading dimensions are a batch, as in `search`. No derivative rule:
+    solver.py gives it one.
+    """
+    import jax
+
+    reason = _load()
+    if reason is not None:
+        raise RuntimeError(reason)
+    call = jax.ffi.ffi_call(DENSITY_TARGET, jax.ShapeDtypeStruct(position.shape, position.dtype),
+                            vmap_method="broadcast_all")
+    return call(position, idx, mass, dynamic, params, iterations=np.int64(iterations),
+                h=np.float64(h), lo=np.asarray(lo, np.float64), hi=np.asarray(hi, np.float64),
+                unilateral=bool(unilateral), scorr=bool(scorr))

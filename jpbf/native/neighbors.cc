@@ -19,6 +19,7 @@
 #include <thread>
 #include <vector>
 
+#include "threads.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -39,18 +40,6 @@ inline int64_t CellCoordinate(double x, double lo, double size, int64_t count) {
   if (!(c >= 0.0)) return 0;
   if (c > static_cast<double>(count - 1)) return count - 1;
   return static_cast<int64_t>(c);
-}
-
-int WorkerCount(int64_t n) {
-  static const int configured = [] {
-    const char* env = std::getenv("JPBF_NATIVE_THREADS");
-    int value = env ? std::atoi(env) : 0;
-    if (value <= 0) value = static_cast<int>(std::thread::hardware_concurrency());
-    return std::max(1, value);
-  }();
-  // Below a few thousand particles a thread costs more than it saves.
-  int64_t useful = std::max<int64_t>(1, n / 2048);
-  return static_cast<int>(std::min<int64_t>(configured, useful));
 }
 
 template <typename T, int DIM>
@@ -133,18 +122,9 @@ int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int3
     *most = local_most;
   };
 
-  const int workers = WorkerCount(n);
+  const int workers = jpbf::WorkerCount(n);
   std::vector<int32_t> most(workers, 0);
-  if (workers == 1) {
-    search(0, n, &most[0]);
-  } else {
-    std::vector<std::thread> threads;
-    for (int w = 1; w < workers; ++w) {
-      threads.emplace_back(search, n * w / workers, n * (w + 1) / workers, &most[w]);
-    }
-    search(0, n / workers, &most[0]);
-    for (auto& t : threads) t.join();
-  }
+  jpbf::RunWorkers(workers, n, [&](int w, int64_t first, int64_t last) { search(first, last, &most[w]); });
   return *std::max_element(most.begin(), most.end());
 }
 

@@ -1,0 +1,298 @@
+// The PBF density-constraint iterations (jpbf.solver.solve_density) in one compiled call.
+//
+// In:  position [B..., N, dim] (f32 or f64), idx [B..., N, K] int32 (padded with N),
+//      mass [B..., N], dynamic [B..., N] int8, params [B..., 5] = (ρ0, ε, s_corr k, n, Δq/h);
+//      attributes: iterations, h, lo, hi (dim doubles), unilateral, scorr.
+// Out: position [B..., N, dim] after `iterations` Jacobi passes, each
+//      λ_i = −C_i / (Σ_k |∇_k C_i|² + ε), then Δp_i = (1/ρ0) Σ_j (m_j λ_i + m_i λ_j + m_j s_corr) ∇W_ij,
+//      then the box projection. Same formulas, in the same precision, as solver.py: the
+//      pure-JAX path is the reference and supplies the derivatives (solver.py's custom_jvp).
+//
+// One pass is two phases over the particles (λ needs every density, Δp every λ), each split
+// over the worker threads with a barrier between. The λ phase stores each pair's geometry
+// for the Δp phase (positions do not change in between).
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#include "threads.h"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr double kPi = 3.14159265358979323846;
+constexpr double kCoincident = 1e-6;  // solver._COINCIDENT
+
+struct Options {
+  int64_t iterations;
+  double h;
+  double lo[3], hi[3];
+  bool unilateral;
+  bool scorr;
+};
+
+// solver._coincident_direction, in float32 as there: a unit vector from a hash of the
+// unordered pair, flipped for (j, i) so the push stays antisymmetric.
+template <int DIM>
+inline void CoincidentDirection(int32_t i, int32_t j, float out[DIM]) {
+  const float lo = static_cast<float>(std::min(i, j)), hi = static_cast<float>(std::max(i, j));
+  float u = std::sin(lo * 12.9898f + hi * 78.233f) * 43758.5453f;
+  u = u - std::floor(u);
+  const float sign = i < j ? 1.0f : -1.0f;
+  const float angle = static_cast<float>(2.0 * kPi) * u;
+  if (DIM == 2) {
+    out[0] = sign * std::cos(angle);
+    out[1] = sign * std::sin(angle);
+    return;
+  }
+  float v = std::sin(lo * 39.3468f + hi * 11.1353f) * 23421.6313f;
+  const float z = 2.0f * (v - std::floor(v)) - 1.0f;
+  const float ring = std::sqrt(std::max(1.0f - z * z, 0.0f));
+  out[0] = sign * ring * std::cos(angle);
+  out[1] = sign * ring * std::sin(angle);
+  out[DIM - 1] = sign * z;
+}
+
+template <typename T, int DIM>
+struct Kernel {
+  T h2, poly6, spiky, tiny2, coincident_magnitude;
+
+  explicit Kernel(double h) {
+    const double poly6_c = DIM == 3 ? 315.0 / (64.0 * kPi * std::pow(h, 9)) : 4.0 / (kPi * std::pow(h, 8));
+    const double spiky_c = DIM == 3 ? 45.0 / (kPi * std::pow(h, 6)) : 30.0 / (kPi * std::pow(h, 5));
+    const double tiny = kCoincident * h;
+    h2 = static_cast<T>(h * h);
+    poly6 = static_cast<T>(poly6_c);
+    spiky = static_cast<T>(spiky_c);
+    tiny2 = static_cast<T>(tiny * tiny);
+    coincident_magnitude = static_cast<T>(-spiky_c * h * h);
+    h_ = static_cast<T>(h);
+  }
+
+  // poly6 W(x_ij) and spiky ∇W(x_ij) (solver.pair_geometry).
+  inline T Pair(const T* xi, const T* xj, int32_t i, int32_t j, T grad[DIM]) const {
+    T dx[DIM];
+    T r2 = 0;
+    for (int d = 0; d < DIM; ++d) {
+      dx[d] = xi[d] - xj[d];
+      r2 += dx[d] * dx[d];
+    }
+    const T support = std::max(h2 - r2, T(0));
+    const T w = poly6 * support * support * support;
+    if (r2 > tiny2) {
+      const T r = std::sqrt(r2);
+      const T reach = std::max(h_ - r, T(0));
+      const T scale = -spiky * reach * reach / r;
+      for (int d = 0; d < DIM; ++d) grad[d] = scale * dx[d];
+    } else {
+      float direction[DIM];
+      CoincidentDirection<DIM>(i, j, direction);
+      const float magnitude = static_cast<float>(coincident_magnitude);
+      for (int d = 0; d < DIM; ++d) grad[d] = static_cast<T>(magnitude * direction[d]);
+    }
+    return w;
+  }
+
+ private:
+  T h_;
+};
+
+template <typename T, int DIM>
+void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dynamic,
+              const T* params, int64_t n, int64_t k, const Options& options, T* x_out) {
+  const Kernel<T, DIM> kernel(options.h);
+  const T rho0 = params[0], epsilon = params[1], scorr_k = params[2], scorr_n = params[3];
+  const T inv_rho0 = T(1) / rho0;
+  const T h = static_cast<T>(options.h);
+  const T dq2 = (params[4] * h) * (params[4] * h);
+  const T dq_support = std::max(kernel.h2 - dq2, T(0));
+  const T w_dq = kernel.poly6 * dq_support * dq_support * dq_support;
+  const T self_w = kernel.poly6 * kernel.h2 * kernel.h2 * kernel.h2;
+  const T scorr_scale = -scorr_k * h * h;
+  T lo[DIM], hi[DIM];
+  for (int d = 0; d < DIM; ++d) {
+    lo[d] = static_cast<T>(options.lo[d]);
+    hi[d] = static_cast<T>(options.hi[d]);
+  }
+
+  // Per-pair geometry of the current pass, written by the λ phase and read back in the same
+  // order by the Δp phase (positions do not change in between): ∇W_ij and m_j s_corr,ij,
+  // packed (padding takes no room), so that at 50k particles it stays in the L3 cache.
+  // Kept per thread across calls, so that a step does not page in fresh memory.
+  constexpr int kSlot = DIM + 1;
+  thread_local std::vector<T> slot_buffer;
+  thread_local std::vector<T> scratch;
+  thread_local std::vector<T> lam_buffer;
+  if (slot_buffer.size() < static_cast<size_t>(n * k * kSlot)) slot_buffer.resize(n * k * kSlot);
+  if (scratch.size() < static_cast<size_t>(n * DIM)) scratch.resize(n * DIM);
+  if (lam_buffer.size() < static_cast<size_t>(n)) lam_buffer.resize(n);
+  T* slots = slot_buffer.data();
+  T* lam = lam_buffer.data();
+  // Ping-pong between x_out and scratch so that the last pass writes x_out.
+  T* current = options.iterations % 2 ? scratch.data() : x_out;
+  T* next = options.iterations % 2 ? x_out : scratch.data();
+  std::memcpy(current, x_in, sizeof(T) * n * DIM);
+  if (options.iterations == 0) return;
+  // s_corr's (W/W(Δq))^n by multiplication when n is a small whole number (n = 4 is the
+  // paper's): exp and log per pair cost more than the rest of the pair.
+  const int whole_n = (scorr_n == std::round(scorr_n) && scorr_n >= 1 && scorr_n <= 16)
+                          ? static_cast<int>(scorr_n) : 0;
+  auto tensile_power = [&](T ratio) {
+    if (whole_n == 0) return std::exp(scorr_n * std::log(ratio));
+    T power = ratio;
+    for (int e = 1; e < whole_n; ++e) power *= ratio;
+    return power;
+  };
+
+  const int workers = jpbf::WorkerCount(n);
+  jpbf::Barrier barrier(workers);
+  jpbf::RunWorkers(workers, n, [&](int, int64_t first, int64_t last) {
+    T* cur = current;
+    T* nxt = next;
+    T* const my_slots = slots + first * k * kSlot;  // this worker's rows, packed from here
+    for (int64_t pass = 0; pass < options.iterations; ++pass) {
+      // λ_i from ρ_i and the constraint gradients.
+      T* slot = my_slots;
+      for (int64_t i = first; i < last; ++i) {
+        if (!dynamic[i]) {
+          lam[i] = 0;
+          continue;
+        }
+        const T* xi = cur + i * DIM;
+        const int32_t* row = idx + i * k;
+        T rho = mass[i] * self_w;
+        T grad_i[DIM] = {};
+        T norm_sq_j = 0;
+        for (int64_t s = 0; s < k; ++s) {
+          const int32_t j = row[s];
+          if (j >= n) continue;  // padding
+          T* g = slot;
+          slot += kSlot;
+          const T w = kernel.Pair(xi, cur + int64_t{j} * DIM, static_cast<int32_t>(i), j, g);
+          const T volume = mass[j] * inv_rho0;
+          rho += mass[j] * w;
+          T g2 = 0;
+          for (int d = 0; d < DIM; ++d) {
+            grad_i[d] += volume * g[d];
+            g2 += g[d] * g[d];
+          }
+          if (dynamic[j]) norm_sq_j += volume * volume * g2;
+          if (options.scorr) {
+            g[DIM] = w > 0 ? mass[j] * (scorr_scale * tensile_power(w / w_dq)) : T(0);
+          }
+        }
+        T denominator = norm_sq_j;
+        for (int d = 0; d < DIM; ++d) denominator += grad_i[d] * grad_i[d];
+        denominator += epsilon;
+        T constraint = rho * inv_rho0 - T(1);
+        if (options.unilateral) constraint = std::max(constraint, T(0));
+        lam[i] = denominator > 0 ? -constraint / denominator : T(0);
+      }
+      barrier.Wait();
+      // Δp_i = (1/ρ0) Σ_j (m_j λ_i + m_i λ_j + m_j s_corr) ∇W_ij, then the box.
+      const T* stored = my_slots;
+      for (int64_t i = first; i < last; ++i) {
+        const T* xi = cur + i * DIM;
+        T* out = nxt + i * DIM;
+        if (!dynamic[i]) {
+          for (int d = 0; d < DIM; ++d) out[d] = std::min(std::max(xi[d], lo[d]), hi[d]);
+          continue;
+        }
+        const int32_t* row = idx + i * k;
+        const T lam_i = lam[i], mass_i = mass[i];
+        T delta[DIM] = {};
+        for (int64_t s = 0; s < k; ++s) {
+          const int32_t j = row[s];
+          if (j >= n) continue;
+          const T* g = stored;
+          stored += kSlot;
+          T coefficient = mass[j] * lam_i + mass_i * lam[j];
+          if (options.scorr) coefficient += g[DIM];
+          coefficient *= inv_rho0;
+          for (int d = 0; d < DIM; ++d) delta[d] += coefficient * g[d];
+        }
+        for (int d = 0; d < DIM; ++d) out[d] = std::min(std::max(xi[d] + delta[d], lo[d]), hi[d]);
+      }
+      barrier.Wait();
+      std::swap(cur, nxt);
+    }
+  });
+}
+
+template <typename T>
+ffi::Error SolveBatch(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass,
+                      ffi::AnyBuffer dynamic, ffi::AnyBuffer params, int64_t batch, int64_t n,
+                      int64_t dim, int64_t k, const Options& options, T* out) {
+  if (mass.element_type() != position.element_type() ||
+      params.element_type() != position.element_type()) {
+    return ffi::Error::InvalidArgument("mass and params must have the positions' dtype");
+  }
+  auto one = dim == 2 ? SolveOne<T, 2> : SolveOne<T, 3>;
+  const T* x = position.typed_data<T>();
+  const int32_t* nbr = idx.typed_data<int32_t>();
+  const T* m = mass.typed_data<T>();
+  const int8_t* dyn = dynamic.typed_data<int8_t>();
+  const T* p = params.typed_data<T>();
+  for (int64_t b = 0; b < batch; ++b) {
+    one(x + b * n * dim, nbr + b * n * k, m + b * n, dyn + b * n, p + b * 5, n, k, options,
+        out + b * n * dim);
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass,
+                            ffi::AnyBuffer dynamic, ffi::AnyBuffer params, int64_t iterations,
+                            double h, ffi::Span<const double> lo, ffi::Span<const double> hi,
+                            bool unilateral, bool scorr, ffi::Result<ffi::AnyBuffer> out) {
+  auto dims = position.dimensions();
+  if (dims.size() < 2) return ffi::Error::InvalidArgument("positions must be [..., N, dim]");
+  const int64_t dim = dims.back();
+  const int64_t n = dims[dims.size() - 2];
+  if ((dim != 2 && dim != 3) || lo.size() != static_cast<size_t>(dim) ||
+      hi.size() != static_cast<size_t>(dim)) {
+    return ffi::Error::InvalidArgument("dim must be 2 or 3, with one box bound per axis");
+  }
+  if (idx.element_type() != ffi::S32 || dynamic.element_type() != ffi::S8) {
+    return ffi::Error::InvalidArgument("idx must be int32 and dynamic int8");
+  }
+  const int64_t k = idx.dimensions().back();
+  const int64_t batch = n > 0 ? position.element_count() / (n * dim) : 0;
+  if (n == 0 || batch == 0) return ffi::Error::Success();
+  Options options{iterations, h, {0, 0, 0}, {0, 0, 0}, unilateral, scorr};
+  for (int64_t d = 0; d < dim; ++d) {
+    options.lo[d] = lo[d];
+    options.hi[d] = hi[d];
+  }
+  switch (position.element_type()) {
+    case ffi::F32:
+      return SolveBatch<float>(position, idx, mass, dynamic, params, batch, n, dim, k, options,
+                               out->typed_data<float>());
+    case ffi::F64:
+      return SolveBatch<double>(position, idx, mass, dynamic, params, batch, n, dim, k, options,
+                                out->typed_data<double>());
+    default:
+      return ffi::Error::InvalidArgument("positions must be float32 or float64");
+  }
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolve, DensitySolveImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // position
+                                  .Arg<ffi::AnyBuffer>()  // idx
+                                  .Arg<ffi::AnyBuffer>()  // mass
+                                  .Arg<ffi::AnyBuffer>()  // dynamic
+                                  .Arg<ffi::AnyBuffer>()  // params
+                                  .Attr<int64_t>("iterations")
+                                  .Attr<double>("h")
+                                  .Attr<ffi::Span<const double>>("lo")
+                                  .Attr<ffi::Span<const double>>("hi")
+                                  .Attr<bool>("unilateral")
+                                  .Attr<bool>("scorr")
+                                  .Ret<ffi::AnyBuffer>());

@@ -1,0 +1,174 @@
+"""The compiled density-constraint iterations (`pair_backend = "native"`, density.cc) against
+the NumPy brute-force reference and the pure-JAX passes: values, derivatives (reverse, forward,
+finite differences), vmap, static particles, coincident pairs and switched-off terms."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jpbf import native, solver
+from jpbf import neighbors as nbr
+from jpbf.state import Config, State, default_params
+
+from conftest import random_state
+import reference
+
+pytestmark = pytest.mark.skipif(not native.available(), reason=str(native.unavailable_reason()))
+
+SPACING = 0.02
+H = 2 * SPACING
+
+
+def _problem(dim, dtype="float64", iterations=3, seed=0, **flags):
+    """A jittered, 10 % over-dense block with static particles (as test_solver's)."""
+    x, v, static = random_state(dim, n=90 if dim == 3 else 70, spacing=SPACING, seed=seed)
+    config = Config(dim=dim, iterations=iterations, kernel_radius=H, spacing=SPACING,
+                    domain_min=(0.0,) * dim, domain_max=(0.5,) * dim, dtype=dtype,
+                    has_static=True, neighbor_backend="native", **flags)
+    lattice_mass = 1000.0 / config.lattice.kernel_sum
+    mass = np.where(static, 1.3, 1.1) * lattice_mass
+    params = default_params(dim, dtype, scorr_k=0.05)
+    state = State(jnp.asarray(x, dtype), jnp.asarray(v, dtype), jnp.asarray(mass, dtype),
+                  jnp.asarray(static))
+    idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
+    return config, params, state, idx
+
+
+def _passes(config, backend):
+    config = dataclasses.replace(config, pair_backend=backend)
+    return jax.jit(lambda params, x, state, idx: solver.solve_density(x, idx, state, params, config))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("unilateral", [True, False])
+def test_one_native_pass_equals_numpy_brute_force(dim, unilateral):
+    config, params, state, idx = _problem(dim, iterations=1, unilateral=unilateral)
+    x, m, static = (np.asarray(a) for a in (state.position, state.mass, state.static))
+    eps = float(params.relaxation) * config.lattice.gradient_norm
+    _, _, ref_dp = reference.iteration(x, m, static, H, dim, 1000.0, eps, float(params.scorr_k),
+                                       4.0, 0.2, unilateral)
+    moved = np.asarray(_passes(config, "native")(params, state.position, state, idx))
+    np.testing.assert_allclose(moved - x, ref_dp, rtol=1e-9, atol=1e-14)
+    assert np.max(np.abs(ref_dp)) > 1e-4  # not a vacuous match
+    assert np.array_equal(moved[static], x[static])  # static particles never move
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("flags", [dict(), dict(scorr=False), dict(unilateral=False)])
+def test_native_passes_equal_pure_jax_in_float64(dim, flags):
+    config, params, state, idx = _problem(dim, **flags)
+    # A non-whole s_corr exponent takes the exp/log branch; 4 the multiplication one.
+    for scorr_n in (4.0, 3.3):
+        p = params.replace(scorr_n=scorr_n)
+        native_x = _passes(config, "native")(p, state.position, state, idx)
+        jax_x = _passes(config, "jax")(p, state.position, state, idx)
+        np.testing.assert_allclose(native_x, jax_x, rtol=0, atol=1e-14)
+        assert float(jnp.max(jnp.abs(jax_x - state.position))) > 1e-4
+
+
+def test_native_passes_match_pure_jax_in_float32_and_without_static():
+    config, params, state, idx = _problem(3, dtype="float32", iterations=4)
+    config = dataclasses.replace(config, has_static=False)
+    fluid = dataclasses.replace(state, static=jnp.zeros_like(state.static))
+    native_x = _passes(config, "native")(params, fluid.position, fluid, idx)
+    jax_x = _passes(config, "jax")(params, fluid.position, fluid, idx)
+    assert native_x.dtype == jnp.float32
+    move = float(jnp.max(jnp.abs(jax_x - fluid.position)))
+    assert move > 1e-4
+    # float32 sums in a different order: agreement to a few ulps of the positions.
+    np.testing.assert_allclose(native_x, jax_x, rtol=0, atol=2e-6)
+
+
+def test_native_passes_separate_coincident_particles_and_keep_momentum():
+    config = Config(dim=3, iterations=4, kernel_radius=H, spacing=SPACING,
+                    domain_min=(0.0,) * 3, domain_max=(0.5,) * 3, dtype="float64",
+                    pair_backend="native")
+    x = jnp.asarray([[0.2, 0.2, 0.2]] * 3 + [[0.21, 0.2, 0.2]])
+    mass = jnp.full(4, 1000.0 / config.lattice.kernel_sum)
+    state = State(x, jnp.zeros_like(x), mass, jnp.zeros(4, bool))
+    idx = nbr.neighbor_indices(nbr.make_search(config).allocate(x))
+    p = np.asarray(_passes(config, "native")(default_params(3, "float64"), x, state, idx))
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    assert np.all(np.isfinite(p)) and np.min(d[~np.eye(4, dtype=bool)]) > 1e-4
+    np.testing.assert_allclose(p.mean(0), np.asarray(x).mean(0), atol=1e-12)
+    # The pure-JAX passes pick the same pseudo-random directions (float32 hash of the pair).
+    q = np.asarray(_passes(config, "jax")(default_params(3, "float64"), x, state, idx))
+    np.testing.assert_allclose(p, q, atol=1e-6)
+
+
+def _loss(config, backend, state, idx):
+    passes = _passes(config, backend)
+    target = state.position + 0.001
+
+    def loss(params, x0):
+        moved = passes(params, x0, state, idx)
+        return jnp.sum((moved - target) ** 2 * jnp.arange(1, x0.shape[0] + 1)[:, None])
+
+    return loss
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_native_gradients_equal_pure_jax_and_finite_differences(dim):
+    config, params, state, idx = _problem(dim)
+    names = ("relaxation", "scorr_k", "scorr_n", "rest_density")
+    grads = {b: jax.jit(jax.grad(_loss(config, b, state, idx), argnums=(0, 1)))(params, state.position)
+             for b in ("native", "jax")}
+    for name in names:
+        np.testing.assert_allclose(getattr(grads["native"][0], name), getattr(grads["jax"][0], name),
+                                   rtol=1e-9)
+    np.testing.assert_allclose(grads["native"][1], grads["jax"][1], rtol=1e-9, atol=1e-14)
+    # And against central differences of the native values themselves.
+    loss = jax.jit(_loss(config, "native", state, idx))
+    for name in names:
+        value = float(getattr(params, name))
+        step = 1e-6 * abs(value)
+        up, down = (loss(params.replace(**{name: value + s}), state.position) for s in (step, -step))
+        fd = (float(up) - float(down)) / (2 * step)
+        analytic = float(getattr(grads["native"][0], name))
+        assert abs(analytic) > 0
+        np.testing.assert_allclose(analytic, fd, rtol=1e-5)
+    direction = jnp.asarray(np.random.default_rng(1).normal(size=state.position.shape))
+    direction = jnp.where(state.static[:, None], 0.0, direction)
+    step = 1e-7
+    fd = (float(loss(params, state.position + step * direction))
+          - float(loss(params, state.position - step * direction))) / (2 * step)
+    np.testing.assert_allclose(float(jnp.sum(grads["native"][1] * direction)), fd, rtol=1e-5)
+
+
+def test_native_forward_mode_and_vmap():
+    config, params, state, idx = _problem(2)
+    loss = _loss(config, "native", state, idx)
+    reverse = jax.grad(loss)(params, state.position)
+    forward = jax.jacfwd(loss)(params, state.position)
+    for name in ("relaxation", "scorr_k", "rest_density"):
+        np.testing.assert_allclose(getattr(forward, name), getattr(reverse, name), rtol=1e-9)
+    # vmap over parameters (the batch reaches the library as a leading dimension).
+    values = jnp.asarray([0.02, 0.1, 0.5])
+    passes = _passes(config, "native")
+    batched = jax.vmap(lambda r: passes(params.replace(relaxation=r), state.position, state, idx))(values)
+    for member, r in zip(batched, values):
+        np.testing.assert_allclose(member, passes(params.replace(relaxation=r), state.position, state, idx),
+                                   rtol=0, atol=0)
+    assert float(jnp.max(jnp.abs(batched[0] - batched[2]))) > 1e-5
+
+
+def test_switched_off_terms_reach_the_native_call_as_attributes():
+    config, params, state, idx = _problem(2)
+    for flags in (dict(scorr=True, unilateral=True), dict(scorr=False, unilateral=False)):
+        c = dataclasses.replace(config, pair_backend="native", **flags)
+        text = jax.jit(lambda p: solver.solve_density(state.position, idx, state, p, c)).lower(params).as_text()
+        assert native.DENSITY_TARGET in text
+        for key, value in flags.items():
+            assert f"{key} = {str(value).lower()}" in text
+
+
+def test_pair_backend_names():
+    assert solver.resolve_pair_backend("auto", "cpu") == "native"
+    assert solver.resolve_pair_backend("auto", "gpu") == "jax"
+    with pytest.raises(ValueError, match="CPU only"):
+        solver.resolve_pair_backend("native", "gpu")
+    with pytest.raises(ValueError, match="unknown pair backend"):
+        solver.resolve_pair_backend("fortran", "cpu")

@@ -81,7 +81,7 @@ class OptionalBuildExt(build_ext):
 include = ffi_include_dir()
 native = Extension(
     "jpbf.native._jpbf_native",
-    sources=["jpbf/native/neighbors.cc", "jpbf/native/density.cc"],
+    sources=["jpbf/native/neighbors.cc", "jpbf/native/pairs.cc"],
     depends=["jpbf/native/threads.h"],
     language="c++",
     # -O3 but no -march: the wheel or editable build may run on another CPU.

@@ -1,6 +1,7 @@
-"""Milliseconds per step of issue 7's 3D dam break for each neighbour backend, side by side.
+"""Milliseconds per step of issue 7's 3D dam break for each neighbour and pair backend, side by side.
 
-    python experiments/bench_step.py [--spacings 0.05 0.0294117647] [--backends native grid jax_md]
+    python experiments/bench_step.py [--spacings 0.05 0.0294117647]
+                                     [--backends native:native native:jax grid:jax jax_md:jax]
                                      [--steps 20] [--repeats 3] [--settle 50] [--profile]
 
 The scene (`tank_scene`): tank 3 × 2 × 1 m, a fluid block 1 × 1.25 × 1 m in a corner
@@ -12,9 +13,9 @@ is that run's alone), one after the other: the same compiled `lax.scan` chunk th
 uses (--steps steps, ending with one density diagnostic), one untimed warm-up, best of
 --repeats. Compile time is measured apart.
 
---profile also times, inside the same compiled chunk, the step with the neighbour list frozen
-(no search) and with frozen lists and no constraint iterations, which splits a step into
-search, the 4 constraint iterations, and the rest (prediction, XSPH, bookkeeping).
+--profile also times, inside the same compiled chunk, the step without constraint iterations,
+and without iterations and with the neighbour list frozen (no search), which splits a step
+into the 4 constraint iterations, the search, and the rest (prediction, XSPH, bookkeeping).
 
 Writes results/bench_step.json.
 """
@@ -37,8 +38,9 @@ TANK = (3.0, 2.0, 1.0)
 BLOCK = (1.0, 1.25, 1.0)  # 20 × 25 × 20 = 10 000 particles at spacing 0.05
 
 
-def tank_scene(spacing: float, backend: str = "auto", iterations: int = 4):
-    """Issue 7's dam break at `spacing` (a jpbf Scene)."""
+def tank_scene(spacing: float, backend: str = "auto", iterations: int = 4, pairs: str = "auto"):
+    """Issue 7's dam break at `spacing` (a jpbf Scene); `backend` names the neighbour backend,
+    `pairs` the pair backend of the constraint iterations and XSPH."""
     import jpbf
 
     return jpbf.validate({
@@ -46,7 +48,8 @@ def tank_scene(spacing: float, backend: str = "auto", iterations: int = 4):
         "domain": {"min": [0.0, 0.0, 0.0], "max": list(TANK)},
         "particles": {"spacing": spacing},
         "fluid": [{"name": "block", "min": [0.0, 0.0, 0.0], "max": list(BLOCK)}],
-        "solver": {"dt": 0.005, "iterations": iterations, "neighbor_backend": backend},
+        "solver": {"dt": 0.005, "iterations": iterations, "neighbor_backend": backend,
+                   "pair_backend": pairs},
         "physics": {"viscosity": 0.01},
     })
 
@@ -116,15 +119,24 @@ def _time_chunk(sim, params, state, neighbors, steps, repeats):
     return compile_s, min(per_step), per_step, out, neighbors
 
 
-def one(spacing: float, steps: int, repeats: int, backend: str, state_path: Path, profile: bool) -> dict:
+def _split(combination: str):
+    """"native:jax" → ("native", "jax"); a bare neighbour backend keeps the default pairs."""
+    neighbors, _, pairs = combination.partition(":")
+    return neighbors, pairs or "auto"
+
+
+def one(spacing: float, steps: int, repeats: int, combination: str, state_path: Path,
+        profile: bool) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     import jpbf
     from jpbf import neighbors as nbr
+    from jpbf import solver
 
-    built = jpbf.build(tank_scene(spacing, backend), dtype="float32")
+    backend, pairs = _split(combination)
+    built = jpbf.build(tank_scene(spacing, backend, pairs=pairs), dtype="float32")
     saved = np.load(state_path)
     state = dataclasses.replace(built.state, position=jnp.asarray(saved["position"]),
                                 velocity=jnp.asarray(saved["velocity"]))
@@ -136,6 +148,7 @@ def one(spacing: float, steps: int, repeats: int, backend: str, state_path: Path
     row = {
         "particles": int(state.n_particles),
         "backend_neighbors": nbr.resolve_backend(backend),
+        "backend_pairs": solver.resolve_pair_backend(pairs),
         "spacing": spacing,
         "steps_per_chunk": steps,
         "ms_per_step": best,
@@ -149,13 +162,14 @@ def one(spacing: float, steps: int, repeats: int, backend: str, state_path: Path
         "backend": jax.default_backend(),
     }
     if profile:
-        frozen = jpbf.Simulator(built.config)
-        frozen.search = FrozenSearch(frozen.search)
-        _, row["ms_no_search"], _, _, _ = _time_chunk(frozen, params, state, neighbors, steps, repeats)
+        # Drop the iterations first (search and the rest remain), then also freeze the list
+        # (only the rest remains). Freezing with the iterations on would time passes over a
+        # stale list, which the full step never does.
         bare_config = dataclasses.replace(built.config, iterations=0)
         bare = jpbf.Simulator(bare_config)
+        _, row["ms_no_iterations"], _, _, _ = _time_chunk(bare, params, state, neighbors, steps, repeats)
         bare.search = FrozenSearch(bare.search)
-        _, row["ms_no_search_no_iterations"], _, _, _ = _time_chunk(bare, params, state, neighbors,
+        _, row["ms_no_iterations_no_search"], _, _, _ = _time_chunk(bare, params, state, neighbors,
                                                                     steps, repeats)
     return row
 
@@ -173,12 +187,13 @@ def _run_one(args, spacing, steps, backend, state_path):
 
 
 def print_rows(rows):
-    print(f"{'particles':>9} {'neighbours':>10} {'ms/step':>8} {'compile s':>9} {'K':>4} "
-          f"{'peak MiB':>8} {'err mean':>8} {'err max':>8} {'no search':>9} {'no iter':>8}")
+    print(f"{'particles':>9} {'neighbours':>10} {'pairs':>6} {'ms/step':>8} {'compile s':>9} {'K':>4} "
+          f"{'peak MiB':>8} {'err mean':>8} {'err max':>8} {'no iter':>8} {'no iter, no search':>18}")
     for r in rows:
-        extra = (f" {r['ms_no_search']:9.1f} {r['ms_no_search_no_iterations']:8.1f}"
-                 if "ms_no_search" in r else "")
-        print(f"{r['particles']:9d} {r['backend_neighbors']:>10} {r['ms_per_step']:8.1f} "
+        extra = (f" {r['ms_no_iterations']:8.1f} {r['ms_no_iterations_no_search']:18.1f}"
+                 if "ms_no_iterations" in r else "")
+        print(f"{r['particles']:9d} {r['backend_neighbors']:>10} {r.get('backend_pairs', 'jax'):>6} "
+              f"{r['ms_per_step']:8.1f} "
               f"{r['compile_s']:9.1f} {r['neighbor_capacity']:4d} {r['peak_rss_mib']:8.0f} "
               f"{r['density_error_mean']:8.4f} {r['density_error_max']:8.4f}{extra}")
 
@@ -190,7 +205,9 @@ def main():
                         "(scaled down as 1/N above)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--settle", type=int, default=50, help="untimed steps before timing")
-    parser.add_argument("--backends", nargs="+", default=["native", "grid", "jax_md"])
+    parser.add_argument("--backends", nargs="+", default=["native:native", "native:jax", "grid:jax",
+                                                         "jax_md:jax"],
+                        help="neighbour backend[:pair backend] combinations, side by side")
     parser.add_argument("--profile", action="store_true", help="also time without search/iterations")
     parser.add_argument("--one", type=float, help=argparse.SUPPRESS)
     parser.add_argument("--state", help=argparse.SUPPRESS)

@@ -246,13 +246,26 @@ class GridSearch:
         )
 
 
-def _cell_grid(config: Config):
-    """Cell counts and sizes covering the domain, cells at least h wide."""
+def _cell_grid(config: Config, per_radius: int = 1):
+    """Cell counts and sizes covering the domain, cells at least h/per_radius wide."""
     extent = np.asarray(config.domain_max, float) - np.asarray(config.domain_min, float)
-    # Cells a hair wider than h, so float rounding of a cell index can never put a pair
-    # closer than h two cells apart.
-    counts = np.maximum(np.floor(extent / (config.kernel_radius * (1 + 1e-4))).astype(int), 1)
+    # Cells a hair wider than h (per_radius 1), so float rounding of a cell index can never
+    # put a pair closer than h two cells apart.
+    width = config.kernel_radius / per_radius * (1 + 1e-4)
+    counts = np.maximum(np.floor(extent / width).astype(int), 1)
     return counts, extent / counts
+
+
+# Cells of the native search, per kernel radius. It works with any cell size (each particle
+# reads the cells its reach touches); h/2 reads about half the candidates of h but as 25
+# shorter runs instead of 9, and measured no faster (10k and 48.5k, 20 searches in one
+# scan, best of 5, twice each), so cells of h, 8× fewer of them. (At most 3 per radius: the
+# library has room for 64 rows of cells per particle.)
+_NATIVE_CELLS_PER_RADIUS = 1
+
+
+def _native_cell_grid(config: Config):
+    return _cell_grid(config, _NATIVE_CELLS_PER_RADIUS)
 
 
 @functools.partial(
@@ -291,7 +304,7 @@ class NativeSearch:
     config: Config
 
     def _search(self, position, slots: int):
-        counts, size = _cell_grid(self.config)
+        counts, size = _native_cell_grid(self.config)
         # Indices carry no gradient, and the FFI call has no derivative rule.
         position = jax.lax.stop_gradient(position)
         return native.search(position, slots, self.config.domain_min, size, counts,

@@ -243,7 +243,7 @@ def predict(state: State, params: Params, config: Config):
 def solve_density(predicted, idx, state: State, params: Params, config: Config):
     """`config.iterations` Jacobi passes of the density constraint on x*.
 
-    On the `native` pair backend the passes run as one compiled call (jpbf/native/density.cc)
+    On the `native` pair backend the passes run as one compiled call (jpbf/native/pairs.cc)
     whose derivatives are those of the pure-JAX passes below (`_native_density_passes`).
     """
     dynamic = state.dynamic if config.has_static else jnp.ones(state.mass.shape, bool)
@@ -318,15 +318,44 @@ def update_velocity(position, predicted, idx, state: State, params: Params, conf
     velocity = _only_dynamic((predicted - position) / params.dt, state, config)
     if not (config.vorticity or config.xsph):
         return velocity
-    geometry = pair_geometry(predicted, idx, config)
+    native_xsph = config.xsph and resolve_pair_backend(config.pair_backend) == "native"
+    geometry = None
+    if config.vorticity or not native_xsph:
+        geometry = pair_geometry(predicted, idx, config)
     change = jnp.zeros_like(velocity)
     if config.vorticity:
         acceleration = vorticity_confinement(geometry, velocity, state.mass, params, config)
         change = change + params.dt * acceleration
     if config.xsph:
         dynamic = state.dynamic if config.has_static else None
-        change = change + xsph_viscosity(geometry, velocity, state.mass, dynamic, params, config)
+        if native_xsph:
+            dynamic = dynamic if dynamic is not None else jnp.ones(state.mass.shape, bool)
+            change = change + _native_xsph(config, predicted, velocity, idx, state.mass, dynamic, params)
+        else:
+            change = change + xsph_viscosity(geometry, velocity, state.mass, dynamic, params, config)
     return velocity + _only_dynamic(change, state, config)
+
+
+def _pure_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
+    geometry = pair_geometry(predicted, idx, config)
+    return xsph_viscosity(geometry, velocity, mass, dynamic if config.has_static else None, params, config)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _native_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
+    from jpbf import native
+
+    coefficients = jnp.stack([params.rest_density, params.viscosity]).astype(velocity.dtype)
+    return native.xsph(predicted, velocity, idx, mass, dynamic.astype(jnp.int8), coefficients,
+                       h=config.kernel_radius)
+
+
+@_native_xsph.defjvp
+def _native_xsph_jvp(config, primals, tangents):
+    # As for the density passes: compiled value, pure-JAX tangent.
+    value = _native_xsph(config, *primals)
+    _, tangent = jax.jvp(functools.partial(_pure_xsph, config), primals, tangents)
+    return value, tangent
 
 
 def step(params: Params, state: State, neighbors, config: Config, search):

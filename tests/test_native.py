@@ -30,9 +30,11 @@ def _config(dim, backend="native", dtype="float64"):
 def _hard_points(dim, n, seed, dtype):
     """Random points plus ones on the domain's faces, coincident, on cell borders and outside."""
     x = _points(dim, n, seed)
-    counts, size = nbr._cell_grid(_config(dim))
     rng = np.random.default_rng(seed)
-    border = rng.integers(0, counts + 1, (20, dim)) * size - 0.2
+    # On the borders of the native search's cells (about h/2) and of cells of h.
+    border = np.concatenate([rng.integers(0, counts + 1, (20, dim)) * size - 0.2
+                             for counts, size in (nbr._native_cell_grid(_config(dim)),
+                                                  nbr._cell_grid(_config(dim)))])
     outside = rng.uniform(-0.3, 0.4, (20, dim))
     return np.concatenate([x, border, outside]).astype(dtype)
 
@@ -55,6 +57,19 @@ def test_native_equals_brute_force(dim, dtype):
     # K is what the densest particle needs, times the slack.
     most = max(len(s) for s in _brute_force_in(x, H))
     assert nbr.capacity(neighbors) == int(np.ceil(1.25 * most))
+
+
+@pytest.mark.parametrize("per_radius", [2, 3])
+def test_native_equals_brute_force_on_finer_cells(per_radius, monkeypatch):
+    """The library reads the cells each particle's reach touches, whatever their size."""
+    monkeypatch.setattr(nbr, "_NATIVE_CELLS_PER_RADIUS", per_radius)
+    x = _hard_points(3, 500, seed=11, dtype="float32")
+    counts, size = nbr._native_cell_grid(_config(3))
+    assert np.all(size < H / (per_radius - 0.5))
+    border = np.random.default_rng(2).integers(0, counts + 1, (30, 3)) * size - 0.2
+    x = np.concatenate([x, border.astype(np.float32)])
+    neighbors = nbr.make_search(_config(3, dtype="float32")).allocate(jnp.asarray(x))
+    assert _as_sets(nbr.neighbor_indices(neighbors), len(x)) == _brute_force_in(x, H)
 
 
 def test_native_grid_and_jax_md_agree_in_float32():
@@ -142,7 +157,11 @@ def test_gradient_through_a_step_equals_the_grid_backend():
             final, _ = sim.step(params, start, neighbors)
             return jnp.sum(final.position[:, 1] ** 2) + jnp.sum(final.velocity ** 2)
 
-        grads.append(jax.jit(jax.grad(loss, argnums=(0, 1)))(built.params, built.state.position))
+        # Compressed by 3 %: on the seeding lattice C = ρ/ρ0 − 1 is 0 up to rounding, where
+        # the unilateral max(C, 0) has its kink, and the rest-density gradient would depend on
+        # the (backend-specific) order of each particle's neighbour sum.
+        start = 0.97 * built.state.position
+        grads.append(jax.jit(jax.grad(loss, argnums=(0, 1)))(built.params, start))
     for native_grad, grid_grad in zip(jax.tree_util.tree_leaves(grads[0]), jax.tree_util.tree_leaves(grads[1])):
         assert np.all(np.isfinite(native_grad))
         np.testing.assert_allclose(native_grad, grid_grad, rtol=1e-9, atol=1e-12)
@@ -160,7 +179,8 @@ def test_gradient_through_a_rollout_equals_the_grid_backend():
         neighbors = sim.allocate(built.state, capacity=built.state.n_particles - 1)
 
         def loss(params, velocity):
-            start = dataclasses.replace(built.state, velocity=velocity)
+            # Compressed by 3 %, off the kink of max(C, 0) (as in the one-step test above).
+            start = dataclasses.replace(built.state, velocity=velocity, position=0.97 * built.state.position)
             final, nbrs = sim.rollout(params, start, neighbors, 4, checkpoint=None)
             return jnp.sum(final.position[:, 1] ** 2) + jnp.sum(final.velocity ** 2), nbrs
 

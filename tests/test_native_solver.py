@@ -1,4 +1,4 @@
-"""The compiled density-constraint iterations (`pair_backend = "native"`, density.cc) against
+"""The compiled density-constraint iterations (`pair_backend = "native"`, pairs.cc) against
 the NumPy brute-force reference and the pure-JAX passes: values, derivatives (reverse, forward,
 finite differences), vmap, static particles, coincident pairs and switched-off terms."""
 
@@ -153,6 +153,39 @@ def test_native_forward_mode_and_vmap():
         np.testing.assert_allclose(member, passes(params.replace(relaxation=r), state.position, state, idx),
                                    rtol=0, atol=0)
     assert float(jnp.max(jnp.abs(batched[0] - batched[2]))) > 1e-5
+
+
+def _velocity(config, backend):
+    config = dataclasses.replace(config, pair_backend=backend)
+
+    def velocity(params, x, state, idx):
+        before = x - params.dt * state.velocity
+        return solver.update_velocity(before, x, idx, state, params, config)
+
+    return jax.jit(velocity)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("vorticity", [False, True])
+def test_native_xsph_equals_pure_jax_with_gradients(dim, vorticity):
+    config, params, state, idx = _problem(dim, vorticity=vorticity, xsph=True)
+    params = params.replace(viscosity=0.05, vorticity=0.3)
+    values = {b: _velocity(config, b)(params, state.position, state, idx) for b in ("native", "jax")}
+    np.testing.assert_allclose(values["native"], values["jax"], rtol=0, atol=1e-13)
+    xsph_off = _velocity(dataclasses.replace(config, xsph=False, vorticity=vorticity), "jax")
+    assert float(jnp.max(jnp.abs(values["jax"] - xsph_off(params, state.position, state, idx)))) > 1e-4
+
+    def loss(backend):
+        fn = _velocity(config, backend)
+        return lambda p, x: jnp.sum(fn(p, x, state, idx) ** 3)
+
+    grads = {b: jax.grad(loss(b), argnums=(0, 1))(params, state.position) for b in ("native", "jax")}
+    np.testing.assert_allclose(grads["native"][0].viscosity, grads["jax"][0].viscosity, rtol=1e-10)
+    np.testing.assert_allclose(grads["native"][1], grads["jax"][1], rtol=1e-9, atol=1e-12)
+    c = float(params.viscosity)
+    fd = (float(loss("native")(params.replace(viscosity=c * (1 + 1e-6)), state.position))
+          - float(loss("native")(params.replace(viscosity=c * (1 - 1e-6)), state.position))) / (2e-6 * c)
+    np.testing.assert_allclose(float(grads["native"][0].viscosity), fd, rtol=1e-6)
 
 
 def test_switched_off_terms_reach_the_native_call_as_attributes():

@@ -1,5 +1,5 @@
 """jpbf's compiled kernels, called through `jax.ffi` on CPU: the neighbour search
-(neighbors.cc) and the density-constraint iterations (density.cc).
+(neighbors.cc), the density-constraint iterations and XSPH (pairs.cc).
 
 The shared library is built at install time (setup.py). Loading it is lazy and never
 raises: `available()` says whether it loaded, `unavailable_reason()` says why not.
@@ -15,6 +15,7 @@ import numpy as np
 
 TARGET = "jpbf_neighbors"
 DENSITY_TARGET = "jpbf_density_solve"
+XSPH_TARGET = "jpbf_xsph"
 _LIBRARY_GLOB = "_jpbf_native*.so"
 
 
@@ -38,6 +39,7 @@ def _load() -> str | None:
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.JpbfNeighbors), platform="cpu")
         jax.ffi.register_ffi_target(DENSITY_TARGET, jax.ffi.pycapsule(library.JpbfDensitySolve),
                                     platform="cpu")
+        jax.ffi.register_ffi_target(XSPH_TARGET, jax.ffi.pycapsule(library.JpbfXsph), platform="cpu")
     except (OSError, AttributeError, RuntimeError, ValueError) as error:
         return f"jpbf's compiled kernels at {path} could not be loaded: {error}"
     return None
@@ -81,7 +83,7 @@ def search(position, capacity: int, lo, cell_size, counts, h2: float):
 
 def density_solve(position, idx, mass, dynamic, params, *, iterations: int, h: float, lo, hi,
                   unilateral: bool, scorr: bool):
-    """`iterations` PBF density passes on `position` [..., N, dim] (see density.cc).
+    """`iterations` PBF density passes on `position` [..., N, dim] (see pairs.cc).
 
     `params` is [..., 5]: (ρ0, ε, s_corr k, s_corr n, s_corr Δq/h) in the positions' dtype;
     `dynamic` is int8. Leading dimensions are a batch, as in `search`. No derivative rule:
@@ -97,3 +99,16 @@ def density_solve(position, idx, mass, dynamic, params, *, iterations: int, h: f
     return call(position, idx, mass, dynamic, params, iterations=np.int64(iterations),
                 h=np.float64(h), lo=np.asarray(lo, np.float64), hi=np.asarray(hi, np.float64),
                 unilateral=bool(unilateral), scorr=bool(scorr))
+
+
+def xsph(position, velocity, idx, mass, dynamic, params, *, h: float):
+    """XSPH velocity change c Σ_j V_j W_ij (v_j − v_i) [..., N, dim] (see pairs.cc);
+    `params` is [..., 2] = (ρ0, c). No derivative rule: solver.py gives it one."""
+    import jax
+
+    reason = _load()
+    if reason is not None:
+        raise RuntimeError(reason)
+    call = jax.ffi.ffi_call(XSPH_TARGET, jax.ShapeDtypeStruct(velocity.shape, velocity.dtype),
+                            vmap_method="broadcast_all")
+    return call(position, velocity, idx, mass, dynamic, params, h=np.float64(h))

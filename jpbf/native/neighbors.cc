@@ -6,10 +6,12 @@
 //      padded with N; max_count [B...] int32, the most neighbours any particle had (a value
 //      above K means rows were truncated: the caller's overflow flag).
 //
-// Particles are counting-sorted into cells (x fastest), so the 3 cells along x next to a
-// particle are one contiguous run of the sorted order: 3^(dim-1) runs per particle. The
-// search runs over the sorted order (neighbouring particles share cache lines) on several
-// threads; the sort itself is one O(N + cells) pass.
+// Particles are counting-sorted into cells (x fastest; any cell size, the caller picks it),
+// so the cells along x that a particle's reach [x - h, x + h] touches are one contiguous run
+// of the sorted order: one run per row of cells in the y-z plane, rows farther than h from
+// the particle dropped (3^(dim-1) runs at cells of h). The search runs over the sorted order
+// (neighbouring particles share cache lines) on several threads; the sort itself is one
+// O(N + cells) pass.
 
 #include <algorithm>
 #include <cmath>
@@ -33,8 +35,8 @@ struct Grid {
   int64_t counts[3];
 };
 
-// Clamped cell coordinate; positions outside the domain (or NaN) land in a border cell,
-// which keeps |cell_i - cell_j| <= 1 for every pair closer than a cell width.
+// Clamped cell coordinate; positions outside the domain (or NaN) land in a border cell.
+// Monotone in x, so the cells of x - h and x + h bracket every neighbour's cell.
 inline int64_t CellCoordinate(double x, double lo, double size, int64_t count) {
   double c = std::floor((x - lo) / size);
   if (!(c >= 0.0)) return 0;
@@ -73,26 +75,43 @@ int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int3
   }
 
   const int32_t pad = static_cast<int32_t>(n);
+  // Candidates lie within `reach` of x_i along every axis: a hair over h, so that float
+  // rounding of a cell index can never drop a pair the distance test would accept.
+  const double reach = std::sqrt(static_cast<double>(h2)) * (1.0 + 1e-3);
   auto search = [&](int64_t first, int64_t last, int32_t* most) {
     int32_t local_most = 0;
     std::vector<int32_t> hits;  // sorted slots of accepted candidates, before truncation to K
+    constexpr int kMaxRows = 64;  // rows of cells: up to 6^(dim-1) at cells down to h/2
+    int64_t runs[kMaxRows][2];
     for (int64_t p = first; p < last; ++p) {
       const int32_t i = order[p];
-      const int64_t linear = cell[i];
-      const int64_t ix = linear % cx;
-      const int64_t iy = (linear / cx) % cy;
-      const int64_t iz = linear / (cx * cy);
       T xi[DIM];
       for (int d = 0; d < DIM; ++d) xi[d] = sorted[d][p];
-      const int64_t x_lo = std::max<int64_t>(ix - 1, 0), x_hi = std::min<int64_t>(ix + 1, cx - 1);
-      int64_t runs[9][2];
+      // Per axis, the cells that [x_i - reach, x_i + reach] touches.
+      int64_t c_lo[3] = {0, 0, 0}, c_hi[3] = {0, 0, 0};
+      for (int d = 0; d < DIM; ++d) {
+        c_lo[d] = CellCoordinate(xi[d] - reach, grid.lo[d], grid.size[d], grid.counts[d]);
+        c_hi[d] = CellCoordinate(xi[d] + reach, grid.lo[d], grid.size[d], grid.counts[d]);
+      }
+      // Rows (y, z) whose cells are farther than reach from x_i in the y-z plane are
+      // skipped (corner rows). Border cells reach to infinity.
+      auto gap = [&](int d, int64_t c) {
+        const double x = xi[d];
+        const double below = grid.lo[d] + c * grid.size[d], above = below + grid.size[d];
+        if (x < below && c > 0) return below - x;
+        if (x > above && c < grid.counts[d] - 1) return x - above;
+        return 0.0;
+      };
       int n_runs = 0;
       int64_t candidates = 0;
-      for (int64_t z = std::max<int64_t>(iz - 1, 0); z <= std::min<int64_t>(iz + 1, cz - 1); ++z) {
-        for (int64_t y = std::max<int64_t>(iy - 1, 0); y <= std::min<int64_t>(iy + 1, cy - 1); ++y) {
+      for (int64_t z = c_lo[2]; z <= c_hi[2]; ++z) {
+        const double gz = DIM > 2 ? gap(2, z) : 0.0;
+        for (int64_t y = c_lo[1]; y <= c_hi[1]; ++y) {
+          const double gy = DIM > 1 ? gap(1, y) : 0.0;
+          if (gy * gy + gz * gz >= reach * reach) continue;
           const int64_t base = (z * cy + y) * cx;
-          runs[n_runs][0] = start[base + x_lo];
-          runs[n_runs][1] = start[base + x_hi + 1];
+          runs[n_runs][0] = start[base + c_lo[0]];
+          runs[n_runs][1] = start[base + c_hi[0] + 1];
           candidates += runs[n_runs][1] - runs[n_runs][0];
           ++n_runs;
         }

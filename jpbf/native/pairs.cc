@@ -1,5 +1,8 @@
-// The PBF density-constraint iterations (jpbf.solver.solve_density) in one compiled call.
+// jpbf's pair passes in compiled code, called from JAX through the XLA FFI (CPU):
+// the PBF density-constraint iterations (solver.solve_density) in one call, and XSPH
+// viscosity (solver.xsph_viscosity).
 //
+// Density iterations:
 // In:  position [B..., N, dim] (f32 or f64), idx [B..., N, K] int32 (padded with N),
 //      mass [B..., N], dynamic [B..., N] int8, params [B..., 5] = (ρ0, ε, s_corr k, n, Δq/h);
 //      attributes: iterations, h, lo, hi (dim doubles), unilateral, scorr.
@@ -280,7 +283,85 @@ ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::An
   }
 }
 
+// XSPH viscosity (solver.xsph_viscosity): c Σ_j V_j W_ij (v_j − v_i) over fluid neighbours j,
+// zero for static i.
+template <typename T, int DIM>
+void XsphOne(const T* x, const T* v, const int32_t* idx, const T* mass, const int8_t* dynamic,
+             const T* params, int64_t n, int64_t k, double h, T* out) {
+  const Kernel<T, DIM> kernel(h);
+  const T rho0 = params[0], viscosity = params[1];
+  jpbf::RunWorkers(jpbf::WorkerCount(n), n, [&](int, int64_t first, int64_t last) {
+    for (int64_t i = first; i < last; ++i) {
+      T sum[DIM] = {};
+      if (dynamic[i]) {
+        const T* xi = x + i * DIM;
+        const T* vi = v + i * DIM;
+        const int32_t* row = idx + i * k;
+        for (int64_t s = 0; s < k; ++s) {
+          const int32_t j = row[s];
+          if (j >= n || !dynamic[j]) continue;
+          const T* xj = x + int64_t{j} * DIM;
+          T r2 = 0;
+          for (int d = 0; d < DIM; ++d) {
+            const T delta = xi[d] - xj[d];
+            r2 += delta * delta;
+          }
+          const T support = std::max(kernel.h2 - r2, T(0));
+          const T weight = mass[j] / rho0 * (kernel.poly6 * support * support * support);
+          for (int d = 0; d < DIM; ++d) sum[d] += weight * (v[int64_t{j} * DIM + d] - vi[d]);
+        }
+      }
+      for (int d = 0; d < DIM; ++d) out[i * DIM + d] = viscosity * sum[d];
+    }
+  });
+}
+
+ffi::Error XsphImpl(ffi::AnyBuffer position, ffi::AnyBuffer velocity, ffi::AnyBuffer idx,
+                    ffi::AnyBuffer mass, ffi::AnyBuffer dynamic, ffi::AnyBuffer params, double h,
+                    ffi::Result<ffi::AnyBuffer> out) {
+  auto dims = position.dimensions();
+  if (dims.size() < 2) return ffi::Error::InvalidArgument("positions must be [..., N, dim]");
+  const int64_t dim = dims.back();
+  const int64_t n = dims[dims.size() - 2];
+  if (dim != 2 && dim != 3) return ffi::Error::InvalidArgument("dim must be 2 or 3");
+  if (idx.element_type() != ffi::S32 || dynamic.element_type() != ffi::S8) {
+    return ffi::Error::InvalidArgument("idx must be int32 and dynamic int8");
+  }
+  const auto type = position.element_type();
+  if (velocity.element_type() != type || mass.element_type() != type ||
+      params.element_type() != type) {
+    return ffi::Error::InvalidArgument("velocity, mass and params must have the positions' dtype");
+  }
+  const int64_t k = idx.dimensions().back();
+  const int64_t batch = n > 0 ? position.element_count() / (n * dim) : 0;
+  auto run = [&](auto zero) -> ffi::Error {
+    using T = decltype(zero);
+    auto one = dim == 2 ? XsphOne<T, 2> : XsphOne<T, 3>;
+    for (int64_t b = 0; b < batch; ++b) {
+      one(position.typed_data<T>() + b * n * dim, velocity.typed_data<T>() + b * n * dim,
+          idx.typed_data<int32_t>() + b * n * k, mass.typed_data<T>() + b * n,
+          dynamic.typed_data<int8_t>() + b * n, params.typed_data<T>() + b * 2, n, k, h,
+          out->typed_data<T>() + b * n * dim);
+    }
+    return ffi::Error::Success();
+  };
+  if (type == ffi::F32) return run(0.0f);
+  if (type == ffi::F64) return run(0.0);
+  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+}
+
 }  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfXsph, XsphImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // position
+                                  .Arg<ffi::AnyBuffer>()  // velocity
+                                  .Arg<ffi::AnyBuffer>()  // idx
+                                  .Arg<ffi::AnyBuffer>()  // mass
+                                  .Arg<ffi::AnyBuffer>()  // dynamic
+                                  .Arg<ffi::AnyBuffer>()  // params (ρ0, c)
+                                  .Attr<double>("h")
+                                  .Ret<ffi::AnyBuffer>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolve, DensitySolveImpl,
                               ffi::Ffi::Bind()

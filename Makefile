@@ -39,7 +39,7 @@ scaling: $(STAMP)
 PEERS_VENV ?= .venv-peers
 $(PEERS_VENV)/.installed:
 	$(PYTHON) -m venv $(PEERS_VENV)
-	$(PEERS_VENV)/bin/python -m pip install --quiet "pysplishsplash==2.19" numpy
+	$(PEERS_VENV)/bin/python -m pip install --quiet "pysplishsplash==2.19" "taichi==1.7.4" numpy
 	touch $@
 
 bench-peers: $(STAMP) $(PEERS_VENV)/.installed

@@ -1,22 +1,31 @@
-"""jpbf against SPlisHSPlasH's PBF on issue 7's dam break, side by side in one run.
+"""jpbf against SPlisHSPlasH's PBF and a Taichi PBF on issue 7's dam break, side by side in one run.
 
-    make bench-peers                      # builds .venv-peers (pysplishsplash 2.19) and runs this
+    make bench-peers                      # builds .venv-peers (pysplishsplash 2.19, taichi 1.7.4) and runs this
     python experiments/bench_peers.py [--spacings 0.05 0.0294117647] [--steps 20] [--repeats 3]
                                       [--settle 50] [--peer-python .venv-peers/bin/python]
+                                      [--peers splishsplash taichi]
 
 Scene: tank 3 × 2 × 1 m, fluid block 1 × 1.25 × 1 m in a corner, particle spacing s (radius
 s/2 in SPlisHSPlasH), kernel support 2s, dt 0.005 fixed (no CFL), 4 constraint iterations,
-XSPH 0.01, float32 (SPlisHSPlasH's wheel is single precision). Both start from the resting
-block, run --settle untimed steps, then --repeats windows of --steps timed steps (jpbf re-runs
-one compiled chunk from the same state; SPlisHSPlasH runs consecutive windows). Reported: the
-best window's ms per step, each program's own mean density error max(ρ/ρ0 − 1, 0) over fluid
-particles at the end, and the ratio jpbf / peer.
+XSPH 0.01, float32 (SPlisHSPlasH's wheel is single precision). All start from the resting
+block, run --settle untimed steps, then --repeats windows of --steps timed steps (jpbf and
+Taichi re-run each window from the same settled state; SPlisHSPlasH runs consecutive windows,
+so its final state is (repeats − 1) × steps later). Reported: the best window's ms per step,
+each program's own mean density error max(ρ/ρ0 − 1, 0) over fluid particles at the end, the
+same by jpbf's estimator on each peer's final positions ("err jpbf est"), the compile time
+where there is one, and the ratio jpbf / peer.
 
-Differences that remain: SPlisHSPlasH samples the tank walls with boundary particles (Akinci
-2012) and uses the cubic spline kernel; jpbf projects onto the box and uses poly6/spiky.
-SPlisHSPlasH needs LD_PRELOAD of the system libGLdispatch.so.0 even headless, and
-OMP_WAIT_POLICY=passive (spinning OpenMP threads otherwise steal the second core). Without
-the peer's venv only jpbf is run.
+SPlisHSPlasH: differences that remain: it samples the tank walls with boundary particles
+(Akinci 2012) and uses the cubic spline kernel; jpbf projects onto the box and uses
+poly6/spiky. SPlisHSPlasH needs LD_PRELOAD of the system libGLdispatch.so.0 even headless,
+and OMP_WAIT_POLICY=passive (spinning OpenMP threads otherwise steal the second core).
+
+Taichi (experiments/peers/taichi_pbf.py): jpbf's formulas, masses, ε and starting positions
+(passed from jpbf's scene build), box clamping, float32, on 2 CPU threads; a uniform grid of
+cells ≥ h with fixed-capacity buckets and neighbour lists rebuilt every step. Its first step
+(kernel compilation, offline cache off) is reported as compile_s.
+
+Without the peers' venv only jpbf is run.
 """
 
 from __future__ import annotations
@@ -121,23 +130,122 @@ def _gl_dispatch() -> str | None:
     return None
 
 
-def run_splishsplash(peer_python: Path, spacing: float, args, positions_path: Path) -> dict | str:
-    """The peer's result, or why it could not run (one line)."""
+def _run_worker(peer_python: Path, name: str, worker_args: list[str], steps: int, args, env: dict) -> dict | str:
+    """Run this file as a worker in the peers' venv: its JSON result, or why not (one line)."""
     if not peer_python.exists():
         return f"no peer venv at {peer_python} (run `make bench-peers`)"
-    env = dict(os.environ, OMP_WAIT_POLICY="passive", JPBF_PEER_OUT=str(positions_path))
-    gl = _gl_dispatch()
-    if gl:
-        env["LD_PRELOAD"] = gl
-    command = [str(peer_python), str(Path(__file__).resolve()), "--peer-worker", repr(spacing), "--settle", str(args.settle),
-               "--steps", str(args.steps_at(spacing)), "--repeats", str(args.repeats)]
-    # In a scratch folder: the peer leaves imgui.ini and .polyscope.ini in its working folder.
+    command = [str(peer_python), str(Path(__file__).resolve()), *worker_args, "--settle", str(args.settle),
+               "--steps", str(steps), "--repeats", str(args.repeats)]
+    # In a scratch folder: SPlisHSPlasH leaves imgui.ini and .polyscope.ini in its working folder.
     with tempfile.TemporaryDirectory() as scratch:
         proc = subprocess.run(command, capture_output=True, text=True, env=env, cwd=scratch)
     if proc.returncode:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
-        return f"SPlisHSPlasH failed (exit {proc.returncode}): {tail[0]}"
+        return f"{name} failed (exit {proc.returncode}): {tail[0]}"
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def run_splishsplash(peer_python: Path, spacing: float, args, positions_path: Path) -> dict | str:
+    """The peer's result, or why it could not run (one line)."""
+    env = dict(os.environ, OMP_WAIT_POLICY="passive", JPBF_PEER_OUT=str(positions_path))
+    gl = _gl_dispatch()
+    if gl:
+        env["LD_PRELOAD"] = gl
+    return _run_worker(peer_python, "SPlisHSPlasH", ["--peer-worker", repr(spacing)], args.steps_at(spacing), args, env)
+
+
+# ----------------------------------------------------------------------------- Taichi
+
+
+def taichi_spec(spacing: float, folder: Path) -> Path:
+    """jpbf's scene at `spacing` as the Taichi peer's input: starting positions (.npy) and the
+    solver constants jpbf derives (mass ρ0/S, ε = relaxation × G0, ...), in a JSON file."""
+    import numpy as np
+
+    import jpbf
+
+    sys.path.insert(0, str(HERE))
+    from bench_step import tank_scene
+
+    built = jpbf.build(tank_scene(spacing), dtype="float32")
+    config, params = built.config, built.params
+    # The Taichi step has none of these: the scene must not need them.
+    assert not config.has_static and not config.vorticity and config.substeps == 1 and not config.max_speed
+    mass = np.asarray(built.state.mass)
+    assert np.all(mass == mass[0])
+    start = folder / "taichi_start.npy"
+    np.save(start, np.asarray(built.state.position, np.float32))
+    solver = {
+        "mass": float(mass[0]), "h": config.kernel_radius, "dt": float(params.dt),
+        "rest_density": float(params.rest_density),
+        "epsilon": float(params.relaxation) * config.lattice.gradient_norm,
+        "gravity": [float(g) for g in np.asarray(params.gravity)],
+        "lo": list(config.domain_min), "hi": list(config.domain_max), "iterations": config.iterations,
+        "scorr_k": float(params.scorr_k) if config.scorr else 0.0, "scorr_n": float(params.scorr_n),
+        "scorr_dq": float(params.scorr_dq), "xsph": float(params.viscosity) if config.xsph else 0.0,
+        "unilateral": config.unilateral,
+    }
+    spec = folder / "taichi_spec.json"
+    spec.write_text(json.dumps({"spacing": spacing, "positions": str(start), "solver": solver}))
+    return spec
+
+
+def taichi_worker(spec_path: str, settle: int, steps: int, repeats: int) -> dict:
+    """Runs inside the peers' venv: the Taichi PBF on jpbf's scene, timed per window."""
+    import numpy as np
+    import taichi as ti
+
+    spec = json.loads(Path(spec_path).read_text())
+    t0 = time.perf_counter()
+    # No offline cache: the first step then always includes compiling the kernels.
+    ti.init(arch=ti.cpu, default_fp=ti.f32, cpu_max_num_threads=2, offline_cache=False,
+            log_level=ti.WARN)
+    sys.path.insert(0, str(HERE / "peers"))
+    from taichi_pbf import TaichiPBF
+
+    sim = TaichiPBF(np.load(spec["positions"]), **spec["solver"])
+    ti.sync()
+    init_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sim.step()  # compiles every kernel of the step; the first of the settling steps
+    ti.sync()
+    compile_s = time.perf_counter() - t0
+    for _ in range(settle - 1):
+        sim.step()
+    ti.sync()
+    settle_s = time.perf_counter() - t0  # the first step included
+    # Every window from the settled state, as jpbf's: the same steps timed, and the density
+    # error at the end is that of jpbf's at the same step.
+    settled = sim.positions(), sim.velocities()
+    windows = []
+    for _ in range(repeats):
+        sim.x.from_numpy(settled[0])
+        sim.v.from_numpy(settled[1])
+        ti.sync()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            sim.step()
+        ti.sync()
+        windows.append(1000 * (time.perf_counter() - t0) / steps)
+    rho = sim.density()
+    position = sim.positions()
+    np.save(Path(os.environ["JPBF_PEER_OUT"]), position)
+    finite = bool(np.all(np.isfinite(position)) and np.all(np.isfinite(sim.velocities())))
+    return {"program": f"Taichi PBF {ti.__version__[0]}.{ti.__version__[1]}.{ti.__version__[2]} (cpu)",
+            "particles": sim.n, "steps_run": max(settle, 1) + steps * repeats, "windows_from": "settled state",
+            "ms_per_step": min(windows), "ms_per_step_all": windows, "compile_s": compile_s,
+            "init_s": init_s, "settle_s": settle_s, "finite": finite,
+            "settings": {**spec["solver"], "threads": 2, **sim.capacity_report()},
+            "centre_of_mass": [float(c) for c in position.mean(axis=0)],
+            "height_max": float(position[:, 1].max()),
+            "density_error_mean": float(np.mean(np.maximum(rho / sim.rho0 - 1.0, 0.0)))}
+
+
+def run_taichi(peer_python: Path, spacing: float, args, positions_path: Path) -> dict | str:
+    """The Taichi peer's result, or why it could not run (one line)."""
+    env = dict(os.environ, JPBF_PEER_OUT=str(positions_path))
+    spec = taichi_spec(spacing, positions_path.parent)
+    return _run_worker(peer_python, "Taichi", ["--taichi-worker", str(spec)], args.steps_at(spacing), args, env)
 
 
 # ----------------------------------------------------------------------------- jpbf
@@ -165,7 +273,10 @@ def run_jpbf(spacing: float, args) -> dict:
     neighbors = sim.allocate(state, frame.neighbor_capacity)
     compile_s, best, all_ms, out, neighbors = _time_chunk(sim, built.params, state, neighbors,
                                                           args.steps_at(spacing), args.repeats)
-    return {"program": f"jpbf ({nbr.resolve_backend(built.config.neighbor_backend)} neighbours)",
+    from jpbf import solver
+
+    return {"program": f"jpbf ({nbr.resolve_backend(built.config.neighbor_backend)} neighbours, "
+                       f"{solver.resolve_pair_backend(built.config.pair_backend)} pairs)",
             "particles": int(state.n_particles), "ms_per_step": best, "ms_per_step_all": all_ms,
             "compile_s": compile_s, "settle_s": settle_s,
             "density_error_mean": float(out[3][0]), "overflowed": bool(nbr.overflowed(out[1]))}
@@ -192,6 +303,9 @@ def jpbf_density_error(positions, spacing: float) -> float:
     return float(solver.density_error(rho, built.params.rest_density, state.dynamic)[0])
 
 
+PEERS = {"splishsplash": ("peer", run_splishsplash), "taichi": ("taichi", run_taichi)}
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--spacings", type=float, nargs="+", default=[0.05, 1 / 34])
@@ -199,41 +313,58 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--settle", type=int, default=50)
     parser.add_argument("--peer-python", default=str(ROOT / ".venv-peers" / "bin" / "python"))
+    parser.add_argument("--peers", nargs="*", default=list(PEERS), choices=list(PEERS),
+                        help="which peers to run beside jpbf")
     parser.add_argument("--peer-worker", type=float, help=argparse.SUPPRESS)
+    parser.add_argument("--taichi-worker", help=argparse.SUPPRESS)
     parser.add_argument("--out", default=str(HERE / "results" / "bench_peers.json"))
     args = parser.parse_args()
     if args.peer_worker:
         print(json.dumps(splishsplash_worker(args.peer_worker, args.settle, args.steps, args.repeats)))
         return
+    if args.taichi_worker:
+        print(json.dumps(taichi_worker(args.taichi_worker, args.settle, args.steps, args.repeats)))
+        return
     # Timed steps per window: --steps at 10k particles, fewer above (about 1/N).
     args.steps_at = lambda s: max(4, int(args.steps * 10000 / max(1.25 / s**3, 10000)))  # noqa: E731
+    # Absolute: the peers run in a scratch folder of their own.
+    peer_python = Path(os.path.abspath(args.peer_python))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for spacing in args.spacings:
-            positions = Path(tmp) / "peer_positions.npy"
-            # Absolute: the peer runs in a scratch folder of its own.
-            peer = run_splishsplash(Path(os.path.abspath(args.peer_python)), spacing, args, positions)
-            mine = run_jpbf(spacing, args)
-            row = {"spacing": spacing, "jpbf": mine}
-            if isinstance(peer, dict):
-                import numpy as np
+            row = {"spacing": spacing}
+            peers = {}
+            for name in args.peers:
+                key, run = PEERS[name]
+                positions = Path(tmp) / f"{name}_positions.npy"
+                result = run(peer_python, spacing, args, positions)
+                if isinstance(result, dict):
+                    import numpy as np
 
-                peer["density_error_mean_jpbf_estimator"] = jpbf_density_error(np.load(positions), spacing)
-                row["peer"] = peer
-                row["ratio_jpbf_over_peer"] = mine["ms_per_step"] / peer["ms_per_step"]
-            else:
-                row["peer_unavailable"] = peer
-                print(f"peer not run: {peer}", file=sys.stderr)
+                    result["density_error_mean_jpbf_estimator"] = jpbf_density_error(np.load(positions), spacing)
+                    peers[key] = result
+                else:
+                    row[f"{key}_unavailable"] = result
+                    print(f"{name} not run: {result}", file=sys.stderr)
+            mine = run_jpbf(spacing, args)
+            row["jpbf"] = mine
+            for key, result in peers.items():
+                row[key] = result
+                row[f"ratio_jpbf_over_{key}"] = mine["ms_per_step"] / result["ms_per_step"]
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print(f"\n{'particles':>9} {'program':>32} {'ms/step':>8} {'err mean':>9}")
+    print(f"\n{'particles':>9} {'program':>32} {'ms/step':>8} {'err mean':>9} {'err jpbf est':>12} {'compile s':>9}")
     for row in rows:
-        for key in ("peer", "jpbf"):
+        for key in ("peer", "taichi", "jpbf"):
             if key in row:
                 r = row[key]
-                print(f"{r['particles']:9d} {r['program']:>32} {r['ms_per_step']:8.1f} {r['density_error_mean']:9.4f}")
-        if "ratio_jpbf_over_peer" in row:
-            print(f"{'':9} {'ratio jpbf / peer':>32} {row['ratio_jpbf_over_peer']:8.2f}")
+                jpbf_est = r.get("density_error_mean_jpbf_estimator", r["density_error_mean"])
+                compile_s = f"{r['compile_s']:9.1f}" if "compile_s" in r else f"{'':9}"
+                print(f"{r['particles']:9d} {r['program']:>32} {r['ms_per_step']:8.1f} "
+                      f"{r['density_error_mean']:9.4f} {jpbf_est:12.4f} {compile_s}")
+        for key, label in (("peer", "ratio jpbf / SPlisHSPlasH"), ("taichi", "ratio jpbf / Taichi")):
+            if f"ratio_jpbf_over_{key}" in row:
+                print(f"{'':9} {label:>32} {row[f'ratio_jpbf_over_{key}']:8.2f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"cpus": os.cpu_count(), "settle_steps": args.settle, "repeats": args.repeats,

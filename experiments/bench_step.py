@@ -69,6 +69,9 @@ class FrozenSearch:
     def update(self, neighbors, position):
         return neighbors
 
+    def __getattr__(self, name):  # allocate, grow: the wrapped search's
+        return getattr(self.search, name)
+
 
 def settled_state(spacing: float, settle: int, path: Path):
     """Run `settle` steps on the default backend and save the state (positions, velocities)."""
@@ -168,6 +171,7 @@ def one(spacing: float, steps: int, repeats: int, combination: str, state_path: 
         bare_config = dataclasses.replace(built.config, iterations=0)
         bare = jpbf.Simulator(bare_config)
         _, row["ms_no_iterations"], _, _, _ = _time_chunk(bare, params, state, neighbors, steps, repeats)
+        bare = jpbf.Simulator(bare_config)  # a fresh one: the chunk compiled above keeps its search
         bare.search = FrozenSearch(bare.search)
         _, row["ms_no_iterations_no_search"], _, _, _ = _time_chunk(bare, params, state, neighbors,
                                                                     steps, repeats)

@@ -1,12 +1,14 @@
 """Reverse-mode memory and time against rollout length, for each checkpointing mode.
 
     python experiments/grad_memory.py [--particles 5000] [--steps 10 50 200] [--time]
+                                      [--pairs auto|native|jax]
 
 Memory is XLA's own accounting of the compiled gradient (`memory_analysis()`: temporary
 buffers plus arguments and outputs), exact for this compiler without running anything.
 With --time the gradient is also run (best of --repeats after a warm-up, forward rollout
 timed beside it) wherever its memory fits under --max-gib. The scene is the 3D dam break at
-about --particles particles, float32, 4 iterations. Writes results/grad_memory.json (or
+about --particles particles, float32, 4 iterations, on the --pairs backend (the native
+passes take their derivatives from the pure-JAX ones, so their gradient runs both). Writes results/grad_memory.json (or
 --out) and, with --time, a PNG of both against steps next to it.
 """
 
@@ -71,10 +73,12 @@ def main():
     parser.add_argument("--time", action="store_true", help="also run and time each gradient")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--max-gib", type=float, default=4.0, help="time only gradients below this")
+    parser.add_argument("--pairs", default="auto", help="solver.pair_backend")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "grad_memory.json"))
     args = parser.parse_args()
     spacing = (0.4 * 0.8 * 0.6 / args.particles) ** (1 / 3)
-    built = jpbf.build(jpbf.load("dam_break", {"particles.spacing": spacing}))
+    built = jpbf.build(jpbf.load("dam_break", {"particles.spacing": spacing,
+                                               "solver.pair_backend": args.pairs}))
     sim = jpbf.Simulator(built.config)
     neighbors = sim.allocate(built.state)
     rows = []

@@ -125,8 +125,10 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
 
   // Per-pair geometry of the current pass, written by the λ phase and read back in the same
   // order by the Δp phase (positions do not change in between): ∇W_ij and m_j s_corr,ij,
-  // packed (padding takes no room), so that at 50k particles it stays in the L3 cache.
-  // Kept per thread across calls, so that a step does not page in fresh memory.
+  // packed (padding takes no room). Storing only the spiky scale and rebuilding ∇W from the
+  // positions halves this buffer but measured no faster (48.5k and 10k particles), so the
+  // step is bound by arithmetic and gathers, not by this traffic. Kept per thread across
+  // calls, so that a step does not page in fresh memory.
   constexpr int kSlot = DIM + 1;
   thread_local std::vector<T> slot_buffer;
   thread_local std::vector<T> scratch;

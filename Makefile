@@ -37,12 +37,12 @@ scaling: $(STAMP)
 
 # Peers live in their own venv, never in jpbf's dependencies.
 PEERS_VENV ?= .venv-peers
-$(PEERS_VENV)/.installed:
+$(PEERS_VENV)/.installed-taichi:
 	$(PYTHON) -m venv $(PEERS_VENV)
 	$(PEERS_VENV)/bin/python -m pip install --quiet "pysplishsplash==2.19" "taichi==1.7.4" numpy
 	touch $@
 
-bench-peers: $(STAMP) $(PEERS_VENV)/.installed
+bench-peers: $(STAMP) $(PEERS_VENV)/.installed-taichi
 	$(PY) experiments/bench_peers.py --peer-python $(PEERS_VENV)/bin/python
 
 clean:

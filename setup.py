@@ -85,7 +85,7 @@ native = Extension(
     depends=["jpbf/native/threads.h"],
     language="c++",
     # -O3 but no -march: the wheel or editable build may run on another CPU.
-    extra_compile_args=["-O3", "-g0", "-std=c++17", "-pthread"]
+    extra_compile_args=["-O3", "-g0", "-std=c++17", "-pthread", "-fno-math-errno"]
     + (["-isystem", include] if include else []),
     extra_link_args=["-pthread"],
 )

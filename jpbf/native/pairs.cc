@@ -77,6 +77,35 @@ struct Kernel {
     h_ = static_cast<T>(h);
   }
 
+  // For m pairs with differences x_ij (one column per axis): r², W and the spiky scale
+  // (∇W = scale · x_ij where r² > tiny²). No branches and no calls, so the compiler runs it
+  // several pairs at a time (sqrt and division dominate a pair's cost).
+  void Geometry(int64_t m, const T* const* __restrict diff, T* __restrict r2_out,
+                T* __restrict w_out, T* __restrict scale_out) const {
+    const T* __restrict dx = diff[0];
+    const T* __restrict dy = DIM > 1 ? diff[1] : diff[0];
+    const T* __restrict dz = DIM > 2 ? diff[2] : diff[0];
+    for (int64_t t = 0; t < m; ++t) {
+      T r2 = dx[t] * dx[t];
+      if (DIM > 1) r2 += dy[t] * dy[t];
+      if (DIM > 2) r2 += dz[t] * dz[t];
+      const T support = std::max(h2 - r2, T(0));
+      const T r = std::sqrt(std::max(r2, tiny2));
+      const T reach = std::max(h_ - r, T(0));
+      r2_out[t] = r2;
+      w_out[t] = poly6 * support * support * support;
+      scale_out[t] = -spiky * reach * reach / r;
+    }
+  }
+
+  // The gradient of a coincident pair (r² ≤ tiny²): full magnitude, hashed direction.
+  inline void CoincidentGradient(int32_t i, int32_t j, T grad[DIM]) const {
+    float direction[DIM];
+    CoincidentDirection<DIM>(i, j, direction);
+    const float magnitude = static_cast<float>(coincident_magnitude);
+    for (int d = 0; d < DIM; ++d) grad[d] = static_cast<T>(magnitude * direction[d]);
+  }
+
   // poly6 W(x_ij) and spiky ∇W(x_ij) (solver.pair_geometry).
   inline T Pair(const T* xi, const T* xj, int32_t i, int32_t j, T grad[DIM]) const {
     T dx[DIM];
@@ -160,6 +189,12 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
     T* cur = current;
     T* nxt = next;
     T* const my_slots = slots + first * k * kSlot;  // this worker's rows, packed from here
+    std::vector<int32_t> neighbor(k);
+    std::vector<T> diff_columns[DIM];
+    for (int d = 0; d < DIM; ++d) diff_columns[d].resize(k);
+    const T* diff[DIM];
+    for (int d = 0; d < DIM; ++d) diff[d] = diff_columns[d].data();
+    std::vector<T> pair_r2(k), pair_w(k), pair_scale(k);
     for (int64_t pass = 0; pass < options.iterations; ++pass) {
       // λ_i from ρ_i and the constraint gradients.
       T* slot = my_slots;
@@ -170,15 +205,29 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
         }
         const T* xi = cur + i * DIM;
         const int32_t* row = idx + i * k;
+        // Gather the real neighbours' differences, then their geometry in one batch.
+        int64_t m = 0;
+        for (int64_t s = 0; s < k; ++s) {
+          if (row[s] < n) neighbor[m++] = row[s];  // skip padding
+        }
+        for (int64_t t = 0; t < m; ++t) {
+          const T* xj = cur + int64_t{neighbor[t]} * DIM;
+          for (int d = 0; d < DIM; ++d) diff_columns[d][t] = xi[d] - xj[d];
+        }
+        kernel.Geometry(m, diff, pair_r2.data(), pair_w.data(), pair_scale.data());
         T rho = mass[i] * self_w;
         T grad_i[DIM] = {};
         T norm_sq_j = 0;
-        for (int64_t s = 0; s < k; ++s) {
-          const int32_t j = row[s];
-          if (j >= n) continue;  // padding
+        for (int64_t t = 0; t < m; ++t) {
+          const int32_t j = neighbor[t];
           T* g = slot;
           slot += kSlot;
-          const T w = kernel.Pair(xi, cur + int64_t{j} * DIM, static_cast<int32_t>(i), j, g);
+          if (pair_r2[t] > kernel.tiny2) {
+            for (int d = 0; d < DIM; ++d) g[d] = pair_scale[t] * diff_columns[d][t];
+          } else {
+            kernel.CoincidentGradient(static_cast<int32_t>(i), j, g);
+          }
+          const T w = pair_w[t];
           const T volume = mass[j] * inv_rho0;
           rho += mass[j] * w;
           T g2 = 0;

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Milliseconds per step on a GPU from 10k to 1M particles (issue 7's 3D dam break, float32,
-# 4 iterations, dt 0.005, XSPH 0.01, the default neighbour backend: `grid` on GPU, since the
-# compiled `native` search is CPU only). Installs nothing: uses the venv's python (override
+# 4 iterations, dt 0.005, XSPH 0.01, the default backends: on GPU the `grid` search and the
+# pure-JAX pair passes, since the compiled `native` ones are CPU only). Installs nothing: uses the venv's python (override
 # with PYTHON=...), which must have jax with CUDA (`pip install -e ".[cuda]"`). Under 5 minutes
 # on an H100: few settle steps, one compilation per size, about 2M particle-steps per timing.
 #

@@ -393,8 +393,28 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
 def frame_density(state: State, neighbors, config: Config, search):
     """SPH density at the state's own positions (self included, static neighbours too)."""
     neighbors = search.update(neighbors, state.position)
-    geometry = pair_geometry(state.position, neighbor_indices(neighbors), config)
-    return density(geometry, state.mass, config), neighbors
+    idx = neighbor_indices(neighbors)
+    if resolve_pair_backend(config.pair_backend) == "native":
+        return _native_density(config, state.position, idx, state.mass), neighbors
+    return _pure_density(config, state.position, idx, state.mass), neighbors
+
+
+def _pure_density(config: Config, position, idx, mass):
+    return density(pair_geometry(position, idx, config), mass, config)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _native_density(config: Config, position, idx, mass):
+    from jpbf import native
+
+    return native.density(position, idx, mass, h=config.kernel_radius)
+
+
+@_native_density.defjvp
+def _native_density_jvp(config, primals, tangents):
+    value = _native_density(config, *primals)
+    _, tangent = jax.jvp(functools.partial(_pure_density, config), primals, tangents)
+    return value, tangent
 
 
 def density_error(rho, rest_density, dynamic):

@@ -188,6 +188,24 @@ def test_native_xsph_equals_pure_jax_with_gradients(dim, vorticity):
     np.testing.assert_allclose(float(grads["native"][0].viscosity), fd, rtol=1e-6)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_native_frame_density_equals_pure_jax_with_gradients(dim):
+    config, params, state, _ = _problem(dim)
+    search = nbr.make_search(config)
+    neighbors = search.allocate(state.position)
+
+    def rho(backend, position):
+        c = dataclasses.replace(config, pair_backend=backend)
+        moved = dataclasses.replace(state, position=position)
+        return solver.frame_density(moved, neighbors, c, search)[0]
+
+    values = {b: jax.jit(lambda x, b=b: rho(b, x))(state.position) for b in ("native", "jax")}
+    np.testing.assert_allclose(values["native"], values["jax"], rtol=1e-13)
+    assert float(jnp.std(values["jax"])) > 1.0  # a jittered block: densities differ
+    grads = {b: jax.grad(lambda x, b=b: jnp.sum(rho(b, x) ** 2))(state.position) for b in ("native", "jax")}
+    np.testing.assert_allclose(grads["native"], grads["jax"], rtol=1e-10, atol=1e-8)
+
+
 def test_switched_off_terms_reach_the_native_call_as_attributes():
     config, params, state, idx = _problem(2)
     for flags in (dict(scorr=True, unilateral=True), dict(scorr=False, unilateral=False)):

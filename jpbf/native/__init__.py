@@ -16,6 +16,7 @@ import numpy as np
 TARGET = "jpbf_neighbors"
 DENSITY_TARGET = "jpbf_density_solve"
 XSPH_TARGET = "jpbf_xsph"
+FRAME_DENSITY_TARGET = "jpbf_density"
 _LIBRARY_GLOB = "_jpbf_native*.so"
 
 
@@ -40,6 +41,8 @@ def _load() -> str | None:
         jax.ffi.register_ffi_target(DENSITY_TARGET, jax.ffi.pycapsule(library.JpbfDensitySolve),
                                     platform="cpu")
         jax.ffi.register_ffi_target(XSPH_TARGET, jax.ffi.pycapsule(library.JpbfXsph), platform="cpu")
+        jax.ffi.register_ffi_target(FRAME_DENSITY_TARGET, jax.ffi.pycapsule(library.JpbfDensity),
+                                    platform="cpu")
     except (OSError, AttributeError, RuntimeError, ValueError) as error:
         return f"jpbf's compiled kernels at {path} could not be loaded: {error}"
     return None
@@ -112,3 +115,16 @@ def xsph(position, velocity, idx, mass, dynamic, params, *, h: float):
     call = jax.ffi.ffi_call(XSPH_TARGET, jax.ShapeDtypeStruct(velocity.shape, velocity.dtype),
                             vmap_method="broadcast_all")
     return call(position, velocity, idx, mass, dynamic, params, h=np.float64(h))
+
+
+def density(position, idx, mass, *, h: float):
+    """SPH density m_i W(0) + Σ_j m_j W_ij [..., N] (see pairs.cc). No derivative rule:
+    solver.py gives it one."""
+    import jax
+
+    reason = _load()
+    if reason is not None:
+        raise RuntimeError(reason)
+    call = jax.ffi.ffi_call(FRAME_DENSITY_TARGET, jax.ShapeDtypeStruct(mass.shape, mass.dtype),
+                            vmap_method="broadcast_all")
+    return call(position, idx, mass, h=np.float64(h))

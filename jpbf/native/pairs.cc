@@ -1,6 +1,6 @@
 // jpbf's pair passes in compiled code, called from JAX through the XLA FFI (CPU):
-// the PBF density-constraint iterations (solver.solve_density) in one call, and XSPH
-// viscosity (solver.xsph_viscosity).
+// the PBF density-constraint iterations (solver.solve_density) in one call, XSPH
+// viscosity (solver.xsph_viscosity) and the SPH density of a frame (solver.frame_density).
 //
 // Density iterations:
 // In:  position [B..., N, dim] (f32 or f64), idx [B..., N, K] int32 (padded with N),
@@ -104,30 +104,6 @@ struct Kernel {
     CoincidentDirection<DIM>(i, j, direction);
     const float magnitude = static_cast<float>(coincident_magnitude);
     for (int d = 0; d < DIM; ++d) grad[d] = static_cast<T>(magnitude * direction[d]);
-  }
-
-  // poly6 W(x_ij) and spiky ∇W(x_ij) (solver.pair_geometry).
-  inline T Pair(const T* xi, const T* xj, int32_t i, int32_t j, T grad[DIM]) const {
-    T dx[DIM];
-    T r2 = 0;
-    for (int d = 0; d < DIM; ++d) {
-      dx[d] = xi[d] - xj[d];
-      r2 += dx[d] * dx[d];
-    }
-    const T support = std::max(h2 - r2, T(0));
-    const T w = poly6 * support * support * support;
-    if (r2 > tiny2) {
-      const T r = std::sqrt(r2);
-      const T reach = std::max(h_ - r, T(0));
-      const T scale = -spiky * reach * reach / r;
-      for (int d = 0; d < DIM; ++d) grad[d] = scale * dx[d];
-    } else {
-      float direction[DIM];
-      CoincidentDirection<DIM>(i, j, direction);
-      const float magnitude = static_cast<float>(coincident_magnitude);
-      for (int d = 0; d < DIM; ++d) grad[d] = static_cast<T>(magnitude * direction[d]);
-    }
-    return w;
   }
 
  private:
@@ -367,6 +343,60 @@ void XsphOne(const T* x, const T* v, const int32_t* idx, const T* mass, const in
   });
 }
 
+// SPH density (solver.density): m_i W(0) + Σ_j m_j W_ij, every neighbour counted.
+template <typename T, int DIM>
+void DensityOne(const T* x, const int32_t* idx, const T* mass, int64_t n, int64_t k, double h,
+                T* rho) {
+  const Kernel<T, DIM> kernel(h);
+  const T self_w = kernel.poly6 * kernel.h2 * kernel.h2 * kernel.h2;
+  jpbf::RunWorkers(jpbf::WorkerCount(n), n, [&](int, int64_t first, int64_t last) {
+    for (int64_t i = first; i < last; ++i) {
+      const T* xi = x + i * DIM;
+      const int32_t* row = idx + i * k;
+      T sum = 0;
+      for (int64_t s = 0; s < k; ++s) {
+        const int32_t j = row[s];
+        if (j >= n) continue;
+        const T* xj = x + int64_t{j} * DIM;
+        T r2 = 0;
+        for (int d = 0; d < DIM; ++d) {
+          const T delta = xi[d] - xj[d];
+          r2 += delta * delta;
+        }
+        const T support = std::max(kernel.h2 - r2, T(0));
+        sum += mass[j] * (kernel.poly6 * support * support * support);
+      }
+      rho[i] = mass[i] * self_w + sum;
+    }
+  });
+}
+
+ffi::Error DensityImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass, double h,
+                       ffi::Result<ffi::AnyBuffer> out) {
+  auto dims = position.dimensions();
+  if (dims.size() < 2) return ffi::Error::InvalidArgument("positions must be [..., N, dim]");
+  const int64_t dim = dims.back();
+  const int64_t n = dims[dims.size() - 2];
+  if (dim != 2 && dim != 3) return ffi::Error::InvalidArgument("dim must be 2 or 3");
+  if (idx.element_type() != ffi::S32) return ffi::Error::InvalidArgument("idx must be int32");
+  const auto type = position.element_type();
+  if (mass.element_type() != type) return ffi::Error::InvalidArgument("mass must have the positions' dtype");
+  const int64_t k = idx.dimensions().back();
+  const int64_t batch = n > 0 ? position.element_count() / (n * dim) : 0;
+  auto run = [&](auto zero) -> ffi::Error {
+    using T = decltype(zero);
+    auto one = dim == 2 ? DensityOne<T, 2> : DensityOne<T, 3>;
+    for (int64_t b = 0; b < batch; ++b) {
+      one(position.typed_data<T>() + b * n * dim, idx.typed_data<int32_t>() + b * n * k,
+          mass.typed_data<T>() + b * n, n, k, h, out->typed_data<T>() + b * n);
+    }
+    return ffi::Error::Success();
+  };
+  if (type == ffi::F32) return run(0.0f);
+  if (type == ffi::F64) return run(0.0);
+  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+}
+
 ffi::Error XsphImpl(ffi::AnyBuffer position, ffi::AnyBuffer velocity, ffi::AnyBuffer idx,
                     ffi::AnyBuffer mass, ffi::AnyBuffer dynamic, ffi::AnyBuffer params, double h,
                     ffi::Result<ffi::AnyBuffer> out) {
@@ -402,6 +432,14 @@ ffi::Error XsphImpl(ffi::AnyBuffer position, ffi::AnyBuffer velocity, ffi::AnyBu
 }
 
 }  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensity, DensityImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // position
+                                  .Arg<ffi::AnyBuffer>()  // idx
+                                  .Arg<ffi::AnyBuffer>()  // mass
+                                  .Attr<double>("h")
+                                  .Ret<ffi::AnyBuffer>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfXsph, XsphImpl,
                               ffi::Ffi::Bind()

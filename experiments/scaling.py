@@ -35,6 +35,8 @@ def measure(n: int, backend: str, settle: int, repeats: int, budget: int) -> dic
     sys.path.insert(0, str(HERE))
     from bench_step import _time_chunk, spacing_for, tank_scene
 
+    from jpbf import solver
+
     built = jpbf.build(tank_scene(spacing_for(n), backend), dtype="float32")
     sim = jpbf.Simulator(built.config)
     state, capacity = built.state, None
@@ -46,7 +48,8 @@ def measure(n: int, backend: str, settle: int, repeats: int, budget: int) -> dic
     neighbors = sim.allocate(state, capacity)
     compile_s, best, all_ms, _, neighbors = _time_chunk(sim, built.params, state, neighbors, steps, repeats)
     return {"requested": n, "particles": int(state.n_particles),
-            "backend_neighbors": nbr.resolve_backend(backend), "steps": steps,
+            "backend_neighbors": nbr.resolve_backend(backend),
+            "backend_pairs": solver.resolve_pair_backend(built.config.pair_backend), "steps": steps,
             "ms_per_step": best, "ms_per_step_all": all_ms, "compile_s": compile_s,
             "neighbor_capacity": nbr.capacity(neighbors), "device": jax.default_backend()}
 
@@ -61,7 +64,8 @@ def plot(rows, path: Path, slope: float):
     n = np.array([r["particles"] for r in rows], float)
     ms = np.array([r["ms_per_step"] for r in rows])
     fig, ax = plt.subplots(figsize=(5, 4))
-    ax.loglog(n, ms, "o-", label=f"jpbf ({rows[0]['backend_neighbors']} neighbours)")
+    pairs = rows[0].get("backend_pairs", "jax")
+    ax.loglog(n, ms, "o-", label=f"jpbf ({rows[0]['backend_neighbors']} neighbours, {pairs} pairs)")
     ax.loglog(n, ms[0] * n / n[0], "k--", lw=0.8, label="linear")
     ax.set_xlabel("particles")
     ax.set_ylabel("ms per step")

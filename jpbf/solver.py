@@ -293,8 +293,25 @@ def _native_params(params: Params, config: Config, dtype):
                       params.scorr_dq]).astype(dtype)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _native_density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
+def with_pure_derivatives(compiled, pure):
+    """`compiled(config, *arrays)` for values, with the derivatives of `pure(config, *arrays)`.
+
+    The compiled (FFI) calls have no derivative rule of their own; this gives them the
+    tangent of the pure-JAX function they implement, linearised at the same inputs, so
+    `grad` (which transposes it), `jacfwd`, `vmap` and checkpointing all work. Tested equal
+    to the pure-JAX derivatives and against finite differences (tests/test_native_solver.py).
+    """
+    function = jax.custom_jvp(compiled, nondiff_argnums=(0,))
+
+    @function.defjvp
+    def jvp(config, primals, tangents):
+        _, tangent = jax.jvp(functools.partial(pure, config), primals, tangents)
+        return function(config, *primals), tangent
+
+    return function
+
+
+def _compiled_density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
     from jpbf import native
 
     return native.density_solve(
@@ -303,14 +320,7 @@ def _native_density_passes(config: Config, predicted, idx, mass, dynamic, params
         hi=config.domain_max, unilateral=config.unilateral, scorr=config.scorr)
 
 
-@_native_density_passes.defjvp
-def _native_density_passes_jvp(config, primals, tangents):
-    # The compiled passes give the value; the tangent is the pure-JAX passes', linearised at
-    # the same inputs (reverse mode transposes it). Tested equal, and against finite
-    # differences, in tests/test_native_solver.py.
-    value = _native_density_passes(config, *primals)
-    _, tangent = jax.jvp(functools.partial(density_passes, config), primals, tangents)
-    return value, tangent
+_native_density_passes = with_pure_derivatives(_compiled_density_passes, density_passes)
 
 
 def update_velocity(position, predicted, idx, state: State, params: Params, config: Config):
@@ -341,8 +351,7 @@ def _pure_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: 
     return xsph_viscosity(geometry, velocity, mass, dynamic if config.has_static else None, params, config)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _native_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
+def _compiled_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
     from jpbf import native
 
     coefficients = jnp.stack([params.rest_density, params.viscosity]).astype(velocity.dtype)
@@ -350,12 +359,7 @@ def _native_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params
                        h=config.kernel_radius)
 
 
-@_native_xsph.defjvp
-def _native_xsph_jvp(config, primals, tangents):
-    # As for the density passes: compiled value, pure-JAX tangent.
-    value = _native_xsph(config, *primals)
-    _, tangent = jax.jvp(functools.partial(_pure_xsph, config), primals, tangents)
-    return value, tangent
+_native_xsph = with_pure_derivatives(_compiled_xsph, _pure_xsph)
 
 
 def step(params: Params, state: State, neighbors, config: Config, search):
@@ -403,18 +407,13 @@ def _pure_density(config: Config, position, idx, mass):
     return density(pair_geometry(position, idx, config), mass, config)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _native_density(config: Config, position, idx, mass):
+def _compiled_density(config: Config, position, idx, mass):
     from jpbf import native
 
     return native.density(position, idx, mass, h=config.kernel_radius)
 
 
-@_native_density.defjvp
-def _native_density_jvp(config, primals, tangents):
-    value = _native_density(config, *primals)
-    _, tangent = jax.jvp(functools.partial(_pure_density, config), primals, tangents)
-    return value, tangent
+_native_density = with_pure_derivatives(_compiled_density, _pure_density)
 
 
 def density_error(rho, rest_density, dynamic):

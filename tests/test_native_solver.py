@@ -223,3 +223,13 @@ def test_pair_backend_names():
         solver.resolve_pair_backend("native", "gpu")
     with pytest.raises(ValueError, match="unknown pair backend"):
         solver.resolve_pair_backend("fortran", "cpu")
+
+
+def test_native_calls_refuse_wrong_types_with_one_line():
+    config, params, state, idx = _problem(2)
+    with pytest.raises(Exception, match="idx must be int32"):
+        jax.block_until_ready(native.density(state.position, idx.astype(jnp.int16), state.mass, h=H))
+    with pytest.raises(Exception, match="mass must have the positions' dtype"):
+        jax.block_until_ready(native.density(state.position, idx, state.mass.astype(jnp.float32), h=H))
+    with pytest.raises(Exception, match="dim must be 2 or 3"):
+        jax.block_until_ready(native.density(state.position[:, :1], idx, state.mass, h=H))

@@ -48,6 +48,13 @@ def _load() -> str | None:
     return None
 
 
+def _require():
+    """Raise the reason the library is unavailable, if it is."""
+    reason = _load()
+    if reason is not None:
+        raise RuntimeError(reason)
+
+
 def available() -> bool:
     return _load() is None
 
@@ -65,9 +72,7 @@ def search(position, capacity: int, lo, cell_size, counts, h2: float):
     import jax
     import jax.numpy as jnp
 
-    reason = _load()
-    if reason is not None:
-        raise RuntimeError(reason)
+    _require()
     batch_shape, n = position.shape[:-2], position.shape[-2]
     call = jax.ffi.ffi_call(
         TARGET,
@@ -94,9 +99,7 @@ def density_solve(position, idx, mass, dynamic, params, *, iterations: int, h: f
     """
     import jax
 
-    reason = _load()
-    if reason is not None:
-        raise RuntimeError(reason)
+    _require()
     call = jax.ffi.ffi_call(DENSITY_TARGET, jax.ShapeDtypeStruct(position.shape, position.dtype),
                             vmap_method="broadcast_all")
     return call(position, idx, mass, dynamic, params, iterations=np.int64(iterations),
@@ -109,9 +112,7 @@ def xsph(position, velocity, idx, mass, dynamic, params, *, h: float):
     `params` is [..., 2] = (ρ0, c). No derivative rule: solver.py gives it one."""
     import jax
 
-    reason = _load()
-    if reason is not None:
-        raise RuntimeError(reason)
+    _require()
     call = jax.ffi.ffi_call(XSPH_TARGET, jax.ShapeDtypeStruct(velocity.shape, velocity.dtype),
                             vmap_method="broadcast_all")
     return call(position, velocity, idx, mass, dynamic, params, h=np.float64(h))
@@ -122,9 +123,7 @@ def density(position, idx, mass, *, h: float):
     solver.py gives it one."""
     import jax
 
-    reason = _load()
-    if reason is not None:
-        raise RuntimeError(reason)
+    _require()
     call = jax.ffi.ffi_call(FRAME_DENSITY_TARGET, jax.ShapeDtypeStruct(mass.shape, mass.dtype),
                             vmap_method="broadcast_all")
     return call(position, idx, mass, h=np.float64(h))

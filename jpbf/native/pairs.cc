@@ -254,6 +254,22 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
   });
 }
 
+// Sizes of a call on positions [B..., N, dim] with neighbour lists [B..., N, K].
+struct Particles {
+  int64_t batch, n, dim, k;
+};
+
+// Reads the sizes; an error when positions are not [..., N, 2|3] or idx is not int32.
+ffi::Error ReadSizes(const ffi::AnyBuffer& position, const ffi::AnyBuffer& idx, Particles* p) {
+  auto dims = position.dimensions();
+  if (dims.size() < 2) return ffi::Error::InvalidArgument("positions must be [..., N, dim]");
+  *p = Particles{0, dims[dims.size() - 2], dims.back(), idx.dimensions().back()};
+  if (p->dim != 2 && p->dim != 3) return ffi::Error::InvalidArgument("dim must be 2 or 3");
+  if (idx.element_type() != ffi::S32) return ffi::Error::InvalidArgument("idx must be int32");
+  p->batch = p->n > 0 ? position.element_count() / (p->n * p->dim) : 0;
+  return ffi::Error::Success();
+}
+
 template <typename T>
 ffi::Error SolveBatch(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass,
                       ffi::AnyBuffer dynamic, ffi::AnyBuffer params, int64_t batch, int64_t n,
@@ -279,19 +295,13 @@ ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::An
                             ffi::AnyBuffer dynamic, ffi::AnyBuffer params, int64_t iterations,
                             double h, ffi::Span<const double> lo, ffi::Span<const double> hi,
                             bool unilateral, bool scorr, ffi::Result<ffi::AnyBuffer> out) {
-  auto dims = position.dimensions();
-  if (dims.size() < 2) return ffi::Error::InvalidArgument("positions must be [..., N, dim]");
-  const int64_t dim = dims.back();
-  const int64_t n = dims[dims.size() - 2];
-  if ((dim != 2 && dim != 3) || lo.size() != static_cast<size_t>(dim) ||
-      hi.size() != static_cast<size_t>(dim)) {
-    return ffi::Error::InvalidArgument("dim must be 2 or 3, with one box bound per axis");
+  Particles sizes;
+  if (ffi::Error error = ReadSizes(position, idx, &sizes); error.failure()) return error;
+  const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
+  if (lo.size() != static_cast<size_t>(dim) || hi.size() != static_cast<size_t>(dim)) {
+    return ffi::Error::InvalidArgument("one box bound per axis");
   }
-  if (idx.element_type() != ffi::S32 || dynamic.element_type() != ffi::S8) {
-    return ffi::Error::InvalidArgument("idx must be int32 and dynamic int8");
-  }
-  const int64_t k = idx.dimensions().back();
-  const int64_t batch = n > 0 ? position.element_count() / (n * dim) : 0;
+  if (dynamic.element_type() != ffi::S8) return ffi::Error::InvalidArgument("dynamic must be int8");
   if (n == 0 || batch == 0) return ffi::Error::Success();
   Options options{iterations, h, {0, 0, 0}, {0, 0, 0}, unilateral, scorr};
   for (int64_t d = 0; d < dim; ++d) {
@@ -373,16 +383,11 @@ void DensityOne(const T* x, const int32_t* idx, const T* mass, int64_t n, int64_
 
 ffi::Error DensityImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass, double h,
                        ffi::Result<ffi::AnyBuffer> out) {
-  auto dims = position.dimensions();
-  if (dims.size() < 2) return ffi::Error::InvalidArgument("positions must be [..., N, dim]");
-  const int64_t dim = dims.back();
-  const int64_t n = dims[dims.size() - 2];
-  if (dim != 2 && dim != 3) return ffi::Error::InvalidArgument("dim must be 2 or 3");
-  if (idx.element_type() != ffi::S32) return ffi::Error::InvalidArgument("idx must be int32");
+  Particles sizes;
+  if (ffi::Error error = ReadSizes(position, idx, &sizes); error.failure()) return error;
+  const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
   const auto type = position.element_type();
   if (mass.element_type() != type) return ffi::Error::InvalidArgument("mass must have the positions' dtype");
-  const int64_t k = idx.dimensions().back();
-  const int64_t batch = n > 0 ? position.element_count() / (n * dim) : 0;
   auto run = [&](auto zero) -> ffi::Error {
     using T = decltype(zero);
     auto one = dim == 2 ? DensityOne<T, 2> : DensityOne<T, 3>;
@@ -400,21 +405,15 @@ ffi::Error DensityImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuff
 ffi::Error XsphImpl(ffi::AnyBuffer position, ffi::AnyBuffer velocity, ffi::AnyBuffer idx,
                     ffi::AnyBuffer mass, ffi::AnyBuffer dynamic, ffi::AnyBuffer params, double h,
                     ffi::Result<ffi::AnyBuffer> out) {
-  auto dims = position.dimensions();
-  if (dims.size() < 2) return ffi::Error::InvalidArgument("positions must be [..., N, dim]");
-  const int64_t dim = dims.back();
-  const int64_t n = dims[dims.size() - 2];
-  if (dim != 2 && dim != 3) return ffi::Error::InvalidArgument("dim must be 2 or 3");
-  if (idx.element_type() != ffi::S32 || dynamic.element_type() != ffi::S8) {
-    return ffi::Error::InvalidArgument("idx must be int32 and dynamic int8");
-  }
+  Particles sizes;
+  if (ffi::Error error = ReadSizes(position, idx, &sizes); error.failure()) return error;
+  const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
+  if (dynamic.element_type() != ffi::S8) return ffi::Error::InvalidArgument("dynamic must be int8");
   const auto type = position.element_type();
   if (velocity.element_type() != type || mass.element_type() != type ||
       params.element_type() != type) {
     return ffi::Error::InvalidArgument("velocity, mass and params must have the positions' dtype");
   }
-  const int64_t k = idx.dimensions().back();
-  const int64_t batch = n > 0 ? position.element_count() / (n * dim) : 0;
   auto run = [&](auto zero) -> ffi::Error {
     using T = decltype(zero);
     auto one = dim == 2 ? XsphOne<T, 2> : XsphOne<T, 3>;

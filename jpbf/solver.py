@@ -17,6 +17,11 @@ so fluid is pushed away from them, but they carry no constraint and never move.
 Neighbour coordinates are gathered as scalar columns ([N+1] arrays, one per axis) rather
 than [N, K, dim] rows (2.3× faster on CPU, guide §5), and each iteration computes the pair
 geometry once for both λ and Δp.
+
+On CPU (`Config.pair_backend`, default "auto") the constraint iterations, XSPH and the frame
+density run as compiled C++ (jpbf/native/pairs.cc, 4–5× faster per step): the same formulas
+in the same precision, with the derivatives of the pure-JAX functions here, which remain the
+reference (`with_pure_derivatives`).
 """
 
 from __future__ import annotations
@@ -336,13 +341,12 @@ def update_velocity(position, predicted, idx, state: State, params: Params, conf
     if config.vorticity:
         acceleration = vorticity_confinement(geometry, velocity, state.mass, params, config)
         change = change + params.dt * acceleration
-    if config.xsph:
+    if config.xsph and native_xsph:
+        dynamic = state.dynamic if config.has_static else jnp.ones(state.mass.shape, bool)
+        change = change + _native_xsph(config, predicted, velocity, idx, state.mass, dynamic, params)
+    elif config.xsph:
         dynamic = state.dynamic if config.has_static else None
-        if native_xsph:
-            dynamic = dynamic if dynamic is not None else jnp.ones(state.mass.shape, bool)
-            change = change + _native_xsph(config, predicted, velocity, idx, state.mass, dynamic, params)
-        else:
-            change = change + xsph_viscosity(geometry, velocity, state.mass, dynamic, params, config)
+        change = change + xsph_viscosity(geometry, velocity, state.mass, dynamic, params, config)
     return velocity + _only_dynamic(change, state, config)
 
 

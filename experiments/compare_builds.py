@@ -1,0 +1,76 @@
+"""Two or more builds of jpbf's native library, timed against each other in one process.
+
+    python experiments/compare_builds.py SPACING LIB.so [LIB.so ...] [--repeats 20]
+
+Build each variant of jpbf/native/*.cc to its own shared object, e.g.
+
+    g++ -O3 -std=c++17 -pthread -fno-math-errno -shared -fPIC \\
+        -isystem "$(python -c 'import jax; print(jax.ffi.include_dir())')" \\
+        jpbf/native/neighbors.cc jpbf/native/pairs.cc -o /tmp/variant.so
+
+Each library's density-iteration target is registered under its own name and called on the
+same input (issue 7's block at SPACING, compressed 2 % and jittered so the constraint acts,
+4 iterations, s_corr on, float32), the calls interleaved so that every variant sees the same
+machine load. Prints the largest difference between the variants' outputs (0 for a change that
+only reorganises the arithmetic) and each one's min and median ms. This is how the changes
+listed in the README's speed section were measured: the machine's drift between processes is
+as large as most of them.
+"""
+
+import argparse
+import ctypes
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_step import tank_scene  # noqa: E402
+
+import jpbf  # noqa: E402
+from jpbf import solver  # noqa: E402
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("spacing", type=float)
+    parser.add_argument("libraries", nargs="+")
+    parser.add_argument("--repeats", type=int, default=20)
+    args = parser.parse_args()
+    built = jpbf.build(tank_scene(args.spacing), dtype="float32")
+    config, state = built.config, built.state
+    rng = np.random.default_rng(0)
+    x = np.asarray(state.position) * 0.98 + rng.uniform(-0.1, 0.1, state.position.shape) * args.spacing
+    state = dataclasses.replace(state, position=jnp.asarray(x, jnp.float32))
+    idx = jpbf.Simulator(config).allocate(state).idx
+    params = solver._native_params(built.params, config, jnp.float32)
+    dynamic = jnp.ones(state.mass.shape, jnp.int8)
+    calls = []
+    for k, path in enumerate(args.libraries):
+        library = ctypes.cdll.LoadLibrary(str(Path(path).resolve()))
+        jax.ffi.register_ffi_target(f"compare_{k}", jax.ffi.pycapsule(library.JpbfDensitySolve),
+                                    platform="cpu")
+        call = jax.ffi.ffi_call(f"compare_{k}", jax.ShapeDtypeStruct(state.position.shape, jnp.float32))
+        calls.append(jax.jit(lambda x, call=call: call(
+            x, idx, state.mass, dynamic, params, iterations=np.int64(4),
+            h=np.float64(config.kernel_radius), lo=np.asarray(config.domain_min, np.float64),
+            hi=np.asarray(config.domain_max, np.float64), unilateral=True, scorr=True)))
+    outputs = [jax.block_until_ready(f(state.position)) for f in calls]
+    print(f"{state.n_particles} particles; largest difference between the variants' outputs: "
+          f"{max(float(jnp.max(jnp.abs(o - outputs[0]))) for o in outputs):.3g} m")
+    times = [[] for _ in calls]
+    for _ in range(args.repeats):
+        for k, f in enumerate(calls):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(state.position))
+            times[k].append(1000 * (time.perf_counter() - t0))
+    for path, t in zip(args.libraries, times):
+        print(f"{path}: min {min(t):.2f} ms, median {np.median(t):.2f} ms (4 iterations)")
+
+
+if __name__ == "__main__":
+    main()

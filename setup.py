@@ -4,7 +4,7 @@ at install time.
 Everything else is declared in pyproject.toml. The library is a plain shared object loaded
 with ctypes and registered with `jax.ffi`; it needs only the XLA FFI headers, which jaxlib
 ships (a build requirement). Without a C++ compiler or the headers the build is skipped
-with a warning and jpbf falls back to its pure-JAX neighbour search.
+with a warning and jpbf falls back to its pure-JAX search and pair passes.
 """
 
 import importlib.util
@@ -74,7 +74,7 @@ class OptionalBuildExt(build_ext):
 
     @staticmethod
     def _skip(why: str):
-        print(f"warning: jpbf's native neighbour search not built ({why}); "
+        print(f"warning: jpbf's native kernels not built ({why}); "
               "the pure-JAX backends still work", file=sys.stderr)
 
 

@@ -355,22 +355,10 @@ BACKENDS = ("auto", "native", "grid", "jax_md")
 
 
 def resolve_backend(name: str, platform: str | None = None) -> str:
-    """The backend `name` stands for on `platform` (default: JAX's default backend).
-
-    "auto" is the fastest valid one: `native` on CPU where it was built (measured faster
-    than `grid` at every size in experiments/bench_step.py), else `grid`.
-    """
-    platform = platform or jax.default_backend()
-    if name == "auto":
-        return "native" if platform == "cpu" and native.available() else "grid"
-    if name == "native":
-        if platform != "cpu":
-            raise ValueError(f"the native neighbour backend runs on CPU only, not {platform}; use grid")
-        if not native.available():
-            raise RuntimeError(native.unavailable_reason())
-    elif name not in BACKENDS:
-        raise ValueError(f"unknown neighbour backend {name!r} ({', '.join(BACKENDS)})")
-    return name
+    """The neighbour backend `name` stands for on `platform` (default: JAX's default backend):
+    "auto" is `native` on CPU where it was built (measured faster than `grid` at every size in
+    experiments/bench_step.py), else `grid`."""
+    return native.resolve(name, BACKENDS, "grid", "neighbour", platform)
 
 
 def make_search(config: Config):

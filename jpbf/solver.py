@@ -279,17 +279,7 @@ def resolve_pair_backend(name: str, platform: str | None = None) -> str:
     (measured faster in experiments/bench_step.py), else `jax`."""
     from jpbf import native
 
-    platform = platform or jax.default_backend()
-    if name == "auto":
-        return "native" if platform == "cpu" and native.available() else "jax"
-    if name == "native":
-        if platform != "cpu":
-            raise ValueError(f"the native pair backend runs on CPU only, not {platform}; use jax")
-        if not native.available():
-            raise RuntimeError(native.unavailable_reason())
-    elif name not in PAIR_BACKENDS:
-        raise ValueError(f"unknown pair backend {name!r} ({', '.join(PAIR_BACKENDS)})")
-    return name
+    return native.resolve(name, PAIR_BACKENDS, "jax", "pair", platform)
 
 
 def _native_params(params: Params, config: Config, dtype):

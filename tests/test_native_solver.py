@@ -216,13 +216,19 @@ def test_switched_off_terms_reach_the_native_call_as_attributes():
             assert f"{key} = {str(value).lower()}" in text
 
 
-def test_pair_backend_names():
+def test_pair_backend_names(monkeypatch):
     assert solver.resolve_pair_backend("auto", "cpu") == "native"
     assert solver.resolve_pair_backend("auto", "gpu") == "jax"
     with pytest.raises(ValueError, match="CPU only"):
         solver.resolve_pair_backend("native", "gpu")
     with pytest.raises(ValueError, match="unknown pair backend"):
         solver.resolve_pair_backend("fortran", "cpu")
+    # Without the built library: auto falls back to pure JAX, an explicit native says why.
+    monkeypatch.setattr(native, "available", lambda: False)
+    monkeypatch.setattr(native, "unavailable_reason", lambda: "jpbf's compiled kernels were not built")
+    assert solver.resolve_pair_backend("auto", "cpu") == "jax"
+    with pytest.raises(RuntimeError, match="not built"):
+        solver.resolve_pair_backend("native", "cpu")
 
 
 def test_native_calls_refuse_wrong_types_with_one_line():

@@ -55,6 +55,28 @@ def _require():
         raise RuntimeError(reason)
 
 
+def resolve(name: str, choices, fallback: str, what: str, platform: str | None = None) -> str:
+    """The backend `name` (one of `choices`) stands for on `platform` (default: JAX's).
+
+    "auto" is `native` on CPU where the library was built (measured faster in
+    experiments/bench_step.py), else `fallback`; an explicit `native` that cannot run, or an
+    unknown name, raises one line naming `what` ("neighbour", "pair").
+    """
+    import jax
+
+    platform = platform or jax.default_backend()
+    if name == "auto":
+        return "native" if platform == "cpu" and available() else fallback
+    if name == "native":
+        if platform != "cpu":
+            raise ValueError(f"the native {what} backend runs on CPU only, not {platform}; use {fallback}")
+        if not available():
+            raise RuntimeError(unavailable_reason())
+    elif name not in choices:
+        raise ValueError(f"unknown {what} backend {name!r} ({', '.join(choices)})")
+    return name
+
+
 def available() -> bool:
     return _load() is None
 

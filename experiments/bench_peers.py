@@ -299,7 +299,8 @@ def jpbf_density_error(positions, spacing: float) -> float:
     lo, hi = np.asarray(built.config.domain_min), np.asarray(built.config.domain_max)
     state = dataclasses.replace(built.state, position=jnp.asarray(np.clip(positions, lo, hi), jnp.float32))
     sim = jpbf.Simulator(built.config)
-    rho, _ = solver.frame_density(state, sim.allocate(state), built.config, sim.search)
+    rho, _ = solver.frame_density(state, sim.allocate(state), built.config, sim.search,
+                                  built.params.rest_density)
     return float(solver.density_error(rho, built.params.rest_density, state.dynamic)[0])
 
 

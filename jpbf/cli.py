@@ -211,6 +211,8 @@ def cmd_run(args) -> int:
         f"{summary.density_error_mean:.3%} max {summary.density_error_max:.3%}, "
         f"{summary.frames_written} frames -> {summary.path}"
     )
+    for line in summary.warnings:
+        print(f"warning: {line}", file=sys.stderr)
     return 0
 
 
@@ -285,7 +287,17 @@ def cmd_info(args) -> int:
             print(f"steps       {steps[-1]} of {a['steps']}  (t = {times[-1]:.4g} s)")
             mean, worst = traj.series("density_error_mean"), traj.series("density_error_max")
             print(f"density err mean {np.mean(mean):.3%} (last {mean[-1]:.3%}), max {np.max(worst):.3%}")
+            number, expansion = traj.series("number_density"), traj.series("expansion_mean")
+            print(f"bulk fluid  number density {number[-1]:.3f} × the rest lattice's (range "
+                  f"{np.min(number):.3f}–{np.max(number):.3f}), expansion {expansion[-1]:.2%} "
+                  f"(max {np.max(expansion):.2%}); leaks {int(np.max(traj.series('leaks')))}")
         print(f"complete    {bool(a['complete'])}" + (f"  ({a['error']})" if a.get("error") else ""))
+        if traj.n_frames:
+            from jpbf.diagnostics import warnings
+
+            checks = {name: traj.series(name) for name in ("leaks", "number_density", "expansion_mean")}
+            for line in warnings(checks):
+                print(f"warning     {line}")
     return 0
 
 

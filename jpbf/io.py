@@ -1,4 +1,4 @@
-"""HDF5 trajectories (layout `jpbf-trajectory`, version 1), written as the run goes.
+"""HDF5 trajectories (layout `jpbf-trajectory`, version 2), written as the run goes.
 
 Layout (N particles, F frames, D = dim):
 
@@ -14,9 +14,16 @@ Layout (N particles, F frames, D = dim):
     /frames/time           [F] float64, s
     /frames/position       [F, N, D]
     /frames/velocity       [F, N, D]
-    /frames/density        [F, N] SPH density at the stored positions (self and static included)
+    /frames/density        [F, N] SPH density at the stored positions (self, static neighbours
+                           and the walls' ghost lattice included)
     /frames/density_error_mean, /frames/density_error_max
                            [F] over fluid particles, of the compression max(ρ/ρ0 − 1, 0)
+    /frames/expansion_mean [F] over bulk fluid (not at a free surface), of max(1 − ρ/ρ0, 0)
+    /frames/number_density [F] over bulk fluid, the kernel-weighted particle count over the rest
+                           lattice's (1 at rest; above 1: the fluid compacts)
+    /frames/bulk_fraction  [F] fluid particles counted as bulk, as a fraction of all fluid
+    /frames/leaks          [F] int, fluid particles inside static regions or in pockets sealed
+                           off from where the fluid started (see `jpbf.diagnostics`)
     /frames/neighbor_capacity, /frames/cell_capacity
                            [F] int, the neighbour-list capacities a frame was computed with
 
@@ -35,9 +42,10 @@ import numpy as np
 from jpbf.rollout import Frame
 
 FORMAT = "jpbf-trajectory"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: walls in the density, expansion, number density, bulk, leaks
 _PER_FRAME = ("time", "position", "velocity", "density", "density_error_mean",
-              "density_error_max", "neighbor_capacity", "cell_capacity")
+              "density_error_max", "expansion_mean", "number_density", "bulk_fraction", "leaks",
+              "neighbor_capacity", "cell_capacity")
 
 
 class TrajectoryError(ValueError):
@@ -93,6 +101,10 @@ class TrajectoryWriter:
         series("density", (n,), dtype)
         series("density_error_mean", (), np.float64)
         series("density_error_max", (), np.float64)
+        series("expansion_mean", (), np.float64)
+        series("number_density", (), np.float64)
+        series("bulk_fraction", (), np.float64)
+        series("leaks", (), np.int64)
         series("neighbor_capacity", (), np.int64)
         series("cell_capacity", (), np.int64)
         file.flush()
@@ -133,7 +145,9 @@ class TrajectoryWriter:
         values = dict(
             time=frame.time, position=frame.state.position, velocity=frame.state.velocity,
             density=frame.density, density_error_mean=frame.density_error_mean,
-            density_error_max=frame.density_error_max,
+            density_error_max=frame.density_error_max, expansion_mean=frame.expansion_mean,
+            number_density=frame.number_density, bulk_fraction=frame.bulk_fraction,
+            leaks=frame.leaks,
             neighbor_capacity=frame.neighbor_capacity, cell_capacity=frame.cell_capacity,
         )
         for name, value in values.items():

@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jpbf import diagnostics, solver
 from jpbf import neighbors as nbr
-from jpbf import solver
 from jpbf.state import Config, Params, State
 
 
@@ -48,8 +48,11 @@ class Frame:
     Attributes:
       step: steps done since the start of the run; time = step · dt.
       state: the State (NumPy arrays).
-      density: [N] SPH density at the frame's positions.
+      density: [N] SPH density at the frame's positions, the walls' ghost lattice included.
       density_error_mean, density_error_max: of max(ρ/ρ0 − 1, 0) over fluid particles.
+      expansion_mean, number_density, bulk_fraction: `diagnostics.FrameChecks`.
+      leaks: fluid particles inside static regions or sealed pockets (`diagnostics.LeakMap`;
+        −1 where not counted).
       neighbor_capacity, cell_capacity: capacities the chunk ran with (a resume reuses them).
       reallocations: neighbour re-allocations the chunk needed.
     """
@@ -63,6 +66,10 @@ class Frame:
     neighbor_capacity: int
     cell_capacity: int
     reallocations: int = 0
+    expansion_mean: float = float("nan")
+    number_density: float = float("nan")
+    bulk_fraction: float = float("nan")
+    leaks: int = -1
 
 
 def _finite(state: State):
@@ -182,33 +189,38 @@ class Simulator:
 
         carry = (state, neighbors, jnp.asarray(-1, jnp.int32))
         (state, neighbors, bad_step), _ = jax.lax.scan(body, carry, jnp.arange(steps, dtype=jnp.int32))
-        rho, neighbors = solver.frame_density(state, neighbors, self.config, self.search)
-        error = solver.density_error(rho, params.rest_density, state.dynamic)
-        return state, neighbors, rho, error, bad_step
+        rho, checks, neighbors = self._diagnostics_impl(params, state, neighbors)
+        return state, neighbors, rho, checks, bad_step
 
     def _diagnostics_impl(self, params, state, neighbors):
-        rho, neighbors = solver.frame_density(state, neighbors, self.config, self.search)
-        return rho, solver.density_error(rho, params.rest_density, state.dynamic), neighbors
+        rho, neighbors = solver.frame_density(state, neighbors, self.config, self.search,
+                                              params.rest_density)
+        checks = diagnostics.frame_checks(state.position, nbr.neighbor_indices(neighbors), rho,
+                                          state.dynamic, params.rest_density, self.config)
+        return rho, checks, neighbors
 
     def frame_of(self, params: Params, state: State, neighbors, step: int, reallocations: int = 0) -> Frame:
         """The diagnostics of a state (used for a run's first frame)."""
-        rho, (mean, worst), checked = self._diagnostics(params, state, neighbors)
+        rho, checks, checked = self._diagnostics(params, state, neighbors)
         if bool(nbr.overflowed(checked)):
             raise NeighborOverflowError("neighbour list overflowed on the initial state")
-        return self._to_frame(params, state, neighbors, rho, mean, worst, step, reallocations)
+        return self._to_frame(params, state, neighbors, rho, checks, step, reallocations)
 
-    def _to_frame(self, params, state, neighbors, rho, mean, worst, step, reallocations):
+    def _to_frame(self, params, state, neighbors, rho, checks, step, reallocations):
         host = jax.tree_util.tree_map(np.asarray, state)
         return Frame(
             step=int(step),
             time=float(step) * float(params.dt),
             state=host,
             density=np.asarray(rho),
-            density_error_mean=float(mean),
-            density_error_max=float(worst),
+            density_error_mean=float(checks.density_error_mean),
+            density_error_max=float(checks.density_error_max),
             neighbor_capacity=nbr.capacity(neighbors),
             cell_capacity=nbr.cell_capacity(neighbors),
             reallocations=reallocations,
+            expansion_mean=float(checks.expansion_mean),
+            number_density=float(checks.number_density),
+            bulk_fraction=float(checks.bulk_fraction),
         )
 
     def frames(
@@ -229,7 +241,7 @@ class Simulator:
             chunk = min(save_every, steps - step)
             reallocations = 0
             while True:
-                new_state, new_neighbors, rho, (mean, worst), bad_step = self._chunk(
+                new_state, new_neighbors, rho, checks, bad_step = self._chunk(
                     params, state, neighbors, jnp.asarray(step, jnp.int32), steps=chunk
                 )
                 # Overflow first: a chunk run on truncated lists may blow up because of them.
@@ -248,7 +260,7 @@ class Simulator:
                     )
                 neighbors = self.search.grow(neighbors, state.position, failed=new_neighbors)
             state, neighbors, step = new_state, new_neighbors, step + chunk
-            yield self._to_frame(params, state, neighbors, rho, mean, worst, step, reallocations)
+            yield self._to_frame(params, state, neighbors, rho, checks, step, reallocations)
 
 
 @jax.custom_vjp

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jpbf import diagnostics
 from jpbf import scene as scene_mod
 from jpbf.io import TrajectoryError, TrajectoryWriter, stored_run
 from jpbf.rollout import SimulationError, simulator_for
@@ -31,6 +32,7 @@ class RunSummary:
     density_error_mean: float  # mean over frames of the per-frame mean compression
     density_error_max: float  # max over frames of the per-frame max compression
     reallocations: int
+    warnings: list  # one line for each frame check that was off (`diagnostics.warnings`)
 
 
 def enable_float64() -> None:
@@ -157,16 +159,21 @@ def run(
     t_start = time.perf_counter()
     bar = _Progress(scene.steps, start_step, progress)
     errors_mean, errors_max, reallocations, written, compile_seconds = [], [], 0, 0, None
+    checks = {"leaks": [], "number_density": [], "expansion_mean": []}
+    leak_map = diagnostics.LeakMap.build(built.state.position, built.state.static, built.config)
     interrupts = _Interrupts()
 
     def record(frame):
         nonlocal written, reallocations
+        frame = dataclasses.replace(frame, leaks=leak_map.count(frame.state.position, frame.state.static))
         with interrupts.frame_write():
             writer.append(frame)
         written += 1
         reallocations += frame.reallocations
         errors_mean.append(frame.density_error_mean)
         errors_max.append(frame.density_error_max)
+        for name, values in checks.items():
+            values.append(getattr(frame, name))
 
     try:
         with interrupts.installed():
@@ -199,4 +206,5 @@ def run(
         density_error_mean=float(np.mean(errors_mean)) if errors_mean else float("nan"),
         density_error_max=float(np.max(errors_max)) if errors_max else float("nan"),
         reallocations=reallocations,
+        warnings=diagnostics.warnings(checks),
     )

@@ -52,6 +52,14 @@ TABLES: dict[str, dict[str, Key]] = {
     "domain": {
         "min": Key("vector", _REQUIRED, "lower corner of the box particles are kept in, m"),
         "max": Key("vector", _REQUIRED, "upper corner, m"),
+        "walls": Key(
+            "str",
+            "boundary",
+            "`boundary` (the walls count in the density constraint as the rest lattice beyond "
+            "them, and fluid is kept half a spacing inside) or `projection` (a clip onto the "
+            "wall planes only: fluid next to a wall reads under-dense and packs onto it)",
+            choices=("boundary", "projection"),
+        ),
     },
     "particles": {
         "spacing": Key("float", _REQUIRED, "lattice spacing of fluid and static particles, m", positive=True),
@@ -530,6 +538,12 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         gap = 0.99 * spacing if data.get("mesh") else 0.5 * spacing  # meshes: no fluid within a spacing
         fluid_points = [p[tree.query(p)[0] > gap] if len(p) else p for p in fluid_points]
     fluid_all = np.concatenate(fluid_points) if fluid_points else np.zeros((0, dim))
+    if data["domain"]["walls"] == "boundary" and len(fluid_all):
+        # Boundary walls keep fluid half a spacing inside (the first lattice layer): a mesh
+        # filled up to the domain's planes starts there, not kicked there on the first step.
+        inset = 0.5 * spacing
+        lo, hi = np.asarray(data["domain"]["min"]) + inset, np.asarray(data["domain"]["max"]) - inset
+        fluid_all = np.clip(fluid_all, lo, hi)
     positions = np.concatenate([fluid_all, static_all])
     n_fluid, n = len(fluid_all), len(positions)
     if n == 0:
@@ -576,6 +590,7 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         dtype=dtype,
         substeps=solver["substeps"],
         max_speed=solver["max_speed"],
+        walls=data["domain"]["walls"],
     )
     as_array = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     params = Params(

@@ -14,6 +14,12 @@ x_ij = x_i − x_j. With masses (the paper writes unit mass):
 Static particles are entries of the same arrays: they count in every density and in ∇_i C_i,
 so fluid is pushed away from them, but they carry no constraint and never move.
 
+The domain's walls (`Config.walls = "boundary"`) add the rest lattice beyond them in closed
+form (`walls.wall_fraction`): φ_i to ρ_i/ρ0, ∇φ_i to ∇_i C_i and λ_i ∇φ_i to Δp_i.
+
+s_corr and XSPH act once per step: their coefficients are scaled by (dt/REFERENCE_DT)² and
+dt/REFERENCE_DT, so that refining dt converges (`Params`).
+
 Neighbour coordinates are gathered as scalar columns ([N+1] arrays, one per axis) rather
 than [N, K, dim] rows (2.3× faster on CPU, guide §5), and each iteration computes the pair
 geometry once for both λ and Δp.
@@ -32,9 +38,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jpbf import events, kernels
+from jpbf import events, kernels, walls
 from jpbf.neighbors import neighbor_indices
-from jpbf.state import Config, Params, State
+from jpbf.state import REFERENCE_DT, Config, Params, State
 
 # Distances below this fraction of h count as coincident (direction undefined, gradient 0).
 _COINCIDENT = 1e-6
@@ -119,17 +125,24 @@ def density(geometry: PairGeometry, mass, config: Config):
     return self_term + jnp.sum(_padded(mass)[geometry.j] * geometry.w, axis=1)
 
 
-def constraint_multiplier(geometry, rho, mass, dynamic, params: Params, config: Config):
-    """λ_i = −C_i / (Σ_k |∇_k C_i|² + ε) for dynamic particles, 0 for static ones."""
+def constraint_multiplier(geometry, rho, mass, dynamic, params: Params, config: Config, wall=None):
+    """λ_i = −C_i / (Σ_k |∇_k C_i|² + ε) for dynamic particles, 0 for static ones.
+
+    `wall` is (φ [N], ∇φ [N, dim]) of `walls.wall_fraction`, or None without boundary walls.
+    """
     rho0 = params.rest_density
     volume_j = _padded(mass)[geometry.j] / rho0
     grad_i = [jnp.sum(volume_j * g, axis=1) for g in geometry.grad]
+    if wall is not None:
+        grad_i = [g + wall[1][:, d] for d, g in enumerate(grad_i)]
     norm_sq_j = volume_j * volume_j * sum(g * g for g in geometry.grad)
     if config.has_static:
         norm_sq_j = jnp.where(_padded(dynamic)[geometry.j], norm_sq_j, 0.0)
     denominator = sum(g * g for g in grad_i) + jnp.sum(norm_sq_j, axis=1)
     denominator = denominator + params.relaxation * config.lattice.gradient_norm
     constraint = rho / rho0 - 1.0
+    if wall is not None:
+        constraint = constraint + wall[0]
     if config.unilateral:
         # Only compression is resisted: an under-dense free surface is not pulled together.
         constraint = jnp.maximum(constraint, 0.0)
@@ -141,8 +154,19 @@ def constraint_multiplier(geometry, rho, mass, dynamic, params: Params, config: 
     return lam
 
 
+def scorr_strength(params: Params):
+    """k of s_corr at this dt: k (dt/REFERENCE_DT)², a push of fixed size per unit time."""
+    return params.scorr_k * (params.dt / REFERENCE_DT) ** 2
+
+
+def xsph_strength(params: Params):
+    """XSPH c at this dt: c dt/REFERENCE_DT, a smoothing of fixed rate per unit time."""
+    return params.viscosity * (params.dt / REFERENCE_DT)
+
+
 def tensile_correction(geometry: PairGeometry, params: Params, config: Config):
-    """s_corr,ij = −k h² (W_ij / W(Δq h))^n (artificial pressure, paper eq. 13)."""
+    """s_corr,ij = −k h² (W_ij / W(Δq h))^n (artificial pressure, paper eq. 13), with k
+    scaled to the step (`scorr_strength`)."""
     h = config.kernel_radius
     w_dq = kernels.poly6((params.scorr_dq * h) ** 2, h, config.dim)
     ratio = geometry.w / w_dq
@@ -150,27 +174,42 @@ def tensile_correction(geometry: PairGeometry, params: Params, config: Config):
     positive = ratio > 0
     log_ratio = jnp.log(jnp.where(positive, ratio, 1.0))
     power = jnp.where(positive, jnp.exp(params.scorr_n * log_ratio), 0.0)
-    return -params.scorr_k * h * h * power
+    return -scorr_strength(params) * h * h * power
 
 
-def position_correction(geometry, lam, mass, dynamic, params: Params, config: Config):
-    """Δp_i = (1/ρ0) Σ_j (m_j λ_i + m_i λ_j + m_j s_corr) ∇W_ij, zero for static i."""
+def position_correction(geometry, lam, mass, dynamic, params: Params, config: Config, wall=None):
+    """Δp_i = (1/ρ0) Σ_j (m_j λ_i + m_i λ_j + m_j s_corr) ∇W_ij (+ λ_i ∇φ_i from the walls),
+    zero for static i."""
     mass_j = _padded(mass)[geometry.j]
     coefficient = mass_j * lam[:, None] + mass[:, None] * _padded(lam)[geometry.j]
     if config.scorr:
         coefficient = coefficient + mass_j * tensile_correction(geometry, params, config)
     coefficient = coefficient / params.rest_density
     delta = jnp.stack([jnp.sum(coefficient * g, axis=1) for g in geometry.grad], axis=1)
+    if wall is not None:
+        delta = delta + lam[:, None] * wall[1]
     if config.has_static:
         delta = jnp.where(dynamic[:, None], delta, 0.0)
     return delta
 
 
-def collide_box(position, config: Config):
-    """Project positions into the domain box (inelastic: the normal velocity is lost)."""
-    lo = jnp.asarray(config.domain_min, position.dtype)
-    hi = jnp.asarray(config.domain_max, position.dtype)
-    return jnp.clip(position, lo, hi)
+def collide_box(position, config: Config, dynamic=None):
+    """Project dynamic positions into the domain box, `walls.margin` inside its planes
+    (inelastic: the normal velocity is lost). Static particles (`dynamic` false) stay put."""
+    margin = walls.margin(config)
+    lo = jnp.asarray(config.domain_min, position.dtype) + margin
+    hi = jnp.asarray(config.domain_max, position.dtype) - margin
+    clipped = jnp.clip(position, lo, hi)
+    if dynamic is None:
+        return clipped
+    return jnp.where(dynamic[:, None], clipped, position)
+
+
+def boundary_walls(position, config: Config):
+    """(φ, ∇φ) of the domain's walls at `position`, or None with projection walls."""
+    if config.walls != "boundary":
+        return None
+    return walls.wall_fraction(position, config)
 
 
 def _cross(a, b, dim):
@@ -218,7 +257,7 @@ def xsph_viscosity(geometry, velocity, mass, dynamic, params: Params, config: Co
         jnp.sum(weight * (cols[d][geometry.j] - velocity[:, d : d + 1]), axis=1)
         for d in range(config.dim)
     ]
-    return params.viscosity * jnp.stack(delta, axis=1)
+    return xsph_strength(params) * jnp.stack(delta, axis=1)
 
 
 def _only_dynamic(values, state: State, config: Config):
@@ -242,7 +281,8 @@ def predict(state: State, params: Params, config: Config):
     if config.max_speed > 0:
         velocity = limit_speed(velocity, params, config)
     velocity = _only_dynamic(velocity, state, config)
-    return collide_box(state.position + params.dt * velocity, config)
+    dynamic = state.dynamic if config.has_static else None
+    return collide_box(state.position + params.dt * velocity, config, dynamic)
 
 
 def solve_density(predicted, idx, state: State, params: Params, config: Config):
@@ -263,10 +303,11 @@ def density_passes(config: Config, predicted, idx, mass, dynamic, params: Params
 
     def iteration(_, position):
         geometry = pair_geometry(position, idx, config)
+        wall = boundary_walls(position, config)
         rho = density(geometry, mass, config)
-        lam = constraint_multiplier(geometry, rho, mass, dynamic, params, config)
-        delta = position_correction(geometry, lam, mass, dynamic, params, config)
-        return collide_box(position + delta, config)
+        lam = constraint_multiplier(geometry, rho, mass, dynamic, params, config, wall)
+        delta = position_correction(geometry, lam, mass, dynamic, params, config, wall)
+        return collide_box(position + delta, config, dynamic)
 
     return jax.lax.fori_loop(0, config.iterations, iteration, predicted)
 
@@ -284,7 +325,7 @@ def resolve_pair_backend(name: str, platform: str | None = None) -> str:
 
 def _native_params(params: Params, config: Config, dtype):
     epsilon = params.relaxation * config.lattice.gradient_norm
-    return jnp.stack([params.rest_density, epsilon, params.scorr_k, params.scorr_n,
+    return jnp.stack([params.rest_density, epsilon, scorr_strength(params), params.scorr_n,
                       params.scorr_dq]).astype(dtype)
 
 
@@ -312,7 +353,17 @@ def _compiled_density_passes(config: Config, predicted, idx, mass, dynamic, para
     return native.density_solve(
         predicted, idx, mass, dynamic.astype(jnp.int8), _native_params(params, config, predicted.dtype),
         iterations=config.iterations, h=config.kernel_radius, lo=config.domain_min,
-        hi=config.domain_max, unilateral=config.unilateral, scorr=config.scorr)
+        hi=config.domain_max, unilateral=config.unilateral, scorr=config.scorr,
+        walls=_native_walls(config))
+
+
+def _native_walls(config: Config):
+    """The wall table as the compiled passes take it (None: projection walls)."""
+    if config.walls != "boundary":
+        return None
+    table = walls.wall_table(config.dim, config.spacing, config.kernel_radius)
+    return dict(margin=walls.margin(config), scale=table.scale, offsets=table.offsets,
+                planes=table.plane_terms)
 
 
 _native_density_passes = with_pure_derivatives(_compiled_density_passes, density_passes)
@@ -348,7 +399,7 @@ def _pure_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: 
 def _compiled_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
     from jpbf import native
 
-    coefficients = jnp.stack([params.rest_density, params.viscosity]).astype(velocity.dtype)
+    coefficients = jnp.stack([params.rest_density, xsph_strength(params)]).astype(velocity.dtype)
     return native.xsph(predicted, velocity, idx, mass, dynamic.astype(jnp.int8), coefficients,
                        h=config.kernel_radius)
 
@@ -388,13 +439,17 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
     return new_state, neighbors
 
 
-def frame_density(state: State, neighbors, config: Config, search):
-    """SPH density at the state's own positions (self included, static neighbours too)."""
+def frame_density(state: State, neighbors, config: Config, search, rest_density):
+    """SPH density at the state's own positions: self included, static neighbours too, and
+    the walls' ghost lattice ρ0 φ whichever wall mode runs (with projection walls the
+    constraint does not see it, but a truthful diagnostic must)."""
     neighbors = search.update(neighbors, state.position)
     idx = neighbor_indices(neighbors)
     if resolve_pair_backend(config.pair_backend) == "native":
-        return _native_density(config, state.position, idx, state.mass), neighbors
-    return _pure_density(config, state.position, idx, state.mass), neighbors
+        rho = _native_density(config, state.position, idx, state.mass)
+    else:
+        rho = _pure_density(config, state.position, idx, state.mass)
+    return rho + rest_density * walls.wall_fraction(state.position, config)[0], neighbors
 
 
 def _pure_density(config: Config, position, idx, mass):

@@ -73,12 +73,17 @@ class Params:
         the fraction by which a full neighbourhood's λ is softened, the same at every
         resolution (G0 scales as 1/h²).
       scorr_k: tensile-instability strength k of s_corr = −k (W(r)/W(Δq))^n, in units of h²
-        (λ carries m²; the paper's k = 0.1 was written for h ≈ 1).
+        (λ carries m²; the paper's k = 0.1 was written for h ≈ 1), at dt = `REFERENCE_DT`.
+        s_corr moves particles by a distance each step, which acts as an acceleration of
+        that distance over dt²: the solver scales k by (dt/REFERENCE_DT)² so that its push
+        per unit time, and so the flow, does not change as dt is refined.
       scorr_n: exponent n of s_corr (dimensionless).
       scorr_dq: Δq of s_corr as a fraction of h (dimensionless).
       vorticity: vorticity-confinement ε, in m/s: the confinement acceleration is
         ε (N × ω) with ω in 1/s.
-      viscosity: XSPH c (dimensionless): v_i += c Σ_j (m_j/ρ0) (v_j − v_i) W_ij.
+      viscosity: XSPH c (dimensionless) at dt = `REFERENCE_DT`: v_i += c' Σ_j (m_j/ρ0)
+        (v_j − v_i) W_ij with c' = c·dt/REFERENCE_DT, so the smoothing per unit time does not
+        grow as dt is refined.
       gravity_times, gravity_values: [K] s and [K, dim] m/s², gravity keyframes (only with
         `Config.gravity_keys`; None otherwise, and `gravity` is then constant). See `events`.
 
@@ -145,6 +150,9 @@ class Config:
         tunnelling through thin static walls; see experiments/stability.py.
       max_speed: largest predicted move per (sub)step, in kernel radii: velocities are scaled
         down to at most max_speed·h/dt before prediction (0: no limit, not compiled in).
+      walls: "boundary" (the default: the domain's walls count in the density constraint as
+        the rest lattice continued beyond them, and fluid is kept half a spacing inside; see
+        `walls`) or "projection" (a clip onto the wall planes only).
     """
 
     dim: int
@@ -166,6 +174,7 @@ class Config:
     dtype: str = "float32"
     substeps: int = 1
     max_speed: float = 0.0
+    walls: Literal["boundary", "projection"] = "boundary"
 
     @property
     def jnp_dtype(self):
@@ -225,6 +234,9 @@ def default_params(dim: int, dtype="float32", **overrides) -> Params:
     return Params(**{k: jnp.asarray(v, dtype=dtype) for k, v in values.items()})
 
 
-# Defaults chosen by measurement; see experiments/defaults.py and the README.
+# Defaults chosen by measurement (see the README).
 DEFAULT_RELAXATION = 0.1
 DEFAULT_SCORR_K = 0.01
+# The step at which s_corr's k and XSPH's c are given (the default dt): at another dt they
+# are scaled so that their effect per unit time stays the same (see `Params`).
+REFERENCE_DT = 0.005

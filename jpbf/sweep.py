@@ -199,7 +199,8 @@ def run_group(config, params_list, states, steps: int, save_every: int, devices=
     while step < steps:
         length = min(save_every, steps - step)
         for attempt in range(MAX_REALLOCATIONS + 1):
-            new_state, new_nbrs, _, (mean, worst), bad = run_chunk(length, params, state, neighbors, step)
+            new_state, new_nbrs, _, checks, bad = run_chunk(length, params, state, neighbors, step)
+            mean, worst = checks.density_error_mean, checks.density_error_max
             over = np.asarray(nbr.overflowed(new_nbrs)).reshape(size) & alive
             if not over.any() or attempt == MAX_REALLOCATIONS:
                 break

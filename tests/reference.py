@@ -64,3 +64,30 @@ def xsph_and_vorticity(x, v, m, static, h, dim, rho0, c_xsph, eps_vort, dt):
     else:
         force = eps_vort * np.stack([normal[:, 1] * omega, -normal[:, 0] * omega], 1)
     return (v + xsph + dt * force) * dyn[:, None]
+
+
+def wall_ghost_fraction(x, lo, hi, spacing, h, dim):
+    """The walls' density over ρ0 at points x [M, dim] by brute force: the poly6 sum over
+    explicit ghost points, over the rest lattice's kernel sum. Along each axis a point's
+    lattice is its own coordinate plus whole spacings inside the box, continued beyond each wall
+    at (k + ½) spacings from it; the ghosts are the product points with a coordinate beyond a
+    wall. For points on the seeding lattice this is the lattice continued beyond the walls; off
+    the lattice it matches `walls.wall_fraction` where one wall is within reach."""
+    reach = int(np.ceil(h / spacing)) + 1
+    n = np.arange(-reach, reach + 1)
+    offsets = (np.arange(reach) + 0.5) * spacing
+    lattice = np.stack(np.meshgrid(*[n * spacing] * dim, indexing="ij"), -1).reshape(-1, dim)
+    kernel_sum = np.sum(poly6(np.sum(lattice**2, -1), h, dim))
+    out = np.zeros(len(x))
+    for i, p in enumerate(x):
+        axes, outside = [], []
+        for a in range(dim):
+            inside = p[a] + n * spacing
+            inside = inside[(inside > lo[a]) & (inside < hi[a])]
+            beyond = np.concatenate([lo[a] - offsets, hi[a] + offsets])
+            axes.append(np.concatenate([inside, beyond]))
+            outside.append(np.concatenate([np.zeros(len(inside), bool), np.ones(len(beyond), bool)]))
+        points = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, dim)
+        ghost = np.stack(np.meshgrid(*outside, indexing="ij"), -1).reshape(-1, dim).any(-1)
+        out[i] = np.sum(poly6(np.sum((points[ghost] - p) ** 2, -1), h, dim)) / kernel_sum
+    return out

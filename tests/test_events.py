@@ -42,12 +42,15 @@ def test_unlock_turns_a_static_group_into_fluid_within_one_compilation():
     t = [f.time for f in frames]
     assert all(s for s, time in zip(static, t) if time < 0.1 - 1e-9)  # the floor is static before
     assert not any(f.state.static[floor].any() for f in frames if f.time > 0.1 + 1e-9)
-    # Unlocked particles get the fluid's mass and fall: the floor sinks to the box bottom.
+    # Unlocked particles get the fluid's mass and move with the fluid. The floor lay on the
+    # domain's boundary wall as a rest lattice, so as fluid it stays there, holding its height
+    # under the water (it does not pack onto the wall plane).
     last = frames[-1].state
     fluid_mass = float(np.asarray(built.state.mass)[~np.asarray(built.state.static)][0])
     np.testing.assert_allclose(last.mass[floor], fluid_mass, rtol=1e-12)
     start = np.asarray(built.state.position)[floor]
-    assert np.mean(last.position[floor][:, 1]) < np.mean(start[:, 1]) - 0.005
+    assert np.max(np.abs(last.position[floor] - start)) > 1e-4  # it moves: it is fluid now
+    assert abs(np.mean(last.position[floor][:, 1]) - np.mean(start[:, 1])) < 0.25 * 0.02
     # The walls stayed where they were, bit for bit.
     walls = built.groups["left"] | built.groups["right"]
     np.testing.assert_array_equal(last.position[walls], np.asarray(built.state.position)[walls])

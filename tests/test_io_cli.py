@@ -5,11 +5,12 @@ import sys
 import time
 
 import h5py
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jpbf
-from jpbf import cli
+from jpbf import cli, walls
 
 from conftest import box_scene
 
@@ -32,7 +33,7 @@ def test_trajectory_layout(complete_run, small_scene):
     out, summary = complete_run
     with h5py.File(out, "r") as f:
         a = f.attrs
-        assert a["format"] == "jpbf-trajectory" and a["format_version"] == 1
+        assert a["format"] == "jpbf-trajectory" and a["format_version"] == 2
         assert a["jpbf_version"] == jpbf.__version__
         assert jpbf.validate(jpbf.scene.parse(a["scene"])).data == small_scene.data
         assert a["dim"] == 2 and a["dt"] == small_scene.dt and a["complete"]
@@ -57,6 +58,9 @@ def test_stored_density_is_the_sph_density_of_the_stored_positions(complete_run)
     x, rho = data["position"][-1], data["density"][-1]
     d2 = np.sum((x[:, None] - x[None]) ** 2, -1)
     brute = np.sum(data["mass"][None] * reference.poly6(d2, data["attrs"]["kernel_radius"], 2), 1)
+    # Plus the walls' ghost lattice (jpbf.walls, tested against brute force in test_walls).
+    config = jpbf.build(jpbf.validate(jpbf.scene.parse(data["attrs"]["scene"]))).config
+    brute = brute + 1000.0 * np.asarray(walls.wall_fraction(jnp.asarray(x), config)[0])
     np.testing.assert_allclose(rho, brute, rtol=1e-10)
     fluid = ~data["static"]
     compression = np.maximum(brute[fluid] / 1000.0 - 1, 0)
@@ -221,7 +225,7 @@ def bad_files(complete_run, tmp_path_factory):
         with h5py.File(d / name, "a") as f:
             change(f)
 
-    altered("v2.h5", lambda f: f.attrs.__setitem__("format_version", 2))
+    altered("v1.h5", lambda f: f.attrs.__setitem__("format_version", 1))
     altered("vtext.h5", lambda f: f.attrs.__setitem__("format_version", "one"))
     altered("nomass.h5", lambda f: f.__delitem__("particles/mass"))
 
@@ -263,7 +267,7 @@ BAD_INPUT = [  # (argv with {d} for the folder of bad files and {good} a good tr
     (["info", "{d}/empty.h5"], "not a readable HDF5 file"),
     (["info", "{d}/truncated.h5"], "not a readable HDF5 file"),
     (["info", "{d}/foreign.h5"], "not a jpbf trajectory"),
-    (["info", "{d}/v2.h5"], "format version 2"),
+    (["info", "{d}/v1.h5"], "format version 1"),
     (["info", "{d}/vtext.h5"], "format version one"),
     (["info", "{d}/nomass.h5"], "lacks /particles/mass"),
     (["info", "{d}/reshaped.h5"], "damaged"),

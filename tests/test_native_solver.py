@@ -197,7 +197,7 @@ def test_native_frame_density_equals_pure_jax_with_gradients(dim):
     def rho(backend, position):
         c = dataclasses.replace(config, pair_backend=backend)
         moved = dataclasses.replace(state, position=position)
-        return solver.frame_density(moved, neighbors, c, search)[0]
+        return solver.frame_density(moved, neighbors, c, search, 1000.0)[0]
 
     values = {b: jax.jit(lambda x, b=b: rho(b, x))(state.position) for b in ("native", "jax")}
     np.testing.assert_allclose(values["native"], values["jax"], rtol=1e-13)

@@ -17,9 +17,10 @@ def test_water_at_rest_settles(settled_tank2d):
     config = built.config
     fluid = ~np.asarray(built.state.static)
     speeds = [np.linalg.norm(f.state.velocity[fluid], axis=1) for f in frames]
-    # Velocities die down: after 2 s the settling wave has decayed (measured: mean 0.007,
-    # max 0.024 m/s, against 0.08 m/s mean in the first 0.1 s).
-    assert np.mean(speeds[-1]) < 0.015 and np.max(speeds[-1]) < 0.1
+    # Velocities die down: after 2 s the settling wave has decayed (measured at dt 0.004, where
+    # XSPH smooths 0.8× as much per step as at 0.005: mean 0.014–0.017, max 0.045 m/s, against
+    # 0.08 m/s mean in the first 0.1 s).
+    assert np.mean(speeds[-1]) < 0.025 and np.max(speeds[-1]) < 0.1
     assert np.mean(speeds[-1]) < 0.25 * np.mean(speeds[0])
     # Low compression (4 iterations, 20 particles deep).
     assert frames[-1].density_error_mean < 0.03

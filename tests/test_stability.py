@@ -227,15 +227,24 @@ def test_lone_particle_falls_freely(lone, relaxation):
     assert frames[-1].state.velocity[0, 1] == pytest.approx(-g * dt * k, rel=1e-4)
 
 
-def test_particle_exactly_on_the_walls_and_corner_stays_there(lone):
-    corner = dataclasses.replace(lone.state, position=jnp.asarray([[0.0, 0.0]], jnp.float32))
-    frames = simulate(lone, state=corner, steps=CHUNK)
-    assert_sane(lone, frames, corner)
-    assert np.array_equal(frames[-1].state.position, [[0.0, 0.0]]) and not np.any(frames[-1].state.velocity)
-    side = dataclasses.replace(lone.state, position=jnp.asarray([[0.3, 0.25]], jnp.float32))
-    frames = simulate(lone, state=side, steps=CHUNK)
-    assert_sane(lone, frames, side)
-    assert frames[-1].state.position[0, 0] == np.float32(0.3) and frames[-1].state.position[0, 1] < 0.25
+@pytest.mark.parametrize("walls", ["boundary", "projection"])
+def test_particle_exactly_on_the_walls_and_corner_stays_there(walls):
+    """On the walls' planes for projection walls; half a spacing inside them (where boundary
+    walls keep fluid) for boundary walls."""
+    built = jpbf.build(jpbf.validate({**_box([(0.1, 0.2, 0.1 + S, 0.2 + S)]),
+                                      "domain": {"min": [0.0, 0.0], "max": [0.3, 0.3], "walls": walls}}),
+                       dtype="float32")
+    inset = S / 2 if walls == "boundary" else 0.0
+    corner = dataclasses.replace(built.state, position=jnp.asarray([[inset, inset]], jnp.float32))
+    frames = simulate(built, state=corner, steps=CHUNK)
+    assert_sane(built, frames, corner)
+    assert np.array_equal(frames[-1].state.position, np.float32([[inset, inset]]))
+    assert not np.any(frames[-1].state.velocity)
+    side = dataclasses.replace(built.state, position=jnp.asarray([[0.3 - inset, 0.25]], jnp.float32))
+    frames = simulate(built, state=side, steps=CHUNK)
+    assert_sane(built, frames, side)
+    assert frames[-1].state.position[0, 0] == np.float32(0.3 - inset)
+    assert frames[-1].state.position[0, 1] < 0.25
 
 
 def test_no_particles_at_all_is_a_scene_error():

@@ -111,22 +111,41 @@ def search(position, capacity: int, lo, cell_size, counts, h2: float):
     )
 
 
+# Ghost rows per wall the compiled passes hold (pairs.cc's kMaxRows / 2).
+MAX_WALL_ROWS = 16
+
+
 def density_solve(position, idx, mass, dynamic, params, *, iterations: int, h: float, lo, hi,
-                  unilateral: bool, scorr: bool):
+                  unilateral: bool, scorr: bool, walls: dict | None = None):
     """`iterations` PBF density passes on `position` [..., N, dim] (see pairs.cc).
 
     `params` is [..., 5]: (ρ0, ε, s_corr k, s_corr n, s_corr Δq/h) in the positions' dtype;
-    `dynamic` is int8. Leading dimensions are a batch, as in `search`. No derivative rule:
-    solver.py gives it one.
+    `dynamic` is int8. `walls` (None: projection walls) holds a `walls.WallTable`'s
+    `margin`, `scale`, `offsets` and `planes`. Leading dimensions are a batch, as in
+    `search`. No derivative rule: solver.py gives it one.
     """
     import jax
 
     _require()
+    wall_attributes = dict(walls=False, wall_margin=np.float64(0.0), wall_scale=np.float64(0.0),
+                           wall_offsets=np.zeros(1), wall_q2=np.zeros(1),
+                           wall_multiplicity=np.zeros(1), wall_terms=np.zeros(1, np.int64))
+    if walls is not None:
+        if len(walls["offsets"]) > MAX_WALL_ROWS:
+            raise ValueError(f"the native passes hold at most {MAX_WALL_ROWS} ghost rows per wall "
+                             f"(kernel radius over {MAX_WALL_ROWS} spacings); use pair_backend jax")
+        planes = walls["planes"]
+        wall_attributes = dict(
+            walls=True, wall_margin=np.float64(walls["margin"]), wall_scale=np.float64(walls["scale"]),
+            wall_offsets=np.asarray(walls["offsets"], np.float64),
+            wall_q2=np.asarray([q2 for plane in planes for q2, _ in plane], np.float64),
+            wall_multiplicity=np.asarray([m for plane in planes for _, m in plane], np.float64),
+            wall_terms=np.asarray([len(plane) for plane in planes], np.int64))
     call = jax.ffi.ffi_call(DENSITY_TARGET, jax.ShapeDtypeStruct(position.shape, position.dtype),
                             vmap_method="broadcast_all")
     return call(position, idx, mass, dynamic, params, iterations=np.int64(iterations),
                 h=np.float64(h), lo=np.asarray(lo, np.float64), hi=np.asarray(hi, np.float64),
-                unilateral=bool(unilateral), scorr=bool(scorr))
+                unilateral=bool(unilateral), scorr=bool(scorr), **wall_attributes)
 
 
 def xsph(position, velocity, idx, mass, dynamic, params, *, h: float):

@@ -10,6 +10,8 @@
 //      λ_i = −C_i / (Σ_k |∇_k C_i|² + ε), then Δp_i = (1/ρ0) Σ_j (m_j λ_i + m_i λ_j + m_j s_corr) ∇W_ij,
 //      then the box projection. Same formulas, in the same precision, as solver.py: the
 //      pure-JAX path is the reference and supplies the derivatives (solver.py's custom_jvp).
+//      With `walls`, the domain's walls add the rest lattice beyond them (walls.py): φ_i to
+//      ρ_i/ρ0, ∇φ_i to ∇_i C_i and λ_i ∇φ_i to Δp_i, and fluid is kept `wall_margin` inside.
 //
 // One pass is two phases over the particles (λ needs every density, Δp every λ), each split
 // over the worker threads with a barrier between. The λ phase stores each pair's geometry
@@ -31,12 +33,106 @@ namespace {
 constexpr double kPi = 3.14159265358979323846;
 constexpr double kCoincident = 1e-6;  // solver._COINCIDENT
 
+// The boundary walls' table (walls.WallTable): ghost-row offsets, and for each number c of
+// walls met at once the in-plane lattice (|q|², multiplicity) of the other dim − c axes.
+struct WallTable {
+  bool on = false;
+  double margin = 0, scale = 0;
+  std::vector<double> offsets;
+  std::vector<double> q2[3], multiplicity[3];
+};
+
 struct Options {
   int64_t iterations;
   double h;
   double lo[3], hi[3];
   bool unilateral;
   bool scorr;
+  WallTable walls;
+};
+
+constexpr int kMaxRows = 32;  // ghost rows per axis within reach (native.py checks)
+
+// φ(x) and ∇φ(x) of walls.wall_fraction: inclusion–exclusion over the axes whose walls are
+// within reach, each a sum over ghost rows and in-plane lattice points of scale·(h² − r²)³.
+template <typename T, int DIM>
+struct Walls {
+  T h, h2, scale;
+  T lo[DIM], hi[DIM];
+  int n_offsets;
+  T offsets[kMaxRows];
+  std::vector<T> q2[DIM], multiplicity[DIM];
+
+  Walls(const Options& options) {
+    h = static_cast<T>(options.h);
+    h2 = h * h;
+    scale = static_cast<T>(options.walls.scale);
+    n_offsets = static_cast<int>(options.walls.offsets.size());
+    for (int k = 0; k < n_offsets; ++k) offsets[k] = static_cast<T>(options.walls.offsets[k]);
+    for (int d = 0; d < DIM; ++d) {
+      lo[d] = static_cast<T>(options.lo[d]);
+      hi[d] = static_cast<T>(options.hi[d]);
+      for (double v : options.walls.q2[d]) q2[d].push_back(static_cast<T>(v));
+      for (double v : options.walls.multiplicity[d]) multiplicity[d].push_back(static_cast<T>(v));
+    }
+  }
+
+  // Returns φ(x); adds ∇φ(x) to grad.
+  T Fraction(const T* x, T grad[DIM]) const {
+    T z[DIM][2 * kMaxRows], sign[DIM][2 * kMaxRows];
+    int rows[DIM];
+    bool any = false;
+    for (int a = 0; a < DIM; ++a) {
+      rows[a] = 0;
+      const T low = x[a] - lo[a], high = hi[a] - x[a];
+      for (int k = 0; k < n_offsets; ++k) {
+        if (low + offsets[k] < h) {
+          z[a][rows[a]] = low + offsets[k];
+          sign[a][rows[a]++] = T(1);
+        }
+        if (high + offsets[k] < h) {
+          z[a][rows[a]] = high + offsets[k];
+          sign[a][rows[a]++] = T(-1);
+        }
+      }
+      any = any || rows[a] > 0;
+    }
+    if (!any) return T(0);
+    T phi = 0;
+    for (int subset = 1; subset < (1 << DIM); ++subset) {
+      int axes[DIM], count = 0;
+      bool reachable = true;
+      for (int a = 0; a < DIM; ++a) {
+        if (subset & (1 << a)) {
+          axes[count++] = a;
+          reachable = reachable && rows[a] > 0;
+        }
+      }
+      if (!reachable) continue;
+      const T weight = (count % 2 ? T(1) : T(-1)) * scale;
+      const std::vector<T>& plane_q2 = q2[count - 1];
+      const std::vector<T>& plane_m = multiplicity[count - 1];
+      int pick[DIM] = {};  // one row per axis of the subset, counted like an odometer
+      while (true) {
+        T z2 = 0;
+        for (int c = 0; c < count; ++c) z2 += z[axes[c]][pick[c]] * z[axes[c]][pick[c]];
+        for (size_t q = 0; q < plane_q2.size(); ++q) {
+          const T u = h2 - plane_q2[q] - z2;
+          if (u <= 0) continue;
+          const T wm = weight * plane_m[q];
+          phi += wm * u * u * u;
+          const T du = T(-6) * wm * u * u;
+          for (int c = 0; c < count; ++c) {
+            grad[axes[c]] += du * z[axes[c]][pick[c]] * sign[axes[c]][pick[c]];
+          }
+        }
+        int c = 0;
+        while (c < count && ++pick[c] == rows[axes[c]]) pick[c++] = 0;
+        if (c == count) break;
+      }
+    }
+    return phi;
+  }
 };
 
 // solver._coincident_direction, in float32 as there: a unit vector from a hash of the
@@ -122,11 +218,14 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
   const T w_dq = kernel.poly6 * dq_support * dq_support * dq_support;
   const T self_w = kernel.poly6 * kernel.h2 * kernel.h2 * kernel.h2;
   const T scorr_scale = -scorr_k * h * h;
+  // Dynamic particles are kept within [lo, hi] (the walls' margin inside the domain).
   T lo[DIM], hi[DIM];
   for (int d = 0; d < DIM; ++d) {
-    lo[d] = static_cast<T>(options.lo[d]);
-    hi[d] = static_cast<T>(options.hi[d]);
+    lo[d] = static_cast<T>(options.lo[d] + options.walls.margin);
+    hi[d] = static_cast<T>(options.hi[d] - options.walls.margin);
   }
+  const bool walls_on = options.walls.on;
+  const Walls<T, DIM> walls(options);
 
   // Per-pair geometry of the current pass, written by the λ phase and read back in the same
   // order by the Δp phase (positions do not change in between): ∇W_ij and m_j s_corr,ij,
@@ -138,6 +237,9 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
   thread_local std::vector<T> slot_buffer;
   thread_local std::vector<T> scratch;
   thread_local std::vector<T> lam_buffer;
+  thread_local std::vector<T> wall_buffer;  // ∇φ_i of the current pass, for the Δp phase
+  if (walls_on && wall_buffer.size() < static_cast<size_t>(n * DIM)) wall_buffer.resize(n * DIM);
+  T* wall_grad = wall_buffer.data();
   if (slot_buffer.size() < static_cast<size_t>(n * k * kSlot)) slot_buffer.resize(n * k * kSlot);
   if (scratch.size() < static_cast<size_t>(n * DIM)) scratch.resize(n * DIM);
   if (lam_buffer.size() < static_cast<size_t>(n)) lam_buffer.resize(n);
@@ -216,10 +318,17 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
             g[DIM] = w > 0 ? mass[j] * (scorr_scale * tensile_power(w / w_dq)) : T(0);
           }
         }
+        T wall_phi = 0;
+        if (walls_on) {
+          T* gw = wall_grad + i * DIM;
+          for (int d = 0; d < DIM; ++d) gw[d] = 0;
+          wall_phi = walls.Fraction(xi, gw);
+          for (int d = 0; d < DIM; ++d) grad_i[d] += gw[d];
+        }
         T denominator = norm_sq_j;
         for (int d = 0; d < DIM; ++d) denominator += grad_i[d] * grad_i[d];
         denominator += epsilon;
-        T constraint = rho * inv_rho0 - T(1);
+        T constraint = rho * inv_rho0 + wall_phi - T(1);
         if (options.unilateral) constraint = std::max(constraint, T(0));
         lam[i] = denominator > 0 ? -constraint / denominator : T(0);
       }
@@ -229,8 +338,8 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
       for (int64_t i = first; i < last; ++i) {
         const T* xi = cur + i * DIM;
         T* out = nxt + i * DIM;
-        if (!dynamic[i]) {
-          for (int d = 0; d < DIM; ++d) out[d] = std::min(std::max(xi[d], lo[d]), hi[d]);
+        if (!dynamic[i]) {  // static particles stay where they are
+          for (int d = 0; d < DIM; ++d) out[d] = xi[d];
           continue;
         }
         const int32_t* row = idx + i * k;
@@ -245,6 +354,9 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
           if (options.scorr) coefficient += g[DIM];
           coefficient *= inv_rho0;
           for (int d = 0; d < DIM; ++d) delta[d] += coefficient * g[d];
+        }
+        if (walls_on) {
+          for (int d = 0; d < DIM; ++d) delta[d] += lam_i * wall_grad[i * DIM + d];
         }
         for (int d = 0; d < DIM; ++d) out[d] = std::min(std::max(xi[d] + delta[d], lo[d]), hi[d]);
       }
@@ -294,7 +406,10 @@ ffi::Error SolveBatch(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffe
 ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass,
                             ffi::AnyBuffer dynamic, ffi::AnyBuffer params, int64_t iterations,
                             double h, ffi::Span<const double> lo, ffi::Span<const double> hi,
-                            bool unilateral, bool scorr, ffi::Result<ffi::AnyBuffer> out) {
+                            bool unilateral, bool scorr, bool walls, double wall_margin,
+                            double wall_scale, ffi::Span<const double> wall_offsets,
+                            ffi::Span<const double> wall_q2, ffi::Span<const double> wall_multiplicity,
+                            ffi::Span<const int64_t> wall_terms, ffi::Result<ffi::AnyBuffer> out) {
   Particles sizes;
   if (ffi::Error error = ReadSizes(position, idx, &sizes); error.failure()) return error;
   const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
@@ -303,10 +418,29 @@ ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::An
   }
   if (dynamic.element_type() != ffi::S8) return ffi::Error::InvalidArgument("dynamic must be int8");
   if (n == 0 || batch == 0) return ffi::Error::Success();
-  Options options{iterations, h, {0, 0, 0}, {0, 0, 0}, unilateral, scorr};
+  Options options{iterations, h, {0, 0, 0}, {0, 0, 0}, unilateral, scorr, WallTable{}};
   for (int64_t d = 0; d < dim; ++d) {
     options.lo[d] = lo[d];
     options.hi[d] = hi[d];
+  }
+  if (walls) {
+    if (wall_terms.size() != static_cast<size_t>(dim) || wall_q2.size() != wall_multiplicity.size() ||
+        wall_offsets.size() > static_cast<size_t>(kMaxRows) / 2) {
+      return ffi::Error::InvalidArgument("malformed wall table");
+    }
+    WallTable& table = options.walls;
+    table.on = true;
+    table.margin = wall_margin;
+    table.scale = wall_scale;
+    table.offsets.assign(wall_offsets.begin(), wall_offsets.end());
+    size_t start = 0;
+    for (int64_t c = 0; c < dim; ++c) {
+      const size_t end = start + static_cast<size_t>(wall_terms[c]);
+      if (end > wall_q2.size()) return ffi::Error::InvalidArgument("malformed wall table");
+      table.q2[c].assign(wall_q2.begin() + start, wall_q2.begin() + end);
+      table.multiplicity[c].assign(wall_multiplicity.begin() + start, wall_multiplicity.begin() + end);
+      start = end;
+    }
   }
   switch (position.element_type()) {
     case ffi::F32:
@@ -464,4 +598,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolve, DensitySolveImpl,
                                   .Attr<ffi::Span<const double>>("hi")
                                   .Attr<bool>("unilateral")
                                   .Attr<bool>("scorr")
+                                  .Attr<bool>("walls")
+                                  .Attr<double>("wall_margin")
+                                  .Attr<double>("wall_scale")
+                                  .Attr<ffi::Span<const double>>("wall_offsets")
+                                  .Attr<ffi::Span<const double>>("wall_q2")
+                                  .Attr<ffi::Span<const double>>("wall_multiplicity")
+                                  .Attr<ffi::Span<const int64_t>>("wall_terms")
                                   .Ret<ffi::AnyBuffer>());

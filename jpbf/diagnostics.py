@@ -1,0 +1,165 @@
+"""Per-frame checks of what a run is doing to the fluid, beyond the density error.
+
+The density error sums masses with the kernel, so it shares every blind spot of that sum.
+The checks here count particles instead, and look where the sum cannot:
+
+* `number_density`: over bulk fluid (not at a free surface), the mean kernel-weighted number
+  of particles around each, over the rest lattice's, with the walls' ghost lattice counted
+  (`walls.wall_fraction`, whichever wall mode runs): 1 at rest, above 1 where fluid compacts
+  (for example packs onto a wall), below where it inflates. Masses play no part.
+* `expansion_mean`: the mean over bulk fluid of max(1 − ρ/ρ0, 0): what the compression figure
+  leaves out.
+* `leaks` (on the host, `LeakMap`): fluid particles inside a static region, or in a pocket of
+  the domain that static particles seal off from where the fluid started (behind a floor).
+
+A particle is at a free surface where its neighbourhood is one-sided: the kernel-weighted mean
+offset of its neighbours (walls' ghosts included) exceeds `SURFACE_OFFSET` h. Inside a rest
+lattice, next to a wall or a static box included, that offset is 0; a flat free surface
+gives about 0.3 h. Bulk fluid is fluid with no surface particle within h.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from jpbf import walls
+from jpbf.state import Config, lattice_constants
+
+# A neighbourhood offset above this fraction of h marks a free-surface particle.
+SURFACE_OFFSET = 0.1
+# A run is flagged where the bulk number density leaves 1 by more than this...
+NUMBER_DENSITY_TOLERANCE = 0.05
+# ...or the bulk fluid's mean expansion exceeds this.
+EXPANSION_TOLERANCE = 0.03
+
+
+class FrameChecks(NamedTuple):
+    """Scalars of one frame (all over fluid particles)."""
+
+    density_error_mean: jnp.ndarray  # mean of max(ρ/ρ0 − 1, 0)
+    density_error_max: jnp.ndarray
+    expansion_mean: jnp.ndarray  # over bulk fluid, of max(1 − ρ/ρ0, 0)
+    number_density: jnp.ndarray  # over bulk fluid, kernel number density over the lattice's
+    bulk_fraction: jnp.ndarray  # of fluid particles not at a free surface
+
+
+@functools.lru_cache(maxsize=64)
+def _moment_scale(dim: int, spacing: float, h: float) -> float:
+    """h Σ (h² − r²)² over the rest lattice (self included): normalises the offset."""
+    reach = int(np.ceil(h / spacing)) + 1
+    axis = np.arange(-reach, reach + 1) * spacing
+    points = np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), -1).reshape(-1, dim)
+    u = np.clip(h * h - np.sum(points**2, axis=1), 0, None)
+    return float(h * np.sum(u * u))
+
+
+def frame_checks(position, idx, rho, dynamic, rest_density, config: Config) -> FrameChecks:
+    """The checks of one frame from its positions [N, dim], neighbour indices [N, K] and SPH
+    density [N] (walls included)."""
+    h = config.kernel_radius
+    n = position.shape[0]
+    valid = idx < n
+    j = jnp.minimum(idx, n - 1)
+    offset = position[j] - position[:, None, :]  # x_j − x_i
+    r2 = jnp.sum(offset * offset, axis=-1)
+    u = jnp.where(valid, jnp.maximum(h * h - r2, 0.0), 0.0)
+    table = walls.wall_table(config.dim, config.spacing, h)
+    phi, grad_phi = walls.wall_fraction(position, config)
+    # Number density: Σ_j W_ij / S (self included) plus the ghosts' φ.
+    number = table.scale * (h**6 + jnp.sum(u * u * u, axis=1)) + phi
+    # Mean neighbour offset with weight (h² − r²)²; the ghosts' part is ∇φ / (6 scale).
+    moment = jnp.sum(offset * (u * u)[..., None], axis=1) + grad_phi / (6.0 * table.scale)
+    moment = jnp.sqrt(jnp.sum(moment * moment, axis=1)) / _moment_scale(config.dim, config.spacing, h)
+    # Bulk: neither the particle nor any neighbour at a free surface (splashes and thin
+    # sheets, under-dense by nature, are left out; a body of fluid that inflates is not).
+    surface = moment >= SURFACE_OFFSET
+    near_surface = jnp.any(valid & surface[j], axis=1)
+    bulk = dynamic & ~surface & ~near_surface
+    count = jnp.maximum(jnp.sum(dynamic), 1)
+    bulk_count = jnp.maximum(jnp.sum(bulk), 1)
+    ratio = rho / rest_density
+    compression = jnp.where(dynamic, jnp.maximum(ratio - 1.0, 0.0), 0.0)
+    expansion = jnp.where(bulk, jnp.maximum(1.0 - ratio, 0.0), 0.0)
+    return FrameChecks(
+        density_error_mean=jnp.sum(compression) / count,
+        density_error_max=jnp.max(compression),
+        expansion_mean=jnp.sum(expansion) / bulk_count,
+        number_density=jnp.sum(jnp.where(bulk, number, 0.0)) / bulk_count,
+        bulk_fraction=jnp.sum(bulk) / count,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class LeakMap:
+    """Cells of one spacing over the domain: those holding a static particle, and those that
+    the initial fluid can reach through cells free of static particles (face to face)."""
+
+    origin: np.ndarray
+    spacing: float
+    shape: tuple
+    static_cell: np.ndarray  # bool [shape]
+    enclosed: np.ndarray  # bool [shape], static cells whose face neighbours are all static
+    reachable: np.ndarray  # bool [shape]
+
+    @classmethod
+    def build(cls, position, static, config: Config) -> "LeakMap":
+        from scipy import ndimage
+
+        position, static = np.asarray(position, float), np.asarray(static, bool)
+        origin = np.asarray(config.domain_min, float)
+        extent = np.asarray(config.domain_max, float) - origin
+        shape = tuple(int(c) for c in np.maximum(np.ceil(extent / config.spacing - 1e-9), 1))
+        static_cell = np.zeros(shape, bool)
+        static_cell[_cells(position[static], origin, config.spacing, shape)] = True
+        labels, _ = ndimage.label(~static_cell)
+        start = np.unique(labels[_cells(position[~static], origin, config.spacing, shape)])
+        reachable = np.isin(labels, start[start > 0])
+        # Beyond the domain counts as static: a floor on the domain's floor encloses its cells.
+        enclosed = ndimage.binary_erosion(static_cell, border_value=1)
+        return cls(origin, float(config.spacing), shape, static_cell, enclosed, reachable)
+
+    def count(self, position, static) -> int:
+        """Fluid particles inside a static region (a static cell whose face neighbours are all
+        static or outside the domain) or in a cell the initial fluid could not reach."""
+        position, static = np.asarray(position, float), np.asarray(static, bool)
+        cells = _cells(position[~static], self.origin, self.spacing, self.shape)
+        sealed = ~self.static_cell[cells] & ~self.reachable[cells]
+        return int(np.count_nonzero(self.enclosed[cells] | sealed))
+
+
+def _cells(position, origin, spacing, shape):
+    index = np.floor((position - origin) / spacing).astype(int)
+    index = np.clip(index, 0, np.asarray(shape) - 1)
+    return tuple(index.T)
+
+
+def warnings(series: dict) -> list[str]:
+    """One line for each check that is off, from per-frame series (arrays over frames).
+
+    Leaks count in any frame. Compaction and expansion count in the last frame: a flowing
+    unilateral fluid opens under-dense regions where it is stretched (5–7 % in the built-in
+    dam breaks at impact) and closes them again; a run that ends compacted or inflated is off.
+    """
+    lines = []
+    leaks = np.asarray(series.get("leaks", []))
+    if leaks.size and leaks.max() > 0:
+        first = int(np.argmax(leaks > 0))
+        lines.append(f"fluid leaked into static regions or behind a floor: {int(leaks.max())} "
+                     f"particles (first in frame {first}); try solver.substeps or thicker walls")
+    number = np.asarray(series.get("number_density", []))
+    if number.size and abs(number[-1] - 1.0) > NUMBER_DENSITY_TOLERANCE:
+        what = "compacted" if number[-1] > 1 else "inflated"
+        lines.append(f"the fluid ends {what}: bulk number density {number[-1]:.3f} × the rest "
+                     f"lattice's (tolerance {NUMBER_DENSITY_TOLERANCE:.0%}); more iterations or a "
+                     "smaller dt hold it closer")
+    expansion = np.asarray(series.get("expansion_mean", []))
+    if expansion.size and expansion[-1] > EXPANSION_TOLERANCE:
+        lines.append(f"the bulk fluid ends expanded: mean expansion {expansion[-1]:.2%} "
+                     f"(tolerance {EXPANSION_TOLERANCE:.0%}); s_corr pushes fluid apart, and "
+                     "solver.constraint = \"bilateral\" holds it at ρ0")
+    return lines

@@ -20,12 +20,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 import jpbf
+
+sys.path.insert(0, str(Path(__file__).parent))
 from jpbf import sweep
 from jpbf.state import REFERENCE_DT
 
@@ -96,7 +101,7 @@ def leak_series(raw, steps_per_frame=5):
 
     built, frames = run_scene(raw, save_every=steps_per_frame)
     leak_map = diagnostics.LeakMap.build(built.state.position, built.state.static, built.config)
-    leaks = [leak_map.count(f.state.position, f.state.static) for f in frames]
+    leaks = [leak_map.count(f.state.position) for f in frames]
     return built, frames, leaks
 
 
@@ -184,6 +189,95 @@ def dt_convergence(dts, quick=False):
     return rows
 
 
+def step_cost(spacing=0.05, steps=20, repeats=5, settle=50):
+    """ms per step of the 10k-particle 3D dam break (bench_step's scene) for both walls, timed
+    interleaved in one process on the same settled state (the compiled chunk `jpbf run` uses)."""
+    import jax
+
+    from bench_step import tank_scene
+
+    sims, params = {}, None
+    for walls in MODES:
+        scene = tank_scene(spacing).with_overrides({"domain.walls": walls})
+        built = jpbf.build(scene)
+        sims[walls] = jpbf.Simulator(built.config)
+        params, state = built.params, built.state
+    sim = sims["boundary"]
+    state = list(sim.frames(params, state, settle, settle))[-1].state
+    state = jax.tree_util.tree_map(jax.numpy.asarray, state)
+    lists = {w: s.allocate(state, capacity=64) for w, s in sims.items()}
+    first = jax.numpy.asarray(0, jax.numpy.int32)
+    best = {w: float("inf") for w in MODES}
+    for walls, s in sims.items():  # compile and warm up
+        jax.block_until_ready(s._chunk(params, state, lists[walls], first, steps=steps))
+    for _ in range(repeats):
+        for walls, s in sims.items():
+            start = time.perf_counter()
+            jax.block_until_ready(s._chunk(params, state, lists[walls], first, steps=steps))
+            best[walls] = min(best[walls], (time.perf_counter() - start) / steps * 1e3)
+    return {"particles": int(state.position.shape[0]), "steps": steps, "repeats": repeats,
+            "ms_per_step": best, "ratio": best["boundary"] / best["projection"]}
+
+
+def machine():
+    return {"date": time.strftime("%Y-%m-%d"), "cpu": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(), "jax": __import__("jax").__version__,
+            "command": "python experiments/walls.py " + " ".join(sys.argv[1:])}
+
+
+def plot(report):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if "rest" in report:
+        rows = report["rest"]
+        fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+        labels = sorted({(r["dim"], r["depth"], r["iterations"]) for r in rows})
+        xs = np.arange(len(labels))
+        for k, (walls, colour) in enumerate(zip(MODES, ("tab:red", "tab:blue"))):
+            pick = {(r["dim"], r["depth"], r["iterations"]): r for r in rows if r["walls"] == walls}
+            left.bar(xs + (k - 0.5) * 0.4, [100 * pick[lab]["height_change"] for lab in labels], 0.4,
+                     color=colour, label=walls)
+            right.bar(xs + (k - 0.5) * 0.4, [pick[lab]["wall_layer_ratio"] for lab in labels], 0.4,
+                      color=colour, label=walls)
+        names = [f"{d}D {depth} m\n{it} it" for d, depth, it in labels]
+        left.set(ylabel="mean height change (%)", title="water at rest in a box, after 2 s")
+        right.set(ylabel="wall layer / interior number density", title="packing onto the walls")
+        right.axhline(1.0, color="k", lw=0.8)
+        for ax in (left, right):
+            ax.set_xticks(xs, names, fontsize=7)
+            ax.legend(fontsize=8)
+        fig.suptitle(f"{report['machine']['command']}, {report['machine']['date']}", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(RESULTS / "walls_rest.png", dpi=110)
+    if "front" in report or "dt_convergence" in report:
+        fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+        if "front" in report:
+            mm = sweep.load_front_data("martin_moyce_a1125.csv")
+            ko = sweep.load_front_data("koshizuka_oka_1996.csv")
+            left.plot(mm[:, 0], mm[:, 1], "ko", label="Martin & Moyce (1952)")
+            left.plot(ko[:, 0], ko[:, 1], "k^", mfc="none", label="Koshizuka & Oka (1996)")
+            for r, colour in zip(report["front"], ("tab:red", "tab:blue")):
+                left.plot(r["T"], r["Z"], "-", color=colour,
+                          label=f"{r['walls']} walls (RMS {r['rms_martin_moyce']:.3f} / {r['rms_koshizuka_oka']:.3f})")
+            left.set(xlabel="T = t·sqrt(2g/a)", ylabel="Z = z/a", xlim=(0, 4), title="2D dam-break surge front")
+            left.legend(fontsize=7)
+        if "dt_convergence" in report:
+            for label, colour in (("before", "tab:red"), ("now", "tab:blue")):
+                rows = [r for r in report["dt_convergence"] if r["label"] == label]
+                right.semilogx([r["dt"] for r in rows], [r["front_x"] for r in rows], "o-", color=colour,
+                               label=f"{label}: front x at 0.25 s (m)")
+                right.semilogx([r["dt"] for r in rows], [1 + r["rest_height_change"] for r in rows], "s--",
+                               color=colour, label=f"{label}: rest height / filled")
+            right.set(xlabel="dt (s)", title="refining dt at a fixed duration")
+            right.legend(fontsize=7)
+        fig.suptitle(f"{report['machine']['command']}, {report['machine']['date']}", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(RESULTS / "walls_front_dt.png", dpi=110)
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
@@ -191,7 +285,9 @@ def main():
     args = parser.parse_args()
     parts = set(args.only.split(","))
     RESULTS.mkdir(exist_ok=True)
-    report = {}
+    stored = RESULTS / "walls.json"
+    # A partial run (--only) updates its parts of the stored report.
+    report = json.loads(stored.read_text()) if stored.exists() and not args.quick else {}
     if "rest" in parts:
         report["rest"] = []
         cases = [(2, 0.5, 0.3, 0.01), (2, 0.5, 0.1, 0.01), (3, 0.4, 0.3, 0.02), (3, 0.4, 0.1, 0.02)]
@@ -211,8 +307,10 @@ def main():
                   f"fluid below the floor's top (leak count {r['leak_count_max']})", flush=True)
     if "obstacle" in parts:
         report["obstacle"] = [obstacle_on_floor(w, dt) for w in MODES for dt in (0.004, 0.002)]
+        report["obstacle"] += [obstacle_on_floor(w, 0.004, substeps=2) for w in MODES]
         for r in report["obstacle"]:
-            print(f"obstacle on the floor {r['walls']:10s} dt {r['dt']}: {r['inside_block_max']} of "
+            print(f"obstacle on the floor {r['walls']:10s} dt {r['dt']} substeps {r['substeps']}: "
+                  f"{r['inside_block_max']} of "
                   f"{r['fluid_particles']} fluid inside the block (leak count {r['leak_count_max']})", flush=True)
     if "front" in parts:
         report["front"] = [dam_front(w, spacing=0.02 if args.quick else 0.01) for w in MODES]
@@ -222,7 +320,14 @@ def main():
     if "dt" in parts:
         dts = [0.008, 0.004, 0.002, 0.001] if args.quick else [0.008, 0.004, 0.002, 0.001, 0.0005, 0.00025]
         report["dt_convergence"] = dt_convergence(dts, args.quick)
+    if "cost" in parts:
+        report["cost"] = step_cost(repeats=2 if args.quick else 5)
+        c = report["cost"]
+        print(f"cost per step at {c['particles']} particles: projection {c['ms_per_step']['projection']:.1f} ms, "
+              f"boundary {c['ms_per_step']['boundary']:.1f} ms (×{c['ratio']:.3f})", flush=True)
+    report["machine"] = machine()
     (RESULTS / "walls.json").write_text(json.dumps(report, indent=1))
+    plot(report)
 
 
 if __name__ == "__main__":

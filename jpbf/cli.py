@@ -288,9 +288,14 @@ def cmd_info(args) -> int:
             mean, worst = traj.series("density_error_mean"), traj.series("density_error_max")
             print(f"density err mean {np.mean(mean):.3%} (last {mean[-1]:.3%}), max {np.max(worst):.3%}")
             number, expansion = traj.series("number_density"), traj.series("expansion_mean")
-            print(f"bulk fluid  number density {number[-1]:.3f} × the rest lattice's (range "
-                  f"{np.min(number):.3f}–{np.max(number):.3f}), expansion {expansion[-1]:.2%} "
-                  f"(max {np.max(expansion):.2%}); leaks {int(np.max(traj.series('leaks')))}")
+            if np.all(np.isnan(number)):
+                print("bulk fluid  none (no fluid deeper than h below a free surface)")
+            else:
+                print(f"bulk fluid  number density {number[-1]:.3f} × the rest lattice's (range "
+                      f"{np.nanmin(number):.3f}–{np.nanmax(number):.3f}), expansion "
+                      f"{expansion[-1]:.2%} (max {np.nanmax(expansion):.2%})")
+            print(f"leaks       {int(np.max(traj.series('leaks')))} fluid particles at most in "
+                  "static regions or sealed pockets")
         print(f"complete    {bool(a['complete'])}" + (f"  ({a['error']})" if a.get("error") else ""))
         if traj.n_frames:
             from jpbf.diagnostics import warnings

@@ -77,19 +77,23 @@ def frame_checks(position, idx, rho, dynamic, rest_density, config: Config) -> F
     moment = jnp.sqrt(jnp.sum(moment * moment, axis=1)) / _moment_scale(config.dim, config.spacing, h)
     # Bulk: neither the particle nor any neighbour at a free surface (splashes and thin
     # sheets, under-dense by nature, are left out; a body of fluid that inflates is not).
-    surface = moment >= SURFACE_OFFSET
+    # Only fluid has a free surface: a thin static wall's one-sided neighbourhood is no surface.
+    surface = dynamic & (moment >= SURFACE_OFFSET)
     near_surface = jnp.any(valid & surface[j], axis=1)
     bulk = dynamic & ~surface & ~near_surface
     count = jnp.maximum(jnp.sum(dynamic), 1)
-    bulk_count = jnp.maximum(jnp.sum(bulk), 1)
+    # No bulk fluid (a thin film, spray): the bulk figures are NaN, not 0.
+    bulk_count = jnp.sum(bulk)
+    nothing = jnp.where(bulk_count > 0, 0.0, jnp.nan)
+    bulk_count = jnp.maximum(bulk_count, 1)
     ratio = rho / rest_density
     compression = jnp.where(dynamic, jnp.maximum(ratio - 1.0, 0.0), 0.0)
     expansion = jnp.where(bulk, jnp.maximum(1.0 - ratio, 0.0), 0.0)
     return FrameChecks(
         density_error_mean=jnp.sum(compression) / count,
         density_error_max=jnp.max(compression),
-        expansion_mean=jnp.sum(expansion) / bulk_count,
-        number_density=jnp.sum(jnp.where(bulk, number, 0.0)) / bulk_count,
+        expansion_mean=jnp.sum(expansion) / bulk_count + nothing,
+        number_density=jnp.sum(jnp.where(bulk, number, 0.0)) / bulk_count + nothing,
         bulk_fraction=jnp.sum(bulk) / count,
     )
 
@@ -97,7 +101,12 @@ def frame_checks(position, idx, rho, dynamic, rest_density, config: Config) -> F
 @dataclasses.dataclass(frozen=True)
 class LeakMap:
     """Cells of one spacing over the domain: those holding a static particle, and those that
-    the initial fluid can reach through cells free of static particles (face to face)."""
+    the initial fluid can reach through cells free of static particles (face to face).
+
+    Built from the particles that stay static for the whole run and counted over those that
+    are fluid for the whole run: a group that an event unlocks, disables or enables is in
+    neither (its particles leave static cells as fluid, by design).
+    """
 
     origin: np.ndarray
     spacing: float
@@ -105,31 +114,44 @@ class LeakMap:
     static_cell: np.ndarray  # bool [shape]
     enclosed: np.ndarray  # bool [shape], static cells whose face neighbours are all static
     reachable: np.ndarray  # bool [shape]
+    fluid: np.ndarray  # bool [N], the particles counted
 
     @classmethod
-    def build(cls, position, static, config: Config) -> "LeakMap":
+    def build(cls, position, static, config: Config, changing=None) -> "LeakMap":
+        """From the initial positions and static flags; `changing` [N] marks particles whose
+        flags events change (left out of map and count)."""
         from scipy import ndimage
 
         position, static = np.asarray(position, float), np.asarray(static, bool)
+        steady = np.ones(len(static), bool) if changing is None else ~np.asarray(changing, bool)
+        walls, fluid = static & steady, ~static & steady
         origin = np.asarray(config.domain_min, float)
         extent = np.asarray(config.domain_max, float) - origin
         shape = tuple(int(c) for c in np.maximum(np.ceil(extent / config.spacing - 1e-9), 1))
         static_cell = np.zeros(shape, bool)
-        static_cell[_cells(position[static], origin, config.spacing, shape)] = True
+        static_cell[_cells(position[walls], origin, config.spacing, shape)] = True
         labels, _ = ndimage.label(~static_cell)
         start = np.unique(labels[_cells(position[~static], origin, config.spacing, shape)])
         reachable = np.isin(labels, start[start > 0])
         # Beyond the domain counts as static: a floor on the domain's floor encloses its cells.
         enclosed = ndimage.binary_erosion(static_cell, border_value=1)
-        return cls(origin, float(config.spacing), shape, static_cell, enclosed, reachable)
+        return cls(origin, float(config.spacing), shape, static_cell, enclosed, reachable, fluid)
 
-    def count(self, position, static) -> int:
+    def count(self, position) -> int:
         """Fluid particles inside a static region (a static cell whose face neighbours are all
         static or outside the domain) or in a cell the initial fluid could not reach."""
-        position, static = np.asarray(position, float), np.asarray(static, bool)
-        cells = _cells(position[~static], self.origin, self.spacing, self.shape)
+        position = np.asarray(position, float)
+        cells = _cells(position[self.fluid], self.origin, self.spacing, self.shape)
         sealed = ~self.static_cell[cells] & ~self.reachable[cells]
         return int(np.count_nonzero(self.enclosed[cells] | sealed))
+
+
+def event_groups(groups: dict, events, n: int) -> np.ndarray:
+    """[n] bool: the particles of every group that a scene's `events` name."""
+    changing = np.zeros(n, bool)
+    for event in events or ():
+        changing |= np.asarray(groups[event["group"]])
+    return changing
 
 
 def _cells(position, origin, spacing, shape):
@@ -152,13 +174,13 @@ def warnings(series: dict) -> list[str]:
         lines.append(f"fluid leaked into static regions or behind a floor: {int(leaks.max())} "
                      f"particles (first in frame {first}); try solver.substeps or thicker walls")
     number = np.asarray(series.get("number_density", []))
-    if number.size and abs(number[-1] - 1.0) > NUMBER_DENSITY_TOLERANCE:
+    if number.size and np.isfinite(number[-1]) and abs(number[-1] - 1.0) > NUMBER_DENSITY_TOLERANCE:
         what = "compacted" if number[-1] > 1 else "inflated"
         lines.append(f"the fluid ends {what}: bulk number density {number[-1]:.3f} × the rest "
                      f"lattice's (tolerance {NUMBER_DENSITY_TOLERANCE:.0%}); more iterations or a "
                      "smaller dt hold it closer")
     expansion = np.asarray(series.get("expansion_mean", []))
-    if expansion.size and expansion[-1] > EXPANSION_TOLERANCE:
+    if expansion.size and np.isfinite(expansion[-1]) and expansion[-1] > EXPANSION_TOLERANCE:
         lines.append(f"the bulk fluid ends expanded: mean expansion {expansion[-1]:.2%} "
                      f"(tolerance {EXPANSION_TOLERANCE:.0%}); s_corr pushes fluid apart, and "
                      "solver.constraint = \"bilateral\" holds it at ρ0")

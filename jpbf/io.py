@@ -2,7 +2,7 @@
 
 Layout (N particles, F frames, D = dim):
 
-    /                      attrs: format = "jpbf-trajectory", format_version = 1, jpbf_version,
+    /                      attrs: format = "jpbf-trajectory", format_version = 2, jpbf_version,
                            scene (the resolved scene as TOML), scene_name, dim, dt,
                            domain_min, domain_max [D],
                            kernel_radius, spacing, rest_density, steps (the run's target),

@@ -160,12 +160,13 @@ def run(
     bar = _Progress(scene.steps, start_step, progress)
     errors_mean, errors_max, reallocations, written, compile_seconds = [], [], 0, 0, None
     checks = {"leaks": [], "number_density": [], "expansion_mean": []}
-    leak_map = diagnostics.LeakMap.build(built.state.position, built.state.static, built.config)
+    changing = diagnostics.event_groups(built.groups, scene.data.get("events"), len(built.state.static))
+    leak_map = diagnostics.LeakMap.build(built.state.position, built.state.static, built.config, changing)
     interrupts = _Interrupts()
 
     def record(frame):
         nonlocal written, reallocations
-        frame = dataclasses.replace(frame, leaks=leak_map.count(frame.state.position, frame.state.static))
+        frame = dataclasses.replace(frame, leaks=leak_map.count(frame.state.position))
         with interrupts.frame_write():
             writer.append(frame)
         written += 1

@@ -97,20 +97,27 @@ def test_walls_push_fluid_back_through_the_constraint(dim):
     over-dense, and the passes push the block away from the walls further than a projection
     does, to a lower density error (walls counted in both)."""
     config, params, state, idx = _wall_problem(dim)
-    geometry = solver.pair_geometry(state.position, idx, config)
-    rho = solver.density(geometry, state.mass, config)
-    wall = solver.boundary_walls(state.position, config)
-    lam = solver.constraint_multiplier(geometry, rho, state.mass, state.dynamic, params, config, wall)
-    plain = solver.constraint_multiplier(geometry, rho, state.mass, state.dynamic, params, config)
+
+    @jax.jit
+    def multipliers(x):
+        geometry = solver.pair_geometry(x, idx, config)
+        rho = solver.density(geometry, state.mass, config)
+        wall = solver.boundary_walls(x, config)
+        return (solver.constraint_multiplier(geometry, rho, state.mass, state.dynamic, params, config, wall),
+                solver.constraint_multiplier(geometry, rho, state.mass, state.dynamic, params, config))
+
+    lam, plain = multipliers(state.position)
     x, dynamic = np.asarray(state.position), np.asarray(state.dynamic)
     first = dynamic & (x[:, 0] < SPACING) & np.all(x[:, 1:] < 0.06, axis=1)  # below the free top
     assert np.all(np.asarray(lam)[first] < np.asarray(plain)[first])
     moved, error = {}, {}
     for mode in ("boundary", "projection"):
         c = dataclasses.replace(config, walls=mode, iterations=12)
-        moved[mode] = np.asarray(solver.density_passes(c, state.position, idx, state.mass, state.dynamic, params))
-        rho = solver.density(solver.pair_geometry(jnp.asarray(moved[mode]), idx, c), state.mass, c)
-        rho = np.asarray(rho) + 1000.0 * np.asarray(walls.wall_fraction(jnp.asarray(moved[mode]), c)[0])
+        passes = jax.jit(lambda x, c=c: solver.density_passes(c, x, idx, state.mass, state.dynamic, params))
+        moved[mode] = np.asarray(passes(state.position))
+        density = jax.jit(lambda x, c=c: solver.density(solver.pair_geometry(x, idx, c), state.mass, c)
+                          + 1000.0 * walls.wall_fraction(x, c)[0])
+        rho = np.asarray(density(jnp.asarray(moved[mode])))
         error[mode] = np.mean(np.maximum(rho[dynamic] / 1000.0 - 1, 0))
     assert np.mean(moved["boundary"][dynamic, 0]) > np.mean(moved["projection"][dynamic, 0]) + 1e-4
     assert error["boundary"] < 0.8 * error["projection"]
@@ -139,13 +146,14 @@ def test_gradient_through_the_wall_term_equals_central_differences(backend):
     particles pressed into a corner, against central differences (float64)."""
     config, params, state, idx = _wall_problem(2, backend=backend)
 
+    @jax.jit
     def loss(x, rho0):
         p = params.replace(rest_density=rho0)
         moved = solver.solve_density(x, idx, state, p, config)
         return jnp.sum(moved[:, 0] ** 2 + 0.5 * moved[:, 1] ** 2)
 
     x0, rho0 = state.position, jnp.asarray(1000.0)
-    gx, grho = jax.grad(loss, argnums=(0, 1))(x0, rho0)
+    gx, grho = jax.jit(jax.grad(loss, argnums=(0, 1)))(x0, rho0)
     step = 1e-6
     rng = np.random.default_rng(4)
     for i in rng.choice(np.flatnonzero(np.asarray(state.dynamic) & (np.asarray(x0)[:, 0] < H)), 4):
@@ -194,7 +202,7 @@ def _leaks(raw):
     sim = jpbf.simulator_for(built.config)
     leak_map = diagnostics.LeakMap.build(built.state.position, built.state.static, built.config)
     frames = list(sim.frames(built.params, built.state, jpbf.validate(raw).steps, 5))
-    return max(leak_map.count(f.state.position, f.state.static) for f in frames)
+    return max(leak_map.count(f.state.position) for f in frames)
 
 
 def test_a_static_floor_spanning_a_box_holds_the_water():

@@ -1,0 +1,114 @@
+"""Per-frame checks beyond the density error (`jpbf.diagnostics`): the bulk number density,
+expansion, free-surface detection and the leak count, and the one-line warnings of a run."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jpbf
+from jpbf import diagnostics, walls
+from jpbf.scene import lattice_box
+from jpbf.state import Config
+
+from conftest import tank_scene
+import reference
+
+SPACING = 0.02
+
+
+def _checks(x, static=None):
+    """The frame checks of positions x in a 0.4 m box, with a brute-force density."""
+    dim = x.shape[1]
+    config = Config(dim=dim, iterations=1, kernel_radius=2 * SPACING, spacing=SPACING,
+                    domain_min=(0.0,) * dim, domain_max=(0.4,) * dim, dtype="float64")
+    static = np.zeros(len(x), bool) if static is None else static
+    position = jnp.asarray(x)
+    d2 = np.sum((x[:, None] - x[None]) ** 2, -1)
+    near = (d2 < (2 * SPACING) ** 2) & ~np.eye(len(x), dtype=bool)  # brute-force neighbours
+    idx = np.full((len(x), near.sum(1).max()), len(x), np.int32)
+    for i, row in enumerate(near):
+        idx[i, : row.sum()] = np.flatnonzero(row)
+    rho = np.sum(reference.poly6(d2, 2 * SPACING, dim), 1) * 1000.0 / config.lattice.kernel_sum
+    rho = rho + 1000.0 * np.asarray(walls.wall_fraction(position, config)[0])
+    checks = jax.jit(diagnostics.frame_checks, static_argnums=5)
+    return checks(position, jnp.asarray(idx), jnp.asarray(rho), jnp.asarray(~static), 1000.0, config)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_rest_lattice_in_a_box_reads_rest_everywhere(dim):
+    x = lattice_box([0.0] * dim, [0.2] * dim, SPACING)  # against the low walls, free top
+    checks = _checks(x)
+    assert float(checks.number_density) == pytest.approx(1.0, abs=1e-12)
+    assert float(checks.expansion_mean) == pytest.approx(0.0, abs=1e-12)
+    assert float(checks.density_error_max) == pytest.approx(0.0, abs=1e-12)
+    # The free faces (high x, y, z) are surface; the rest, walls and corners included, is bulk.
+    assert 0.3 < float(checks.bulk_fraction) < 0.9
+
+
+def test_compacted_and_inflated_fluid_is_seen_and_warned_about():
+    x = lattice_box([0.0, 0.0], [0.2, 0.2], SPACING)
+    squeezed, stretched = _checks(0.95 * x + 0.0005), _checks(1.05 * x)
+    assert float(squeezed.number_density) > 1.05 and float(stretched.number_density) < 0.95
+    assert float(stretched.expansion_mean) > 0.05
+    lines = diagnostics.warnings({"number_density": [1.0, float(squeezed.number_density)]})
+    assert len(lines) == 1 and "compacted" in lines[0]
+    lines = diagnostics.warnings({"number_density": [1.0, float(stretched.number_density)],
+                                  "expansion_mean": [0.0, float(stretched.expansion_mean)]})
+    assert len(lines) == 2 and "inflated" in lines[0] and "expanded" in lines[1]
+    assert diagnostics.warnings({"number_density": [1.0, 1.01], "expansion_mean": [0, 0.01],
+                                 "leaks": [0, 0]}) == []
+
+
+def test_a_thin_film_has_no_bulk_and_no_false_warning():
+    x = lattice_box([0.0, 0.0], [0.2, 0.04], SPACING)  # two layers: all within h of the surface
+    checks = _checks(x)
+    assert float(checks.bulk_fraction) == 0.0 and np.isnan(float(checks.number_density))
+    assert diagnostics.warnings({"number_density": [np.nan], "expansion_mean": [np.nan]}) == []
+
+
+def test_fluid_beside_a_one_layer_static_wall_is_bulk():
+    fluid = lattice_box([0.1, 0.0], [0.3, 0.2], SPACING)
+    wall = lattice_box([0.08, 0.0], [0.1, 0.3], SPACING)  # one layer, thinner than h
+    x = np.concatenate([fluid, wall])
+    static = np.arange(len(x)) >= len(fluid)
+    checks = _checks(x, static)
+    near = _checks(fluid)  # the same fluid without the wall: its left face is surface
+    assert float(checks.bulk_fraction) > float(near.bulk_fraction) + 0.05
+
+
+def test_leak_map_counts_fluid_in_static_regions_and_sealed_pockets():
+    config = Config(dim=2, iterations=1, kernel_radius=2 * SPACING, spacing=SPACING,
+                    domain_min=(0.0, 0.0), domain_max=(0.4, 0.4))
+    floor = lattice_box([0.0, 0.1], [0.4, 0.16], SPACING)  # spans the box: seals y < 0.1 off
+    water = lattice_box([0.0, 0.16], [0.4, 0.3], SPACING)
+    x = np.concatenate([water, floor])
+    static = np.arange(len(x)) >= len(water)
+    leak_map = diagnostics.LeakMap.build(x, static, config)
+    assert leak_map.count(x) == 0
+    moved = x.copy()
+    moved[0] = [0.21, 0.05]  # below the floor
+    moved[1] = [0.21, 0.13]  # inside the floor's middle layer
+    moved[2] = [0.21, 0.155]  # in the floor's top layer: at its surface, not inside it
+    assert leak_map.count(moved) == 2
+    # Particles whose flags events change are neither walls nor counted.
+    unlocked = diagnostics.LeakMap.build(x, static, config, changing=static)
+    assert unlocked.count(moved) == 0
+
+
+def test_run_warns_of_a_leak_in_one_line_and_not_of_an_unlocked_floor(tmp_path):
+    leaking = {"dim": 2, "duration": 0.3,
+               "domain": {"min": [0.0, 0.0], "max": [0.3, 0.5], "walls": "projection"},
+               "particles": {"spacing": 0.01},
+               "static": [{"min": [0.0, 0.1], "max": [0.3, 0.13], "name": "floor"}],
+               "fluid": [{"min": [0.0, 0.13], "max": [0.3, 0.43]}],
+               "solver": {"dt": 0.005, "iterations": 8}, "output": {"save_every": 10}}
+    summary = jpbf.run(jpbf.validate(leaking), tmp_path / "leak.h5", progress=False)
+    assert any("leaked" in line for line in summary.warnings)  # (it also ends compacted)
+    assert all("\n" not in line for line in summary.warnings)
+    assert jpbf.read(tmp_path / "leak.h5")["leaks"].max() > 0
+    unlock = tank_scene(2, spacing=0.02, depth=0.1, width=0.12, layers=2)
+    unlock.update(steps=60, events=[{"t": 0.1, "action": "unlock", "group": "floor"}])
+    summary = jpbf.run(jpbf.validate(unlock), tmp_path / "unlock.h5", progress=False)
+    assert not any("leaked" in line for line in summary.warnings)
+    assert jpbf.read(tmp_path / "unlock.h5")["leaks"].max() == 0

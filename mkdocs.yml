@@ -6,6 +6,7 @@ docs_dir: docs
 site_dir: out/site  # out/ is git-ignored
 nav:
   - Home: index.md
+  - Walls as boundaries: walls.md
   - API reference: api.md
 theme:
   name: mkdocs

@@ -13,7 +13,7 @@
 6. dt convergence at fixed duration: the front at t = 0.3 s and the rest height after 1 s, at
    dt from 0.008 s to 0.00025 s, with s_corr and XSPH scaled with dt (now) and per step (before).
 
-Writes results/walls.json and results/walls_*.png.
+Writes results/walls.json and docs/img/walls_*.png.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from jpbf import sweep
 from jpbf.state import REFERENCE_DT
 
 RESULTS = Path(__file__).parent / "results"
+FIGURES = Path(__file__).parents[1] / "docs" / "img"  # shown on the docs page docs/walls.md
 MODES = ("projection", "boundary")
 
 
@@ -71,6 +72,8 @@ def tank(dim, width, depth, spacing, iterations, walls, seconds, dt=0.005, overr
         "density_error_mean": frames[-1].density_error_mean,
         "density_error_max": frames[-1].density_error_max,
         "max_speed": float(np.max(np.linalg.norm(frames[-1].state.velocity, axis=1))),
+        "mean_speed": float(np.mean(np.linalg.norm(frames[-1].state.velocity, axis=1))),
+        "number_density": frames[-1].number_density,
     }
 
 
@@ -79,9 +82,10 @@ def wall_layer_ratio(x, spacing, width):
     x = width walls, over the same in the middle 40 % of the tank (both in the lower half of
     the fluid, away from the surface)."""
     below = x[:, 1] < np.mean(x[:, 1])
-    slab = lambda a, b: np.count_nonzero(below & (x[:, 0] >= a) & (x[:, 0] < b)) / (b - a)  # noqa: E731
-    wall = (slab(0.0, spacing) + slab(width - spacing, width)) / 2
-    middle = slab(0.3 * width, 0.7 * width)
+    count = lambda a, b: np.count_nonzero(below & (x[:, 0] >= a) & (x[:, 0] < b))  # noqa: E731
+    # Each wall's slab reaches past its plane, where projection walls put fluid.
+    wall = (count(-spacing, spacing) + count(width - spacing, width + spacing)) / 2 / spacing
+    middle = count(0.3 * width, 0.7 * width) / (0.4 * width)
     return float(wall / middle) if middle else float("nan")
 
 
@@ -183,9 +187,10 @@ def dt_convergence(dts, quick=False):
             rest = tank(2, 0.5, 0.3, 0.02 if quick else 0.01, 4, walls, 0.5, dt=dt, overrides=overrides)
             rows.append({"label": label, "dt": dt, "front_x": front["Z"][-1] * 0.25,
                          "rest_height_change": rest["height_change"],
-                         "rest_max_speed": rest["max_speed"]})
+                         "rest_max_speed": rest["max_speed"], "rest_mean_speed": rest["mean_speed"]})
             print(f"dt {dt:<8} {label:6s}: front x at 0.25 s {rows[-1]['front_x']:.4f} m, rest height "
-                  f"{rest['height_change']:+.2%}, rest max speed {rest['max_speed']:.3f} m/s", flush=True)
+                  f"{rest['height_change']:+.2%}, rest speed mean {rest['mean_speed']:.3f} max "
+                  f"{rest['max_speed']:.3f} m/s", flush=True)
     return rows
 
 
@@ -225,6 +230,11 @@ def machine():
             "command": "python experiments/walls.py " + " ".join(sys.argv[1:])}
 
 
+def caption(report):
+    m = report["machine"]
+    return f"python experiments/walls.py, {m['date']}, {m['cores']}-core {m['cpu']} CPU, jax {m['jax']}"
+
+
 def plot(report):
     import matplotlib
 
@@ -233,7 +243,7 @@ def plot(report):
 
     if "rest" in report:
         rows = report["rest"]
-        fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+        fig, (left, right) = plt.subplots(1, 2, figsize=(13, 4))
         labels = sorted({(r["dim"], r["depth"], r["iterations"]) for r in rows})
         xs = np.arange(len(labels))
         for k, (walls, colour) in enumerate(zip(MODES, ("tab:red", "tab:blue"))):
@@ -249,9 +259,9 @@ def plot(report):
         for ax in (left, right):
             ax.set_xticks(xs, names, fontsize=7)
             ax.legend(fontsize=8)
-        fig.suptitle(f"{report['machine']['command']}, {report['machine']['date']}", fontsize=8)
+        fig.suptitle(caption(report), fontsize=8)
         fig.tight_layout()
-        fig.savefig(RESULTS / "walls_rest.png", dpi=110)
+        fig.savefig(FIGURES / "walls_rest.png", dpi=110)
     if "front" in report or "dt_convergence" in report:
         fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
         if "front" in report:
@@ -271,18 +281,25 @@ def plot(report):
                                label=f"{label}: front x at 0.25 s (m)")
                 right.semilogx([r["dt"] for r in rows], [1 + r["rest_height_change"] for r in rows], "s--",
                                color=colour, label=f"{label}: rest height / filled")
+            dts = sorted({r["dt"] for r in report["dt_convergence"]})
+            right.set_xticks(dts, [f"{dt:g}" for dt in dts], fontsize=7)
+            right.minorticks_off()
             right.set(xlabel="dt (s)", title="refining dt at a fixed duration")
             right.legend(fontsize=7)
-        fig.suptitle(f"{report['machine']['command']}, {report['machine']['date']}", fontsize=8)
+        fig.suptitle(caption(report), fontsize=8)
         fig.tight_layout()
-        fig.savefig(RESULTS / "walls_front_dt.png", dpi=110)
+        fig.savefig(FIGURES / "walls_front_dt.png", dpi=110)
 
 
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--only", default="rest,floor,obstacle,front,cost,dt")
+    parser.add_argument("--plot-only", action="store_true", help="plot results/walls.json again")
     args = parser.parse_args()
+    if args.plot_only:
+        plot(json.loads((RESULTS / "walls.json").read_text()))
+        return
     parts = set(args.only.split(","))
     RESULTS.mkdir(exist_ok=True)
     stored = RESULTS / "walls.json"

@@ -65,16 +65,18 @@ def frame_checks(position, idx, rho, dynamic, rest_density, config: Config) -> F
     n = position.shape[0]
     valid = idx < n
     j = jnp.minimum(idx, n - 1)
-    offset = position[j] - position[:, None, :]  # x_j − x_i
-    r2 = jnp.sum(offset * offset, axis=-1)
+    # Offsets x_j − x_i as one [N, K] array per axis (gathering columns, not [N, K, dim] rows).
+    offset = [position[:, d][j] - position[:, d : d + 1] for d in range(config.dim)]
+    r2 = sum(o * o for o in offset)
     u = jnp.where(valid, jnp.maximum(h * h - r2, 0.0), 0.0)
+    u2 = u * u
     table = walls.wall_table(config.dim, config.spacing, h)
     phi, grad_phi = walls.wall_fraction(position, config)
     # Number density: Σ_j W_ij / S (self included) plus the ghosts' φ.
-    number = table.scale * (h**6 + jnp.sum(u * u * u, axis=1)) + phi
+    number = table.scale * (h**6 + jnp.sum(u2 * u, axis=1)) + phi
     # Mean neighbour offset with weight (h² − r²)²; the ghosts' part is ∇φ / (6 scale).
-    moment = jnp.sum(offset * (u * u)[..., None], axis=1) + grad_phi / (6.0 * table.scale)
-    moment = jnp.sqrt(jnp.sum(moment * moment, axis=1)) / _moment_scale(config.dim, config.spacing, h)
+    moment = [jnp.sum(o * u2, axis=1) + grad_phi[:, d] / (6.0 * table.scale) for d, o in enumerate(offset)]
+    moment = jnp.sqrt(sum(m * m for m in moment)) / _moment_scale(config.dim, config.spacing, h)
     # Bulk: neither the particle nor any neighbour at a free surface (splashes and thin
     # sheets, under-dense by nature, are left out; a body of fluid that inflates is not).
     # Only fluid has a free surface: a thin static wall's one-sided neighbourhood is no surface.
@@ -173,15 +175,18 @@ def warnings(series: dict) -> list[str]:
         first = int(np.argmax(leaks > 0))
         lines.append(f"fluid leaked into static regions or behind a floor: {int(leaks.max())} "
                      f"particles (first in frame {first}); try solver.substeps or thicker walls")
-    number = np.asarray(series.get("number_density", []))
-    if number.size and np.isfinite(number[-1]) and abs(number[-1] - 1.0) > NUMBER_DENSITY_TOLERANCE:
-        what = "compacted" if number[-1] > 1 else "inflated"
-        lines.append(f"the fluid ends {what}: bulk number density {number[-1]:.3f} × the rest "
+    number = np.asarray(series.get("number_density", []), float)
+    expansion = np.asarray(series.get("expansion_mean", []), float)
+    last_number = number[-1] if number.size and np.isfinite(number[-1]) else 1.0
+    last_expansion = expansion[-1] if expansion.size and np.isfinite(expansion[-1]) else 0.0
+    if last_number > 1.0 + NUMBER_DENSITY_TOLERANCE:
+        lines.append(f"the fluid ends compacted: bulk number density {last_number:.3f} × the rest "
                      f"lattice's (tolerance {NUMBER_DENSITY_TOLERANCE:.0%}); more iterations or a "
                      "smaller dt hold it closer")
-    expansion = np.asarray(series.get("expansion_mean", []))
-    if expansion.size and np.isfinite(expansion[-1]) and expansion[-1] > EXPANSION_TOLERANCE:
-        lines.append(f"the bulk fluid ends expanded: mean expansion {expansion[-1]:.2%} "
-                     f"(tolerance {EXPANSION_TOLERANCE:.0%}); s_corr pushes fluid apart, and "
-                     "solver.constraint = \"bilateral\" holds it at ρ0")
+    elif last_number < 1.0 - NUMBER_DENSITY_TOLERANCE or last_expansion > EXPANSION_TOLERANCE:
+        lines.append(f"the bulk fluid ends under-dense: number density {last_number:.3f} × the rest "
+                     f"lattice's, mean expansion {last_expansion:.2%} (tolerances "
+                     f"{NUMBER_DENSITY_TOLERANCE:.0%}, {EXPANSION_TOLERANCE:.0%}); the unilateral "
+                     "constraint leaves stretched fluid under-dense, solver.constraint = "
+                     "\"bilateral\" holds it at ρ0 (at more compression)")
     return lines

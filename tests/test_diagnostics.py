@@ -55,7 +55,8 @@ def test_compacted_and_inflated_fluid_is_seen_and_warned_about():
     assert len(lines) == 1 and "compacted" in lines[0]
     lines = diagnostics.warnings({"number_density": [1.0, float(stretched.number_density)],
                                   "expansion_mean": [0.0, float(stretched.expansion_mean)]})
-    assert len(lines) == 2 and "inflated" in lines[0] and "expanded" in lines[1]
+    assert len(lines) == 1 and "under-dense" in lines[0]  # one line for both figures
+    assert len(diagnostics.warnings({"expansion_mean": [0.0, float(stretched.expansion_mean)]})) == 1
     assert diagnostics.warnings({"number_density": [1.0, 1.01], "expansion_mean": [0, 0.01],
                                  "leaks": [0, 0]}) == []
 

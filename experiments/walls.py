@@ -10,8 +10,9 @@
 3. A static block standing on the domain floor in a 2D dam break: fluid under the block.
 4. The 2D dam-break surge front against Martin & Moyce and Koshizuka & Oka.
 5. The cost per step (10k-particle 3D dam break), both walls in one process, interleaved.
-6. dt convergence at fixed duration: the front at t = 0.3 s and the rest height after 1 s, at
-   dt from 0.008 s to 0.00025 s, with s_corr and XSPH scaled with dt (now) and per step (before).
+6. dt convergence at fixed duration: the front at t = 0.25 s and the rest height after 0.5 s,
+   at dt from 0.008 s to 0.00025 s: boundary walls with s_corr and XSPH scaled with dt (now),
+   projection walls with them applied per step (before).
 
 Writes results/walls.json and docs/img/walls_*.png.
 """
@@ -29,10 +30,10 @@ from pathlib import Path
 import numpy as np
 
 import jpbf
-
-sys.path.insert(0, str(Path(__file__).parent))
 from jpbf import sweep
 from jpbf.state import REFERENCE_DT
+
+sys.path.insert(0, str(Path(__file__).parent))  # bench_step's scene, for the cost part
 
 RESULTS = Path(__file__).parent / "results"
 FIGURES = Path(__file__).parents[1] / "docs" / "img"  # shown on the docs page docs/walls.md

@@ -93,53 +93,59 @@ def wall_table(dim: int, spacing: float, h: float) -> WallTable:
 
 
 def _rows(position, config):
-    """Per axis, the ghost-row distances z [N, 2R] beyond the low and the high wall; and
-    dz/dx [2R] (+1 for the low wall's rows, −1 for the high wall's)."""
+    """The ghost-row distances z [N, dim, R'] along each axis, and dz/dx [N, dim, R'] (+1 for
+    the low wall's rows, −1 for the high wall's).
+
+    Where an axis is at least 2h − s wide no particle is in reach of both its walls, so only
+    the nearer wall's rows are kept (R' = R); otherwise both walls' (R' = 2R).
+    """
     table = wall_table(config.dim, config.spacing, config.kernel_radius)
     offsets = jnp.asarray(table.offsets, position.dtype)
+    low = position - jnp.asarray(config.domain_min, position.dtype)
+    high = jnp.asarray(config.domain_max, position.dtype) - position
+    width = min(hi - lo for lo, hi in zip(config.domain_min, config.domain_max))
+    if width >= 2 * config.kernel_radius - config.spacing:
+        nearer = jnp.minimum(low, high)
+        sign = jnp.where(low <= high, 1.0, -1.0).astype(position.dtype)
+        return nearer[..., None] + offsets, jnp.broadcast_to(sign[..., None], nearer.shape + offsets.shape)
+    z = jnp.concatenate([low[..., None] + offsets, high[..., None] + offsets], axis=-1)
     sign = jnp.concatenate([jnp.ones_like(offsets), -jnp.ones_like(offsets)])
-    rows = []
-    for a in range(config.dim):
-        low = position[:, a] - config.domain_min[a]
-        high = config.domain_max[a] - position[:, a]
-        z = jnp.concatenate([low[:, None] + offsets, high[:, None] + offsets], axis=1)
-        rows.append(z)
-    return rows, sign
+    return z, jnp.broadcast_to(sign, z.shape)
 
 
 def wall_fraction(position, config):
     """φ(x_i) [N] and ∇φ(x_i) [N, dim]: the walls' density as a fraction of ρ0, and its
-    gradient (pointing into the walls: moving toward a wall raises the density)."""
-    table = wall_table(config.dim, config.spacing, config.kernel_radius)
-    dtype = position.dtype
-    h2 = table.h * table.h
-    rows, sign = _rows(position, config)
-    n = position.shape[0]
-    phi = jnp.zeros((n,), dtype)
-    grad = [jnp.zeros((n,), dtype) for _ in range(config.dim)]
-    for count in range(1, config.dim + 1):
-        weight = (1.0 if count % 2 else -1.0) * table.scale
-        for axes in itertools.combinations(range(config.dim), count):
-            # Broadcast each axis's rows along its own dimension: z2 [N, 2R, 2R, …].
-            shaped = []
-            for position_in_subset, a in enumerate(axes):
-                shape = [n] + [1] * count
-                shape[1 + position_in_subset] = -1
-                shaped.append(rows[a].reshape(shape))
-            z2 = sum(z * z for z in shaped)
-            for q2, multiplicity in table.plane_terms[count - 1]:
-                u = jnp.maximum(h2 - q2 - z2, 0.0)
-                reduce_axes = tuple(range(1, count + 1))
-                phi = phi + (weight * multiplicity) * jnp.sum(u * u * u, axis=reduce_axes)
-                # d/dz of u³ is −6 z u²; dz/dx is ±1 (low/high wall).
-                du = (-6.0 * weight * multiplicity) * u * u
-                for position_in_subset, a in enumerate(axes):
-                    s_shape = [1] * (count + 1)
-                    s_shape[1 + position_in_subset] = -1
-                    dz = shaped[position_in_subset] * sign.astype(dtype).reshape(s_shape)
-                    grad[a] = grad[a] + jnp.sum(du * dz, axis=reduce_axes)
-    return phi, jnp.stack(grad, axis=1)
+    gradient (pointing into the walls: moving toward a wall raises the density).
 
+    Each number c of axes met at once (one wall, an edge, a corner) is one broadcast over
+    the axis subsets of that size, their ghost rows and the in-plane lattice: u = h² − |q|² −
+    Σ z², φ += ±scale Σ u³₊ (inclusion–exclusion: + for odd c), ∂φ/∂z = ∓6 scale z u²₊.
+    """
+    table = wall_table(config.dim, config.spacing, config.kernel_radius)
+    h2 = table.h * table.h
+    z, sign = _rows(position, config)  # [N, dim, R]
+    n, dim, rows = z.shape
+    phi = jnp.zeros((n,), position.dtype)
+    grad = jnp.zeros((n, dim), position.dtype)
+    for count in range(1, dim + 1):
+        subsets = np.asarray(list(itertools.combinations(range(dim), count)))  # [M, count]
+        q2 = jnp.asarray([q for q, _ in table.plane_terms[count - 1]], position.dtype)
+        weight = (1.0 if count % 2 else -1.0) * table.scale * jnp.asarray(
+            [m for _, m in table.plane_terms[count - 1]], position.dtype)
+        # One row per axis of the subset, each along its own array axis: [N, M, R, …, R].
+        picked = []
+        for c in range(count):
+            shape = [n, len(subsets)] + [1] * count
+            shape[2 + c] = rows
+            picked.append((z[:, subsets[:, c]].reshape(shape), sign[:, subsets[:, c]].reshape(shape)))
+        z2 = sum(zc * zc for zc, _ in picked)
+        u = jnp.maximum(h2 - q2 - z2[..., None], 0.0)  # [N, M, R, …, R, Q]
+        reduce = tuple(range(2, 2 + count + 1))
+        phi = phi + jnp.sum(weight * u * u * u, axis=(1,) + reduce)
+        du = -6.0 * weight * u * u
+        for c, (zc, sc) in enumerate(picked):
+            grad = grad.at[:, subsets[:, c]].add(jnp.sum(du * (zc * sc)[..., None], axis=reduce))
+    return phi, grad
 
 
 def margin(config) -> float:

@@ -22,15 +22,17 @@ SPACING = 0.02
 H = 2 * SPACING
 
 
-def _config(dim, **changes):
-    extent = (0.3, 0.24, 0.2)[:dim]
+def _config(dim, extent=(0.3, 0.24, 0.2), **changes):
+    extent = tuple(extent)[:dim]
     return Config(**{"dim": dim, "iterations": 3, "kernel_radius": H, "spacing": SPACING,
                      "domain_min": (0.0,) * dim, "domain_max": extent, "dtype": "float64", **changes})
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_a_rest_lattice_filling_the_box_sums_to_rest_density_at_walls_and_corners(dim):
-    config = _config(dim)
+@pytest.mark.parametrize("extent", [(0.3, 0.24, 0.2), (0.3, 0.04, 0.2)],
+                         ids=["box", "narrow"])  # narrow: both y walls within reach
+def test_a_rest_lattice_filling_the_box_sums_to_rest_density_at_walls_and_corners(dim, extent):
+    config = _config(dim, extent)
     x = lattice_box(config.domain_min, config.domain_max, SPACING)
     d2 = np.sum((x[:, None] - x[None]) ** 2, -1)
     fluid = np.sum(reference.poly6(d2, H, dim), 1) / config.lattice.kernel_sum
@@ -42,6 +44,15 @@ def test_a_rest_lattice_filling_the_box_sums_to_rest_density_at_walls_and_corner
     assert 0.15 < 1 - np.median(fluid[np.asarray(phi) > 0]) < 0.3
     corner = np.all(np.minimum(x, np.asarray(config.domain_max) - x) < SPACING, axis=1)
     assert corner.sum() == 2**dim and np.all(fluid[corner] < 1 - 0.3)
+    if extent[1] < 2 * H - SPACING and native.available():  # the compiled passes agree there too
+        state = State(jnp.asarray(x), jnp.zeros(x.shape), jnp.full(len(x), 1000.0 / config.lattice.kernel_sum),
+                      jnp.zeros(len(x), bool))
+        idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
+        moved = {b: np.asarray(solver.solve_density(state.position * 0.97 + 0.0003, idx, state,
+                                                    default_params(dim, "float64"),
+                                                    dataclasses.replace(config, pair_backend=b)))
+                 for b in ("native", "jax")}
+        np.testing.assert_allclose(moved["native"], moved["jax"], rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("dim", [2, 3])

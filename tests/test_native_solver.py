@@ -202,7 +202,8 @@ def test_native_frame_density_equals_pure_jax_with_gradients(dim):
     values = {b: jax.jit(lambda x, b=b: rho(b, x))(state.position) for b in ("native", "jax")}
     np.testing.assert_allclose(values["native"], values["jax"], rtol=1e-13)
     assert float(jnp.std(values["jax"])) > 1.0  # a jittered block: densities differ
-    grads = {b: jax.grad(lambda x, b=b: jnp.sum(rho(b, x) ** 2))(state.position) for b in ("native", "jax")}
+    grads = {b: jax.jit(jax.grad(lambda x, b=b: jnp.sum(rho(b, x) ** 2)))(state.position)
+             for b in ("native", "jax")}
     np.testing.assert_allclose(grads["native"], grads["jax"], rtol=1e-10, atol=1e-8)
 
 

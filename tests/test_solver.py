@@ -36,10 +36,15 @@ def _setup(dim, backend="grid", **flags):
 def test_one_iteration_equals_numpy_brute_force(dim, unilateral, backend):
     config, params, state, idx = _setup(dim, backend, unilateral=unilateral)
     x, m, static = (np.asarray(a) for a in (state.position, state.mass, state.static))
-    geometry = solver.pair_geometry(state.position, idx, config)
-    rho = solver.density(geometry, state.mass, config)
-    lam = solver.constraint_multiplier(geometry, rho, state.mass, state.dynamic, params, config)
-    dp = solver.position_correction(geometry, lam, state.mass, state.dynamic, params, config)
+
+    @jax.jit
+    def one_pass(position):
+        geometry = solver.pair_geometry(position, idx, config)
+        rho = solver.density(geometry, state.mass, config)
+        lam = solver.constraint_multiplier(geometry, rho, state.mass, state.dynamic, params, config)
+        return rho, lam, solver.position_correction(geometry, lam, state.mass, state.dynamic, params, config)
+
+    rho, lam, dp = one_pass(state.position)
     eps = float(params.relaxation) * config.lattice.gradient_norm
     ref_rho, ref_lam, ref_dp = reference.iteration(
         x, m, static, H, dim, 1000.0, eps, float(params.scorr_k), 4.0, 0.2, unilateral)

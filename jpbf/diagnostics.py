@@ -27,8 +27,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf import walls
-from jpbf.state import Config, lattice_constants
+from jpbf import solver, walls
+from jpbf.state import Config, lattice_points
 
 # A neighbourhood offset above this fraction of h marks a free-surface particle.
 SURFACE_OFFSET = 0.1
@@ -51,16 +51,14 @@ class FrameChecks(NamedTuple):
 @functools.lru_cache(maxsize=64)
 def _moment_scale(dim: int, spacing: float, h: float) -> float:
     """h Σ (h² − r²)² over the rest lattice (self included): normalises the offset."""
-    reach = int(np.ceil(h / spacing)) + 1
-    axis = np.arange(-reach, reach + 1) * spacing
-    points = np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), -1).reshape(-1, dim)
-    u = np.clip(h * h - np.sum(points**2, axis=1), 0, None)
+    u = np.clip(h * h - np.sum(lattice_points(dim, spacing, h) ** 2, axis=1), 0, None)
     return float(h * np.sum(u * u))
 
 
-def frame_checks(position, idx, rho, dynamic, rest_density, config: Config) -> FrameChecks:
+def frame_checks(position, idx, rho, dynamic, rest_density, config: Config, wall=None) -> FrameChecks:
     """The checks of one frame from its positions [N, dim], neighbour indices [N, K] and SPH
-    density [N] (walls included)."""
+    density [N] (walls included); `wall` is `walls.wall_fraction(position, config)` where the
+    caller has it already."""
     h = config.kernel_radius
     n = position.shape[0]
     valid = idx < n
@@ -71,7 +69,7 @@ def frame_checks(position, idx, rho, dynamic, rest_density, config: Config) -> F
     u = jnp.where(valid, jnp.maximum(h * h - r2, 0.0), 0.0)
     u2 = u * u
     table = walls.wall_table(config.dim, config.spacing, h)
-    phi, grad_phi = walls.wall_fraction(position, config)
+    phi, grad_phi = walls.wall_fraction(position, config) if wall is None else wall
     # Number density: Σ_j W_ij / S (self included) plus the ghosts' φ.
     number = table.scale * (h**6 + jnp.sum(u2 * u, axis=1)) + phi
     # Mean neighbour offset with weight (h² − r²)²; the ghosts' part is ∇φ / (6 scale).
@@ -88,12 +86,11 @@ def frame_checks(position, idx, rho, dynamic, rest_density, config: Config) -> F
     bulk_count = jnp.sum(bulk)
     nothing = jnp.where(bulk_count > 0, 0.0, jnp.nan)
     bulk_count = jnp.maximum(bulk_count, 1)
-    ratio = rho / rest_density
-    compression = jnp.where(dynamic, jnp.maximum(ratio - 1.0, 0.0), 0.0)
-    expansion = jnp.where(bulk, jnp.maximum(1.0 - ratio, 0.0), 0.0)
+    compression_mean, compression_max = solver.density_error(rho, rest_density, dynamic)
+    expansion = jnp.where(bulk, jnp.maximum(1.0 - rho / rest_density, 0.0), 0.0)
     return FrameChecks(
-        density_error_mean=jnp.sum(compression) / count,
-        density_error_max=jnp.max(compression),
+        density_error_mean=compression_mean,
+        density_error_max=compression_max,
         expansion_mean=jnp.sum(expansion) / bulk_count + nothing,
         number_density=jnp.sum(jnp.where(bulk, number, 0.0)) / bulk_count + nothing,
         bulk_fraction=jnp.sum(bulk) / count,

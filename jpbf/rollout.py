@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf import diagnostics, solver
+from jpbf import diagnostics, solver, walls
 from jpbf import neighbors as nbr
 from jpbf.state import Config, Params, State
 
@@ -193,10 +193,11 @@ class Simulator:
         return state, neighbors, rho, checks, bad_step
 
     def _diagnostics_impl(self, params, state, neighbors):
+        wall = walls.wall_fraction(state.position, self.config)  # for both: computed once
         rho, neighbors = solver.frame_density(state, neighbors, self.config, self.search,
-                                              params.rest_density)
+                                              params.rest_density, wall)
         checks = diagnostics.frame_checks(state.position, nbr.neighbor_indices(neighbors), rho,
-                                          state.dynamic, params.rest_density, self.config)
+                                          state.dynamic, params.rest_density, self.config, wall)
         return rho, checks, neighbors
 
     def frame_of(self, params: Params, state: State, neighbors, step: int, reallocations: int = 0) -> Frame:

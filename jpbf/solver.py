@@ -439,17 +439,19 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
     return new_state, neighbors
 
 
-def frame_density(state: State, neighbors, config: Config, search, rest_density):
+def frame_density(state: State, neighbors, config: Config, search, rest_density, wall=None):
     """SPH density at the state's own positions: self included, static neighbours too, and
     the walls' ghost lattice ρ0 φ whichever wall mode runs (with projection walls the
-    constraint does not see it, but a truthful diagnostic must)."""
+    constraint does not see it, but a truthful diagnostic must). `wall`:
+    `walls.wall_fraction(state.position, config)` where the caller has it already."""
     neighbors = search.update(neighbors, state.position)
     idx = neighbor_indices(neighbors)
     if resolve_pair_backend(config.pair_backend) == "native":
         rho = _native_density(config, state.position, idx, state.mass)
     else:
         rho = _pure_density(config, state.position, idx, state.mass)
-    return rho + rest_density * walls.wall_fraction(state.position, config)[0], neighbors
+    wall = walls.wall_fraction(state.position, config) if wall is None else wall
+    return rho + rest_density * wall[0], neighbors
 
 
 def _pure_density(config: Config, position, idx, mass):

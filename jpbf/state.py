@@ -201,13 +201,17 @@ class LatticeConstants:
     neighbors: int
 
 
+def lattice_points(dim: int, spacing: float, kernel_radius: float) -> np.ndarray:
+    """The cubic lattice's points around the origin, one beyond the kernel radius, [M, dim]."""
+    reach = int(math.ceil(kernel_radius / spacing)) + 1
+    axis = np.arange(-reach, reach + 1, dtype=np.float64) * spacing
+    return np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), -1).reshape(-1, dim)
+
+
 @functools.lru_cache(maxsize=64)
 def lattice_constants(dim: int, spacing: float, kernel_radius: float) -> LatticeConstants:
     h = float(kernel_radius)
-    reach = int(math.ceil(h / spacing)) + 1
-    axis = np.arange(-reach, reach + 1, dtype=np.float64) * spacing
-    points = np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), -1).reshape(-1, dim)
-    r2 = np.sum(points**2, axis=1)
+    r2 = np.sum(lattice_points(dim, spacing, h) ** 2, axis=1)
     inside = r2 < h * h
     kernel_sum = float(np.sum(kernels.poly6_constant(dim, h) * (h * h - r2[inside]) ** 3))
     r = np.sqrt(r2[inside & (r2 > 0)])

@@ -6,7 +6,14 @@ docs_dir: docs
 site_dir: out/site  # out/ is git-ignored
 nav:
   - Home: index.md
+  - Scene files: scenes.md
   - Walls as boundaries: walls.md
+  - Gradients and fitting: gradients.md
+  - Sweeps and presets: sweeps.md
+  - Validation: validation.md
+  - Solver and stability: solver.md
+  - Performance: performance.md
+  - Trajectory files: trajectory.md
   - API reference: api.md
 theme:
   name: mkdocs

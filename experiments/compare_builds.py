@@ -13,7 +13,7 @@ same input (issue 7's block at SPACING, compressed 2 % and jittered so the const
 4 iterations, s_corr on, float32), the calls interleaved so that every variant sees the same
 machine load. Prints the largest difference between the variants' outputs (0 for a change that
 only reorganises the arithmetic) and each one's min and median ms. This is how the changes
-listed in the README's speed section were measured: the machine's drift between processes is
+listed in docs/performance.md were measured: the machine's drift between processes is
 as large as most of them.
 """
 

@@ -1,6 +1,6 @@
 """Scene files: TOML in SI units, validated into a `Scene`, built into (State, Params, Config).
 
-Every key, its type, default and meaning is in `SCHEMA` (and the README's table is made from
+Every key, its type, default and meaning is in `SCHEMA` (and the table in docs/scenes.md is made from
 it). Validation happens once, on the host, before anything is compiled, and every problem is
 a `SceneError` whose message names the key.
 """

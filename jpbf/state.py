@@ -222,7 +222,7 @@ def lattice_constants(dim: int, spacing: float, kernel_radius: float) -> Lattice
 
 
 def default_params(dim: int, dtype="float32", **overrides) -> Params:
-    """Params with jpbf's documented defaults (see the README's scene-file section)."""
+    """Params with jpbf's documented defaults (see docs/scenes.md)."""
     values = dict(
         dt=0.005,
         gravity=[0.0, -9.81, 0.0][:dim] if dim == 3 else [0.0, -9.81],
@@ -238,7 +238,7 @@ def default_params(dim: int, dtype="float32", **overrides) -> Params:
     return Params(**{k: jnp.asarray(v, dtype=dtype) for k, v in values.items()})
 
 
-# Defaults chosen by measurement (see the README).
+# Defaults chosen by measurement (see docs/sweeps.md and docs/solver.md).
 DEFAULT_RELAXATION = 0.1
 DEFAULT_SCORR_K = 0.01
 # The step at which s_corr's k and XSPH's c are given (the default dt): at another dt they

@@ -75,7 +75,33 @@ def tank(dim, width, depth, spacing, iterations, walls, seconds, dt=0.005, overr
         "max_speed": float(np.max(np.linalg.norm(frames[-1].state.velocity, axis=1))),
         "mean_speed": float(np.mean(np.linalg.norm(frames[-1].state.velocity, axis=1))),
         "number_density": frames[-1].number_density,
+        **implied_by_compression(x0, frames[-1], spacing, depth),
     }
+
+
+def implied_by_compression(x0, frame, spacing, depth):
+    """The height changes that the reported compression accounts for. Each fluid particle
+    stands for a cell of its column; in a box the columns cannot widen, so a particle
+    compressed by c = max(ρ/ρ0 − 1, 0) (what the density error counts) takes s/(1 + c) of
+    its column's height. Stacking each column's cells bottom up, in the order the particles
+    now lie, gives the mean particle height and the free surface that the compression
+    implies; what the run lost beyond them, the reported compression does not explain."""
+    fluid = ~frame.state.static
+    x, rho = frame.state.position[fluid], frame.density[fluid]
+    rest = 1000.0
+    compression = np.maximum(rho / rest - 1.0, 0.0)
+    keys = np.round(x0[:, 0] / spacing - 0.5).astype(int)
+    if x0.shape[1] == 3:
+        keys = keys * 100003 + np.round(x0[:, 2] / spacing - 0.5).astype(int)
+    heights, tops = np.empty(len(x)), []
+    for key in np.unique(keys):
+        members = np.flatnonzero(keys == key)
+        members = members[np.argsort(x[members, 1])]
+        cell = spacing / (1.0 + compression[members])
+        heights[members] = np.cumsum(cell) - cell / 2
+        tops.append(cell.sum())
+    return {"implied_height_change": float(np.mean(heights) / np.mean(x0[:, 1]) - 1),
+            "implied_surface_change": float(np.mean(tops) / depth - 1)}
 
 
 def wall_layer_ratio(x, spacing, width):

@@ -65,10 +65,12 @@ TABLES: dict[str, dict[str, Key]] = {
         "spacing": Key("float", _REQUIRED, "lattice spacing of fluid and static particles, m", positive=True),
         "static_mass": Key(
             "str",
-            "akinci",
+            "lattice",
             "how static particles' masses are set: `lattice` (static_rest_density over the "
-            "full-lattice kernel sum, like fluid) or `akinci` (static_rest_density times the "
-            "Akinci 2012 volume 1/Σ_k W_bk over static neighbours)",
+            "full-lattice kernel sum, like fluid: the seeded fluid sits at rest density against "
+            "static particles on the lattice) or `akinci` (static_rest_density times the "
+            "Akinci 2012 volume 1/Σ_k W_bk over static neighbours: heavier faces, so the seed "
+            "starts compressed beside them)",
             choices=("akinci", "lattice"),
         ),
     },

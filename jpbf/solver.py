@@ -219,10 +219,16 @@ def _cross(a, b, dim):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
-def vorticity_confinement(geometry, velocity, mass, params: Params, config: Config):
-    """Acceleration ε (N × ω), ω_i = Σ_j V_j ∇W_ij × v_ij, N = η/|η|, η = ∇|ω| (paper §5)."""
+def vorticity_confinement(geometry, velocity, mass, dynamic, params: Params, config: Config):
+    """Acceleration ε (N × ω), ω_i = Σ_j V_j ∇W_ij × v_ij, N = η/|η|, η = ∇|ω| (paper §5).
+
+    Over fluid neighbours only, as XSPH: a static neighbour's v = 0 would make every wall a
+    no-slip source of vorticity, which the confinement then amplifies along the wall.
+    """
     dim = config.dim
     volume_j = _padded(mass)[geometry.j] / params.rest_density
+    if dynamic is not None:
+        volume_j = jnp.where(_padded(dynamic)[geometry.j], volume_j, 0.0)
     cols = _columns(velocity)
     v_ij = tuple(cols[d][geometry.j] - velocity[:, d : d + 1] for d in range(dim))
     curl = _cross(geometry.grad, v_ij, dim)
@@ -380,7 +386,8 @@ def update_velocity(position, predicted, idx, state: State, params: Params, conf
         geometry = pair_geometry(predicted, idx, config)
     change = jnp.zeros_like(velocity)
     if config.vorticity:
-        acceleration = vorticity_confinement(geometry, velocity, state.mass, params, config)
+        dynamic = state.dynamic if config.has_static else None
+        acceleration = vorticity_confinement(geometry, velocity, state.mass, dynamic, params, config)
         change = change + params.dt * acceleration
     if config.xsph and native_xsph:
         dynamic = state.dynamic if config.has_static else jnp.ones(state.mass.shape, bool)

@@ -41,16 +41,17 @@ def iteration(x, m, static, h, dim, rho0, eps, k, n, dq, unilateral=True):
 
 
 def xsph_and_vorticity(x, v, m, static, h, dim, rho0, c_xsph, eps_vort, dt):
-    """Velocity after XSPH and vorticity confinement (both from the same v)."""
+    """Velocity after XSPH and vorticity confinement (both from the same v), both summed over
+    fluid neighbours only (static ones are frictionless walls)."""
     d = x[:, None, :] - x[None, :, :]
     r2 = np.sum(d * d, -1)
     off = ~np.eye(len(x), dtype=bool)
     w = poly6(r2, h, dim) * off
     g = spiky_grad(d, h, dim)
-    vol = (m / rho0)[None, :]
     dyn = ~static
+    vol = (m / rho0 * dyn)[None, :]
     vij = v[None, :, :] - v[:, None, :]  # v_j − v_i
-    xsph = c_xsph * np.sum((vol * w * dyn[None, :])[..., None] * vij, axis=1)
+    xsph = c_xsph * np.sum((vol * w)[..., None] * vij, axis=1)
     if dim == 3:
         omega = np.sum(vol[..., None] * np.cross(g, vij), axis=1)
         norm = np.linalg.norm(omega, axis=1)

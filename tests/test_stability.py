@@ -90,45 +90,64 @@ def physical(frames, layers=1):
     return True
 
 
-# (id, scene overrides, Params overrides, measured outcome). "physical": sane and physical;
-# "sane": sane (finite, inside, counted, static fixed) but the water leaves the tank or gains
-# energy -- no error is raised, which is why the README lists these settings as unsafe.
+# (id, scene overrides, Params overrides, why the water cannot stay physical or None). Every
+# case must stay sane (finite, inside, counted, static fixed: no error, no NaN). Physics
+# (the water stays in the tank, no faster than free fall) is asserted for every case; the
+# cases past the solver's limits are expected to fail it (strict xfail, so a case that
+# starts to hold shows up), with the reason the docs give for calling the setting unsafe.
+TUNNELS = "a step of dt = 0.02 s or more carries fluid through the one-layer walls"
 MATRIX = [
-    ("dt=1e-4", (), dict(dt=1e-4), "sane"),  # corrections/dt: the corner particle shoots off at 46 m/s
-    ("dt=1e-3", (), dict(dt=1e-3), "sane"),  # same, 4.7 m/s
-    ("dt=5e-3", (), dict(dt=5e-3), "physical"),
-    ("dt=0.02", (), dict(dt=0.02), "sane"),  # tunnels through the one-layer walls
-    ("dt=0.05", (), dict(dt=0.05), "sane"),
-    ("relaxation=0", (), dict(relaxation=0.0), "physical"),
-    ("relaxation=1e-6", (), dict(relaxation=1e-6), "physical"),
-    ("relaxation=10", (), dict(relaxation=10.0), "physical"),
-    ("relaxation=1e3", (), dict(relaxation=1e3), "sane"),  # too soft: compresses, leaks
-    ("relaxation=1e6", (), dict(relaxation=1e6), "sane"),
-    ("xsph=0.5", (), dict(viscosity=0.5), "physical"),
-    ("xsph=1", (), dict(viscosity=1.0), "physical"),
-    ("xsph off", (("physics.viscosity", 0.0),), {}, "physical"),
-    ("xsph off dt=0.05", (("physics.viscosity", 0.0),), dict(dt=0.05), "sane"),
-    ("scorr off", (("physics.scorr_k", 0.0),), {}, "physical"),
-    ("scorr off dt=0.05", (("physics.scorr_k", 0.0),), dict(dt=0.05), "sane"),
-    ("vorticity=0.1", (("physics.vorticity", 0.1),), {}, "physical"),
-    ("vorticity=1", (("physics.vorticity", 0.1),), dict(vorticity=1.0), "physical"),
-    ("vorticity=10", (("physics.vorticity", 0.1),), dict(vorticity=10.0), "sane"),  # energy grows
-    ("vorticity=100", (("physics.vorticity", 0.1),), dict(vorticity=100.0), "sane"),
-    ("iterations=1", (("solver.iterations", 1),), {}, "physical"),
-    ("iterations=1 dt=0.05", (("solver.iterations", 1),), dict(dt=0.05), "sane"),
-    ("iterations=50", (("solver.iterations", 50),), {}, "physical"),
-    ("iterations=50 dt=0.05", (("solver.iterations", 50),), dict(dt=0.05), "sane"),
-    ("substeps=10 dt=0.05", (("solver.substeps", 10),), dict(dt=0.05), "physical"),  # the remedy
+    ("dt=1e-4", (), dict(dt=1e-4), None),
+    ("dt=1e-3", (), dict(dt=1e-3), None),
+    ("dt=5e-3", (), dict(dt=5e-3), None),
+    ("dt=0.02", (), dict(dt=0.02), TUNNELS),
+    ("dt=0.05", (), dict(dt=0.05), TUNNELS),
+    ("relaxation=0", (), dict(relaxation=0.0), None),
+    ("relaxation=1e-6", (), dict(relaxation=1e-6), None),
+    ("relaxation=10", (), dict(relaxation=10.0), None),
+    ("relaxation=1e3", (), dict(relaxation=1e3), "ε of 10³ G0 makes the constraint too soft: it compresses and leaks"),
+    ("relaxation=1e6", (), dict(relaxation=1e6), "ε of 10⁶ G0 all but switches the constraint off"),
+    ("xsph=0.5", (), dict(viscosity=0.5), None),
+    ("xsph=1", (), dict(viscosity=1.0), None),
+    ("xsph off", (("physics.viscosity", 0.0),), {}, None),
+    ("xsph off dt=0.05", (("physics.viscosity", 0.0),), dict(dt=0.05), TUNNELS),
+    ("scorr off", (("physics.scorr_k", 0.0),), {}, None),
+    ("scorr off dt=0.05", (("physics.scorr_k", 0.0),), dict(dt=0.05), TUNNELS),
+    ("vorticity=0.1", (("physics.vorticity", 0.1),), {}, None),
+    ("vorticity=1", (("physics.vorticity", 0.1),), dict(vorticity=1.0), None),
+    ("vorticity=10", (("physics.vorticity", 0.1),), dict(vorticity=10.0), "confinement this strong adds energy"),
+    ("vorticity=100", (("physics.vorticity", 0.1),), dict(vorticity=100.0), "confinement this strong adds energy"),
+    ("iterations=1", (("solver.iterations", 1),), {}, None),
+    ("iterations=1 dt=0.05", (("solver.iterations", 1),), dict(dt=0.05), TUNNELS),
+    ("iterations=50", (("solver.iterations", 50),), {}, None),
+    ("iterations=50 dt=0.05", (("solver.iterations", 50),), dict(dt=0.05), TUNNELS),
+    ("substeps=10 dt=0.05", (("solver.substeps", 10),), dict(dt=0.05), None),  # the remedy
 ]
+CASES = {m[0]: m[1:3] for m in MATRIX}
 
 
-@pytest.mark.parametrize("overrides, changes, expected", [m[1:] for m in MATRIX], ids=[m[0] for m in MATRIX])
-def test_extreme_settings_are_sane_and_classified(overrides, changes, expected):
+@functools.lru_cache(maxsize=None)
+def case_frames(case):
+    overrides, changes = CASES[case]
     built = built_tank(overrides)
-    frames = simulate(built, built.params.replace(**changes))
+    return built, simulate(built, built.params.replace(**changes))
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_extreme_settings_stay_sane(case):
+    built, frames = case_frames(case)
     assert not isinstance(frames, Exception), frames
     assert_sane(built, frames)
-    assert ("physical" if physical(frames) else "sane") == expected
+
+
+@pytest.mark.parametrize("case", [
+    pytest.param(m[0], marks=pytest.mark.xfail(reason=m[3], strict=True)) if m[3] else m[0]
+    for m in MATRIX
+])
+def test_extreme_settings_stay_physical(case):
+    built, frames = case_frames(case)
+    assert not isinstance(frames, Exception), frames
+    assert physical(frames)
 
 
 def test_parameter_values_share_one_compilation():
@@ -323,10 +342,30 @@ def passed_through(speed, steps=STEPS, layers=1, **solver):
 
 
 def test_fast_impact_tunnels_through_a_thin_wall_and_the_remedies_stop_it():
-    # 5 m/s at dt = 0.005: 1.25 kernel radii per step. Measured: 44 of 100 particles pass.
+    # 5 m/s at dt = 0.005: 1.25 kernel radii per step. Measured: 66 of 100 particles pass.
     assert passed_through(5.0) >= 20
-    assert passed_through(5.0, substeps=4) == 0  # 0.31 h per substep
+    assert passed_through(5.0, layers=2) >= 20
+    # 0.31 h per substep stops it at two layers. One layer of lattice masses stays porous to
+    # the impact's pressure at any substeps (measured: 2 pass at 4, 6 at 8).
+    assert passed_through(5.0, layers=2, substeps=4) == 0
     assert passed_through(5.0, max_speed=0.25) == 0  # the fluid is slowed to 1 m/s instead
+
+
+def test_seeded_lattice_beside_static_walls_starts_at_rest_at_any_dt():
+    # Lattice masses: the seed sits at ρ0 against static particles, so the first step moves
+    # the fluid by gravity alone (g dt). Akinci masses make the wall's faces heavier: the seed
+    # starts compressed and its correction, a distance, is a speed that grows as 1/dt.
+    def first_step_speed(dt, static_mass):
+        raw = apply_overrides(tank(), {"solver.dt": dt, "particles.static_mass": static_mass})
+        built = jpbf.build(jpbf.validate(raw), dtype="float32")
+        sim = jpbf.simulator_for(built.config)
+        neighbors = sim.allocate(built.state, capacity=CAPACITY, cell_capacity=CAPACITY)
+        state, _ = sim.step(built.params, built.state, neighbors)
+        return float(np.max(np.linalg.norm(np.asarray(state.velocity), axis=1)))
+
+    for dt in (4e-3, 2.5e-4):
+        assert first_step_speed(dt, "lattice") < 1.5 * 9.81 * dt
+    assert first_step_speed(2.5e-4, "akinci") > 10 * first_step_speed(4e-3, "lattice")
 
 
 def _primitives(fn, *args):

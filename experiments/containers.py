@@ -1,0 +1,93 @@
+"""Do mesh containers hold their fluid? Leaks through the shells of the built-in scenes.
+
+- `bunny_container` (shell two particles thick, 1 s while the shell is static): fluid
+  particles outside the bunny's surface (winding number below 1/2) by more than half a
+  spacing, the most in any frame;
+- `wine_bottle` (glass three particles thick, the whole 2 s pour): fluid particles that left
+  the bottle below its shoulder (radially outside the glass's outer profile, or under its
+  base) the first time they were outside it, i.e. not out of the neck;
+
+each with `particles.static_mass` lattice and akinci, and with the trajectory's own leak
+check (`leaks`, the most in any frame) and `jpbf run`'s warnings beside.
+
+    python experiments/containers.py      # table; writes results/containers.json
+"""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import jpbf
+from jpbf import diagnostics, geometry
+
+SCENE_TRANSLATION = {"wine_bottle": np.array([0.3, 0.04, 0.15])}
+
+
+def frames_of(name: str, static_mass: str, duration: float):
+    scene = jpbf.load(name, {"particles.static_mass": static_mass, "duration": duration})
+    built = jpbf.build(scene)
+    sim = jpbf.simulator_for(built.config)
+    every = scene.data["output"]["save_every"]
+    frames = list(sim.frames(built.params, built.state, scene.steps, every))
+    changing = diagnostics.event_groups(built.groups, scene.data.get("events"), built.state.n_particles)
+    leak_map = diagnostics.LeakMap.build(np.asarray(built.state.position), np.asarray(built.state.static),
+                                         built.config, changing)
+    checks = max(leak_map.count(f.state.position) for f in frames)
+    return scene, built, frames, checks
+
+
+def bunny(static_mass: str) -> dict:
+    scene, built, frames, checks = frames_of("bunny_container", static_mass, 0.99)
+    entry = scene.data["mesh"][0]
+    mesh = geometry.merged([m for _, m in geometry.load_meshes(
+        geometry.resolve_path(entry["file"], None),
+        geometry.transform_matrix(entry["scale"], entry["rotation"], entry["translation"]))])
+    import trimesh
+
+    spacing = scene.data["particles"]["spacing"]
+    fluid = ~np.asarray(built.state.static)
+    worst = 0
+    for frame in frames:
+        x = frame.state.position[fluid].astype(np.float64)
+        outside = geometry.winding_number(mesh.triangles, x) < 0.5
+        if outside.any():
+            distance = np.abs(trimesh.proximity.signed_distance(mesh, x[outside]))
+            worst = max(worst, int(np.sum(distance > 0.5 * spacing)))
+    return {"scene": "bunny_container", "static_mass": static_mass, "seconds": 0.99,
+            "fluid": int(fluid.sum()), "through_shell": worst, "leak_check": int(checks)}
+
+
+def bottle(static_mass: str) -> dict:
+    scene, built, frames, checks = frames_of("wine_bottle", static_mass, 2.0)
+    glass, _ = geometry.bottle_profiles()
+    outer = glass[1:np.argmax(glass[:, 1]) + 1]  # up the outside, from the base's rim to the lip
+    shoulder = 0.6 - 0.15
+    spacing = scene.data["particles"]["spacing"]
+    fluid = ~np.asarray(built.state.static)
+    first_exit = np.full(int(fluid.sum()), np.nan)  # height of each particle where it first left
+    for frame in frames:
+        x = frame.state.position[fluid].astype(np.float64) - SCENE_TRANSLATION["wine_bottle"]
+        r, y = np.hypot(x[:, 0], x[:, 2]), x[:, 1]
+        radius = np.interp(y, outer[:, 1], outer[:, 0])
+        out = (r > radius + 0.5 * spacing) | (y < -0.5 * spacing) | (y > 0.6 + 0.5 * spacing)
+        new = out & np.isnan(first_exit)
+        first_exit[new] = y[new]
+    through_wall = int(np.sum(first_exit < shoulder))
+    return {"scene": "wine_bottle", "static_mass": static_mass, "seconds": 2.0,
+            "fluid": int(fluid.sum()), "through_shell": through_wall,
+            "poured": int(np.sum(~np.isnan(first_exit))), "leak_check": int(checks)}
+
+
+def main():
+    rows = [f(mass) for f in (bunny, bottle) for mass in ("lattice", "akinci")]
+    for r in rows:
+        print(f"{r['scene']:>16} {r['static_mass']:>8}: {r['through_shell']} of {r['fluid']} through the shell, "
+              f"leak check {r['leak_check']}" + (f", {r['poured']} out of the bottle" if "poured" in r else ""))
+    out = Path(__file__).parent / "results" / "containers.json"
+    out.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

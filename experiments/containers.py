@@ -41,11 +41,14 @@ def frames_of(name: str, static_mass: str, duration: float):
 def bunny(static_mass: str) -> dict:
     scene, built, frames, checks = frames_of("bunny_container", static_mass, 0.99)
     entry = scene.data["mesh"][0]
-    mesh = geometry.merged([m for _, m in geometry.load_meshes(
+    mesh = geometry.merged(geometry.load_meshes(
         geometry.resolve_path(entry["file"], None),
-        geometry.transform_matrix(entry["scale"], entry["rotation"], entry["translation"]))])
+        geometry.transform_matrix(entry["scale"], entry["rotation"], entry["translation"])))
     import trimesh
+    from scipy.spatial import cKDTree
 
+    # Distance to the surface from a dense sample of it (about 1 mm apart, a tenth of a spacing).
+    surface = cKDTree(trimesh.sample.sample_surface(mesh, 200_000, seed=0)[0])
     spacing = scene.data["particles"]["spacing"]
     fluid = ~np.asarray(built.state.static)
     worst = 0
@@ -53,7 +56,7 @@ def bunny(static_mass: str) -> dict:
         x = frame.state.position[fluid].astype(np.float64)
         outside = geometry.winding_number(mesh.triangles, x) < 0.5
         if outside.any():
-            distance = np.abs(trimesh.proximity.signed_distance(mesh, x[outside]))
+            distance = surface.query(x[outside])[0]
             worst = max(worst, int(np.sum(distance > 0.5 * spacing)))
     return {"scene": "bunny_container", "static_mass": static_mass, "seconds": 0.99,
             "fluid": int(fluid.sum()), "through_shell": worst, "leak_check": int(checks)}

@@ -221,23 +221,34 @@ def cmd_sweep(args) -> int:
 
     from jpbf import sweep as sweep_mod
 
+    from jpbf import scene as scene_mod
+
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out '{out}' is a file; name a directory for sweep.csv and sweep.h5")
-    for name in ("sweep.csv", "sweep.h5"):  # checked before any work, so no result is lost
-        writable_output(out / name, args.force)
     grid = sweep_mod.parse_grid(args.grid)
     reference = None
     if args.reference is not None:
         reference = _overrides(argparse.Namespace(set=args.reference, steps=None, duration=None))
+    for values in sweep_mod.members(grid):  # every member's scene valid before --out is made
+        scene_mod.load(args.scene, {**_overrides(args), **values})
+        if reference is not None:
+            scene_mod.load(args.scene, {**_overrides(args), **values, **reference})
+    for name in ("sweep.csv", "sweep.h5"):  # checked before any work, so no result is lost
+        writable_output(out / name, args.force)
     if args.precision == "float64":
         from jpbf.runner import enable_float64
 
         enable_float64()
 
+    next_report: dict = {}
+
     def progress(group, groups, step, steps):
-        if not args.quiet:
-            print(f"group {group + 1}/{groups}: step {step}/{steps}", file=sys.stderr, flush=True)
+        # Every step on a terminal; off one, a line at each tenth of a group's steps.
+        if args.quiet or (not sys.stderr.isatty() and step < next_report.get(group, 0) and step != steps):
+            return
+        next_report[group] = step + max(1, steps // 10)
+        print(f"group {group + 1}/{groups}: step {step}/{steps}", file=sys.stderr, flush=True)
 
     results = sweep_mod.sweep(args.scene, grid, _overrides(args), args.precision, reference,
                               progress=progress)
@@ -321,11 +332,16 @@ def cmd_render(args) -> int:
     if args.camera:
         try:
             camera = tuple(float(v) for v in args.camera.split(","))
-            assert len(camera) == 2
-        except (ValueError, AssertionError):
-            raise UsageError(f"--camera expects ELEV,AZIM in degrees, got '{args.camera}'") from None
+        except ValueError:
+            camera = ()
+        if len(camera) != 2:
+            raise UsageError(f"--camera expects ELEV,AZIM in degrees, got '{args.camera}'")
     if args.fps <= 0:
         raise UsageError("--fps must be positive")
+    if args.surface:
+        with Trajectory(args.file) as traj:
+            if int(traj.attrs["dim"]) != 3:
+                raise UsageError("--surface draws a 3D surface mesh; this trajectory is 2D")
     if args.png:
         writable_output(args.png, args.force, ".png")  # matplotlib would append .png silently
         with Trajectory(args.file) as traj:

@@ -268,6 +268,12 @@ class Trajectory:
     def mass(self) -> np.ndarray:
         return self.file["particles/mass"][()]
 
+    @property
+    def groups(self) -> dict[str, np.ndarray]:
+        """Group name -> [N] bool mask, for every named fluid/static box and mesh."""
+        stored = self.file["particles"].get("groups", {})
+        return {name: stored[name][()] for name in stored}
+
     def series(self, name: str) -> np.ndarray:
         """A per-frame dataset, trimmed to the complete frames."""
         return self.frames[name][: self.n_frames]
@@ -280,8 +286,8 @@ class Trajectory:
 
 
 def read(path) -> dict:
-    """The whole trajectory as NumPy arrays (attrs, static, mass and every frame series)."""
+    """The whole trajectory as NumPy arrays (attrs, static, mass, groups and every frame series)."""
     with Trajectory(path) as traj:
-        out = {"attrs": traj.attrs, "static": traj.static, "mass": traj.mass}
+        out = {"attrs": traj.attrs, "static": traj.static, "mass": traj.mass, "groups": traj.groups}
         out.update({name: traj.series(name) for name in ("step", *_PER_FRAME)})
         return out

@@ -120,6 +120,10 @@ class _Progress:
             self.bar.close()
 
 
+class WriteError(SimulationError):
+    """Writing the trajectory failed during the run (a full disk, a lost mount)."""
+
+
 def run(
     scene: scene_mod.Scene,
     out,
@@ -167,8 +171,11 @@ def run(
     def record(frame):
         nonlocal written, reallocations
         frame = dataclasses.replace(frame, leaks=leak_map.count(frame.state.position))
-        with interrupts.frame_write():
-            writer.append(frame)
+        try:
+            with interrupts.frame_write():
+                writer.append(frame)
+        except OSError as err:  # a full disk mid-run: the run failed, its input was fine
+            raise WriteError(f"writing frame {frame.step} to '{out}' failed: {err.strerror or err}") from err
         written += 1
         reallocations += frame.reallocations
         errors_mean.append(frame.density_error_mean)
@@ -187,7 +194,11 @@ def run(
                 record(frame)
                 bar.update(frame.step, frame.density_error_mean)
     except SimulationError as err:
-        writer.finish(complete=False, error=str(err))
+        try:
+            writer.finish(complete=False, error=str(err))
+        except OSError:
+            if not isinstance(err, WriteError):
+                raise
         raise
     except BaseException as err:
         writer.finish(complete=False, error=f"interrupted: {err.__class__.__name__}")

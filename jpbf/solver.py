@@ -33,6 +33,7 @@ reference (`with_pure_derivatives`).
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -427,7 +428,41 @@ def step(params: Params, state: State, neighbors, config: Config, search):
     return jax.lax.fori_loop(0, config.substeps, substep, (state, neighbors))
 
 
+# Params fields that a term switched off in the Config never reads.
+_TERM_FIELDS = (("scorr", ("scorr_k", "scorr_n", "scorr_dq"), "s_corr (physics.scorr_k)"),
+                ("vorticity", ("vorticity",), "vorticity confinement (physics.vorticity)"),
+                ("xsph", ("viscosity",), "XSPH (physics.viscosity)"))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _compiled_out(field, term, value):
+    return value
+
+
+def _compiled_out_jvp(field, term, primals, tangents):
+    # Called only while tracing a derivative; a symbolic zero means this field is not the
+    # one being differentiated.
+    if not isinstance(tangents[0], jax.custom_derivatives.SymbolicZero):
+        warnings.warn(f"the derivative with respect to Params.{field} is zero: the scene compiled "
+                      f"{term} out (its value was 0); build it with a non-zero value to "
+                      "differentiate it", stacklevel=2)
+    return primals[0], tangents[0]
+
+
+_compiled_out.defjvp(_compiled_out_jvp, symbolic_zeros=True)
+
+
+def warn_compiled_out(params: Params, config: Config) -> None:
+    """Warn when a derivative is taken with respect to a term's Params field that this Config
+    compiled out (its derivative is exactly zero). Free at run time: the result is unused."""
+    for flag, fields, term in _TERM_FIELDS:
+        if not getattr(config, flag):
+            for field in fields:
+                _compiled_out(field, term, getattr(params, field))
+
+
 def _single_step(params: Params, state: State, neighbors, config: Config, search):
+    warn_compiled_out(params, config)
     if config.events:
         state = events.current(state, config)  # static flags and masses at this step
     with jax.named_scope("predict"):

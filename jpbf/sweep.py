@@ -37,7 +37,7 @@ from jpbf.state import State
 
 MAX_REALLOCATIONS = 6
 COLUMNS = ("member", "group", "status", "failed_step", "particles", "steps", "simulated_seconds",
-           "wall_seconds_per_simulated_second", "cpu_seconds_per_simulated_second", "compile_seconds", "group_memory_mib",
+           "wall_seconds_per_simulated_second", "cpu_seconds_per_simulated_second", "compile_seconds",
            "density_error_mean", "density_error_max", "reference_distance", "front_error")
 
 
@@ -89,7 +89,6 @@ class MemberResult:
     wall_seconds_per_simulated_second: float = float("nan")
     cpu_seconds_per_simulated_second: float = float("nan")  # process CPU time: robust to a busy machine
     compile_seconds: float = float("nan")
-    group_memory_mib: float = float("nan")
     density_error_mean: float = float("nan")
     density_error_max: float = float("nan")
     reference_distance: float = float("nan")
@@ -164,7 +163,7 @@ def run_group(config, params_list, states, steps: int, save_every: int, devices=
     neighbors = _shard(sim.allocate_batch([states[i] for i in order]), devices)
 
     chunk_fns, compiled = {}, set()
-    timing = {"compile": 0.0, "wall": 0.0, "cpu": 0.0, "memory": float("nan")}
+    timing = {"compile": 0.0, "wall": 0.0, "cpu": 0.0}
 
     def run_chunk(length, params, state, neighbors, first):
         """One batched chunk. A new shape (chunk length, capacities after a repair) is compiled
@@ -176,13 +175,9 @@ def run_group(config, params_list, states, steps: int, save_every: int, devices=
         signature = (length, tuple(x.shape for x in jax.tree_util.tree_leaves(neighbors)))
         if signature not in compiled:
             t0 = time.perf_counter()
-            executable = chunk_fns[length].lower(*args).compile()
+            chunk_fns[length].lower(*args).compile()
             timing["compile"] += time.perf_counter() - t0
             compiled.add(signature)
-            memory = executable.memory_analysis()
-            if memory is not None and not np.isfinite(timing["memory"]):
-                timing["memory"] = (memory.temp_size_in_bytes + memory.argument_size_in_bytes
-                                    + memory.output_size_in_bytes) / 2**20
         t0, c0 = time.perf_counter(), time.process_time()
         out = jax.block_until_ready(chunk_fns[length](*args))
         timing["wall"] += time.perf_counter() - t0
@@ -236,7 +231,7 @@ def run_group(config, params_list, states, steps: int, save_every: int, devices=
     for i in range(members_n):
         results.append(dict(
             status=str(status[i]), failed_step=int(failed_step[i]), steps=steps,
-            compile_seconds=timing["compile"], group_memory_mib=timing["memory"],
+            compile_seconds=timing["compile"],
             wall_seconds=timing["wall"] / members_n,  # the batch's time shared among its members
             cpu_seconds=timing["cpu"] / members_n,
             density_error_mean=err_sum[i] / max(frames, 1) if status[i] == "ok" else float("nan"),
@@ -321,8 +316,9 @@ def sweep(scene_source: str, grid: list[tuple[str, list]], overrides: dict | Non
           precision: str = "float32", reference: dict | None = None, devices=None,
           progress=None) -> list[MemberResult]:
     """Run every member of `grid` over the scene. `reference` (scene overrides, e.g.
-    {"solver.iterations": 40}) adds a converged run per group config and the distance of
-    each member's final fluid occupancy to it."""
+    {"solver.iterations": 40}) adds a converged run and the distance of each member's final
+    fluid occupancy to it; the reference takes the member's physical grid keys, never its
+    numerical ones (`physical_keys`)."""
     overrides = dict(overrides or {})
     plans = []
     for index, values in enumerate(members(grid)):
@@ -352,7 +348,7 @@ def sweep(scene_source: str, grid: list[tuple[str, list]], overrides: dict | Non
                              steps=steps, simulated_seconds=steps * dt,
                              wall_seconds_per_simulated_second=out["wall_seconds"] / (steps * dt),
                              cpu_seconds_per_simulated_second=out["cpu_seconds"] / (steps * dt),
-                             compile_seconds=out["compile_seconds"], group_memory_mib=out["group_memory_mib"],
+                             compile_seconds=out["compile_seconds"],
                              density_error_mean=out["density_error_mean"],
                              density_error_max=out["density_error_max"],
                              final_state=out["final_state"], front=out["front"])
@@ -363,17 +359,29 @@ def sweep(scene_source: str, grid: list[tuple[str, list]], overrides: dict | Non
                 x_end = float(scene.data["domain"]["max"][0]) - built.config.kernel_radius
                 r.front_error = front_error(r.front, dt, a, g_mag, x0, data, x_end)
             if reference is not None and r.status == "ok":
-                ref_key = (scene_source, tuple(sorted((k, str(v)) for k, v in values.items()
-                                                      if k not in reference and k not in ("solver.dt", "solver.iterations"))))
+                inherited = physical_keys(values, reference)
+                ref_key = (scene_source, tuple(sorted((k, str(v)) for k, v in inherited.items())))
                 if ref_key not in references:
-                    references[ref_key] = _reference_run(scene_source, {**overrides, **{
-                        k: v for k, v in values.items() if k not in ("solver.dt", "solver.iterations")}},
-                        reference, precision)
+                    references[ref_key] = _reference_run(scene_source, {**overrides, **inherited},
+                                                         reference, precision)
                 ref_state, ref_config, ref_time = references[ref_key]
                 if abs(ref_time - r.simulated_seconds) <= 0.5 * dt + 1e-12:
                     r.reference_distance = occupancy_distance(r.final_state, ref_state, ref_config)
             results.append(r)
     return sorted(results, key=lambda r: r.member)
+
+
+def is_numerical(key: str) -> bool:
+    """Keys that choose how the problem is solved, not which problem: the solver's and the
+    resolution."""
+    return key.startswith("solver.") or key == "particles.spacing"
+
+
+def physical_keys(values: dict, reference: dict) -> dict:
+    """What a member's reference run inherits of its grid values: the physical keys (viscosity,
+    gravity, a fluid box), not the numerical ones, which the reference sets itself or leaves
+    at the scene's values, nor those the reference sets."""
+    return {k: v for k, v in values.items() if not is_numerical(k) and k not in reference}
 
 
 def _reference_run(scene_source, overrides, reference, precision):

@@ -108,3 +108,31 @@ def test_checkpointing_modes_and_forward_mode_agree(problem, reverse):
     forward = jax.jit(jax.jacfwd(lambda p: loss(p, state.velocity)[0]))(built.params)
     for name in PARAMS + ["gravity"]:
         np.testing.assert_allclose(getattr(forward, name), getattr(reverse[0], name), rtol=1e-8)
+
+
+def test_differentiating_a_compiled_out_term_warns():
+    # Vorticity 0 in the scene: the term is not compiled in, so d/d(vorticity) is exactly 0.
+    # Saying so at trace time, and only for the field being differentiated.
+    import warnings
+
+    raw = tank_scene(2, spacing=0.02, depth=0.1, width=0.12)
+    raw["physics"] = {"viscosity": 0.02}
+    built = jpbf.build(jpbf.validate(raw), dtype="float64")
+    sim = jpbf.simulator_for(built.config)
+    neighbors = sim.allocate(built.state)
+
+    def loss(value, field):
+        params = built.params.replace(**{field: value})
+        final, _ = sim.rollout(params, built.state, neighbors, 2)
+        return jnp.mean(final.position[:, 1])
+
+    def warnings_of(field):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            grad = jax.grad(loss)(jnp.float64(0.1), field)
+        return float(grad), [str(w.message) for w in caught]
+
+    grad, said = warnings_of("vorticity")
+    assert grad == 0.0 and len(said) == 1 and "Params.vorticity" in said[0] and "compiled" in said[0]
+    grad, said = warnings_of("viscosity")
+    assert grad != 0.0 and not said

@@ -62,6 +62,11 @@ def test_stored_density_is_the_sph_density_of_the_stored_positions(complete_run)
     config = jpbf.build(jpbf.validate(jpbf.scene.parse(data["attrs"]["scene"]))).config
     brute = brute + 1000.0 * np.asarray(walls.wall_fraction(jnp.asarray(x), config)[0])
     np.testing.assert_allclose(rho, brute, rtol=1e-10)
+    # Every dataset comes back, the groups too: the scene's named boxes, masks over particles.
+    built = jpbf.build(jpbf.validate(jpbf.scene.parse(data["attrs"]["scene"])))
+    assert data["groups"].keys() == built.groups.keys() and data["groups"]
+    for name, mask in data["groups"].items():
+        np.testing.assert_array_equal(mask, built.groups[name])
     fluid = ~data["static"]
     compression = np.maximum(brute[fluid] / 1000.0 - 1, 0)
     assert data["density_error_mean"][-1] == pytest.approx(compression.mean(), rel=1e-8)
@@ -277,6 +282,8 @@ BAD_INPUT = [  # (argv with {d} for the folder of bad files and {good} a good tr
     (["render", "{good}", "--png", "{d}/dir.h5", "--force"], "is a directory"),
     (["render", "{good}", "--png", "{d}/afile/r.png"], "cannot make the directory"),
     (["render", "{good}", "--frame", "99", "--png", "{d}/r.png"], "out of range"),
+    (["render", "{good}", "--surface", "--png", "{d}/r.png"], "this trajectory is 2D"),
+    (["render", "{good}", "--camera", "10", "--png", "{d}/r.png"], "--camera expects ELEV,AZIM"),
     (["scenes", "show", "no_such_scene"], "no built-in scene"),
     (["fit", "{d}/missing.h5", "--scene", "dam_break_2d", "--params", "physics.viscosity",
       "--out", "{d}/f.json"], "not found"),

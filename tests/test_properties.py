@@ -249,6 +249,12 @@ def test_one_step_from_any_state_is_finite_inside_and_keeps_static_particles(
     assert np.array_equal(x[static], np.asarray(state.position)[static]) and not np.any(v[static])
 
 
-def test_the_property_step_compiled_once():
-    step, _ = compiled_step()
+def test_the_property_step_compiles_once_for_any_params_and_state():
+    step, neighbors = compiled_step()
+    rng = np.random.default_rng(1)
+    for dt, viscosity in ((1e-3, 0.0), (0.02, 0.7)):
+        x = rng.uniform(0.0, BOX, (N, 2)).astype(np.float32)
+        state = State(jnp.asarray(x), jnp.zeros((N, 2), jnp.float32), jnp.ones(N, jnp.float32),
+                      jnp.asarray(np.arange(N) < 3))
+        step(default_params(2, "float32", dt=dt, viscosity=viscosity), state, neighbors)
     assert step._cache_size() == 1

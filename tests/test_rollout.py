@@ -177,14 +177,19 @@ def test_chunks_and_new_parameter_values_do_not_recompile(drop2d):
 def test_grad_of_a_rollout_loss_is_finite_and_nonzero(drop2d):
     scene, built = drop2d
     sim = jpbf.simulator_for(built.config)
-    neighbors = sim.allocate(built.state)
+    neighbors = sim.allocate_for(built.params, built.state, 8)  # lists that hold the whole run
+
+    def mean_height(params):
+        final, lists = sim.rollout(params, built.state, neighbors, steps=8)
+        fluid = ~built.state.static
+        return jnp.sum(jnp.where(fluid, final.position[:, 1], 0.0)) / jnp.sum(fluid), lists
+
+    grads, lists = jax.jit(jax.grad(mean_height, has_aux=True))(built.params)
+    assert not bool(nbr.overflowed(lists))  # AD and the differences below see full lists
 
     def loss(params):
-        final, _ = sim.rollout(params, built.state, neighbors, steps=8)
-        fluid = ~built.state.static
-        return jnp.sum(jnp.where(fluid, final.position[:, 1], 0.0)) / jnp.sum(fluid)
+        return mean_height(params)[0]
 
-    grads = jax.jit(jax.grad(loss))(built.params)
     leaves = {k: np.asarray(getattr(grads, k)) for k in ("dt", "gravity", "relaxation", "scorr_k", "viscosity")}
     for name, value in leaves.items():
         assert np.all(np.isfinite(value)), name
@@ -253,3 +258,57 @@ def test_builtin_3d_hydrostatic_tank_settles():
     assert last.density_error_mean < 0.03
     speeds = np.linalg.norm(last.state.velocity[~static], axis=1)
     assert np.mean(speeds) < np.mean(np.linalg.norm(frames[0].state.velocity[~static], axis=1))
+
+
+def _faulty_simulator(scene, monkeypatch, after_step=20):
+    """A simulator whose velocities turn NaN after `after_step`, used by `jpbf.runner.run`."""
+    built = jpbf.build(scene, dtype="float32")
+    sim = jpbf.Simulator(built.config)
+    chunk = sim._chunk
+
+    def faulty(params, state, neighbors, first_step, steps):
+        if int(first_step) >= after_step:
+            state = dataclasses.replace(state, velocity=state.velocity.at[3, 1].set(jnp.nan))
+        return chunk(params, state, neighbors, first_step, steps=steps)
+
+    sim._chunk = faulty
+    monkeypatch.setattr(jpbf.runner, "simulator_for", lambda config: sim)
+
+
+def test_cli_exit_status_1_on_a_nan_and_the_frames_before_it_kept(tmp_path, monkeypatch, capsys):
+    from jpbf import cli
+
+    raw = box_scene(2)
+    raw["steps"], raw["output"] = 40, {"save_every": 10}
+    path = tmp_path / "box.toml"
+    path.write_text(jpbf.scene.dump_toml(raw))
+    _faulty_simulator(jpbf.validate(raw), monkeypatch)
+    out = tmp_path / "nan.h5"
+    assert cli.main(["run", str(path), "--out", str(out), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "non-finite" in err[0].lower() and "frames before it are kept" in err[0], err
+    assert list(jpbf.read(out)["step"]) == [0, 10, 20]
+
+
+def test_cli_exit_status_1_when_the_disk_fills_mid_run(tmp_path, monkeypatch, capsys):
+    # An OSError while writing frames is a failed run (1), not bad input (2); frames kept.
+    from jpbf import cli, io
+
+    raw = box_scene(2)
+    raw["steps"], raw["output"] = 40, {"save_every": 10}
+    path = tmp_path / "box.toml"
+    path.write_text(jpbf.scene.dump_toml(raw))
+    append = io.TrajectoryWriter.append
+
+    def full_disk(self, frame):
+        if frame.step >= 20:
+            raise OSError(28, "No space left on device")
+        return append(self, frame)
+
+    monkeypatch.setattr(io.TrajectoryWriter, "append", full_disk)
+    out = tmp_path / "full.h5"
+    assert cli.main(["run", str(path), "--out", str(out), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "No space left on device" in err[0] and "frame 20" in err[0], err
+    data = jpbf.read(out)
+    assert list(data["step"]) == [0, 10] and data["attrs"]["complete"] == False  # noqa: E712

@@ -164,20 +164,63 @@ def test_sharded_across_four_host_devices_equals_one_device(scene_file, tmp_path
     assert report["diff"] < 1e-12
 
 
-def test_presets_are_measured_and_applied_before_set(capsys):
+def test_presets_trade_cost_for_compression_and_apply_before_set(capsys, tmp_path):
     from jpbf import cli, presets
 
     known = presets.presets()
     assert {"fast", "balanced", "accurate"} <= set(known)
-    for name, preset in known.items():
-        # Each preset's own measurement meets the targets it was chosen for.
-        for key, bound in preset["targets"].items():
-            assert preset["measured"][key] <= bound, (name, key)
-    cost = {n: p["measured"]["cpu_seconds_per_simulated_second"] for n, p in known.items()}
-    assert cost["fast"] <= cost["balanced"] <= cost["accurate"]
+    # Measured here, not read back from presets.json: the same dam break (coarse, 0.2 s)
+    # under each preset; each costs more iterations and compresses less than the one before.
+    errors, iterations = [], []
+    for name in ("fast", "balanced", "accurate"):
+        scene = jpbf.load("dam_break_2d", {**presets.preset_overrides(name), "particles.spacing": 0.02,
+                                           "duration": 0.2})
+        summary = jpbf.run(scene, tmp_path / f"{name}.h5", progress=False)
+        errors.append(summary.density_error_mean)
+        iterations.append(scene.data["solver"]["iterations"] / scene.data["solver"]["dt"])
+    assert iterations[0] < iterations[1] < iterations[2]  # iterations per simulated second
+    assert errors[0] > errors[1] > errors[2], errors
     args = cli._parser().parse_args(["run", "dam_break_2d", "--preset", "fast", "--set", "solver.dt=0.001"])
     overrides = cli._overrides(args)
     assert overrides["solver.iterations"] == known["fast"]["keys"]["solver.iterations"]
     assert overrides["solver.dt"] == 0.001  # --set wins over the preset
     assert cli.main(["run", "dam_break_2d", "--preset", "quick"]) == 2
     assert "unknown preset 'quick'" in capsys.readouterr().err
+
+
+def test_the_reference_takes_physical_keys_only(scene_file, monkeypatch):
+    # A grid over substeps must not give the reference the member's substeps (a member at
+    # dt 0.004 with 4 substeps would be its own reference), while viscosity is the problem.
+    asked = []
+
+    def record(scene_source, overrides, reference, precision):
+        asked.append({**overrides, **reference})
+        return None, None, -1.0  # another end time: no distance is computed
+
+    monkeypatch.setattr(sweep, "_reference_run", record)
+    grid = sweep.parse_grid(["solver.substeps=1,2", "physics.viscosity=0.05,0.2", "particles.spacing=0.025"])
+    sweep.sweep(scene_file, grid, precision="float32", reference={"solver.dt": 0.002})
+    assert sorted(a["physics.viscosity"] for a in asked) == [0.05, 0.2]  # one reference per viscosity
+    assert all("solver.substeps" not in a and "particles.spacing" not in a and a["solver.dt"] == 0.002
+               for a in asked)
+
+
+@pytest.mark.parametrize("bad", ["physics.viscosity=", "physics.no_such_key=1,2", "solver.dt=-0.001,0.002"])
+def test_a_bad_grid_is_one_error_line_and_makes_no_directory(scene_file, tmp_path, capsys, bad):
+    from jpbf import cli
+
+    out = tmp_path / "never"
+    assert cli.main(["sweep", scene_file, "--grid", bad, "--quiet", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:"), err
+    assert not out.exists()
+
+
+def test_sweep_progress_off_a_terminal_is_a_line_per_tenth(scene_file, tmp_path, capsys):
+    from jpbf import cli
+
+    args = ["sweep", scene_file, "--grid", "physics.viscosity=0.05,0.2", "--steps", "40",
+            "--set", "output.save_every=1", "--out", str(tmp_path / "s")]
+    assert cli.main(args) == 0
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("group")]
+    assert 5 <= len(lines) <= 11, lines  # one group, a chunk per step: a line every 4 steps

@@ -2,7 +2,8 @@
 
 - `bunny_container` (shell two particles thick, 1 s while the shell is static): fluid
   particles outside the bunny's surface (winding number below 1/2) by more than half a
-  spacing, the most in any frame;
+  spacing (pressed into the shell's first lattice cell), and by more than the shell's
+  thickness (through it), the most in any frame;
 - `wine_bottle` (glass three particles thick, the whole 2 s pour): fluid particles that left
   the bottle below its shoulder (radially outside the glass's outer profile, or under its
   base) the first time they were outside it, i.e. not out of the neck;
@@ -51,15 +52,18 @@ def bunny(static_mass: str) -> dict:
     surface = cKDTree(trimesh.sample.sample_surface(mesh, 200_000, seed=0)[0])
     spacing = scene.data["particles"]["spacing"]
     fluid = ~np.asarray(built.state.static)
-    worst = 0
+    thickness = entry["thickness"] if entry["thickness"] is not None else scene.data["solver"]["kernel_radius"]
+    into, through = 0, 0
     for frame in frames:
         x = frame.state.position[fluid].astype(np.float64)
         outside = geometry.winding_number(mesh.triangles, x) < 0.5
         if outside.any():
             distance = surface.query(x[outside])[0]
-            worst = max(worst, int(np.sum(distance > 0.5 * spacing)))
+            into = max(into, int(np.sum(distance > 0.5 * spacing)))
+            through = max(through, int(np.sum(distance > thickness)))
     return {"scene": "bunny_container", "static_mass": static_mass, "seconds": 0.99,
-            "fluid": int(fluid.sum()), "through_shell": worst, "leak_check": int(checks)}
+            "fluid": int(fluid.sum()), "into_shell": into, "through_shell": through,
+            "leak_check": int(checks)}
 
 
 def bottle(static_mass: str) -> dict:
@@ -86,7 +90,8 @@ def bottle(static_mass: str) -> dict:
 def main():
     rows = [f(mass) for f in (bunny, bottle) for mass in ("lattice", "akinci")]
     for r in rows:
-        print(f"{r['scene']:>16} {r['static_mass']:>8}: {r['through_shell']} of {r['fluid']} through the shell, "
+        into = f"{r['into_shell']} more than half a spacing into it, " if "into_shell" in r else ""
+        print(f"{r['scene']:>16} {r['static_mass']:>8}: {into}{r['through_shell']} of {r['fluid']} through the shell, "
               f"leak check {r['leak_check']}" + (f", {r['poured']} out of the bottle" if "poured" in r else ""))
     out = Path(__file__).parent / "results" / "containers.json"
     out.write_text(json.dumps(rows, indent=1))

@@ -110,32 +110,44 @@ def _loss(config, backend, state, idx):
     return loss
 
 
+def _directional_fd(f, x, direction, step):
+    return (float(f(x + step * direction)) - float(f(x - step * direction))) / (2 * step)
+
+
+def _fluid_direction(state, seed=1):
+    direction = jnp.asarray(np.random.default_rng(seed).normal(size=state.position.shape))
+    return jnp.where(state.static[:, None], 0.0, direction)
+
+
 @pytest.mark.parametrize("dim", [2, 3])
-def test_native_gradients_equal_pure_jax_and_finite_differences(dim):
+def test_native_gradients_match_central_differences_of_the_native_values(dim):
+    # The native call's tangent is the pure-JAX passes' (with_pure_derivatives), so only
+    # differences of the compiled values themselves check it independently.
     config, params, state, idx = _problem(dim)
     names = ("relaxation", "scorr_k", "scorr_n", "rest_density")
-    grads = {b: jax.jit(jax.grad(_loss(config, b, state, idx), argnums=(0, 1)))(params, state.position)
-             for b in ("native", "jax")}
-    for name in names:
-        np.testing.assert_allclose(getattr(grads["native"][0], name), getattr(grads["jax"][0], name),
-                                   rtol=1e-9)
-    np.testing.assert_allclose(grads["native"][1], grads["jax"][1], rtol=1e-9, atol=1e-14)
-    # And against central differences of the native values themselves.
     loss = jax.jit(_loss(config, "native", state, idx))
+    grads = jax.jit(jax.grad(_loss(config, "native", state, idx), argnums=(0, 1)))(params, state.position)
     for name in names:
         value = float(getattr(params, name))
         step = 1e-6 * abs(value)
         up, down = (loss(params.replace(**{name: value + s}), state.position) for s in (step, -step))
         fd = (float(up) - float(down)) / (2 * step)
-        analytic = float(getattr(grads["native"][0], name))
+        analytic = float(getattr(grads[0], name))
         assert abs(analytic) > 0
         np.testing.assert_allclose(analytic, fd, rtol=1e-5)
-    direction = jnp.asarray(np.random.default_rng(1).normal(size=state.position.shape))
-    direction = jnp.where(state.static[:, None], 0.0, direction)
-    step = 1e-7
-    fd = (float(loss(params, state.position + step * direction))
-          - float(loss(params, state.position - step * direction))) / (2 * step)
-    np.testing.assert_allclose(float(jnp.sum(grads["native"][1] * direction)), fd, rtol=1e-5)
+    direction = _fluid_direction(state)
+    fd = _directional_fd(lambda x: loss(params, x), state.position, direction, 1e-7)
+    np.testing.assert_allclose(float(jnp.sum(grads[1] * direction)), fd, rtol=1e-5)
+
+
+def test_native_tangent_is_the_pure_jax_passes_by_construction():
+    # Documentation, not an independent check: with_pure_derivatives differentiates the
+    # pure-JAX passes, so the two backends' gradients agree to rounding.
+    config, params, state, idx = _problem(2)
+    grads = {b: jax.jit(jax.grad(_loss(config, b, state, idx), argnums=(0, 1)))(params, state.position)
+             for b in ("native", "jax")}
+    np.testing.assert_allclose(grads["native"][0].relaxation, grads["jax"][0].relaxation, rtol=1e-9)
+    np.testing.assert_allclose(grads["native"][1], grads["jax"][1], rtol=1e-9, atol=1e-14)
 
 
 def test_native_forward_mode_and_vmap():
@@ -167,7 +179,7 @@ def _velocity(config, backend):
 
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("vorticity", [False, True])
-def test_native_xsph_equals_pure_jax_with_gradients(dim, vorticity):
+def test_native_xsph_equals_pure_jax_and_its_gradients_central_differences(dim, vorticity):
     config, params, state, idx = _problem(dim, vorticity=vorticity, xsph=True)
     params = params.replace(viscosity=0.05, vorticity=0.3)
     values = {b: _velocity(config, b)(params, state.position, state, idx) for b in ("native", "jax")}
@@ -179,17 +191,20 @@ def test_native_xsph_equals_pure_jax_with_gradients(dim, vorticity):
         fn = _velocity(config, backend)
         return lambda p, x: jnp.sum(fn(p, x, state, idx) ** 3)
 
-    grads = {b: jax.grad(loss(b), argnums=(0, 1))(params, state.position) for b in ("native", "jax")}
-    np.testing.assert_allclose(grads["native"][0].viscosity, grads["jax"][0].viscosity, rtol=1e-10)
-    np.testing.assert_allclose(grads["native"][1], grads["jax"][1], rtol=1e-9, atol=1e-12)
+    # Gradients against central differences of the native values (its tangent is the
+    # pure-JAX one by construction, so comparing the two backends would prove nothing).
+    grads = jax.grad(loss("native"), argnums=(0, 1))(params, state.position)
     c = float(params.viscosity)
     fd = (float(loss("native")(params.replace(viscosity=c * (1 + 1e-6)), state.position))
           - float(loss("native")(params.replace(viscosity=c * (1 - 1e-6)), state.position))) / (2e-6 * c)
-    np.testing.assert_allclose(float(grads["native"][0].viscosity), fd, rtol=1e-6)
+    np.testing.assert_allclose(float(grads[0].viscosity), fd, rtol=1e-6)
+    direction = _fluid_direction(state)
+    fd = _directional_fd(lambda x: loss("native")(params, x), state.position, direction, 1e-7)
+    np.testing.assert_allclose(float(jnp.sum(grads[1] * direction)), fd, rtol=1e-5)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_native_frame_density_equals_pure_jax_with_gradients(dim):
+def test_native_frame_density_equals_pure_jax_and_its_gradient_central_differences(dim):
     config, params, state, _ = _problem(dim)
     search = nbr.make_search(config)
     neighbors = search.allocate(state.position)
@@ -202,9 +217,13 @@ def test_native_frame_density_equals_pure_jax_with_gradients(dim):
     values = {b: jax.jit(lambda x, b=b: rho(b, x))(state.position) for b in ("native", "jax")}
     np.testing.assert_allclose(values["native"], values["jax"], rtol=1e-13)
     assert float(jnp.std(values["jax"])) > 1.0  # a jittered block: densities differ
-    grads = {b: jax.jit(jax.grad(lambda x, b=b: jnp.sum(rho(b, x) ** 2)))(state.position)
-             for b in ("native", "jax")}
-    np.testing.assert_allclose(grads["native"], grads["jax"], rtol=1e-10, atol=1e-8)
+    # The gradient against central differences of the native densities.
+    loss = jax.jit(lambda x: jnp.sum(rho("native", x) ** 2))
+    grad = jax.jit(jax.grad(lambda x: jnp.sum(rho("native", x) ** 2)))(state.position)
+    direction = _fluid_direction(state)
+    fd = _directional_fd(loss, state.position, direction, 1e-7)
+    assert abs(fd) > 0
+    np.testing.assert_allclose(float(jnp.sum(grad * direction)), fd, rtol=1e-6)
 
 
 def test_switched_off_terms_reach_the_native_call_as_attributes():

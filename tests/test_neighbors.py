@@ -102,3 +102,17 @@ def test_requested_capacities_are_kept(backend):
     # The resized list is filled in at once (not left as padding until the next update).
     assert _as_sets(nbr.neighbor_indices(neighbors), len(x)) == _brute_force(np.asarray(x), H)
     assert nbr.capacity(search.update(neighbors, x * 0.9)) == 37
+
+
+def test_the_compiled_kernels_are_the_cpu_default_where_required():
+    # Where the kernels must exist (JPBF_REQUIRE_NATIVE=1, as .ci/run sets), a failed build
+    # fails here, instead of every native test skipping while `auto` falls back to pure JAX.
+    import os
+
+    from jpbf import native, solver
+
+    if os.environ.get("JPBF_REQUIRE_NATIVE") != "1":
+        pytest.skip("JPBF_REQUIRE_NATIVE is not set")
+    assert native.available(), native.unavailable_reason()
+    assert solver.resolve_pair_backend("auto", "cpu") == "native"
+    assert nbr.resolve_backend("auto", "cpu") == "native"

@@ -440,9 +440,7 @@ def main(argv=None) -> int:
               "(finish it with `jpbf run SCENE --resume FILE`)", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as err:  # noqa: BLE001 - every failure becomes one line
-        from jpbf.io import TrajectoryError
-        from jpbf.rollout import SimulationError
-        from jpbf.scene import SceneError
+        from jpbf.errors import SceneError, SimulationError, TrajectoryError
 
         message = str(err).splitlines()[0] if str(err) else err.__class__.__name__
         if isinstance(err, SimulationError):

@@ -35,6 +35,8 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from jpbf.errors import SceneError
+
 ACTIONS = ("unlock", "enable", "disable")
 UNLOCK, ENABLE, DISABLE = range(3)
 
@@ -200,7 +202,6 @@ def attach(state, params, data: dict, groups: dict, fluid_mass: float, dtype: st
     (nothing for a scene without them). Raises SceneError for an unknown group."""
     import numpy as np
 
-    from jpbf.scene import SceneError
 
     scene_events = data.get("events") or []
     keys = data.get("gravity_keys") or []

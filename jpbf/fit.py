@@ -24,19 +24,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpbf.neighbors import overflowed
-from jpbf.rollout import SimulationError, stack
+from jpbf.errors import GradientError, SceneError, SimulationError  # noqa: F401 (re-exported)
+from jpbf.rollout import stack
 from jpbf.state import Params, State
 
 SIGNED = {"gravity"}  # every other Params field is positive
-
-
-class GradientError(SimulationError):
-    """A loss or gradient that cannot be trusted. `reason` is "overflowed" (a neighbour list
-    ran out of slots, so neighbours were lost) or "non_finite"; `params` is where it happened."""
-
-    def __init__(self, reason: str, params, message: str):
-        self.reason, self.params = reason, params
-        super().__init__(message)
 
 
 def checked_value_and_grad(loss, argnums=0):
@@ -249,7 +241,6 @@ def fit_trajectory(target_path, scene, keys, loss_name="positions", steps=None, 
     from jpbf import scene as scene_mod
     from jpbf.io import Trajectory
     from jpbf.rollout import simulator_for
-    from jpbf.scene import SceneError
 
     for key in keys:
         if key not in SCENE_KEYS:

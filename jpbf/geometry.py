@@ -37,9 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-class GeometryError(ValueError):
-    """A mesh that cannot be used (one line)."""
+from jpbf.errors import GeometryError, SceneError
 
 
 def packaged_meshes() -> list[str]:
@@ -500,7 +498,6 @@ def scene_mesh_points(data: dict):
     `split = true`, else one group of them all merged (their insides united: a point is
     inside if the merged surface winds around it).
     """
-    from jpbf.scene import SceneError
 
     spacing = data["particles"]["spacing"]
     h = data["solver"]["kernel_radius"]

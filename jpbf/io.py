@@ -35,21 +35,21 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import h5py
 import numpy as np
 
-from jpbf.rollout import Frame
+from jpbf.errors import TrajectoryError
+
+if TYPE_CHECKING:  # only a type: the file layout needs nothing of the simulator
+    from jpbf.rollout import Frame
 
 FORMAT = "jpbf-trajectory"
 FORMAT_VERSION = 2  # 2: walls in the density, expansion, number density, bulk, leaks
 _PER_FRAME = ("time", "position", "velocity", "density", "density_error_mean",
               "density_error_max", "expansion_mean", "number_density", "bulk_fraction", "leaks",
               "neighbor_capacity", "cell_capacity")
-
-
-class TrajectoryError(ValueError):
-    """A file that is not a readable jpbf trajectory (message is one line)."""
 
 
 def _version() -> str:

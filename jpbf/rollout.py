@@ -22,23 +22,8 @@ import numpy as np
 
 from jpbf import diagnostics, solver, walls
 from jpbf import neighbors as nbr
+from jpbf.errors import NeighborOverflowError, NonFiniteError, SimulationError  # noqa: F401 (re-exported)
 from jpbf.state import Config, Params, State
-
-
-class SimulationError(RuntimeError):
-    """A run that cannot go on (the message is one line)."""
-
-
-class NonFiniteError(SimulationError):
-    """A NaN or Inf appeared; `step` is the first step whose result was not finite."""
-
-    def __init__(self, step: int, time: float):
-        self.step = step
-        super().__init__(f"non-finite position or velocity at step {step} (t = {time:.6g} s)")
-
-
-class NeighborOverflowError(SimulationError):
-    pass
 
 
 @dataclasses.dataclass(frozen=True)

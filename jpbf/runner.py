@@ -16,7 +16,8 @@ import numpy as np
 from jpbf import diagnostics
 from jpbf import scene as scene_mod
 from jpbf.io import TrajectoryError, TrajectoryWriter, stored_run
-from jpbf.rollout import SimulationError, simulator_for
+from jpbf.errors import SimulationError, WriteError
+from jpbf.rollout import simulator_for
 from jpbf.state import State
 
 
@@ -118,10 +119,6 @@ class _Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
-
-
-class WriteError(SimulationError):
-    """Writing the trajectory failed during the run (a full disk, a lost mount)."""
 
 
 def run(

@@ -18,12 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from jpbf import kernels
+from jpbf import events, kernels
+from jpbf.errors import SceneError
+from jpbf.geometry import scene_mesh_points
 from jpbf.state import DEFAULT_RELAXATION, DEFAULT_SCORR_K, Config, Params, State, lattice_constants
-
-
-class SceneError(ValueError):
-    """Invalid scene input; the message is one line, fit for `error: ...`."""
 
 
 _REQUIRED = object()
@@ -526,8 +524,6 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
     fluid_points = [lattice_box(b["min"], b["max"], spacing) for b in data["fluid"]]
     mesh_static, mesh_fluid = [], []
     if data.get("mesh"):
-        from jpbf.geometry import scene_mesh_points
-
         mesh_static, mesh_fluid = scene_mesh_points(data)
         static_points += [p for _, p in mesh_static]
         fluid_points += [p for _, p in mesh_fluid]
@@ -613,8 +609,6 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         static=jnp.asarray(static),
     )
     if data.get("events") or data.get("gravity_keys"):
-        from jpbf import events
-
         state, params = events.attach(state, params, data, groups, fluid_mass, dtype,
                                       getattr(config, "substeps", 1))
     return Built(state=state, params=params, config=config, groups=groups)

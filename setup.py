@@ -74,8 +74,10 @@ class OptionalBuildExt(build_ext):
 
     @staticmethod
     def _skip(why: str):
-        print(f"warning: jpbf's native kernels not built ({why}); "
-              "the pure-JAX backends still work", file=sys.stderr)
+        print(
+            f"warning: jpbf's native kernels not built ({why}); the pure-JAX backends still work",
+            file=sys.stderr,
+        )
 
 
 include = ffi_include_dir()

@@ -58,17 +58,41 @@ def _splishsplash_scene(spacing: float, models: Path, stop_at: float) -> dict:
     end = [(math.floor(b / spacing + 1e-6) + 0.75) * spacing for b in BLOCK]
     return {
         "Configuration": {
-            "particleRadius": spacing / 2, "simulationMethod": 2, "gravitation": [0, -9.81, 0],
-            "timeStepSize": DT, "cflMethod": 0, "boundaryHandlingMethod": 0, "stopAt": stop_at,
-            "PBF": {"minIterations": 4, "maxIterations": 4, "maxError": 1e-6, "velocityUpdateMethod": 0},
+            "particleRadius": spacing / 2,
+            "simulationMethod": 2,
+            "gravitation": [0, -9.81, 0],
+            "timeStepSize": DT,
+            "cflMethod": 0,
+            "boundaryHandlingMethod": 0,
+            "stopAt": stop_at,
+            "PBF": {
+                "minIterations": 4,
+                "maxIterations": 4,
+                "maxError": 1e-6,
+                "velocityUpdateMethod": 0,
+            },
         },
-        "Materials": [{"id": "Fluid", "density0": 1000, "viscosityMethod": 0,
-                       "xsph": 0.01, "xsphBoundary": 0.0}],
-        "RigidBodies": [{
-            "geometryFile": str(models / "UnitBox.obj"), "translation": [t / 2 for t in TANK],
-            "scale": list(TANK), "isDynamic": False, "isWall": True, "mapInvert": True,
-            "mapThickness": 0.0, "mapResolution": [30, 20, 10],
-        }],
+        "Materials": [
+            {
+                "id": "Fluid",
+                "density0": 1000,
+                "viscosityMethod": 0,
+                "xsph": 0.01,
+                "xsphBoundary": 0.0,
+            }
+        ],
+        "RigidBodies": [
+            {
+                "geometryFile": str(models / "UnitBox.obj"),
+                "translation": [t / 2 for t in TANK],
+                "scale": list(TANK),
+                "isDynamic": False,
+                "isWall": True,
+                "mapInvert": True,
+                "mapThickness": 0.0,
+                "mapResolution": [30, 20, 10],
+            }
+        ],
         "FluidBlocks": [{"denseMode": 0, "start": [0.0, 0.0, 0.0], "end": end}],
     }
 
@@ -85,8 +109,18 @@ def splishsplash_worker(spacing: float, settle: int, steps: int, repeats: int) -
         # Stop a hair after the last step (the scene's stopAt ends runSimulation).
         scene.write_text(json.dumps(_splishsplash_scene(spacing, models, (total + 0.5) * DT)))
         base = sph.Exec.SimulatorBase()
-        base.init(["bench", "--no-gui", "--no-cache", "--no-initial-pause", "--output-dir", tmp,
-                   str(scene)], "bench")
+        base.init(
+            [
+                "bench",
+                "--no-gui",
+                "--no-cache",
+                "--no-initial-pause",
+                "--output-dir",
+                tmp,
+                str(scene),
+            ],
+            "bench",
+        )
         stamps = []
         base.setTimeStepCB(lambda: stamps.append(time.perf_counter()))
         base.initSimulation()
@@ -102,8 +136,10 @@ def splishsplash_worker(spacing: float, settle: int, steps: int, repeats: int) -
         # What the peer actually ran with, read back (scene keys it does not know are ignored).
         settings = {
             "xsph": fluid.getXSPH().getValueFloat(sph.XSPH.FLUID_COEFFICIENT),
-            "iterations": [simulation.getTimeStep().getValueInt(sph.TimeStepPBF.MIN_ITERATIONS),
-                           simulation.getTimeStep().getValueInt(sph.TimeStepPBF.MAX_ITERATIONS)],
+            "iterations": [
+                simulation.getTimeStep().getValueInt(sph.TimeStepPBF.MIN_ITERATIONS),
+                simulation.getTimeStep().getValueInt(sph.TimeStepPBF.MAX_ITERATIONS),
+            ],
             "support_radius": simulation.getSupportRadius(),
             "dt": sph.TimeManager.getCurrent().getTimeStepSize(),
         }
@@ -112,10 +148,18 @@ def splishsplash_worker(spacing: float, settle: int, steps: int, repeats: int) -
         np.save(Path(os.environ["JPBF_PEER_OUT"]), position)
         base.cleanup()
     times = np.diff(np.concatenate([[start], stamps])) * 1000  # ms of each step
-    windows = [float(np.mean(times[settle + k * steps: settle + (k + 1) * steps])) for k in range(repeats)]
-    return {"program": "SPlisHSPlasH PBF 2.19", "particles": int(n), "steps_run": len(stamps),
-            "ms_per_step": min(windows), "ms_per_step_all": windows, "settings": settings,
-            "density_error_mean": float(np.mean(np.maximum(rho / 1000.0 - 1.0, 0.0)))}
+    windows = [
+        float(np.mean(times[settle + k * steps : settle + (k + 1) * steps])) for k in range(repeats)
+    ]
+    return {
+        "program": "SPlisHSPlasH PBF 2.19",
+        "particles": int(n),
+        "steps_run": len(stamps),
+        "ms_per_step": min(windows),
+        "ms_per_step_all": windows,
+        "settings": settings,
+        "density_error_mean": float(np.mean(np.maximum(rho / 1000.0 - 1.0, 0.0))),
+    }
 
 
 def _gl_dispatch() -> str | None:
@@ -130,12 +174,23 @@ def _gl_dispatch() -> str | None:
     return None
 
 
-def _run_worker(peer_python: Path, name: str, worker_args: list[str], steps: int, args, env: dict) -> dict | str:
+def _run_worker(
+    peer_python: Path, name: str, worker_args: list[str], steps: int, args, env: dict
+) -> dict | str:
     """Run this file as a worker in the peers' venv: its JSON result, or why not (one line)."""
     if not peer_python.exists():
         return f"no peer venv at {peer_python} (run `make bench-peers`)"
-    command = [str(peer_python), str(Path(__file__).resolve()), *worker_args, "--settle", str(args.settle),
-               "--steps", str(steps), "--repeats", str(args.repeats)]
+    command = [
+        str(peer_python),
+        str(Path(__file__).resolve()),
+        *worker_args,
+        "--settle",
+        str(args.settle),
+        "--steps",
+        str(steps),
+        "--repeats",
+        str(args.repeats),
+    ]
     # In a scratch folder: SPlisHSPlasH leaves imgui.ini and .polyscope.ini in its working folder.
     with tempfile.TemporaryDirectory() as scratch:
         proc = subprocess.run(command, capture_output=True, text=True, env=env, cwd=scratch)
@@ -151,7 +206,14 @@ def run_splishsplash(peer_python: Path, spacing: float, args, positions_path: Pa
     gl = _gl_dispatch()
     if gl:
         env["LD_PRELOAD"] = gl
-    return _run_worker(peer_python, "SPlisHSPlasH", ["--peer-worker", repr(spacing)], args.steps_at(spacing), args, env)
+    return _run_worker(
+        peer_python,
+        "SPlisHSPlasH",
+        ["--peer-worker", repr(spacing)],
+        args.steps_at(spacing),
+        args,
+        env,
+    )
 
 
 # ----------------------------------------------------------------------------- Taichi
@@ -170,19 +232,30 @@ def taichi_spec(spacing: float, folder: Path) -> Path:
     built = jpbf.build(tank_scene(spacing), dtype="float32")
     config, params = built.config, built.params
     # The Taichi step has none of these: the scene must not need them.
-    assert not config.has_static and not config.vorticity and config.substeps == 1 and not config.max_speed
+    assert (
+        not config.has_static
+        and not config.vorticity
+        and config.substeps == 1
+        and not config.max_speed
+    )
     mass = np.asarray(built.state.mass)
     assert np.all(mass == mass[0])
     start = folder / "taichi_start.npy"
     np.save(start, np.asarray(built.state.position, np.float32))
     solver = {
-        "mass": float(mass[0]), "h": config.kernel_radius, "dt": float(params.dt),
+        "mass": float(mass[0]),
+        "h": config.kernel_radius,
+        "dt": float(params.dt),
         "rest_density": float(params.rest_density),
         "epsilon": float(params.relaxation) * config.lattice.gradient_norm,
         "gravity": [float(g) for g in np.asarray(params.gravity)],
-        "lo": list(config.domain_min), "hi": list(config.domain_max), "iterations": config.iterations,
-        "scorr_k": float(params.scorr_k) if config.scorr else 0.0, "scorr_n": float(params.scorr_n),
-        "scorr_dq": float(params.scorr_dq), "xsph": float(params.viscosity) if config.xsph else 0.0,
+        "lo": list(config.domain_min),
+        "hi": list(config.domain_max),
+        "iterations": config.iterations,
+        "scorr_k": float(params.scorr_k) if config.scorr else 0.0,
+        "scorr_n": float(params.scorr_n),
+        "scorr_dq": float(params.scorr_dq),
+        "xsph": float(params.viscosity) if config.xsph else 0.0,
         "unilateral": config.unilateral,
     }
     spec = folder / "taichi_spec.json"
@@ -198,8 +271,13 @@ def taichi_worker(spec_path: str, settle: int, steps: int, repeats: int) -> dict
     spec = json.loads(Path(spec_path).read_text())
     t0 = time.perf_counter()
     # No offline cache: the first step then always includes compiling the kernels.
-    ti.init(arch=ti.cpu, default_fp=ti.f32, cpu_max_num_threads=2, offline_cache=False,
-            log_level=ti.WARN)
+    ti.init(
+        arch=ti.cpu,
+        default_fp=ti.f32,
+        cpu_max_num_threads=2,
+        offline_cache=False,
+        log_level=ti.WARN,
+    )
     sys.path.insert(0, str(HERE / "peers"))
     from taichi_pbf import TaichiPBF
 
@@ -231,21 +309,31 @@ def taichi_worker(spec_path: str, settle: int, steps: int, repeats: int) -> dict
     position = sim.positions()
     np.save(Path(os.environ["JPBF_PEER_OUT"]), position)
     finite = bool(np.all(np.isfinite(position)) and np.all(np.isfinite(sim.velocities())))
-    return {"program": f"Taichi PBF {ti.__version__[0]}.{ti.__version__[1]}.{ti.__version__[2]} (cpu)",
-            "particles": sim.n, "steps_run": max(settle, 1) + steps * repeats, "windows_from": "settled state",
-            "ms_per_step": min(windows), "ms_per_step_all": windows, "compile_s": compile_s,
-            "init_s": init_s, "settle_s": settle_s, "finite": finite,
-            "settings": {**spec["solver"], "threads": 2, **sim.capacity_report()},
-            "centre_of_mass": [float(c) for c in position.mean(axis=0)],
-            "height_max": float(position[:, 1].max()),
-            "density_error_mean": float(np.mean(np.maximum(rho / sim.rho0 - 1.0, 0.0)))}
+    return {
+        "program": f"Taichi PBF {ti.__version__[0]}.{ti.__version__[1]}.{ti.__version__[2]} (cpu)",
+        "particles": sim.n,
+        "steps_run": max(settle, 1) + steps * repeats,
+        "windows_from": "settled state",
+        "ms_per_step": min(windows),
+        "ms_per_step_all": windows,
+        "compile_s": compile_s,
+        "init_s": init_s,
+        "settle_s": settle_s,
+        "finite": finite,
+        "settings": {**spec["solver"], "threads": 2, **sim.capacity_report()},
+        "centre_of_mass": [float(c) for c in position.mean(axis=0)],
+        "height_max": float(position[:, 1].max()),
+        "density_error_mean": float(np.mean(np.maximum(rho / sim.rho0 - 1.0, 0.0))),
+    }
 
 
 def run_taichi(peer_python: Path, spacing: float, args, positions_path: Path) -> dict | str:
     """The Taichi peer's result, or why it could not run (one line)."""
     env = dict(os.environ, JPBF_PEER_OUT=str(positions_path))
     spec = taichi_spec(spacing, positions_path.parent)
-    return _run_worker(peer_python, "Taichi", ["--taichi-worker", str(spec)], args.steps_at(spacing), args, env)
+    return _run_worker(
+        peer_python, "Taichi", ["--taichi-worker", str(spec)], args.steps_at(spacing), args, env
+    )
 
 
 # ----------------------------------------------------------------------------- jpbf
@@ -271,15 +359,22 @@ def run_jpbf(spacing: float, args) -> dict:
     settle_s = time.perf_counter() - t0
     state = jax.tree_util.tree_map(jnp.asarray, frame.state)
     neighbors = sim.allocate(state, frame.neighbor_capacity)
-    compile_s, best, all_ms, out, neighbors = _time_chunk(sim, built.params, state, neighbors,
-                                                          args.steps_at(spacing), args.repeats)
+    compile_s, best, all_ms, out, neighbors = _time_chunk(
+        sim, built.params, state, neighbors, args.steps_at(spacing), args.repeats
+    )
     from jpbf import solver
 
-    return {"program": f"jpbf ({nbr.resolve_backend(built.config.neighbor_backend)} neighbours, "
-                       f"{solver.resolve_pair_backend(built.config.pair_backend)} pairs)",
-            "particles": int(state.n_particles), "ms_per_step": best, "ms_per_step_all": all_ms,
-            "compile_s": compile_s, "settle_s": settle_s,
-            "density_error_mean": float(out[3][0]), "overflowed": bool(nbr.overflowed(out[1]))}
+    return {
+        "program": f"jpbf ({nbr.resolve_backend(built.config.neighbor_backend)} neighbours, "
+        f"{solver.resolve_pair_backend(built.config.pair_backend)} pairs)",
+        "particles": int(state.n_particles),
+        "ms_per_step": best,
+        "ms_per_step_all": all_ms,
+        "compile_s": compile_s,
+        "settle_s": settle_s,
+        "density_error_mean": float(out[3][0]),
+        "overflowed": bool(nbr.overflowed(out[1])),
+    }
 
 
 def jpbf_density_error(positions, spacing: float) -> float:
@@ -297,10 +392,13 @@ def jpbf_density_error(positions, spacing: float) -> float:
     if len(positions) != built.state.n_particles:
         return float("nan")
     lo, hi = np.asarray(built.config.domain_min), np.asarray(built.config.domain_max)
-    state = dataclasses.replace(built.state, position=jnp.asarray(np.clip(positions, lo, hi), jnp.float32))
+    state = dataclasses.replace(
+        built.state, position=jnp.asarray(np.clip(positions, lo, hi), jnp.float32)
+    )
     sim = jpbf.Simulator(built.config)
-    rho, _ = solver.frame_density(state, sim.allocate(state), built.config, sim.search,
-                                  built.params.rest_density)
+    rho, _ = solver.frame_density(
+        state, sim.allocate(state), built.config, sim.search, built.params.rest_density
+    )
     return float(solver.density_error(rho, built.params.rest_density, state.dynamic)[0])
 
 
@@ -310,18 +408,27 @@ PEERS = {"splishsplash": ("peer", run_splishsplash), "taichi": ("taichi", run_ta
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--spacings", type=float, nargs="+", default=[0.05, 1 / 34])
-    parser.add_argument("--steps", type=int, default=20, help="timed steps per window at 10k (scaled 1/N)")
+    parser.add_argument(
+        "--steps", type=int, default=20, help="timed steps per window at 10k (scaled 1/N)"
+    )
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--settle", type=int, default=50)
     parser.add_argument("--peer-python", default=str(ROOT / ".venv-peers" / "bin" / "python"))
-    parser.add_argument("--peers", nargs="*", default=list(PEERS), choices=list(PEERS),
-                        help="which peers to run beside jpbf")
+    parser.add_argument(
+        "--peers",
+        nargs="*",
+        default=list(PEERS),
+        choices=list(PEERS),
+        help="which peers to run beside jpbf",
+    )
     parser.add_argument("--peer-worker", type=float, help=argparse.SUPPRESS)
     parser.add_argument("--taichi-worker", help=argparse.SUPPRESS)
     parser.add_argument("--out", default=str(HERE / "results" / "bench_peers.json"))
     args = parser.parse_args()
     if args.peer_worker:
-        print(json.dumps(splishsplash_worker(args.peer_worker, args.settle, args.steps, args.repeats)))
+        print(
+            json.dumps(splishsplash_worker(args.peer_worker, args.settle, args.steps, args.repeats))
+        )
         return
     if args.taichi_worker:
         print(json.dumps(taichi_worker(args.taichi_worker, args.settle, args.steps, args.repeats)))
@@ -342,7 +449,9 @@ def main():
                 if isinstance(result, dict):
                     import numpy as np
 
-                    result["density_error_mean_jpbf_estimator"] = jpbf_density_error(np.load(positions), spacing)
+                    result["density_error_mean_jpbf_estimator"] = jpbf_density_error(
+                        np.load(positions), spacing
+                    )
                     peers[key] = result
                 else:
                     row[f"{key}_unavailable"] = result
@@ -354,22 +463,33 @@ def main():
                 row[f"ratio_jpbf_over_{key}"] = mine["ms_per_step"] / result["ms_per_step"]
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print(f"\n{'particles':>9} {'program':>32} {'ms/step':>8} {'err mean':>9} {'err jpbf est':>12} {'compile s':>9}")
+    print(
+        f"\n{'particles':>9} {'program':>32} {'ms/step':>8} {'err mean':>9} {'err jpbf est':>12} {'compile s':>9}"
+    )
     for row in rows:
         for key in ("peer", "taichi", "jpbf"):
             if key in row:
                 r = row[key]
                 jpbf_est = r.get("density_error_mean_jpbf_estimator", r["density_error_mean"])
                 compile_s = f"{r['compile_s']:9.1f}" if "compile_s" in r else f"{'':9}"
-                print(f"{r['particles']:9d} {r['program']:>32} {r['ms_per_step']:8.1f} "
-                      f"{r['density_error_mean']:9.4f} {jpbf_est:12.4f} {compile_s}")
-        for key, label in (("peer", "ratio jpbf / SPlisHSPlasH"), ("taichi", "ratio jpbf / Taichi")):
+                print(
+                    f"{r['particles']:9d} {r['program']:>32} {r['ms_per_step']:8.1f} "
+                    f"{r['density_error_mean']:9.4f} {jpbf_est:12.4f} {compile_s}"
+                )
+        for key, label in (
+            ("peer", "ratio jpbf / SPlisHSPlasH"),
+            ("taichi", "ratio jpbf / Taichi"),
+        ):
             if f"ratio_jpbf_over_{key}" in row:
                 print(f"{'':9} {label:>32} {row[f'ratio_jpbf_over_{key}']:8.2f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"cpus": os.cpu_count(), "settle_steps": args.settle, "repeats": args.repeats,
-            "note": "shared 2-core machine; best window of repeats"}
+    meta = {
+        "cpus": os.cpu_count(),
+        "settle_steps": args.settle,
+        "repeats": args.repeats,
+        "note": "shared 2-core machine; best window of repeats",
+    }
     out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     print(f"wrote {out}")
 

@@ -43,15 +43,23 @@ def tank_scene(spacing: float, backend: str = "auto", iterations: int = 4, pairs
     `pairs` the pair backend of the constraint iterations and XSPH."""
     import jpbf
 
-    return jpbf.validate({
-        "name": "tank_dam_break", "dim": 3, "steps": 200,
-        "domain": {"min": [0.0, 0.0, 0.0], "max": list(TANK)},
-        "particles": {"spacing": spacing},
-        "fluid": [{"name": "block", "min": [0.0, 0.0, 0.0], "max": list(BLOCK)}],
-        "solver": {"dt": 0.005, "iterations": iterations, "neighbor_backend": backend,
-                   "pair_backend": pairs},
-        "physics": {"viscosity": 0.01},
-    })
+    return jpbf.validate(
+        {
+            "name": "tank_dam_break",
+            "dim": 3,
+            "steps": 200,
+            "domain": {"min": [0.0, 0.0, 0.0], "max": list(TANK)},
+            "particles": {"spacing": spacing},
+            "fluid": [{"name": "block", "min": [0.0, 0.0, 0.0], "max": list(BLOCK)}],
+            "solver": {
+                "dt": 0.005,
+                "iterations": iterations,
+                "neighbor_backend": backend,
+                "pair_backend": pairs,
+            },
+            "physics": {"viscosity": 0.01},
+        }
+    )
 
 
 def spacing_for(n: int) -> float:
@@ -86,8 +94,12 @@ def settled_state(spacing: float, settle: int, path: Path):
     for frame in sim.frames(built.params, built.state, settle, settle):
         pass
     state = frame.state if frame is not None else built.state
-    np.savez(path, position=np.asarray(state.position), velocity=np.asarray(state.velocity),
-             capacity=frame.neighbor_capacity if frame else 0)
+    np.savez(
+        path,
+        position=np.asarray(state.position),
+        velocity=np.asarray(state.velocity),
+        capacity=frame.neighbor_capacity if frame else 0,
+    )
     return jnp.asarray(state.position)
 
 
@@ -123,13 +135,14 @@ def _time_chunk(sim, params, state, neighbors, steps, repeats):
 
 
 def _split(combination: str):
-    """"native:jax" → ("native", "jax"); a bare neighbour backend keeps the default pairs."""
+    """ "native:jax" → ("native", "jax"); a bare neighbour backend keeps the default pairs."""
     neighbors, _, pairs = combination.partition(":")
     return neighbors, pairs or "auto"
 
 
-def one(spacing: float, steps: int, repeats: int, combination: str, state_path: Path,
-        profile: bool) -> dict:
+def one(
+    spacing: float, steps: int, repeats: int, combination: str, state_path: Path, profile: bool
+) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -141,12 +154,17 @@ def one(spacing: float, steps: int, repeats: int, combination: str, state_path: 
     backend, pairs = _split(combination)
     built = jpbf.build(tank_scene(spacing, backend, pairs=pairs), dtype="float32")
     saved = np.load(state_path)
-    state = dataclasses.replace(built.state, position=jnp.asarray(saved["position"]),
-                                velocity=jnp.asarray(saved["velocity"]))
+    state = dataclasses.replace(
+        built.state,
+        position=jnp.asarray(saved["position"]),
+        velocity=jnp.asarray(saved["velocity"]),
+    )
     params = built.params
     sim = jpbf.Simulator(built.config)
     neighbors = sim.allocate(state, int(saved["capacity"]) or None)
-    compile_s, best, all_ms, out, neighbors = _time_chunk(sim, params, state, neighbors, steps, repeats)
+    compile_s, best, all_ms, out, neighbors = _time_chunk(
+        sim, params, state, neighbors, steps, repeats
+    )
     _, final_neighbors, _, (err_mean, err_max), _ = out
     row = {
         "particles": int(state.n_particles),
@@ -170,17 +188,32 @@ def one(spacing: float, steps: int, repeats: int, combination: str, state_path: 
         # stale list, which the full step never does.
         bare_config = dataclasses.replace(built.config, iterations=0)
         bare = jpbf.Simulator(bare_config)
-        _, row["ms_no_iterations"], _, _, _ = _time_chunk(bare, params, state, neighbors, steps, repeats)
+        _, row["ms_no_iterations"], _, _, _ = _time_chunk(
+            bare, params, state, neighbors, steps, repeats
+        )
         bare = jpbf.Simulator(bare_config)  # a fresh one: the chunk compiled above keeps its search
         bare.search = FrozenSearch(bare.search)
-        _, row["ms_no_iterations_no_search"], _, _, _ = _time_chunk(bare, params, state, neighbors,
-                                                                    steps, repeats)
+        _, row["ms_no_iterations_no_search"], _, _, _ = _time_chunk(
+            bare, params, state, neighbors, steps, repeats
+        )
     return row
 
 
 def _run_one(args, spacing, steps, backend, state_path):
-    command = [sys.executable, __file__, "--one", repr(spacing), "--steps", str(steps),
-               "--repeats", str(args.repeats), "--backends", backend, "--state", str(state_path)]
+    command = [
+        sys.executable,
+        __file__,
+        "--one",
+        repr(spacing),
+        "--steps",
+        str(steps),
+        "--repeats",
+        str(args.repeats),
+        "--backends",
+        backend,
+        "--state",
+        str(state_path),
+    ]
     if args.profile:
         command.append("--profile")
     proc = subprocess.run(command, capture_output=True, text=True, env=os.environ.copy())
@@ -191,52 +224,92 @@ def _run_one(args, spacing, steps, backend, state_path):
 
 
 def print_rows(rows):
-    print(f"{'particles':>9} {'neighbours':>10} {'pairs':>6} {'ms/step':>8} {'compile s':>9} {'K':>4} "
-          f"{'peak MiB':>8} {'err mean':>8} {'err max':>8} {'no iter':>8} {'no iter, no search':>18}")
+    print(
+        f"{'particles':>9} {'neighbours':>10} {'pairs':>6} {'ms/step':>8} {'compile s':>9} {'K':>4} "
+        f"{'peak MiB':>8} {'err mean':>8} {'err max':>8} {'no iter':>8} {'no iter, no search':>18}"
+    )
     for r in rows:
-        extra = (f" {r['ms_no_iterations']:8.1f} {r['ms_no_iterations_no_search']:18.1f}"
-                 if "ms_no_iterations" in r else "")
-        print(f"{r['particles']:9d} {r['backend_neighbors']:>10} {r.get('backend_pairs', 'jax'):>6} "
-              f"{r['ms_per_step']:8.1f} "
-              f"{r['compile_s']:9.1f} {r['neighbor_capacity']:4d} {r['peak_rss_mib']:8.0f} "
-              f"{r['density_error_mean']:8.4f} {r['density_error_max']:8.4f}{extra}")
+        extra = (
+            f" {r['ms_no_iterations']:8.1f} {r['ms_no_iterations_no_search']:18.1f}"
+            if "ms_no_iterations" in r
+            else ""
+        )
+        print(
+            f"{r['particles']:9d} {r['backend_neighbors']:>10} {r.get('backend_pairs', 'jax'):>6} "
+            f"{r['ms_per_step']:8.1f} "
+            f"{r['compile_s']:9.1f} {r['neighbor_capacity']:4d} {r['peak_rss_mib']:8.0f} "
+            f"{r['density_error_mean']:8.4f} {r['density_error_max']:8.4f}{extra}"
+        )
 
 
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--spacings", type=float, nargs="+", default=[0.05, 1 / 34])
-    parser.add_argument("--steps", type=int, default=20, help="steps per timed chunk at 10k "
-                        "(scaled down as 1/N above)")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=20,
+        help="steps per timed chunk at 10k (scaled down as 1/N above)",
+    )
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--settle", type=int, default=50, help="untimed steps before timing")
-    parser.add_argument("--backends", nargs="+", default=["native:native", "native:jax", "grid:jax",
-                                                         "jax_md:jax"],
-                        help="neighbour backend[:pair backend] combinations, side by side")
-    parser.add_argument("--profile", action="store_true", help="also time without search/iterations")
+    parser.add_argument(
+        "--backends",
+        nargs="+",
+        default=["native:native", "native:jax", "grid:jax", "jax_md:jax"],
+        help="neighbour backend[:pair backend] combinations, side by side",
+    )
+    parser.add_argument(
+        "--profile", action="store_true", help="also time without search/iterations"
+    )
     parser.add_argument("--one", type=float, help=argparse.SUPPRESS)
     parser.add_argument("--state", help=argparse.SUPPRESS)
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_step.json"))
     args = parser.parse_args()
     if args.one:
-        print(json.dumps(one(args.one, args.steps, args.repeats, args.backends[0], Path(args.state),
-                             args.profile)))
+        print(
+            json.dumps(
+                one(
+                    args.one,
+                    args.steps,
+                    args.repeats,
+                    args.backends[0],
+                    Path(args.state),
+                    args.profile,
+                )
+            )
+        )
         return
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for spacing in args.spacings:
             state_path = Path(tmp) / f"settled_{spacing:.6f}.npz"
-            subprocess.run([sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); "
-                            "import bench_step as b; from pathlib import Path; "
-                            "b.settled_state(float(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4]))",
-                            str(Path(__file__).parent), repr(spacing), str(args.settle),
-                            str(state_path)], check=True)
-            n_estimate = BLOCK[0] * BLOCK[1] * BLOCK[2] / spacing ** 3
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-c",
+                    "import sys; sys.path.insert(0, sys.argv[1]); "
+                    "import bench_step as b; from pathlib import Path; "
+                    "b.settled_state(float(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4]))",
+                    str(Path(__file__).parent),
+                    repr(spacing),
+                    str(args.settle),
+                    str(state_path),
+                ],
+                check=True,
+            )
+            n_estimate = BLOCK[0] * BLOCK[1] * BLOCK[2] / spacing**3
             steps = max(2, int(args.steps * 10000 / max(n_estimate, 10000)))
             for backend in args.backends:  # side by side, one size at a time
                 rows.append(_run_one(args, spacing, steps, backend, state_path))
     print_rows(rows)
-    meta = {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
-            "settle_steps": args.settle, "scene": "tank 3x2x1 m, block 1x1.25x1 m, h = 2 spacing"}
+    meta = {
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "settle_steps": args.settle,
+        "scene": "tank 3x2x1 m, block 1x1.25x1 m, h = 2 spacing",
+    }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")

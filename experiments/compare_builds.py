@@ -44,7 +44,10 @@ def main():
     built = jpbf.build(tank_scene(args.spacing), dtype="float32")
     config, state = built.config, built.state
     rng = np.random.default_rng(0)
-    x = np.asarray(state.position) * 0.98 + rng.uniform(-0.1, 0.1, state.position.shape) * args.spacing
+    x = (
+        np.asarray(state.position) * 0.98
+        + rng.uniform(-0.1, 0.1, state.position.shape) * args.spacing
+    )
     state = dataclasses.replace(state, position=jnp.asarray(x, jnp.float32))
     idx = jpbf.Simulator(config).allocate(state).idx
     params = solver._native_params(built.params, config, jnp.float32)
@@ -52,16 +55,34 @@ def main():
     calls = []
     for k, path in enumerate(args.libraries):
         library = ctypes.cdll.LoadLibrary(str(Path(path).resolve()))
-        jax.ffi.register_ffi_target(f"compare_{k}", jax.ffi.pycapsule(library.JpbfDensitySolve),
-                                    platform="cpu")
-        call = jax.ffi.ffi_call(f"compare_{k}", jax.ShapeDtypeStruct(state.position.shape, jnp.float32))
-        calls.append(jax.jit(lambda x, call=call: call(
-            x, idx, state.mass, dynamic, params, iterations=np.int64(4),
-            h=np.float64(config.kernel_radius), lo=np.asarray(config.domain_min, np.float64),
-            hi=np.asarray(config.domain_max, np.float64), unilateral=True, scorr=True)))
+        jax.ffi.register_ffi_target(
+            f"compare_{k}", jax.ffi.pycapsule(library.JpbfDensitySolve), platform="cpu"
+        )
+        call = jax.ffi.ffi_call(
+            f"compare_{k}", jax.ShapeDtypeStruct(state.position.shape, jnp.float32)
+        )
+        calls.append(
+            jax.jit(
+                lambda x, call=call: call(
+                    x,
+                    idx,
+                    state.mass,
+                    dynamic,
+                    params,
+                    iterations=np.int64(4),
+                    h=np.float64(config.kernel_radius),
+                    lo=np.asarray(config.domain_min, np.float64),
+                    hi=np.asarray(config.domain_max, np.float64),
+                    unilateral=True,
+                    scorr=True,
+                )
+            )
+        )
     outputs = [jax.block_until_ready(f(state.position)) for f in calls]
-    print(f"{state.n_particles} particles; largest difference between the variants' outputs: "
-          f"{max(float(jnp.max(jnp.abs(o - outputs[0]))) for o in outputs):.3g} m")
+    print(
+        f"{state.n_particles} particles; largest difference between the variants' outputs: "
+        f"{max(float(jnp.max(jnp.abs(o - outputs[0]))) for o in outputs):.3g} m"
+    )
     times = [[] for _ in calls]
     for _ in range(args.repeats):
         for k, f in enumerate(calls):

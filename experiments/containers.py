@@ -32,9 +32,12 @@ def frames_of(name: str, static_mass: str, duration: float):
     sim = jpbf.simulator_for(built.config)
     every = scene.data["output"]["save_every"]
     frames = list(sim.frames(built.params, built.state, scene.steps, every))
-    changing = diagnostics.event_groups(built.groups, scene.data.get("events"), built.state.n_particles)
-    leak_map = diagnostics.LeakMap.build(np.asarray(built.state.position), np.asarray(built.state.static),
-                                         built.config, changing)
+    changing = diagnostics.event_groups(
+        built.groups, scene.data.get("events"), built.state.n_particles
+    )
+    leak_map = diagnostics.LeakMap.build(
+        np.asarray(built.state.position), np.asarray(built.state.static), built.config, changing
+    )
     checks = max(leak_map.count(f.state.position) for f in frames)
     return scene, built, frames, checks
 
@@ -42,9 +45,12 @@ def frames_of(name: str, static_mass: str, duration: float):
 def bunny(static_mass: str) -> dict:
     scene, built, frames, checks = frames_of("bunny_container", static_mass, 0.99)
     entry = scene.data["mesh"][0]
-    mesh = geometry.merged(geometry.load_meshes(
-        geometry.resolve_path(entry["file"], None),
-        geometry.transform_matrix(entry["scale"], entry["rotation"], entry["translation"])))
+    mesh = geometry.merged(
+        geometry.load_meshes(
+            geometry.resolve_path(entry["file"], None),
+            geometry.transform_matrix(entry["scale"], entry["rotation"], entry["translation"]),
+        )
+    )
     import trimesh
     from scipy.spatial import cKDTree
 
@@ -52,7 +58,11 @@ def bunny(static_mass: str) -> dict:
     surface = cKDTree(trimesh.sample.sample_surface(mesh, 200_000, seed=0)[0])
     spacing = scene.data["particles"]["spacing"]
     fluid = ~np.asarray(built.state.static)
-    thickness = entry["thickness"] if entry["thickness"] is not None else scene.data["solver"]["kernel_radius"]
+    thickness = (
+        entry["thickness"]
+        if entry["thickness"] is not None
+        else scene.data["solver"]["kernel_radius"]
+    )
     into, through = 0, 0
     for frame in frames:
         x = frame.state.position[fluid].astype(np.float64)
@@ -61,15 +71,21 @@ def bunny(static_mass: str) -> dict:
             distance = surface.query(x[outside])[0]
             into = max(into, int(np.sum(distance > 0.5 * spacing)))
             through = max(through, int(np.sum(distance > thickness)))
-    return {"scene": "bunny_container", "static_mass": static_mass, "seconds": 0.99,
-            "fluid": int(fluid.sum()), "into_shell": into, "through_shell": through,
-            "leak_check": int(checks)}
+    return {
+        "scene": "bunny_container",
+        "static_mass": static_mass,
+        "seconds": 0.99,
+        "fluid": int(fluid.sum()),
+        "into_shell": into,
+        "through_shell": through,
+        "leak_check": int(checks),
+    }
 
 
 def bottle(static_mass: str) -> dict:
     scene, built, frames, checks = frames_of("wine_bottle", static_mass, 2.0)
     glass, _ = geometry.bottle_profiles()
-    outer = glass[1:np.argmax(glass[:, 1]) + 1]  # up the outside, from the base's rim to the lip
+    outer = glass[1 : np.argmax(glass[:, 1]) + 1]  # up the outside, from the base's rim to the lip
     shoulder = 0.6 - 0.15
     spacing = scene.data["particles"]["spacing"]
     fluid = ~np.asarray(built.state.static)
@@ -82,17 +98,26 @@ def bottle(static_mass: str) -> dict:
         new = out & np.isnan(first_exit)
         first_exit[new] = y[new]
     through_wall = int(np.sum(first_exit < shoulder))
-    return {"scene": "wine_bottle", "static_mass": static_mass, "seconds": 2.0,
-            "fluid": int(fluid.sum()), "through_shell": through_wall,
-            "poured": int(np.sum(~np.isnan(first_exit))), "leak_check": int(checks)}
+    return {
+        "scene": "wine_bottle",
+        "static_mass": static_mass,
+        "seconds": 2.0,
+        "fluid": int(fluid.sum()),
+        "through_shell": through_wall,
+        "poured": int(np.sum(~np.isnan(first_exit))),
+        "leak_check": int(checks),
+    }
 
 
 def main():
     rows = [f(mass) for f in (bunny, bottle) for mass in ("lattice", "akinci")]
     for r in rows:
         into = f"{r['into_shell']} more than half a spacing into it, " if "into_shell" in r else ""
-        print(f"{r['scene']:>16} {r['static_mass']:>8}: {into}{r['through_shell']} of {r['fluid']} through the shell, "
-              f"leak check {r['leak_check']}" + (f", {r['poured']} out of the bottle" if "poured" in r else ""))
+        print(
+            f"{r['scene']:>16} {r['static_mass']:>8}: {into}{r['through_shell']} of {r['fluid']} through the shell, "
+            f"leak check {r['leak_check']}"
+            + (f", {r['poured']} out of the bottle" if "poured" in r else "")
+        )
     out = Path(__file__).parent / "results" / "containers.json"
     out.write_text(json.dumps(rows, indent=1))
 

@@ -58,9 +58,12 @@ def plot(rows, modes, path):
             right.loglog(*zip(*timed), "o-", label=f"gradient, {mode}")
     forward = [(r["steps"], r["forward_s"]) for r in rows if r.get("forward_s")]
     right.loglog(*zip(*forward), "k--", label="forward rollout")
-    left.set(xlabel="steps", ylabel="MiB (compiled gradient)", title=f"{rows[0]['particles']} particles")
+    left.set(
+        xlabel="steps", ylabel="MiB (compiled gradient)", title=f"{rows[0]['particles']} particles"
+    )
     right.set(xlabel="steps", ylabel="seconds", title="wall time, best of repeats")
-    left.legend(); right.legend()
+    left.legend()
+    right.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
 
@@ -74,11 +77,14 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--max-gib", type=float, default=4.0, help="time only gradients below this")
     parser.add_argument("--pairs", default="auto", help="solver.pair_backend")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "grad_memory.json"))
+    parser.add_argument(
+        "--out", default=str(Path(__file__).parent / "results" / "grad_memory.json")
+    )
     args = parser.parse_args()
     spacing = (0.4 * 0.8 * 0.6 / args.particles) ** (1 / 3)
-    built = jpbf.build(jpbf.load("dam_break", {"particles.spacing": spacing,
-                                               "solver.pair_backend": args.pairs}))
+    built = jpbf.build(
+        jpbf.load("dam_break", {"particles.spacing": spacing, "solver.pair_backend": args.pairs})
+    )
     sim = jpbf.Simulator(built.config)
     neighbors = sim.allocate(built.state)
     rows = []
@@ -87,8 +93,9 @@ def main():
     for steps in args.steps:
         row = {"steps": steps, "particles": built.state.n_particles}
         for mode in args.modes:
-            compiled, size = compiled_gradient(sim, built.params, built.state, neighbors, steps,
-                                               None if mode == "none" else mode)
+            compiled, size = compiled_gradient(
+                sim, built.params, built.state, neighbors, steps, None if mode == "none" else mode
+            )
             row[mode] = size / 2**20
             if args.time and size < args.max_gib * 2**30:
                 row[f"{mode}_s"] = best_seconds(lambda: compiled(built.params), args.repeats)
@@ -96,8 +103,13 @@ def main():
             forward = jax.jit(lambda p: sim.rollout(p, built.state, neighbors, steps)[0].position)
             row["forward_s"] = best_seconds(lambda: forward(built.params), args.repeats)
         rows.append(row)
-        timing = "  s: " + " ".join(f"{row.get(m + '_s', float('nan')):7.2f}" for m in args.modes) \
-            + f"  forward {row['forward_s']:.2f}" if args.time else ""
+        timing = (
+            "  s: "
+            + " ".join(f"{row.get(m + '_s', float('nan')):7.2f}" for m in args.modes)
+            + f"  forward {row['forward_s']:.2f}"
+            if args.time
+            else ""
+        )
         print(f"{steps:6d} " + " ".join(f"{row[m]:8.0f}" for m in args.modes) + timing, flush=True)
     out = Path(args.out)
     out.parent.mkdir(exist_ok=True)

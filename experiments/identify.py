@@ -15,7 +15,6 @@ Writes results/identify.json and results/identify_*.png.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -36,15 +35,21 @@ EVERY = 10
 
 
 def scene(spacing):
-    return jpbf.validate({
-        "dim": 2, "steps": 60,
-        "domain": {"min": [0.0, 0.0], "max": [0.6, 0.4]},
-        "particles": {"spacing": spacing},
-        "fluid": [{"min": [0.0, 0.0], "max": [0.15, 0.3]}],
-        "solver": {"dt": 0.004, "iterations": 4, "relaxation": HIDDEN["relaxation"]},
-        "physics": {"scorr_k": HIDDEN["scorr_k"], "vorticity": HIDDEN["vorticity"],
-                    "viscosity": HIDDEN["viscosity"]},
-    })
+    return jpbf.validate(
+        {
+            "dim": 2,
+            "steps": 60,
+            "domain": {"min": [0.0, 0.0], "max": [0.6, 0.4]},
+            "particles": {"spacing": spacing},
+            "fluid": [{"min": [0.0, 0.0], "max": [0.15, 0.3]}],
+            "solver": {"dt": 0.004, "iterations": 4, "relaxation": HIDDEN["relaxation"]},
+            "physics": {
+                "scorr_k": HIDDEN["scorr_k"],
+                "vorticity": HIDDEN["vorticity"],
+                "viscosity": HIDDEN["viscosity"],
+            },
+        }
+    )
 
 
 def make_problem(spacing, frames):
@@ -53,9 +58,14 @@ def make_problem(spacing, frames):
     hidden = built.params.replace(**HIDDEN)
     neighbors = sim.allocate_for(hidden.replace(**START), built.state, frames * EVERY)
     bigger = sim.allocate_for(hidden, built.state, frames * EVERY)
-    neighbors = sim.allocate(built.state, max(neighbors.idx.shape[1], bigger.idx.shape[1]) + 4,
-                             jpbf.neighbors.cell_capacity(bigger) + 4)
-    observed, _ = jax.jit(lambda p: sim.trajectory(p, built.state, neighbors, frames, EVERY))(hidden)
+    neighbors = sim.allocate(
+        built.state,
+        max(neighbors.idx.shape[1], bigger.idx.shape[1]) + 4,
+        jpbf.neighbors.cell_capacity(bigger) + 4,
+    )
+    observed, _ = jax.jit(lambda p: sim.trajectory(p, built.state, neighbors, frames, EVERY))(
+        hidden
+    )
     # Observed velocities too, for the windowed loss: finite differences of positions would do
     # for real data; here the simulator's own states are recorded.
     states = [built.state]
@@ -82,9 +92,11 @@ def loss_fn(name, built, sim, neighbors, observed, frames, window=None, states=N
         return losses.surge_front_loss(x, y, static, 0) / h**2
 
     if window is None:
+
         def loss(params):
             positions, _ = sim.trajectory(params, built.state, neighbors, frames, EVERY)
             return jnp.mean(jax.vmap(frame_loss)(positions, observed[:frames]))
+
         return loss
 
     # Multiple shooting: each window of `window` frames starts from the observed state.
@@ -97,6 +109,7 @@ def loss_fn(name, built, sim, neighbors, observed, frames, window=None, states=N
             positions, _ = sim.trajectory(params, states[k], neighbors, n, EVERY)
             total = total + jnp.sum(jax.vmap(frame_loss)(positions, observed[k : k + n]))
         return total / frames
+
     return loss
 
 
@@ -109,8 +122,15 @@ def main():
     t0 = time.perf_counter()
     built, sim, neighbors, hidden, observed, states = make_problem(spacing, frames)
     print(f"{built.state.n_particles} particles, {frames * EVERY} steps, observed every {EVERY}")
-    report = {"particles": int(built.state.n_particles), "steps": frames * EVERY, "hidden": HIDDEN,
-              "start": START, "recovery": {}, "landscape_1d": {}, "horizon": {}}
+    report = {
+        "particles": int(built.state.n_particles),
+        "steps": frames * EVERY,
+        "hidden": HIDDEN,
+        "start": START,
+        "recovery": {},
+        "landscape_1d": {},
+        "horizon": {},
+    }
 
     # Recovery: each parameter alone, from each loss.
     print(f"{'loss':>10} " + " ".join(f"{p:>11}" for p in HIDDEN))
@@ -119,23 +139,35 @@ def main():
         row = {}
         for p in HIDDEN:
             result = fit.fit(loss, hidden.replace(**{p: START[p]}), [p], max_iterations=25)
-            row[p] = {"value": result.values[p], "relative_error": abs(result.values[p] / HIDDEN[p] - 1),
-                      "iterations": len(result.loss_history), "final_loss": result.loss_history[-1]
-                      if result.loss_history else None}
+            row[p] = {
+                "value": result.values[p],
+                "relative_error": abs(result.values[p] / HIDDEN[p] - 1),
+                "iterations": len(result.loss_history),
+                "final_loss": result.loss_history[-1] if result.loss_history else None,
+            }
         report["recovery"][name] = row
-        print(f"{name:>10} " + " ".join(f"{row[p]['relative_error']:11.2%}" for p in HIDDEN), flush=True)
+        print(
+            f"{name:>10} " + " ".join(f"{row[p]['relative_error']:11.2%}" for p in HIDDEN),
+            flush=True,
+        )
 
     # Joint fits: several parameters at once, all from wrong starts.
     report["joint"] = {}
-    for name, group in (("positions", ["vorticity", "viscosity"]), ("occupancy", ["vorticity", "viscosity"]),
-                        ("positions", list(HIDDEN))):
+    for name, group in (
+        ("positions", ["vorticity", "viscosity"]),
+        ("occupancy", ["vorticity", "viscosity"]),
+        ("positions", list(HIDDEN)),
+    ):
         loss = loss_fn(name, built, sim, neighbors, observed, frames)
         start = hidden.replace(**{p: START[p] for p in group})
         result = fit.fit(loss, start, group, max_iterations=40)
         errors = {p: abs(result.values[p] / HIDDEN[p] - 1) for p in group}
         label = f"{name}: {'+'.join(group)}"
-        report["joint"][label] = {"values": result.values, "relative_error": errors,
-                                  "iterations": len(result.loss_history)}
+        report["joint"][label] = {
+            "values": result.values,
+            "relative_error": errors,
+            "iterations": len(result.loss_history),
+        }
         print(f"joint {label}: " + ", ".join(f"{p} {e:.2%}" for p, e in errors.items()), flush=True)
 
     # 1D landscapes (positions and occupancy).
@@ -165,12 +197,18 @@ def main():
     vs = HIDDEN["vorticity"] * np.geomspace(0.25, 4, 7)
     cs = HIDDEN["viscosity"] * np.geomspace(0.25, 4, 7)
     grid = np.array([[float(f(hidden.replace(vorticity=v, viscosity=c))) for c in cs] for v in vs])
-    report["landscape_2d"] = {"vorticity": vs.tolist(), "viscosity": cs.tolist(), "loss": grid.tolist()}
+    report["landscape_2d"] = {
+        "vorticity": vs.tolist(),
+        "viscosity": cs.tolist(),
+        "loss": grid.tolist(),
+    }
     fig, ax = plt.subplots(figsize=(5, 4))
     m = ax.pcolormesh(cs, vs, np.log10(np.maximum(grid, 1e-16)), shading="nearest")
-    ax.set_xscale("log"); ax.set_yscale("log")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
     ax.plot(HIDDEN["viscosity"], HIDDEN["vorticity"], "r*", ms=12)
-    ax.set_xlabel("XSPH c"); ax.set_ylabel("vorticity ε (m/s)")
+    ax.set_xlabel("XSPH c")
+    ax.set_ylabel("vorticity ε (m/s)")
     fig.colorbar(m, label="log10 loss (positions)")
     fig.tight_layout()
     fig.savefig(RESULTS / "identify_landscape_2d.png", dpi=100)
@@ -180,14 +218,21 @@ def main():
     for label, window in (("full", None), ("window_1", 1)):
         norms = []
         for n in range(1, frames + 1):
-            g = jax.jit(jax.grad(loss_fn("positions", built, sim, neighbors, observed, n, window, states)))(start)
+            g = jax.jit(
+                jax.grad(loss_fn("positions", built, sim, neighbors, observed, n, window, states))
+            )(start)
             norms.append(float(abs(g.viscosity)))
-        report["horizon"][label] = {"steps": [EVERY * n for n in range(1, frames + 1)], "grad_viscosity": norms}
+        report["horizon"][label] = {
+            "steps": [EVERY * n for n in range(1, frames + 1)],
+            "grad_viscosity": norms,
+        }
         print(f"|dL/dc| over horizons {label}: " + ", ".join(f"{v:.3g}" for v in norms), flush=True)
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for label, data in report["horizon"].items():
         ax.semilogy(data["steps"], data["grad_viscosity"], "o-", label=label)
-    ax.set_xlabel("horizon (steps)"); ax.set_ylabel("|dL/d c|"); ax.legend()
+    ax.set_xlabel("horizon (steps)")
+    ax.set_ylabel("|dL/d c|")
+    ax.legend()
     fig.tight_layout()
     fig.savefig(RESULTS / "identify_horizon.png", dpi=100)
 

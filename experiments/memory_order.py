@@ -14,9 +14,9 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from bench_step import tank_scene
 
 import jpbf
-from bench_step import tank_scene
 
 
 def morton_order(position, h):
@@ -36,8 +36,13 @@ def morton_order(position, h):
 
 def permuted(state, order):
     o = jnp.asarray(order)
-    return dataclasses.replace(state, position=state.position[o], velocity=state.velocity[o],
-                               mass=state.mass[o], static=state.static[o])
+    return dataclasses.replace(
+        state,
+        position=state.position[o],
+        velocity=state.velocity[o],
+        mass=state.mass[o],
+        static=state.static[o],
+    )
 
 
 def main():
@@ -52,8 +57,11 @@ def main():
     for frame in sim.frames(built.params, state, 50, 50):  # settle: t = 0.25 s
         state = jax.tree_util.tree_map(jnp.asarray, frame.state)
     n = state.n_particles
-    orders = {"as seeded": np.arange(n), "Morton": morton_order(state.position, built.config.kernel_radius),
-              "random": np.random.default_rng(0).permutation(n)}
+    orders = {
+        "as seeded": np.arange(n),
+        "Morton": morton_order(state.position, built.config.kernel_radius),
+        "random": np.random.default_rng(0).permutation(n),
+    }
     run = jax.jit(lambda p, s, nb: sim.rollout(p, s, nb, args.steps, checkpoint=None))
     print(f"{n} particles")
     for name, order in orders.items():

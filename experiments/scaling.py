@@ -46,12 +46,21 @@ def measure(n: int, backend: str, settle: int, repeats: int, budget: int) -> dic
         state, capacity = jax.tree_util.tree_map(jnp.asarray, frame.state), frame.neighbor_capacity
     steps = max(2, budget // state.n_particles)
     neighbors = sim.allocate(state, capacity)
-    compile_s, best, all_ms, _, neighbors = _time_chunk(sim, built.params, state, neighbors, steps, repeats)
-    return {"requested": n, "particles": int(state.n_particles),
-            "backend_neighbors": nbr.resolve_backend(backend),
-            "backend_pairs": solver.resolve_pair_backend(built.config.pair_backend), "steps": steps,
-            "ms_per_step": best, "ms_per_step_all": all_ms, "compile_s": compile_s,
-            "neighbor_capacity": nbr.capacity(neighbors), "device": jax.default_backend()}
+    compile_s, best, all_ms, _, neighbors = _time_chunk(
+        sim, built.params, state, neighbors, steps, repeats
+    )
+    return {
+        "requested": n,
+        "particles": int(state.n_particles),
+        "backend_neighbors": nbr.resolve_backend(backend),
+        "backend_pairs": solver.resolve_pair_backend(built.config.pair_backend),
+        "steps": steps,
+        "ms_per_step": best,
+        "ms_per_step_all": all_ms,
+        "compile_s": compile_s,
+        "neighbor_capacity": nbr.capacity(neighbors),
+        "device": jax.default_backend(),
+    }
 
 
 def plot(rows, path: Path, slope: float):
@@ -81,7 +90,9 @@ def main():
     parser.add_argument("--backend", default="auto")
     parser.add_argument("--settle", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--steps-budget", type=int, default=200000, help="particle-steps per timed chunk")
+    parser.add_argument(
+        "--steps-budget", type=int, default=200000, help="particle-steps per timed chunk"
+    )
     parser.add_argument("--out", default=str(HERE / "results" / "scaling"))
     args = parser.parse_args()
     import numpy as np
@@ -91,16 +102,30 @@ def main():
         t0 = time.perf_counter()
         rows.append(measure(n, args.backend, args.settle, args.repeats, args.steps_budget))
         r = rows[-1]
-        print(f"{r['particles']:8d} particles  {r['ms_per_step']:9.1f} ms/step  "
-              f"compile {r['compile_s']:.1f} s  K {r['neighbor_capacity']}  "
-              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+        print(
+            f"{r['particles']:8d} particles  {r['ms_per_step']:9.1f} ms/step  "
+            f"compile {r['compile_s']:.1f} s  K {r['neighbor_capacity']}  "
+            f"({time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
     n = np.array([r["particles"] for r in rows], float)
-    slope = float(np.polyfit(np.log(n), np.log([r["ms_per_step"] for r in rows]), 1)[0]) if len(rows) > 1 else float("nan")
+    slope = (
+        float(np.polyfit(np.log(n), np.log([r["ms_per_step"] for r in rows]), 1)[0])
+        if len(rows) > 1
+        else float("nan")
+    )
     print(f"log-log slope {slope:.2f} (1 = linear)")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(
-        {"meta": {"cpus": os.cpu_count(), "settle_steps": args.settle, "slope": slope}, "rows": rows}, indent=1))
+    out.with_suffix(".json").write_text(
+        json.dumps(
+            {
+                "meta": {"cpus": os.cpu_count(), "settle_steps": args.settle, "slope": slope},
+                "rows": rows,
+            },
+            indent=1,
+        )
+    )
     plot(rows, out.with_suffix(".png"), slope)
     print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.png')}")
 

@@ -30,10 +30,13 @@ S = 0.01
 KICK_DT = (0.004, 0.001, 0.00025)
 
 
-def tank_scene(layers: int, static_mass: str, seconds: float, constraint: str, dt: float = 0.004) -> dict:
+def tank_scene(
+    layers: int, static_mass: str, seconds: float, constraint: str, dt: float = 0.004
+) -> dict:
     t = layers * S
     return {
-        "dim": 2, "duration": seconds,
+        "dim": 2,
+        "duration": seconds,
         "domain": {"min": [0.0, 0.0], "max": [0.3 + 2 * t, 0.5]},
         "particles": {"spacing": S, "static_mass": static_mass},
         "fluid": [{"min": [t, t], "max": [t + 0.3, t + 0.3]}],
@@ -62,7 +65,9 @@ def first_step(layers: int, static_mass: str, constraint: str) -> tuple[float, l
     return seed.density_error_max, kicks
 
 
-def tank(layers: int, static_mass: str, seconds: float = 1.5, constraint: str = "unilateral") -> dict:
+def tank(
+    layers: int, static_mass: str, seconds: float = 1.5, constraint: str = "unilateral"
+) -> dict:
     t = layers * S
     scene = tank_scene(layers, static_mass, seconds, constraint)
     built = jpbf.build(jpbf.validate(scene))
@@ -77,12 +82,18 @@ def tank(layers: int, static_mass: str, seconds: float = 1.5, constraint: str = 
     near = cKDTree(x[static]).query(x[fluid])[0] < built.config.kernel_radius
     lowest = np.sort(x[fluid][:, 1])[: int(0.3 / S)].mean()
     top_static = t - S / 2
-    leaked = np.sum((x[fluid][:, 1] < t - 0.25 * S) | (x[fluid][:, 0] < t - 0.25 * S)
-                    | (x[fluid][:, 0] > 0.3 + t + 0.25 * S))
+    leaked = np.sum(
+        (x[fluid][:, 1] < t - 0.25 * S)
+        | (x[fluid][:, 0] < t - 0.25 * S)
+        | (x[fluid][:, 0] > 0.3 + t + 0.25 * S)
+    )
     seed, kicks = first_step(layers, static_mass, constraint)
     return {
-        "layers": layers, "static_mass": static_mass, "constraint": constraint,
-        "seed_compression_max": seed, "first_step_speed": dict(zip(map(str, KICK_DT), kicks)),
+        "layers": layers,
+        "static_mass": static_mass,
+        "constraint": constraint,
+        "seed_compression_max": seed,
+        "first_step_speed": dict(zip(map(str, KICK_DT), kicks)),
         "gap_spacings": float((lowest - top_static) / S),
         "wall_density": float(rho[fluid][near].mean()),
         "bulk_density": float(rho[fluid][~near].mean()),
@@ -94,14 +105,22 @@ def tank(layers: int, static_mass: str, seconds: float = 1.5, constraint: str = 
 
 
 def main():
-    rows = [tank(layers, mode, constraint=c) for c in ("unilateral", "bilateral")
-            for layers in (1, 3) for mode in ("lattice", "akinci")]
-    print(f"{'constraint':>10} {'layers':>6} {'mass':>8} {'gap/s':>7} {'wall ρ':>7} {'bulk ρ':>7} {'leaked':>6} "
-          f"{'v max':>7} {'seed':>6}  kick at dt {' / '.join(map(str, KICK_DT))}")
+    rows = [
+        tank(layers, mode, constraint=c)
+        for c in ("unilateral", "bilateral")
+        for layers in (1, 3)
+        for mode in ("lattice", "akinci")
+    ]
+    print(
+        f"{'constraint':>10} {'layers':>6} {'mass':>8} {'gap/s':>7} {'wall ρ':>7} {'bulk ρ':>7} {'leaked':>6} "
+        f"{'v max':>7} {'seed':>6}  kick at dt {' / '.join(map(str, KICK_DT))}"
+    )
     for r in rows:
         kicks = " / ".join(f"{v:.3f}" for v in r["first_step_speed"].values())
-        print(f"{r['constraint']:>10} {r['layers']:6d} {r['static_mass']:>8} {r['gap_spacings']:7.3f} {r['wall_density']:7.3f} "
-              f"{r['bulk_density']:7.3f} {r['leaked']:6d} {r['v_max']:7.3f} {100 * r['seed_compression_max']:5.1f}%  {kicks}")
+        print(
+            f"{r['constraint']:>10} {r['layers']:6d} {r['static_mass']:>8} {r['gap_spacings']:7.3f} {r['wall_density']:7.3f} "
+            f"{r['bulk_density']:7.3f} {r['leaked']:6d} {r['v_max']:7.3f} {100 * r['seed_compression_max']:5.1f}%  {kicks}"
+        )
     out = Path(__file__).parent / "results" / "static_boundary.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(rows, indent=1))

@@ -26,11 +26,15 @@ def splashsurf(points, spacing):
     radius = 0.5 * spacing
     t0 = time.perf_counter()
     result = pysplashsurf.reconstruct_surface(
-        np.ascontiguousarray(points, np.float64), particle_radius=radius, rest_density=1000.0,
+        np.ascontiguousarray(points, np.float64),
+        particle_radius=radius,
+        rest_density=1000.0,
         # In multiples of the particle radius (this release's reconstruct_surface, despite its
         # docstring: absolute values gave one tiny blob per particle, volume ≈ 0):
         smoothing_length=spacing / radius,  # support 2·smoothing_length = 2 spacings, as jpbf's h
-        cube_size=0.5 * spacing / radius, iso_surface_threshold=0.5, multi_threading=True,
+        cube_size=0.5 * spacing / radius,
+        iso_surface_threshold=0.5,
+        multi_threading=True,
     )
     mesh = result.mesh
     vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
@@ -70,24 +74,39 @@ def main():
             if have_splash:
                 results["splashsurf"] = splashsurf(points, spacing)
             for name, (mesh, seconds) in results.items():
-                row = dict(frame=k, particles=len(points), method=name, seconds=round(seconds, 4),
-                           vertices=len(mesh.vertices), faces=len(mesh.faces),
-                           watertight=bool(mesh.is_watertight),
-                           volume_ratio=round(float(mesh.volume / reference), 4) if mesh.is_watertight else None)
+                row = dict(
+                    frame=k,
+                    particles=len(points),
+                    method=name,
+                    seconds=round(seconds, 4),
+                    vertices=len(mesh.vertices),
+                    faces=len(mesh.faces),
+                    watertight=bool(mesh.is_watertight),
+                    volume_ratio=round(float(mesh.volume / reference), 4)
+                    if mesh.is_watertight
+                    else None,
+                )
                 rows.append(row)
                 print(row, flush=True)
     summary = {}
     for name in sorted({r["method"] for r in rows}):
         mine = [r for r in rows if r["method"] == name]
         summary[name] = dict(
-            frames=len(mine), mean_seconds=float(np.mean([r["seconds"] for r in mine])),
+            frames=len(mine),
+            mean_seconds=float(np.mean([r["seconds"] for r in mine])),
             watertight=sum(r["watertight"] for r in mine),
             mean_vertices=float(np.mean([r["vertices"] for r in mine])),
-            mean_volume_ratio=float(np.mean([r["volume_ratio"] for r in mine if r["volume_ratio"] is not None] or [np.nan])),
+            mean_volume_ratio=float(
+                np.mean(
+                    [r["volume_ratio"] for r in mine if r["volume_ratio"] is not None] or [np.nan]
+                )
+            ),
         )
     for name, s in summary.items():
-        print(f"{name:16s} {s['mean_seconds']*1000:8.1f} ms/frame  watertight {s['watertight']}/{s['frames']}  "
-              f"vertices {s['mean_vertices']:.0f}  volume/(N·s³) {s['mean_volume_ratio']:.3f}")
+        print(
+            f"{name:16s} {s['mean_seconds'] * 1000:8.1f} ms/frame  watertight {s['watertight']}/{s['frames']}  "
+            f"vertices {s['mean_vertices']:.0f}  volume/(N·s³) {s['mean_volume_ratio']:.3f}"
+        )
     with open(args.out, "w") as f:
         json.dump({"trajectory": args.trajectory, "rows": rows, "summary": summary}, f, indent=1)
 

@@ -39,8 +39,11 @@ def pareto(costs, errors):
     for i, (c, e) in enumerate(zip(costs, errors)):
         if not np.isfinite(e):
             continue
-        if not any((c2 <= c and e2 <= e and (c2 < c or e2 < e)) for c2, e2 in zip(costs, errors)
-                   if np.isfinite(e2)):
+        if not any(
+            (c2 <= c and e2 <= e and (c2 < c or e2 < e))
+            for c2, e2 in zip(costs, errors)
+            if np.isfinite(e2)
+        ):
             keep.append(i)
     return keep
 
@@ -61,19 +64,34 @@ def derive_presets(rows):
     targets (iterations and dt are what a preset sets; resolution stays the scene's)."""
     spacings = [r["particles.spacing"] for r in rows]
     full = max(set(spacings), key=spacings.count)  # the spacing the whole grid ran at
-    ok = [r for r in rows if r["status"] == "ok" and r["precision"] == "float32"
-          and r["particles.spacing"] == full]
+    ok = [
+        r
+        for r in rows
+        if r["status"] == "ok" and r["precision"] == "float32" and r["particles.spacing"] == full
+    ]
     presets = {}
     for name, targets in TARGETS.items():
         meeting = [r for r in ok if all(r[k] <= v for k, v in targets.items())]
         if not meeting:
             continue
         best = min(meeting, key=lambda r: r["cpu_seconds_per_simulated_second"])
-        presets[name] = {"keys": {"solver.iterations": best["solver.iterations"], "solver.dt": best["solver.dt"]},
-                         "targets": targets,
-                         "measured": {k: best[k] for k in ("density_error_mean", "density_error_max",
-                                                           "front_error", "reference_distance",
-                                                           "cpu_seconds_per_simulated_second")}}
+        presets[name] = {
+            "keys": {
+                "solver.iterations": best["solver.iterations"],
+                "solver.dt": best["solver.dt"],
+            },
+            "targets": targets,
+            "measured": {
+                k: best[k]
+                for k in (
+                    "density_error_mean",
+                    "density_error_max",
+                    "front_error",
+                    "reference_distance",
+                    "cpu_seconds_per_simulated_second",
+                )
+            },
+        }
     return presets
 
 
@@ -90,24 +108,49 @@ def plot(rows, spacings):
     for ax, err in zip(axes, ERRORS):
         for spacing, marker in zip(spacings, "osD"):
             for precision, fill in (("float32", None), ("float64", "none")):
-                sel = [r for r in rows if r["particles.spacing"] == spacing and r["precision"] == precision
-                       and r["status"] == "ok"]
+                sel = [
+                    r
+                    for r in rows
+                    if r["particles.spacing"] == spacing
+                    and r["precision"] == precision
+                    and r["status"] == "ok"
+                ]
                 if not sel:
                     continue
-                sc = ax.scatter([r["cpu_seconds_per_simulated_second"] for r in sel], [r[err] for r in sel],
-                                c=[np.log2(r["solver.iterations"]) for r in sel] if fill is None else "none",
-                                marker=marker, edgecolors="k" if fill else None, vmin=0, vmax=3,
-                                label=f"spacing {spacing} {precision}", **({"cmap": "viridis"} if fill is None else {}))
+                sc = ax.scatter(
+                    [r["cpu_seconds_per_simulated_second"] for r in sel],
+                    [r[err] for r in sel],
+                    c=[np.log2(r["solver.iterations"]) for r in sel] if fill is None else "none",
+                    marker=marker,
+                    edgecolors="k" if fill else None,
+                    vmin=0,
+                    vmax=3,
+                    label=f"spacing {spacing} {precision}",
+                    **({"cmap": "viridis"} if fill is None else {}),
+                )
                 mappable = mappable if fill is not None else sc
                 for r in sel:
-                    ax.annotate(f"{r['solver.iterations']}it {r['solver.dt'] * 1e3:g}ms",
-                                (r["cpu_seconds_per_simulated_second"], r[err]), fontsize=6)
-        ok = [r for r in rows if r["status"] == "ok" and r["precision"] == "float32"
-              and r["particles.spacing"] == spacings[0]]
+                    ax.annotate(
+                        f"{r['solver.iterations']}it {r['solver.dt'] * 1e3:g}ms",
+                        (r["cpu_seconds_per_simulated_second"], r[err]),
+                        fontsize=6,
+                    )
+        ok = [
+            r
+            for r in rows
+            if r["status"] == "ok"
+            and r["precision"] == "float32"
+            and r["particles.spacing"] == spacings[0]
+        ]
         front = pareto([r["cpu_seconds_per_simulated_second"] for r in ok], [r[err] for r in ok])
         front = sorted(front, key=lambda i: ok[i]["cpu_seconds_per_simulated_second"])
-        ax.plot([ok[i]["cpu_seconds_per_simulated_second"] for i in front], [ok[i][err] for i in front],
-                "r-", lw=1, label=f"Pareto front (spacing {spacings[0]})")
+        ax.plot(
+            [ok[i]["cpu_seconds_per_simulated_second"] for i in front],
+            [ok[i][err] for i in front],
+            "r-",
+            lw=1,
+            label=f"Pareto front (spacing {spacings[0]})",
+        )
         ax.set(xscale="log", yscale="log", xlabel="CPU s per simulated s", ylabel=err)
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     axes[0].legend(fontsize=7)
@@ -125,19 +168,33 @@ def write_presets(presets):
 
 
 def run(grid, overrides, precision, reference):
-    results = sweep.sweep("dam_break_2d", grid, overrides, precision, reference,
-                          progress=lambda g, n, s, t: print(f"  {precision} group {g + 1}/{n} step {s}/{t}",
-                                                            end="\r", flush=True))
+    results = sweep.sweep(
+        "dam_break_2d",
+        grid,
+        overrides,
+        precision,
+        reference,
+        progress=lambda g, n, s, t: print(
+            f"  {precision} group {g + 1}/{n} step {s}/{t}", end="\r", flush=True
+        ),
+    )
     keys = [k for k, _ in grid]
     rows = []
     for r in results:
         row = {k: r.values[k] for k in keys}
-        row.update(precision=precision, status=r.status, particles=r.particles, steps=r.steps,
-                   wall_seconds_per_simulated_second=r.wall_seconds_per_simulated_second,
-                   cpu_seconds_per_simulated_second=r.cpu_seconds_per_simulated_second,
-                   compile_seconds=r.compile_seconds, density_error_mean=r.density_error_mean,
-                   density_error_max=r.density_error_max, reference_distance=r.reference_distance,
-                   front_error=r.front_error)
+        row.update(
+            precision=precision,
+            status=r.status,
+            particles=r.particles,
+            steps=r.steps,
+            wall_seconds_per_simulated_second=r.wall_seconds_per_simulated_second,
+            cpu_seconds_per_simulated_second=r.cpu_seconds_per_simulated_second,
+            compile_seconds=r.compile_seconds,
+            density_error_mean=r.density_error_mean,
+            density_error_max=r.density_error_max,
+            reference_distance=r.reference_distance,
+            front_error=r.front_error,
+        )
         rows.append(row)
     print()
     return rows
@@ -148,8 +205,11 @@ def main():
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--duration", type=float, default=0.4)
     parser.add_argument("--write-presets", action="store_true", help="write jpbf/presets.json")
-    parser.add_argument("--presets-only", action="store_true",
-                        help="derive the presets again from results/tradeoff.json, running nothing")
+    parser.add_argument(
+        "--presets-only",
+        action="store_true",
+        help="derive the presets again from results/tradeoff.json, running nothing",
+    )
     args = parser.parse_args()
     if args.presets_only:
         document = json.loads((RESULTS / "tradeoff.json").read_text())
@@ -168,25 +228,49 @@ def main():
     reference = {"solver.iterations": 30, "solver.dt": 0.001}
     # The full grid at the coarse spacing; resolution and precision at the middle settings
     # (each distinct iterations × step count is its own compilation on this 2-core machine).
-    grid = [("solver.iterations", iterations), ("solver.dt", dts), ("particles.spacing", spacings[:1])]
+    grid = [
+        ("solver.iterations", iterations),
+        ("solver.dt", dts),
+        ("particles.spacing", spacings[:1]),
+    ]
     rows = run(grid, overrides, "float32", reference)
     if len(spacings) > 1:
-        rows += run([("solver.iterations", [4]), ("solver.dt", [0.004]), ("particles.spacing", spacings[1:])],
-                    overrides, "float32", reference)
-    rows += run([("solver.iterations", [4]), ("solver.dt", [0.004]), ("particles.spacing", spacings[:1])],
-                overrides, "float64", reference)
+        rows += run(
+            [
+                ("solver.iterations", [4]),
+                ("solver.dt", [0.004]),
+                ("particles.spacing", spacings[1:]),
+            ],
+            overrides,
+            "float32",
+            reference,
+        )
+    rows += run(
+        [("solver.iterations", [4]), ("solver.dt", [0.004]), ("particles.spacing", spacings[:1])],
+        overrides,
+        "float64",
+        reference,
+    )
     RESULTS.mkdir(exist_ok=True)
     presets = derive_presets(rows)
-    (RESULTS / "tradeoff.json").write_text(json.dumps({"rows": rows, "presets": presets,
-                                                       "overrides": overrides, "reference": reference},
-                                                      indent=1, default=float))
-    lines = ["| precision | spacing | iterations | dt | CPU s per sim. s | density err mean | max | ref. distance | front RMS (Z) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    (RESULTS / "tradeoff.json").write_text(
+        json.dumps(
+            {"rows": rows, "presets": presets, "overrides": overrides, "reference": reference},
+            indent=1,
+            default=float,
+        )
+    )
+    lines = [
+        "| precision | spacing | iterations | dt | CPU s per sim. s | density err mean | max | ref. distance | front RMS (Z) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in rows:
-        lines.append(f"| {r['precision']} | {r['particles.spacing']} | {r['solver.iterations']} | {r['solver.dt']} | "
-                     f"{r['cpu_seconds_per_simulated_second']:.2f} | {r['density_error_mean']:.2%} | "
-                     f"{r['density_error_max']:.1%} | {r['reference_distance']:.3f} | {r['front_error']:.3f} |"
-                     + ("" if r["status"] == "ok" else f" {r['status']}"))
+        lines.append(
+            f"| {r['precision']} | {r['particles.spacing']} | {r['solver.iterations']} | {r['solver.dt']} | "
+            f"{r['cpu_seconds_per_simulated_second']:.2f} | {r['density_error_mean']:.2%} | "
+            f"{r['density_error_max']:.1%} | {r['reference_distance']:.3f} | {r['front_error']:.3f} |"
+            + ("" if r["status"] == "ok" else f" {r['status']}")
+        )
     (RESULTS / "tradeoff.md").write_text("\n".join(lines) + f"\n\npresets: {presets}\n")
     if args.write_presets:
         write_presets(presets)

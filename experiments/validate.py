@@ -35,7 +35,10 @@ def dam_break(spacings, duration):
     grid = [("particles.spacing", spacings)]
     overrides = {"domain.max": [2.0, 0.6], "duration": duration, "output.save_every": 5}
     results = sweep.sweep("dam_break_2d", grid, overrides, "float32")
-    mm, ko = sweep.load_front_data("martin_moyce_a1125.csv"), sweep.load_front_data("koshizuka_oka_1996.csv")
+    mm, ko = (
+        sweep.load_front_data("martin_moyce_a1125.csv"),
+        sweep.load_front_data("koshizuka_oka_1996.csv"),
+    )
     a, g, dt = 0.25, 9.81, 0.004
     out = {}
     for r in results:
@@ -43,7 +46,9 @@ def dam_break(spacings, duration):
         front = np.vstack([[0.0, a], r.front])
         T = front[:, 0] * dt * np.sqrt(2 * g / a)
         out[str(spacing)] = {
-            "particles": r.particles, "T": T.tolist(), "Z": (front[:, 1] / a).tolist(),
+            "particles": r.particles,
+            "T": T.tolist(),
+            "Z": (front[:, 1] / a).tolist(),
             "rms_martin_moyce": sweep.front_error(r.front, dt, a, g, 0.0, mm, 2.0 - 2 * spacing),
             "rms_koshizuka_oka": sweep.front_error(r.front, dt, a, g, 0.0, ko, 2.0 - 2 * spacing),
             "density_error_mean": r.density_error_mean,
@@ -55,13 +60,16 @@ def water_at_rest(spacing, depth, seconds, iterations=4):
     t = 3 * spacing
     width = 0.3
     raw = {
-        "dim": 2, "duration": seconds,
+        "dim": 2,
+        "duration": seconds,
         "domain": {"min": [0.0, 0.0], "max": [width + 2 * t, depth + 0.15 + t]},
         "particles": {"spacing": spacing},
         "fluid": [{"min": [t, t], "max": [t + width, t + depth]}],
-        "static": [{"min": [0.0, 0.0], "max": [width + 2 * t, t]},
-                   {"min": [0.0, t], "max": [t, depth + 0.15 + t]},
-                   {"min": [width + t, t], "max": [width + 2 * t, depth + 0.15 + t]}],
+        "static": [
+            {"min": [0.0, 0.0], "max": [width + 2 * t, t]},
+            {"min": [0.0, t], "max": [t, depth + 0.15 + t]},
+            {"min": [width + t, t], "max": [width + 2 * t, depth + 0.15 + t]},
+        ],
         "solver": {"dt": 0.004, "iterations": iterations},
         "output": {"save_every": 50},
     }
@@ -73,7 +81,9 @@ def water_at_rest(spacing, depth, seconds, iterations=4):
     neighbors = sim.allocate(state)
     geometry = solver.pair_geometry(state.position, neighbor_indices(neighbors), built.config)
     rho = solver.density(geometry, state.mass, built.config)
-    lam = solver.constraint_multiplier(geometry, rho, state.mass, state.dynamic, built.params, built.config)
+    lam = solver.constraint_multiplier(
+        geometry, rho, state.mass, state.dynamic, built.params, built.config
+    )
     fluid = np.asarray(state.dynamic)
     y = np.asarray(state.position)[fluid, 1] - t
     # The free surface: the mean height of the top layer (highest particle per column).
@@ -85,13 +95,25 @@ def water_at_rest(spacing, depth, seconds, iterations=4):
     centres = 0.5 * (bins[1:] + bins[:-1])
     which = np.digitize(y, bins) - 1
     rho_f, lam_f = np.asarray(rho)[fluid] / float(built.params.rest_density), np.asarray(lam)[fluid]
-    profile_rho = [float(np.mean(rho_f[which == b])) if np.any(which == b) else float("nan") for b in range(10)]
-    profile_lam = [float(np.mean(lam_f[which == b])) if np.any(which == b) else float("nan") for b in range(10)]
+    profile_rho = [
+        float(np.mean(rho_f[which == b])) if np.any(which == b) else float("nan") for b in range(10)
+    ]
+    profile_lam = [
+        float(np.mean(lam_f[which == b])) if np.any(which == b) else float("nan") for b in range(10)
+    ]
     speed = np.linalg.norm(np.asarray(state.velocity)[fluid], axis=1)
-    return {"spacing": spacing, "iterations": iterations, "filled_depth": depth, "surface_height": surface,
-            "surface_error_relative": surface / depth - 1, "depth_centres": centres.tolist(),
-            "density_profile": profile_rho, "lambda_profile": profile_lam,
-            "max_speed": float(speed.max()), "density_error_mean": frames[-1].density_error_mean}
+    return {
+        "spacing": spacing,
+        "iterations": iterations,
+        "filled_depth": depth,
+        "surface_height": surface,
+        "surface_error_relative": surface / depth - 1,
+        "depth_centres": centres.tolist(),
+        "density_profile": profile_rho,
+        "lambda_profile": profile_lam,
+        "max_speed": float(speed.max()),
+        "density_error_mean": frames[-1].density_error_mean,
+    }
 
 
 def main():
@@ -103,17 +125,25 @@ def main():
     front, mm, ko = dam_break(spacings, 0.3 if args.quick else 0.45)
     # The column is 30 (15 with --quick) particles deep: a fixed iteration count resolves less
     # of the deep hydrostatic load, so the profile is measured at two counts.
-    rests = [water_at_rest(0.02 if args.quick else 0.01, 0.3, 1.0 if args.quick else 2.0, it) for it in (4, 16)]
+    rests = [
+        water_at_rest(0.02 if args.quick else 0.01, 0.3, 1.0 if args.quick else 2.0, it)
+        for it in (4, 16)
+    ]
     rest = rests[0]
     report = {"dam_break": front, "water_at_rest": rests}
     (RESULTS / "validate.json").write_text(json.dumps(report, indent=1))
     for s, f in front.items():
-        print(f"dam break spacing {s} ({f['particles']} particles): RMS Z against Martin & Moyce "
-              f"{f['rms_martin_moyce']:.3f}, Koshizuka & Oka {f['rms_koshizuka_oka']:.3f}")
+        print(
+            f"dam break spacing {s} ({f['particles']} particles): RMS Z against Martin & Moyce "
+            f"{f['rms_martin_moyce']:.3f}, Koshizuka & Oka {f['rms_koshizuka_oka']:.3f}"
+        )
     for rest in rests:
-        print(f"water at rest, {rest['iterations']} iterations: surface {rest['surface_height']:.4f} m for "
-              f"{rest['filled_depth']} m filled ({rest['surface_error_relative']:+.2%}); ρ/ρ0 bottom to top "
-              + " ".join(f"{v:.4f}" for v in rest["density_profile"]) + f"; max speed {rest['max_speed']:.2g} m/s")
+        print(
+            f"water at rest, {rest['iterations']} iterations: surface {rest['surface_height']:.4f} m for "
+            f"{rest['filled_depth']} m filled ({rest['surface_error_relative']:+.2%}); ρ/ρ0 bottom to top "
+            + " ".join(f"{v:.4f}" for v in rest["density_profile"])
+            + f"; max speed {rest['max_speed']:.2g} m/s"
+        )
 
     import matplotlib
 
@@ -125,7 +155,9 @@ def main():
     ax.plot(ko[:, 0], ko[:, 1], "k^", mfc="none", label="Koshizuka & Oka (1996)")
     for s, f in front.items():
         ax.plot(f["T"], f["Z"], "-", label=f"jpbf, spacing {s} m ({f['particles']} particles)")
-    ax.set(xlabel="T = t·sqrt(2g/a)", ylabel="Z = z/a", title="2D dam break surge front", xlim=(0, 4))
+    ax.set(
+        xlabel="T = t·sqrt(2g/a)", ylabel="Z = z/a", title="2D dam break surge front", xlim=(0, 4)
+    )
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(RESULTS / "validate_front.png", dpi=110)
@@ -138,7 +170,11 @@ def main():
         for ax in (left, right):
             ax.axhline(rest["surface_height"], color=colour, ls="--", lw=0.8)
     left.axvline(1.0, color="k", lw=0.8)
-    left.set(xlabel="ρ/ρ0", ylabel="height above the floor (m)", title="density against depth (dashed: surface)")
+    left.set(
+        xlabel="ρ/ρ0",
+        ylabel="height above the floor (m)",
+        title="density against depth (dashed: surface)",
+    )
     right.set(xlabel="λ", title="λ against depth")
     for ax in (left, right):
         ax.axhline(rests[0]["filled_depth"], color="k", ls=":", lw=0.8, label="filled height")

@@ -52,22 +52,35 @@ def tank(dim, width, depth, spacing, iterations, walls, seconds, dt=0.005, overr
     """Water at rest in a box-only tank. Returns its rest figures."""
     lo = [0.0] * dim
     hi = [width, depth + 0.2] + ([0.2] if dim == 3 else [])
-    raw = {"dim": dim, "duration": seconds,
-           "domain": {"min": lo, "max": hi, "walls": walls},
-           "particles": {"spacing": spacing},
-           "fluid": [{"min": lo, "max": [width, depth] + ([0.2] if dim == 3 else [])}],
-           "solver": {"dt": dt, "iterations": iterations}, "output": {"save_every": 10**6}}
+    raw = {
+        "dim": dim,
+        "duration": seconds,
+        "domain": {"min": lo, "max": hi, "walls": walls},
+        "particles": {"spacing": spacing},
+        "fluid": [{"min": lo, "max": [width, depth] + ([0.2] if dim == 3 else [])}],
+        "solver": {"dt": dt, "iterations": iterations},
+        "output": {"save_every": 10**6},
+    }
     for key, value in overrides:
         raw = jpbf.scene.apply_overrides(raw, {key: value})
     built, frames = run_scene(raw)
     x0 = np.asarray(built.state.position)
     x = frames[-1].state.position[~frames[-1].state.static]
     return {
-        "dim": dim, "width": width, "depth": depth, "spacing": spacing, "iterations": iterations,
-        "walls": walls, "particles": len(x), "seconds": seconds, "dt": dt,
-        "mean_height": float(np.mean(x[:, 1])), "filled_mean_height": float(np.mean(x0[:, 1])),
+        "dim": dim,
+        "width": width,
+        "depth": depth,
+        "spacing": spacing,
+        "iterations": iterations,
+        "walls": walls,
+        "particles": len(x),
+        "seconds": seconds,
+        "dt": dt,
+        "mean_height": float(np.mean(x[:, 1])),
+        "filled_mean_height": float(np.mean(x0[:, 1])),
         "height_change": float(np.mean(x[:, 1]) / np.mean(x0[:, 1]) - 1),
-        "surface_height": surface_height(x, spacing), "filled_depth": depth,
+        "surface_height": surface_height(x, spacing),
+        "filled_depth": depth,
         "surface_change": surface_height(x, spacing) / depth - 1,
         "wall_layer_ratio": wall_layer_ratio(x, spacing, width),
         "density_error_mean": frames[-1].density_error_mean,
@@ -100,8 +113,10 @@ def implied_by_compression(x0, frame, spacing, depth):
         cell = spacing / (1.0 + compression[members])
         heights[members] = np.cumsum(cell) - cell / 2
         tops.append(cell.sum())
-    return {"implied_height_change": float(np.mean(heights) / np.mean(x0[:, 1]) - 1),
-            "implied_surface_change": float(np.mean(tops) / depth - 1)}
+    return {
+        "implied_height_change": float(np.mean(heights) / np.mean(x0[:, 1]) - 1),
+        "implied_surface_change": float(np.mean(tops) / depth - 1),
+    }
 
 
 def wall_layer_ratio(x, spacing, width):
@@ -140,18 +155,27 @@ def static_floor(walls, seconds=0.5, dt=0.005, iterations=8):
     """A 3-layer static floor spanning a 3D box 0.1 m above the domain floor, water 0.3 m
     deep on it: fluid found below the floor's top."""
     spacing = 0.02
-    raw = {"dim": 3, "duration": seconds,
-           "domain": {"min": [0.0, 0.0, 0.0], "max": [0.4, 0.6, 0.2], "walls": walls},
-           "particles": {"spacing": spacing},
-           "static": [{"min": [0.0, 0.1, 0.0], "max": [0.4, 0.16, 0.2], "name": "floor"}],
-           "fluid": [{"min": [0.0, 0.16, 0.0], "max": [0.4, 0.46, 0.2]}],
-           "solver": {"dt": dt, "iterations": iterations}}
+    raw = {
+        "dim": 3,
+        "duration": seconds,
+        "domain": {"min": [0.0, 0.0, 0.0], "max": [0.4, 0.6, 0.2], "walls": walls},
+        "particles": {"spacing": spacing},
+        "static": [{"min": [0.0, 0.1, 0.0], "max": [0.4, 0.16, 0.2], "name": "floor"}],
+        "fluid": [{"min": [0.0, 0.16, 0.0], "max": [0.4, 0.46, 0.2]}],
+        "solver": {"dt": dt, "iterations": iterations},
+    }
     built, frames, leaks = leak_series(raw)
     fluid = ~np.asarray(built.state.static)
     below = [int(np.count_nonzero(f.state.position[fluid, 1] < 0.16 - spacing / 2)) for f in frames]
-    return {"walls": walls, "fluid_particles": int(fluid.sum()), "seconds": seconds,
-            "below_floor_max": max(below), "below_floor_final": below[-1],
-            "leak_count_max": max(leaks), "lowest_fluid_y": float(frames[-1].state.position[fluid, 1].min())}
+    return {
+        "walls": walls,
+        "fluid_particles": int(fluid.sum()),
+        "seconds": seconds,
+        "below_floor_max": max(below),
+        "below_floor_final": below[-1],
+        "leak_count_max": max(leaks),
+        "lowest_fluid_y": float(frames[-1].state.position[fluid, 1].min()),
+    }
 
 
 def obstacle_on_floor(walls, dt=0.004, substeps=1, seconds=1.0):
@@ -164,10 +188,24 @@ def obstacle_on_floor(walls, dt=0.004, substeps=1, seconds=1.0):
     raw["solver"].update(dt=dt, substeps=substeps)
     built, frames, leaks = leak_series(raw)
     fluid = ~np.asarray(built.state.static)
-    inside = [int(np.count_nonzero((f.state.position[fluid, 0] > 0.5) & (f.state.position[fluid, 0] < 0.6)
-                                   & (f.state.position[fluid, 1] < 0.1 - 0.005))) for f in frames]
-    return {"walls": walls, "dt": dt, "substeps": substeps, "fluid_particles": int(fluid.sum()),
-            "inside_block_max": max(inside), "leak_count_max": max(leaks)}
+    inside = [
+        int(
+            np.count_nonzero(
+                (f.state.position[fluid, 0] > 0.5)
+                & (f.state.position[fluid, 0] < 0.6)
+                & (f.state.position[fluid, 1] < 0.1 - 0.005)
+            )
+        )
+        for f in frames
+    ]
+    return {
+        "walls": walls,
+        "dt": dt,
+        "substeps": substeps,
+        "fluid_particles": int(fluid.sum()),
+        "inside_block_max": max(inside),
+        "leak_count_max": max(leaks),
+    }
 
 
 def dam_front(walls, dt=0.004, duration=0.45, spacing=0.01, per_step=False, save_every=None):
@@ -188,13 +226,22 @@ def dam_front(walls, dt=0.004, duration=0.45, spacing=0.01, per_step=False, save
     fluid = ~np.asarray(built.state.static)
     front = np.array([[f.step, f.state.position[fluid, 0].max()] for f in frames])
     a, g = 0.25, 9.81
-    mm, ko = sweep.load_front_data("martin_moyce_a1125.csv"), sweep.load_front_data("koshizuka_oka_1996.csv")
+    mm, ko = (
+        sweep.load_front_data("martin_moyce_a1125.csv"),
+        sweep.load_front_data("koshizuka_oka_1996.csv"),
+    )
     x_end = 2.0 - 2 * spacing
-    return {"walls": walls, "dt": dt, "per_step": per_step, "particles": int(fluid.sum()),
-            "T": (front[:, 0] * dt * np.sqrt(2 * g / a)).tolist(), "Z": (front[:, 1] / a).tolist(),
-            "rms_martin_moyce": sweep.front_error(front, dt, a, g, 0.0, mm, x_end),
-            "rms_koshizuka_oka": sweep.front_error(front, dt, a, g, 0.0, ko, x_end),
-            "density_error_mean": float(np.mean([f.density_error_mean for f in frames]))}
+    return {
+        "walls": walls,
+        "dt": dt,
+        "per_step": per_step,
+        "particles": int(fluid.sum()),
+        "T": (front[:, 0] * dt * np.sqrt(2 * g / a)).tolist(),
+        "Z": (front[:, 1] / a).tolist(),
+        "rms_martin_moyce": sweep.front_error(front, dt, a, g, 0.0, mm, x_end),
+        "rms_koshizuka_oka": sweep.front_error(front, dt, a, g, 0.0, ko, x_end),
+        "density_error_mean": float(np.mean([f.density_error_mean for f in frames])),
+    }
 
 
 def dt_convergence(dts, quick=False):
@@ -205,19 +252,39 @@ def dt_convergence(dts, quick=False):
     for label, walls, per_step in (("before", "projection", True), ("now", "boundary", False)):
         for dt in dts:
             steps = int(round(0.25 / dt))
-            front = dam_front(walls, dt, duration=steps * dt, spacing=0.02 if quick else 0.01,
-                              per_step=per_step, save_every=steps)
+            front = dam_front(
+                walls,
+                dt,
+                duration=steps * dt,
+                spacing=0.02 if quick else 0.01,
+                per_step=per_step,
+                save_every=steps,
+            )
             overrides = ()
             if per_step:
-                overrides = (("physics.scorr_k", 0.01 * (REFERENCE_DT / dt) ** 2),
-                             ("physics.viscosity", 0.01 * (REFERENCE_DT / dt)))
-            rest = tank(2, 0.5, 0.3, 0.02 if quick else 0.01, 4, walls, 0.5, dt=dt, overrides=overrides)
-            rows.append({"label": label, "dt": dt, "front_x": front["Z"][-1] * 0.25,
-                         "rest_height_change": rest["height_change"],
-                         "rest_max_speed": rest["max_speed"], "rest_mean_speed": rest["mean_speed"]})
-            print(f"dt {dt:<8} {label:6s}: front x at 0.25 s {rows[-1]['front_x']:.4f} m, rest height "
-                  f"{rest['height_change']:+.2%}, rest speed mean {rest['mean_speed']:.3f} max "
-                  f"{rest['max_speed']:.3f} m/s", flush=True)
+                overrides = (
+                    ("physics.scorr_k", 0.01 * (REFERENCE_DT / dt) ** 2),
+                    ("physics.viscosity", 0.01 * (REFERENCE_DT / dt)),
+                )
+            rest = tank(
+                2, 0.5, 0.3, 0.02 if quick else 0.01, 4, walls, 0.5, dt=dt, overrides=overrides
+            )
+            rows.append(
+                {
+                    "label": label,
+                    "dt": dt,
+                    "front_x": front["Z"][-1] * 0.25,
+                    "rest_height_change": rest["height_change"],
+                    "rest_max_speed": rest["max_speed"],
+                    "rest_mean_speed": rest["mean_speed"],
+                }
+            )
+            print(
+                f"dt {dt:<8} {label:6s}: front x at 0.25 s {rows[-1]['front_x']:.4f} m, rest height "
+                f"{rest['height_change']:+.2%}, rest speed mean {rest['mean_speed']:.3f} max "
+                f"{rest['max_speed']:.3f} m/s",
+                flush=True,
+            )
     return rows
 
 
@@ -225,7 +292,6 @@ def step_cost(spacing=0.05, steps=20, repeats=5, settle=50):
     """ms per step of the 10k-particle 3D dam break (bench_step's scene) for both walls, timed
     interleaved in one process on the same settled state (the compiled chunk `jpbf run` uses)."""
     import jax
-
     from bench_step import tank_scene
 
     sims, params = {}, None
@@ -247,14 +313,23 @@ def step_cost(spacing=0.05, steps=20, repeats=5, settle=50):
             start = time.perf_counter()
             jax.block_until_ready(s._chunk(params, state, lists[walls], first, steps=steps))
             best[walls] = min(best[walls], (time.perf_counter() - start) / steps * 1e3)
-    return {"particles": int(state.position.shape[0]), "steps": steps, "repeats": repeats,
-            "ms_per_step": best, "ratio": best["boundary"] / best["projection"]}
+    return {
+        "particles": int(state.position.shape[0]),
+        "steps": steps,
+        "repeats": repeats,
+        "ms_per_step": best,
+        "ratio": best["boundary"] / best["projection"],
+    }
 
 
 def machine():
-    return {"date": time.strftime("%Y-%m-%d"), "cpu": platform.processor() or platform.machine(),
-            "cores": os.cpu_count(), "jax": __import__("jax").__version__,
-            "command": "python experiments/walls.py " + " ".join(sys.argv[1:])}
+    return {
+        "date": time.strftime("%Y-%m-%d"),
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "jax": __import__("jax").__version__,
+        "command": "python experiments/walls.py " + " ".join(sys.argv[1:]),
+    }
 
 
 def caption(report):
@@ -275,10 +350,20 @@ def plot(report):
         xs = np.arange(len(labels))
         for k, (walls, colour) in enumerate(zip(MODES, ("tab:red", "tab:blue"))):
             pick = {(r["dim"], r["depth"], r["iterations"]): r for r in rows if r["walls"] == walls}
-            left.bar(xs + (k - 0.5) * 0.4, [100 * pick[lab]["height_change"] for lab in labels], 0.4,
-                     color=colour, label=walls)
-            right.bar(xs + (k - 0.5) * 0.4, [pick[lab]["wall_layer_ratio"] for lab in labels], 0.4,
-                      color=colour, label=walls)
+            left.bar(
+                xs + (k - 0.5) * 0.4,
+                [100 * pick[lab]["height_change"] for lab in labels],
+                0.4,
+                color=colour,
+                label=walls,
+            )
+            right.bar(
+                xs + (k - 0.5) * 0.4,
+                [pick[lab]["wall_layer_ratio"] for lab in labels],
+                0.4,
+                color=colour,
+                label=walls,
+            )
         names = [f"{d}D {depth} m\n{it} it" for d, depth, it in labels]
         left.set(ylabel="mean height change (%)", title="water at rest in a box, after 2 s")
         right.set(ylabel="wall layer / interior number density", title="packing onto the walls")
@@ -297,17 +382,37 @@ def plot(report):
             left.plot(mm[:, 0], mm[:, 1], "ko", label="Martin & Moyce (1952)")
             left.plot(ko[:, 0], ko[:, 1], "k^", mfc="none", label="Koshizuka & Oka (1996)")
             for r, colour in zip(report["front"], ("tab:red", "tab:blue")):
-                left.plot(r["T"], r["Z"], "-", color=colour,
-                          label=f"{r['walls']} walls (RMS {r['rms_martin_moyce']:.3f} / {r['rms_koshizuka_oka']:.3f})")
-            left.set(xlabel="T = t·sqrt(2g/a)", ylabel="Z = z/a", xlim=(0, 4), title="2D dam-break surge front")
+                left.plot(
+                    r["T"],
+                    r["Z"],
+                    "-",
+                    color=colour,
+                    label=f"{r['walls']} walls (RMS {r['rms_martin_moyce']:.3f} / {r['rms_koshizuka_oka']:.3f})",
+                )
+            left.set(
+                xlabel="T = t·sqrt(2g/a)",
+                ylabel="Z = z/a",
+                xlim=(0, 4),
+                title="2D dam-break surge front",
+            )
             left.legend(fontsize=7)
         if "dt_convergence" in report:
             for label, colour in (("before", "tab:red"), ("now", "tab:blue")):
                 rows = [r for r in report["dt_convergence"] if r["label"] == label]
-                right.semilogx([r["dt"] for r in rows], [r["front_x"] for r in rows], "o-", color=colour,
-                               label=f"{label}: front x at 0.25 s (m)")
-                right.semilogx([r["dt"] for r in rows], [1 + r["rest_height_change"] for r in rows], "s--",
-                               color=colour, label=f"{label}: rest height / filled")
+                right.semilogx(
+                    [r["dt"] for r in rows],
+                    [r["front_x"] for r in rows],
+                    "o-",
+                    color=colour,
+                    label=f"{label}: front x at 0.25 s (m)",
+                )
+                right.semilogx(
+                    [r["dt"] for r in rows],
+                    [1 + r["rest_height_change"] for r in rows],
+                    "s--",
+                    color=colour,
+                    label=f"{label}: rest height / filled",
+                )
             dts = sorted({r["dt"] for r in report["dt_convergence"]})
             right.set_xticks(dts, [f"{dt:g}" for dt in dts], fontsize=7)
             right.minorticks_off()
@@ -338,37 +443,57 @@ def main():
         for dim, width, depth, spacing in cases[: 1 if args.quick else None]:
             for iterations in (4, 8):
                 for walls in MODES:
-                    r = tank(dim, width, depth, spacing, iterations, walls, 0.5 if args.quick else 2.0)
+                    r = tank(
+                        dim, width, depth, spacing, iterations, walls, 0.5 if args.quick else 2.0
+                    )
                     report["rest"].append(r)
-                    print(f"rest {dim}D depth {depth} it {iterations} {walls:10s}: height "
-                          f"{r['height_change']:+.2%}, surface {r['surface_change']:+.2%}, wall layer ×{r['wall_layer_ratio']:.3f}, "
-                          f"density error {r['density_error_mean']:.3%} (max {r['density_error_max']:.2%})",
-                          flush=True)
+                    print(
+                        f"rest {dim}D depth {depth} it {iterations} {walls:10s}: height "
+                        f"{r['height_change']:+.2%}, surface {r['surface_change']:+.2%}, wall layer ×{r['wall_layer_ratio']:.3f}, "
+                        f"density error {r['density_error_mean']:.3%} (max {r['density_error_max']:.2%})",
+                        flush=True,
+                    )
     if "floor" in parts:
         report["static_floor"] = [static_floor(w, 0.25 if args.quick else 1.0) for w in MODES]
         for r in report["static_floor"]:
-            print(f"static floor {r['walls']:10s}: {r['below_floor_max']} of {r['fluid_particles']} "
-                  f"fluid below the floor's top (leak count {r['leak_count_max']})", flush=True)
+            print(
+                f"static floor {r['walls']:10s}: {r['below_floor_max']} of {r['fluid_particles']} "
+                f"fluid below the floor's top (leak count {r['leak_count_max']})",
+                flush=True,
+            )
     if "obstacle" in parts:
         report["obstacle"] = [obstacle_on_floor(w, dt) for w in MODES for dt in (0.004, 0.002)]
         report["obstacle"] += [obstacle_on_floor(w, 0.004, substeps=2) for w in MODES]
         for r in report["obstacle"]:
-            print(f"obstacle on the floor {r['walls']:10s} dt {r['dt']} substeps {r['substeps']}: "
-                  f"{r['inside_block_max']} of "
-                  f"{r['fluid_particles']} fluid inside the block (leak count {r['leak_count_max']})", flush=True)
+            print(
+                f"obstacle on the floor {r['walls']:10s} dt {r['dt']} substeps {r['substeps']}: "
+                f"{r['inside_block_max']} of "
+                f"{r['fluid_particles']} fluid inside the block (leak count {r['leak_count_max']})",
+                flush=True,
+            )
     if "front" in parts:
         report["front"] = [dam_front(w, spacing=0.02 if args.quick else 0.01) for w in MODES]
         for r in report["front"]:
-            print(f"front {r['walls']:10s}: RMS Z against Martin & Moyce {r['rms_martin_moyce']:.3f}, "
-                  f"Koshizuka & Oka {r['rms_koshizuka_oka']:.3f}", flush=True)
+            print(
+                f"front {r['walls']:10s}: RMS Z against Martin & Moyce {r['rms_martin_moyce']:.3f}, "
+                f"Koshizuka & Oka {r['rms_koshizuka_oka']:.3f}",
+                flush=True,
+            )
     if "dt" in parts:
-        dts = [0.008, 0.004, 0.002, 0.001] if args.quick else [0.008, 0.004, 0.002, 0.001, 0.0005, 0.00025]
+        dts = (
+            [0.008, 0.004, 0.002, 0.001]
+            if args.quick
+            else [0.008, 0.004, 0.002, 0.001, 0.0005, 0.00025]
+        )
         report["dt_convergence"] = dt_convergence(dts, args.quick)
     if "cost" in parts:
         report["cost"] = step_cost(repeats=2 if args.quick else 5)
         c = report["cost"]
-        print(f"cost per step at {c['particles']} particles: projection {c['ms_per_step']['projection']:.1f} ms, "
-              f"boundary {c['ms_per_step']['boundary']:.1f} ms (×{c['ratio']:.3f})", flush=True)
+        print(
+            f"cost per step at {c['particles']} particles: projection {c['ms_per_step']['projection']:.1f} ms, "
+            f"boundary {c['ms_per_step']['boundary']:.1f} ms (×{c['ratio']:.3f})",
+            flush=True,
+        )
     report["machine"] = machine()
     (RESULTS / "walls.json").write_text(json.dumps(report, indent=1))
     plot(report)

@@ -43,10 +43,18 @@ def _parser() -> argparse.ArgumentParser:
     length = run.add_mutually_exclusive_group()
     length.add_argument("--steps", type=int, help="number of steps (overrides the scene)")
     length.add_argument("--duration", type=float, help="simulated seconds (overrides the scene)")
-    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a scene key, e.g. --set solver.iterations=8 (repeatable)")
-    run.add_argument("--preset", help="solver preset from the speed-accuracy measurement "
-                                      "(fast, balanced, accurate); --set overrides it")
+    run.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scene key, e.g. --set solver.iterations=8 (repeatable)",
+    )
+    run.add_argument(
+        "--preset",
+        help="solver preset from the speed-accuracy measurement "
+        "(fast, balanced, accurate); --set overrides it",
+    )
     run.add_argument("--precision", choices=("float32", "float64"), default="float32")
     run.add_argument("--resume", metavar="FILE", help="finish an interrupted trajectory")
     run.add_argument("--force", action="store_true", help="overwrite an existing output file")
@@ -54,16 +62,33 @@ def _parser() -> argparse.ArgumentParser:
 
     sweep = sub.add_parser("sweep", help="run a grid of scene-key values as batched members")
     sweep.add_argument("scene", help="a built-in scene name or a TOML file")
-    sweep.add_argument("--grid", action="append", required=True, metavar="KEY=V1,V2,...",
-                       help="values of one scene key (repeatable; members are the product)")
-    sweep.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                       help="override a scene key for every member")
-    sweep.add_argument("--preset", help="solver preset applied to every member before --set and --grid")
+    sweep.add_argument(
+        "--grid",
+        action="append",
+        required=True,
+        metavar="KEY=V1,V2,...",
+        help="values of one scene key (repeatable; members are the product)",
+    )
+    sweep.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scene key for every member",
+    )
+    sweep.add_argument(
+        "--preset", help="solver preset applied to every member before --set and --grid"
+    )
     sweep.add_argument("--steps", type=int, help="number of steps (overrides the scene)")
     sweep.add_argument("--duration", type=float, help="simulated seconds (overrides the scene)")
-    sweep.add_argument("--reference", action="append", default=None, metavar="KEY=VALUE",
-                       help="settings of a converged reference run (e.g. solver.iterations=40); "
-                            "adds each member's distance to it")
+    sweep.add_argument(
+        "--reference",
+        action="append",
+        default=None,
+        metavar="KEY=VALUE",
+        help="settings of a converged reference run (e.g. solver.iterations=40); "
+        "adds each member's distance to it",
+    )
     sweep.add_argument("--precision", choices=("float32", "float64"), default="float32")
     sweep.add_argument("--out", required=True, help="directory for sweep.csv and sweep.h5")
     sweep.add_argument("--force", action="store_true", help="overwrite existing results")
@@ -82,37 +107,64 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--color", choices=("speed", "density"), default="speed")
     render.add_argument("--png", help="output PNG path (one frame, --frame)")
     render.add_argument("--mp4", help="output MP4 path (the frames of --frames)")
-    render.add_argument("--frames", help="frames of the video: all (default), K, A,B,C or START:STOP[:STEP]")
+    render.add_argument(
+        "--frames", help="frames of the video: all (default), K, A,B,C or START:STOP[:STEP]"
+    )
     render.add_argument("--fps", type=int, default=20, help="video frames per second")
     render.add_argument("--surface", action="store_true", help="draw the fluid's surface (3D)")
-    render.add_argument("--camera", metavar="ELEV,AZIM", help="3D camera angles in degrees (default 22,-60)")
+    render.add_argument(
+        "--camera", metavar="ELEV,AZIM", help="3D camera angles in degrees (default 22,-60)"
+    )
     render.add_argument("--force", action="store_true", help="overwrite an existing output")
     mesh = sub.add_parser("mesh", help="surface meshes of a trajectory's frames (marching cubes)")
     mesh.add_argument("file")
     mesh.add_argument("--frames", help="all (default), K, A,B,C or START:STOP[:STEP]")
-    mesh.add_argument("--method", choices=("sph", "distance"), default="sph",
-                      help="sph: colour field (default); distance: distance to the nearest particle")
+    mesh.add_argument(
+        "--method",
+        choices=("sph", "distance"),
+        default="sph",
+        help="sph: colour field (default); distance: distance to the nearest particle",
+    )
     mesh.add_argument("--format", choices=("ply", "obj"), default="ply")
     mesh.add_argument("--out", required=True, help="directory for frame_KKKKK.ply files")
     mesh.add_argument("--force", action="store_true", help="overwrite existing mesh files")
-    view = sub.add_parser("view", help="a live window (needs a display and polyscope): slider turns gravity, g unlocks")
+    view = sub.add_parser(
+        "view",
+        help="a live window (needs a display and polyscope): slider turns gravity, g unlocks",
+    )
     view.add_argument("scene")
     view.add_argument("--frames", type=int, help="close after this many frames (scripted runs)")
     view.add_argument("--screenshot", help="save the last frame as PNG (with --frames)")
-    view.add_argument("--unlock-at", type=int, help="press 'g' (unlock static groups) at this frame")
+    view.add_argument(
+        "--unlock-at", type=int, help="press 'g' (unlock static groups) at this frame"
+    )
     fit = sub.add_parser("fit", help="fit scene parameters to a target trajectory")
     fit.add_argument("target", help="a jpbf trajectory (HDF5) to match")
     fit.add_argument("--scene", required=True, help="the scene to simulate (name or TOML path)")
-    fit.add_argument("--params", required=True,
-                     help="comma-separated scene keys, e.g. physics.vorticity,physics.viscosity")
-    fit.add_argument("--loss", default="positions", choices=("positions", "occupancy", "height", "front"))
+    fit.add_argument(
+        "--params",
+        required=True,
+        help="comma-separated scene keys, e.g. physics.vorticity,physics.viscosity",
+    )
+    fit.add_argument(
+        "--loss", default="positions", choices=("positions", "occupancy", "height", "front")
+    )
     fit.add_argument("--steps", type=int, help="fit over the first N steps of the target")
     fit.add_argument("--iterations", type=int, default=30, help="L-BFGS-B iterations at most")
-    fit.add_argument("--window", type=int, metavar="FRAMES",
-                     help="multiple shooting: restart from the target's frame every FRAMES frames "
-                          "(bounds the gradient of long horizons)")
-    fit.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a scene key (e.g. the starting values)")
+    fit.add_argument(
+        "--window",
+        type=int,
+        metavar="FRAMES",
+        help="multiple shooting: restart from the target's frame every FRAMES frames "
+        "(bounds the gradient of long horizons)",
+    )
+    fit.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scene key (e.g. the starting values)",
+    )
     fit.add_argument("--out", required=True, help="JSON file for the fitted values and histories")
     fit.add_argument("--force", action="store_true", help="overwrite an existing --out")
     return p
@@ -121,7 +173,6 @@ def _parser() -> argparse.ArgumentParser:
 def cmd_fit(args) -> int:
     import json
     import os
-    from pathlib import Path
 
     from jpbf import fit as fit_mod
     from jpbf import scene as scene_mod
@@ -144,15 +195,24 @@ def cmd_fit(args) -> int:
 
     def report(iteration, loss, values, grad_norm):
         shown = ", ".join(f"{k}={v}" for k, v in zip(keys, values.values()))
-        print(f"iteration {iteration}: loss {loss:.6g}  {shown}  |grad| {grad_norm:.3g}", flush=True)
+        print(
+            f"iteration {iteration}: loss {loss:.6g}  {shown}  |grad| {grad_norm:.3g}", flush=True
+        )
 
-    result, info = fit_mod.fit_trajectory(args.target, scene, keys, args.loss, args.steps,
-                                          args.iterations, report, window=args.window)
+    result, info = fit_mod.fit_trajectory(
+        args.target, scene, keys, args.loss, args.steps, args.iterations, report, window=args.window
+    )
     document = {
-        "target": str(args.target), "scene": scene.data["name"], "loss": args.loss, **info,
+        "target": str(args.target),
+        "scene": scene.data["name"],
+        "loss": args.loss,
+        **info,
         "values": dict(zip(keys, result.values.values())),
-        "loss_history": result.loss_history, "grad_norm_history": result.grad_norm_history,
-        "success": result.success, "message": result.message, "evaluations": result.evaluations,
+        "loss_history": result.loss_history,
+        "grad_norm_history": result.grad_norm_history,
+        "success": result.success,
+        "message": result.message,
+        "evaluations": result.evaluations,
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
@@ -160,8 +220,10 @@ def cmd_fit(args) -> int:
     os.replace(tmp, out)  # atomic: a reader never sees half a file
     print(f"fitted {document['values']} -> {out}")
     if info["neighbors_overflowed"]:
-        print("error: the neighbour list overflowed at the fitted values; the fit is not trustworthy",
-              file=sys.stderr)
+        print(
+            "error: the neighbour list overflowed at the fitted values; the fit is not trustworthy",
+            file=sys.stderr,
+        )
         return EXIT_FAILED
     return 0
 
@@ -201,8 +263,14 @@ def cmd_run(args) -> int:
 
     if args.precision == "float64":
         runner.enable_float64()
-    summary = runner.run(scene, out, precision=args.precision, force=args.force,
-                         resume=bool(args.resume), progress=not args.quiet)
+    summary = runner.run(
+        scene,
+        out,
+        precision=args.precision,
+        force=args.force,
+        resume=bool(args.resume),
+        progress=not args.quiet,
+    )
     rate = summary.steps / summary.wall_seconds if summary.wall_seconds > 0 else float("nan")
     print(
         f"{scene.data['name']}: {summary.particles} particles ({summary.fluid_particles} fluid), "
@@ -219,9 +287,8 @@ def cmd_run(args) -> int:
 def cmd_sweep(args) -> int:
     from pathlib import Path
 
-    from jpbf import sweep as sweep_mod
-
     from jpbf import scene as scene_mod
+    from jpbf import sweep as sweep_mod
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -245,21 +312,28 @@ def cmd_sweep(args) -> int:
 
     def progress(group, groups, step, steps):
         # Every step on a terminal; off one, a line at each tenth of a group's steps.
-        if args.quiet or (not sys.stderr.isatty() and step < next_report.get(group, 0) and step != steps):
+        if args.quiet or (
+            not sys.stderr.isatty() and step < next_report.get(group, 0) and step != steps
+        ):
             return
         next_report[group] = step + max(1, steps // 10)
         print(f"group {group + 1}/{groups}: step {step}/{steps}", file=sys.stderr, flush=True)
 
-    results = sweep_mod.sweep(args.scene, grid, _overrides(args), args.precision, reference,
-                              progress=progress)
+    results = sweep_mod.sweep(
+        args.scene, grid, _overrides(args), args.precision, reference, progress=progress
+    )
     csv_path, h5_path = sweep_mod.write_results(results, grid, out, force=args.force)
     keys = [k for k, _ in grid]
-    print(" ".join(f"{k:>18}" for k in keys) + f" {'status':>10} {'s/sim s':>9} {'err mean':>9} "
-          f"{'err max':>9} {'ref dist':>9} {'front':>7}")
+    print(
+        " ".join(f"{k:>18}" for k in keys) + f" {'status':>10} {'s/sim s':>9} {'err mean':>9} "
+        f"{'err max':>9} {'ref dist':>9} {'front':>7}"
+    )
     for r in results:
-        print(" ".join(f"{str(r.values[k]):>18}" for k in keys) + f" {r.status:>10} "
-              f"{r.wall_seconds_per_simulated_second:9.3g} {r.density_error_mean:9.3%} "
-              f"{r.density_error_max:9.3%} {r.reference_distance:9.3g} {r.front_error:7.3g}")
+        print(
+            " ".join(f"{str(r.values[k]):>18}" for k in keys) + f" {r.status:>10} "
+            f"{r.wall_seconds_per_simulated_second:9.3g} {r.density_error_mean:9.3%} "
+            f"{r.density_error_max:9.3%} {r.reference_distance:9.3g} {r.front_error:7.3g}"
+        )
     failed = sum(r.status != "ok" for r in results)
     print(f"{len(results)} members ({failed} failed) -> {csv_path}, {h5_path}")
     return 0
@@ -274,7 +348,9 @@ def cmd_scenes(args) -> int:
         print(scene_mod.builtin_text(args.name), end="")
         return 0
     if args.name:
-        raise UsageError(f"unexpected argument '{args.name}'; did you mean `jpbf scenes show {args.name}`?")
+        raise UsageError(
+            f"unexpected argument '{args.name}'; did you mean `jpbf scenes show {args.name}`?"
+        )
     for name in scene_mod.builtin_names():
         first = scene_mod.builtin_text(name).splitlines()[0].lstrip("# ")
         print(f"{name:16s} {first}")
@@ -290,40 +366,51 @@ def cmd_info(args) -> int:
         a = traj.attrs
         static = traj.static
         print(f"file        {args.file}")
-        print(f"scene       {a.get('scene_name', '?')}  (dim {a['dim']}, {a['precision']}, jpbf {a['jpbf_version']})")
-        print(f"particles   {static.size} ({int((~static).sum())} fluid, {int(static.sum())} static)")
+        print(
+            f"scene       {a.get('scene_name', '?')}  (dim {a['dim']}, {a['precision']}, jpbf {a['jpbf_version']})"
+        )
+        print(
+            f"particles   {static.size} ({int((~static).sum())} fluid, {int(static.sum())} static)"
+        )
         print(f"frames      {traj.n_frames}, every {a['save_every']} steps, dt {a['dt']} s")
         if traj.n_frames:
             steps, times = traj.series("step"), traj.series("time")
             print(f"steps       {steps[-1]} of {a['steps']}  (t = {times[-1]:.4g} s)")
             mean, worst = traj.series("density_error_mean"), traj.series("density_error_max")
-            print(f"density err mean {np.mean(mean):.3%} (last {mean[-1]:.3%}), max {np.max(worst):.3%}")
+            print(
+                f"density err mean {np.mean(mean):.3%} (last {mean[-1]:.3%}), max {np.max(worst):.3%}"
+            )
             number, expansion = traj.series("number_density"), traj.series("expansion_mean")
             if np.all(np.isnan(number)):
                 print("bulk fluid  none (no fluid deeper than h below a free surface)")
             else:
-                print(f"bulk fluid  number density {number[-1]:.3f} × the rest lattice's (range "
-                      f"{np.nanmin(number):.3f}–{np.nanmax(number):.3f}), expansion "
-                      f"{expansion[-1]:.2%} (max {np.nanmax(expansion):.2%})")
-            print(f"leaks       {int(np.max(traj.series('leaks')))} fluid particles at most in "
-                  "static regions or sealed pockets")
-        print(f"complete    {bool(a['complete'])}" + (f"  ({a['error']})" if a.get("error") else ""))
+                print(
+                    f"bulk fluid  number density {number[-1]:.3f} × the rest lattice's (range "
+                    f"{np.nanmin(number):.3f}–{np.nanmax(number):.3f}), expansion "
+                    f"{expansion[-1]:.2%} (max {np.nanmax(expansion):.2%})"
+                )
+            print(
+                f"leaks       {int(np.max(traj.series('leaks')))} fluid particles at most in "
+                "static regions or sealed pockets"
+            )
+        print(
+            f"complete    {bool(a['complete'])}" + (f"  ({a['error']})" if a.get("error") else "")
+        )
         if traj.n_frames:
             from jpbf.diagnostics import warnings
 
-            checks = {name: traj.series(name) for name in ("leaks", "number_density", "expansion_mean")}
+            checks = {
+                name: traj.series(name) for name in ("leaks", "number_density", "expansion_mean")
+            }
             for line in warnings(checks):
                 print(f"warning     {line}")
     return 0
 
 
 def cmd_render(args) -> int:
-    from pathlib import Path
 
     from jpbf.io import Trajectory
-    from jpbf.render import render_frame
-
-    from jpbf.render import render_video
+    from jpbf.render import render_frame, render_video
     from jpbf.surface import parse_frames
 
     if bool(args.png) == bool(args.mp4):
@@ -345,8 +432,9 @@ def cmd_render(args) -> int:
     if args.png:
         writable_output(args.png, args.force, ".png")  # matplotlib would append .png silently
         with Trajectory(args.file) as traj:
-            path = render_frame(traj, args.frame, args.png, color=args.color, surface=args.surface,
-                                camera=camera)
+            path = render_frame(
+                traj, args.frame, args.png, color=args.color, surface=args.surface, camera=camera
+            )
         print(f"wrote {path}")
         return 0
     writable_output(args.mp4, args.force, ".mp4")
@@ -357,8 +445,15 @@ def cmd_render(args) -> int:
             raise UsageError(str(err)) from None
         if not frames:
             raise UsageError("--frames selects no frame")
-        path = render_video(traj, frames, args.mp4, color=args.color, surface=args.surface,
-                            camera=camera, fps=args.fps)
+        path = render_video(
+            traj,
+            frames,
+            args.mp4,
+            color=args.color,
+            surface=args.surface,
+            camera=camera,
+            fps=args.fps,
+        )
     print(f"wrote {path} ({len(frames)} frames at {args.fps} fps)")
     return 0
 
@@ -368,14 +463,23 @@ def cmd_mesh(args) -> int:
 
     def report(k, path, surface):
         m = surface.mesh
-        print(f"frame {k}: {len(m.vertices)} vertices, {len(m.faces)} faces, "
-              f"{'watertight' if m.is_watertight else 'not watertight'}, volume "
-              f"{m.volume if m.is_watertight else float('nan'):.4g} m³, {surface.seconds:.2f} s -> {path}",
-              flush=True)
+        print(
+            f"frame {k}: {len(m.vertices)} vertices, {len(m.faces)} faces, "
+            f"{'watertight' if m.is_watertight else 'not watertight'}, volume "
+            f"{m.volume if m.is_watertight else float('nan'):.4g} m³, {surface.seconds:.2f} s -> {path}",
+            flush=True,
+        )
 
     try:
-        written = write_meshes(args.file, args.out, args.frames, args.method, args.format,
-                               force=args.force, report=report)
+        written = write_meshes(
+            args.file,
+            args.out,
+            args.frames,
+            args.method,
+            args.format,
+            force=args.force,
+            report=report,
+        )
     except ValueError as err:
         from jpbf.io import TrajectoryError
 
@@ -394,7 +498,9 @@ def cmd_view(args) -> int:
     if args.frames is not None and args.frames <= 0:
         raise UsageError("--frames must be positive")
     try:
-        drawn = view(scene, frames=args.frames, screenshot=args.screenshot, unlock_at=args.unlock_at)
+        drawn = view(
+            scene, frames=args.frames, screenshot=args.screenshot, unlock_at=args.unlock_at
+        )
     except ViewError as err:
         raise UsageError(str(err)) from None
     if args.screenshot:
@@ -402,8 +508,16 @@ def cmd_view(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "scenes": cmd_scenes, "info": cmd_info, "render": cmd_render,
-            "fit": cmd_fit, "sweep": cmd_sweep, "mesh": cmd_mesh, "view": cmd_view}
+COMMANDS = {
+    "run": cmd_run,
+    "scenes": cmd_scenes,
+    "info": cmd_info,
+    "render": cmd_render,
+    "fit": cmd_fit,
+    "sweep": cmd_sweep,
+    "mesh": cmd_mesh,
+    "view": cmd_view,
+}
 
 
 def writable_output(path, force: bool, suffix: str | None = None):
@@ -436,8 +550,11 @@ def main(argv=None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print("error: interrupted; the trajectory keeps every frame written "
-              "(finish it with `jpbf run SCENE --resume FILE`)", file=sys.stderr)
+        print(
+            "error: interrupted; the trajectory keeps every frame written "
+            "(finish it with `jpbf run SCENE --resume FILE`)",
+            file=sys.stderr,
+        )
         return EXIT_INTERRUPTED
     except Exception as err:  # noqa: BLE001 - every failure becomes one line
         from jpbf.errors import SceneError, SimulationError, TrajectoryError

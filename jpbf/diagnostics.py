@@ -55,7 +55,9 @@ def _moment_scale(dim: int, spacing: float, h: float) -> float:
     return float(h * np.sum(u * u))
 
 
-def frame_checks(position, idx, rho, dynamic, rest_density, config: Config, wall=None) -> FrameChecks:
+def frame_checks(
+    position, idx, rho, dynamic, rest_density, config: Config, wall=None
+) -> FrameChecks:
     """The checks of one frame from its positions [N, dim], neighbour indices [N, K] and SPH
     density [N] (walls included); `wall` is `walls.wall_fraction(position, config)` where the
     caller has it already."""
@@ -73,7 +75,9 @@ def frame_checks(position, idx, rho, dynamic, rest_density, config: Config, wall
     # Number density: Σ_j W_ij / S (self included) plus the ghosts' φ.
     number = table.scale * (h**6 + jnp.sum(u2 * u, axis=1)) + phi
     # Mean neighbour offset with weight (h² − r²)²; the ghosts' part is ∇φ / (6 scale).
-    moment = [jnp.sum(o * u2, axis=1) + grad_phi[:, d] / (6.0 * table.scale) for d, o in enumerate(offset)]
+    moment = [
+        jnp.sum(o * u2, axis=1) + grad_phi[:, d] / (6.0 * table.scale) for d, o in enumerate(offset)
+    ]
     moment = jnp.sqrt(sum(m * m for m in moment)) / _moment_scale(config.dim, config.spacing, h)
     # Bulk: neither the particle nor any neighbour at a free surface (splashes and thin
     # sheets, under-dense by nature, are left out; a body of fluid that inflates is not).
@@ -170,20 +174,26 @@ def warnings(series: dict) -> list[str]:
     leaks = np.asarray(series.get("leaks", []))
     if leaks.size and leaks.max() > 0:
         first = int(np.argmax(leaks > 0))
-        lines.append(f"fluid leaked into static regions or behind a floor: {int(leaks.max())} "
-                     f"particles (first in frame {first}); try solver.substeps or thicker walls")
+        lines.append(
+            f"fluid leaked into static regions or behind a floor: {int(leaks.max())} "
+            f"particles (first in frame {first}); try solver.substeps or thicker walls"
+        )
     number = np.asarray(series.get("number_density", []), float)
     expansion = np.asarray(series.get("expansion_mean", []), float)
     last_number = number[-1] if number.size and np.isfinite(number[-1]) else 1.0
     last_expansion = expansion[-1] if expansion.size and np.isfinite(expansion[-1]) else 0.0
     if last_number > 1.0 + NUMBER_DENSITY_TOLERANCE:
-        lines.append(f"the fluid ends compacted: bulk number density {last_number:.3f} × the rest "
-                     f"lattice's (tolerance {NUMBER_DENSITY_TOLERANCE:.0%}); more iterations or a "
-                     "smaller dt hold it closer")
+        lines.append(
+            f"the fluid ends compacted: bulk number density {last_number:.3f} × the rest "
+            f"lattice's (tolerance {NUMBER_DENSITY_TOLERANCE:.0%}); more iterations or a "
+            "smaller dt hold it closer"
+        )
     elif last_number < 1.0 - NUMBER_DENSITY_TOLERANCE or last_expansion > EXPANSION_TOLERANCE:
-        lines.append(f"the bulk fluid ends under-dense: number density {last_number:.3f} × the rest "
-                     f"lattice's, mean expansion {last_expansion:.2%} (tolerances "
-                     f"{NUMBER_DENSITY_TOLERANCE:.0%}, {EXPANSION_TOLERANCE:.0%}); the unilateral "
-                     "constraint leaves stretched fluid under-dense, solver.constraint = "
-                     "\"bilateral\" holds it at ρ0 (at more compression)")
+        lines.append(
+            f"the bulk fluid ends under-dense: number density {last_number:.3f} × the rest "
+            f"lattice's, mean expansion {last_expansion:.2%} (tolerances "
+            f"{NUMBER_DENSITY_TOLERANCE:.0%}, {EXPANSION_TOLERANCE:.0%}); the unilateral "
+            "constraint leaves stretched fluid under-dense, solver.constraint = "
+            '"bilateral" holds it at ρ0 (at more compression)'
+        )
     return lines

@@ -87,8 +87,9 @@ def current(state, config):
     if not config_flag(config, "events") or state.schedule is None:
         return state
     static, active, mass = flags_at(state.schedule, state.step)
-    return dataclasses.replace(state, static=static | ~active,
-                               mass=jnp.where(active, mass, 0.0).astype(state.mass.dtype))
+    return dataclasses.replace(
+        state, static=static | ~active, mass=jnp.where(active, mass, 0.0).astype(state.mass.dtype)
+    )
 
 
 def config_flag(config, name: str) -> bool:
@@ -113,8 +114,9 @@ def resumed(state, position, velocity, step: int, config):
     if state.step is None:
         return dataclasses.replace(state, position=position, velocity=velocity)
     substeps = int(getattr(config, "substeps", 1) or 1)
-    stepped = dataclasses.replace(state, position=position, velocity=velocity,
-                                  step=jnp.asarray(np.int32(step * substeps)))
+    stepped = dataclasses.replace(
+        state, position=position, velocity=velocity, step=jnp.asarray(np.int32(step * substeps))
+    )
     return current(stepped, config)
 
 
@@ -197,11 +199,12 @@ def event_step(t: float, dt: float) -> int:
     return max(0, math.ceil(t / dt - 1e-6))
 
 
-def attach(state, params, data: dict, groups: dict, fluid_mass: float, dtype: str, substeps: int = 1):
+def attach(
+    state, params, data: dict, groups: dict, fluid_mass: float, dtype: str, substeps: int = 1
+):
     """Give a built State and Params what the scene's events and gravity keys need
     (nothing for a scene without them). Raises SceneError for an unknown group."""
     import numpy as np
-
 
     scene_events = data.get("events") or []
     keys = data.get("gravity_keys") or []
@@ -217,22 +220,33 @@ def attach(state, params, data: dict, groups: dict, fluid_mass: float, dtype: st
         order = sorted(range(len(scene_events)), key=lambda e: scene_events[e]["t"])  # stable
         for e in order:
             if scene_events[e]["group"] not in groups:
-                raise SceneError(f"events[{e}].group '{scene_events[e]['group']}' is no group of "
-                                 f"this scene (groups: {', '.join(names)})")
+                raise SceneError(
+                    f"events[{e}].group '{scene_events[e]['group']}' is no group of "
+                    f"this scene (groups: {', '.join(names)})"
+                )
         schedule = Schedule(
             group=jnp.asarray(group),
             base_static=state.static,
             base_mass=state.mass,
             fluid_mass=jnp.asarray(fluid_mass, dtype),
-            event_step=jnp.asarray([event_step(scene_events[e]["t"], dt) for e in order], jnp.int32),
-            event_action=jnp.asarray([ACTIONS.index(scene_events[e]["action"]) for e in order], jnp.int32),
-            event_group=jnp.asarray([names.index(scene_events[e]["group"]) for e in order], jnp.int32),
+            event_step=jnp.asarray(
+                [event_step(scene_events[e]["t"], dt) for e in order], jnp.int32
+            ),
+            event_action=jnp.asarray(
+                [ACTIONS.index(scene_events[e]["action"]) for e in order], jnp.int32
+            ),
+            event_group=jnp.asarray(
+                [names.index(scene_events[e]["group"]) for e in order], jnp.int32
+            ),
         )
     state = dataclasses.replace(state, step=jnp.asarray(0, jnp.int32), schedule=schedule)
     if schedule is not None:
         static, active, mass = flags_at(schedule, state.step)
-        state = dataclasses.replace(state, static=static | ~active,
-                                    mass=jnp.where(active, mass, 0.0).astype(state.mass.dtype))
+        state = dataclasses.replace(
+            state,
+            static=static | ~active,
+            mass=jnp.where(active, mass, 0.0).astype(state.mass.dtype),
+        )
     if keys:
         params = dataclasses.replace(
             params,

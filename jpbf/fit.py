@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf.neighbors import overflowed
 from jpbf.errors import GradientError, SceneError, SimulationError  # noqa: F401 (re-exported)
+from jpbf.neighbors import overflowed
 from jpbf.rollout import stack
 from jpbf.state import Params, State
 
@@ -46,8 +46,16 @@ def checked_value_and_grad(loss, argnums=0):
         finite = jnp.all(jnp.isfinite(value))
         for leaf in jax.tree_util.tree_leaves(grads):
             finite &= jnp.all(jnp.isfinite(leaf))
-        return value, grads, {"overflowed": jnp.asarray(False) if neighbors is None else jnp.any(overflowed(neighbors)),
-                              "non_finite": ~finite}
+        return (
+            value,
+            grads,
+            {
+                "overflowed": jnp.asarray(False)
+                if neighbors is None
+                else jnp.any(overflowed(neighbors)),
+                "non_finite": ~finite,
+            },
+        )
 
     return checked
 
@@ -58,8 +66,12 @@ def raise_if_flagged(flags, params=None, where: str = ""):
     if bool(flags["overflowed"]):
         # First, as in the rollout: lost neighbours can themselves make the values blow up.
         also = " (and values were not finite)" if bool(flags["non_finite"]) else ""
-        raise GradientError("overflowed", params, f"neighbour list overflowed{at}{also}: the loss "
-                            "and its gradient lost neighbours; allocate larger lists (Simulator.allocate_for)")
+        raise GradientError(
+            "overflowed",
+            params,
+            f"neighbour list overflowed{at}{also}: the loss "
+            "and its gradient lost neighbours; allocate larger lists (Simulator.allocate_for)",
+        )
     if bool(flags["non_finite"]):
         raise GradientError("non_finite", params, f"loss or gradient not finite{at}")
 
@@ -142,8 +154,11 @@ def fit(
     def fun(x):
         value, grad, flags = checked(jnp.asarray(x, dtype))
         evaluations[0] += 1
-        raise_if_flagged(flags, _unflatten(jnp.asarray(x, dtype), initial, names, shapes),
-                         where=str(values_of(x)))
+        raise_if_flagged(
+            flags,
+            _unflatten(jnp.asarray(x, dtype), initial, names, shapes),
+            where=str(values_of(x)),
+        )
         value, grad = float(value), np.asarray(grad, float)
         last.update(value=value, grad_norm=float(np.linalg.norm(grad)))
         return value, grad
@@ -165,12 +180,23 @@ def fit(
         callback(x)
 
     try:
-        result = minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=box, callback=on_iteration,
-                          options={"maxiter": max_iterations, "ftol": tolerance, "gtol": tolerance})
+        result = minimize(
+            fun,
+            x0,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=box,
+            callback=on_iteration,
+            options={"maxiter": max_iterations, "ftol": tolerance, "gtol": tolerance},
+        )
     except GradientError as err:
         # What was done before the flagged evaluation, so a caller can repair and carry on.
         err.last_accepted = _unflatten(jnp.asarray(accepted[0], dtype), initial, names, shapes)
-        err.loss_history, err.grad_norm_history, err.evaluations = history, grad_norms, evaluations[0]
+        err.loss_history, err.grad_norm_history, err.evaluations = (
+            history,
+            grad_norms,
+            evaluations[0],
+        )
         raise
     fitted = _unflatten(jnp.asarray(result.x, dtype), initial, names, shapes)
     return FitResult(
@@ -188,10 +214,15 @@ def fit(
 
 # Scene keys that name a Params field.
 SCENE_KEYS = {
-    "solver.dt": "dt", "solver.relaxation": "relaxation", "physics.gravity": "gravity",
-    "physics.rest_density": "rest_density", "physics.scorr_k": "scorr_k",
-    "physics.scorr_n": "scorr_n", "physics.scorr_dq": "scorr_dq",
-    "physics.vorticity": "vorticity", "physics.viscosity": "viscosity",
+    "solver.dt": "dt",
+    "solver.relaxation": "relaxation",
+    "physics.gravity": "gravity",
+    "physics.rest_density": "rest_density",
+    "physics.scorr_k": "scorr_k",
+    "physics.scorr_n": "scorr_n",
+    "physics.scorr_dq": "scorr_dq",
+    "physics.vorticity": "vorticity",
+    "physics.viscosity": "viscosity",
 }
 LOSSES = ("positions", "occupancy", "height", "front")
 
@@ -226,8 +257,16 @@ def allocate_windows(sim, params, starts: list[State], steps: int, grow: float =
     return stack([sim.allocate(s, slots, cells) for s in starts])  # exactly these capacities
 
 
-def fit_trajectory(target_path, scene, keys, loss_name="positions", steps=None, max_iterations=30,
-                   report=None, window=None):
+def fit_trajectory(
+    target_path,
+    scene,
+    keys,
+    loss_name="positions",
+    steps=None,
+    max_iterations=30,
+    report=None,
+    window=None,
+):
     """Fit the scene keys `keys` so that the scene's rollout, started from the target's first
     frame, matches the target's saved frames (any jpbf trajectory). Returns (FitResult, info).
 
@@ -245,11 +284,15 @@ def fit_trajectory(target_path, scene, keys, loss_name="positions", steps=None, 
     for key in keys:
         if key not in SCENE_KEYS:
             close = difflib.get_close_matches(key, list(SCENE_KEYS), n=1, cutoff=0.0)
-            raise SceneError(f"cannot fit '{key}' (did you mean '{close[0]}'?); fittable: {', '.join(SCENE_KEYS)}")
+            raise SceneError(
+                f"cannot fit '{key}' (did you mean '{close[0]}'?); fittable: {', '.join(SCENE_KEYS)}"
+            )
         section, name = key.split(".")
         value = scene.data[section][name]
         if SCENE_KEYS[key] not in SIGNED and value <= 0:
-            raise SceneError(f"{key} is {value} in the scene: give a positive starting value with --set {key}=...")
+            raise SceneError(
+                f"{key} is {value} in the scene: give a positive starting value with --set {key}=..."
+            )
     if loss_name not in LOSSES:
         raise SceneError(f"unknown loss '{loss_name}'; choose one of {', '.join(LOSSES)}")
     if window is not None and window < 1:
@@ -263,25 +306,43 @@ def fit_trajectory(target_path, scene, keys, loss_name="positions", steps=None, 
     every = int(steps_saved[1] - steps_saved[0]) if len(steps_saved) > 1 else 0
     if every <= 0 or np.any(np.diff(steps_saved) != every):
         raise SceneError(f"'{target_path}' needs at least two frames saved at a fixed interval")
-    frames = len(steps_saved) - 1 if steps is None else min(len(steps_saved) - 1, max(1, steps // every))
+    frames = (
+        len(steps_saved) - 1 if steps is None else min(len(steps_saved) - 1, max(1, steps // every))
+    )
     window = frames if window is None else min(window, frames)
     windows = frames // window
     frames = windows * window  # a last partial window is left out (said in info)
     built = scene_mod.build(scene, dtype=precision)
-    if built.state.n_particles != len(static) or not np.array_equal(np.asarray(built.state.static), static):
-        raise SceneError(f"scene and '{target_path}' differ in their particles ({built.state.n_particles} "
-                         f"against {len(static)}); fit with the scene the target was made from")
+    if built.state.n_particles != len(static) or not np.array_equal(
+        np.asarray(built.state.static), static
+    ):
+        raise SceneError(
+            f"scene and '{target_path}' differ in their particles ({built.state.n_particles} "
+            f"against {len(static)}); fit with the scene the target was made from"
+        )
     sim = simulator_for(built.config)
     dtype = built.config.jnp_dtype
-    starts = [dataclasses.replace(built.state, position=jnp.asarray(target[k], dtype),
-                                  velocity=jnp.asarray(velocity[k], dtype), mass=jnp.asarray(mass, dtype))
-              for k in range(0, frames, window)]
+    starts = [
+        dataclasses.replace(
+            built.state,
+            position=jnp.asarray(target[k], dtype),
+            velocity=jnp.asarray(velocity[k], dtype),
+            mass=jnp.asarray(mass, dtype),
+        )
+        for k in range(0, frames, window)
+    ]
     batched_starts = stack(starts)
-    observed = jnp.asarray(target[1 : frames + 1], dtype).reshape(windows, window, *target.shape[1:])
+    observed = jnp.asarray(target[1 : frames + 1], dtype).reshape(
+        windows, window, *target.shape[1:]
+    )
     lo, hi = np.asarray(built.config.domain_min), np.asarray(built.config.domain_max)
     h = built.config.kernel_radius
     cells = tuple(int(max(2, round((hi[d] - lo[d]) / h))) for d in range(built.config.dim))
-    up = int(np.argmax(np.abs(np.asarray(built.params.gravity)))) if np.any(np.asarray(built.params.gravity)) else 1
+    up = (
+        int(np.argmax(np.abs(np.asarray(built.params.gravity))))
+        if np.any(np.asarray(built.params.gravity))
+        else 1
+    )
     fluid_static = built.state.static
 
     def frame_loss(x, y):
@@ -301,9 +362,16 @@ def fit_trajectory(target_path, scene, keys, loss_name="positions", steps=None, 
         neighbors = allocate_windows(sim, params, starts, window * every, grow)
         loss = shooting_loss(sim, frame_loss, batched_starts, neighbors, observed, every)
         try:
-            result = fit(loss, params, names, max_iterations=max(1, max_iterations - len(history)),
-                         report=None if report is None else
-                         (lambda i, *rest: report(len(history) + i, *rest)), has_aux=True)
+            result = fit(
+                loss,
+                params,
+                names,
+                max_iterations=max(1, max_iterations - len(history)),
+                report=None
+                if report is None
+                else (lambda i, *rest: report(len(history) + i, *rest)),
+                has_aux=True,
+            )
         except GradientError as err:
             if err.reason != "overflowed" or reallocations >= 6:
                 raise
@@ -317,7 +385,13 @@ def fit_trajectory(target_path, scene, keys, loss_name="positions", steps=None, 
     result.loss_history[:0], result.grad_norm_history[:0] = history, grad_norms
     result.evaluations += evaluations
     _, final = jax.jit(loss)(result.params)
-    info = {"frames": frames, "steps": frames * every, "loss": loss_name, "window": window,
-            "windows": windows, "reallocations": reallocations,
-            "neighbors_overflowed": bool(jnp.any(overflowed(final)))}
+    info = {
+        "frames": frames,
+        "steps": frames * every,
+        "loss": loss_name,
+        "window": window,
+        "windows": windows,
+        "reallocations": reallocations,
+        "neighbors_overflowed": bool(jnp.any(overflowed(final))),
+    }
     return result, info

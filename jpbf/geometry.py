@@ -42,8 +42,11 @@ from jpbf.errors import GeometryError, SceneError
 
 def packaged_meshes() -> list[str]:
     """File names of the meshes shipped with jpbf (usable as `file` in a scene)."""
-    return sorted(p.name for p in resources.files("jpbf").joinpath("data", "meshes").iterdir()
-                  if p.name.rsplit(".", 1)[-1].lower() in ("obj", "ply", "stl", "off"))
+    return sorted(
+        p.name
+        for p in resources.files("jpbf").joinpath("data", "meshes").iterdir()
+        if p.name.rsplit(".", 1)[-1].lower() in ("obj", "ply", "stl", "off")
+    )
 
 
 def resolve_path(file: str, base_dir: str | Path | None) -> Path:
@@ -58,11 +61,15 @@ def resolve_path(file: str, base_dir: str | Path | None) -> Path:
     for candidate in candidates:
         if candidate.is_file():
             return candidate
-    raise GeometryError(f"mesh file '{file}' not found (relative to the scene file, or one of "
-                        f"the packaged meshes: {', '.join(packaged_meshes())})")
+    raise GeometryError(
+        f"mesh file '{file}' not found (relative to the scene file, or one of "
+        f"the packaged meshes: {', '.join(packaged_meshes())})"
+    )
 
 
-def transform_matrix(scale=1.0, rotation=(0.0, 0.0, 0.0), translation=(0.0, 0.0, 0.0)) -> np.ndarray:
+def transform_matrix(
+    scale=1.0, rotation=(0.0, 0.0, 0.0), translation=(0.0, 0.0, 0.0)
+) -> np.ndarray:
     """4×4 matrix: uniform scale, then extrinsic x-y-z Euler rotation (degrees), then translation."""
     ax, ay, az = np.radians(np.asarray(rotation, float))
     cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
@@ -90,8 +97,10 @@ def load_meshes(path, matrix=None, object_name: str = "") -> list[tuple[str, "tr
         else:
             loaded = trimesh.load(str(path), force="scene", process=False)
     except Exception as err:  # noqa: BLE001 - trimesh raises many kinds
-        raise GeometryError(f"cannot read mesh '{path}': {str(err).splitlines()[0] if str(err) else err.__class__.__name__}") from None
-    for node in ([] if meshes else loaded.graph.nodes_geometry):
+        raise GeometryError(
+            f"cannot read mesh '{path}': {str(err).splitlines()[0] if str(err) else err.__class__.__name__}"
+        ) from None
+    for node in [] if meshes else loaded.graph.nodes_geometry:
         transform, geometry_name = loaded.graph[node]
         geometry = loaded.geometry[geometry_name]
         if not isinstance(geometry, trimesh.Trimesh) or len(geometry.faces) == 0:
@@ -103,7 +112,9 @@ def load_meshes(path, matrix=None, object_name: str = "") -> list[tuple[str, "tr
         names = [name for name, _ in meshes]
         meshes = [(name, mesh) for name, mesh in meshes if name == object_name]
         if not meshes:
-            raise GeometryError(f"mesh '{path}' has no object '{object_name}' (it has: {', '.join(names)})")
+            raise GeometryError(
+                f"mesh '{path}' has no object '{object_name}' (it has: {', '.join(names)})"
+            )
     if not meshes:
         raise GeometryError(f"mesh '{path}' holds no triangles")
     if matrix is not None:
@@ -142,7 +153,9 @@ def _obj_objects(path) -> list:
     for object_name, object_faces in objects:
         f = np.asarray(object_faces, int)
         used, inverse = np.unique(f, return_inverse=True)
-        out.append((object_name, trimesh.Trimesh(vertices[used], inverse.reshape(f.shape), process=False)))
+        out.append(
+            (object_name, trimesh.Trimesh(vertices[used], inverse.reshape(f.shape), process=False))
+        )
     return out
 
 
@@ -207,8 +220,9 @@ def _winding_kernel():
     return _KERNEL
 
 
-def fast_winding_number(triangles: np.ndarray, points: np.ndarray, cell: float,
-                        reach: int = 2) -> np.ndarray:
+def fast_winding_number(
+    triangles: np.ndarray, points: np.ndarray, cell: float, reach: int = 2
+) -> np.ndarray:
     """The winding number with far triangles lumped into dipoles (Barnes–Hut, one level).
 
     Triangles are binned into cubic cells of side `cell`. For points in one cell, triangles
@@ -226,7 +240,9 @@ def fast_winding_number(triangles: np.ndarray, points: np.ndarray, cell: float,
     lo = np.minimum(centroid.min(axis=0), points.min(axis=0)) - 1e-9
     tri_cell = np.floor((centroid - lo) / cell).astype(int)
     pt_cell = np.floor((points - lo) / cell).astype(int)
-    vector_area = 0.5 * np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+    vector_area = 0.5 * np.cross(
+        triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
+    )
     area = np.linalg.norm(vector_area, axis=1)
     cells, tri_of = np.unique(tri_cell, axis=0, return_inverse=True)
     tri_of = tri_of.reshape(-1)
@@ -248,7 +264,9 @@ def fast_winding_number(triangles: np.ndarray, points: np.ndarray, cell: float,
         far = ~near_cells
         d = centre[far][None] - points[members][:, None]  # [m, C, 3]
         r3 = np.sum(d * d, axis=-1) ** 1.5
-        out[members] = w + np.sum(np.einsum("mck,ck->mc", d, moment[far]) / r3, axis=1) / (4 * np.pi)
+        out[members] = w + np.sum(np.einsum("mck,ck->mc", d, moment[far]) / r3, axis=1) / (
+            4 * np.pi
+        )
     return out
 
 
@@ -273,8 +291,9 @@ class LatticeGrid:
         return self.origin + self.spacing * (index + self.start + 0.5)
 
 
-def inside_grid(mesh, grid: LatticeGrid, band: float | None = None, samples: int = 8,
-                seed: int = 0) -> np.ndarray:
+def inside_grid(
+    mesh, grid: LatticeGrid, band: float | None = None, samples: int = 8, seed: int = 0
+) -> np.ndarray:
     """[grid.shape] bool: lattice points with winding number > 1/2 (see the module docstring).
 
     Three kinds of points, cheapest first:
@@ -292,10 +311,9 @@ def inside_grid(mesh, grid: LatticeGrid, band: float | None = None, samples: int
     The face-side rule assumes one surface locally: a file's objects are tested one by one
     (`mesh_particles` unites their insides), so overlapping objects do not confuse it.
     """
+    import trimesh
     from scipy import ndimage
     from scipy.spatial import cKDTree
-
-    import trimesh
 
     spacing = grid.spacing
     band = 1.5 * spacing if band is None else band
@@ -319,7 +337,9 @@ def inside_grid(mesh, grid: LatticeGrid, band: float | None = None, samples: int
     # The face-side rule holds where w jumps from 0 to 1 across a face: check it on a sample
     # (an open sheet, or a surface inside another, fails it) and trust it only if it holds.
     check = idx[confident][np.random.default_rng(seed).permutation(int(confident.sum()))[:256]]
-    if len(check) and np.any((winding_number(triangles, points[check]) > 0.5) != (winding[check] > 0.5)):
+    if len(check) and np.any(
+        (winding_number(triangles, points[check]) > 0.5) != (winding[check] > 0.5)
+    ):
         confident[:] = False
     unsure = idx[~confident]
     winding[unsure] = winding_number(triangles, points[unsure])
@@ -396,8 +416,16 @@ def _region_winding(triangles, points, members, shape):
 _INSIDE_CACHE: dict = {}
 
 
-def mesh_particles(mesh, role: str, spacing: float, origin, thickness: float,
-                   clip_min=None, clip_max=None, label: str = "mesh") -> np.ndarray:
+def mesh_particles(
+    mesh,
+    role: str,
+    spacing: float,
+    origin,
+    thickness: float,
+    clip_min=None,
+    clip_max=None,
+    label: str = "mesh",
+) -> np.ndarray:
     """Lattice points [M, 3] (float64) for one mesh in one role (see the module docstring).
 
     `mesh` is a Trimesh or a list of them (a file's objects): their insides are united.
@@ -417,8 +445,13 @@ def mesh_particles(mesh, role: str, spacing: float, origin, thickness: float,
     inside = np.zeros(grid.shape, bool)
     for obj in objects:
         # The same mesh as container and as fluid (a filled bunny) is tested once.
-        key = (hash(np.asarray(obj.vertices[obj.faces]).tobytes()), spacing, tuple(grid.start), grid.shape,
-               tuple(np.asarray(origin, float)))
+        key = (
+            hash(np.asarray(obj.vertices[obj.faces]).tobytes()),
+            spacing,
+            tuple(grid.start),
+            grid.shape,
+            tuple(np.asarray(origin, float)),
+        )
         if key not in _INSIDE_CACHE:
             if len(_INSIDE_CACHE) > 32:
                 _INSIDE_CACHE.clear()
@@ -433,9 +466,13 @@ def mesh_particles(mesh, role: str, spacing: float, origin, thickness: float,
         keep = inside
     elif role == "container":
         # Outside points within `thickness` of an inside point.
-        keep = ~inside & (ndimage.distance_transform_edt(~inside) * spacing <= thickness + 1e-9 * spacing)
+        keep = ~inside & (
+            ndimage.distance_transform_edt(~inside) * spacing <= thickness + 1e-9 * spacing
+        )
     else:
-        keep = inside & (ndimage.distance_transform_edt(inside) * spacing <= thickness + 1e-9 * spacing)
+        keep = inside & (
+            ndimage.distance_transform_edt(inside) * spacing <= thickness + 1e-9 * spacing
+        )
     points = grid.points(keep)
     if clip_min is not None:
         points = points[np.all(points >= np.asarray(clip_min), axis=1)]
@@ -447,8 +484,16 @@ def mesh_particles(mesh, role: str, spacing: float, origin, thickness: float,
 # ----------------------------------------------------------------------------- shapes
 
 
-def bottle_profiles(height=0.6, radius=0.1, neck_radius=0.05, neck_length=0.15,
-                    wall=0.03, base=0.03, shoulder_height=0.09, segments=24):
+def bottle_profiles(
+    height=0.6,
+    radius=0.1,
+    neck_radius=0.05,
+    neck_length=0.15,
+    wall=0.03,
+    base=0.03,
+    shoulder_height=0.09,
+    segments=24,
+):
     """(glass, cavity) profiles of a wine bottle in the (r, y) plane, y up from 0, in metres.
 
     The glass profile runs up the outside, over the lip and down the inside, so revolving
@@ -465,11 +510,19 @@ def bottle_profiles(height=0.6, radius=0.1, neck_radius=0.05, neck_length=0.15,
     body_top = shoulder - shoulder_height
 
     def shoulder_curve(r_neck, r_body, angles):  # a quarter-ellipse from the body to the neck
-        return [(r_neck + (r_body - r_neck) * np.cos(a), body_top + shoulder_height * np.sin(a)) for a in angles]
+        return [
+            (r_neck + (r_body - r_neck) * np.cos(a), body_top + shoulder_height * np.sin(a))
+            for a in angles
+        ]
 
-    outside = [(radius, 0.0), (radius, body_top)] + shoulder_curve(neck_radius, radius, t) + [
-        (neck_radius, shoulder), (neck_radius, height)]
-    inside_up = [(r_in, base), (r_in, body_top)] + shoulder_curve(neck_in, r_in, t) + [(neck_in, shoulder)]
+    outside = (
+        [(radius, 0.0), (radius, body_top)]
+        + shoulder_curve(neck_radius, radius, t)
+        + [(neck_radius, shoulder), (neck_radius, height)]
+    )
+    inside_up = (
+        [(r_in, base), (r_in, body_top)] + shoulder_curve(neck_in, r_in, t) + [(neck_in, shoulder)]
+    )
     glass = np.array([(0.0, 0.0)] + outside + [(neck_in, height)] + inside_up[::-1] + [(0.0, base)])
     cavity = np.array([(0.0, base)] + inside_up + [(0.0, shoulder)])
     return glass, cavity
@@ -511,20 +564,36 @@ def scene_mesh_points(data: dict):
             path = resolve_path(entry["file"], None)
             matrix = transform_matrix(entry["scale"], entry["rotation"], entry["translation"])
             meshes = load_meshes(path, matrix, entry["object"])
-            parts = [(f"{name}.{obj}", [(obj, m)]) for obj, m in meshes] if entry["split"] else [(name, meshes)]
+            parts = (
+                [(f"{name}.{obj}", [(obj, m)]) for obj, m in meshes]
+                if entry["split"]
+                else [(name, meshes)]
+            )
             thickness = entry["thickness"] if entry["thickness"] is not None else h
             for group, members in parts:
-                points = mesh_particles([m for _, m in members], entry["role"], spacing, origin, thickness,
-                                        entry["clip_min"], entry["clip_max"], label=label)
+                points = mesh_particles(
+                    [m for _, m in members],
+                    entry["role"],
+                    spacing,
+                    origin,
+                    thickness,
+                    entry["clip_min"],
+                    entry["clip_max"],
+                    label=label,
+                )
                 inside = np.all((points >= lo) & (points <= hi), axis=1)
                 if not inside.all() and entry["role"] == "fluid":
-                    raise SceneError(f"{label}: {int((~inside).sum())} fluid particles lie outside the domain")
+                    raise SceneError(
+                        f"{label}: {int((~inside).sum())} fluid particles lie outside the domain"
+                    )
                 points = points[inside]
                 if not len(points):
                     raise SceneError(f"{label} gives no particles inside the domain")
                 (fluid if entry["role"] == "fluid" else static).append((group, points))
         except GeometryError as err:
-            raise SceneError(f"{label}: {err}" if not str(err).startswith(label) else str(err)) from None
+            raise SceneError(
+                f"{label}: {err}" if not str(err).startswith(label) else str(err)
+            ) from None
     return static, fluid
 
 
@@ -535,7 +604,10 @@ def write_wine_bottle(path) -> None:
     Made with `python -c "from jpbf.geometry import write_wine_bottle as w; w('jpbf/data/meshes/wine_bottle.obj')"`.
     """
     glass, cavity = bottle_profiles()
-    lines, offset = ["# jpbf wine bottle: revolved profiles (jpbf.geometry.write_wine_bottle), metres"], 1
+    lines, offset = (
+        ["# jpbf wine bottle: revolved profiles (jpbf.geometry.write_wine_bottle), metres"],
+        1,
+    )
     for name, profile in (("glass", glass), ("wine", cavity)):
         mesh = revolve(profile)
         lines.append(f"o {name}")

@@ -47,9 +47,20 @@ if TYPE_CHECKING:  # only a type: the file layout needs nothing of the simulator
 
 FORMAT = "jpbf-trajectory"
 FORMAT_VERSION = 2  # 2: walls in the density, expansion, number density, bulk, leaks
-_PER_FRAME = ("time", "position", "velocity", "density", "density_error_mean",
-              "density_error_max", "expansion_mean", "number_density", "bulk_fraction", "leaks",
-              "neighbor_capacity", "cell_capacity")
+_PER_FRAME = (
+    "time",
+    "position",
+    "velocity",
+    "density",
+    "density_error_mean",
+    "density_error_max",
+    "expansion_mean",
+    "number_density",
+    "bulk_fraction",
+    "leaks",
+    "neighbor_capacity",
+    "cell_capacity",
+)
 
 
 def _version() -> str:
@@ -91,8 +102,13 @@ class TrajectoryWriter:
         frames = file.create_group("frames")
 
         def series(name, shape, kind):
-            frames.create_dataset(name, (0, *shape), dtype=kind, maxshape=(None, *shape),
-                                  chunks=(1, *shape) if shape else (256,))
+            frames.create_dataset(
+                name,
+                (0, *shape),
+                dtype=kind,
+                maxshape=(None, *shape),
+                chunks=(1, *shape) if shape else (256,),
+            )
 
         series("step", (), np.int64)
         series("time", (), np.float64)
@@ -117,8 +133,10 @@ class TrajectoryWriter:
         try:
             file = h5py.File(path, "a")
         except OSError as err:
-            raise TrajectoryError(f"cannot open '{path}' for writing ({err.__class__.__name__}); "
-                                  "is another run still writing it?") from None
+            raise TrajectoryError(
+                f"cannot open '{path}' for writing ({err.__class__.__name__}); "
+                "is another run still writing it?"
+            ) from None
         if file.attrs["complete"]:
             file.close()
             raise TrajectoryError(f"'{path}' is already complete; nothing to resume")
@@ -136,19 +154,30 @@ class TrajectoryWriter:
         """(step, position, velocity, neighbor_capacity, cell_capacity) of the last frame."""
         frames = self.file["frames"]
         k = frames["step"].shape[0] - 1
-        return (int(frames["step"][k]), frames["position"][k], frames["velocity"][k],
-                int(frames["neighbor_capacity"][k]), int(frames["cell_capacity"][k]))
+        return (
+            int(frames["step"][k]),
+            frames["position"][k],
+            frames["velocity"][k],
+            int(frames["neighbor_capacity"][k]),
+            int(frames["cell_capacity"][k]),
+        )
 
     def append(self, frame: Frame) -> None:
         frames = self.file["frames"]
         k = frames["step"].shape[0]
         values = dict(
-            time=frame.time, position=frame.state.position, velocity=frame.state.velocity,
-            density=frame.density, density_error_mean=frame.density_error_mean,
-            density_error_max=frame.density_error_max, expansion_mean=frame.expansion_mean,
-            number_density=frame.number_density, bulk_fraction=frame.bulk_fraction,
+            time=frame.time,
+            position=frame.state.position,
+            velocity=frame.state.velocity,
+            density=frame.density,
+            density_error_mean=frame.density_error_mean,
+            density_error_max=frame.density_error_max,
+            expansion_mean=frame.expansion_mean,
+            number_density=frame.number_density,
+            bulk_fraction=frame.bulk_fraction,
             leaks=frame.leaks,
-            neighbor_capacity=frame.neighbor_capacity, cell_capacity=frame.cell_capacity,
+            neighbor_capacity=frame.neighbor_capacity,
+            cell_capacity=frame.cell_capacity,
         )
         for name, value in values.items():
             frames[name].resize(k + 1, axis=0)
@@ -166,8 +195,21 @@ class TrajectoryWriter:
         self.file.close()
 
 
-_ATTRS = ("format", "format_version", "jpbf_version", "scene", "dim", "dt", "kernel_radius",
-          "rest_density", "steps", "save_every", "precision", "complete", "error")
+_ATTRS = (
+    "format",
+    "format_version",
+    "jpbf_version",
+    "scene",
+    "dim",
+    "dt",
+    "kernel_radius",
+    "rest_density",
+    "steps",
+    "save_every",
+    "precision",
+    "complete",
+    "error",
+)
 _DATASETS = ("particles/static", "particles/mass", *(f"frames/{n}" for n in ("step", *_PER_FRAME)))
 
 
@@ -205,13 +247,17 @@ def check(path) -> None:
                 )
             for name in _ATTRS:
                 if name not in file.attrs:
-                    raise TrajectoryError(f"'{path}' lacks the attribute '{name}': truncated or damaged")
+                    raise TrajectoryError(
+                        f"'{path}' lacks the attribute '{name}': truncated or damaged"
+                    )
             for name in _DATASETS:
                 if name not in file:
                     raise TrajectoryError(f"'{path}' lacks /{name}: truncated or damaged")
             _check_shapes(file, path)
     except OSError as err:
-        raise TrajectoryError(f"'{path}' is not a readable HDF5 file ({err.__class__.__name__})") from None
+        raise TrajectoryError(
+            f"'{path}' is not a readable HDF5 file ({err.__class__.__name__})"
+        ) from None
 
 
 def _check_shapes(file: h5py.File, path) -> None:
@@ -219,12 +265,20 @@ def _check_shapes(file: h5py.File, path) -> None:
     deep inside with an index error)."""
     n = file["particles/static"].shape
     dim = file.attrs["dim"]
-    expected = {"particles/mass": n, "frames/position": (*n, dim), "frames/velocity": (*n, dim),
-                "frames/density": n}
+    expected = {
+        "particles/mass": n,
+        "frames/position": (*n, dim),
+        "frames/velocity": (*n, dim),
+        "frames/density": n,
+    }
     for name, shape in expected.items():
-        if tuple(file[name].shape[1:] if name.startswith("frames") else file[name].shape) != tuple(shape):
-            raise TrajectoryError(f"'{path}' has /{name} of shape {file[name].shape}, not matching "
-                                  f"{n[0] if n else '?'} particles in {dim}D: damaged")
+        if tuple(file[name].shape[1:] if name.startswith("frames") else file[name].shape) != tuple(
+            shape
+        ):
+            raise TrajectoryError(
+                f"'{path}' has /{name} of shape {file[name].shape}, not matching "
+                f"{n[0] if n else '?'} particles in {dim}D: damaged"
+            )
 
 
 def stored_run(path) -> tuple[str, str]:
@@ -280,7 +334,9 @@ class Trajectory:
 
     def frame(self, k: int) -> dict:
         if not -self.n_frames <= k < self.n_frames:
-            raise TrajectoryError(f"frame {k} out of range: '{self.path}' has {self.n_frames} frames")
+            raise TrajectoryError(
+                f"frame {k} out of range: '{self.path}' has {self.n_frames} frames"
+            )
         k = k % self.n_frames
         return {name: self.frames[name][k] for name in ("step", *_PER_FRAME)}
 

@@ -39,7 +39,10 @@ def occupancy_grid(position, static, lo, hi, cells, width):
     w = _fluid_weights(static, position.dtype)
     axes = [lo[d] + (hi[d] - lo[d]) * (jnp.arange(cells[d]) + 0.5) / cells[d] for d in range(dim)]
     # Separable: one [N, cells_d] factor per axis, combined by an einsum.
-    factors = [jnp.exp(-0.5 * ((position[:, d : d + 1] - axes[d][None, :]) / width) ** 2) for d in range(dim)]
+    factors = [
+        jnp.exp(-0.5 * ((position[:, d : d + 1] - axes[d][None, :]) / width) ** 2)
+        for d in range(dim)
+    ]
     factors = [f / jnp.maximum(jnp.sum(f, axis=1, keepdims=True), 1e-30) for f in factors]
     letters = "abc"[:dim]
     spec = ",".join(f"n{c}" for c in letters) + ",n->" + letters
@@ -65,8 +68,10 @@ def height_field(position, static, lo, hi, columns, width, up: int = 1, sharpnes
     dim = position.shape[1]
     horizontal = [d for d in range(dim) if d != up]
     w = _fluid_weights(static, position.dtype)
-    grids = [lo[d] + (hi[d] - lo[d]) * (jnp.arange(columns[k]) + 0.5) / columns[k]
-             for k, d in enumerate(horizontal)]
+    grids = [
+        lo[d] + (hi[d] - lo[d]) * (jnp.arange(columns[k]) + 0.5) / columns[k]
+        for k, d in enumerate(horizontal)
+    ]
     mesh = jnp.stack(jnp.meshgrid(*grids, indexing="ij"), -1).reshape(-1, len(horizontal))
     d2 = sum((position[None, :, d] - mesh[:, k : k + 1]) ** 2 for k, d in enumerate(horizontal))
     member = jnp.maximum(1.0 - d2 / width**2, 0.0) ** 3 * w[None, :]
@@ -92,7 +97,10 @@ def height_field_loss(position, target_position, static, lo, hi, columns, width,
 def surge_front(position, static, axis: int = 0, sharpness: float = 200.0):
     """Soft maximum of the fluid particles' coordinate along `axis` (the surge front), m."""
     w = _fluid_weights(static, position.dtype)
-    return logsumexp(sharpness * position[:, axis], b=w) / sharpness - jnp.log(jnp.maximum(jnp.sum(w), 1.0)) / sharpness
+    return (
+        logsumexp(sharpness * position[:, axis], b=w) / sharpness
+        - jnp.log(jnp.maximum(jnp.sum(w), 1.0)) / sharpness
+    )
 
 
 def surge_front_loss(position, target_position, static, axis: int = 0):

@@ -104,7 +104,8 @@ class NeighborSearch:
         return self.allocate(
             position,
             capacity=max(capacity(fresh), grown(capacity(neighbors), grow_slots)),
-            cell_capacity=None if old_cell is None
+            cell_capacity=None
+            if old_cell is None
             else max(fresh.cell_list_capacity, grown(old_cell, grow_cells)),
         )
 
@@ -169,7 +170,9 @@ class GridSearch:
         linear = jnp.sum(cell * jnp.asarray(strides), axis=1)
         order = jnp.argsort(linear, stable=True).astype(jnp.int32)
         n_cells = int(np.prod(counts))
-        cell_start = jnp.searchsorted(linear[order], jnp.arange(n_cells + 1, dtype=jnp.int32)).astype(jnp.int32)
+        cell_start = jnp.searchsorted(
+            linear[order], jnp.arange(n_cells + 1, dtype=jnp.int32)
+        ).astype(jnp.int32)
         x_lo = jnp.maximum(cell[:, 0] - 1, 0)
         x_hi = jnp.minimum(cell[:, 0] + 1, counts[0] - 1)
         starts, ends = [], []
@@ -185,14 +188,16 @@ class GridSearch:
 
     def _build(self, position, slots: int, row_capacity: int):
         n = position.shape[0]
-        h2 = self.config.kernel_radius ** 2
+        h2 = self.config.kernel_radius**2
         order, starts, ends = self._rows(position)
         k = jnp.arange(row_capacity, dtype=jnp.int32)
         sorted_slot = starts[:, :, None] + k  # [N, rows, R]
         in_row = sorted_slot < ends[:, :, None]
         candidate = order[jnp.minimum(sorted_slot, n - 1)].reshape(n, -1)
         in_row = in_row.reshape(n, -1)
-        d2 = sum((position[:, d : d + 1] - position[candidate, d]) ** 2 for d in range(self.config.dim))
+        d2 = sum(
+            (position[:, d : d + 1] - position[candidate, d]) ** 2 for d in range(self.config.dim)
+        )
         me = jnp.arange(n, dtype=jnp.int32)[:, None]
         is_neighbor = in_row & (d2 < h2) & (candidate != me)
         count = _running_count(is_neighbor)  # [N, C], non-decreasing along each row
@@ -217,21 +222,33 @@ class GridSearch:
             cell_capacity = max(1, int(math.ceil(multiplier * int(jnp.max(ends - starts)))))
         if capacity is None:
             widest = (3 ** (self.config.dim - 1)) * int(cell_capacity)
-            idx, _, _ = jax.jit(self._build, static_argnums=(1, 2))(position, widest, int(cell_capacity))
+            idx, _, _ = jax.jit(self._build, static_argnums=(1, 2))(
+                position, widest, int(cell_capacity)
+            )
             measured = int(jnp.max(jnp.sum(idx < n, axis=1)))
             capacity = max(1, int(math.ceil(multiplier * measured)))
         capacity = min(int(capacity), max(n - 1, 1))
         return self.update(
-            GridNeighbors(jnp.zeros((n, capacity), jnp.int32), jnp.asarray(False),
-                          jnp.asarray(False), int(cell_capacity)),
+            GridNeighbors(
+                jnp.zeros((n, capacity), jnp.int32),
+                jnp.asarray(False),
+                jnp.asarray(False),
+                int(cell_capacity),
+            ),
             position,
         )
 
     def update(self, neighbors: GridNeighbors, position):
         """Rebuild on new positions with the allocated capacities (jittable)."""
-        idx, slots_over, rows_over = self._build(position, neighbors.idx.shape[1], neighbors.row_capacity)
-        return GridNeighbors(idx, neighbors.slots_overflowed | slots_over,
-                             neighbors.rows_overflowed | rows_over, neighbors.row_capacity)
+        idx, slots_over, rows_over = self._build(
+            position, neighbors.idx.shape[1], neighbors.row_capacity
+        )
+        return GridNeighbors(
+            idx,
+            neighbors.slots_overflowed | slots_over,
+            neighbors.rows_overflowed | rows_over,
+            neighbors.row_capacity,
+        )
 
     def grow(self, neighbors: GridNeighbors, position, failed=None, factor: float = 1.5):
         """Re-allocate on `position`, growing the capacity that overflowed `factor`-fold."""
@@ -307,8 +324,9 @@ class NativeSearch:
         counts, size = _native_cell_grid(self.config)
         # Indices carry no gradient, and the FFI call has no derivative rule.
         position = jax.lax.stop_gradient(position)
-        return native.search(position, slots, self.config.domain_min, size, counts,
-                             self.config.kernel_radius ** 2)
+        return native.search(
+            position, slots, self.config.domain_min, size, counts, self.config.kernel_radius**2
+        )
 
     def allocate(self, position, capacity: int | None = None, cell_capacity: int | None = None):
         """Host-side allocation: K measured on `position` times the slack (no cell capacity)."""
@@ -318,15 +336,19 @@ class NativeSearch:
             _, most = self._search(position, 1)
             capacity = max(1, int(math.ceil(self.config.neighbor_capacity_multiplier * int(most))))
         capacity = min(int(capacity), max(n - 1, 1))
-        empty = NativeNeighbors(jnp.zeros((n, capacity), jnp.int32), jnp.asarray(False),
-                                jnp.asarray(0, jnp.int32))
+        empty = NativeNeighbors(
+            jnp.zeros((n, capacity), jnp.int32), jnp.asarray(False), jnp.asarray(0, jnp.int32)
+        )
         return self.update(empty, position)
 
     def update(self, neighbors: NativeNeighbors, position):
         """Rebuild on new positions with the allocated K (jittable, vmappable)."""
         idx, most = self._search(position, neighbors.idx.shape[-1])
-        return NativeNeighbors(idx, neighbors.overflowed | (most > idx.shape[-1]),
-                               jnp.maximum(neighbors.max_count, most))
+        return NativeNeighbors(
+            idx,
+            neighbors.overflowed | (most > idx.shape[-1]),
+            jnp.maximum(neighbors.max_count, most),
+        )
 
     def grow(self, neighbors: NativeNeighbors, position, failed=None, factor: float = 1.5):
         """Re-allocate on `position` with K grown `factor`-fold, and at least the slack over
@@ -334,8 +356,10 @@ class NativeSearch:
         needed = int(np.max(failed.max_count)) if failed is not None else 0
         fresh = self.allocate(position)
         slack = int(math.ceil(self.config.neighbor_capacity_multiplier * needed))
-        return self.allocate(position, capacity=max(capacity(fresh), slack,
-                                                    int(math.ceil(factor * capacity(neighbors)))))
+        return self.allocate(
+            position,
+            capacity=max(capacity(fresh), slack, int(math.ceil(factor * capacity(neighbors)))),
+        )
 
 
 def _running_count(mask, block: int = 16):

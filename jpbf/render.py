@@ -24,8 +24,15 @@ def _values(frame, attrs, color):
     raise ValueError(f"color must be 'speed' or 'density', got {color!r}")
 
 
-def draw(traj, k: int, color: str = "speed", surface: bool = False, camera=None, limits=None,
-         surface_method: str = "sph"):
+def draw(
+    traj,
+    k: int,
+    color: str = "speed",
+    surface: bool = False,
+    camera=None,
+    limits=None,
+    surface_method: str = "sph",
+):
     """A matplotlib Figure of frame `k` of an open `Trajectory`."""
     import matplotlib
 
@@ -49,7 +56,9 @@ def draw(traj, k: int, color: str = "speed", surface: bool = False, camera=None,
     if dim == 2:
         ax = fig.add_subplot(111)
         ax.scatter(*x[static].T, s=size, c="0.6", marker="s", linewidths=0)
-        sc = ax.scatter(*x[fluid].T, s=size, c=value[fluid], cmap="viridis", linewidths=0, vmin=vmin, vmax=vmax)
+        sc = ax.scatter(
+            *x[fluid].T, s=size, c=value[fluid], cmap="viridis", linewidths=0, vmin=vmin, vmax=vmax
+        )
         if "domain_min" in attrs:
             ax.set_xlim(attrs["domain_min"][0], attrs["domain_max"][0])
             ax.set_ylim(attrs["domain_min"][1], attrs["domain_max"][1])
@@ -60,24 +69,38 @@ def draw(traj, k: int, color: str = "speed", surface: bool = False, camera=None,
         ax = fig.add_subplot(111, projection="3d")
         # matplotlib's z axis is up: show the scene's y (gravity) as up.
         order = [0, 2, 1]
-        ax.scatter(*x[static][:, order].T, s=size, c="0.45", alpha=0.12, linewidths=0, depthshade=False)
+        ax.scatter(
+            *x[static][:, order].T, s=size, c="0.45", alpha=0.12, linewidths=0, depthshade=False
+        )
         sc = None
         if surface and fluid.any():
             from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
             from jpbf.surface import reconstruct
 
-            mesh = reconstruct(x[fluid], float(attrs["spacing"]), surface_method,
-                               kernel_radius=float(attrs["kernel_radius"])).mesh
+            mesh = reconstruct(
+                x[fluid],
+                float(attrs["spacing"]),
+                surface_method,
+                kernel_radius=float(attrs["kernel_radius"]),
+            ).mesh
             if len(mesh.faces):
                 light = np.array([0.3, 0.4, 0.85])
                 shade = 0.35 + 0.65 * np.clip(mesh.face_normals[:, order] @ light, 0, 1)
                 colours = np.c_[0.15 * shade, 0.45 * shade, 0.95 * shade, np.full(len(shade), 0.85)]
-                ax.add_collection3d(Poly3DCollection(mesh.triangles[:, :, order], facecolors=colours,
-                                                     linewidths=0))
+                ax.add_collection3d(
+                    Poly3DCollection(mesh.triangles[:, :, order], facecolors=colours, linewidths=0)
+                )
         else:
-            sc = ax.scatter(*x[fluid][:, order].T, s=size, c=value[fluid], cmap="viridis", linewidths=0,
-                            vmin=vmin, vmax=vmax)
+            sc = ax.scatter(
+                *x[fluid][:, order].T,
+                s=size,
+                c=value[fluid],
+                cmap="viridis",
+                linewidths=0,
+                vmin=vmin,
+                vmax=vmax,
+            )
         ax.set_xlabel("x (m)")
         ax.set_ylabel("z (m)")
         ax.set_zlabel("y (m)")
@@ -96,7 +119,9 @@ def draw(traj, k: int, color: str = "speed", surface: bool = False, camera=None,
     return fig
 
 
-def render_frame(traj, k: int, png, color: str = "speed", surface: bool = False, camera=None) -> Path:
+def render_frame(
+    traj, k: int, png, color: str = "speed", surface: bool = False, camera=None
+) -> Path:
     """Draw frame `k` of an open `Trajectory` to `png`."""
     import matplotlib.pyplot as plt
 
@@ -108,8 +133,16 @@ def render_frame(traj, k: int, png, color: str = "speed", surface: bool = False,
     return png
 
 
-def render_video(traj, frames, mp4, color: str = "speed", surface: bool = False, camera=None,
-                 fps: int = 20, report=None) -> Path:
+def render_video(
+    traj,
+    frames,
+    mp4,
+    color: str = "speed",
+    surface: bool = False,
+    camera=None,
+    fps: int = 20,
+    report=None,
+) -> Path:
     """Write the chosen frames of an open `Trajectory` to an MP4 (imageio + ffmpeg), one video
     frame each, on one colour scale (the range over the chosen frames)."""
     import imageio.v2 as imageio
@@ -123,7 +156,9 @@ def render_video(traj, frames, mp4, color: str = "speed", surface: bool = False,
     mp4.parent.mkdir(parents=True, exist_ok=True)
     tmp = mp4.with_name(mp4.name + ".tmp.mp4")
     shape = None
-    with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=16) as writer:
+    with imageio.get_writer(
+        tmp, fps=fps, codec="libx264", quality=7, macro_block_size=16
+    ) as writer:
         for n, k in enumerate(frames):
             fig = draw(traj, k, color, surface, camera, limits)
             if shape is not None:

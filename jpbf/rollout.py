@@ -81,8 +81,9 @@ class Simulator:
         """A neighbour list for `state` (host side, not jittable)."""
         return self.search.allocate(state.position, capacity, cell_capacity)
 
-    def allocate_batch(self, states: list[State], capacity: int | None = None,
-                       cell_capacity: int | None = None):
+    def allocate_batch(
+        self, states: list[State], capacity: int | None = None, cell_capacity: int | None = None
+    ):
         """Lists for every state of a batch, all with the largest capacities any of them needs
         (and at least those given), stacked along a leading axis for `vmap`."""
         fresh = [self.allocate(s) for s in states]
@@ -106,8 +107,16 @@ class Simulator:
     def step(self, params: Params, state: State, neighbors):
         return solver.step(params, state, neighbors, self.config, self.search)
 
-    def rollout(self, params: Params, state: State, neighbors, steps: int,
-                checkpoint: bool | str = "step", chunk: int | None = None, clip=None):
+    def rollout(
+        self,
+        params: Params,
+        state: State,
+        neighbors,
+        steps: int,
+        checkpoint: bool | str = "step",
+        chunk: int | None = None,
+        clip=None,
+    ):
         """Advance `steps` steps; returns (final state, final neighbour list).
 
         `checkpoint` bounds reverse-mode memory by recomputing the forward pass:
@@ -131,7 +140,7 @@ class Simulator:
         elif checkpoint in (True, "step"):
             carry, _ = jax.lax.scan(jax.checkpoint(body), carry, None, length=steps)
         elif checkpoint == "nested":
-            chunk = chunk or max(1, int(round(steps ** 0.5)))
+            chunk = chunk or max(1, int(round(steps**0.5)))
             inner = jax.checkpoint(body)
 
             @jax.checkpoint
@@ -147,8 +156,15 @@ class Simulator:
             raise ValueError(f"checkpoint must be None, 'step' or 'nested', got {checkpoint!r}")
         return carry
 
-    def trajectory(self, params: Params, state: State, neighbors, frames: int, every: int,
-                   checkpoint: bool | str = "step"):
+    def trajectory(
+        self,
+        params: Params,
+        state: State,
+        neighbors,
+        frames: int,
+        every: int,
+        checkpoint: bool | str = "step",
+    ):
         """Positions after each of `frames` chunks of `every` steps: [frames, N, dim].
 
         Also returns the final neighbour list (check `overflowed` on it). One compiled scan
@@ -159,8 +175,9 @@ class Simulator:
             state, neighbors = self.rollout(params, *carry, every, checkpoint=checkpoint)
             return (state, neighbors), state.position
 
-        (state, neighbors), positions = jax.lax.scan(jax.checkpoint(frame), (state, neighbors),
-                                                     None, length=frames)
+        (state, neighbors), positions = jax.lax.scan(
+            jax.checkpoint(frame), (state, neighbors), None, length=frames
+        )
         return positions, neighbors
 
     # -- host loop ---------------------------------------------------------------------
@@ -173,19 +190,31 @@ class Simulator:
             return (state, neighbors, bad_step), None
 
         carry = (state, neighbors, jnp.asarray(-1, jnp.int32))
-        (state, neighbors, bad_step), _ = jax.lax.scan(body, carry, jnp.arange(steps, dtype=jnp.int32))
+        (state, neighbors, bad_step), _ = jax.lax.scan(
+            body, carry, jnp.arange(steps, dtype=jnp.int32)
+        )
         rho, checks, neighbors = self._diagnostics_impl(params, state, neighbors)
         return state, neighbors, rho, checks, bad_step
 
     def _diagnostics_impl(self, params, state, neighbors):
         wall = walls.wall_fraction(state.position, self.config)  # for both: computed once
-        rho, neighbors = solver.frame_density(state, neighbors, self.config, self.search,
-                                              params.rest_density, wall)
-        checks = diagnostics.frame_checks(state.position, nbr.neighbor_indices(neighbors), rho,
-                                          state.dynamic, params.rest_density, self.config, wall)
+        rho, neighbors = solver.frame_density(
+            state, neighbors, self.config, self.search, params.rest_density, wall
+        )
+        checks = diagnostics.frame_checks(
+            state.position,
+            nbr.neighbor_indices(neighbors),
+            rho,
+            state.dynamic,
+            params.rest_density,
+            self.config,
+            wall,
+        )
         return rho, checks, neighbors
 
-    def frame_of(self, params: Params, state: State, neighbors, step: int, reallocations: int = 0) -> Frame:
+    def frame_of(
+        self, params: Params, state: State, neighbors, step: int, reallocations: int = 0
+    ) -> Frame:
         """The diagnostics of a state (used for a run's first frame)."""
         rho, checks, checked = self._diagnostics(params, state, neighbors)
         if bool(nbr.overflowed(checked)):
@@ -268,7 +297,9 @@ def _clip_backward(max_norm, g):
     floats = [x for x in jax.tree_util.tree_leaves(g) if jnp.issubdtype(x.dtype, jnp.inexact)]
     norm = jnp.sqrt(sum(jnp.sum(x * x) for x in floats))
     scale = jnp.minimum(1.0, max_norm / jnp.maximum(norm, jnp.finfo(max_norm.dtype).tiny))
-    scaled = jax.tree_util.tree_map(lambda x: x * scale if jnp.issubdtype(x.dtype, jnp.inexact) else x, g)
+    scaled = jax.tree_util.tree_map(
+        lambda x: x * scale if jnp.issubdtype(x.dtype, jnp.inexact) else x, g
+    )
     return scaled, jnp.zeros_like(max_norm)
 
 

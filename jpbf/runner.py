@@ -10,15 +10,13 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jpbf import diagnostics
 from jpbf import scene as scene_mod
-from jpbf.io import TrajectoryError, TrajectoryWriter, stored_run
 from jpbf.errors import SimulationError, WriteError
+from jpbf.io import TrajectoryError, TrajectoryWriter, stored_run
 from jpbf.rollout import simulator_for
-from jpbf.state import State
 
 
 @dataclasses.dataclass
@@ -66,7 +64,9 @@ class _Interrupts:
     @contextmanager
     def installed(self):
         try:
-            previous = {sig: signal.signal(sig, self._handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+            previous = {
+                sig: signal.signal(sig, self._handler) for sig in (signal.SIGINT, signal.SIGTERM)
+            }
         except ValueError:  # not the main thread: leave signals alone
             yield
             return
@@ -111,8 +111,12 @@ class _Progress:
             elapsed = time.perf_counter() - self.started
             rate = (step - self.first) / elapsed if elapsed > 0 else float("nan")
             left = (self.total - step) / rate if rate > 0 else float("nan")
-            print(f"step {step}/{self.total}  {rate:.1f} steps/s  {left:.0f} s left  "
-                  f"density error {error:.2%}", file=sys.stderr, flush=True)
+            print(
+                f"step {step}/{self.total}  {rate:.1f} steps/s  {left:.0f} s left  "
+                f"density error {error:.2%}",
+                file=sys.stderr,
+                flush=True,
+            )
             self.next_report = step + max(1, self.total // 10)
         self.done = step
 
@@ -161,8 +165,12 @@ def run(
     bar = _Progress(scene.steps, start_step, progress)
     errors_mean, errors_max, reallocations, written, compile_seconds = [], [], 0, 0, None
     checks = {"leaks": [], "number_density": [], "expansion_mean": []}
-    changing = diagnostics.event_groups(built.groups, scene.data.get("events"), len(built.state.static))
-    leak_map = diagnostics.LeakMap.build(built.state.position, built.state.static, built.config, changing)
+    changing = diagnostics.event_groups(
+        built.groups, scene.data.get("events"), len(built.state.static)
+    )
+    leak_map = diagnostics.LeakMap.build(
+        built.state.position, built.state.static, built.config, changing
+    )
     interrupts = _Interrupts()
 
     def record(frame):
@@ -172,7 +180,9 @@ def run(
             with interrupts.frame_write():
                 writer.append(frame)
         except OSError as err:  # a full disk mid-run: the run failed, its input was fine
-            raise WriteError(f"writing frame {frame.step} to '{out}' failed: {err.strerror or err}") from err
+            raise WriteError(
+                f"writing frame {frame.step} to '{out}' failed: {err.strerror or err}"
+            ) from err
         written += 1
         reallocations += frame.reallocations
         errors_mean.append(frame.density_error_mean)
@@ -185,7 +195,9 @@ def run(
             if not resume:
                 record(sim.frame_of(params, state, neighbors, 0))
             t_chunk = time.perf_counter()
-            for frame in sim.frames(params, state, scene.steps, scene.save_every, start_step, neighbors):
+            for frame in sim.frames(
+                params, state, scene.steps, scene.save_every, start_step, neighbors
+            ):
                 if compile_seconds is None:
                     compile_seconds = time.perf_counter() - t_chunk
                 record(frame)

@@ -23,7 +23,6 @@ from jpbf.errors import SceneError
 from jpbf.geometry import scene_mesh_points
 from jpbf.state import DEFAULT_RELAXATION, DEFAULT_SCORR_K, Config, Params, State, lattice_constants
 
-
 _REQUIRED = object()
 
 
@@ -45,7 +44,9 @@ TABLES: dict[str, dict[str, Key]] = {
         "description": Key("str", "", "free text"),
         "dim": Key("int", _REQUIRED, "2 or 3", choices=(2, 3)),
         "steps": Key("int", None, "number of steps (or give `duration`)", positive=True),
-        "duration": Key("float", None, "simulated seconds; steps = round(duration/dt)", positive=True),
+        "duration": Key(
+            "float", None, "simulated seconds; steps = round(duration/dt)", positive=True
+        ),
     },
     "domain": {
         "min": Key("vector", _REQUIRED, "lower corner of the box particles are kept in, m"),
@@ -60,7 +61,9 @@ TABLES: dict[str, dict[str, Key]] = {
         ),
     },
     "particles": {
-        "spacing": Key("float", _REQUIRED, "lattice spacing of fluid and static particles, m", positive=True),
+        "spacing": Key(
+            "float", _REQUIRED, "lattice spacing of fluid and static particles, m", positive=True
+        ),
         "static_mass": Key(
             "str",
             "lattice",
@@ -80,7 +83,9 @@ TABLES: dict[str, dict[str, Key]] = {
     "solver": {
         "dt": Key("float", 0.005, "time step, s", positive=True),
         "iterations": Key("int", 4, "density-constraint iterations per step", positive=True),
-        "kernel_radius": Key("float", None, "SPH support h, m (default 2 × spacing)", positive=True),
+        "kernel_radius": Key(
+            "float", None, "SPH support h, m (default 2 × spacing)", positive=True
+        ),
         "relaxation": Key(
             "float",
             DEFAULT_RELAXATION,
@@ -115,11 +120,15 @@ TABLES: dict[str, dict[str, Key]] = {
             "float", 1.25, "slack of neighbour lists over what allocation measured", positive=True
         ),
         "substeps": Key(
-            "int", 1, "split each step into this many PBF steps of dt/substeps (against tunnelling)",
+            "int",
+            1,
+            "split each step into this many PBF steps of dt/substeps (against tunnelling)",
             positive=True,
         ),
         "max_speed": Key(
-            "float", 0.0, "largest predicted move per (sub)step, in kernel radii (0: no limit)",
+            "float",
+            0.0,
+            "largest predicted move per (sub)step, in kernel radii (0: no limit)",
             non_negative=True,
         ),
     },
@@ -127,13 +136,25 @@ TABLES: dict[str, dict[str, Key]] = {
         "gravity": Key("vector", None, "m/s² (default −9.81 along y)"),
         "rest_density": Key("float", 1000.0, "fluid rest density ρ0, kg/m³", positive=True),
         "static_rest_density": Key(
-            "float", None, "rest density used for static particles' masses (default ρ0), kg/m³", positive=True
+            "float",
+            None,
+            "rest density used for static particles' masses (default ρ0), kg/m³",
+            positive=True,
         ),
-        "scorr_k": Key("float", DEFAULT_SCORR_K, "s_corr strength k, in units of h² (0 switches it off)", non_negative=True),
+        "scorr_k": Key(
+            "float",
+            DEFAULT_SCORR_K,
+            "s_corr strength k, in units of h² (0 switches it off)",
+            non_negative=True,
+        ),
         "scorr_n": Key("float", 4.0, "s_corr exponent n", positive=True),
         "scorr_dq": Key("float", 0.2, "s_corr Δq as a fraction of h", positive=True),
-        "vorticity": Key("float", 0.0, "vorticity confinement ε, m/s (0 switches it off)", non_negative=True),
-        "viscosity": Key("float", 0.01, "XSPH c, dimensionless (0 switches it off)", non_negative=True),
+        "vorticity": Key(
+            "float", 0.0, "vorticity confinement ε, m/s (0 switches it off)", non_negative=True
+        ),
+        "viscosity": Key(
+            "float", 0.01, "XSPH c, dimensionless (0 switches it off)", non_negative=True
+        ),
     },
     "output": {
         "save_every": Key("int", 10, "steps between saved frames", positive=True),
@@ -146,26 +167,68 @@ BOX_LISTS = ("fluid", "static")
 # their TOML) exactly as before.
 LISTS: dict[str, dict[str, Key]] = {
     "mesh": {
-        "file": Key("str", _REQUIRED, "OBJ/PLY/STL path, relative to the scene file, or a packaged mesh (`bunny.ply`, `rabbit.obj`, `wine_bottle.obj`)"),
-        "role": Key("str", _REQUIRED, "`container` (closed shell of static particles around the inside), `obstacle` (static skin inside the surface) or `fluid` (the inside filled)", choices=("container", "obstacle", "fluid")),
+        "file": Key(
+            "str",
+            _REQUIRED,
+            "OBJ/PLY/STL path, relative to the scene file, or a packaged mesh (`bunny.ply`, `rabbit.obj`, `wine_bottle.obj`)",
+        ),
+        "role": Key(
+            "str",
+            _REQUIRED,
+            "`container` (closed shell of static particles around the inside), `obstacle` (static skin inside the surface) or `fluid` (the inside filled)",
+            choices=("container", "obstacle", "fluid"),
+        ),
         "name": Key("str", "", "group name (default mesh0, mesh1, …)"),
         "scale": Key("float", 1.0, "uniform scale, applied first", positive=True),
-        "rotation": Key("vector", None, "Euler angles in degrees about the fixed x, then y, then z axes (default none)"),
+        "rotation": Key(
+            "vector",
+            None,
+            "Euler angles in degrees about the fixed x, then y, then z axes (default none)",
+        ),
         "translation": Key("vector", None, "m, applied last (default none)"),
         "object": Key("str", "", "use only this object of a file with several (default: all)"),
-        "split": Key("bool", False, "one group per object of the file, named NAME.OBJECT (default: one group, merged)"),
-        "thickness": Key("float", None, "shell thickness of a container or obstacle, m (default the kernel radius)", positive=True),
-        "clip_min": Key("vector", None, "keep only particles above this corner, m (e.g. fill a container part way)"),
+        "split": Key(
+            "bool",
+            False,
+            "one group per object of the file, named NAME.OBJECT (default: one group, merged)",
+        ),
+        "thickness": Key(
+            "float",
+            None,
+            "shell thickness of a container or obstacle, m (default the kernel radius)",
+            positive=True,
+        ),
+        "clip_min": Key(
+            "vector",
+            None,
+            "keep only particles above this corner, m (e.g. fill a container part way)",
+        ),
         "clip_max": Key("vector", None, "keep only particles below this corner, m"),
     },
     "events": {
-        "t": Key("float", _REQUIRED, "time, s (applies from the first step starting at or after it)", non_negative=True),
-        "action": Key("str", _REQUIRED, "`unlock` (static group becomes fluid), `disable` (group leaves the physics, held in place) or `enable`", choices=("unlock", "enable", "disable")),
+        "t": Key(
+            "float",
+            _REQUIRED,
+            "time, s (applies from the first step starting at or after it)",
+            non_negative=True,
+        ),
+        "action": Key(
+            "str",
+            _REQUIRED,
+            "`unlock` (static group becomes fluid), `disable` (group leaves the physics, held in place) or `enable`",
+            choices=("unlock", "enable", "disable"),
+        ),
         "group": Key("str", _REQUIRED, "a group name (of a box or mesh)"),
     },
     "gravity_keys": {
-        "t": Key("float", _REQUIRED, "time of the key, s (keys in increasing time)", non_negative=True),
-        "value": Key("vector", _REQUIRED, "gravity at that time, m/s²: magnitude interpolated linearly, direction turned at a constant rate"),
+        "t": Key(
+            "float", _REQUIRED, "time of the key, s (keys in increasing time)", non_negative=True
+        ),
+        "value": Key(
+            "vector",
+            _REQUIRED,
+            "gravity at that time, m/s²: magnitude interpolated linearly, direction turned at a constant rate",
+        ),
     },
 }
 
@@ -296,14 +359,17 @@ def validate(raw: dict) -> Scene:
         if not isinstance(entries, list):
             raise SceneError(f"{group} must be an array of tables: write [[{group}]]")
         data[group] = [
-            _resolve_table(f"{group}[{i}]", entry, TABLES["box"], dim) for i, entry in enumerate(entries)
+            _resolve_table(f"{group}[{i}]", entry, TABLES["box"], dim)
+            for i, entry in enumerate(entries)
         ]
     for group, keys in LISTS.items():
         entries = raw.get(group, [])
         if not isinstance(entries, list):
             raise SceneError(f"{group} must be an array of tables: write [[{group}]]")
         if entries:
-            data[group] = [_resolve_table(f"{group}[{i}]", e, keys, dim) for i, e in enumerate(entries)]
+            data[group] = [
+                _resolve_table(f"{group}[{i}]", e, keys, dim) for i, e in enumerate(entries)
+            ]
     _check_lists(data, dim)
 
     spacing = data["particles"]["spacing"]
@@ -329,7 +395,9 @@ def validate(raw: dict) -> Scene:
 
     lo, hi = np.asarray(data["domain"]["min"]), np.asarray(data["domain"]["max"])
     if np.any(hi <= lo):
-        raise SceneError(f"domain.max {hi.tolist()} must exceed domain.min {lo.tolist()} on every axis")
+        raise SceneError(
+            f"domain.max {hi.tolist()} must exceed domain.min {lo.tolist()} on every axis"
+        )
     if np.any(hi - lo < solver["kernel_radius"]):
         raise SceneError("the domain must be at least one kernel radius wide on every axis")
     tolerance = 1e-9 * float(np.max(hi - lo))
@@ -349,8 +417,10 @@ def validate(raw: dict) -> Scene:
         raise SceneError("the scene has no particles: add a [[fluid]] box")
     seeded = sum(_lattice_count(b, spacing) for group in BOX_LISTS for b in data[group])
     if seeded > MAX_PARTICLES:
-        raise SceneError(f"the boxes would seed {seeded:.3g} particles (at most {MAX_PARTICLES:.0e}): "
-                         "raise particles.spacing or shrink the boxes")
+        raise SceneError(
+            f"the boxes would seed {seeded:.3g} particles (at most {MAX_PARTICLES:.0e}): "
+            "raise particles.spacing or shrink the boxes"
+        )
     return Scene(data)
 
 
@@ -373,7 +443,9 @@ def _check_lists(data: dict, dim: int) -> None:
     keys = data.get("gravity_keys", [])
     for i in range(1, len(keys)):
         if keys[i]["t"] <= keys[i - 1]["t"]:
-            raise SceneError(f"gravity_keys[{i}].t ({keys[i]['t']}) must be later than gravity_keys[{i - 1}].t")
+            raise SceneError(
+                f"gravity_keys[{i}].t ({keys[i]['t']}) must be later than gravity_keys[{i - 1}].t"
+            )
 
 
 def check_resolution(data: dict, dtype: str) -> None:
@@ -407,7 +479,9 @@ def apply_overrides(raw: dict, overrides: dict[str, Any]) -> dict:
         for depth, part in enumerate(parts[:-1]):
             if isinstance(node, list):
                 if not part.isdigit() or int(part) >= len(node):
-                    raise SceneError(f"--set {dotted}: no entry {part} in '{'.'.join(parts[:depth])}'")
+                    raise SceneError(
+                        f"--set {dotted}: no entry {part} in '{'.'.join(parts[:depth])}'"
+                    )
                 node = node[int(part)]
             else:
                 node = node.setdefault(part, {})
@@ -424,12 +498,16 @@ def apply_overrides(raw: dict, overrides: dict[str, Any]) -> dict:
 
 
 def builtin_names() -> list[str]:
-    return sorted(p.name[:-5] for p in resources.files("jpbf.scenes").iterdir() if p.name.endswith(".toml"))
+    return sorted(
+        p.name[:-5] for p in resources.files("jpbf.scenes").iterdir() if p.name.endswith(".toml")
+    )
 
 
 def builtin_text(name: str) -> str:
     if name not in builtin_names():
-        raise SceneError(f"no built-in scene '{name}'{_hint(name, builtin_names())}; see `jpbf scenes`")
+        raise SceneError(
+            f"no built-in scene '{name}'{_hint(name, builtin_names())}; see `jpbf scenes`"
+        )
     return resources.files("jpbf.scenes").joinpath(f"{name}.toml").read_text()
 
 
@@ -490,9 +568,10 @@ def akinci_volumes(points: np.ndarray, kernel_radius: float) -> np.ndarray:
     tree = cKDTree(points)
     pairs = tree.query_pairs(kernel_radius, output_type="ndarray")
     dim = points.shape[1]
-    w = kernels.poly6_constant(dim, kernel_radius) * (
-        kernel_radius**2 - np.sum((points[pairs[:, 0]] - points[pairs[:, 1]]) ** 2, axis=1)
-    ) ** 3
+    w = (
+        kernels.poly6_constant(dim, kernel_radius)
+        * (kernel_radius**2 - np.sum((points[pairs[:, 0]] - points[pairs[:, 1]]) ** 2, axis=1)) ** 3
+    )
     total = np.full(len(points), kernels.poly6_constant(dim, kernel_radius) * kernel_radius**6)
     np.add.at(total, pairs[:, 0], w)
     np.add.at(total, pairs[:, 1], w)
@@ -533,14 +612,19 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         from scipy.spatial import cKDTree
 
         tree = cKDTree(static_all)
-        gap = 0.99 * spacing if data.get("mesh") else 0.5 * spacing  # meshes: no fluid within a spacing
+        gap = (
+            0.99 * spacing if data.get("mesh") else 0.5 * spacing
+        )  # meshes: no fluid within a spacing
         fluid_points = [p[tree.query(p)[0] > gap] if len(p) else p for p in fluid_points]
     fluid_all = np.concatenate(fluid_points) if fluid_points else np.zeros((0, dim))
     if data["domain"]["walls"] == "boundary" and len(fluid_all):
         # Boundary walls keep fluid half a spacing inside (the first lattice layer): a mesh
         # filled up to the domain's planes starts there, not kicked there on the first step.
         inset = 0.5 * spacing
-        lo, hi = np.asarray(data["domain"]["min"]) + inset, np.asarray(data["domain"]["max"]) - inset
+        lo, hi = (
+            np.asarray(data["domain"]["min"]) + inset,
+            np.asarray(data["domain"]["max"]) - inset,
+        )
         fluid_all = np.clip(fluid_all, lo, hi)
     positions = np.concatenate([fluid_all, static_all])
     n_fluid, n = len(fluid_all), len(positions)
@@ -557,9 +641,15 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
 
     groups, start = {}, 0
     labelled = [(f"fluid{i}", b, p) for i, (b, p) in enumerate(zip(data["fluid"], fluid_points))]
-    labelled += [(g, {"name": g}, p) for (g, _), p in zip(mesh_fluid, fluid_points[len(data["fluid"]):])]
-    labelled += [(f"static{i}", b, p) for i, (b, p) in enumerate(zip(data["static"], static_points))]
-    labelled += [(g, {"name": g}, p) for (g, _), p in zip(mesh_static, static_points[len(data["static"]):])]
+    labelled += [
+        (g, {"name": g}, p) for (g, _), p in zip(mesh_fluid, fluid_points[len(data["fluid"]) :])
+    ]
+    labelled += [
+        (f"static{i}", b, p) for i, (b, p) in enumerate(zip(data["static"], static_points))
+    ]
+    labelled += [
+        (g, {"name": g}, p) for (g, _), p in zip(mesh_static, static_points[len(data["static"]) :])
+    ]
     for default_name, box, points in labelled:
         name = box["name"] or default_name
         mask = groups.get(name, np.zeros(n, bool))  # boxes sharing a name form one group
@@ -609,8 +699,9 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         static=jnp.asarray(static),
     )
     if data.get("events") or data.get("gravity_keys"):
-        state, params = events.attach(state, params, data, groups, fluid_mass, dtype,
-                                      getattr(config, "substeps", 1))
+        state, params = events.attach(
+            state, params, data, groups, fluid_mass, dtype, getattr(config, "substeps", 1)
+        )
     return Built(state=state, params=params, config=config, groups=groups)
 
 

@@ -332,8 +332,9 @@ def resolve_pair_backend(name: str, platform: str | None = None) -> str:
 
 def _native_params(params: Params, config: Config, dtype):
     epsilon = params.relaxation * config.lattice.gradient_norm
-    return jnp.stack([params.rest_density, epsilon, scorr_strength(params), params.scorr_n,
-                      params.scorr_dq]).astype(dtype)
+    return jnp.stack(
+        [params.rest_density, epsilon, scorr_strength(params), params.scorr_n, params.scorr_dq]
+    ).astype(dtype)
 
 
 def with_pure_derivatives(compiled, pure):
@@ -358,10 +359,19 @@ def _compiled_density_passes(config: Config, predicted, idx, mass, dynamic, para
     from jpbf import native
 
     return native.density_solve(
-        predicted, idx, mass, dynamic.astype(jnp.int8), _native_params(params, config, predicted.dtype),
-        iterations=config.iterations, h=config.kernel_radius, lo=config.domain_min,
-        hi=config.domain_max, unilateral=config.unilateral, scorr=config.scorr,
-        walls=_native_walls(config))
+        predicted,
+        idx,
+        mass,
+        dynamic.astype(jnp.int8),
+        _native_params(params, config, predicted.dtype),
+        iterations=config.iterations,
+        h=config.kernel_radius,
+        lo=config.domain_min,
+        hi=config.domain_max,
+        unilateral=config.unilateral,
+        scorr=config.scorr,
+        walls=_native_walls(config),
+    )
 
 
 def _native_walls(config: Config):
@@ -369,8 +379,12 @@ def _native_walls(config: Config):
     if config.walls != "boundary":
         return None
     table = walls.wall_table(config.dim, config.spacing, config.kernel_radius)
-    return dict(margin=walls.margin(config), scale=table.scale, offsets=table.offsets,
-                planes=table.plane_terms)
+    return dict(
+        margin=walls.margin(config),
+        scale=table.scale,
+        offsets=table.offsets,
+        planes=table.plane_terms,
+    )
 
 
 _native_density_passes = with_pure_derivatives(_compiled_density_passes, density_passes)
@@ -388,11 +402,15 @@ def update_velocity(position, predicted, idx, state: State, params: Params, conf
     change = jnp.zeros_like(velocity)
     if config.vorticity:
         dynamic = state.dynamic if config.has_static else None
-        acceleration = vorticity_confinement(geometry, velocity, state.mass, dynamic, params, config)
+        acceleration = vorticity_confinement(
+            geometry, velocity, state.mass, dynamic, params, config
+        )
         change = change + params.dt * acceleration
     if config.xsph and native_xsph:
         dynamic = state.dynamic if config.has_static else jnp.ones(state.mass.shape, bool)
-        change = change + _native_xsph(config, predicted, velocity, idx, state.mass, dynamic, params)
+        change = change + _native_xsph(
+            config, predicted, velocity, idx, state.mass, dynamic, params
+        )
     elif config.xsph:
         dynamic = state.dynamic if config.has_static else None
         change = change + xsph_viscosity(geometry, velocity, state.mass, dynamic, params, config)
@@ -401,15 +419,24 @@ def update_velocity(position, predicted, idx, state: State, params: Params, conf
 
 def _pure_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
     geometry = pair_geometry(predicted, idx, config)
-    return xsph_viscosity(geometry, velocity, mass, dynamic if config.has_static else None, params, config)
+    return xsph_viscosity(
+        geometry, velocity, mass, dynamic if config.has_static else None, params, config
+    )
 
 
 def _compiled_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
     from jpbf import native
 
     coefficients = jnp.stack([params.rest_density, xsph_strength(params)]).astype(velocity.dtype)
-    return native.xsph(predicted, velocity, idx, mass, dynamic.astype(jnp.int8), coefficients,
-                       h=config.kernel_radius)
+    return native.xsph(
+        predicted,
+        velocity,
+        idx,
+        mass,
+        dynamic.astype(jnp.int8),
+        coefficients,
+        h=config.kernel_radius,
+    )
 
 
 _native_xsph = with_pure_derivatives(_compiled_xsph, _pure_xsph)
@@ -429,9 +456,11 @@ def step(params: Params, state: State, neighbors, config: Config, search):
 
 
 # Params fields that a term switched off in the Config never reads.
-_TERM_FIELDS = (("scorr", ("scorr_k", "scorr_n", "scorr_dq"), "s_corr (physics.scorr_k)"),
-                ("vorticity", ("vorticity",), "vorticity confinement (physics.vorticity)"),
-                ("xsph", ("viscosity",), "XSPH (physics.viscosity)"))
+_TERM_FIELDS = (
+    ("scorr", ("scorr_k", "scorr_n", "scorr_dq"), "s_corr (physics.scorr_k)"),
+    ("vorticity", ("vorticity",), "vorticity confinement (physics.vorticity)"),
+    ("xsph", ("viscosity",), "XSPH (physics.viscosity)"),
+)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
@@ -443,9 +472,12 @@ def _compiled_out_jvp(field, term, primals, tangents):
     # Called only while tracing a derivative; a symbolic zero means this field is not the
     # one being differentiated.
     if not isinstance(tangents[0], jax.custom_derivatives.SymbolicZero):
-        warnings.warn(f"the derivative with respect to Params.{field} is zero: the scene compiled "
-                      f"{term} out (its value was 0); build it with a non-zero value to "
-                      "differentiate it", stacklevel=2)
+        warnings.warn(
+            f"the derivative with respect to Params.{field} is zero: the scene compiled "
+            f"{term} out (its value was 0); build it with a non-zero value to "
+            "differentiate it",
+            stacklevel=2,
+        )
     return primals[0], tangents[0]
 
 

@@ -52,7 +52,9 @@ def colour_field(points, spacing, kernel_radius=None, cell=None):
     origin, shape = _grid(points, h + 2 * cell, cell)
     field = np.zeros(int(np.prod(shape)))
     reach = int(np.ceil(h / cell))
-    offsets = np.stack(np.meshgrid(*[np.arange(-reach, reach + 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    offsets = np.stack(np.meshgrid(*[np.arange(-reach, reach + 2)] * 3, indexing="ij"), -1).reshape(
+        -1, 3
+    )
     # Only nodes that can be within h of a particle somewhere in its cell.
     offsets = offsets[np.linalg.norm(np.maximum(np.abs(offsets - 0.5) - 0.5, 0), axis=1) * cell < h]
     base = np.floor((points - origin) / cell).astype(int)
@@ -62,7 +64,9 @@ def colour_field(points, spacing, kernel_radius=None, cell=None):
     for start in range(0, len(points), 4096):
         b = base[start : start + 4096]
         nodes = b[:, None, :] + offsets[None]  # [m, O, 3]
-        rel = ((b - (points[start : start + 4096] - origin) / cell)[:, None, :] + offsets[None]).astype(np.float32)
+        rel = (
+            (b - (points[start : start + 4096] - origin) / cell)[:, None, :] + offsets[None]
+        ).astype(np.float32)
         r2 = np.einsum("mok,mok->mo", rel, rel) * np.float32(cell * cell)
         inside = r2 < h * h
         weights = constant * (h * h - r2[inside]) ** 3 * volume
@@ -136,7 +140,9 @@ def flags(traj, time: float):
     scene_events = data.get("events") or []
     if not scene_events:
         return static, np.ones_like(static)
-    groups = {name: traj.file["particles/groups"][name][()] for name in traj.file["particles/groups"]}
+    groups = {
+        name: traj.file["particles/groups"][name][()] for name in traj.file["particles/groups"]
+    }
     return ev.static_at(static, groups, scene_events, time, float(traj.attrs["dt"]))
 
 
@@ -150,15 +156,24 @@ def parse_frames(spec: str | None, n_frames: int) -> list[int]:
             return list(range(n_frames))[slice(*parts)]
         picked = [int(p) for p in spec.split(",")]
     except ValueError:
-        raise ValueError(f"--frames expects all, K, A,B,C or START:STOP[:STEP], got '{spec}'") from None
+        raise ValueError(
+            f"--frames expects all, K, A,B,C or START:STOP[:STEP], got '{spec}'"
+        ) from None
     for k in picked:
         if not -n_frames <= k < n_frames:
             raise ValueError(f"frame {k} out of range: the trajectory has {n_frames} frames")
     return [k % n_frames for k in picked]
 
 
-def write_meshes(path, out_dir, frames: str | None = None, method: str = "sph", fmt: str = "ply",
-                 force: bool = False, report=None) -> list[Path]:
+def write_meshes(
+    path,
+    out_dir,
+    frames: str | None = None,
+    method: str = "sph",
+    fmt: str = "ply",
+    force: bool = False,
+    report=None,
+) -> list[Path]:
     """`jpbf mesh`: a surface file per chosen frame of a trajectory, in `out_dir`."""
     from jpbf.io import Trajectory, TrajectoryError
 
@@ -168,7 +183,9 @@ def write_meshes(path, out_dir, frames: str | None = None, method: str = "sph", 
     written = []
     with Trajectory(path) as traj:
         if int(traj.attrs["dim"]) != 3:
-            raise TrajectoryError(f"'{path}' is a {traj.attrs['dim']}D trajectory; surfaces need 3D")
+            raise TrajectoryError(
+                f"'{path}' is a {traj.attrs['dim']}D trajectory; surfaces need 3D"
+            )
         spacing = float(traj.attrs["spacing"])
         h = float(traj.attrs["kernel_radius"])
         picked = parse_frames(frames, traj.n_frames)

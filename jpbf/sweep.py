@@ -36,9 +36,22 @@ from jpbf.scene import SceneError
 from jpbf.state import State
 
 MAX_REALLOCATIONS = 6
-COLUMNS = ("member", "group", "status", "failed_step", "particles", "steps", "simulated_seconds",
-           "wall_seconds_per_simulated_second", "cpu_seconds_per_simulated_second", "compile_seconds",
-           "density_error_mean", "density_error_max", "reference_distance", "front_error")
+COLUMNS = (
+    "member",
+    "group",
+    "status",
+    "failed_step",
+    "particles",
+    "steps",
+    "simulated_seconds",
+    "wall_seconds_per_simulated_second",
+    "cpu_seconds_per_simulated_second",
+    "compile_seconds",
+    "density_error_mean",
+    "density_error_max",
+    "reference_distance",
+    "front_error",
+)
 
 
 def parse_grid(items: list[str]) -> list[tuple[str, list]]:
@@ -87,7 +100,9 @@ class MemberResult:
     steps: int = 0
     simulated_seconds: float = 0.0
     wall_seconds_per_simulated_second: float = float("nan")
-    cpu_seconds_per_simulated_second: float = float("nan")  # process CPU time: robust to a busy machine
+    cpu_seconds_per_simulated_second: float = float(
+        "nan"
+    )  # process CPU time: robust to a busy machine
     compile_seconds: float = float("nan")
     density_error_mean: float = float("nan")
     density_error_max: float = float("nan")
@@ -108,28 +123,39 @@ def pad_state(state: State, n: int, config) -> State:
         return state
     if getattr(state, "schedule", None) is not None:
         # An event schedule holds per-particle group data that padding would have to extend.
-        raise SceneError("members of a scene with [[events]] must have equal particle counts to be "
-                         "swept together (padding scenes with events is not supported)")
+        raise SceneError(
+            "members of a scene with [[events]] must have equal particle counts to be "
+            "swept together (padding scenes with events is not supported)"
+        )
     lo, hi = np.asarray(config.domain_min, float), np.asarray(config.domain_max, float)
     step = config.kernel_radius * 1.01
-    axes = [lo[d] + step / 2 + step * np.arange(max(1, int((hi[d] - lo[d]) // step))) for d in range(config.dim)]
+    axes = [
+        lo[d] + step / 2 + step * np.arange(max(1, int((hi[d] - lo[d]) // step)))
+        for d in range(config.dim)
+    ]
     lattice = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, config.dim)
-    lattice = lattice[np.argsort(-lattice[:, -1] if config.dim == 3 else -lattice[:, 1], kind="stable")]
+    lattice = lattice[
+        np.argsort(-lattice[:, -1] if config.dim == 3 else -lattice[:, 1], kind="stable")
+    ]
     if len(lattice) < extra:
         raise SceneError(f"cannot pad {extra} entries into the domain (room for {len(lattice)})")
     dtype = state.position.dtype
     pos = jnp.concatenate([state.position, jnp.asarray(lattice[:extra], dtype)])
-    fields = {"position": pos,
-              "velocity": jnp.concatenate([state.velocity, jnp.zeros((extra, config.dim), dtype)]),
-              "mass": jnp.concatenate([state.mass, jnp.zeros(extra, dtype)]),
-              "static": jnp.concatenate([state.static, jnp.ones(extra, bool)])}
+    fields = {
+        "position": pos,
+        "velocity": jnp.concatenate([state.velocity, jnp.zeros((extra, config.dim), dtype)]),
+        "mass": jnp.concatenate([state.mass, jnp.zeros(extra, dtype)]),
+        "static": jnp.concatenate([state.static, jnp.ones(extra, bool)]),
+    }
     # Any further per-particle fields (added by later features) are padded with their first
     # static-like value: zeros.
     for f in dataclasses.fields(state):
         if f.name not in fields:
             value = getattr(state, f.name)
             if hasattr(value, "shape") and value.ndim >= 1 and value.shape[0] == state.n_particles:
-                fields[f.name] = jnp.concatenate([value, jnp.zeros((extra, *value.shape[1:]), value.dtype)])
+                fields[f.name] = jnp.concatenate(
+                    [value, jnp.zeros((extra, *value.shape[1:]), value.dtype)]
+                )
     return dataclasses.replace(state, **fields)
 
 
@@ -151,7 +177,9 @@ def _shard(tree, devices):
     return jax.tree_util.tree_map(lambda x: jax.device_put(x, spec(x)), tree)
 
 
-def run_group(config, params_list, states, steps: int, save_every: int, devices=None, progress=None):
+def run_group(
+    config, params_list, states, steps: int, save_every: int, devices=None, progress=None
+):
     """Run one group of members in a vmapped batch. Returns per-member dicts of results."""
     devices = list(devices or jax.devices())
     members_n = len(params_list)
@@ -200,11 +228,17 @@ def run_group(config, params_list, states, steps: int, save_every: int, devices=
             if not over.any() or attempt == MAX_REALLOCATIONS:
                 break
             # Repair: grow every list to what the overflowing members need, re-run the chunk.
-            grown = [sim.search.grow(_member(neighbors, i), _member(state, i).position,
-                                     failed=_member(new_nbrs, i)) for i in np.flatnonzero(over)]
+            grown = [
+                sim.search.grow(
+                    _member(neighbors, i), _member(state, i).position, failed=_member(new_nbrs, i)
+                )
+                for i in np.flatnonzero(over)
+            ]
             slots = max(nbr.capacity(g) for g in grown)
             cells = max(nbr.cell_capacity(g) for g in grown)
-            neighbors = _shard(sim.allocate_batch([_member(state, i) for i in range(size)], slots, cells), devices)
+            neighbors = _shard(
+                sim.allocate_batch([_member(state, i) for i in range(size)], slots, cells), devices
+            )
         bad = np.asarray(bad)
         newly_nan = alive & ~over & (bad >= 0)
         failed_step[newly_nan] = bad[newly_nan]
@@ -216,7 +250,9 @@ def run_group(config, params_list, states, steps: int, save_every: int, devices=
         keep = jnp.asarray(alive)
         choose = lambda new, old: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)  # noqa: E731
         state = jax.tree_util.tree_map(choose, new_state, state)
-        neighbors = jax.tree_util.tree_map(choose, new_nbrs, neighbors) if alive.any() else neighbors
+        neighbors = (
+            jax.tree_util.tree_map(choose, new_nbrs, neighbors) if alive.any() else neighbors
+        )
         mean, worst = np.asarray(mean), np.asarray(worst)
         err_sum += np.where(alive, mean, 0.0)
         err_max = np.maximum(err_max, np.where(alive, worst, 0.0))
@@ -224,21 +260,30 @@ def run_group(config, params_list, states, steps: int, save_every: int, devices=
         step += length
         x = np.asarray(state.position)[..., 0]
         for i in range(size):
-            fronts[i].append((step, float(np.max(np.where(fluid[i], x[i], -np.inf), initial=-np.inf))))
+            fronts[i].append(
+                (step, float(np.max(np.where(fluid[i], x[i], -np.inf), initial=-np.inf)))
+            )
         if progress is not None:
             progress(step, steps)
     results = []
     for i in range(members_n):
-        results.append(dict(
-            status=str(status[i]), failed_step=int(failed_step[i]), steps=steps,
-            compile_seconds=timing["compile"],
-            wall_seconds=timing["wall"] / members_n,  # the batch's time shared among its members
-            cpu_seconds=timing["cpu"] / members_n,
-            density_error_mean=err_sum[i] / max(frames, 1) if status[i] == "ok" else float("nan"),
-            density_error_max=err_max[i] if status[i] == "ok" else float("nan"),
-            final_state=jax.tree_util.tree_map(np.asarray, _member(state, i)),
-            front=np.asarray(fronts[i], float),
-        ))
+        results.append(
+            dict(
+                status=str(status[i]),
+                failed_step=int(failed_step[i]),
+                steps=steps,
+                compile_seconds=timing["compile"],
+                wall_seconds=timing["wall"]
+                / members_n,  # the batch's time shared among its members
+                cpu_seconds=timing["cpu"] / members_n,
+                density_error_mean=err_sum[i] / max(frames, 1)
+                if status[i] == "ok"
+                else float("nan"),
+                density_error_max=err_max[i] if status[i] == "ok" else float("nan"),
+                final_state=jax.tree_util.tree_map(np.asarray, _member(state, i)),
+                front=np.asarray(fronts[i], float),
+            )
+        )
     return results
 
 
@@ -250,8 +295,11 @@ def load_front_data(name: str = "martin_moyce_a1125.csv") -> np.ndarray:
     from importlib import resources
 
     text = resources.files("jpbf").joinpath("data", name).read_text()
-    rows = [line.split(",") for line in text.splitlines()
-            if line.strip() and not line.startswith("#") and not line.startswith("T")]
+    rows = [
+        line.split(",")
+        for line in text.splitlines()
+        if line.strip() and not line.startswith("#") and not line.startswith("T")
+    ]
     return np.asarray(rows, float)
 
 
@@ -268,8 +316,15 @@ def column_width(scene: scene_mod.Scene) -> float | None:
     return float(a)
 
 
-def front_error(front: np.ndarray, dt: float, a: float, g: float, x0: float, data: np.ndarray,
-                x_end: float = np.inf) -> float:
+def front_error(
+    front: np.ndarray,
+    dt: float,
+    a: float,
+    g: float,
+    x0: float,
+    data: np.ndarray,
+    x_end: float = np.inf,
+) -> float:
     """RMS of Z(simulated) − Z(experiment), Z = (x − x0)/a, over the experiment's points that
     lie in the simulated time range before the front reaches `x_end` (the far wall).
 
@@ -298,12 +353,23 @@ def occupancy_distance(a_state, b_state, config) -> float:
     from jpbf.losses import occupancy_grid
 
     lo, hi = np.asarray(config.domain_min, float), np.asarray(config.domain_max, float)
-    cells = tuple(max(1, int(round((hi[d] - lo[d]) / config.kernel_radius))) for d in range(config.dim))
+    cells = tuple(
+        max(1, int(round((hi[d] - lo[d]) / config.kernel_radius))) for d in range(config.dim)
+    )
 
     def field(state):
-        grid = np.asarray(occupancy_grid(jnp.asarray(state.position, jnp.float64 if jax.config.jax_enable_x64
-                                                     else jnp.float32),
-                                         jnp.asarray(state.static), lo, hi, cells, config.kernel_radius))
+        grid = np.asarray(
+            occupancy_grid(
+                jnp.asarray(
+                    state.position, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+                ),
+                jnp.asarray(state.static),
+                lo,
+                hi,
+                cells,
+                config.kernel_radius,
+            )
+        )
         return grid / max(grid.sum(), 1e-30)
 
     return float(np.abs(field(a_state) - field(b_state)).sum())
@@ -312,9 +378,15 @@ def occupancy_distance(a_state, b_state, config) -> float:
 # ----------------------------------------------------------------------------- the sweep
 
 
-def sweep(scene_source: str, grid: list[tuple[str, list]], overrides: dict | None = None,
-          precision: str = "float32", reference: dict | None = None, devices=None,
-          progress=None) -> list[MemberResult]:
+def sweep(
+    scene_source: str,
+    grid: list[tuple[str, list]],
+    overrides: dict | None = None,
+    precision: str = "float32",
+    reference: dict | None = None,
+    devices=None,
+    progress=None,
+) -> list[MemberResult]:
     """Run every member of `grid` over the scene. `reference` (scene overrides, e.g.
     {"solver.iterations": 40}) adds a converged run and the distance of each member's final
     fluid occupancy to it; the reference takes the member's physical grid keys, never its
@@ -338,20 +410,36 @@ def sweep(scene_source: str, grid: list[tuple[str, list]], overrides: dict | Non
         if any(p[3].state.n_particles != n for p in group):
             config = dataclasses.replace(config, has_static=True)  # the pads are static
         states = [pad_state(p[3].state, n, config) for p in group]
-        outs = run_group(config, [p[3].params for p in group], states, steps, save_every,
-                         devices, progress=None if progress is None else
-                         (lambda s, total, g=g: progress(g, len(groups), s, total)))
+        outs = run_group(
+            config,
+            [p[3].params for p in group],
+            states,
+            steps,
+            save_every,
+            devices,
+            progress=None
+            if progress is None
+            else (lambda s, total, g=g: progress(g, len(groups), s, total)),
+        )
         for (index, values, scene, built), out in zip(group, outs):
             dt = float(built.params.dt)
-            r = MemberResult(member=index, values=values, group=g, status=out["status"],
-                             failed_step=out["failed_step"], particles=built.state.n_particles,
-                             steps=steps, simulated_seconds=steps * dt,
-                             wall_seconds_per_simulated_second=out["wall_seconds"] / (steps * dt),
-                             cpu_seconds_per_simulated_second=out["cpu_seconds"] / (steps * dt),
-                             compile_seconds=out["compile_seconds"],
-                             density_error_mean=out["density_error_mean"],
-                             density_error_max=out["density_error_max"],
-                             final_state=out["final_state"], front=out["front"])
+            r = MemberResult(
+                member=index,
+                values=values,
+                group=g,
+                status=out["status"],
+                failed_step=out["failed_step"],
+                particles=built.state.n_particles,
+                steps=steps,
+                simulated_seconds=steps * dt,
+                wall_seconds_per_simulated_second=out["wall_seconds"] / (steps * dt),
+                cpu_seconds_per_simulated_second=out["cpu_seconds"] / (steps * dt),
+                compile_seconds=out["compile_seconds"],
+                density_error_mean=out["density_error_mean"],
+                density_error_max=out["density_error_max"],
+                final_state=out["final_state"],
+                front=out["front"],
+            )
             a = column_width(scene)
             if a is not None and r.status == "ok":
                 g_mag = float(np.linalg.norm(np.asarray(built.params.gravity)))
@@ -362,8 +450,9 @@ def sweep(scene_source: str, grid: list[tuple[str, list]], overrides: dict | Non
                 inherited = physical_keys(values, reference)
                 ref_key = (scene_source, tuple(sorted((k, str(v)) for k, v in inherited.items())))
                 if ref_key not in references:
-                    references[ref_key] = _reference_run(scene_source, {**overrides, **inherited},
-                                                         reference, precision)
+                    references[ref_key] = _reference_run(
+                        scene_source, {**overrides, **inherited}, reference, precision
+                    )
                 ref_state, ref_config, ref_time = references[ref_key]
                 if abs(ref_time - r.simulated_seconds) <= 0.5 * dt + 1e-12:
                     r.reference_distance = occupancy_distance(r.final_state, ref_state, ref_config)
@@ -408,7 +497,9 @@ def _plain(v):
     return " ".join(str(x) for x in v) if isinstance(v, (list, tuple)) else v
 
 
-def write_results(results: list[MemberResult], grid, out_dir, force: bool = False) -> tuple[Path, Path]:
+def write_results(
+    results: list[MemberResult], grid, out_dir, force: bool = False
+) -> tuple[Path, Path]:
     """`sweep.csv` and `sweep.h5` in `out_dir`, each written to a temporary file and renamed."""
     import h5py
 
@@ -434,10 +525,20 @@ def write_results(results: list[MemberResult], grid, out_dir, force: bool = Fals
         f.attrs["keys"] = keys
         for name in header:
             column = [row[name] for row in rows]
-            if all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in column):
-                f.create_dataset(name, data=np.asarray(column, float if any(isinstance(v, float) for v in column) else int))
+            if all(
+                isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+                for v in column
+            ):
+                f.create_dataset(
+                    name,
+                    data=np.asarray(
+                        column, float if any(isinstance(v, float) for v in column) else int
+                    ),
+                )
             else:
-                f.create_dataset(name, data=np.asarray([str(v) for v in column], dtype=h5py.string_dtype()))
+                f.create_dataset(
+                    name, data=np.asarray([str(v) for v in column], dtype=h5py.string_dtype())
+                )
         fronts = f.create_group("front")
         for r in results:
             if r.front is not None:

@@ -22,8 +22,10 @@ class ViewError(RuntimeError):
 
 def _polyscope():
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise ViewError("jpbf view needs a display (DISPLAY is not set); on a headless machine use "
-                        "`jpbf render --mp4`, or run it under xvfb-run")
+        raise ViewError(
+            "jpbf view needs a display (DISPLAY is not set); on a headless machine use "
+            "`jpbf render --mp4`, or run it under xvfb-run"
+        )
     try:
         import polyscope as ps
         import polyscope.imgui as psim
@@ -32,8 +34,13 @@ def _polyscope():
     return ps, psim
 
 
-def view(scene, frames: int | None = None, screenshot=None, steps_per_frame: int = 2,
-         unlock_at: int | None = None) -> int:
+def view(
+    scene,
+    frames: int | None = None,
+    screenshot=None,
+    steps_per_frame: int = 2,
+    unlock_at: int | None = None,
+) -> int:
     """Run `scene` in a window; `frames` stops after that many drawn frames (for tests),
     `screenshot` saves the last one as PNG, `unlock_at` presses `g` at that frame."""
     ps, psim = _polyscope()
@@ -48,7 +55,9 @@ def view(scene, frames: int | None = None, screenshot=None, steps_per_frame: int
     try:
         ps.init()
     except Exception as err:  # noqa: BLE001 - GL context failures come as RuntimeError
-        raise ViewError(f"cannot open a window: {str(err).splitlines()[0] if str(err) else err}") from None
+        raise ViewError(
+            f"cannot open a window: {str(err).splitlines()[0] if str(err) else err}"
+        ) from None
     ps.set_up_dir("y_up")
     ps.set_ground_plane_mode("none")
     sim = simulator_for(built.config)
@@ -59,8 +68,15 @@ def view(scene, frames: int | None = None, screenshot=None, steps_per_frame: int
     step = jax.jit(sim.step)
     g0 = np.asarray(params.gravity, float)
     magnitude = float(np.linalg.norm(g0)) or 9.81
-    ui = {"angle": 0.0, "paused": False, "frame": 0, "state": state, "neighbors": neighbors,
-          "params": params, "unlocked": False}
+    ui = {
+        "angle": 0.0,
+        "paused": False,
+        "frame": 0,
+        "state": state,
+        "neighbors": neighbors,
+        "params": params,
+        "unlocked": False,
+    }
 
     def clouds():
         x = np.asarray(ui["state"].position)
@@ -69,8 +85,9 @@ def view(scene, frames: int | None = None, screenshot=None, steps_per_frame: int
         speed = np.linalg.norm(np.asarray(ui["state"].velocity)[~static], axis=1)
         fluid.add_scalar_quantity("speed", speed, enabled=True, cmap="viridis")
         if static.any():
-            ps.register_point_cloud("static", x[static], radius=0.003, color=(0.6, 0.6, 0.6),
-                                    transparency=0.35)
+            ps.register_point_cloud(
+                "static", x[static], radius=0.003, color=(0.6, 0.6, 0.6), transparency=0.35
+            )
         elif ps.has_point_cloud("static"):
             ps.remove_point_cloud("static")
 
@@ -83,8 +100,14 @@ def view(scene, frames: int | None = None, screenshot=None, steps_per_frame: int
         if changed:
             a = math.radians(ui["angle"])
             g = magnitude * np.array([math.sin(a), -math.cos(a), 0.0])
-            ui["params"] = dataclasses.replace(ui["params"], gravity=jnp.asarray(g, params.gravity.dtype))
-        if psim.Button("unlock static (g)") or psim.IsKeyPressed(psim.ImGuiKey_G) or ui["frame"] == unlock_at:
+            ui["params"] = dataclasses.replace(
+                ui["params"], gravity=jnp.asarray(g, params.gravity.dtype)
+            )
+        if (
+            psim.Button("unlock static (g)")
+            or psim.IsKeyPressed(psim.ImGuiKey_G)
+            or ui["frame"] == unlock_at
+        ):
             unlock()
         if psim.IsKeyPressed(psim.ImGuiKey_Space):
             ui["paused"] = not ui["paused"]

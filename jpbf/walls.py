@@ -107,7 +107,9 @@ def _rows(position, config):
     if width >= 2 * config.kernel_radius - config.spacing:
         nearer = jnp.minimum(low, high)
         sign = jnp.where(low <= high, 1.0, -1.0).astype(position.dtype)
-        return nearer[..., None] + offsets, jnp.broadcast_to(sign[..., None], nearer.shape + offsets.shape)
+        return nearer[..., None] + offsets, jnp.broadcast_to(
+            sign[..., None], nearer.shape + offsets.shape
+        )
     z = jnp.concatenate([low[..., None] + offsets, high[..., None] + offsets], axis=-1)
     sign = jnp.concatenate([jnp.ones_like(offsets), -jnp.ones_like(offsets)])
     return z, jnp.broadcast_to(sign, z.shape)
@@ -130,14 +132,19 @@ def wall_fraction(position, config):
     for count in range(1, dim + 1):
         subsets = np.asarray(list(itertools.combinations(range(dim), count)))  # [M, count]
         q2 = jnp.asarray([q for q, _ in table.plane_terms[count - 1]], position.dtype)
-        weight = (1.0 if count % 2 else -1.0) * table.scale * jnp.asarray(
-            [m for _, m in table.plane_terms[count - 1]], position.dtype)
+        weight = (
+            (1.0 if count % 2 else -1.0)
+            * table.scale
+            * jnp.asarray([m for _, m in table.plane_terms[count - 1]], position.dtype)
+        )
         # One row per axis of the subset, each along its own array axis: [N, M, R, …, R].
         picked = []
         for c in range(count):
             shape = [n, len(subsets)] + [1] * count
             shape[2 + c] = rows
-            picked.append((z[:, subsets[:, c]].reshape(shape), sign[:, subsets[:, c]].reshape(shape)))
+            picked.append(
+                (z[:, subsets[:, c]].reshape(shape), sign[:, subsets[:, c]].reshape(shape))
+            )
         z2 = sum(zc * zc for zc, _ in picked)
         u = jnp.maximum(h2 - q2 - z2[..., None], 0.0)  # [N, M, R, …, R, Q]
         reduce = tuple(range(2, 2 + count + 1))

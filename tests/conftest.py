@@ -2,7 +2,6 @@
 float32 paths are exercised by making their arrays float32 explicitly (and by the CLI tests,
 which run in a fresh process with JAX's default precision)."""
 
-
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
@@ -60,7 +59,9 @@ def box_scene(dim=2, spacing=0.02, **sections):
         "output": {"save_every": 10},
     }
     for key, value in sections.items():
-        scene.setdefault(key, {}).update(value) if isinstance(value, dict) else scene.__setitem__(key, value)
+        scene.setdefault(key, {}).update(value) if isinstance(value, dict) else scene.__setitem__(
+            key, value
+        )
     return scene
 
 

@@ -87,7 +87,9 @@ def wall_ghost_fraction(x, lo, hi, spacing, h, dim):
             inside = inside[(inside > lo[a]) & (inside < hi[a])]
             beyond = np.concatenate([lo[a] - offsets, hi[a] + offsets])
             axes.append(np.concatenate([inside, beyond]))
-            outside.append(np.concatenate([np.zeros(len(inside), bool), np.ones(len(beyond), bool)]))
+            outside.append(
+                np.concatenate([np.zeros(len(inside), bool), np.ones(len(beyond), bool)])
+            )
         points = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, dim)
         ghost = np.stack(np.meshgrid(*outside, indexing="ij"), -1).reshape(-1, dim).any(-1)
         out[i] = np.sum(poly6(np.sum((points[ghost] - p) ** 2, -1), h, dim)) / kernel_sum

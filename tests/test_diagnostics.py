@@ -5,14 +5,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference
+from conftest import tank_scene
 
 import jpbf
 from jpbf import diagnostics, walls
 from jpbf.scene import lattice_box
 from jpbf.state import Config
-
-from conftest import tank_scene
-import reference
 
 SPACING = 0.02
 
@@ -20,8 +19,15 @@ SPACING = 0.02
 def _checks(x, static=None):
     """The frame checks of positions x in a 0.4 m box, with a brute-force density."""
     dim = x.shape[1]
-    config = Config(dim=dim, iterations=1, kernel_radius=2 * SPACING, spacing=SPACING,
-                    domain_min=(0.0,) * dim, domain_max=(0.4,) * dim, dtype="float64")
+    config = Config(
+        dim=dim,
+        iterations=1,
+        kernel_radius=2 * SPACING,
+        spacing=SPACING,
+        domain_min=(0.0,) * dim,
+        domain_max=(0.4,) * dim,
+        dtype="float64",
+    )
     static = np.zeros(len(x), bool) if static is None else static
     position = jnp.asarray(x)
     d2 = np.sum((x[:, None] - x[None]) ** 2, -1)
@@ -32,7 +38,9 @@ def _checks(x, static=None):
     rho = np.sum(reference.poly6(d2, 2 * SPACING, dim), 1) * 1000.0 / config.lattice.kernel_sum
     rho = rho + 1000.0 * np.asarray(walls.wall_fraction(position, config)[0])
     checks = jax.jit(diagnostics.frame_checks, static_argnums=5)
-    return checks(position, jnp.asarray(idx), jnp.asarray(rho), jnp.asarray(~static), 1000.0, config)
+    return checks(
+        position, jnp.asarray(idx), jnp.asarray(rho), jnp.asarray(~static), 1000.0, config
+    )
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -53,12 +61,22 @@ def test_compacted_and_inflated_fluid_is_seen_and_warned_about():
     assert float(stretched.expansion_mean) > 0.05
     lines = diagnostics.warnings({"number_density": [1.0, float(squeezed.number_density)]})
     assert len(lines) == 1 and "compacted" in lines[0]
-    lines = diagnostics.warnings({"number_density": [1.0, float(stretched.number_density)],
-                                  "expansion_mean": [0.0, float(stretched.expansion_mean)]})
+    lines = diagnostics.warnings(
+        {
+            "number_density": [1.0, float(stretched.number_density)],
+            "expansion_mean": [0.0, float(stretched.expansion_mean)],
+        }
+    )
     assert len(lines) == 1 and "under-dense" in lines[0]  # one line for both figures
-    assert len(diagnostics.warnings({"expansion_mean": [0.0, float(stretched.expansion_mean)]})) == 1
-    assert diagnostics.warnings({"number_density": [1.0, 1.01], "expansion_mean": [0, 0.01],
-                                 "leaks": [0, 0]}) == []
+    assert (
+        len(diagnostics.warnings({"expansion_mean": [0.0, float(stretched.expansion_mean)]})) == 1
+    )
+    assert (
+        diagnostics.warnings(
+            {"number_density": [1.0, 1.01], "expansion_mean": [0, 0.01], "leaks": [0, 0]}
+        )
+        == []
+    )
 
 
 def test_a_thin_film_has_no_bulk_and_no_false_warning():
@@ -79,8 +97,14 @@ def test_fluid_beside_a_one_layer_static_wall_is_bulk():
 
 
 def test_leak_map_counts_fluid_in_static_regions_and_sealed_pockets():
-    config = Config(dim=2, iterations=1, kernel_radius=2 * SPACING, spacing=SPACING,
-                    domain_min=(0.0, 0.0), domain_max=(0.4, 0.4))
+    config = Config(
+        dim=2,
+        iterations=1,
+        kernel_radius=2 * SPACING,
+        spacing=SPACING,
+        domain_min=(0.0, 0.0),
+        domain_max=(0.4, 0.4),
+    )
     floor = lattice_box([0.0, 0.1], [0.4, 0.16], SPACING)  # spans the box: seals y < 0.1 off
     water = lattice_box([0.0, 0.16], [0.4, 0.3], SPACING)
     x = np.concatenate([water, floor])
@@ -98,12 +122,16 @@ def test_leak_map_counts_fluid_in_static_regions_and_sealed_pockets():
 
 
 def test_run_warns_of_a_leak_in_one_line_and_not_of_an_unlocked_floor(tmp_path):
-    leaking = {"dim": 2, "duration": 0.3,
-               "domain": {"min": [0.0, 0.0], "max": [0.3, 0.5], "walls": "projection"},
-               "particles": {"spacing": 0.01},
-               "static": [{"min": [0.0, 0.1], "max": [0.3, 0.13], "name": "floor"}],
-               "fluid": [{"min": [0.0, 0.13], "max": [0.3, 0.43]}],
-               "solver": {"dt": 0.005, "iterations": 8}, "output": {"save_every": 10}}
+    leaking = {
+        "dim": 2,
+        "duration": 0.3,
+        "domain": {"min": [0.0, 0.0], "max": [0.3, 0.5], "walls": "projection"},
+        "particles": {"spacing": 0.01},
+        "static": [{"min": [0.0, 0.1], "max": [0.3, 0.13], "name": "floor"}],
+        "fluid": [{"min": [0.0, 0.13], "max": [0.3, 0.43]}],
+        "solver": {"dt": 0.005, "iterations": 8},
+        "output": {"save_every": 10},
+    }
     summary = jpbf.run(jpbf.validate(leaking), tmp_path / "leak.h5", progress=False)
     assert any("leaked" in line for line in summary.warnings)  # (it also ends compacted)
     assert all("\n" not in line for line in summary.warnings)

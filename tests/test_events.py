@@ -6,11 +6,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import box_scene, tank_scene
 
 import jpbf
 from jpbf import events as ev
-
-from conftest import box_scene, tank_scene
 
 
 def _tank_with_events(events, **extra):
@@ -58,11 +57,15 @@ def test_unlock_turns_a_static_group_into_fluid_within_one_compilation():
 
 def test_disable_holds_a_group_out_of_the_physics_and_enable_brings_it_back():
     raw = box_scene(2, spacing=0.02)
-    raw["fluid"] = [{"min": [0.0, 0.0], "max": [0.12, 0.12], "name": "a"},
-                    {"min": [0.3, 0.2], "max": [0.42, 0.32], "name": "b"}]
+    raw["fluid"] = [
+        {"min": [0.0, 0.0], "max": [0.12, 0.12], "name": "a"},
+        {"min": [0.3, 0.2], "max": [0.42, 0.32], "name": "b"},
+    ]
     raw["steps"] = 40
-    raw["events"] = [{"t": 0.0, "action": "disable", "group": "b"},
-                     {"t": 0.08, "action": "enable", "group": "b"}]
+    raw["events"] = [
+        {"t": 0.0, "action": "disable", "group": "b"},
+        {"t": 0.08, "action": "enable", "group": "b"},
+    ]
     scene = jpbf.validate(raw)
     built = jpbf.build(scene)
     b = built.groups["b"]
@@ -84,8 +87,12 @@ def test_events_name_real_groups():
     with pytest.raises(jpbf.SceneError, match="events\\[0\\].action must be one of"):
         _tank_with_events([{"t": 0.1, "action": "melt", "group": "floor"}])
     with pytest.raises(jpbf.SceneError, match="gravity_keys\\[1\\].t"):
-        jpbf.validate({**box_scene(2), "gravity_keys": [{"t": 0.2, "value": [0, -9.81]},
-                                                         {"t": 0.1, "value": [0, -9.81]}]})
+        jpbf.validate(
+            {
+                **box_scene(2),
+                "gravity_keys": [{"t": 0.2, "value": [0, -9.81]}, {"t": 0.1, "value": [0, -9.81]}],
+            }
+        )
 
 
 def test_gravity_turns_at_constant_rate_and_interpolates_magnitude():
@@ -99,16 +106,24 @@ def test_gravity_turns_at_constant_rate_and_interpolates_magnitude():
     np.testing.assert_allclose(g(1.5), [5.0, 0.0], atol=1e-12)  # towards zero: linear
     np.testing.assert_allclose(g(3.0), [0.0, 0.0], atol=1e-12)  # held after the last
     # Parallel keys of different magnitude: linear in magnitude.
-    np.testing.assert_allclose(ev.interpolate_gravity(jnp.asarray([0.0, 1.0]), jnp.asarray([[0.0, -5.0], [0.0, -15.0]]),
-                                                      jnp.asarray(0.25)), [0.0, -7.5], atol=1e-12)
+    np.testing.assert_allclose(
+        ev.interpolate_gravity(
+            jnp.asarray([0.0, 1.0]), jnp.asarray([[0.0, -5.0], [0.0, -15.0]]), jnp.asarray(0.25)
+        ),
+        [0.0, -7.5],
+        atol=1e-12,
+    )
 
 
 def _gravity_scene():
     raw = box_scene(2, spacing=0.04)
     raw["fluid"] = [{"min": [0.0, 0.0], "max": [0.16, 0.16]}]
     raw["steps"] = 12
-    raw["gravity_keys"] = [{"t": 0.0, "value": [0.0, -9.81]}, {"t": 0.03, "value": [3.0, -9.0]},
-                           {"t": 0.05, "value": [6.0, -6.0]}]
+    raw["gravity_keys"] = [
+        {"t": 0.0, "value": [0.0, -9.81]},
+        {"t": 0.03, "value": [3.0, -9.0]},
+        {"t": 0.05, "value": [6.0, -6.0]},
+    ]
     return jpbf.validate(raw)
 
 
@@ -152,7 +167,10 @@ def test_gradient_through_gravity_keyframes_matches_finite_differences():
 
 def test_host_side_flags_follow_the_events():
     groups = {"a": np.array([True, True, False]), "b": np.array([False, False, True])}
-    events = [{"t": 0.1, "action": "unlock", "group": "a"}, {"t": 0.2, "action": "disable", "group": "b"}]
+    events = [
+        {"t": 0.1, "action": "unlock", "group": "a"},
+        {"t": 0.2, "action": "disable", "group": "b"},
+    ]
     static = np.array([True, True, False])
     s, active = ev.static_at(static, groups, events, 0.05, 0.01)
     assert s.tolist() == [True, True, False] and active.all()

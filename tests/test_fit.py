@@ -1,16 +1,13 @@
 """Losses against brute-force references, and parameter identification from synthetic targets."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import box_scene
 
 import jpbf
 from jpbf import fit, losses
-
-from conftest import box_scene
 
 
 def test_occupancy_grid_conserves_mass_and_matches_a_direct_sum():
@@ -40,8 +37,12 @@ def test_surge_front_and_height_field_approach_the_hard_values():
     wide = losses.height_field(x, static, [0.0, 0.0], [1.0, 1.0], (2,), 0.3, sharpness=1e4)
     assert np.asarray(wide) == pytest.approx([0.3, 0.3], abs=2e-3)  # x = 0.5 now in both
     empty = losses.height_field(x, static, [0.0, 0.0], [1.0, 1.0], (4,), 0.05)
-    assert float(empty[2]) == 0.0 and np.all(np.isfinite(np.asarray(empty)))  # no particle near 0.625
-    grad = jax.grad(lambda p: jnp.sum(losses.height_field(p, static, [0.0, 0.0], [1.0, 1.0], (4,), 0.2)))(x)
+    assert float(empty[2]) == 0.0 and np.all(
+        np.isfinite(np.asarray(empty))
+    )  # no particle near 0.625
+    grad = jax.grad(
+        lambda p: jnp.sum(losses.height_field(p, static, [0.0, 0.0], [1.0, 1.0], (4,), 0.2))
+    )(x)
     assert np.all(np.isfinite(np.asarray(grad)))
 
 
@@ -66,9 +67,14 @@ def test_fit_recovers_xsph_viscosity_from_positions(synthetic):
         return losses.position_loss(final.position, target.position, built.state.static) * 1e6
 
     reports = []
-    result = fit.fit(loss, built.params.replace(viscosity=0.03), ["viscosity"],
-                     bounds={"viscosity": (1e-4, 1.0)}, max_iterations=30,
-                     report=lambda *a: reports.append(a))
+    result = fit.fit(
+        loss,
+        built.params.replace(viscosity=0.03),
+        ["viscosity"],
+        bounds={"viscosity": (1e-4, 1.0)},
+        max_iterations=30,
+        report=lambda *a: reports.append(a),
+    )
     assert result.values["viscosity"] == pytest.approx(0.08, rel=0.02)
     assert result.loss_history[-1] < 1e-3 * result.loss_history[0]
     assert len(reports) == len(result.loss_history) > 0
@@ -82,15 +88,22 @@ def test_fit_recovers_gravity_from_occupancy_without_correspondence(synthetic):
 
     def loss(params):
         final, _ = sim.rollout(params, built.state, neighbors, steps)
-        return losses.occupancy_loss(final.position, target.position, built.state.static,
-                                     lo, hi, (30, 20), 0.02) * 1e3
+        return (
+            losses.occupancy_loss(
+                final.position, target.position, built.state.static, lo, hi, (30, 20), 0.02
+            )
+            * 1e3
+        )
 
-    result = fit.fit(loss, built.params.replace(gravity=[0.0, -9.81]), ["gravity"], max_iterations=40)
+    result = fit.fit(
+        loss, built.params.replace(gravity=[0.0, -9.81]), ["gravity"], max_iterations=40
+    )
     np.testing.assert_allclose(result.values["gravity"], [0.5, -7.0], atol=0.15)
 
 
 def test_surge_front_loss_has_the_right_gradient_sign(synthetic):
     built, sim, neighbors, steps, target = synthetic
+
     # A front further ahead than the target's: stronger +x gravity must increase the loss.
     def loss(gx):
         p = built.params.replace(gravity=jnp.stack([gx, built.params.gravity[1]]))
@@ -114,10 +127,27 @@ def test_jpbf_fit_recovers_viscosity_from_a_trajectory_file(tmp_path, capsys, mo
     scene_file = tmp_path / "scene.toml"
     scene_file.write_text(sc.dump_toml(raw))
     target = tmp_path / "target.h5"
-    assert cli.main(["run", str(scene_file), "--out", str(target), "--precision", "float64", "--quiet"]) == 0
+    assert (
+        cli.main(
+            ["run", str(scene_file), "--out", str(target), "--precision", "float64", "--quiet"]
+        )
+        == 0
+    )
     out = tmp_path / "fit.json"
-    code = cli.main(["fit", str(target), "--scene", str(scene_file), "--params", "physics.viscosity",
-                     "--set", "physics.viscosity=0.03", "--out", str(out)])
+    code = cli.main(
+        [
+            "fit",
+            str(target),
+            "--scene",
+            str(scene_file),
+            "--params",
+            "physics.viscosity",
+            "--set",
+            "physics.viscosity=0.03",
+            "--out",
+            str(out),
+        ]
+    )
     printed = capsys.readouterr().out
     assert code == 0, printed
     assert "iteration 1: loss" in printed
@@ -128,8 +158,23 @@ def test_jpbf_fit_recovers_viscosity_from_a_trajectory_file(tmp_path, capsys, mo
     assert document["windows"] == 1 and document["reallocations"] == 0
 
     # Multiple shooting: three one-frame windows, each restarted from the stored frame.
-    code = cli.main(["fit", str(target), "--scene", str(scene_file), "--params", "physics.viscosity",
-                     "--set", "physics.viscosity=0.03", "--window", "1", "--out", str(out), "--force"])
+    code = cli.main(
+        [
+            "fit",
+            str(target),
+            "--scene",
+            str(scene_file),
+            "--params",
+            "physics.viscosity",
+            "--set",
+            "physics.viscosity=0.03",
+            "--window",
+            "1",
+            "--out",
+            str(out),
+            "--force",
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     windowed = json.loads(out.read_text())
     assert windowed["windows"] == 3 and windowed["window"] == 1
@@ -153,11 +198,37 @@ def test_jpbf_fit_recovers_viscosity_from_a_trajectory_file(tmp_path, capsys, mo
     assert info["reallocations"] == 1 and len(sizes) == 2 and not info["neighbors_overflowed"]
     assert result.values["viscosity"] == pytest.approx(0.08, rel=0.02)
     # Bad input: a key that cannot be fitted, and a starting value of 0 in log space.
-    assert cli.main(["fit", str(target), "--scene", str(scene_file), "--params", "physics.viscosty",
-                     "--out", str(tmp_path / "x.json")]) == 2
+    assert (
+        cli.main(
+            [
+                "fit",
+                str(target),
+                "--scene",
+                str(scene_file),
+                "--params",
+                "physics.viscosty",
+                "--out",
+                str(tmp_path / "x.json"),
+            ]
+        )
+        == 2
+    )
     assert "did you mean 'physics.viscosity'" in capsys.readouterr().err
-    assert cli.main(["fit", str(target), "--scene", str(scene_file), "--params", "physics.vorticity",
-                     "--out", str(tmp_path / "x.json")]) == 2
+    assert (
+        cli.main(
+            [
+                "fit",
+                str(target),
+                "--scene",
+                str(scene_file),
+                "--params",
+                "physics.vorticity",
+                "--out",
+                str(tmp_path / "x.json"),
+            ]
+        )
+        == 2
+    )
     assert "positive starting value" in capsys.readouterr().err
 
 
@@ -197,8 +268,13 @@ def test_checked_gradient_flags_overflow_and_non_finite_values(synthetic):
 
     # `fit` refuses to hand a flagged evaluation to the optimiser.
     with pytest.raises(fit.GradientError) as info:
-        fit.fit(lambda p: loss(p, truncated), built.params.replace(viscosity=0.03), ["viscosity"],
-                max_iterations=2, has_aux=True)
+        fit.fit(
+            lambda p: loss(p, truncated),
+            built.params.replace(viscosity=0.03),
+            ["viscosity"],
+            max_iterations=2,
+            has_aux=True,
+        )
     assert info.value.reason == "overflowed" and info.value.evaluations == 1
 
 
@@ -212,14 +288,23 @@ def test_shooting_windows_equal_separate_rollouts(synthetic):
     for _ in range(2 * window):
         s, _ = run(params, s)
         states.append(s)
-    observed = jnp.stack([st.position for st in states[1:]]).reshape(2, window, *built.state.position.shape)
+    observed = jnp.stack([st.position for st in states[1:]]).reshape(
+        2, window, *built.state.position.shape
+    )
     observed = observed + 1e-3  # a non-zero loss
     starts = [states[0], states[window]]
     batched = jpbf.rollout.stack(starts)
     lists = fit.allocate_windows(sim, params, starts, window * every)
     frame_loss = lambda x, y: losses.position_loss(x, y, built.state.static)  # noqa: E731
-    value, final = jax.jit(fit.shooting_loss(sim, frame_loss, batched, lists, observed, every))(params)
+    value, final = jax.jit(fit.shooting_loss(sim, frame_loss, batched, lists, observed, every))(
+        params
+    )
     assert not bool(jnp.any(jpbf.neighbors.overflowed(final)))
-    expected = np.mean([float(frame_loss(states[1 + w * window + f].position, observed[w, f]))
-                        for w in range(2) for f in range(window)])
+    expected = np.mean(
+        [
+            float(frame_loss(states[1 + w * window + f].position, observed[w, f]))
+            for w in range(2)
+            for f in range(window)
+        ]
+    )
     assert float(value) == pytest.approx(expected, rel=1e-9)

@@ -27,7 +27,9 @@ def _fill(mesh, role="fluid", thickness=2 * SPACING):
 def test_winding_number_of_closed_and_open_meshes():
     sphere, holed = _holed_sphere()
     points = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [0.0, 0.05, 0.0]])
-    np.testing.assert_allclose(geo.winding_number(sphere.vertices[sphere.faces], points), [1, 0, 1], atol=1e-5)
+    np.testing.assert_allclose(
+        geo.winding_number(sphere.vertices[sphere.faces], points), [1, 0, 1], atol=1e-5
+    )
     w = geo.winding_number(holed.vertices[holed.faces], points)
     assert w[0] > 0.8 and abs(w[1]) < 0.05 and w[2] > 0.9  # the hole lowers, not flips, w
 
@@ -55,14 +57,24 @@ def test_fast_inside_test_agrees_with_the_exact_winding_number():
     # The low-poly rabbit (objects overlapping, winding numbers of 2 inside overlaps) with its
     # feet cut off, so it has holes. Reference: the exact winding number at every lattice
     # point (no band, no regions).
-    objects = [m for _, m in geo.load_meshes(geo.resolve_path("rabbit.obj", None), geo.transform_matrix(0.06))]
-    objects = [trimesh.Trimesh(m.vertices, m.faces[m.triangles_center[:, 1] > 0.036], process=False) for m in objects]
+    objects = [
+        m
+        for _, m in geo.load_meshes(
+            geo.resolve_path("rabbit.obj", None), geo.transform_matrix(0.06)
+        )
+    ]
+    objects = [
+        trimesh.Trimesh(m.vertices, m.faces[m.triangles_center[:, 1] > 0.036], process=False)
+        for m in objects
+    ]
     objects = [m for m in objects if len(m.faces)]
     rabbit = geo.merged([("", m) for m in objects])
     assert not rabbit.is_watertight
     spacing = SPACING
     filled = geo.mesh_particles(objects, "fluid", spacing, np.zeros(3), 2 * spacing)
-    grid = geo.LatticeGrid.covering(rabbit.bounds[0] - 0.03, rabbit.bounds[1] + 0.03, np.zeros(3), spacing)
+    grid = geo.LatticeGrid.covering(
+        rabbit.bounds[0] - 0.03, rabbit.bounds[1] + 0.03, np.zeros(3), spacing
+    )
     points = grid.points()
     exact = points[geo.winding_number(rabbit.vertices[rabbit.faces], points) > 0.5]
     assert len(exact) > 1000
@@ -88,8 +100,9 @@ def test_sampled_shell_has_no_gap_wider_than_the_spacing(role, holed):
     # The container closes the hole: the whole sphere is covered. The obstacle's skin lies
     # inside the surface, which across the hole is the flatter w = 1/2 sheet: its own
     # triangles are covered.
-    surface, _ = trimesh.sample.sample_surface_even(full if role == "container" else mesh if holed else full,
-                                                    20000, seed=1)
+    surface, _ = trimesh.sample.sample_surface_even(
+        full if role == "container" else mesh if holed else full, 20000, seed=1
+    )
     gap, _ = cKDTree(shell).query(surface)
     # Container (outside the surface): within one spacing; obstacle skin (inside): 1.1 spacings.
     assert gap.max() <= (1.0 if role == "container" else 1.1) * SPACING
@@ -101,7 +114,9 @@ def test_sampled_shell_has_no_gap_wider_than_the_spacing(role, holed):
 
 
 def test_an_open_sheet_has_no_inside(tmp_path):
-    sheet = trimesh.Trimesh([[0, 0, 0], [0.2, 0, 0], [0.2, 0, 0.2], [0, 0, 0.2]], [[0, 1, 2], [0, 2, 3]])
+    sheet = trimesh.Trimesh(
+        [[0, 0, 0], [0.2, 0, 0], [0.2, 0, 0.2], [0, 0, 0.2]], [[0, 1, 2], [0, 2, 3]]
+    )
     path = tmp_path / "sheet.stl"
     sheet.export(path)
     raw = _scene(str(path), "fluid", translation=[0.1, 0.1, 0.1])
@@ -112,7 +127,8 @@ def test_an_open_sheet_has_no_inside(tmp_path):
 
 def _scene(file, role, **mesh):
     return {
-        "dim": 3, "steps": 10,
+        "dim": 3,
+        "steps": 10,
         "domain": {"min": [0.0, 0.0, 0.0], "max": [0.4, 0.4, 0.4]},
         "particles": {"spacing": SPACING},
         "mesh": [{"file": file, "role": role, **mesh}],
@@ -127,13 +143,22 @@ def test_transform_scales_then_rotates_then_translates():
 
 
 def test_an_obj_with_several_objects_gives_one_group_each_or_one_merged():
-    raw = _scene("rabbit.obj", "obstacle", name="rabbit", scale=0.06, translation=[0.2, 0.05, 0.2], split=True)
+    raw = _scene(
+        "rabbit.obj",
+        "obstacle",
+        name="rabbit",
+        scale=0.06,
+        translation=[0.2, 0.05, 0.2],
+        split=True,
+    )
     built = jpbf.build(jpbf.validate(raw))
     names = sorted(built.groups)
     assert len(names) == 9 and all(n.startswith("rabbit.") for n in names)
     merged = jpbf.build(jpbf.validate({**raw, "mesh": [{**raw["mesh"][0], "split": False}]}))
     assert list(merged.groups) == ["rabbit"]
-    only = jpbf.build(jpbf.validate({**raw, "mesh": [{**raw["mesh"][0], "split": False, "object": "sphere1"}]}))
+    only = jpbf.build(
+        jpbf.validate({**raw, "mesh": [{**raw["mesh"][0], "split": False, "object": "sphere1"}]})
+    )
     assert 0 < only.state.n_particles < merged.state.n_particles
     with pytest.raises(jpbf.SceneError, match="no object 'nose'"):
         jpbf.build(jpbf.validate({**raw, "mesh": [{**raw["mesh"][0], "object": "nose"}]}))
@@ -142,9 +167,10 @@ def test_an_obj_with_several_objects_gives_one_group_each_or_one_merged():
 def test_mesh_file_relative_to_the_scene_file_and_bad_keys(tmp_path):
     trimesh.creation.icosphere(3, radius=0.08).export(tmp_path / "ball.stl")
     (tmp_path / "s.toml").write_text(
-        'dim = 3\nsteps = 5\n[domain]\nmin = [0.0, 0.0, 0.0]\nmax = [0.3, 0.3, 0.3]\n'
+        "dim = 3\nsteps = 5\n[domain]\nmin = [0.0, 0.0, 0.0]\nmax = [0.3, 0.3, 0.3]\n"
         '[particles]\nspacing = 0.01\n[[mesh]]\nfile = "ball.stl"\nrole = "fluid"\n'
-        'translation = [0.15, 0.15, 0.15]\n')
+        "translation = [0.15, 0.15, 0.15]\n"
+    )
     built = jpbf.build(jpbf.load(str(tmp_path / "s.toml")))
     ball = trimesh.creation.icosphere(3, radius=0.08)
     assert abs(built.state.n_particles * SPACING**3 / ball.volume - 1) < 0.03
@@ -157,7 +183,9 @@ def test_mesh_file_relative_to_the_scene_file_and_bad_keys(tmp_path):
 def test_fluid_in_a_container_never_overlaps_static_particles():
     raw = _scene("bunny.ply", "container", name="bunny", scale=1.5, translation=[0.2, 0.0, 0.2])
     raw["mesh"].append({**raw["mesh"][0], "role": "fluid", "name": "water"})
-    raw["fluid"] = [{"min": [0.1, 0.05, 0.1], "max": [0.3, 0.12, 0.3], "name": "box"}]  # overlaps the shell
+    raw["fluid"] = [
+        {"min": [0.1, 0.05, 0.1], "max": [0.3, 0.12, 0.3], "name": "box"}
+    ]  # overlaps the shell
     built = jpbf.build(jpbf.validate(raw))
     x, static = np.asarray(built.state.position), np.asarray(built.state.static)
     gap, _ = cKDTree(x[static]).query(x[~static])
@@ -172,17 +200,21 @@ def test_no_fluid_leaves_a_closed_container_after_settling():  # about 15 s
     spacing outside). Measured: up to 0.16 spacings out, pressed into that layer."""
     _, holed = _holed_sphere(radius=0.06)
     holed.apply_translation([0.1, 0.1, 0.1])
-    import tempfile, os
+    import os
+    import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "holed.stl")
         holed.export(path)
         raw = {
-            "dim": 3, "duration": 0.4,
+            "dim": 3,
+            "duration": 0.4,
             "domain": {"min": [0.0, 0.0, 0.0], "max": [0.2, 0.2, 0.2]},
             "particles": {"spacing": SPACING},
-            "mesh": [{"file": path, "role": "container", "name": "shell"},
-                     {"file": path, "role": "fluid", "name": "water", "clip_max": [0.2, 0.12, 0.2]}],
+            "mesh": [
+                {"file": path, "role": "container", "name": "shell"},
+                {"file": path, "role": "fluid", "name": "water", "clip_max": [0.2, 0.12, 0.2]},
+            ],
             "solver": {"dt": 0.004},
         }
         scene = jpbf.validate(raw)

@@ -7,11 +7,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import tank_scene
 
 import jpbf
 from jpbf import neighbors as nbr
-
-from conftest import tank_scene
 
 STEPS = 10
 
@@ -35,20 +34,32 @@ def problem(request):
         start = dataclasses.replace(state, velocity=velocity)
         final, nbrs = sim.rollout(params, start, neighbors, STEPS, checkpoint=checkpoint)
         w = jnp.asarray(fluid, final.position.dtype)
-        value = jnp.sum(w * final.position[:, 1] ** 2) + 0.01 * jnp.sum(w[:, None] * final.velocity ** 2)
+        value = jnp.sum(w * final.position[:, 1] ** 2) + 0.01 * jnp.sum(
+            w[:, None] * final.velocity**2
+        )
         return value, nbrs
 
     return built, state, loss
 
 
-PARAMS = ["relaxation", "scorr_k", "scorr_n", "scorr_dq", "vorticity", "viscosity", "rest_density", "dt"]
+PARAMS = [
+    "relaxation",
+    "scorr_k",
+    "scorr_n",
+    "scorr_dq",
+    "vorticity",
+    "viscosity",
+    "rest_density",
+    "dt",
+]
 
 
 @pytest.fixture(scope="module")
 def reverse(problem):
     built, state, loss = problem
     (value, nbrs), grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(
-        built.params, state.velocity)
+        built.params, state.velocity
+    )
     assert not bool(nbr.overflowed(nbrs))
     return grads
 
@@ -81,7 +92,9 @@ def test_gradients_match_at_nearby_parameter_values(problem):
             base = float(getattr(moved, name))
             h = 1e-6 * max(abs(base), 1e-3)
             fd = float(_central(lambda v: f(moved.replace(**{name: v})), base, h))
-            assert float(getattr(grads, name)) == pytest.approx(fd, rel=5e-4, abs=1e-9 * max(1.0, abs(fd))), (scale, name)
+            assert float(getattr(grads, name)) == pytest.approx(
+                fd, rel=5e-4, abs=1e-9 * max(1.0, abs(fd))
+            ), (scale, name)
 
 
 def test_gravity_and_initial_velocity_gradients_match_central_differences(problem, reverse):
@@ -90,7 +103,9 @@ def test_gravity_and_initial_velocity_gradients_match_central_differences(proble
     g = built.params.gravity
     for axis in range(2):
         e = jnp.zeros(2).at[axis].set(1.0)
-        fd = _central(lambda t: f(built.params.replace(gravity=g + t * e), state.velocity), 0.0, 1e-5)
+        fd = _central(
+            lambda t: f(built.params.replace(gravity=g + t * e), state.velocity), 0.0, 1e-5
+        )
         assert float(reverse[0].gravity[axis]) == pytest.approx(float(fd), rel=2e-4, abs=1e-10)
     direction = jnp.asarray(np.random.default_rng(1).normal(size=state.velocity.shape))
     direction = jnp.where(state.static[:, None], 0.0, direction)
@@ -133,6 +148,8 @@ def test_differentiating_a_compiled_out_term_warns():
         return float(grad), [str(w.message) for w in caught]
 
     grad, said = warnings_of("vorticity")
-    assert grad == 0.0 and len(said) == 1 and "Params.vorticity" in said[0] and "compiled" in said[0]
+    assert (
+        grad == 0.0 and len(said) == 1 and "Params.vorticity" in said[0] and "compiled" in said[0]
+    )
     grad, said = warnings_of("viscosity")
     assert grad != 0.0 and not said

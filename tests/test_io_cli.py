@@ -8,11 +8,10 @@ import h5py
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import box_scene
 
 import jpbf
 from jpbf import cli, walls
-
-from conftest import box_scene
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +43,11 @@ def test_trajectory_layout(complete_run, small_scene):
         count = 1 + 60 // 10
         assert list(frames["step"][:]) == list(range(0, 61, 10))
         np.testing.assert_allclose(frames["time"][:], frames["step"][:] * small_scene.dt)
-        assert frames["position"].shape == (count, n, 2) and frames["velocity"].shape == (count, n, 2)
+        assert frames["position"].shape == (count, n, 2) and frames["velocity"].shape == (
+            count,
+            n,
+            2,
+        )
         assert frames["density"].shape == (count, n)
         assert frames["density_error_mean"].shape == (count,) == frames["density_error_max"].shape
         assert summary.frames_written == count
@@ -109,7 +112,9 @@ def _interrupt_at_append(monkeypatch, n):
     return lambda: monkeypatch.setattr(jpbf.TrajectoryWriter, "append", append)
 
 
-def test_interrupted_run_resumes_to_the_uninterrupted_result(complete_run, small_scene, tmp_path, monkeypatch):
+def test_interrupted_run_resumes_to_the_uninterrupted_result(
+    complete_run, small_scene, tmp_path, monkeypatch
+):
     full, _ = complete_run
     out = tmp_path / "part.h5"
     restore = _interrupt_at_append(monkeypatch, 4)
@@ -140,8 +145,13 @@ def test_resume_refuses_another_scene(small_scene, tmp_path, monkeypatch):
 
 
 def _cli(*args, **kwargs):
-    return subprocess.Popen([sys.executable, "-m", "jpbf.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kwargs)
+    return subprocess.Popen(
+        [sys.executable, "-m", "jpbf.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kwargs,
+    )
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
@@ -165,12 +175,17 @@ def test_killed_cli_run_leaves_a_readable_file_that_resumes(tmp_path, sig):
     else:
         assert proc.returncode == 130, seen + err
         assert "interrupted" in err
-    info = subprocess.run([sys.executable, "-m", "jpbf.cli", "info", str(out)], capture_output=True, text=True)
+    info = subprocess.run(
+        [sys.executable, "-m", "jpbf.cli", "info", str(out)], capture_output=True, text=True
+    )
     assert info.returncode == 0 and "complete    False" in info.stdout
     partial = jpbf.read(out)
     assert 50 <= partial["step"][-1] < 250
-    done = subprocess.run([sys.executable, "-m", "jpbf.cli", *args[:-2], "--resume", str(out)],
-                          capture_output=True, text=True)
+    done = subprocess.run(
+        [sys.executable, "-m", "jpbf.cli", *args[:-2], "--resume", str(out)],
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode == 0, done.stderr
     final = jpbf.read(out)
     assert final["attrs"]["complete"] and final["step"][-1] == 250
@@ -199,7 +214,9 @@ def test_half_written_frame_is_not_counted_and_resume_trims_it(complete_run, tmp
 def test_cli_output_that_cannot_be_written_is_one_error_line(tmp_path, capsys):
     target = tmp_path / "a_directory.h5"
     target.mkdir()
-    code = cli.main(["run", "dam_break_2d", "--steps", "1", "--out", str(target), "--force", "--quiet"])
+    code = cli.main(
+        ["run", "dam_break_2d", "--steps", "1", "--out", str(target), "--force", "--quiet"]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and err[0].startswith("error:")
 
@@ -258,8 +275,21 @@ BAD_INPUT = [  # (argv with {d} for the folder of bad files and {good} a good tr
     (["run", "dam_break_2d", "--steps", "-3"], "must be positive"),
     (["run", "dam_break_2d", "--steps", "many"], "invalid int"),
     (["run", "dam_break_2d", "--set", "particles.spacing=1e-7"], "would seed"),
-    (["run", "dam_break_2d", "--set", "domain.min=[1e4,1e4]", "--set", "domain.max=[10001.0,10001.0]",
-      "--set", "fluid.0.min=[1e4,1e4]", "--set", "fluid.0.max=[10000.25,10000.5]"], "float64"),
+    (
+        [
+            "run",
+            "dam_break_2d",
+            "--set",
+            "domain.min=[1e4,1e4]",
+            "--set",
+            "domain.max=[10001.0,10001.0]",
+            "--set",
+            "fluid.0.min=[1e4,1e4]",
+            "--set",
+            "fluid.0.max=[10000.25,10000.5]",
+        ],
+        "float64",
+    ),
     (["run", "dam_break_2d", "--out", "{d}/dir.h5"], "is a directory"),
     (["run", "dam_break_2d", "--out", "{d}/afile/x.h5"], "cannot make the directory"),
     (["run", "dam_break_2d", "--resume", "{d}/missing.h5"], "not found"),
@@ -285,18 +315,67 @@ BAD_INPUT = [  # (argv with {d} for the folder of bad files and {good} a good tr
     (["render", "{good}", "--surface", "--png", "{d}/r.png"], "this trajectory is 2D"),
     (["render", "{good}", "--camera", "10", "--png", "{d}/r.png"], "--camera expects ELEV,AZIM"),
     (["scenes", "show", "no_such_scene"], "no built-in scene"),
-    (["fit", "{d}/missing.h5", "--scene", "dam_break_2d", "--params", "physics.viscosity",
-      "--out", "{d}/f.json"], "not found"),
-    (["fit", "{good}", "--scene", "dam_break_2d", "--params", "physics.viscosity",
-      "--out", "{d}/afile/f.json"], "cannot make the directory"),  # refused before fitting
-    (["fit", "{good}", "--scene", "dam_break_2d", "--params", "physics.viscosity",
-      "--out", "{d}/dir.h5", "--force"], "is a directory"),
-    (["fit", "{d}/foreign.h5", "--scene", "dam_break_2d", "--params", "physics.viscosity",
-      "--out", "{d}/f.json"], "not a jpbf trajectory"),
+    (
+        [
+            "fit",
+            "{d}/missing.h5",
+            "--scene",
+            "dam_break_2d",
+            "--params",
+            "physics.viscosity",
+            "--out",
+            "{d}/f.json",
+        ],
+        "not found",
+    ),
+    (
+        [
+            "fit",
+            "{good}",
+            "--scene",
+            "dam_break_2d",
+            "--params",
+            "physics.viscosity",
+            "--out",
+            "{d}/afile/f.json",
+        ],
+        "cannot make the directory",
+    ),  # refused before fitting
+    (
+        [
+            "fit",
+            "{good}",
+            "--scene",
+            "dam_break_2d",
+            "--params",
+            "physics.viscosity",
+            "--out",
+            "{d}/dir.h5",
+            "--force",
+        ],
+        "is a directory",
+    ),
+    (
+        [
+            "fit",
+            "{d}/foreign.h5",
+            "--scene",
+            "dam_break_2d",
+            "--params",
+            "physics.viscosity",
+            "--out",
+            "{d}/f.json",
+        ],
+        "not a jpbf trajectory",
+    ),
 ]
 
 
-@pytest.mark.parametrize("argv, expected", BAD_INPUT, ids=[" ".join(a[:2]) + f" [{i}]" for i, (a, _) in enumerate(BAD_INPUT)])
+@pytest.mark.parametrize(
+    "argv, expected",
+    BAD_INPUT,
+    ids=[" ".join(a[:2]) + f" [{i}]" for i, (a, _) in enumerate(BAD_INPUT)],
+)
 def test_bad_input_is_one_error_line_and_exit_2(bad_files, complete_run, capsys, argv, expected):
     argv = [a.format(d=bad_files, good=complete_run[0]) for a in argv]
     before = sorted(p.name for p in bad_files.iterdir())
@@ -314,6 +393,8 @@ def test_output_directory_without_permission_is_one_error_line(tmp_path, capsys)
     locked = tmp_path / "locked"
     locked.mkdir()
     locked.chmod(0o500)
-    code = cli.main(["run", "dam_break_2d", "--steps", "1", "--out", str(locked / "x.h5"), "--quiet"])
+    code = cli.main(
+        ["run", "dam_break_2d", "--steps", "1", "--out", str(locked / "x.h5"), "--quiet"]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "permission denied" in err[0]

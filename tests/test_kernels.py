@@ -55,7 +55,9 @@ def test_spiky_gradient_equals_autodiff(dim):
         r = np.linalg.norm(x)
         auto = jax.grad(lambda p: kernels.spiky(jnp.linalg.norm(p), H, dim))(jnp.asarray(x))
         analytic = kernels.spiky_gradient_scale(r, H, dim) * x
-        np.testing.assert_allclose(analytic, auto, rtol=1e-10, atol=1e-12 * float(np.max(np.abs(auto))))
+        np.testing.assert_allclose(
+            analytic, auto, rtol=1e-10, atol=1e-12 * float(np.max(np.abs(auto)))
+        )
 
 
 @pytest.mark.parametrize("dim", [2, 3])

@@ -7,14 +7,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import box_scene
+from test_neighbors import H, _as_sets, _points
 
 import jpbf
 from jpbf import native
 from jpbf import neighbors as nbr
 from jpbf.state import Config
-
-from conftest import box_scene
-from test_neighbors import H, _as_sets, _points
 
 if not native.available():
     print(f"native neighbour search unavailable: {native.unavailable_reason()}")
@@ -22,9 +21,16 @@ pytestmark = pytest.mark.skipif(not native.available(), reason=str(native.unavai
 
 
 def _config(dim, backend="native", dtype="float64"):
-    return Config(dim=dim, iterations=1, kernel_radius=H, spacing=H / 2,
-                  domain_min=(-0.2,) * dim, domain_max=(0.3,) * dim, dtype=dtype,
-                  neighbor_backend=backend)
+    return Config(
+        dim=dim,
+        iterations=1,
+        kernel_radius=H,
+        spacing=H / 2,
+        domain_min=(-0.2,) * dim,
+        domain_max=(0.3,) * dim,
+        dtype=dtype,
+        neighbor_backend=backend,
+    )
 
 
 def _hard_points(dim, n, seed, dtype):
@@ -32,9 +38,12 @@ def _hard_points(dim, n, seed, dtype):
     x = _points(dim, n, seed)
     rng = np.random.default_rng(seed)
     # On the borders of the native search's cells (about h/2) and of cells of h.
-    border = np.concatenate([rng.integers(0, counts + 1, (20, dim)) * size - 0.2
-                             for counts, size in (nbr._native_cell_grid(_config(dim)),
-                                                  nbr._cell_grid(_config(dim)))])
+    border = np.concatenate(
+        [
+            rng.integers(0, counts + 1, (20, dim)) * size - 0.2
+            for counts, size in (nbr._native_cell_grid(_config(dim)), nbr._cell_grid(_config(dim)))
+        ]
+    )
     outside = rng.uniform(-0.3, 0.4, (20, dim))
     return np.concatenate([x, border, outside]).astype(dtype)
 
@@ -74,8 +83,12 @@ def test_native_equals_brute_force_on_finer_cells(per_radius, monkeypatch):
 
 def test_native_grid_and_jax_md_agree_in_float32():
     x = jnp.asarray(_hard_points(3, 400, seed=7, dtype="float32"))
-    sets = [_as_sets(nbr.neighbor_indices(nbr.make_search(_config(3, b, "float32")).allocate(x)), len(x))
-            for b in ("native", "grid", "jax_md")]
+    sets = [
+        _as_sets(
+            nbr.neighbor_indices(nbr.make_search(_config(3, b, "float32")).allocate(x)), len(x)
+        )
+        for b in ("native", "grid", "jax_md")
+    ]
     assert sets[0] == sets[1] == sets[2]
 
 
@@ -95,9 +108,15 @@ def test_overflow_is_flagged_sticky_and_grow_sizes_from_the_failure():
 
 @pytest.fixture(scope="module")
 def drop2d():
-    scene = jpbf.validate(box_scene(2, solver={"neighbor_backend": "native"}) | {
-        "fluid": [{"min": [0.0, 0.0], "max": [0.6, 0.08]}, {"min": [0.25, 0.2], "max": [0.35, 0.3]}],
-    })
+    scene = jpbf.validate(
+        box_scene(2, solver={"neighbor_backend": "native"})
+        | {
+            "fluid": [
+                {"min": [0.0, 0.0], "max": [0.6, 0.08]},
+                {"min": [0.25, 0.2], "max": [0.35, 0.3]},
+            ],
+        }
+    )
     return jpbf.build(scene, dtype="float64")
 
 
@@ -133,8 +152,15 @@ def test_vmapped_rollout_equals_each_member(drop2d):
     sim = jpbf.simulator_for(built.config)
     neighbors = sim.allocate(built.state, capacity=2 * nbr.capacity(sim.allocate(built.state)))
     speeds = jnp.asarray([0.0, 0.3])
-    run = jax.jit(lambda v: sim.rollout(built.params, dataclasses.replace(
-        built.state, velocity=built.state.velocity + v), neighbors, 4, checkpoint=None))
+    run = jax.jit(
+        lambda v: sim.rollout(
+            built.params,
+            dataclasses.replace(built.state, velocity=built.state.velocity + v),
+            neighbors,
+            4,
+            checkpoint=None,
+        )
+    )
     finals, nbrs = jax.vmap(run)(speeds)
     assert not bool(jnp.any(nbrs.overflowed))
     for member, v in enumerate(speeds):
@@ -155,14 +181,16 @@ def test_gradient_through_a_step_equals_the_grid_backend():
         def loss(params, position):
             start = dataclasses.replace(built.state, position=position)
             final, _ = sim.step(params, start, neighbors)
-            return jnp.sum(final.position[:, 1] ** 2) + jnp.sum(final.velocity ** 2)
+            return jnp.sum(final.position[:, 1] ** 2) + jnp.sum(final.velocity**2)
 
         # Compressed by 3 %: on the seeding lattice C = ρ/ρ0 − 1 is 0 up to rounding, where
         # the unilateral max(C, 0) has its kink, and the rest-density gradient would depend on
         # the (backend-specific) order of each particle's neighbour sum.
         start = 0.97 * built.state.position
         grads.append(jax.jit(jax.grad(loss, argnums=(0, 1)))(built.params, start))
-    for native_grad, grid_grad in zip(jax.tree_util.tree_leaves(grads[0]), jax.tree_util.tree_leaves(grads[1])):
+    for native_grad, grid_grad in zip(
+        jax.tree_util.tree_leaves(grads[0]), jax.tree_util.tree_leaves(grads[1])
+    ):
         assert np.all(np.isfinite(native_grad))
         np.testing.assert_allclose(native_grad, grid_grad, rtol=1e-9, atol=1e-12)
 
@@ -180,12 +208,15 @@ def test_gradient_through_a_rollout_equals_the_grid_backend():
 
         def loss(params, velocity):
             # Compressed by 3 %, off the kink of max(C, 0) (as in the one-step test above).
-            start = dataclasses.replace(built.state, velocity=velocity, position=0.97 * built.state.position)
+            start = dataclasses.replace(
+                built.state, velocity=velocity, position=0.97 * built.state.position
+            )
             final, nbrs = sim.rollout(params, start, neighbors, 4, checkpoint=None)
-            return jnp.sum(final.position[:, 1] ** 2) + jnp.sum(final.velocity ** 2), nbrs
+            return jnp.sum(final.position[:, 1] ** 2) + jnp.sum(final.velocity**2), nbrs
 
         (g_params, g_velocity), nbrs = jax.jit(jax.grad(loss, argnums=(0, 1), has_aux=True))(
-            built.params, built.state.velocity)
+            built.params, built.state.velocity
+        )
         assert not bool(nbr.overflowed(nbrs))
         grads.append((g_params.viscosity, g_params.relaxation, g_velocity))
     for native_grad, grid_grad in zip(*grads):

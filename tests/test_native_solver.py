@@ -8,13 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference
+from conftest import random_state
 
 from jpbf import native, solver
 from jpbf import neighbors as nbr
 from jpbf.state import Config, State, default_params
-
-from conftest import random_state
-import reference
 
 pytestmark = pytest.mark.skipif(not native.available(), reason=str(native.unavailable_reason()))
 
@@ -25,21 +24,33 @@ H = 2 * SPACING
 def _problem(dim, dtype="float64", iterations=3, seed=0, **flags):
     """A jittered, 10 % over-dense block with static particles (as test_solver's)."""
     x, v, static = random_state(dim, n=90 if dim == 3 else 70, spacing=SPACING, seed=seed)
-    config = Config(dim=dim, iterations=iterations, kernel_radius=H, spacing=SPACING,
-                    domain_min=(0.0,) * dim, domain_max=(0.5,) * dim, dtype=dtype,
-                    has_static=True, neighbor_backend="native", **flags)
+    config = Config(
+        dim=dim,
+        iterations=iterations,
+        kernel_radius=H,
+        spacing=SPACING,
+        domain_min=(0.0,) * dim,
+        domain_max=(0.5,) * dim,
+        dtype=dtype,
+        has_static=True,
+        neighbor_backend="native",
+        **flags,
+    )
     lattice_mass = 1000.0 / config.lattice.kernel_sum
     mass = np.where(static, 1.3, 1.1) * lattice_mass
     params = default_params(dim, dtype, scorr_k=0.05)
-    state = State(jnp.asarray(x, dtype), jnp.asarray(v, dtype), jnp.asarray(mass, dtype),
-                  jnp.asarray(static))
+    state = State(
+        jnp.asarray(x, dtype), jnp.asarray(v, dtype), jnp.asarray(mass, dtype), jnp.asarray(static)
+    )
     idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
     return config, params, state, idx
 
 
 def _passes(config, backend):
     config = dataclasses.replace(config, pair_backend=backend)
-    return jax.jit(lambda params, x, state, idx: solver.solve_density(x, idx, state, params, config))
+    return jax.jit(
+        lambda params, x, state, idx: solver.solve_density(x, idx, state, params, config)
+    )
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -48,8 +59,9 @@ def test_one_native_pass_equals_numpy_brute_force(dim, unilateral):
     config, params, state, idx = _problem(dim, iterations=1, unilateral=unilateral)
     x, m, static = (np.asarray(a) for a in (state.position, state.mass, state.static))
     eps = float(params.relaxation) * config.lattice.gradient_norm
-    _, _, ref_dp = reference.iteration(x, m, static, H, dim, 1000.0, eps, float(params.scorr_k),
-                                       4.0, 0.2, unilateral)
+    _, _, ref_dp = reference.iteration(
+        x, m, static, H, dim, 1000.0, eps, float(params.scorr_k), 4.0, 0.2, unilateral
+    )
     moved = np.asarray(_passes(config, "native")(params, state.position, state, idx))
     np.testing.assert_allclose(moved - x, ref_dp, rtol=1e-9, atol=1e-14)
     assert np.max(np.abs(ref_dp)) > 1e-4  # not a vacuous match
@@ -83,9 +95,16 @@ def test_native_passes_match_pure_jax_in_float32_and_without_static():
 
 
 def test_native_passes_separate_coincident_particles_and_keep_momentum():
-    config = Config(dim=3, iterations=4, kernel_radius=H, spacing=SPACING,
-                    domain_min=(0.0,) * 3, domain_max=(0.5,) * 3, dtype="float64",
-                    pair_backend="native")
+    config = Config(
+        dim=3,
+        iterations=4,
+        kernel_radius=H,
+        spacing=SPACING,
+        domain_min=(0.0,) * 3,
+        domain_max=(0.5,) * 3,
+        dtype="float64",
+        pair_backend="native",
+    )
     x = jnp.asarray([[0.2, 0.2, 0.2]] * 3 + [[0.21, 0.2, 0.2]])
     mass = jnp.full(4, 1000.0 / config.lattice.kernel_sum)
     state = State(x, jnp.zeros_like(x), mass, jnp.zeros(4, bool))
@@ -126,11 +145,15 @@ def test_native_gradients_match_central_differences_of_the_native_values(dim):
     config, params, state, idx = _problem(dim)
     names = ("relaxation", "scorr_k", "scorr_n", "rest_density")
     loss = jax.jit(_loss(config, "native", state, idx))
-    grads = jax.jit(jax.grad(_loss(config, "native", state, idx), argnums=(0, 1)))(params, state.position)
+    grads = jax.jit(jax.grad(_loss(config, "native", state, idx), argnums=(0, 1)))(
+        params, state.position
+    )
     for name in names:
         value = float(getattr(params, name))
         step = 1e-6 * abs(value)
-        up, down = (loss(params.replace(**{name: value + s}), state.position) for s in (step, -step))
+        up, down = (
+            loss(params.replace(**{name: value + s}), state.position) for s in (step, -step)
+        )
         fd = (float(up) - float(down)) / (2 * step)
         analytic = float(getattr(grads[0], name))
         assert abs(analytic) > 0
@@ -144,8 +167,10 @@ def test_native_tangent_is_the_pure_jax_passes_by_construction():
     # Documentation, not an independent check: with_pure_derivatives differentiates the
     # pure-JAX passes, so the two backends' gradients agree to rounding.
     config, params, state, idx = _problem(2)
-    grads = {b: jax.jit(jax.grad(_loss(config, b, state, idx), argnums=(0, 1)))(params, state.position)
-             for b in ("native", "jax")}
+    grads = {
+        b: jax.jit(jax.grad(_loss(config, b, state, idx), argnums=(0, 1)))(params, state.position)
+        for b in ("native", "jax")
+    }
     np.testing.assert_allclose(grads["native"][0].relaxation, grads["jax"][0].relaxation, rtol=1e-9)
     np.testing.assert_allclose(grads["native"][1], grads["jax"][1], rtol=1e-9, atol=1e-14)
 
@@ -160,10 +185,13 @@ def test_native_forward_mode_and_vmap():
     # vmap over parameters (the batch reaches the library as a leading dimension).
     values = jnp.asarray([0.02, 0.1, 0.5])
     passes = _passes(config, "native")
-    batched = jax.vmap(lambda r: passes(params.replace(relaxation=r), state.position, state, idx))(values)
+    batched = jax.vmap(lambda r: passes(params.replace(relaxation=r), state.position, state, idx))(
+        values
+    )
     for member, r in zip(batched, values):
-        np.testing.assert_allclose(member, passes(params.replace(relaxation=r), state.position, state, idx),
-                                   rtol=0, atol=0)
+        np.testing.assert_allclose(
+            member, passes(params.replace(relaxation=r), state.position, state, idx), rtol=0, atol=0
+        )
     assert float(jnp.max(jnp.abs(batched[0] - batched[2]))) > 1e-5
 
 
@@ -182,10 +210,14 @@ def _velocity(config, backend):
 def test_native_xsph_equals_pure_jax_and_its_gradients_central_differences(dim, vorticity):
     config, params, state, idx = _problem(dim, vorticity=vorticity, xsph=True)
     params = params.replace(viscosity=0.05, vorticity=0.3)
-    values = {b: _velocity(config, b)(params, state.position, state, idx) for b in ("native", "jax")}
+    values = {
+        b: _velocity(config, b)(params, state.position, state, idx) for b in ("native", "jax")
+    }
     np.testing.assert_allclose(values["native"], values["jax"], rtol=0, atol=1e-13)
     xsph_off = _velocity(dataclasses.replace(config, xsph=False, vorticity=vorticity), "jax")
-    assert float(jnp.max(jnp.abs(values["jax"] - xsph_off(params, state.position, state, idx)))) > 1e-4
+    assert (
+        float(jnp.max(jnp.abs(values["jax"] - xsph_off(params, state.position, state, idx)))) > 1e-4
+    )
 
     def loss(backend):
         fn = _velocity(config, backend)
@@ -195,8 +227,10 @@ def test_native_xsph_equals_pure_jax_and_its_gradients_central_differences(dim, 
     # pure-JAX one by construction, so comparing the two backends would prove nothing).
     grads = jax.grad(loss("native"), argnums=(0, 1))(params, state.position)
     c = float(params.viscosity)
-    fd = (float(loss("native")(params.replace(viscosity=c * (1 + 1e-6)), state.position))
-          - float(loss("native")(params.replace(viscosity=c * (1 - 1e-6)), state.position))) / (2e-6 * c)
+    fd = (
+        float(loss("native")(params.replace(viscosity=c * (1 + 1e-6)), state.position))
+        - float(loss("native")(params.replace(viscosity=c * (1 - 1e-6)), state.position))
+    ) / (2e-6 * c)
     np.testing.assert_allclose(float(grads[0].viscosity), fd, rtol=1e-6)
     direction = _fluid_direction(state)
     fd = _directional_fd(lambda x: loss("native")(params, x), state.position, direction, 1e-7)
@@ -230,7 +264,11 @@ def test_switched_off_terms_reach_the_native_call_as_attributes():
     config, params, state, idx = _problem(2)
     for flags in (dict(scorr=True, unilateral=True), dict(scorr=False, unilateral=False)):
         c = dataclasses.replace(config, pair_backend="native", **flags)
-        text = jax.jit(lambda p: solver.solve_density(state.position, idx, state, p, c)).lower(params).as_text()
+        text = (
+            jax.jit(lambda p: solver.solve_density(state.position, idx, state, p, c))
+            .lower(params)
+            .as_text()
+        )
         assert native.DENSITY_TARGET in text
         for key, value in flags.items():
             assert f"{key} = {str(value).lower()}" in text
@@ -245,7 +283,9 @@ def test_pair_backend_names(monkeypatch):
         solver.resolve_pair_backend("fortran", "cpu")
     # Without the built library: auto falls back to pure JAX, an explicit native says why.
     monkeypatch.setattr(native, "available", lambda: False)
-    monkeypatch.setattr(native, "unavailable_reason", lambda: "jpbf's compiled kernels were not built")
+    monkeypatch.setattr(
+        native, "unavailable_reason", lambda: "jpbf's compiled kernels were not built"
+    )
     assert solver.resolve_pair_backend("auto", "cpu") == "jax"
     with pytest.raises(RuntimeError, match="not built"):
         solver.resolve_pair_backend("native", "cpu")
@@ -254,8 +294,12 @@ def test_pair_backend_names(monkeypatch):
 def test_native_calls_refuse_wrong_types_with_one_line():
     config, params, state, idx = _problem(2)
     with pytest.raises(Exception, match="idx must be int32"):
-        jax.block_until_ready(native.density(state.position, idx.astype(jnp.int16), state.mass, h=H))
+        jax.block_until_ready(
+            native.density(state.position, idx.astype(jnp.int16), state.mass, h=H)
+        )
     with pytest.raises(Exception, match="mass must have the positions' dtype"):
-        jax.block_until_ready(native.density(state.position, idx, state.mass.astype(jnp.float32), h=H))
+        jax.block_until_ready(
+            native.density(state.position, idx, state.mass.astype(jnp.float32), h=H)
+        )
     with pytest.raises(Exception, match="dim must be 2 or 3"):
         jax.block_until_ready(native.density(state.position[:, :1], idx, state.mass, h=H))

@@ -1,5 +1,3 @@
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,9 +11,16 @@ BACKENDS = ["grid", "jax_md"]
 
 
 def _config(dim, backend, dtype="float64"):
-    return Config(dim=dim, iterations=1, kernel_radius=H, spacing=H / 2,
-                  domain_min=(-0.2,) * dim, domain_max=(0.3,) * dim, dtype=dtype,
-                  neighbor_backend=backend)
+    return Config(
+        dim=dim,
+        iterations=1,
+        kernel_radius=H,
+        spacing=H / 2,
+        domain_min=(-0.2,) * dim,
+        domain_max=(0.3,) * dim,
+        dtype=dtype,
+        neighbor_backend=backend,
+    )
 
 
 def _brute_force(x, h):
@@ -45,8 +50,11 @@ def test_neighbor_list_equals_brute_force(dim, backend):
     assert _as_sets(nbr.neighbor_indices(neighbors), len(x)) == _brute_force(x, H)
     # The jitted update on other positions agrees too (capacities with room to spare).
     y = _points(dim, len(x), seed=10 + dim)
-    roomy = search.allocate(jnp.asarray(x), capacity=2 * nbr.capacity(neighbors),
-                            cell_capacity=2 * nbr.cell_capacity(neighbors))
+    roomy = search.allocate(
+        jnp.asarray(x),
+        capacity=2 * nbr.capacity(neighbors),
+        cell_capacity=2 * nbr.cell_capacity(neighbors),
+    )
     updated = jax.jit(search.update)(roomy, jnp.asarray(y))
     assert not bool(nbr.overflowed(updated))
     assert _as_sets(nbr.neighbor_indices(updated), len(y)) == _brute_force(y, H)

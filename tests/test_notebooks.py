@@ -35,9 +35,15 @@ CELL_TIMEOUT = 600
 def _kernel_spec(root: Path) -> Path:
     spec = root / "kernels" / KERNEL
     spec.mkdir(parents=True)
-    (spec / "kernel.json").write_text(json.dumps({
-        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
-        "display_name": "jpbf test kernel", "language": "python"}))
+    (spec / "kernel.json").write_text(
+        json.dumps(
+            {
+                "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+                "display_name": "jpbf test kernel",
+                "language": "python",
+            }
+        )
+    )
     return root
 
 
@@ -51,8 +57,12 @@ async def _run_all(paths, workdir: Path, env: dict) -> dict:
             nb = nbformat.read(path, as_version=4)
             cwd = workdir / path.stem
             cwd.mkdir()
-            client = nbclient.NotebookClient(nb, kernel_name=KERNEL, timeout=CELL_TIMEOUT,
-                                             resources={"metadata": {"path": str(cwd)}})
+            client = nbclient.NotebookClient(
+                nb,
+                kernel_name=KERNEL,
+                timeout=CELL_TIMEOUT,
+                resources={"metadata": {"path": str(cwd)}},
+            )
             t0 = time.perf_counter()
             try:
                 await client.async_execute(env=env)
@@ -68,16 +78,22 @@ async def _run_all(paths, workdir: Path, env: dict) -> dict:
 @pytest.fixture(scope="module")
 def executed(request, tmp_path_factory):
     """Run the notebooks selected in this session (all, or those picked with -k) once."""
-    selected = {item.callspec.params["path"].stem for item in request.session.items
-                if item.module.__name__ == __name__ and hasattr(item, "callspec")
-                and "path" in item.callspec.params}
+    selected = {
+        item.callspec.params["path"].stem
+        for item in request.session.items
+        if item.module.__name__ == __name__
+        and hasattr(item, "callspec")
+        and "path" in item.callspec.params
+    }
     paths = [p for p in NOTEBOOKS if p.stem in selected] or NOTEBOOKS
     # Longest first, so the last one to start is a short one (measured order, small size).
     paths.sort(key=lambda p: {"02": 0, "04": 1, "03": 2}.get(p.stem[:2], 3))
     root = tmp_path_factory.mktemp("notebooks")
     env = dict(os.environ)
     env["JPBF_NOTEBOOK_SMALL"] = "1"
-    env["JUPYTER_PATH"] = os.pathsep.join([str(_kernel_spec(root / "jupyter")), env.get("JUPYTER_PATH", "")])
+    env["JUPYTER_PATH"] = os.pathsep.join(
+        [str(_kernel_spec(root / "jupyter")), env.get("JUPYTER_PATH", "")]
+    )
     env.pop("XLA_FLAGS", None)  # the notebooks run on one plain device, whatever the session set
     old = os.environ.get("JUPYTER_PATH")
     os.environ["JUPYTER_PATH"] = env["JUPYTER_PATH"]  # where this process finds the kernel spec
@@ -97,8 +113,13 @@ def executed(request, tmp_path_factory):
 
 def test_notebooks_exist():
     names = {p.stem for p in NOTEBOOKS}
-    for prefix in ("01_quickstart", "02_parameter_identification", "03_sweeps_and_tradeoffs",
-                   "04_containers", "05_validation"):
+    for prefix in (
+        "01_quickstart",
+        "02_parameter_identification",
+        "03_sweeps_and_tradeoffs",
+        "04_containers",
+        "05_validation",
+    ):
         assert prefix in names
 
 
@@ -109,7 +130,9 @@ def test_outputs_stripped(path):
     nbformat.validate(nb)
     for cell in nb.cells:
         if cell.cell_type == "code":
-            assert not cell.outputs and cell.execution_count is None, f"{path.name}: strip the outputs"
+            assert not cell.outputs and cell.execution_count is None, (
+                f"{path.name}: strip the outputs"
+            )
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

@@ -35,7 +35,13 @@ def boxes(draw, lo, hi, spacing, prefix):
             corner.append(start)
             size.append(width)
         name = draw(st.sampled_from(["", f"{prefix}a", f"{prefix}b"]))  # equal names merge
-        out.append({"min": corner, "max": [min(c + w, b) for c, w, b in zip(corner, size, hi)], "name": name})
+        out.append(
+            {
+                "min": corner,
+                "max": [min(c + w, b) for c, w, b in zip(corner, size, hi)],
+                "name": name,
+            }
+        )
     return out
 
 
@@ -44,12 +50,20 @@ def valid_scenes(draw):
     dim = draw(st.sampled_from([2, 3]))
     spacing = draw(st.floats(0.01, 0.05, **finite))
     lo = [draw(st.floats(-1.0, 1.0, **finite)) for _ in range(dim)]
-    hi = [a + draw(st.floats(2.5 * spacing, (12 if dim == 2 else 7) * spacing, **finite)) for a in lo]
+    hi = [
+        a + draw(st.floats(2.5 * spacing, (12 if dim == 2 else 7) * spacing, **finite)) for a in lo
+    ]
     fluid, static = draw(boxes(lo, hi, spacing, "f")), draw(boxes(lo, hi, spacing, "s"))
     if not fluid and not static:
         fluid = [{"min": lo, "max": hi}]
-    return {"dim": dim, "steps": draw(st.integers(1, 1000)), "domain": {"min": lo, "max": hi},
-            "particles": {"spacing": spacing}, "fluid": fluid, "static": static}
+    return {
+        "dim": dim,
+        "steps": draw(st.integers(1, 1000)),
+        "domain": {"min": lo, "max": hi},
+        "particles": {"spacing": spacing},
+        "fluid": fluid,
+        "static": static,
+    }
 
 
 def lattice(box, spacing):
@@ -70,16 +84,26 @@ def test_built_scene_has_its_particles_inside_and_counted(raw):
     s = raw["particles"]["spacing"]
     walls = [lattice(b, s) for b in raw["static"]]
     walls = np.concatenate(walls) if walls else np.zeros((0, raw["dim"]))
-    water = np.concatenate([lattice(b, s) for b in raw["fluid"]]) if raw["fluid"] else np.zeros((0, raw["dim"]))
+    water = (
+        np.concatenate([lattice(b, s) for b in raw["fluid"]])
+        if raw["fluid"]
+        else np.zeros((0, raw["dim"]))
+    )
     if len(walls) and len(water):  # static particles win where boxes overlap (brute force)
-        water = water[np.min(np.linalg.norm(water[:, None] - walls[None], axis=-1), axis=1) > 0.5 * s]
+        water = water[
+            np.min(np.linalg.norm(water[:, None] - walls[None], axis=-1), axis=1) > 0.5 * s
+        ]
     assert int(static.sum()) == len(walls) and int((~static).sum()) == len(water)
     assert built.config.has_static == bool(len(walls))
     # Groups: static groups cover exactly the static particles, fluid groups the fluid ones.
     static_groups = [m for name, m in built.groups.items() if name.startswith("s")]
     fluid_groups = [m for name, m in built.groups.items() if name.startswith("f")]
-    assert np.array_equal(np.any(static_groups, axis=0) if static_groups else np.zeros_like(static), static)
-    assert np.array_equal(np.any(fluid_groups, axis=0) if fluid_groups else np.zeros_like(static), ~static)
+    assert np.array_equal(
+        np.any(static_groups, axis=0) if static_groups else np.zeros_like(static), static
+    )
+    assert np.array_equal(
+        np.any(fluid_groups, axis=0) if fluid_groups else np.zeros_like(static), ~static
+    )
     mass = np.asarray(built.state.mass)
     assert np.all(np.isfinite(mass)) and np.all(mass > 0)
     assert np.all(mass[~static] == mass[~static][0]) if (~static).any() else True
@@ -131,19 +155,41 @@ MUTATIONS = {
     "vector of strings": lambda r, v: _set(r, ["domain", "max"], [v, v]),
     "vector as table": lambda r, v: _set(r, ["domain", "max"], {"x": 1.0}),
     "gravity wrong length": lambda r, v: _set(r, ["physics"], {"gravity": [0.0] * 5}),
-    "domain inverted": lambda r, v: _set(r, ["domain", "max"], [a - 1.0 for a in r["domain"]["min"]]),
-    "box outside": lambda r, v: _set(r, ["fluid", 0, "max"], [a + 10.0 for a in r["domain"]["max"]]),
+    "domain inverted": lambda r, v: _set(
+        r, ["domain", "max"], [a - 1.0 for a in r["domain"]["min"]]
+    ),
+    "box outside": lambda r, v: _set(
+        r, ["fluid", 0, "max"], [a + 10.0 for a in r["domain"]["max"]]
+    ),
     "box inverted": lambda r, v: _set(r, ["fluid", 0, "min"], list(r["fluid"][0]["max"])),
-    "box too thin": lambda r, v: _set(r, ["fluid", 0, "max"], [a + 1e-4 for a in r["fluid"][0]["min"]]),
+    "box too thin": lambda r, v: _set(
+        r, ["fluid", 0, "max"], [a + 1e-4 for a in r["fluid"][0]["min"]]
+    ),
     "table as scalar": lambda r, v: _set(r, ["physics"], 3),
     "fluid as table": lambda r, v: _set(r, ["fluid"], {"min": [0, 0]}),
     "fluid entry scalar": lambda r, v: _set(r, ["fluid"], [1]),
     "no boxes": lambda r, v: (_set(r, ["fluid"], []), _set(r, ["static"], [])),
     "too many particles": lambda r, v: _set(r, ["particles"], {"spacing": 1e-5}),
-    "float32 too far out": lambda r, v: (_set(r, ["domain"], {"min": [1e5 + a for a in r["domain"]["min"]],
-                                                                "max": [1e5 + a for a in r["domain"]["max"]]}),
-                                          _set(r, ["fluid"], [{"min": [1e5 + a for a in r["domain"]["min"]],
-                                                               "max": [1e5 + a for a in r["domain"]["max"]]}])),
+    "float32 too far out": lambda r, v: (
+        _set(
+            r,
+            ["domain"],
+            {
+                "min": [1e5 + a for a in r["domain"]["min"]],
+                "max": [1e5 + a for a in r["domain"]["max"]],
+            },
+        ),
+        _set(
+            r,
+            ["fluid"],
+            [
+                {
+                    "min": [1e5 + a for a in r["domain"]["min"]],
+                    "max": [1e5 + a for a in r["domain"]["max"]],
+                }
+            ],
+        ),
+    ),
 }
 
 
@@ -152,9 +198,14 @@ def _build(raw):
 
 
 @settings(max_examples=60, **SETTINGS)
-@given(valid_scenes(), st.sampled_from(sorted(MUTATIONS)), st.text("abcdefgh_", min_size=1, max_size=6))
+@given(
+    valid_scenes(), st.sampled_from(sorted(MUTATIONS)), st.text("abcdefgh_", min_size=1, max_size=6)
+)
 def test_invalid_scene_is_one_scene_error_line(raw, mutation, word):
-    if mutation.startswith(("drop fluid", "unknown box", "box ", "fluid entry")) and not raw["fluid"]:
+    if (
+        mutation.startswith(("drop fluid", "unknown box", "box ", "fluid entry"))
+        and not raw["fluid"]
+    ):
         raw["fluid"] = [{"min": raw["domain"]["min"], "max": raw["domain"]["max"]}]
     MUTATIONS[mutation](raw, word)
     with pytest.raises(jpbf.SceneError) as info:
@@ -164,8 +215,11 @@ def test_invalid_scene_is_one_scene_error_line(raw, mutation, word):
 
 
 toml_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-10**20, 10**20) | st.floats() | st.text(max_size=5),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text("abcmnxyz", max_size=4), inner, max_size=3),
+    st.none() | st.booleans() | st.integers(-(10**20), 10**20) | st.floats() | st.text(max_size=5),
+    lambda inner: (
+        st.lists(inner, max_size=4)
+        | st.dictionaries(st.text("abcmnxyz", max_size=4), inner, max_size=3)
+    ),
     max_leaves=8,
 )
 
@@ -197,15 +251,29 @@ def test_any_value_anywhere_is_accepted_or_a_scene_error(raw, data):
 # ------------------------------------------------------------------ one step, random states
 
 N, BOX, SPACING = 24, 0.2, 0.02
-CONFIG = Config(dim=2, iterations=3, kernel_radius=2 * SPACING, spacing=SPACING, domain_min=(0.0, 0.0),
-                domain_max=(BOX, BOX), scorr=True, vorticity=True, xsph=True, has_static=True, dtype="float32")
+CONFIG = Config(
+    dim=2,
+    iterations=3,
+    kernel_radius=2 * SPACING,
+    spacing=SPACING,
+    domain_min=(0.0, 0.0),
+    domain_max=(BOX, BOX),
+    scorr=True,
+    vorticity=True,
+    xsph=True,
+    has_static=True,
+    dtype="float32",
+)
 
 
 @functools.lru_cache(maxsize=1)
 def compiled_step():
     search = nbr.make_search(CONFIG)
-    neighbors = search.allocate(jnp.zeros((N, 2), jnp.float32) + jnp.arange(N)[:, None] * 0.005,
-                                capacity=N - 1, cell_capacity=N)
+    neighbors = search.allocate(
+        jnp.zeros((N, 2), jnp.float32) + jnp.arange(N)[:, None] * 0.005,
+        capacity=N - 1,
+        cell_capacity=N,
+    )
     return jax.jit(lambda p, s, n: solver.step(p, s, n, CONFIG, search)), neighbors
 
 
@@ -227,19 +295,30 @@ def states(draw):
             points.append([draw(coordinate), draw(coordinate)])
     static = np.asarray(draw(st.lists(st.booleans(), min_size=N, max_size=N)))
     speed = st.floats(-3.0, 3.0, width=32, **finite)
-    velocity = np.asarray(draw(st.lists(st.tuples(speed, speed), min_size=N, max_size=N)), np.float32)
+    velocity = np.asarray(
+        draw(st.lists(st.tuples(speed, speed), min_size=N, max_size=N)), np.float32
+    )
     velocity[static] = 0.0
     mass = 1000.0 / CONFIG.lattice.kernel_sum
-    return State(position=jnp.asarray(points, jnp.float32), velocity=jnp.asarray(velocity),
-                 mass=jnp.full(N, mass, jnp.float32), static=jnp.asarray(static))
+    return State(
+        position=jnp.asarray(points, jnp.float32),
+        velocity=jnp.asarray(velocity),
+        mass=jnp.full(N, mass, jnp.float32),
+        static=jnp.asarray(static),
+    )
 
 
 @settings(max_examples=30, **SETTINGS)
-@given(states(), st.floats(1e-4, 0.02), st.floats(0.0, 10.0), st.floats(0.0, 1.0), st.floats(0.0, 1.0))
+@given(
+    states(), st.floats(1e-4, 0.02), st.floats(0.0, 10.0), st.floats(0.0, 1.0), st.floats(0.0, 1.0)
+)
 def test_one_step_from_any_state_is_finite_inside_and_keeps_static_particles(
-        state, dt, relaxation, viscosity, vorticity):
+    state, dt, relaxation, viscosity, vorticity
+):
     step, neighbors = compiled_step()
-    params = default_params(2, "float32", dt=dt, relaxation=relaxation, viscosity=viscosity, vorticity=vorticity)
+    params = default_params(
+        2, "float32", dt=dt, relaxation=relaxation, viscosity=viscosity, vorticity=vorticity
+    )
     new, checked = step(params, state, neighbors)
     assert not bool(nbr.overflowed(checked))
     x, v = np.asarray(new.position), np.asarray(new.velocity)
@@ -254,7 +333,11 @@ def test_the_property_step_compiles_once_for_any_params_and_state():
     rng = np.random.default_rng(1)
     for dt, viscosity in ((1e-3, 0.0), (0.02, 0.7)):
         x = rng.uniform(0.0, BOX, (N, 2)).astype(np.float32)
-        state = State(jnp.asarray(x), jnp.zeros((N, 2), jnp.float32), jnp.ones(N, jnp.float32),
-                      jnp.asarray(np.arange(N) < 3))
+        state = State(
+            jnp.asarray(x),
+            jnp.zeros((N, 2), jnp.float32),
+            jnp.ones(N, jnp.float32),
+            jnp.asarray(np.arange(N) < 3),
+        )
         step(default_params(2, "float32", dt=dt, viscosity=viscosity), state, neighbors)
     assert step._cache_size() == 1

@@ -4,12 +4,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import box_scene, tank_scene
 
 import jpbf
 from jpbf import neighbors as nbr
-from jpbf.state import State
-
-from conftest import box_scene, tank_scene
 
 
 def test_water_at_rest_settles(settled_tank2d):
@@ -71,9 +69,15 @@ def test_fluid_neither_sinks_into_nor_floats_above_static_floor(settled_tank2d):
 
 @pytest.fixture(scope="module")
 def drop2d():
-    scene = jpbf.validate(box_scene(2, fluid=None) | {
-        "fluid": [{"min": [0.0, 0.0], "max": [0.6, 0.08]}, {"min": [0.25, 0.2], "max": [0.35, 0.3]}],
-    })
+    scene = jpbf.validate(
+        box_scene(2, fluid=None)
+        | {
+            "fluid": [
+                {"min": [0.0, 0.0], "max": [0.6, 0.08]},
+                {"min": [0.25, 0.2], "max": [0.35, 0.3]},
+            ],
+        }
+    )
     return scene, jpbf.build(scene, dtype="float64")
 
 
@@ -104,7 +108,9 @@ def test_overflow_is_never_silent_in_the_pure_rollout(drop2d):
     scene, built = drop2d
     sim = jpbf.simulator_for(built.config)
     tiny = sim.allocate(built.state, capacity=3, cell_capacity=4)
-    _, neighbors = jax.jit(sim.rollout, static_argnames="steps")(built.params, built.state, tiny, steps=5)
+    _, neighbors = jax.jit(sim.rollout, static_argnames="steps")(
+        built.params, built.state, tiny, steps=5
+    )
     assert bool(nbr.overflowed(neighbors))
 
 
@@ -163,7 +169,9 @@ def test_float32_and_float64_agree(tank2d):
 def test_chunks_and_new_parameter_values_do_not_recompile(drop2d):
     scene, built = drop2d
     sim = jpbf.Simulator(built.config)
-    ample = sim.allocate(built.state, capacity=40, cell_capacity=24)  # no re-allocation (that would recompile)
+    ample = sim.allocate(
+        built.state, capacity=40, cell_capacity=24
+    )  # no re-allocation (that would recompile)
     frames = list(sim.frames(built.params, built.state, 20, 10, neighbors=ample))
     assert sum(f.reallocations for f in frames) == 0
     assert sim._chunk._cache_size() == 1
@@ -190,7 +198,10 @@ def test_grad_of_a_rollout_loss_is_finite_and_nonzero(drop2d):
     def loss(params):
         return mean_height(params)[0]
 
-    leaves = {k: np.asarray(getattr(grads, k)) for k in ("dt", "gravity", "relaxation", "scorr_k", "viscosity")}
+    leaves = {
+        k: np.asarray(getattr(grads, k))
+        for k in ("dt", "gravity", "relaxation", "scorr_k", "viscosity")
+    }
     for name, value in leaves.items():
         assert np.all(np.isfinite(value)), name
     assert leaves["gravity"][1] > 0  # stronger (less negative) gravity raises the mean height
@@ -213,13 +224,23 @@ def test_grad_in_3d_with_every_term_on_is_finite_for_every_parameter():
     def loss(params, position):
         state = dataclasses.replace(built.state, position=position)
         final, nbrs = sim.rollout(params, state, neighbors, steps=steps)
-        return jnp.mean(final.position[:, 1]) + 0.1 * jnp.mean(final.velocity ** 2), nbrs
+        return jnp.mean(final.position[:, 1]) + 0.1 * jnp.mean(final.velocity**2), nbrs
 
-    (value, nbrs), (g_params, g_position) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(
-        built.params, built.state.position)
+    (value, nbrs), (g_params, g_position) = jax.jit(
+        jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)
+    )(built.params, built.state.position)
     assert not bool(nbr.overflowed(nbrs))
-    for name in ("dt", "gravity", "rest_density", "relaxation", "scorr_k", "scorr_n", "scorr_dq",
-                 "vorticity", "viscosity"):
+    for name in (
+        "dt",
+        "gravity",
+        "rest_density",
+        "relaxation",
+        "scorr_k",
+        "scorr_n",
+        "scorr_dq",
+        "vorticity",
+        "viscosity",
+    ):
         assert np.all(np.isfinite(np.asarray(getattr(g_params, name)))), name
     assert np.all(np.isfinite(np.asarray(g_position)))
     assert float(jnp.abs(g_params.vorticity)) > 0 and float(jnp.abs(g_params.viscosity)) > 0
@@ -286,7 +307,9 @@ def test_cli_exit_status_1_on_a_nan_and_the_frames_before_it_kept(tmp_path, monk
     out = tmp_path / "nan.h5"
     assert cli.main(["run", str(path), "--out", str(out), "--quiet"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "non-finite" in err[0].lower() and "frames before it are kept" in err[0], err
+    assert (
+        len(err) == 1 and "non-finite" in err[0].lower() and "frames before it are kept" in err[0]
+    ), err
     assert list(jpbf.read(out)["step"]) == [0, 10, 20]
 
 

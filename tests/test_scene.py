@@ -1,11 +1,10 @@
 import numpy as np
 import pytest
+from conftest import box_scene
 
 import jpbf
 from jpbf import cli
 from jpbf import scene as sc
-
-from conftest import box_scene
 
 
 def _error(capsys, *argv):
@@ -40,7 +39,9 @@ def test_resolved_scene_round_trips_through_toml():
 
 
 def test_overrides_reach_every_key_and_are_validated():
-    scene = jpbf.load("dam_break_2d", {"fluid.0.max": [0.2, 0.4], "physics.vorticity": 0.5, "steps": 3})
+    scene = jpbf.load(
+        "dam_break_2d", {"fluid.0.max": [0.2, 0.4], "physics.vorticity": 0.5, "steps": 3}
+    )
     assert scene.data["fluid"][0]["max"] == [0.2, 0.4]
     assert scene.steps == 3
     built = jpbf.build(scene)
@@ -69,7 +70,10 @@ BAD = [
     ({"solver": {"iterations": 2.5}}, "solver.iterations must be an integer"),
     ({"physics": {"gravity": [0.0, -9.81, 0.0]}}, "physics.gravity must have 2 components"),
     ({"fluid": [{"min": [0.0, 0.0], "max": [0.9, 0.2]}]}, r"fluid\[0\] .* lies outside the domain"),
-    ({"solver": {"relaxtion": 0.1}}, "unknown key 'solver.relaxtion' \\(did you mean 'relaxation'\\?\\)"),
+    (
+        {"solver": {"relaxtion": 0.1}},
+        "unknown key 'solver.relaxtion' \\(did you mean 'relaxation'\\?\\)",
+    ),
     ({"sovler": {"dt": 0.1}}, "unknown key 'sovler' \\(did you mean 'solver'\\?\\)"),
     ({"output": {"save_every": True}}, "output.save_every must be an integer"),
 ]
@@ -97,9 +101,18 @@ def _write(tmp_path, text):
     "text,message",
     [
         ("dim = 2\n[domain\nmin = [0, 0]", "malformed TOML"),
-        (sc.dump_toml(box_scene(2)).replace("[solver]", "[solver]\nfoo = 1"), "unknown key 'solver.foo'"),
-        (sc.dump_toml(box_scene(2)).replace("spacing = 0.02", "spacing = -0.02"), "particles.spacing must be positive"),
-        (sc.dump_toml(box_scene(2)).replace("steps = 40", "steps = 40\nduration = 1.0"), "not both"),
+        (
+            sc.dump_toml(box_scene(2)).replace("[solver]", "[solver]\nfoo = 1"),
+            "unknown key 'solver.foo'",
+        ),
+        (
+            sc.dump_toml(box_scene(2)).replace("spacing = 0.02", "spacing = -0.02"),
+            "particles.spacing must be positive",
+        ),
+        (
+            sc.dump_toml(box_scene(2)).replace("steps = 40", "steps = 40\nduration = 1.0"),
+            "not both",
+        ),
     ],
 )
 def test_cli_answers_bad_scene_files_with_one_error_line(tmp_path, capsys, text, message):

@@ -3,14 +3,13 @@ import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference
+from conftest import box_scene, random_state
 
 import jpbf
 from jpbf import neighbors as nbr
 from jpbf import solver
 from jpbf.state import Config, State, default_params
-
-from conftest import box_scene, random_state
-import reference
 
 SPACING = 0.02
 H = 2 * SPACING
@@ -18,9 +17,18 @@ H = 2 * SPACING
 
 def _setup(dim, backend="grid", **flags):
     x, v, static = random_state(dim, n=80 if dim == 3 else 60, spacing=SPACING)
-    config = Config(dim=dim, iterations=1, kernel_radius=H, spacing=SPACING,
-                    domain_min=(0.0,) * dim, domain_max=(0.5,) * dim, dtype="float64",
-                    has_static=True, neighbor_backend=backend, **flags)
+    config = Config(
+        dim=dim,
+        iterations=1,
+        kernel_radius=H,
+        spacing=SPACING,
+        domain_min=(0.0,) * dim,
+        domain_max=(0.5,) * dim,
+        dtype="float64",
+        has_static=True,
+        neighbor_backend=backend,
+        **flags,
+    )
     # Fluid 10 % heavier than the lattice mass, so the jittered lattice is partly compressed.
     lattice_mass = 1000.0 / config.lattice.kernel_sum
     mass = np.where(static, 1.3, 1.1) * lattice_mass
@@ -42,12 +50,17 @@ def test_one_iteration_equals_numpy_brute_force(dim, unilateral, backend):
         geometry = solver.pair_geometry(position, idx, config)
         rho = solver.density(geometry, state.mass, config)
         lam = solver.constraint_multiplier(geometry, rho, state.mass, state.dynamic, params, config)
-        return rho, lam, solver.position_correction(geometry, lam, state.mass, state.dynamic, params, config)
+        return (
+            rho,
+            lam,
+            solver.position_correction(geometry, lam, state.mass, state.dynamic, params, config),
+        )
 
     rho, lam, dp = one_pass(state.position)
     eps = float(params.relaxation) * config.lattice.gradient_norm
     ref_rho, ref_lam, ref_dp = reference.iteration(
-        x, m, static, H, dim, 1000.0, eps, float(params.scorr_k), 4.0, 0.2, unilateral)
+        x, m, static, H, dim, 1000.0, eps, float(params.scorr_k), 4.0, 0.2, unilateral
+    )
     np.testing.assert_allclose(rho, ref_rho, rtol=1e-12)
     np.testing.assert_allclose(lam, ref_lam, rtol=1e-10, atol=1e-16)
     np.testing.assert_allclose(dp, ref_dp, rtol=1e-9, atol=1e-14)
@@ -63,7 +76,13 @@ def test_velocity_update_equals_numpy_brute_force(dim):
     v = solver.update_velocity(before, state.position, idx, state, params, config)
     ref = reference.xsph_and_vorticity(
         *(np.asarray(a) for a in (state.position, state.velocity, state.mass, state.static)),
-        H, dim, 1000.0, float(params.viscosity), float(params.vorticity), dt)
+        H,
+        dim,
+        1000.0,
+        float(params.viscosity),
+        float(params.vorticity),
+        dt,
+    )
     np.testing.assert_allclose(v, ref, rtol=1e-8, atol=1e-12)
 
 
@@ -73,7 +92,9 @@ def test_seeding_lattice_sits_at_rest_density(dim):
     built = jpbf.build(scene, dtype="float64")
     config, state = built.config, built.state
     idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
-    rho = np.asarray(solver.density(solver.pair_geometry(state.position, idx, config), state.mass, config))
+    rho = np.asarray(
+        solver.density(solver.pair_geometry(state.position, idx, config), state.mass, config)
+    )
     x = np.asarray(state.position)
     lo, hi = x.min(0) + config.kernel_radius, x.max(0) - config.kernel_radius
     interior = np.all((x > lo) & (x < hi), axis=1)
@@ -82,19 +103,37 @@ def test_seeding_lattice_sits_at_rest_density(dim):
 
 
 def test_lone_particle_and_zero_relaxation_stay_finite():
-    config = Config(dim=2, iterations=3, kernel_radius=H, spacing=SPACING,
-                    domain_min=(0.0, 0.0), domain_max=(0.5, 0.5), dtype="float64")
+    config = Config(
+        dim=2,
+        iterations=3,
+        kernel_radius=H,
+        spacing=SPACING,
+        domain_min=(0.0, 0.0),
+        domain_max=(0.5, 0.5),
+        dtype="float64",
+    )
     params = default_params(2, "float64", relaxation=0.0)
-    state = State(jnp.asarray([[0.1, 0.1], [0.4, 0.4]]), jnp.zeros((2, 2)), jnp.full(2, 0.1),
-                  jnp.zeros(2, bool))
+    state = State(
+        jnp.asarray([[0.1, 0.1], [0.4, 0.4]]),
+        jnp.zeros((2, 2)),
+        jnp.full(2, 0.1),
+        jnp.zeros(2, bool),
+    )
     search = nbr.make_search(config)
     new, _ = solver.step(params, state, search.allocate(state.position), config, search)
     assert np.all(np.isfinite(new.position)) and np.all(np.isfinite(new.velocity))
 
 
 def test_coincident_particles_separate():
-    config = Config(dim=2, iterations=4, kernel_radius=H, spacing=SPACING,
-                    domain_min=(0.0, 0.0), domain_max=(0.5, 0.5), dtype="float64")
+    config = Config(
+        dim=2,
+        iterations=4,
+        kernel_radius=H,
+        spacing=SPACING,
+        domain_min=(0.0, 0.0),
+        domain_max=(0.5, 0.5),
+        dtype="float64",
+    )
     params = default_params(2, "float64", gravity=[0.0, 0.0])
     x = jnp.asarray([[0.2, 0.2]] * 3 + [[0.21, 0.2]])
     mass = jnp.full(4, 1000.0 / config.lattice.kernel_sum)
@@ -133,8 +172,16 @@ def test_switched_off_terms_are_not_in_the_compiled_step():
     state = State(jnp.asarray(x), jnp.asarray(v), jnp.full(40, 0.1), jnp.asarray(static))
     params = default_params(2, "float64", vorticity=0.1)
     # The pure-JAX passes; the native ones get the same switches as attributes (test_native_solver).
-    base = dict(dim=2, iterations=2, kernel_radius=H, spacing=SPACING, domain_min=(0.0, 0.0),
-                domain_max=(0.5, 0.5), dtype="float64", pair_backend="jax")
+    base = dict(
+        dim=2,
+        iterations=2,
+        kernel_radius=H,
+        spacing=SPACING,
+        domain_min=(0.0, 0.0),
+        domain_max=(0.5, 0.5),
+        dtype="float64",
+        pair_backend="jax",
+    )
     counts = {}
     for name, flags in {
         "all": dict(scorr=True, vorticity=True, xsph=True),
@@ -155,20 +202,38 @@ def test_switched_off_terms_are_not_in_the_compiled_step():
 
 def test_scene_without_static_particles_never_reads_the_static_mask():
     x, v, static = random_state(2, n=40, n_static=0)
-    config = Config(dim=2, iterations=2, kernel_radius=H, spacing=SPACING, domain_min=(0.0, 0.0),
-                    domain_max=(0.5, 0.5), dtype="float64", has_static=False)
+    config = Config(
+        dim=2,
+        iterations=2,
+        kernel_radius=H,
+        spacing=SPACING,
+        domain_min=(0.0, 0.0),
+        domain_max=(0.5, 0.5),
+        dtype="float64",
+        has_static=False,
+    )
     search, fn = _step_fn(config)
     state = State(jnp.asarray(x), jnp.asarray(v), jnp.full(40, 0.1), jnp.asarray(static))
     neighbors = search.allocate(state.position)
     jaxpr = jax.make_jaxpr(fn)(default_params(2, "float64"), state, neighbors)
     flat = jax.tree_util.tree_leaves((default_params(2, "float64"), state, neighbors))
     static_var = jaxpr.jaxpr.invars[[i for i, a in enumerate(flat) if a is state.static][0]]
-    used = {v for eqn in jaxpr.jaxpr.eqns for v in eqn.invars if not isinstance(v, jax.extend.core.Literal)}
+    used = {
+        v
+        for eqn in jaxpr.jaxpr.eqns
+        for v in eqn.invars
+        if not isinstance(v, jax.extend.core.Literal)
+    }
     assert static_var not in used
     # ... while a scene with static particles does use it.
     config_static = Config(**{**config.__dict__, "has_static": True})
     search, fn = _step_fn(config_static)
     jaxpr = jax.make_jaxpr(fn)(default_params(2, "float64"), state, neighbors)
     static_var = jaxpr.jaxpr.invars[[i for i, a in enumerate(flat) if a is state.static][0]]
-    used = {v for eqn in jaxpr.jaxpr.eqns for v in eqn.invars if not isinstance(v, jax.extend.core.Literal)}
+    used = {
+        v
+        for eqn in jaxpr.jaxpr.eqns
+        for v in eqn.invars
+        if not isinstance(v, jax.extend.core.Literal)
+    }
     assert static_var in used

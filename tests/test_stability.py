@@ -32,13 +32,16 @@ def tank(layers=1):
     """A water column (0.12 × 0.2 m) at the left of a tank of static particles."""
     t = layers * S
     return {
-        "dim": 2, "steps": STEPS,
+        "dim": 2,
+        "steps": STEPS,
         "domain": {"min": [0.0, 0.0], "max": [W + 2 * t, H + t]},
         "particles": {"spacing": S},
         "fluid": [{"min": [t, t], "max": [t + 0.12, t + 0.2]}],
-        "static": [{"min": [0.0, 0.0], "max": [W + 2 * t, t]},
-                   {"min": [0.0, t], "max": [t, H + t]},
-                   {"min": [W + t, t], "max": [W + 2 * t, H + t]}],
+        "static": [
+            {"min": [0.0, 0.0], "max": [W + 2 * t, t]},
+            {"min": [0.0, t], "max": [t, H + t]},
+            {"min": [W + t, t], "max": [W + 2 * t, H + t]},
+        ],
         "solver": {"dt": 0.005},
         "output": {"save_every": CHUNK},
     }
@@ -83,7 +86,9 @@ def physical(frames, layers=1):
     t = layers * S
     for frame in frames:
         fluid = frame.state.position[~frame.state.static]
-        inside = (fluid[:, 0] > t - S / 2) & (fluid[:, 0] < W + t + S / 2) & (fluid[:, 1] > t - S / 2)
+        inside = (
+            (fluid[:, 0] > t - S / 2) & (fluid[:, 0] < W + t + S / 2) & (fluid[:, 1] > t - S / 2)
+        )
         speed = np.linalg.norm(frame.state.velocity, axis=1)
         if not inside.all() or speed.max() > MAX_SPEED:
             return False
@@ -105,7 +110,12 @@ MATRIX = [
     ("relaxation=0", (), dict(relaxation=0.0), None),
     ("relaxation=1e-6", (), dict(relaxation=1e-6), None),
     ("relaxation=10", (), dict(relaxation=10.0), None),
-    ("relaxation=1e3", (), dict(relaxation=1e3), "ε of 10³ G0 makes the constraint too soft: it compresses and leaks"),
+    (
+        "relaxation=1e3",
+        (),
+        dict(relaxation=1e3),
+        "ε of 10³ G0 makes the constraint too soft: it compresses and leaks",
+    ),
     ("relaxation=1e6", (), dict(relaxation=1e6), "ε of 10⁶ G0 all but switches the constraint off"),
     ("xsph=0.5", (), dict(viscosity=0.5), None),
     ("xsph=1", (), dict(viscosity=1.0), None),
@@ -115,8 +125,18 @@ MATRIX = [
     ("scorr off dt=0.05", (("physics.scorr_k", 0.0),), dict(dt=0.05), TUNNELS),
     ("vorticity=0.1", (("physics.vorticity", 0.1),), {}, None),
     ("vorticity=1", (("physics.vorticity", 0.1),), dict(vorticity=1.0), None),
-    ("vorticity=10", (("physics.vorticity", 0.1),), dict(vorticity=10.0), "confinement this strong adds energy"),
-    ("vorticity=100", (("physics.vorticity", 0.1),), dict(vorticity=100.0), "confinement this strong adds energy"),
+    (
+        "vorticity=10",
+        (("physics.vorticity", 0.1),),
+        dict(vorticity=10.0),
+        "confinement this strong adds energy",
+    ),
+    (
+        "vorticity=100",
+        (("physics.vorticity", 0.1),),
+        dict(vorticity=100.0),
+        "confinement this strong adds energy",
+    ),
     ("iterations=1", (("solver.iterations", 1),), {}, None),
     ("iterations=1 dt=0.05", (("solver.iterations", 1),), dict(dt=0.05), TUNNELS),
     ("iterations=50", (("solver.iterations", 50),), {}, None),
@@ -140,10 +160,13 @@ def test_extreme_settings_stay_sane(case):
     assert_sane(built, frames)
 
 
-@pytest.mark.parametrize("case", [
-    pytest.param(m[0], marks=pytest.mark.xfail(reason=m[3], strict=True)) if m[3] else m[0]
-    for m in MATRIX
-])
+@pytest.mark.parametrize(
+    "case",
+    [
+        pytest.param(m[0], marks=pytest.mark.xfail(reason=m[3], strict=True)) if m[3] else m[0]
+        for m in MATRIX
+    ],
+)
 def test_extreme_settings_stay_physical(case):
     built, frames = case_frames(case)
     assert not isinstance(frames, Exception), frames
@@ -220,11 +243,18 @@ def test_everything_at_one_point_is_refused_or_repaired():
 
 def _box(fluid, static=(), domain=(0.3, 0.3), offset=0.0, **solver):
     return {
-        "dim": 2, "steps": STEPS,
+        "dim": 2,
+        "steps": STEPS,
         "domain": {"min": [offset, offset], "max": [offset + domain[0], offset + domain[1]]},
         "particles": {"spacing": S},
-        "fluid": [{"min": [offset + a, offset + b], "max": [offset + c, offset + d]} for a, b, c, d in fluid],
-        "static": [{"min": [offset + a, offset + b], "max": [offset + c, offset + d]} for a, b, c, d in static],
+        "fluid": [
+            {"min": [offset + a, offset + b], "max": [offset + c, offset + d]}
+            for a, b, c, d in fluid
+        ],
+        "static": [
+            {"min": [offset + a, offset + b], "max": [offset + c, offset + d]}
+            for a, b, c, d in static
+        ],
         "solver": {"dt": 0.005, **solver},
         "output": {"save_every": CHUNK},
     }
@@ -242,7 +272,9 @@ def test_lone_particle_falls_freely(lone, relaxation):
     # Semi-implicit Euler: after k steps y = y0 − g dt² k(k+1)/2 (no neighbour, no constraint).
     k, dt, g = CHUNK, 0.005, 9.81
     y0 = 0.2 + S / 2
-    assert frames[-1].state.position[0, 1] == pytest.approx(y0 - g * dt * dt * k * (k + 1) / 2, abs=1e-5)
+    assert frames[-1].state.position[0, 1] == pytest.approx(
+        y0 - g * dt * dt * k * (k + 1) / 2, abs=1e-5
+    )
     assert frames[-1].state.velocity[0, 1] == pytest.approx(-g * dt * k, rel=1e-4)
 
 
@@ -250,16 +282,24 @@ def test_lone_particle_falls_freely(lone, relaxation):
 def test_particle_exactly_on_the_walls_and_corner_stays_there(walls):
     """On the walls' planes for projection walls; half a spacing inside them (where boundary
     walls keep fluid) for boundary walls."""
-    built = jpbf.build(jpbf.validate({**_box([(0.1, 0.2, 0.1 + S, 0.2 + S)]),
-                                      "domain": {"min": [0.0, 0.0], "max": [0.3, 0.3], "walls": walls}}),
-                       dtype="float32")
+    built = jpbf.build(
+        jpbf.validate(
+            {
+                **_box([(0.1, 0.2, 0.1 + S, 0.2 + S)]),
+                "domain": {"min": [0.0, 0.0], "max": [0.3, 0.3], "walls": walls},
+            }
+        ),
+        dtype="float32",
+    )
     inset = S / 2 if walls == "boundary" else 0.0
     corner = dataclasses.replace(built.state, position=jnp.asarray([[inset, inset]], jnp.float32))
     frames = simulate(built, state=corner, steps=CHUNK)
     assert_sane(built, frames, corner)
     assert np.array_equal(frames[-1].state.position, np.float32([[inset, inset]]))
     assert not np.any(frames[-1].state.velocity)
-    side = dataclasses.replace(built.state, position=jnp.asarray([[0.3 - inset, 0.25]], jnp.float32))
+    side = dataclasses.replace(
+        built.state, position=jnp.asarray([[0.3 - inset, 0.25]], jnp.float32)
+    )
     frames = simulate(built, state=side, steps=CHUNK)
     assert_sane(built, frames, side)
     assert frames[-1].state.position[0, 0] == np.float32(0.3 - inset)
@@ -273,8 +313,10 @@ def test_no_particles_at_all_is_a_scene_error():
 
 def test_everything_static_never_moves():
     # The fluid box lies inside the static one, so the static particles replace it: no fluid.
-    built = jpbf.build(jpbf.validate(_box([(0.1, 0.1, 0.2, 0.2)], [(0.0, 0.0, 0.3, 0.1), (0.1, 0.1, 0.2, 0.2)])),
-                       dtype="float32")
+    built = jpbf.build(
+        jpbf.validate(_box([(0.1, 0.1, 0.2, 0.2)], [(0.0, 0.0, 0.3, 0.1), (0.1, 0.1, 0.2, 0.2)])),
+        dtype="float32",
+    )
     assert bool(np.all(np.asarray(built.state.static)))
     frames = simulate(built)
     assert_sane(built, frames)
@@ -302,7 +344,9 @@ def test_float32_far_from_the_origin_is_refused_at_build():
 
 def test_float32_ten_metres_from_the_origin_matches_the_origin():
     def mean_height(offset):
-        built = jpbf.build(jpbf.validate(_box([(0.0, 0.0, 0.1, 0.1)], offset=offset)), dtype="float32")
+        built = jpbf.build(
+            jpbf.validate(_box([(0.0, 0.0, 0.1, 0.1)], offset=offset)), dtype="float32"
+        )
         frames = simulate(built, steps=CHUNK)
         assert_sane(built, frames)
         return np.mean(frames[-1].state.position[:, 1].astype(np.float64) - offset)
@@ -317,12 +361,16 @@ def channel(layers=1, **solver):
     """Fluid (0.1 × 0.1 m, no gravity) in a channel of static floor and ceiling, aimed at a
     static wall `layers` thick; the wall meets floor and ceiling on the lattice (no gap)."""
     return {
-        "dim": 2, "steps": STEPS,
+        "dim": 2,
+        "steps": STEPS,
         "domain": {"min": [0.0, 0.0], "max": [0.6, 0.2]},
         "particles": {"spacing": 0.01},
         "fluid": [{"min": [0.1, 0.05], "max": [0.2, 0.15]}],
-        "static": [{"min": [0.4, 0.01], "max": [0.4 + 0.01 * layers, 0.19]},
-                   {"min": [0.0, 0.0], "max": [0.6, 0.01]}, {"min": [0.0, 0.19], "max": [0.6, 0.2]}],
+        "static": [
+            {"min": [0.4, 0.01], "max": [0.4 + 0.01 * layers, 0.19]},
+            {"min": [0.0, 0.0], "max": [0.6, 0.01]},
+            {"min": [0.0, 0.19], "max": [0.6, 0.2]},
+        ],
         "solver": {"dt": 0.005, **solver},
         "physics": {"gravity": [0.0, 0.0]},
         "output": {"save_every": CHUNK},
@@ -333,8 +381,9 @@ def passed_through(speed, steps=STEPS, layers=1, **solver):
     """Fluid particles behind the wall after an impact at `speed` (m/s)."""
     built = jpbf.build(jpbf.validate(channel(layers, **solver)), dtype="float32")
     fluid = ~np.asarray(built.state.static)
-    state = dataclasses.replace(built.state, velocity=jnp.asarray(
-        np.where(fluid[:, None], [speed, 0.0], 0.0), jnp.float32))
+    state = dataclasses.replace(
+        built.state, velocity=jnp.asarray(np.where(fluid[:, None], [speed, 0.0], 0.0), jnp.float32)
+    )
     frames = simulate(built, state=state, steps=steps)
     assert not isinstance(frames, Exception), frames
     assert_sane(built, frames, state)
@@ -384,11 +433,20 @@ def _primitives(fn, *args):
 def test_switched_off_remedies_are_not_in_the_compiled_step():
     built = jpbf.build(jpbf.validate(channel()), dtype="float32")
     counts = {}
-    for name, changes in {"off": {}, "max_speed": dict(max_speed=0.25), "substeps": dict(substeps=3)}.items():
+    for name, changes in {
+        "off": {},
+        "max_speed": dict(max_speed=0.25),
+        "substeps": dict(substeps=3),
+    }.items():
         config = dataclasses.replace(built.config, **changes)
         search = nbr.make_search(config)
         neighbors = search.allocate(built.state.position)
-        names = _primitives(lambda p, s, n: solver.step(p, s, n, config, search), built.params, built.state, neighbors)
+        names = _primitives(
+            lambda p, s, n: solver.step(p, s, n, config, search),
+            built.params,
+            built.state,
+            neighbors,
+        )
         counts[name] = names
     assert "rsqrt" not in counts["off"] and "rsqrt" in counts["max_speed"]  # only the clamp uses it
     loops = lambda names: sum(n in ("while", "scan") for n in names)  # noqa: E731
@@ -422,7 +480,9 @@ def awkward():
     def loss(params, position, velocity, clip):
         start = dataclasses.replace(state, position=position, velocity=velocity)
         final, nbrs = sim.rollout(params, start, neighbors, GRAD_STEPS, clip=clip)
-        return jnp.sum(w * final.position[:, 1] ** 2) + jnp.sum(w[:, None] * final.velocity ** 2), nbrs
+        return jnp.sum(w * final.position[:, 1] ** 2) + jnp.sum(
+            w[:, None] * final.velocity**2
+        ), nbrs
 
     grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))
     return built, state, grad, loss
@@ -432,8 +492,17 @@ def test_gradients_are_finite_at_coincident_particles_and_walls(awkward):
     built, state, grad, _ = awkward
     (value, nbrs), (g_params, g_x, g_v) = grad(built.params, state.position, state.velocity, 1e30)
     assert not bool(nbr.overflowed(nbrs)) and np.isfinite(float(value))
-    for name in ("dt", "gravity", "rest_density", "relaxation", "scorr_k", "scorr_n", "scorr_dq",
-                 "vorticity", "viscosity"):
+    for name in (
+        "dt",
+        "gravity",
+        "rest_density",
+        "relaxation",
+        "scorr_k",
+        "scorr_n",
+        "scorr_dq",
+        "vorticity",
+        "viscosity",
+    ):
         assert np.all(np.isfinite(np.asarray(getattr(g_params, name)))), name
     assert np.all(np.isfinite(np.asarray(g_x))) and np.all(np.isfinite(np.asarray(g_v)))
     assert float(jnp.abs(g_params.viscosity)) > 0 and float(jnp.linalg.norm(g_v)) > 0
@@ -445,7 +514,9 @@ def test_clipped_gradient_is_bounded_and_a_huge_clip_changes_nothing(awkward):
     unclipped = jax.jit(jax.grad(lambda p, x, v: loss(p, x, v, None)[0], argnums=(0, 1, 2)))
     exact = unclipped(built.params, state.position, state.velocity)
     np.testing.assert_allclose(np.asarray(huge[2]), np.asarray(exact[2]), rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(huge[0].viscosity), np.asarray(exact[0].viscosity), rtol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(huge[0].viscosity), np.asarray(exact[0].viscosity), rtol=1e-5
+    )
     state_norm = lambda g: float(jnp.sqrt(jnp.sum(g[1] ** 2) + jnp.sum(g[2] ** 2)))  # noqa: E731
     bound = 0.1 * state_norm(exact)
     (clipped_value, _), clipped = grad(built.params, state.position, state.velocity, bound)
@@ -460,5 +531,7 @@ def test_switched_off_clip_is_not_in_the_rollout():
     sim = jpbf.simulator_for(built.config)
     neighbors = sim.allocate(built.state, capacity=CAPACITY, cell_capacity=CAPACITY)
     off = _primitives(lambda p: sim.rollout(p, built.state, neighbors, 2)[0].position, built.params)
-    on = _primitives(lambda p: sim.rollout(p, built.state, neighbors, 2, clip=1.0)[0].position, built.params)
+    on = _primitives(
+        lambda p: sim.rollout(p, built.state, neighbors, 2, clip=1.0)[0].position, built.params
+    )
     assert not any("custom_vjp" in n for n in off) and any("custom_vjp" in n for n in on)

@@ -3,12 +3,11 @@
 import numpy as np
 import pytest
 import trimesh
+from conftest import box_scene
 
 import jpbf
 from jpbf import cli
 from jpbf import surface as sf
-
-from conftest import box_scene
 
 
 def _lattice(n, spacing):
@@ -76,8 +75,23 @@ def test_mesh_command_writes_a_closed_surface_per_frame(run3d, tmp_path, capsys)
     assert cli.main(["mesh", str(run3d), "--frames", "x", "--out", str(tmp_path / "m2")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("error:") for line in err)
-    assert cli.main(["mesh", str(run3d), "--frames", "-1", "--format", "obj", "--method", "distance",
-                     "--out", str(tmp_path / "o")]) == 0
+    assert (
+        cli.main(
+            [
+                "mesh",
+                str(run3d),
+                "--frames",
+                "-1",
+                "--format",
+                "obj",
+                "--method",
+                "distance",
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 0
+    )
     assert trimesh.load(tmp_path / "o" / "frame_00003.obj").is_watertight
 
 
@@ -85,7 +99,9 @@ def test_render_mp4_has_one_video_frame_per_trajectory_frame(run3d, tmp_path):
     import imageio.v3 as iio
 
     out = tmp_path / "v.mp4"
-    assert cli.main(["render", str(run3d), "--mp4", str(out), "--frames", "0:4", "--fps", "10"]) == 0
+    assert (
+        cli.main(["render", str(run3d), "--mp4", str(out), "--frames", "0:4", "--fps", "10"]) == 0
+    )
     video = iio.imread(out, index=None)
     assert video.shape[0] == 4 and video.ndim == 4 and video.shape[-1] == 3
     # Not blank: the picture changes between the first and the last frame (the block falls).
@@ -96,7 +112,9 @@ def test_render_png_with_surface_and_bad_options(run3d, tmp_path, capsys, monkey
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     png = tmp_path / "s.png"
-    assert cli.main(["render", str(run3d), "--png", str(png), "--surface", "--camera", "30,-45"]) == 0
+    assert (
+        cli.main(["render", str(run3d), "--png", str(png), "--surface", "--camera", "30,-45"]) == 0
+    )
     assert png.stat().st_size > 10_000
     assert cli.main(["render", str(run3d)]) == 2
     assert cli.main(["render", str(run3d), "--png", str(tmp_path / "x.png"), "--camera", "up"]) == 2
@@ -106,17 +124,38 @@ def test_render_png_with_surface_and_bad_options(run3d, tmp_path, capsys, monkey
 
 
 @pytest.mark.slow  # 20 s: a fresh process, a compile and a software-GL window
-@pytest.mark.skipif(not __import__("shutil").which("xvfb-run") or
-                    __import__("importlib").util.find_spec("polyscope") is None,
-                    reason="needs xvfb-run and polyscope (optional: pip install jpbf[view])")
+@pytest.mark.skipif(
+    not __import__("shutil").which("xvfb-run")
+    or __import__("importlib").util.find_spec("polyscope") is None,
+    reason="needs xvfb-run and polyscope (optional: pip install jpbf[view])",
+)
 def test_view_opens_a_window_under_xvfb_and_unlocks(tmp_path):
     import subprocess
     import sys
 
     shot = tmp_path / "view.png"
-    run = subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 800x600x24", sys.executable, "-m", "jpbf.cli",
-                          "view", "drop", "--frames", "6", "--unlock-at", "2", "--screenshot", str(shot)],
-                         capture_output=True, text=True, timeout=300)
+    run = subprocess.run(
+        [
+            "xvfb-run",
+            "-a",
+            "-s",
+            "-screen 0 800x600x24",
+            sys.executable,
+            "-m",
+            "jpbf.cli",
+            "view",
+            "drop",
+            "--frames",
+            "6",
+            "--unlock-at",
+            "2",
+            "--screenshot",
+            str(shot),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     import imageio.v3 as iio
 

@@ -7,16 +7,14 @@ import sys
 import textwrap
 
 import h5py
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import box_scene
 
 import jpbf
 from jpbf import scene as sc
 from jpbf import sweep
-
-from conftest import box_scene
 
 STEPS, EVERY = 20, 10
 
@@ -66,7 +64,9 @@ def test_batched_members_equal_their_own_runs_and_padding_is_inert(scene_file):
         # The pads never moved and carry no mass.
         pads = np.asarray(r.final_state.static)[n:]
         assert pads.all() and np.all(np.asarray(r.final_state.mass)[n:] == 0)
-        assert r.density_error_mean == pytest.approx(np.mean([f.density_error_mean for f in frames]), rel=1e-6)
+        assert r.density_error_mean == pytest.approx(
+            np.mean([f.density_error_mean for f in frames]), rel=1e-6
+        )
         assert r.steps == STEPS and r.wall_seconds_per_simulated_second > 0
     # Viscosity changed the outcome (a sweep that ignored its values would fail here).
     assert not np.allclose(results[0].final_state.position, results[2].final_state.position)
@@ -95,16 +95,33 @@ def test_front_error_against_an_exact_curve():
     front = np.stack([steps, x], 1)
     assert sweep.front_error(front, dt, a, g, 0.0, data[:3]) == pytest.approx(0.0, abs=1e-12)
     # ... and a shifted curve is off by the shift; points past the far wall are left out.
-    assert sweep.front_error(front + [0, 0.05 * a], dt, a, g, 0.0, data) == pytest.approx(0.05, rel=1e-9)
-    assert np.isnan(sweep.front_error(front, dt, a, g, 0.0, data, x_end=a * 1.3))  # wall before any point
+    assert sweep.front_error(front + [0, 0.05 * a], dt, a, g, 0.0, data) == pytest.approx(
+        0.05, rel=1e-9
+    )
+    assert np.isnan(
+        sweep.front_error(front, dt, a, g, 0.0, data, x_end=a * 1.3)
+    )  # wall before any point
 
 
 def test_jpbf_sweep_writes_one_row_per_member(scene_file, tmp_path, capsys):
     from jpbf import cli
 
     out = tmp_path / "sweep"
-    args = ["sweep", scene_file, "--grid", "solver.iterations=1,3", "--grid", "solver.dt=0.004,0.008",
-            "--reference", "solver.iterations=12", "--precision", "float64", "--quiet", "--out", str(out)]
+    args = [
+        "sweep",
+        scene_file,
+        "--grid",
+        "solver.iterations=1,3",
+        "--grid",
+        "solver.dt=0.004,0.008",
+        "--reference",
+        "solver.iterations=12",
+        "--precision",
+        "float64",
+        "--quiet",
+        "--out",
+        str(out),
+    ]
     assert cli.main(args) == 0, capsys.readouterr().err
     text = (out / "sweep.csv").read_text().splitlines()
     assert text[0].startswith("member,solver.iterations,solver.dt,group,status")
@@ -119,11 +136,16 @@ def test_jpbf_sweep_writes_one_row_per_member(scene_file, tmp_path, capsys):
     assert list(groups) == [0, 0, 1, 1]  # iterations change the Config; dt is a traced value
     assert err[2] < err[0] and err[3] < err[1]  # more iterations, less compression
     assert np.all(np.isfinite(dist[[0, 2]]))  # same dt as the reference (the scene's own)
-    assert np.all(np.isnan(dist[[1, 3]]))     # other dt, other end time (fixed steps): not compared
+    assert np.all(np.isnan(dist[[1, 3]]))  # other dt, other end time (fixed steps): not compared
     # Never overwritten without --force; bad keys are one-line errors.
     assert cli.main(args) == 2
     assert "pass --force" in capsys.readouterr().err
-    assert cli.main(["sweep", scene_file, "--grid", "solver.iteratons=1", "--out", str(tmp_path / "x")]) == 2
+    assert (
+        cli.main(
+            ["sweep", scene_file, "--grid", "solver.iteratons=1", "--out", str(tmp_path / "x")]
+        )
+        == 2
+    )
     assert "did you mean" in capsys.readouterr().err
     a_file = tmp_path / "a_file"
     a_file.write_text("keep me")
@@ -139,7 +161,8 @@ def test_jpbf_sweep_writes_one_row_per_member(scene_file, tmp_path, capsys):
 @pytest.mark.skipif(sys.platform == "win32", reason="XLA host device flag")
 def test_sharded_across_four_host_devices_equals_one_device(scene_file, tmp_path):
     script = tmp_path / "sharded.py"
-    script.write_text(textwrap.dedent(f"""
+    script.write_text(
+        textwrap.dedent(f"""
         import json, jax
         jax.config.update("jax_enable_x64", True)
         import numpy as np
@@ -154,9 +177,12 @@ def test_sharded_across_four_host_devices_equals_one_device(scene_file, tmp_path
         one = sweep.run_group(built.config, params, [built.state] * 3, {STEPS}, {EVERY}, devices=jax.devices()[:1])
         diff = max(float(np.max(np.abs(a["final_state"].position - b["final_state"].position))) for a, b in zip(four, one))
         print(json.dumps({{"devices": devices, "diff": diff, "status": [o["status"] for o in four]}}))
-        """))
+        """)
+    )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
+    done = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     report = json.loads(done.stdout.strip().splitlines()[-1])
     assert report["devices"] == 4
@@ -173,14 +199,18 @@ def test_presets_trade_cost_for_compression_and_apply_before_set(capsys, tmp_pat
     # under each preset; each costs more iterations and compresses less than the one before.
     errors, iterations = [], []
     for name in ("fast", "balanced", "accurate"):
-        scene = jpbf.load("dam_break_2d", {**presets.preset_overrides(name), "particles.spacing": 0.02,
-                                           "duration": 0.2})
+        scene = jpbf.load(
+            "dam_break_2d",
+            {**presets.preset_overrides(name), "particles.spacing": 0.02, "duration": 0.2},
+        )
         summary = jpbf.run(scene, tmp_path / f"{name}.h5", progress=False)
         errors.append(summary.density_error_mean)
         iterations.append(scene.data["solver"]["iterations"] / scene.data["solver"]["dt"])
     assert iterations[0] < iterations[1] < iterations[2]  # iterations per simulated second
     assert errors[0] > errors[1] > errors[2], errors
-    args = cli._parser().parse_args(["run", "dam_break_2d", "--preset", "fast", "--set", "solver.dt=0.001"])
+    args = cli._parser().parse_args(
+        ["run", "dam_break_2d", "--preset", "fast", "--set", "solver.dt=0.001"]
+    )
     overrides = cli._overrides(args)
     assert overrides["solver.iterations"] == known["fast"]["keys"]["solver.iterations"]
     assert overrides["solver.dt"] == 0.001  # --set wins over the preset
@@ -198,14 +228,23 @@ def test_the_reference_takes_physical_keys_only(scene_file, monkeypatch):
         return None, None, -1.0  # another end time: no distance is computed
 
     monkeypatch.setattr(sweep, "_reference_run", record)
-    grid = sweep.parse_grid(["solver.substeps=1,2", "physics.viscosity=0.05,0.2", "particles.spacing=0.025"])
+    grid = sweep.parse_grid(
+        ["solver.substeps=1,2", "physics.viscosity=0.05,0.2", "particles.spacing=0.025"]
+    )
     sweep.sweep(scene_file, grid, precision="float32", reference={"solver.dt": 0.002})
-    assert sorted(a["physics.viscosity"] for a in asked) == [0.05, 0.2]  # one reference per viscosity
-    assert all("solver.substeps" not in a and "particles.spacing" not in a and a["solver.dt"] == 0.002
-               for a in asked)
+    assert sorted(a["physics.viscosity"] for a in asked) == [
+        0.05,
+        0.2,
+    ]  # one reference per viscosity
+    assert all(
+        "solver.substeps" not in a and "particles.spacing" not in a and a["solver.dt"] == 0.002
+        for a in asked
+    )
 
 
-@pytest.mark.parametrize("bad", ["physics.viscosity=", "physics.no_such_key=1,2", "solver.dt=-0.001,0.002"])
+@pytest.mark.parametrize(
+    "bad", ["physics.viscosity=", "physics.no_such_key=1,2", "solver.dt=-0.001,0.002"]
+)
 def test_a_bad_grid_is_one_error_line_and_makes_no_directory(scene_file, tmp_path, capsys, bad):
     from jpbf import cli
 
@@ -219,8 +258,18 @@ def test_a_bad_grid_is_one_error_line_and_makes_no_directory(scene_file, tmp_pat
 def test_sweep_progress_off_a_terminal_is_a_line_per_tenth(scene_file, tmp_path, capsys):
     from jpbf import cli
 
-    args = ["sweep", scene_file, "--grid", "physics.viscosity=0.05,0.2", "--steps", "40",
-            "--set", "output.save_every=1", "--out", str(tmp_path / "s")]
+    args = [
+        "sweep",
+        scene_file,
+        "--grid",
+        "physics.viscosity=0.05,0.2",
+        "--steps",
+        "40",
+        "--set",
+        "output.save_every=1",
+        "--out",
+        str(tmp_path / "s"),
+    ]
     assert cli.main(args) == 0
     lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("group")]
     assert 5 <= len(lines) <= 11, lines  # one group, a chunk per step: a line every 4 steps

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference
 
 import jpbf
 from jpbf import diagnostics, native, solver, walls
@@ -16,21 +17,30 @@ from jpbf import neighbors as nbr
 from jpbf.scene import lattice_box
 from jpbf.state import REFERENCE_DT, Config, State, default_params
 
-import reference
-
 SPACING = 0.02
 H = 2 * SPACING
 
 
 def _config(dim, extent=(0.3, 0.24, 0.2), **changes):
     extent = tuple(extent)[:dim]
-    return Config(**{"dim": dim, "iterations": 3, "kernel_radius": H, "spacing": SPACING,
-                     "domain_min": (0.0,) * dim, "domain_max": extent, "dtype": "float64", **changes})
+    return Config(
+        **{
+            "dim": dim,
+            "iterations": 3,
+            "kernel_radius": H,
+            "spacing": SPACING,
+            "domain_min": (0.0,) * dim,
+            "domain_max": extent,
+            "dtype": "float64",
+            **changes,
+        }
+    )
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize("extent", [(0.3, 0.24, 0.2), (0.3, 0.04, 0.2)],
-                         ids=["box", "narrow"])  # narrow: both y walls within reach
+@pytest.mark.parametrize(
+    "extent", [(0.3, 0.24, 0.2), (0.3, 0.04, 0.2)], ids=["box", "narrow"]
+)  # narrow: both y walls within reach
 def test_a_rest_lattice_filling_the_box_sums_to_rest_density_at_walls_and_corners(dim, extent):
     config = _config(dim, extent)
     x = lattice_box(config.domain_min, config.domain_max, SPACING)
@@ -45,13 +55,25 @@ def test_a_rest_lattice_filling_the_box_sums_to_rest_density_at_walls_and_corner
     corner = np.all(np.minimum(x, np.asarray(config.domain_max) - x) < SPACING, axis=1)
     assert corner.sum() == 2**dim and np.all(fluid[corner] < 1 - 0.3)
     if extent[1] < 2 * H - SPACING and native.available():  # the compiled passes agree there too
-        state = State(jnp.asarray(x), jnp.zeros(x.shape), jnp.full(len(x), 1000.0 / config.lattice.kernel_sum),
-                      jnp.zeros(len(x), bool))
+        state = State(
+            jnp.asarray(x),
+            jnp.zeros(x.shape),
+            jnp.full(len(x), 1000.0 / config.lattice.kernel_sum),
+            jnp.zeros(len(x), bool),
+        )
         idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
-        moved = {b: np.asarray(solver.solve_density(state.position * 0.97 + 0.0003, idx, state,
-                                                    default_params(dim, "float64"),
-                                                    dataclasses.replace(config, pair_backend=b)))
-                 for b in ("native", "jax")}
+        moved = {
+            b: np.asarray(
+                solver.solve_density(
+                    state.position * 0.97 + 0.0003,
+                    idx,
+                    state,
+                    default_params(dim, "float64"),
+                    dataclasses.replace(config, pair_backend=b),
+                )
+            )
+            for b in ("native", "jax")
+        }
         np.testing.assert_allclose(moved["native"], moved["jax"], rtol=1e-12, atol=1e-14)
 
 
@@ -81,14 +103,17 @@ def test_wall_gradient_equals_central_differences_in_corners(dim):
         e[a] = step
         plus, _ = walls.wall_fraction(jnp.asarray(x + e), config)
         minus, _ = walls.wall_fraction(jnp.asarray(x - e), config)
-        np.testing.assert_allclose(grad[:, a], (np.asarray(plus) - np.asarray(minus)) / (2 * step),
-                                   rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(
+            grad[:, a], (np.asarray(plus) - np.asarray(minus)) / (2 * step), rtol=1e-6, atol=1e-6
+        )
     assert np.min(np.abs(np.asarray(grad))) > 0  # every particle feels every wall it is near
 
 
 def _wall_problem(dim, dtype="float64", backend="jax"):
     """Particles packed against the low walls (10 % over-dense), some static."""
-    config = _config(dim, has_static=True, neighbor_backend="grid", pair_backend=backend, dtype=dtype)
+    config = _config(
+        dim, has_static=True, neighbor_backend="grid", pair_backend=backend, dtype=dtype
+    )
     rng = np.random.default_rng(3)
     x = lattice_box([0.0] * dim, [0.1] * dim, SPACING) * 0.95
     x = x + rng.uniform(-0.002, 0.002, x.shape)
@@ -96,8 +121,12 @@ def _wall_problem(dim, dtype="float64", backend="jax"):
     static = np.zeros(len(x), bool)
     static[::7] = True
     mass = np.full(len(x), 1000.0 / config.lattice.kernel_sum)
-    state = State(jnp.asarray(x, dtype), jnp.zeros(x.shape, dtype), jnp.asarray(mass, dtype),
-                  jnp.asarray(static))
+    state = State(
+        jnp.asarray(x, dtype),
+        jnp.zeros(x.shape, dtype),
+        jnp.asarray(mass, dtype),
+        jnp.asarray(static),
+    )
     idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
     return config, default_params(dim, dtype, scorr_k=0.05), state, idx
 
@@ -114,8 +143,12 @@ def test_walls_push_fluid_back_through_the_constraint(dim):
         geometry = solver.pair_geometry(x, idx, config)
         rho = solver.density(geometry, state.mass, config)
         wall = solver.boundary_walls(x, config)
-        return (solver.constraint_multiplier(geometry, rho, state.mass, state.dynamic, params, config, wall),
-                solver.constraint_multiplier(geometry, rho, state.mass, state.dynamic, params, config))
+        return (
+            solver.constraint_multiplier(
+                geometry, rho, state.mass, state.dynamic, params, config, wall
+            ),
+            solver.constraint_multiplier(geometry, rho, state.mass, state.dynamic, params, config),
+        )
 
     lam, plain = multipliers(state.position)
     x, dynamic = np.asarray(state.position), np.asarray(state.dynamic)
@@ -124,10 +157,16 @@ def test_walls_push_fluid_back_through_the_constraint(dim):
     moved, error = {}, {}
     for mode in ("boundary", "projection"):
         c = dataclasses.replace(config, walls=mode, iterations=12)
-        passes = jax.jit(lambda x, c=c: solver.density_passes(c, x, idx, state.mass, state.dynamic, params))
+        passes = jax.jit(
+            lambda x, c=c: solver.density_passes(c, x, idx, state.mass, state.dynamic, params)
+        )
         moved[mode] = np.asarray(passes(state.position))
-        density = jax.jit(lambda x, c=c: solver.density(solver.pair_geometry(x, idx, c), state.mass, c)
-                          + 1000.0 * walls.wall_fraction(x, c)[0])
+        density = jax.jit(
+            lambda x, c=c: (
+                solver.density(solver.pair_geometry(x, idx, c), state.mass, c)
+                + 1000.0 * walls.wall_fraction(x, c)[0]
+            )
+        )
         rho = np.asarray(density(jnp.asarray(moved[mode])))
         error[mode] = np.mean(np.maximum(rho[dynamic] / 1000.0 - 1, 0))
     assert np.mean(moved["boundary"][dynamic, 0]) > np.mean(moved["projection"][dynamic, 0]) + 1e-4
@@ -142,8 +181,11 @@ def test_walls_push_fluid_back_through_the_constraint(dim):
 def test_native_passes_with_walls_equal_pure_jax(dim, dtype):
     config, params, state, idx = _wall_problem(dim, dtype, "native")
     pure = dataclasses.replace(config, pair_backend="jax")
-    run = lambda c: np.asarray(jax.jit(  # noqa: E731
-        lambda p, s: solver.solve_density(s.position, idx, s, p, c))(params, state))
+    run = lambda c: np.asarray(
+        jax.jit(  # noqa: E731
+            lambda p, s: solver.solve_density(s.position, idx, s, p, c)
+        )(params, state)
+    )
     tolerance = dict(rtol=1e-12, atol=1e-14) if dtype == "float64" else dict(rtol=1e-5, atol=2e-6)
     np.testing.assert_allclose(run(config), run(pure), **tolerance)
     assert np.max(np.abs(run(pure) - np.asarray(state.position))) > 1e-4  # it moved something
@@ -178,15 +220,22 @@ def test_gradient_through_the_wall_term_equals_central_differences(backend):
 
 
 def _tank(walls_mode, depth=0.2, iterations=8, seconds=1.0, dt=0.005, **physics):
-    raw = {"dim": 2, "duration": seconds,
-           "domain": {"min": [0.0, 0.0], "max": [0.2, depth + 0.1], "walls": walls_mode},
-           "particles": {"spacing": 0.01},
-           "fluid": [{"min": [0.0, 0.0], "max": [0.2, depth]}],
-           "solver": {"dt": dt, "iterations": iterations}, "physics": physics,
-           "output": {"save_every": 10**6}}
+    raw = {
+        "dim": 2,
+        "duration": seconds,
+        "domain": {"min": [0.0, 0.0], "max": [0.2, depth + 0.1], "walls": walls_mode},
+        "particles": {"spacing": 0.01},
+        "fluid": [{"min": [0.0, 0.0], "max": [0.2, depth]}],
+        "solver": {"dt": dt, "iterations": iterations},
+        "physics": physics,
+        "output": {"save_every": 10**6},
+    }
     built = jpbf.build(jpbf.validate(raw))
-    frames = list(jpbf.simulator_for(built.config).frames(built.params, built.state,
-                                                         jpbf.validate(raw).steps, 10**6))
+    frames = list(
+        jpbf.simulator_for(built.config).frames(
+            built.params, built.state, jpbf.validate(raw).steps, 10**6
+        )
+    )
     return built, frames[-1]
 
 
@@ -198,7 +247,9 @@ def test_water_at_rest_in_a_box_only_tank_keeps_its_height():
     heights, error = {}, {}
     for mode in ("boundary", "projection"):
         built, last = _tank(mode)
-        heights[mode] = np.mean(last.state.position[:, 1]) / np.mean(np.asarray(built.state.position)[:, 1]) - 1
+        heights[mode] = (
+            np.mean(last.state.position[:, 1]) / np.mean(np.asarray(built.state.position)[:, 1]) - 1
+        )
         error[mode] = last.density_error_mean
         if mode == "boundary":
             assert abs(last.number_density - 1) < 0.02
@@ -218,12 +269,15 @@ def _leaks(raw):
 
 def test_a_static_floor_spanning_a_box_holds_the_water():
     def scene(mode):
-        return {"dim": 2, "duration": 0.3,
-                "domain": {"min": [0.0, 0.0], "max": [0.3, 0.5], "walls": mode},
-                "particles": {"spacing": 0.01},
-                "static": [{"min": [0.0, 0.1], "max": [0.3, 0.13], "name": "floor"}],
-                "fluid": [{"min": [0.0, 0.13], "max": [0.3, 0.43]}],
-                "solver": {"dt": 0.005, "iterations": 8}}
+        return {
+            "dim": 2,
+            "duration": 0.3,
+            "domain": {"min": [0.0, 0.0], "max": [0.3, 0.5], "walls": mode},
+            "particles": {"spacing": 0.01},
+            "static": [{"min": [0.0, 0.1], "max": [0.3, 0.13], "name": "floor"}],
+            "fluid": [{"min": [0.0, 0.13], "max": [0.3, 0.43]}],
+            "solver": {"dt": 0.005, "iterations": 8},
+        }
 
     assert _leaks(scene("boundary")) == 0
     assert _leaks(scene("projection")) > 10  # fluid slides down the wall planes past the floor
@@ -249,10 +303,20 @@ def test_refining_dt_converges_with_s_corr_on():
     heights = {}
     for dt in (0.002, 0.001, 0.0005):
         built, last = _tank("boundary", depth=0.1, iterations=4, seconds=0.3, dt=dt, scorr_k=k)
-        heights[dt] = np.mean(last.state.position[:, 1]) / np.mean(np.asarray(built.state.position)[:, 1]) - 1
+        heights[dt] = (
+            np.mean(last.state.position[:, 1]) / np.mean(np.asarray(built.state.position)[:, 1]) - 1
+        )
     assert max(abs(h) for h in heights.values()) < 0.01
     assert abs(heights[0.0005] - heights[0.001]) < 0.005
-    built, last = _tank("boundary", depth=0.1, iterations=4, seconds=0.3, dt=0.0005,
-                        scorr_k=k * (REFERENCE_DT / 0.0005) ** 2)
-    before = np.mean(last.state.position[:, 1]) / np.mean(np.asarray(built.state.position)[:, 1]) - 1
+    built, last = _tank(
+        "boundary",
+        depth=0.1,
+        iterations=4,
+        seconds=0.3,
+        dt=0.0005,
+        scorr_k=k * (REFERENCE_DT / 0.0005) ** 2,
+    )
+    before = (
+        np.mean(last.state.position[:, 1]) / np.mean(np.asarray(built.state.position)[:, 1]) - 1
+    )
     assert before > 0.03

@@ -66,8 +66,18 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         spec = taichi_spec(args.spacing, Path(tmp))
         out = Path(tmp) / "taichi.npz"
-        subprocess.run([args.peer_python, __file__, "--taichi", str(spec), str(out), "--checkpoints",
-                        *map(str, args.checkpoints)], check=True)
+        subprocess.run(
+            [
+                args.peer_python,
+                __file__,
+                "--taichi",
+                str(spec),
+                str(out),
+                "--checkpoints",
+                *map(str, args.checkpoints),
+            ],
+            check=True,
+        )
         snapshots = np.load(out)
         theirs = {k: snapshots[k] for k in snapshots.files if k != "capacity"}
         capacity = json.loads(str(snapshots["capacity"]))
@@ -75,19 +85,27 @@ def main():
     built = jpbf.build(tank_scene(args.spacing), dtype="float32")
     sim = jpbf.Simulator(built.config)
     state, step, neighbors = built.state, 0, None
-    print(f"{len(np.asarray(built.state.position))} particles, spacing {args.spacing}, Taichi capacities {capacity}")
-    print(f"{'step':>5} {'max |dx| m':>10} {'mean |dx|':>10} {'err jpbf':>9} {'err taichi':>10} "
-          f"{'com y jpbf':>10} {'com y ti':>9} {'top jpbf':>9} {'top ti':>7}")
+    print(
+        f"{len(np.asarray(built.state.position))} particles, spacing {args.spacing}, Taichi capacities {capacity}"
+    )
+    print(
+        f"{'step':>5} {'max |dx| m':>10} {'mean |dx|':>10} {'err jpbf':>9} {'err taichi':>10} "
+        f"{'com y jpbf':>10} {'com y ti':>9} {'top jpbf':>9} {'top ti':>7}"
+    )
     for target in args.checkpoints:
-        for frame in sim.frames(built.params, state, target, target - step, start_step=step, neighbors=neighbors):
+        for frame in sim.frames(
+            built.params, state, target, target - step, start_step=step, neighbors=neighbors
+        ):
             pass
         state, step, neighbors = jax.tree_util.tree_map(jnp.asarray, frame.state), target, None
         mine = np.asarray(state.position)
         other = theirs[str(target)]
         distance = np.linalg.norm(mine - other, axis=1)
-        print(f"{target:5d} {distance.max():10.2e} {distance.mean():10.2e} "
-              f"{jpbf_density_error(mine, args.spacing):9.5f} {jpbf_density_error(other, args.spacing):10.5f} "
-              f"{mine[:, 1].mean():10.4f} {other[:, 1].mean():9.4f} {mine[:, 1].max():9.4f} {other[:, 1].max():7.4f}")
+        print(
+            f"{target:5d} {distance.max():10.2e} {distance.mean():10.2e} "
+            f"{jpbf_density_error(mine, args.spacing):9.5f} {jpbf_density_error(other, args.spacing):10.5f} "
+            f"{mine[:, 1].mean():10.4f} {other[:, 1].mean():9.4f} {mine[:, 1].max():9.4f} {other[:, 1].max():7.4f}"
+        )
 
 
 if __name__ == "__main__":

@@ -44,9 +44,27 @@ COINCIDENT = 1e-6  # jpbf.solver._COINCIDENT
 class TaichiPBF:
     """One fluid in a box; `step()` advances it by dt. Call `ti.init` before building one."""
 
-    def __init__(self, position, *, mass, h, dt, rest_density, epsilon, gravity, lo, hi,
-                 iterations=4, scorr_k=0.01, scorr_n=4.0, scorr_dq=0.2, xsph=0.01,
-                 unilateral=True, cell_capacity=64, neighbor_capacity=64):
+    def __init__(
+        self,
+        position,
+        *,
+        mass,
+        h,
+        dt,
+        rest_density,
+        epsilon,
+        gravity,
+        lo,
+        hi,
+        iterations=4,
+        scorr_k=0.01,
+        scorr_n=4.0,
+        scorr_dq=0.2,
+        xsph=0.01,
+        unilateral=True,
+        cell_capacity=64,
+        neighbor_capacity=64,
+    ):
         position = np.asarray(position, np.float32)
         self.n = n = len(position)
         self.h = float(h)
@@ -82,8 +100,8 @@ class TaichiPBF:
         self.cell_capacity = int(cell_capacity)
         self.neighbor_capacity = int(neighbor_capacity)
 
-        self.x = ti.Vector.field(3, ti.f32, n)       # positions; x* during a step
-        self.x_old = ti.Vector.field(3, ti.f32, n)   # positions at the start of the step
+        self.x = ti.Vector.field(3, ti.f32, n)  # positions; x* during a step
+        self.x_old = ti.Vector.field(3, ti.f32, n)  # positions at the start of the step
         self.v = ti.Vector.field(3, ti.f32, n)
         self.v_new = ti.Vector.field(3, ti.f32, n)
         self.delta = ti.Vector.field(3, ti.f32, n)
@@ -93,7 +111,7 @@ class TaichiPBF:
         self.cell_particles = ti.field(ti.i32, self.grid_shape + (self.cell_capacity,))
         self.neighbor_count = ti.field(ti.i32, n)
         self.neighbors = ti.field(ti.i32, (n, self.neighbor_capacity))
-        self.peak_cell = ti.field(ti.i32, ())       # most particles seen in one cell
+        self.peak_cell = ti.field(ti.i32, ())  # most particles seen in one cell
         self.peak_neighbors = ti.field(ti.i32, ())  # most neighbours seen by one particle
         self.x.from_numpy(position)
         self.v.fill(0.0)
@@ -176,7 +194,11 @@ class TaichiPBF:
             count = 0
             for offset in ti.static(ti.grouped(ti.ndrange((-1, 2), (-1, 2), (-1, 2)))):
                 c = home + offset
-                if 0 <= c[0] <= self.grid_max[0] and 0 <= c[1] <= self.grid_max[1] and 0 <= c[2] <= self.grid_max[2]:
+                if (
+                    0 <= c[0] <= self.grid_max[0]
+                    and 0 <= c[1] <= self.grid_max[1]
+                    and 0 <= c[2] <= self.grid_max[2]
+                ):
                     for slot in range(ti.min(self.cell_count[c], self.cell_capacity)):
                         j = self.cell_particles[c, slot]
                         if j != i and (xi - self.x[j]).norm_sqr() < self.h2:
@@ -281,6 +303,10 @@ class TaichiPBF:
 
     def capacity_report(self) -> dict:
         peak_cell, peak_neighbors = int(self.peak_cell[None]), int(self.peak_neighbors[None])
-        return {"cell_capacity": self.cell_capacity, "peak_cell": peak_cell,
-                "neighbor_capacity": self.neighbor_capacity, "peak_neighbors": peak_neighbors,
-                "overflowed": peak_cell > self.cell_capacity or peak_neighbors > self.neighbor_capacity}
+        return {
+            "cell_capacity": self.cell_capacity,
+            "peak_cell": peak_cell,
+            "neighbor_capacity": self.neighbor_capacity,
+            "peak_neighbors": peak_neighbors,
+            "overflowed": peak_cell > self.cell_capacity or peak_neighbors > self.neighbor_capacity,
+        }

@@ -31,18 +31,26 @@ def _load() -> str | None:
     """Load and register the FFI target once; the reason it failed, or None."""
     path = library_path()
     if path is None:
-        return ("jpbf's compiled kernels were not built (no C++ compiler or jaxlib "
-                "headers at install time?); reinstall with `pip install -e .`")
+        return (
+            "jpbf's compiled kernels were not built (no C++ compiler or jaxlib "
+            "headers at install time?); reinstall with `pip install -e .`"
+        )
     try:
         import jax
 
         library = ctypes.cdll.LoadLibrary(str(path))
-        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.JpbfNeighbors), platform="cpu")
-        jax.ffi.register_ffi_target(DENSITY_TARGET, jax.ffi.pycapsule(library.JpbfDensitySolve),
-                                    platform="cpu")
-        jax.ffi.register_ffi_target(XSPH_TARGET, jax.ffi.pycapsule(library.JpbfXsph), platform="cpu")
-        jax.ffi.register_ffi_target(FRAME_DENSITY_TARGET, jax.ffi.pycapsule(library.JpbfDensity),
-                                    platform="cpu")
+        jax.ffi.register_ffi_target(
+            TARGET, jax.ffi.pycapsule(library.JpbfNeighbors), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            DENSITY_TARGET, jax.ffi.pycapsule(library.JpbfDensitySolve), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            XSPH_TARGET, jax.ffi.pycapsule(library.JpbfXsph), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            FRAME_DENSITY_TARGET, jax.ffi.pycapsule(library.JpbfDensity), platform="cpu"
+        )
     except (OSError, AttributeError, RuntimeError, ValueError) as error:
         return f"jpbf's compiled kernels at {path} could not be loaded: {error}"
     return None
@@ -69,7 +77,9 @@ def resolve(name: str, choices, fallback: str, what: str, platform: str | None =
         return "native" if platform == "cpu" and available() else fallback
     if name == "native":
         if platform != "cpu":
-            raise ValueError(f"the native {what} backend runs on CPU only, not {platform}; use {fallback}")
+            raise ValueError(
+                f"the native {what} backend runs on CPU only, not {platform}; use {fallback}"
+            )
         if not available():
             raise RuntimeError(unavailable_reason())
     elif name not in choices:
@@ -98,8 +108,10 @@ def search(position, capacity: int, lo, cell_size, counts, h2: float):
     batch_shape, n = position.shape[:-2], position.shape[-2]
     call = jax.ffi.ffi_call(
         TARGET,
-        (jax.ShapeDtypeStruct(batch_shape + (n, capacity), jnp.int32),
-         jax.ShapeDtypeStruct(batch_shape, jnp.int32)),
+        (
+            jax.ShapeDtypeStruct(batch_shape + (n, capacity), jnp.int32),
+            jax.ShapeDtypeStruct(batch_shape, jnp.int32),
+        ),
         vmap_method="broadcast_all",
     )
     return call(
@@ -115,8 +127,21 @@ def search(position, capacity: int, lo, cell_size, counts, h2: float):
 MAX_WALL_ROWS = 16
 
 
-def density_solve(position, idx, mass, dynamic, params, *, iterations: int, h: float, lo, hi,
-                  unilateral: bool, scorr: bool, walls: dict | None = None):
+def density_solve(
+    position,
+    idx,
+    mass,
+    dynamic,
+    params,
+    *,
+    iterations: int,
+    h: float,
+    lo,
+    hi,
+    unilateral: bool,
+    scorr: bool,
+    walls: dict | None = None,
+):
     """`iterations` PBF density passes on `position` [..., N, dim] (see pairs.cc).
 
     `params` is [..., 5]: (ρ0, ε, s_corr k, s_corr n, s_corr Δq/h) in the positions' dtype;
@@ -127,25 +152,50 @@ def density_solve(position, idx, mass, dynamic, params, *, iterations: int, h: f
     import jax
 
     _require()
-    wall_attributes = dict(walls=False, wall_margin=np.float64(0.0), wall_scale=np.float64(0.0),
-                           wall_offsets=np.zeros(1), wall_q2=np.zeros(1),
-                           wall_multiplicity=np.zeros(1), wall_terms=np.zeros(1, np.int64))
+    wall_attributes = dict(
+        walls=False,
+        wall_margin=np.float64(0.0),
+        wall_scale=np.float64(0.0),
+        wall_offsets=np.zeros(1),
+        wall_q2=np.zeros(1),
+        wall_multiplicity=np.zeros(1),
+        wall_terms=np.zeros(1, np.int64),
+    )
     if walls is not None:
         if len(walls["offsets"]) > MAX_WALL_ROWS:
-            raise ValueError(f"the native passes hold at most {MAX_WALL_ROWS} ghost rows per wall "
-                             f"(kernel radius over {MAX_WALL_ROWS} spacings); use pair_backend jax")
+            raise ValueError(
+                f"the native passes hold at most {MAX_WALL_ROWS} ghost rows per wall "
+                f"(kernel radius over {MAX_WALL_ROWS} spacings); use pair_backend jax"
+            )
         planes = walls["planes"]
         wall_attributes = dict(
-            walls=True, wall_margin=np.float64(walls["margin"]), wall_scale=np.float64(walls["scale"]),
+            walls=True,
+            wall_margin=np.float64(walls["margin"]),
+            wall_scale=np.float64(walls["scale"]),
             wall_offsets=np.asarray(walls["offsets"], np.float64),
             wall_q2=np.asarray([q2 for plane in planes for q2, _ in plane], np.float64),
             wall_multiplicity=np.asarray([m for plane in planes for _, m in plane], np.float64),
-            wall_terms=np.asarray([len(plane) for plane in planes], np.int64))
-    call = jax.ffi.ffi_call(DENSITY_TARGET, jax.ShapeDtypeStruct(position.shape, position.dtype),
-                            vmap_method="broadcast_all")
-    return call(position, idx, mass, dynamic, params, iterations=np.int64(iterations),
-                h=np.float64(h), lo=np.asarray(lo, np.float64), hi=np.asarray(hi, np.float64),
-                unilateral=bool(unilateral), scorr=bool(scorr), **wall_attributes)
+            wall_terms=np.asarray([len(plane) for plane in planes], np.int64),
+        )
+    call = jax.ffi.ffi_call(
+        DENSITY_TARGET,
+        jax.ShapeDtypeStruct(position.shape, position.dtype),
+        vmap_method="broadcast_all",
+    )
+    return call(
+        position,
+        idx,
+        mass,
+        dynamic,
+        params,
+        iterations=np.int64(iterations),
+        h=np.float64(h),
+        lo=np.asarray(lo, np.float64),
+        hi=np.asarray(hi, np.float64),
+        unilateral=bool(unilateral),
+        scorr=bool(scorr),
+        **wall_attributes,
+    )
 
 
 def xsph(position, velocity, idx, mass, dynamic, params, *, h: float):
@@ -154,8 +204,11 @@ def xsph(position, velocity, idx, mass, dynamic, params, *, h: float):
     import jax
 
     _require()
-    call = jax.ffi.ffi_call(XSPH_TARGET, jax.ShapeDtypeStruct(velocity.shape, velocity.dtype),
-                            vmap_method="broadcast_all")
+    call = jax.ffi.ffi_call(
+        XSPH_TARGET,
+        jax.ShapeDtypeStruct(velocity.shape, velocity.dtype),
+        vmap_method="broadcast_all",
+    )
     return call(position, velocity, idx, mass, dynamic, params, h=np.float64(h))
 
 
@@ -165,6 +218,9 @@ def density(position, idx, mass, *, h: float):
     import jax
 
     _require()
-    call = jax.ffi.ffi_call(FRAME_DENSITY_TARGET, jax.ShapeDtypeStruct(mass.shape, mass.dtype),
-                            vmap_method="broadcast_all")
+    call = jax.ffi.ffi_call(
+        FRAME_DENSITY_TARGET,
+        jax.ShapeDtypeStruct(mass.shape, mass.dtype),
+        vmap_method="broadcast_all",
+    )
     return call(position, idx, mass, h=np.float64(h))

@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-slow bench bench-peers scaling docs clean
+.PHONY: install demo test test-slow bench bench-peers scaling docs clean lint
 
 # setup.py builds the compiled kernels: a changed source reinstalls.
 $(STAMP): pyproject.toml setup.py $(wildcard jpbf/native/*.cc jpbf/native/*.h)
@@ -25,6 +25,9 @@ test: $(STAMP)
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
+
+lint: $(STAMP)
+	$(PY) -m ruff check . && $(PY) -m ruff format --check .
 
 docs: $(STAMP)
 	$(VENV)/bin/mkdocs build --strict --site-dir out/site

@@ -1,6 +1,7 @@
 """jpbf against SPlisHSPlasH's PBF and a Taichi PBF on issue 7's dam break, side by side in one run.
 
-    make bench-peers                      # builds .venv-peers (pysplishsplash 2.19, taichi 1.7.4) and runs this
+    make bench-peers                      # builds .venv-peers (pysplishsplash 2.19,
+                                          # taichi 1.7.4) and runs this
     python experiments/bench_peers.py [--spacings 0.05 0.0294117647] [--steps 20] [--repeats 3]
                                       [--settle 50] [--peer-python .venv-peers/bin/python]
                                       [--peers splishsplash taichi]
@@ -464,7 +465,8 @@ def main():
             rows.append(row)
             print(json.dumps(row), flush=True)
     print(
-        f"\n{'particles':>9} {'program':>32} {'ms/step':>8} {'err mean':>9} {'err jpbf est':>12} {'compile s':>9}"
+        f"\n{'particles':>9} {'program':>32} {'ms/step':>8} {'err mean':>9} "
+        f"{'err jpbf est':>12} {'compile s':>9}"
     )
     for row in rows:
         for key in ("peer", "taichi", "jpbf"):

@@ -1,4 +1,5 @@
-"""Milliseconds per step of issue 7's 3D dam break for each neighbour and pair backend, side by side.
+"""Milliseconds per step of issue 7's 3D dam break for each neighbour and pair backend,
+side by side.
 
     python experiments/bench_step.py [--spacings 0.05 0.0294117647]
                                      [--backends native:native native:jax grid:jax jax_md:jax]
@@ -225,7 +226,8 @@ def _run_one(args, spacing, steps, backend, state_path):
 
 def print_rows(rows):
     print(
-        f"{'particles':>9} {'neighbours':>10} {'pairs':>6} {'ms/step':>8} {'compile s':>9} {'K':>4} "
+        f"{'particles':>9} {'neighbours':>10} {'pairs':>6} {'ms/step':>8} {'compile s':>9} "
+        f"{'K':>4} "
         f"{'peak MiB':>8} {'err mean':>8} {'err max':>8} {'no iter':>8} {'no iter, no search':>18}"
     )
     for r in rows:

@@ -114,7 +114,8 @@ def main():
     for r in rows:
         into = f"{r['into_shell']} more than half a spacing into it, " if "into_shell" in r else ""
         print(
-            f"{r['scene']:>16} {r['static_mass']:>8}: {into}{r['through_shell']} of {r['fluid']} through the shell, "
+            f"{r['scene']:>16} {r['static_mass']:>8}: {into}{r['through_shell']} of {r['fluid']} "
+            "through the shell, "
             f"leak check {r['leak_check']}"
             + (f", {r['poured']} out of the bottle" if "poured" in r else "")
         )

@@ -6,8 +6,9 @@ A 2D dam break (≈ 200 particles, float64) is run with hidden values of relaxat
 s_corr k, vorticity ε and XSPH c; every 10 steps is observed. Then, for each loss
 (positions, occupancy, height field, surge front), each parameter is fitted alone from a
 wrong start (the others at their hidden values) with L-BFGS-B, and its relative error is
-reported; then joint fits (vorticity and XSPH c together, and all four at once). Also: 1D loss landscapes of each parameter, a 2D landscape (vorticity × XSPH c),
-and the gradient norm against the horizon for the full rollout and for windowed
+reported; then joint fits (vorticity and XSPH c together, and all four at once). Also: 1D
+loss landscapes of each parameter, a 2D landscape (vorticity × XSPH c), and the gradient
+norm against the horizon for the full rollout and for windowed
 (multiple-shooting) losses that restart every window from the observed frame.
 Writes results/identify.json and results/identify_*.png.
 """

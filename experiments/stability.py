@@ -116,7 +116,7 @@ def dt_ladder(spacing: float, iterations: int, ladder) -> dict:
     )
 
 
-def tunnelling(speeds, dts, layers=(1, 2), remedies=({},)) -> list:
+def tunnelling(speeds, dts, layers=(1, 2), remedies=({},), static_mass="lattice") -> list:
     import jax.numpy as jnp
 
     import jpbf
@@ -128,7 +128,7 @@ def tunnelling(speeds, dts, layers=(1, 2), remedies=({},)) -> list:
                 "dim": 2,
                 "steps": 10,
                 "domain": {"min": [0.0, 0.0], "max": [0.6, 0.2]},
-                "particles": {"spacing": 0.01},
+                "particles": {"spacing": 0.01, "static_mass": static_mass},
                 "fluid": [{"min": [0.1, 0.05], "max": [0.2, 0.15]}],
                 "static": [
                     {"min": [0.4, 0.01], "max": [0.4 + 0.01 * n_layers, 0.19]},
@@ -155,6 +155,7 @@ def tunnelling(speeds, dts, layers=(1, 2), remedies=({},)) -> list:
                 out.append(
                     dict(
                         layers=n_layers,
+                        static_mass=static_mass,
                         remedy=remedy,
                         dt=dt,
                         speeds=list(speeds),
@@ -163,7 +164,8 @@ def tunnelling(speeds, dts, layers=(1, 2), remedies=({},)) -> list:
                     )
                 )
                 print(
-                    f"  layers={n_layers} {remedy} dt={dt}: passed {row} of {int(fluid.sum())}",
+                    f"  {static_mass} layers={n_layers} {remedy} dt={dt}: passed {row} of "
+                    f"{int(fluid.sum())}",
                     flush=True,
                 )
     return out
@@ -171,7 +173,8 @@ def tunnelling(speeds, dts, layers=(1, 2), remedies=({},)) -> list:
 
 def markdown(results) -> str:
     lines = [
-        "| spacing (m) | fluid particles | iterations | largest stable dt (s) | density error mean / max there "
+        "| spacing (m) | fluid particles | iterations | largest stable dt (s) "
+        "| density error mean / max there "
         "| first unstable dt: why | largest dt without blow-up (s) | first blow-up |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
@@ -266,13 +269,13 @@ def main():
         print(markdown(results))
     if args.part in ("tunnel", "both"):
         speeds, dts = (1.0, 2.0, 5.0, 10.0, 20.0), (0.001, 0.002, 0.005)
-        rows = tunnelling(speeds, dts)
-        rows += tunnelling(
-            speeds,
-            (0.005,),
-            layers=(1,),
-            remedies=({"substeps": 4}, {"substeps": 16}, {"max_speed": 0.25}),
-        )
+        remedies = ({"substeps": 4}, {"substeps": 16}, {"max_speed": 0.25})
+        rows = []
+        for static_mass in ("lattice", "akinci"):
+            rows += tunnelling(speeds, dts, static_mass=static_mass)
+            rows += tunnelling(
+                speeds, (0.005,), layers=(1, 2), remedies=remedies, static_mass=static_mass
+            )
         (RESULTS / "tunnelling.json").write_text(json.dumps(rows, indent=1))
     print(f"{time.perf_counter() - start:.0f} s")
 

@@ -13,7 +13,7 @@ After settling we measure, for each way of setting static masses:
   kick     – the largest fluid speed after the first step at dt 0.004, 0.001 and 0.00025 s: a
              seed that is not at rest is corrected by a distance, a velocity Δx/dt.
 
-    python experiments/static_boundary.py          # prints a table, writes results/static_boundary.json
+    python experiments/static_boundary.py   # prints a table, writes results/static_boundary.json
 """
 
 import json
@@ -112,14 +112,17 @@ def main():
         for mode in ("lattice", "akinci")
     ]
     print(
-        f"{'constraint':>10} {'layers':>6} {'mass':>8} {'gap/s':>7} {'wall ρ':>7} {'bulk ρ':>7} {'leaked':>6} "
+        f"{'constraint':>10} {'layers':>6} {'mass':>8} {'gap/s':>7} {'wall ρ':>7} {'bulk ρ':>7} "
+        f"{'leaked':>6} "
         f"{'v max':>7} {'seed':>6}  kick at dt {' / '.join(map(str, KICK_DT))}"
     )
     for r in rows:
         kicks = " / ".join(f"{v:.3f}" for v in r["first_step_speed"].values())
         print(
-            f"{r['constraint']:>10} {r['layers']:6d} {r['static_mass']:>8} {r['gap_spacings']:7.3f} {r['wall_density']:7.3f} "
-            f"{r['bulk_density']:7.3f} {r['leaked']:6d} {r['v_max']:7.3f} {100 * r['seed_compression_max']:5.1f}%  {kicks}"
+            f"{r['constraint']:>10} {r['layers']:6d} {r['static_mass']:>8} "
+            f"{r['gap_spacings']:7.3f} {r['wall_density']:7.3f} {r['bulk_density']:7.3f} "
+            f"{r['leaked']:6d} {r['v_max']:7.3f} "
+            f"{100 * r['seed_compression_max']:5.1f}%  {kicks}"
         )
     out = Path(__file__).parent / "results" / "static_boundary.json"
     out.parent.mkdir(exist_ok=True)

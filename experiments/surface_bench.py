@@ -104,7 +104,8 @@ def main():
         )
     for name, s in summary.items():
         print(
-            f"{name:16s} {s['mean_seconds'] * 1000:8.1f} ms/frame  watertight {s['watertight']}/{s['frames']}  "
+            f"{name:16s} {s['mean_seconds'] * 1000:8.1f} ms/frame  "
+            f"watertight {s['watertight']}/{s['frames']}  "
             f"vertices {s['mean_vertices']:.0f}  volume/(N·s³) {s['mean_volume_ratio']:.3f}"
         )
     with open(args.out, "w") as f:

@@ -11,9 +11,9 @@ three ways:
     relative L1 distance of the fluid occupancy grids (cells of h) at the end;
   * the surge front against Martin & Moyce (1952): RMS of Z over their points, T = t·sqrt(2g/a).
 Cost: CPU seconds (process time, all threads) per simulated second, which a busy shared
-machine disturbs far less than wall time; wall time is recorded beside it. Writes results/tradeoff.json,
-results/tradeoff.md and results/tradeoff.png (cost against each error, Pareto front marked),
-and prints the presets derived from it.
+machine disturbs far less than wall time; wall time is recorded beside it. Writes
+results/tradeoff.json, results/tradeoff.md and results/tradeoff.png (cost against each error,
+Pareto front marked), and prints the presets derived from it.
 """
 
 from __future__ import annotations
@@ -261,15 +261,17 @@ def main():
         )
     )
     lines = [
-        "| precision | spacing | iterations | dt | CPU s per sim. s | density err mean | max | ref. distance | front RMS (Z) |",
+        "| precision | spacing | iterations | dt | CPU s per sim. s | density err mean | max "
+        "| ref. distance | front RMS (Z) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         lines.append(
-            f"| {r['precision']} | {r['particles.spacing']} | {r['solver.iterations']} | {r['solver.dt']} | "
+            f"| {r['precision']} | {r['particles.spacing']} | {r['solver.iterations']} | "
+            f"{r['solver.dt']} | "
             f"{r['cpu_seconds_per_simulated_second']:.2f} | {r['density_error_mean']:.2%} | "
-            f"{r['density_error_max']:.1%} | {r['reference_distance']:.3f} | {r['front_error']:.3f} |"
-            + ("" if r["status"] == "ok" else f" {r['status']}")
+            f"{r['density_error_max']:.1%} | {r['reference_distance']:.3f} | "
+            f"{r['front_error']:.3f} |" + ("" if r["status"] == "ok" else f" {r['status']}")
         )
     (RESULTS / "tradeoff.md").write_text("\n".join(lines) + f"\n\npresets: {presets}\n")
     if args.write_presets:

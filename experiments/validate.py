@@ -139,8 +139,9 @@ def main():
         )
     for rest in rests:
         print(
-            f"water at rest, {rest['iterations']} iterations: surface {rest['surface_height']:.4f} m for "
-            f"{rest['filled_depth']} m filled ({rest['surface_error_relative']:+.2%}); ρ/ρ0 bottom to top "
+            f"water at rest, {rest['iterations']} iterations: surface "
+            f"{rest['surface_height']:.4f} m for {rest['filled_depth']} m filled "
+            f"({rest['surface_error_relative']:+.2%}); ρ/ρ0 bottom to top "
             + " ".join(f"{v:.4f}" for v in rest["density_profile"])
             + f"; max speed {rest['max_speed']:.2g} m/s"
         )

@@ -280,7 +280,8 @@ def dt_convergence(dts, quick=False):
                 }
             )
             print(
-                f"dt {dt:<8} {label:6s}: front x at 0.25 s {rows[-1]['front_x']:.4f} m, rest height "
+                f"dt {dt:<8} {label:6s}: front x at 0.25 s {rows[-1]['front_x']:.4f} m, "
+                "rest height "
                 f"{rest['height_change']:+.2%}, rest speed mean {rest['mean_speed']:.3f} max "
                 f"{rest['max_speed']:.3f} m/s",
                 flush=True,
@@ -334,7 +335,10 @@ def machine():
 
 def caption(report):
     m = report["machine"]
-    return f"python experiments/walls.py, {m['date']}, {m['cores']}-core {m['cpu']} CPU, jax {m['jax']}"
+    return (
+        f"python experiments/walls.py, {m['date']}, {m['cores']}-core {m['cpu']} CPU, "
+        f"jax {m['jax']}"
+    )
 
 
 def plot(report):
@@ -387,7 +391,8 @@ def plot(report):
                     r["Z"],
                     "-",
                     color=colour,
-                    label=f"{r['walls']} walls (RMS {r['rms_martin_moyce']:.3f} / {r['rms_koshizuka_oka']:.3f})",
+                    label=f"{r['walls']} walls (RMS {r['rms_martin_moyce']:.3f} / "
+                    f"{r['rms_koshizuka_oka']:.3f})",
                 )
             left.set(
                 xlabel="T = t·sqrt(2g/a)",
@@ -449,8 +454,12 @@ def main():
                     report["rest"].append(r)
                     print(
                         f"rest {dim}D depth {depth} it {iterations} {walls:10s}: height "
-                        f"{r['height_change']:+.2%}, surface {r['surface_change']:+.2%}, wall layer ×{r['wall_layer_ratio']:.3f}, "
-                        f"density error {r['density_error_mean']:.3%} (max {r['density_error_max']:.2%})",
+                        f"{r['height_change']:+.2%} (implied {r['implied_height_change']:+.2%}), "
+                        f"surface {r['surface_change']:+.2%} "
+                        f"(implied {r['implied_surface_change']:+.2%}), "
+                        f"wall layer ×{r['wall_layer_ratio']:.3f}, "
+                        f"density error {r['density_error_mean']:.3%} "
+                        f"(max {r['density_error_max']:.2%})",
                         flush=True,
                     )
     if "floor" in parts:
@@ -475,7 +484,8 @@ def main():
         report["front"] = [dam_front(w, spacing=0.02 if args.quick else 0.01) for w in MODES]
         for r in report["front"]:
             print(
-                f"front {r['walls']:10s}: RMS Z against Martin & Moyce {r['rms_martin_moyce']:.3f}, "
+                f"front {r['walls']:10s}: RMS Z against Martin & Moyce "
+                f"{r['rms_martin_moyce']:.3f}, "
                 f"Koshizuka & Oka {r['rms_koshizuka_oka']:.3f}",
                 flush=True,
             )
@@ -490,7 +500,8 @@ def main():
         report["cost"] = step_cost(repeats=2 if args.quick else 5)
         c = report["cost"]
         print(
-            f"cost per step at {c['particles']} particles: projection {c['ms_per_step']['projection']:.1f} ms, "
+            f"cost per step at {c['particles']} particles: projection "
+            f"{c['ms_per_step']['projection']:.1f} ms, "
             f"boundary {c['ms_per_step']['boundary']:.1f} ms (×{c['ratio']:.3f})",
             flush=True,
         )

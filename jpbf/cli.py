@@ -9,7 +9,8 @@
     jpbf mesh FILE [--frames SPEC] [--method sph|distance] [--format ply|obj] --out DIR
     jpbf view SCENE
     jpbf sweep SCENE --grid KEY=V1,V2 [--grid ...] [--reference KEY=VALUE] --out DIR
-    jpbf fit TARGET.h5 --scene SCENE --params KEY,KEY [--loss NAME] [--steps N] [--window F] --out FIT.json
+    jpbf fit TARGET.h5 --scene SCENE --params KEY,KEY [--loss NAME] [--steps N] [--window F]
+                       --out FIT.json
 
 Bad input is answered with one line on stderr starting `error:` and exit status 2.
 """
@@ -367,7 +368,8 @@ def cmd_info(args) -> int:
         static = traj.static
         print(f"file        {args.file}")
         print(
-            f"scene       {a.get('scene_name', '?')}  (dim {a['dim']}, {a['precision']}, jpbf {a['jpbf_version']})"
+            f"scene       {a.get('scene_name', '?')}  "
+            f"(dim {a['dim']}, {a['precision']}, jpbf {a['jpbf_version']})"
         )
         print(
             f"particles   {static.size} ({int((~static).sum())} fluid, {int(static.sum())} static)"
@@ -378,7 +380,8 @@ def cmd_info(args) -> int:
             print(f"steps       {steps[-1]} of {a['steps']}  (t = {times[-1]:.4g} s)")
             mean, worst = traj.series("density_error_mean"), traj.series("density_error_max")
             print(
-                f"density err mean {np.mean(mean):.3%} (last {mean[-1]:.3%}), max {np.max(worst):.3%}"
+                f"density err mean {np.mean(mean):.3%} (last {mean[-1]:.3%}), "
+                f"max {np.max(worst):.3%}"
             )
             number, expansion = traj.series("number_density"), traj.series("expansion_mean")
             if np.all(np.isnan(number)):
@@ -466,7 +469,8 @@ def cmd_mesh(args) -> int:
         print(
             f"frame {k}: {len(m.vertices)} vertices, {len(m.faces)} faces, "
             f"{'watertight' if m.is_watertight else 'not watertight'}, volume "
-            f"{m.volume if m.is_watertight else float('nan'):.4g} m³, {surface.seconds:.2f} s -> {path}",
+            f"{m.volume if m.is_watertight else float('nan'):.4g} m³, "
+            f"{surface.seconds:.2f} s -> {path}",
             flush=True,
         )
 

@@ -285,13 +285,15 @@ def fit_trajectory(
         if key not in SCENE_KEYS:
             close = difflib.get_close_matches(key, list(SCENE_KEYS), n=1, cutoff=0.0)
             raise SceneError(
-                f"cannot fit '{key}' (did you mean '{close[0]}'?); fittable: {', '.join(SCENE_KEYS)}"
+                f"cannot fit '{key}' (did you mean '{close[0]}'?); "
+                f"fittable: {', '.join(SCENE_KEYS)}"
             )
         section, name = key.split(".")
         value = scene.data[section][name]
         if SCENE_KEYS[key] not in SIGNED and value <= 0:
             raise SceneError(
-                f"{key} is {value} in the scene: give a positive starting value with --set {key}=..."
+                f"{key} is {value} in the scene: "
+                f"give a positive starting value with --set {key}=..."
             )
     if loss_name not in LOSSES:
         raise SceneError(f"unknown loss '{loss_name}'; choose one of {', '.join(LOSSES)}")

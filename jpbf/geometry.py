@@ -34,10 +34,14 @@ from __future__ import annotations
 import dataclasses
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from jpbf.errors import GeometryError, SceneError
+
+if TYPE_CHECKING:
+    import trimesh
 
 
 def packaged_meshes() -> list[str]:
@@ -70,7 +74,8 @@ def resolve_path(file: str, base_dir: str | Path | None) -> Path:
 def transform_matrix(
     scale=1.0, rotation=(0.0, 0.0, 0.0), translation=(0.0, 0.0, 0.0)
 ) -> np.ndarray:
-    """4×4 matrix: uniform scale, then extrinsic x-y-z Euler rotation (degrees), then translation."""
+    """4×4 matrix: uniform scale, then extrinsic x-y-z Euler rotation (degrees), then
+    translation."""
     ax, ay, az = np.radians(np.asarray(rotation, float))
     cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
     rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
@@ -98,7 +103,8 @@ def load_meshes(path, matrix=None, object_name: str = "") -> list[tuple[str, "tr
             loaded = trimesh.load(str(path), force="scene", process=False)
     except Exception as err:  # noqa: BLE001 - trimesh raises many kinds
         raise GeometryError(
-            f"cannot read mesh '{path}': {str(err).splitlines()[0] if str(err) else err.__class__.__name__}"
+            f"cannot read mesh '{path}': "
+            f"{str(err).splitlines()[0] if str(err) else err.__class__.__name__}"
         ) from None
     for node in [] if meshes else loaded.graph.nodes_geometry:
         transform, geometry_name = loaded.graph[node]
@@ -602,7 +608,7 @@ def write_wine_bottle(path) -> None:
     `wine` (the inside up to the shoulder), both revolved from `bottle_profiles`.
 
     Made with `python -c "from jpbf.geometry import write_wine_bottle as w; w('jpbf/data/meshes/wine_bottle.obj')"`.
-    """
+    """  # noqa: E501 - a shell command to copy whole
     glass, cavity = bottle_profiles()
     lines, offset = (
         ["# jpbf wine bottle: revolved profiles (jpbf.geometry.write_wine_bottle), metres"],

@@ -243,7 +243,8 @@ def check(path) -> None:
             version = file.attrs.get("format_version", -1)
             if not isinstance(version, (int, np.integer)) or version != FORMAT_VERSION:
                 raise TrajectoryError(
-                    f"'{path}' has trajectory format version {version}; this jpbf reads version {FORMAT_VERSION}"
+                    f"'{path}' has trajectory format version {version}; "
+                    f"this jpbf reads version {FORMAT_VERSION}"
                 )
             for name in _ATTRS:
                 if name not in file.attrs:

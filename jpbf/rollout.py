@@ -282,9 +282,9 @@ class Simulator:
 def clip_gradient(tree, max_norm):
     """The identity, whose reverse-mode gradient is scaled down to a global norm ≤ `max_norm`.
 
-    Over long horizons the gradient through many steps grows (docs/gradients.md: |dL/dc| ×4000 from 10
-    to 50 steps); clipping it at every step bounds that growth, at the price of no longer being
-    the exact gradient. Integer and bool leaves pass untouched; `max_norm` gets no gradient.
+    Over long horizons the gradient through many steps grows (docs/gradients.md: |dL/dc| ×4000
+    from 10 to 50 steps); clipping it at every step bounds that growth, at the price of no longer
+    being the exact gradient. Integer and bool leaves pass untouched; `max_norm` gets no gradient.
     """
     return tree
 

@@ -1,8 +1,8 @@
 """Scene files: TOML in SI units, validated into a `Scene`, built into (State, Params, Config).
 
-Every key, its type, default and meaning is in `SCHEMA` (and the table in docs/scenes.md is made from
-it). Validation happens once, on the host, before anything is compiled, and every problem is
-a `SceneError` whose message names the key.
+Every key, its type, default and meaning is in `SCHEMA` (and the table in docs/scenes.md is made
+from it). Validation happens once, on the host, before anything is compiled, and every problem
+is a `SceneError` whose message names the key.
 """
 
 from __future__ import annotations
@@ -170,12 +170,14 @@ LISTS: dict[str, dict[str, Key]] = {
         "file": Key(
             "str",
             _REQUIRED,
-            "OBJ/PLY/STL path, relative to the scene file, or a packaged mesh (`bunny.ply`, `rabbit.obj`, `wine_bottle.obj`)",
+            "OBJ/PLY/STL path, relative to the scene file, or a packaged mesh "
+            "(`bunny.ply`, `rabbit.obj`, `wine_bottle.obj`)",
         ),
         "role": Key(
             "str",
             _REQUIRED,
-            "`container` (closed shell of static particles around the inside), `obstacle` (static skin inside the surface) or `fluid` (the inside filled)",
+            "`container` (closed shell of static particles around the inside), "
+            "`obstacle` (static skin inside the surface) or `fluid` (the inside filled)",
             choices=("container", "obstacle", "fluid"),
         ),
         "name": Key("str", "", "group name (default mesh0, mesh1, …)"),
@@ -215,7 +217,8 @@ LISTS: dict[str, dict[str, Key]] = {
         "action": Key(
             "str",
             _REQUIRED,
-            "`unlock` (static group becomes fluid), `disable` (group leaves the physics, held in place) or `enable`",
+            "`unlock` (static group becomes fluid), "
+            "`disable` (group leaves the physics, held in place) or `enable`",
             choices=("unlock", "enable", "disable"),
         ),
         "group": Key("str", _REQUIRED, "a group name (of a box or mesh)"),
@@ -227,7 +230,8 @@ LISTS: dict[str, dict[str, Key]] = {
         "value": Key(
             "vector",
             _REQUIRED,
-            "gravity at that time, m/s²: magnitude interpolated linearly, direction turned at a constant rate",
+            "gravity at that time, m/s²: magnitude interpolated linearly, "
+            "direction turned at a constant rate",
         ),
     },
 }
@@ -378,7 +382,8 @@ def validate(raw: dict) -> Scene:
         solver["kernel_radius"] = 2.0 * spacing
     if solver["kernel_radius"] <= spacing:
         raise SceneError(
-            f"solver.kernel_radius ({solver['kernel_radius']}) must exceed particles.spacing ({spacing})"
+            f"solver.kernel_radius ({solver['kernel_radius']}) "
+            f"must exceed particles.spacing ({spacing})"
         )
     if physics["gravity"] is None:
         physics["gravity"] = [0.0, -9.81, 0.0][:dim] if dim == 3 else [0.0, -9.81]

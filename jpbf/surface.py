@@ -19,8 +19,12 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import trimesh
 
 METHODS = ("sph", "distance")
 
@@ -147,7 +151,8 @@ def flags(traj, time: float):
 
 
 def parse_frames(spec: str | None, n_frames: int) -> list[int]:
-    """Frame indices from `all`, `K`, `A,B,C` or a slice `START:STOP[:STEP]` (negative from the end)."""
+    """Frame indices from `all`, `K`, `A,B,C` or a slice `START:STOP[:STEP]` (negative from the
+    end)."""
     if spec in (None, "", "all"):
         return list(range(n_frames))
     try:

@@ -227,3 +227,53 @@ def test_no_fluid_leaves_a_closed_container_after_settling():  # about 15 s
     assert len(x) > 300
     r = np.linalg.norm(x - 0.1, axis=1)
     assert np.count_nonzero(r > 0.06 + 0.5 * SPACING) == 0, r.max()
+
+
+def _fluid_frames(name, duration):
+    scene = jpbf.load(name, {"duration": duration})
+    built = jpbf.build(scene)
+    sim = jpbf.simulator_for(built.config)
+    frames = list(sim.frames(built.params, built.state, scene.steps, scene.save_every))
+    fluid = ~np.asarray(built.state.static)
+    return scene, [f.state.position[fluid].astype(np.float64) for f in frames]
+
+
+@pytest.mark.slow  # 3D, 9 443 particles, 0.99 s
+def test_bunny_container_holds_its_water_until_it_unlocks():
+    """No fluid particle lies farther outside the bunny's surface than the shell is thick."""
+    scene, positions = _fluid_frames("bunny_container", 0.99)  # the shell unlocks at 1 s
+    entry = scene.data["mesh"][0]
+    mesh = geo.merged(
+        geo.load_meshes(
+            geo.resolve_path(entry["file"], None),
+            geo.transform_matrix(entry["scale"], entry["rotation"], entry["translation"]),
+        )
+    )
+    surface = cKDTree(trimesh.sample.sample_surface(mesh, 200_000, seed=0)[0])
+    thickness = scene.data["solver"]["kernel_radius"]  # the shell's default thickness
+    for x in positions:
+        outside = geo.winding_number(mesh.triangles, x) < 0.5
+        assert not np.any(surface.query(x[outside])[0] > thickness)
+
+
+@pytest.mark.slow  # 3D, 2 s of the pour
+def test_wine_leaves_the_bottle_through_its_neck():
+    """Of the wine that leaves the bottle (radially outside the glass, or below its base),
+    all but at most 2 of 4 212 particles first leave it above the shoulder: out of the
+    neck, not through the glass (measured: 1)."""
+    scene, positions = _fluid_frames("wine_bottle", 2.0)
+    glass, _ = geo.bottle_profiles()
+    outer = glass[1 : np.argmax(glass[:, 1]) + 1]  # up the outside, from the base's rim to the lip
+    origin = np.asarray(scene.data["mesh"][0]["translation"])
+    spacing = scene.data["particles"]["spacing"]
+    first_exit = np.full(len(positions[0]), np.nan)
+    for x in positions:
+        x = x - origin
+        r, y = np.hypot(x[:, 0], x[:, 2]), x[:, 1]
+        out = (r > np.interp(y, outer[:, 1], outer[:, 0]) + spacing / 2) | (y < -spacing / 2)
+        out |= y > glass[:, 1].max() + spacing / 2
+        new = out & np.isnan(first_exit)
+        first_exit[new] = y[new]
+    shoulder = 0.6 - 0.15  # bottle_profiles' defaults: height - neck_length
+    assert np.sum(~np.isnan(first_exit)) > 500  # it pours
+    assert np.sum(first_exit < shoulder) <= 2

@@ -259,7 +259,8 @@ def bad_files(complete_run, tmp_path_factory):
     return d
 
 
-BAD_INPUT = [  # (argv with {d} for the folder of bad files and {good} a good trajectory, stderr part)
+# (argv with {d} for the folder of bad files and {good} a good trajectory, stderr part)
+BAD_INPUT = [
     (["run", "no_such_scene"], "no built-in scene"),
     (["run", "{d}/malformed.toml"], "malformed TOML"),
     (["run", "{d}/unknown.toml"], "unknown key 'foo'"),

@@ -1,4 +1,5 @@
-"""Batched sweeps: members equal their own runs, padding is inert, failures stay with their member."""
+"""Batched sweeps: members equal their own runs, padding is inert, failures stay with their
+member."""
 
 import json
 import os
@@ -48,8 +49,9 @@ def test_grid_parsing_and_members():
 
 
 def test_batched_members_equal_their_own_runs_and_padding_is_inert(scene_file):
-    # Viscosity values (non-zero: 0 switches XSPH off, another Config) share one compilation; the second fluid box has fewer particles, so
-    # that member is padded with inert entries to the group's size.
+    # Viscosity values (non-zero: 0 switches XSPH off, another Config) share one compilation;
+    # the second fluid box has fewer particles, so that member is padded with inert entries to
+    # the group's size.
     grid = sweep.parse_grid(["physics.viscosity=0.05,0.2", "fluid.0.max=[0.2,0.2],[0.2,0.15]"])
     results = sweep.sweep(scene_file, grid, precision="float64")
     assert [r.status for r in results] == ["ok"] * 4
@@ -174,9 +176,16 @@ def test_sharded_across_four_host_devices_equals_one_device(scene_file, tmp_path
         placed = sweep._shard(jpbf.rollout.stack(params + params[:1]), jax.devices())
         devices = len(placed.viscosity.sharding.device_set)
         four = sweep.run_group(built.config, params, [built.state] * 3, {STEPS}, {EVERY})
-        one = sweep.run_group(built.config, params, [built.state] * 3, {STEPS}, {EVERY}, devices=jax.devices()[:1])
-        diff = max(float(np.max(np.abs(a["final_state"].position - b["final_state"].position))) for a, b in zip(four, one))
-        print(json.dumps({{"devices": devices, "diff": diff, "status": [o["status"] for o in four]}}))
+        one = sweep.run_group(
+            built.config, params, [built.state] * 3, {STEPS}, {EVERY}, devices=jax.devices()[:1]
+        )
+        diff = max(
+            float(np.max(np.abs(a["final_state"].position - b["final_state"].position)))
+            for a, b in zip(four, one)
+        )
+        print(json.dumps(
+            {{"devices": devices, "diff": diff, "status": [o["status"] for o in four]}}
+        ))
         """)
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")

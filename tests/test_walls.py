@@ -181,11 +181,12 @@ def test_walls_push_fluid_back_through_the_constraint(dim):
 def test_native_passes_with_walls_equal_pure_jax(dim, dtype):
     config, params, state, idx = _wall_problem(dim, dtype, "native")
     pure = dataclasses.replace(config, pair_backend="jax")
-    run = lambda c: np.asarray(
-        jax.jit(  # noqa: E731
-            lambda p, s: solver.solve_density(s.position, idx, s, p, c)
-        )(params, state)
-    )
+
+    def run(c):
+        return np.asarray(
+            jax.jit(lambda p, s: solver.solve_density(s.position, idx, s, p, c))(params, state)
+        )
+
     tolerance = dict(rtol=1e-12, atol=1e-14) if dtype == "float64" else dict(rtol=1e-5, atol=2e-6)
     np.testing.assert_allclose(run(config), run(pure), **tolerance)
     assert np.max(np.abs(run(pure) - np.asarray(state.position))) > 1e-4  # it moved something

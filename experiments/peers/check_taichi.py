@@ -86,7 +86,8 @@ def main():
     sim = jpbf.Simulator(built.config)
     state, step, neighbors = built.state, 0, None
     print(
-        f"{len(np.asarray(built.state.position))} particles, spacing {args.spacing}, Taichi capacities {capacity}"
+        f"{len(np.asarray(built.state.position))} particles, spacing {args.spacing}, "
+        f"Taichi capacities {capacity}"
     )
     print(
         f"{'step':>5} {'max |dx| m':>10} {'mean |dx|':>10} {'err jpbf':>9} {'err taichi':>10} "
@@ -103,8 +104,10 @@ def main():
         distance = np.linalg.norm(mine - other, axis=1)
         print(
             f"{target:5d} {distance.max():10.2e} {distance.mean():10.2e} "
-            f"{jpbf_density_error(mine, args.spacing):9.5f} {jpbf_density_error(other, args.spacing):10.5f} "
-            f"{mine[:, 1].mean():10.4f} {other[:, 1].mean():9.4f} {mine[:, 1].max():9.4f} {other[:, 1].max():7.4f}"
+            f"{jpbf_density_error(mine, args.spacing):9.5f} "
+            f"{jpbf_density_error(other, args.spacing):10.5f} "
+            f"{mine[:, 1].mean():10.4f} {other[:, 1].mean():9.4f} "
+            f"{mine[:, 1].max():9.4f} {other[:, 1].max():7.4f}"
         )
 
 

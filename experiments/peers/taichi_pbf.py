@@ -85,7 +85,8 @@ class TaichiPBF:
         self.scorr = scorr_k > 0
         self.scorr_scale = -float(scorr_k) * self.h * self.h
         self.scorr_n = float(scorr_n)
-        # (W/W(Δq))^n by multiplication for a small whole n (n = 4 is the paper's), as jpbf's native pass.
+        # (W/W(Δq))^n by multiplication for a small whole n (n = 4 is the paper's), as jpbf's
+        # native pass.
         self.whole_n = int(scorr_n) if scorr_n == round(scorr_n) and 1 <= scorr_n <= 16 else 0
         self.w_dq = self.poly6_c * (self.h2 - (scorr_dq * self.h) ** 2) ** 3
         self.gravity = ti.Vector([float(g) for g in gravity])

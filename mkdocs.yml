@@ -6,6 +6,7 @@ docs_dir: docs
 site_dir: out/site  # out/ is git-ignored
 nav:
   - Home: index.md
+  - Command line: cli.md
   - Scene files: scenes.md
   - Walls as boundaries: walls.md
   - Gradients and fitting: gradients.md

@@ -401,11 +401,13 @@ def cmd_info(args) -> int:
         )
         if traj.n_frames:
             from jpbf.diagnostics import warnings
+            from jpbf.scene import parse, thin_walls, validate
 
             checks = {
                 name: traj.series(name) for name in ("leaks", "number_density", "expansion_mean")
             }
-            for line in warnings(checks):
+            lines = thin_walls(validate(parse(a["scene"])).data) + warnings(checks)
+            for line in lines:
                 print(f"warning     {line}")
     return 0
 

@@ -34,11 +34,15 @@ class Frame:
       step: steps done since the start of the run; time = step · dt.
       state: the State (NumPy arrays).
       density: [N] SPH density at the frame's positions, the walls' ghost lattice included.
-      density_error_mean, density_error_max: of max(ρ/ρ0 − 1, 0) over fluid particles.
-      expansion_mean, number_density, bulk_fraction: `diagnostics.FrameChecks`.
+      density_error_mean: the mean over fluid particles of max(ρ/ρ0 − 1, 0).
+      density_error_max: its largest value.
+      expansion_mean: see `diagnostics.FrameChecks`.
+      number_density: see `diagnostics.FrameChecks`.
+      bulk_fraction: see `diagnostics.FrameChecks`.
       leaks: fluid particles inside static regions or sealed pockets (`diagnostics.LeakMap`;
         −1 where not counted).
-      neighbor_capacity, cell_capacity: capacities the chunk ran with (a resume reuses them).
+      neighbor_capacity: the neighbour-list capacity the chunk ran with (a resume reuses it).
+      cell_capacity: the cell capacity it ran with (0 for backends without cells).
       reallocations: neighbour re-allocations the chunk needed.
     """
 

@@ -227,5 +227,5 @@ def run(
         density_error_mean=float(np.mean(errors_mean)) if errors_mean else float("nan"),
         density_error_max=float(np.max(errors_max)) if errors_max else float("nan"),
         reallocations=reallocations,
-        warnings=diagnostics.warnings(checks),
+        warnings=scene_mod.thin_walls(scene.data) + diagnostics.warnings(checks),
     )

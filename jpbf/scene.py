@@ -566,6 +566,33 @@ def lattice_box(box_min, box_max, spacing) -> np.ndarray:
     return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(counts))
 
 
+def thin_walls(data: dict) -> list[str]:
+    """One line for each `[[static]]` box one particle thick along an axis where no domain
+    wall stands behind it. With lattice masses such a wall is porous to an impact: the fluid
+    squeezes between its particles (`docs/solver.md`). Behind a face on a boundary wall the
+    walls' ghost lattice continues it, so a one-layer lining of the domain is complete."""
+    spacing = data["particles"]["spacing"]
+    lo, hi = np.asarray(data["domain"]["min"], float), np.asarray(data["domain"]["max"], float)
+    lined = data["domain"]["walls"] == "boundary"
+    lines = []
+    for i, box in enumerate(data["static"]):
+        b_lo, b_hi = np.asarray(box["min"], float), np.asarray(box["max"], float)
+        counts = np.floor((b_hi - b_lo) / spacing + 1e-6).astype(int)
+        for axis in np.flatnonzero(counts == 1):
+            on_wall = lined and (
+                abs(b_lo[axis] - lo[axis]) < 1e-9 or abs(b_hi[axis] - hi[axis]) < 1e-9
+            )
+            if not on_wall:
+                name = box["name"] or f"static{i}"
+                lines.append(
+                    f"static box '{name}' is one particle thick along {'xyz'[axis]}: fluid that "
+                    "hits it can pass; give it two layers (or particles.static_mass = "
+                    '"akinci", or smaller steps)'
+                )
+                break
+    return lines
+
+
 def akinci_volumes(points: np.ndarray, kernel_radius: float) -> np.ndarray:
     """Akinci et al. (2012) boundary volumes V_b = 1/Σ_k W(x_b − x_k) over static points."""
     from scipy.spatial import cKDTree

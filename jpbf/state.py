@@ -84,8 +84,9 @@ class Params:
       viscosity: XSPH c (dimensionless) at dt = `REFERENCE_DT`: v_i += c' Σ_j (m_j/ρ0)
         (v_j − v_i) W_ij with c' = c·dt/REFERENCE_DT, so the smoothing per unit time does not
         grow as dt is refined.
-      gravity_times, gravity_values: [K] s and [K, dim] m/s², gravity keyframes (only with
-        `Config.gravity_keys`; None otherwise, and `gravity` is then constant). See `events`.
+      gravity_times: [K] s, the times of gravity keyframes (only with `Config.gravity_keys`;
+        None otherwise, and `gravity` is then constant). See `events`.
+      gravity_values: [K, dim] m/s², the gravity at those times (or None).
 
     A term whose scene value is 0 is compiled out (`Config.scorr/vorticity/xsph` false): its
     field here then has no effect and a zero gradient. To fit or sweep such a term, build the
@@ -127,9 +128,11 @@ class Config:
       iterations: density-constraint iterations per step.
       kernel_radius: SPH support h, m (also the neighbour cut-off).
       spacing: seeding-lattice spacing, m (sets the rest-lattice constants).
-      domain_min, domain_max: the box particles are kept in by collision response, m.
-      scorr, vorticity, xsph: whether the s_corr, vorticity-confinement and XSPH terms are
-        compiled in at all (a term switched off costs nothing).
+      domain_min: the low corner of the box particles are kept in by collision response, m.
+      domain_max: its high corner, m.
+      scorr: whether the s_corr term is compiled in at all (a term switched off costs nothing).
+      vorticity: whether vorticity confinement is compiled in.
+      xsph: whether XSPH viscosity is compiled in.
       has_static: whether the scene has static particles; without them the static masks are
         not built into the step.
       events: whether the scene has `[[events]]` (State then carries `step` and `schedule`).

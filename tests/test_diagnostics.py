@@ -10,6 +10,7 @@ from conftest import tank_scene
 
 import jpbf
 from jpbf import diagnostics, walls
+from jpbf import scene as scene_mod
 from jpbf.scene import lattice_box
 from jpbf.state import Config
 
@@ -141,3 +142,26 @@ def test_run_warns_of_a_leak_in_one_line_and_not_of_an_unlocked_floor(tmp_path):
     summary = jpbf.run(jpbf.validate(unlock), tmp_path / "unlock.h5", progress=False)
     assert not any("leaked" in line for line in summary.warnings)
     assert jpbf.read(tmp_path / "unlock.h5")["leaks"].max() == 0
+
+
+def test_a_wall_one_particle_thick_is_named_unless_a_domain_wall_backs_it():
+    def scene(static, walls="boundary"):
+        return jpbf.validate(
+            {
+                "dim": 2,
+                "steps": 1,
+                "domain": {"min": [0.0, 0.0], "max": [0.6, 0.2], "walls": walls},
+                "particles": {"spacing": 0.01},
+                "fluid": [{"min": [0.1, 0.05], "max": [0.2, 0.15]}],
+                "static": static,
+            }
+        ).data
+
+    interior = {"min": [0.4, 0.0], "max": [0.41, 0.2], "name": "fence"}
+    lining = {"min": [0.59, 0.0], "max": [0.6, 0.2], "name": "lining"}
+    thick = {"min": [0.4, 0.0], "max": [0.42, 0.2], "name": "wall"}
+    (line,) = scene_mod.thin_walls(scene([interior, lining, thick]))
+    assert "'fence'" in line and "along x" in line
+    assert len(scene_mod.thin_walls(scene([lining], walls="projection"))) == 1  # no ghosts behind
+    for name in jpbf.builtin_names():
+        assert scene_mod.thin_walls(jpbf.load(name).data) == [], name

@@ -40,3 +40,48 @@ def test_docs_build_strict(tmp_path):
         "jpbf.scene.load",
     ]:
         assert f'id="{name}"' in api, name
+
+
+def test_the_scene_key_table_matches_the_schema():
+    """Every key of `jpbf.scene.TABLES` has a row in docs/scenes.md; where the row is the
+    key's alone and its default is a plain value, the row's default is the schema's."""
+    from jpbf.scene import _REQUIRED, TABLES
+
+    rows = []
+    for line in (ROOT / "docs" / "scenes.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| `") and len(cells) >= 3:
+            rows.append((cells[0], cells[1]))
+    prefixes = {"": [""], "box": ["[[fluid]] ", "[[static]] "]}
+    for table, keys in TABLES.items():
+        for name, key in keys.items():
+            for prefix in prefixes.get(table, [f"[{table}] "]):
+                matching = [
+                    (k, d)
+                    for k, d in rows
+                    if k.strip("`").startswith(prefix)
+                    and re.search(rf"\b{name}\b", k[len(prefix) :] if prefix else k)
+                ]
+                assert matching, f"no row for {prefix}{name}"
+                cell = matching[0][0]
+                names = re.findall(r"[a-z_]+", cell[len(prefix) + 1 :] if prefix else cell)
+                plain = key.default is not _REQUIRED and isinstance(key.default, (str, int, float))
+                if len(names) == 1 and plain and not isinstance(key.default, bool):
+                    shown = matching[0][1].strip("`").strip('"')
+                    if isinstance(key.default, str):
+                        assert shown == key.default, (name, shown, key.default)
+                    else:
+                        assert float(shown) == float(key.default), (name, shown, key.default)
+
+
+def test_the_command_line_page_shows_every_command_and_option():
+    from jpbf import cli
+
+    page = (ROOT / "docs" / "cli.md").read_text()
+    parser = cli._parser()
+    commands = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    for name, sub in commands.choices.items():
+        assert f"## jpbf {name}" in page, name
+        for action in sub._actions:
+            for option in action.option_strings:
+                assert option in page, (name, option)

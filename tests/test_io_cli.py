@@ -154,7 +154,10 @@ def _cli(*args, **kwargs):
     )
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
+# SIGINT takes the same handler as SIGTERM: it runs in `make test-slow`.
+@pytest.mark.parametrize(
+    "sig", [pytest.param(signal.SIGINT, marks=pytest.mark.slow), signal.SIGTERM, signal.SIGKILL]
+)
 def test_killed_cli_run_leaves_a_readable_file_that_resumes(tmp_path, sig):
     out = tmp_path / "killed.h5"
     args = ["run", "dam_break_2d", "--steps", "250", "--out", str(out)]

@@ -81,6 +81,7 @@ def test_native_equals_brute_force_on_finer_cells(per_radius, monkeypatch):
     assert _as_sets(nbr.neighbor_indices(neighbors), len(x)) == _brute_force_in(x, H)
 
 
+@pytest.mark.slow  # 18 s; the grid against jax-md runs by default in test_neighbors
 def test_native_grid_and_jax_md_agree_in_float32():
     x = jnp.asarray(_hard_points(3, 400, seed=7, dtype="float32"))
     sets = [

@@ -308,3 +308,47 @@ def test_shooting_windows_equal_separate_rollouts(synthetic):
         ]
     )
     assert float(value) == pytest.approx(expected, rel=1e-9)
+
+
+@pytest.mark.parametrize("loss", ["occupancy", "height", "front"])
+def test_jpbf_fit_with_each_correspondence_free_loss_moves_gravity_to_the_truth(
+    tmp_path, capsys, loss
+):
+    # Gravity's y from −6 toward the target's −9.81, through `jpbf fit --loss LOSS`.
+    # Measured after 4 L-BFGS-B iterations: −9.46 (occupancy), −9.82 (height), −9.16 (front).
+    import json
+
+    from jpbf import cli
+    from jpbf import scene as sc
+
+    raw = box_scene(2, spacing=0.02)
+    raw["fluid"] = [{"min": [0.0, 0.0], "max": [0.12, 0.16]}]
+    raw["steps"], raw["output"] = 30, {"save_every": 10}
+    scene_file = tmp_path / "scene.toml"
+    scene_file.write_text(sc.dump_toml(raw))
+    target = tmp_path / "target.h5"
+    run = ["run", str(scene_file), "--out", str(target), "--precision", "float64", "--quiet"]
+    assert cli.main(run) == 0
+    out = tmp_path / "fit.json"
+    argv = [
+        "fit",
+        str(target),
+        "--scene",
+        str(scene_file),
+        "--params",
+        "physics.gravity",
+        "--set",
+        "physics.gravity=[0,-6]",
+        "--loss",
+        loss,
+        "--iterations",
+        "4",
+        "--out",
+        str(out),
+    ]
+    assert cli.main(argv) == 0, capsys.readouterr().err
+    document = json.loads(out.read_text())
+    assert document["loss"] == loss
+    assert document["loss_history"][-1] < 0.1 * document["loss_history"][0]
+    g_y = document["values"]["physics.gravity"][1]
+    assert abs(g_y + 9.81) < 0.25 * abs(-6.0 + 9.81), g_y

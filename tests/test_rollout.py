@@ -335,3 +335,42 @@ def test_cli_exit_status_1_when_the_disk_fills_mid_run(tmp_path, monkeypatch, ca
     assert len(err) == 1 and "No space left on device" in err[0] and "frame 20" in err[0], err
     data = jpbf.read(out)
     assert list(data["step"]) == [0, 10] and data["attrs"]["complete"] == False  # noqa: E712
+
+
+def test_lists_that_cannot_be_repaired_raise_neighbor_overflow_error():
+    raw = box_scene(2)
+    raw["physics"] = {"gravity": [0.0, -3000.0]}  # packs the fluid far denser than at rest
+    built = jpbf.build(jpbf.validate(raw), dtype="float32")
+    sim = jpbf.Simulator(built.config, max_reallocations=0)
+    with pytest.raises(jpbf.NeighborOverflowError, match="after 0 re-allocations at step 0"):
+        list(sim.frames(built.params, built.state, 20, 10))
+    tiny = sim.allocate(built.state, capacity=2, cell_capacity=2)
+    with pytest.raises(jpbf.NeighborOverflowError, match="initial state"):
+        sim.frame_of(built.params, built.state, tiny, 0)
+
+
+def test_run_with_duration_and_preset_runs_what_they_say(tmp_path):
+    from jpbf import cli, presets
+
+    out = tmp_path / "p.h5"
+    argv = [
+        "run",
+        "dam_break_2d",
+        "--preset",
+        "fast",
+        "--duration",
+        "0.02",
+        "--set",
+        "particles.spacing=0.02",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
+    assert cli.main(argv) == 0
+    data = jpbf.read(out)
+    keys = presets.preset_overrides("fast")
+    stored = jpbf.validate(jpbf.scene.parse(data["attrs"]["scene"])).data
+    assert stored["solver"]["iterations"] == keys["solver.iterations"]
+    assert float(data["attrs"]["dt"]) == keys["solver.dt"]
+    assert data["time"][-1] == pytest.approx(0.02)  # the duration, at the preset's dt
+    assert data["step"][-1] == round(0.02 / keys["solver.dt"])

@@ -282,3 +282,14 @@ def test_sweep_progress_off_a_terminal_is_a_line_per_tenth(scene_file, tmp_path,
     assert cli.main(args) == 0
     lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("group")]
     assert 5 <= len(lines) <= 11, lines  # one group, a chunk per step: a line every 4 steps
+
+
+def test_a_member_whose_lists_cannot_be_repaired_is_marked_overflow(scene_file, monkeypatch):
+    # No repair allowed: the member under 300 g packs denser than its lists hold; the other
+    # member of the same batch is untouched by it.
+    monkeypatch.setattr(sweep, "MAX_REALLOCATIONS", 0)
+    grid = sweep.parse_grid(["physics.gravity=[0,-9.81],[0,-3000]"])
+    calm, packed = sweep.sweep(scene_file, grid, precision="float32")
+    assert (calm.status, packed.status) == ("ok", "overflow")
+    assert packed.failed_step == 0 and calm.failed_step == -1
+    assert np.all(np.isfinite(np.asarray(packed.final_state.position)))

@@ -509,8 +509,11 @@ def cmd_view(args) -> int:
         )
     except ViewError as err:
         raise UsageError(str(err)) from None
-    if args.screenshot:
-        print(f"{drawn} frames drawn; wrote {args.screenshot}")
+    print(
+        f"{drawn.frames} frames drawn; {drawn.static} particles static at the end, the fastest "
+        f"that started static at {drawn.fastest_formerly_static:.3g} m/s"
+        + (f"; wrote {args.screenshot}" if args.screenshot else "")
+    )
     return 0
 
 

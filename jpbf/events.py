@@ -92,6 +92,31 @@ def current(state, config):
     )
 
 
+def unlock_all(state, fluid_mass):
+    """Every static particle unlocked from now on, as an `unlock` event unlocks a group: it
+    becomes fluid, with the fluid's mass. With a schedule the unlock goes into it (its base
+    flags), so the schedule, which sets the flags every step, keeps it, and later `disable`
+    events still hold their groups. Same shapes and dtypes: nothing recompiles."""
+    if state.schedule is None:
+        mass = jnp.where(state.static, jnp.asarray(fluid_mass, state.mass.dtype), state.mass)
+        return dataclasses.replace(state, static=jnp.zeros_like(state.static), mass=mass)
+    old = state.schedule
+    schedule = dataclasses.replace(
+        old,
+        base_static=jnp.zeros_like(old.base_static),
+        base_mass=jnp.where(old.base_static, old.fluid_mass, old.base_mass).astype(
+            old.base_mass.dtype
+        ),
+    )
+    static, active, mass = flags_at(schedule, state.step)
+    return dataclasses.replace(
+        state,
+        schedule=schedule,
+        static=static | ~active,
+        mass=jnp.where(active, mass, 0.0).astype(state.mass.dtype),
+    )
+
+
 def config_flag(config, name: str) -> bool:
     return bool(getattr(config, name, False))
 

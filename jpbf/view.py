@@ -20,6 +20,16 @@ class ViewError(RuntimeError):
     """The viewer cannot start here (one line)."""
 
 
+@dataclasses.dataclass(frozen=True)
+class ViewSummary:
+    """What a viewer session ended with: frames drawn, static particles left, and the speed
+    of the fastest particle that was static at the start (m/s)."""
+
+    frames: int
+    static: int
+    fastest_formerly_static: float
+
+
 def _polyscope():
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise ViewError(
@@ -40,12 +50,14 @@ def view(
     screenshot=None,
     steps_per_frame: int = 2,
     unlock_at: int | None = None,
-) -> int:
+) -> ViewSummary:
     """Run `scene` in a window; `frames` stops after that many drawn frames (for tests),
-    `screenshot` saves the last one as PNG, `unlock_at` presses `g` at that frame."""
+    `screenshot` saves the last one as PNG, `unlock_at` presses `g` at that frame. Returns a
+    `ViewSummary`."""
     ps, psim = _polyscope()
     import jax.numpy as jnp
 
+    from jpbf import events
     from jpbf import scene as scene_mod
     from jpbf.rollout import simulator_for
 
@@ -91,8 +103,13 @@ def view(
         elif ps.has_point_cloud("static"):
             ps.remove_point_cloud("static")
 
+    fluid_mass = float(params.rest_density) / built.config.lattice.kernel_sum
+    was_static = np.asarray(state.static)
+
     def unlock():
-        ui["state"] = dataclasses.replace(ui["state"], static=jnp.zeros_like(ui["state"].static))
+        # Through the events' mechanism: a scene's schedule would otherwise set the static
+        # flags back on the next step, and unlocked particles take the fluid's mass.
+        ui["state"] = events.unlock_all(ui["state"], fluid_mass)
         ui["unlocked"] = True
 
     def callback():
@@ -125,9 +142,15 @@ def view(
     ps.set_user_callback(callback)
     if frames is None:
         ps.show()
-        return ui["frame"]
-    for _ in range(frames):
-        ps.frame_tick()
-    if screenshot:
-        ps.screenshot(str(screenshot), transparent_bg=False)
-    return ui["frame"]
+    else:
+        for _ in range(frames):
+            ps.frame_tick()
+        if screenshot:
+            ps.screenshot(str(screenshot), transparent_bg=False)
+    final = ui["state"]
+    speed = np.linalg.norm(np.asarray(final.velocity), axis=1)
+    return ViewSummary(
+        frames=ui["frame"],
+        static=int(np.asarray(final.static).sum()),
+        fastest_formerly_static=float(speed[was_static].max()) if was_static.any() else 0.0,
+    )

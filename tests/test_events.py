@@ -176,3 +176,27 @@ def test_host_side_flags_follow_the_events():
     assert s.tolist() == [True, True, False] and active.all()
     s, active = ev.static_at(static, groups, events, 0.25, 0.01)
     assert s.tolist() == [False, False, False] and active.tolist() == [True, True, False]
+
+
+@pytest.mark.parametrize("with_schedule", [True, False])
+def test_unlocking_everything_now_lasts_and_gives_the_fluid_mass(with_schedule):
+    # What the viewer's `g` does. With a schedule (an unlock of the floor at 0.1 s) the
+    # schedule sets the flags every step: unlocking only the state's flags was undone at the
+    # next step. The walls are unlocked too, by no event at all.
+    events = [{"t": 0.1, "action": "unlock", "group": "floor"}] if with_schedule else []
+    scene = _tank_with_events(events)
+    built = jpbf.build(scene)
+    sim = jpbf.Simulator(built.config)
+    fluid_mass = float(built.params.rest_density) / built.config.lattice.kernel_sum
+    was_static = np.asarray(built.state.static)
+    state = ev.unlock_all(built.state, fluid_mass)
+    assert (state.schedule is not None) == with_schedule
+    ample = sim.allocate(state, capacity=60, cell_capacity=32)
+    frames = list(sim.frames(built.params, state, 30, 10, neighbors=ample))
+    assert all(not f.state.static.any() for f in frames)
+    last = frames[-1].state
+    np.testing.assert_allclose(last.mass[was_static], fluid_mass, rtol=1e-6)
+    moved = np.linalg.norm(
+        last.position[was_static] - np.asarray(built.state.position)[was_static], axis=1
+    )
+    assert moved.max() > 1e-3  # the walls fall as fluid

@@ -123,40 +123,38 @@ def test_render_png_with_surface_and_bad_options(run3d, tmp_path, capsys, monkey
     assert len(err) == 3 and all(line.startswith("error:") for line in err)
 
 
-@pytest.mark.slow  # 20 s: a fresh process, a compile and a software-GL window
 @pytest.mark.skipif(
     not __import__("shutil").which("xvfb-run")
     or __import__("importlib").util.find_spec("polyscope") is None,
-    reason="needs xvfb-run and polyscope (optional: pip install jpbf[view])",
+    reason="needs xvfb-run and polyscope (in the test extra; .ci/run installs xvfb)",
 )
-def test_view_opens_a_window_under_xvfb_and_unlocks(tmp_path):
+def test_view_opens_a_window_under_xvfb_and_g_unlocks_a_scene_with_events(tmp_path):
+    # bunny_container's schedule unlocks the shell at 1 s; `g` at frame 2 unlocks it now, and
+    # the schedule must not lock it again on the next step.
     import subprocess
     import sys
 
     shot = tmp_path / "view.png"
+    argv = [
+        "view",
+        "bunny_container",
+        "--frames",
+        "6",
+        "--unlock-at",
+        "2",
+        "--screenshot",
+        str(shot),
+    ]
     run = subprocess.run(
-        [
-            "xvfb-run",
-            "-a",
-            "-s",
-            "-screen 0 800x600x24",
-            sys.executable,
-            "-m",
-            "jpbf.cli",
-            "view",
-            "drop",
-            "--frames",
-            "6",
-            "--unlock-at",
-            "2",
-            "--screenshot",
-            str(shot),
-        ],
+        ["xvfb-run", "-a", "-s", "-screen 0 800x600x24", sys.executable, "-m", "jpbf.cli", *argv],
         capture_output=True,
         text=True,
         timeout=300,
     )
     assert run.returncode == 0, run.stderr[-2000:]
+    assert "6 frames drawn; 0 particles static at the end" in run.stdout, run.stdout
+    fastest = float(run.stdout.split("started static at ")[1].split(" m/s")[0])
+    assert fastest > 0.05  # the shell falls as fluid
     import imageio.v3 as iio
 
     image = iio.imread(shot)

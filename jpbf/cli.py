@@ -1,18 +1,21 @@
-"""The `jpbf` command.
+"""The `jpbf` command (every option: `jpbf COMMAND --help`, or docs/cli.md).
 
-    jpbf run SCENE [--out FILE] [--steps N | --duration T] [--set KEY=VALUE ...] [--preset NAME]
-                   [--precision float64] [--resume FILE] [--force]
+    jpbf run SCENE [--out FILE] [--steps N | --duration T] [--set KEY=VALUE ...]
+                   [--preset NAME] [--precision float64] [--resume FILE] [--force] [--quiet]
+    jpbf sweep SCENE --grid KEY=V1,V2 [--grid ...] [--set ...] [--preset NAME]
+                     [--reference KEY=VALUE ...] [--precision float64] --out DIR [--force]
     jpbf scenes [show NAME]
     jpbf info FILE
-    jpbf render FILE [--frame K] [--color speed|density] [--surface] --png OUT
+    jpbf render FILE [--frame K] [--color speed|density] [--surface] [--camera ELEV,AZIM]
+                     --png OUT
     jpbf render FILE [--frames SPEC] [--fps N] [--color ...] [--surface] --mp4 OUT
     jpbf mesh FILE [--frames SPEC] [--method sph|distance] [--format ply|obj] --out DIR
-    jpbf view SCENE
-    jpbf sweep SCENE --grid KEY=V1,V2 [--grid ...] [--reference KEY=VALUE] --out DIR
-    jpbf fit TARGET.h5 --scene SCENE --params KEY,KEY [--loss NAME] [--steps N] [--window F]
-                       --out FIT.json
+    jpbf view SCENE [--frames N] [--unlock-at K] [--screenshot PNG]
+    jpbf fit TARGET.h5 --scene SCENE --params KEY,KEY [--loss NAME] [--steps N]
+                       [--iterations N] [--window F] [--set ...] --out FIT.json
 
-Bad input is answered with one line on stderr starting `error:` and exit status 2.
+Exit status: 0 done, 1 a run that could not go on (frames before it kept), 2 bad input (one
+line on stderr starting `error:`, nothing written), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -185,13 +188,7 @@ def cmd_fit(args) -> int:
         from jpbf.runner import enable_float64
 
         enable_float64()
-    overrides = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise UsageError(f"--set expects KEY=VALUE, got '{item}'")
-        overrides[key.strip()] = scene_mod.parse_value(value.strip())
-    scene = scene_mod.load(args.scene, overrides)
+    scene = scene_mod.load(args.scene, _set_values(args.set))
     keys = [k.strip() for k in args.params.split(",") if k.strip()]
 
     def report(iteration, loss, values, grad_norm):
@@ -229,19 +226,27 @@ def cmd_fit(args) -> int:
     return 0
 
 
-def _overrides(args) -> dict:
+def _set_values(items, option: str = "--set") -> dict:
+    """Scene overrides from KEY=VALUE strings (values are TOML), the one parser of them."""
     from jpbf.scene import parse_value
 
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise UsageError(f"{option} expects KEY=VALUE, got '{item}'")
+        out[key.strip()] = parse_value(value.strip())
+    return out
+
+
+def _overrides(args) -> dict:
+    """A command's scene overrides: --preset, then --set, then --steps or --duration."""
     out = {}
     if getattr(args, "preset", None):
         from jpbf.presets import preset_overrides
 
         out.update(preset_overrides(args.preset))
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise UsageError(f"--set expects KEY=VALUE, got '{item}'")
-        out[key.strip()] = parse_value(value.strip())
+    out.update(_set_values(args.set))
     if args.steps is not None:
         out["steps"] = args.steps
     if args.duration is not None:
@@ -297,7 +302,7 @@ def cmd_sweep(args) -> int:
     grid = sweep_mod.parse_grid(args.grid)
     reference = None
     if args.reference is not None:
-        reference = _overrides(argparse.Namespace(set=args.reference, steps=None, duration=None))
+        reference = _set_values(args.reference, "--reference")
     for values in sweep_mod.members(grid):  # every member's scene valid before --out is made
         scene_mod.load(args.scene, {**_overrides(args), **values})
         if reference is not None:

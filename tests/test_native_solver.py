@@ -303,3 +303,23 @@ def test_native_calls_refuse_wrong_types_with_one_line():
         )
     with pytest.raises(Exception, match="dim must be 2 or 3"):
         jax.block_until_ready(native.density(state.position[:, :1], idx, state.mass, h=H))
+
+
+def test_constants_the_compiled_kernels_share_with_python():
+    # The coincidence threshold is written in both languages; the kernel normalisations are
+    # checked by value: a pair's compiled density against kernels.poly6 from the formulas.
+    import re
+    from pathlib import Path
+
+    from jpbf import kernels
+
+    source = (Path(native.__file__).parent / "pairs.cc").read_text()
+    assert float(re.search(r"kCoincident = ([0-9.e+-]+);", source).group(1)) == solver._COINCIDENT
+    for dim in (2, 3):
+        r = 0.3 * H
+        x = jnp.zeros((2, dim), jnp.float64).at[1, 0].set(r)
+        idx = jnp.asarray([[1], [0]], jnp.int32)
+        mass = jnp.asarray([2.0, 3.0])
+        rho = np.asarray(native.density(x, idx, mass, h=H))
+        w0, wr = kernels.poly6_constant(dim, H) * H**6, float(kernels.poly6(r * r, H, dim))
+        np.testing.assert_allclose(rho, [2.0 * w0 + 3.0 * wr, 3.0 * w0 + 2.0 * wr], rtol=1e-12)

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpbf import native
-from jpbf.state import Config
+from jpbf.state import NEIGHBOR_BACKENDS, Config
 
 
 def _jax_md():
@@ -375,7 +375,7 @@ def _running_count(mask, block: int = 16):
     return (inner + before[:, :, None]).reshape(n, -1)[:, :width]
 
 
-BACKENDS = ("auto", "native", "grid", "jax_md")
+BACKENDS = NEIGHBOR_BACKENDS
 
 
 def resolve_backend(name: str, platform: str | None = None) -> str:

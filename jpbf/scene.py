@@ -21,7 +21,15 @@ import numpy as np
 from jpbf import events, kernels
 from jpbf.errors import SceneError
 from jpbf.geometry import scene_mesh_points
-from jpbf.state import DEFAULT_RELAXATION, DEFAULT_SCORR_K, Config, Params, State, lattice_constants
+from jpbf.state import (
+    NEIGHBOR_BACKENDS,
+    PAIR_BACKENDS,
+    PARAM_DEFAULTS,
+    Config,
+    Params,
+    State,
+    lattice_constants,
+)
 
 _REQUIRED = object()
 
@@ -81,14 +89,14 @@ TABLES: dict[str, dict[str, Key]] = {
         "name": Key("str", "", "a group name (used by later scene events)"),
     },
     "solver": {
-        "dt": Key("float", 0.005, "time step, s", positive=True),
+        "dt": Key("float", PARAM_DEFAULTS["dt"], "time step, s", positive=True),
         "iterations": Key("int", 4, "density-constraint iterations per step", positive=True),
         "kernel_radius": Key(
             "float", None, "SPH support h, m (default 2 × spacing)", positive=True
         ),
         "relaxation": Key(
             "float",
-            DEFAULT_RELAXATION,
+            PARAM_DEFAULTS["relaxation"],
             "dimensionless ε of λ, as a fraction of a full neighbourhood's Σ|∇C|²",
             non_negative=True,
         ),
@@ -106,7 +114,7 @@ TABLES: dict[str, dict[str, Key]] = {
             "`native` (compiled C++ cell grid through jax.ffi, CPU only), `grid` (own sorted "
             "cell grid in JAX) or `jax_md` (jax-md's lists, the reference); all give the same "
             "neighbours",
-            choices=("auto", "native", "grid", "jax_md"),
+            choices=NEIGHBOR_BACKENDS,
         ),
         "pair_backend": Key(
             "str",
@@ -114,7 +122,7 @@ TABLES: dict[str, dict[str, Key]] = {
             "how the density-constraint iterations run: `auto` (`native` on CPU where it was "
             "built, else `jax`), `native` (one compiled C++ call per step through jax.ffi, CPU "
             "only; gradients are the pure-JAX passes') or `jax`",
-            choices=("auto", "native", "jax"),
+            choices=PAIR_BACKENDS,
         ),
         "neighbor_capacity_multiplier": Key(
             "float", 1.25, "slack of neighbour lists over what allocation measured", positive=True
@@ -134,7 +142,9 @@ TABLES: dict[str, dict[str, Key]] = {
     },
     "physics": {
         "gravity": Key("vector", None, "m/s² (default −9.81 along y)"),
-        "rest_density": Key("float", 1000.0, "fluid rest density ρ0, kg/m³", positive=True),
+        "rest_density": Key(
+            "float", PARAM_DEFAULTS["rest_density"], "fluid rest density ρ0, kg/m³", positive=True
+        ),
         "static_rest_density": Key(
             "float",
             None,
@@ -143,17 +153,25 @@ TABLES: dict[str, dict[str, Key]] = {
         ),
         "scorr_k": Key(
             "float",
-            DEFAULT_SCORR_K,
+            PARAM_DEFAULTS["scorr_k"],
             "s_corr strength k, in units of h² (0 switches it off)",
             non_negative=True,
         ),
-        "scorr_n": Key("float", 4.0, "s_corr exponent n", positive=True),
-        "scorr_dq": Key("float", 0.2, "s_corr Δq as a fraction of h", positive=True),
+        "scorr_n": Key("float", PARAM_DEFAULTS["scorr_n"], "s_corr exponent n", positive=True),
+        "scorr_dq": Key(
+            "float", PARAM_DEFAULTS["scorr_dq"], "s_corr Δq as a fraction of h", positive=True
+        ),
         "vorticity": Key(
-            "float", 0.0, "vorticity confinement ε, m/s (0 switches it off)", non_negative=True
+            "float",
+            PARAM_DEFAULTS["vorticity"],
+            "vorticity confinement ε, m/s (0 switches it off)",
+            non_negative=True,
         ),
         "viscosity": Key(
-            "float", 0.01, "XSPH c, dimensionless (0 switches it off)", non_negative=True
+            "float",
+            PARAM_DEFAULTS["viscosity"],
+            "XSPH c, dimensionless (0 switches it off)",
+            non_negative=True,
         ),
     },
     "output": {

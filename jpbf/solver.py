@@ -41,7 +41,7 @@ import jax.numpy as jnp
 
 from jpbf import events, kernels, walls
 from jpbf.neighbors import neighbor_indices
-from jpbf.state import REFERENCE_DT, Config, Params, State
+from jpbf.state import PAIR_BACKENDS, REFERENCE_DT, Config, Params, State
 
 # Distances below this fraction of h count as coincident (direction undefined, gradient 0).
 _COINCIDENT = 1e-6
@@ -317,9 +317,6 @@ def density_passes(config: Config, predicted, idx, mass, dynamic, params: Params
         return collide_box(position + delta, config, dynamic)
 
     return jax.lax.fori_loop(0, config.iterations, iteration, predicted)
-
-
-PAIR_BACKENDS = ("auto", "native", "jax")
 
 
 def resolve_pair_backend(name: str, platform: str | None = None) -> str:

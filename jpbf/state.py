@@ -115,8 +115,11 @@ class Params:
         return Params(**current)
 
 
-NeighborBackend = Literal["auto", "native", "grid", "jax_md"]
-PairBackend = Literal["auto", "native", "jax"]
+# The backends' names, here alone: the scene schema, neighbors and solver take them from here.
+NEIGHBOR_BACKENDS = ("auto", "native", "grid", "jax_md")
+PAIR_BACKENDS = ("auto", "native", "jax")
+NeighborBackend = Literal[NEIGHBOR_BACKENDS]
+PairBackend = Literal[PAIR_BACKENDS]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -226,24 +229,23 @@ def lattice_constants(dim: int, spacing: float, kernel_radius: float) -> Lattice
 
 def default_params(dim: int, dtype="float32", **overrides) -> Params:
     """Params with jpbf's documented defaults (see docs/scenes.md)."""
-    values = dict(
-        dt=0.005,
-        gravity=[0.0, -9.81, 0.0][:dim] if dim == 3 else [0.0, -9.81],
-        rest_density=1000.0,
-        relaxation=DEFAULT_RELAXATION,
-        scorr_k=DEFAULT_SCORR_K,
-        scorr_n=4.0,
-        scorr_dq=0.2,
-        vorticity=0.0,
-        viscosity=0.01,
-    )
+    values = dict(PARAM_DEFAULTS, gravity=[0.0, -9.81, 0.0] if dim == 3 else [0.0, -9.81])
     values.update(overrides)
     return Params(**{k: jnp.asarray(v, dtype=dtype) for k, v in values.items()})
 
 
-# Defaults chosen by measurement (see docs/sweeps.md and docs/solver.md).
-DEFAULT_RELAXATION = 0.1
-DEFAULT_SCORR_K = 0.01
+# Every scalar Params default, here alone: the scene schema (jpbf.scene.TABLES) uses these.
+# relaxation and scorr_k were chosen by measurement (docs/sweeps.md, docs/solver.md).
+PARAM_DEFAULTS = dict(
+    dt=0.005,
+    rest_density=1000.0,
+    relaxation=0.1,
+    scorr_k=0.01,
+    scorr_n=4.0,
+    scorr_dq=0.2,
+    vorticity=0.0,
+    viscosity=0.01,
+)
 # The step at which s_corr's k and XSPH's c are given (the default dt): at another dt they
 # are scaled so that their effect per unit time stays the same (see `Params`).
 REFERENCE_DT = 0.005

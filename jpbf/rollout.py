@@ -76,7 +76,7 @@ class Simulator:
         self.config = config
         self.search = nbr.make_search(config)
         self.max_reallocations = max_reallocations
-        self._chunk = jax.jit(self._chunk_impl, static_argnames="steps")
+        self._chunk = jax.jit(self.chunk, static_argnames="steps")
         self._diagnostics = jax.jit(self._diagnostics_impl)
 
     # -- pure, differentiable ------------------------------------------------------
@@ -186,7 +186,12 @@ class Simulator:
 
     # -- host loop ---------------------------------------------------------------------
 
-    def _chunk_impl(self, params, state, neighbors, first_step, steps):
+    def chunk(self, params, state, neighbors, first_step, steps: int):
+        """`steps` steps and the frame checks after them, pure (jit, vmap it; `frames` runs
+        it jitted). Returns (state, neighbours, ρ [N], `diagnostics.FrameChecks`, the first
+        step counted from `first_step` whose result was not finite, or −1). The lists are
+        not repaired here: test `neighbors.overflowed` on the returned ones."""
+
         def body(carry, k):
             state, neighbors, bad_step = carry
             state, neighbors = self.step(params, state, neighbors)

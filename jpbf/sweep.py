@@ -197,7 +197,7 @@ def run_group(
         """One batched chunk. A new shape (chunk length, capacities after a repair) is compiled
         first and apart, so the run's wall and CPU time hold execution only."""
         if length not in chunk_fns:
-            f = lambda p, s, n, k: sim._chunk_impl(p, s, n, k, length)  # noqa: E731
+            f = lambda p, s, n, k: sim.chunk(p, s, n, k, length)  # noqa: E731
             chunk_fns[length] = jax.jit(jax.vmap(f, in_axes=(0, 0, 0, None)))
         args = (params, state, neighbors, jnp.asarray(first, jnp.int32))
         signature = (length, tuple(x.shape for x in jax.tree_util.tree_leaves(neighbors)))

@@ -329,6 +329,16 @@ class Trajectory:
         stored = self.file["particles"].get("groups", {})
         return {name: stored[name][()] for name in stored}
 
+    def static_at(self, time: float) -> tuple[np.ndarray, np.ndarray]:
+        """([N] static, [N] active) masks at `time` (s): the stored scene's events replayed
+        on the host, since the file stores the initial mask (`/particles/static`) only."""
+        from jpbf import events, scene
+
+        data = scene.parse(self.attrs["scene"])
+        return events.static_at(
+            self.static, self.groups, data.get("events") or [], time, float(self.attrs["dt"])
+        )
+
     def series(self, name: str) -> np.ndarray:
         """A per-frame dataset, trimmed to the complete frames."""
         return self.frames[name][: self.n_frames]

@@ -200,3 +200,16 @@ def test_unlocking_everything_now_lasts_and_gives_the_fluid_mass(with_schedule):
         last.position[was_static] - np.asarray(built.state.position)[was_static], axis=1
     )
     assert moved.max() > 1e-3  # the walls fall as fluid
+
+
+def test_a_stored_trajectory_replays_its_events_for_the_static_mask(tmp_path):
+    scene = _tank_with_events([{"t": 0.1, "action": "unlock", "group": "floor"}])
+    out = tmp_path / "unlock.h5"
+    jpbf.run(scene, out, precision="float64", progress=False)
+    built = jpbf.build(scene)
+    floor = built.groups["floor"]
+    with jpbf.Trajectory(out) as traj:
+        before, _ = traj.static_at(0.05)
+        after, active = traj.static_at(0.2)
+    assert before[floor].all() and not after[floor].any() and active.all()
+    np.testing.assert_array_equal(after[~floor], np.asarray(built.state.static)[~floor])

@@ -35,8 +35,6 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from jpbf.errors import SceneError
-
 ACTIONS = ("unlock", "enable", "disable")
 UNLOCK, ENABLE, DISABLE = range(3)
 
@@ -222,61 +220,3 @@ def event_step(t: float, dt: float) -> int:
     import math
 
     return max(0, math.ceil(t / dt - 1e-6))
-
-
-def attach(
-    state, params, data: dict, groups: dict, fluid_mass: float, dtype: str, substeps: int = 1
-):
-    """Give a built State and Params what the scene's events and gravity keys need
-    (nothing for a scene without them). Raises SceneError for an unknown group."""
-    import numpy as np
-
-    scene_events = data.get("events") or []
-    keys = data.get("gravity_keys") or []
-    if not scene_events and not keys:
-        return state, params
-    dt = data["solver"]["dt"] / max(1, substeps)
-    names = list(groups)
-    schedule = None
-    if scene_events:
-        group = np.zeros(state.n_particles, np.int32)
-        for index, name in enumerate(names):
-            group[np.asarray(groups[name])] = index
-        order = sorted(range(len(scene_events)), key=lambda e: scene_events[e]["t"])  # stable
-        for e in order:
-            if scene_events[e]["group"] not in groups:
-                raise SceneError(
-                    f"events[{e}].group '{scene_events[e]['group']}' is no group of "
-                    f"this scene (groups: {', '.join(names)})"
-                )
-        schedule = Schedule(
-            group=jnp.asarray(group),
-            base_static=state.static,
-            base_mass=state.mass,
-            fluid_mass=jnp.asarray(fluid_mass, dtype),
-            event_step=jnp.asarray(
-                [event_step(scene_events[e]["t"], dt) for e in order], jnp.int32
-            ),
-            event_action=jnp.asarray(
-                [ACTIONS.index(scene_events[e]["action"]) for e in order], jnp.int32
-            ),
-            event_group=jnp.asarray(
-                [names.index(scene_events[e]["group"]) for e in order], jnp.int32
-            ),
-        )
-    state = dataclasses.replace(state, step=jnp.asarray(0, jnp.int32), schedule=schedule)
-    if schedule is not None:
-        static, active, mass = flags_at(schedule, state.step)
-        state = dataclasses.replace(
-            state,
-            static=static | ~active,
-            mass=jnp.where(active, mass, 0.0).astype(state.mass.dtype),
-        )
-    if keys:
-        params = dataclasses.replace(
-            params,
-            gravity=jnp.asarray(keys[0]["value"], dtype),
-            gravity_times=jnp.asarray([k["t"] for k in keys], dtype),
-            gravity_values=jnp.asarray([k["value"] for k in keys], dtype),
-        )
-    return state, params

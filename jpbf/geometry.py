@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from jpbf.errors import GeometryError, SceneError
+from jpbf.errors import GeometryError
 
 if TYPE_CHECKING:
     import trimesh
@@ -544,63 +544,6 @@ def revolve(profile: np.ndarray, sections: int = 48) -> "trimesh.Trimesh":
     if mesh.volume < 0:
         mesh.invert()
     return mesh
-
-
-# ----------------------------------------------------------------------------- scenes
-
-
-def scene_mesh_points(data: dict):
-    """The `[[mesh]]` entries of a resolved scene as ([(group, static points)],
-    [(group, fluid points)]), on the lattice anchored at the domain's lower corner.
-
-    A file with several objects gives one group per object named `NAME.OBJECT` with
-    `split = true`, else one group of them all merged (their insides united: a point is
-    inside if the merged surface winds around it).
-    """
-
-    spacing = data["particles"]["spacing"]
-    h = data["solver"]["kernel_radius"]
-    origin = np.asarray(data["domain"]["min"], float)
-    lo, hi = origin, np.asarray(data["domain"]["max"], float)
-    static, fluid = [], []
-    for i, entry in enumerate(data.get("mesh", [])):
-        label = f"mesh[{i}] ('{entry['file']}')"
-        name = entry["name"] or f"mesh{i}"
-        try:
-            path = resolve_path(entry["file"], None)
-            matrix = transform_matrix(entry["scale"], entry["rotation"], entry["translation"])
-            meshes = load_meshes(path, matrix, entry["object"])
-            parts = (
-                [(f"{name}.{obj}", [(obj, m)]) for obj, m in meshes]
-                if entry["split"]
-                else [(name, meshes)]
-            )
-            thickness = entry["thickness"] if entry["thickness"] is not None else h
-            for group, members in parts:
-                points = mesh_particles(
-                    [m for _, m in members],
-                    entry["role"],
-                    spacing,
-                    origin,
-                    thickness,
-                    entry["clip_min"],
-                    entry["clip_max"],
-                    label=label,
-                )
-                inside = np.all((points >= lo) & (points <= hi), axis=1)
-                if not inside.all() and entry["role"] == "fluid":
-                    raise SceneError(
-                        f"{label}: {int((~inside).sum())} fluid particles lie outside the domain"
-                    )
-                points = points[inside]
-                if not len(points):
-                    raise SceneError(f"{label} gives no particles inside the domain")
-                (fluid if entry["role"] == "fluid" else static).append((group, points))
-        except GeometryError as err:
-            raise SceneError(
-                f"{label}: {err}" if not str(err).startswith(label) else str(err)
-            ) from None
-    return static, fluid
 
 
 def write_wine_bottle(path) -> None:

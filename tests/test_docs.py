@@ -37,7 +37,8 @@ def test_docs_build_strict(tmp_path):
         "jpbf.fit.shooting_loss",
         "jpbf.sweep.sweep",
         "jpbf.io.Trajectory",
-        "jpbf.scene.load",
+        "jpbf.scene.loading.load",
+        "jpbf.scene.build.build",
     ]:
         assert f'id="{name}"' in api, name
 
@@ -45,7 +46,7 @@ def test_docs_build_strict(tmp_path):
 def test_the_scene_key_table_matches_the_schema():
     """Every key of `jpbf.scene.TABLES` has a row in docs/scenes.md; where the row is the
     key's alone and its default is a plain value, the row's default is the schema's."""
-    from jpbf.scene import _REQUIRED, TABLES
+    from jpbf.scene.schema import _REQUIRED, TABLES
 
     rows = []
     for line in (ROOT / "docs" / "scenes.md").read_text().splitlines():

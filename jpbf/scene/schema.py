@@ -1,8 +1,6 @@
-"""Scene files: TOML in SI units, validated into a `Scene`, built into (State, Params, Config).
-
-Every key, its type, default and meaning is in `SCHEMA` (and the table in docs/scenes.md is made
-from it). Validation happens once, on the host, before anything is compiled, and every problem
-is a `SceneError` whose message names the key.
+"""The scene schema: every key with its type, default and meaning (`TABLES`), validation
+into a `Scene`, overrides of dotted keys, and TOML out. Validation happens once, on the host,
+before anything is compiled, and every problem is a `SceneError` whose message names the key.
 """
 
 from __future__ import annotations
@@ -12,23 +10,15 @@ import dataclasses
 import difflib
 import math
 import tomllib
-from importlib import resources
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from jpbf import events, kernels
 from jpbf.errors import SceneError
-from jpbf.geometry import scene_mesh_points
 from jpbf.state import (
     NEIGHBOR_BACKENDS,
     PAIR_BACKENDS,
     PARAM_DEFAULTS,
-    Config,
-    Params,
-    State,
-    lattice_constants,
 )
 
 _REQUIRED = object()
@@ -520,70 +510,6 @@ def apply_overrides(raw: dict, overrides: dict[str, Any]) -> dict:
     return raw
 
 
-def builtin_names() -> list[str]:
-    return sorted(
-        p.name[:-5] for p in resources.files("jpbf.scenes").iterdir() if p.name.endswith(".toml")
-    )
-
-
-def builtin_text(name: str) -> str:
-    if name not in builtin_names():
-        raise SceneError(
-            f"no built-in scene '{name}'{_hint(name, builtin_names())}; see `jpbf scenes`"
-        )
-    return resources.files("jpbf.scenes").joinpath(f"{name}.toml").read_text()
-
-
-def read_text(source: str) -> tuple[str, str]:
-    """(scene name, TOML text) of a built-in name or a file path."""
-    path = Path(source)
-    if path.suffix == ".toml" or path.exists() or "/" in source:
-        if path.is_dir():
-            raise SceneError(f"scene file '{source}' is a directory")
-        if not path.is_file():
-            raise SceneError(f"scene file '{source}' not found")
-        try:
-            return path.stem, path.read_text()
-        except (OSError, UnicodeDecodeError) as err:
-            raise SceneError(f"cannot read scene file '{source}': {err}") from None
-    return source, builtin_text(source)
-
-
-def parse(text: str, origin: str = "scene") -> dict:
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise SceneError(f"{origin}: malformed TOML: {err}") from None
-
-
-def load(source: str, overrides: dict[str, Any] | None = None) -> Scene:
-    """Read, override and validate a built-in scene or a TOML file."""
-    name, text = read_text(source)
-    raw = parse(text, source)
-    if overrides:
-        raw = apply_overrides(raw, overrides)
-    scene = validate(raw)
-    if not scene.data["name"]:
-        scene.data["name"] = name
-    if Path(source).is_file():  # mesh files are relative to the scene file's folder
-        for entry in scene.data.get("mesh", []):
-            candidate = Path(source).parent / entry["file"]
-            if not Path(entry["file"]).is_absolute() and candidate.is_file():
-                entry["file"] = str(candidate.resolve())
-    return scene
-
-
-# ----------------------------------------------------------------------------- building
-
-
-def lattice_box(box_min, box_max, spacing) -> np.ndarray:
-    """Lattice points min + spacing/2 + i·spacing inside a box, float64 [M, dim]."""
-    box_min, box_max = np.asarray(box_min, float), np.asarray(box_max, float)
-    counts = np.floor((box_max - box_min) / spacing + 1e-6).astype(int)
-    axes = [box_min[d] + spacing * (0.5 + np.arange(counts[d])) for d in range(len(counts))]
-    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(counts))
-
-
 def thin_walls(data: dict) -> list[str]:
     """One line for each `[[static]]` box one particle thick along an axis where no domain
     wall stands behind it. With lattice masses such a wall is porous to an impact: the fluid
@@ -609,153 +535,6 @@ def thin_walls(data: dict) -> list[str]:
                 )
                 break
     return lines
-
-
-def akinci_volumes(points: np.ndarray, kernel_radius: float) -> np.ndarray:
-    """Akinci et al. (2012) boundary volumes V_b = 1/Σ_k W(x_b − x_k) over static points."""
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(points)
-    pairs = tree.query_pairs(kernel_radius, output_type="ndarray")
-    dim = points.shape[1]
-    w = (
-        kernels.poly6_constant(dim, kernel_radius)
-        * (kernel_radius**2 - np.sum((points[pairs[:, 0]] - points[pairs[:, 1]]) ** 2, axis=1)) ** 3
-    )
-    total = np.full(len(points), kernels.poly6_constant(dim, kernel_radius) * kernel_radius**6)
-    np.add.at(total, pairs[:, 0], w)
-    np.add.at(total, pairs[:, 1], w)
-    return 1.0 / total
-
-
-@dataclasses.dataclass(frozen=True)
-class Built:
-    """A scene made into arrays: what `rollout` needs, plus group labels for output."""
-
-    state: State
-    params: Params
-    config: Config
-    groups: dict  # name -> [N] bool mask (host NumPy)
-
-
-def build(scene: Scene, dtype: str = "float32") -> Built:
-    """Seed particles on the lattice and derive masses, Params and Config."""
-    import jax.numpy as jnp
-
-    data = scene.data
-    check_resolution(data, dtype)
-    dim, spacing = data["dim"], data["particles"]["spacing"]
-    h = data["solver"]["kernel_radius"]
-    physics = data["physics"]
-    lattice = lattice_constants(dim, spacing, h)
-
-    static_points = [lattice_box(b["min"], b["max"], spacing) for b in data["static"]]
-    fluid_points = [lattice_box(b["min"], b["max"], spacing) for b in data["fluid"]]
-    mesh_static, mesh_fluid = [], []
-    if data.get("mesh"):
-        mesh_static, mesh_fluid = scene_mesh_points(data)
-        static_points += [p for _, p in mesh_static]
-        fluid_points += [p for _, p in mesh_fluid]
-    static_all = np.concatenate(static_points) if static_points else np.zeros((0, dim))
-    if len(static_all):
-        # Where a fluid box overlaps a static one, the static particles win.
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(static_all)
-        gap = (
-            0.99 * spacing if data.get("mesh") else 0.5 * spacing
-        )  # meshes: no fluid within a spacing
-        fluid_points = [p[tree.query(p)[0] > gap] if len(p) else p for p in fluid_points]
-    fluid_all = np.concatenate(fluid_points) if fluid_points else np.zeros((0, dim))
-    if data["domain"]["walls"] == "boundary" and len(fluid_all):
-        # Boundary walls keep fluid half a spacing inside (the first lattice layer): a mesh
-        # filled up to the domain's planes starts there, not kicked there on the first step.
-        inset = 0.5 * spacing
-        lo, hi = (
-            np.asarray(data["domain"]["min"]) + inset,
-            np.asarray(data["domain"]["max"]) - inset,
-        )
-        fluid_all = np.clip(fluid_all, lo, hi)
-    positions = np.concatenate([fluid_all, static_all])
-    n_fluid, n = len(fluid_all), len(positions)
-    if n == 0:
-        raise SceneError("the scene's boxes hold no particles")
-
-    fluid_mass = physics["rest_density"] / lattice.kernel_sum
-    if data["particles"]["static_mass"] == "akinci" and len(static_all):
-        static_mass = physics["static_rest_density"] * akinci_volumes(static_all, h)
-    else:
-        static_mass = np.full(len(static_all), physics["static_rest_density"] / lattice.kernel_sum)
-    mass = np.concatenate([np.full(n_fluid, fluid_mass), static_mass])
-    static = np.arange(n) >= n_fluid
-
-    groups, start = {}, 0
-    labelled = [(f"fluid{i}", b, p) for i, (b, p) in enumerate(zip(data["fluid"], fluid_points))]
-    labelled += [
-        (g, {"name": g}, p) for (g, _), p in zip(mesh_fluid, fluid_points[len(data["fluid"]) :])
-    ]
-    labelled += [
-        (f"static{i}", b, p) for i, (b, p) in enumerate(zip(data["static"], static_points))
-    ]
-    labelled += [
-        (g, {"name": g}, p) for (g, _), p in zip(mesh_static, static_points[len(data["static"]) :])
-    ]
-    for default_name, box, points in labelled:
-        name = box["name"] or default_name
-        mask = groups.get(name, np.zeros(n, bool))  # boxes sharing a name form one group
-        mask[start : start + len(points)] = True
-        groups[name] = mask
-        start += len(points)
-
-    solver = data["solver"]
-    config = Config(
-        dim=dim,
-        iterations=solver["iterations"],
-        kernel_radius=float(h),
-        spacing=float(spacing),
-        domain_min=tuple(data["domain"]["min"]),
-        domain_max=tuple(data["domain"]["max"]),
-        scorr=physics["scorr_k"] > 0,
-        vorticity=physics["vorticity"] > 0,
-        xsph=physics["viscosity"] > 0,
-        has_static=bool(static.any()) or bool(data.get("events")),
-        events=bool(data.get("events")),
-        gravity_keys=bool(data.get("gravity_keys")),
-        unilateral=solver["constraint"] == "unilateral",
-        neighbor_backend=solver["neighbor_backend"],
-        neighbor_capacity_multiplier=solver["neighbor_capacity_multiplier"],
-        pair_backend=solver["pair_backend"],
-        dtype=dtype,
-        substeps=solver["substeps"],
-        max_speed=solver["max_speed"],
-        walls=data["domain"]["walls"],
-    )
-    as_array = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
-    params = Params(
-        dt=as_array(solver["dt"]),
-        gravity=as_array(physics["gravity"]),
-        rest_density=as_array(physics["rest_density"]),
-        relaxation=as_array(solver["relaxation"]),
-        scorr_k=as_array(physics["scorr_k"]),
-        scorr_n=as_array(physics["scorr_n"]),
-        scorr_dq=as_array(physics["scorr_dq"]),
-        vorticity=as_array(physics["vorticity"]),
-        viscosity=as_array(physics["viscosity"]),
-    )
-    state = State(
-        position=as_array(positions),
-        velocity=jnp.zeros((n, dim), dtype),
-        mass=as_array(mass),
-        static=jnp.asarray(static),
-    )
-    if data.get("events") or data.get("gravity_keys"):
-        state, params = events.attach(
-            state, params, data, groups, fluid_mass, dtype, getattr(config, "substeps", 1)
-        )
-    return Built(state=state, params=params, config=config, groups=groups)
-
-
-# ----------------------------------------------------------------------------- TOML out
 
 
 def _toml_scalar(value) -> str:

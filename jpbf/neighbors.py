@@ -44,8 +44,42 @@ def _jax_md():
     return partition, space
 
 
+class _Search:
+    """What every backend shares: `grow`, the one repair of an overflowed list.
+
+    A backend has `allocate(position, capacity, cell_capacity)`, `update`, and says which
+    capacities a failed list ran out of (`_ran_out`) and, where it knows, the most neighbours
+    it needed (`_needed`).
+    """
+
+    def grow(self, neighbors, position, failed=None, factor: float = 1.5):
+        """A list re-allocated on `position`, each capacity that overflowed grown
+        `factor`-fold (and at least the slack over what the failed list needed).
+
+        `failed` is the list that reported the overflow; without it every capacity grows.
+        Growing only what overflowed matters: cell capacity multiplies every particle's
+        candidate count.
+        """
+        slots_ran_out, cells_ran_out = (True, True) if failed is None else self._ran_out(failed)
+        needed = 0 if failed is None else self._needed(failed)
+        fresh = self.allocate(position)
+        grown = lambda old, yes: int(math.ceil(factor * old)) if yes else old  # noqa: E731
+        slack = int(math.ceil(self.config.neighbor_capacity_multiplier * needed))
+        cells = neighbors.cell_list_capacity
+        return self.allocate(
+            position,
+            capacity=max(capacity(fresh), slack, grown(capacity(neighbors), slots_ran_out)),
+            cell_capacity=None
+            if cells is None
+            else max(fresh.cell_list_capacity, grown(cells, cells_ran_out)),
+        )
+
+    def _needed(self, failed) -> int:
+        return 0
+
+
 @dataclasses.dataclass(frozen=True)
-class NeighborSearch:
+class NeighborSearch(_Search):
     """Builds and updates neighbour lists for one domain and kernel radius.
 
     Coordinates are shifted to start at the domain's minimum corner: jax-md's cell grid
@@ -87,26 +121,13 @@ class NeighborSearch:
             return neighbors
         return _resized(neighbors, grid_position, capacity, cell_capacity)
 
-    def grow(self, neighbors, position, failed=None, factor: float = 1.5):
-        """A list re-allocated on `position`, the capacity that overflowed grown `factor`-fold.
-
-        `failed` is the list that reported the overflow (its error code says whether the
-        neighbour slots or the cell list ran out); without it both grow. Growing only what
-        overflowed matters: cell capacity multiplies every particle's candidate count.
-        """
+    def _ran_out(self, failed):
+        """(slots, cells) that overflowed, from jax-md's error code."""
         partition, _ = _jax_md()
-        code = int(failed.error.code) if failed is not None else -1
-        grow_slots = code < 0 or bool(code & partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW)
-        grow_cells = code < 0 or bool(code & partition.PartitionErrorCode.CELL_LIST_OVERFLOW)
-        fresh = self.allocate(position)
-        grown = lambda old, yes: int(math.ceil(factor * old)) if yes else old  # noqa: E731
-        old_cell = neighbors.cell_list_capacity
-        return self.allocate(
-            position,
-            capacity=max(capacity(fresh), grown(capacity(neighbors), grow_slots)),
-            cell_capacity=None
-            if old_cell is None
-            else max(fresh.cell_list_capacity, grown(old_cell, grow_cells)),
+        code = int(failed.error.code)
+        return (
+            bool(code & partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW),
+            bool(code & partition.PartitionErrorCode.CELL_LIST_OVERFLOW),
         )
 
     def update(self, neighbors, position):
@@ -146,7 +167,7 @@ class GridNeighbors:
 
 
 @dataclasses.dataclass(frozen=True)
-class GridSearch:
+class GridSearch(_Search):
     """The `grid` backend. Cells are at least h wide, so 3^dim cells hold every neighbour."""
 
     config: Config
@@ -250,17 +271,8 @@ class GridSearch:
             neighbors.row_capacity,
         )
 
-    def grow(self, neighbors: GridNeighbors, position, failed=None, factor: float = 1.5):
-        """Re-allocate on `position`, growing the capacity that overflowed `factor`-fold."""
-        grow_slots = failed is None or bool(failed.slots_overflowed)
-        grow_rows = failed is None or bool(failed.rows_overflowed)
-        fresh = self.allocate(position)
-        grown = lambda old, yes: int(math.ceil(factor * old)) if yes else old  # noqa: E731
-        return self.allocate(
-            position,
-            capacity=max(capacity(fresh), grown(capacity(neighbors), grow_slots)),
-            cell_capacity=max(fresh.row_capacity, grown(neighbors.row_capacity, grow_rows)),
-        )
+    def _ran_out(self, failed: GridNeighbors):
+        return bool(failed.slots_overflowed), bool(failed.rows_overflowed)
 
 
 def _cell_grid(config: Config, per_radius: int = 1):
@@ -315,7 +327,7 @@ class NativeNeighbors:
 
 
 @dataclasses.dataclass(frozen=True)
-class NativeSearch:
+class NativeSearch(_Search):
     """The `native` backend: the `grid` backend's cells, searched by compiled code."""
 
     config: Config
@@ -350,16 +362,11 @@ class NativeSearch:
             jnp.maximum(neighbors.max_count, most),
         )
 
-    def grow(self, neighbors: NativeNeighbors, position, failed=None, factor: float = 1.5):
-        """Re-allocate on `position` with K grown `factor`-fold, and at least the slack over
-        the most neighbours the failed list saw."""
-        needed = int(np.max(failed.max_count)) if failed is not None else 0
-        fresh = self.allocate(position)
-        slack = int(math.ceil(self.config.neighbor_capacity_multiplier * needed))
-        return self.allocate(
-            position,
-            capacity=max(capacity(fresh), slack, int(math.ceil(factor * capacity(neighbors)))),
-        )
+    def _ran_out(self, failed: NativeNeighbors):
+        return True, False  # only the K slots can run out
+
+    def _needed(self, failed: NativeNeighbors) -> int:
+        return int(np.max(failed.max_count))  # the most neighbours the failed list saw
 
 
 def _running_count(mask, block: int = 16):

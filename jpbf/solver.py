@@ -201,7 +201,7 @@ def collide_box(position, config: Config, dynamic=None):
     lo = jnp.asarray(config.domain_min, position.dtype) + margin
     hi = jnp.asarray(config.domain_max, position.dtype) - margin
     clipped = jnp.clip(position, lo, hi)
-    if dynamic is None:
+    if dynamic is None or not config.has_static:
         return clipped
     return jnp.where(dynamic[:, None], clipped, position)
 
@@ -228,7 +228,7 @@ def vorticity_confinement(geometry, velocity, mass, dynamic, params: Params, con
     """
     dim = config.dim
     volume_j = _padded(mass)[geometry.j] / params.rest_density
-    if dynamic is not None:
+    if config.has_static:
         volume_j = jnp.where(_padded(dynamic)[geometry.j], volume_j, 0.0)
     cols = _columns(velocity)
     v_ij = tuple(cols[d][geometry.j] - velocity[:, d : d + 1] for d in range(dim))
@@ -288,8 +288,7 @@ def predict(state: State, params: Params, config: Config):
     if config.max_speed > 0:
         velocity = limit_speed(velocity, params, config)
     velocity = _only_dynamic(velocity, state, config)
-    dynamic = state.dynamic if config.has_static else None
-    return collide_box(state.position + params.dt * velocity, config, dynamic)
+    return collide_box(state.position + params.dt * velocity, config, fluid_mask(state, config))
 
 
 def solve_density(predicted, idx, state: State, params: Params, config: Config):
@@ -298,15 +297,14 @@ def solve_density(predicted, idx, state: State, params: Params, config: Config):
     On the `native` pair backend the passes run as one compiled call (jpbf/native/pairs.cc)
     whose derivatives are those of the pure-JAX passes below (`_native_density_passes`).
     """
-    dynamic = state.dynamic if config.has_static else jnp.ones(state.mass.shape, bool)
-    if resolve_pair_backend(config.pair_backend) == "native":
+    dynamic = fluid_mask(state, config)
+    if pair_backend(config) == "native":
         return _native_density_passes(config, predicted, idx, state.mass, dynamic, params)
     return density_passes(config, predicted, idx, state.mass, dynamic, params)
 
 
 def density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
     """The constraint iterations in pure JAX: the reference, and the native path's derivative."""
-    dynamic = dynamic if config.has_static else None
 
     def iteration(_, position):
         geometry = pair_geometry(position, idx, config)
@@ -317,6 +315,19 @@ def density_passes(config: Config, predicted, idx, mass, dynamic, params: Params
         return collide_box(position + delta, config, dynamic)
 
     return jax.lax.fori_loop(0, config.iterations, iteration, predicted)
+
+
+def fluid_mask(state: State, config: Config):
+    """[N] bool, the particles the constraint moves: `state.dynamic`, or all of them in a
+    scene without static particles (whose masks are then compiled out: every function here
+    takes this array and applies it only where `config.has_static`)."""
+    return state.dynamic if config.has_static else jnp.ones(state.mass.shape, bool)
+
+
+@functools.lru_cache(maxsize=None)
+def pair_backend(config: Config) -> str:
+    """`config.pair_backend` resolved on this platform, once per Config."""
+    return resolve_pair_backend(config.pair_backend)
 
 
 def resolve_pair_backend(name: str, platform: str | None = None) -> str:
@@ -392,33 +403,29 @@ def update_velocity(position, predicted, idx, state: State, params: Params, conf
     velocity = _only_dynamic((predicted - position) / params.dt, state, config)
     if not (config.vorticity or config.xsph):
         return velocity
-    native_xsph = config.xsph and resolve_pair_backend(config.pair_backend) == "native"
+    native_xsph = config.xsph and pair_backend(config) == "native"
+    dynamic = fluid_mask(state, config)
     geometry = None
     if config.vorticity or not native_xsph:
         geometry = pair_geometry(predicted, idx, config)
     change = jnp.zeros_like(velocity)
     if config.vorticity:
-        dynamic = state.dynamic if config.has_static else None
         acceleration = vorticity_confinement(
             geometry, velocity, state.mass, dynamic, params, config
         )
         change = change + params.dt * acceleration
     if config.xsph and native_xsph:
-        dynamic = state.dynamic if config.has_static else jnp.ones(state.mass.shape, bool)
         change = change + _native_xsph(
             config, predicted, velocity, idx, state.mass, dynamic, params
         )
     elif config.xsph:
-        dynamic = state.dynamic if config.has_static else None
         change = change + xsph_viscosity(geometry, velocity, state.mass, dynamic, params, config)
     return velocity + _only_dynamic(change, state, config)
 
 
 def _pure_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
     geometry = pair_geometry(predicted, idx, config)
-    return xsph_viscosity(
-        geometry, velocity, mass, dynamic if config.has_static else None, params, config
-    )
+    return xsph_viscosity(geometry, velocity, mass, dynamic, params, config)
 
 
 def _compiled_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
@@ -517,7 +524,7 @@ def frame_density(state: State, neighbors, config: Config, search, rest_density,
     `walls.wall_fraction(state.position, config)` where the caller has it already."""
     neighbors = search.update(neighbors, state.position)
     idx = neighbor_indices(neighbors)
-    if resolve_pair_backend(config.pair_backend) == "native":
+    if pair_backend(config) == "native":
         rho = _native_density(config, state.position, idx, state.mass)
     else:
         rho = _pure_density(config, state.position, idx, state.mass)

@@ -1,10 +1,11 @@
 """Rollouts: `lax.scan` over steps, in chunks checked on the host.
 
-Two ways in:
+Two ways in, in two classes:
 
-* `Simulator.rollout` – a pure function of (params, state, neighbors), for `jax.grad`,
-  `jax.jacfwd` and `jax.vmap`. It returns the final neighbour list: check
-  `neighbors.overflowed` on it (a truncated list gives wrong results and wrong gradients).
+* `Rollout` (and so every `Simulator`) – the pure functions: `rollout`, `trajectory`,
+  `chunk`, `step`, of (params, state, neighbors), for `jax.grad`, `jax.jacfwd` and
+  `jax.vmap`. They return the final neighbour list: check `neighbors.overflowed` on it (a
+  truncated list gives wrong results and wrong gradients).
 * `Simulator.frames` – the host loop behind `jpbf run`: one compiled chunk per saved frame,
   neighbour overflow repaired by re-allocating from the chunk's start and re-running it,
   and a NaN/Inf stopping the run with the step where it first appeared.
@@ -65,48 +66,15 @@ def _finite(state: State):
     return jnp.all(jnp.isfinite(state.position)) & jnp.all(jnp.isfinite(state.velocity))
 
 
-class Simulator:
-    """The compiled functions for one `Config`; shares compilations across calls.
+class Rollout:
+    """The pure, differentiable functions of one `Config`: a step, a rollout, a trajectory,
+    a chunk with its frame checks. Every method is a function of (params, state, neighbours)
+    to jit, vmap and differentiate; nothing here allocates or repairs neighbour lists (see
+    `Simulator`, which adds the host loop)."""
 
-    Each distinct chunk length (steps per frame) and neighbour capacity compiles once;
-    new `Params` values and new states of the same shape never recompile.
-    """
-
-    def __init__(self, config: Config, max_reallocations: int = 6):
+    def __init__(self, config: Config):
         self.config = config
         self.search = nbr.make_search(config)
-        self.max_reallocations = max_reallocations
-        self._chunk = jax.jit(self.chunk, static_argnames="steps")
-        self._diagnostics = jax.jit(self._diagnostics_impl)
-
-    # -- pure, differentiable ------------------------------------------------------
-
-    def allocate(self, state: State, capacity: int | None = None, cell_capacity: int | None = None):
-        """A neighbour list for `state` (host side, not jittable)."""
-        return self.search.allocate(state.position, capacity, cell_capacity)
-
-    def allocate_batch(
-        self, states: list[State], capacity: int | None = None, cell_capacity: int | None = None
-    ):
-        """Lists for every state of a batch, all with the largest capacities any of them needs
-        (and at least those given), stacked along a leading axis for `vmap`."""
-        fresh = [self.allocate(s) for s in states]
-        slots = max([nbr.capacity(f) for f in fresh] + [capacity or 0])
-        cells = max([nbr.cell_capacity(f) for f in fresh] + [cell_capacity or 0]) or None
-        return stack([self.allocate(s, slots, cells) for s in states])
-
-    def allocate_for(self, params: Params, state: State, steps: int, save_every: int = 50):
-        """A neighbour list for `state` big enough for the whole `steps`-step rollout.
-
-        Runs the rollout forward once on the host (repairing overflow as `frames` does) and
-        allocates, on the initial state, the largest capacities that run needed. Use it
-        before differentiating `rollout`, whose lists cannot grow inside the trace.
-        """
-        neighbors = self.allocate(state)
-        slots, cells = nbr.capacity(neighbors), nbr.cell_capacity(neighbors)
-        for frame in self.frames(params, state, steps, save_every, neighbors=neighbors):
-            slots, cells = max(slots, frame.neighbor_capacity), max(cells, frame.cell_capacity)
-        return self.allocate(state, slots, cells or None)
 
     def step(self, params: Params, state: State, neighbors):
         return solver.step(params, state, neighbors, self.config, self.search)
@@ -220,6 +188,48 @@ class Simulator:
             wall,
         )
         return rho, checks, neighbors
+
+
+class Simulator(Rollout):
+    """The host loop over `Rollout` for one `Config`: neighbour lists allocated and repaired
+    on overflow, frames yielded as the run goes; shares compilations across calls.
+
+    Each distinct chunk length (steps per frame) and neighbour capacity compiles once;
+    new `Params` values and new states of the same shape never recompile.
+    """
+
+    def __init__(self, config: Config, max_reallocations: int = 6):
+        super().__init__(config)
+        self.max_reallocations = max_reallocations
+        self._chunk = jax.jit(self.chunk, static_argnames="steps")
+        self._diagnostics = jax.jit(self._diagnostics_impl)
+
+    def allocate(self, state: State, capacity: int | None = None, cell_capacity: int | None = None):
+        """A neighbour list for `state` (host side, not jittable)."""
+        return self.search.allocate(state.position, capacity, cell_capacity)
+
+    def allocate_batch(
+        self, states: list[State], capacity: int | None = None, cell_capacity: int | None = None
+    ):
+        """Lists for every state of a batch, all with the largest capacities any of them needs
+        (and at least those given), stacked along a leading axis for `vmap`."""
+        fresh = [self.allocate(s) for s in states]
+        slots = max([nbr.capacity(f) for f in fresh] + [capacity or 0])
+        cells = max([nbr.cell_capacity(f) for f in fresh] + [cell_capacity or 0]) or None
+        return stack([self.allocate(s, slots, cells) for s in states])
+
+    def allocate_for(self, params: Params, state: State, steps: int, save_every: int = 50):
+        """A neighbour list for `state` big enough for the whole `steps`-step rollout.
+
+        Runs the rollout forward once on the host (repairing overflow as `frames` does) and
+        allocates, on the initial state, the largest capacities that run needed. Use it
+        before differentiating `rollout`, whose lists cannot grow inside the trace.
+        """
+        neighbors = self.allocate(state)
+        slots, cells = nbr.capacity(neighbors), nbr.cell_capacity(neighbors)
+        for frame in self.frames(params, state, steps, save_every, neighbors=neighbors):
+            slots, cells = max(slots, frame.neighbor_capacity), max(cells, frame.cell_capacity)
+        return self.allocate(state, slots, cells or None)
 
     def frame_of(
         self, params: Params, state: State, neighbors, step: int, reallocations: int = 0

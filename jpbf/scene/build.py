@@ -59,81 +59,120 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
     """Seed particles on the lattice and derive masses, Params and Config."""
     data = scene.data
     check_resolution(data, dtype)
-    dim, spacing = data["dim"], data["particles"]["spacing"]
-    h = data["solver"]["kernel_radius"]
-    physics = data["physics"]
-    lattice = lattice_constants(dim, spacing, h)
+    lattice = lattice_constants(
+        data["dim"], data["particles"]["spacing"], data["solver"]["kernel_radius"]
+    )
+    seeded = seed(data)
+    fluid_mass = data["physics"]["rest_density"] / lattice.kernel_sum
+    mass = np.concatenate(
+        [np.full(seeded.n_fluid, fluid_mass), static_masses(data, seeded, lattice)]
+    )
+    config = config_of(data, dtype, has_static=bool(seeded.static.any()))
+    params = params_of(data, dtype)
+    state = State(
+        position=jnp.asarray(seeded.positions, dtype),
+        velocity=jnp.zeros(seeded.positions.shape, dtype),
+        mass=jnp.asarray(mass, dtype),
+        static=jnp.asarray(seeded.static),
+    )
+    if data.get("events") or data.get("gravity_keys"):
+        state, params = attach_events(
+            state, params, data, seeded.groups, fluid_mass, dtype, config.substeps
+        )
+    return Built(state=state, params=params, config=config, groups=seeded.groups)
 
+
+@dataclasses.dataclass(frozen=True)
+class Seeded:
+    """The scene's particles on the lattice: fluid first, then static, with group masks."""
+
+    positions: np.ndarray  # [N, dim]
+    static: np.ndarray  # [N] bool
+    groups: dict  # name -> [N] bool
+    n_fluid: int
+
+
+def seed(data: dict) -> Seeded:
+    """Lattice points of every box and mesh; fluid overlapped by static particles dropped,
+    and kept half a spacing inside boundary walls."""
+    dim, spacing = data["dim"], data["particles"]["spacing"]
     static_points = [lattice_box(b["min"], b["max"], spacing) for b in data["static"]]
     fluid_points = [lattice_box(b["min"], b["max"], spacing) for b in data["fluid"]]
-    mesh_static, mesh_fluid = [], []
-    if data.get("mesh"):
-        mesh_static, mesh_fluid = mesh_points(data)
-        static_points += [p for _, p in mesh_static]
-        fluid_points += [p for _, p in mesh_fluid]
+    mesh_static, mesh_fluid = mesh_points(data) if data.get("mesh") else ([], [])
+    static_points += [p for _, p in mesh_static]
+    fluid_points += [p for _, p in mesh_fluid]
     static_all = np.concatenate(static_points) if static_points else np.zeros((0, dim))
     if len(static_all):
-        # Where a fluid box overlaps a static one, the static particles win.
+        # Where a fluid box overlaps a static one, the static particles win (meshes: no
+        # fluid within a spacing of the shell).
         from scipy.spatial import cKDTree
 
         tree = cKDTree(static_all)
-        gap = (
-            0.99 * spacing if data.get("mesh") else 0.5 * spacing
-        )  # meshes: no fluid within a spacing
+        gap = 0.99 * spacing if data.get("mesh") else 0.5 * spacing
         fluid_points = [p[tree.query(p)[0] > gap] if len(p) else p for p in fluid_points]
     fluid_all = np.concatenate(fluid_points) if fluid_points else np.zeros((0, dim))
     if data["domain"]["walls"] == "boundary" and len(fluid_all):
         # Boundary walls keep fluid half a spacing inside (the first lattice layer): a mesh
         # filled up to the domain's planes starts there, not kicked there on the first step.
         inset = 0.5 * spacing
-        lo, hi = (
-            np.asarray(data["domain"]["min"]) + inset,
-            np.asarray(data["domain"]["max"]) - inset,
-        )
+        lo = np.asarray(data["domain"]["min"]) + inset
+        hi = np.asarray(data["domain"]["max"]) - inset
         fluid_all = np.clip(fluid_all, lo, hi)
     positions = np.concatenate([fluid_all, static_all])
-    n_fluid, n = len(fluid_all), len(positions)
-    if n == 0:
+    if len(positions) == 0:
         raise SceneError("the scene's boxes hold no particles")
+    labelled = [
+        (f"fluid{i}", b["name"], p) for i, (b, p) in enumerate(zip(data["fluid"], fluid_points))
+    ]
+    labelled += [(g, g, p) for (g, _), p in zip(mesh_fluid, fluid_points[len(data["fluid"]) :])]
+    labelled += [
+        (f"static{i}", b["name"], p) for i, (b, p) in enumerate(zip(data["static"], static_points))
+    ]
+    labelled += [(g, g, p) for (g, _), p in zip(mesh_static, static_points[len(data["static"]) :])]
+    return Seeded(
+        positions=positions,
+        static=np.arange(len(positions)) >= len(fluid_all),
+        groups=_group_masks(labelled, len(positions)),
+        n_fluid=len(fluid_all),
+    )
 
-    fluid_mass = physics["rest_density"] / lattice.kernel_sum
-    if data["particles"]["static_mass"] == "akinci" and len(static_all):
-        static_mass = physics["static_rest_density"] * akinci_volumes(static_all, h)
-    else:
-        static_mass = np.full(len(static_all), physics["static_rest_density"] / lattice.kernel_sum)
-    mass = np.concatenate([np.full(n_fluid, fluid_mass), static_mass])
-    static = np.arange(n) >= n_fluid
 
+def _group_masks(labelled, n: int) -> dict:
+    """name -> [n] mask from (default name, given name, points) in particle order; boxes
+    sharing a name form one group."""
     groups, start = {}, 0
-    labelled = [(f"fluid{i}", b, p) for i, (b, p) in enumerate(zip(data["fluid"], fluid_points))]
-    labelled += [
-        (g, {"name": g}, p) for (g, _), p in zip(mesh_fluid, fluid_points[len(data["fluid"]) :])
-    ]
-    labelled += [
-        (f"static{i}", b, p) for i, (b, p) in enumerate(zip(data["static"], static_points))
-    ]
-    labelled += [
-        (g, {"name": g}, p) for (g, _), p in zip(mesh_static, static_points[len(data["static"]) :])
-    ]
-    for default_name, box, points in labelled:
-        name = box["name"] or default_name
-        mask = groups.get(name, np.zeros(n, bool))  # boxes sharing a name form one group
+    for default_name, name, points in labelled:
+        name = name or default_name
+        mask = groups.get(name, np.zeros(n, bool))
         mask[start : start + len(points)] = True
         groups[name] = mask
         start += len(points)
+    return groups
 
-    solver = data["solver"]
-    config = Config(
-        dim=dim,
+
+def static_masses(data: dict, seeded: Seeded, lattice) -> np.ndarray:
+    """Static particles' masses: like fluid (`lattice`) or Akinci volumes (`akinci`)."""
+    points = seeded.positions[seeded.n_fluid :]
+    density = data["physics"]["static_rest_density"]
+    if data["particles"]["static_mass"] == "akinci" and len(points):
+        return density * akinci_volumes(points, data["solver"]["kernel_radius"])
+    return np.full(len(points), density / lattice.kernel_sum)
+
+
+def config_of(data: dict, dtype: str, has_static: bool) -> Config:
+    """The static configuration: what changes the compiled step."""
+    solver, physics = data["solver"], data["physics"]
+    return Config(
+        dim=data["dim"],
         iterations=solver["iterations"],
-        kernel_radius=float(h),
-        spacing=float(spacing),
+        kernel_radius=float(solver["kernel_radius"]),
+        spacing=float(data["particles"]["spacing"]),
         domain_min=tuple(data["domain"]["min"]),
         domain_max=tuple(data["domain"]["max"]),
         scorr=physics["scorr_k"] > 0,
         vorticity=physics["vorticity"] > 0,
         xsph=physics["viscosity"] > 0,
-        has_static=bool(static.any()) or bool(data.get("events")),
+        has_static=has_static or bool(data.get("events")),
         events=bool(data.get("events")),
         gravity_keys=bool(data.get("gravity_keys")),
         unilateral=solver["constraint"] == "unilateral",
@@ -145,29 +184,23 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         max_speed=solver["max_speed"],
         walls=data["domain"]["walls"],
     )
-    as_array = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
-    params = Params(
-        dt=as_array(solver["dt"]),
-        gravity=as_array(physics["gravity"]),
-        rest_density=as_array(physics["rest_density"]),
-        relaxation=as_array(solver["relaxation"]),
-        scorr_k=as_array(physics["scorr_k"]),
-        scorr_n=as_array(physics["scorr_n"]),
-        scorr_dq=as_array(physics["scorr_dq"]),
-        vorticity=as_array(physics["vorticity"]),
-        viscosity=as_array(physics["viscosity"]),
+
+
+def params_of(data: dict, dtype: str) -> Params:
+    """The differentiable parameters, as arrays of `dtype`."""
+    solver, physics = data["solver"], data["physics"]
+    values = dict(
+        dt=solver["dt"],
+        gravity=physics["gravity"],
+        rest_density=physics["rest_density"],
+        relaxation=solver["relaxation"],
+        scorr_k=physics["scorr_k"],
+        scorr_n=physics["scorr_n"],
+        scorr_dq=physics["scorr_dq"],
+        vorticity=physics["vorticity"],
+        viscosity=physics["viscosity"],
     )
-    state = State(
-        position=as_array(positions),
-        velocity=jnp.zeros((n, dim), dtype),
-        mass=as_array(mass),
-        static=jnp.asarray(static),
-    )
-    if data.get("events") or data.get("gravity_keys"):
-        state, params = attach_events(
-            state, params, data, groups, fluid_mass, dtype, getattr(config, "substeps", 1)
-        )
-    return Built(state=state, params=params, config=config, groups=groups)
+    return Params(**{k: jnp.asarray(v, dtype=dtype) for k, v in values.items()})
 
 
 # ----------------------------------------------------------------------------- TOML out

@@ -1,4 +1,4 @@
-"""jpbf against SPlisHSPlasH's PBF and a Taichi PBF on issue 7's dam break, side by side in one run.
+"""jpbf against SPlisHSPlasH's PBF and a Taichi PBF on the benchmark dam break, side by side.
 
     make bench-peers                      # builds .venv-peers (pysplishsplash 2.19,
                                           # taichi 1.7.4) and runs this

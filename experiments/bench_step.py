@@ -1,4 +1,4 @@
-"""Milliseconds per step of issue 7's 3D dam break for each neighbour and pair backend,
+"""Milliseconds per step of the benchmark 3D dam break for each neighbour and pair backend,
 side by side.
 
     python experiments/bench_step.py [--spacings 0.05 0.0294117647]
@@ -40,7 +40,7 @@ BLOCK = (1.0, 1.25, 1.0)  # 20 × 25 × 20 = 10 000 particles at spacing 0.05
 
 
 def tank_scene(spacing: float, backend: str = "auto", iterations: int = 4, pairs: str = "auto"):
-    """Issue 7's dam break at `spacing` (a jpbf Scene); `backend` names the neighbour backend,
+    """The benchmark dam break at `spacing` (a jpbf Scene); `backend` names the neighbour backend,
     `pairs` the pair backend of the constraint iterations and XSPH."""
     import jpbf
 

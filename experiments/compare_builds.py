@@ -9,7 +9,7 @@ Build each variant of jpbf/native/*.cc to its own shared object, e.g.
         jpbf/native/neighbors.cc jpbf/native/pairs.cc -o /tmp/variant.so
 
 Each library's density-iteration target is registered under its own name and called on the
-same input (issue 7's block at SPACING, compressed 2 % and jittered so the constraint acts,
+same input (the benchmark block at SPACING, compressed 2 % and jittered so the constraint acts,
 4 iterations, s_corr on, float32), the calls interleaved so that every variant sees the same
 machine load. Prints the largest difference between the variants' outputs (0 for a change that
 only reorganises the arithmetic) and each one's min and median ms. This is how the changes

@@ -1,5 +1,5 @@
 """Does the particles' order in memory change the cost of a step? The same settled state of
-issue 7's dam break in three orders: as seeded (a lattice, x fastest), sorted along a Morton
+the benchmark dam break in three orders: as seeded (a lattice, x fastest), sorted along a Morton
 curve of kernel-radius cells, and random.
 
     python experiments/memory_order.py [--spacing 0.0294117647] [--steps 10] [--repeats 3]

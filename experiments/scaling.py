@@ -1,4 +1,4 @@
-"""Milliseconds per step against particle count (issue 7's dam break), with a log-log plot.
+"""Milliseconds per step against particle count (the benchmark dam break), with a log-log plot.
 
     python experiments/scaling.py [--sizes 5000 10000 20000 50000 100000] [--backend auto]
                                   [--settle 20] [--repeats 2] [--steps-budget 200000]

@@ -1,4 +1,4 @@
-"""Stability at the extremes (issue 6): each case is either physically sane or stopped with a
+"""Stability at the extremes: each case is either physically sane or stopped with a
 clear error, and each test says which.
 
 Small 2D scenes in float32 (what `jpbf run` uses). Cases that differ only in `Params` (dt,

@@ -15,11 +15,21 @@ nav:
   - Solver and stability: solver.md
   - Performance: performance.md
   - Trajectory files: trajectory.md
+  - Tutorials (notebooks):
+      - Quickstart: tutorials/01_quickstart.ipynb
+      - Parameter identification: tutorials/02_parameter_identification.ipynb
+      - Sweeps and the speed–accuracy trade: tutorials/03_sweeps_and_tradeoffs.ipynb
+      - Containers, events and surfaces: tutorials/04_containers.ipynb
+      - Validation: tutorials/05_validation.ipynb
   - API reference: api.md
 theme:
   name: mkdocs
 plugins:
   - search
+  # The notebooks (docs/tutorials/ links to notebooks/), shown as committed: without outputs.
+  - mkdocs-jupyter:
+      execute: false
+      include_source: true
   - mkdocstrings:
       default_handler: python
       handlers:

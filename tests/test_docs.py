@@ -3,6 +3,7 @@ docstring, cross-reference or module list that breaks it fails the tests."""
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -41,6 +42,12 @@ def test_docs_build_strict(tmp_path):
         "jpbf.scene.build.build",
     ]:
         assert f'id="{name}"' in api, name
+    # The notebooks are rendered as tutorial pages (docs/tutorials links to notebooks/).
+    for notebook in sorted((ROOT / "notebooks").glob("*.ipynb")):
+        page = site / "tutorials" / notebook.stem / "index.html"
+        assert page.exists(), notebook.name
+        title = json.loads(notebook.read_text())["cells"][0]["source"][0].lstrip("# ").strip()
+        assert title.split(":")[0] in page.read_text(), notebook.name
 
 
 def test_the_scene_key_table_matches_the_schema():

@@ -209,7 +209,7 @@ def obstacle_on_floor(walls, dt=0.004, substeps=1, seconds=1.0):
 
 
 def dam_front(walls, dt=0.004, duration=0.45, spacing=0.01, per_step=False, save_every=None):
-    """The 2D dam-break column (a = 0.25 m) in a 2 m tank: front x (largest fluid x) after
+    """The 2D dam-break column (a = 0.25 m) in a 2 m tank: front x (the fluid's edge) after
     each frame, and its RMS against both experiments. `per_step` gives s_corr and XSPH the
     strength per step they had before they were scaled with dt (the old behaviour)."""
     raw = jpbf.scene.parse(jpbf.scene.builtin_text("dam_break_2d"))
@@ -224,7 +224,9 @@ def dam_front(walls, dt=0.004, duration=0.45, spacing=0.01, per_step=False, save
     every = save_every or max(1, int(round(0.01 / dt)))
     built, frames = run_scene(raw, save_every=every)
     fluid = ~np.asarray(built.state.static)
-    front = np.array([[f.step, f.state.position[fluid, 0].max()] for f in frames])
+    front = np.array(
+        [[f.step, sweep.fluid_edge(f.state.position[fluid, 0], spacing)] for f in frames]
+    )
     a, g = 0.25, 9.81
     mm, ko = (
         sweep.load_front_data("martin_moyce_a1125.csv"),

@@ -260,9 +260,7 @@ def run_group(
         step += length
         x = np.asarray(state.position)[..., 0]
         for i in range(size):
-            fronts[i].append(
-                (step, float(np.max(np.where(fluid[i], x[i], -np.inf), initial=-np.inf)))
-            )
+            fronts[i].append((step, fluid_edge(x[i][fluid[i]], config.spacing)))
         if progress is not None:
             progress(step, steps)
     results = []
@@ -316,6 +314,12 @@ def column_width(scene: scene_mod.Scene) -> float | None:
     return float(a)
 
 
+def fluid_edge(x: np.ndarray, spacing: float) -> float:
+    """The surge front: the fluid's edge, the foremost particle's x plus half a spacing (a
+    particle stands for a cell of its spacing, as the filled column's edge x0 + a does)."""
+    return float(np.max(x, initial=-np.inf)) + 0.5 * spacing
+
+
 def front_error(
     front: np.ndarray,
     dt: float,
@@ -328,8 +332,8 @@ def front_error(
     """RMS of Z(simulated) − Z(experiment), Z = (x − x0)/a, over the experiment's points that
     lie in the simulated time range before the front reaches `x_end` (the far wall).
 
-    `front` rows are (step, front x) after each saved chunk; the initial front (x0 + a at
-    T = 0) is prepended."""
+    `front` rows are (step, front x) after each saved chunk, the front being the fluid's edge
+    (`fluid_edge`); the initial front (x0 + a at T = 0) is prepended."""
     front = np.vstack([[0.0, x0 + a], front])
     T = front[:, 0] * dt * math.sqrt(2 * g / a)
     Z = (front[:, 1] - x0) / a
@@ -461,15 +465,16 @@ def sweep(
 
 
 def is_numerical(key: str) -> bool:
-    """Keys that choose how the problem is solved, not which problem: the solver's and the
+    """Keys that choose how the problem is solved, not which problem: the solver's. The
+    spacing is inherited, so that a member is compared with a converged run at its own
     resolution."""
-    return key.startswith("solver.") or key == "particles.spacing"
+    return key.startswith("solver.")
 
 
 def physical_keys(values: dict, reference: dict) -> dict:
     """What a member's reference run inherits of its grid values: the physical keys (viscosity,
-    gravity, a fluid box), not the numerical ones, which the reference sets itself or leaves
-    at the scene's values, nor those the reference sets."""
+    gravity, a fluid box) and the spacing, not the solver's keys, which the reference sets
+    itself or leaves at the scene's values, nor those the reference sets."""
     return {k: v for k, v in values.items() if not is_numerical(k) and k not in reference}
 
 

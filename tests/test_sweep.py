@@ -246,7 +246,7 @@ def test_the_reference_takes_physical_keys_only(scene_file, monkeypatch):
         0.2,
     ]  # one reference per viscosity
     assert all(
-        "solver.substeps" not in a and "particles.spacing" not in a and a["solver.dt"] == 0.002
+        "solver.substeps" not in a and a["particles.spacing"] == 0.025 and a["solver.dt"] == 0.002
         for a in asked
     )
 

@@ -113,26 +113,32 @@ def test_surge_front_loss_has_the_right_gradient_sign(synthetic):
     assert float(jax.grad(loss)(jnp.asarray(0.5))) > 0
 
 
+def _target_run(tmp_path, physics=None):
+    """A small 2D column written as a scene file and run into a float64 target trajectory
+    with `jpbf run` (30 steps, a frame every 10): (scene file, target file)."""
+    from jpbf import cli
+    from jpbf import scene as sc
+
+    raw = box_scene(2, spacing=0.02)
+    raw["fluid"] = [{"min": [0.0, 0.0], "max": [0.12, 0.16]}]
+    raw["steps"], raw["output"] = 30, {"save_every": 10}
+    if physics:
+        raw["physics"] = physics
+    scene_file = tmp_path / "scene.toml"
+    scene_file.write_text(sc.dump_toml(raw))
+    target = tmp_path / "target.h5"
+    run = ["run", str(scene_file), "--out", str(target), "--precision", "float64", "--quiet"]
+    assert cli.main(run) == 0
+    return scene_file, target
+
+
 def test_jpbf_fit_recovers_viscosity_from_a_trajectory_file(tmp_path, capsys, monkeypatch):
     import json
 
     from jpbf import cli
     from jpbf import scene as sc
 
-    raw = box_scene(2, spacing=0.02)
-    raw["fluid"] = [{"min": [0.0, 0.0], "max": [0.12, 0.16]}]
-    raw["steps"] = 30
-    raw["physics"] = {"viscosity": 0.08}
-    raw["output"] = {"save_every": 10}
-    scene_file = tmp_path / "scene.toml"
-    scene_file.write_text(sc.dump_toml(raw))
-    target = tmp_path / "target.h5"
-    assert (
-        cli.main(
-            ["run", str(scene_file), "--out", str(target), "--precision", "float64", "--quiet"]
-        )
-        == 0
-    )
+    scene_file, target = _target_run(tmp_path, {"viscosity": 0.08})
     out = tmp_path / "fit.json"
     code = cli.main(
         [
@@ -319,16 +325,8 @@ def test_jpbf_fit_with_each_correspondence_free_loss_moves_gravity_to_the_truth(
     import json
 
     from jpbf import cli
-    from jpbf import scene as sc
 
-    raw = box_scene(2, spacing=0.02)
-    raw["fluid"] = [{"min": [0.0, 0.0], "max": [0.12, 0.16]}]
-    raw["steps"], raw["output"] = 30, {"save_every": 10}
-    scene_file = tmp_path / "scene.toml"
-    scene_file.write_text(sc.dump_toml(raw))
-    target = tmp_path / "target.h5"
-    run = ["run", str(scene_file), "--out", str(target), "--precision", "float64", "--quiet"]
-    assert cli.main(run) == 0
+    scene_file, target = _target_run(tmp_path)
     out = tmp_path / "fit.json"
     argv = [
         "fit",

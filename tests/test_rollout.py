@@ -8,6 +8,7 @@ from conftest import box_scene, tank_scene
 
 import jpbf
 from jpbf import neighbors as nbr
+from jpbf.state import PARAM_DEFAULTS
 
 
 def test_water_at_rest_settles(settled_tank2d):
@@ -230,17 +231,7 @@ def test_grad_in_3d_with_every_term_on_is_finite_for_every_parameter():
         jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)
     )(built.params, built.state.position)
     assert not bool(nbr.overflowed(nbrs))
-    for name in (
-        "dt",
-        "gravity",
-        "rest_density",
-        "relaxation",
-        "scorr_k",
-        "scorr_n",
-        "scorr_dq",
-        "vorticity",
-        "viscosity",
-    ):
+    for name in ("gravity", *PARAM_DEFAULTS):  # every Params field of a scene without keys
         assert np.all(np.isfinite(np.asarray(getattr(g_params, name)))), name
     assert np.all(np.isfinite(np.asarray(g_position)))
     assert float(jnp.abs(g_params.vorticity)) > 0 and float(jnp.abs(g_params.viscosity)) > 0

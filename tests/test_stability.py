@@ -19,6 +19,7 @@ import jpbf
 from jpbf import neighbors as nbr
 from jpbf import solver
 from jpbf.scene import apply_overrides
+from jpbf.state import PARAM_DEFAULTS
 
 S = 0.02  # spacing; h = 2 S
 W, H = 0.4, 0.3  # tank interior
@@ -492,17 +493,7 @@ def test_gradients_are_finite_at_coincident_particles_and_walls(awkward):
     built, state, grad, _ = awkward
     (value, nbrs), (g_params, g_x, g_v) = grad(built.params, state.position, state.velocity, 1e30)
     assert not bool(nbr.overflowed(nbrs)) and np.isfinite(float(value))
-    for name in (
-        "dt",
-        "gravity",
-        "rest_density",
-        "relaxation",
-        "scorr_k",
-        "scorr_n",
-        "scorr_dq",
-        "vorticity",
-        "viscosity",
-    ):
+    for name in ("gravity", *PARAM_DEFAULTS):  # every Params field of a scene without keys
         assert np.all(np.isfinite(np.asarray(getattr(g_params, name)))), name
     assert np.all(np.isfinite(np.asarray(g_x))) and np.all(np.isfinite(np.asarray(g_v)))
     assert float(jnp.abs(g_params.viscosity)) > 0 and float(jnp.linalg.norm(g_v)) > 0

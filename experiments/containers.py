@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 import jpbf
-from jpbf import diagnostics, geometry
+from jpbf import diagnostics
+from jpbf.scene import meshes
 
 SCENE_TRANSLATION = {"wine_bottle": np.array([0.3, 0.04, 0.15])}
 
@@ -45,10 +46,10 @@ def frames_of(name: str, static_mass: str, duration: float):
 def bunny(static_mass: str) -> dict:
     scene, built, frames, checks = frames_of("bunny_container", static_mass, 0.99)
     entry = scene.data["mesh"][0]
-    mesh = geometry.merged(
-        geometry.load_meshes(
-            geometry.resolve_path(entry["file"], None),
-            geometry.transform_matrix(entry["scale"], entry["rotation"], entry["translation"]),
+    mesh = meshes.merged(
+        meshes.load_meshes(
+            meshes.resolve_path(entry["file"], None),
+            meshes.transform_matrix(entry["scale"], entry["rotation"], entry["translation"]),
         )
     )
     import trimesh
@@ -66,7 +67,7 @@ def bunny(static_mass: str) -> dict:
     into, through = 0, 0
     for frame in frames:
         x = frame.state.position[fluid].astype(np.float64)
-        outside = geometry.winding_number(mesh.triangles, x) < 0.5
+        outside = meshes.winding_number(mesh.triangles, x) < 0.5
         if outside.any():
             distance = surface.query(x[outside])[0]
             into = max(into, int(np.sum(distance > 0.5 * spacing)))
@@ -84,7 +85,7 @@ def bunny(static_mass: str) -> dict:
 
 def bottle(static_mass: str) -> dict:
     scene, built, frames, checks = frames_of("wine_bottle", static_mass, 2.0)
-    glass, _ = geometry.bottle_profiles()
+    glass, _ = meshes.bottle_profiles()
     outer = glass[1 : np.argmax(glass[:, 1]) + 1]  # up the outside, from the base's rim to the lip
     shoulder = 0.6 - 0.15
     spacing = scene.data["particles"]["spacing"]

@@ -3,7 +3,8 @@
 - `jpbf.scene.schema`: every key, its type, default and meaning (`TABLES`; the table in
   docs/scenes.md is tested against it), validation, overrides, TOML out;
 - `jpbf.scene.loading`: built-in scenes and files, parsing, `load`;
-- `jpbf.scene.build`: the lattice, meshes, masses, groups and events made into arrays.
+- `jpbf.scene.build`: the lattice, meshes, masses, groups and events made into arrays;
+- `jpbf.scene.meshes`: triangle meshes (trimesh) to lattice particles by winding number.
 """
 
 from jpbf.errors import SceneError

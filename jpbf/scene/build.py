@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpbf import events, kernels
-from jpbf.errors import SceneError
-from jpbf.geometry import GeometryError, load_meshes, mesh_particles, resolve_path, transform_matrix
+from jpbf.errors import GeometryError, SceneError
+from jpbf.scene.meshes import load_meshes, mesh_particles, resolve_path, transform_matrix
 from jpbf.scene.schema import Scene, check_resolution
 from jpbf.state import (
     Config,

@@ -170,7 +170,7 @@ TABLES: dict[str, dict[str, Key]] = {
 }
 BOX_LISTS = ("fluid", "static")
 
-# Arrays of tables for meshes, events and gravity keyframes (see `geometry` and `events`).
+# Arrays of tables for meshes, events and gravity keyframes (see `jpbf.scene.meshes` and `events`).
 # A resolved scene holds them only where they are given, so older scenes resolve (and store
 # their TOML) exactly as before.
 LISTS: dict[str, dict[str, Key]] = {

@@ -550,11 +550,11 @@ def write_wine_bottle(path) -> None:
     """Write the packaged `wine_bottle.obj`: objects `glass` (the wall, a closed solid) and
     `wine` (the inside up to the shoulder), both revolved from `bottle_profiles`.
 
-    Made with `python -c "from jpbf.geometry import write_wine_bottle as w; w('jpbf/data/meshes/wine_bottle.obj')"`.
+    Made with `python -c "from jpbf.scene.meshes import write_wine_bottle as w; w('jpbf/data/meshes/wine_bottle.obj')"`.
     """  # noqa: E501 - a shell command to copy whole
     glass, cavity = bottle_profiles()
     lines, offset = (
-        ["# jpbf wine bottle: revolved profiles (jpbf.geometry.write_wine_bottle), metres"],
+        ["# jpbf wine bottle: revolved profiles (jpbf.scene.meshes.write_wine_bottle), metres"],
         1,
     )
     for name, profile in (("glass", glass), ("wine", cavity)):

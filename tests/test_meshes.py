@@ -6,7 +6,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 import jpbf
-from jpbf import geometry as geo
+from jpbf.scene import meshes as geo
 
 SPACING = 0.01
 

@@ -20,11 +20,12 @@ demo: $(STAMP)
 	$(VENV)/bin/jpbf render out/dam_break.h5 --png out/dam_break.png --force
 	$(VENV)/bin/jpbf info out/dam_break.h5
 
+# One worker per core (the notebooks, run together by one fixture, stay on one worker).
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadgroup
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -n auto --dist loadgroup -m slow
 
 lint: $(STAMP)
 	$(PY) -m ruff check . && $(PY) -m ruff format --check .

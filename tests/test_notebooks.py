@@ -26,6 +26,9 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
+# Under pytest-xdist the module's tests stay on one worker: its fixture runs them all at once.
+pytestmark = pytest.mark.xdist_group("notebooks")
+
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 KERNEL = "jpbf-test-python"
 PARALLEL = int(os.environ.get("JPBF_NOTEBOOK_JOBS", "2"))

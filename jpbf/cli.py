@@ -11,8 +11,11 @@
     jpbf render FILE [--frames SPEC] [--fps N] [--color ...] [--surface] --mp4 OUT
     jpbf mesh FILE [--frames SPEC] [--method sph|distance] [--format ply|obj] --out DIR
     jpbf view SCENE [--frames N] [--unlock-at K] [--screenshot PNG]
-    jpbf fit TARGET.h5 --scene SCENE --params KEY,KEY [--loss NAME] [--steps N]
-                       [--iterations N] [--window F] [--set ...] --out FIT.json
+    jpbf observe TRAJ.h5 --as front|height|occupancy [--pixel P] [--noise S] --out OBS
+    jpbf fit TARGET --scene SCENE --params KEY,KEY [--bounds KEY=LO,HI ...]
+                    [--design sobol|lhs|grid] [--design-points N] [--starts K]
+                    [--horizons F,F] [--noise S] [--loss NAME] [--window F]
+                    [--precision float64] [--steps N] [--set ...] --out FIT.json
 
 Exit status: 0 done, 1 a run that could not go on (frames before it kept), 2 bad input (one
 line on stderr starting `error:`, nothing written), 130 interrupted.
@@ -142,8 +145,14 @@ def _parser() -> argparse.ArgumentParser:
     view.add_argument(
         "--unlock-at", type=int, help="press 'g' (unlock static groups) at this frame"
     )
-    fit = sub.add_parser("fit", help="fit scene parameters to a target trajectory")
-    fit.add_argument("target", help="a jpbf trajectory (HDF5) to match")
+    fit = sub.add_parser(
+        "fit", help="fit scene parameters to an observation file or a target trajectory"
+    )
+    fit.add_argument(
+        "target",
+        help="an observation (front or height CSV, occupancy HDF5; see docs/fitting.md) "
+        "or a jpbf trajectory",
+    )
     fit.add_argument("--scene", required=True, help="the scene to simulate (name or TOML path)")
     fit.add_argument(
         "--params",
@@ -151,17 +160,49 @@ def _parser() -> argparse.ArgumentParser:
         help="comma-separated scene keys, e.g. physics.vorticity,physics.viscosity",
     )
     fit.add_argument(
-        "--loss", default="positions", choices=("positions", "occupancy", "height", "front")
+        "--loss",
+        choices=("positions", "occupancy", "height", "front"),
+        help="for a trajectory target: its positions (the default) or what an observation "
+        "of that kind would see",
     )
-    fit.add_argument("--steps", type=int, help="fit over the first N steps of the target")
-    fit.add_argument("--iterations", type=int, default=30, help="L-BFGS-B iterations at most")
+    fit.add_argument(
+        "--bounds",
+        action="append",
+        default=[],
+        metavar="KEY=LO,HI",
+        help="the box a parameter is searched in (defaults per parameter: docs/fitting.md)",
+    )
+    fit.add_argument(
+        "--design", default="sobol", choices=("sobol", "lhs", "grid"), help="the global pass"
+    )
+    fit.add_argument(
+        "--design-points",
+        type=int,
+        help="design size (default 16·2^(p−1) for p values; 0: one local fit from the start)",
+    )
+    fit.add_argument("--starts", type=int, default=3, help="local fits from the best points")
+    fit.add_argument(
+        "--horizons",
+        default="0.25,0.5,0.75,1",
+        help="continuation: fractions of the observation times fitted in turn, stopping where "
+        "the landscape turns rough",
+    )
+    fit.add_argument("--noise", type=float, help="the observation noise's standard deviation")
+    fit.add_argument("--steps", type=int, help="fit the observation times up to step N only")
+    fit.add_argument("--iterations", type=int, default=30, help="L-BFGS-B iterations per stage")
     fit.add_argument(
         "--window",
         type=int,
         metavar="FRAMES",
-        help="multiple shooting: restart from the target's frame every FRAMES frames "
-        "(bounds the gradient of long horizons)",
+        help="multiple shooting, trajectory targets only: restart from the target's stored "
+        "particle state every FRAMES frames",
     )
+    fit.add_argument(
+        "--precision",
+        choices=("float32", "float64"),
+        help="default: a trajectory's own; float32 for an observation",
+    )
+    fit.add_argument("--seed", type=int, default=0, help="of the design")
     fit.add_argument(
         "--set",
         action="append",
@@ -171,6 +212,24 @@ def _parser() -> argparse.ArgumentParser:
     )
     fit.add_argument("--out", required=True, help="JSON file for the fitted values and histories")
     fit.add_argument("--force", action="store_true", help="overwrite an existing --out")
+    observe = sub.add_parser(
+        "observe", help="write what an experiment would record of a trajectory"
+    )
+    observe.add_argument("trajectory", help="a jpbf trajectory (HDF5)")
+    observe.add_argument(
+        "--as", dest="kind", required=True, choices=("front", "height", "occupancy")
+    )
+    observe.add_argument(
+        "--pixel",
+        type=float,
+        help="occupancy pixel side, or the spacing of height positions, m (default: h)",
+    )
+    observe.add_argument(
+        "--noise", type=float, default=0.0, help="Gaussian noise's standard deviation to add"
+    )
+    observe.add_argument("--seed", type=int, default=0, help="of the noise")
+    observe.add_argument("--out", required=True, help="the observation file (.csv, or .h5)")
+    observe.add_argument("--force", action="store_true", help="overwrite an existing --out")
     return p
 
 
@@ -178,18 +237,128 @@ def cmd_fit(args) -> int:
     import json
     import os
 
-    from jpbf import fit as fit_mod
+    from jpbf import identify, observe
     from jpbf import scene as scene_mod
-    from jpbf.io import check, stored_run
 
     out = writable_output(args.out, args.force)  # checked before the fit: nothing is lost
-    check(args.target)
-    if stored_run(args.target)[1] == "float64":
+    kind = observe.file_kind(args.target)
+    if kind == "trajectory":
+        from jpbf.io import stored_run
+
+        precision = args.precision or stored_run(args.target)[1]
+    else:
+        precision = args.precision or "float32"
+        if args.window is not None:
+            raise UsageError(
+                f"--window restarts from stored particle states, which a {kind} observation "
+                "does not hold; fit the whole horizon (with --horizons) instead"
+            )
+    if precision == "float64":
         from jpbf.runner import enable_float64
 
         enable_float64()
     scene = scene_mod.load(args.scene, _set_values(args.set))
     keys = [k.strip() for k in args.params.split(",") if k.strip()]
+    document = {"scene": scene.data["name"], "params": keys}
+    if args.window is not None:
+        document.update(_fit_windows(args, scene, keys))
+    else:
+        try:
+            horizons = [float(f) for f in args.horizons.split(",")]
+        except ValueError:
+            raise UsageError(f"--horizons expects fractions like 0.5,1, got '{args.horizons}'")
+        if not all(0 < f <= 1 for f in horizons):
+            raise UsageError(f"--horizons fractions must lie in (0, 1], got '{args.horizons}'")
+        ident, described = identify.prepare(
+            args.target,
+            scene,
+            keys,
+            args.loss,
+            _bounds(args.bounds),
+            precision,
+            args.noise,
+            args.steps,
+        )
+        result = identify.identify(
+            ident,
+            args.design,
+            args.design_points,
+            args.starts,
+            horizons,
+            args.iterations,
+            args.seed,
+            report=lambda line: print(line, flush=True),
+        )
+        document.update(described)
+        document.update(
+            values=dict(zip(keys, result.values.values())),
+            standard_errors=result.standard_errors,
+            loss=result.loss,
+            loss_rms=result.rms,
+            success=result.success,
+            reason=result.reason,
+            checks=result.checks,
+            fitted_steps=result.stages["fitted_steps"],
+            loss_history=result.stages.pop("loss_history"),
+            grad_norm_history=result.stages.pop("grad_norm_history"),
+            stages=result.stages,
+            evaluations=result.evaluations,
+            seconds=result.seconds,
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(document, indent=1, default=float))
+    os.replace(tmp, out)  # atomic: a reader never sees half a file
+    shown = ", ".join(f"{k}={v}" for k, v in document["values"].items())
+    if "loss_rms" in document:
+        errors = ", ".join(
+            f"{k} ±{e['relative']:.2g}"
+            for k, e in document["standard_errors"].items()
+            if "relative" in e
+        )
+        print(
+            f"fitted {shown} (relative standard errors: {errors}): residual "
+            f"{document['loss_rms']:.4g} {document['units']} RMS, loss {document['loss']:.4g} "
+            f"of the observation's spread², over {document['fitted_steps']} of "
+            f"{document['steps']} steps -> {out}"
+        )
+        if document["fitted_steps"] < document["steps"]:
+            print(
+                f"note: beyond step {document['fitted_steps']} the landscape is rough (the flow "
+                "is chaotic there): the later observations were not fitted",
+                file=sys.stderr,
+            )
+    else:
+        print(f"fitted {shown} -> {out}")
+    if not document["success"]:
+        print(f"warning: the fit is not trustworthy: {document['reason']}", file=sys.stderr)
+    if document.get("neighbors_overflowed"):
+        print(
+            "error: the neighbour list overflowed at the fitted values; the fit is not trustworthy",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
+    return 0
+
+
+def _bounds(items) -> dict:
+    """--bounds KEY=LO,HI strings -> {key: (lo, hi)}."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        try:
+            low, high = (float(v) for v in value.split(","))
+        except ValueError:
+            raise UsageError(f"--bounds expects KEY=LO,HI, got '{item}'") from None
+        if not sep or not key.strip():
+            raise UsageError(f"--bounds expects KEY=LO,HI, got '{item}'")
+        out[key.strip()] = (low, high)
+    return out
+
+
+def _fit_windows(args, scene, keys) -> dict:
+    """Multiple shooting from a trajectory's stored states: one local fit (`fit_trajectory`)."""
+    from jpbf import fit as fit_mod
 
     def report(iteration, loss, values, grad_norm):
         shown = ", ".join(f"{k}={v}" for k, v in zip(keys, values.values()))
@@ -198,31 +367,47 @@ def cmd_fit(args) -> int:
         )
 
     result, info = fit_mod.fit_trajectory(
-        args.target, scene, keys, args.loss, args.steps, args.iterations, report, window=args.window
+        args.target,
+        scene,
+        keys,
+        args.loss or "positions",
+        args.steps,
+        args.iterations,
+        report,
+        window=args.window,
     )
-    document = {
+    return {
         "target": str(args.target),
-        "scene": scene.data["name"],
-        "loss": args.loss,
+        "kind": info.pop("loss"),
         **info,
         "values": dict(zip(keys, result.values.values())),
         "loss_history": result.loss_history,
         "grad_norm_history": result.grad_norm_history,
         "success": result.success,
+        "reason": "" if result.success else result.message,
         "message": result.message,
         "evaluations": result.evaluations,
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(document, indent=1))
-    os.replace(tmp, out)  # atomic: a reader never sees half a file
-    print(f"fitted {document['values']} -> {out}")
-    if info["neighbors_overflowed"]:
-        print(
-            "error: the neighbour list overflowed at the fitted values; the fit is not trustworthy",
-            file=sys.stderr,
-        )
-        return EXIT_FAILED
+
+
+def cmd_observe(args) -> int:
+    from jpbf import observe
+    from jpbf.io import Trajectory
+
+    out = writable_output(args.out, args.force)
+    suffix = ".h5" if args.kind == "occupancy" else ".csv"
+    if out.suffix.lower() not in (suffix, ".hdf5" if suffix == ".h5" else suffix):
+        raise UsageError(f"a {args.kind} observation is {suffix}: '{out}' must end in {suffix}")
+    with Trajectory(args.trajectory) as traj:
+        obs = observe.measure(traj, args.kind, args.pixel)
+    obs = observe.with_noise(obs, args.noise, args.seed)
+    observe.write(obs, out, force=True)
+    shape = "x".join(map(str, obs.values.shape[1:])) or "1"
+    print(
+        f"{args.kind}: {len(obs.time)} times x {shape} values"
+        + (f", noise {args.noise:g} {observe.UNITS[args.kind]}" if args.noise else "")
+        + f" -> {out}"
+    )
     return 0
 
 
@@ -528,6 +713,7 @@ COMMANDS = {
     "info": cmd_info,
     "render": cmd_render,
     "fit": cmd_fit,
+    "observe": cmd_observe,
     "sweep": cmd_sweep,
     "mesh": cmd_mesh,
     "view": cmd_view,
@@ -571,13 +757,13 @@ def main(argv=None) -> int:
         )
         return EXIT_INTERRUPTED
     except Exception as err:  # noqa: BLE001 - every failure becomes one line
-        from jpbf.errors import SceneError, SimulationError, TrajectoryError
+        from jpbf.errors import ObservationError, SceneError, SimulationError, TrajectoryError
 
         message = str(err).splitlines()[0] if str(err) else err.__class__.__name__
         if isinstance(err, SimulationError):
             print(f"error: {message}; frames before it are kept", file=sys.stderr)
             return EXIT_FAILED
-        if isinstance(err, (SceneError, TrajectoryError, OSError)):  # OSError: files, h5py
+        if isinstance(err, (SceneError, TrajectoryError, ObservationError, OSError)):
             print(f"error: {message}", file=sys.stderr)
             return EXIT_BAD_INPUT
         raise

@@ -18,6 +18,10 @@ class TrajectoryError(ValueError):
     """A file that is not a readable jpbf trajectory."""
 
 
+class ObservationError(ValueError):
+    """An observation file (front, height, occupancy) that cannot be used."""
+
+
 class SimulationError(RuntimeError):
     """A run that cannot go on."""
 

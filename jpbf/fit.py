@@ -129,17 +129,27 @@ def fit(
     overflowed raises `GradientError` (reason "overflowed"); a non-finite loss or gradient
     raises it in either case (reason "non_finite"), naming the values.
     """
-    from scipy.optimize import minimize
-
     x0, shapes = _flatten(initial, names)
-    dtype = jnp.result_type(initial.dt)
 
     def of_x(y):
         out = loss(_unflatten(y, initial, names, shapes))
         return out if has_aux else (out, None)
 
     checked = jax.jit(checked_value_and_grad(of_x))
+    return minimize_flat(
+        checked,
+        x0,
+        initial,
+        names,
+        box_of(names, shapes, bounds),
+        max_iterations,
+        tolerance,
+        report,
+    )
 
+
+def box_of(names, shapes, bounds: dict | None) -> list:
+    """L-BFGS-B's per-entry bounds in the flat coordinates (log for positive fields)."""
     box = []
     for name, shape in zip(names, shapes):
         low, high = (bounds or {}).get(name, (None, None))
@@ -147,9 +157,37 @@ def fit(
             low = None if low is None else np.log(low)
             high = None if high is None else np.log(high)
         box += [(low, high)] * (int(np.prod(shape)) if shape else 1)
+    return box
 
+
+def minimize_flat(
+    checked,
+    x0,
+    initial: Params,
+    names,
+    box,
+    max_iterations=50,
+    tolerance=1e-10,
+    report=None,
+    scale: float = 1.0,
+) -> FitResult:
+    """L-BFGS-B on `checked(x) -> (value, grad, flags)` (`checked_value_and_grad` of a
+    function of the flat coordinates, jitted), from `x0`; flagged evaluations raise
+    `GradientError` carrying what was done before them.
+
+    L-BFGS-B sees value/`scale`: its tolerances compare reductions with max(|f|, 1), so a
+    loss far below 1 stops at once unless scaled (pass the loss at `x0`). The histories
+    hold the loss itself."""
+    from scipy.optimize import minimize
+
+    _, shapes = _flatten(initial, names)
+    dtype = jnp.result_type(initial.dt)
     history, grad_norms, evaluations = [], [], [0]
     last = {}
+
+    def values_of(x):
+        p = _unflatten(jnp.asarray(x, dtype), initial, names, shapes)
+        return {n: np.asarray(getattr(p, n)).tolist() for n in names}
 
     def fun(x):
         value, grad, flags = checked(jnp.asarray(x, dtype))
@@ -161,23 +199,16 @@ def fit(
         )
         value, grad = float(value), np.asarray(grad, float)
         last.update(value=value, grad_norm=float(np.linalg.norm(grad)))
-        return value, grad
-
-    def values_of(x):
-        p = _unflatten(jnp.asarray(x, dtype), initial, names, shapes)
-        return {n: np.asarray(getattr(p, n)).tolist() for n in names}
-
-    def callback(x):
-        history.append(last["value"])
-        grad_norms.append(last["grad_norm"])
-        if report is not None:
-            report(len(history), last["value"], values_of(x), last["grad_norm"])
+        return value / scale, grad / scale
 
     accepted = [x0]
 
     def on_iteration(x):
         accepted[0] = np.array(x)
-        callback(x)
+        history.append(last["value"])
+        grad_norms.append(last["grad_norm"])
+        if report is not None:
+            report(len(history), last["value"], values_of(x), last["grad_norm"])
 
     try:
         result = minimize(
@@ -257,6 +288,26 @@ def allocate_windows(sim, params, starts: list[State], steps: int, grow: float =
     return stack([sim.allocate(s, slots, cells) for s in starts])  # exactly these capacities
 
 
+def check_keys(scene, keys) -> None:
+    """Refuse, in one line, a key that cannot be fitted or starts at 0 in log space."""
+    import difflib
+
+    for key in keys:
+        if key not in SCENE_KEYS:
+            close = difflib.get_close_matches(key, list(SCENE_KEYS), n=1, cutoff=0.0)
+            raise SceneError(
+                f"cannot fit '{key}' (did you mean '{close[0]}'?); "
+                f"fittable: {', '.join(SCENE_KEYS)}"
+            )
+        section, name = key.split(".")
+        value = scene.data[section][name]
+        if SCENE_KEYS[key] not in SIGNED and value <= 0:
+            raise SceneError(
+                f"{key} is {value} in the scene: "
+                f"give a positive starting value with --set {key}=..."
+            )
+
+
 def fit_trajectory(
     target_path,
     scene,
@@ -274,27 +325,12 @@ def fit_trajectory(
     target's stored positions and velocities at its start. Overflow during the fit is repaired
     (lists grown 1.5×, the fit carried on from the last values) and counted in info.
     """
-    import difflib
-
     from jpbf import losses as L
     from jpbf import scene as scene_mod
     from jpbf.io import Trajectory
     from jpbf.rollout import simulator_for
 
-    for key in keys:
-        if key not in SCENE_KEYS:
-            close = difflib.get_close_matches(key, list(SCENE_KEYS), n=1, cutoff=0.0)
-            raise SceneError(
-                f"cannot fit '{key}' (did you mean '{close[0]}'?); "
-                f"fittable: {', '.join(SCENE_KEYS)}"
-            )
-        section, name = key.split(".")
-        value = scene.data[section][name]
-        if SCENE_KEYS[key] not in SIGNED and value <= 0:
-            raise SceneError(
-                f"{key} is {value} in the scene: "
-                f"give a positive starting value with --set {key}=..."
-            )
+    check_keys(scene, keys)
     if loss_name not in LOSSES:
         raise SceneError(f"unknown loss '{loss_name}'; choose one of {', '.join(LOSSES)}")
     if window is not None and window < 1:

@@ -156,12 +156,11 @@ def test_jpbf_fit_recovers_viscosity_from_a_trajectory_file(tmp_path, capsys, mo
     )
     printed = capsys.readouterr().out
     assert code == 0, printed
-    assert "iteration 1: loss" in printed
+    assert "design: 16 sobol points" in printed
     document = json.loads(out.read_text())
+    assert document["kind"] == "positions" and document["success"], document["reason"]
     assert document["values"]["physics.viscosity"] == pytest.approx(0.08, rel=0.02)
-    assert document["loss_history"][-1] < document["loss_history"][0]
     assert len(document["grad_norm_history"]) == len(document["loss_history"])
-    assert document["windows"] == 1 and document["reallocations"] == 0
 
     # Multiple shooting: three one-frame windows, each restarted from the stored frame.
     code = cli.main(
@@ -182,8 +181,10 @@ def test_jpbf_fit_recovers_viscosity_from_a_trajectory_file(tmp_path, capsys, mo
         ]
     )
     assert code == 0, capsys.readouterr().err
+    assert "iteration 1: loss" in capsys.readouterr().out
     windowed = json.loads(out.read_text())
-    assert windowed["windows"] == 3 and windowed["window"] == 1
+    assert windowed["windows"] == 3 and windowed["window"] == 1 and windowed["reallocations"] == 0
+    assert windowed["loss_history"][-1] < windowed["loss_history"][0]
     assert windowed["values"]["physics.viscosity"] == pytest.approx(0.08, rel=0.02)
 
     # Overflow during a fit is repaired: lists that are too small the first time are grown.
@@ -316,12 +317,16 @@ def test_shooting_windows_equal_separate_rollouts(synthetic):
     assert float(value) == pytest.approx(expected, rel=1e-9)
 
 
-@pytest.mark.parametrize("loss", ["occupancy", "height", "front"])
+@pytest.mark.parametrize(
+    "loss", ["occupancy", "height", pytest.param("front", marks=pytest.mark.slow)]
+)
 def test_jpbf_fit_with_each_correspondence_free_loss_moves_gravity_to_the_truth(
     tmp_path, capsys, loss
 ):
-    # Gravity's y from −6 toward the target's −9.81, through `jpbf fit --loss LOSS`.
-    # Measured after 4 L-BFGS-B iterations: −9.46 (occupancy), −9.82 (height), −9.16 (front).
+    # Gravity's y from −6 toward the target's −9.81, through `jpbf fit --loss LOSS` (the
+    # target measured as that observation), a local fit alone: 4 L-BFGS-B iterations on the
+    # whole horizon. (The front's is in `make test-slow`: the front is fitted from a file in
+    # tests/test_observe.py.)
     import json
 
     from jpbf import cli
@@ -341,12 +346,16 @@ def test_jpbf_fit_with_each_correspondence_free_loss_moves_gravity_to_the_truth(
         loss,
         "--iterations",
         "4",
+        "--design-points",
+        "0",
+        "--horizons",
+        "1",
         "--out",
         str(out),
     ]
     assert cli.main(argv) == 0, capsys.readouterr().err
     document = json.loads(out.read_text())
-    assert document["loss"] == loss
+    assert document["kind"] == loss
     assert document["loss_history"][-1] < 0.1 * document["loss_history"][0]
     g_y = document["values"]["physics.gravity"][1]
     assert abs(g_y + 9.81) < 0.25 * abs(-6.0 + 9.81), g_y

@@ -1,0 +1,737 @@
+"""Identification that does not depend on a good start: a design over the parameter box,
+local L-BFGS-B fits from its best points, horizon continuation, Gauss–Newton standard
+errors, and checks that say when a fit has not found the answer (docs/fitting.md).
+
+In the order `identify` runs them:
+
+1. **Design.** The loss at a Sobol, Latin-hypercube or grid design over the box (log space for
+   positive parameters), forward only, in vmapped batches; one batch gives the loss at every
+   horizon (each prefix of the observation times).
+2. **First horizon.** The shortest horizon stage whose landscape is smooth at the design's
+   best point there (`smoothness`). Over a long horizon a free-surface flow is chaotic:
+   small changes decorrelate it, the loss is rough, and a local fit stops in any basin.
+3. **Local fits** (L-BFGS-B on value and gradient, `fit.minimize_flat`) from the best few
+   design points on that horizon; the best is then refitted on each longer stage while the
+   landscape stays smooth there (continuation).
+4. **Standard errors** from the Gauss–Newton approximation: cov = σ² (JᵀJ)⁻¹, J the
+   residuals' Jacobian (forward mode) at the result and σ² = |r|²/(M − p).
+5. **Checks**: the residual against the noise (or a tenth of the observation's spread), a
+   smooth landscape and a local minimum where the fit stopped, every value known to 10 % (one
+   standard error), and none on a bound of the box. `success` holds only if all pass;
+   `reason` says what failed.
+
+The loss is the mean square residual over the observation's scale squared (its standard
+deviation, or the spacing for positions): dimensionless, 1 meaning no better than a
+constant. L-BFGS-B sees it over its value at each fit's start, so its tolerances are relative.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time as clock
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jpbf import fit as local
+from jpbf.errors import GradientError, ObservationError, SceneError
+from jpbf.neighbors import capacity, cell_capacity, overflowed
+from jpbf.observe import UNITS, Observation, Operator
+from jpbf.state import Params, State
+
+# Parameter boxes, in the scene's units, where `--bounds` names none. Relative to the start
+# for the two whose scale is the scene's own.
+DEFAULT_BOUNDS = {
+    "solver.dt": ("x", 0.5, 2.0),
+    "solver.relaxation": (1e-3, 10.0),
+    "physics.gravity": (-20.0, 20.0),
+    "physics.rest_density": ("x", 0.5, 2.0),
+    "physics.scorr_k": (1e-4, 0.1),
+    "physics.scorr_n": (1.0, 8.0),
+    "physics.scorr_dq": (0.05, 0.5),
+    "physics.vorticity": (1e-4, 0.3),
+    "physics.viscosity": (1e-4, 0.3),
+}
+DESIGNS = ("sobol", "lhs", "grid")
+
+
+def default_bounds(key: str, start) -> tuple[float, float]:
+    spec = DEFAULT_BOUNDS[key]
+    if spec[0] == "x":
+        value = float(np.max(np.abs(np.atleast_1d(start))))
+        return spec[1] * value, spec[2] * value
+    return spec
+
+
+# ----------------------------------------------------------------------------- targets
+
+
+@dataclasses.dataclass
+class Target:
+    """What a fit compares with: values observed at given steps, and the operator that
+    measures them on simulated particles.
+
+    Attributes:
+      operator: `op(position, fluid)` -> one time's values (an `observe.Operator`, or the
+        fluid positions for a trajectory target).
+      steps: [T] int, the step of each observation time (time / dt, rounded).
+      values: [T, ...] the observed values.
+      scale: the loss's scale (the values' standard deviation; the spacing for positions).
+      kind, units: for reports.
+      noise: the observation noise's standard deviation, where known.
+      rounding: the largest |time − step·dt| (s) the step grid made.
+    """
+
+    operator: Callable
+    steps: np.ndarray
+    values: np.ndarray
+    scale: float
+    kind: str
+    units: str
+    noise: float | None = None
+    rounding: float = 0.0
+
+    def prefix(self, count: int) -> "Target":
+        return dataclasses.replace(self, steps=self.steps[:count], values=self.values[:count])
+
+
+def observation_target(obs: Observation, config, dt: float) -> Target:
+    """A `Target` for an observation file under a scene's `Config` and time step."""
+    if obs.dim is not None and obs.dim != config.dim:
+        raise ObservationError(f"the observation is {obs.dim}D and the scene {config.dim}D")
+    steps = np.rint(obs.time / dt).astype(int)
+    if len(np.unique(steps)) != len(steps):
+        raise ObservationError(
+            f"two observation times fall on one step of dt = {dt:g} s; use a smaller dt"
+        )
+    operator = Operator.of(obs, config.spacing)
+    scale = float(np.std(obs.values))
+    if not scale > 0:
+        raise ObservationError("the observation does not change over its times: nothing to fit")
+    return Target(
+        operator,
+        steps,
+        np.asarray(obs.values, float),
+        scale,
+        obs.kind,
+        UNITS[obs.kind],
+        obs.noise,
+        float(np.max(np.abs(obs.time - steps * dt))),
+    )
+
+
+def measured(sim, params: Params, state: State, neighbors, target: Target, checkpoint="step"):
+    """The target's operator at each observation step of a rollout from `state`: an array
+    [T, ...] and the final neighbour lists. One scan over frames of the steps' common
+    divisor, each a checkpointed rollout, so memory grows with frames, not steps."""
+    steps = [int(s) for s in target.steps]
+    every = math.gcd(*[s for s in steps if s > 0]) if any(steps) else 1
+    frames = max(steps) // every
+
+    def observe(s):
+        return target.operator(s.position, jnp.logical_not(s.static))
+
+    def frame(carry, _):
+        s, n = sim.rollout(params, *carry, every, checkpoint=checkpoint)
+        return (s, n), observe(s)
+
+    first = observe(state)
+    if frames == 0:
+        return first[None], neighbors
+    (_, final), values = jax.lax.scan(jax.checkpoint(frame), (state, neighbors), None, frames)
+    values = jnp.concatenate([first[None], values])
+    return values[jnp.asarray(steps) // every], final
+
+
+# ----------------------------------------------------------------------------- design
+
+
+def design(kind: str, points: int, dims: int, seed: int = 0) -> np.ndarray:
+    """`points` points in the unit cube [0, 1]^dims (a grid uses the nearest count per axis)."""
+    from scipy.stats import qmc
+
+    if kind == "sobol":
+        m = max(0, int(math.ceil(math.log2(max(points, 1)))))
+        return qmc.Sobol(dims, scramble=True, seed=seed).random_base2(m)[:points]
+    if kind == "lhs":
+        return qmc.LatinHypercube(dims, seed=seed).random(points)
+    if kind == "grid":
+        per = max(2, int(round(points ** (1.0 / dims))))
+        axis = (np.arange(per) + 0.5) / per
+        return np.stack(np.meshgrid(*([axis] * dims), indexing="ij"), -1).reshape(-1, dims)
+    raise SceneError(f"unknown design '{kind}'; choose one of {', '.join(DESIGNS)}")
+
+
+@dataclasses.dataclass
+class Result:
+    """What `identify` found, stage by stage (written to FIT.json by `jpbf fit`)."""
+
+    values: dict
+    params: Params
+    loss: float
+    rms: float
+    standard_errors: dict
+    success: bool
+    reason: str
+    stages: dict
+    checks: dict
+    evaluations: int
+    seconds: float
+
+
+class Identification:
+    """The machinery of one fit: a target, a start, the fitted names and their box.
+
+    `names` are Params fields; `box` maps each to (low, high) in its own units.
+    """
+
+    def __init__(self, sim, state: State, start: Params, target: Target, names, box):
+        self.sim, self.state, self.start, self.target = sim, state, start, target
+        self.names, self.box = list(names), box
+        self.x0, self.shapes = local._flatten(start, self.names)
+        self.dtype = jnp.result_type(start.dt)
+        lows, highs = [], []
+        for name, shape in zip(self.names, self.shapes):
+            low, high = box[name]
+            size = int(np.prod(shape)) if shape else 1
+            if name not in local.SIGNED:
+                low, high = math.log(low), math.log(high)
+            lows += [low] * size
+            highs += [high] * size
+        self.low, self.high = np.array(lows), np.array(highs)
+        self.evaluations = 0
+        self.grow = 1.5
+        self._lists = {}
+
+    # -- parameters as flat vectors (log space for positive fields) --
+
+    def params_of(self, x) -> Params:
+        return local._unflatten(jnp.asarray(x, self.dtype), self.start, self.names, self.shapes)
+
+    def values_of(self, x) -> dict:
+        p = self.params_of(x)
+        return {n: np.asarray(getattr(p, n)).tolist() for n in self.names}
+
+    # -- neighbour lists sized by a forward run, grown on overflow --
+
+    def lists(self, x, count):
+        key = count
+        if key not in self._lists:
+            steps = int(self.target.steps[count - 1])
+            sized = self.sim.allocate_for(self.params_of(x), self.state, max(steps, 1))
+            self._lists[key] = (capacity(sized), cell_capacity(sized))
+        slots, cells = self._lists[key]
+        return self.sim.allocate(
+            self.state, int(math.ceil(slots * self.grow)), int(math.ceil(cells * self.grow)) or None
+        )
+
+    def enlarge(self):
+        self.grow *= 1.5
+
+    # -- losses, each compiled once per horizon and list capacity --
+
+    def residuals(self, params, neighbors, count):
+        """([M] residuals over the scale, final lists) on the first `count` times."""
+        target = self.target.prefix(count)
+        got, final = measured(self.sim, params, self.state, neighbors, target)
+        return ((got - jnp.asarray(target.values, self.dtype)) / target.scale).ravel(), final
+
+    def loss_x(self, x, neighbors, count):
+        r, final = self.residuals(self.params_of(x), neighbors, count)
+        return jnp.mean(r**2), final
+
+    @functools.cached_property
+    def _batched(self):
+        total = len(self.target.steps)
+
+        def batched(xs, neighbors):
+            def one(x):
+                r, final = self.residuals(self.params_of(x), neighbors, total)
+                return jnp.mean(r.reshape(total, -1) ** 2, axis=1), jnp.any(overflowed(final))
+
+            return jax.vmap(one)(xs)
+
+        return jax.jit(batched)
+
+    @functools.cached_property
+    def _checked(self):
+        def checked(x, neighbors, count):
+            return local.checked_value_and_grad(lambda y: self.loss_x(y, neighbors, count))(x)
+
+        return jax.jit(checked, static_argnums=2)
+
+    @functools.cached_property
+    def _jacobian(self):
+        def jacobian(x, neighbors, count):
+            of_x = lambda y: self.residuals(self.params_of(y), neighbors, count)[0]  # noqa: E731
+            return of_x(x), jax.jacfwd(of_x)(x)
+
+        return jax.jit(jacobian, static_argnums=2)
+
+    def jacobian(self, x, count: int):
+        """(residuals [M], their Jacobian [M, p] by forward mode) at the flat point `x` on
+        the first `count` observation times; rows are time-major (M = count × values)."""
+        r, jac = self._jacobian(jnp.asarray(x, self.dtype), self.lists(self.x0, count), count)
+        return np.asarray(r, float), np.asarray(jac, float)
+
+    def batch_profiles(self, xs, batch: int = 8) -> np.ndarray:
+        """[len(xs), T] mean square residual at each observation time, over the whole
+        horizon, for each row of `xs` (vmapped batches; the loss of a prefix of c times is
+        the mean of the first c). Members whose lists overflowed are rerun with larger ones,
+        and read +inf if they still overflow."""
+        xs = np.asarray(xs, float)
+        total = len(self.target.steps)
+        out = np.full((len(xs), total), np.inf)
+        todo = np.arange(len(xs))
+        for _ in range(4):
+            neighbors = self.lists(self.x0, total)
+            again = []
+            for i in range(0, len(todo), batch):
+                chunk = todo[i : i + batch]
+                fill = np.repeat(xs[chunk[-1:]], batch - len(chunk), 0)
+                padded = jnp.asarray(np.concatenate([xs[chunk], fill]), self.dtype)
+                value, flag = self._batched(padded, neighbors)
+                value, flag = np.asarray(value)[: len(chunk)], np.asarray(flag)[: len(chunk)]
+                self.evaluations += len(chunk)
+                good = chunk[~flag]
+                out[good] = np.where(np.isfinite(value[~flag]), value[~flag], np.inf)
+                again += list(chunk[flag])
+            if not again:
+                break
+            todo = np.array(again)
+            self.enlarge()
+        return out
+
+    def batch_losses(self, xs, count) -> np.ndarray:
+        """The loss over the first `count` times at each row of `xs`."""
+        return self.batch_profiles(xs)[:, :count].mean(axis=1)
+
+    def local_fit(self, x, count, max_iterations):
+        """L-BFGS-B from `x` on the first `count` observation times; overflow repaired by
+        larger lists, carried on from the last accepted values. Returns (x, FitResult)."""
+        box = local.box_of(self.names, self.shapes, self.box)
+        history, grad_norms = [], []
+        for _ in range(6):
+            neighbors = self.lists(self.x0, count)
+            start = float(self.batch_losses(np.asarray(x, float)[None], count)[0])
+            try:
+                result = local.minimize_flat(
+                    lambda y: self._checked(y, neighbors, count),
+                    np.asarray(x, float),
+                    self.start,
+                    self.names,
+                    box,
+                    max(1, max_iterations - len(history)),
+                    # Relative tolerances: L-BFGS-B sees the loss over its value at the start.
+                    scale=start if np.isfinite(start) and start > 0 else 1.0,
+                )
+            except GradientError as err:
+                if err.reason != "overflowed":
+                    raise
+                history += err.loss_history
+                grad_norms += err.grad_norm_history
+                self.evaluations += err.evaluations
+                x = local._flatten(err.last_accepted, self.names)[0]
+                self.enlarge()
+                continue
+            self.evaluations += result.evaluations
+            result.loss_history[:0], result.grad_norm_history[:0] = history, grad_norms
+            return local._flatten(result.params, self.names)[0], result
+        raise GradientError("overflowed", self.params_of(x), "neighbour lists kept overflowing")
+
+
+# The default horizon stages: fractions of the observation times, shortest first.
+HORIZONS = (0.25, 0.5, 0.75, 1.0)
+
+
+def stage_counts(steps: np.ndarray, horizons) -> list[int]:
+    """Observation counts of the horizon stages: each fraction of the times, at least two
+    (one after t = 0 carries information), increasing, the last all of them."""
+    total = len(steps)
+    least = min(total, 2 if steps[0] == 0 else 1)
+    counts = {max(least, min(total, int(round(f * total)))) for f in horizons}
+    return sorted(counts | {total})
+
+
+def identify(
+    ident: Identification,
+    design_kind: str = "sobol",
+    design_points: int | None = None,
+    starts: int = 3,
+    horizons=HORIZONS,
+    max_iterations: int = 30,
+    seed: int = 0,
+    report: Callable[[str], None] | None = None,
+) -> Result:
+    """Design and local fits on the first horizon stage, then continuation through the
+    longer ones, stopping where the landscape turns rough; standard errors and checks at
+    the longest smooth stage.
+
+    `horizons` are fractions of the observation times. `design_points` 0 skips the design
+    (one local fit from the start, through the same stages).
+    """
+    say = report or (lambda line: None)
+    t0 = clock.perf_counter()
+    steps = ident.target.steps
+    counts = stage_counts(steps, horizons)
+    dims = len(ident.x0)
+    points = 16 * 2 ** max(0, dims - 1) if design_points is None else design_points
+    stages: dict = {"horizons": [int(steps[c - 1]) for c in counts]}
+
+    # The first stage: the shortest horizon whose landscape is smooth at the design's best
+    # point there; continuation then follows that basin to longer horizons while they stay
+    # smooth (a chaotic horizon is rough, and a local fit on it stops in any basin).
+    first, candidates = counts[0], [np.array(ident.x0, float)]
+    if points > 0:
+        unit = design(design_kind, points, dims, seed)
+        xs = ident.low + unit * (ident.high - ident.low)
+        profiles = ident.batch_profiles(xs)
+        tried = {}
+        for count in counts:
+            losses = profiles[:, :count].mean(axis=1)
+            best_x = xs[int(np.argmin(losses))]
+            verdict = smoothness(ident, best_x, [count])[count]
+            tried[int(steps[count - 1])] = verdict["ok"]
+            if verdict["ok"]:
+                first = count
+                break
+        losses = profiles[:, :first].mean(axis=1)
+        order = np.argsort(losses)
+        candidates = [xs[i] for i in order[:starts] if np.isfinite(losses[i])]
+        if not candidates:
+            raise GradientError("overflowed", ident.start, "no design point could be evaluated")
+        stages["design"] = {
+            "kind": design_kind,
+            "points": int(len(xs)),
+            "smooth_by_steps": tried,
+            "steps": int(steps[first - 1]),
+            "overflowed": int(np.sum(~np.isfinite(losses))),
+            "best": [
+                {"values": ident.values_of(xs[i]), "loss": float(losses[i])} for i in order[:starts]
+            ],
+        }
+        say(
+            f"design: {len(xs)} {design_kind} points; first stage {steps[first - 1]} steps "
+            f"(smooth there), best loss {losses[order[0]]:.4g} at "
+            f"{_shown(ident.values_of(xs[order[0]]))}"
+        )
+    runs = []
+    for k, x in enumerate(candidates):
+        x, result = ident.local_fit(x, first, max_iterations)
+        loss = float(ident.batch_losses(x[None], first)[0])
+        runs.append({"start": k, "x": x, "loss": loss, "result": result})
+        say(
+            f"start {k + 1}/{len(candidates)}: loss {loss:.4g} over {steps[first - 1]} steps "
+            f"at {_shown(ident.values_of(x))}"
+        )
+    stages["starts"] = [
+        {"values": ident.values_of(r["x"]), "loss": r["loss"], "message": r["result"].message}
+        for r in runs
+    ]
+    best = min(runs, key=lambda r: r["loss"])
+    x, result = best["x"], best["result"]
+    history, grad_norms = list(result.loss_history), list(result.grad_norm_history)
+    accepted = {"count": first, "x": x, "loss": best["loss"], "result": result}
+    accepted["smooth"] = smoothness(ident, x, [first])[first]
+    stages["continuation"] = [_stage_record(ident, accepted, steps)]
+    if accepted["smooth"]["ok"]:
+        for count in [c for c in counts if c > first]:
+            y, result = ident.local_fit(accepted["x"], count, max_iterations)
+            stage = {"count": count, "x": y, "result": result}
+            stage["loss"] = float(ident.batch_losses(y[None], count)[0])
+            stage["smooth"] = smoothness(ident, y, [count])[count]
+            stages["continuation"].append(_stage_record(ident, stage, steps))
+            say(
+                f"horizon {steps[count - 1]} steps: loss {stage['loss']:.4g} at "
+                f"{_shown(ident.values_of(y))}"
+                + ("" if stage["smooth"]["ok"] else " (rough: not taken)")
+            )
+            if not stage["smooth"]["ok"]:
+                break
+            history += result.loss_history
+            grad_norms += result.grad_norm_history
+            accepted = stage
+    count, x = accepted["count"], accepted["x"]
+    checks, errors = _checks(ident, x, accepted["loss"], count, accepted["smooth"])
+    checks["converged"] = {"ok": True, "message": accepted["result"].message}
+    failed = [c["why"] for c in checks.values() if not c["ok"] and "why" in c]
+    target = ident.target
+    stages["fitted_steps"] = int(steps[count - 1])
+    stages["loss_history"], stages["grad_norm_history"] = history, grad_norms
+    return Result(
+        values=ident.values_of(x),
+        params=ident.params_of(x),
+        loss=accepted["loss"],
+        rms=float(math.sqrt(max(accepted["loss"], 0.0)) * target.scale),
+        standard_errors=errors,
+        success=not failed,
+        reason="; ".join(failed),
+        stages=stages,
+        checks=checks,
+        evaluations=ident.evaluations,
+        seconds=clock.perf_counter() - t0,
+    )
+
+
+def _stage_record(ident, stage, steps) -> dict:
+    return {
+        "steps": int(steps[stage["count"] - 1]),
+        "values": ident.values_of(stage["x"]),
+        "loss": stage["loss"],
+        "iterations": len(stage["result"].loss_history),
+        "message": stage["result"].message,
+        "smooth": stage["smooth"],
+    }
+
+
+def _shown(values: dict) -> str:
+    return ", ".join(f"{k}={np.round(v, 6).tolist()}" for k, v in values.items())
+
+
+def smoothness(ident: Identification, x, counts, relative: float = 0.1) -> dict:
+    """Is the loss smooth around `x`, for each prefix count in `counts`? -> {count: verdict}.
+
+    Probes at −2δ, −δ, +δ, +2δ along each parameter (δ: 10 % of the value, well above
+    float32's noise): a smooth loss is close to the parabola through the five values
+    (within a fifth of their range); on a rough, chaotic horizon small changes decorrelate
+    the flow and the five values scatter. Also a local minimum: neither ±δ is lower.
+    One vmapped batch serves every count.
+    """
+    x = np.asarray(x, float)
+    probes = []
+    offsets = np.array([-2.0, -1.0, 1.0, 2.0])
+    for j in range(len(x)):
+        d = math.log1p(relative) if _positive(ident, j) else relative * max(abs(x[j]), 0.1)
+        for k in offsets:
+            y = x.copy()
+            y[j] += k * d
+            probes.append(y)
+    profiles = ident.batch_profiles(np.array([x, *probes]))
+    t = np.array([0.0, *offsets])
+    basis = np.stack([np.ones_like(t), t, t**2], 1)
+    out = {}
+    for count in counts:
+        losses = profiles[:, :count].mean(axis=1)
+        misfits, lower = [], False
+        for j in range(len(x)):
+            v = np.array([losses[0], *losses[1 + 4 * j : 5 + 4 * j]])
+            spread = float(np.ptp(v))
+            fit = basis @ np.linalg.lstsq(basis, v, rcond=None)[0]
+            misfits.append(float(np.max(np.abs(v - fit)) / spread) if spread > 0 else 0.0)
+            lower |= bool(min(v[2], v[3]) < v[0] * (1 - 1e-3) - 1e-12)
+        ok = all(np.isfinite(m) and m <= 0.2 for m in misfits)
+        out[count] = {"ok": ok, "local_minimum": not lower, "parabola_misfit": misfits}
+    return out
+
+
+def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
+    """Residual, landscape, sensitivity and growth checks at `x`; and the standard errors."""
+    target = ident.target
+    r, jac = ident.jacobian(x, count)
+    m, p = jac.shape
+    rms = math.sqrt(float(np.mean(r**2))) * target.scale
+    steps = int(target.steps[count - 1])
+    checks = {}
+    # The residual: at the noise where it is known, else a tenth of the observation's spread.
+    limit, against = (
+        (2.0 * target.noise, f"twice the noise {target.noise:.3g}")
+        if target.noise
+        else (0.1 * target.scale, f"a tenth of the observation's spread {target.scale:.3g}")
+    )
+    checks["residual"] = {
+        "ok": rms <= limit,
+        "rms": rms,
+        "units": target.units,
+        "why": f"stalled: residual {rms:.3g} {target.units} RMS over {steps} steps, above "
+        + against,
+    }
+    checks["landscape"] = {
+        **smooth,
+        "ok": bool(smooth["ok"] and smooth["local_minimum"]),
+        "why": f"rough landscape over {steps} steps: "
+        + "; ".join(
+            ([] if smooth["local_minimum"] else ["a value 10 % away has a lower loss"])
+            + ([] if smooth["ok"] else ["the loss is not smooth at the 10 % scale"])
+        ),
+    }
+    # Gauss–Newton standard errors, in log space for positive fields (relative errors), with
+    # σ² the residual's variance over M − p degrees of freedom. (Not the nominal noise: noise
+    # clipped at occupancy 0 and 1 or at a dry column is smaller than its nominal size.)
+    names = _flat_names(ident)
+    gram = jac.T @ jac
+    sigma2 = float(np.sum(r**2) / max(m - p, 1))
+    se = np.sqrt(np.maximum(np.diag(sigma2 * np.linalg.pinv(gram)), 0.0))
+    errors, relative = {}, {}
+    for j, name in enumerate(names):
+        if _positive(ident, j):
+            value = float(np.exp(x[j]))
+            errors[name] = {"value": value, "standard_error": value * se[j], "relative": se[j]}
+            relative[name] = float(se[j])
+        else:
+            errors[name] = {"value": float(x[j]), "standard_error": float(se[j])}
+            relative[name] = float(se[j] / max(abs(x[j]), 1e-12))
+    # Identifiable: each value known to 10 % (one standard error) from this observation.
+    # Also reported: how much a 10 % change moves the observation (RMS, in its spread).
+    sensitivity = np.linalg.norm(jac, axis=0) * np.log(1.1) / math.sqrt(m)
+    norm = np.sqrt(np.maximum(np.diag(gram), 1e-300))
+    weak = [n for n in names if not relative[n] <= 0.1]
+    checks["identifiable"] = {
+        "ok": not weak,
+        "relative_standard_errors": relative,
+        "sensitivity_per_10_percent": dict(zip(names, sensitivity.tolist())),
+        "condition": float(np.linalg.cond(gram / np.outer(norm, norm))) if p > 1 else 1.0,
+        "why": "not identifiable from this observation: "
+        + ", ".join(f"{n} ±{relative[n]:.0%}" for n in weak)
+        + " (one standard error)",
+    }
+    # Inside the box: a value on a bound is where the box stopped the fit, not a minimum.
+    margin = 1e-6 * (ident.high - ident.low)
+    on_bound = [
+        f"{n} at the box's {'lower' if x[j] <= ident.low[j] + margin[j] else 'upper'} bound"
+        for j, n in enumerate(names)
+        if x[j] <= ident.low[j] + margin[j] or x[j] >= ident.high[j] - margin[j]
+    ]
+    checks["inside_bounds"] = {
+        "ok": not on_bound,
+        "why": "stopped by the box: " + ", ".join(on_bound) + " (widen --bounds, or fix it)",
+    }
+    # How fast the observation's sensitivity grows along the fitted times (chaos shows as
+    # exponential growth; a smooth flow grows it like a power of time).
+    per_time = np.linalg.norm(jac.reshape(count, -1, p), axis=(1, 2))
+    checks["horizon"] = {
+        "ok": True,
+        "fitted_steps": steps,
+        "all_steps": int(target.steps[-1]),
+        "sensitivity_by_time": per_time.tolist(),
+        **_growth(np.asarray(target.steps[:count]), per_time),
+    }
+    return checks, errors
+
+
+def _growth(steps, sensitivity) -> dict:
+    """log |∂ observation_k / ∂θ| ≈ a + λ·step fitted over the later half of the times."""
+    keep = (sensitivity > 0) & np.isfinite(sensitivity)
+    steps, sensitivity = steps[keep], sensitivity[keep]
+    if len(steps) < 4:
+        return {}
+    half = steps >= np.median(steps)
+    rate = float(np.polyfit(steps[half], np.log(sensitivity[half]), 1)[0])
+    return {"growth_per_step": rate, "steps_to_grow_e": float(1 / rate) if rate > 0 else None}
+
+
+def _flat_names(ident: Identification) -> list[str]:
+    out = []
+    for name, shape in zip(ident.names, ident.shapes):
+        size = int(np.prod(shape)) if shape else 1
+        out += [name] if size == 1 else [f"{name}[{i}]" for i in range(size)]
+    return out
+
+
+def _positive(ident: Identification, j: int) -> bool:
+    i = 0
+    for name, shape in zip(ident.names, ident.shapes):
+        size = int(np.prod(shape)) if shape else 1
+        if j < i + size:
+            return name not in local.SIGNED
+        i += size
+    return False
+
+
+# ----------------------------------------------------------------------------- jpbf fit
+
+
+def trajectory_target(traj, built) -> Target:
+    """A positions `Target` for a jpbf trajectory made from the same scene: the fluid
+    particles' positions at every saved frame, scale the spacing."""
+    static = np.asarray(traj.static)
+    if built.state.n_particles != len(static) or not np.array_equal(
+        np.asarray(built.state.static), static
+    ):
+        raise SceneError(
+            f"scene and '{traj.path}' differ in their particles ({built.state.n_particles} "
+            f"against {len(static)}); fit with the scene the target was made from"
+        )
+    fluid = jnp.asarray(np.flatnonzero(~static))
+    steps = np.asarray(traj.series("step"), int)
+    values = np.asarray(traj.series("position"), float)[:, np.asarray(fluid)]
+    return Target(
+        lambda position, _: position[fluid],
+        steps,
+        values,
+        float(built.config.spacing),
+        "positions",
+        UNITS["positions"],
+    )
+
+
+def prepare(
+    target_path, scene, keys, loss=None, bounds=None, precision=None, noise=None, steps=None
+) -> tuple[Identification, dict]:
+    """The `Identification` behind `jpbf fit`, and a description of its target for FIT.json.
+
+    `target_path` is an observation file (its kind told by the file) or a jpbf trajectory;
+    a trajectory is fitted by its positions (`loss` "positions", the default) or measured as
+    an observation of kind `loss` first. `bounds` maps scene keys to (low, high); `noise`
+    the observation noise's standard deviation, where known; `steps` fits the times up to
+    that step only.
+    """
+    from jpbf import observe
+    from jpbf import scene as scene_mod
+    from jpbf.io import Trajectory
+    from jpbf.rollout import simulator_for
+
+    local.check_keys(scene, keys)
+    kind = observe.file_kind(target_path)
+    if kind != "trajectory" and loss not in (None, kind):
+        raise ObservationError(
+            f"'{target_path}' is a {kind} observation: --loss applies to trajectories only"
+        )
+    built = scene_mod.build(scene, dtype=precision)
+    sim = simulator_for(built.config)
+    dt = float(built.params.dt)
+    if kind == "trajectory":
+        with Trajectory(target_path) as traj:
+            if loss in (None, "positions"):
+                target = trajectory_target(traj, built)
+            else:
+                target = observation_target(observe.measure(traj, loss), built.config, dt)
+    else:
+        target = observation_target(observe.read(target_path), built.config, dt)
+    if noise is not None:
+        target = dataclasses.replace(target, noise=float(noise))
+    if steps is not None:
+        count = int(np.searchsorted(target.steps, steps, side="right"))
+        if count < 2:
+            raise ObservationError(f"--steps {steps} leaves fewer than two observation times")
+        target = target.prefix(count)
+    names = [local.SCENE_KEYS[k] for k in keys]
+    box = {}
+    for key, name in zip(keys, names):
+        low, high = (bounds or {}).get(key) or default_bounds(key, getattr(built.params, name))
+        if not low < high or (name not in local.SIGNED and low <= 0):
+            raise SceneError(f"--bounds {key}={low},{high}: need 0 < low < high")
+        start = np.atleast_1d(np.asarray(getattr(built.params, name), float))
+        if np.any(start < low) or np.any(start > high):
+            raise SceneError(
+                f"{key} starts at {start.tolist()}, outside its box [{low:g}, {high:g}]; "
+                "give --bounds or another start"
+            )
+        box[name] = (float(low), float(high))
+    ident = Identification(sim, built.state, built.params, target, names, box)
+    described = {
+        "target": str(target_path),
+        "kind": target.kind,
+        "units": target.units,
+        "scale": target.scale,
+        "times": int(len(target.steps)),
+        "steps": int(target.steps[-1]),
+        "noise": target.noise,
+        "time_rounding_s": target.rounding,
+        "precision": built.config.dtype,
+        "bounds": {k: box[n] for k, n in zip(keys, names)},
+    }
+    return ident, described

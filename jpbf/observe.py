@@ -1,0 +1,373 @@
+"""Observations: what an experiment records, as files, and the same quantities measured on
+simulated particles.
+
+Three kinds, each a file a lab can write without jpbf (layouts in docs/fitting.md):
+
+* front – CSV with header `time,front` (s, m): the largest x the fluid reaches;
+* height – CSV with header `time,x,height` (2D) or `time,x,z,height` (3D) (s, m, m): the
+  water's height at positions x (and z), every position at every time;
+* occupancy – HDF5 with `occupancy` [T, ny, nx] (2D) or [T, nz, ny, nx] (3D), the fraction of
+  each pixel covered by fluid in [0, 1], row index growing with y; `time` [T] (s); attributes
+  `origin` (m, the low corner of pixel 0, in x, y, z order) and `pixel` (m, the side).
+
+`Operator` is the observation operator: a smooth function of the fluid positions that the fit
+compares with a file. Each fluid particle stands for a cell of its spacing s. The front is
+a soft maximum of x (a weighted mean with weights e^{x/τ}, τ = s/4, so the foremost particle
+dominates and the weights move smoothly) plus s/2, the cell's edge. Height and occupancy
+spread each particle's volume as a Gaussian: the height is the depth (volume per floor area)
+at each position (standard deviation 0.7 s), the occupancy that volume integrated over each
+pixel exactly (erf; standard deviation s/2). `jpbf observe` applies the same operator to a
+trajectory's frames, so a synthetic observation and the fit share one definition.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import ndtr
+
+from jpbf.errors import ObservationError
+
+KINDS = ("front", "height", "occupancy")
+UNITS = {"front": "m", "height": "m", "occupancy": "pixel fraction", "positions": "m"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Observation:
+    """One observation file in memory.
+
+    Attributes:
+      kind: "front", "height" or "occupancy".
+      time: [T] s, increasing.
+      values: front [T] (m); height [T, C] (m); occupancy [T, ny, nx] or [T, nz, ny, nx].
+      columns: height only: [C, dim − 1] positions (x) or (x, z), m.
+      origin: occupancy only: [dim] the low corner of pixel 0 (x, y, z order), m.
+      pixel: occupancy only: the pixel side, m.
+      noise: the standard deviation of noise added by `jpbf observe`, where known.
+    """
+
+    kind: str
+    time: np.ndarray
+    values: np.ndarray
+    columns: np.ndarray | None = None
+    origin: np.ndarray | None = None
+    pixel: float | None = None
+    noise: float | None = None
+
+    @property
+    def dim(self) -> int | None:
+        if self.kind == "height":
+            return self.columns.shape[1] + 1
+        if self.kind == "occupancy":
+            return self.values.ndim - 1
+        return None
+
+
+# ----------------------------------------------------------------------------- operators
+
+
+@dataclasses.dataclass(frozen=True)
+class Operator:
+    """The observation operator of one observation kind: `op(position, fluid)` -> one time's
+    values (jittable, differentiable). Hashable, so it can be a static argument.
+
+    `columns` (height) and `origin`, `pixel`, `shape` (occupancy, shape as stored: [ny, nx]
+    or [nz, ny, nx]) as in `Observation`.
+    """
+
+    kind: str
+    spacing: float
+    columns: tuple = ()
+    origin: tuple = ()
+    pixel: float = 0.0
+    shape: tuple = ()
+
+    @classmethod
+    def of(cls, obs: Observation, spacing: float) -> "Operator":
+        return cls(
+            obs.kind,
+            float(spacing),
+            columns=() if obs.columns is None else tuple(map(tuple, np.asarray(obs.columns))),
+            origin=() if obs.origin is None else tuple(float(v) for v in obs.origin),
+            pixel=float(obs.pixel or 0.0),
+            shape=tuple(obs.values.shape[1:]),
+        )
+
+    def __call__(self, position, fluid):
+        if self.kind == "front":
+            return front(position, fluid, self.spacing)
+        if self.kind == "height":
+            return height(position, fluid, self.spacing, jnp.asarray(self.columns))
+        if self.kind == "occupancy":
+            return occupancy(position, fluid, self.spacing, self.origin, self.pixel, self.shape)
+        raise ObservationError(f"unknown observation kind '{self.kind}'")
+
+
+def _soft_top(values, weights, tau):
+    """Σ w v e^{v/τ} / Σ w e^{v/τ} along the last axis; 0 where every weight is 0."""
+    present = weights > 0
+    top = jnp.max(jnp.where(present, values, -jnp.inf), axis=-1, keepdims=True)
+    top = jax.lax.stop_gradient(jnp.where(jnp.isfinite(top), top, 0.0))  # the mean is shift-free
+    w = jnp.where(present, weights * jnp.exp(jnp.where(present, values - top, 0.0) / tau), 0.0)
+    total = jnp.sum(w, axis=-1)
+    mean = jnp.sum(w * values, axis=-1) / jnp.where(total > 0, total, 1.0)
+    return jnp.where(total > 0, mean, 0.0), total > 0
+
+
+def front(position, fluid, spacing):
+    """The surge front, m: the fluid's largest x (soft, τ = s/4) plus half a spacing."""
+    value, _ = _soft_top(position[:, 0], fluid.astype(position.dtype), spacing / 4)
+    return value + spacing / 2
+
+
+def height(position, fluid, spacing, columns):
+    """The fluid's depth at each of `columns` [C, dim − 1] (x, or x and z), m: its volume per
+    unit floor area there, each particle's volume s^dim spread as a Gaussian of standard
+    deviation 0.7 s over the floor (so a lattice reads its depth to 10⁻⁴, whatever x).
+    Where the water is compact and stands on the floor this is its free surface's height;
+    a splash counts by its volume, so a drop flying over a dry column does not make it read
+    the drop's height.
+    """
+    dim = position.shape[1]
+    horizontal = [0] if dim == 2 else [0, 2]
+    sigma = 0.7 * spacing
+    spread = 1.0
+    for k, d in enumerate(horizontal):
+        offset = (position[None, :, d] - columns[:, k : k + 1]) / sigma
+        spread = spread * jnp.exp(-0.5 * offset**2) / (sigma * jnp.sqrt(2 * jnp.pi))
+    return jnp.sum(spread * fluid.astype(position.dtype)[None], axis=1) * spacing**dim
+
+
+def occupancy(position, fluid, spacing, origin, pixel, shape):
+    """Fraction of each pixel covered by fluid, [ny, nx] or [nz, ny, nx], clipped to 1.
+
+    Each fluid particle's volume s^dim is spread as a Gaussian of standard deviation s/2 and
+    integrated over each pixel exactly, per axis (erf), so a full lattice covers a pixel 1.
+    """
+    dim = position.shape[1]
+    counts = shape[::-1]  # stored [.., y, x]: counts per axis in x, y, z order
+    sigma = spacing / 2
+    factors = []
+    for d in range(dim):
+        edges = origin[d] + pixel * jnp.arange(counts[d] + 1, dtype=position.dtype)
+        cdf = ndtr((edges[None, :] - position[:, d : d + 1]) / sigma)
+        factors.append((cdf[:, 1:] - cdf[:, :-1]) * (spacing / pixel))
+    weight = fluid.astype(position.dtype)
+    spec = "nx,ny,n->yx" if dim == 2 else "nx,ny,nz,n->zyx"
+    return jnp.minimum(jnp.einsum(spec, *factors, weight), 1.0)
+
+
+def measure(traj, kind: str, pixel: float | None = None, columns=None) -> Observation:
+    """`kind` measured on every frame of a trajectory (`io.Trajectory`), with `Operator`.
+
+    `pixel` (m) is the occupancy pixel or the spacing of height columns (default: the kernel
+    radius); `columns` overrides the height positions ([C] x, or [C, 2] x and z).
+    """
+    if kind not in KINDS:
+        raise ObservationError(
+            f"unknown observation kind '{kind}'; choose one of {', '.join(KINDS)}"
+        )
+    attrs = traj.attrs
+    spacing = float(attrs["spacing"])
+    lo, hi = np.asarray(attrs["domain_min"], float), np.asarray(attrs["domain_max"], float)
+    dim = len(lo)
+    pixel = float(pixel or attrs["kernel_radius"])
+    if pixel <= 0:
+        raise ObservationError(f"--pixel must be positive, got {pixel}")
+    time = np.asarray(traj.series("time"), float)
+    positions = traj.series("position")
+    base = Observation(kind, time, np.zeros((len(time),)))
+    if kind == "height":
+        if columns is None:
+            axes = [
+                np.arange(lo[d] + pixel / 2, hi[d], pixel) for d in ([0] if dim == 2 else [0, 2])
+            ]
+            columns = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, dim - 1)
+        columns = np.asarray(columns, float).reshape(-1, dim - 1)
+        base = dataclasses.replace(
+            base, columns=columns, values=np.zeros((len(time), len(columns)))
+        )
+    elif kind == "occupancy":
+        counts = [int(np.ceil((hi[d] - lo[d]) / pixel - 1e-9)) for d in range(dim)]
+        base = dataclasses.replace(
+            base, origin=lo, pixel=pixel, values=np.zeros((len(time), *counts[::-1]))
+        )
+    operator = jax.jit(Operator.of(base, spacing).__call__)
+    values = []
+    for k, t in enumerate(time):
+        static, _ = traj.static_at(float(t))
+        values.append(np.asarray(operator(jnp.asarray(positions[k]), jnp.asarray(~static))))
+    return dataclasses.replace(base, values=np.asarray(values, float))
+
+
+def with_noise(obs: Observation, sigma: float, seed: int = 0) -> Observation:
+    """Gaussian noise of standard deviation `sigma` (the observation's units) added to every
+    value; occupancy stays within [0, 1] and heights above 0."""
+    if sigma < 0:
+        raise ObservationError(f"--noise must be at least 0, got {sigma}")
+    if sigma == 0:
+        return obs
+    noisy = obs.values + np.random.default_rng(seed).normal(0.0, sigma, obs.values.shape)
+    if obs.kind == "occupancy":
+        noisy = np.clip(noisy, 0.0, 1.0)
+    elif obs.kind == "height":
+        noisy = np.maximum(noisy, 0.0)
+    return dataclasses.replace(obs, values=noisy, noise=float(sigma))
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def file_kind(path) -> str:
+    """ "front", "height", "occupancy" or "trajectory", told by the file itself."""
+    path = Path(path)
+    if not path.is_file():
+        raise ObservationError(f"'{path}' not found")
+    with open(path, "rb") as f:
+        magic = f.read(8)
+    if magic == b"\x89HDF\r\n\x1a\n":
+        import h5py
+
+        with h5py.File(path, "r", locking=False) as file:
+            if "occupancy" in file:
+                return "occupancy"
+            if "frames" in file:
+                return "trajectory"
+        raise ObservationError(
+            f"'{path}' is not a jpbf trajectory (no /frames) nor an occupancy observation "
+            "(no /occupancy)"
+        )
+    header = _header(path)
+    for kind, columns in _CSV_HEADERS.items():
+        if header in columns:
+            return kind
+    raise ObservationError(
+        f"'{path}': header {','.join(header)!r} is not an observation "
+        "(time,front | time,x,height | time,x,z,height)"
+    )
+
+
+_CSV_HEADERS = {
+    "front": [("time", "front")],
+    "height": [("time", "x", "height"), ("time", "x", "z", "height")],
+}
+
+
+def _header(path) -> tuple:
+    try:
+        with open(path, newline="") as f:
+            return tuple(c.strip() for c in next(csv.reader(f), []))
+    except UnicodeDecodeError:
+        raise ObservationError(f"'{path}' is neither a CSV observation nor HDF5") from None
+
+
+def read(path) -> Observation:
+    """An observation file (front or height CSV, occupancy HDF5), checked."""
+    kind = file_kind(path)
+    if kind == "trajectory":
+        raise ObservationError(f"'{path}' is a trajectory, not an observation file")
+    if kind == "occupancy":
+        return _read_occupancy(path)
+    header = _header(path)
+    try:
+        table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    except ValueError as err:
+        raise ObservationError(f"'{path}': not a table of numbers ({err})") from None
+    if table.shape[0] == 0:
+        raise ObservationError(f"'{path}' has no rows")
+    if not np.all(np.isfinite(table)):
+        raise ObservationError(f"'{path}' holds values that are not finite")
+    if kind == "front":
+        order = np.argsort(table[:, 0], kind="stable")
+        time, values = table[order, 0], table[order, 1]
+        _check_times(path, time)
+        return Observation("front", time, values)
+    time_all, where, h = table[:, 0], table[:, 1 : len(header) - 1], table[:, -1]
+    time = np.unique(time_all)
+    columns = np.unique(where, axis=0)
+    values = np.full((len(time), len(columns)), np.nan)
+    ti = np.searchsorted(time, time_all)
+    ci = np.array([np.flatnonzero(np.all(columns == w, axis=1))[0] for w in where])
+    values[ti, ci] = h
+    if np.isnan(values).any():
+        missing = int(np.isnan(values).sum())
+        raise ObservationError(
+            f"'{path}': {missing} (time, position) pairs missing: give every position at every time"
+        )
+    if np.any(values < 0):
+        raise ObservationError(f"'{path}': a height is negative")
+    _check_times(path, time)
+    return Observation("height", time, values, columns=columns)
+
+
+def _read_occupancy(path) -> Observation:
+    import h5py
+
+    with h5py.File(path, "r", locking=False) as file:
+        missing = [n for n in ("occupancy", "time") if n not in file]
+        missing += [a for a in ("origin", "pixel") if a not in file.attrs]
+        if missing:
+            raise ObservationError(f"'{path}' lacks {', '.join(missing)} (see docs/fitting.md)")
+        values = np.asarray(file["occupancy"][()], float)
+        time = np.asarray(file["time"][()], float).reshape(-1)
+        origin = np.asarray(file.attrs["origin"], float).reshape(-1)
+        pixel = float(file.attrs["pixel"])
+        noise = float(file.attrs["noise"]) if "noise" in file.attrs else None
+    if values.ndim not in (3, 4) or values.shape[0] != len(time):
+        raise ObservationError(
+            f"'{path}': occupancy {values.shape} must be [T, ny, nx] or [T, nz, ny, nx] with "
+            f"T = {len(time)} times"
+        )
+    if len(origin) != values.ndim - 1 or pixel <= 0:
+        raise ObservationError(f"'{path}': origin needs {values.ndim - 1} values and pixel > 0")
+    if not np.all(np.isfinite(values)) or values.min() < 0 or values.max() > 1:
+        raise ObservationError(f"'{path}': occupancy must be finite fractions in [0, 1]")
+    _check_times(path, time)
+    return Observation("occupancy", time, values, origin=origin, pixel=pixel, noise=noise)
+
+
+def _check_times(path, time):
+    if np.any(time < 0) or np.any(np.diff(time) <= 0):
+        raise ObservationError(f"'{path}': times must be at least 0 and distinct")
+
+
+def write(obs: Observation, path, force: bool = False) -> Path:
+    """Write `obs` in its kind's layout, atomically (a temporary file, then a rename)."""
+    path = Path(path)
+    if path.exists() and not force:
+        raise ObservationError(f"'{path}' exists; pass --force to overwrite it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    if obs.kind == "occupancy":
+        import h5py
+
+        with h5py.File(tmp, "w") as file:
+            file.create_dataset("occupancy", data=obs.values.astype(np.float32), compression="gzip")
+            file.create_dataset("time", data=obs.time)
+            file.attrs["origin"], file.attrs["pixel"] = obs.origin, obs.pixel
+            if obs.noise is not None:
+                file.attrs["noise"] = obs.noise
+    else:
+        with open(tmp, "w", newline="") as f:
+            out = csv.writer(f)
+            if obs.kind == "front":
+                out.writerow(["time", "front"])
+                out.writerows(
+                    (repr(float(t)), repr(float(v))) for t, v in zip(obs.time, obs.values)
+                )
+            else:
+                names = ["x"] if obs.columns.shape[1] == 1 else ["x", "z"]
+                out.writerow(["time", *names, "height"])
+                for t, row in zip(obs.time, obs.values):
+                    for where, h in zip(obs.columns, row):
+                        out.writerow(
+                            [repr(float(t)), *map(repr, map(float, where)), repr(float(h))]
+                        )
+    os.replace(tmp, path)
+    return path

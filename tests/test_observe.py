@@ -1,0 +1,218 @@
+"""Observation files and operators against independent references, and `jpbf fit` from them."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import box_scene
+
+from jpbf import cli, observe
+from jpbf.errors import ObservationError
+from jpbf.scene import dump_toml, lattice_box
+
+S = 0.02  # lattice spacing of the operator tests
+
+
+def test_occupancy_integrates_each_particle_over_its_pixels():
+    # Brute force: each particle's Gaussian (σ = s/2, volume s²) integrated over each pixel
+    # by a fine midpoint rule, summed, clipped to 1.
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0.05, 0.25, (30, 2))
+    fluid = np.ones(30, bool)
+    fluid[:4] = False
+    origin, pixel, shape = (0.0, 0.0), 0.03, (10, 10)
+    got = np.asarray(observe.occupancy(jnp.asarray(x), jnp.asarray(fluid), S, origin, pixel, shape))
+    fine = 40
+    u = (np.arange(fine) + 0.5) / fine * pixel
+    want = np.zeros(shape)
+    sigma = S / 2
+    for p in x[fluid]:
+        for iy in range(shape[0]):
+            for ix in range(shape[1]):
+                gx = np.exp(-0.5 * ((ix * pixel + u - p[0]) / sigma) ** 2).sum()
+                gy = np.exp(-0.5 * ((iy * pixel + u - p[1]) / sigma) ** 2).sum()
+                norm = (pixel / fine) ** 2 / (2 * np.pi * sigma**2)
+                want[iy, ix] += gx * gy * norm * S**2 / pixel**2
+    np.testing.assert_allclose(got, np.minimum(want, 1.0), atol=2e-4)
+    # Inside a lattice block a pixel is covered exactly once.
+    block = lattice_box([0.0, 0.0], [0.2, 0.2], S)
+    cover = observe.occupancy(
+        jnp.asarray(block), jnp.ones(len(block), bool), S, origin, 0.04, (5, 5)
+    )
+    np.testing.assert_allclose(np.asarray(cover)[1:4, 1:4], 1.0, atol=2e-3)
+
+
+def test_height_is_the_depth_of_a_lattice_column_and_the_front_its_edge():
+    block = jnp.asarray(lattice_box([0.0, 0.0], [0.3, 0.16], S))
+    fluid = jnp.ones(len(block), bool)
+    columns = jnp.asarray([[0.05], [0.15], [0.25], [0.5]])
+    depth = np.asarray(observe.height(block, fluid, S, columns))
+    np.testing.assert_allclose(depth[:3], 0.16, rtol=1e-3)
+    assert depth[3] < 1e-12  # dry
+    # A drop far ahead counts by its volume (s² over its width), not by its height.
+    drop = jnp.concatenate([block, jnp.asarray([[0.5, 0.3]])])
+    wet = np.asarray(observe.height(drop, jnp.ones(len(drop), bool), S, columns))
+    assert wet[3] == pytest.approx(S**2 / (0.7 * S * np.sqrt(2 * np.pi)), rel=1e-6)
+    # A flat face: the column behind weighs e⁻⁴, so the soft edge is 2 % of s short.
+    assert float(observe.front(block, fluid, S)) == pytest.approx(0.3 - 0.0187 * S, abs=1e-4 * S)
+    # Static particles are not fluid: they move neither the front nor the depth.
+    fluid = fluid.at[-1].set(False)
+    assert float(observe.front(block, fluid, S)) == pytest.approx(0.3 - 0.0187 * S, abs=0.01 * S)
+    moved = jax.grad(lambda p: observe.front(p, fluid, S))(block)
+    assert np.all(np.isfinite(np.asarray(moved))) and float(moved[:, 0].sum()) == pytest.approx(1)
+
+
+def _scene_file(tmp_path, physics=None, steps=30):
+    raw = box_scene(2, spacing=S)
+    raw["fluid"] = [{"min": [0.0, 0.0], "max": [0.12, 0.16]}]
+    raw["steps"], raw["output"] = steps, {"save_every": 5}
+    if physics:
+        raw["physics"] = physics
+    path = tmp_path / "scene.toml"
+    path.write_text(dump_toml(raw))
+    return path
+
+
+@pytest.fixture(scope="module")
+def target(tmp_path_factory):
+    """A float64 run of a small column with XSPH c = 0.08 (the hidden value)."""
+    root = tmp_path_factory.mktemp("observe")
+    scene = _scene_file(root, {"viscosity": 0.08})
+    run = root / "target.h5"
+    argv = ["run", str(scene), "--out", str(run), "--precision", "float64", "--quiet"]
+    assert cli.main(argv) == 0
+    return root, scene, run
+
+
+@pytest.mark.parametrize("kind, suffix", [("front", "csv"), ("height", "csv"), ("occupancy", "h5")])
+def test_observe_writes_each_kind_and_read_gets_it_back(target, tmp_path, kind, suffix):
+    from jpbf.io import Trajectory
+
+    root, _, run = target
+    out = tmp_path / f"obs.{suffix}"
+    assert cli.main(["observe", str(run), "--as", kind, "--out", str(out)]) == 0
+    assert observe.file_kind(out) == kind
+    obs = observe.read(out)
+    with Trajectory(run) as traj:
+        direct = observe.measure(traj, kind)
+        np.testing.assert_allclose(obs.time, traj.series("time"))
+    np.testing.assert_allclose(obs.values, direct.values, rtol=1e-6, atol=1e-7)
+    if kind == "front":
+        assert out.read_text().splitlines()[0] == "time,front"
+    if kind == "height":
+        assert out.read_text().splitlines()[0] == "time,x,height"
+    # Noise: Gaussian draws of the given standard deviation (seed 0), where not clipped.
+    noisy = tmp_path / f"noisy.{suffix}"
+    argv = ["observe", str(run), "--as", kind, "--noise", "0.01", "--out", str(noisy)]
+    assert cli.main(argv) == 0
+    draws = np.random.default_rng(0).normal(0.0, 0.01, direct.values.shape)
+    kept = (direct.values + draws > 0) & (direct.values + draws < (1 if kind == "occupancy" else 9))
+    np.testing.assert_allclose(
+        (observe.read(noisy).values - direct.values)[kept], draws[kept], atol=1e-6
+    )
+    if kind == "occupancy":
+        assert observe.read(noisy).noise == 0.01
+
+
+BAD = [
+    ("time,front\n0.0,0.1\n0.0,0.2\n", "distinct"),
+    ("time,x,height\n0.0,0.1,0.2\n0.1,0.2,0.1\n", "missing"),
+    ("time,x,height\n0.0,0.1,-0.2\n", "negative"),
+    ("t,front\n0.0,0.1\n", "not an observation"),
+    ("time,front\n0.0,abc\n", "not a table of numbers"),
+]
+
+
+@pytest.mark.parametrize("text, expected", BAD)
+def test_a_bad_observation_file_gets_one_error_line(tmp_path, capsys, text, expected):
+    bad = tmp_path / "bad.csv"
+    bad.write_text(text)
+    with pytest.raises(ObservationError, match=expected):
+        observe.read(bad)
+    argv = ["fit", str(bad), "--scene", "dam_break_2d", "--params", "physics.viscosity"]
+    assert cli.main([*argv, "--out", str(tmp_path / "f.json")]) == 2
+    err = capsys.readouterr().err
+    assert expected in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "f.json").exists()
+
+
+def test_occupancy_outside_zero_to_one_and_windows_on_an_observation_are_refused(
+    target, tmp_path, capsys
+):
+    import h5py
+
+    bad = tmp_path / "occ.h5"
+    with h5py.File(bad, "w") as f:
+        f["occupancy"] = np.full((2, 3, 4), 1.5)
+        f["time"] = [0.0, 0.1]
+        f.attrs["origin"], f.attrs["pixel"] = [0.0, 0.0], 0.05
+    with pytest.raises(ObservationError, match=r"in \[0, 1\]"):
+        observe.read(bad)
+    root, scene, run = target
+    front = tmp_path / "front.csv"
+    assert cli.main(["observe", str(run), "--as", "front", "--out", str(front)]) == 0
+    argv = ["fit", str(front), "--scene", str(scene), "--params", "physics.viscosity"]
+    assert cli.main([*argv, "--window", "1", "--out", str(tmp_path / "f.json")]) == 2
+    assert "stored particle states" in capsys.readouterr().err
+    assert not (tmp_path / "f.json").exists()
+
+
+def test_jpbf_fit_recovers_viscosity_from_an_occupancy_file_from_a_start_3x_off(target, tmp_path):
+    root, scene, run = target
+    occupancy = tmp_path / "occ.h5"
+    assert cli.main(["observe", str(run), "--as", "occupancy", "--out", str(occupancy)]) == 0
+    out = tmp_path / "fit.json"
+    argv = ["fit", str(occupancy), "--scene", str(scene), "--params", "physics.viscosity"]
+    argv += ["--set", "physics.viscosity=0.027", "--precision", "float64", "--out", str(out)]
+    assert cli.main(argv) == 0
+    document = json.loads(out.read_text())
+    assert document["kind"] == "occupancy" and document["precision"] == "float64"
+    assert document["values"]["physics.viscosity"] == pytest.approx(0.08, rel=0.1)
+    assert document["success"], document["reason"]
+    assert document["stages"]["design"]["points"] == 16
+    error = document["standard_errors"]["viscosity"]
+    assert 0 < error["relative"] < 0.1
+    assert error["value"] == pytest.approx(document["values"]["physics.viscosity"], rel=1e-12)
+
+
+def test_a_parameter_that_does_not_move_the_observation_is_reported_not_identifiable(
+    target, tmp_path, capsys
+):
+    # s_corr's Δq with s_corr's strength at 10⁻⁸: the front cannot tell Δq.
+    root, _, run = target
+    scene = _scene_file(tmp_path, {"viscosity": 0.08, "scorr_k": 1e-8})
+    front = tmp_path / "front.csv"
+    assert cli.main(["observe", str(run), "--as", "front", "--out", str(front)]) == 0
+    out = tmp_path / "fit.json"
+    argv = ["fit", str(front), "--scene", str(scene), "--params", "physics.scorr_dq"]
+    argv += ["--design-points", "8", "--starts", "1", "--horizons", "1"]
+    argv += ["--precision", "float64", "--out", str(out)]
+    assert cli.main(argv) == 0
+    document = json.loads(out.read_text())
+    assert not document["success"] and "not identifiable" in document["reason"]
+    assert "not trustworthy" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_standard_errors_match_the_spread_of_fits_over_noise_draws(target, tmp_path):
+    # Eight occupancy observations of one run, each with its own noise draw; c fitted alone
+    # from each. The Gauss–Newton standard error should match the fits' spread within 2×.
+    from jpbf import identify
+    from jpbf.io import Trajectory
+    from jpbf.scene import load
+
+    root, scene_file, run = target
+    with Trajectory(run) as traj:
+        clean = observe.measure(traj, "occupancy")
+    scene = load(str(scene_file), {"physics.viscosity": 0.06})
+    values, errors = [], []
+    for seed in range(8):
+        path = observe.write(observe.with_noise(clean, 0.02, seed), tmp_path / f"o{seed}.h5")
+        ident, _ = identify.prepare(path, scene, ["physics.viscosity"], precision="float64")
+        result = identify.identify(ident, design_points=0, horizons=(1.0,))
+        values.append(result.values["viscosity"])
+        errors.append(result.standard_errors["viscosity"]["relative"])
+    spread = float(np.std(np.log(values), ddof=1))
+    assert 0.5 < spread / float(np.mean(errors)) < 2.0, (spread, errors)

@@ -9,7 +9,8 @@ nav:
   - Command line: cli.md
   - Scene files: scenes.md
   - Walls as boundaries: walls.md
-  - Gradients and fitting: gradients.md
+  - Gradients: gradients.md
+  - Fitting to observations: fitting.md
   - Sweeps and presets: sweeps.md
   - Validation: validation.md
   - Solver and stability: solver.md

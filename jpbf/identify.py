@@ -375,7 +375,7 @@ def identify(
     (one local fit from the start, through the same stages).
     """
     say = report or (lambda line: None)
-    t0 = clock.perf_counter()
+    t0, evaluations = clock.perf_counter(), ident.evaluations
     steps = ident.target.steps
     counts = stage_counts(steps, horizons)
     dims = len(ident.x0)
@@ -472,7 +472,7 @@ def identify(
         reason="; ".join(failed),
         stages=stages,
         checks=checks,
-        evaluations=ident.evaluations,
+        evaluations=ident.evaluations - evaluations,
         seconds=clock.perf_counter() - t0,
     )
 

@@ -150,13 +150,17 @@ def test_jpbf_fit_recovers_viscosity_from_a_trajectory_file(tmp_path, capsys, mo
             "physics.viscosity",
             "--set",
             "physics.viscosity=0.03",
+            "--design-points",
+            "8",
+            "--starts",
+            "2",
             "--out",
             str(out),
         ]
     )
     printed = capsys.readouterr().out
     assert code == 0, printed
-    assert "design: 16 sobol points" in printed
+    assert "design: 8 sobol points" in printed
     document = json.loads(out.read_text())
     assert document["kind"] == "positions" and document["success"], document["reason"]
     assert document["values"]["physics.viscosity"] == pytest.approx(0.08, rel=0.02)

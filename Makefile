@@ -21,11 +21,15 @@ demo: $(STAMP)
 	$(VENV)/bin/jpbf info out/dam_break.h5
 
 # One worker per core (the notebooks, run together by one fixture, stay on one worker).
+# The tests' programs are small, so compiling them is most of the suite's time: LLVM's cheap
+# passes cut it by a quarter (results are checked to tolerances, never to the bit across
+# builds). Runs outside the tests keep XLA's defaults.
+TEST_XLA_FLAGS ?= --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true
 test: $(STAMP)
-	$(PY) -m pytest -q -n auto --dist loadgroup
+	XLA_FLAGS="$(TEST_XLA_FLAGS)" $(PY) -m pytest -q -n auto --dist loadgroup
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -n auto --dist loadgroup -m slow
+	XLA_FLAGS="$(TEST_XLA_FLAGS)" $(PY) -m pytest -q -n auto --dist loadgroup -m slow
 
 lint: $(STAMP)
 	$(PY) -m ruff check . && $(PY) -m ruff format --check .

@@ -97,7 +97,10 @@ def executed(request, tmp_path_factory):
     env["JUPYTER_PATH"] = os.pathsep.join(
         [str(_kernel_spec(root / "jupyter")), env.get("JUPYTER_PATH", "")]
     )
-    env.pop("XLA_FLAGS", None)  # the notebooks run on one plain device, whatever the session set
+    # One plain device, whatever the session set; compiler options (make test's) are kept.
+    flags = [f for f in env.pop("XLA_FLAGS", "").split() if "device_count" not in f]
+    if flags:
+        env["XLA_FLAGS"] = " ".join(flags)
     old = os.environ.get("JUPYTER_PATH")
     os.environ["JUPYTER_PATH"] = env["JUPYTER_PATH"]  # where this process finds the kernel spec
     try:

@@ -308,6 +308,17 @@ def check_keys(scene, keys) -> None:
             )
 
 
+def check_same_particles(built, static, target_path) -> None:
+    """Refuse, in one line, a target trajectory made from another scene's particles."""
+    if built.state.n_particles != len(static) or not np.array_equal(
+        np.asarray(built.state.static), static
+    ):
+        raise SceneError(
+            f"scene and '{target_path}' differ in their particles ({built.state.n_particles} "
+            f"against {len(static)}); fit with the scene the target was made from"
+        )
+
+
 def fit_trajectory(
     target_path,
     scene,
@@ -351,13 +362,7 @@ def fit_trajectory(
     windows = frames // window
     frames = windows * window  # a last partial window is left out (said in info)
     built = scene_mod.build(scene, dtype=precision)
-    if built.state.n_particles != len(static) or not np.array_equal(
-        np.asarray(built.state.static), static
-    ):
-        raise SceneError(
-            f"scene and '{target_path}' differ in their particles ({built.state.n_particles} "
-            f"against {len(static)}); fit with the scene the target was made from"
-        )
+    check_same_particles(built, static, target_path)
     sim = simulator_for(built.config)
     dtype = built.config.jnp_dtype
     starts = [

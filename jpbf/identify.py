@@ -648,13 +648,7 @@ def trajectory_target(traj, built) -> Target:
     """A positions `Target` for a jpbf trajectory made from the same scene: the fluid
     particles' positions at every saved frame, scale the spacing."""
     static = np.asarray(traj.static)
-    if built.state.n_particles != len(static) or not np.array_equal(
-        np.asarray(built.state.static), static
-    ):
-        raise SceneError(
-            f"scene and '{traj.path}' differ in their particles ({built.state.n_particles} "
-            f"against {len(static)}); fit with the scene the target was made from"
-        )
+    local.check_same_particles(built, static, traj.path)
     fluid = jnp.asarray(np.flatnonzero(~static))
     steps = np.asarray(traj.series("step"), int)
     values = np.asarray(traj.series("position"), float)[:, np.asarray(fluid)]

@@ -322,6 +322,14 @@ def cmd_fit(args) -> int:
             f"of the observation's spread², over {document['fitted_steps']} of "
             f"{document['steps']} steps -> {out}"
         )
+        horizon = document["checks"]["horizon"]
+        if horizon.get("growth_per_step"):
+            print(
+                f"horizon: sensitivity grows e^{horizon['growth_per_step']:.3f} per step; a "
+                f"10 % change moves the observation by its spread from about step "
+                f"{horizon['predictable_steps']}"
+                + (" (fitted past it)" if horizon.get("past_predictable") else ""),
+            )
         if document["fitted_steps"] < document["steps"]:
             print(
                 f"note: beyond step {document['fitted_steps']} the landscape is rough (the flow "

@@ -240,6 +240,15 @@ class Identification:
         got, final = measured(self.sim, params, self.state, neighbors, target)
         return ((got - jnp.asarray(target.values, self.dtype)) / target.scale).ravel(), final
 
+    def loss_floor(self, loss: float, count: int) -> float:
+        """How much the loss over `count` times moves from rounding alone, near `loss`:
+        residuals are known to about 30 ε of the observed values (ε the precision's
+        machine epsilon; a rollout's rounding grows with its steps, within a few tens of
+        ε over a smooth horizon), so L = mean r² moves by about e² + 2 e √L."""
+        values = np.asarray(self.target.values[:count], float) / self.target.scale
+        e = 30 * float(jnp.finfo(self.dtype).eps) * math.sqrt(float(np.mean(values**2)))
+        return e * e + 2 * e * math.sqrt(max(loss, 0.0))
+
     def loss_x(self, x, neighbors, count):
         r, final = self.residuals(self.params_of(x), neighbors, count)
         return jnp.mean(r**2), final
@@ -419,31 +428,78 @@ def identify(
             f"(smooth there), best loss {losses[order[0]]:.4g} at "
             f"{_shown(ident.values_of(xs[order[0]]))}"
         )
-    runs = []
-    for k, x in enumerate(candidates):
-        x, result = ident.local_fit(x, first, max_iterations)
-        loss = float(ident.batch_losses(x[None], first)[0])
-        runs.append({"start": k, "x": x, "loss": loss, "result": result})
-        say(
-            f"start {k + 1}/{len(candidates)}: loss {loss:.4g} over {steps[first - 1]} steps "
-            f"at {_shown(ident.values_of(x))}"
-        )
-    stages["starts"] = [
-        {"values": ident.values_of(r["x"]), "loss": r["loss"], "message": r["result"].message}
-        for r in runs
-    ]
-    best = min(runs, key=lambda r: r["loss"])
-    x, result = best["x"], best["result"]
-    history, grad_norms = list(result.loss_history), list(result.grad_norm_history)
-    accepted = {"count": first, "x": x, "loss": best["loss"], "result": result}
-    accepted["smooth"] = smoothness(ident, x, [first])[first]
+    # Local fits from the best starts; where the best of them stops on a landscape that is
+    # not smooth there (flat: the horizon does not see a parameter yet; or rough), the
+    # starts are ranked again, and fitted, on the next horizon.
+    stages["starts"] = []
+    for count in [c for c in counts if c >= first]:
+        if points > 0 and count != first:
+            losses = profiles[:, :count].mean(axis=1)
+            candidates = [xs[i] for i in np.argsort(losses)[:starts] if np.isfinite(losses[i])]
+        runs = []
+        for k, x in enumerate(candidates):
+            x, result, smooth, restarts = _settled(ident, x, count, max_iterations)
+            loss = float(ident.batch_losses(x[None], count)[0])
+            runs.append(
+                {
+                    "start": k,
+                    "x": x,
+                    "loss": loss,
+                    "result": result,
+                    "smooth": smooth,
+                    "restarts": restarts,
+                    "count": count,
+                }
+            )
+            say(
+                f"start {k + 1}/{len(candidates)}: loss {loss:.4g} over {steps[count - 1]} "
+                f"steps at {_shown(ident.values_of(x))}"
+                + ("" if smooth["ok"] else " (not smooth there)")
+            )
+        stages["starts"] += [
+            {
+                "steps": int(steps[count - 1]),
+                "values": ident.values_of(r["x"]),
+                "loss": r["loss"],
+                "message": r["result"].message,
+                "restarts": r["restarts"],
+                "smooth": r["smooth"]["ok"],
+            }
+            for r in runs
+        ]
+        accepted = min(runs, key=lambda r: r["loss"])
+        if accepted["smooth"]["ok"]:
+            break
+    first = accepted["count"]
+    history = list(accepted["result"].loss_history)
+    grad_norms = list(accepted["result"].grad_norm_history)
     stages["continuation"] = [_stage_record(ident, accepted, steps)]
     if accepted["smooth"]["ok"]:
         for count in [c for c in counts if c > first]:
-            y, result = ident.local_fit(accepted["x"], count, max_iterations)
-            stage = {"count": count, "x": y, "result": result}
-            stage["loss"] = float(ident.batch_losses(y[None], count)[0])
-            stage["smooth"] = smoothness(ident, y, [count])[count]
+            # From the basin carried on, and from the design's best point on this horizon:
+            # a parameter the shorter horizon hardly saw may have been left far off, where a
+            # local fit sees it too weakly to move it (an effect ∝ its value, in log space).
+            origins = [("continued", accepted["x"])]
+            if points > 0:
+                best_here = xs[int(np.argmin(profiles[:, :count].mean(axis=1)))]
+                origins.append(("design", best_here))
+            tried = []
+            for origin, start in origins:
+                y, result, smooth, restarts = _settled(ident, start, count, max_iterations)
+                tried.append(
+                    {
+                        "count": count,
+                        "x": y,
+                        "result": result,
+                        "smooth": smooth,
+                        "restarts": restarts,
+                        "from": origin,
+                        "loss": float(ident.batch_losses(y[None], count)[0]),
+                    }
+                )
+            good = [t for t in tried if t["smooth"]["ok"]]
+            stage = min(good or tried, key=lambda t: t["loss"])
+            result, y = stage["result"], stage["x"]
             stages["continuation"].append(_stage_record(ident, stage, steps))
             say(
                 f"horizon {steps[count - 1]} steps: loss {stage['loss']:.4g} at "
@@ -484,6 +540,8 @@ def _stage_record(ident, stage, steps) -> dict:
         "loss": stage["loss"],
         "iterations": len(stage["result"].loss_history),
         "message": stage["result"].message,
+        "restarts": stage["restarts"],
+        "from": stage.get("from", "design"),
         "smooth": stage["smooth"],
     }
 
@@ -516,16 +574,47 @@ def smoothness(ident: Identification, x, counts, relative: float = 0.1) -> dict:
     out = {}
     for count in counts:
         losses = profiles[:, :count].mean(axis=1)
-        misfits, lower = [], False
+        floor = ident.loss_floor(losses[0], count)
+        misfits, flat, lower = [], [], False
         for j in range(len(x)):
             v = np.array([losses[0], *losses[1 + 4 * j : 5 + 4 * j]])
             spread = float(np.ptp(v))
             fit = basis @ np.linalg.lstsq(basis, v, rcond=None)[0]
             misfits.append(float(np.max(np.abs(v - fit)) / spread) if spread > 0 else 0.0)
-            lower |= bool(min(v[2], v[3]) < v[0] * (1 - 1e-3) - 1e-12)
-        ok = all(np.isfinite(m) and m <= 0.2 for m in misfits)
-        out[count] = {"ok": ok, "local_minimum": not lower, "parabola_misfit": misfits}
+            # A loss that moves no more than the rounding does: this horizon does not see
+            # the parameter (yet); it does not make the landscape rough.
+            flat.append(bool(spread <= floor))
+            lower |= bool(min(v[2], v[3]) < v[0] * (1 - 1e-3) - floor)
+        # Smooth: every parameter the horizon sees lies on its parabola, and it sees one.
+        ok = not all(flat) and all(m <= 0.2 or f for m, f in zip(misfits, flat))
+        out[count] = {
+            "ok": ok,
+            "local_minimum": not lower,
+            "parabola_misfit": misfits,
+            "flat": flat,
+        }
+        lowest = int(np.argmin(losses))
+        if lowest > 0 and losses[lowest] < losses[0] * (1 - 1e-3) - 1e-12:
+            out[count]["lower"] = probes[lowest - 1]  # where a restart goes; not reported
     return out
+
+
+def _settled(ident: Identification, x, count: int, max_iterations: int, restarts: int = 3):
+    """A local fit on `count` times that ends at a local minimum where the landscape is
+    smooth: where L-BFGS-B stops with a probe 10–20 % away lower (a stall on a badly
+    scaled or weakly seen parameter), it restarts from that probe, up to `restarts` times.
+    Returns (x, FitResult, smoothness verdict, restarts made)."""
+    made, history, grad_norms = 0, [], []
+    while True:
+        x, result = ident.local_fit(x, count, max_iterations)
+        history += result.loss_history
+        grad_norms += result.grad_norm_history
+        verdict = smoothness(ident, x, [count])[count]
+        lower = verdict.pop("lower", None)
+        if lower is None or not verdict["ok"] or made == restarts:
+            result.loss_history, result.grad_norm_history = history, grad_norms
+            return x, result, verdict, made
+        x, made = lower, made + 1
 
 
 def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
@@ -555,7 +644,13 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
         "why": f"rough landscape over {steps} steps: "
         + "; ".join(
             ([] if smooth["local_minimum"] else ["a value 10 % away has a lower loss"])
-            + ([] if smooth["ok"] else ["the loss is not smooth at the 10 % scale"])
+            + (
+                []
+                if smooth["ok"]
+                else ["the loss does not move at the 10 % scale"]
+                if all(smooth.get("flat", [False]))
+                else ["the loss is not smooth at the 10 % scale"]
+            )
         ),
     }
     # Gauss–Newton standard errors, in log space for positive fields (relative errors), with
@@ -601,18 +696,34 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
     }
     # How fast the observation's sensitivity grows along the fitted times (chaos shows as
     # exponential growth; a smooth flow grows it like a power of time).
-    per_time = np.linalg.norm(jac.reshape(count, -1, p), axis=(1, 2))
+    # Per time: the RMS change of the observation (in its spread) that a 10 % change of
+    # the largest-moving parameter makes, to first order.
+    by_time = jac.reshape(count, -1, p)
+    per_time = np.max(np.linalg.norm(by_time, axis=1), axis=1) * np.log(1.1)
+    per_time /= math.sqrt(by_time.shape[1])
+    rates = growth(np.asarray(target.steps[:count]), per_time)
     checks["horizon"] = {
         "ok": True,
         "fitted_steps": steps,
         "all_steps": int(target.steps[-1]),
         "sensitivity_by_time": per_time.tolist(),
-        **_growth(np.asarray(target.steps[:count]), per_time),
+        **rates,
+        **predictable(steps, per_time[-1], rates.get("growth_per_step")),
     }
     return checks, errors
 
 
-def _growth(steps, sensitivity) -> dict:
+def predictable(steps: int, sensitivity: float, rate: float | None) -> dict:
+    """The step at which a 10 % change of a parameter moves the observation, to first
+    order, by its whole spread, extrapolated at the fitted growth rate: past it a fit's
+    landscape turns nonlinear at the 10 % scale (in a chaotic flow, rough)."""
+    if not rate or rate <= 0 or not sensitivity > 0:
+        return {"predictable_steps": None}
+    ahead = math.log(1.0 / sensitivity) / rate
+    return {"predictable_steps": int(round(steps + ahead)), "past_predictable": bool(ahead < 0)}
+
+
+def growth(steps, sensitivity) -> dict:
     """log |∂ observation_k / ∂θ| ≈ a + λ·step fitted over the later half of the times."""
     keep = (sensitivity > 0) & np.isfinite(sensitivity)
     steps, sensitivity = steps[keep], sensitivity[keep]

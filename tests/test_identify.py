@@ -1,0 +1,63 @@
+"""The fit's horizon arithmetic and its landscape test, on functions with known answers."""
+
+import math
+
+import numpy as np
+import pytest
+
+from jpbf import identify
+
+
+def test_growth_recovers_an_exponential_rate_and_ignores_the_early_times():
+    steps = np.arange(10, 210, 10)
+    # A power law early, exponential later: the rate is fitted on the later half.
+    sensitivity = np.where(steps < 100, steps**2 * 1e-3, 10.0 * np.exp(0.19 * (steps - 100)))
+    rates = identify.growth(steps, sensitivity)
+    assert rates["growth_per_step"] == pytest.approx(0.19, rel=1e-9)
+    assert rates["steps_to_grow_e"] == pytest.approx(1 / 0.19, rel=1e-9)
+
+
+def test_predictable_is_where_a_ten_percent_change_reaches_the_spread():
+    # Sensitivity 0.01 at step 40 growing e^0.1 per step reaches 1 after ln(100)/0.1 steps.
+    out = identify.predictable(40, 0.01, 0.1)
+    assert out["predictable_steps"] == round(40 + math.log(100) / 0.1)
+    assert not out["past_predictable"]
+    assert identify.predictable(40, 3.0, 0.1)["past_predictable"]
+    assert identify.predictable(40, 0.01, -0.05) == {"predictable_steps": None}
+
+
+class _Quadratic:
+    """A stand-in for `Identification`: loss profiles of a known function of x, one time."""
+
+    def __init__(self, loss, floor=1e-12):
+        self.loss, self.floor = loss, floor
+
+    def batch_profiles(self, xs):
+        return np.array([[self.loss(x)] for x in xs])
+
+    def loss_floor(self, loss, count):
+        return self.floor
+
+
+@pytest.fixture
+def signed(monkeypatch):
+    monkeypatch.setattr(identify, "_positive", lambda ident, j: False)
+
+
+def test_smoothness_tells_smooth_rough_flat_and_not_a_minimum(signed):
+    at = np.array([1.0, 2.0])
+    smooth = identify.smoothness(_Quadratic(lambda x: np.sum((x - at) ** 2)), at, [1])[1]
+    assert smooth["ok"] and smooth["local_minimum"] and "lower" not in smooth
+    # Rough: a quadratic plus a high-frequency ripple as large as the quadratic's change.
+    rough = identify.smoothness(
+        _Quadratic(lambda x: np.sum((x - at) ** 2) + 0.05 * np.sin(400 * x[0])), at, [1]
+    )[1]
+    assert not rough["ok"]
+    # Flat in x[1] (this horizon does not see it): still smooth in what it sees.
+    flat = identify.smoothness(_Quadratic(lambda x: (x[0] - at[0]) ** 2), at, [1])[1]
+    assert flat["ok"] and flat["flat"] == [False, True]
+    assert not identify.smoothness(_Quadratic(lambda x: 0.0), at, [1])[1]["ok"]
+    # Off the minimum: the verdict says so and names the lower probe to restart from.
+    off = identify.smoothness(_Quadratic(lambda x: np.sum((x - at - 0.15) ** 2)), at, [1])[1]
+    assert not off["local_minimum"]
+    assert np.sum((off["lower"] - at - 0.15) ** 2) < np.sum(0.15**2 * 2)

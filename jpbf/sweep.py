@@ -177,6 +177,20 @@ def _shard(tree, devices):
     return jax.tree_util.tree_map(lambda x: jax.device_put(x, spec(x)), tree)
 
 
+def _host(tree):
+    """Every leaf as NumPy on this host. A leaf sharded over several processes
+    (`jax.distributed`) is gathered from all of them (a collective: every process calls it)."""
+
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            from jax.experimental import multihost_utils
+
+            return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+        return np.asarray(x)
+
+    return jax.tree_util.tree_map(one, tree)
+
+
 def run_group(
     config, params_list, states, steps: int, save_every: int, devices=None, progress=None
 ):
@@ -186,6 +200,7 @@ def run_group(
     size = int(math.ceil(members_n / len(devices)) * len(devices))
     order = list(range(members_n)) + [members_n - 1] * (size - members_n)  # pad with copies
     params = _shard(stack([params_list[i] for i in order]), devices)
+    fluid = ~np.asarray(stack([states[i] for i in order]).static)  # [B, N]
     state = _shard(stack([states[i] for i in order]), devices)
     sim = simulator_for(config)
     neighbors = _shard(sim.allocate_batch([states[i] for i in order]), devices)
@@ -216,7 +231,6 @@ def run_group(
     failed_step = np.full(size, -1)
     status = np.array(["ok"] * size, dtype=object)
     err_sum, err_max, frames = np.zeros(size), np.zeros(size), 0
-    fluid = ~np.asarray(state.static)  # [B, N]
     fronts = [[] for _ in range(size)]
     step = 0
     while step < steps:
@@ -224,22 +238,23 @@ def run_group(
         for attempt in range(MAX_REALLOCATIONS + 1):
             new_state, new_nbrs, _, checks, bad = run_chunk(length, params, state, neighbors, step)
             mean, worst = checks.density_error_mean, checks.density_error_max
-            over = np.asarray(nbr.overflowed(new_nbrs)).reshape(size) & alive
+            over = _host(nbr.overflowed(new_nbrs)).reshape(size) & alive
             if not over.any() or attempt == MAX_REALLOCATIONS:
                 break
             # Repair: grow every list to what the overflowing members need, re-run the chunk.
+            here, failed, lists = _host(state), _host(new_nbrs), _host(neighbors)
             grown = [
                 sim.search.grow(
-                    _member(neighbors, i), _member(state, i).position, failed=_member(new_nbrs, i)
+                    _member(lists, i), _member(here, i).position, failed=_member(failed, i)
                 )
                 for i in np.flatnonzero(over)
             ]
             slots = max(nbr.capacity(g) for g in grown)
             cells = max(nbr.cell_capacity(g) for g in grown)
             neighbors = _shard(
-                sim.allocate_batch([_member(state, i) for i in range(size)], slots, cells), devices
+                sim.allocate_batch([_member(here, i) for i in range(size)], slots, cells), devices
             )
-        bad = np.asarray(bad)
+        bad = _host(bad)
         newly_nan = alive & ~over & (bad >= 0)
         failed_step[newly_nan] = bad[newly_nan]
         status[newly_nan] = "non_finite"
@@ -253,17 +268,17 @@ def run_group(
         neighbors = (
             jax.tree_util.tree_map(choose, new_nbrs, neighbors) if alive.any() else neighbors
         )
-        mean, worst = np.asarray(mean), np.asarray(worst)
+        mean, worst = _host(mean), _host(worst)
         err_sum += np.where(alive, mean, 0.0)
         err_max = np.maximum(err_max, np.where(alive, worst, 0.0))
         frames += 1
         step += length
-        x = np.asarray(state.position)[..., 0]
+        x = _host(state.position)[..., 0]
         for i in range(size):
             fronts[i].append((step, fluid_edge(x[i][fluid[i]], config.spacing)))
         if progress is not None:
             progress(step, steps)
-    results = []
+    results, final = [], _host(state)
     for i in range(members_n):
         results.append(
             dict(
@@ -278,7 +293,7 @@ def run_group(
                 if status[i] == "ok"
                 else float("nan"),
                 density_error_max=err_max[i] if status[i] == "ok" else float("nan"),
-                final_state=jax.tree_util.tree_map(np.asarray, _member(state, i)),
+                final_state=_member(final, i),
                 front=np.asarray(fronts[i], float),
             )
         )

@@ -293,3 +293,57 @@ def test_a_member_whose_lists_cannot_be_repaired_is_marked_overflow(scene_file, 
     assert (calm.status, packed.status) == ("ok", "overflow")
     assert packed.failed_step == 0 and calm.failed_step == -1
     assert np.all(np.isfinite(np.asarray(packed.final_state.position)))
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+DISTRIBUTED_WORKER = """
+import json, sys
+import jax
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+jax.distributed.initialize(sys.argv[1], num_processes=int(sys.argv[2]), process_id=int(sys.argv[3]))
+jax.config.update("jax_enable_x64", True)
+from jpbf import sweep
+results = sweep.sweep(sys.argv[4], sweep.parse_grid([sys.argv[5]]), precision="float64",
+                      devices=jax.devices())
+if jax.process_index() == 0:
+    json.dump({"devices": jax.device_count(), "processes": jax.process_count(),
+               "status": [r.status for r in results],
+               "positions": [r.final_state.position.tolist() for r in results]},
+              open(sys.argv[6], "w"))
+"""
+
+
+def test_a_sweep_over_two_processes_equals_one_process(scene_file, tmp_path):
+    # Two processes joined by jax.distributed (CPU collectives over gloo), one device each:
+    # the batch of four members is sharded over both, and the results gathered on each.
+    script = tmp_path / "worker.py"
+    script.write_text(DISTRIBUTED_WORKER)
+    grid = "physics.viscosity=0.02,0.05,0.1,0.2"
+    out = tmp_path / "distributed.json"
+    address = f"127.0.0.1:{_free_port()}"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    workers = [
+        subprocess.Popen(
+            [sys.executable, str(script), address, "2", str(rank), scene_file, grid, str(out)],
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        for rank in range(2)
+    ]
+    for worker in workers:
+        _, err = worker.communicate(timeout=600)
+        assert worker.returncode == 0, err[-3000:]
+    report = json.loads(out.read_text())
+    assert report["processes"] == 2 and report["devices"] == 2
+    assert report["status"] == ["ok"] * 4
+    alone = sweep.sweep(scene_file, sweep.parse_grid([grid]), precision="float64")
+    for member, result in zip(report["positions"], alone):
+        np.testing.assert_allclose(member, result.final_state.position, rtol=0, atol=1e-12)
+    # The members differ from each other, so equality is not a coincidence of one result.
+    assert np.max(np.abs(np.subtract(report["positions"][0], report["positions"][3]))) > 1e-4

@@ -6,9 +6,9 @@ Two ways in, in two classes:
   `chunk`, `step`, of (params, state, neighbors), for `jax.grad`, `jax.jacfwd` and
   `jax.vmap`. They return the final neighbour list: check `neighbors.overflowed` on it (a
   truncated list gives wrong results and wrong gradients).
-* `Simulator.frames` – the host loop behind `jpbf run`: one compiled chunk per saved frame,
-  neighbour overflow repaired by re-allocating from the chunk's start and re-running it,
-  and a NaN/Inf stopping the run with the step where it first appeared.
+* `Simulator.frames` – the host loop behind `jpbf run`: one compiled chunk per saved frame
+  that stops at the step whose neighbour lists overflow, goes on from there with grown
+  lists, and a NaN/Inf stopping the run with the step where it first appeared.
 """
 
 from __future__ import annotations
@@ -173,6 +173,40 @@ class Rollout:
         rho, checks, neighbors = self._diagnostics_impl(params, state, neighbors)
         return state, neighbors, rho, checks, bad_step
 
+    def held_chunk(self, params, state, neighbors, first_step, count, steps: int):
+        """Up to `count` (≤ `steps`, traced: one compilation serves any count) steps that
+        stop at the first step whose neighbour lists overflowed, holding the state before
+        it, then the frame checks. Returns `chunk`'s five values and `done`, the steps
+        taken: where done < count, `state` is after step first_step + done and the lists
+        returned are the failed ones (grow them on `state.position` and go on from there).
+
+        For the host loop: under `vmap` the held steps would still be computed (a `cond`
+        on a batched flag runs both branches); batches use `chunk`."""
+
+        def advance(carry):
+            state, neighbors, bad_step, done, _ = carry
+            new_state, new_neighbors = self.step(params, state, neighbors)
+            over = nbr.overflowed(new_neighbors)
+            # The step ran on truncated lists: keep the state before it.
+            state = jax.tree_util.tree_map(
+                lambda old, new: jnp.where(over, old, new), state, new_state
+            )
+            bad = ~over & (bad_step < 0) & ~_finite(state)
+            bad_step = jnp.where(bad, first_step + done + 1, bad_step)
+            return state, new_neighbors, bad_step, done + (~over).astype(done.dtype), over
+
+        def body(carry, k):
+            running = (k < count) & ~carry[4]
+            return jax.lax.cond(running, advance, lambda c: c, carry), None
+
+        zero = jnp.asarray(0, jnp.int32)
+        carry = (state, neighbors, jnp.asarray(-1, jnp.int32), zero, jnp.asarray(False))
+        (state, neighbors, bad_step, done, _), _ = jax.lax.scan(
+            body, carry, jnp.arange(steps, dtype=jnp.int32)
+        )
+        rho, checks, neighbors = self._diagnostics_impl(params, state, neighbors)
+        return state, neighbors, rho, checks, bad_step, done
+
     def _diagnostics_impl(self, params, state, neighbors):
         wall = walls.wall_fraction(state.position, self.config)  # for both: computed once
         rho, neighbors = solver.frame_density(
@@ -202,6 +236,7 @@ class Simulator(Rollout):
         super().__init__(config)
         self.max_reallocations = max_reallocations
         self._chunk = jax.jit(self.chunk, static_argnames="steps")
+        self._held_chunk = jax.jit(self.held_chunk, static_argnames="steps")
         self._diagnostics = jax.jit(self._diagnostics_impl)
 
     def allocate(self, state: State, capacity: int | None = None, cell_capacity: int | None = None):
@@ -267,33 +302,57 @@ class Simulator(Rollout):
         neighbors=None,
     ) -> Iterator[Frame]:
         """Advance from `start_step` to `steps`, yielding a Frame every `save_every` steps
-        (and at the end). The first frame yielded is the one after the first chunk."""
+        (and at the end). The first frame yielded is the one after the first chunk.
+
+        One compiled chunk serves every frame (the last, shorter one too). A chunk stops at
+        the step whose lists overflow; the lists grow on the state before it and the chunk
+        goes on from there, so no step is run twice. Each next chunk is dispatched before
+        the frame is handed over, so what the caller does with a frame (write it) runs
+        while the next one computes."""
         if neighbors is None:
             neighbors = self.allocate(state)
+        size = min(save_every, steps - start_step)
         step = start_step
+
+        def launch(state, neighbors, first, count):
+            return self._held_chunk(
+                params,
+                state,
+                neighbors,
+                jnp.asarray(first, jnp.int32),
+                jnp.asarray(count, jnp.int32),
+                steps=size,
+            )
+
+        pending = launch(state, neighbors, step, size) if step < steps else None
         while step < steps:
-            chunk = min(save_every, steps - step)
-            reallocations = 0
+            count, reallocations, first = min(save_every, steps - step), 0, step
+            out = pending
             while True:
-                new_state, new_neighbors, rho, checks, bad_step = self._chunk(
-                    params, state, neighbors, jnp.asarray(step, jnp.int32), steps=chunk
-                )
-                # Overflow first: a chunk run on truncated lists may blow up because of them.
-                if not bool(nbr.overflowed(new_neighbors)):
-                    bad_step = int(bad_step)
-                    if bad_step >= 0:
-                        raise NonFiniteError(bad_step, bad_step * float(params.dt))
+                held, lists, rho, checks, bad_step, done = out
+                done = int(done)  # waits for the chunk
+                # Every step taken ran on whole lists, so a NaN it made is the run's own.
+                if int(bad_step) >= 0:
+                    raise NonFiniteError(int(bad_step), int(bad_step) * float(params.dt))
+                if not bool(nbr.overflowed(lists)):
                     break
-                # Repair: larger lists, allocated on the chunk's start state, and run again.
                 reallocations += 1
                 if reallocations > self.max_reallocations:
                     raise NeighborOverflowError(
                         f"neighbour list still overflows after {self.max_reallocations} "
-                        f"re-allocations at step {step} (capacity {nbr.capacity(neighbors)}); "
-                        "particles are packed far denser than the rest lattice"
+                        f"re-allocations at step {first + done} (capacity "
+                        f"{nbr.capacity(lists)}); particles are packed far denser than the "
+                        "rest lattice"
                     )
-                neighbors = self.search.grow(neighbors, state.position, failed=new_neighbors)
-            state, neighbors, step = new_state, new_neighbors, step + chunk
+                # Grow on the last good state; go on with the steps left (none where only
+                # the frame's own density pass overflowed: then only it is redone).
+                lists = self.search.grow(lists, held.position, failed=lists)
+                first, count = first + done, count - done
+                out = launch(held, lists, first, count)
+            step = first + count
+            state, neighbors = held, lists
+            if step < steps:
+                pending = launch(state, neighbors, step, min(save_every, steps - step))
             yield self._to_frame(params, state, neighbors, rho, checks, step, reallocations)
 
 

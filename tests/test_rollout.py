@@ -132,14 +132,14 @@ def test_nan_run_keeps_every_frame_before_it(tmp_path, monkeypatch):
     scene = jpbf.validate(box_scene(2))
     built = jpbf.build(scene, dtype="float64")
     sim = jpbf.Simulator(built.config)
-    chunk = sim._chunk
+    chunk = sim._held_chunk
 
-    def faulty(params, state, neighbors, first_step, steps):
+    def faulty(params, state, neighbors, first_step, count, steps):
         if int(first_step) >= 20:
             state = dataclasses.replace(state, velocity=state.velocity.at[3, 1].set(jnp.nan))
-        return chunk(params, state, neighbors, first_step, steps=steps)
+        return chunk(params, state, neighbors, first_step, count, steps=steps)
 
-    sim._chunk = faulty
+    sim._held_chunk = faulty
     monkeypatch.setattr(jpbf.runner, "simulator_for", lambda config: sim)
     out = tmp_path / "nan.h5"
     with pytest.raises(jpbf.NonFiniteError, match="at step 21"):
@@ -175,12 +175,14 @@ def test_chunks_and_new_parameter_values_do_not_recompile(drop2d):
     )  # no re-allocation (that would recompile)
     frames = list(sim.frames(built.params, built.state, 20, 10, neighbors=ample))
     assert sum(f.reallocations for f in frames) == 0
-    assert sim._chunk._cache_size() == 1
+    assert sim._held_chunk._cache_size() == 1
+    # New values, and a last chunk shorter than the others (25 = 10 + 10 + 5): one program.
     for viscosity, relaxation in ((0.02, 0.2), (0.05, 0.05)):
         params = built.params.replace(viscosity=viscosity, relaxation=relaxation)
-        frames = list(sim.frames(params, built.state, 30, 10, neighbors=ample))
+        frames = list(sim.frames(params, built.state, 25, 10, neighbors=ample))
         assert sum(f.reallocations for f in frames) == 0
-    assert sim._chunk._cache_size() == 1
+        assert [f.step for f in frames] == [10, 20, 25]
+    assert sim._held_chunk._cache_size() == 1
 
 
 def test_grad_of_a_rollout_loss_is_finite_and_nonzero(drop2d):
@@ -276,14 +278,14 @@ def _faulty_simulator(scene, monkeypatch, after_step=20):
     """A simulator whose velocities turn NaN after `after_step`, used by `jpbf.runner.run`."""
     built = jpbf.build(scene, dtype="float32")
     sim = jpbf.Simulator(built.config)
-    chunk = sim._chunk
+    chunk = sim._held_chunk
 
-    def faulty(params, state, neighbors, first_step, steps):
+    def faulty(params, state, neighbors, first_step, count, steps):
         if int(first_step) >= after_step:
             state = dataclasses.replace(state, velocity=state.velocity.at[3, 1].set(jnp.nan))
-        return chunk(params, state, neighbors, first_step, steps=steps)
+        return chunk(params, state, neighbors, first_step, count, steps=steps)
 
-    sim._chunk = faulty
+    sim._held_chunk = faulty
     monkeypatch.setattr(jpbf.runner, "simulator_for", lambda config: sim)
 
 

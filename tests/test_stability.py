@@ -177,10 +177,10 @@ def test_extreme_settings_stay_physical(case):
 def test_parameter_values_share_one_compilation():
     built = built_tank()
     sim = jpbf.simulator_for(built.config)
-    before = sim._chunk._cache_size()
+    before = sim._held_chunk._cache_size()
     for changes in (dict(dt=0.003), dict(relaxation=0.5, viscosity=0.3)):
         assert_sane(built, simulate(built, built.params.replace(**changes), steps=CHUNK))
-    assert sim._chunk._cache_size() == max(before, 1)
+    assert sim._held_chunk._cache_size() == max(before, 1)
 
 
 # ------------------------------------------------------------------ special geometries

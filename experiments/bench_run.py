@@ -1,0 +1,112 @@
+"""`jpbf run` end to end against its own compiled step, side by side in one process.
+
+    python experiments/bench_run.py [--particles 10000] [--save-every 1 5 20 100]
+                                    [--steps 200] [--repeats 2]
+
+The benchmark dam break of experiments/bench_step.py (`tank_scene`), from rest, float32.
+For each save_every: `jpbf.run` (what `jpbf run` calls: HDF5 frames, diagnostics, leak
+counts) of 20 + --steps steps minus a run of 20 steps, so compilation and the first frames
+cancel and what is left is what a user waits for per step, neighbour growth included.
+Beside it, the compiled step: `Simulator.chunk` (the plain `lax.scan` of steps and one
+frame check), over the same --steps steps from the state after 20, with lists sized
+beforehand so that nothing overflows; best of --repeats for both. Writes
+results/bench_run.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+import jpbf
+from jpbf import neighbors as nbr
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_step import spacing_for, tank_scene  # noqa: E402
+
+RESULTS = Path(__file__).parent / "results"
+LEAD = 20
+
+
+def run_seconds(scene, steps, save_every, folder):
+    scene = scene.with_overrides({"steps": steps, "output.save_every": save_every})
+    t0 = time.perf_counter()
+    summary = jpbf.run(scene, folder / f"run_{steps}_{save_every}.h5", force=True, progress=False)
+    return time.perf_counter() - t0, summary
+
+
+def compiled_ms(scene, steps, repeats):
+    built = jpbf.build(scene, dtype="float32")
+    sim = jpbf.simulator_for(built.config)
+    frame = list(sim.frames(built.params, built.state, LEAD, LEAD))[-1]
+    state = jax.tree_util.tree_map(jnp.asarray, frame.state)
+    neighbors = sim.allocate_for(built.params, state, steps)
+    first = jnp.asarray(LEAD, jnp.int32)
+    compiled = sim._chunk.lower(built.params, state, neighbors, first, steps=steps).compile()
+    out = jax.block_until_ready(compiled(built.params, state, neighbors, first))
+    assert not bool(nbr.overflowed(out[1]))
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(built.params, state, neighbors, first))
+        best = min(best, time.perf_counter() - t0)
+    return 1000 * best / steps, nbr.capacity(neighbors)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--particles", type=int, default=10000)
+    parser.add_argument("--save-every", type=int, nargs="+", default=[1, 5, 20, 100])
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=2)
+    args = parser.parse_args()
+    scene = tank_scene(spacing_for(args.particles))
+    step_ms, capacity = compiled_ms(scene, args.steps, args.repeats)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for save_every in args.save_every:
+            best, summary = float("inf"), None
+            run_seconds(scene, LEAD, save_every, Path(tmp))  # compiles this chunk length
+            for _ in range(args.repeats):
+                short, _ = run_seconds(scene, LEAD, save_every, Path(tmp))
+                long, summary = run_seconds(scene, LEAD + args.steps, save_every, Path(tmp))
+                best = min(best, long - short)
+            row = {
+                "save_every": save_every,
+                "run_ms_per_step": 1000 * best / args.steps,
+                "compiled_ms_per_step": step_ms,
+                "ratio": 1000 * best / args.steps / step_ms,
+                "reallocations": summary.reallocations,
+                "particles": summary.particles,
+            }
+            rows.append(row)
+            print(
+                f"save_every {save_every:4d}: jpbf run {row['run_ms_per_step']:.2f} ms/step, "
+                f"compiled step {step_ms:.2f} ms/step ({row['ratio']:.2f}x), "
+                f"{row['reallocations']} re-allocations",
+                flush=True,
+            )
+    report = {
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{platform.machine()}, {jax.device_count()} device(s), "
+        f"{len(__import__('os').sched_getaffinity(0))} cores",
+        "steps": args.steps,
+        "compiled_capacity": capacity,
+        "rows": rows,
+    }
+    RESULTS.mkdir(exist_ok=True)
+    out = RESULTS / f"bench_run_{args.particles}.json"
+    out.write_text(json.dumps(report, indent=1))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

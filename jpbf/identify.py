@@ -31,6 +31,7 @@ import dataclasses
 import functools
 import math
 import time as clock
+from math import inf
 from typing import Callable
 
 import jax
@@ -658,8 +659,7 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
     # clipped at occupancy 0 and 1 or at a dry column is smaller than its nominal size.)
     names = _flat_names(ident)
     gram = jac.T @ jac
-    sigma2 = float(np.sum(r**2) / max(m - p, 1))
-    se = np.sqrt(np.maximum(np.diag(sigma2 * np.linalg.pinv(gram)), 0.0))
+    se = _standard_errors(jac, r)
     errors, relative = {}, {}
     for j, name in enumerate(names):
         if _positive(ident, j):
@@ -711,6 +711,27 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
         **predictable(steps, per_time[-1], rates.get("growth_per_step")),
     }
     return checks, errors
+
+
+def _standard_errors(jac, r) -> np.ndarray:
+    """Gauss–Newton standard errors, sqrt(diag(σ² (JᵀJ)⁻¹)) with σ² = |r|²/(M − p); infinite
+    for a parameter the observed values do not determine: M ≤ p (as many unknowns as
+    values), or a direction of parameters that leaves them unchanged (J rank-deficient),
+    where a pseudo-inverse would report an error as small as the residual."""
+    m, p = jac.shape
+    if m <= p:
+        return np.full(p, inf)
+    sigma2 = float(np.sum(r**2) / (m - p))
+    scale = np.linalg.norm(jac, axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    _, sv, vt = np.linalg.svd(jac / scale, full_matrices=False)
+    null = sv <= 1e-6 * sv.max() if sv.max() > 0 else np.ones_like(sv, bool)
+    inverse = np.where(null, inf, 1.0 / np.maximum(sv, 1e-300) ** 2)
+    # Parameter j's variance: Σ_k V_jk² / s_k²; any null direction it takes part in is ∞.
+    weights = vt.T**2
+    with np.errstate(invalid="ignore"):  # 0 · ∞ where a parameter is outside a null direction
+        variance = np.where(weights > 1e-12, weights * inverse, 0.0).sum(axis=1)
+    return np.sqrt(sigma2 * variance) / scale
 
 
 def predictable(steps: int, sensitivity: float, rate: float | None) -> dict:

@@ -34,6 +34,7 @@ written last, so its length is the number of complete frames even after a crash 
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -70,10 +71,22 @@ def _version() -> str:
 
 
 class TrajectoryWriter:
-    """Appends frames to a trajectory file; `finish` records whether it completed."""
+    """Appends frames to a trajectory file; `finish` records whether it completed.
 
-    def __init__(self, file: h5py.File):
+    Frames are written in blocks: each HDF5 write and flush has a fixed cost (about 10 ms
+    a frame for the dozen datasets of a frame), so frames wait in memory until
+    `flush_seconds` have passed since the last write or they hold `flush_bytes`, and
+    `finish` (which every exit from a run calls, errors and interrupts included) writes the
+    rest. A reader of a running file sees its frames at most `flush_seconds` late; a process
+    killed outright (SIGKILL, power) loses at most that much.
+    """
+
+    def __init__(self, file: h5py.File, flush_seconds: float = 1.0, flush_bytes: int = 64 << 20):
         self.file = file
+        self.flush_seconds, self.flush_bytes = flush_seconds, flush_bytes
+        self._pending: list[dict] = []
+        self._pending_bytes = 0
+        self._written_at = time.monotonic()
 
     @classmethod
     def create(cls, path, scene, built, precision: str, force: bool = False) -> "TrajectoryWriter":
@@ -163,13 +176,11 @@ class TrajectoryWriter:
         )
 
     def append(self, frame: Frame) -> None:
-        frames = self.file["frames"]
-        k = frames["step"].shape[0]
         values = dict(
             time=frame.time,
-            position=frame.state.position,
-            velocity=frame.state.velocity,
-            density=frame.density,
+            position=np.array(frame.state.position),  # a copy: the caller's may be reused
+            velocity=np.array(frame.state.velocity),
+            density=np.array(frame.density),
             density_error_mean=frame.density_error_mean,
             density_error_max=frame.density_error_max,
             expansion_mean=frame.expansion_mean,
@@ -178,17 +189,31 @@ class TrajectoryWriter:
             leaks=frame.leaks,
             neighbor_capacity=frame.neighbor_capacity,
             cell_capacity=frame.cell_capacity,
+            step=frame.step,
         )
-        for name, value in values.items():
-            frames[name].resize(k + 1, axis=0)
-            frames[name][k] = value
-        frames["step"].resize(k + 1, axis=0)
-        frames["step"][k] = frame.step
+        self._pending.append(values)
+        self._pending_bytes += sum(np.asarray(v).nbytes for v in values.values())
+        waited = time.monotonic() - self._written_at
+        if waited >= self.flush_seconds or self._pending_bytes >= self.flush_bytes:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the frames waiting in memory, `step` last (so a half-written block is not
+        counted: `complete_frames`), and flush the file."""
+        if self._pending:
+            frames = self.file["frames"]
+            k, m = frames["step"].shape[0], len(self._pending)
+            for name in (*_PER_FRAME, "step"):
+                frames[name].resize(k + m, axis=0)
+                frames[name][k : k + m] = np.stack([np.asarray(v[name]) for v in self._pending])
+            self._pending, self._pending_bytes = [], 0
         self.file.flush()
+        self._written_at = time.monotonic()
 
     def finish(self, complete: bool, error: str = "") -> None:
         if not self.file.id.valid:
             return
+        self.flush()
         self.file.attrs["complete"] = bool(complete)
         self.file.attrs["error"] = error
         self.file.flush()

@@ -11,7 +11,9 @@ Backends (`Config.neighbor_backend`):
 * `auto`   – the default: `native` on CPU where it was built, else `grid` (see
   `resolve_backend`; measured in experiments/bench_step.py).
 
-All return Dense [N, K] index arrays padded with N and keep a sticky overflow flag.
+All return Dense [N, K] index arrays, each row its neighbours first and then padding N (the
+native passes stop at the first N, so unused slots cost them nothing), and keep a sticky
+overflow flag.
 
 jax-md's lists have static capacities: `allocate` runs on the host and fixes them, `update`
 runs inside jit/scan/grad/vmap. Overflow never raises there: it sets a sticky error flag, and

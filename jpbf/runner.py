@@ -101,6 +101,12 @@ class _Progress:
 
             self.bar = tqdm(total=total, initial=start, unit="step", dynamic_ncols=True)
 
+    def prints(self, step: int) -> bool:
+        """Whether `update(step)` prints a line (not a terminal's bar)."""
+        return (
+            self.enabled and self.bar is None and (step >= self.next_report or step == self.total)
+        )
+
     def update(self, step: int, error: float) -> None:
         if not self.enabled:
             return
@@ -201,6 +207,8 @@ def run(
                 if compile_seconds is None:
                     compile_seconds = time.perf_counter() - t_chunk
                 record(frame)
+                if bar.prints(frame.step):
+                    writer.flush()  # what a progress line reports is on disk
                 bar.update(frame.step, frame.density_error_mean)
     except SimulationError as err:
         try:
@@ -214,7 +222,12 @@ def run(
         raise
     finally:
         bar.close()
-    writer.finish(complete=True)
+    try:
+        writer.finish(complete=True)  # writes the frames still waiting in memory
+    except OSError as err:
+        raise WriteError(
+            f"writing the last frames to '{out}' failed: {err.strerror or err}"
+        ) from err
     static = np.asarray(built.state.static)
     return RunSummary(
         path=Path(out),

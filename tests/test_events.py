@@ -36,7 +36,9 @@ def test_unlock_turns_a_static_group_into_fluid_within_one_compilation():
     sim = jpbf.Simulator(built.config)
     ample = sim.allocate(built.state, capacity=60, cell_capacity=32)
     frames = list(sim.frames(built.params, built.state, scene.steps, 10, neighbors=ample))
-    assert sim._held_chunk._cache_size() == 1  # one compiled chunk for the whole run, event included
+    assert (
+        sim._held_chunk._cache_size() == 1
+    )  # one compiled chunk for the whole run, event included
     static = [f.state.static[floor].all() for f in frames]
     t = [f.time for f in frames]
     assert all(s for s, time in zip(static, t) if time < 0.1 - 1e-9)  # the floor is static before

@@ -61,3 +61,19 @@ def test_smoothness_tells_smooth_rough_flat_and_not_a_minimum(signed):
     off = identify.smoothness(_Quadratic(lambda x: np.sum((x - at - 0.15) ** 2)), at, [1])[1]
     assert not off["local_minimum"]
     assert np.sum((off["lower"] - at - 0.15) ** 2) < np.sum(0.15**2 * 2)
+
+
+def test_standard_errors_are_infinite_where_the_values_do_not_determine_a_parameter():
+    rng = np.random.default_rng(0)
+    jac = rng.normal(size=(50, 2))
+    r = rng.normal(scale=0.1, size=50)
+    # Against the textbook formula where it is well posed.
+    sigma2 = np.sum(r**2) / 48
+    expected = np.sqrt(np.diag(sigma2 * np.linalg.inv(jac.T @ jac)))
+    np.testing.assert_allclose(identify._standard_errors(jac, r), expected, rtol=1e-10)
+    # As many unknowns as values: nothing is known.
+    assert np.all(np.isinf(identify._standard_errors(jac[:2], r[:2])))
+    # Parameters 1 and 2 enter only as their sum: both unknown, parameter 0 still known.
+    degenerate = np.stack([jac[:, 0], jac[:, 1], jac[:, 1]], axis=1)
+    se = identify._standard_errors(degenerate, r)
+    assert np.isfinite(se[0]) and np.all(np.isinf(se[1:]))

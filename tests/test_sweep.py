@@ -332,7 +332,10 @@ def test_a_sweep_over_two_processes_equals_one_process(scene_file, tmp_path):
     workers = [
         subprocess.Popen(
             [sys.executable, str(script), address, "2", str(rank), scene_file, grid, str(out)],
-            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         for rank in range(2)
     ]

@@ -3,7 +3,8 @@
 // viscosity (solver.xsph_viscosity) and the SPH density of a frame (solver.frame_density).
 //
 // Density iterations:
-// In:  position [B..., N, dim] (f32 or f64), idx [B..., N, K] int32 (padded with N),
+// In:  position [B..., N, dim] (f32 or f64), idx [B..., N, K] int32 (each row its neighbours
+//      first, then padding N: the passes stop at the first N),
 //      mass [B..., N], dynamic [B..., N] int8, params [B..., 5] = (ρ0, ε, s_corr k, n, Δq/h);
 //      attributes: iterations, h, lo, hi (dim doubles), unilateral, scorr.
 // Out: position [B..., N, dim] after `iterations` Jacobi passes, each
@@ -286,7 +287,8 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
         // Gather the real neighbours' differences, then their geometry in one batch.
         int64_t m = 0;
         for (int64_t s = 0; s < k; ++s) {
-          if (row[s] < n) neighbor[m++] = row[s];  // skip padding
+          if (row[s] >= n) break;  // padding: rows hold their neighbours first
+          neighbor[m++] = row[s];
         }
         for (int64_t t = 0; t < m; ++t) {
           const T* xj = cur + int64_t{neighbor[t]} * DIM;
@@ -347,7 +349,7 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
         T delta[DIM] = {};
         for (int64_t s = 0; s < k; ++s) {
           const int32_t j = row[s];
-          if (j >= n) continue;
+          if (j >= n) break;  // padding (as in the gather above)
           const T* g = stored;
           stored += kSlot;
           T coefficient = mass[j] * lam_i + mass_i * lam[j];
@@ -470,7 +472,8 @@ void XsphOne(const T* x, const T* v, const int32_t* idx, const T* mass, const in
         const int32_t* row = idx + i * k;
         for (int64_t s = 0; s < k; ++s) {
           const int32_t j = row[s];
-          if (j >= n || !dynamic[j]) continue;
+          if (j >= n) break;  // padding
+          if (!dynamic[j]) continue;
           const T* xj = x + int64_t{j} * DIM;
           T r2 = 0;
           for (int d = 0; d < DIM; ++d) {
@@ -500,7 +503,7 @@ void DensityOne(const T* x, const int32_t* idx, const T* mass, int64_t n, int64_
       T sum = 0;
       for (int64_t s = 0; s < k; ++s) {
         const int32_t j = row[s];
-        if (j >= n) continue;
+        if (j >= n) break;  // padding
         const T* xj = x + int64_t{j} * DIM;
         T r2 = 0;
         for (int d = 0; d < DIM; ++d) {

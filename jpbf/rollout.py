@@ -243,6 +243,17 @@ class Simulator(Rollout):
         """A neighbour list for `state` (host side, not jittable)."""
         return self.search.allocate(state.position, capacity, cell_capacity)
 
+    def allocate_run(self, state: State):
+        """Lists for a host run (`frames`, `jpbf run`). The native backend gets twice the
+        slots the state needs: its passes stop at a row's first padding slot, so spare slots
+        cost only the search's writes, while a growth recompiles the chunk (about a second
+        at 10k particles) when an impact compresses the fluid. Others: `allocate`."""
+        neighbors = self.allocate(state)
+        if isinstance(self.search, nbr.NativeSearch):
+            slots = nbr.capacity(neighbors)
+            neighbors = self.allocate(state, min(2 * slots, max(state.n_particles - 1, 1)))
+        return neighbors
+
     def allocate_batch(
         self, states: list[State], capacity: int | None = None, cell_capacity: int | None = None
     ):
@@ -310,7 +321,7 @@ class Simulator(Rollout):
         the frame is handed over, so what the caller does with a frame (write it) runs
         while the next one computes."""
         if neighbors is None:
-            neighbors = self.allocate(state)
+            neighbors = self.allocate_run(state)
         size = min(save_every, steps - start_step)
         step = start_step
 

@@ -165,7 +165,7 @@ def run(
     else:
         writer = TrajectoryWriter.create(out, scene, built, precision, force=force)
         start_step = 0
-        neighbors = sim.allocate(state)
+        neighbors = sim.allocate_run(state)
 
     t_start = time.perf_counter()
     bar = _Progress(scene.steps, start_step, progress)

@@ -335,8 +335,9 @@ def test_lists_that_cannot_be_repaired_raise_neighbor_overflow_error():
     raw["physics"] = {"gravity": [0.0, -3000.0]}  # packs the fluid far denser than at rest
     built = jpbf.build(jpbf.validate(raw), dtype="float32")
     sim = jpbf.Simulator(built.config, max_reallocations=0)
-    with pytest.raises(jpbf.NeighborOverflowError, match="after 0 re-allocations at step 0"):
+    with pytest.raises(jpbf.NeighborOverflowError, match="after 0 re-allocations at step") as info:
         list(sim.frames(built.params, built.state, 20, 10))
+    assert int(str(info.value).split("at step ")[1].split()[0]) < 20
     tiny = sim.allocate(built.state, capacity=2, cell_capacity=2)
     with pytest.raises(jpbf.NeighborOverflowError, match="initial state"):
         sim.frame_of(built.params, built.state, tiny, 0)

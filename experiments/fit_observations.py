@@ -124,7 +124,7 @@ def noise_check(problem, run, tmp, draws, sigma, steps):
         clean = observe.measure(traj, "occupancy")
     repeats = []
     for seed in range(draws):
-        path = tmp / f"noisy{seed}.h5"
+        path = tmp / f"noisy{sigma}_{seed}.h5"
         observe.write(observe.with_noise(clean, sigma, seed), path)
         row = {
             "kind": "occupancy",
@@ -160,7 +160,11 @@ def markdown(out) -> str:
         "evaluations | time | success |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for r in out["fits"]:
+
+    def order(r):
+        return PROBLEMS.index(r["problem"]), KINDS.index(r["kind"]), len(r["keys"]), r["keys"]
+
+    for r in sorted(out["fits"], key=order):
         keys = r["keys"]
         lines.append(
             f"| {r['problem']} | {r['kind']} | {', '.join(short(k) for k in keys)} | "

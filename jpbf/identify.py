@@ -440,7 +440,7 @@ def identify(
         runs = []
         for k, x in enumerate(candidates):
             x, result, smooth, restarts = _settled(ident, x, count, max_iterations)
-            loss = float(ident.batch_losses(x[None], count)[0])
+            loss = smooth["loss"]
             runs.append(
                 {
                     "start": k,
@@ -495,7 +495,7 @@ def identify(
                         "smooth": smooth,
                         "restarts": restarts,
                         "from": origin,
-                        "loss": float(ident.batch_losses(y[None], count)[0]),
+                        "loss": smooth["loss"],
                     }
                 )
             good = [t for t in tried if t["smooth"]["ok"]]
@@ -593,9 +593,10 @@ def smoothness(ident: Identification, x, counts, relative: float = 0.1) -> dict:
             "local_minimum": not lower,
             "parabola_misfit": misfits,
             "flat": flat,
+            "loss": float(losses[0]),
         }
         lowest = int(np.argmin(losses))
-        if lowest > 0 and losses[lowest] < losses[0] * (1 - 1e-3) - 1e-12:
+        if lowest > 0 and losses[lowest] < losses[0] * (1 - 1e-3) - floor:
             out[count]["lower"] = probes[lowest - 1]  # where a restart goes; not reported
     return out
 

@@ -200,8 +200,9 @@ def run_group(
     size = int(math.ceil(members_n / len(devices)) * len(devices))
     order = list(range(members_n)) + [members_n - 1] * (size - members_n)  # pad with copies
     params = _shard(stack([params_list[i] for i in order]), devices)
-    fluid = ~np.asarray(stack([states[i] for i in order]).static)  # [B, N]
-    state = _shard(stack([states[i] for i in order]), devices)
+    stacked = stack([states[i] for i in order])
+    fluid = ~np.asarray(stacked.static)  # [B, N], read before sharding (host-local)
+    state = _shard(stacked, devices)
     sim = simulator_for(config)
     neighbors = _shard(sim.allocate_batch([states[i] for i in order]), devices)
 

@@ -24,6 +24,7 @@ import dataclasses
 import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -85,6 +86,12 @@ def frame_checks(
     surface = dynamic & (moment >= SURFACE_OFFSET)
     near_surface = jnp.any(valid & surface[j], axis=1)
     bulk = dynamic & ~surface & ~near_surface
+    return checks_of(rho, number, bulk, dynamic, rest_density)
+
+
+def checks_of(rho, number, bulk, dynamic, rest_density) -> FrameChecks:
+    """The frame's scalars from per-particle density ρ (walls included), kernel number
+    density and bulk flags [N]."""
     count = jnp.maximum(jnp.sum(dynamic), 1)
     # No bulk fluid (a thin film, spray): the bulk figures are NaN, not 0.
     bulk_count = jnp.sum(bulk)
@@ -99,6 +106,32 @@ def frame_checks(
         number_density=jnp.sum(jnp.where(bulk, number, 0.0)) / bulk_count + nothing,
         bulk_fraction=jnp.sum(bulk) / count,
     )
+
+
+def native_frame(position, idx, mass, dynamic, rest_density, config: Config):
+    """The frame density [N] (walls included) and `FrameChecks` in one compiled pass over
+    the pairs (`jpbf.native.frame`): what `solver.frame_density` and `frame_checks` compute,
+    without their dense per-particle wall broadcasts. A diagnostic: no derivatives flow."""
+    from jpbf import native
+
+    h = config.kernel_radius
+    table = walls.wall_table(config.dim, config.spacing, h)
+    position = jax.lax.stop_gradient(position)
+    mass = jax.lax.stop_gradient(mass)
+    rho, phi, number, bulk = native.frame(
+        position,
+        idx,
+        mass,
+        dynamic.astype(jnp.int8),
+        h=h,
+        lo=config.domain_min,
+        hi=config.domain_max,
+        walls=dict(margin=0.0, scale=table.scale, offsets=table.offsets, planes=table.plane_terms),
+        moment_scale=_moment_scale(config.dim, config.spacing, h),
+        surface_offset=SURFACE_OFFSET,
+    )
+    rho = rho + rest_density * phi
+    return rho, checks_of(rho, number, bulk.astype(bool), dynamic, rest_density)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -208,6 +208,17 @@ class Rollout:
         return state, neighbors, rho, checks, bad_step, done
 
     def _diagnostics_impl(self, params, state, neighbors):
+        if solver.pair_backend(self.config) == "native":  # one compiled pass, walls included
+            neighbors = self.search.update(neighbors, state.position)
+            rho, checks = diagnostics.native_frame(
+                state.position,
+                nbr.neighbor_indices(neighbors),
+                state.mass,
+                state.dynamic,
+                params.rest_density,
+                self.config,
+            )
+            return rho, checks, neighbors
         wall = walls.wall_fraction(state.position, self.config)  # for both: computed once
         rho, neighbors = solver.frame_density(
             state, neighbors, self.config, self.search, params.rest_density, wall

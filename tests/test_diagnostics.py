@@ -9,7 +9,7 @@ import reference
 from conftest import tank_scene
 
 import jpbf
-from jpbf import diagnostics, walls
+from jpbf import diagnostics, native, walls
 from jpbf import scene as scene_mod
 from jpbf.scene import lattice_box
 from jpbf.state import Config
@@ -165,3 +165,47 @@ def test_a_wall_one_particle_thick_is_named_unless_a_domain_wall_backs_it():
     assert len(scene_mod.thin_walls(scene([lining], walls="projection"))) == 1  # no ghosts behind
     for name in jpbf.builtin_names():
         assert scene_mod.thin_walls(jpbf.load(name).data) == [], name
+
+
+@pytest.mark.skipif(not native.available(), reason="native kernels not built")
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_compiled_frame_pass_equals_the_pure_density_and_checks(dim):
+    """`diagnostics.native_frame` (one compiled pass) against `frame_checks` with a brute-force
+    density: a jittered block against the walls of a box narrow enough along x that particles
+    reach both of its walls, a static slab and a splash (surface particles) included, float64."""
+    rng = np.random.default_rng(dim)
+    block = lattice_box([0.0] * dim, [0.06] + [0.2] * (dim - 1), SPACING)
+    splash = rng.uniform(0.01, 0.05, (6, dim)) + np.r_[0.0, [0.3] * (dim - 1)]
+    x = np.concatenate([block + rng.normal(0, 0.1 * SPACING, block.shape), splash])
+    x = np.clip(x, 0.5 * SPACING, None)
+    static = np.zeros(len(x), bool)
+    static[: len(block) // 5] = True  # the lowest rows: a static slab
+    config = Config(
+        dim=dim,
+        iterations=1,
+        kernel_radius=2 * SPACING,
+        spacing=SPACING,
+        domain_min=(0.0,) * dim,
+        domain_max=(0.07,) + (0.4,) * (dim - 1),
+        dtype="float64",
+    )
+    d2 = np.sum((x[:, None] - x[None]) ** 2, -1)
+    near = (d2 < (2 * SPACING) ** 2) & ~np.eye(len(x), dtype=bool)
+    idx = np.full((len(x), near.sum(1).max() + 3), len(x), np.int32)  # spare padding slots
+    for i, row in enumerate(near):
+        idx[i, : row.sum()] = rng.permutation(np.flatnonzero(row))
+    mass = np.full(len(x), 1000.0 / config.lattice.kernel_sum)
+    position = jnp.asarray(x)
+    rho = np.sum(reference.poly6(d2, 2 * SPACING, dim), 1) * mass[0]
+    rho = rho + 1000.0 * np.asarray(walls.wall_fraction(position, config)[0])
+    dynamic = jnp.asarray(~static)
+    pure = diagnostics.frame_checks(position, jnp.asarray(idx), jnp.asarray(rho), dynamic, 1000.0, config)
+    native_rho, compiled = jax.jit(diagnostics.native_frame, static_argnums=5)(
+        position, jnp.asarray(idx), jnp.asarray(mass), dynamic, 1000.0, config
+    )
+    np.testing.assert_allclose(np.asarray(native_rho), rho, rtol=1e-12)
+    assert 0.2 < float(pure.bulk_fraction) < 0.9  # both kinds of particle are there
+    for name in diagnostics.FrameChecks._fields:
+        assert float(getattr(compiled, name)) == pytest.approx(
+            float(getattr(pure, name)), rel=1e-10, abs=1e-13
+        ), name

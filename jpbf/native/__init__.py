@@ -1,5 +1,6 @@
 """jpbf's compiled kernels, called through `jax.ffi` on CPU: the neighbour search
-(neighbors.cc), the density-constraint iterations and XSPH (pairs.cc).
+(neighbors.cc), the density-constraint iterations, XSPH and a frame's density and checks
+(pairs.cc).
 
 The shared library is built at install time (setup.py). Loading it is lazy and never
 raises: `available()` says whether it loaded, `unavailable_reason()` says why not.
@@ -17,6 +18,7 @@ TARGET = "jpbf_neighbors"
 DENSITY_TARGET = "jpbf_density_solve"
 XSPH_TARGET = "jpbf_xsph"
 FRAME_DENSITY_TARGET = "jpbf_density"
+FRAME_TARGET = "jpbf_frame"
 _LIBRARY_GLOB = "_jpbf_native*.so"
 
 
@@ -50,6 +52,9 @@ def _load() -> str | None:
         )
         jax.ffi.register_ffi_target(
             FRAME_DENSITY_TARGET, jax.ffi.pycapsule(library.JpbfDensity), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            FRAME_TARGET, jax.ffi.pycapsule(library.JpbfFrame), platform="cpu"
         )
     except (OSError, AttributeError, RuntimeError, ValueError) as error:
         return f"jpbf's compiled kernels at {path} could not be loaded: {error}"
@@ -127,6 +132,35 @@ def search(position, capacity: int, lo, cell_size, counts, h2: float):
 MAX_WALL_ROWS = 16
 
 
+def _wall_attributes(walls: dict | None) -> dict:
+    """A wall table (`margin`, `scale`, `offsets`, `planes`; None: no walls) as FFI attributes."""
+    if walls is None:
+        return dict(
+            walls=False,
+            wall_margin=np.float64(0.0),
+            wall_scale=np.float64(0.0),
+            wall_offsets=np.zeros(1),
+            wall_q2=np.zeros(1),
+            wall_multiplicity=np.zeros(1),
+            wall_terms=np.zeros(1, np.int64),
+        )
+    if len(walls["offsets"]) > MAX_WALL_ROWS:
+        raise ValueError(
+            f"the native passes hold at most {MAX_WALL_ROWS} ghost rows per wall "
+            f"(kernel radius over {MAX_WALL_ROWS} spacings); use pair_backend jax"
+        )
+    planes = walls["planes"]
+    return dict(
+        walls=True,
+        wall_margin=np.float64(walls["margin"]),
+        wall_scale=np.float64(walls["scale"]),
+        wall_offsets=np.asarray(walls["offsets"], np.float64),
+        wall_q2=np.asarray([q2 for plane in planes for q2, _ in plane], np.float64),
+        wall_multiplicity=np.asarray([m for plane in planes for _, m in plane], np.float64),
+        wall_terms=np.asarray([len(plane) for plane in planes], np.int64),
+    )
+
+
 def density_solve(
     position,
     idx,
@@ -152,31 +186,7 @@ def density_solve(
     import jax
 
     _require()
-    wall_attributes = dict(
-        walls=False,
-        wall_margin=np.float64(0.0),
-        wall_scale=np.float64(0.0),
-        wall_offsets=np.zeros(1),
-        wall_q2=np.zeros(1),
-        wall_multiplicity=np.zeros(1),
-        wall_terms=np.zeros(1, np.int64),
-    )
-    if walls is not None:
-        if len(walls["offsets"]) > MAX_WALL_ROWS:
-            raise ValueError(
-                f"the native passes hold at most {MAX_WALL_ROWS} ghost rows per wall "
-                f"(kernel radius over {MAX_WALL_ROWS} spacings); use pair_backend jax"
-            )
-        planes = walls["planes"]
-        wall_attributes = dict(
-            walls=True,
-            wall_margin=np.float64(walls["margin"]),
-            wall_scale=np.float64(walls["scale"]),
-            wall_offsets=np.asarray(walls["offsets"], np.float64),
-            wall_q2=np.asarray([q2 for plane in planes for q2, _ in plane], np.float64),
-            wall_multiplicity=np.asarray([m for plane in planes for _, m in plane], np.float64),
-            wall_terms=np.asarray([len(plane) for plane in planes], np.int64),
-        )
+    wall_attributes = _wall_attributes(walls)
     call = jax.ffi.ffi_call(
         DENSITY_TARGET,
         jax.ShapeDtypeStruct(position.shape, position.dtype),
@@ -224,3 +234,39 @@ def density(position, idx, mass, *, h: float):
         vmap_method="broadcast_all",
     )
     return call(position, idx, mass, h=np.float64(h))
+
+
+def frame(
+    position, idx, mass, dynamic, *, h: float, lo, hi, walls: dict, moment_scale, surface_offset
+):
+    """A frame's sums in one pass (see pairs.cc's FrameOne): ρ without the walls [..., N], the
+    walls' φ [..., N], the kernel number density [..., N] and the bulk flag [..., N] (int8).
+    `walls` is a wall table as `density_solve` takes it (whichever wall mode runs: a
+    diagnostic counts the ghost lattice); `dynamic` is int8. No derivative rule: a diagnostic."""
+    import jax
+
+    _require()
+    attributes = _wall_attributes(walls)
+    del attributes["walls"], attributes["wall_margin"]
+    call = jax.ffi.ffi_call(
+        FRAME_TARGET,
+        (
+            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
+            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
+            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
+            jax.ShapeDtypeStruct(mass.shape, np.int8),
+        ),
+        vmap_method="broadcast_all",
+    )
+    return call(
+        position,
+        idx,
+        mass,
+        dynamic,
+        h=np.float64(h),
+        lo=np.asarray(lo, np.float64),
+        hi=np.asarray(hi, np.float64),
+        moment_scale=np.float64(moment_scale),
+        surface_offset=np.float64(surface_offset),
+        **attributes,
+    )

@@ -1,6 +1,7 @@
 // jpbf's pair passes in compiled code, called from JAX through the XLA FFI (CPU):
 // the PBF density-constraint iterations (solver.solve_density) in one call, XSPH
-// viscosity (solver.xsph_viscosity) and the SPH density of a frame (solver.frame_density).
+// viscosity (solver.xsph_viscosity), the SPH density of a frame (solver.frame_density) and a
+// frame's checks with its density (diagnostics.native_frame).
 //
 // Density iterations:
 // In:  position [B..., N, dim] (f32 or f64), idx [B..., N, K] int32 (each row its neighbours
@@ -384,6 +385,30 @@ ffi::Error ReadSizes(const ffi::AnyBuffer& position, const ffi::AnyBuffer& idx, 
   return ffi::Error::Success();
 }
 
+// Reads the walls' attributes into `table` (any wall mode: the margin is not used here).
+ffi::Error ReadWallTable(int64_t dim, double wall_margin, double wall_scale,
+                         ffi::Span<const double> wall_offsets, ffi::Span<const double> wall_q2,
+                         ffi::Span<const double> wall_multiplicity,
+                         ffi::Span<const int64_t> wall_terms, WallTable* table) {
+  if (wall_terms.size() != static_cast<size_t>(dim) || wall_q2.size() != wall_multiplicity.size() ||
+      wall_offsets.size() > static_cast<size_t>(kMaxRows) / 2) {
+    return ffi::Error::InvalidArgument("malformed wall table");
+  }
+  table->on = true;
+  table->margin = wall_margin;
+  table->scale = wall_scale;
+  table->offsets.assign(wall_offsets.begin(), wall_offsets.end());
+  size_t start = 0;
+  for (int64_t c = 0; c < dim; ++c) {
+    const size_t end = start + static_cast<size_t>(wall_terms[c]);
+    if (end > wall_q2.size()) return ffi::Error::InvalidArgument("malformed wall table");
+    table->q2[c].assign(wall_q2.begin() + start, wall_q2.begin() + end);
+    table->multiplicity[c].assign(wall_multiplicity.begin() + start, wall_multiplicity.begin() + end);
+    start = end;
+  }
+  return ffi::Error::Success();
+}
+
 template <typename T>
 ffi::Error SolveBatch(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass,
                       ffi::AnyBuffer dynamic, ffi::AnyBuffer params, int64_t batch, int64_t n,
@@ -426,22 +451,10 @@ ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::An
     options.hi[d] = hi[d];
   }
   if (walls) {
-    if (wall_terms.size() != static_cast<size_t>(dim) || wall_q2.size() != wall_multiplicity.size() ||
-        wall_offsets.size() > static_cast<size_t>(kMaxRows) / 2) {
-      return ffi::Error::InvalidArgument("malformed wall table");
-    }
-    WallTable& table = options.walls;
-    table.on = true;
-    table.margin = wall_margin;
-    table.scale = wall_scale;
-    table.offsets.assign(wall_offsets.begin(), wall_offsets.end());
-    size_t start = 0;
-    for (int64_t c = 0; c < dim; ++c) {
-      const size_t end = start + static_cast<size_t>(wall_terms[c]);
-      if (end > wall_q2.size()) return ffi::Error::InvalidArgument("malformed wall table");
-      table.q2[c].assign(wall_q2.begin() + start, wall_q2.begin() + end);
-      table.multiplicity[c].assign(wall_multiplicity.begin() + start, wall_multiplicity.begin() + end);
-      start = end;
+    if (ffi::Error error = ReadWallTable(dim, wall_margin, wall_scale, wall_offsets, wall_q2,
+                                         wall_multiplicity, wall_terms, &options.walls);
+        error.failure()) {
+      return error;
     }
   }
   switch (position.element_type()) {
@@ -516,6 +529,116 @@ void DensityOne(const T* x, const int32_t* idx, const T* mass, int64_t n, int64_
       rho[i] = mass[i] * self_w + sum;
     }
   });
+}
+
+// The frame's sums (solver.frame_density, diagnostics.frame_checks) in one pass over the
+// pairs: ρ_i = m_i W(0) + Σ_j m_j W_ij, the walls' φ_i, the kernel number density
+// scale (h⁶ + Σ_j u³) + φ_i with u = h² − r², and the bulk flag: a particle is at a free surface
+// where |Σ_j (x_j − x_i) u² + ∇φ_i / (6 scale)| / moment_scale ≥ surface_offset, and bulk fluid
+// is fluid neither at a surface nor next to one (a second phase, after every flag is known).
+// The walls' table is always given: the diagnostic counts the ghost lattice whichever wall
+// mode the constraint runs.
+template <typename T, int DIM>
+void FrameOne(const T* x, const int32_t* idx, const T* mass, const int8_t* dynamic, int64_t n,
+              int64_t k, const Options& options, double moment_scale, double surface_offset,
+              T* rho, T* phi, T* number, int8_t* bulk) {
+  const Kernel<T, DIM> kernel(options.h);
+  const T self_w = kernel.poly6 * kernel.h2 * kernel.h2 * kernel.h2;
+  const Walls<T, DIM> walls(options);
+  const T scale = walls.scale, inv_moment = static_cast<T>(1.0 / moment_scale);
+  const T threshold = static_cast<T>(surface_offset);
+  std::vector<int8_t> surface(n);
+  const int workers = jpbf::WorkerCount(n);
+  jpbf::Barrier barrier(workers);
+  jpbf::RunWorkers(workers, n, [&](int, int64_t first, int64_t last) {
+    for (int64_t i = first; i < last; ++i) {
+      const T* xi = x + i * DIM;
+      const int32_t* row = idx + i * k;
+      T sum = 0, cubes = 0, moment[DIM] = {};
+      for (int64_t s = 0; s < k; ++s) {
+        const int32_t j = row[s];
+        if (j >= n) break;  // padding
+        const T* xj = x + int64_t{j} * DIM;
+        T offset[DIM], r2 = 0;
+        for (int d = 0; d < DIM; ++d) {
+          offset[d] = xj[d] - xi[d];
+          r2 += offset[d] * offset[d];
+        }
+        const T u = std::max(kernel.h2 - r2, T(0));
+        const T u2 = u * u;
+        sum += mass[j] * (kernel.poly6 * u2 * u);
+        cubes += u2 * u;
+        for (int d = 0; d < DIM; ++d) moment[d] += offset[d] * u2;
+      }
+      T grad[DIM] = {};
+      const T wall = walls.Fraction(xi, grad);
+      rho[i] = mass[i] * self_w + sum;
+      phi[i] = wall;
+      number[i] = scale * (kernel.h2 * kernel.h2 * kernel.h2 + cubes) + wall;
+      T norm2 = 0;
+      for (int d = 0; d < DIM; ++d) {
+        const T m = moment[d] + grad[d] / (T(6) * scale);
+        norm2 += m * m;
+      }
+      surface[i] = dynamic[i] && std::sqrt(norm2) * inv_moment >= threshold;
+    }
+    barrier.Wait();
+    for (int64_t i = first; i < last; ++i) {
+      bool near = false;
+      const int32_t* row = idx + i * k;
+      for (int64_t s = 0; s < k && !near; ++s) {
+        const int32_t j = row[s];
+        if (j >= n) break;
+        near = surface[j];
+      }
+      bulk[i] = dynamic[i] && !surface[i] && !near;
+    }
+  });
+}
+
+ffi::Error FrameImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass,
+                     ffi::AnyBuffer dynamic, double h, ffi::Span<const double> lo,
+                     ffi::Span<const double> hi, double wall_scale,
+                     ffi::Span<const double> wall_offsets, ffi::Span<const double> wall_q2,
+                     ffi::Span<const double> wall_multiplicity, ffi::Span<const int64_t> wall_terms,
+                     double moment_scale, double surface_offset, ffi::Result<ffi::AnyBuffer> rho,
+                     ffi::Result<ffi::AnyBuffer> phi, ffi::Result<ffi::AnyBuffer> number,
+                     ffi::Result<ffi::Buffer<ffi::S8>> bulk) {
+  Particles sizes;
+  if (ffi::Error error = ReadSizes(position, idx, &sizes); error.failure()) return error;
+  const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
+  if (lo.size() != static_cast<size_t>(dim) || hi.size() != static_cast<size_t>(dim)) {
+    return ffi::Error::InvalidArgument("one box bound per axis");
+  }
+  if (dynamic.element_type() != ffi::S8) return ffi::Error::InvalidArgument("dynamic must be int8");
+  const auto type = position.element_type();
+  if (mass.element_type() != type) return ffi::Error::InvalidArgument("mass must have the positions' dtype");
+  Options options{0, h, {0, 0, 0}, {0, 0, 0}, false, false, WallTable{}};
+  for (int64_t d = 0; d < dim; ++d) {
+    options.lo[d] = lo[d];
+    options.hi[d] = hi[d];
+  }
+  if (ffi::Error error = ReadWallTable(dim, 0.0, wall_scale, wall_offsets, wall_q2,
+                                       wall_multiplicity, wall_terms, &options.walls);
+      error.failure()) {
+    return error;
+  }
+  if (n == 0 || batch == 0) return ffi::Error::Success();
+  auto run = [&](auto zero) -> ffi::Error {
+    using T = decltype(zero);
+    auto one = dim == 2 ? FrameOne<T, 2> : FrameOne<T, 3>;
+    for (int64_t b = 0; b < batch; ++b) {
+      one(position.typed_data<T>() + b * n * dim, idx.typed_data<int32_t>() + b * n * k,
+          mass.typed_data<T>() + b * n, dynamic.typed_data<int8_t>() + b * n, n, k, options,
+          moment_scale, surface_offset, rho->typed_data<T>() + b * n,
+          phi->typed_data<T>() + b * n, number->typed_data<T>() + b * n,
+          bulk->typed_data() + b * n);
+    }
+    return ffi::Error::Success();
+  };
+  if (type == ffi::F32) return run(0.0f);
+  if (type == ffi::F64) return run(0.0);
+  return ffi::Error::InvalidArgument("positions must be float32 or float64");
 }
 
 ffi::Error DensityImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass, double h,
@@ -609,3 +732,24 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolve, DensitySolveImpl,
                                   .Attr<ffi::Span<const double>>("wall_multiplicity")
                                   .Attr<ffi::Span<const int64_t>>("wall_terms")
                                   .Ret<ffi::AnyBuffer>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfFrame, FrameImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // position
+                                  .Arg<ffi::AnyBuffer>()  // idx
+                                  .Arg<ffi::AnyBuffer>()  // mass
+                                  .Arg<ffi::AnyBuffer>()  // dynamic
+                                  .Attr<double>("h")
+                                  .Attr<ffi::Span<const double>>("lo")
+                                  .Attr<ffi::Span<const double>>("hi")
+                                  .Attr<double>("wall_scale")
+                                  .Attr<ffi::Span<const double>>("wall_offsets")
+                                  .Attr<ffi::Span<const double>>("wall_q2")
+                                  .Attr<ffi::Span<const double>>("wall_multiplicity")
+                                  .Attr<ffi::Span<const int64_t>>("wall_terms")
+                                  .Attr<double>("moment_scale")
+                                  .Attr<double>("surface_offset")
+                                  .Ret<ffi::AnyBuffer>()         // ρ without the walls
+                                  .Ret<ffi::AnyBuffer>()         // φ
+                                  .Ret<ffi::AnyBuffer>()         // number density
+                                  .Ret<ffi::Buffer<ffi::S8>>());  // bulk

@@ -3,28 +3,38 @@
     make bench-peers                      # builds .venv-peers (pysplishsplash 2.19,
                                           # taichi 1.7.4) and runs this
     python experiments/bench_peers.py [--spacings 0.05 0.0294117647] [--steps 20] [--repeats 3]
-                                      [--settle 50] [--peer-python .venv-peers/bin/python]
-                                      [--peers splishsplash taichi]
+                                      [--rounds 2] [--settle 50] [--save-every 20]
+                                      [--peer-python .venv-peers/bin/python]
+                                      [--peers splishsplash taichi] [--no-end-to-end]
 
 Scene: tank 3 × 2 × 1 m, fluid block 1 × 1.25 × 1 m in a corner, particle spacing s (radius
 s/2 in SPlisHSPlasH), kernel support 2s, dt 0.005 fixed (no CFL), 4 constraint iterations,
 XSPH 0.01, float32 (SPlisHSPlasH's wheel is single precision). All start from the resting
 block, run --settle untimed steps, then --repeats windows of --steps timed steps (jpbf and
 Taichi re-run each window from the same settled state; SPlisHSPlasH runs consecutive windows,
-so its final state is (repeats − 1) × steps later). Reported: the best window's ms per step,
-each program's own mean density error max(ρ/ρ0 − 1, 0) over fluid particles at the end, the
-same by jpbf's estimator on each peer's final positions ("err jpbf est"), the compile time
-where there is one, and the ratio jpbf / peer.
+so its final state is (repeats − 1) × steps later). Every program runs --rounds times, in
+turn, since this machine's speed drifts by tens of per cent within minutes. Reported: the
+best window's ms per step, each program's own mean density error max(ρ/ρ0 − 1, 0) over fluid
+particles at the end, the same by jpbf's estimator on each peer's final positions ("err jpbf
+est", without jpbf's wall term: the peers handle their walls themselves), the compile time
+where there is one, and the ratios jpbf / peer.
+
+Two jpbf rows: its compiled step (`Simulator.chunk` over the window, lists sized beforehand)
+and `jpbf run` end to end (`jpbf.run` with HDF5 frames every --save-every steps, the frame
+checks and leak counts: a run of --settle + W steps minus one of --settle steps, W five
+windows long).
 
 SPlisHSPlasH: differences that remain: it samples the tank walls with boundary particles
-(Akinci 2012) and uses the cubic spline kernel; jpbf projects onto the box and uses
-poly6/spiky. SPlisHSPlasH needs LD_PRELOAD of the system libGLdispatch.so.0 even headless,
-and OMP_WAIT_POLICY=passive (spinning OpenMP threads otherwise steal the second core).
+(Akinci 2012) and uses the cubic spline kernel; jpbf's walls are the rest lattice beyond them
+in closed form (jpbf.walls) and it uses poly6/spiky. SPlisHSPlasH needs LD_PRELOAD of the
+system libGLdispatch.so.0 even headless, and OMP_WAIT_POLICY=passive (spinning OpenMP threads
+otherwise steal the second core).
 
-Taichi (experiments/peers/taichi_pbf.py): jpbf's formulas, masses, ε and starting positions
-(passed from jpbf's scene build), box clamping, float32, on 2 CPU threads; a uniform grid of
-cells ≥ h with fixed-capacity buckets and neighbour lists rebuilt every step. Its first step
-(kernel compilation, offline cache off) is reported as compile_s.
+Taichi (experiments/peers/taichi_pbf.py, written as Taichi's own PBF example writes it):
+jpbf's formulas, masses, ε and starting positions (passed from jpbf's scene build), box
+clamping and no wall term (less work per particle than jpbf's step), float32, on 2 CPU
+threads; a uniform grid of cells ≥ h with fixed-capacity buckets and neighbour lists rebuilt
+every step. Its first step (kernel compilation, offline cache off) is reported as compile_s.
 
 Without the peers' venv only jpbf is run.
 """
@@ -220,9 +230,10 @@ def run_splishsplash(peer_python: Path, spacing: float, args, positions_path: Pa
 # ----------------------------------------------------------------------------- Taichi
 
 
-def taichi_spec(spacing: float, folder: Path) -> Path:
-    """jpbf's scene at `spacing` as the Taichi peer's input: starting positions (.npy) and the
-    solver constants jpbf derives (mass ρ0/S, ε = relaxation × G0, ...), in a JSON file."""
+def taichi_spec(spacing: float, folder: Path, walls: str = "boundary") -> Path:
+    """jpbf's scene at `spacing` (with `domain.walls = walls`) as the Taichi peer's input:
+    starting positions (.npy) and the solver constants jpbf derives (mass ρ0/S, ε =
+    relaxation × G0, ...), in a JSON file."""
     import numpy as np
 
     import jpbf
@@ -230,7 +241,8 @@ def taichi_spec(spacing: float, folder: Path) -> Path:
     sys.path.insert(0, str(HERE))
     from bench_step import tank_scene
 
-    built = jpbf.build(tank_scene(spacing), dtype="float32")
+    scene = tank_scene(spacing).with_overrides({"domain.walls": walls})
+    built = jpbf.build(scene, dtype="float32")
     config, params = built.config, built.params
     # The Taichi step has none of these: the scene must not need them.
     assert (
@@ -378,13 +390,50 @@ def run_jpbf(spacing: float, args) -> dict:
     }
 
 
+def run_jpbf_end_to_end(spacing: float, args) -> dict:
+    """`jpbf run` on the same scene, what a user waits for: `jpbf.run` (HDF5 frames every
+    --save-every steps, frame checks, leak counts) of --settle + steps minus one of --settle
+    steps, best of --repeats; the steps are 5× the timed window (at least 40), as a
+    difference of two runs needs more steps than one window to rise above the noise."""
+    import jpbf
+
+    sys.path.insert(0, str(HERE))
+    from bench_step import tank_scene
+
+    scene = tank_scene(spacing)
+    steps = max(40, 5 * args.steps_at(spacing))
+
+    def seconds(total, folder):
+        run = scene.with_overrides({"steps": total, "output.save_every": args.save_every})
+        t0 = time.perf_counter()
+        summary = jpbf.run(run, Path(folder) / f"run_{total}.h5", force=True, progress=False)
+        return time.perf_counter() - t0, summary
+
+    windows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        seconds(args.settle, tmp)  # compiles
+        for _ in range(args.repeats):
+            short, _ = seconds(args.settle, tmp)
+            long, summary = seconds(args.settle + steps, tmp)
+            windows.append(1000 * (long - short) / steps)
+    return {
+        "program": f"jpbf run (save_every {args.save_every})",
+        "particles": summary.particles,
+        "steps_timed": steps,
+        "ms_per_step": min(windows),
+        "ms_per_step_all": windows,
+        "density_error_mean": summary.density_error_mean,
+        "reallocations": summary.reallocations,
+    }
+
+
 def jpbf_density_error(positions, spacing: float) -> float:
     """jpbf's density estimator (poly6, jpbf's masses, no walls) on another program's positions."""
     import jax.numpy as jnp
     import numpy as np
 
     import jpbf
-    from jpbf import solver
+    from jpbf import solver, walls
 
     sys.path.insert(0, str(HERE))
     from bench_step import tank_scene
@@ -400,7 +449,19 @@ def jpbf_density_error(positions, spacing: float) -> float:
     rho, _ = solver.frame_density(
         state, sim.allocate(state), built.config, sim.search, built.params.rest_density
     )
+    # The peers sample or clamp onto the walls themselves: leave jpbf's ghost lattice out.
+    rho = rho - built.params.rest_density * walls.wall_fraction(state.position, built.config)[0]
     return float(solver.density_error(rho, built.params.rest_density, state.dynamic)[0])
+
+
+def _keep_best(results: dict, key: str, result: dict) -> None:
+    """Keep the faster of two rounds' results of one program, with every round's windows."""
+    previous = results.get(key)
+    if previous is not None:
+        windows = previous["ms_per_step_all"] + result["ms_per_step_all"]
+        result = min(previous, result, key=lambda r: r["ms_per_step"])
+        result = {**result, "ms_per_step_all": windows}
+    results[key] = result
 
 
 PEERS = {"splishsplash": ("peer", run_splishsplash), "taichi": ("taichi", run_taichi)}
@@ -414,6 +475,14 @@ def main():
     )
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--settle", type=int, default=50)
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=2,
+        help="every program is run this many times, alternating (the machine drifts)",
+    )
+    parser.add_argument("--save-every", type=int, default=20, help="for the jpbf run row")
+    parser.add_argument("--no-end-to-end", action="store_true", help="leave out jpbf run")
     parser.add_argument("--peer-python", default=str(ROOT / ".venv-peers" / "bin" / "python"))
     parser.add_argument(
         "--peers",
@@ -442,26 +511,33 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         for spacing in args.spacings:
             row = {"spacing": spacing}
-            peers = {}
-            for name in args.peers:
-                key, run = PEERS[name]
-                positions = Path(tmp) / f"{name}_positions.npy"
-                result = run(peer_python, spacing, args, positions)
-                if isinstance(result, dict):
-                    import numpy as np
+            results = {}
+            for _ in range(args.rounds):
+                for name in args.peers:
+                    key, run = PEERS[name]
+                    positions = Path(tmp) / f"{name}_positions.npy"
+                    result = run(peer_python, spacing, args, positions)
+                    if isinstance(result, dict):
+                        import numpy as np
 
-                    result["density_error_mean_jpbf_estimator"] = jpbf_density_error(
-                        np.load(positions), spacing
-                    )
-                    peers[key] = result
-                else:
-                    row[f"{key}_unavailable"] = result
-                    print(f"{name} not run: {result}", file=sys.stderr)
-            mine = run_jpbf(spacing, args)
-            row["jpbf"] = mine
-            for key, result in peers.items():
-                row[key] = result
-                row[f"ratio_jpbf_over_{key}"] = mine["ms_per_step"] / result["ms_per_step"]
+                        result["density_error_mean_jpbf_estimator"] = jpbf_density_error(
+                            np.load(positions), spacing
+                        )
+                        _keep_best(results, key, result)
+                    else:
+                        row[f"{key}_unavailable"] = result
+                        print(f"{name} not run: {result}", file=sys.stderr)
+                _keep_best(results, "jpbf", run_jpbf(spacing, args))
+                if not args.no_end_to_end:
+                    _keep_best(results, "jpbf_run", run_jpbf_end_to_end(spacing, args))
+            row.update(results)
+            for key in results:
+                if key not in ("jpbf", "jpbf_run"):
+                    for mine in ("jpbf", "jpbf_run"):
+                        if mine in results:
+                            row[f"ratio_{mine}_over_{key}"] = (
+                                results[mine]["ms_per_step"] / results[key]["ms_per_step"]
+                            )
             rows.append(row)
             print(json.dumps(row), flush=True)
     print(
@@ -469,7 +545,7 @@ def main():
         f"{'err jpbf est':>12} {'compile s':>9}"
     )
     for row in rows:
-        for key in ("peer", "taichi", "jpbf"):
+        for key in ("peer", "taichi", "jpbf", "jpbf_run"):
             if key in row:
                 r = row[key]
                 jpbf_est = r.get("density_error_mean_jpbf_estimator", r["density_error_mean"])
@@ -478,19 +554,22 @@ def main():
                     f"{r['particles']:9d} {r['program']:>32} {r['ms_per_step']:8.1f} "
                     f"{r['density_error_mean']:9.4f} {jpbf_est:12.4f} {compile_s}"
                 )
-        for key, label in (
-            ("peer", "ratio jpbf / SPlisHSPlasH"),
-            ("taichi", "ratio jpbf / Taichi"),
-        ):
-            if f"ratio_jpbf_over_{key}" in row:
-                print(f"{'':9} {label:>32} {row[f'ratio_jpbf_over_{key}']:8.2f}")
+        for mine, name in (("jpbf", "jpbf step"), ("jpbf_run", "jpbf run")):
+            for key, label in (("peer", "SPlisHSPlasH"), ("taichi", "Taichi")):
+                if f"ratio_{mine}_over_{key}" in row:
+                    label = f"ratio {name} / {label}"
+                    print(f"{'':9} {label:>32} {row[f'ratio_{mine}_over_{key}']:8.2f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {
+        "date": time.strftime("%Y-%m-%d"),
+        "command": "python experiments/bench_peers.py " + " ".join(sys.argv[1:]),
         "cpus": os.cpu_count(),
         "settle_steps": args.settle,
         "repeats": args.repeats,
-        "note": "shared 2-core machine; best window of repeats",
+        "rounds": args.rounds,
+        "save_every": args.save_every,
+        "note": "shared 2-core machine; best window over rounds × repeats, programs alternating",
     }
     out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     print(f"wrote {out}")

@@ -199,7 +199,9 @@ def test_the_compiled_frame_pass_equals_the_pure_density_and_checks(dim):
     rho = np.sum(reference.poly6(d2, 2 * SPACING, dim), 1) * mass[0]
     rho = rho + 1000.0 * np.asarray(walls.wall_fraction(position, config)[0])
     dynamic = jnp.asarray(~static)
-    pure = diagnostics.frame_checks(position, jnp.asarray(idx), jnp.asarray(rho), dynamic, 1000.0, config)
+    pure = diagnostics.frame_checks(
+        position, jnp.asarray(idx), jnp.asarray(rho), dynamic, 1000.0, config
+    )
     native_rho, compiled = jax.jit(diagnostics.native_frame, static_argnums=5)(
         position, jnp.asarray(idx), jnp.asarray(mass), dynamic, 1000.0, config
     )

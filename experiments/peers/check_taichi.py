@@ -2,7 +2,8 @@
 
     .venv/bin/python experiments/peers/check_taichi.py [--spacing 0.1] [--checkpoints 1 10 50 110]
 
-Both start from jpbf's seeded block with jpbf's constants (bench_peers.taichi_spec); at each
+Both start from jpbf's seeded block with jpbf's constants (bench_peers.taichi_spec), jpbf
+with projection walls (the peer clamps onto the box and has no wall term); at each
 checkpoint it prints the largest and mean distance between the two programs' particles, each
 one's mean density error max(ρ/ρ0 − 1, 0) by jpbf's estimator, the centre of mass height and
 the top of the fluid. Same formulas, float32 both: the two should agree to rounding early on
@@ -64,7 +65,7 @@ def main():
     from bench_step import tank_scene
 
     with tempfile.TemporaryDirectory() as tmp:
-        spec = taichi_spec(args.spacing, Path(tmp))
+        spec = taichi_spec(args.spacing, Path(tmp), walls="projection")
         out = Path(tmp) / "taichi.npz"
         subprocess.run(
             [
@@ -82,7 +83,8 @@ def main():
         theirs = {k: snapshots[k] for k in snapshots.files if k != "capacity"}
         capacity = json.loads(str(snapshots["capacity"]))
 
-    built = jpbf.build(tank_scene(args.spacing), dtype="float32")
+    scene = tank_scene(args.spacing).with_overrides({"domain.walls": "projection"})
+    built = jpbf.build(scene, dtype="float32")
     sim = jpbf.Simulator(built.config)
     state, step, neighbors = built.state, 0, None
     print(

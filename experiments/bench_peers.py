@@ -21,8 +21,8 @@ where there is one, and the ratios jpbf / peer.
 
 Two jpbf rows: its compiled step (`Simulator.chunk` over the window, lists sized beforehand)
 and `jpbf run` end to end (`jpbf.run` with HDF5 frames every --save-every steps, the frame
-checks and leak counts: a run of --settle + W steps minus one of --settle steps, W five
-windows long).
+checks and leak counts: the best run of --settle + W steps minus the best of --settle steps,
+W ten windows long).
 
 SPlisHSPlasH: differences that remain: it samples the tank walls with boundary particles
 (Akinci 2012) and uses the cubic spline kernel; jpbf's walls are the rest lattice beyond them
@@ -392,16 +392,16 @@ def run_jpbf(spacing: float, args) -> dict:
 
 def run_jpbf_end_to_end(spacing: float, args) -> dict:
     """`jpbf run` on the same scene, what a user waits for: `jpbf.run` (HDF5 frames every
-    --save-every steps, frame checks, leak counts) of --settle + steps minus one of --settle
-    steps, best of --repeats; the steps are 5× the timed window (at least 40), as a
-    difference of two runs needs more steps than one window to rise above the noise."""
+    --save-every steps, frame checks, leak counts): the best of --repeats runs of --settle + W
+    steps minus the best of as many runs of --settle steps (the best of each, not of their
+    differences, which noise pulls low), W ten timed windows long (at least 40 steps)."""
     import jpbf
 
     sys.path.insert(0, str(HERE))
     from bench_step import tank_scene
 
     scene = tank_scene(spacing)
-    steps = max(40, 5 * args.steps_at(spacing))
+    steps = max(40, 10 * args.steps_at(spacing))
 
     def seconds(total, folder):
         run = scene.with_overrides({"steps": total, "output.save_every": args.save_every})
@@ -409,19 +409,21 @@ def run_jpbf_end_to_end(spacing: float, args) -> dict:
         summary = jpbf.run(run, Path(folder) / f"run_{total}.h5", force=True, progress=False)
         return time.perf_counter() - t0, summary
 
-    windows = []
+    shorts, longs = [], []
     with tempfile.TemporaryDirectory() as tmp:
         seconds(args.settle, tmp)  # compiles
         for _ in range(args.repeats):
-            short, _ = seconds(args.settle, tmp)
+            shorts.append(seconds(args.settle, tmp)[0])
             long, summary = seconds(args.settle + steps, tmp)
-            windows.append(1000 * (long - short) / steps)
+            longs.append(long)
     return {
         "program": f"jpbf run (save_every {args.save_every})",
         "particles": summary.particles,
         "steps_timed": steps,
-        "ms_per_step": min(windows),
-        "ms_per_step_all": windows,
+        "ms_per_step": 1000 * (min(longs) - min(shorts)) / steps,
+        "ms_per_step_all": [1000 * (a - b) / steps for a, b in zip(longs, shorts)],
+        "seconds_short": shorts,
+        "seconds_long": longs,
         "density_error_mean": summary.density_error_mean,
         "reallocations": summary.reallocations,
     }
@@ -459,7 +461,13 @@ def _keep_best(results: dict, key: str, result: dict) -> None:
     previous = results.get(key)
     if previous is not None:
         windows = previous["ms_per_step_all"] + result["ms_per_step_all"]
-        result = min(previous, result, key=lambda r: r["ms_per_step"])
+        if "seconds_short" in result:  # a difference of runs: of the best of each, over rounds
+            shorts = previous["seconds_short"] + result["seconds_short"]
+            longs = previous["seconds_long"] + result["seconds_long"]
+            best = 1000 * (min(longs) - min(shorts)) / result["steps_timed"]
+            result = {**result, "seconds_short": shorts, "seconds_long": longs, "ms_per_step": best}
+        else:
+            result = min(previous, result, key=lambda r: r["ms_per_step"])
         result = {**result, "ms_per_step_all": windows}
     results[key] = result
 

@@ -9,8 +9,9 @@ counts) of 20 + --steps steps minus a run of 20 steps, so compilation and the fi
 cancel and what is left is what a user waits for per step, neighbour growth included.
 Beside it, the compiled step: `Simulator.chunk` (the plain `lax.scan` of steps and one
 frame check), over the same --steps steps from the state after 20, with lists sized
-beforehand so that nothing overflows; best of --repeats for both. Writes
-results/bench_run.json.
+beforehand so that nothing overflows, before and after the runs. Best of --repeats for each:
+the run's time per step is the best long run minus the best short one. Writes
+results/bench_run_<particles>.json.
 """
 
 from __future__ import annotations
@@ -73,12 +74,14 @@ def main():
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for save_every in args.save_every:
-            best, summary = float("inf"), None
+            shorts, longs = [], []
             run_seconds(scene, LEAD, save_every, Path(tmp))  # compiles this chunk length
             for _ in range(args.repeats):
-                short, _ = run_seconds(scene, LEAD, save_every, Path(tmp))
+                shorts.append(run_seconds(scene, LEAD, save_every, Path(tmp))[0])
                 long, summary = run_seconds(scene, LEAD + args.steps, save_every, Path(tmp))
-                best = min(best, long - short)
+                longs.append(long)
+            # The best of each (noise pulls the best of their differences low).
+            best = min(longs) - min(shorts)
             row = {
                 "save_every": save_every,
                 "run_ms_per_step": 1000 * best / args.steps,
@@ -88,6 +91,15 @@ def main():
                 "particles": summary.particles,
             }
             rows.append(row)
+        # The compiled step once more, after the runs: the best of both is compared.
+        step_ms = min(step_ms, compiled_ms(scene, args.steps, args.repeats)[0])
+        for row in rows:
+            row["compiled_ms_per_step"] = step_ms
+            row["ratio"] = row["run_ms_per_step"] / step_ms
+            print(
+                f"save_every {row['save_every']:4d}: {row['ratio']:.2f}x the compiled step "
+                f"({row['run_ms_per_step']:.2f} against {step_ms:.2f} ms, the best of both)"
+            )
             print(
                 f"save_every {save_every:4d}: jpbf run {row['run_ms_per_step']:.2f} ms/step, "
                 f"compiled step {step_ms:.2f} ms/step ({row['ratio']:.2f}x), "

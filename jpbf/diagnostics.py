@@ -176,10 +176,15 @@ class LeakMap:
     def count(self, position) -> int:
         """Fluid particles inside a static region (a static cell whose face neighbours are all
         static or outside the domain) or in a cell the initial fluid could not reach."""
-        position = np.asarray(position, float)
-        cells = _cells(position[self.fluid], self.origin, self.spacing, self.shape)
-        sealed = ~self.static_cell[cells] & ~self.reachable[cells]
-        return int(np.count_nonzero(self.enclosed[cells] | sealed))
+        position = np.asarray(position, float)[self.fluid]
+        cells = _cells(position, self.origin, self.spacing, self.shape)
+        return int(np.count_nonzero(self._leaky[np.ravel_multi_index(cells, self.shape)]))
+
+    @functools.cached_property
+    def _leaky(self) -> np.ndarray:
+        """[cells] bool, flat: the cells that `count` counts a fluid particle in."""
+        sealed = ~self.static_cell & ~self.reachable
+        return (self.enclosed | sealed).ravel()
 
 
 def event_groups(groups: dict, events, n: int) -> np.ndarray:
@@ -191,8 +196,8 @@ def event_groups(groups: dict, events, n: int) -> np.ndarray:
 
 
 def _cells(position, origin, spacing, shape):
-    index = np.floor((position - origin) / spacing).astype(int)
-    index = np.clip(index, 0, np.asarray(shape) - 1)
+    index = np.floor((position - origin) / spacing).astype(np.intp)
+    np.clip(index, 0, np.asarray(shape) - 1, out=index)
     return tuple(index.T)
 
 

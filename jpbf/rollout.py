@@ -341,8 +341,8 @@ class Simulator(Rollout):
                 params,
                 state,
                 neighbors,
-                jnp.asarray(first, jnp.int32),
-                jnp.asarray(count, jnp.int32),
+                np.int32(first),  # host scalars: no device dispatch of their own
+                np.int32(count),
                 steps=size,
             )
 

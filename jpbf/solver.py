@@ -39,7 +39,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jpbf import events, kernels, walls
+from jpbf import events, kernels, motion, walls
 from jpbf.neighbors import neighbor_indices
 from jpbf.state import PAIR_BACKENDS, REFERENCE_DT, Config, Params, State
 
@@ -503,6 +503,8 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
         state = events.current(state, config)  # static flags and masses at this step
     with jax.named_scope("predict"):
         predicted = predict(state, params, config)
+        # Moving groups where they will be: the constraint leaves static particles there.
+        predicted, wall_velocity = motion.place(params, state, predicted, state.velocity, config)
     with jax.named_scope("neighbors"):
         neighbors = search.update(neighbors, predicted)
         idx = neighbor_indices(neighbors)
@@ -510,7 +512,11 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
         predicted = solve_density(predicted, idx, state, params, config)
     with jax.named_scope("update_velocity"):
         velocity = update_velocity(state.position, predicted, idx, state, params, config)
-    if config.has_static:
+    if config.motion:
+        moved = motion.moving(state)
+        velocity = jnp.where(moved[:, None], wall_velocity, velocity)
+        predicted = jnp.where((state.dynamic | moved)[:, None], predicted, state.position)
+    elif config.has_static:
         # Bit-exact: static particles keep the very positions they started with.
         predicted = jnp.where(state.dynamic[:, None], predicted, state.position)
     new_state = events.advance(state, predicted, velocity)

@@ -39,6 +39,9 @@ class State:
         which need the time t = step·dt; None otherwise).
       schedule: `events.Schedule` of the scene's events (None without events); `static` and
         `mass` are then the values the schedule gives for `step`.
+      motion_group: [N] int32, each particle's moving group (index into the Params motion
+        keys; −1: none), only with `[[motion]]` (None otherwise). See `jpbf.motion`.
+      motion_origin: [N, dim] the positions the particles were seeded at, m (or None).
     """
 
     position: jax.Array
@@ -47,6 +50,8 @@ class State:
     static: jax.Array
     step: jax.Array | None = None
     schedule: "object | None" = None
+    motion_group: jax.Array | None = None
+    motion_origin: jax.Array | None = None
 
     @property
     def n_particles(self) -> int:
@@ -87,6 +92,13 @@ class Params:
       gravity_times: [K] s, the times of gravity keyframes (only with `Config.gravity_keys`;
         None otherwise, and `gravity` is then constant). See `events`.
       gravity_values: [K, dim] m/s², the gravity at those times (or None).
+      motion_times: [G, K] s, the key times of each moving group (only with `Config.motion`;
+        None otherwise). See `jpbf.motion`.
+      motion_translation: [G, K, dim] m, each key's translation from where the group was
+        seeded.
+      motion_rotation: [G, K, 3] (3D; [G, K, 1] in 2D) degrees, each key's rotation about
+        the pivot.
+      motion_pivot: [G, dim] m, each group's pivot.
 
     A term whose scene value is 0 is compiled out (`Config.scorr/vorticity/xsph` false): its
     field here then has no effect and a zero gradient. To fit or sweep such a term, build the
@@ -104,6 +116,10 @@ class Params:
     viscosity: jax.Array
     gravity_times: jax.Array | None = None
     gravity_values: jax.Array | None = None
+    motion_times: jax.Array | None = None
+    motion_translation: jax.Array | None = None
+    motion_rotation: jax.Array | None = None
+    motion_pivot: jax.Array | None = None
 
     def replace(self, **changes) -> "Params":
         """A copy with some fields changed, cast to this object's dtype."""
@@ -140,6 +156,7 @@ class Config:
         not built into the step.
       events: whether the scene has `[[events]]` (State then carries `step` and `schedule`).
       gravity_keys: whether gravity follows keyframes (`Params.gravity_times/values`).
+      motion: whether static groups follow prescribed motions (`jpbf.motion`).
       unilateral: resist compression only, C = max(ρ/ρ0 − 1, 0) (measured calmer at rest than
         the paper's bilateral C; see experiments/static_boundary.py).
       neighbor_backend: "auto" (the default: the fastest valid backend, `native` on CPU where
@@ -173,6 +190,7 @@ class Config:
     has_static: bool = False
     events: bool = False
     gravity_keys: bool = False
+    motion: bool = False
     unilateral: bool = True
     neighbor_backend: NeighborBackend = "auto"
     neighbor_capacity_multiplier: float = 1.25

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -75,10 +76,12 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         mass=jnp.asarray(mass, dtype),
         static=jnp.asarray(seeded.static),
     )
-    if data.get("events") or data.get("gravity_keys"):
+    if data.get("events") or data.get("gravity_keys") or data.get("motion"):
         state, params = attach_events(
             state, params, data, seeded.groups, fluid_mass, dtype, config.substeps
         )
+    if data.get("motion"):
+        state, params = attach_motion(state, params, data, seeded.groups, dtype)
     return Built(state=state, params=params, config=config, groups=seeded.groups)
 
 
@@ -175,6 +178,7 @@ def config_of(data: dict, dtype: str, has_static: bool) -> Config:
         has_static=has_static or bool(data.get("events")),
         events=bool(data.get("events")),
         gravity_keys=bool(data.get("gravity_keys")),
+        motion=bool(data.get("motion")),
         unilateral=solver["constraint"] == "unilateral",
         neighbor_backend=solver["neighbor_backend"],
         neighbor_capacity_multiplier=solver["neighbor_capacity_multiplier"],
@@ -267,7 +271,7 @@ def attach_events(
     (nothing for a scene without them). Raises SceneError for an unknown group."""
     scene_events = data.get("events") or []
     keys = data.get("gravity_keys") or []
-    if not scene_events and not keys:
+    if not scene_events and not keys and not data.get("motion"):
         return state, params
     dt = data["solver"]["dt"] / max(1, substeps)
     names = list(groups)
@@ -314,3 +318,124 @@ def attach_events(
             gravity_values=jnp.asarray([k["value"] for k in keys], dtype),
         )
     return state, params
+
+
+# A moving wall may travel at most this many spacings per (sub)step: farther, fluid a layer
+# thick can be swept past without ever being inside the wall's reach.
+MAX_WALL_STEP = 1.0
+
+
+def attach_motion(state, params, data: dict, groups: dict, dtype: str):
+    """Give a built State and Params the scene's `[[motion]]` (see `jpbf.motion`), with the
+    moving groups placed at their pose at t = 0. Raises SceneError for a group that does not
+    exist, is not static, moves twice, leaves the domain or moves too fast for the step."""
+    from jpbf import motion as motion_mod
+
+    entries = data["motion"]
+    names = list(groups)
+    static = np.asarray(state.static)
+    origin = np.asarray(state.position, float)
+    membership = np.full(len(static), -1, np.int32)
+    longest = max(len(e["keys"]) for e in entries)
+    times, moves, turns, pivots = [], [], [], []
+    for g, entry in enumerate(entries):
+        label = f"motion[{g}]"
+        name = entry["group"]
+        if name not in groups:
+            raise SceneError(
+                f"{label}.group '{name}' is no group of this scene (groups: {', '.join(names)})"
+            )
+        mask = np.asarray(groups[name], bool)
+        if not static[mask].all():
+            raise SceneError(f"{label}.group '{name}' is fluid: only static groups can move")
+        if (membership[mask] >= 0).any():
+            raise SceneError(f"{label}.group '{name}' already has a motion")
+        membership[mask] = g
+        keys = entry["keys"]
+        t = [k["t"] for k in keys]
+        # Pad to the longest key list with copies of the last key at later times: held.
+        t += [t[-1] + 1.0 + i for i in range(longest - len(keys))]
+        keys = keys + [keys[-1]] * (longest - len(keys))
+        times.append(t)
+        moves.append([k["translation"] for k in keys])
+        turns.append([k["rotation"] for k in keys])
+        pivot = entry["pivot"] if entry["pivot"] is not None else origin[mask].mean(axis=0)
+        pivots.append(pivot)
+    params = dataclasses.replace(
+        params,
+        motion_times=jnp.asarray(times, dtype),
+        motion_translation=jnp.asarray(moves, dtype),
+        motion_rotation=jnp.asarray(turns, dtype),
+        motion_pivot=jnp.asarray(pivots, dtype),
+    )
+    state = dataclasses.replace(
+        state,
+        motion_group=jnp.asarray(membership),
+        motion_origin=jnp.asarray(origin, dtype),
+    )
+    _check_motion(data, params, membership, origin)
+    placed = motion_mod.positions(params, state, jnp.asarray(0.0, dtype))
+    moving = jnp.asarray(membership >= 0)[:, None]
+    return dataclasses.replace(state, position=jnp.where(moving, placed, state.position)), params
+
+
+def _check_motion(data: dict, params, membership: np.ndarray, origin: np.ndarray) -> None:
+    """Every moving group inside the domain and slower than `MAX_WALL_STEP` spacings per
+    (sub)step at every step of the run (checked on the hull of each group's particles)."""
+    from jpbf import motion as motion_mod
+
+    solver = data["solver"]
+    substeps = max(1, solver["substeps"])
+    dt = solver["dt"] / substeps
+    steps = data["steps"] * substeps
+    spacing = data["particles"]["spacing"]
+    lo, hi = np.asarray(data["domain"]["min"]), np.asarray(data["domain"]["max"])
+    slack = 1e-6 * float(np.max(hi - lo))
+    params64 = {
+        name: np.asarray(getattr(params, name), float)
+        for name in ("motion_times", "motion_translation", "motion_rotation", "motion_pivot")
+    }
+    t = np.arange(steps + 1) * dt
+    for g, entry in enumerate(data["motion"]):
+        points = _hull_points(origin[membership == g])
+        relative = points - params64["motion_pivot"][g]
+        rotations, moves = jax.vmap(motion_mod.pose, in_axes=(None, None, None, 0))(
+            jnp.asarray(params64["motion_times"][g]),
+            jnp.asarray(params64["motion_translation"][g]),
+            jnp.asarray(params64["motion_rotation"][g]),
+            jnp.asarray(t),
+        )
+        path = (
+            params64["motion_pivot"][g]
+            + np.asarray(moves)[:, None]
+            + np.einsum("tij,nj->tni", np.asarray(rotations), relative)
+        )  # [steps + 1, hull, dim]
+        outside = (path < lo - slack) | (path > hi + slack)
+        if outside.any():
+            k, _, axis = np.argwhere(outside)[0]
+            raise SceneError(
+                f"motion[{g}] takes group '{entry['group']}' outside the domain at "
+                f"t = {t[k]:.4g} s (axis {'xyz'[axis]}): enlarge the domain or change the keys"
+            )
+        travel = np.linalg.norm(np.diff(path, axis=0), axis=-1).max(axis=1) / spacing
+        if len(travel) and travel.max() > MAX_WALL_STEP:
+            k = int(np.argmax(travel))
+            needed = int(np.ceil(substeps * travel[k] / MAX_WALL_STEP))
+            raise SceneError(
+                f"motion[{g}] moves group '{entry['group']}' {travel[k]:.2f} spacings in one "
+                f"step at t = {t[k]:.4g} s (at most {MAX_WALL_STEP:g}, or fluid tunnels through "
+                f"it): set solver.substeps to {needed} or slow the motion"
+            )
+
+
+def _hull_points(points: np.ndarray) -> np.ndarray:
+    """The vertices of the points' convex hull (all the points where it is degenerate): a
+    rigid motion's extremes and fastest points are among them."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    if len(points) <= points.shape[1] + 1:
+        return points
+    try:
+        return points[ConvexHull(points).vertices]
+    except QhullError:
+        return points

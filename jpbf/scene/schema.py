@@ -231,6 +231,12 @@ LISTS: dict[str, dict[str, Key]] = {
         ),
         "group": Key("str", _REQUIRED, "a group name (of a box or mesh)"),
     },
+    "motion": {
+        "group": Key("str", _REQUIRED, "the static group that moves (a box's or mesh's name)"),
+        "pivot": Key(
+            "vector", None, "the point it rotates about, m (default its centroid at t = 0)"
+        ),
+    },
     "gravity_keys": {
         "t": Key(
             "float", _REQUIRED, "time of the key, s (keys in increasing time)", non_negative=True
@@ -242,6 +248,21 @@ LISTS: dict[str, dict[str, Key]] = {
             "direction turned at a constant rate",
         ),
     },
+}
+
+
+# The keys of one `[[motion]]` entry (`[[motion.keys]]`).
+MOTION_KEYS: dict[str, Key] = {
+    "t": Key("float", _REQUIRED, "time of the key, s (keys in increasing time)", non_negative=True),
+    "translation": Key(
+        "vector", None, "m, from where the group was seeded (interpolated linearly; default 0)"
+    ),
+    "rotation": Key(
+        "vector",
+        None,
+        "degrees about the pivot: Euler angles about the fixed x, then y, then z axes in 3D "
+        "(as [[mesh]]), one angle about z in 2D (interpolated by slerp; default none)",
+    ),
 }
 
 
@@ -378,7 +399,11 @@ def validate(raw: dict) -> Scene:
         entries = raw.get(group, [])
         if not isinstance(entries, list):
             raise SceneError(f"{group} must be an array of tables: write [[{group}]]")
-        if entries:
+        if group == "motion":
+            entries = [_resolve_motion(i, e, dim) for i, e in enumerate(entries)]
+            if entries:
+                data[group] = entries
+        elif entries:
             data[group] = [
                 _resolve_table(f"{group}[{i}]", e, keys, dim) for i, e in enumerate(entries)
             ]
@@ -459,6 +484,39 @@ def _check_lists(data: dict, dim: int) -> None:
             raise SceneError(
                 f"gravity_keys[{i}].t ({keys[i]['t']}) must be later than gravity_keys[{i - 1}].t"
             )
+
+
+def _resolve_motion(i: int, raw, dim: int) -> dict:
+    """One `[[motion]]` entry with its `[[motion.keys]]`, defaults filled in."""
+    label = f"motion[{i}]"
+    if not isinstance(raw, dict):
+        raise SceneError(f"{label} must be a table")
+    raw = dict(raw)
+    keys = raw.pop("keys", None)
+    entry = _resolve_table(label, raw, LISTS["motion"], dim)
+    if not isinstance(keys, list) or not keys:
+        raise SceneError(f"{label} needs at least one key: add [[motion.keys]] with t")
+    resolved = []
+    for k, key in enumerate(keys):
+        path = f"{label}.keys[{k}]"
+        key = _resolve_table(path, key, MOTION_KEYS, None)
+        if key["translation"] is None:
+            key["translation"] = [0.0] * dim
+        elif len(key["translation"]) != dim:
+            raise SceneError(f"{path}.translation must have {dim} components (dim = {dim})")
+        angles = 3 if dim == 3 else 1
+        if key["rotation"] is None:
+            key["rotation"] = [0.0] * angles
+        elif len(key["rotation"]) != angles:
+            raise SceneError(
+                f"{path}.rotation must have {angles} angle{'s' if angles > 1 else ''} in "
+                f"{dim}D, got {len(key['rotation'])}"
+            )
+        if resolved and key["t"] <= resolved[-1]["t"]:
+            raise SceneError(f"{path}.t ({key['t']}) must be later than {label}.keys[{k - 1}].t")
+        resolved.append(key)
+    entry["keys"] = resolved
+    return entry
 
 
 def check_resolution(data: dict, dtype: str) -> None:
@@ -570,5 +628,20 @@ def dump_toml(data: dict) -> str:
     for key, entries in arrays.items():
         for entry in entries:
             lines.append(f"\n[[{key}]]")
-            lines.extend(f"{k} = {_toml_scalar(v)}" for k, v in entry.items() if v is not None)
+            nested = {
+                k: v
+                for k, v in entry.items()
+                if isinstance(v, list) and v and isinstance(v[0], dict)
+            }
+            lines.extend(
+                f"{k} = {_toml_scalar(v)}"
+                for k, v in entry.items()
+                if v is not None and k not in nested
+            )
+            for name, items in nested.items():  # [[motion.keys]] after their [[motion]]
+                for item in items:
+                    lines.append(f"\n[[{key}.{name}]]")
+                    lines.extend(
+                        f"{k} = {_toml_scalar(v)}" for k, v in item.items() if v is not None
+                    )
     return "\n".join(lines) + "\n"

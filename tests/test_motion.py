@@ -1,0 +1,205 @@
+"""Static groups on a prescribed rigid motion (`[[motion]]`, `jpbf.motion`): the motion
+against SciPy's rotations, fluid carried by a moving tank, gradients with respect to the keys
+against central differences, and one clear error for each bad motion."""
+
+import dataclasses
+import tomllib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation, Slerp
+
+import jpbf
+from jpbf import motion
+from jpbf.scene import SceneError
+from jpbf.scene.meshes import transform_matrix
+
+
+def _paddle_scene(keys, dim=2, steps=20, **extra):
+    """A static paddle in a pool, moved by `keys`."""
+    raw = {
+        "dim": dim,
+        "steps": steps,
+        "domain": {"min": [0.0] * dim, "max": [0.6, 0.4] + [0.2] * (dim - 2)},
+        "particles": {"spacing": 0.02},
+        "fluid": [{"min": [0.0] * dim, "max": [0.6, 0.12] + [0.2] * (dim - 2)}],
+        "static": [
+            {
+                "name": "paddle",
+                "min": [0.2, 0.04] + [0.0] * (dim - 2),
+                "max": [0.24, 0.2] + [0.2] * (dim - 2),
+            }
+        ],
+        "motion": [{"group": "paddle", "keys": keys, **extra}],
+        "output": {"save_every": steps},
+    }
+    return jpbf.validate(raw)
+
+
+def test_euler_keys_are_the_mesh_rotations():
+    rng = np.random.default_rng(0)
+    for angles in rng.uniform(-180, 180, (5, 3)):
+        matrix = motion.quaternion_matrix(motion.euler_quaternion(jnp.asarray(angles)))
+        np.testing.assert_allclose(matrix, transform_matrix(1.0, angles)[:3, :3], atol=1e-12)
+
+
+def test_a_moving_group_follows_slerp_and_linear_translation_exactly():
+    """3D: the paddle's particles at every saved step against SciPy's Slerp of the same
+    Euler keys and np.interp of the translation, about the default pivot (the centroid)."""
+    keys = [
+        {"t": 0.0},
+        {"t": 0.04, "rotation": [0.0, 0.0, 20.0], "translation": [0.01, 0.0, 0.0]},
+        {"t": 0.08, "rotation": [10.0, -15.0, 5.0], "translation": [0.02, 0.01, 0.0]},
+    ]
+    scene = _paddle_scene(keys, dim=3, steps=24).with_overrides({"output.save_every": 3})
+    built = jpbf.build(scene, dtype="float64")
+    group = built.groups["paddle"]
+    origin = np.asarray(built.state.motion_origin)[group]
+    pivot = origin.mean(axis=0)
+    times = [k["t"] for k in keys]
+    slerp = Slerp(
+        times,
+        Rotation.from_euler("xyz", [k.get("rotation", [0, 0, 0]) for k in keys], degrees=True),
+    )
+    moves = np.array([k.get("translation", [0, 0, 0]) for k in keys])
+    sim = jpbf.Simulator(built.config)
+    dt = scene.dt
+    for frame in sim.frames(built.params, built.state, scene.steps, 3):
+        t = min(frame.step * dt, times[-1])
+        move = np.array([np.interp(t, times, moves[:, d]) for d in range(3)])
+        expected = pivot + move + slerp([t]).apply(origin - pivot)
+        np.testing.assert_allclose(frame.state.position[group], expected, atol=1e-12)
+        t0 = min((frame.step - 1) * dt, times[-1])
+        before = pivot + np.array([np.interp(t0, times, moves[:, d]) for d in range(3)])
+        before = before + slerp([t0]).apply(origin - pivot)
+        np.testing.assert_allclose(frame.state.velocity[group], (expected - before) / dt, atol=1e-9)
+    assert np.abs(frame.state.velocity[group]).max() == pytest.approx(0.0, abs=1e-12)  # held
+
+
+def test_fluid_is_carried_along_by_a_moving_tank():
+    """2D: a tank (floor and two walls, one group) accelerated to 0.4 m/s in 0.2 s, then
+    steady: after 0.3 s more the fluid moves with it (mean velocity within 5 %), stays inside
+    its walls, and never overflows its lists or turns non-finite."""
+    spacing, speed = 0.01, 0.4
+    raw = {
+        "dim": 2,
+        "duration": 0.5,
+        "domain": {"min": [0.0, 0.0], "max": [0.8, 0.3], "walls": "projection"},
+        "particles": {"spacing": spacing},
+        "fluid": [{"min": [0.04, 0.04], "max": [0.2, 0.12]}],
+        "static": [
+            {"name": "tank", "min": [0.0, 0.0], "max": [0.24, 0.04]},
+            {"name": "tank", "min": [0.0, 0.04], "max": [0.04, 0.2]},
+            {"name": "tank", "min": [0.2, 0.04], "max": [0.24, 0.2]},
+        ],
+        "motion": [
+            {
+                "group": "tank",
+                "keys": [
+                    {"t": 0.0},
+                    {"t": 0.2, "translation": [0.5 * speed * 0.2, 0.0]},
+                    {"t": 0.5, "translation": [0.5 * speed * 0.2 + speed * 0.3, 0.0]},
+                ],
+            }
+        ],
+        "solver": {"iterations": 6},
+        "output": {"save_every": 25},
+    }
+    scene = jpbf.validate(raw)
+    built = jpbf.build(scene, dtype="float64")
+    # The ramp's translation is linear, so it starts at its mean speed: a jump to 0.2 m/s.
+    fluid = ~np.asarray(built.state.static)
+    tank = built.groups["tank"]
+    for frame in jpbf.Simulator(built.config).frames(built.params, built.state, scene.steps, 25):
+        assert np.isfinite(frame.state.position).all()
+    x = frame.state.position
+    walls = x[tank, 0]
+    assert np.mean(frame.state.velocity[fluid, 0]) == pytest.approx(speed, rel=0.05)
+    inner_left = walls.min() + 0.04
+    inner_right = walls.max() - 0.04
+    assert x[fluid, 0].min() > inner_left - 0.5 * spacing
+    assert x[fluid, 0].max() < inner_right + 0.5 * spacing
+
+
+def test_gradients_with_respect_to_the_keys_and_pivot_match_central_differences():
+    """float64, 12 steps of a paddle turning and pushing: d(loss)/d(every key value, the
+    pivot) against central differences, at two nearby key values."""
+    keys = [{"t": 0.0}, {"t": 0.06, "rotation": [-25.0], "translation": [0.02, 0.0]}]
+    scene = _paddle_scene(keys, steps=12)
+    built = jpbf.build(scene, dtype="float64")
+    sim = jpbf.Simulator(built.config)
+    fluid = jnp.asarray(~np.asarray(built.state.static))
+    neighbors = sim.allocate_for(built.params, built.state, steps=scene.steps)
+    neighbors = sim.allocate(built.state, 2 * jpbf.neighbors.capacity(neighbors))
+
+    def loss(translation, rotation, pivot):
+        params = dataclasses.replace(
+            built.params,
+            motion_translation=translation,
+            motion_rotation=rotation,
+            motion_pivot=pivot,
+        )
+        final, nbrs = sim.rollout(params, built.state, neighbors, steps=scene.steps)
+        x = jnp.where(fluid[:, None], final.position, 0.0)
+        return jnp.sum(x[:, 0] ** 2 + 0.3 * x[:, 1]) / jnp.sum(fluid), nbrs
+
+    gradient = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))
+    value = jax.jit(lambda *a: loss(*a)[0])
+    base = (
+        built.params.motion_translation,
+        built.params.motion_rotation,
+        built.params.motion_pivot,
+    )
+    for shift in (0.0, 1.5):  # two nearby rotations of the last key
+        args = (base[0], base[1].at[0, 1, 0].add(shift), base[2])
+        (_, nbrs), grads = gradient(*args)
+        assert not bool(jpbf.neighbors.overflowed(nbrs))
+        checked = [
+            (0, (0, 1, 0), 1e-6),
+            (0, (0, 1, 1), 1e-6),
+            (1, (0, 1, 0), 1e-4),
+            (2, (0, 0), 1e-6),
+            (2, (0, 1), 1e-6),
+        ]
+        for which, index, eps in checked:
+            plus = [a for a in args]
+            minus = [a for a in args]
+            plus[which] = args[which].at[index].add(eps)
+            minus[which] = args[which].at[index].add(-eps)
+            fd = (float(value(*plus)) - float(value(*minus))) / (2 * eps)
+            g = float(grads[which][index])
+            assert abs(fd) > 1e-6, (which, index)
+            np.testing.assert_allclose(g, fd, rtol=1e-4, err_msg=f"{which} {index}")
+
+
+def test_a_scene_without_motion_compiles_what_it_did():
+    scene = jpbf.validate(tomllib.loads(_paddle_scene([{"t": 0.0}]).to_toml()))
+    assert scene.data["motion"][0]["keys"][0]["rotation"] == [0.0]
+    plain = dict(jpbf.scene.unresolved(scene.data))
+    del plain["motion"]
+    built = jpbf.build(jpbf.validate(plain))
+    assert not built.config.motion and built.state.motion_group is None
+    assert built.params.motion_times is None and built.state.step is None
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(group="nothing"), "motion[0].group 'nothing' is no group of this scene"),
+        (dict(group="fluid0"), "motion[0].group 'fluid0' is fluid"),
+        (dict(keys=[{"t": 0.0}, {"t": 0.1, "translation": [0.0, 0.25]}]), "outside the domain"),
+        (dict(keys=[{"t": 0.0}, {"t": 0.01, "translation": [0.1, 0.0]}]), "set solver.substeps"),
+        (dict(keys=[{"t": 0.0, "rotation": [1.0, 2.0, 3.0]}]), "rotation must have 1 angle in 2D"),
+        (dict(keys=[{"t": 0.1}, {"t": 0.1}]), "must be later than motion[0].keys[0].t"),
+        (dict(keys=[]), "needs at least one key"),
+    ],
+)
+def test_a_bad_motion_is_one_clear_error(change, message):
+    entry = {"group": "paddle", "keys": [{"t": 0.0}], **change}
+    raw = tomllib.loads(_paddle_scene([{"t": 0.0}]).to_toml())
+    raw["motion"] = [entry]
+    with pytest.raises(SceneError) as error:
+        jpbf.build(jpbf.validate(raw))
+    assert message in str(error.value) and "\n" not in str(error.value)

@@ -4,7 +4,7 @@
   particles outside the bunny's surface (winding number below 1/2) by more than half a
   spacing (pressed into the shell's first lattice cell), and by more than the shell's
   thickness (through it), the most in any frame;
-- `wine_bottle` (glass three particles thick, the whole 2 s pour): fluid particles that left
+- `wine_bottle_gravity` (glass three particles thick, the whole 2 s pour): fluid particles that left
   the bottle below its shoulder (radially outside the glass's outer profile, or under its
   base) the first time they were outside it, i.e. not out of the neck;
 
@@ -24,7 +24,7 @@ import jpbf
 from jpbf import diagnostics
 from jpbf.scene import meshes
 
-SCENE_TRANSLATION = {"wine_bottle": np.array([0.3, 0.04, 0.15])}
+SCENE_TRANSLATION = {"wine_bottle_gravity": np.array([0.3, 0.04, 0.15])}
 
 
 def frames_of(name: str, static_mass: str, duration: float):
@@ -84,7 +84,7 @@ def bunny(static_mass: str) -> dict:
 
 
 def bottle(static_mass: str) -> dict:
-    scene, built, frames, checks = frames_of("wine_bottle", static_mass, 2.0)
+    scene, built, frames, checks = frames_of("wine_bottle_gravity", static_mass, 2.0)
     glass, _ = meshes.bottle_profiles()
     outer = glass[1 : np.argmax(glass[:, 1]) + 1]  # up the outside, from the base's rim to the lip
     shoulder = 0.6 - 0.15
@@ -92,7 +92,10 @@ def bottle(static_mass: str) -> dict:
     fluid = ~np.asarray(built.state.static)
     first_exit = np.full(int(fluid.sum()), np.nan)  # height of each particle where it first left
     for frame in frames:
-        x = frame.state.position[fluid].astype(np.float64) - SCENE_TRANSLATION["wine_bottle"]
+        x = (
+            frame.state.position[fluid].astype(np.float64)
+            - SCENE_TRANSLATION["wine_bottle_gravity"]
+        )
         r, y = np.hypot(x[:, 0], x[:, 2]), x[:, 1]
         radius = np.interp(y, outer[:, 1], outer[:, 0])
         out = (r > radius + 0.5 * spacing) | (y < -0.5 * spacing) | (y > 0.6 + 0.5 * spacing)
@@ -100,7 +103,7 @@ def bottle(static_mass: str) -> dict:
         first_exit[new] = y[new]
     through_wall = int(np.sum(first_exit < shoulder))
     return {
-        "scene": "wine_bottle",
+        "scene": "wine_bottle_gravity",
         "static_mass": static_mass,
         "seconds": 2.0,
         "fluid": int(fluid.sum()),

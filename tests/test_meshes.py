@@ -261,7 +261,7 @@ def test_wine_leaves_the_bottle_through_its_neck():
     """Of the wine that leaves the bottle (radially outside the glass, or below its base),
     all but at most 2 of 4 212 particles first leave it above the shoulder: out of the
     neck, not through the glass (measured: 1)."""
-    scene, positions = _fluid_frames("wine_bottle", 2.0)
+    scene, positions = _fluid_frames("wine_bottle_gravity", 2.0)
     glass, _ = geo.bottle_profiles()
     outer = glass[1 : np.argmax(glass[:, 1]) + 1]  # up the outside, from the base's rim to the lip
     origin = np.asarray(scene.data["mesh"][0]["translation"])

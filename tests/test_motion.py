@@ -50,10 +50,10 @@ def test_a_moving_group_follows_slerp_and_linear_translation_exactly():
     Euler keys and np.interp of the translation, about the default pivot (the centroid)."""
     keys = [
         {"t": 0.0},
-        {"t": 0.04, "rotation": [0.0, 0.0, 20.0], "translation": [0.01, 0.0, 0.0]},
-        {"t": 0.08, "rotation": [10.0, -15.0, 5.0], "translation": [0.02, 0.01, 0.0]},
+        {"t": 0.06, "rotation": [0.0, 0.0, 20.0], "translation": [0.01, 0.0, 0.0]},
+        {"t": 0.12, "rotation": [10.0, -15.0, 5.0], "translation": [0.02, 0.01, 0.0]},
     ]
-    scene = _paddle_scene(keys, dim=3, steps=24).with_overrides({"output.save_every": 3})
+    scene = _paddle_scene(keys, dim=3, steps=30).with_overrides({"output.save_every": 3})
     built = jpbf.build(scene, dtype="float64")
     group = built.groups["paddle"]
     origin = np.asarray(built.state.motion_origin)[group]
@@ -203,3 +203,43 @@ def test_a_bad_motion_is_one_clear_error(change, message):
     with pytest.raises(SceneError) as error:
         jpbf.build(jpbf.validate(raw))
     assert message in str(error.value) and "\n" not in str(error.value)
+
+
+def test_the_sloshing_tank_sloshes_at_the_first_mode_of_linear_theory():
+    """`sloshing_tank` (1 000 particles, shaken at f1 for two periods), s_corr off: after the
+    shaking the surface at the left wall crosses its mean at the first mode's frequency of
+    linear theory, f1 = √(g k tanh(k H))/2π with k = π/L, to within 6 % (measured +2 %).
+    s_corr's artificial pressure stiffens the free surface as surface tension would, which
+    linear gravity-wave theory leaves out: with the scene's k the fitted frequency is +5 % at
+    this 1 cm spacing and +3 % at 5 mm (experiments/sloshing.py)."""
+    scene = jpbf.load("sloshing_tank", {"output.save_every": 2, "physics.scorr_k": 0.0})
+    fluid_box = scene.data["fluid"][0]
+    left = fluid_box["min"][0]
+    length = fluid_box["max"][0] - left
+    depth = fluid_box["max"][1] - fluid_box["min"][1]
+    k = np.pi / length
+    f1 = np.sqrt(9.81 * k * np.tanh(k * depth)) / (2 * np.pi)
+    built = jpbf.build(scene)
+    tank, fluid = built.groups["tank"], ~np.asarray(built.state.static)
+    start = np.asarray(built.state.position)[tank, 0].mean()
+    spacing = scene.data["particles"]["spacing"]
+    times, eta = [], []
+    for frame in jpbf.Simulator(built.config).frames(built.params, built.state, scene.steps, 2):
+        x = frame.state.position
+        px = x[fluid, 0] - (x[tank, 0].mean() - start)
+        times.append(frame.time)
+        eta.append(x[fluid, 1][px < left + 2 * spacing].max())
+    times, eta = np.array(times), np.array(eta)
+    free = times > scene.data["motion"][0]["keys"][-1]["t"] + 0.2
+    t, e = times[free], eta[free] - eta[free].mean()
+    # The highest particle jitters by a fraction of a spacing: smooth over 0.1 s (an eighth
+    # of a period) so that the jitter adds no crossings of the mean.
+    window = int(round(0.1 / (t[1] - t[0]))) | 1
+    e = np.convolve(e, np.ones(window) / window, mode="same")
+    t, e = t[window:-window], e[window:-window]
+    up = np.flatnonzero((e[:-1] < 0) & (e[1:] >= 0))  # upward mean crossings
+    crossings = t[up] - e[up] * (t[up + 1] - t[up]) / (e[up + 1] - e[up])
+    assert len(crossings) >= 3
+    frequency = (len(crossings) - 1) / (crossings[-1] - crossings[0])
+    assert frequency == pytest.approx(f1, rel=0.06)
+    assert np.ptp(e) > 2 * spacing  # it sloshes: the surface moves by more than two spacings

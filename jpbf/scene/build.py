@@ -320,9 +320,12 @@ def attach_events(
     return state, params
 
 
-# A moving wall may travel at most this many spacings per (sub)step: farther, fluid a layer
-# thick can be swept past without ever being inside the wall's reach.
-MAX_WALL_STEP = 1.0
+# A moving wall may travel at most this many spacings per (sub)step. Measured
+# (experiments/moving_walls.py, a plate driven through a pool): a one-layer plate lets no
+# fluid through up to 0.3 spacings per step and some from 0.5; two layers none up to 0.5
+# and 64 of 2 820 particles at 1; the wine bottle's three-layer glass, turning at up to 0.44
+# spacings per step, let 9 of 4 212 through, none at 2 substeps.
+MAX_WALL_STEP = 0.3
 
 
 def attach_motion(state, params, data: dict, groups: dict, dtype: str):

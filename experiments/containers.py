@@ -33,9 +33,7 @@ def frames_of(name: str, static_mass: str, duration: float):
     sim = jpbf.simulator_for(built.config)
     every = scene.data["output"]["save_every"]
     frames = list(sim.frames(built.params, built.state, scene.steps, every))
-    changing = diagnostics.event_groups(
-        built.groups, scene.data.get("events"), built.state.n_particles
-    )
+    changing = diagnostics.changing_groups(built.groups, scene.data, built.state.n_particles)
     leak_map = diagnostics.LeakMap.build(
         np.asarray(built.state.position), np.asarray(built.state.static), built.config, changing
     )

@@ -139,9 +139,9 @@ class LeakMap:
     """Cells of one spacing over the domain: those holding a static particle, and those that
     the initial fluid can reach through cells free of static particles (face to face).
 
-    Built from the particles that stay static for the whole run and counted over those that
-    are fluid for the whole run: a group that an event unlocks, disables or enables is in
-    neither (its particles leave static cells as fluid, by design).
+    Built from the particles that stay static and in place for the whole run and counted over
+    those that are fluid for the whole run: a group that an event unlocks, disables or
+    enables, or that a motion moves, is in neither (its static cells change, by design).
     """
 
     origin: np.ndarray
@@ -187,11 +187,12 @@ class LeakMap:
         return (self.enclosed | sealed).ravel()
 
 
-def event_groups(groups: dict, events, n: int) -> np.ndarray:
-    """[n] bool: the particles of every group that a scene's `events` name."""
+def changing_groups(groups: dict, data: dict, n: int) -> np.ndarray:
+    """[n] bool: the particles of every group that a scene's `[[events]]` or `[[motion]]`
+    name (their static cells change during the run: `LeakMap` leaves them out)."""
     changing = np.zeros(n, bool)
-    for event in events or ():
-        changing |= np.asarray(groups[event["group"]])
+    for entry in (data.get("events") or []) + (data.get("motion") or []):
+        changing |= np.asarray(groups[entry["group"]])
     return changing
 
 

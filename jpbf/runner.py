@@ -171,9 +171,7 @@ def run(
     bar = _Progress(scene.steps, start_step, progress)
     errors_mean, errors_max, reallocations, written, compile_seconds = [], [], 0, 0, None
     checks = {"leaks": [], "number_density": [], "expansion_mean": []}
-    changing = diagnostics.event_groups(
-        built.groups, scene.data.get("events"), len(built.state.static)
-    )
+    changing = diagnostics.changing_groups(built.groups, scene.data, len(built.state.static))
     leak_map = diagnostics.LeakMap.build(
         built.state.position, built.state.static, built.config, changing
     )

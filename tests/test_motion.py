@@ -243,3 +243,54 @@ def test_the_sloshing_tank_sloshes_at_the_first_mode_of_linear_theory():
     frequency = (len(crossings) - 1) / (crossings[-1] - crossings[0])
     assert frequency == pytest.approx(f1, rel=0.06)
     assert np.ptp(e) > 2 * spacing  # it sloshes: the surface moves by more than two spacings
+
+
+def _moving_tank_raw():
+    return {
+        "dim": 2,
+        "duration": 0.6,
+        "domain": {"min": [0.0, 0.0], "max": [0.8, 0.3]},
+        "particles": {"spacing": 0.01},
+        "fluid": [{"min": [0.04, 0.04], "max": [0.2, 0.16]}],
+        "static": [
+            {"name": "tank", "min": [0.02, 0.02], "max": [0.22, 0.04]},
+            {"name": "tank", "min": [0.02, 0.04], "max": [0.04, 0.2]},
+            {"name": "tank", "min": [0.2, 0.04], "max": [0.22, 0.2]},
+            # Five cells square: its inner cells are enclosed static cells of the leak map.
+            {"name": "stirrer", "min": [0.1, 0.07], "max": [0.15, 0.12]},
+        ],
+        "motion": [
+            {"group": "tank", "keys": [{"t": 0.0}, {"t": 0.6, "translation": [0.12, 0.0]}]},
+            {
+                "group": "stirrer",
+                "pivot": [0.125, 0.095],
+                "keys": [
+                    {"t": 0.0},
+                    {"t": 0.3, "rotation": [20.0]},
+                    {"t": 0.6, "rotation": [-20.0], "translation": [0.12, 0.0]},
+                ],
+            },
+        ],
+        "output": {"save_every": 10},
+    }
+
+
+def test_several_groups_move_each_by_its_own_keys(tmp_path):
+    """Two groups with two and three keys (the shorter padded): each follows its own motion
+    (against NumPy), and `jpbf run` counts no leak where the stirrer was before it moved
+    (the leak map leaves moving groups out)."""
+    scene = jpbf.validate(_moving_tank_raw())
+    built = jpbf.build(scene, dtype="float64")
+    origin = np.asarray(built.state.motion_origin)
+    summary = jpbf.run(scene, tmp_path / "tank.h5", precision="float64", progress=False)
+    assert not [w for w in summary.warnings if "leaked" in w]
+    with jpbf.io.Trajectory(tmp_path / "tank.h5") as t:
+        last = t.frame(t.n_frames - 1)
+        assert int(np.max(t.series("leaks"))) == 0
+    tank, stirrer = built.groups["tank"], built.groups["stirrer"]
+    np.testing.assert_allclose(last["position"][tank], origin[tank] + [0.12, 0.0], atol=1e-12)
+    angle = np.radians(-20.0)
+    turn = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    pivot = np.array([0.125, 0.095])
+    expected = pivot + [0.12, 0.0] + (origin[stirrer] - pivot) @ turn.T
+    np.testing.assert_allclose(last["position"][stirrer], expected, atol=1e-12)

@@ -22,6 +22,7 @@ nav:
       - Sweeps and the speed–accuracy trade: tutorials/03_sweeps_and_tradeoffs.ipynb
       - Containers, events and surfaces: tutorials/04_containers.ipynb
       - Validation: tutorials/05_validation.ipynb
+      - Inverse design of a pour: tutorials/06_inverse_design.ipynb
   - API reference: api.md
 theme:
   name: mkdocs

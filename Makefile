@@ -51,7 +51,7 @@ $(PEERS_VENV)/.installed-taichi:
 	touch $@
 
 bench-peers: $(STAMP) $(PEERS_VENV)/.installed-taichi
-	$(PY) experiments/bench_peers.py --peer-python $(PEERS_VENV)/bin/python
+	$(PY) experiments/bench_peers.py --rounds 3 --peer-python $(PEERS_VENV)/bin/python
 
 clean:
 	rm -rf out .pytest_cache

@@ -17,18 +17,23 @@ from jpbf.state import Config
 SPACING = 0.02
 
 
-def _checks(x, static=None):
-    """The frame checks of positions x in a 0.4 m box, with a brute-force density."""
-    dim = x.shape[1]
-    config = Config(
+def _box(dim, high=None):
+    """A float64 Config of a box [0, high] (default 0.4 m on every axis), h = 2 spacings."""
+    return Config(
         dim=dim,
         iterations=1,
         kernel_radius=2 * SPACING,
         spacing=SPACING,
         domain_min=(0.0,) * dim,
-        domain_max=(0.4,) * dim,
+        domain_max=high or (0.4,) * dim,
         dtype="float64",
     )
+
+
+def _checks(x, static=None):
+    """The frame checks of positions x in a 0.4 m box, with a brute-force density."""
+    dim = x.shape[1]
+    config = _box(dim)
     static = np.zeros(len(x), bool) if static is None else static
     position = jnp.asarray(x)
     d2 = np.sum((x[:, None] - x[None]) ** 2, -1)
@@ -180,15 +185,7 @@ def test_the_compiled_frame_pass_equals_the_pure_density_and_checks(dim):
     x = np.clip(x, 0.5 * SPACING, None)
     static = np.zeros(len(x), bool)
     static[: len(block) // 5] = True  # the lowest rows: a static slab
-    config = Config(
-        dim=dim,
-        iterations=1,
-        kernel_radius=2 * SPACING,
-        spacing=SPACING,
-        domain_min=(0.0,) * dim,
-        domain_max=(0.07,) + (0.4,) * (dim - 1),
-        dtype="float64",
-    )
+    config = _box(dim, (0.07,) + (0.4,) * (dim - 1))
     d2 = np.sum((x[:, None] - x[None]) ** 2, -1)
     near = (d2 < (2 * SPACING) ** 2) & ~np.eye(len(x), dtype=bool)
     idx = np.full((len(x), near.sum(1).max() + 3), len(x), np.int32)  # spare padding slots

@@ -385,6 +385,19 @@ ffi::Error ReadSizes(const ffi::AnyBuffer& position, const ffi::AnyBuffer& idx, 
   return ffi::Error::Success();
 }
 
+// The sizes of a call on positions in a box with int8 dynamic flags; an error for one whose
+// box bounds or flags do not fit.
+ffi::Error ReadBoxCall(const ffi::AnyBuffer& position, const ffi::AnyBuffer& idx,
+                       const ffi::AnyBuffer& dynamic, ffi::Span<const double> lo,
+                       ffi::Span<const double> hi, Particles* p) {
+  if (ffi::Error error = ReadSizes(position, idx, p); error.failure()) return error;
+  if (lo.size() != static_cast<size_t>(p->dim) || hi.size() != static_cast<size_t>(p->dim)) {
+    return ffi::Error::InvalidArgument("one box bound per axis");
+  }
+  if (dynamic.element_type() != ffi::S8) return ffi::Error::InvalidArgument("dynamic must be int8");
+  return ffi::Error::Success();
+}
+
 // Reads the walls' attributes into `table` (any wall mode: the margin is not used here).
 ffi::Error ReadWallTable(int64_t dim, double wall_margin, double wall_scale,
                          ffi::Span<const double> wall_offsets, ffi::Span<const double> wall_q2,
@@ -438,12 +451,10 @@ ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::An
                             ffi::Span<const double> wall_q2, ffi::Span<const double> wall_multiplicity,
                             ffi::Span<const int64_t> wall_terms, ffi::Result<ffi::AnyBuffer> out) {
   Particles sizes;
-  if (ffi::Error error = ReadSizes(position, idx, &sizes); error.failure()) return error;
-  const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
-  if (lo.size() != static_cast<size_t>(dim) || hi.size() != static_cast<size_t>(dim)) {
-    return ffi::Error::InvalidArgument("one box bound per axis");
+  if (ffi::Error error = ReadBoxCall(position, idx, dynamic, lo, hi, &sizes); error.failure()) {
+    return error;
   }
-  if (dynamic.element_type() != ffi::S8) return ffi::Error::InvalidArgument("dynamic must be int8");
+  const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
   if (n == 0 || batch == 0) return ffi::Error::Success();
   Options options{iterations, h, {0, 0, 0}, {0, 0, 0}, unilateral, scorr, WallTable{}};
   for (int64_t d = 0; d < dim; ++d) {
@@ -605,12 +616,10 @@ ffi::Error FrameImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer
                      ffi::Result<ffi::AnyBuffer> phi, ffi::Result<ffi::AnyBuffer> number,
                      ffi::Result<ffi::Buffer<ffi::S8>> bulk) {
   Particles sizes;
-  if (ffi::Error error = ReadSizes(position, idx, &sizes); error.failure()) return error;
-  const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
-  if (lo.size() != static_cast<size_t>(dim) || hi.size() != static_cast<size_t>(dim)) {
-    return ffi::Error::InvalidArgument("one box bound per axis");
+  if (ffi::Error error = ReadBoxCall(position, idx, dynamic, lo, hi, &sizes); error.failure()) {
+    return error;
   }
-  if (dynamic.element_type() != ffi::S8) return ffi::Error::InvalidArgument("dynamic must be int8");
+  const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
   const auto type = position.element_type();
   if (mass.element_type() != type) return ffi::Error::InvalidArgument("mass must have the positions' dtype");
   Options options{0, h, {0, 0, 0}, {0, 0, 0}, false, false, WallTable{}};

@@ -5,7 +5,8 @@ which take part at all:
 
   unlock   the group's static particles become fluid from then on (the mass they get is the
            fluid's lattice mass, so an unlocked shell has the fluid's rest density);
-  disable  the group leaves the physics: its particles are held where they are, carry zero
+  disable  the group leaves the physics: its particles are held where they are (a moving
+           group keeps following its motion), carry zero
            mass (so no density, constraint, s_corr, viscosity or vorticity term sees them) and
            are static (so they have no constraint of their own);
   enable   brings a disabled group back, with the mass and static flag it would have had.

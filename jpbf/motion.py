@@ -2,23 +2,29 @@
 paddles, a tilted bottle.
 
 Each moving group g has keys (t_k, T_k, θ_k): a translation T_k relative to where the group
-was seeded and a rotation θ_k about the group's pivot p (Euler degrees about the fixed x,
-then y, then z axes in 3D, as `[[mesh]]` rotations; one angle about z in 2D). Between keys
-the translation is interpolated linearly and the rotation by slerp (in 2D: the angle
-linearly); before the first key and after the last the motion holds. A particle seeded at
-x⁰ is at
+was seeded and a rotation θ_k about the group's pivot p, a point given where the group was
+seeded (Euler degrees about the fixed x, then y, then z axes in 3D, as `[[mesh]]` rotations;
+one angle about z in 2D). Between keys the translation is interpolated linearly and the
+rotation by slerp, along the shorter arc (in 2D: the angle linearly, so a 270° step turns
+270°); before the first key and after the last the motion holds. A particle seeded at x⁰ is
+at
 
     x(t) = p + T(t) + R(t) (x⁰ − p).
 
-Each step places the group's particles at x(t + dt) before the neighbour search and the
-constraint iterations (static particles never move in them), so the fluid meets the wall
-where it will be, and gives them the velocity (x(t + dt) − x(t))/dt. XSPH and vorticity
-still leave static neighbours out: the walls stay frictionless.
+so the group turns about p + T(t). At t = 0 the group is placed at its first key's pose
+(a placement: the fluid was seeded around the group as seeded, so a first key away from rest
+can overlap it). Each step places the group's particles at x(t + dt) before the neighbour
+search and the constraint iterations (static particles never move in them), so the fluid
+meets the wall where it will be, and gives them the velocity (x(t + dt) − x(t))/dt. XSPH and
+vorticity still leave static neighbours out: the walls stay frictionless. A group that an
+event unlocks is fluid from then on and no longer moved; a disabled group keeps following
+its motion (it stays static, out of every sum).
 
 The keys live in `Params` (`motion_times` [G, K], `motion_translation` [G, K, dim],
 `motion_rotation` [G, K, 3 or 1] in degrees, `motion_pivot` [G, dim]), so `jax.grad`
 reaches every key value and the pivot; a group's placement is a motion with one key. Groups
-with fewer keys than the most are padded with copies of their last key at later times. The
+with fewer keys than the most are padded with copies of their last key at t = ∞ (so the last
+real key, and its gradient, holds to the end). The
 particles' group (−1: none) and seeded positions are `State.motion_group` and
 `State.motion_origin`. A scene without `[[motion]]` has none of these and compiles as before.
 """
@@ -60,14 +66,19 @@ def quaternion_matrix(q):
 
 
 def slerp(q0, q1, s):
-    """Spherical interpolation between unit quaternions along the shorter arc, s in [0, 1].
-    Nearly equal keys (an angle below 10⁻⁴ rad) are interpolated linearly and renormalised,
+    """Spherical interpolation between unit quaternions along the shorter arc, s in [0, 1]
+    (a key-to-key turn of more than 180° goes the other way round: split it with a key).
+    Nearly equal keys (half-angle below 10⁻⁴ rad) are interpolated linearly and renormalised,
     which there equals slerp to rounding and keeps the derivative finite."""
     dot = jnp.sum(q0 * q1, axis=-1, keepdims=True)
     q1 = jnp.where(dot < 0, -q1, q1)
-    dot = jnp.clip(jnp.abs(dot), 0.0, 1.0)
-    close = dot > 1.0 - 5e-9
-    angle = jnp.arccos(jnp.where(close, 0.5, dot))
+    # The half-angle between them from chord lengths: exact for small angles in float32,
+    # where arccos of a dot product that rounds to 1 would give 0 and slerp 0/0.
+    apart = jnp.sum((q1 - q0) ** 2, axis=-1, keepdims=True)
+    close = apart < 1e-8  # half-angle below 10⁻⁴ rad
+    # The square root's derivative at 0 is infinite: take it of 1 where the keys coincide.
+    chord = jnp.sqrt(jnp.where(close, 1.0, apart))
+    angle = 2 * jnp.arctan2(chord, jnp.linalg.norm(q1 + q0, axis=-1, keepdims=True))
     sin = jnp.sin(angle)
     arc = (jnp.sin((1 - s) * angle) * q0 + jnp.sin(s * angle) * q1) / sin
     line = (1 - s) * q0 + s * q1

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpbf import diagnostics, solver, walls
+from jpbf import native as native_mod
 from jpbf import neighbors as nbr
 from jpbf.errors import NeighborOverflowError, NonFiniteError, SimulationError  # noqa: F401 (re-exported)
 from jpbf.state import Config, Params, State
@@ -158,7 +159,9 @@ class Rollout:
         """`steps` steps and the frame checks after them, pure (jit, vmap it; `frames` runs
         it jitted). Returns (state, neighbours, ρ [N], `diagnostics.FrameChecks`, the first
         step counted from `first_step` whose result was not finite, or −1). The lists are
-        not repaired here: test `neighbors.overflowed` on the returned ones."""
+        not repaired here: test `neighbors.overflowed` on the returned ones. ρ and the
+        checks are diagnostics: on the native pair backend no derivative flows through them
+        (differentiate `solver.frame_density` for a density with gradients)."""
 
         def body(carry, k):
             state, neighbors, bad_step = carry
@@ -208,7 +211,9 @@ class Rollout:
         return state, neighbors, rho, checks, bad_step, done
 
     def _diagnostics_impl(self, params, state, neighbors):
-        if solver.pair_backend(self.config) == "native":  # one compiled pass, walls included
+        table = walls.wall_table(self.config.dim, self.config.spacing, self.config.kernel_radius)
+        compiled = len(table.offsets) <= native_mod.MAX_WALL_ROWS  # the pass's ghost rows
+        if solver.pair_backend(self.config) == "native" and compiled:  # one pass, walls too
             neighbors = self.search.update(neighbors, state.position)
             rho, checks = diagnostics.native_frame(
                 state.position,

@@ -31,12 +31,13 @@ class State:
 
     Attributes:
       position: [N, dim] positions, in metres.
-      velocity: [N, dim] velocities, in m/s (zero for static particles).
+      velocity: [N, dim] velocities, in m/s (zero for static particles, but for those a
+        motion moves: theirs over the last step).
       mass: [N] masses, in kg (fluid and static particles have their own, see `scene`).
-      static: [N] bool; static particles never move and push fluid only through the
-        density constraint.
-      step: [] int32, solver steps done (only in scenes with events or gravity keyframes,
-        which need the time t = step·dt; None otherwise).
+      static: [N] bool; static particles push fluid only through the density constraint
+        and never move, but where a `[[motion]]` places them.
+      step: [] int32, solver steps done (only in scenes with events, gravity keyframes or
+        motions, which need the time t = step·dt; None otherwise).
       schedule: `events.Schedule` of the scene's events (None without events); `static` and
         `mass` are then the values the schedule gives for `step`.
       motion_group: [N] int32, each particle's moving group (index into the Params motion

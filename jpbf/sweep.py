@@ -147,6 +147,13 @@ def pad_state(state: State, n: int, config) -> State:
         "mass": jnp.concatenate([state.mass, jnp.zeros(extra, dtype)]),
         "static": jnp.concatenate([state.static, jnp.ones(extra, bool)]),
     }
+    if state.motion_group is not None:  # padding belongs to no moving group
+        fields["motion_group"] = jnp.concatenate(
+            [state.motion_group, jnp.full(extra, -1, state.motion_group.dtype)]
+        )
+        fields["motion_origin"] = jnp.concatenate(
+            [state.motion_origin, fields["position"][-extra:]]
+        )
     # Any further per-particle fields (added by later features) are padded with their first
     # static-like value: zeros.
     for f in dataclasses.fields(state):

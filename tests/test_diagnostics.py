@@ -1,6 +1,8 @@
 """Per-frame checks beyond the density error (`jpbf.diagnostics`): the bulk number density,
 expansion, free-surface detection and the leak count, and the one-line warnings of a run."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -204,6 +206,38 @@ def test_the_compiled_frame_pass_equals_the_pure_density_and_checks(dim):
     )
     np.testing.assert_allclose(np.asarray(native_rho), rho, rtol=1e-12)
     assert 0.2 < float(pure.bulk_fraction) < 0.9  # both kinds of particle are there
+    for name in diagnostics.FrameChecks._fields:
+        assert float(getattr(compiled, name)) == pytest.approx(
+            float(getattr(pure, name)), rel=1e-10, abs=1e-13
+        ), name
+
+
+@pytest.mark.skipif(not native.available(), reason="native kernels not built")
+def test_the_compiled_frame_pass_on_two_threads_equals_the_pure_checks():
+    """Enough particles (a jittered 2D block of 4 900) for the compiled pass to split over
+    two threads and meet at its barrier: the same density and checks as the pure path on the
+    same lists (float64)."""
+    rng = np.random.default_rng(7)
+    x = lattice_box([0.0, 0.0], [0.7, 0.7], 0.01)
+    x = np.clip(x + rng.normal(0, 0.001, x.shape), 0.002, None)
+    config = dataclasses.replace(
+        _box(2, (0.8, 1.0)), kernel_radius=0.02, spacing=0.01, pair_backend="native"
+    )
+    search = jpbf.neighbors.make_search(config)
+    lists = search.allocate(jnp.asarray(x))
+    idx = jpbf.neighbors.neighbor_indices(lists)
+    mass = jnp.full(len(x), 1000.0 / config.lattice.kernel_sum)
+    dynamic = jnp.ones(len(x), bool)
+    state = jpbf.state.State(
+        position=jnp.asarray(x), velocity=jnp.zeros_like(jnp.asarray(x)), mass=mass, static=~dynamic
+    )
+    rho, _ = jpbf.solver.frame_density(state, lists, config, search, 1000.0)
+    pure = diagnostics.frame_checks(jnp.asarray(x), idx, rho, dynamic, 1000.0, config)
+    native_rho, compiled = diagnostics.native_frame(
+        jnp.asarray(x), idx, mass, dynamic, 1000.0, config
+    )
+    np.testing.assert_allclose(np.asarray(native_rho), np.asarray(rho), rtol=1e-12)
+    assert 0.5 < float(pure.bulk_fraction) < 1
     for name in diagnostics.FrameChecks._fields:
         assert float(getattr(compiled, name)) == pytest.approx(
             float(getattr(pure, name)), rel=1e-10, abs=1e-13

@@ -294,3 +294,31 @@ def test_several_groups_move_each_by_its_own_keys(tmp_path):
     pivot = np.array([0.125, 0.095])
     expected = pivot + [0.12, 0.0] + (origin[stirrer] - pivot) @ turn.T
     np.testing.assert_allclose(last["position"][stirrer], expected, atol=1e-12)
+
+
+def test_equal_keys_hold_in_float32():
+    """Two keys with the same rotation (a pure translation, a hold, the padding of a shorter
+    key list) give that rotation exactly, also in float32, where their dot product rounds to
+    1 (an arccos slerp would divide 0 by 0), and a finite gradient."""
+    for angles in ([0.0, 0.0, 0.0], [0.0, 0.0, 45.0], [12.0, -40.0, 170.0]):
+        q = motion.euler_quaternion(jnp.asarray(angles, jnp.float32))
+        for s in (0.0, 0.3, 1.0):
+            np.testing.assert_allclose(motion.slerp(q, q, jnp.float32(s)), q, atol=1e-6)
+        grad = jax.grad(lambda a: jnp.sum(motion.slerp(q, motion.euler_quaternion(a), 0.3)))(
+            jnp.asarray(angles, jnp.float32)
+        )
+        assert np.all(np.isfinite(grad))
+    keys = [
+        {"t": 0.0},
+        {"t": 0.06, "translation": [0.01, 0.0, 0.0]},
+        {"t": 0.09, "translation": [0.01, 0.0, 0.0], "rotation": [0.0, 0.0, 10.0]},
+        {"t": 0.12, "translation": [0.01, 0.0, 0.0], "rotation": [0.0, 0.0, 10.0]},
+    ]
+    built = jpbf.build(_paddle_scene(keys, dim=3, steps=30), dtype="float32")
+    group = built.groups["paddle"]
+    sim = jpbf.Simulator(built.config)
+    for frame in sim.frames(built.params, built.state, 30, 10):
+        assert np.isfinite(frame.state.position).all()
+    x0 = np.asarray(built.state.position, float)[group]
+    first = np.asarray(next(iter(sim.frames(built.params, built.state, 10, 10))).state.position)
+    np.testing.assert_allclose(first[group], x0 + [10 * 0.005 / 0.06 * 0.01, 0, 0], atol=2e-6)

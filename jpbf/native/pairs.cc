@@ -398,7 +398,8 @@ ffi::Error ReadBoxCall(const ffi::AnyBuffer& position, const ffi::AnyBuffer& idx
   return ffi::Error::Success();
 }
 
-// Reads the walls' attributes into `table` (any wall mode: the margin is not used here).
+// Reads the walls' attributes into `table` (the density passes use its margin; the frame
+// pass, which counts the ghost lattice in any wall mode, does not).
 ffi::Error ReadWallTable(int64_t dim, double wall_margin, double wall_scale,
                          ffi::Span<const double> wall_offsets, ffi::Span<const double> wall_q2,
                          ffi::Span<const double> wall_multiplicity,

@@ -356,8 +356,9 @@ def attach_motion(state, params, data: dict, groups: dict, dtype: str):
         membership[mask] = g
         keys = entry["keys"]
         t = [k["t"] for k in keys]
-        # Pad to the longest key list with copies of the last key at later times: held.
-        t += [t[-1] + 1.0 + i for i in range(longest - len(keys))]
+        # Pad to the longest key list with copies of the last key at t = ∞: the last real key
+        # holds to the end (and its gradient with it).
+        t += [np.inf] * (longest - len(keys))
         keys = keys + [keys[-1]] * (longest - len(keys))
         times.append(t)
         moves.append([k["translation"] for k in keys])
@@ -394,25 +395,31 @@ def _check_motion(data: dict, params, membership: np.ndarray, origin: np.ndarray
     spacing = data["particles"]["spacing"]
     lo, hi = np.asarray(data["domain"]["min"]), np.asarray(data["domain"]["max"])
     slack = 1e-6 * float(np.max(hi - lo))
-    params64 = {
+    keys = {
         name: np.asarray(getattr(params, name), float)
         for name in ("motion_times", "motion_translation", "motion_rotation", "motion_pivot")
     }
     t = np.arange(steps + 1) * dt
     for g, entry in enumerate(data["motion"]):
         points = _hull_points(origin[membership == g])
-        relative = points - params64["motion_pivot"][g]
+        relative = points - keys["motion_pivot"][g]
         rotations, moves = jax.vmap(motion_mod.pose, in_axes=(None, None, None, 0))(
-            jnp.asarray(params64["motion_times"][g]),
-            jnp.asarray(params64["motion_translation"][g]),
-            jnp.asarray(params64["motion_rotation"][g]),
+            jnp.asarray(keys["motion_times"][g]),
+            jnp.asarray(keys["motion_translation"][g]),
+            jnp.asarray(keys["motion_rotation"][g]),
             jnp.asarray(t),
         )
         path = (
-            params64["motion_pivot"][g]
+            keys["motion_pivot"][g]
             + np.asarray(moves)[:, None]
             + np.einsum("tij,nj->tni", np.asarray(rotations), relative)
         )  # [steps + 1, hull, dim]
+        if not np.isfinite(path).all():
+            k = int(np.argmax(~np.isfinite(path).all(axis=(1, 2))))
+            raise SceneError(
+                f"motion[{g}] gives group '{entry['group']}' a non-finite position at "
+                f"t = {t[k]:.4g} s"
+            )
         outside = (path < lo - slack) | (path > hi + slack)
         if outside.any():
             k, _, axis = np.argwhere(outside)[0]

@@ -234,7 +234,10 @@ LISTS: dict[str, dict[str, Key]] = {
     "motion": {
         "group": Key("str", _REQUIRED, "the static group that moves (a box's or mesh's name)"),
         "pivot": Key(
-            "vector", None, "the point it rotates about, m (default its centroid at t = 0)"
+            "vector",
+            None,
+            "the point it rotates about, m, where the group was seeded (it moves with the "
+            "translation; default the seeded group's centroid)",
         ),
     },
     "gravity_keys": {
@@ -261,7 +264,8 @@ MOTION_KEYS: dict[str, Key] = {
         "vector",
         None,
         "degrees about the pivot: Euler angles about the fixed x, then y, then z axes in 3D "
-        "(as [[mesh]]), one angle about z in 2D (interpolated by slerp; default none)",
+        "(as [[mesh]]; interpolated by slerp, along the shorter arc), one angle about z in 2D "
+        "(interpolated linearly); default none",
     ),
 }
 
@@ -493,6 +497,10 @@ def _resolve_motion(i: int, raw, dim: int) -> dict:
         raise SceneError(f"{label} must be a table")
     raw = dict(raw)
     keys = raw.pop("keys", None)
+    for name in raw:
+        if name not in LISTS["motion"]:
+            valid = [*LISTS["motion"], "keys"]
+            raise SceneError(f"unknown key '{label}.{name}'{_hint(name, valid)}")
     entry = _resolve_table(label, raw, LISTS["motion"], dim)
     if not isinstance(keys, list) or not keys:
         raise SceneError(f"{label} needs at least one key: add [[motion.keys]] with t")
@@ -503,7 +511,10 @@ def _resolve_motion(i: int, raw, dim: int) -> dict:
         if key["translation"] is None:
             key["translation"] = [0.0] * dim
         elif len(key["translation"]) != dim:
-            raise SceneError(f"{path}.translation must have {dim} components (dim = {dim})")
+            raise SceneError(
+                f"{path}.translation must have {dim} components (dim = {dim}), "
+                f"got {len(key['translation'])}"
+            )
         angles = 3 if dim == 3 else 1
         if key["rotation"] is None:
             key["rotation"] = [0.0] * angles

@@ -16,6 +16,7 @@ nav:
   - Solver and stability: solver.md
   - Performance: performance.md
   - Trajectory files: trajectory.md
+  - ParaView and Blender: export.md
   - Tutorials (notebooks):
       - Quickstart: tutorials/01_quickstart.ipynb
       - Parameter identification: tutorials/02_parameter_identification.ipynb

@@ -123,6 +123,17 @@ def _parser() -> argparse.ArgumentParser:
         "--camera", metavar="ELEV,AZIM", help="3D camera angles in degrees (default 22,-60)"
     )
     render.add_argument("--force", action="store_true", help="overwrite an existing output")
+    export = sub.add_parser(
+        "export", help="a trajectory for ParaView or Blender: XDMF, VTKHDF or PLY frames"
+    )
+    export.add_argument("file")
+    export.add_argument(
+        "--format",
+        required=True,
+        help="xdmf (RUN.xmf pointing into RUN.h5), vtkhdf (RUN.vtkhdf) or ply (RUN_ply/)",
+    )
+    export.add_argument("--out", help="output path (default: beside the trajectory)")
+    export.add_argument("--force", action="store_true", help="replace an existing output")
     mesh = sub.add_parser("mesh", help="surface meshes of a trajectory's frames (marching cubes)")
     mesh.add_argument("file")
     mesh.add_argument("--frames", help="all (default), K, A,B,C or START:STOP[:STEP]")
@@ -694,6 +705,17 @@ def cmd_mesh(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from jpbf.export import ExportError, export
+
+    try:
+        out = export(args.file, args.format, args.out, force=args.force)
+    except ExportError as err:
+        raise UsageError(str(err)) from None
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_view(args) -> int:
     from jpbf import scene as scene_mod
     from jpbf.view import ViewError, view
@@ -724,6 +746,7 @@ COMMANDS = {
     "observe": cmd_observe,
     "sweep": cmd_sweep,
     "mesh": cmd_mesh,
+    "export": cmd_export,
     "view": cmd_view,
 }
 

@@ -1,0 +1,100 @@
+"""`jpbf export`: a trajectory as XDMF (pointing into its HDF5), VTKHDF and PLY frames, read
+back with VTK's own readers (the `vtk` wheel) and trimesh; positions, fields and times equal
+the trajectory's. Bad input is one error line and writes nothing."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import jpbf
+from jpbf import export
+
+vtk = pytest.importorskip("vtk")
+from vtk.util.numpy_support import vtk_to_numpy  # noqa: E402
+
+
+@pytest.fixture(scope="module", params=[2, 3])
+def run(request, tmp_path_factory):
+    dim = request.param
+    name, spacing = ("dam_break_2d", 0.02) if dim == 2 else ("dam_break", 0.05)
+    scene = jpbf.load(name, {"steps": 20, "output.save_every": 10, "particles.spacing": spacing})
+    path = tmp_path_factory.mktemp(f"export{dim}") / "run.h5"
+    jpbf.run(scene, path, progress=False)
+    return dim, path
+
+
+def _read_vtk(reader, path):
+    reader.SetFileName(str(path))
+    reader.UpdateInformation()
+    times = reader.GetOutputInformation(0).Get(vtk.vtkStreamingDemandDrivenPipeline.TIME_STEPS())
+    for t in times:
+        reader.UpdateTimeStep(t)
+        out = reader.GetOutputDataObject(0)
+        data = out.GetPointData()
+        fields = {
+            data.GetArrayName(i): vtk_to_numpy(data.GetArray(i))
+            for i in range(data.GetNumberOfArrays())
+        }
+        yield t, vtk_to_numpy(out.GetPoints().GetData()), fields, out.GetNumberOfCells()
+
+
+@pytest.mark.parametrize("format, reader", [("xdmf", "vtkXdmfReader"), ("vtkhdf", "vtkHDFReader")])
+def test_vtk_reads_what_the_trajectory_holds(run, format, reader):
+    dim, path = run
+    out = export.export(path, format, force=True)
+    with jpbf.Trajectory(path) as trajectory:
+        read = list(_read_vtk(getattr(vtk, reader)(), out))
+        assert len(read) == trajectory.n_frames == 3
+        groups = trajectory.groups
+        for k, (t, points, fields, cells) in enumerate(read):
+            frame = trajectory.frame(k)
+            assert t == pytest.approx(float(frame["time"]), abs=1e-12)
+            assert cells == len(points)  # one vertex cell per particle
+            np.testing.assert_array_equal(points[:, :dim], frame["position"])
+            assert np.all(points[:, dim:] == 0)
+            np.testing.assert_array_equal(fields["velocity"][:, :dim], frame["velocity"])
+            np.testing.assert_array_equal(fields["density"], frame["density"])
+            np.testing.assert_array_equal(fields["static"].astype(bool), trajectory.static)
+            for name, mask in groups.items():
+                np.testing.assert_array_equal(fields[f"group {name}"].astype(bool), mask)
+    if format == "xdmf":  # the positions are the trajectory's own datasets, not copies
+        assert out.stat().st_size < 0.1 * path.stat().st_size
+
+
+def test_ply_frames_read_back_with_trimesh(run):
+    trimesh = pytest.importorskip("trimesh")
+    dim, path = run
+    out = export.export(path, "ply", force=True)
+    files = sorted(out.glob("frame_*.ply"))
+    with jpbf.Trajectory(path) as trajectory:
+        assert len(files) == trajectory.n_frames
+        for k, file in enumerate(files):
+            cloud = trimesh.load(file)
+            frame = trajectory.frame(k)
+            np.testing.assert_array_equal(
+                cloud.vertices[:, :dim], frame["position"].astype(np.float32)
+            )
+            raw = cloud.metadata["_ply_raw"]["vertex"]["data"]
+            np.testing.assert_array_equal(raw["density"], frame["density"].astype(np.float32))
+            np.testing.assert_array_equal(raw["static"].astype(bool), trajectory.static)
+
+
+def test_bad_input_is_one_line_and_writes_nothing(run, tmp_path):
+    _, path = run
+    cli = [sys.executable, "-m", "jpbf.cli", "export"]
+    cases = [
+        ([str(tmp_path / "missing.h5"), "--format", "xdmf"], "no trajectory file"),
+        ([str(path), "--format", "vtu", "--out", str(tmp_path / "x.vtu")], "unknown export format"),
+    ]
+    existing = tmp_path / "taken.xmf"
+    existing.write_text("mine")
+    cases.append(([str(path), "--format", "xdmf", "--out", str(existing)], "pass --force"))
+    for args, message in cases:
+        done = subprocess.run(cli + args, capture_output=True, text=True)
+        assert done.returncode == 2, done.stderr
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0], done.stderr
+    assert existing.read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["taken.xmf"]

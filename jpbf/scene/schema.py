@@ -508,26 +508,22 @@ def _resolve_motion(i: int, raw, dim: int) -> dict:
     for k, key in enumerate(keys):
         path = f"{label}.keys[{k}]"
         key = _resolve_table(path, key, MOTION_KEYS, None)
-        if key["translation"] is None:
-            key["translation"] = [0.0] * dim
-        elif len(key["translation"]) != dim:
-            raise SceneError(
-                f"{path}.translation must have {dim} components (dim = {dim}), "
-                f"got {len(key['translation'])}"
-            )
-        angles = 3 if dim == 3 else 1
-        if key["rotation"] is None:
-            key["rotation"] = [0.0] * angles
-        elif len(key["rotation"]) != angles:
-            raise SceneError(
-                f"{path}.rotation must have {angles} angle{'s' if angles > 1 else ''} in "
-                f"{dim}D, got {len(key['rotation'])}"
-            )
+        _zero_or_sized(key, "translation", dim, f"{dim} components (dim = {dim})", path)
+        angles = "3 angles in 3D" if dim == 3 else "1 angle in 2D"
+        _zero_or_sized(key, "rotation", 3 if dim == 3 else 1, angles, path)
         if resolved and key["t"] <= resolved[-1]["t"]:
             raise SceneError(f"{path}.t ({key['t']}) must be later than {label}.keys[{k - 1}].t")
         resolved.append(key)
     entry["keys"] = resolved
     return entry
+
+
+def _zero_or_sized(key: dict, name: str, length: int, what: str, path: str) -> None:
+    """key[name] zeros where it is not given; a SceneError where it is not `length` long."""
+    if key[name] is None:
+        key[name] = [0.0] * length
+    elif len(key[name]) != length:
+        raise SceneError(f"{path}.{name} must have {what}, got {len(key[name])}")
 
 
 def check_resolution(data: dict, dtype: str) -> None:

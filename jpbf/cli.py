@@ -66,6 +66,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", metavar="FILE", help="finish an interrupted trajectory")
     run.add_argument("--force", action="store_true", help="overwrite an existing output file")
     run.add_argument("--quiet", action="store_true", help="no progress output")
+    run.add_argument(
+        "--xdmf",
+        action="store_true",
+        help="keep OUT.xmf (ParaView's XDMF reader) up to date with the frames written",
+    )
 
     sweep = sub.add_parser("sweep", help="run a grid of scene-key values as batched members")
     sweep.add_argument("scene", help="a built-in scene name or a TOML file")
@@ -480,6 +485,7 @@ def cmd_run(args) -> int:
         force=args.force,
         resume=bool(args.resume),
         progress=not args.quiet,
+        xdmf=args.xdmf,
     )
     rate = summary.steps / summary.wall_seconds if summary.wall_seconds > 0 else float("nan")
     print(

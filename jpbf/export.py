@@ -176,6 +176,41 @@ def xdmf_text(trajectory: Trajectory, path: Path, xmf: Path, flags: Path) -> str
     return "\n".join(lines)
 
 
+class _Open:
+    """What the XDMF writer reads of a trajectory, from a file a run holds open for writing
+    (its complete frames only)."""
+
+    def __init__(self, file: h5py.File):
+        from jpbf.io import complete_frames
+
+        self.frames = file["frames"]
+        self.n_frames = complete_frames(file)
+        self.static = file["particles/static"][()]
+        stored = file["particles"].get("groups", {})
+        self.groups = {name: stored[name][()] for name in stored}
+
+
+class LiveXdmf:
+    """The XDMF of a trajectory that a run is writing (`jpbf run --xdmf`): called with the
+    run's open file after each block of frames, it rewrites `RUN.xmf` for the complete
+    frames, so ParaView can follow the run (reload the file). The flags are written once
+    per run."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self.xmf = default_output(self.path, "xdmf")
+        self.flags = flags_path(self.xmf)
+        self._flags_written = False
+
+    def __call__(self, file: h5py.File) -> None:
+        trajectory = _Open(file)
+        if not self._flags_written:
+            _replace(self.flags, lambda tmp: write_flags(trajectory, tmp))
+            self._flags_written = True
+        text = xdmf_text(trajectory, self.path, self.xmf, self.flags)
+        _replace(self.xmf, lambda tmp: tmp.write_text(text))
+
+
 # ----------------------------------------------------------------------------- VTKHDF
 
 

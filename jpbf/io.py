@@ -84,6 +84,7 @@ class TrajectoryWriter:
     def __init__(self, file: h5py.File, flush_seconds: float = 1.0, flush_bytes: int = 64 << 20):
         self.file = file
         self.flush_seconds, self.flush_bytes = flush_seconds, flush_bytes
+        self.on_flush = None  # called with the file after each flush (`jpbf run --xdmf`)
         self._pending: list[dict] = []
         self._pending_bytes = 0
         self._written_at = time.monotonic()
@@ -209,6 +210,8 @@ class TrajectoryWriter:
             self._pending, self._pending_bytes = [], 0
         self.file.flush()
         self._written_at = time.monotonic()
+        if self.on_flush is not None:
+            self.on_flush(self.file)
 
     def finish(self, complete: bool, error: str = "") -> None:
         if not self.file.id.valid:

@@ -138,8 +138,11 @@ def run(
     force: bool = False,
     resume: bool = False,
     progress: bool = True,
+    xdmf: bool = False,
 ) -> RunSummary:
-    """Simulate `scene` into the trajectory file `out`, or finish it with `resume`.
+    """Simulate `scene` into the trajectory file `out`, or finish it with `resume`. With
+    `xdmf`, an XDMF file beside it (`jpbf.export`) is rewritten after each block of frames
+    written, so ParaView can follow the run.
 
     Frames are written as they come. Whatever stops the run (an error, Ctrl-C, SIGTERM)
     leaves the file readable with every frame written so far and `complete = false`.
@@ -167,6 +170,10 @@ def run(
         start_step = 0
         neighbors = sim.allocate_run(state)
 
+    if xdmf:
+        from jpbf.export import LiveXdmf
+
+        writer.on_flush = LiveXdmf(out)
     t_start = time.perf_counter()
     bar = _Progress(scene.steps, start_step, progress)
     errors_mean, errors_max, reallocations, written, compile_seconds = [], [], 0, 0, None

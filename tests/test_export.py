@@ -98,3 +98,44 @@ def test_bad_input_is_one_line_and_writes_nothing(run, tmp_path):
         assert len(lines) == 1 and message in lines[0], done.stderr
     assert existing.read_text() == "mine"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["taken.xmf"]
+
+
+def test_a_run_keeps_its_xdmf_up_to_date(tmp_path, monkeypatch):
+    """`jpbf run --xdmf`: the .xmf is rewritten after every block of frames written (here
+    every frame, with no wait), holds each time the frames then complete, and at the end
+    reads like an export of the finished file."""
+    from jpbf import io, runner
+
+    seen = []
+    original = export.LiveXdmf.__call__
+
+    def spy(self, file):
+        original(self, file)
+        reader = vtk.vtkXdmfReader()
+        reader.SetFileName(str(self.xmf))
+        reader.UpdateInformation()
+        steps = reader.GetOutputInformation(0).Get(
+            vtk.vtkStreamingDemandDrivenPipeline.TIME_STEPS()
+        )
+        seen.append((io.complete_frames(file), len(steps or ()) if steps else 1))
+
+    monkeypatch.setattr(export.LiveXdmf, "__call__", spy)
+    monkeypatch.setattr(io.TrajectoryWriter, "__init__", _no_wait(io.TrajectoryWriter.__init__))
+    scene = jpbf.load(
+        "dam_break_2d", {"steps": 30, "output.save_every": 10, "particles.spacing": 0.02}
+    )
+    path = tmp_path / "run.h5"
+    runner.run(scene, path, progress=False, xdmf=True)
+    assert [frames for frames, _ in seen][-1] == 4 and len(seen) >= 4
+    assert all(read == frames for frames, read in seen)  # every version read whole
+    live = (tmp_path / "run.xmf").read_text()
+    assert live == export.xdmf_text(
+        jpbf.Trajectory(path), path, tmp_path / "run.xmf", tmp_path / "run.flags.h5"
+    )
+
+
+def _no_wait(init):
+    def patched(self, file, flush_seconds=1.0, flush_bytes=64 << 20):
+        init(self, file, 0.0, flush_bytes)
+
+    return patched

@@ -128,6 +128,13 @@ def _parser() -> argparse.ArgumentParser:
         "--camera", metavar="ELEV,AZIM", help="3D camera angles in degrees (default 22,-60)"
     )
     render.add_argument("--force", action="store_true", help="overwrite an existing output")
+    render.add_argument(
+        "--engine",
+        choices=("matplotlib", "vtk"),
+        default="matplotlib",
+        help="vtk: shaded spheres and a lit surface, offscreen (PNG only; needs the vtk package)",
+    )
+    render.add_argument("--size", metavar="WxH", default="1280x800", help="--engine vtk image size")
     export = sub.add_parser(
         "export", help="a trajectory for ParaView or Blender: XDMF, VTKHDF or PLY frames"
     )
@@ -649,6 +656,8 @@ def cmd_render(args) -> int:
         with Trajectory(args.file) as traj:
             if int(traj.attrs["dim"]) != 3:
                 raise UsageError("--surface draws a 3D surface mesh; this trajectory is 2D")
+    if args.engine == "vtk":
+        return _render_vtk(args)
     if args.png:
         writable_output(args.png, args.force, ".png")  # matplotlib would append .png silently
         with Trajectory(args.file) as traj:
@@ -675,6 +684,32 @@ def cmd_render(args) -> int:
             fps=args.fps,
         )
     print(f"wrote {path} ({len(frames)} frames at {args.fps} fps)")
+    return 0
+
+
+def _render_vtk(args) -> int:
+    from jpbf.io import Trajectory
+
+    if not args.png:
+        raise UsageError("--engine vtk draws PNG stills (--png); videos use --engine matplotlib")
+    try:
+        size = tuple(int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        size = ()
+    if len(size) != 2 or min(size) <= 0:
+        raise UsageError(f"--size expects WIDTHxHEIGHT in pixels, got '{args.size}'")
+    try:
+        from jpbf import render_vtk
+    except ImportError:
+        raise UsageError("--engine vtk needs the vtk package (pip install vtk)") from None
+    if not render_vtk.available():
+        raise UsageError(f"{render_vtk.unavailable_reason()}; use --engine matplotlib")
+    writable_output(args.png, args.force, ".png")
+    with Trajectory(args.file) as traj:
+        path = render_vtk.render_frame_vtk(
+            traj, args.frame, args.png, color=args.color, surface=args.surface, size=size
+        )
+    print(f"wrote {path}")
     return 0
 
 

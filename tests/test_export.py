@@ -139,3 +139,55 @@ def _no_wait(init):
         init(self, file, 0.0, flush_bytes)
 
     return patched
+
+
+def test_the_vtk_engine_renders_offscreen(run, tmp_path):
+    """`jpbf render --engine vtk` (where VTK renders without a display): a PNG of the asked
+    size with the particles in it (not one colour), static and fluid drawn."""
+    from jpbf import render_vtk
+
+    if not render_vtk.available():
+        pytest.skip(render_vtk.unavailable_reason())
+    dim, path = run
+    png = tmp_path / "frame.png"
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "jpbf.cli",
+            "render",
+            str(path),
+            "--engine",
+            "vtk",
+            "--size",
+            "320x200",
+            "--png",
+            str(png),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    reader = vtk.vtkPNGReader()
+    reader.SetFileName(str(png))
+    reader.Update()
+    image = reader.GetOutput()
+    assert image.GetDimensions()[:2] == (320, 200)
+    pixels = vtk_to_numpy(image.GetPointData().GetScalars())
+    assert len(np.unique(pixels[:, :3], axis=0)) > 20  # shaded particles, not a blank frame
+    video = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "jpbf.cli",
+            "render",
+            str(path),
+            "--engine",
+            "vtk",
+            "--mp4",
+            str(tmp_path / "v.mp4"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert video.returncode == 2 and "--engine matplotlib" in video.stderr

@@ -1,0 +1,201 @@
+"""Pictures of trajectory frames through VTK, offscreen: `jpbf render --engine vtk`.
+
+Fluid particles are shaded spheres half a spacing in radius, coloured by speed or density
+(ρ/ρ0) with a colour bar; static particles are grey spheres, half transparent, so the fluid
+inside a container shows; with `surface=True` (3D) the fluid's surface
+(`jpbf.surface.reconstruct`) is drawn lit instead of its particles. The domain's box is
+outlined. VTK renders without a display through EGL or OSMesa where its wheel finds them;
+where it cannot render, `available()` says why and `jpbf render` keeps to matplotlib.
+"""
+
+from __future__ import annotations
+
+import functools
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from jpbf.render import _values
+
+
+@functools.lru_cache(maxsize=1)
+def unavailable_reason() -> str | None:
+    """None where VTK renders offscreen here; else why not (one line). Tried in a child
+    process: a renderer without a display can abort the process that asks."""
+    probe = (
+        "import vtk; w = vtk.vtkRenderWindow(); w.SetOffScreenRendering(1); w.SetSize(8, 8); "
+        "w.AddRenderer(vtk.vtkRenderer()); w.Render(); print('ok')"
+    )
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", probe], capture_output=True, text=True, timeout=60
+        )
+    except (OSError, subprocess.TimeoutExpired) as err:
+        return f"VTK could not be started: {err}"
+    if done.returncode or "ok" not in done.stdout:
+        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        return f"VTK cannot render offscreen here: {last}"
+    return None
+
+
+def available() -> bool:
+    return unavailable_reason() is None
+
+
+def _points(x):
+    import vtk
+    from vtk.util.numpy_support import numpy_to_vtk
+
+    x = np.asarray(x, np.float64)
+    if x.shape[1] == 2:
+        x = np.c_[x, np.zeros(len(x))]
+    points = vtk.vtkPoints()
+    points.SetData(numpy_to_vtk(np.ascontiguousarray(x), deep=True))
+    data = vtk.vtkPolyData()
+    data.SetPoints(points)
+    return data
+
+
+def _spheres(x, radius, scalars=None, lut=None, color=(0.6, 0.6, 0.6), opacity=1.0):
+    import vtk
+    from vtk.util.numpy_support import numpy_to_vtk
+
+    data = _points(x)
+    sphere = vtk.vtkSphereSource()
+    sphere.SetRadius(radius)
+    sphere.SetThetaResolution(10)
+    sphere.SetPhiResolution(8)
+    mapper = vtk.vtkGlyph3DMapper()
+    mapper.SetInputData(data)
+    mapper.SetSourceConnection(sphere.GetOutputPort())
+    mapper.ScalingOff()
+    actor = vtk.vtkActor()
+    if scalars is not None:
+        array = numpy_to_vtk(np.ascontiguousarray(scalars, np.float64), deep=True)
+        array.SetName("value")
+        data.GetPointData().SetScalars(array)
+        mapper.SetLookupTable(lut)
+        mapper.SetScalarRange(lut.GetRange())
+        mapper.ScalarVisibilityOn()
+    else:
+        mapper.ScalarVisibilityOff()
+        actor.GetProperty().SetColor(*color)
+    actor.SetMapper(mapper)
+    actor.GetProperty().SetOpacity(opacity)
+    actor.GetProperty().SetSpecular(0.3)
+    return actor
+
+
+def _lookup(limits):
+    import vtk
+
+    lut = vtk.vtkLookupTable()
+    lut.SetHueRange(0.667, 0.0)  # blue to red
+    lut.SetRange(*limits)
+    lut.Build()
+    return lut
+
+
+def render_frame_vtk(
+    traj,
+    k: int,
+    png,
+    color: str = "speed",
+    surface: bool = False,
+    size=(1280, 800),
+    limits=None,
+    title: str | None = None,
+) -> Path:
+    """Draw frame `k` of an open `Trajectory` to `png` through VTK, offscreen."""
+    import vtk
+
+    from jpbf.surface import flags
+
+    if not available():
+        raise RuntimeError(unavailable_reason())
+    frame = traj.frame(k)
+    attrs = traj.attrs
+    static, active = flags(traj, float(frame["time"]))
+    x = frame["position"]
+    dim = int(attrs["dim"])
+    value, label = _values(frame, attrs, color)
+    fluid, static = ~static & active, static & active
+    if limits is None:
+        pool = value[fluid] if fluid.any() else np.zeros(1)
+        limits = (float(np.percentile(pool, 1)), float(np.percentile(pool, 99)) or 1.0)
+    lut = _lookup(limits)
+    radius = 0.5 * float(attrs["spacing"])
+    renderer = vtk.vtkRenderer()
+    renderer.SetBackground(1.0, 1.0, 1.0)
+    if static.any():
+        renderer.AddActor(_spheres(x[static], radius, opacity=0.3))
+    if surface and dim == 3 and fluid.any():
+        from vtk.util.numpy_support import numpy_to_vtkIdTypeArray
+
+        from jpbf.surface import reconstruct
+
+        mesh = reconstruct(
+            x[fluid], float(attrs["spacing"]), kernel_radius=float(attrs["kernel_radius"])
+        ).mesh
+        data = _points(mesh.vertices)
+        faces = np.c_[np.full(len(mesh.faces), 3), mesh.faces].astype(np.int64).ravel()
+        cells = vtk.vtkCellArray()
+        cells.SetCells(len(mesh.faces), numpy_to_vtkIdTypeArray(faces, deep=True))
+        data.SetPolys(cells)
+        normals = vtk.vtkPolyDataNormals()
+        normals.SetInputData(data)
+        mapper = vtk.vtkPolyDataMapper()
+        mapper.SetInputConnection(normals.GetOutputPort())
+        actor = vtk.vtkActor()
+        actor.SetMapper(mapper)
+        actor.GetProperty().SetColor(0.2, 0.45, 0.9)
+        actor.GetProperty().SetSpecular(0.4)
+        renderer.AddActor(actor)
+    elif fluid.any():
+        renderer.AddActor(_spheres(x[fluid], radius, value[fluid], lut))
+        bar = vtk.vtkScalarBarActor()
+        bar.SetLookupTable(lut)
+        bar.SetTitle(label)
+        bar.GetTitleTextProperty().SetColor(0, 0, 0)
+        bar.GetLabelTextProperty().SetColor(0, 0, 0)
+        bar.SetWidth(0.08)
+        renderer.AddViewProp(bar)
+    box = vtk.vtkOutlineSource()
+    lo, hi = list(attrs["domain_min"]), list(attrs["domain_max"])
+    box.SetBounds(lo[0], hi[0], lo[1], hi[1], *(lo[2], hi[2]) if dim == 3 else (0.0, 0.0))
+    outline = vtk.vtkPolyDataMapper()
+    outline.SetInputConnection(box.GetOutputPort())
+    outline_actor = vtk.vtkActor()
+    outline_actor.SetMapper(outline)
+    outline_actor.GetProperty().SetColor(0.3, 0.3, 0.3)
+    renderer.AddActor(outline_actor)
+    text = vtk.vtkTextActor()
+    text.SetInput(title or f"{attrs.get('scene_name', '')}  t = {float(frame['time']):.3f} s")
+    text.GetTextProperty().SetColor(0, 0, 0)
+    text.GetTextProperty().SetFontSize(20)
+    text.SetPosition(10, 10)
+    renderer.AddViewProp(text)
+    camera = renderer.GetActiveCamera()
+    if dim == 3:
+        camera.SetViewUp(0, 1, 0)
+        renderer.ResetCamera()
+        camera.Azimuth(-35)
+        camera.Elevation(22)
+    renderer.ResetCamera()
+    window = vtk.vtkRenderWindow()
+    window.SetOffScreenRendering(1)
+    window.SetSize(*size)
+    window.AddRenderer(renderer)
+    window.Render()
+    grab = vtk.vtkWindowToImageFilter()
+    grab.SetInput(window)
+    grab.Update()
+    png = Path(png)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    writer = vtk.vtkPNGWriter()
+    writer.SetFileName(str(png))
+    writer.SetInputConnection(grab.GetOutputPort())
+    writer.Write()
+    return png

@@ -150,23 +150,12 @@ def test_the_vtk_engine_renders_offscreen(run, tmp_path):
         pytest.skip(render_vtk.unavailable_reason())
     dim, path = run
     png = tmp_path / "frame.png"
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "jpbf.cli",
-            "render",
-            str(path),
-            "--engine",
-            "vtk",
-            "--size",
-            "320x200",
-            "--png",
-            str(png),
-        ],
-        capture_output=True,
-        text=True,
-    )
+
+    def render(*args):
+        command = [sys.executable, "-m", "jpbf.cli", "render", str(path), "--engine", "vtk"]
+        return subprocess.run(command + list(args), capture_output=True, text=True)
+
+    done = render("--size", "320x200", "--png", str(png))
     assert done.returncode == 0, done.stderr
     reader = vtk.vtkPNGReader()
     reader.SetFileName(str(png))
@@ -175,19 +164,5 @@ def test_the_vtk_engine_renders_offscreen(run, tmp_path):
     assert image.GetDimensions()[:2] == (320, 200)
     pixels = vtk_to_numpy(image.GetPointData().GetScalars())
     assert len(np.unique(pixels[:, :3], axis=0)) > 20  # shaded particles, not a blank frame
-    video = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "jpbf.cli",
-            "render",
-            str(path),
-            "--engine",
-            "vtk",
-            "--mp4",
-            str(tmp_path / "v.mp4"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    video = render("--mp4", str(tmp_path / "v.mp4"))
     assert video.returncode == 2 and "--engine matplotlib" in video.stderr

@@ -11,8 +11,15 @@ import pytest
 import jpbf
 from jpbf import export
 
-vtk = pytest.importorskip("vtk")
-from vtk.util.numpy_support import vtk_to_numpy  # noqa: E402
+# VTK's I/O modules only: the readers need no rendering libraries (a bare CI machine).
+pytest.importorskip("vtkmodules")
+from vtkmodules.util.numpy_support import vtk_to_numpy  # noqa: E402
+from vtkmodules.vtkCommonExecutionModel import vtkStreamingDemandDrivenPipeline  # noqa: E402
+from vtkmodules.vtkIOHDF import vtkHDFReader  # noqa: E402
+from vtkmodules.vtkIOImage import vtkPNGReader  # noqa: E402
+from vtkmodules.vtkIOXdmf2 import vtkXdmfReader  # noqa: E402
+
+READERS = {"vtkXdmfReader": vtkXdmfReader, "vtkHDFReader": vtkHDFReader}
 
 
 @pytest.fixture(scope="module", params=[2, 3])
@@ -28,7 +35,7 @@ def run(request, tmp_path_factory):
 def _read_vtk(reader, path):
     reader.SetFileName(str(path))
     reader.UpdateInformation()
-    times = reader.GetOutputInformation(0).Get(vtk.vtkStreamingDemandDrivenPipeline.TIME_STEPS())
+    times = reader.GetOutputInformation(0).Get(vtkStreamingDemandDrivenPipeline.TIME_STEPS())
     for t in times:
         reader.UpdateTimeStep(t)
         out = reader.GetOutputDataObject(0)
@@ -45,7 +52,7 @@ def test_vtk_reads_what_the_trajectory_holds(run, format, reader):
     dim, path = run
     out = export.export(path, format, force=True)
     with jpbf.Trajectory(path) as trajectory:
-        read = list(_read_vtk(getattr(vtk, reader)(), out))
+        read = list(_read_vtk(READERS[reader](), out))
         assert len(read) == trajectory.n_frames == 3
         groups = trajectory.groups
         for k, (t, points, fields, cells) in enumerate(read):
@@ -111,12 +118,10 @@ def test_a_run_keeps_its_xdmf_up_to_date(tmp_path, monkeypatch):
 
     def spy(self, file):
         original(self, file)
-        reader = vtk.vtkXdmfReader()
+        reader = vtkXdmfReader()
         reader.SetFileName(str(self.xmf))
         reader.UpdateInformation()
-        steps = reader.GetOutputInformation(0).Get(
-            vtk.vtkStreamingDemandDrivenPipeline.TIME_STEPS()
-        )
+        steps = reader.GetOutputInformation(0).Get(vtkStreamingDemandDrivenPipeline.TIME_STEPS())
         seen.append((io.complete_frames(file), len(steps or ()) if steps else 1))
 
     monkeypatch.setattr(export.LiveXdmf, "__call__", spy)
@@ -157,7 +162,7 @@ def test_the_vtk_engine_renders_offscreen(run, tmp_path):
 
     done = render("--size", "320x200", "--png", str(png))
     assert done.returncode == 0, done.stderr
-    reader = vtk.vtkPNGReader()
+    reader = vtkPNGReader()
     reader.SetFileName(str(png))
     reader.Update()
     image = reader.GetOutput()

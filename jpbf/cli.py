@@ -7,9 +7,9 @@
     jpbf scenes [show NAME]
     jpbf info FILE
     jpbf render FILE [--frame K] [--color speed|density] [--surface] [--camera ELEV,AZIM]
-                     --png OUT
-    jpbf render FILE [--frames SPEC] [--fps N] [--color ...] [--surface] --mp4 OUT
-    jpbf mesh FILE [--frames SPEC] [--method sph|distance] [--format ply|obj] --out DIR
+                     [--clim LO,HI] [--size WxH] [--dpi N] [--title TEXT] [--engine vtk] --png OUT
+    jpbf render FILE [--frames SPEC] [--fps N] [--color ...] [--surface] [...] --mp4 OUT
+    jpbf mesh FILE [--frames SPEC] [--method sph|distance] [--format ply|obj] [--out DIR]
     jpbf view SCENE [--frames N] [--unlock-at K] [--screenshot PNG]
     jpbf observe TRAJ.h5 --as front|height|occupancy [--pixel P] [--noise S] --out OBS
     jpbf fit TARGET --scene SCENE --params KEY,KEY [--bounds KEY=LO,HI ...]
@@ -122,11 +122,25 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument(
         "--frames", help="frames of the video: all (default), K, A,B,C or START:STOP[:STEP]"
     )
-    render.add_argument("--fps", type=int, default=20, help="video frames per second")
+    render.add_argument(
+        "--fps",
+        type=float,
+        help="video frames per second (default: simulated time, every n-th frame above 60)",
+    )
     render.add_argument("--surface", action="store_true", help="draw the fluid's surface (3D)")
     render.add_argument(
         "--camera", metavar="ELEV,AZIM", help="3D camera angles in degrees (default 22,-60)"
     )
+    render.add_argument(
+        "--clim",
+        metavar="LO,HI",
+        help="colour limits (default: the 1st to 99th percentile of the frames drawn)",
+    )
+    render.add_argument("--size", metavar="WxH", default="1280x800", help="image size in pixels")
+    render.add_argument(
+        "--dpi", type=float, default=150.0, help="text and line scale of the image (matplotlib)"
+    )
+    render.add_argument("--title", help="title; {scene}, {time}, {step} and {frame} are filled in")
     render.add_argument("--force", action="store_true", help="overwrite an existing output")
     render.add_argument(
         "--engine",
@@ -134,7 +148,6 @@ def _parser() -> argparse.ArgumentParser:
         default="matplotlib",
         help="vtk: shaded spheres and a lit surface, offscreen (PNG only; needs the vtk package)",
     )
-    render.add_argument("--size", metavar="WxH", default="1280x800", help="--engine vtk image size")
     export = sub.add_parser(
         "export", help="a trajectory for ParaView or Blender: XDMF, VTKHDF or PLY frames"
     )
@@ -145,6 +158,12 @@ def _parser() -> argparse.ArgumentParser:
         help="xdmf (RUN.xmf pointing into RUN.h5), vtkhdf (RUN.vtkhdf) or ply (RUN_ply/)",
     )
     export.add_argument("--out", help="output path (default: beside the trajectory)")
+    export.add_argument(
+        "--surfaces",
+        metavar="DIR",
+        help="xdmf: the surfaces `jpbf mesh` wrote, as a second grid (default: RUN_mesh/ if "
+        "it exists)",
+    )
     export.add_argument("--force", action="store_true", help="replace an existing output")
     mesh = sub.add_parser("mesh", help="surface meshes of a trajectory's frames (marching cubes)")
     mesh.add_argument("file")
@@ -156,7 +175,9 @@ def _parser() -> argparse.ArgumentParser:
         help="sph: colour field (default); distance: distance to the nearest particle",
     )
     mesh.add_argument("--format", choices=("ply", "obj"), default="ply")
-    mesh.add_argument("--out", required=True, help="directory for frame_KKKKK.ply files")
+    mesh.add_argument(
+        "--out", help="directory for frame_KKKKK.ply files (default: RUN_mesh/ beside RUN.h5)"
+    )
     mesh.add_argument("--force", action="store_true", help="overwrite existing mesh files")
     view = sub.add_parser(
         "view",
@@ -634,36 +655,64 @@ def cmd_info(args) -> int:
     return 0
 
 
+def _pair(text: str | None, option: str, meaning: str, sep: str = ",", kind=float):
+    """Two numbers from `text` ('A,B'), or one error line naming `option`."""
+    if text is None:
+        return None
+    try:
+        pair = tuple(kind(v) for v in text.lower().split(sep))
+    except ValueError:
+        pair = ()
+    if len(pair) != 2:
+        raise UsageError(f"{option} expects {meaning}, got '{text}'")
+    return pair
+
+
+def _render_style(args):
+    import math
+
+    from jpbf.render import Style, title_text
+
+    camera = _pair(args.camera, "--camera", "ELEV,AZIM in degrees")
+    clim = _pair(args.clim, "--clim", "LO,HI")
+    if clim is not None and not (math.isfinite(clim[0]) and clim[0] < clim[1] < math.inf):
+        raise UsageError(f"--clim needs finite LO < HI, got '{args.clim}'")
+    size = _pair(args.size, "--size", "WIDTHxHEIGHT in pixels", "x", int)
+    if min(size) <= 0:
+        raise UsageError(f"--size expects WIDTHxHEIGHT in pixels, got '{args.size}'")
+    if not args.dpi > 0:
+        raise UsageError("--dpi must be positive")
+    if args.title is not None:
+        try:
+            title_text(args.title, {}, {"time": 0.0, "step": 0}, 0)
+        except (KeyError, IndexError, ValueError) as err:
+            raise UsageError(
+                f"--title '{args.title}': {err!r} (use {{scene}}, {{time}}, {{step}}, {{frame}})"
+            ) from None
+    return Style(args.color, args.surface, camera, clim, size, args.dpi, args.title)
+
+
 def cmd_render(args) -> int:
 
     from jpbf.io import Trajectory
-    from jpbf.render import render_frame, render_video
+    from jpbf.render import render_frame, render_video, video_timing
     from jpbf.surface import parse_frames
 
     if bool(args.png) == bool(args.mp4):
         raise UsageError("give one of --png OUT or --mp4 OUT")
-    camera = None
-    if args.camera:
-        try:
-            camera = tuple(float(v) for v in args.camera.split(","))
-        except ValueError:
-            camera = ()
-        if len(camera) != 2:
-            raise UsageError(f"--camera expects ELEV,AZIM in degrees, got '{args.camera}'")
-    if args.fps <= 0:
+    style = _render_style(args)
+    if args.fps is not None and not args.fps > 0:
         raise UsageError("--fps must be positive")
     if args.surface:
         with Trajectory(args.file) as traj:
             if int(traj.attrs["dim"]) != 3:
                 raise UsageError("--surface draws a 3D surface mesh; this trajectory is 2D")
     if args.engine == "vtk":
-        return _render_vtk(args)
+        return _render_vtk(args, style)
     if args.png:
         writable_output(args.png, args.force, ".png")  # matplotlib would append .png silently
         with Trajectory(args.file) as traj:
-            path = render_frame(
-                traj, args.frame, args.png, color=args.color, surface=args.surface, camera=camera
-            )
+            path = render_frame(traj, args.frame, args.png, style)
         print(f"wrote {path}")
         return 0
     writable_output(args.mp4, args.force, ".mp4")
@@ -674,30 +723,21 @@ def cmd_render(args) -> int:
             raise UsageError(str(err)) from None
         if not frames:
             raise UsageError("--frames selects no frame")
-        path = render_video(
-            traj,
-            frames,
-            args.mp4,
-            color=args.color,
-            surface=args.surface,
-            camera=camera,
-            fps=args.fps,
-        )
-    print(f"wrote {path} ({len(frames)} frames at {args.fps} fps)")
+        times = traj.series("time")[frames]
+        stride, fps = video_timing(times, args.fps)
+        frames = frames[::stride]
+        path = render_video(traj, frames, args.mp4, style, fps)
+    every = f", every {stride}th frame" if stride > 1 else ""
+    timing = "" if args.fps else f", simulated time{every}"
+    print(f"wrote {path} ({len(frames)} frames at {fps:.4g} fps{timing})")
     return 0
 
 
-def _render_vtk(args) -> int:
+def _render_vtk(args, style) -> int:
     from jpbf.io import Trajectory
 
     if not args.png:
         raise UsageError("--engine vtk draws PNG stills (--png); videos use --engine matplotlib")
-    try:
-        size = tuple(int(v) for v in args.size.lower().split("x"))
-    except ValueError:
-        size = ()
-    if len(size) != 2 or min(size) <= 0:
-        raise UsageError(f"--size expects WIDTHxHEIGHT in pixels, got '{args.size}'")
     try:
         from jpbf import render_vtk
     except ImportError:
@@ -706,15 +746,15 @@ def _render_vtk(args) -> int:
         raise UsageError(f"{render_vtk.unavailable_reason()}; use --engine matplotlib")
     writable_output(args.png, args.force, ".png")
     with Trajectory(args.file) as traj:
-        path = render_vtk.render_frame_vtk(
-            traj, args.frame, args.png, color=args.color, surface=args.surface, size=size
-        )
+        path = render_vtk.render_frame_vtk(traj, args.frame, args.png, style)
     print(f"wrote {path}")
     return 0
 
 
 def cmd_mesh(args) -> int:
-    from jpbf.surface import write_meshes
+    from jpbf.surface import default_mesh_folder, write_meshes
+
+    out = args.out or default_mesh_folder(args.file)
 
     def report(k, path, surface):
         m = surface.mesh
@@ -729,7 +769,7 @@ def cmd_mesh(args) -> int:
     try:
         written = write_meshes(
             args.file,
-            args.out,
+            out,
             args.frames,
             args.method,
             args.format,
@@ -742,7 +782,7 @@ def cmd_mesh(args) -> int:
         if isinstance(err, TrajectoryError):
             raise
         raise UsageError(str(err)) from None
-    print(f"wrote {len(written)} meshes to {args.out}")
+    print(f"wrote {len(written)} meshes to {out}")
     return 0
 
 
@@ -750,7 +790,7 @@ def cmd_export(args) -> int:
     from jpbf.export import ExportError, export
 
     try:
-        out = export(args.file, args.format, args.out, force=args.force)
+        out = export(args.file, args.format, args.out, args.force, args.surfaces)
     except ExportError as err:
         raise UsageError(str(err)) from None
     print(f"wrote {out}")

@@ -5,7 +5,9 @@
   frame with its time, and per particle the position, velocity and density, the static flag
   and one 0/1 field per group (those two from `RUN.flags.h5`, a byte per particle: HDF5
   booleans are enums, which XDMF readers do not read). ParaView opens it with its XDMF
-  reader (VTK's `vtkXdmfReader`).
+  reader (VTK's `vtkXdmfReader`). Where `jpbf mesh` wrote surfaces (`RUN_mesh/`, or the
+  folder given), they are a second temporal collection of Triangle grids, at their frames'
+  times, with vertex normals: copied into `RUN.surfaces.h5` (XDMF reads HDF5, not PLY).
 * `vtkhdf`: ParaView's VTKHDF temporal PolyData (`RUN.vtkhdf`, written with h5py): every
   frame's points with one vertex cell each, the same fields; the connectivity and the flags
   are stored once and shared by every step. VTK's `vtkHDFReader` (ParaView 5.12+).
@@ -44,14 +46,23 @@ def default_output(path, format: str) -> Path:
     return path.with_name(path.stem + "_ply")
 
 
-def export(path, format: str, out=None, force: bool = False) -> Path:
+def export(path, format: str, out=None, force: bool = False, surfaces=None) -> Path:
     """Write trajectory `path` as `format` (see the module docstring) to `out` (default:
-    beside it). Returns the path written."""
+    beside it), with the surface meshes in folder `surfaces` (xdmf; default: `jpbf mesh`'s
+    folder where it exists). Returns the path written."""
+    from jpbf.surface import default_mesh_folder
+
     if format not in FORMATS:
         raise ExportError(f"unknown export format {format!r}: choose from {', '.join(FORMATS)}")
     path = Path(path)
     if not path.is_file():
         raise TrajectoryError(f"no trajectory file '{path}'")
+    if surfaces is not None and format != "xdmf":
+        raise ExportError("surfaces are exported with --format xdmf")
+    if surfaces is not None and not Path(surfaces).is_dir():
+        raise ExportError(f"no surface folder '{surfaces}'")
+    if surfaces is None and format == "xdmf" and default_mesh_folder(path).is_dir():
+        surfaces = default_mesh_folder(path)
     out = Path(out) if out is not None else default_output(path, format)
     if out.exists() and not force:
         raise ExportError(f"'{out}' exists: pass --force to replace it")
@@ -59,9 +70,16 @@ def export(path, format: str, out=None, force: bool = False) -> Path:
         if trajectory.n_frames == 0:
             raise TrajectoryError(f"'{path}' holds no complete frame")
         if format == "xdmf":
+            meshes = surface_files(surfaces, trajectory.n_frames) if surfaces else {}
             flags = flags_path(out)
             _replace(flags, lambda tmp: write_flags(trajectory, tmp))
-            _replace(out, lambda tmp: tmp.write_text(xdmf_text(trajectory, path, out, flags)))
+            written = None
+            if meshes:
+                target, counts = surfaces_path(out), {}
+                _replace(target, lambda tmp: counts.update(write_surfaces(meshes, tmp)))
+                written = (target, counts) if counts else None
+            text = xdmf_text(trajectory, path, out, flags, written)
+            _replace(out, lambda tmp: tmp.write_text(text))
         elif format == "vtkhdf":
             _replace(out, lambda tmp: write_vtkhdf(trajectory, tmp))
         else:
@@ -129,13 +147,90 @@ def write_flags(trajectory: Trajectory, path: Path) -> None:
             f.create_dataset(f"groups/{name}", data=np.asarray(mask, np.int8))
 
 
+def surfaces_path(xmf: Path) -> Path:
+    """The HDF5 file beside an `.xmf` that holds the surface meshes."""
+    return xmf.with_name(xmf.stem + ".surfaces.h5")
+
+
+def surface_files(folder, n_frames: int) -> dict[int, Path]:
+    """The `frame_KKKKK.ply`/`.obj` meshes in `folder` (as `jpbf mesh` names them), by frame."""
+    found: dict[int, Path] = {}
+    for file in sorted(Path(folder).glob("frame_*")):
+        stem, suffix = file.stem, file.suffix.lower()
+        if suffix not in (".ply", ".obj") or not stem[6:].isdigit():
+            continue
+        k = int(stem[6:])
+        if k in found:
+            raise ExportError(
+                f"two surfaces for frame {k} in '{folder}': {found[k].name}, {file.name}"
+            )
+        if k >= n_frames:
+            raise ExportError(
+                f"'{file}' is the surface of frame {k}; the trajectory holds {n_frames} frames"
+            )
+        found[k] = file
+    if not found:
+        raise ExportError(f"no frame_KKKKK.ply or .obj surface in '{folder}'")
+    return found
+
+
+def write_surfaces(meshes: dict[int, Path], path: Path) -> dict[int, tuple[int, int]]:
+    """Each mesh's vertices, triangles and vertex normals into `path` (HDF5), by frame; their
+    (vertex, triangle) counts. Meshes without triangles are left out."""
+    import trimesh
+
+    shapes = {}
+    with h5py.File(path, "w") as f:
+        for k, file in meshes.items():
+            try:
+                mesh = trimesh.load(file, process=False, force="mesh")
+            except Exception as err:  # noqa: BLE001 - a broken file: one line naming it
+                raise ExportError(f"cannot read the surface '{file}': {err}") from None
+            if len(mesh.faces) == 0:
+                continue
+            group = f.create_group(f"frame_{k:05d}")
+            group.create_dataset("vertices", data=np.asarray(mesh.vertices, np.float32))
+            group.create_dataset("triangles", data=np.asarray(mesh.faces, np.int32))
+            group.create_dataset("normals", data=np.asarray(mesh.vertex_normals, np.float32))
+            shapes[k] = (len(mesh.vertices), len(mesh.faces))
+    return shapes
+
+
+def _surface_grids(times, surfaces, xmf: Path) -> list[str]:
+    """The second temporal collection: frame k's surface at frame k's time."""
+    target, shapes = surfaces
+    reference = _reference(target, xmf)
+
+    def item(k, name, rows, columns, number):
+        return (
+            f'<DataItem Dimensions="{rows} {columns}" NumberType="{number}" Precision="4" '
+            f'Format="HDF">{reference}:/frame_{k:05d}/{name}</DataItem>'
+        )
+
+    lines = ['  <Grid Name="surface" GridType="Collection" CollectionType="Temporal">']
+    for k, (n_vertices, n_triangles) in sorted(shapes.items()):
+        lines += [
+            f'   <Grid Name="surface {k}" GridType="Uniform">',
+            f'    <Time Value="{float(times[k])!r}"/>',
+            f'    <Topology TopologyType="Triangle" NumberOfElements="{n_triangles}">'
+            f"{item(k, 'triangles', n_triangles, 3, 'Int')}</Topology>",
+            f'    <Geometry GeometryType="XYZ">{item(k, "vertices", n_vertices, 3, "Float")}'
+            "</Geometry>",
+            '    <Attribute Name="normal" AttributeType="Vector" Center="Node">'
+            f"{item(k, 'normals', n_vertices, 3, 'Float')}</Attribute>",
+            "   </Grid>",
+        ]
+    return lines + ["  </Grid>"]
+
+
 def _reference(target: Path, xmf: Path) -> str:
     return os.path.relpath(Path(target).resolve(), Path(xmf).resolve().parent)
 
 
-def xdmf_text(trajectory: Trajectory, path: Path, xmf: Path, flags: Path) -> str:
+def xdmf_text(trajectory: Trajectory, path: Path, xmf: Path, flags: Path, surfaces=None) -> str:
     """The XDMF 2 text for an open trajectory at `path`, written as `xmf`, its flags in
-    `flags` (`write_flags`)."""
+    `flags` (`write_flags`), and `surfaces` (the file and the shapes `write_surfaces` gave) as
+    a second collection."""
     reference = _reference(path, xmf)
     frames = trajectory.frames
     n_frames = trajectory.n_frames
@@ -172,7 +267,10 @@ def xdmf_text(trajectory: Trajectory, path: Path, xmf: Path, flags: Path) -> str
                 f"{flag_reference}:{dataset}</DataItem></Attribute>"
             )
         lines.append("   </Grid>")
-    lines += ["  </Grid>", " </Domain>", "</Xdmf>", ""]
+    lines.append("  </Grid>")
+    if surfaces:
+        lines += _surface_grids(times, surfaces, xmf)
+    lines += [" </Domain>", "</Xdmf>", ""]
     return "\n".join(lines)
 
 

@@ -2,7 +2,7 @@
 
 Fluid particles are shaded spheres half a spacing in radius, coloured by speed or density
 (ρ/ρ0) with a colour bar; static particles are grey spheres, half transparent, so the fluid
-inside a container shows; with `surface=True` (3D) the fluid's surface
+inside a container shows; with `Style.surface` (3D) the fluid's surface
 (`jpbf.surface.reconstruct`) is drawn lit instead of its particles. The domain's box is
 outlined. VTK renders without a display through EGL or OSMesa where its wheel finds them;
 where it cannot render, `available()` says why and `jpbf render` keeps to matplotlib.
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jpbf.render import _values
+from jpbf.render import Style, _values, colour_limits, title_text
 
 
 @functools.lru_cache(maxsize=1)
@@ -98,17 +98,9 @@ def _lookup(limits):
     return lut
 
 
-def render_frame_vtk(
-    traj,
-    k: int,
-    png,
-    color: str = "speed",
-    surface: bool = False,
-    size=(1280, 800),
-    limits=None,
-    title: str | None = None,
-) -> Path:
-    """Draw frame `k` of an open `Trajectory` to `png` through VTK, offscreen."""
+def render_frame_vtk(traj, k: int, png, style: Style = Style()) -> Path:
+    """Draw frame `k` of an open `Trajectory` to `png` through VTK, offscreen, as `style`
+    says (its camera and dpi are matplotlib's and left alone)."""
     import vtk
 
     from jpbf.surface import flags
@@ -120,18 +112,15 @@ def render_frame_vtk(
     static, active = flags(traj, float(frame["time"]))
     x = frame["position"]
     dim = int(attrs["dim"])
-    value, label = _values(frame, attrs, color)
+    value, label = _values(frame, attrs, style.color)
     fluid, static = ~static & active, static & active
-    if limits is None:
-        pool = value[fluid] if fluid.any() else np.zeros(1)
-        limits = (float(np.percentile(pool, 1)), float(np.percentile(pool, 99)) or 1.0)
-    lut = _lookup(limits)
+    lut = _lookup(style.clim or colour_limits(value[fluid]))
     radius = 0.5 * float(attrs["spacing"])
     renderer = vtk.vtkRenderer()
     renderer.SetBackground(1.0, 1.0, 1.0)
     if static.any():
         renderer.AddActor(_spheres(x[static], radius, opacity=0.3))
-    if surface and dim == 3 and fluid.any():
+    if style.surface and dim == 3 and fluid.any():
         from vtk.util.numpy_support import numpy_to_vtkIdTypeArray
 
         from jpbf.surface import reconstruct
@@ -172,7 +161,7 @@ def render_frame_vtk(
     outline_actor.GetProperty().SetColor(0.3, 0.3, 0.3)
     renderer.AddActor(outline_actor)
     text = vtk.vtkTextActor()
-    text.SetInput(title or f"{attrs.get('scene_name', '')}  t = {float(frame['time']):.3f} s")
+    text.SetInput(title_text(style.title, attrs, frame, k))
     text.GetTextProperty().SetColor(0, 0, 0)
     text.GetTextProperty().SetFontSize(20)
     text.SetPosition(10, 10)
@@ -186,7 +175,7 @@ def render_frame_vtk(
     renderer.ResetCamera()
     window = vtk.vtkRenderWindow()
     window.SetOffScreenRendering(1)
-    window.SetSize(*size)
+    window.SetSize(*style.size)
     window.AddRenderer(renderer)
     window.Render()
     grab = vtk.vtkWindowToImageFilter()

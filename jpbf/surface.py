@@ -170,6 +170,13 @@ def parse_frames(spec: str | None, n_frames: int) -> list[int]:
     return [k % n_frames for k in picked]
 
 
+def default_mesh_folder(path) -> Path:
+    """Where `jpbf mesh RUN.h5` writes its meshes without --out: `RUN_mesh/` beside it (and
+    where `jpbf export --format xdmf` looks for them)."""
+    path = Path(path)
+    return path.with_name(path.stem + "_mesh")
+
+
 def write_meshes(
     path,
     out_dir,

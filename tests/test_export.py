@@ -88,6 +88,53 @@ def test_ply_frames_read_back_with_trimesh(run):
             np.testing.assert_array_equal(raw["static"].astype(bool), trajectory.static)
 
 
+def test_xdmf_carries_the_surfaces_jpbf_mesh_wrote(run, tmp_path):
+    """A second temporal grid: at a meshed frame's time, VTK reads that mesh's vertices and
+    triangles beside the particles; at other times no surface."""
+    trimesh = pytest.importorskip("trimesh")
+    dim, original = run
+    if dim == 2:
+        pytest.skip("surfaces are 3D")
+    path = tmp_path / "run.h5"
+    path.write_bytes(original.read_bytes())
+    from jpbf import cli
+
+    assert cli.main(["mesh", str(path), "--frames", "0,2"]) == 0  # into run_mesh/
+    out = export.export(path, "xdmf")
+    reader = vtkXdmfReader()
+    reader.SetFileName(str(out))
+    reader.UpdateInformation()
+    times = reader.GetOutputInformation(0).Get(vtkStreamingDemandDrivenPipeline.TIME_STEPS())
+    with jpbf.Trajectory(path) as trajectory:
+        assert len(times) == trajectory.n_frames == 3
+        for k, t in enumerate(times):
+            reader.UpdateTimeStep(t)
+            blocks = reader.GetOutputDataObject(0)
+            names = [blocks.GetMetaData(b).Get(blocks.NAME()) for b in range(2)]
+            assert names == ["particles", "surface"]
+            particles, surface = blocks.GetBlock(0), blocks.GetBlock(1)
+            points = vtk_to_numpy(particles.GetPoints().GetData())
+            np.testing.assert_array_equal(points, trajectory.frame(k)["position"])
+            if k == 1:
+                assert surface is None
+                continue
+            mesh = trimesh.load(path.parent / "run_mesh" / f"frame_{k:05d}.ply", process=False)
+            vertices = vtk_to_numpy(surface.GetPoints().GetData())
+            np.testing.assert_allclose(vertices, mesh.vertices, rtol=0, atol=1e-6)
+            cells = vtk_to_numpy(surface.GetCells().GetConnectivityArray()).reshape(-1, 3)
+            np.testing.assert_array_equal(cells, mesh.faces)
+            kinds = {surface.GetCellType(i) for i in range(surface.GetNumberOfCells())}
+            assert kinds == {5}  # VTK_TRIANGLE
+    # A surface for a frame the trajectory does not hold: one line, nothing replaced.
+    (path.parent / "run_mesh" / "frame_00007.ply").write_bytes(b"")
+    before = out.read_text()
+    with pytest.raises(export.ExportError, match="frame 7; the trajectory holds 3"):
+        export.export(path, "xdmf", force=True)
+    assert out.read_text() == before
+    with pytest.raises(export.ExportError, match="with --format xdmf"):
+        export.export(path, "ply", surfaces=path.parent / "run_mesh")
+
+
 def test_bad_input_is_one_line_and_writes_nothing(run, tmp_path):
     _, path = run
     cli = [sys.executable, "-m", "jpbf.cli", "export"]

@@ -26,8 +26,10 @@ geometry once for both λ and Δp.
 
 On CPU (`Config.pair_backend`, default "auto") the constraint iterations, XSPH and the frame
 density run as compiled C++ (jpbf/native/pairs.cc, 4–5× faster per step): the same formulas
-in the same precision, with the derivatives of the pure-JAX functions here, which remain the
-reference (`with_pure_derivatives`).
+in the same precision. The pure-JAX functions here remain the reference and give XSPH's and
+the frame density's derivatives (`with_pure_derivatives`) and the iterations' forward mode;
+the iterations' reverse mode is a compiled VJP of its own (`_passes_tangent_p`), checked
+against the pure-JAX VJP and central differences.
 """
 
 from __future__ import annotations
@@ -37,6 +39,10 @@ import warnings
 from typing import NamedTuple
 
 import jax
+import jax.extend
+import jax.interpreters.ad
+import jax.interpreters.batching
+import jax.interpreters.mlir
 import jax.numpy as jnp
 
 from jpbf import events, kernels, motion, walls
@@ -294,8 +300,9 @@ def predict(state: State, params: Params, config: Config):
 def solve_density(predicted, idx, state: State, params: Params, config: Config):
     """`config.iterations` Jacobi passes of the density constraint on x*.
 
-    On the `native` pair backend the passes run as one compiled call (jpbf/native/pairs.cc)
-    whose derivatives are those of the pure-JAX passes below (`_native_density_passes`).
+    On the `native` pair backend the passes run as one compiled call (jpbf/native/pairs.cc),
+    differentiated in reverse mode by a compiled VJP and in forward mode through the pure-JAX
+    passes below (`_native_density_passes`).
     """
     dynamic = fluid_mask(state, config)
     if pair_backend(config) == "native":
@@ -372,13 +379,7 @@ def _compiled_density_passes(config: Config, predicted, idx, mass, dynamic, para
         mass,
         dynamic.astype(jnp.int8),
         _native_params(params, config, predicted.dtype),
-        iterations=config.iterations,
-        h=config.kernel_radius,
-        lo=config.domain_min,
-        hi=config.domain_max,
-        unilateral=config.unilateral,
-        scorr=config.scorr,
-        walls=_native_walls(config),
+        **_native_solve_keywords(config),
     )
 
 
@@ -395,7 +396,144 @@ def _native_walls(config: Config):
     )
 
 
-_native_density_passes = with_pure_derivatives(_compiled_density_passes, density_passes)
+def _native_solve_keywords(config: Config) -> dict:
+    return dict(
+        iterations=config.iterations,
+        h=config.kernel_radius,
+        lo=config.domain_min,
+        hi=config.domain_max,
+        unilateral=config.unilateral,
+        scorr=config.scorr,
+        walls=_native_walls(config),
+    )
+
+
+# The tangent of the density passes as a primitive linear in its tangents: forward mode
+# evaluates it as the pure-JAX passes' JVP, reverse mode transposes it with the compiled
+# VJP (pairs.cc's SolveVjpOne), which is 4–6× cheaper than transposing the pure-JAX passes.
+# Inputs: the primals (predicted, idx, mass, dynamic, the Params leaves), then the tangents
+# (of predicted, mass, the Params leaves); `batch_dims` leading axes are a vmap's batch.
+_passes_tangent_p = jax.extend.core.Primitive("jpbf_density_passes_tangent")
+
+
+def _split_passes_primals(args, treedef):
+    """(predicted, idx, mass, dynamic, params) from the primitive's leading arguments."""
+    predicted, idx, mass, dynamic = args[:4]
+    return (
+        predicted,
+        idx,
+        mass,
+        dynamic,
+        jax.tree_util.tree_unflatten(treedef, args[4 : 4 + treedef.num_leaves]),
+    )
+
+
+def _split_passes_tangent(args, treedef):
+    leaves = treedef.num_leaves
+    t_predicted, t_mass = args[4 + leaves : 6 + leaves]
+    t_params = jax.tree_util.tree_unflatten(treedef, args[6 + leaves :])
+    return _split_passes_primals(args, treedef), (t_predicted, t_mass, t_params)
+
+
+def _passes_tangent_impl(*args, config, treedef, batch_dims):
+    def tangent(*args):
+        (predicted, idx, mass, dynamic, params), (tp, tm, tq) = _split_passes_tangent(args, treedef)
+        float0 = jax.dtypes.float0
+        zeros = (jnp.zeros(idx.shape, float0), jnp.zeros(dynamic.shape, float0))
+        return jax.jvp(
+            functools.partial(density_passes, config),
+            (predicted, idx, mass, dynamic, params),
+            (tp, zeros[0], tm, zeros[1], tq),
+        )[1]
+
+    for _ in range(batch_dims):
+        tangent = jax.vmap(tangent)
+    return tangent(*args)
+
+
+def _passes_tangent_transpose(cotangent, *args, config, treedef, batch_dims):
+    ad = jax.interpreters.ad
+    n_primal = 4 + treedef.num_leaves
+    if type(cotangent) is ad.Zero:
+        return [None] * len(args)
+    if any(ad.is_undefined_primal(a) for a in args[:n_primal]):
+        raise NotImplementedError("the density passes' tangent is linear in its tangents only")
+    from jpbf import native
+
+    predicted, idx, mass, dynamic, params = _split_passes_primals(args, treedef)
+
+    def packed(params):
+        return _native_params(params, config, predicted.dtype)
+
+    for _ in range(batch_dims):
+        packed = jax.vmap(packed)
+    coefficients, unpack = jax.vjp(packed, params)
+    predicted_bar, mass_bar, coefficients_bar = native.density_solve_vjp(
+        predicted,
+        idx,
+        mass,
+        dynamic.astype(jnp.int8),
+        coefficients,
+        cotangent,
+        **_native_solve_keywords(config),
+    )
+    params_bar = jax.tree_util.tree_leaves(unpack(coefficients_bar)[0])
+    bars = [predicted_bar, mass_bar, *params_bar]
+    linear = args[n_primal:]
+    return [None] * n_primal + [
+        bar if ad.is_undefined_primal(a) else None for bar, a in zip(bars, linear)
+    ]
+
+
+def _passes_tangent_batch(args, dims, *, config, treedef, batch_dims):
+    size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
+    front = [
+        jnp.broadcast_to(a, (size, *jnp.shape(a))) if d is None else jnp.moveaxis(a, d, 0)
+        for a, d in zip(args, dims)
+    ]
+    out = _passes_tangent_p.bind(*front, config=config, treedef=treedef, batch_dims=batch_dims + 1)
+    return out, 0
+
+
+_passes_tangent_p.def_impl(_passes_tangent_impl)
+_passes_tangent_p.def_abstract_eval(
+    lambda *args, **_: jax.core.ShapedArray(args[0].shape, args[0].dtype)
+)
+jax.interpreters.mlir.register_lowering(
+    _passes_tangent_p,
+    jax.interpreters.mlir.lower_fun(_passes_tangent_impl, multiple_results=False),
+)
+jax.interpreters.ad.primitive_transposes[_passes_tangent_p] = _passes_tangent_transpose
+jax.interpreters.batching.primitive_batchers[_passes_tangent_p] = _passes_tangent_batch
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _native_density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
+    """The compiled passes; forward mode through the pure-JAX passes' JVP, reverse mode
+    through the compiled VJP (`_passes_tangent_p`)."""
+    return _compiled_density_passes(config, predicted, idx, mass, dynamic, params)
+
+
+@_native_density_passes.defjvp
+def _native_density_passes_jvp(config, primals, tangents):
+    predicted, idx, mass, dynamic, params = primals
+    t_predicted, _, t_mass, _, t_params = tangents
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    t_leaves = jax.tree_util.tree_leaves(t_params)
+    tangent = _passes_tangent_p.bind(
+        predicted,
+        idx,
+        mass,
+        dynamic,
+        *leaves,
+        t_predicted,
+        t_mass,
+        *t_leaves,
+        config=config,
+        treedef=treedef,
+        batch_dims=0,
+    )
+    return _native_density_passes(config, *primals), tangent
 
 
 def update_velocity(position, predicted, idx, state: State, params: Params, config: Config):

@@ -140,8 +140,8 @@ def _fluid_direction(state, seed=1):
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_native_gradients_match_central_differences_of_the_native_values(dim):
-    # The native call's tangent is the pure-JAX passes' (with_pure_derivatives), so only
-    # differences of the compiled values themselves check it independently.
+    # Central differences of the compiled values themselves: independent of both the
+    # compiled VJP and the pure-JAX passes.
     config, params, state, idx = _problem(dim)
     names = ("relaxation", "scorr_k", "scorr_n", "rest_density")
     loss = jax.jit(_loss(config, "native", state, idx))
@@ -163,16 +163,80 @@ def test_native_gradients_match_central_differences_of_the_native_values(dim):
     np.testing.assert_allclose(float(jnp.sum(grads[1] * direction)), fd, rtol=1e-5)
 
 
-def test_native_tangent_is_the_pure_jax_passes_by_construction():
-    # Documentation, not an independent check: with_pure_derivatives differentiates the
-    # pure-JAX passes, so the two backends' gradients agree to rounding.
-    config, params, state, idx = _problem(2)
-    grads = {
-        b: jax.jit(jax.grad(_loss(config, b, state, idx), argnums=(0, 1)))(params, state.position)
-        for b in ("native", "jax")
-    }
-    np.testing.assert_allclose(grads["native"][0].relaxation, grads["jax"][0].relaxation, rtol=1e-9)
-    np.testing.assert_allclose(grads["native"][1], grads["jax"][1], rtol=1e-9, atol=1e-14)
+def _against_the_walls(state, config):
+    """The block moved onto the domain's low corner, so that the walls' φ and ∇φ act."""
+    margin = solver.walls.margin(config)
+    shifted = state.position - jnp.min(state.position, axis=0) + margin
+    return dataclasses.replace(state, position=shifted)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize(
+    "flags",
+    [dict(), dict(scorr=False), dict(unilateral=False), dict(walls="projection")],
+    ids=["default", "no-scorr", "bilateral", "projection"],
+)
+def test_compiled_vjp_equals_the_pure_jax_vjp_in_float64(dim, flags):
+    """Reverse mode on the native backend runs the compiled VJP (pairs.cc's SolveVjpOne),
+    written apart from the pure-JAX passes that JAX differentiates: the cotangents of the
+    positions, the masses and every parameter agree, with static particles, s_corr and the
+    walls' φ in play."""
+    config, params, state, _ = _problem(dim, **flags)
+    state = _against_the_walls(state, config)
+    idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
+    dynamic = solver.fluid_mask(state, config)
+    cotangent = jnp.asarray(np.random.default_rng(2).normal(size=state.position.shape))
+
+    def vjp(backend):
+        function = solver._native_density_passes if backend == "native" else solver.density_passes
+
+        def passes(x, mass, params):
+            return function(config, x, idx, mass, dynamic, params)
+
+        _, pullback = jax.vjp(passes, state.position, state.mass, params)
+        return jax.jit(pullback)(cotangent)
+
+    native_bar, pure_bar = vjp("native"), vjp("jax")
+    for got, want in zip(
+        jax.tree_util.tree_leaves(native_bar), jax.tree_util.tree_leaves(pure_bar)
+    ):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(want))))
+    assert float(jnp.max(jnp.abs(pure_bar[1]))) > 0  # the masses' cotangent is not empty
+    if flags.get("walls", "boundary") == "boundary":
+        near = jnp.min(state.position, axis=1) < config.kernel_radius
+        assert bool(jnp.any(near & dynamic))  # fluid within the walls' reach
+
+
+def test_compiled_vjp_splits_over_threads_as_one_thread_does():
+    """Above 4 096 particles the compiled VJP runs on two threads, each its own share of
+    the particles: the same cotangents as the pure-JAX VJP there too."""
+    x, v, static = random_state(2, n=4900, n_static=300, spacing=SPACING, seed=3)
+    config = Config(
+        dim=2,
+        iterations=2,
+        kernel_radius=H,
+        spacing=SPACING,
+        domain_min=(0.0, 0.0),
+        domain_max=(2.0, 2.0),
+        dtype="float64",
+        has_static=True,
+        neighbor_backend="native",
+    )
+    mass = jnp.full(len(x), 1000.0 / config.lattice.kernel_sum * 1.1)
+    state = State(jnp.asarray(0.9 * x), jnp.asarray(v), mass, jnp.asarray(static))
+    state = _against_the_walls(state, config)
+    params = default_params(2, "float64", scorr_k=0.05)
+    idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
+    dynamic = solver.fluid_mask(state, config)
+    cotangent = jnp.asarray(np.random.default_rng(4).normal(size=state.position.shape))
+    bars = []
+    for function in (solver._native_density_passes, solver.density_passes):
+        _, pullback = jax.vjp(
+            lambda x, function=function: function(config, x, idx, mass, dynamic, params),
+            state.position,
+        )
+        bars.append(jax.jit(pullback)(cotangent)[0])
+    np.testing.assert_allclose(bars[0], bars[1], rtol=1e-9, atol=1e-12 * float(jnp.max(bars[1])))
 
 
 def test_native_forward_mode_and_vmap():
@@ -193,6 +257,13 @@ def test_native_forward_mode_and_vmap():
             member, passes(params.replace(relaxation=r), state.position, state, idx), rtol=0, atol=0
         )
     assert float(jnp.max(jnp.abs(batched[0] - batched[2]))) > 1e-5
+    # vmap of the gradient (the compiled VJP takes the batch as a leading dimension too).
+    batched_grad = jax.vmap(lambda r: jax.grad(loss)(params.replace(relaxation=r), state.position))(
+        values
+    )
+    for k, r in enumerate(values):
+        one = jax.grad(loss)(params.replace(relaxation=r), state.position)
+        np.testing.assert_allclose(batched_grad.rest_density[k], one.rest_density, rtol=1e-9)
 
 
 def _velocity(config, backend):

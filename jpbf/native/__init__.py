@@ -16,6 +16,7 @@ import numpy as np
 
 TARGET = "jpbf_neighbors"
 DENSITY_TARGET = "jpbf_density_solve"
+DENSITY_VJP_TARGET = "jpbf_density_solve_vjp"
 XSPH_TARGET = "jpbf_xsph"
 FRAME_DENSITY_TARGET = "jpbf_density"
 FRAME_TARGET = "jpbf_frame"
@@ -46,6 +47,9 @@ def _load() -> str | None:
         )
         jax.ffi.register_ffi_target(
             DENSITY_TARGET, jax.ffi.pycapsule(library.JpbfDensitySolve), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            DENSITY_VJP_TARGET, jax.ffi.pycapsule(library.JpbfDensitySolveVjp), platform="cpu"
         )
         jax.ffi.register_ffi_target(
             XSPH_TARGET, jax.ffi.pycapsule(library.JpbfXsph), platform="cpu"
@@ -161,6 +165,18 @@ def _wall_attributes(walls: dict | None) -> dict:
     )
 
 
+def _solve_attributes(iterations, h, lo, hi, unilateral, scorr, walls) -> dict:
+    return dict(
+        iterations=np.int64(iterations),
+        h=np.float64(h),
+        lo=np.asarray(lo, np.float64),
+        hi=np.asarray(hi, np.float64),
+        unilateral=bool(unilateral),
+        scorr=bool(scorr),
+        **_wall_attributes(walls),
+    )
+
+
 def density_solve(
     position,
     idx,
@@ -186,7 +202,6 @@ def density_solve(
     import jax
 
     _require()
-    wall_attributes = _wall_attributes(walls)
     call = jax.ffi.ffi_call(
         DENSITY_TARGET,
         jax.ShapeDtypeStruct(position.shape, position.dtype),
@@ -198,13 +213,49 @@ def density_solve(
         mass,
         dynamic,
         params,
-        iterations=np.int64(iterations),
-        h=np.float64(h),
-        lo=np.asarray(lo, np.float64),
-        hi=np.asarray(hi, np.float64),
-        unilateral=bool(unilateral),
-        scorr=bool(scorr),
-        **wall_attributes,
+        **_solve_attributes(iterations, h, lo, hi, unilateral, scorr, walls),
+    )
+
+
+def density_solve_vjp(
+    position,
+    idx,
+    mass,
+    dynamic,
+    params,
+    cotangent,
+    *,
+    iterations: int,
+    h: float,
+    lo,
+    hi,
+    unilateral: bool,
+    scorr: bool,
+    walls: dict | None = None,
+):
+    """The VJP of `density_solve` at its inputs (the same keywords): given the cotangent of
+    its output positions, (cotangent of position, of mass, of params), computed in compiled
+    code (pairs.cc's SolveVjpOne)."""
+    import jax
+
+    _require()
+    call = jax.ffi.ffi_call(
+        DENSITY_VJP_TARGET,
+        (
+            jax.ShapeDtypeStruct(position.shape, position.dtype),
+            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
+            jax.ShapeDtypeStruct(params.shape, params.dtype),
+        ),
+        vmap_method="broadcast_all",
+    )
+    return call(
+        position,
+        idx,
+        mass,
+        dynamic,
+        params,
+        cotangent,
+        **_solve_attributes(iterations, h, lo, hi, unilateral, scorr, walls),
     )
 
 

@@ -135,6 +135,66 @@ struct Walls {
     }
     return phi;
   }
+
+  // Adds H_φ(x) v to out: the walls' Hessian times v, for the backward pass. With
+  // u = h² − |q|² − Σ_c z_c² and z_c = (distance to the wall) + offset, each term
+  // w u³ has Hessian −6w (u² δ_ab − 4u z_a s_a z_b s_b) over the axes a, b of its subset.
+  void HessianTimes(const T* x, const T* v, T out[DIM]) const {
+    T z[DIM][2 * kMaxRows], sign[DIM][2 * kMaxRows];
+    int rows[DIM];
+    bool any = false;
+    for (int a = 0; a < DIM; ++a) {
+      rows[a] = 0;
+      const T low = x[a] - lo[a], high = hi[a] - x[a];
+      for (int k = 0; k < n_offsets; ++k) {
+        if (low + offsets[k] < h) {
+          z[a][rows[a]] = low + offsets[k];
+          sign[a][rows[a]++] = T(1);
+        }
+        if (high + offsets[k] < h) {
+          z[a][rows[a]] = high + offsets[k];
+          sign[a][rows[a]++] = T(-1);
+        }
+      }
+      any = any || rows[a] > 0;
+    }
+    if (!any) return;
+    for (int subset = 1; subset < (1 << DIM); ++subset) {
+      int axes[DIM], count = 0;
+      bool reachable = true;
+      for (int a = 0; a < DIM; ++a) {
+        if (subset & (1 << a)) {
+          axes[count++] = a;
+          reachable = reachable && rows[a] > 0;
+        }
+      }
+      if (!reachable) continue;
+      const T weight = (count % 2 ? T(1) : T(-1)) * scale;
+      const std::vector<T>& plane_q2 = q2[count - 1];
+      const std::vector<T>& plane_m = multiplicity[count - 1];
+      int pick[DIM] = {};
+      while (true) {
+        T z2 = 0, zv = 0;
+        for (int c = 0; c < count; ++c) {
+          const T zc = z[axes[c]][pick[c]], sc = sign[axes[c]][pick[c]];
+          z2 += zc * zc;
+          zv += zc * sc * v[axes[c]];
+        }
+        for (size_t q = 0; q < plane_q2.size(); ++q) {
+          const T u = h2 - plane_q2[q] - z2;
+          if (u <= 0) continue;
+          const T wm = T(-6) * weight * plane_m[q];
+          for (int c = 0; c < count; ++c) {
+            const T zc = z[axes[c]][pick[c]], sc = sign[axes[c]][pick[c]];
+            out[axes[c]] += wm * (u * u * v[axes[c]] - T(4) * u * zc * sc * zv);
+          }
+        }
+        int c = 0;
+        while (c < count && ++pick[c] == rows[axes[c]]) pick[c++] = 0;
+        if (c == count) break;
+      }
+    }
+  }
 };
 
 // solver._coincident_direction, in float32 as there: a unit vector from a hash of the
@@ -369,6 +429,361 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
   });
 }
 
+// JAX's derivative of clip(v, lo, hi) = min(max(v, lo), hi): 1 inside, 0 outside, ½ where
+// v sits on a bound (lax.max and lax.min split a tie evenly), so that the compiled backward
+// pass equals the pure-JAX one even for particles resting on the margin planes.
+template <typename T>
+inline T ClipSlope(T v, T lo, T hi) {
+  const T up = v > lo ? T(1) : (v == lo ? T(0.5) : T(0));
+  const T held = std::max(v, lo);
+  return up * (held < hi ? T(1) : (held == hi ? T(0.5) : T(0)));
+}
+
+// The reverse-mode derivative of SolveOne (its VJP): given the cotangent of the output
+// positions, the cotangents of the input positions, the masses and the five parameters.
+// The passes are rerun forward to keep every iterate, then undone in reverse, each in four
+// phases over the particles with a barrier between (each needs its neighbours' values of
+// the one before): (A) ρ, ∇C, the denominator and λ; (B) Δp and the box's slope, giving
+// the cotangent of Δp; (C) per particle the cotangents of λ, C, the denominator, ∇C_i and
+// ρ; (D) every pair's cotangent of r_ij into x_i. A pair (i, j) is in both rows, so the
+// terms owned by j are gathered from i's row with j's cotangents: no scatter, no atomics.
+// One pair (i, j) of a pass in the backward pass: r_ij, u = (h² − r²)₊, W, ∇W, the spiky
+// scale S and its slope S'/r (0 for a coincident pair, whose ∇W is fixed), and
+// s_corr,ij = K (W/W(Δq))^n with its power.
+template <typename T, int DIM>
+struct PairTerms {
+  T r[DIM], u, w, g[DIM], scale, slope, s_corr, power;
+};
+
+// What the backward pass stores of a pair between its phases: the parts with a square root,
+// a division or a power. The rest is rebuilt from the positions, which stay in cache, where
+// storing it all made the pass bound by memory traffic (52 bytes a pair in 3D, 4× the
+// forward pass's; measured 1.4× slower at 10k particles).
+template <typename T>
+struct StoredPair {
+  T scale, slope, power;
+};
+
+template <typename T, int DIM>
+void SolveVjpOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dynamic,
+                 const T* params, int64_t n, int64_t k, const Options& options, const T* y_bar,
+                 T* x_bar_out, T* mass_bar, T* params_bar) {
+  const Kernel<T, DIM> kernel(options.h);
+  const T rho0 = params[0], scorr_k = params[2], scorr_n = params[3];
+  const T inv_rho0 = T(1) / rho0;
+  const T h = static_cast<T>(options.h);
+  const T dq = params[4] * h, dq2 = dq * dq;
+  const T dq_support = std::max(kernel.h2 - dq2, T(0));
+  const T w_dq = kernel.poly6 * dq_support * dq_support * dq_support;
+  // params[4] is p = Δq/h: W(Δq) = P (h² − p²h²)³, so dW(Δq)/dp = −6 P (h² − p²h²)² p h².
+  const T dw_dq = T(-6) * kernel.poly6 * dq_support * dq_support * params[4] * h * h;
+  const T self_w = kernel.poly6 * kernel.h2 * kernel.h2 * kernel.h2;
+  const T scorr_scale = -scorr_k * h * h;
+  const T poly6_slope = T(-6) * kernel.poly6;  // dW/dr_ij = −6 P u² r_ij
+  const T spiky = kernel.spiky;
+  T lo[DIM], hi[DIM];
+  for (int d = 0; d < DIM; ++d) {
+    lo[d] = static_cast<T>(options.lo[d] + options.walls.margin);
+    hi[d] = static_cast<T>(options.hi[d] - options.walls.margin);
+  }
+  const bool walls_on = options.walls.on;
+  const Walls<T, DIM> walls(options);
+  const int64_t passes = options.iterations;
+
+  // The iterates x^(0) = x_in, ..., x^(passes − 1), from the forward passes one at a time.
+  std::vector<T> iterates(static_cast<size_t>(std::max<int64_t>(passes, 1) * n * DIM));
+  std::memcpy(iterates.data(), x_in, sizeof(T) * n * DIM);
+  Options one_pass = options;
+  one_pass.iterations = 1;
+  for (int64_t t = 1; t < passes; ++t) {
+    SolveOne<T, DIM>(iterates.data() + (t - 1) * n * DIM, idx, mass, dynamic, params, n, k,
+                     one_pass, iterates.data() + t * n * DIM);
+  }
+
+  // Per particle: forward values of the pass being undone, then cotangents.
+  std::vector<T> lam(n), constraint(n), denominator(n), slope_c(n), rho(n), sigma(n);
+  std::vector<T> grad_c(n * DIM), wall_grad(n * DIM, T(0)), delta_bar(n * DIM);
+  std::vector<T> rho_bar(n), sigma_bar(n), grad_c_bar(n * DIM);
+  std::vector<T> y(y_bar, y_bar + n * DIM), x_bar(n * DIM);
+  for (int64_t i = 0; i < n; ++i) mass_bar[i] = 0;
+  const int workers = jpbf::WorkerCount(n);
+  std::vector<T> partial(static_cast<size_t>(workers) * 5, T(0));  // per worker: params' cotangents
+  jpbf::Barrier barrier(workers);
+  const int whole_n = (scorr_n == std::round(scorr_n) && scorr_n >= 1 && scorr_n <= 16)
+                          ? static_cast<int>(scorr_n) : 0;
+  auto tensile_power = [&](T ratio) {
+    if (whole_n == 0) return std::exp(scorr_n * std::log(ratio));
+    T power = ratio;
+    for (int e = 1; e < whole_n; ++e) power *= ratio;
+    return power;
+  };
+
+  // Each pass's pairs, row after row (padding takes no room), kept across calls like the
+  // forward pass's buffers; row_pairs[i] points at row i's first.
+  thread_local std::vector<StoredPair<T>> pair_buffer;
+  if (pair_buffer.size() < static_cast<size_t>(n * k)) pair_buffer.resize(n * k);
+  std::vector<const StoredPair<T>*> row_pairs(n);
+  StoredPair<T>* const pair_slots = pair_buffer.data();  // thread_local: not in the workers
+
+  jpbf::RunWorkers(workers, n, [&](int worker, int64_t first, int64_t last) {
+    // The parameters' cotangents summed here and written once at the end: the workers'
+    // slots share cache lines, and writing them per pair made two threads slower than one.
+    T my_params[5] = {};
+    StoredPair<T>* const my_pairs = pair_slots + first * k;
+    using Pair = PairTerms<T, DIM>;
+    // The pair's cheap parts from the positions, the stored ones from `stored`.
+    auto expand = [&](const T* x, int64_t i, int32_t j, const StoredPair<T>& stored) {
+      Pair p;
+      const T* xi = x + i * DIM;
+      const T* xj = x + int64_t{j} * DIM;
+      T r2 = 0;
+      for (int d = 0; d < DIM; ++d) {
+        p.r[d] = xi[d] - xj[d];
+        r2 += p.r[d] * p.r[d];
+      }
+      p.u = std::max(kernel.h2 - r2, T(0));
+      p.w = kernel.poly6 * p.u * p.u * p.u;
+      p.scale = stored.scale;
+      p.slope = stored.slope;
+      p.power = stored.power;
+      p.s_corr = scorr_scale * stored.power;
+      if (r2 > kernel.tiny2) {
+        for (int d = 0; d < DIM; ++d) p.g[d] = p.scale * p.r[d];
+      } else {
+        kernel.CoincidentGradient(static_cast<int32_t>(i), j, p.g);
+      }
+      return p;
+    };
+    // A pair's stored parts, computed.
+    auto measure = [&](const T* x, int64_t i, int32_t j) {
+      StoredPair<T> stored{0, 0, 0};
+      const T* xi = x + i * DIM;
+      const T* xj = x + int64_t{j} * DIM;
+      T r2 = 0;
+      for (int d = 0; d < DIM; ++d) r2 += (xi[d] - xj[d]) * (xi[d] - xj[d]);
+      if (r2 > kernel.tiny2) {
+        const T r = std::sqrt(r2);
+        const T reach = std::max(h - r, T(0));
+        stored.scale = -spiky * reach * reach / r;
+        // S(r) = −c (h − r)²/r, S'(r) = c (h − r)(h + r)/r²; kept as S'/r.
+        stored.slope = spiky * reach * (h + r) / (r2 * r);
+      }
+      const T u = std::max(kernel.h2 - r2, T(0));
+      const T w = kernel.poly6 * u * u * u;
+      if (options.scorr && w > 0) stored.power = tensile_power(w / w_dq);
+      return stored;
+    };
+    // The cotangent of r_ij from those of W_ij and ∇W_ij (a coincident pair's ∇W is fixed).
+    auto r_bar = [&](const Pair& p, T w_bar, const T* g_bar, T sign, T out[DIM]) {
+      T rg = 0;
+      for (int d = 0; d < DIM; ++d) rg += p.r[d] * g_bar[d];
+      for (int d = 0; d < DIM; ++d) {
+        const T value = poly6_slope * p.u * p.u * w_bar * p.r[d] + p.scale * g_bar[d] +
+                        p.slope * rg * p.r[d];
+        out[d] += sign * value;
+      }
+    };
+
+    for (int64_t pass = passes - 1; pass >= 0; --pass) {
+      const T* x = iterates.data() + pass * n * DIM;
+      // (A) every pair's terms, and the pass's λ and what it was made of.
+      StoredPair<T>* slot = my_pairs;
+      for (int64_t i = first; i < last; ++i) {
+        lam[i] = 0;
+        row_pairs[i] = slot;
+        const int32_t* row = idx + i * k;
+        for (int64_t s = 0; s < k && row[s] < n; ++s) *slot++ = measure(x, i, row[s]);
+        if (!dynamic[i]) continue;
+        T density = mass[i] * self_w, norm_sq_j = 0, grad_i[DIM] = {};
+        const StoredPair<T>* terms = row_pairs[i];
+        for (int64_t s = 0; s < k && row[s] < n; ++s) {
+          const int32_t j = row[s];
+          const Pair p = expand(x, i, j, terms[s]);
+          const T volume = mass[j] * inv_rho0;
+          density += mass[j] * p.w;
+          T g2 = 0;
+          for (int d = 0; d < DIM; ++d) {
+            grad_i[d] += volume * p.g[d];
+            g2 += p.g[d] * p.g[d];
+          }
+          if (dynamic[j]) norm_sq_j += volume * volume * g2;
+        }
+        T phi = 0;
+        T* gw = wall_grad.data() + i * DIM;
+        for (int d = 0; d < DIM; ++d) gw[d] = 0;
+        if (walls_on) phi = walls.Fraction(x + i * DIM, gw);
+        T denom = norm_sq_j + params[1];
+        for (int d = 0; d < DIM; ++d) {
+          grad_i[d] += gw[d];
+          grad_c[i * DIM + d] = grad_i[d];
+          denom += grad_i[d] * grad_i[d];
+        }
+        T c = density * inv_rho0 + phi - T(1);
+        slope_c[i] = T(1);
+        if (options.unilateral) {
+          slope_c[i] = c > 0 ? T(1) : (c == 0 ? T(0.5) : T(0));
+          c = std::max(c, T(0));
+        }
+        rho[i] = density;
+        sigma[i] = norm_sq_j;
+        constraint[i] = c;
+        denominator[i] = denom;
+        lam[i] = denom > 0 ? -c / denom : T(0);
+      }
+      barrier.Wait();
+      // (B) Δp_i again, for the box's slope: the cotangent of Δp_i, and x_i's direct share.
+      for (int64_t i = first; i < last; ++i) {
+        T* db = delta_bar.data() + i * DIM;
+        T* xb = x_bar.data() + i * DIM;
+        const T* yb = y.data() + i * DIM;
+        if (!dynamic[i]) {
+          for (int d = 0; d < DIM; ++d) {
+            db[d] = 0;
+            xb[d] = yb[d];
+          }
+          continue;
+        }
+        const int32_t* row = idx + i * k;
+        const StoredPair<T>* terms = row_pairs[i];
+        T delta[DIM] = {};
+        for (int64_t s = 0; s < k && row[s] < n; ++s) {
+          const int32_t j = row[s];
+          const Pair p = expand(x, i, j, terms[s]);
+          const T a = (mass[j] * lam[i] + mass[i] * lam[j] + mass[j] * p.s_corr) * inv_rho0;
+          for (int d = 0; d < DIM; ++d) delta[d] += a * p.g[d];
+        }
+        for (int d = 0; d < DIM; ++d) {
+          delta[d] += lam[i] * wall_grad[i * DIM + d];
+          const T slope = ClipSlope(x[i * DIM + d] + delta[d], lo[d], hi[d]);
+          db[d] = slope * yb[d];
+          xb[d] = slope * yb[d];
+        }
+      }
+      barrier.Wait();
+      // (C) per particle: λ̄_i = Δp̄_i·∇φ_i + (1/ρ0) Σ_j m_j (Δp̄_i − Δp̄_j)·∇W_ij, then C̄, the
+      // denominator's, ∇C_i's and ρ_i's cotangents, and the walls' share of x̄_i.
+      for (int64_t i = first; i < last; ++i) {
+        rho_bar[i] = sigma_bar[i] = 0;
+        T* gb = grad_c_bar.data() + i * DIM;
+        for (int d = 0; d < DIM; ++d) gb[d] = 0;
+        if (!dynamic[i]) continue;
+        const int32_t* row = idx + i * k;
+        const T* db = delta_bar.data() + i * DIM;
+        const T* gw = wall_grad.data() + i * DIM;
+        const StoredPair<T>* terms = row_pairs[i];
+        T lam_bar = 0;
+        for (int d = 0; d < DIM; ++d) lam_bar += db[d] * gw[d];
+        for (int64_t s = 0; s < k && row[s] < n; ++s) {
+          const int32_t j = row[s];
+          const Pair p = expand(x, i, j, terms[s]);
+          const T* dbj = delta_bar.data() + int64_t{j} * DIM;
+          T dot = 0;
+          for (int d = 0; d < DIM; ++d) dot += (db[d] - dbj[d]) * p.g[d];
+          lam_bar += mass[j] * inv_rho0 * dot;
+        }
+        const T denom = denominator[i];
+        if (!(denom > 0)) continue;
+        const T c_bar = -lam_bar / denom * slope_c[i];
+        const T denom_bar = lam_bar * constraint[i] / (denom * denom);
+        rho_bar[i] = c_bar * inv_rho0;
+        sigma_bar[i] = denom_bar;
+        T grad_phi_bar[DIM], g_dot = 0;
+        for (int d = 0; d < DIM; ++d) {
+          gb[d] = T(2) * denom_bar * grad_c[i * DIM + d];
+          grad_phi_bar[d] = lam[i] * db[d] + gb[d];
+          g_dot += gb[d] * (grad_c[i * DIM + d] - gw[d]);
+        }
+        my_params[0] += -c_bar * rho[i] * inv_rho0 * inv_rho0 -
+                        T(2) * denom_bar * sigma[i] * inv_rho0 - g_dot * inv_rho0;
+        my_params[1] += denom_bar;
+        if (walls_on) {
+          T* xb = x_bar.data() + i * DIM;
+          for (int d = 0; d < DIM; ++d) xb[d] += c_bar * gw[d];
+          walls.HessianTimes(x + i * DIM, grad_phi_bar, xb);
+        }
+      }
+      barrier.Wait();
+      // (D) every pair's share of x̄_i: the terms i owns (its ρ, ∇C, denominator and Δp),
+      // and those its neighbour j owns (with r_ji = −r_ij), and the masses' cotangents.
+      for (int64_t i = first; i < last; ++i) {
+        const int32_t* row = idx + i * k;
+        T* xb = x_bar.data() + i * DIM;
+        const T mi = mass[i], lam_i = lam[i];
+        const T* db_i = delta_bar.data() + i * DIM;
+        const T* gb_i = grad_c_bar.data() + i * DIM;
+        const StoredPair<T>* terms = row_pairs[i];
+        T m_bar = dynamic[i] ? self_w * rho_bar[i] : T(0);
+        for (int64_t s = 0; s < k && row[s] < n; ++s) {
+          const int32_t j = row[s];
+          const Pair p = expand(x, i, j, terms[s]);
+          const T mj = mass[j], lam_j = lam[j], sc = p.s_corr;
+          if (dynamic[i]) {
+            T a_bar = 0;
+            for (int d = 0; d < DIM; ++d) a_bar += db_i[d] * p.g[d];
+            const T a = (mj * lam_i + mi * lam_j + mj * sc) * inv_rho0;
+            const T s_bar = mj * a_bar * inv_rho0;
+            T w_bar = mj * rho_bar[i];
+            if (options.scorr && p.w > 0) {  // s = K (W/W(Δq))^n: its k, n and Δq too
+              w_bar += s_bar * scorr_n * sc / p.w;
+              my_params[2] += s_bar * (-h * h * p.power);
+              my_params[3] += s_bar * sc * std::log(p.w / w_dq);
+              my_params[4] += s_bar * (-scorr_n * sc / w_dq) * dw_dq;
+            }
+            const T vj = mj * inv_rho0;
+            const T sig = dynamic[j] ? sigma_bar[i] * T(2) * vj * vj : T(0);
+            T g_bar[DIM];
+            for (int d = 0; d < DIM; ++d) g_bar[d] = a * db_i[d] + sig * p.g[d] + vj * gb_i[d];
+            r_bar(p, w_bar, g_bar, T(1), xb);
+            m_bar += lam_j * a_bar * inv_rho0;
+            my_params[0] += -a * a_bar * inv_rho0;
+          }
+          if (dynamic[j]) {
+            const T* db_j = delta_bar.data() + int64_t{j} * DIM;
+            const T* gb_j = grad_c_bar.data() + int64_t{j} * DIM;
+            // j's view of the pair: r_ji = −r_ij, ∇W_ji = −∇W_ij.
+            Pair q = p;
+            for (int d = 0; d < DIM; ++d) {
+              q.r[d] = -p.r[d];
+              q.g[d] = -p.g[d];
+            }
+            T a_bar = 0, g2 = 0, gg = 0;
+            for (int d = 0; d < DIM; ++d) {
+              a_bar += db_j[d] * q.g[d];
+              g2 += q.g[d] * q.g[d];
+              gg += gb_j[d] * q.g[d];
+            }
+            const T a = (mi * lam_j + mj * lam_i + mi * sc) * inv_rho0;
+            const T s_bar = mi * a_bar * inv_rho0;
+            T w_bar = mi * rho_bar[j];
+            if (options.scorr && p.w > 0) w_bar += s_bar * scorr_n * sc / p.w;
+            const T vi = mi * inv_rho0;
+            const T sig = dynamic[i] ? sigma_bar[j] * T(2) * vi * vi : T(0);
+            T g_bar[DIM];
+            for (int d = 0; d < DIM; ++d) g_bar[d] = a * db_j[d] + sig * q.g[d] + vi * gb_j[d];
+            r_bar(q, w_bar, g_bar, T(-1), xb);
+            m_bar += p.w * rho_bar[j] + gg * inv_rho0 + (lam_j + sc) * a_bar * inv_rho0;
+            if (dynamic[i]) m_bar += sigma_bar[j] * T(2) * mi * g2 * inv_rho0 * inv_rho0;
+          }
+        }
+        mass_bar[i] += m_bar;
+      }
+      barrier.Wait();
+      // x̄ of this pass's input is ȳ of the pass before.
+      for (int64_t i = first; i < last; ++i) {
+        for (int d = 0; d < DIM; ++d) y[i * DIM + d] = x_bar[i * DIM + d];
+      }
+      barrier.Wait();
+    }
+    for (int c = 0; c < 5; ++c) partial[worker * 5 + c] = my_params[c];
+  });
+  for (int64_t i = 0; i < n * DIM; ++i) x_bar_out[i] = y[i];
+  for (int c = 0; c < 5; ++c) {
+    T total = 0;
+    for (int w = 0; w < workers; ++w) total += partial[w * 5 + c];
+    params_bar[c] = total;
+  }
+}
+
 // Sizes of a call on positions [B..., N, dim] with neighbour lists [B..., N, K].
 struct Particles {
   int64_t batch, n, dim, k;
@@ -444,6 +859,31 @@ ffi::Error SolveBatch(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffe
   return ffi::Error::Success();
 }
 
+// The options of a density-solve call, from its attributes; an error where they do not fit.
+ffi::Error ReadSolveOptions(const ffi::AnyBuffer& position, const ffi::AnyBuffer& idx,
+                            const ffi::AnyBuffer& dynamic, int64_t iterations, double h,
+                            ffi::Span<const double> lo, ffi::Span<const double> hi,
+                            bool unilateral, bool scorr, bool walls, double wall_margin,
+                            double wall_scale, ffi::Span<const double> wall_offsets,
+                            ffi::Span<const double> wall_q2,
+                            ffi::Span<const double> wall_multiplicity,
+                            ffi::Span<const int64_t> wall_terms, Particles* sizes,
+                            Options* options) {
+  if (ffi::Error error = ReadBoxCall(position, idx, dynamic, lo, hi, sizes); error.failure()) {
+    return error;
+  }
+  *options = Options{iterations, h, {0, 0, 0}, {0, 0, 0}, unilateral, scorr, WallTable{}};
+  for (int64_t d = 0; d < sizes->dim; ++d) {
+    options->lo[d] = lo[d];
+    options->hi[d] = hi[d];
+  }
+  if (walls) {
+    return ReadWallTable(sizes->dim, wall_margin, wall_scale, wall_offsets, wall_q2,
+                         wall_multiplicity, wall_terms, &options->walls);
+  }
+  return ffi::Error::Success();
+}
+
 ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass,
                             ffi::AnyBuffer dynamic, ffi::AnyBuffer params, int64_t iterations,
                             double h, ffi::Span<const double> lo, ffi::Span<const double> hi,
@@ -452,23 +892,16 @@ ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::An
                             ffi::Span<const double> wall_q2, ffi::Span<const double> wall_multiplicity,
                             ffi::Span<const int64_t> wall_terms, ffi::Result<ffi::AnyBuffer> out) {
   Particles sizes;
-  if (ffi::Error error = ReadBoxCall(position, idx, dynamic, lo, hi, &sizes); error.failure()) {
+  Options options;
+  if (ffi::Error error = ReadSolveOptions(position, idx, dynamic, iterations, h, lo, hi,
+                                          unilateral, scorr, walls, wall_margin, wall_scale,
+                                          wall_offsets, wall_q2, wall_multiplicity, wall_terms,
+                                          &sizes, &options);
+      error.failure()) {
     return error;
   }
   const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
   if (n == 0 || batch == 0) return ffi::Error::Success();
-  Options options{iterations, h, {0, 0, 0}, {0, 0, 0}, unilateral, scorr, WallTable{}};
-  for (int64_t d = 0; d < dim; ++d) {
-    options.lo[d] = lo[d];
-    options.hi[d] = hi[d];
-  }
-  if (walls) {
-    if (ffi::Error error = ReadWallTable(dim, wall_margin, wall_scale, wall_offsets, wall_q2,
-                                         wall_multiplicity, wall_terms, &options.walls);
-        error.failure()) {
-      return error;
-    }
-  }
   switch (position.element_type()) {
     case ffi::F32:
       return SolveBatch<float>(position, idx, mass, dynamic, params, batch, n, dim, k, options,
@@ -479,6 +912,52 @@ ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::An
     default:
       return ffi::Error::InvalidArgument("positions must be float32 or float64");
   }
+}
+
+// The density solve's VJP: the cotangent of its output positions in; those of its positions,
+// masses and parameters out.
+ffi::Error DensitySolveVjpImpl(
+    ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass, ffi::AnyBuffer dynamic,
+    ffi::AnyBuffer params, ffi::AnyBuffer cotangent, int64_t iterations, double h,
+    ffi::Span<const double> lo, ffi::Span<const double> hi, bool unilateral, bool scorr,
+    bool walls, double wall_margin, double wall_scale, ffi::Span<const double> wall_offsets,
+    ffi::Span<const double> wall_q2, ffi::Span<const double> wall_multiplicity,
+    ffi::Span<const int64_t> wall_terms, ffi::Result<ffi::AnyBuffer> position_bar,
+    ffi::Result<ffi::AnyBuffer> mass_bar, ffi::Result<ffi::AnyBuffer> params_bar) {
+  Particles sizes;
+  Options options;
+  if (ffi::Error error = ReadSolveOptions(position, idx, dynamic, iterations, h, lo, hi,
+                                          unilateral, scorr, walls, wall_margin, wall_scale,
+                                          wall_offsets, wall_q2, wall_multiplicity, wall_terms,
+                                          &sizes, &options);
+      error.failure()) {
+    return error;
+  }
+  const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
+  const auto type = position.element_type();
+  if (mass.element_type() != type || params.element_type() != type ||
+      cotangent.element_type() != type) {
+    return ffi::Error::InvalidArgument("mass, params and cotangent must have the positions' dtype");
+  }
+  auto run = [&](auto zero) -> ffi::Error {
+    using T = decltype(zero);
+    auto one = dim == 2 ? SolveVjpOne<T, 2> : SolveVjpOne<T, 3>;
+    for (int64_t b = 0; b < batch; ++b) {
+      T* pb = params_bar->typed_data<T>() + b * 5;
+      if (n == 0) {
+        for (int c = 0; c < 5; ++c) pb[c] = 0;
+        continue;
+      }
+      one(position.typed_data<T>() + b * n * dim, idx.typed_data<int32_t>() + b * n * k,
+          mass.typed_data<T>() + b * n, dynamic.typed_data<int8_t>() + b * n,
+          params.typed_data<T>() + b * 5, n, k, options, cotangent.typed_data<T>() + b * n * dim,
+          position_bar->typed_data<T>() + b * n * dim, mass_bar->typed_data<T>() + b * n, pb);
+    }
+    return ffi::Error::Success();
+  };
+  if (type == ffi::F32) return run(0.0f);
+  if (type == ffi::F64) return run(0.0);
+  return ffi::Error::InvalidArgument("positions must be float32 or float64");
 }
 
 // XSPH viscosity (solver.xsph_viscosity): c Σ_j V_j W_ij (v_j − v_i) over fluid neighbours j,
@@ -742,6 +1221,31 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolve, DensitySolveImpl,
                                   .Attr<ffi::Span<const double>>("wall_multiplicity")
                                   .Attr<ffi::Span<const int64_t>>("wall_terms")
                                   .Ret<ffi::AnyBuffer>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolveVjp, DensitySolveVjpImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // position
+                                  .Arg<ffi::AnyBuffer>()  // idx
+                                  .Arg<ffi::AnyBuffer>()  // mass
+                                  .Arg<ffi::AnyBuffer>()  // dynamic
+                                  .Arg<ffi::AnyBuffer>()  // params
+                                  .Arg<ffi::AnyBuffer>()  // cotangent of the output
+                                  .Attr<int64_t>("iterations")
+                                  .Attr<double>("h")
+                                  .Attr<ffi::Span<const double>>("lo")
+                                  .Attr<ffi::Span<const double>>("hi")
+                                  .Attr<bool>("unilateral")
+                                  .Attr<bool>("scorr")
+                                  .Attr<bool>("walls")
+                                  .Attr<double>("wall_margin")
+                                  .Attr<double>("wall_scale")
+                                  .Attr<ffi::Span<const double>>("wall_offsets")
+                                  .Attr<ffi::Span<const double>>("wall_q2")
+                                  .Attr<ffi::Span<const double>>("wall_multiplicity")
+                                  .Attr<ffi::Span<const int64_t>>("wall_terms")
+                                  .Ret<ffi::AnyBuffer>()   // cotangent of position
+                                  .Ret<ffi::AnyBuffer>()   // of mass
+                                  .Ret<ffi::AnyBuffer>());  // of params
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfFrame, FrameImpl,
                               ffi::Ffi::Bind()

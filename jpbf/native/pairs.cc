@@ -508,6 +508,7 @@ void SolveVjpOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t*
   for (int64_t i = 0; i < n; ++i) mass_bar[i] = 0;
   const int workers = jpbf::WorkerCount(n);
   std::vector<T> partial(static_cast<size_t>(workers) * 5, T(0));  // per worker: params' cotangents
+  std::vector<T> x_parts(static_cast<size_t>(workers) * n * DIM), m_parts(static_cast<size_t>(workers) * n);
   jpbf::Barrier barrier(workers);
   const int whole_n = (scorr_n == std::round(scorr_n) && scorr_n >= 1 && scorr_n <= 16)
                           ? static_cast<int>(scorr_n) : 0;
@@ -703,38 +704,57 @@ void SolveVjpOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t*
         }
       }
       barrier.Wait();
-      // (D) every pair's share of x̄_i: the terms i owns (its ρ, ∇C, denominator and Δp),
-      // and those its neighbour j owns (with r_ji = −r_ij), and the masses' cotangents.
+      // (D) every pair's cotangent of r_ij, once per pair (in the row of its lower index):
+      // from the terms i owns (its ρ, ∇C, denominator and Δp) and those j owns (seen with
+      // r_ji = −r_ij), into x̄_i and −x̄_j, with both masses' cotangents. Each worker sums
+      // into its own copy of x̄ and m̄ (a pair's j may be another worker's), added up after.
+      T* my_x = x_parts.data() + worker * n * DIM;
+      T* my_m = m_parts.data() + worker * n;
+      std::fill(my_x, my_x + n * DIM, T(0));
+      std::fill(my_m, my_m + n, T(0));
       for (int64_t i = first; i < last; ++i) {
         const int32_t* row = idx + i * k;
-        T* xb = x_bar.data() + i * DIM;
         const T mi = mass[i], lam_i = lam[i];
         const T* db_i = delta_bar.data() + i * DIM;
         const T* gb_i = grad_c_bar.data() + i * DIM;
         const StoredPair<T>* terms = row_pairs[i];
-        T m_bar = dynamic[i] ? self_w * rho_bar[i] : T(0);
+        T x_i[DIM] = {};
+        T m_i = dynamic[i] ? self_w * rho_bar[i] : T(0);
         for (int64_t s = 0; s < k && row[s] < n; ++s) {
           const int32_t j = row[s];
+          if (j < i) continue;  // done in j's row
           const Pair p = expand(x, i, j, terms[s]);
           const T mj = mass[j], lam_j = lam[j], sc = p.s_corr;
+          const bool tensile = options.scorr && p.w > 0;
+          const T log_ratio = tensile ? std::log(p.w / w_dq) : T(0);
+          T r_ij[DIM] = {};
+          T m_j = 0;
+          // s = K (W/W(Δq))^n: its share of W̄, and the cotangents of k, n and Δq.
+          auto tensile_terms = [&](T s_bar) {
+            my_params[2] += s_bar * (-h * h * p.power);
+            my_params[3] += s_bar * sc * log_ratio;
+            my_params[4] += s_bar * (-scorr_n * sc / w_dq) * dw_dq;
+            return s_bar * scorr_n * sc / p.w;
+          };
           if (dynamic[i]) {
-            T a_bar = 0;
-            for (int d = 0; d < DIM; ++d) a_bar += db_i[d] * p.g[d];
+            T a_bar = 0, g2 = 0, gg = 0;
+            for (int d = 0; d < DIM; ++d) {
+              a_bar += db_i[d] * p.g[d];
+              g2 += p.g[d] * p.g[d];
+              gg += gb_i[d] * p.g[d];
+            }
             const T a = (mj * lam_i + mi * lam_j + mj * sc) * inv_rho0;
             const T s_bar = mj * a_bar * inv_rho0;
             T w_bar = mj * rho_bar[i];
-            if (options.scorr && p.w > 0) {  // s = K (W/W(Δq))^n: its k, n and Δq too
-              w_bar += s_bar * scorr_n * sc / p.w;
-              my_params[2] += s_bar * (-h * h * p.power);
-              my_params[3] += s_bar * sc * std::log(p.w / w_dq);
-              my_params[4] += s_bar * (-scorr_n * sc / w_dq) * dw_dq;
-            }
+            if (tensile) w_bar += tensile_terms(s_bar);
             const T vj = mj * inv_rho0;
             const T sig = dynamic[j] ? sigma_bar[i] * T(2) * vj * vj : T(0);
             T g_bar[DIM];
             for (int d = 0; d < DIM; ++d) g_bar[d] = a * db_i[d] + sig * p.g[d] + vj * gb_i[d];
-            r_bar(p, w_bar, g_bar, T(1), xb);
-            m_bar += lam_j * a_bar * inv_rho0;
+            r_bar(p, w_bar, g_bar, T(1), r_ij);
+            m_i += lam_j * a_bar * inv_rho0;
+            m_j += p.w * rho_bar[i] + gg * inv_rho0 + (lam_i + sc) * a_bar * inv_rho0;
+            if (dynamic[j]) m_j += sigma_bar[i] * T(2) * mj * g2 * inv_rho0 * inv_rho0;
             my_params[0] += -a * a_bar * inv_rho0;
           }
           if (dynamic[j]) {
@@ -755,21 +775,34 @@ void SolveVjpOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t*
             const T a = (mi * lam_j + mj * lam_i + mi * sc) * inv_rho0;
             const T s_bar = mi * a_bar * inv_rho0;
             T w_bar = mi * rho_bar[j];
-            if (options.scorr && p.w > 0) w_bar += s_bar * scorr_n * sc / p.w;
+            if (tensile) w_bar += tensile_terms(s_bar);
             const T vi = mi * inv_rho0;
             const T sig = dynamic[i] ? sigma_bar[j] * T(2) * vi * vi : T(0);
             T g_bar[DIM];
             for (int d = 0; d < DIM; ++d) g_bar[d] = a * db_j[d] + sig * q.g[d] + vi * gb_j[d];
-            r_bar(q, w_bar, g_bar, T(-1), xb);
-            m_bar += p.w * rho_bar[j] + gg * inv_rho0 + (lam_j + sc) * a_bar * inv_rho0;
-            if (dynamic[i]) m_bar += sigma_bar[j] * T(2) * mi * g2 * inv_rho0 * inv_rho0;
+            r_bar(q, w_bar, g_bar, T(-1), r_ij);
+            m_j += lam_i * a_bar * inv_rho0;
+            m_i += p.w * rho_bar[j] + gg * inv_rho0 + (lam_j + sc) * a_bar * inv_rho0;
+            if (dynamic[i]) m_i += sigma_bar[j] * T(2) * mi * g2 * inv_rho0 * inv_rho0;
+            my_params[0] += -a * a_bar * inv_rho0;
           }
+          T* x_j = my_x + int64_t{j} * DIM;
+          for (int d = 0; d < DIM; ++d) {
+            x_i[d] += r_ij[d];
+            x_j[d] -= r_ij[d];
+          }
+          my_m[j] += m_j;
         }
-        mass_bar[i] += m_bar;
+        for (int d = 0; d < DIM; ++d) my_x[i * DIM + d] += x_i[d];
+        my_m[i] += m_i;
       }
       barrier.Wait();
-      // x̄ of this pass's input is ȳ of the pass before.
+      // The workers' sums added up; x̄ of this pass's input is ȳ of the pass before.
       for (int64_t i = first; i < last; ++i) {
+        for (int w = 0; w < workers; ++w) {
+          mass_bar[i] += m_parts[w * n + i];
+          for (int d = 0; d < DIM; ++d) x_bar[i * DIM + d] += x_parts[(w * n + i) * DIM + d];
+        }
         for (int d = 0; d < DIM; ++d) y[i * DIM + d] = x_bar[i * DIM + d];
       }
       barrier.Wait();

@@ -167,7 +167,8 @@ class Config:
       neighbor_capacity_multiplier: slack of the neighbour list over what allocation measured.
       pair_backend: how the density-constraint iterations run: "auto" (the default: `native`
         on CPU where it was built, else `jax`), "native" (all iterations in one compiled C++
-        call through jax.ffi, CPU only; derivatives are the pure-JAX passes') or "jax"; see
+        call through jax.ffi, CPU only; reverse mode by a compiled VJP, forward mode by the
+        pure-JAX passes' tangent) or "jax"; see
         `solver.resolve_pair_backend`.
       dtype: "float32" or "float64", used for every floating-point array.
       substeps: each step is `substeps` full PBF steps of dt/substeps (1: off). Against

@@ -409,42 +409,40 @@ def _native_solve_keywords(config: Config) -> dict:
 
 
 # The tangent of the density passes as a primitive linear in its tangents: forward mode
-# evaluates it as the pure-JAX passes' JVP, reverse mode transposes it with the compiled
-# VJP (pairs.cc's SolveVjpOne), which is 4–6× cheaper than transposing the pure-JAX passes.
-# Inputs: the primals (predicted, idx, mass, dynamic, the Params leaves), then the tangents
-# (of predicted, mass, the Params leaves); `batch_dims` leading axes are a vmap's batch.
+# evaluates it as the pure-JAX passes' JVP, reverse mode transposes it with the compiled VJP
+# (pairs.cc's SolveVjpOne) from what the compiled forward call kept.
+# Inputs: the primals (predicted, idx, mass, dynamic, the Params leaves, the kept arrays),
+# then the tangents (of predicted, mass, the Params leaves); `batch_dims` leading axes are a
+# vmap's batch.
 _passes_tangent_p = jax.extend.core.Primitive("jpbf_density_passes_tangent")
+_KEPT = 3  # native.density_solve_residuals' iterates, unclipped positions, values
 
 
 def _split_passes_primals(args, treedef):
-    """(predicted, idx, mass, dynamic, params) from the primitive's leading arguments."""
-    predicted, idx, mass, dynamic = args[:4]
-    return (
-        predicted,
-        idx,
-        mass,
-        dynamic,
-        jax.tree_util.tree_unflatten(treedef, args[4 : 4 + treedef.num_leaves]),
-    )
-
-
-def _split_passes_tangent(args, treedef):
+    """(predicted, idx, mass, dynamic, params), kept from the primitive's leading arguments."""
     leaves = treedef.num_leaves
-    t_predicted, t_mass = args[4 + leaves : 6 + leaves]
-    t_params = jax.tree_util.tree_unflatten(treedef, args[6 + leaves :])
-    return _split_passes_primals(args, treedef), (t_predicted, t_mass, t_params)
+    predicted, idx, mass, dynamic = args[:4]
+    params = jax.tree_util.tree_unflatten(treedef, args[4 : 4 + leaves])
+    return (predicted, idx, mass, dynamic, params), tuple(args[4 + leaves : 4 + leaves + _KEPT])
 
 
 def _passes_tangent_impl(*args, config, treedef, batch_dims):
+    n_primal = 4 + treedef.num_leaves + _KEPT
+
     def tangent(*args):
-        (predicted, idx, mass, dynamic, params), (tp, tm, tq) = _split_passes_tangent(args, treedef)
+        primals, _ = _split_passes_primals(args, treedef)
+        t_predicted, t_mass = args[n_primal : n_primal + 2]
+        t_params = jax.tree_util.tree_unflatten(treedef, args[n_primal + 2 :])
+        idx, dynamic = primals[1], primals[3]
         float0 = jax.dtypes.float0
-        zeros = (jnp.zeros(idx.shape, float0), jnp.zeros(dynamic.shape, float0))
-        return jax.jvp(
-            functools.partial(density_passes, config),
-            (predicted, idx, mass, dynamic, params),
-            (tp, zeros[0], tm, zeros[1], tq),
-        )[1]
+        tangents = (
+            t_predicted,
+            jnp.zeros(idx.shape, float0),
+            t_mass,
+            jnp.zeros(dynamic.shape, float0),
+            t_params,
+        )
+        return jax.jvp(functools.partial(density_passes, config), primals, tangents)[1]
 
     for _ in range(batch_dims):
         tangent = jax.vmap(tangent)
@@ -453,14 +451,14 @@ def _passes_tangent_impl(*args, config, treedef, batch_dims):
 
 def _passes_tangent_transpose(cotangent, *args, config, treedef, batch_dims):
     ad = jax.interpreters.ad
-    n_primal = 4 + treedef.num_leaves
+    n_primal = 4 + treedef.num_leaves + _KEPT
     if type(cotangent) is ad.Zero:
         return [None] * len(args)
     if any(ad.is_undefined_primal(a) for a in args[:n_primal]):
         raise NotImplementedError("the density passes' tangent is linear in its tangents only")
     from jpbf import native
 
-    predicted, idx, mass, dynamic, params = _split_passes_primals(args, treedef)
+    (predicted, idx, mass, dynamic, params), kept = _split_passes_primals(args, treedef)
 
     def packed(params):
         return _native_params(params, config, predicted.dtype)
@@ -469,12 +467,12 @@ def _passes_tangent_transpose(cotangent, *args, config, treedef, batch_dims):
         packed = jax.vmap(packed)
     coefficients, unpack = jax.vjp(packed, params)
     predicted_bar, mass_bar, coefficients_bar = native.density_solve_vjp(
-        predicted,
         idx,
         mass,
         dynamic.astype(jnp.int8),
         coefficients,
         cotangent,
+        kept,
         **_native_solve_keywords(config),
     )
     params_bar = jax.tree_util.tree_leaves(unpack(coefficients_bar)[0])
@@ -516,8 +514,19 @@ def _native_density_passes(config: Config, predicted, idx, mass, dynamic, params
 
 @_native_density_passes.defjvp
 def _native_density_passes_jvp(config, primals, tangents):
+    from jpbf import native
+
     predicted, idx, mass, dynamic, params = primals
     t_predicted, _, t_mass, _, t_params = tangents
+    # The passes once, keeping what the VJP needs (unused by forward mode).
+    out, kept = native.density_solve_residuals(
+        predicted,
+        idx,
+        mass,
+        dynamic.astype(jnp.int8),
+        _native_params(params, config, predicted.dtype),
+        **_native_solve_keywords(config),
+    )
     leaves, treedef = jax.tree_util.tree_flatten(params)
     t_leaves = jax.tree_util.tree_leaves(t_params)
     tangent = _passes_tangent_p.bind(
@@ -526,6 +535,7 @@ def _native_density_passes_jvp(config, primals, tangents):
         mass,
         dynamic,
         *leaves,
+        *kept,
         t_predicted,
         t_mass,
         *t_leaves,
@@ -533,7 +543,7 @@ def _native_density_passes_jvp(config, primals, tangents):
         treedef=treedef,
         batch_dims=0,
     )
-    return _native_density_passes(config, *primals), tangent
+    return out, tangent
 
 
 def update_velocity(position, predicted, idx, state: State, params: Params, config: Config):

@@ -17,6 +17,7 @@ import numpy as np
 TARGET = "jpbf_neighbors"
 DENSITY_TARGET = "jpbf_density_solve"
 DENSITY_VJP_TARGET = "jpbf_density_solve_vjp"
+DENSITY_RESIDUALS_TARGET = "jpbf_density_solve_residuals"
 XSPH_TARGET = "jpbf_xsph"
 FRAME_DENSITY_TARGET = "jpbf_density"
 FRAME_TARGET = "jpbf_frame"
@@ -50,6 +51,11 @@ def _load() -> str | None:
         )
         jax.ffi.register_ffi_target(
             DENSITY_VJP_TARGET, jax.ffi.pycapsule(library.JpbfDensitySolveVjp), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            DENSITY_RESIDUALS_TARGET,
+            jax.ffi.pycapsule(library.JpbfDensitySolveResiduals),
+            platform="cpu",
         )
         jax.ffi.register_ffi_target(
             XSPH_TARGET, jax.ffi.pycapsule(library.JpbfXsph), platform="cpu"
@@ -217,46 +223,56 @@ def density_solve(
     )
 
 
-def density_solve_vjp(
-    position,
-    idx,
-    mass,
-    dynamic,
-    params,
-    cotangent,
-    *,
-    iterations: int,
-    h: float,
-    lo,
-    hi,
-    unilateral: bool,
-    scorr: bool,
-    walls: dict | None = None,
-):
-    """The VJP of `density_solve` at its inputs (the same keywords): given the cotangent of
-    its output positions, (cotangent of position, of mass, of params), computed in compiled
-    code (pairs.cc's SolveVjpOne)."""
+# Per particle and pass, what the forward call keeps for the VJP beside the positions:
+# λ, C, the denominator, the unilateral max's slope, ρ, Σ_j |∇_j C_i|² (pairs.cc's kValues),
+# then ∇_i C_i and ∇φ_i.
+KEPT_VALUES = 6
+
+
+def density_solve_residuals(position, idx, mass, dynamic, params, **keywords):
+    """`density_solve` (the same arguments), also returning what its VJP needs: (positions
+    after the passes, (iterates, unclipped positions, per-particle values)), the last three
+    [..., passes, N, ·]."""
+    import jax
+
+    _require()
+    passes, n, dim = keywords["iterations"], position.shape[-2], position.shape[-1]
+    batch = position.shape[:-2]
+
+    def shape(*tail):
+        return jax.ShapeDtypeStruct((*batch, passes, n, *tail), position.dtype)
+
+    call = jax.ffi.ffi_call(
+        DENSITY_RESIDUALS_TARGET,
+        (
+            jax.ShapeDtypeStruct(position.shape, position.dtype),
+            shape(dim),
+            shape(dim),
+            shape(KEPT_VALUES + 2 * dim),
+        ),
+        vmap_method="broadcast_all",
+    )
+    out, *kept = call(position, idx, mass, dynamic, params, **_solve_attributes(**keywords))
+    return out, tuple(kept)
+
+
+def density_solve_vjp(idx, mass, dynamic, params, cotangent, kept, **keywords):
+    """The VJP of `density_solve` (the same keywords) from what `density_solve_residuals`
+    kept: given the cotangent of its output positions, (cotangent of position, of mass, of
+    params), computed in compiled code (pairs.cc's SolveVjpOne)."""
     import jax
 
     _require()
     call = jax.ffi.ffi_call(
         DENSITY_VJP_TARGET,
         (
-            jax.ShapeDtypeStruct(position.shape, position.dtype),
+            jax.ShapeDtypeStruct(cotangent.shape, cotangent.dtype),
             jax.ShapeDtypeStruct(mass.shape, mass.dtype),
             jax.ShapeDtypeStruct(params.shape, params.dtype),
         ),
         vmap_method="broadcast_all",
     )
-    return call(
-        position,
-        idx,
-        mass,
-        dynamic,
-        params,
-        cotangent,
-        **_solve_attributes(iterations, h, lo, hi, unilateral, scorr, walls),
-    )
+    return call(idx, mass, dynamic, params, cotangent, *kept, **_solve_attributes(**keywords))
 
 
 def xsph(position, velocity, idx, mass, dynamic, params, *, h: float):

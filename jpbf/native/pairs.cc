@@ -268,9 +268,21 @@ struct Kernel {
   T h_;
 };
 
+// What the forward passes keep for their VJP, per pass t (arrays [passes, N, ...]): the
+// iterate x^(t), the unclipped x^(t) + Δp, and per particle λ, C (after the unilateral max),
+// the denominator, the max's slope, ρ, Σ_j |∇_j C_i|², ∇_i C_i and ∇φ_i (kValues + 2 dim).
+template <typename T>
+struct Residuals {
+  T* iterates;
+  T* unclipped;
+  T* values;
+};
+constexpr int kValues = 6;
+
 template <typename T, int DIM>
 void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dynamic,
-              const T* params, int64_t n, int64_t k, const Options& options, T* x_out) {
+              const T* params, int64_t n, int64_t k, const Options& options, T* x_out,
+              const Residuals<T>* keep = nullptr) {
   const Kernel<T, DIM> kernel(options.h);
   const T rho0 = params[0], epsilon = params[1], scorr_k = params[2], scorr_n = params[3];
   const T inv_rho0 = T(1) / rho0;
@@ -391,9 +403,23 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
         T denominator = norm_sq_j;
         for (int d = 0; d < DIM; ++d) denominator += grad_i[d] * grad_i[d];
         denominator += epsilon;
-        T constraint = rho * inv_rho0 + wall_phi - T(1);
+        const T unclamped = rho * inv_rho0 + wall_phi - T(1);
+        T constraint = unclamped;
         if (options.unilateral) constraint = std::max(constraint, T(0));
         lam[i] = denominator > 0 ? -constraint / denominator : T(0);
+        if (keep) {
+          T* v = keep->values + (pass * n + i) * (kValues + 2 * DIM);
+          v[0] = lam[i];
+          v[1] = constraint;
+          v[2] = denominator;
+          v[3] = !options.unilateral || unclamped > 0 ? T(1) : (unclamped == 0 ? T(0.5) : T(0));
+          v[4] = rho;
+          v[5] = norm_sq_j;
+          for (int d = 0; d < DIM; ++d) {
+            v[kValues + d] = grad_i[d];
+            v[kValues + DIM + d] = walls_on ? wall_grad[i * DIM + d] : T(0);
+          }
+        }
       }
       barrier.Wait();
       // Δp_i = (1/ρ0) Σ_j (m_j λ_i + m_i λ_j + m_j s_corr) ∇W_ij, then the box.
@@ -401,6 +427,9 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
       for (int64_t i = first; i < last; ++i) {
         const T* xi = cur + i * DIM;
         T* out = nxt + i * DIM;
+        if (keep) {
+          for (int d = 0; d < DIM; ++d) keep->iterates[(pass * n + i) * DIM + d] = xi[d];
+        }
         if (!dynamic[i]) {  // static particles stay where they are
           for (int d = 0; d < DIM; ++d) out[d] = xi[d];
           continue;
@@ -422,6 +451,9 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
           for (int d = 0; d < DIM; ++d) delta[d] += lam_i * wall_grad[i * DIM + d];
         }
         for (int d = 0; d < DIM; ++d) out[d] = std::min(std::max(xi[d] + delta[d], lo[d]), hi[d]);
+        if (keep) {
+          for (int d = 0; d < DIM; ++d) keep->unclipped[(pass * n + i) * DIM + d] = xi[d] + delta[d];
+        }
       }
       barrier.Wait();
       std::swap(cur, nxt);
@@ -441,11 +473,11 @@ inline T ClipSlope(T v, T lo, T hi) {
 
 // The reverse-mode derivative of SolveOne (its VJP): given the cotangent of the output
 // positions, the cotangents of the input positions, the masses and the five parameters.
-// The passes are rerun forward to keep every iterate, then undone in reverse, each in four
-// phases over the particles with a barrier between (each needs its neighbours' values of
-// the one before): (A) ρ, ∇C, the denominator and λ; (B) Δp and the box's slope, giving
-// the cotangent of Δp; (C) per particle the cotangents of λ, C, the denominator, ∇C_i and
-// ρ; (D) every pair's cotangent of r_ij into x_i. A pair (i, j) is in both rows, so the
+// The forward call kept each pass's iterate, unclipped positions and per-particle values
+// (`Residuals`); the passes are undone in reverse, each in three phases over the particles
+// with a barrier between (each needs its neighbours' values of the one before): (A) the
+// pairs' kernel parts, and Δp's cotangent through the box's clip; (C) per particle the
+// cotangents of λ, C, the denominator, ∇C_i and ρ; (D) every pair's cotangent of r_ij. A pair (i, j) is in both rows, so the
 // terms owned by j are gathered from i's row with j's cotangents: no scatter, no atomics.
 // One pair (i, j) of a pass in the backward pass: r_ij, u = (h² − r²)₊, W, ∇W, the spiky
 // scale S and its slope S'/r (0 for a coincident pair, whose ∇W is fixed), and
@@ -465,9 +497,9 @@ struct StoredPair {
 };
 
 template <typename T, int DIM>
-void SolveVjpOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dynamic,
-                 const T* params, int64_t n, int64_t k, const Options& options, const T* y_bar,
-                 T* x_bar_out, T* mass_bar, T* params_bar) {
+void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const T* params,
+                 int64_t n, int64_t k, const Options& options, const Residuals<const T>& kept,
+                 const T* y_bar, T* x_bar_out, T* mass_bar, T* params_bar) {
   const Kernel<T, DIM> kernel(options.h);
   const T rho0 = params[0], scorr_k = params[2], scorr_n = params[3];
   const T inv_rho0 = T(1) / rho0;
@@ -490,19 +522,9 @@ void SolveVjpOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t*
   const Walls<T, DIM> walls(options);
   const int64_t passes = options.iterations;
 
-  // The iterates x^(0) = x_in, ..., x^(passes − 1), from the forward passes one at a time.
-  std::vector<T> iterates(static_cast<size_t>(std::max<int64_t>(passes, 1) * n * DIM));
-  std::memcpy(iterates.data(), x_in, sizeof(T) * n * DIM);
-  Options one_pass = options;
-  one_pass.iterations = 1;
-  for (int64_t t = 1; t < passes; ++t) {
-    SolveOne<T, DIM>(iterates.data() + (t - 1) * n * DIM, idx, mass, dynamic, params, n, k,
-                     one_pass, iterates.data() + t * n * DIM);
-  }
-
-  // Per particle: forward values of the pass being undone, then cotangents.
-  std::vector<T> lam(n), constraint(n), denominator(n), slope_c(n), rho(n), sigma(n);
-  std::vector<T> grad_c(n * DIM), wall_grad(n * DIM, T(0)), delta_bar(n * DIM);
+  // Per particle: λ of the pass being undone (0 for static), then cotangents.
+  constexpr int kStride = kValues + 2 * DIM;
+  std::vector<T> lam(n), delta_bar(n * DIM);
   std::vector<T> rho_bar(n), sigma_bar(n), grad_c_bar(n * DIM);
   std::vector<T> y(y_bar, y_bar + n * DIM), x_bar(n * DIM);
   for (int64_t i = 0; i < n; ++i) mass_bar[i] = 0;
@@ -586,77 +608,24 @@ void SolveVjpOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t*
     };
 
     for (int64_t pass = passes - 1; pass >= 0; --pass) {
-      const T* x = iterates.data() + pass * n * DIM;
-      // (A) every pair's terms, and the pass's λ and what it was made of.
+      const T* x = kept.iterates + pass * n * DIM;
+      const T* unclipped = kept.unclipped + pass * n * DIM;
+      const T* values = kept.values + pass * n * kStride;
+      // (A) every pair's stored parts; λ; the cotangent of Δp_i through the box's clip, and
+      // x_i's direct share.
       StoredPair<T>* slot = my_pairs;
       for (int64_t i = first; i < last; ++i) {
-        lam[i] = 0;
         row_pairs[i] = slot;
         const int32_t* row = idx + i * k;
         for (int64_t s = 0; s < k && row[s] < n; ++s) *slot++ = measure(x, i, row[s]);
-        if (!dynamic[i]) continue;
-        T density = mass[i] * self_w, norm_sq_j = 0, grad_i[DIM] = {};
-        const StoredPair<T>* terms = row_pairs[i];
-        for (int64_t s = 0; s < k && row[s] < n; ++s) {
-          const int32_t j = row[s];
-          const Pair p = expand(x, i, j, terms[s]);
-          const T volume = mass[j] * inv_rho0;
-          density += mass[j] * p.w;
-          T g2 = 0;
-          for (int d = 0; d < DIM; ++d) {
-            grad_i[d] += volume * p.g[d];
-            g2 += p.g[d] * p.g[d];
-          }
-          if (dynamic[j]) norm_sq_j += volume * volume * g2;
-        }
-        T phi = 0;
-        T* gw = wall_grad.data() + i * DIM;
-        for (int d = 0; d < DIM; ++d) gw[d] = 0;
-        if (walls_on) phi = walls.Fraction(x + i * DIM, gw);
-        T denom = norm_sq_j + params[1];
-        for (int d = 0; d < DIM; ++d) {
-          grad_i[d] += gw[d];
-          grad_c[i * DIM + d] = grad_i[d];
-          denom += grad_i[d] * grad_i[d];
-        }
-        T c = density * inv_rho0 + phi - T(1);
-        slope_c[i] = T(1);
-        if (options.unilateral) {
-          slope_c[i] = c > 0 ? T(1) : (c == 0 ? T(0.5) : T(0));
-          c = std::max(c, T(0));
-        }
-        rho[i] = density;
-        sigma[i] = norm_sq_j;
-        constraint[i] = c;
-        denominator[i] = denom;
-        lam[i] = denom > 0 ? -c / denom : T(0);
-      }
-      barrier.Wait();
-      // (B) Δp_i again, for the box's slope: the cotangent of Δp_i, and x_i's direct share.
-      for (int64_t i = first; i < last; ++i) {
         T* db = delta_bar.data() + i * DIM;
         T* xb = x_bar.data() + i * DIM;
         const T* yb = y.data() + i * DIM;
-        if (!dynamic[i]) {
-          for (int d = 0; d < DIM; ++d) {
-            db[d] = 0;
-            xb[d] = yb[d];
-          }
-          continue;
-        }
-        const int32_t* row = idx + i * k;
-        const StoredPair<T>* terms = row_pairs[i];
-        T delta[DIM] = {};
-        for (int64_t s = 0; s < k && row[s] < n; ++s) {
-          const int32_t j = row[s];
-          const Pair p = expand(x, i, j, terms[s]);
-          const T a = (mass[j] * lam[i] + mass[i] * lam[j] + mass[j] * p.s_corr) * inv_rho0;
-          for (int d = 0; d < DIM; ++d) delta[d] += a * p.g[d];
-        }
+        lam[i] = dynamic[i] ? values[i * kStride] : T(0);
         for (int d = 0; d < DIM; ++d) {
-          delta[d] += lam[i] * wall_grad[i * DIM + d];
-          const T slope = ClipSlope(x[i * DIM + d] + delta[d], lo[d], hi[d]);
-          db[d] = slope * yb[d];
+          const T slope =
+              dynamic[i] ? ClipSlope(unclipped[i * DIM + d], lo[d], hi[d]) : T(1);
+          db[d] = dynamic[i] ? slope * yb[d] : T(0);
           xb[d] = slope * yb[d];
         }
       }
@@ -670,7 +639,11 @@ void SolveVjpOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t*
         if (!dynamic[i]) continue;
         const int32_t* row = idx + i * k;
         const T* db = delta_bar.data() + i * DIM;
-        const T* gw = wall_grad.data() + i * DIM;
+        const T* kept_i = values + i * kStride;
+        const T constraint = kept_i[1], denom = kept_i[2], slope_c = kept_i[3];
+        const T rho = kept_i[4], sigma = kept_i[5];
+        const T* grad_c = kept_i + kValues;
+        const T* gw = kept_i + kValues + DIM;
         const StoredPair<T>* terms = row_pairs[i];
         T lam_bar = 0;
         for (int d = 0; d < DIM; ++d) lam_bar += db[d] * gw[d];
@@ -682,20 +655,19 @@ void SolveVjpOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t*
           for (int d = 0; d < DIM; ++d) dot += (db[d] - dbj[d]) * p.g[d];
           lam_bar += mass[j] * inv_rho0 * dot;
         }
-        const T denom = denominator[i];
         if (!(denom > 0)) continue;
-        const T c_bar = -lam_bar / denom * slope_c[i];
-        const T denom_bar = lam_bar * constraint[i] / (denom * denom);
+        const T c_bar = -lam_bar / denom * slope_c;
+        const T denom_bar = lam_bar * constraint / (denom * denom);
         rho_bar[i] = c_bar * inv_rho0;
         sigma_bar[i] = denom_bar;
         T grad_phi_bar[DIM], g_dot = 0;
         for (int d = 0; d < DIM; ++d) {
-          gb[d] = T(2) * denom_bar * grad_c[i * DIM + d];
+          gb[d] = T(2) * denom_bar * grad_c[d];
           grad_phi_bar[d] = lam[i] * db[d] + gb[d];
-          g_dot += gb[d] * (grad_c[i * DIM + d] - gw[d]);
+          g_dot += gb[d] * (grad_c[d] - gw[d]);
         }
-        my_params[0] += -c_bar * rho[i] * inv_rho0 * inv_rho0 -
-                        T(2) * denom_bar * sigma[i] * inv_rho0 - g_dot * inv_rho0;
+        my_params[0] += -c_bar * rho * inv_rho0 * inv_rho0 -
+                        T(2) * denom_bar * sigma * inv_rho0 - g_dot * inv_rho0;
         my_params[1] += denom_bar;
         if (walls_on) {
           T* xb = x_bar.data() + i * DIM;
@@ -887,7 +859,7 @@ ffi::Error SolveBatch(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffe
   const T* p = params.typed_data<T>();
   for (int64_t b = 0; b < batch; ++b) {
     one(x + b * n * dim, nbr + b * n * k, m + b * n, dyn + b * n, p + b * 5, n, k, options,
-        out + b * n * dim);
+        out + b * n * dim, nullptr);
   }
   return ffi::Error::Success();
 }
@@ -947,16 +919,15 @@ ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::An
   }
 }
 
-// The density solve's VJP: the cotangent of its output positions in; those of its positions,
-// masses and parameters out.
-ffi::Error DensitySolveVjpImpl(
+// The density solve, keeping what its VJP needs (`Residuals`).
+ffi::Error DensitySolveResidualsImpl(
     ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass, ffi::AnyBuffer dynamic,
-    ffi::AnyBuffer params, ffi::AnyBuffer cotangent, int64_t iterations, double h,
-    ffi::Span<const double> lo, ffi::Span<const double> hi, bool unilateral, bool scorr,
-    bool walls, double wall_margin, double wall_scale, ffi::Span<const double> wall_offsets,
-    ffi::Span<const double> wall_q2, ffi::Span<const double> wall_multiplicity,
-    ffi::Span<const int64_t> wall_terms, ffi::Result<ffi::AnyBuffer> position_bar,
-    ffi::Result<ffi::AnyBuffer> mass_bar, ffi::Result<ffi::AnyBuffer> params_bar) {
+    ffi::AnyBuffer params, int64_t iterations, double h, ffi::Span<const double> lo,
+    ffi::Span<const double> hi, bool unilateral, bool scorr, bool walls, double wall_margin,
+    double wall_scale, ffi::Span<const double> wall_offsets, ffi::Span<const double> wall_q2,
+    ffi::Span<const double> wall_multiplicity, ffi::Span<const int64_t> wall_terms,
+    ffi::Result<ffi::AnyBuffer> out, ffi::Result<ffi::AnyBuffer> iterates,
+    ffi::Result<ffi::AnyBuffer> unclipped, ffi::Result<ffi::AnyBuffer> values) {
   Particles sizes;
   Options options;
   if (ffi::Error error = ReadSolveOptions(position, idx, dynamic, iterations, h, lo, hi,
@@ -968,10 +939,58 @@ ffi::Error DensitySolveVjpImpl(
   }
   const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
   const auto type = position.element_type();
-  if (mass.element_type() != type || params.element_type() != type ||
-      cotangent.element_type() != type) {
-    return ffi::Error::InvalidArgument("mass, params and cotangent must have the positions' dtype");
+  if (mass.element_type() != type || params.element_type() != type) {
+    return ffi::Error::InvalidArgument("mass and params must have the positions' dtype");
   }
+  if (n == 0 || batch == 0) return ffi::Error::Success();
+  const int64_t stride = kValues + 2 * dim;
+  auto run = [&](auto zero) -> ffi::Error {
+    using T = decltype(zero);
+    auto one = dim == 2 ? SolveOne<T, 2> : SolveOne<T, 3>;
+    for (int64_t b = 0; b < batch; ++b) {
+      const Residuals<T> keep{iterates->typed_data<T>() + b * iterations * n * dim,
+                              unclipped->typed_data<T>() + b * iterations * n * dim,
+                              values->typed_data<T>() + b * iterations * n * stride};
+      one(position.typed_data<T>() + b * n * dim, idx.typed_data<int32_t>() + b * n * k,
+          mass.typed_data<T>() + b * n, dynamic.typed_data<int8_t>() + b * n,
+          params.typed_data<T>() + b * 5, n, k, options, out->typed_data<T>() + b * n * dim,
+          &keep);
+    }
+    return ffi::Error::Success();
+  };
+  if (type == ffi::F32) return run(0.0f);
+  if (type == ffi::F64) return run(0.0);
+  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+}
+
+// The density solve's VJP: the cotangent of its output positions in; those of its positions,
+// masses and parameters out.
+ffi::Error DensitySolveVjpImpl(
+    ffi::AnyBuffer idx, ffi::AnyBuffer mass, ffi::AnyBuffer dynamic, ffi::AnyBuffer params,
+    ffi::AnyBuffer cotangent, ffi::AnyBuffer iterates, ffi::AnyBuffer unclipped,
+    ffi::AnyBuffer values, int64_t iterations, double h, ffi::Span<const double> lo,
+    ffi::Span<const double> hi, bool unilateral, bool scorr, bool walls, double wall_margin,
+    double wall_scale, ffi::Span<const double> wall_offsets, ffi::Span<const double> wall_q2,
+    ffi::Span<const double> wall_multiplicity, ffi::Span<const int64_t> wall_terms,
+    ffi::Result<ffi::AnyBuffer> position_bar, ffi::Result<ffi::AnyBuffer> mass_bar,
+    ffi::Result<ffi::AnyBuffer> params_bar) {
+  Particles sizes;
+  Options options;
+  if (ffi::Error error = ReadSolveOptions(cotangent, idx, dynamic, iterations, h, lo, hi,
+                                          unilateral, scorr, walls, wall_margin, wall_scale,
+                                          wall_offsets, wall_q2, wall_multiplicity, wall_terms,
+                                          &sizes, &options);
+      error.failure()) {
+    return error;
+  }
+  const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
+  const auto type = cotangent.element_type();
+  for (const ffi::AnyBuffer* buffer : {&mass, &params, &iterates, &unclipped, &values}) {
+    if (buffer->element_type() != type) {
+      return ffi::Error::InvalidArgument("every float input must have the cotangent's dtype");
+    }
+  }
+  const int64_t stride = kValues + 2 * dim;
   auto run = [&](auto zero) -> ffi::Error {
     using T = decltype(zero);
     auto one = dim == 2 ? SolveVjpOne<T, 2> : SolveVjpOne<T, 3>;
@@ -981,9 +1000,12 @@ ffi::Error DensitySolveVjpImpl(
         for (int c = 0; c < 5; ++c) pb[c] = 0;
         continue;
       }
-      one(position.typed_data<T>() + b * n * dim, idx.typed_data<int32_t>() + b * n * k,
-          mass.typed_data<T>() + b * n, dynamic.typed_data<int8_t>() + b * n,
-          params.typed_data<T>() + b * 5, n, k, options, cotangent.typed_data<T>() + b * n * dim,
+      const Residuals<const T> kept{iterates.typed_data<T>() + b * iterations * n * dim,
+                                    unclipped.typed_data<T>() + b * iterations * n * dim,
+                                    values.typed_data<T>() + b * iterations * n * stride};
+      one(idx.typed_data<int32_t>() + b * n * k, mass.typed_data<T>() + b * n,
+          dynamic.typed_data<int8_t>() + b * n, params.typed_data<T>() + b * 5, n, k, options,
+          kept, cotangent.typed_data<T>() + b * n * dim,
           position_bar->typed_data<T>() + b * n * dim, mass_bar->typed_data<T>() + b * n, pb);
     }
     return ffi::Error::Success();
@@ -1255,14 +1277,41 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolve, DensitySolveImpl,
                                   .Attr<ffi::Span<const int64_t>>("wall_terms")
                                   .Ret<ffi::AnyBuffer>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolveVjp, DensitySolveVjpImpl,
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolveResiduals, DensitySolveResidualsImpl,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::AnyBuffer>()  // position
                                   .Arg<ffi::AnyBuffer>()  // idx
                                   .Arg<ffi::AnyBuffer>()  // mass
                                   .Arg<ffi::AnyBuffer>()  // dynamic
                                   .Arg<ffi::AnyBuffer>()  // params
+                                  .Attr<int64_t>("iterations")
+                                  .Attr<double>("h")
+                                  .Attr<ffi::Span<const double>>("lo")
+                                  .Attr<ffi::Span<const double>>("hi")
+                                  .Attr<bool>("unilateral")
+                                  .Attr<bool>("scorr")
+                                  .Attr<bool>("walls")
+                                  .Attr<double>("wall_margin")
+                                  .Attr<double>("wall_scale")
+                                  .Attr<ffi::Span<const double>>("wall_offsets")
+                                  .Attr<ffi::Span<const double>>("wall_q2")
+                                  .Attr<ffi::Span<const double>>("wall_multiplicity")
+                                  .Attr<ffi::Span<const int64_t>>("wall_terms")
+                                  .Ret<ffi::AnyBuffer>()   // position after the passes
+                                  .Ret<ffi::AnyBuffer>()   // iterates [passes, N, dim]
+                                  .Ret<ffi::AnyBuffer>()   // unclipped [passes, N, dim]
+                                  .Ret<ffi::AnyBuffer>());  // values [passes, N, 6 + 2 dim]
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolveVjp, DensitySolveVjpImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // idx
+                                  .Arg<ffi::AnyBuffer>()  // mass
+                                  .Arg<ffi::AnyBuffer>()  // dynamic
+                                  .Arg<ffi::AnyBuffer>()  // params
                                   .Arg<ffi::AnyBuffer>()  // cotangent of the output
+                                  .Arg<ffi::AnyBuffer>()  // iterates
+                                  .Arg<ffi::AnyBuffer>()  // unclipped
+                                  .Arg<ffi::AnyBuffer>()  // values
                                   .Attr<int64_t>("iterations")
                                   .Attr<double>("h")
                                   .Attr<ffi::Span<const double>>("lo")

@@ -449,23 +449,23 @@ def _passes_tangent_impl(*args, config, treedef, batch_dims):
     return tangent(*args)
 
 
-def _passes_tangent_transpose(cotangent, *args, config, treedef, batch_dims):
-    ad = jax.interpreters.ad
-    n_primal = 4 + treedef.num_leaves + _KEPT
-    if type(cotangent) is ad.Zero:
-        return [None] * len(args)
-    if any(ad.is_undefined_primal(a) for a in args[:n_primal]):
-        raise NotImplementedError("the density passes' tangent is linear in its tangents only")
+def _pure_passes_vjp(config: Config, predicted, idx, mass, dynamic, params, cotangent):
+    """The pure-JAX passes' VJP: the reference, and the compiled VJP's own derivative."""
+
+    def passes(x, m, p):
+        return density_passes(config, x, idx, m, dynamic, p)
+
+    return jax.vjp(passes, predicted, mass, params)[1](cotangent)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _compiled_passes_vjp(config: Config, predicted, idx, mass, dynamic, params, kept, cotangent):
+    """(cotangents of predicted, mass, params) by the compiled VJP, from what the forward
+    call `kept`; differentiated again (forward over reverse: Hessian products) through the
+    pure-JAX VJP."""
     from jpbf import native
 
-    (predicted, idx, mass, dynamic, params), kept = _split_passes_primals(args, treedef)
-
-    def packed(params):
-        return _native_params(params, config, predicted.dtype)
-
-    for _ in range(batch_dims):
-        packed = jax.vmap(packed)
-    coefficients, unpack = jax.vjp(packed, params)
+    coefficients, unpack = jax.vjp(lambda p: _native_params(p, config, predicted.dtype), params)
     predicted_bar, mass_bar, coefficients_bar = native.density_solve_vjp(
         idx,
         mass,
@@ -475,8 +475,36 @@ def _passes_tangent_transpose(cotangent, *args, config, treedef, batch_dims):
         kept,
         **_native_solve_keywords(config),
     )
-    params_bar = jax.tree_util.tree_leaves(unpack(coefficients_bar)[0])
-    bars = [predicted_bar, mass_bar, *params_bar]
+    return predicted_bar, mass_bar, unpack(coefficients_bar)[0]
+
+
+@_compiled_passes_vjp.defjvp
+def _compiled_passes_vjp_jvp(config, primals, tangents):
+    predicted, idx, mass, dynamic, params, _, cotangent = primals
+    t_predicted, t_idx, t_mass, t_dynamic, t_params, _, t_cotangent = tangents
+    _, tangent = jax.jvp(
+        functools.partial(_pure_passes_vjp, config),
+        (predicted, idx, mass, dynamic, params, cotangent),
+        (t_predicted, t_idx, t_mass, t_dynamic, t_params, t_cotangent),
+    )
+    return _compiled_passes_vjp(config, *primals), tangent
+
+
+def _passes_tangent_transpose(cotangent, *args, config, treedef, batch_dims):
+    ad = jax.interpreters.ad
+    n_primal = 4 + treedef.num_leaves + _KEPT
+    if type(cotangent) is ad.Zero:
+        return [None] * len(args)
+    if any(ad.is_undefined_primal(a) for a in args[:n_primal]):
+        raise NotImplementedError("the density passes' tangent is linear in its tangents only")
+    (predicted, idx, mass, dynamic, params), kept = _split_passes_primals(args, treedef)
+    vjp = functools.partial(_compiled_passes_vjp, config)
+    for _ in range(batch_dims):
+        vjp = jax.vmap(vjp)
+    predicted_bar, mass_bar, params_bar = vjp(
+        predicted, idx, mass, dynamic, params, kept, cotangent
+    )
+    bars = [predicted_bar, mass_bar, *jax.tree_util.tree_leaves(params_bar)]
     linear = args[n_primal:]
     return [None] * n_primal + [
         bar if ad.is_undefined_primal(a) else None for bar, a in zip(bars, linear)
@@ -505,31 +533,12 @@ jax.interpreters.ad.primitive_transposes[_passes_tangent_p] = _passes_tangent_tr
 jax.interpreters.batching.primitive_batchers[_passes_tangent_p] = _passes_tangent_batch
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _native_density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
-    """The compiled passes; forward mode through the pure-JAX passes' JVP, reverse mode
-    through the compiled VJP (`_passes_tangent_p`)."""
-    return _compiled_density_passes(config, predicted, idx, mass, dynamic, params)
-
-
-@_native_density_passes.defjvp
-def _native_density_passes_jvp(config, primals, tangents):
-    from jpbf import native
-
+def _passes_tangent(config: Config, primals, kept, tangents):
+    """The passes' tangent at `primals` (the primitive above) in the direction `tangents`."""
     predicted, idx, mass, dynamic, params = primals
     t_predicted, _, t_mass, _, t_params = tangents
-    # The passes once, keeping what the VJP needs (unused by forward mode).
-    out, kept = native.density_solve_residuals(
-        predicted,
-        idx,
-        mass,
-        dynamic.astype(jnp.int8),
-        _native_params(params, config, predicted.dtype),
-        **_native_solve_keywords(config),
-    )
     leaves, treedef = jax.tree_util.tree_flatten(params)
-    t_leaves = jax.tree_util.tree_leaves(t_params)
-    tangent = _passes_tangent_p.bind(
+    return _passes_tangent_p.bind(
         predicted,
         idx,
         mass,
@@ -538,12 +547,49 @@ def _native_density_passes_jvp(config, primals, tangents):
         *kept,
         t_predicted,
         t_mass,
-        *t_leaves,
+        *jax.tree_util.tree_leaves(t_params),
         config=config,
         treedef=treedef,
         batch_dims=0,
     )
-    return out, tangent
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _kept_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
+    """The compiled passes and what their VJP needs: (positions, kept arrays). Differentiable
+    in the positions (for derivatives of derivatives); the kept arrays count as constants."""
+    from jpbf import native
+
+    return native.density_solve_residuals(
+        predicted,
+        idx,
+        mass,
+        dynamic.astype(jnp.int8),
+        _native_params(params, config, predicted.dtype),
+        **_native_solve_keywords(config),
+    )
+
+
+@_kept_passes.defjvp
+def _kept_passes_jvp(config, primals, tangents):
+    out, kept = _kept_passes(config, *primals)
+    still = tuple(jnp.zeros_like(a) for a in kept)
+    return (out, kept), (_passes_tangent(config, primals, kept, tangents), still)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _native_density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
+    """The compiled passes; forward mode through the pure-JAX passes' JVP, reverse mode
+    through the compiled VJP (`_passes_tangent_p`), derivatives of the VJP through the
+    pure-JAX VJP's."""
+    return _compiled_density_passes(config, predicted, idx, mass, dynamic, params)
+
+
+@_native_density_passes.defjvp
+def _native_density_passes_jvp(config, primals, tangents):
+    # The passes once, keeping what the VJP needs (unused by forward mode).
+    out, kept = _kept_passes(config, *primals)
+    return out, _passes_tangent(config, primals, kept, tangents)
 
 
 def update_velocity(position, predicted, idx, state: State, params: Params, config: Config):

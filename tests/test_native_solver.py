@@ -207,6 +207,25 @@ def test_compiled_vjp_equals_the_pure_jax_vjp_in_float64(dim, flags):
         assert bool(jnp.any(near & dynamic))  # fluid within the walls' reach
 
 
+def test_derivatives_of_the_gradient_through_the_native_passes():
+    """Forward over reverse (Hessian-vector products): the compiled VJP's own derivative is
+    the pure-JAX VJP's, so the product equals the pure-JAX backend's."""
+    config, params, state, idx = _problem(2)
+    direction = _fluid_direction(state)
+    products = {}
+    for backend in ("native", "jax"):
+        loss = _loss(config, backend, state, idx)
+        gradient = jax.grad(loss, argnums=1)
+        products[backend] = jax.jit(
+            lambda x, gradient=gradient: jax.jvp(lambda x: gradient(params, x), (x,), (direction,))[
+                1
+            ]
+        )(state.position)
+    scale = float(jnp.max(jnp.abs(products["jax"])))
+    assert scale > 0
+    np.testing.assert_allclose(products["native"], products["jax"], rtol=1e-9, atol=1e-12 * scale)
+
+
 def test_compiled_vjp_splits_over_threads_as_one_thread_does():
     """Above 4 096 particles the compiled VJP runs on two threads, each its own share of
     the particles: the same cotangents as the pure-JAX VJP there too."""

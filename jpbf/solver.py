@@ -370,15 +370,22 @@ def with_pure_derivatives(compiled, pure):
     return function
 
 
-def _compiled_density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
-    from jpbf import native
-
-    return native.density_solve(
+def _native_solve_arguments(config: Config, predicted, idx, mass, dynamic, params: Params):
+    """The arrays a compiled density solve takes: the flags as bytes, the parameters packed."""
+    return (
         predicted,
         idx,
         mass,
         dynamic.astype(jnp.int8),
         _native_params(params, config, predicted.dtype),
+    )
+
+
+def _compiled_density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
+    from jpbf import native
+
+    return native.density_solve(
+        *_native_solve_arguments(config, predicted, idx, mass, dynamic, params),
         **_native_solve_keywords(config),
     )
 
@@ -561,11 +568,7 @@ def _kept_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
     from jpbf import native
 
     return native.density_solve_residuals(
-        predicted,
-        idx,
-        mass,
-        dynamic.astype(jnp.int8),
-        _native_params(params, config, predicted.dtype),
+        *_native_solve_arguments(config, predicted, idx, mass, dynamic, params),
         **_native_solve_keywords(config),
     )
 

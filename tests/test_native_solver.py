@@ -21,16 +21,17 @@ SPACING = 0.02
 H = 2 * SPACING
 
 
-def _problem(dim, dtype="float64", iterations=3, seed=0, **flags):
+def _problem(dim, dtype="float64", iterations=3, seed=0, n=None, n_static=15, side=0.5, **flags):
     """A jittered, 10 % over-dense block with static particles (as test_solver's)."""
-    x, v, static = random_state(dim, n=90 if dim == 3 else 70, spacing=SPACING, seed=seed)
+    n = n or (90 if dim == 3 else 70)
+    x, v, static = random_state(dim, n=n, n_static=n_static, spacing=SPACING, seed=seed)
     config = Config(
         dim=dim,
         iterations=iterations,
         kernel_radius=H,
         spacing=SPACING,
         domain_min=(0.0,) * dim,
-        domain_max=(0.5,) * dim,
+        domain_max=(side,) * dim,
         dtype=dtype,
         has_static=True,
         neighbor_backend="native",
@@ -229,29 +230,15 @@ def test_derivatives_of_the_gradient_through_the_native_passes():
 def test_compiled_vjp_splits_over_threads_as_one_thread_does():
     """Above 4 096 particles the compiled VJP runs on two threads, each its own share of
     the particles: the same cotangents as the pure-JAX VJP there too."""
-    x, v, static = random_state(2, n=4900, n_static=300, spacing=SPACING, seed=3)
-    config = Config(
-        dim=2,
-        iterations=2,
-        kernel_radius=H,
-        spacing=SPACING,
-        domain_min=(0.0, 0.0),
-        domain_max=(2.0, 2.0),
-        dtype="float64",
-        has_static=True,
-        neighbor_backend="native",
-    )
-    mass = jnp.full(len(x), 1000.0 / config.lattice.kernel_sum * 1.1)
-    state = State(jnp.asarray(0.9 * x), jnp.asarray(v), mass, jnp.asarray(static))
+    config, params, state, _ = _problem(2, iterations=2, seed=3, n=4900, n_static=300, side=2.0)
     state = _against_the_walls(state, config)
-    params = default_params(2, "float64", scorr_k=0.05)
     idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
     dynamic = solver.fluid_mask(state, config)
     cotangent = jnp.asarray(np.random.default_rng(4).normal(size=state.position.shape))
     bars = []
     for function in (solver._native_density_passes, solver.density_passes):
         _, pullback = jax.vjp(
-            lambda x, function=function: function(config, x, idx, mass, dynamic, params),
+            lambda x, function=function: function(config, x, idx, state.mass, dynamic, params),
             state.position,
         )
         bars.append(jax.jit(pullback)(cotangent)[0])

@@ -23,6 +23,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <utility>
 #include <vector>
 
 #include "threads.h"
@@ -1234,6 +1235,25 @@ ffi::Error XsphImpl(ffi::AnyBuffer position, ffi::AnyBuffer velocity, ffi::AnyBu
   return ffi::Error::InvalidArgument("positions must be float32 or float64");
 }
 
+// The density solve's attributes, in the order its handlers take them (after the buffers).
+template <typename Binding>
+auto SolveAttributes(Binding binding) {
+  return std::move(binding)
+      .template Attr<int64_t>("iterations")
+      .template Attr<double>("h")
+      .template Attr<ffi::Span<const double>>("lo")
+      .template Attr<ffi::Span<const double>>("hi")
+      .template Attr<bool>("unilateral")
+      .template Attr<bool>("scorr")
+      .template Attr<bool>("walls")
+      .template Attr<double>("wall_margin")
+      .template Attr<double>("wall_scale")
+      .template Attr<ffi::Span<const double>>("wall_offsets")
+      .template Attr<ffi::Span<const double>>("wall_q2")
+      .template Attr<ffi::Span<const double>>("wall_multiplicity")
+      .template Attr<ffi::Span<const int64_t>>("wall_terms");
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensity, DensityImpl,
@@ -1256,75 +1276,36 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfXsph, XsphImpl,
                                   .Ret<ffi::AnyBuffer>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolve, DensitySolveImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::AnyBuffer>()  // position
-                                  .Arg<ffi::AnyBuffer>()  // idx
-                                  .Arg<ffi::AnyBuffer>()  // mass
-                                  .Arg<ffi::AnyBuffer>()  // dynamic
-                                  .Arg<ffi::AnyBuffer>()  // params
-                                  .Attr<int64_t>("iterations")
-                                  .Attr<double>("h")
-                                  .Attr<ffi::Span<const double>>("lo")
-                                  .Attr<ffi::Span<const double>>("hi")
-                                  .Attr<bool>("unilateral")
-                                  .Attr<bool>("scorr")
-                                  .Attr<bool>("walls")
-                                  .Attr<double>("wall_margin")
-                                  .Attr<double>("wall_scale")
-                                  .Attr<ffi::Span<const double>>("wall_offsets")
-                                  .Attr<ffi::Span<const double>>("wall_q2")
-                                  .Attr<ffi::Span<const double>>("wall_multiplicity")
-                                  .Attr<ffi::Span<const int64_t>>("wall_terms")
+                              SolveAttributes(ffi::Ffi::Bind()
+                                                  .Arg<ffi::AnyBuffer>()  // position
+                                                  .Arg<ffi::AnyBuffer>()  // idx
+                                                  .Arg<ffi::AnyBuffer>()  // mass
+                                                  .Arg<ffi::AnyBuffer>()  // dynamic
+                                                  .Arg<ffi::AnyBuffer>())  // params
                                   .Ret<ffi::AnyBuffer>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolveResiduals, DensitySolveResidualsImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::AnyBuffer>()  // position
-                                  .Arg<ffi::AnyBuffer>()  // idx
-                                  .Arg<ffi::AnyBuffer>()  // mass
-                                  .Arg<ffi::AnyBuffer>()  // dynamic
-                                  .Arg<ffi::AnyBuffer>()  // params
-                                  .Attr<int64_t>("iterations")
-                                  .Attr<double>("h")
-                                  .Attr<ffi::Span<const double>>("lo")
-                                  .Attr<ffi::Span<const double>>("hi")
-                                  .Attr<bool>("unilateral")
-                                  .Attr<bool>("scorr")
-                                  .Attr<bool>("walls")
-                                  .Attr<double>("wall_margin")
-                                  .Attr<double>("wall_scale")
-                                  .Attr<ffi::Span<const double>>("wall_offsets")
-                                  .Attr<ffi::Span<const double>>("wall_q2")
-                                  .Attr<ffi::Span<const double>>("wall_multiplicity")
-                                  .Attr<ffi::Span<const int64_t>>("wall_terms")
+                              SolveAttributes(ffi::Ffi::Bind()
+                                                  .Arg<ffi::AnyBuffer>()  // position
+                                                  .Arg<ffi::AnyBuffer>()  // idx
+                                                  .Arg<ffi::AnyBuffer>()  // mass
+                                                  .Arg<ffi::AnyBuffer>()  // dynamic
+                                                  .Arg<ffi::AnyBuffer>())  // params
                                   .Ret<ffi::AnyBuffer>()   // position after the passes
                                   .Ret<ffi::AnyBuffer>()   // iterates [passes, N, dim]
                                   .Ret<ffi::AnyBuffer>()   // unclipped [passes, N, dim]
                                   .Ret<ffi::AnyBuffer>());  // values [passes, N, 6 + 2 dim]
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolveVjp, DensitySolveVjpImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::AnyBuffer>()  // idx
-                                  .Arg<ffi::AnyBuffer>()  // mass
-                                  .Arg<ffi::AnyBuffer>()  // dynamic
-                                  .Arg<ffi::AnyBuffer>()  // params
-                                  .Arg<ffi::AnyBuffer>()  // cotangent of the output
-                                  .Arg<ffi::AnyBuffer>()  // iterates
-                                  .Arg<ffi::AnyBuffer>()  // unclipped
-                                  .Arg<ffi::AnyBuffer>()  // values
-                                  .Attr<int64_t>("iterations")
-                                  .Attr<double>("h")
-                                  .Attr<ffi::Span<const double>>("lo")
-                                  .Attr<ffi::Span<const double>>("hi")
-                                  .Attr<bool>("unilateral")
-                                  .Attr<bool>("scorr")
-                                  .Attr<bool>("walls")
-                                  .Attr<double>("wall_margin")
-                                  .Attr<double>("wall_scale")
-                                  .Attr<ffi::Span<const double>>("wall_offsets")
-                                  .Attr<ffi::Span<const double>>("wall_q2")
-                                  .Attr<ffi::Span<const double>>("wall_multiplicity")
-                                  .Attr<ffi::Span<const int64_t>>("wall_terms")
+                              SolveAttributes(ffi::Ffi::Bind()
+                                                  .Arg<ffi::AnyBuffer>()  // idx
+                                                  .Arg<ffi::AnyBuffer>()  // mass
+                                                  .Arg<ffi::AnyBuffer>()  // dynamic
+                                                  .Arg<ffi::AnyBuffer>()  // params
+                                                  .Arg<ffi::AnyBuffer>()  // cotangent of the output
+                                                  .Arg<ffi::AnyBuffer>()  // iterates
+                                                  .Arg<ffi::AnyBuffer>()  // unclipped
+                                                  .Arg<ffi::AnyBuffer>())  // values
                                   .Ret<ffi::AnyBuffer>()   // cotangent of position
                                   .Ret<ffi::AnyBuffer>()   // of mass
                                   .Ret<ffi::AnyBuffer>());  // of params

@@ -80,67 +80,11 @@ struct Walls {
     }
   }
 
-  // Returns φ(x); adds ∇φ(x) to grad.
-  T Fraction(const T* x, T grad[DIM]) const {
-    T z[DIM][2 * kMaxRows], sign[DIM][2 * kMaxRows];
-    int rows[DIM];
-    bool any = false;
-    for (int a = 0; a < DIM; ++a) {
-      rows[a] = 0;
-      const T low = x[a] - lo[a], high = hi[a] - x[a];
-      for (int k = 0; k < n_offsets; ++k) {
-        if (low + offsets[k] < h) {
-          z[a][rows[a]] = low + offsets[k];
-          sign[a][rows[a]++] = T(1);
-        }
-        if (high + offsets[k] < h) {
-          z[a][rows[a]] = high + offsets[k];
-          sign[a][rows[a]++] = T(-1);
-        }
-      }
-      any = any || rows[a] > 0;
-    }
-    if (!any) return T(0);
-    T phi = 0;
-    for (int subset = 1; subset < (1 << DIM); ++subset) {
-      int axes[DIM], count = 0;
-      bool reachable = true;
-      for (int a = 0; a < DIM; ++a) {
-        if (subset & (1 << a)) {
-          axes[count++] = a;
-          reachable = reachable && rows[a] > 0;
-        }
-      }
-      if (!reachable) continue;
-      const T weight = (count % 2 ? T(1) : T(-1)) * scale;
-      const std::vector<T>& plane_q2 = q2[count - 1];
-      const std::vector<T>& plane_m = multiplicity[count - 1];
-      int pick[DIM] = {};  // one row per axis of the subset, counted like an odometer
-      while (true) {
-        T z2 = 0;
-        for (int c = 0; c < count; ++c) z2 += z[axes[c]][pick[c]] * z[axes[c]][pick[c]];
-        for (size_t q = 0; q < plane_q2.size(); ++q) {
-          const T u = h2 - plane_q2[q] - z2;
-          if (u <= 0) continue;
-          const T wm = weight * plane_m[q];
-          phi += wm * u * u * u;
-          const T du = T(-6) * wm * u * u;
-          for (int c = 0; c < count; ++c) {
-            grad[axes[c]] += du * z[axes[c]][pick[c]] * sign[axes[c]][pick[c]];
-          }
-        }
-        int c = 0;
-        while (c < count && ++pick[c] == rows[axes[c]]) pick[c++] = 0;
-        if (c == count) break;
-      }
-    }
-    return phi;
-  }
-
-  // Adds H_φ(x) v to out: the walls' Hessian times v, for the backward pass. With
-  // u = h² − |q|² − Σ_c z_c² and z_c = (distance to the wall) + offset, each term
-  // w u³ has Hessian −6w (u² δ_ab − 4u z_a s_a z_b s_b) over the axes a, b of its subset.
-  void HessianTimes(const T* x, const T* v, T out[DIM]) const {
+  // Calls term(count, axes, z, sign, weight·multiplicity, u) for every term w u³ of φ(x)
+  // with u > 0: `count` walls met at once (on `axes`), z_c the ghost row's distance along
+  // axis c, sign_c its direction (+1 for the low wall), u = h² − |q|² − Σ_c z_c².
+  template <typename Term>
+  void ForEachTerm(const T* x, Term term) const {
     T z[DIM][2 * kMaxRows], sign[DIM][2 * kMaxRows];
     int rows[DIM];
     bool any = false;
@@ -173,28 +117,47 @@ struct Walls {
       const T weight = (count % 2 ? T(1) : T(-1)) * scale;
       const std::vector<T>& plane_q2 = q2[count - 1];
       const std::vector<T>& plane_m = multiplicity[count - 1];
-      int pick[DIM] = {};
+      int pick[DIM] = {};  // one row per axis of the subset, counted like an odometer
       while (true) {
-        T z2 = 0, zv = 0;
+        T zs[DIM], signs[DIM], z2 = 0;
         for (int c = 0; c < count; ++c) {
-          const T zc = z[axes[c]][pick[c]], sc = sign[axes[c]][pick[c]];
-          z2 += zc * zc;
-          zv += zc * sc * v[axes[c]];
+          zs[c] = z[axes[c]][pick[c]];
+          signs[c] = sign[axes[c]][pick[c]];
+          z2 += zs[c] * zs[c];
         }
         for (size_t q = 0; q < plane_q2.size(); ++q) {
           const T u = h2 - plane_q2[q] - z2;
-          if (u <= 0) continue;
-          const T wm = T(-6) * weight * plane_m[q];
-          for (int c = 0; c < count; ++c) {
-            const T zc = z[axes[c]][pick[c]], sc = sign[axes[c]][pick[c]];
-            out[axes[c]] += wm * (u * u * v[axes[c]] - T(4) * u * zc * sc * zv);
-          }
+          if (u > 0) term(count, axes, zs, signs, weight * plane_m[q], u);
         }
         int c = 0;
         while (c < count && ++pick[c] == rows[axes[c]]) pick[c++] = 0;
         if (c == count) break;
       }
     }
+  }
+
+  // Returns φ(x); adds ∇φ(x) to grad: ∂(w u³)/∂x_a = −6 w u² z_a s_a.
+  T Fraction(const T* x, T grad[DIM]) const {
+    T phi = 0;
+    ForEachTerm(x, [&](int count, const int* axes, const T* z, const T* sign, T w, T u) {
+      phi += w * u * u * u;
+      const T du = T(-6) * w * u * u;
+      for (int c = 0; c < count; ++c) grad[axes[c]] += du * z[c] * sign[c];
+    });
+    return phi;
+  }
+
+  // Adds H_φ(x) v to out, for the backward pass: each term w u³ has Hessian
+  // −6w (u² δ_ab − 4u z_a s_a z_b s_b) over the axes a, b of its subset.
+  void HessianTimes(const T* x, const T* v, T out[DIM]) const {
+    ForEachTerm(x, [&](int count, const int* axes, const T* z, const T* sign, T w, T u) {
+      T zv = 0;
+      for (int c = 0; c < count; ++c) zv += z[c] * sign[c] * v[axes[c]];
+      const T scale6 = T(-6) * w;
+      for (int c = 0; c < count; ++c) {
+        out[axes[c]] += scale6 * (u * u * v[axes[c]] - T(4) * u * z[c] * sign[c] * zv);
+      }
+    });
   }
 };
 

@@ -650,9 +650,6 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       std::fill(my_m, my_m + n, T(0));
       for (int64_t i = first; i < last; ++i) {
         const int32_t* row = idx + i * k;
-        const T mi = mass[i], lam_i = lam[i];
-        const T* db_i = delta_bar.data() + i * DIM;
-        const T* gb_i = grad_c_bar.data() + i * DIM;
         const StoredPair<T>* terms = row_pairs[i];
         T x_i[DIM] = {};
         T m_i = dynamic[i] ? self_w * rho_bar[i] : T(0);
@@ -660,7 +657,7 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
           const int32_t j = row[s];
           if (j < i) continue;  // done in j's row
           const Pair p = expand(x, i, j, terms[s]);
-          const T mj = mass[j], lam_j = lam[j], sc = p.s_corr;
+          const T sc = p.s_corr;
           const bool tensile = options.scorr && p.w > 0;
           const T log_ratio = tensile ? std::log(p.w / w_dq) : T(0);
           T r_ij[DIM] = {};
@@ -672,55 +669,41 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
             my_params[4] += s_bar * (-scorr_n * sc / w_dq) * dw_dq;
             return s_bar * scorr_n * sc / p.w;
           };
-          if (dynamic[i]) {
+          // The terms `owner` has in the pair, seen from its side (`view`: r and ∇W from the
+          // owner to `other`), into r̄_ij (with `sign`), both masses' and ρ0's cotangents.
+          auto owned = [&](const Pair& view, int64_t owner, int64_t other, T sign, T& m_owner,
+                           T& m_other) {
+            const T* db = delta_bar.data() + owner * DIM;
+            const T* gb = grad_c_bar.data() + owner * DIM;
+            const T m_o = mass[owner], m_x = mass[other], lam_o = lam[owner], lam_x = lam[other];
             T a_bar = 0, g2 = 0, gg = 0;
             for (int d = 0; d < DIM; ++d) {
-              a_bar += db_i[d] * p.g[d];
-              g2 += p.g[d] * p.g[d];
-              gg += gb_i[d] * p.g[d];
+              a_bar += db[d] * view.g[d];
+              g2 += view.g[d] * view.g[d];
+              gg += gb[d] * view.g[d];
             }
-            const T a = (mj * lam_i + mi * lam_j + mj * sc) * inv_rho0;
-            const T s_bar = mj * a_bar * inv_rho0;
-            T w_bar = mj * rho_bar[i];
+            const T a = (m_x * lam_o + m_o * lam_x + m_x * sc) * inv_rho0;
+            const T s_bar = m_x * a_bar * inv_rho0;
+            T w_bar = m_x * rho_bar[owner];
             if (tensile) w_bar += tensile_terms(s_bar);
-            const T vj = mj * inv_rho0;
-            const T sig = dynamic[j] ? sigma_bar[i] * T(2) * vj * vj : T(0);
+            const T v_x = m_x * inv_rho0;
+            const T sig = dynamic[other] ? sigma_bar[owner] * T(2) * v_x * v_x : T(0);
             T g_bar[DIM];
-            for (int d = 0; d < DIM; ++d) g_bar[d] = a * db_i[d] + sig * p.g[d] + vj * gb_i[d];
-            r_bar(p, w_bar, g_bar, T(1), r_ij);
-            m_i += lam_j * a_bar * inv_rho0;
-            m_j += p.w * rho_bar[i] + gg * inv_rho0 + (lam_i + sc) * a_bar * inv_rho0;
-            if (dynamic[j]) m_j += sigma_bar[i] * T(2) * mj * g2 * inv_rho0 * inv_rho0;
+            for (int d = 0; d < DIM; ++d) g_bar[d] = a * db[d] + sig * view.g[d] + v_x * gb[d];
+            r_bar(view, w_bar, g_bar, sign, r_ij);
+            m_owner += lam_x * a_bar * inv_rho0;
+            m_other += view.w * rho_bar[owner] + gg * inv_rho0 + (lam_o + sc) * a_bar * inv_rho0;
+            if (dynamic[other]) m_other += sigma_bar[owner] * T(2) * m_x * g2 * inv_rho0 * inv_rho0;
             my_params[0] += -a * a_bar * inv_rho0;
-          }
+          };
+          if (dynamic[i]) owned(p, i, j, T(1), m_i, m_j);
           if (dynamic[j]) {
-            const T* db_j = delta_bar.data() + int64_t{j} * DIM;
-            const T* gb_j = grad_c_bar.data() + int64_t{j} * DIM;
-            // j's view of the pair: r_ji = −r_ij, ∇W_ji = −∇W_ij.
-            Pair q = p;
+            Pair q = p;  // j's view of the pair: r_ji = −r_ij, ∇W_ji = −∇W_ij
             for (int d = 0; d < DIM; ++d) {
               q.r[d] = -p.r[d];
               q.g[d] = -p.g[d];
             }
-            T a_bar = 0, g2 = 0, gg = 0;
-            for (int d = 0; d < DIM; ++d) {
-              a_bar += db_j[d] * q.g[d];
-              g2 += q.g[d] * q.g[d];
-              gg += gb_j[d] * q.g[d];
-            }
-            const T a = (mi * lam_j + mj * lam_i + mi * sc) * inv_rho0;
-            const T s_bar = mi * a_bar * inv_rho0;
-            T w_bar = mi * rho_bar[j];
-            if (tensile) w_bar += tensile_terms(s_bar);
-            const T vi = mi * inv_rho0;
-            const T sig = dynamic[i] ? sigma_bar[j] * T(2) * vi * vi : T(0);
-            T g_bar[DIM];
-            for (int d = 0; d < DIM; ++d) g_bar[d] = a * db_j[d] + sig * q.g[d] + vi * gb_j[d];
-            r_bar(q, w_bar, g_bar, T(-1), r_ij);
-            m_j += lam_i * a_bar * inv_rho0;
-            m_i += p.w * rho_bar[j] + gg * inv_rho0 + (lam_j + sc) * a_bar * inv_rho0;
-            if (dynamic[i]) m_i += sigma_bar[j] * T(2) * mi * g2 * inv_rho0 * inv_rho0;
-            my_params[0] += -a * a_bar * inv_rho0;
+            owned(q, j, i, T(-1), m_j, m_i);
           }
           T* x_j = my_x + int64_t{j} * DIM;
           for (int d = 0; d < DIM; ++d) {

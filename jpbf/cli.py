@@ -398,10 +398,7 @@ def _bounds(items) -> dict:
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
-        try:
-            low, high = (float(v) for v in value.split(","))
-        except ValueError:
-            raise UsageError(f"--bounds expects KEY=LO,HI, got '{item}'") from None
+        low, high = _pair(value, "--bounds", "KEY=LO,HI", shown=item)
         if not sep or not key.strip():
             raise UsageError(f"--bounds expects KEY=LO,HI, got '{item}'")
         out[key.strip()] = (low, high)
@@ -655,8 +652,9 @@ def cmd_info(args) -> int:
     return 0
 
 
-def _pair(text: str | None, option: str, meaning: str, sep: str = ",", kind=float):
-    """Two numbers from `text` ('A,B'), or one error line naming `option`."""
+def _pair(text: str | None, option: str, meaning: str, sep=",", kind=float, shown=None):
+    """Two numbers from `text` ('A,B'), or one error line naming `option` and what was
+    given (`shown`, default `text`)."""
     if text is None:
         return None
     try:
@@ -664,7 +662,7 @@ def _pair(text: str | None, option: str, meaning: str, sep: str = ",", kind=floa
     except ValueError:
         pair = ()
     if len(pair) != 2:
-        raise UsageError(f"{option} expects {meaning}, got '{text}'")
+        raise UsageError(f"{option} expects {meaning}, got '{text if shown is None else shown}'")
     return pair
 
 

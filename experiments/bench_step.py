@@ -166,7 +166,7 @@ def one(
     compile_s, best, all_ms, out, neighbors = _time_chunk(
         sim, params, state, neighbors, steps, repeats
     )
-    _, final_neighbors, _, (err_mean, err_max), _ = out
+    _, final_neighbors, _, checks, _ = out
     row = {
         "particles": int(state.n_particles),
         "backend_neighbors": nbr.resolve_backend(backend),
@@ -178,8 +178,8 @@ def one(
         "compile_s": compile_s,
         "neighbor_capacity": nbr.capacity(neighbors),
         "overflowed": bool(nbr.overflowed(final_neighbors)),
-        "density_error_mean": float(err_mean),
-        "density_error_max": float(err_max),
+        "density_error_mean": float(checks.density_error_mean),
+        "density_error_max": float(checks.density_error_max),
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "backend": jax.default_backend(),
     }

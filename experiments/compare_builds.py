@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_step import tank_scene  # noqa: E402
 
 import jpbf  # noqa: E402
-from jpbf import solver  # noqa: E402
+from jpbf import native, solver  # noqa: E402
 
 
 def main():
@@ -52,6 +52,8 @@ def main():
     idx = jpbf.Simulator(config).allocate(state).idx
     params = solver._native_params(built.params, config, jnp.float32)
     dynamic = jnp.ones(state.mass.shape, jnp.int8)
+    # The attributes the solver passes (boundary walls included), as jpbf.native binds them.
+    attributes = native._solve_attributes(**solver._native_solve_keywords(config))
     calls = []
     for k, path in enumerate(args.libraries):
         library = ctypes.cdll.LoadLibrary(str(Path(path).resolve()))
@@ -63,19 +65,7 @@ def main():
         )
         calls.append(
             jax.jit(
-                lambda x, call=call: call(
-                    x,
-                    idx,
-                    state.mass,
-                    dynamic,
-                    params,
-                    iterations=np.int64(4),
-                    h=np.float64(config.kernel_radius),
-                    lo=np.asarray(config.domain_min, np.float64),
-                    hi=np.asarray(config.domain_max, np.float64),
-                    unilateral=True,
-                    scorr=True,
-                )
+                lambda x, call=call: call(x, idx, state.mass, dynamic, params, **attributes)
             )
         )
     outputs = [jax.block_until_ready(f(state.position)) for f in calls]

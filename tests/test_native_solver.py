@@ -227,6 +227,19 @@ def test_derivatives_of_the_gradient_through_the_native_passes():
     np.testing.assert_allclose(products["native"], products["jax"], rtol=1e-9, atol=1e-12 * scale)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_native_passes_split_over_threads_as_one_thread_does(dim):
+    """Above 4 096 particles the passes run on two threads, and a pair whose ends belong to
+    different threads sends its share across: the pure-JAX positions there too."""
+    config, params, state, _ = _problem(dim, seed=5, n=4900, n_static=300, side=2.0)
+    state = _against_the_walls(state, config)
+    idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
+    native_x = _passes(config, "native")(params, state.position, state, idx)
+    jax_x = _passes(config, "jax")(params, state.position, state, idx)
+    np.testing.assert_allclose(native_x, jax_x, rtol=0, atol=1e-14)
+    assert float(jnp.max(jnp.abs(jax_x - state.position))) > 1e-4
+
+
 def test_compiled_vjp_splits_over_threads_as_one_thread_does():
     """Above 4 096 particles the compiled VJP runs on two threads, each its own share of
     the particles: the same cotangents as the pure-JAX VJP there too."""

@@ -264,25 +264,39 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
   }
   const bool walls_on = options.walls.on;
   const Walls<T, DIM> walls(options);
+  const int workers = jpbf::WorkerCount(n);
 
-  // Per-pair geometry of the current pass, written by the λ phase and read back in the same
-  // order by the Δp phase (positions do not change in between): ∇W_ij and m_j s_corr,ij,
-  // packed (padding takes no room). Storing only the spiky scale and rebuilding ∇W from the
-  // positions halves this buffer but measured no faster (48.5k and 10k particles), so the
-  // step is bound by arithmetic and gathers, not by this traffic. Kept per thread across
-  // calls, so that a step does not page in fresh memory.
+  // Each pair {i, j} is visited once a pass, from the row of its lower index (pairs of two
+  // static particles not at all): its W, ∇W_ij and s_corr go to both ends (∇W_ji = −∇W_ij),
+  // which halves the square roots, divisions and gathers of visiting it from both rows. What
+  // a worker adds to particles beyond its own rows goes to its own copy of the per-particle
+  // sums, added up by each particle's owner after a barrier.
+  //
+  // The λ half stores each visited pair's ∇W_ij and s_corr's power (packed, padding takes
+  // no room) and its partner j for the Δp half (positions do not change in between). Kept
+  // per thread across calls, so that a step does not page in fresh memory.
   constexpr int kSlot = DIM + 1;
+  constexpr int kSums = DIM + 2;  // per particle: ρ (less the self term), ∇_i C_i, Σ_j |∇_j C_i|²
   thread_local std::vector<T> slot_buffer;
+  thread_local std::vector<int32_t> partner_buffer;
+  thread_local std::vector<int32_t> count_buffer;
+  thread_local std::vector<T> sum_buffer;
   thread_local std::vector<T> scratch;
   thread_local std::vector<T> lam_buffer;
-  thread_local std::vector<T> wall_buffer;  // ∇φ_i of the current pass, for the Δp phase
+  thread_local std::vector<T> wall_buffer;  // ∇φ_i of the current pass, for the Δp half
   if (walls_on && wall_buffer.size() < static_cast<size_t>(n * DIM)) wall_buffer.resize(n * DIM);
-  T* wall_grad = wall_buffer.data();
   if (slot_buffer.size() < static_cast<size_t>(n * k * kSlot)) slot_buffer.resize(n * k * kSlot);
+  if (partner_buffer.size() < static_cast<size_t>(n * k)) partner_buffer.resize(n * k);
+  if (count_buffer.size() < static_cast<size_t>(n)) count_buffer.resize(n);
   if (scratch.size() < static_cast<size_t>(n * DIM)) scratch.resize(n * DIM);
   if (lam_buffer.size() < static_cast<size_t>(n)) lam_buffer.resize(n);
-  T* slots = slot_buffer.data();
-  T* lam = lam_buffer.data();
+  sum_buffer.assign(static_cast<size_t>(workers) * n * kSums, T(0));
+  T* const wall_grad = wall_buffer.data();
+  T* const slots = slot_buffer.data();
+  int32_t* const partners = partner_buffer.data();
+  int32_t* const counts = count_buffer.data();
+  T* const sums = sum_buffer.data();
+  T* const lam = lam_buffer.data();
   // Ping-pong between x_out and scratch so that the last pass writes x_out.
   T* current = options.iterations % 2 ? scratch.data() : x_out;
   T* next = options.iterations % 2 ? x_out : scratch.data();
@@ -292,71 +306,113 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
   // paper's): exp and log per pair cost more than the rest of the pair.
   const int whole_n = (scorr_n == std::round(scorr_n) && scorr_n >= 1 && scorr_n <= 16)
                           ? static_cast<int>(scorr_n) : 0;
-  auto tensile_power = [&](T ratio) {
-    if (whole_n == 0) return std::exp(scorr_n * std::log(ratio));
-    T power = ratio;
-    for (int e = 1; e < whole_n; ++e) power *= ratio;
-    return power;
+  // s_corr,ij for m pairs (their W), in loops the compiler runs several pairs at a time.
+  auto tensile = [&](int64_t m, const T* __restrict w, T* __restrict out) {
+    if (whole_n == 0) {
+      for (int64_t t = 0; t < m; ++t) {
+        out[t] = w[t] > 0 ? scorr_scale * std::exp(scorr_n * std::log(w[t] / w_dq)) : T(0);
+      }
+      return;
+    }
+    for (int64_t t = 0; t < m; ++t) out[t] = w[t] / w_dq;
+    for (int e = 1; e < whole_n; ++e) {
+      for (int64_t t = 0; t < m; ++t) out[t] *= w[t] / w_dq;
+    }
+    for (int64_t t = 0; t < m; ++t) out[t] *= scorr_scale;
+  };
+  // Adds up, and clears for the next use, the workers' copies of particle i's first
+  // `width` sums.
+  auto gather_sums = [&](int64_t i, int width, T* out) {
+    for (int c = 0; c < width; ++c) out[c] = 0;
+    for (int w = 0; w < workers; ++w) {
+      T* s = sums + (static_cast<int64_t>(w) * n + i) * kSums;
+      for (int c = 0; c < width; ++c) {
+        out[c] += s[c];
+        s[c] = 0;
+      }
+    }
   };
 
-  const int workers = jpbf::WorkerCount(n);
   jpbf::Barrier barrier(workers);
-  jpbf::RunWorkers(workers, n, [&](int, int64_t first, int64_t last) {
+  jpbf::RunWorkers(workers, n, [&](int worker, int64_t first, int64_t last) {
     T* cur = current;
     T* nxt = next;
+    T* const mine = sums + static_cast<int64_t>(worker) * n * kSums;
     T* const my_slots = slots + first * k * kSlot;  // this worker's rows, packed from here
+    int32_t* const my_partners = partners + first * k;
     std::vector<int32_t> neighbor(k);
     std::vector<T> diff_columns[DIM];
     for (int d = 0; d < DIM; ++d) diff_columns[d].resize(k);
     const T* diff[DIM];
     for (int d = 0; d < DIM; ++d) diff[d] = diff_columns[d].data();
-    std::vector<T> pair_r2(k), pair_w(k), pair_scale(k);
+    std::vector<T> pair_r2(k), pair_w(k), pair_scale(k), pair_scorr(k);
     for (int64_t pass = 0; pass < options.iterations; ++pass) {
-      // λ_i from ρ_i and the constraint gradients.
+      // The pairs' parts of ρ, ∇C and Σ|∇_j C|², to both ends.
       T* slot = my_slots;
+      int32_t* partner = my_partners;
       for (int64_t i = first; i < last; ++i) {
-        if (!dynamic[i]) {
-          lam[i] = 0;
-          continue;
-        }
         const T* xi = cur + i * DIM;
         const int32_t* row = idx + i * k;
-        // Gather the real neighbours' differences, then their geometry in one batch.
+        const int8_t dynamic_i = dynamic[i];
+        // The row's pairs above i, then their geometry in one batch.
         int64_t m = 0;
         for (int64_t s = 0; s < k; ++s) {
-          if (row[s] >= n) break;  // padding: rows hold their neighbours first
-          neighbor[m++] = row[s];
+          const int32_t j = row[s];
+          if (j >= n) break;  // padding: rows hold their neighbours first
+          neighbor[m] = j;
+          m += (j > i) & ((dynamic_i | dynamic[j]) != 0);
         }
+        counts[i] = static_cast<int32_t>(m);
         for (int64_t t = 0; t < m; ++t) {
           const T* xj = cur + int64_t{neighbor[t]} * DIM;
           for (int d = 0; d < DIM; ++d) diff_columns[d][t] = xi[d] - xj[d];
         }
         kernel.Geometry(m, diff, pair_r2.data(), pair_w.data(), pair_scale.data());
-        T rho = mass[i] * self_w;
-        T grad_i[DIM] = {};
-        T norm_sq_j = 0;
+        if (options.scorr) tensile(m, pair_w.data(), pair_scorr.data());
+        const T mass_i = mass[i], volume_i = mass_i * inv_rho0;
+        T rho = 0, grad_i[DIM] = {}, norm_sq_j = 0;
         for (int64_t t = 0; t < m; ++t) {
           const int32_t j = neighbor[t];
           T* g = slot;
           slot += kSlot;
+          *partner++ = j;
           if (pair_r2[t] > kernel.tiny2) {
             for (int d = 0; d < DIM; ++d) g[d] = pair_scale[t] * diff_columns[d][t];
           } else {
             kernel.CoincidentGradient(static_cast<int32_t>(i), j, g);
           }
           const T w = pair_w[t];
-          const T volume = mass[j] * inv_rho0;
-          rho += mass[j] * w;
+          const T volume_j = mass[j] * inv_rho0;
           T g2 = 0;
-          for (int d = 0; d < DIM; ++d) {
-            grad_i[d] += volume * g[d];
-            g2 += g[d] * g[d];
-          }
-          if (dynamic[j]) norm_sq_j += volume * volume * g2;
-          if (options.scorr) {
-            g[DIM] = w > 0 ? mass[j] * (scorr_scale * tensile_power(w / w_dq)) : T(0);
-          }
+          for (int d = 0; d < DIM; ++d) g2 += g[d] * g[d];
+          rho += mass[j] * w;
+          for (int d = 0; d < DIM; ++d) grad_i[d] += volume_j * g[d];
+          if (dynamic[j]) norm_sq_j += volume_j * volume_j * g2;
+          T* to_j = mine + int64_t{j} * kSums;
+          to_j[0] += mass_i * w;
+          for (int d = 0; d < DIM; ++d) to_j[1 + d] -= volume_i * g[d];
+          if (dynamic_i) to_j[DIM + 1] += volume_i * volume_i * g2;
+          if (options.scorr) g[DIM] = pair_scorr[t];
         }
+        T* to_i = mine + i * kSums;
+        to_i[0] += rho;
+        for (int d = 0; d < DIM; ++d) to_i[1 + d] += grad_i[d];
+        to_i[DIM + 1] += norm_sq_j;
+      }
+      barrier.Wait();
+      // λ_i from ρ_i and the constraint gradients.
+      for (int64_t i = first; i < last; ++i) {
+        T total[kSums];
+        gather_sums(i, kSums, total);
+        if (!dynamic[i]) {
+          lam[i] = 0;
+          continue;
+        }
+        const T* xi = cur + i * DIM;
+        const T rho = mass[i] * self_w + total[0];
+        T grad_i[DIM];
+        for (int d = 0; d < DIM; ++d) grad_i[d] = total[1 + d];
+        const T norm_sq_j = total[DIM + 1];
         T wall_phi = 0;
         if (walls_on) {
           T* gw = wall_grad + i * DIM;
@@ -386,11 +442,42 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
         }
       }
       barrier.Wait();
-      // Δp_i = (1/ρ0) Σ_j (m_j λ_i + m_i λ_j + m_j s_corr) ∇W_ij, then the box.
+      // The pairs' parts of Δp_i = (1/ρ0) Σ_j (m_j λ_i + m_i λ_j + m_j s_corr) ∇W_ij, to
+      // both ends.
       const T* stored = my_slots;
+      const int32_t* stored_partner = my_partners;
+      for (int64_t i = first; i < last; ++i) {
+        const T lam_i = lam[i], mass_i = mass[i];
+        T delta[DIM] = {};
+        for (int32_t t = 0; t < counts[i]; ++t) {
+          const int32_t j = *stored_partner++;
+          const T* g = stored;
+          stored += kSlot;
+          const T mass_j = mass[j];
+          const T shared = mass_j * lam_i + mass_i * lam[j];
+          T to_i = shared, to_j = shared;
+          if (options.scorr) {
+            to_i += mass_j * g[DIM];
+            to_j += mass_i * g[DIM];
+          }
+          to_i *= inv_rho0;
+          to_j *= inv_rho0;
+          T* out_j = mine + int64_t{j} * kSums;
+          for (int d = 0; d < DIM; ++d) {
+            delta[d] += to_i * g[d];
+            out_j[d] -= to_j * g[d];
+          }
+        }
+        T* out_i = mine + i * kSums;
+        for (int d = 0; d < DIM; ++d) out_i[d] += delta[d];
+      }
+      barrier.Wait();
+      // x_i + Δp_i, then the box.
       for (int64_t i = first; i < last; ++i) {
         const T* xi = cur + i * DIM;
         T* out = nxt + i * DIM;
+        T delta[DIM];
+        gather_sums(i, DIM, delta);
         if (keep) {
           for (int d = 0; d < DIM; ++d) keep->iterates[(pass * n + i) * DIM + d] = xi[d];
         }
@@ -398,21 +485,8 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
           for (int d = 0; d < DIM; ++d) out[d] = xi[d];
           continue;
         }
-        const int32_t* row = idx + i * k;
-        const T lam_i = lam[i], mass_i = mass[i];
-        T delta[DIM] = {};
-        for (int64_t s = 0; s < k; ++s) {
-          const int32_t j = row[s];
-          if (j >= n) break;  // padding (as in the gather above)
-          const T* g = stored;
-          stored += kSlot;
-          T coefficient = mass[j] * lam_i + mass_i * lam[j];
-          if (options.scorr) coefficient += g[DIM];
-          coefficient *= inv_rho0;
-          for (int d = 0; d < DIM; ++d) delta[d] += coefficient * g[d];
-        }
         if (walls_on) {
-          for (int d = 0; d < DIM; ++d) delta[d] += lam_i * wall_grad[i * DIM + d];
+          for (int d = 0; d < DIM; ++d) delta[d] += lam[i] * wall_grad[i * DIM + d];
         }
         for (int d = 0; d < DIM; ++d) out[d] = std::min(std::max(xi[d] + delta[d], lo[d]), hi[d]);
         if (keep) {

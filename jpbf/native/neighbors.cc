@@ -81,6 +81,7 @@ int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int3
   auto search = [&](int64_t first, int64_t last, int32_t* most) {
     int32_t local_most = 0;
     std::vector<int32_t> hits;  // sorted slots of accepted candidates, before truncation to K
+    std::vector<T> distances;  // squared distances of one run's candidates
     constexpr int kMaxRows = 64;  // rows of cells: up to 6^(dim-1) at cells down to h/2
     int64_t runs[kMaxRows][2];
     for (int64_t p = first; p < last; ++p) {
@@ -117,19 +118,27 @@ int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int3
         }
       }
       if (static_cast<int64_t>(hits.size()) < candidates) hits.resize(candidates);
+      if (static_cast<int64_t>(distances.size()) < candidates) distances.resize(candidates);
       int32_t* hit = hits.data();
       int32_t count = 0;
       for (int r = 0; r < n_runs; ++r) {
-        for (int64_t q = runs[r][0]; q < runs[r][1]; ++q) {
-          // Same arithmetic as the JAX backends (sum of squared differences in T), so a
-          // pair on the cut-off is decided the same way. Branch-free: most candidates fail.
-          T d2 = 0;
+        const int64_t begin = runs[r][0], length = runs[r][1] - runs[r][0];
+        // Same arithmetic as the JAX backends (sum of squared differences in T), so a pair
+        // on the cut-off is decided the same way; one loop for a run's distances, which
+        // the compiler runs several candidates at a time, then one that keeps the hits
+        // (branch-free: most candidates fail).
+        T* __restrict d2 = distances.data();
+        for (int64_t t = 0; t < length; ++t) {
+          T sum = 0;
           for (int d = 0; d < DIM; ++d) {
-            T delta = xi[d] - sorted[d][q];
-            d2 += delta * delta;
+            const T delta = xi[d] - sorted[d][begin + t];
+            sum += delta * delta;
           }
-          hit[count] = static_cast<int32_t>(q);
-          count += (d2 < h2) & (q != p);
+          d2[t] = sum;
+        }
+        for (int64_t t = 0; t < length; ++t) {
+          hit[count] = static_cast<int32_t>(begin + t);
+          count += (d2[t] < h2) & (begin + t != p);
         }
       }
       int32_t* row = idx + static_cast<int64_t>(i) * k;

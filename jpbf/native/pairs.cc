@@ -15,9 +15,11 @@
 //      With `walls`, the domain's walls add the rest lattice beyond them (walls.py): φ_i to
 //      ρ_i/ρ0, ∇φ_i to ∇_i C_i and λ_i ∇φ_i to Δp_i, and fluid is kept `wall_margin` inside.
 //
-// One pass is two phases over the particles (λ needs every density, Δp every λ), each split
-// over the worker threads with a barrier between. The λ phase stores each pair's geometry
-// for the Δp phase (positions do not change in between).
+// One pass is four phases, each split over the worker threads with a barrier between: the
+// pairs' parts of ρ and ∇C, each pair once (from its lower index) and sent to both ends;
+// λ per particle (it needs every density); the pairs' parts of Δp, again once a pair; the
+// new positions per particle. The first phase stores each pair's geometry for the third
+// (positions do not change in between).
 
 #include <algorithm>
 #include <cmath>

@@ -1,6 +1,6 @@
 """Two or more builds of jpbf's native library, timed against each other in one process.
 
-    python experiments/compare_builds.py SPACING LIB.so [LIB.so ...] [--repeats 20]
+    python experiments/compare_builds.py SPACING LIB.so [LIB.so ...] [--repeats 20] [--vjp]
 
 Build each variant of jpbf/native/*.cc to its own shared object, e.g.
 
@@ -12,7 +12,9 @@ Each library's density-iteration target is registered under its own name and cal
 same input (the benchmark block at SPACING, compressed 2 % and jittered so the constraint acts,
 4 iterations, s_corr on, float32), the calls interleaved so that every variant sees the same
 machine load. Prints the largest difference between the variants' outputs (0 for a change that
-only reorganises the arithmetic) and each one's min and median ms. This is how the changes
+only reorganises the arithmetic) and each one's min and median ms. With --vjp the same for the
+compiled VJP of those passes (each library's own `JpbfDensitySolveVjp`, on the residuals the
+first library's forward call kept, and one cotangent). This is how the changes
 listed in docs/performance.md were measured: the machine's drift between processes is
 as large as most of them.
 """
@@ -40,6 +42,7 @@ def main():
     parser.add_argument("spacing", type=float)
     parser.add_argument("libraries", nargs="+")
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--vjp", action="store_true", help="time the compiled VJP instead")
     args = parser.parse_args()
     built = jpbf.build(tank_scene(args.spacing), dtype="float32")
     config, state = built.config, built.state
@@ -57,21 +60,51 @@ def main():
     calls = []
     for k, path in enumerate(args.libraries):
         library = ctypes.cdll.LoadLibrary(str(Path(path).resolve()))
-        jax.ffi.register_ffi_target(
-            f"compare_{k}", jax.ffi.pycapsule(library.JpbfDensitySolve), platform="cpu"
-        )
+        target = library.JpbfDensitySolveVjp if args.vjp else library.JpbfDensitySolve
+        jax.ffi.register_ffi_target(f"compare_{k}", jax.ffi.pycapsule(target), platform="cpu")
+        if not args.vjp:
+            call = jax.ffi.ffi_call(
+                f"compare_{k}", jax.ShapeDtypeStruct(state.position.shape, jnp.float32)
+            )
+            calls.append(
+                jax.jit(
+                    lambda x, call=call: call(x, idx, state.mass, dynamic, params, **attributes)
+                )
+            )
+            continue
+        if k == 0:
+            jax.ffi.register_ffi_target(
+                "compare_kept", jax.ffi.pycapsule(library.JpbfDensitySolveResiduals), platform="cpu"
+            )
+            keywords = solver._native_solve_keywords(config)
+            native.DENSITY_RESIDUALS_TARGET, saved = "compare_kept", native.DENSITY_RESIDUALS_TARGET
+            _, kept = native.density_solve_residuals(
+                state.position, idx, state.mass, dynamic, params, **keywords
+            )
+            native.DENSITY_RESIDUALS_TARGET = saved
+            cotangent = jnp.asarray(rng.normal(size=state.position.shape), jnp.float32)
         call = jax.ffi.ffi_call(
-            f"compare_{k}", jax.ShapeDtypeStruct(state.position.shape, jnp.float32)
+            f"compare_{k}",
+            (
+                jax.ShapeDtypeStruct(state.position.shape, jnp.float32),
+                jax.ShapeDtypeStruct(state.mass.shape, jnp.float32),
+                jax.ShapeDtypeStruct(params.shape, jnp.float32),
+            ),
         )
         calls.append(
             jax.jit(
-                lambda x, call=call: call(x, idx, state.mass, dynamic, params, **attributes)
+                lambda y, call=call: call(
+                    idx, state.mass, dynamic, params, y, *kept, **attributes
+                )[0]
             )
         )
+    if args.vjp:
+        state = dataclasses.replace(state, position=cotangent)  # what the calls take
     outputs = [jax.block_until_ready(f(state.position)) for f in calls]
     print(
         f"{state.n_particles} particles; largest difference between the variants' outputs: "
-        f"{max(float(jnp.max(jnp.abs(o - outputs[0]))) for o in outputs):.3g} m"
+        f"{max(float(jnp.max(jnp.abs(o - outputs[0]))) for o in outputs):.3g}"
+        + ("" if args.vjp else " m")
     )
     times = [[] for _ in calls]
     for _ in range(args.repeats):
@@ -80,7 +113,7 @@ def main():
             jax.block_until_ready(f(state.position))
             times[k].append(1000 * (time.perf_counter() - t0))
     for path, t in zip(args.libraries, times):
-        print(f"{path}: min {min(t):.2f} ms, median {np.median(t):.2f} ms (4 iterations)")
+        print(f"{path}: min {min(t):.2f} ms, median {np.median(t):.2f} ms (4 iterations{', VJP' if args.vjp else ''})")
 
 
 if __name__ == "__main__":

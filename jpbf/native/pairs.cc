@@ -570,6 +570,8 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
   for (int64_t i = 0; i < n; ++i) mass_bar[i] = 0;
   const int workers = jpbf::WorkerCount(n);
   std::vector<T> partial(static_cast<size_t>(workers) * 5, T(0));  // per worker: params' cotangents
+  // Per worker, what its pairs send to both ends: x̄ and m̄ (phase D), λ̄ (phase C, in the
+  // m̄ slots, which are free then); each phase's reader clears what it has read.
   std::vector<T> x_parts(static_cast<size_t>(workers) * n * DIM), m_parts(static_cast<size_t>(workers) * n);
   jpbf::Barrier barrier(workers);
   const int whole_n = (scorr_n == std::round(scorr_n) && scorr_n >= 1 && scorr_n <= 16)
@@ -581,18 +583,25 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
     return power;
   };
 
-  // Each pass's pairs, row after row (padding takes no room), kept across calls like the
-  // forward pass's buffers; row_pairs[i] points at row i's first.
+  // Each pass's pairs {i, j}, i < j, in the row of i (pairs of two static particles left
+  // out; padding takes no room): their partner j and the stored parts, kept across calls
+  // like the forward pass's buffers.
   thread_local std::vector<StoredPair<T>> pair_buffer;
+  thread_local std::vector<int32_t> partner_buffer;
   if (pair_buffer.size() < static_cast<size_t>(n * k)) pair_buffer.resize(n * k);
-  std::vector<const StoredPair<T>*> row_pairs(n);
+  if (partner_buffer.size() < static_cast<size_t>(n * k)) partner_buffer.resize(n * k);
+  std::vector<int32_t> row_count(n);
   StoredPair<T>* const pair_slots = pair_buffer.data();  // thread_local: not in the workers
+  int32_t* const partner_slots = partner_buffer.data();
 
   jpbf::RunWorkers(workers, n, [&](int worker, int64_t first, int64_t last) {
     // The parameters' cotangents summed here and written once at the end: the workers'
     // slots share cache lines, and writing them per pair made two threads slower than one.
     T my_params[5] = {};
     StoredPair<T>* const my_pairs = pair_slots + first * k;
+    int32_t* const my_partners = partner_slots + first * k;
+    T* const my_x = x_parts.data() + worker * n * DIM;
+    T* const my_m = m_parts.data() + worker * n;
     using Pair = PairTerms<T, DIM>;
     // The pair's cheap parts from the positions, the stored ones from `stored`.
     auto expand = [&](const T* x, int64_t i, int32_t j, const StoredPair<T>& stored) {
@@ -636,16 +645,6 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       if (options.scorr && w > 0) stored.power = tensile_power(w / w_dq);
       return stored;
     };
-    // The cotangent of r_ij from those of W_ij and ∇W_ij (a coincident pair's ∇W is fixed).
-    auto r_bar = [&](const Pair& p, T w_bar, const T* g_bar, T sign, T out[DIM]) {
-      T rg = 0;
-      for (int d = 0; d < DIM; ++d) rg += p.r[d] * g_bar[d];
-      for (int d = 0; d < DIM; ++d) {
-        const T value = poly6_slope * p.u * p.u * w_bar * p.r[d] + p.scale * g_bar[d] +
-                        p.slope * rg * p.r[d];
-        out[d] += sign * value;
-      }
-    };
 
     for (int64_t pass = passes - 1; pass >= 0; --pass) {
       const T* x = kept.iterates + pass * n * DIM;
@@ -654,10 +653,18 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       // (A) every pair's stored parts; λ; the cotangent of Δp_i through the box's clip, and
       // x_i's direct share.
       StoredPair<T>* slot = my_pairs;
+      int32_t* partner = my_partners;
       for (int64_t i = first; i < last; ++i) {
-        row_pairs[i] = slot;
         const int32_t* row = idx + i * k;
-        for (int64_t s = 0; s < k && row[s] < n; ++s) *slot++ = measure(x, i, row[s]);
+        int32_t count = 0;
+        for (int64_t s = 0; s < k && row[s] < n; ++s) {
+          const int32_t j = row[s];
+          if (j <= i || !(dynamic[i] | dynamic[j])) continue;
+          *slot++ = measure(x, i, j);
+          *partner++ = j;
+          ++count;
+        }
+        row_count[i] = count;
         T* db = delta_bar.data() + i * DIM;
         T* xb = x_bar.data() + i * DIM;
         const T* yb = y.data() + i * DIM;
@@ -670,31 +677,47 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
         }
       }
       barrier.Wait();
-      // (C) per particle: λ̄_i = Δp̄_i·∇φ_i + (1/ρ0) Σ_j m_j (Δp̄_i − Δp̄_j)·∇W_ij, then C̄, the
-      // denominator's, ∇C_i's and ρ_i's cotangents, and the walls' share of x̄_i.
+      // (C) λ̄_i = Δp̄_i·∇φ_i + (1/ρ0) Σ_j m_j (Δp̄_i − Δp̄_j)·∇W_ij: the pairs' parts first,
+      // to both ends ((Δp̄_j − Δp̄_i)·∇W_ji is the same product), into the m̄ slots.
+      {
+        const StoredPair<T>* stored = my_pairs;
+        const int32_t* partners = my_partners;
+        for (int64_t i = first; i < last; ++i) {
+          const T* db = delta_bar.data() + i * DIM;
+          T lam_bar_i = 0;
+          for (int32_t t = 0; t < row_count[i]; ++t) {
+            const int32_t j = *partners++;
+            const Pair p = expand(x, i, j, *stored++);
+            const T* dbj = delta_bar.data() + int64_t{j} * DIM;
+            T dot = 0;
+            for (int d = 0; d < DIM; ++d) dot += (db[d] - dbj[d]) * p.g[d];
+            lam_bar_i += mass[j] * inv_rho0 * dot;
+            my_m[j] += mass[i] * inv_rho0 * dot;
+          }
+          my_m[i] += lam_bar_i;
+        }
+      }
+      barrier.Wait();
+      // Then per particle C̄, the denominator's, ∇C_i's and ρ_i's cotangents, and the walls'
+      // share of x̄_i.
       for (int64_t i = first; i < last; ++i) {
+        T lam_bar = 0;
+        for (int w = 0; w < workers; ++w) {
+          T& part = m_parts[w * n + i];
+          lam_bar += part;
+          part = 0;
+        }
         rho_bar[i] = sigma_bar[i] = 0;
         T* gb = grad_c_bar.data() + i * DIM;
         for (int d = 0; d < DIM; ++d) gb[d] = 0;
         if (!dynamic[i]) continue;
-        const int32_t* row = idx + i * k;
         const T* db = delta_bar.data() + i * DIM;
         const T* kept_i = values + i * kStride;
         const T constraint = kept_i[1], denom = kept_i[2], slope_c = kept_i[3];
         const T rho = kept_i[4], sigma = kept_i[5];
         const T* grad_c = kept_i + kValues;
         const T* gw = kept_i + kValues + DIM;
-        const StoredPair<T>* terms = row_pairs[i];
-        T lam_bar = 0;
         for (int d = 0; d < DIM; ++d) lam_bar += db[d] * gw[d];
-        for (int64_t s = 0; s < k && row[s] < n; ++s) {
-          const int32_t j = row[s];
-          const Pair p = expand(x, i, j, terms[s]);
-          const T* dbj = delta_bar.data() + int64_t{j} * DIM;
-          T dot = 0;
-          for (int d = 0; d < DIM; ++d) dot += (db[d] - dbj[d]) * p.g[d];
-          lam_bar += mass[j] * inv_rho0 * dot;
-        }
         if (!(denom > 0)) continue;
         const T c_bar = -lam_bar / denom * slope_c;
         const T denom_bar = lam_bar * constraint / (denom * denom);
@@ -716,87 +739,90 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
         }
       }
       barrier.Wait();
-      // (D) every pair's cotangent of r_ij, once per pair (in the row of its lower index):
-      // from the terms i owns (its ρ, ∇C, denominator and Δp) and those j owns (seen with
-      // r_ji = −r_ij), into x̄_i and −x̄_j, with both masses' cotangents. Each worker sums
-      // into its own copy of x̄ and m̄ (a pair's j may be another worker's), added up after.
-      T* my_x = x_parts.data() + worker * n * DIM;
-      T* my_m = m_parts.data() + worker * n;
-      std::fill(my_x, my_x + n * DIM, T(0));
-      std::fill(my_m, my_m + n, T(0));
-      for (int64_t i = first; i < last; ++i) {
-        const int32_t* row = idx + i * k;
-        const StoredPair<T>* terms = row_pairs[i];
-        T x_i[DIM] = {};
-        T m_i = dynamic[i] ? self_w * rho_bar[i] : T(0);
-        for (int64_t s = 0; s < k && row[s] < n; ++s) {
-          const int32_t j = row[s];
-          if (j < i) continue;  // done in j's row
-          const Pair p = expand(x, i, j, terms[s]);
-          const T sc = p.s_corr;
-          const bool tensile = options.scorr && p.w > 0;
-          const T log_ratio = tensile ? std::log(p.w / w_dq) : T(0);
-          T r_ij[DIM] = {};
-          T m_j = 0;
-          // s = K (W/W(Δq))^n: its share of W̄, and the cotangents of k, n and Δq.
-          auto tensile_terms = [&](T s_bar) {
-            my_params[2] += s_bar * (-h * h * p.power);
-            my_params[3] += s_bar * sc * log_ratio;
-            my_params[4] += s_bar * (-scorr_n * sc / w_dq) * dw_dq;
-            return s_bar * scorr_n * sc / p.w;
-          };
-          // The terms `owner` has in the pair, seen from its side (`view`: r and ∇W from the
-          // owner to `other`), into r̄_ij (with `sign`), both masses' and ρ0's cotangents.
-          auto owned = [&](const Pair& view, int64_t owner, int64_t other, T sign, T& m_owner,
-                           T& m_other) {
-            const T* db = delta_bar.data() + owner * DIM;
-            const T* gb = grad_c_bar.data() + owner * DIM;
-            const T m_o = mass[owner], m_x = mass[other], lam_o = lam[owner], lam_x = lam[other];
-            T a_bar = 0, g2 = 0, gg = 0;
-            for (int d = 0; d < DIM; ++d) {
-              a_bar += db[d] * view.g[d];
-              g2 += view.g[d] * view.g[d];
-              gg += gb[d] * view.g[d];
+      // (D) every pair's cotangent of r_ij: from the terms i owns (its ρ, ∇C, denominator
+      // and Δp) and those j owns (seen with r_ji = −r_ij, ∇W_ji = −∇W_ij), into x̄_i and
+      // −x̄_j, with both masses' cotangents. Both owners' shares are linear in W̄ and ∇W̄,
+      // so they are summed first and taken through the kernel's derivative once:
+      // r̄_ij = −6P u² W̄ r + S ḡ + (S'/r)(r·ḡ) r with W̄ = W̄_i + W̄_j, ḡ = ḡ_i − ḡ_j.
+      {
+        const StoredPair<T>* stored = my_pairs;
+        const int32_t* partners = my_partners;
+        for (int64_t i = first; i < last; ++i) {
+          T x_i[DIM] = {};
+          T m_i = dynamic[i] ? self_w * rho_bar[i] : T(0);
+          for (int32_t t = 0; t < row_count[i]; ++t) {
+            const int32_t j = *partners++;
+            const Pair p = expand(x, i, j, *stored++);
+            const T sc = p.s_corr;
+            const bool tensile = options.scorr && p.w > 0;
+            // s = K (W/W(Δq))^n: ∂s/∂W = n s / W.
+            const T ds_dw = tensile ? scorr_n * sc / p.w : T(0);
+            T w_sum = 0, g_sum[DIM] = {}, s_sum = 0, m_j = 0;
+            // The terms `owner` has in the pair, seen from its side (`sign` turns r and ∇W
+            // from the owner to `other`), added to W̄, ḡ (times `sign`), s̄ and both masses'
+            // and ρ0's cotangents.
+            auto owned = [&](int64_t owner, int64_t other, T sign, T& m_owner, T& m_other) {
+              const T* db = delta_bar.data() + owner * DIM;
+              const T* gb = grad_c_bar.data() + owner * DIM;
+              const T m_o = mass[owner], m_x = mass[other], lam_o = lam[owner], lam_x = lam[other];
+              T a_bar = 0, g2 = 0, gg = 0;
+              for (int d = 0; d < DIM; ++d) {
+                a_bar += db[d] * p.g[d];
+                g2 += p.g[d] * p.g[d];
+                gg += gb[d] * p.g[d];
+              }
+              a_bar *= sign;
+              gg *= sign;
+              const T a = (m_x * lam_o + m_o * lam_x + m_x * sc) * inv_rho0;
+              const T s_bar = m_x * a_bar * inv_rho0;
+              w_sum += m_x * rho_bar[owner] + s_bar * ds_dw;
+              s_sum += s_bar;
+              const T v_x = m_x * inv_rho0;
+              const T sig = dynamic[other] ? sigma_bar[owner] * T(2) * v_x * v_x : T(0);
+              // ḡ of the owner's view (∇W_view = sign ∇W_ij), added with `sign`.
+              for (int d = 0; d < DIM; ++d) {
+                g_sum[d] += sign * (a * db[d] + v_x * gb[d]) + sig * p.g[d];
+              }
+              m_owner += lam_x * a_bar * inv_rho0;
+              m_other += p.w * rho_bar[owner] + gg * inv_rho0 + (lam_o + sc) * a_bar * inv_rho0;
+              if (dynamic[other]) m_other += sigma_bar[owner] * T(2) * m_x * g2 * inv_rho0 * inv_rho0;
+              my_params[0] += -a * a_bar * inv_rho0;
+            };
+            if (dynamic[i]) owned(i, j, T(1), m_i, m_j);
+            if (dynamic[j]) owned(j, i, T(-1), m_j, m_i);
+            if (tensile) {  // the cotangents of k, n and Δq
+              my_params[2] += s_sum * (-h * h * p.power);
+              my_params[3] += s_sum * sc * std::log(p.w / w_dq);
+              my_params[4] += s_sum * (-scorr_n * sc / w_dq) * dw_dq;
             }
-            const T a = (m_x * lam_o + m_o * lam_x + m_x * sc) * inv_rho0;
-            const T s_bar = m_x * a_bar * inv_rho0;
-            T w_bar = m_x * rho_bar[owner];
-            if (tensile) w_bar += tensile_terms(s_bar);
-            const T v_x = m_x * inv_rho0;
-            const T sig = dynamic[other] ? sigma_bar[owner] * T(2) * v_x * v_x : T(0);
-            T g_bar[DIM];
-            for (int d = 0; d < DIM; ++d) g_bar[d] = a * db[d] + sig * view.g[d] + v_x * gb[d];
-            r_bar(view, w_bar, g_bar, sign, r_ij);
-            m_owner += lam_x * a_bar * inv_rho0;
-            m_other += view.w * rho_bar[owner] + gg * inv_rho0 + (lam_o + sc) * a_bar * inv_rho0;
-            if (dynamic[other]) m_other += sigma_bar[owner] * T(2) * m_x * g2 * inv_rho0 * inv_rho0;
-            my_params[0] += -a * a_bar * inv_rho0;
-          };
-          if (dynamic[i]) owned(p, i, j, T(1), m_i, m_j);
-          if (dynamic[j]) {
-            Pair q = p;  // j's view of the pair: r_ji = −r_ij, ∇W_ji = −∇W_ij
+            T rg = 0;
+            for (int d = 0; d < DIM; ++d) rg += p.r[d] * g_sum[d];
+            T* x_j = my_x + int64_t{j} * DIM;
             for (int d = 0; d < DIM; ++d) {
-              q.r[d] = -p.r[d];
-              q.g[d] = -p.g[d];
+              const T r_ij = poly6_slope * p.u * p.u * w_sum * p.r[d] + p.scale * g_sum[d] +
+                             p.slope * rg * p.r[d];
+              x_i[d] += r_ij;
+              x_j[d] -= r_ij;
             }
-            owned(q, j, i, T(-1), m_j, m_i);
+            my_m[j] += m_j;
           }
-          T* x_j = my_x + int64_t{j} * DIM;
-          for (int d = 0; d < DIM; ++d) {
-            x_i[d] += r_ij[d];
-            x_j[d] -= r_ij[d];
-          }
-          my_m[j] += m_j;
+          for (int d = 0; d < DIM; ++d) my_x[i * DIM + d] += x_i[d];
+          my_m[i] += m_i;
         }
-        for (int d = 0; d < DIM; ++d) my_x[i * DIM + d] += x_i[d];
-        my_m[i] += m_i;
       }
       barrier.Wait();
-      // The workers' sums added up; x̄ of this pass's input is ȳ of the pass before.
+      // The workers' sums added up (and cleared for the next pass); x̄ of this pass's input
+      // is ȳ of the pass before.
       for (int64_t i = first; i < last; ++i) {
         for (int w = 0; w < workers; ++w) {
-          mass_bar[i] += m_parts[w * n + i];
-          for (int d = 0; d < DIM; ++d) x_bar[i * DIM + d] += x_parts[(w * n + i) * DIM + d];
+          T& part_m = m_parts[w * n + i];
+          mass_bar[i] += part_m;
+          part_m = 0;
+          for (int d = 0; d < DIM; ++d) {
+            T& part_x = x_parts[(w * n + i) * DIM + d];
+            x_bar[i * DIM + d] += part_x;
+            part_x = 0;
+          }
         }
         for (int d = 0; d < DIM; ++d) y[i * DIM + d] = x_bar[i * DIM + d];
       }

@@ -1,7 +1,7 @@
 """`jpbf run` end to end against its own compiled step, side by side in one process.
 
     python experiments/bench_run.py [--particles 10000] [--save-every 1 5 20 100]
-                                    [--steps 200] [--repeats 2]
+                                    [--steps 200] [--repeats 3]
 
 The benchmark dam break of experiments/bench_step.py (`tank_scene`), from rest, float32.
 For each save_every: `jpbf.run` (what `jpbf run` calls: HDF5 frames, diagnostics, leak
@@ -9,8 +9,10 @@ counts) of 20 + --steps steps minus a run of 20 steps, so compilation and the fi
 cancel and what is left is what a user waits for per step, neighbour growth included.
 Beside it, the compiled step: `Simulator.chunk` (the plain `lax.scan` of steps and one
 frame check), over the same --steps steps from the state after 20, with lists sized
-beforehand so that nothing overflows, before and after the runs. Best of --repeats for each:
-the run's time per step is the best long run minus the best short one. Writes
+beforehand so that nothing overflows, timed just before and just after each repeat (the
+better of the two). Each repeat's ratio is its run's time per step (long run minus short)
+over that compiled step; the median of --repeats is reported (the machine's speed drifts by
+up to 2x within minutes, so a best-of over minutes compares moments, not programs). Writes
 results/bench_run_<particles>.json.
 """
 
@@ -26,6 +28,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import jpbf
 from jpbf import neighbors as nbr
@@ -44,7 +47,9 @@ def run_seconds(scene, steps, save_every, folder):
     return time.perf_counter() - t0, summary
 
 
-def compiled_ms(scene, steps, repeats):
+def compiled_step(scene, steps):
+    """A function timing one run of the compiled chunk of `steps` steps (ms per step), and
+    the capacity its lists were sized to."""
     built = jpbf.build(scene, dtype="float32")
     sim = jpbf.simulator_for(built.config)
     frame = list(sim.frames(built.params, built.state, LEAD, LEAD))[-1]
@@ -54,12 +59,13 @@ def compiled_ms(scene, steps, repeats):
     compiled = sim._chunk.lower(built.params, state, neighbors, first, steps=steps).compile()
     out = jax.block_until_ready(compiled(built.params, state, neighbors, first))
     assert not bool(nbr.overflowed(out[1]))
-    best = float("inf")
-    for _ in range(repeats):
+
+    def time_once():
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(built.params, state, neighbors, first))
-        best = min(best, time.perf_counter() - t0)
-    return 1000 * best / steps, nbr.capacity(neighbors)
+        return 1000 * (time.perf_counter() - t0) / steps
+
+    return time_once, nbr.capacity(neighbors)
 
 
 def main():
@@ -67,42 +73,40 @@ def main():
     parser.add_argument("--particles", type=int, default=10000)
     parser.add_argument("--save-every", type=int, nargs="+", default=[1, 5, 20, 100])
     parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     scene = tank_scene(spacing_for(args.particles))
-    step_ms, capacity = compiled_ms(scene, args.steps, args.repeats)
+    time_compiled, capacity = compiled_step(scene, args.steps)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for save_every in args.save_every:
-            shorts, longs = [], []
             run_seconds(scene, LEAD, save_every, Path(tmp))  # compiles this chunk length
+            ratios, run_ms, step_ms = [], [], []
             for _ in range(args.repeats):
-                shorts.append(run_seconds(scene, LEAD, save_every, Path(tmp))[0])
+                # The machine's speed drifts by up to 2x within minutes: each repeat's run is
+                # set against the compiled step timed just before and just after it.
+                before = time_compiled()
+                short = run_seconds(scene, LEAD, save_every, Path(tmp))[0]
                 long, summary = run_seconds(scene, LEAD + args.steps, save_every, Path(tmp))
-                longs.append(long)
-            # The best of each (noise pulls the best of their differences low).
-            best = min(longs) - min(shorts)
+                step = min(before, time_compiled())
+                run = 1000 * (long - short) / args.steps
+                ratios.append(run / step)
+                run_ms.append(run)
+                step_ms.append(step)
             row = {
                 "save_every": save_every,
-                "run_ms_per_step": 1000 * best / args.steps,
+                "ratio_median": float(np.median(ratios)),
+                "ratios": ratios,
+                "run_ms_per_step": run_ms,
                 "compiled_ms_per_step": step_ms,
-                "ratio": 1000 * best / args.steps / step_ms,
                 "reallocations": summary.reallocations,
                 "particles": summary.particles,
             }
             rows.append(row)
-        # The compiled step once more, after the runs: the best of both is compared.
-        step_ms = min(step_ms, compiled_ms(scene, args.steps, args.repeats)[0])
-        for row in rows:
-            row["compiled_ms_per_step"] = step_ms
-            row["ratio"] = row["run_ms_per_step"] / step_ms
             print(
-                f"save_every {row['save_every']:4d}: {row['ratio']:.2f}x the compiled step "
-                f"({row['run_ms_per_step']:.2f} against {step_ms:.2f} ms, the best of both)"
-            )
-            print(
-                f"save_every {save_every:4d}: jpbf run {row['run_ms_per_step']:.2f} ms/step, "
-                f"compiled step {step_ms:.2f} ms/step ({row['ratio']:.2f}x), "
+                f"save_every {save_every:4d}: {row['ratio_median']:.2f}x the compiled step "
+                f"(median of {args.repeats}: {', '.join(f'{r:.2f}' for r in ratios)}; "
+                f"run {min(run_ms):.2f}, step {min(step_ms):.2f} ms at best), "
                 f"{row['reallocations']} re-allocations",
                 flush=True,
             )

@@ -1,6 +1,7 @@
 """Two or more builds of jpbf's native library, timed against each other in one process.
 
-    python experiments/compare_builds.py SPACING LIB.so [LIB.so ...] [--repeats 20] [--vjp]
+    python experiments/compare_builds.py SPACING LIB.so [LIB.so ...] [--repeats 20]
+                                         [--target passes|vjp|search]
 
 Build each variant of jpbf/native/*.cc to its own shared object, e.g.
 
@@ -8,20 +9,22 @@ Build each variant of jpbf/native/*.cc to its own shared object, e.g.
         -isystem "$(python -c 'import jax; print(jax.ffi.include_dir())')" \\
         jpbf/native/neighbors.cc jpbf/native/pairs.cc -o /tmp/variant.so
 
-Each library's density-iteration target is registered under its own name and called on the
-same input (the benchmark block at SPACING, compressed 2 % and jittered so the constraint acts,
-4 iterations, s_corr on, float32), the calls interleaved so that every variant sees the same
-machine load. Prints the largest difference between the variants' outputs (0 for a change that
-only reorganises the arithmetic) and each one's min and median ms. With --vjp the same for the
-compiled VJP of those passes (each library's own `JpbfDensitySolveVjp`, on the residuals the
-first library's forward call kept, and one cotangent). This is how the changes
-listed in docs/performance.md were measured: the machine's drift between processes is
-as large as most of them.
+Each library's target is registered under its own name and called through jpbf.native's own
+wrapper, with the attributes the solver passes (boundary walls included), on the same input:
+the benchmark block at SPACING, compressed 2 % and jittered so that the constraint acts,
+float32. `passes` is the 4 density iterations (s_corr on); `vjp` their compiled VJP, on the
+residuals the first library's forward call kept and one random cotangent; `search` the
+neighbour search at the solver's capacity. The calls are interleaved so that every variant
+sees the same machine load. Prints the largest difference between the variants' outputs (0
+for a change that only reorganises the arithmetic; float32 sums in another order differ by a
+few ulps) and each one's min and median ms. This is how the changes listed in
+docs/performance.md were measured: the machine's drift between processes is as large as most
+of them.
 """
 
 import argparse
+import contextlib
 import ctypes
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -35,6 +38,31 @@ from bench_step import tank_scene  # noqa: E402
 
 import jpbf  # noqa: E402
 from jpbf import native, solver  # noqa: E402
+from jpbf import neighbors as nbr  # noqa: E402
+
+# Which library symbol each target's jpbf.native wrapper calls, by the module's name for it.
+SYMBOLS = {
+    "TARGET": "JpbfNeighbors",
+    "DENSITY_TARGET": "JpbfDensitySolve",
+    "DENSITY_RESIDUALS_TARGET": "JpbfDensitySolveResiduals",
+    "DENSITY_VJP_TARGET": "JpbfDensitySolveVjp",
+}
+
+
+@contextlib.contextmanager
+def library_targets(library, k):
+    """jpbf.native's wrappers pointed at `library`'s targets while inside (traced there)."""
+    saved = {name: getattr(native, name) for name in SYMBOLS}
+    for name, symbol in SYMBOLS.items():
+        registered = f"compare_{k}_{symbol}"
+        capsule = jax.ffi.pycapsule(getattr(library, symbol))
+        jax.ffi.register_ffi_target(registered, capsule, platform="cpu")
+        setattr(native, name, registered)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            setattr(native, name, value)
 
 
 def main():
@@ -42,7 +70,7 @@ def main():
     parser.add_argument("spacing", type=float)
     parser.add_argument("libraries", nargs="+")
     parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--vjp", action="store_true", help="time the compiled VJP instead")
+    parser.add_argument("--target", choices=["passes", "vjp", "search"], default="passes")
     args = parser.parse_args()
     built = jpbf.build(tank_scene(args.spacing), dtype="float32")
     config, state = built.config, built.state
@@ -51,69 +79,60 @@ def main():
         np.asarray(state.position) * 0.98
         + rng.uniform(-0.1, 0.1, state.position.shape) * args.spacing
     )
-    state = dataclasses.replace(state, position=jnp.asarray(x, jnp.float32))
-    idx = jpbf.Simulator(config).allocate(state).idx
+    x = jnp.asarray(x, jnp.float32)
+    search = jpbf.Simulator(config).search
+    lists = search.allocate(x)
+    idx = nbr.neighbor_indices(lists)
     params = solver._native_params(built.params, config, jnp.float32)
     dynamic = jnp.ones(state.mass.shape, jnp.int8)
-    # The attributes the solver passes (boundary walls included), as jpbf.native binds them.
-    attributes = native._solve_attributes(**solver._native_solve_keywords(config))
+    keywords = solver._native_solve_keywords(config)
+    cotangent = jnp.asarray(rng.normal(size=x.shape), jnp.float32)
+
+    kept = []  # the first library's residuals, for every library's VJP
+
+    def passes():
+        return native.density_solve(x, idx, state.mass, dynamic, params, **keywords)
+
+    def vjp():
+        return native.density_solve_vjp(
+            idx, state.mass, dynamic, params, cotangent, kept[0], **keywords
+        )[0]
+
+    def neighbours():
+        return search.update(lists, x).idx
+
+    def residuals():
+        return native.density_solve_residuals(x, idx, state.mass, dynamic, params, **keywords)[1]
+
+    target = {"passes": passes, "vjp": vjp, "search": neighbours}[args.target]
     calls = []
     for k, path in enumerate(args.libraries):
         library = ctypes.cdll.LoadLibrary(str(Path(path).resolve()))
-        target = library.JpbfDensitySolveVjp if args.vjp else library.JpbfDensitySolve
-        jax.ffi.register_ffi_target(f"compare_{k}", jax.ffi.pycapsule(target), platform="cpu")
-        if not args.vjp:
-            call = jax.ffi.ffi_call(
-                f"compare_{k}", jax.ShapeDtypeStruct(state.position.shape, jnp.float32)
-            )
-            calls.append(
-                jax.jit(
-                    lambda x, call=call: call(x, idx, state.mass, dynamic, params, **attributes)
-                )
-            )
-            continue
-        if k == 0:
-            jax.ffi.register_ffi_target(
-                "compare_kept", jax.ffi.pycapsule(library.JpbfDensitySolveResiduals), platform="cpu"
-            )
-            keywords = solver._native_solve_keywords(config)
-            native.DENSITY_RESIDUALS_TARGET, saved = "compare_kept", native.DENSITY_RESIDUALS_TARGET
-            _, kept = native.density_solve_residuals(
-                state.position, idx, state.mass, dynamic, params, **keywords
-            )
-            native.DENSITY_RESIDUALS_TARGET = saved
-            cotangent = jnp.asarray(rng.normal(size=state.position.shape), jnp.float32)
-        call = jax.ffi.ffi_call(
-            f"compare_{k}",
-            (
-                jax.ShapeDtypeStruct(state.position.shape, jnp.float32),
-                jax.ShapeDtypeStruct(state.mass.shape, jnp.float32),
-                jax.ShapeDtypeStruct(params.shape, jnp.float32),
-            ),
-        )
-        calls.append(
-            jax.jit(
-                lambda y, call=call: call(
-                    idx, state.mass, dynamic, params, y, *kept, **attributes
-                )[0]
-            )
-        )
-    if args.vjp:
-        state = dataclasses.replace(state, position=cotangent)  # what the calls take
-    outputs = [jax.block_until_ready(f(state.position)) for f in calls]
+        with library_targets(library, k):  # traced while the targets are this library's
+            if not kept:
+                kept.append(jax.jit(residuals)())
+
+            def call():  # a new function each time: jit caches traces by function
+                return target()
+
+            calls.append(jax.jit(call).lower().compile())
+    outputs = [jax.block_until_ready(f()) for f in calls]
+    difference = max(
+        float(jnp.max(jnp.abs(o.astype(jnp.float32) - outputs[0].astype(jnp.float32))))
+        for o in outputs
+    )
     print(
-        f"{state.n_particles} particles; largest difference between the variants' outputs: "
-        f"{max(float(jnp.max(jnp.abs(o - outputs[0]))) for o in outputs):.3g}"
-        + ("" if args.vjp else " m")
+        f"{state.n_particles} particles, {args.target}; largest difference between the "
+        f"variants' outputs: {difference:.3g}"
     )
     times = [[] for _ in calls]
     for _ in range(args.repeats):
         for k, f in enumerate(calls):
             t0 = time.perf_counter()
-            jax.block_until_ready(f(state.position))
+            jax.block_until_ready(f())
             times[k].append(1000 * (time.perf_counter() - t0))
     for path, t in zip(args.libraries, times):
-        print(f"{path}: min {min(t):.2f} ms, median {np.median(t):.2f} ms (4 iterations{', VJP' if args.vjp else ''})")
+        print(f"{path}: min {min(t):.2f} ms, median {np.median(t):.2f} ms")
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ against SciPy's rotations, fluid carried by a moving tank, gradients with respec
 against central differences, and one clear error for each bad motion."""
 
 import dataclasses
+import itertools
 import tomllib
 
 import jax
@@ -208,7 +209,9 @@ def test_a_bad_motion_is_one_clear_error(change, message):
 def test_the_sloshing_tank_sloshes_at_the_first_mode_of_linear_theory():
     """`sloshing_tank` (1 000 particles, shaken at f1 for two periods), s_corr off: after the
     shaking the surface at the left wall crosses its mean at the first mode's frequency of
-    linear theory, f1 = √(g k tanh(k H))/2π with k = π/L, to within 6 % (measured +2 %).
+    linear theory, f1 = √(g k tanh(k H))/2π with k = π/L, to within 6 % (measured −1.7 to
+    +0.7 % over XLA's optimisation levels), counted while it sloshes (three or four periods
+    here; then the highest particle's jitter crosses the mean at random).
     s_corr's artificial pressure stiffens the free surface as surface tension would, which
     linear gravity-wave theory leaves out: with the scene's k the fitted frequency is +5 % at
     this 1 cm spacing and +3 % at 5 mm (experiments/sloshing.py)."""
@@ -239,6 +242,13 @@ def test_the_sloshing_tank_sloshes_at_the_first_mode_of_linear_theory():
     t, e = t[window:-window], e[window:-window]
     up = np.flatnonzero((e[:-1] < 0) & (e[1:] >= 0))  # upward mean crossings
     crossings = t[up] - e[up] * (t[up + 1] - t[up]) / (e[up + 1] - e[up])
+
+    def sloshing(at):  # the surface still moves by half a spacing in the period after `at`
+        return np.ptp(e[(t >= at) & (t < at + 1 / f1)]) > spacing / 2
+
+    # Once the slosh has died down to the highest particle's jitter, the mean crossings are
+    # noise: count those of the slosh only.
+    crossings = np.array(list(itertools.takewhile(sloshing, crossings)))
     assert len(crossings) >= 3
     frequency = (len(crossings) - 1) / (crossings[-1] - crossings[0])
     assert frequency == pytest.approx(f1, rel=0.06)

@@ -1,7 +1,7 @@
 """`jpbf run` end to end against its own compiled step, side by side in one process.
 
     python experiments/bench_run.py [--particles 10000] [--save-every 1 5 20 100]
-                                    [--steps 200] [--repeats 3]
+                                    [--steps 200] [--repeats 3] [--out FILE]
 
 The benchmark dam break of experiments/bench_step.py (`tank_scene`), from rest, float32.
 For each save_every: `jpbf.run` (what `jpbf run` calls: HDF5 frames, diagnostics, leak
@@ -74,6 +74,7 @@ def main():
     parser.add_argument("--save-every", type=int, nargs="+", default=[1, 5, 20, 100])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", type=Path, help="default: results/bench_run_<particles>.json")
     args = parser.parse_args()
     scene = tank_scene(spacing_for(args.particles))
     time_compiled, capacity = compiled_step(scene, args.steps)
@@ -118,8 +119,8 @@ def main():
         "compiled_capacity": capacity,
         "rows": rows,
     }
-    RESULTS.mkdir(exist_ok=True)
-    out = RESULTS / f"bench_run_{args.particles}.json"
+    out = args.out or RESULTS / f"bench_run_{args.particles}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1))
     print(f"wrote {out}")
 

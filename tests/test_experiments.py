@@ -1,0 +1,66 @@
+"""The benchmark scripts the performance figures come from still run, on tiny problems: a
+script that no test runs breaks unnoticed when the library under it changes (each of these
+did once). What they measure is not checked here, only that they measure it."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from jpbf import native
+
+EXPERIMENTS = Path(__file__).parent.parent / "experiments"
+pytestmark = pytest.mark.skipif(not native.available(), reason=str(native.unavailable_reason()))
+
+
+def _run(script, *args):
+    done = subprocess.run(
+        [sys.executable, str(EXPERIMENTS / script), *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=EXPERIMENTS,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done.stdout
+
+
+def test_bench_step_profiles_the_default_backends(tmp_path):
+    out = tmp_path / "step.json"
+    _run(
+        "bench_step.py", "--spacings", 0.1, "--backends", "native:native", "--steps", 4,
+        "--repeats", 1, "--settle", 4, "--profile", "--out", out,
+    )  # fmt: skip
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["ms_per_step"] > 0 and row["ms_no_iterations"] > 0
+    assert 0 <= row["density_error_mean"] <= row["density_error_max"] < 1
+
+
+@pytest.mark.parametrize("target", ["passes", "vjp", "search"])
+def test_compare_builds_finds_a_library_equal_to_itself(target):
+    library = native.library_path()
+    printed = _run("compare_builds.py", 0.1, library, library, "--target", target, "--repeats", 1)
+    assert f"{target}; largest difference between the variants' outputs: 0\n" in printed
+    assert printed.count(" ms, median ") == 2
+
+
+def test_bench_run_sets_runs_against_the_compiled_step(tmp_path):
+    out = tmp_path / "run.json"
+    _run(
+        "bench_run.py", "--particles", 1000, "--save-every", 5, "--steps", 10, "--repeats", 1,
+        "--out", out,
+    )  # fmt: skip
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["ratios"][0] > 0 and row["reallocations"] >= 0
+
+
+def test_grad_memory_times_a_checkpointed_gradient(tmp_path):
+    out = tmp_path / "grad.json"
+    _run(
+        "grad_memory.py", "--particles", 300, "--steps", 3, "--modes", "step", "--time",
+        "--repeats", 1, "--out", out,
+    )  # fmt: skip
+    (row,) = json.loads(out.read_text())
+    assert row["step"] > 0 and row["step_s"] > 0 and row["forward_s"] > 0

@@ -234,6 +234,28 @@ struct Kernel {
   T h_;
 };
 
+// Whether row i visits its neighbour j: each pair once a pass, from the row of its lower
+// index, and not at all between two static particles (nothing acts there). Branch-free.
+inline bool VisitsPair(int64_t i, int32_t j, const int8_t* dynamic) {
+  return (j > i) & ((dynamic[i] | dynamic[j]) != 0);
+}
+
+// Where each worker adds what its pairs send to both ends into its own copy of a
+// per-particle sum (parts: [workers][n][stride]): particle i's first `width` values, added
+// up over the workers into `out` by i's owner, and cleared for the next use.
+template <typename T>
+inline void TakeWorkerSums(T* parts, int workers, int64_t n, int stride, int64_t i, int width,
+                           T* out) {
+  for (int c = 0; c < width; ++c) out[c] = 0;
+  for (int w = 0; w < workers; ++w) {
+    T* part = parts + (static_cast<int64_t>(w) * n + i) * stride;
+    for (int c = 0; c < width; ++c) {
+      out[c] += part[c];
+      part[c] = 0;
+    }
+  }
+}
+
 // What the forward passes keep for their VJP, per pass t (arrays [passes, N, ...]): the
 // iterate x^(t), the unclipped x^(t) + Δp, and per particle λ, C (after the unilateral max),
 // the denominator, the max's slope, ρ, Σ_j |∇_j C_i|², ∇_i C_i and ∇φ_i (kValues + 2 dim).
@@ -322,19 +344,6 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
     }
     for (int64_t t = 0; t < m; ++t) out[t] *= scorr_scale;
   };
-  // Adds up, and clears for the next use, the workers' copies of particle i's first
-  // `width` sums.
-  auto gather_sums = [&](int64_t i, int width, T* out) {
-    for (int c = 0; c < width; ++c) out[c] = 0;
-    for (int w = 0; w < workers; ++w) {
-      T* s = sums + (static_cast<int64_t>(w) * n + i) * kSums;
-      for (int c = 0; c < width; ++c) {
-        out[c] += s[c];
-        s[c] = 0;
-      }
-    }
-  };
-
   jpbf::Barrier barrier(workers);
   jpbf::RunWorkers(workers, n, [&](int worker, int64_t first, int64_t last) {
     T* cur = current;
@@ -362,7 +371,7 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
           const int32_t j = row[s];
           if (j >= n) break;  // padding: rows hold their neighbours first
           neighbor[m] = j;
-          m += (j > i) & ((dynamic_i | dynamic[j]) != 0);
+          m += VisitsPair(i, j, dynamic);
         }
         counts[i] = static_cast<int32_t>(m);
         for (int64_t t = 0; t < m; ++t) {
@@ -405,7 +414,7 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
       // λ_i from ρ_i and the constraint gradients.
       for (int64_t i = first; i < last; ++i) {
         T total[kSums];
-        gather_sums(i, kSums, total);
+        TakeWorkerSums(sums, workers, n, kSums, i, kSums, total);
         if (!dynamic[i]) {
           lam[i] = 0;
           continue;
@@ -479,7 +488,7 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
         const T* xi = cur + i * DIM;
         T* out = nxt + i * DIM;
         T delta[DIM];
-        gather_sums(i, DIM, delta);
+        TakeWorkerSums(sums, workers, n, kSums, i, DIM, delta);
         if (keep) {
           for (int d = 0; d < DIM; ++d) keep->iterates[(pass * n + i) * DIM + d] = xi[d];
         }
@@ -659,7 +668,7 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
         int32_t count = 0;
         for (int64_t s = 0; s < k && row[s] < n; ++s) {
           const int32_t j = row[s];
-          if (j <= i || !(dynamic[i] | dynamic[j])) continue;
+          if (!VisitsPair(i, j, dynamic)) continue;
           *slot++ = measure(x, i, j);
           *partner++ = j;
           ++count;
@@ -701,12 +710,8 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       // Then per particle C̄, the denominator's, ∇C_i's and ρ_i's cotangents, and the walls'
       // share of x̄_i.
       for (int64_t i = first; i < last; ++i) {
-        T lam_bar = 0;
-        for (int w = 0; w < workers; ++w) {
-          T& part = m_parts[w * n + i];
-          lam_bar += part;
-          part = 0;
-        }
+        T lam_bar;
+        TakeWorkerSums(m_parts.data(), workers, n, 1, i, 1, &lam_bar);
         rho_bar[i] = sigma_bar[i] = 0;
         T* gb = grad_c_bar.data() + i * DIM;
         for (int d = 0; d < DIM; ++d) gb[d] = 0;
@@ -757,7 +762,8 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
             const bool tensile = options.scorr && p.w > 0;
             // s = K (W/W(Δq))^n: ∂s/∂W = n s / W.
             const T ds_dw = tensile ? scorr_n * sc / p.w : T(0);
-            T w_sum = 0, g_sum[DIM] = {}, s_sum = 0, m_j = 0;
+            T w_sum = 0, g_sum[DIM] = {}, s_sum = 0, m_j = 0, g2 = 0;
+            for (int d = 0; d < DIM; ++d) g2 += p.g[d] * p.g[d];
             // The terms `owner` has in the pair, seen from its side (`sign` turns r and ∇W
             // from the owner to `other`), added to W̄, ḡ (times `sign`), s̄ and both masses'
             // and ρ0's cotangents.
@@ -765,10 +771,9 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
               const T* db = delta_bar.data() + owner * DIM;
               const T* gb = grad_c_bar.data() + owner * DIM;
               const T m_o = mass[owner], m_x = mass[other], lam_o = lam[owner], lam_x = lam[other];
-              T a_bar = 0, g2 = 0, gg = 0;
+              T a_bar = 0, gg = 0;
               for (int d = 0; d < DIM; ++d) {
                 a_bar += db[d] * p.g[d];
-                g2 += p.g[d] * p.g[d];
                 gg += gb[d] * p.g[d];
               }
               a_bar *= sign;
@@ -814,17 +819,11 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       // The workers' sums added up (and cleared for the next pass); x̄ of this pass's input
       // is ȳ of the pass before.
       for (int64_t i = first; i < last; ++i) {
-        for (int w = 0; w < workers; ++w) {
-          T& part_m = m_parts[w * n + i];
-          mass_bar[i] += part_m;
-          part_m = 0;
-          for (int d = 0; d < DIM; ++d) {
-            T& part_x = x_parts[(w * n + i) * DIM + d];
-            x_bar[i * DIM + d] += part_x;
-            part_x = 0;
-          }
-        }
-        for (int d = 0; d < DIM; ++d) y[i * DIM + d] = x_bar[i * DIM + d];
+        T m_sum, x_sum[DIM];
+        TakeWorkerSums(m_parts.data(), workers, n, 1, i, 1, &m_sum);
+        TakeWorkerSums(x_parts.data(), workers, n, DIM, i, DIM, x_sum);
+        mass_bar[i] += m_sum;
+        for (int d = 0; d < DIM; ++d) y[i * DIM + d] = x_bar[i * DIM + d] += x_sum[d];
       }
       barrier.Wait();
     }

@@ -3,6 +3,7 @@ script that no test runs breaks unnoticed when the library under it changes (eac
 did once). What they measure is not checked here, only that they measure it."""
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -53,7 +54,10 @@ def test_bench_run_sets_runs_against_the_compiled_step(tmp_path):
         "--out", out,
     )  # fmt: skip
     (row,) = json.loads(out.read_text())["rows"]
-    assert row["ratios"][0] > 0 and row["reallocations"] >= 0
+    # A run 10 steps longer than another can even read faster on a busy machine: the ratio's
+    # value is noise at this size, only its presence is checked.
+    assert math.isfinite(row["ratios"][0]) and row["compiled_ms_per_step"][0] > 0
+    assert row["reallocations"] >= 0
 
 
 def test_grad_memory_times_a_checkpointed_gradient(tmp_path):

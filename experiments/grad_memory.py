@@ -8,7 +8,7 @@ buffers plus arguments and outputs), exact for this compiler without running any
 With --time the gradient is also run (best of --repeats after a warm-up, forward rollout
 timed beside it) wherever its memory fits under --max-gib. The scene is the 3D dam break at
 about --particles particles, float32, 4 iterations, on the --pairs backend (the native
-iterations' reverse mode is their compiled VJP; XSPH's is still the pure-JAX one). Writes
+iterations' and XSPH's reverse mode is their compiled VJP). Writes
 results/grad_memory.json (or --out) and, with --time, a PNG of both against steps next to it.
 """
 

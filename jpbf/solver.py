@@ -26,10 +26,10 @@ geometry once for both λ and Δp.
 
 On CPU (`Config.pair_backend`, default "auto") the constraint iterations, XSPH and the frame
 density run as compiled C++ (jpbf/native/pairs.cc, 4–5× faster per step): the same formulas
-in the same precision. The pure-JAX functions here remain the reference and give XSPH's and
-the frame density's derivatives (`with_pure_derivatives`) and the iterations' forward mode;
-the iterations' reverse mode is a compiled VJP of its own (`_passes_tangent_p`), checked
-against the pure-JAX VJP and central differences.
+in the same precision. The pure-JAX functions here remain the reference and give the frame
+density's derivatives (`with_pure_derivatives`) and the forward mode of the iterations and
+XSPH; their reverse mode is a compiled VJP of its own (`CompiledTangent`), checked against
+the pure-JAX VJP and central differences.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ import jax.interpreters.ad
 import jax.interpreters.batching
 import jax.interpreters.mlir
 import jax.numpy as jnp
+from jax._src.interpreters import partial_eval  # dce_rules, which have no public API
 
 from jpbf import events, kernels, motion, walls
 from jpbf.neighbors import neighbor_indices
@@ -415,61 +416,134 @@ def _native_solve_keywords(config: Config) -> dict:
     )
 
 
-# The tangent of the density passes as a primitive linear in its tangents: forward mode
-# evaluates it as the pure-JAX passes' JVP, reverse mode transposes it with the compiled VJP
-# (pairs.cc's SolveVjpOne) from what the compiled forward call kept.
-# Inputs: the primals (predicted, idx, mass, dynamic, the Params leaves, the kept arrays),
-# then the tangents (of predicted, mass, the Params leaves); `batch_dims` leading axes are a
-# vmap's batch.
-_passes_tangent_p = jax.extend.core.Primitive("jpbf_density_passes_tangent")
-_KEPT = 3  # native.density_solve_residuals' iterates, unclipped positions, values
+def _zero_tangent(a):
+    """The tangent a differentiable function takes for an input that is not differentiated."""
+    if jnp.issubdtype(a.dtype, jnp.inexact):
+        return jnp.zeros_like(a)
+    return jnp.zeros(a.shape, jax.dtypes.float0)
 
 
-def _split_passes_primals(args, treedef):
-    """(predicted, idx, mass, dynamic, params), kept from the primitive's leading arguments."""
-    leaves = treedef.num_leaves
-    predicted, idx, mass, dynamic = args[:4]
-    params = jax.tree_util.tree_unflatten(treedef, args[4 : 4 + leaves])
-    return (predicted, idx, mass, dynamic, params), tuple(args[4 + leaves : 4 + leaves + _KEPT])
+def _pure_vjp(pure, differentiable, config, arguments, cotangent):
+    """`pure(config, *arguments)`'s VJP: the cotangents of the arguments at `differentiable`."""
+
+    def restricted(*chosen):
+        full = list(arguments)
+        for k, value in zip(differentiable, chosen):
+            full[k] = value
+        return pure(config, *full)
+
+    return jax.vjp(restricted, *(arguments[k] for k in differentiable))[1](cotangent)
 
 
-def _passes_tangent_impl(*args, config, treedef, batch_dims):
-    n_primal = 4 + treedef.num_leaves + _KEPT
+def with_pure_vjp_derivative(compiled_vjp, pure, differentiable):
+    """`compiled_vjp(config, *arguments, extra, cotangent)`, the compiled VJP of `pure`
+    (cotangents of the arguments at `differentiable`), differentiated in turn (forward over
+    reverse: Hessian products) as the pure-JAX function's VJP."""
+    function = jax.custom_jvp(compiled_vjp, nondiff_argnums=(0,))
 
-    def tangent(*args):
-        primals, _ = _split_passes_primals(args, treedef)
-        t_predicted, t_mass = args[n_primal : n_primal + 2]
-        t_params = jax.tree_util.tree_unflatten(treedef, args[n_primal + 2 :])
-        idx, dynamic = primals[1], primals[3]
-        float0 = jax.dtypes.float0
-        tangents = (
-            t_predicted,
-            jnp.zeros(idx.shape, float0),
-            t_mass,
-            jnp.zeros(dynamic.shape, float0),
-            t_params,
+    def pure_vjp(config, *arguments_and_cotangent):
+        *arguments, cotangent = arguments_and_cotangent
+        return _pure_vjp(pure, differentiable, config, arguments, cotangent)
+
+    @function.defjvp
+    def jvp(config, primals, tangents):
+        *arguments, _, cotangent = primals
+        *t_arguments, _, t_cotangent = tangents
+        _, tangent = jax.jvp(
+            functools.partial(pure_vjp, config),
+            (*arguments, cotangent),
+            (*t_arguments, t_cotangent),
         )
-        return jax.jvp(functools.partial(density_passes, config), primals, tangents)[1]
+        return function(config, *primals), tangent
 
-    for _ in range(batch_dims):
-        tangent = jax.vmap(tangent)
-    return tangent(*args)
+    return function
 
 
-def _pure_passes_vjp(config: Config, predicted, idx, mass, dynamic, params, cotangent):
-    """The pure-JAX passes' VJP: the reference, and the compiled VJP's own derivative."""
+class CompiledTangent:
+    """The tangent of a compiled call as a primitive linear in its tangents: forward mode
+    evaluates it as the pure-JAX function's JVP, reverse mode transposes it with a compiled
+    VJP, so that `grad` never differentiates the pure-JAX function.
 
-    def passes(x, m, p):
-        return density_passes(config, x, idx, m, dynamic, p)
+    `pure(config, *arguments)` is what the compiled call computes; `compiled_vjp(config,
+    *arguments, extra, cotangent)` returns the cotangents of the arguments at `differentiable`
+    (positions in `arguments`; a Params tree counts as one) from `extra`, what the forward
+    call kept (or ()). The output is shaped like the first argument. The primitive takes the
+    leaves of (arguments, extra), then those of the tangents; `batch_dims` leading axes are a
+    vmap's batch.
+    """
 
-    return jax.vjp(passes, predicted, mass, params)[1](cotangent)
+    def __init__(self, name: str, pure, compiled_vjp, differentiable: tuple):
+        self.pure, self.compiled_vjp, self.differentiable = pure, compiled_vjp, differentiable
+        self.primitive = jax.extend.core.Primitive(name)
+        self.primitive.def_impl(self._impl)
+        self.primitive.def_abstract_eval(
+            lambda *args, **_: jax.core.ShapedArray(args[0].shape, args[0].dtype)
+        )
+        mlir = jax.interpreters.mlir
+        mlir.register_lowering(self.primitive, mlir.lower_fun(self._impl, multiple_results=False))
+        jax.interpreters.ad.primitive_transposes[self.primitive] = self._transpose
+        jax.interpreters.batching.primitive_batchers[self.primitive] = self._batch
+
+    def __call__(self, config: Config, arguments, extra, tangents):
+        """The tangent at `arguments` in the direction `tangents` (one per differentiable
+        argument, in order)."""
+        leaves, treedef = jax.tree_util.tree_flatten((tuple(arguments), tuple(extra)))
+        return self.primitive.bind(
+            *leaves,
+            *jax.tree_util.tree_leaves(tuple(tangents)),
+            config=config,
+            treedef=treedef,
+            batch_dims=0,
+        )
+
+    def _impl(self, *args, config, treedef, batch_dims):
+        n_primal = treedef.num_leaves
+
+        def tangent(*args):
+            arguments, _ = jax.tree_util.tree_unflatten(treedef, args[:n_primal])
+            linear = iter(args[n_primal:])
+            tangents = tuple(
+                jax.tree_util.tree_map(lambda _: next(linear), a)
+                if k in self.differentiable
+                else jax.tree_util.tree_map(_zero_tangent, a)
+                for k, a in enumerate(arguments)
+            )
+            return jax.jvp(functools.partial(self.pure, config), arguments, tangents)[1]
+
+        for _ in range(batch_dims):
+            tangent = jax.vmap(tangent)
+        return tangent(*args)
+
+    def _transpose(self, cotangent, *args, config, treedef, batch_dims):
+        ad = jax.interpreters.ad
+        n_primal = treedef.num_leaves
+        if type(cotangent) is ad.Zero:
+            return [None] * len(args)
+        if any(ad.is_undefined_primal(a) for a in args[:n_primal]):
+            raise NotImplementedError(f"{self.primitive.name} is linear in its tangents only")
+        arguments, extra = jax.tree_util.tree_unflatten(treedef, args[:n_primal])
+        vjp = functools.partial(self.compiled_vjp, config)
+        for _ in range(batch_dims):
+            vjp = jax.vmap(vjp)
+        bars = jax.tree_util.tree_leaves(vjp(*arguments, extra, cotangent))
+        linear = args[n_primal:]
+        return [None] * n_primal + [
+            bar if ad.is_undefined_primal(a) else None for bar, a in zip(bars, linear)
+        ]
+
+    def _batch(self, args, dims, *, config, treedef, batch_dims):
+        size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
+        front = [
+            jnp.broadcast_to(a, (size, *jnp.shape(a))) if d is None else jnp.moveaxis(a, d, 0)
+            for a, d in zip(args, dims)
+        ]
+        out = self.primitive.bind(*front, config=config, treedef=treedef, batch_dims=batch_dims + 1)
+        return out, 0
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _compiled_passes_vjp(config: Config, predicted, idx, mass, dynamic, params, kept, cotangent):
+def _passes_vjp_body(config: Config, predicted, idx, mass, dynamic, params, kept, cotangent):
     """(cotangents of predicted, mass, params) by the compiled VJP, from what the forward
-    call `kept`; differentiated again (forward over reverse: Hessian products) through the
-    pure-JAX VJP."""
+    call `kept`."""
     from jpbf import native
 
     coefficients, unpack = jax.vjp(lambda p: _native_params(p, config, predicted.dtype), params)
@@ -485,105 +559,103 @@ def _compiled_passes_vjp(config: Config, predicted, idx, mass, dynamic, params, 
     return predicted_bar, mass_bar, unpack(coefficients_bar)[0]
 
 
-@_compiled_passes_vjp.defjvp
-def _compiled_passes_vjp_jvp(config, primals, tangents):
-    predicted, idx, mass, dynamic, params, _, cotangent = primals
-    t_predicted, t_idx, t_mass, t_dynamic, t_params, _, t_cotangent = tangents
-    _, tangent = jax.jvp(
-        functools.partial(_pure_passes_vjp, config),
-        (predicted, idx, mass, dynamic, params, cotangent),
-        (t_predicted, t_idx, t_mass, t_dynamic, t_params, t_cotangent),
-    )
-    return _compiled_passes_vjp(config, *primals), tangent
+# The passes' differentiable arguments (predicted, idx, mass, dynamic, params): x, m, params.
+_PASSES_DIFFERENTIABLE = (0, 2, 4)
+_compiled_passes_vjp = with_pure_vjp_derivative(
+    _passes_vjp_body, density_passes, _PASSES_DIFFERENTIABLE
+)
+# The passes' tangent: reverse mode by pairs.cc's SolveVjpOne from what the forward kept.
+_passes_tangent = CompiledTangent(
+    "jpbf_density_passes_tangent",
+    density_passes,
+    _compiled_passes_vjp,
+    _PASSES_DIFFERENTIABLE,
+)
 
 
-def _passes_tangent_transpose(cotangent, *args, config, treedef, batch_dims):
-    ad = jax.interpreters.ad
-    n_primal = 4 + treedef.num_leaves + _KEPT
-    if type(cotangent) is ad.Zero:
-        return [None] * len(args)
-    if any(ad.is_undefined_primal(a) for a in args[:n_primal]):
-        raise NotImplementedError("the density passes' tangent is linear in its tangents only")
-    (predicted, idx, mass, dynamic, params), kept = _split_passes_primals(args, treedef)
-    vjp = functools.partial(_compiled_passes_vjp, config)
-    for _ in range(batch_dims):
-        vjp = jax.vmap(vjp)
-    predicted_bar, mass_bar, params_bar = vjp(
-        predicted, idx, mass, dynamic, params, kept, cotangent
-    )
-    bars = [predicted_bar, mass_bar, *jax.tree_util.tree_leaves(params_bar)]
-    linear = args[n_primal:]
-    return [None] * n_primal + [
-        bar if ad.is_undefined_primal(a) else None for bar, a in zip(bars, linear)
-    ]
+# The compiled passes and what their VJP needs, as a primitive of its own: where the kept
+# arrays go unused, as in the forward sweep of a step-checkpointed gradient (which keeps
+# only each step's input and recomputes the rest on the way back), dead-code elimination
+# swaps in the plain passes, which do not write them.
+_kept_passes_p = jax.extend.core.Primitive("jpbf_kept_density_passes")
+_kept_passes_p.multiple_results = True
 
 
-def _passes_tangent_batch(args, dims, *, config, treedef, batch_dims):
+def _kept_passes_call(*arrays, config: Config, keep: bool):
+    from jpbf import native
+
+    if not keep:
+        return [native.density_solve(*arrays, **_native_solve_keywords(config))]
+    out, kept = native.density_solve_residuals(*arrays, **_native_solve_keywords(config))
+    return [out, *kept]
+
+
+def _kept_passes_abstract(*arrays, **params):
+    shapes = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays]
+    out = jax.eval_shape(functools.partial(_kept_passes_call, **params), *shapes)
+    return [jax.core.ShapedArray(o.shape, o.dtype) for o in out]
+
+
+def _kept_passes_batch(args, dims, **params):
+    # The library takes leading batch dimensions itself.
     size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
     front = [
         jnp.broadcast_to(a, (size, *jnp.shape(a))) if d is None else jnp.moveaxis(a, d, 0)
         for a, d in zip(args, dims)
     ]
-    out = _passes_tangent_p.bind(*front, config=config, treedef=treedef, batch_dims=batch_dims + 1)
-    return out, 0
+    out = _kept_passes_p.bind(*front, **params)
+    return out, [0] * len(out)
 
 
-_passes_tangent_p.def_impl(_passes_tangent_impl)
-_passes_tangent_p.def_abstract_eval(
-    lambda *args, **_: jax.core.ShapedArray(args[0].shape, args[0].dtype)
-)
+def _kept_passes_dce(used_outputs, eqn):
+    if not any(used_outputs):
+        return [False] * len(eqn.invars), None
+    if eqn.params["keep"] and not any(used_outputs[1:]):
+        eqn = partial_eval.new_jaxpr_eqn(
+            eqn.invars,
+            eqn.outvars[:1],
+            eqn.primitive,
+            dict(eqn.params, keep=False),
+            eqn.effects,
+            eqn.source_info,
+            eqn.ctx,
+        )
+    return [True] * len(eqn.invars), eqn
+
+
+_kept_passes_p.def_impl(_kept_passes_call)
+_kept_passes_p.def_abstract_eval(_kept_passes_abstract)
 jax.interpreters.mlir.register_lowering(
-    _passes_tangent_p,
-    jax.interpreters.mlir.lower_fun(_passes_tangent_impl, multiple_results=False),
+    _kept_passes_p, jax.interpreters.mlir.lower_fun(_kept_passes_call, multiple_results=True)
 )
-jax.interpreters.ad.primitive_transposes[_passes_tangent_p] = _passes_tangent_transpose
-jax.interpreters.batching.primitive_batchers[_passes_tangent_p] = _passes_tangent_batch
-
-
-def _passes_tangent(config: Config, primals, kept, tangents):
-    """The passes' tangent at `primals` (the primitive above) in the direction `tangents`."""
-    predicted, idx, mass, dynamic, params = primals
-    t_predicted, _, t_mass, _, t_params = tangents
-    leaves, treedef = jax.tree_util.tree_flatten(params)
-    return _passes_tangent_p.bind(
-        predicted,
-        idx,
-        mass,
-        dynamic,
-        *leaves,
-        *kept,
-        t_predicted,
-        t_mass,
-        *jax.tree_util.tree_leaves(t_params),
-        config=config,
-        treedef=treedef,
-        batch_dims=0,
-    )
+jax.interpreters.batching.primitive_batchers[_kept_passes_p] = _kept_passes_batch
+partial_eval.dce_rules[_kept_passes_p] = _kept_passes_dce
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
 def _kept_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
     """The compiled passes and what their VJP needs: (positions, kept arrays). Differentiable
     in the positions (for derivatives of derivatives); the kept arrays count as constants."""
-    from jpbf import native
-
-    return native.density_solve_residuals(
-        *_native_solve_arguments(config, predicted, idx, mass, dynamic, params),
-        **_native_solve_keywords(config),
-    )
+    arrays = _native_solve_arguments(config, predicted, idx, mass, dynamic, params)
+    out, *kept = _kept_passes_p.bind(*arrays, config=config, keep=True)
+    return out, tuple(kept)
 
 
 @_kept_passes.defjvp
 def _kept_passes_jvp(config, primals, tangents):
     out, kept = _kept_passes(config, *primals)
     still = tuple(jnp.zeros_like(a) for a in kept)
-    return (out, kept), (_passes_tangent(config, primals, kept, tangents), still)
+    return (out, kept), (_passes_tangent(config, primals, kept, _chosen(tangents)), still)
+
+
+def _chosen(tangents, differentiable=_PASSES_DIFFERENTIABLE):
+    return tuple(tangents[k] for k in differentiable)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
 def _native_density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
     """The compiled passes; forward mode through the pure-JAX passes' JVP, reverse mode
-    through the compiled VJP (`_passes_tangent_p`), derivatives of the VJP through the
+    through the compiled VJP (`_passes_tangent`), derivatives of the VJP through the
     pure-JAX VJP's."""
     return _compiled_density_passes(config, predicted, idx, mass, dynamic, params)
 
@@ -592,7 +664,7 @@ def _native_density_passes(config: Config, predicted, idx, mass, dynamic, params
 def _native_density_passes_jvp(config, primals, tangents):
     # The passes once, keeping what the VJP needs (unused by forward mode).
     out, kept = _kept_passes(config, *primals)
-    return out, _passes_tangent(config, primals, kept, tangents)
+    return out, _passes_tangent(config, primals, kept, _chosen(tangents))
 
 
 def update_velocity(position, predicted, idx, state: State, params: Params, config: Config):
@@ -622,25 +694,67 @@ def update_velocity(position, predicted, idx, state: State, params: Params, conf
 
 def _pure_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
     geometry = pair_geometry(predicted, idx, config)
-    return xsph_viscosity(geometry, velocity, mass, dynamic, params, config)
+    change = xsph_viscosity(geometry, velocity, mass, dynamic, params, config)
+    return jnp.where(dynamic[:, None], change, 0.0)  # as the compiled call: none for static i
+
+
+def _xsph_coefficients(params: Params, dtype):
+    return jnp.stack([params.rest_density, xsph_strength(params)]).astype(dtype)
 
 
 def _compiled_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
     from jpbf import native
 
-    coefficients = jnp.stack([params.rest_density, xsph_strength(params)]).astype(velocity.dtype)
     return native.xsph(
         predicted,
         velocity,
         idx,
         mass,
         dynamic.astype(jnp.int8),
-        coefficients,
+        _xsph_coefficients(params, velocity.dtype),
         h=config.kernel_radius,
     )
 
 
-_native_xsph = with_pure_derivatives(_compiled_xsph, _pure_xsph)
+def _xsph_vjp_body(config: Config, predicted, velocity, idx, mass, dynamic, params, _, cotangent):
+    from jpbf import native
+
+    coefficients, unpack = jax.vjp(lambda p: _xsph_coefficients(p, velocity.dtype), params)
+    x_bar, v_bar, mass_bar, coefficients_bar = native.xsph_vjp(
+        predicted,
+        velocity,
+        idx,
+        mass,
+        dynamic.astype(jnp.int8),
+        coefficients,
+        cotangent,
+        h=config.kernel_radius,
+    )
+    return x_bar, v_bar, mass_bar, unpack(coefficients_bar)[0]
+
+
+# XSPH's differentiable arguments (predicted, velocity, idx, mass, dynamic, params).
+_XSPH_DIFFERENTIABLE = (0, 1, 3, 5)
+# XSPH's tangent: reverse mode by pairs.cc's XsphVjpOne.
+_xsph_tangent = CompiledTangent(
+    "jpbf_xsph_tangent",
+    _pure_xsph,
+    with_pure_vjp_derivative(_xsph_vjp_body, _pure_xsph, _XSPH_DIFFERENTIABLE),
+    _XSPH_DIFFERENTIABLE,
+)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _native_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
+    """The compiled XSPH; forward mode through the pure-JAX JVP, reverse mode through the
+    compiled VJP."""
+    return _compiled_xsph(config, predicted, velocity, idx, mass, dynamic, params)
+
+
+@_native_xsph.defjvp
+def _native_xsph_jvp(config, primals, tangents):
+    tangent = _xsph_tangent(config, primals, (), _chosen(tangents, _XSPH_DIFFERENTIABLE))
+    return _native_xsph(config, *primals), tangent
 
 
 def step(params: Params, state: State, neighbors, config: Config, search):

@@ -258,6 +258,31 @@ def test_compiled_vjp_splits_over_threads_as_one_thread_does():
     np.testing.assert_allclose(bars[0], bars[1], rtol=1e-9, atol=1e-12 * float(jnp.max(bars[1])))
 
 
+def test_a_checkpointed_gradient_runs_the_plain_passes_forward():
+    """Under `jax.checkpoint` the forward sweep needs only the positions: dead-code
+    elimination swaps the passes that keep what the VJP needs for the plain ones, and the
+    backward sweep keeps them once. The gradient is the one without checkpointing."""
+    config, params, state, idx = _problem(2)
+    passes = _passes(config, "native")
+
+    def loss(x, checkpoint):
+        function = jax.checkpoint(passes) if checkpoint else passes
+        return jnp.sum(function(params, x, state, idx) ** 2 * jnp.arange(x.shape[0])[:, None])
+
+    def targets(checkpoint):
+        grad = jax.jit(jax.grad(loss), static_argnums=1)
+        text = grad.lower(state.position, checkpoint).compile().as_text()
+        calls = [native.DENSITY_TARGET, native.DENSITY_RESIDUALS_TARGET, native.DENSITY_VJP_TARGET]
+        return [text.count(f'custom_call_target="{name}"') for name in calls], grad
+
+    counts, grad = targets(True)
+    assert counts == [1, 1, 1]
+    assert targets(False)[0] == [0, 1, 1]
+    np.testing.assert_allclose(
+        grad(state.position, True), grad(state.position, False), rtol=1e-12, atol=0
+    )
+
+
 def test_native_forward_mode_and_vmap():
     config, params, state, idx = _problem(2)
     loss = _loss(config, "native", state, idx)
@@ -325,6 +350,75 @@ def test_native_xsph_equals_pure_jax_and_its_gradients_central_differences(dim, 
     direction = _fluid_direction(state)
     fd = _directional_fd(lambda x: loss("native")(params, x), state.position, direction, 1e-7)
     np.testing.assert_allclose(float(jnp.sum(grads[1] * direction)), fd, rtol=1e-5)
+
+
+def _xsph_problem(dim, **kwargs):
+    config, params, state, _ = _problem(dim, xsph=True, **kwargs)
+    idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
+    velocity = jnp.asarray(np.random.default_rng(6).normal(size=state.position.shape))
+    return config, params.replace(viscosity=0.05), state, idx, velocity
+
+
+def _xsph_function(config, backend, idx, dynamic):
+    function = solver._native_xsph if backend == "native" else solver._pure_xsph
+
+    def xsph(x, v, mass, params):
+        return function(config, x, v, idx, mass, dynamic, params)
+
+    return xsph
+
+
+@pytest.mark.parametrize(
+    "dim, n", [(2, None), (3, None), (2, 4900)], ids=["2D", "3D", "2D-two-threads"]
+)
+def test_compiled_xsph_vjp_equals_the_pure_jax_vjp_in_float64(dim, n):
+    """Reverse mode through the compiled XSPH runs its own compiled VJP (pairs.cc's
+    XsphVjpOne), each pair of fluid particles once: the cotangents of the positions, the
+    velocities, the masses and every parameter equal the pure-JAX VJP's, with static
+    particles among the neighbours; at 4 900 particles (two threads, pairs across them) too."""
+    kwargs = dict(seed=7, n=4900, n_static=300, side=2.0) if n else {}
+    config, params, state, idx, velocity = _xsph_problem(dim, **kwargs)
+    dynamic = solver.fluid_mask(state, config)
+    cotangent = jnp.asarray(np.random.default_rng(8).normal(size=state.position.shape))
+    values, bars = {}, {}
+    for backend in ("native", "jax"):
+        values[backend], pullback = jax.vjp(
+            _xsph_function(config, backend, idx, dynamic),
+            state.position,
+            velocity,
+            state.mass,
+            params,
+        )
+        bars[backend] = jax.jit(pullback)(cotangent)
+    np.testing.assert_allclose(values["native"], values["jax"], rtol=0, atol=1e-13)
+    assert float(jnp.max(jnp.abs(values["jax"]))) > 1e-3
+    leaves = zip(*(jax.tree_util.tree_leaves(bars[b]) for b in ("native", "jax")))
+    for got, want in leaves:
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(want))))
+    for k in range(3):  # x̄, v̄, m̄ carry something
+        assert float(jnp.max(jnp.abs(bars["jax"][k]))) > 0
+    for name in ("viscosity", "rest_density", "dt"):
+        assert abs(float(getattr(bars["jax"][3], name))) > 0
+
+
+def test_derivatives_of_the_gradient_through_the_native_xsph():
+    """Forward over reverse through the compiled XSPH: its VJP's derivative is the pure-JAX
+    VJP's, so Hessian-vector products equal the pure-JAX backend's."""
+    config, params, state, idx, velocity = _xsph_problem(2)
+    dynamic = solver.fluid_mask(state, config)
+    direction = _fluid_direction(state)
+    products = {}
+    for backend in ("native", "jax"):
+        xsph = _xsph_function(config, backend, idx, dynamic)
+        gradient = jax.grad(
+            lambda x, xsph=xsph: jnp.sum(xsph(x, velocity, state.mass, params) ** 3)
+        )
+        products[backend] = jax.jit(
+            lambda x, gradient=gradient: jax.jvp(gradient, (x,), (direction,))[1]
+        )(state.position)
+    scale = float(jnp.max(jnp.abs(products["jax"])))
+    assert scale > 0
+    np.testing.assert_allclose(products["native"], products["jax"], rtol=1e-9, atol=1e-12 * scale)
 
 
 @pytest.mark.parametrize("dim", [2, 3])

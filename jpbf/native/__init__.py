@@ -19,6 +19,7 @@ DENSITY_TARGET = "jpbf_density_solve"
 DENSITY_VJP_TARGET = "jpbf_density_solve_vjp"
 DENSITY_RESIDUALS_TARGET = "jpbf_density_solve_residuals"
 XSPH_TARGET = "jpbf_xsph"
+XSPH_VJP_TARGET = "jpbf_xsph_vjp"
 FRAME_DENSITY_TARGET = "jpbf_density"
 FRAME_TARGET = "jpbf_frame"
 _LIBRARY_GLOB = "_jpbf_native*.so"
@@ -59,6 +60,9 @@ def _load() -> str | None:
         )
         jax.ffi.register_ffi_target(
             XSPH_TARGET, jax.ffi.pycapsule(library.JpbfXsph), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            XSPH_VJP_TARGET, jax.ffi.pycapsule(library.JpbfXsphVjp), platform="cpu"
         )
         jax.ffi.register_ffi_target(
             FRAME_DENSITY_TARGET, jax.ffi.pycapsule(library.JpbfDensity), platform="cpu"
@@ -287,6 +291,21 @@ def xsph(position, velocity, idx, mass, dynamic, params, *, h: float):
         vmap_method="broadcast_all",
     )
     return call(position, velocity, idx, mass, dynamic, params, h=np.float64(h))
+
+
+def xsph_vjp(position, velocity, idx, mass, dynamic, params, cotangent, *, h: float):
+    """The VJP of `xsph`: given the cotangent of its output, (cotangent of position, of
+    velocity, of mass, of params), computed in compiled code (pairs.cc's XsphVjpOne)."""
+    import jax
+
+    _require()
+    like = (position, velocity, mass, params)
+    call = jax.ffi.ffi_call(
+        XSPH_VJP_TARGET,
+        tuple(jax.ShapeDtypeStruct(a.shape, a.dtype) for a in like),
+        vmap_method="broadcast_all",
+    )
+    return call(position, velocity, idx, mass, dynamic, params, cotangent, h=np.float64(h))
 
 
 def density(position, idx, mass, *, h: float):

@@ -176,6 +176,8 @@ class LeakMap:
     def count(self, position) -> int:
         """Fluid particles inside a static region (a static cell whose face neighbours are all
         static or outside the domain) or in a cell the initial fluid could not reach."""
+        if not self._any_leaky:  # a scene without such cells (no static particles): none
+            return 0
         position = np.asarray(position, float)[self.fluid]
         cells = _cells(position, self.origin, self.spacing, self.shape)
         return int(np.count_nonzero(self._leaky[np.ravel_multi_index(cells, self.shape)]))
@@ -185,6 +187,10 @@ class LeakMap:
         """[cells] bool, flat: the cells that `count` counts a fluid particle in."""
         sealed = ~self.static_cell & ~self.reachable
         return (self.enclosed | sealed).ravel()
+
+    @functools.cached_property
+    def _any_leaky(self) -> bool:
+        return bool(self._leaky.any())
 
 
 def changing_groups(groups: dict, data: dict, n: int) -> np.ndarray:

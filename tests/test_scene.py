@@ -13,14 +13,25 @@ def _error(capsys, *argv):
     return code, err
 
 
-def test_every_builtin_scene_validates_and_builds():
+def _builds_every_builtin_scene(coarsen: float):
     names = jpbf.builtin_names()
     assert {"dam_break", "dam_break_2d", "hydrostatic", "drop"} <= set(names)
     for name in names:
-        scene = jpbf.load(name)
+        spacing = jpbf.load(name).data["particles"]["spacing"]
+        scene = jpbf.load(name, {"particles.spacing": coarsen * spacing})
         built = jpbf.build(scene)
         assert built.state.n_particles > 100
         assert built.state.position.shape[1] == scene.dim
+
+
+def test_every_builtin_scene_validates_and_builds():
+    # At twice the spacing: sampling the mesh scenes at theirs takes most of a minute.
+    _builds_every_builtin_scene(2.0)
+
+
+@pytest.mark.slow
+def test_every_builtin_scene_builds_at_its_own_spacing():
+    _builds_every_builtin_scene(1.0)
 
 
 def test_lattice_centres_follow_the_documented_rule():

@@ -545,6 +545,16 @@ struct StoredPair {
   T scale, slope, power;
 };
 
+// What the pair phases of the backward pass read of a pair's two ends, packed per particle
+// (one cache line in float32 3D) rather than gathered from eight arrays.
+template <typename T, int DIM>
+struct alignas(64) PairEnd {
+  T x[DIM];           // the pass's iterate
+  T delta_bar[DIM];   // Δp̄ (0 for static)
+  T grad_c_bar[DIM];  // ∇C̄
+  T lam, rho_bar, sigma_bar, mass, dynamic;
+};
+
 template <typename T, int DIM>
 void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const T* params,
                  int64_t n, int64_t k, const Options& options, const Residuals<const T>& kept,
@@ -573,15 +583,17 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
 
   // Per particle: λ of the pass being undone (0 for static), then cotangents.
   constexpr int kStride = kValues + 2 * DIM;
-  std::vector<T> lam(n), delta_bar(n * DIM);
-  std::vector<T> rho_bar(n), sigma_bar(n), grad_c_bar(n * DIM);
+  std::vector<PairEnd<T, DIM>> ends(n);
   std::vector<T> y(y_bar, y_bar + n * DIM), x_bar(n * DIM);
   for (int64_t i = 0; i < n; ++i) mass_bar[i] = 0;
   const int workers = jpbf::WorkerCount(n);
   std::vector<T> partial(static_cast<size_t>(workers) * 5, T(0));  // per worker: params' cotangents
-  // Per worker, what its pairs send to both ends: x̄ and m̄ (phase D), λ̄ (phase C, in the
-  // m̄ slots, which are free then); each phase's reader clears what it has read.
-  std::vector<T> x_parts(static_cast<size_t>(workers) * n * DIM), m_parts(static_cast<size_t>(workers) * n);
+  // Per worker, what its pairs send to both ends: x̄ and m̄ (phase D; [workers][n][dim + 1]),
+  // λ̄ (phase C, in the m̄ slots, which are free then); each phase's reader clears what it
+  // has read.
+  constexpr int kPart = DIM + 1;
+  std::vector<T> parts(static_cast<size_t>(workers) * n * kPart);
+  T* const m_parts = parts.data() + DIM;
   jpbf::Barrier barrier(workers);
   const int whole_n = (scorr_n == std::round(scorr_n) && scorr_n >= 1 && scorr_n <= 16)
                           ? static_cast<int>(scorr_n) : 0;
@@ -609,14 +621,13 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
     T my_params[5] = {};
     StoredPair<T>* const my_pairs = pair_slots + first * k;
     int32_t* const my_partners = partner_slots + first * k;
-    T* const my_x = x_parts.data() + worker * n * DIM;
-    T* const my_m = m_parts.data() + worker * n;
+    T* const mine = parts.data() + worker * n * kPart;
     using Pair = PairTerms<T, DIM>;
     // The pair's cheap parts from the positions, the stored ones from `stored`.
-    auto expand = [&](const T* x, int64_t i, int32_t j, const StoredPair<T>& stored) {
+    auto expand = [&](int64_t i, int32_t j, const StoredPair<T>& stored) {
       Pair p;
-      const T* xi = x + i * DIM;
-      const T* xj = x + int64_t{j} * DIM;
+      const T* xi = ends[i].x;
+      const T* xj = ends[j].x;
       T r2 = 0;
       for (int d = 0; d < DIM; ++d) {
         p.r[d] = xi[d] - xj[d];
@@ -674,10 +685,14 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
           ++count;
         }
         row_count[i] = count;
-        T* db = delta_bar.data() + i * DIM;
+        PairEnd<T, DIM>& end = ends[i];
+        T* db = end.delta_bar;
         T* xb = x_bar.data() + i * DIM;
         const T* yb = y.data() + i * DIM;
-        lam[i] = dynamic[i] ? values[i * kStride] : T(0);
+        end.lam = dynamic[i] ? values[i * kStride] : T(0);
+        end.mass = mass[i];
+        end.dynamic = dynamic[i] ? T(1) : T(0);
+        for (int d = 0; d < DIM; ++d) end.x[d] = x[i * DIM + d];
         for (int d = 0; d < DIM; ++d) {
           const T slope =
               dynamic[i] ? ClipSlope(unclipped[i * DIM + d], lo[d], hi[d]) : T(1);
@@ -692,18 +707,18 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
         const StoredPair<T>* stored = my_pairs;
         const int32_t* partners = my_partners;
         for (int64_t i = first; i < last; ++i) {
-          const T* db = delta_bar.data() + i * DIM;
+          const T* db = ends[i].delta_bar;
           T lam_bar_i = 0;
           for (int32_t t = 0; t < row_count[i]; ++t) {
             const int32_t j = *partners++;
-            const Pair p = expand(x, i, j, *stored++);
-            const T* dbj = delta_bar.data() + int64_t{j} * DIM;
+            const Pair p = expand(i, j, *stored++);
+            const T* dbj = ends[j].delta_bar;
             T dot = 0;
             for (int d = 0; d < DIM; ++d) dot += (db[d] - dbj[d]) * p.g[d];
-            lam_bar_i += mass[j] * inv_rho0 * dot;
-            my_m[j] += mass[i] * inv_rho0 * dot;
+            lam_bar_i += ends[j].mass * inv_rho0 * dot;
+            mine[int64_t{j} * kPart + DIM] += ends[i].mass * inv_rho0 * dot;
           }
-          my_m[i] += lam_bar_i;
+          mine[i * kPart + DIM] += lam_bar_i;
         }
       }
       barrier.Wait();
@@ -711,12 +726,13 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       // share of x̄_i.
       for (int64_t i = first; i < last; ++i) {
         T lam_bar;
-        TakeWorkerSums(m_parts.data(), workers, n, 1, i, 1, &lam_bar);
-        rho_bar[i] = sigma_bar[i] = 0;
-        T* gb = grad_c_bar.data() + i * DIM;
+        TakeWorkerSums(m_parts, workers, n, kPart, i, 1, &lam_bar);
+        PairEnd<T, DIM>& end = ends[i];
+        end.rho_bar = end.sigma_bar = 0;
+        T* gb = end.grad_c_bar;
         for (int d = 0; d < DIM; ++d) gb[d] = 0;
         if (!dynamic[i]) continue;
-        const T* db = delta_bar.data() + i * DIM;
+        const T* db = end.delta_bar;
         const T* kept_i = values + i * kStride;
         const T constraint = kept_i[1], denom = kept_i[2], slope_c = kept_i[3];
         const T rho = kept_i[4], sigma = kept_i[5];
@@ -726,12 +742,12 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
         if (!(denom > 0)) continue;
         const T c_bar = -lam_bar / denom * slope_c;
         const T denom_bar = lam_bar * constraint / (denom * denom);
-        rho_bar[i] = c_bar * inv_rho0;
-        sigma_bar[i] = denom_bar;
+        end.rho_bar = c_bar * inv_rho0;
+        end.sigma_bar = denom_bar;
         T grad_phi_bar[DIM], g_dot = 0;
         for (int d = 0; d < DIM; ++d) {
           gb[d] = T(2) * denom_bar * grad_c[d];
-          grad_phi_bar[d] = lam[i] * db[d] + gb[d];
+          grad_phi_bar[d] = end.lam * db[d] + gb[d];
           g_dot += gb[d] * (grad_c[d] - gw[d]);
         }
         my_params[0] += -c_bar * rho * inv_rho0 * inv_rho0 -
@@ -754,10 +770,10 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
         const int32_t* partners = my_partners;
         for (int64_t i = first; i < last; ++i) {
           T x_i[DIM] = {};
-          T m_i = dynamic[i] ? self_w * rho_bar[i] : T(0);
+          T m_i = dynamic[i] ? self_w * ends[i].rho_bar : T(0);
           for (int32_t t = 0; t < row_count[i]; ++t) {
             const int32_t j = *partners++;
-            const Pair p = expand(x, i, j, *stored++);
+            const Pair p = expand(i, j, *stored++);
             const T sc = p.s_corr;
             const bool tensile = options.scorr && p.w > 0;
             // s = K (W/W(Δq))^n: ∂s/∂W = n s / W.
@@ -767,10 +783,11 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
             // The terms `owner` has in the pair, seen from its side (`sign` turns r and ∇W
             // from the owner to `other`), added to W̄, ḡ (times `sign`), s̄ and both masses'
             // and ρ0's cotangents.
-            auto owned = [&](int64_t owner, int64_t other, T sign, T& m_owner, T& m_other) {
-              const T* db = delta_bar.data() + owner * DIM;
-              const T* gb = grad_c_bar.data() + owner * DIM;
-              const T m_o = mass[owner], m_x = mass[other], lam_o = lam[owner], lam_x = lam[other];
+            auto owned = [&](const PairEnd<T, DIM>& own, const PairEnd<T, DIM>& oth, T sign,
+                             T& m_owner, T& m_other) {
+              const T* db = own.delta_bar;
+              const T* gb = own.grad_c_bar;
+              const T m_o = own.mass, m_x = oth.mass, lam_o = own.lam, lam_x = oth.lam;
               T a_bar = 0, gg = 0;
               for (int d = 0; d < DIM; ++d) {
                 a_bar += db[d] * p.g[d];
@@ -780,21 +797,23 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
               gg *= sign;
               const T a = (m_x * lam_o + m_o * lam_x + m_x * sc) * inv_rho0;
               const T s_bar = m_x * a_bar * inv_rho0;
-              w_sum += m_x * rho_bar[owner] + s_bar * ds_dw;
+              w_sum += m_x * own.rho_bar + s_bar * ds_dw;
               s_sum += s_bar;
               const T v_x = m_x * inv_rho0;
-              const T sig = dynamic[other] ? sigma_bar[owner] * T(2) * v_x * v_x : T(0);
+              const T sig = oth.dynamic * own.sigma_bar * T(2) * v_x * v_x;
               // ḡ of the owner's view (∇W_view = sign ∇W_ij), added with `sign`.
               for (int d = 0; d < DIM; ++d) {
                 g_sum[d] += sign * (a * db[d] + v_x * gb[d]) + sig * p.g[d];
               }
               m_owner += lam_x * a_bar * inv_rho0;
-              m_other += p.w * rho_bar[owner] + gg * inv_rho0 + (lam_o + sc) * a_bar * inv_rho0;
-              if (dynamic[other]) m_other += sigma_bar[owner] * T(2) * m_x * g2 * inv_rho0 * inv_rho0;
+              m_other += p.w * own.rho_bar + gg * inv_rho0 + (lam_o + sc) * a_bar * inv_rho0;
+              m_other += oth.dynamic * own.sigma_bar * T(2) * m_x * g2 * inv_rho0 * inv_rho0;
               my_params[0] += -a * a_bar * inv_rho0;
             };
-            if (dynamic[i]) owned(i, j, T(1), m_i, m_j);
-            if (dynamic[j]) owned(j, i, T(-1), m_j, m_i);
+            const PairEnd<T, DIM>& end_i = ends[i];
+            const PairEnd<T, DIM>& end_j = ends[j];
+            if (dynamic[i]) owned(end_i, end_j, T(1), m_i, m_j);
+            if (end_j.dynamic != 0) owned(end_j, end_i, T(-1), m_j, m_i);
             if (tensile) {  // the cotangents of k, n and Δq
               my_params[2] += s_sum * (-h * h * p.power);
               my_params[3] += s_sum * sc * std::log(p.w / w_dq);
@@ -802,28 +821,27 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
             }
             T rg = 0;
             for (int d = 0; d < DIM; ++d) rg += p.r[d] * g_sum[d];
-            T* x_j = my_x + int64_t{j} * DIM;
+            T* x_j = mine + int64_t{j} * kPart;
             for (int d = 0; d < DIM; ++d) {
               const T r_ij = poly6_slope * p.u * p.u * w_sum * p.r[d] + p.scale * g_sum[d] +
                              p.slope * rg * p.r[d];
               x_i[d] += r_ij;
               x_j[d] -= r_ij;
             }
-            my_m[j] += m_j;
+            x_j[DIM] += m_j;
           }
-          for (int d = 0; d < DIM; ++d) my_x[i * DIM + d] += x_i[d];
-          my_m[i] += m_i;
+          for (int d = 0; d < DIM; ++d) mine[i * kPart + d] += x_i[d];
+          mine[i * kPart + DIM] += m_i;
         }
       }
       barrier.Wait();
       // The workers' sums added up (and cleared for the next pass); x̄ of this pass's input
       // is ȳ of the pass before.
       for (int64_t i = first; i < last; ++i) {
-        T m_sum, x_sum[DIM];
-        TakeWorkerSums(m_parts.data(), workers, n, 1, i, 1, &m_sum);
-        TakeWorkerSums(x_parts.data(), workers, n, DIM, i, DIM, x_sum);
-        mass_bar[i] += m_sum;
-        for (int d = 0; d < DIM; ++d) y[i * DIM + d] = x_bar[i * DIM + d] += x_sum[d];
+        T sum[kPart];
+        TakeWorkerSums(parts.data(), workers, n, kPart, i, kPart, sum);
+        mass_bar[i] += sum[DIM];
+        for (int d = 0; d < DIM; ++d) y[i * DIM + d] = x_bar[i * DIM + d] += sum[d];
       }
       barrier.Wait();
     }

@@ -1,7 +1,7 @@
 """Two or more builds of jpbf's native library, timed against each other in one process.
 
     python experiments/compare_builds.py SPACING LIB.so [LIB.so ...] [--repeats 20]
-                                         [--target passes|vjp|search|xsph]
+                                         [--target passes|vjp|search|xsph|xsph-vjp]
 
 Build each variant of jpbf/native/*.cc to its own shared object, e.g.
 
@@ -14,12 +14,13 @@ wrapper, with the attributes the solver passes (boundary walls included), on the
 the benchmark block at SPACING, compressed 2 % and jittered so that the constraint acts,
 float32. `passes` is the 4 density iterations (s_corr on); `vjp` their compiled VJP, on the
 residuals the first library's forward call kept and one random cotangent; `search` the
-neighbour search at the solver's capacity; `xsph` XSPH on random velocities. The calls are
-interleaved so that every variant sees the same machine load. Prints the largest difference
-between the variants' outputs (0 for a change that only reorganises the arithmetic; float32
-sums in another order differ by a few ulps) and each one's min and median ms. This is how
-the changes listed in docs/performance.md were measured: the machine's drift between
-processes is as large as most of them.
+neighbour search at the solver's capacity; `xsph` XSPH on random velocities, `xsph-vjp` its
+VJP (the positions' cotangent). The calls are interleaved so that every variant sees the
+same machine load. Prints the largest difference between the variants' outputs (0 for a
+change that only reorganises the arithmetic; float32 sums in another order differ by a few
+ulps) and each one's min and median ms. This is how the changes listed in
+docs/performance.md were measured: the machine's drift between processes is as large as
+most of them.
 """
 
 import argparse
@@ -47,6 +48,7 @@ SYMBOLS = {
     "DENSITY_RESIDUALS_TARGET": "JpbfDensitySolveResiduals",
     "DENSITY_VJP_TARGET": "JpbfDensitySolveVjp",
     "XSPH_TARGET": "JpbfXsph",
+    "XSPH_VJP_TARGET": "JpbfXsphVjp",
 }
 
 
@@ -55,6 +57,8 @@ def library_targets(library, k):
     """jpbf.native's wrappers pointed at `library`'s targets while inside (traced there)."""
     saved = {name: getattr(native, name) for name in SYMBOLS}
     for name, symbol in SYMBOLS.items():
+        if not hasattr(library, symbol):  # an older build: this target stays jpbf's own
+            continue
         registered = f"compare_{k}_{symbol}"
         capsule = jax.ffi.pycapsule(getattr(library, symbol))
         jax.ffi.register_ffi_target(registered, capsule, platform="cpu")
@@ -71,7 +75,9 @@ def main():
     parser.add_argument("spacing", type=float)
     parser.add_argument("libraries", nargs="+")
     parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--target", choices=["passes", "vjp", "search", "xsph"], default="passes")
+    parser.add_argument(
+        "--target", choices=["passes", "vjp", "search", "xsph", "xsph-vjp"], default="passes"
+    )
     args = parser.parse_args()
     built = jpbf.build(tank_scene(args.spacing), dtype="float32")
     config, state = built.config, built.state
@@ -110,10 +116,16 @@ def main():
             x, velocity, idx, state.mass, dynamic, coefficients, h=config.kernel_radius
         )
 
+    def xsph_vjp():
+        return native.xsph_vjp(
+            x, velocity, idx, state.mass, dynamic, coefficients, cotangent, h=config.kernel_radius
+        )[0]
+
     def residuals():
         return native.density_solve_residuals(x, idx, state.mass, dynamic, params, **keywords)[1]
 
-    target = {"passes": passes, "vjp": vjp, "search": neighbours, "xsph": xsph}[args.target]
+    targets = dict(passes=passes, vjp=vjp, search=neighbours, xsph=xsph)
+    target = {**targets, "xsph-vjp": xsph_vjp}[args.target]
     calls = []
     for k, path in enumerate(args.libraries):
         library = ctypes.cdll.LoadLibrary(str(Path(path).resolve()))

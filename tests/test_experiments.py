@@ -39,7 +39,7 @@ def test_bench_step_profiles_the_default_backends(tmp_path):
     assert 0 <= row["density_error_mean"] <= row["density_error_max"] < 1
 
 
-@pytest.mark.parametrize("target", ["passes", "vjp", "search", "xsph"])
+@pytest.mark.parametrize("target", ["passes", "vjp", "search", "xsph", "xsph-vjp"])
 def test_compare_builds_finds_a_library_equal_to_itself(target):
     library = native.library_path()
     printed = _run("compare_builds.py", 0.1, library, library, "--target", target, "--repeats", 1)

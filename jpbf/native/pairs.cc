@@ -240,6 +240,27 @@ inline bool VisitsPair(int64_t i, int32_t j, const int8_t* dynamic) {
   return (j > i) & ((dynamic[i] | dynamic[j]) != 0);
 }
 
+// XSPH's rule: each pair of fluid particles once, from the row of its lower index.
+inline bool VisitsFluidPair(int64_t i, int32_t j, const int8_t* dynamic) {
+  return (j > i) & (dynamic[i] != 0) & (dynamic[j] != 0);
+}
+
+// The neighbours j of a row (of particle i) that `visits(i, j, dynamic)` keeps, packed into
+// `visited`; how many. Branch-free: which neighbours a row visits follows no pattern the
+// branch predictor could learn.
+template <bool (*Visits)(int64_t, int32_t, const int8_t*)>
+inline int64_t VisitedPartners(const int32_t* row, int64_t k, int64_t n, int64_t i,
+                               const int8_t* dynamic, int32_t* visited) {
+  int64_t m = 0;
+  for (int64_t s = 0; s < k; ++s) {
+    const int32_t j = row[s];
+    if (j >= n) break;  // padding: rows hold their neighbours first
+    visited[m] = j;
+    m += Visits(i, j, dynamic);
+  }
+  return m;
+}
+
 // Where each worker adds what its pairs send to both ends into its own copy of a
 // per-particle sum (parts: [workers][n][stride]): particle i's first `width` values, added
 // up over the workers into `out` by i's owner, and cleared for the next use.
@@ -363,16 +384,10 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
       int32_t* partner = my_partners;
       for (int64_t i = first; i < last; ++i) {
         const T* xi = cur + i * DIM;
-        const int32_t* row = idx + i * k;
         const int8_t dynamic_i = dynamic[i];
         // The row's pairs above i, then their geometry in one batch.
-        int64_t m = 0;
-        for (int64_t s = 0; s < k; ++s) {
-          const int32_t j = row[s];
-          if (j >= n) break;  // padding: rows hold their neighbours first
-          neighbor[m] = j;
-          m += VisitsPair(i, j, dynamic);
-        }
+        const int64_t m =
+            VisitedPartners<VisitsPair>(idx + i * k, k, n, i, dynamic, neighbor.data());
         counts[i] = static_cast<int32_t>(m);
         for (int64_t t = 0; t < m; ++t) {
           const T* xj = cur + int64_t{neighbor[t]} * DIM;
@@ -675,16 +690,11 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       StoredPair<T>* slot = my_pairs;
       int32_t* partner = my_partners;
       for (int64_t i = first; i < last; ++i) {
-        const int32_t* row = idx + i * k;
-        int32_t count = 0;
-        for (int64_t s = 0; s < k && row[s] < n; ++s) {
-          const int32_t j = row[s];
-          if (!VisitsPair(i, j, dynamic)) continue;
-          *slot++ = measure(x, i, j);
-          *partner++ = j;
-          ++count;
-        }
-        row_count[i] = count;
+        const int64_t count =
+            VisitedPartners<VisitsPair>(idx + i * k, k, n, i, dynamic, partner);
+        for (int64_t t = 0; t < count; ++t) *slot++ = measure(x, i, partner[t]);
+        partner += count;
+        row_count[i] = static_cast<int32_t>(count);
         PairEnd<T, DIM>& end = ends[i];
         T* db = end.delta_bar;
         T* xb = x_bar.data() + i * DIM;
@@ -1082,63 +1092,47 @@ ffi::Error DensitySolveVjpImpl(
 }
 
 // XSPH viscosity (solver.xsph_viscosity): c Σ_j V_j W_ij (v_j − v_i) over fluid neighbours j,
-// zero for static i. Each pair of fluid particles once, from the row of its lower index: W_ij
-// is symmetric, so the pair sends V_j W (v_j − v_i) to i and V_i W (v_i − v_j) to j.
-inline bool VisitsFluidPair(int64_t i, int32_t j, const int8_t* dynamic) {
-  return (j > i) & (dynamic[i] != 0) & (dynamic[j] != 0);
-}
-
+// zero for static i. Each row gathers its own sum: a pair's term is too cheap (no square
+// root) for visiting it once and sending its share to the other end to pay (measured no
+// faster, 10k and 48.5k).
 template <typename T, int DIM>
 void XsphOne(const T* x, const T* v, const int32_t* idx, const T* mass, const int8_t* dynamic,
              const T* params, int64_t n, int64_t k, double h, T* out) {
   const Kernel<T, DIM> kernel(h);
-  const T inv_rho0 = T(1) / params[0], viscosity = params[1];
-  const int workers = jpbf::WorkerCount(n);
-  std::vector<T> parts(static_cast<size_t>(workers) * n * DIM, T(0));
-  jpbf::Barrier barrier(workers);
-  jpbf::RunWorkers(workers, n, [&](int worker, int64_t first, int64_t last) {
-    T* const mine = parts.data() + static_cast<int64_t>(worker) * n * DIM;
+  const T rho0 = params[0], viscosity = params[1];
+  jpbf::RunWorkers(jpbf::WorkerCount(n), n, [&](int, int64_t first, int64_t last) {
     for (int64_t i = first; i < last; ++i) {
-      if (!dynamic[i]) continue;
-      const T* xi = x + i * DIM;
-      const T* vi = v + i * DIM;
-      const T volume_i = mass[i] * inv_rho0;
-      const int32_t* row = idx + i * k;
       T sum[DIM] = {};
-      for (int64_t s = 0; s < k; ++s) {
-        const int32_t j = row[s];
-        if (j >= n) break;  // padding
-        if (!VisitsFluidPair(i, j, dynamic)) continue;
-        const T* xj = x + int64_t{j} * DIM;
-        T r2 = 0;
-        for (int d = 0; d < DIM; ++d) {
-          const T delta = xi[d] - xj[d];
-          r2 += delta * delta;
-        }
-        const T support = std::max(kernel.h2 - r2, T(0));
-        const T w = kernel.poly6 * support * support * support;
-        const T to_i = mass[j] * inv_rho0 * w, to_j = volume_i * w;
-        T* out_j = mine + int64_t{j} * DIM;
-        for (int d = 0; d < DIM; ++d) {
-          const T change = v[int64_t{j} * DIM + d] - vi[d];
-          sum[d] += to_i * change;
-          out_j[d] -= to_j * change;
+      if (dynamic[i]) {
+        const T* xi = x + i * DIM;
+        const T* vi = v + i * DIM;
+        const int32_t* row = idx + i * k;
+        for (int64_t s = 0; s < k; ++s) {
+          const int32_t j = row[s];
+          if (j >= n) break;  // padding
+          if (!dynamic[j]) continue;
+          const T* xj = x + int64_t{j} * DIM;
+          T r2 = 0;
+          for (int d = 0; d < DIM; ++d) {
+            const T delta = xi[d] - xj[d];
+            r2 += delta * delta;
+          }
+          const T support = std::max(kernel.h2 - r2, T(0));
+          const T weight = mass[j] / rho0 * (kernel.poly6 * support * support * support);
+          for (int d = 0; d < DIM; ++d) sum[d] += weight * (v[int64_t{j} * DIM + d] - vi[d]);
         }
       }
-      for (int d = 0; d < DIM; ++d) mine[i * DIM + d] += sum[d];
-    }
-    barrier.Wait();
-    for (int64_t i = first; i < last; ++i) {
-      T sum[DIM];
-      TakeWorkerSums(parts.data(), workers, n, DIM, i, DIM, sum);
-      for (int d = 0; d < DIM; ++d) out[i * DIM + d] = dynamic[i] ? viscosity * sum[d] : T(0);
+      for (int d = 0; d < DIM; ++d) out[i * DIM + d] = viscosity * sum[d];
     }
   });
 }
 
-// XSPH's VJP: from the cotangent ō of its output, those of x, v, m and (ρ0, c). A pair's
-// term for i, c V_j W (v_j − v_i), and for j, c V_i W (v_i − v_j), share W: both owners'
-// W̄ are summed and taken through dW/dx_i = −6 P u² (x_i − x_j) once.
+// XSPH's VJP: from the cotangent ō of its output, those of x, v, m and (ρ0, c). Each pair of
+// fluid particles once, from the row of its lower index (twice the work of the forward's
+// pair, so here it pays: 1.1–1.15× faster than gathering from both rows, 10k and 48.5k):
+// the term for i, c V_j W (v_j − v_i), and for j, c V_i W (v_i − v_j), share W, so both
+// owners' W̄ are summed and taken through dW/dx_i = −6 P u² (x_i − x_j) once, and what j
+// receives goes into the worker's copy of the sums.
 template <typename T, int DIM>
 void XsphVjpOne(const T* x, const T* v, const int32_t* idx, const T* mass, const int8_t* dynamic,
                 const T* params, const T* out_bar, int64_t n, int64_t k, double h, T* x_bar,
@@ -1154,17 +1148,17 @@ void XsphVjpOne(const T* x, const T* v, const int32_t* idx, const T* mass, const
   jpbf::RunWorkers(workers, n, [&](int worker, int64_t first, int64_t last) {
     T* const mine = parts.data() + static_cast<int64_t>(worker) * n * kWidth;
     T weighted = 0;  // Σ over pairs and owners of V_other W (ō_owner · (v_other − v_owner))
+    std::vector<int32_t> visited(k);
     for (int64_t i = first; i < last; ++i) {
       if (!dynamic[i]) continue;
       const T* xi = x + i * DIM;
       const T* vi = v + i * DIM;
       const T* oi = out_bar + i * DIM;
-      const int32_t* row = idx + i * k;
       T* const mine_i = mine + i * kWidth;
-      for (int64_t s = 0; s < k; ++s) {
-        const int32_t j = row[s];
-        if (j >= n) break;  // padding
-        if (!VisitsFluidPair(i, j, dynamic)) continue;
+      const int64_t m =
+          VisitedPartners<VisitsFluidPair>(idx + i * k, k, n, i, dynamic, visited.data());
+      for (int64_t t = 0; t < m; ++t) {
+        const int32_t j = visited[t];
         const T* xj = x + int64_t{j} * DIM;
         const T* vj = v + int64_t{j} * DIM;
         const T* oj = out_bar + int64_t{j} * DIM;

@@ -401,6 +401,28 @@ def test_compiled_xsph_vjp_equals_the_pure_jax_vjp_in_float64(dim, n):
         assert abs(float(getattr(bars["jax"][3], name))) > 0
 
 
+def test_vmap_of_the_gradient_through_the_native_xsph():
+    """The compiled VJP under vmap (the batch reaches the library as a leading dimension):
+    each member's gradient is the one computed alone."""
+    config, params, state, idx, velocity = _xsph_problem(3)
+    dynamic = solver.fluid_mask(state, config)
+    xsph = _xsph_function(config, "native", idx, dynamic)
+
+    def gradient(c):
+        p = params.replace(viscosity=c)
+        return jax.grad(lambda x, p: jnp.sum(xsph(x, velocity, state.mass, p) ** 3), (0, 1))(
+            state.position, p
+        )
+
+    values = jnp.asarray([0.02, 0.05, 0.2])
+    batched = jax.jit(jax.vmap(gradient))(values)
+    for k, c in enumerate(values):
+        alone = jax.jit(gradient)(c)
+        np.testing.assert_allclose(batched[0][k], alone[0], rtol=1e-12, atol=0)
+        np.testing.assert_allclose(batched[1].viscosity[k], alone[1].viscosity, rtol=1e-12)
+    assert float(jnp.max(jnp.abs(batched[0][0] - batched[0][2]))) > 0
+
+
 def test_derivatives_of_the_gradient_through_the_native_xsph():
     """Forward over reverse through the compiled XSPH: its VJP's derivative is the pure-JAX
     VJP's, so Hessian-vector products equal the pure-JAX backend's."""

@@ -84,7 +84,7 @@ include = ffi_include_dir()
 native = Extension(
     "jpbf.native._jpbf_native",
     sources=["jpbf/native/neighbors.cc", "jpbf/native/pairs.cc"],
-    depends=["jpbf/native/threads.h"],
+    depends=["jpbf/native/grid.h", "jpbf/native/threads.h"],
     language="c++",
     # -O3 but no -march: the wheel or editable build may run on another CPU.
     extra_compile_args=["-O3", "-g0", "-std=c++17", "-pthread", "-fno-math-errno"]

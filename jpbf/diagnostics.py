@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jpbf import neighbors as nbr
 from jpbf import solver, walls
 from jpbf.state import Config, lattice_points
 
@@ -111,18 +112,17 @@ def checks_of(rho, number, bulk, dynamic, rest_density) -> FrameChecks:
 def native_frame(position, idx, mass, dynamic, rest_density, config: Config):
     """The frame density [N] (walls included) and `FrameChecks` in one compiled pass over
     the pairs (`jpbf.native.frame`): what `solver.frame_density` and `frame_checks` compute,
-    without their dense per-particle wall broadcasts. A diagnostic: no derivatives flow."""
+    without their dense per-particle wall broadcasts. A diagnostic: no derivatives flow.
+    `idx` None: the pass finds the neighbours itself (`jpbf.native.frame_search`), on the
+    native search's grid and in its order, so the sums are those on the native search's
+    lists to the bit, with no list to write and none to overflow."""
     from jpbf import native
 
     h = config.kernel_radius
     table = walls.wall_table(config.dim, config.spacing, h)
     position = jax.lax.stop_gradient(position)
     mass = jax.lax.stop_gradient(mass)
-    rho, phi, number, bulk = native.frame(
-        position,
-        idx,
-        mass,
-        dynamic.astype(jnp.int8),
+    common = dict(
         h=h,
         lo=config.domain_min,
         hi=config.domain_max,
@@ -130,6 +130,22 @@ def native_frame(position, idx, mass, dynamic, rest_density, config: Config):
         moment_scale=_moment_scale(config.dim, config.spacing, h),
         surface_offset=SURFACE_OFFSET,
     )
+    flags = dynamic.astype(jnp.int8)
+    if idx is None:
+        counts, size = nbr.native_cell_grid(config)
+        sums = native.frame_search(
+            position,
+            mass,
+            flags,
+            **common,
+            cell_lo=config.domain_min,
+            cell_size=size,
+            counts=counts,
+            h2=h**2,
+        )
+    else:
+        sums = native.frame(position, idx, mass, flags, **common)
+    rho, phi, number, bulk = sums
     rho = rho + rest_density * phi
     return rho, checks_of(rho, number, bulk.astype(bool), dynamic, rest_density)
 

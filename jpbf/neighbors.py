@@ -295,7 +295,8 @@ def _cell_grid(config: Config, per_radius: int = 1):
 _NATIVE_CELLS_PER_RADIUS = 1
 
 
-def _native_cell_grid(config: Config):
+def native_cell_grid(config: Config):
+    """(cell counts, cell sizes) of the native search, from the domain's minimum corner."""
     return _cell_grid(config, _NATIVE_CELLS_PER_RADIUS)
 
 
@@ -335,7 +336,7 @@ class NativeSearch(_Search):
     config: Config
 
     def _search(self, position, slots: int):
-        counts, size = _native_cell_grid(self.config)
+        counts, size = native_cell_grid(self.config)
         # Indices carry no gradient, and the FFI call has no derivative rule.
         position = jax.lax.stop_gradient(position)
         return native.search(

@@ -214,6 +214,17 @@ class Rollout:
         table = walls.wall_table(self.config.dim, self.config.spacing, self.config.kernel_radius)
         compiled = len(table.offsets) <= native_mod.MAX_WALL_ROWS  # the pass's ghost rows
         if solver.pair_backend(self.config) == "native" and compiled:  # one pass, walls too
+            if isinstance(self.search, nbr.NativeSearch):
+                # The pass finds the frame's neighbours itself: no list to write or overflow.
+                rho, checks = diagnostics.native_frame(
+                    state.position,
+                    None,
+                    state.mass,
+                    state.dynamic,
+                    params.rest_density,
+                    self.config,
+                )
+                return rho, checks, neighbors
             neighbors = self.search.update(neighbors, state.position)
             rho, checks = diagnostics.native_frame(
                 state.position,

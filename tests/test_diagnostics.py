@@ -201,15 +201,17 @@ def test_the_compiled_frame_pass_equals_the_pure_density_and_checks(dim):
     pure = diagnostics.frame_checks(
         position, jnp.asarray(idx), jnp.asarray(rho), dynamic, 1000.0, config
     )
-    native_rho, compiled = jax.jit(diagnostics.native_frame, static_argnums=5)(
-        position, jnp.asarray(idx), jnp.asarray(mass), dynamic, 1000.0, config
-    )
-    np.testing.assert_allclose(np.asarray(native_rho), rho, rtol=1e-12)
     assert 0.2 < float(pure.bulk_fraction) < 0.9  # both kinds of particle are there
-    for name in diagnostics.FrameChecks._fields:
-        assert float(getattr(compiled, name)) == pytest.approx(
-            float(getattr(pure, name)), rel=1e-10, abs=1e-13
-        ), name
+    # On the lists, and finding the neighbours itself (idx None).
+    for lists in (jnp.asarray(idx), None):
+        native_rho, compiled = jax.jit(diagnostics.native_frame, static_argnums=5)(
+            position, lists, jnp.asarray(mass), dynamic, 1000.0, config
+        )
+        np.testing.assert_allclose(np.asarray(native_rho), rho, rtol=1e-12)
+        for name in diagnostics.FrameChecks._fields:
+            assert float(getattr(compiled, name)) == pytest.approx(
+                float(getattr(pure, name)), rel=1e-10, abs=1e-13
+            ), name
 
 
 @pytest.mark.skipif(not native.available(), reason="native kernels not built")
@@ -233,12 +235,52 @@ def test_the_compiled_frame_pass_on_two_threads_equals_the_pure_checks():
     )
     rho, _ = jpbf.solver.frame_density(state, lists, config, search, 1000.0)
     pure = diagnostics.frame_checks(jnp.asarray(x), idx, rho, dynamic, 1000.0, config)
-    native_rho, compiled = diagnostics.native_frame(
-        jnp.asarray(x), idx, mass, dynamic, 1000.0, config
-    )
-    np.testing.assert_allclose(np.asarray(native_rho), np.asarray(rho), rtol=1e-12)
     assert 0.5 < float(pure.bulk_fraction) < 1
-    for name in diagnostics.FrameChecks._fields:
-        assert float(getattr(compiled, name)) == pytest.approx(
-            float(getattr(pure, name)), rel=1e-10, abs=1e-13
-        ), name
+    for lists in (idx, None):  # on the lists, and finding the neighbours itself
+        native_rho, compiled = diagnostics.native_frame(
+            jnp.asarray(x), lists, mass, dynamic, 1000.0, config
+        )
+        np.testing.assert_allclose(np.asarray(native_rho), np.asarray(rho), rtol=1e-12)
+        for name in diagnostics.FrameChecks._fields:
+            assert float(getattr(compiled, name)) == pytest.approx(
+                float(getattr(pure, name)), rel=1e-10, abs=1e-13
+            ), name
+
+
+@pytest.mark.skipif(not native.available(), reason="native kernels not built")
+def test_the_frame_pass_that_searches_is_the_pass_on_the_native_lists_to_the_bit():
+    """A frame's pass finds its neighbours itself on the native search's grid and in its
+    order: in float32, on two threads, every output equals the pass on the native search's
+    lists bit for bit; and where those lists are too short (they overflow and lose
+    neighbours), it still has them all."""
+    rng = np.random.default_rng(11)
+    x = lattice_box([0.0, 0.0, 0.0], [0.3, 0.3, 0.3], 0.015)  # 8 000 particles
+    x = np.clip(x + rng.normal(0, 0.002, x.shape), 0.002, None).astype(np.float32)
+    config = dataclasses.replace(
+        _box(3, (0.4, 0.4, 0.4)),
+        kernel_radius=0.03,
+        spacing=0.015,
+        pair_backend="native",
+        neighbor_backend="native",
+        dtype="float32",
+    )
+    position = jnp.asarray(x)
+    mass = jnp.full(len(x), 1000.0 / config.lattice.kernel_sum, jnp.float32)
+    dynamic = jnp.asarray(rng.uniform(size=len(x)) > 0.1)
+    search = jpbf.neighbors.make_search(config)
+    full = jpbf.neighbors.neighbor_indices(search.allocate(position))
+    short = search.update(search.allocate(position, 4), position)
+    assert bool(jpbf.neighbors.overflowed(short))
+
+    def frame(lists):
+        sums = jax.jit(diagnostics.native_frame, static_argnums=5)(
+            position, lists, mass, dynamic, 1000.0, config
+        )
+        return jax.tree_util.tree_leaves(sums)
+
+    searched, on_lists = frame(None), frame(full)
+    for a, b in zip(searched, on_lists):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(np.std(np.asarray(searched[0]))) > 1.0  # densities differ: a jittered block
+    truncated = frame(jpbf.neighbors.neighbor_indices(short))
+    assert float(np.max(np.abs(np.asarray(truncated[0]) - np.asarray(searched[0])))) > 10.0

@@ -41,7 +41,7 @@ def _hard_points(dim, n, seed, dtype):
     border = np.concatenate(
         [
             rng.integers(0, counts + 1, (20, dim)) * size - 0.2
-            for counts, size in (nbr._native_cell_grid(_config(dim)), nbr._cell_grid(_config(dim)))
+            for counts, size in (nbr.native_cell_grid(_config(dim)), nbr._cell_grid(_config(dim)))
         ]
     )
     outside = rng.uniform(-0.3, 0.4, (20, dim))
@@ -73,7 +73,7 @@ def test_native_equals_brute_force_on_finer_cells(per_radius, monkeypatch):
     """The library reads the cells each particle's reach touches, whatever their size."""
     monkeypatch.setattr(nbr, "_NATIVE_CELLS_PER_RADIUS", per_radius)
     x = _hard_points(3, 500, seed=11, dtype="float32")
-    counts, size = nbr._native_cell_grid(_config(3))
+    counts, size = nbr.native_cell_grid(_config(3))
     assert np.all(size < H / (per_radius - 0.5))
     border = np.random.default_rng(2).integers(0, counts + 1, (30, 3)) * size - 0.2
     x = np.concatenate([x, border.astype(np.float32)])

@@ -22,6 +22,7 @@ XSPH_TARGET = "jpbf_xsph"
 XSPH_VJP_TARGET = "jpbf_xsph_vjp"
 FRAME_DENSITY_TARGET = "jpbf_density"
 FRAME_TARGET = "jpbf_frame"
+FRAME_SEARCH_TARGET = "jpbf_frame_search"
 _LIBRARY_GLOB = "_jpbf_native*.so"
 
 
@@ -69,6 +70,9 @@ def _load() -> str | None:
         )
         jax.ffi.register_ffi_target(
             FRAME_TARGET, jax.ffi.pycapsule(library.JpbfFrame), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            FRAME_SEARCH_TARGET, jax.ffi.pycapsule(library.JpbfFrameSearch), platform="cpu"
         )
     except (OSError, AttributeError, RuntimeError, ValueError) as error:
         return f"jpbf's compiled kernels at {path} could not be loaded: {error}"
@@ -352,6 +356,57 @@ def frame(
         h=np.float64(h),
         lo=np.asarray(lo, np.float64),
         hi=np.asarray(hi, np.float64),
+        moment_scale=np.float64(moment_scale),
+        surface_offset=np.float64(surface_offset),
+        **attributes,
+    )
+
+
+def frame_search(
+    position,
+    mass,
+    dynamic,
+    *,
+    h: float,
+    lo,
+    hi,
+    walls: dict,
+    moment_scale,
+    surface_offset,
+    cell_lo,
+    cell_size,
+    counts,
+    h2: float,
+):
+    """`frame`'s sums on neighbours it finds itself, with `search`'s grid (`cell_lo`,
+    `cell_size`, `counts`, `h2`) and in its order: `frame` on `search`'s lists to the bit,
+    with no capacity to run out of (see pairs.cc's FrameSearchOne)."""
+    import jax
+
+    _require()
+    attributes = _wall_attributes(walls)
+    del attributes["walls"], attributes["wall_margin"]
+    call = jax.ffi.ffi_call(
+        FRAME_SEARCH_TARGET,
+        (
+            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
+            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
+            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
+            jax.ShapeDtypeStruct(mass.shape, np.int8),
+        ),
+        vmap_method="broadcast_all",
+    )
+    return call(
+        position,
+        mass,
+        dynamic,
+        h=np.float64(h),
+        h2=np.float64(h2),
+        lo=np.asarray(lo, np.float64),
+        hi=np.asarray(hi, np.float64),
+        cell_lo=np.asarray(cell_lo, np.float64),
+        cell_size=np.asarray(cell_size, np.float64),
+        cell_counts=np.asarray(counts, np.int64),
         moment_scale=np.float64(moment_scale),
         surface_offset=np.float64(surface_offset),
         **attributes,

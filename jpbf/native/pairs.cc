@@ -28,6 +28,7 @@
 #include <utility>
 #include <vector>
 
+#include "grid.h"
 #include "threads.h"
 #include "xla/ffi/api/ffi.h"
 
@@ -1248,59 +1249,126 @@ void DensityOne(const T* x, const int32_t* idx, const T* mass, int64_t n, int64_
 // The walls' table is always given: the diagnostic counts the ghost lattice whichever wall
 // mode the constraint runs.
 template <typename T, int DIM>
+struct FrameTerms {
+  const T* x;
+  const T* mass;
+  const int8_t* dynamic;
+  const Kernel<T, DIM> kernel;
+  const Walls<T, DIM> walls;
+  const T self_w, scale, inv_moment, threshold;
+  T *rho, *phi, *number;
+  int8_t* surface;
+
+  FrameTerms(const T* x, const T* mass, const int8_t* dynamic, const Options& options,
+             double moment_scale, double surface_offset, T* rho, T* phi, T* number,
+             int8_t* surface)
+      : x(x), mass(mass), dynamic(dynamic), kernel(options.h), walls(options),
+        self_w(kernel.poly6 * kernel.h2 * kernel.h2 * kernel.h2), scale(walls.scale),
+        inv_moment(static_cast<T>(1.0 / moment_scale)),
+        threshold(static_cast<T>(surface_offset)), rho(rho), phi(phi), number(number),
+        surface(surface) {}
+
+  // ρ_i, φ_i, the number density and the surface flag of i, from its `count` neighbours.
+  void Sums(int64_t i, const int32_t* neighbours, int64_t count) const {
+    const T* xi = x + i * DIM;
+    T sum = 0, cubes = 0, moment[DIM] = {};
+    for (int64_t s = 0; s < count; ++s) {
+      const int32_t j = neighbours[s];
+      const T* xj = x + int64_t{j} * DIM;
+      T offset[DIM], r2 = 0;
+      for (int d = 0; d < DIM; ++d) {
+        offset[d] = xj[d] - xi[d];
+        r2 += offset[d] * offset[d];
+      }
+      const T u = std::max(kernel.h2 - r2, T(0));
+      const T u2 = u * u;
+      sum += mass[j] * (kernel.poly6 * u2 * u);
+      cubes += u2 * u;
+      for (int d = 0; d < DIM; ++d) moment[d] += offset[d] * u2;
+    }
+    T grad[DIM] = {};
+    const T wall = walls.Fraction(xi, grad);
+    rho[i] = mass[i] * self_w + sum;
+    phi[i] = wall;
+    number[i] = scale * (kernel.h2 * kernel.h2 * kernel.h2 + cubes) + wall;
+    T norm2 = 0;
+    for (int d = 0; d < DIM; ++d) {
+      const T m = moment[d] + grad[d] / (T(6) * scale);
+      norm2 += m * m;
+    }
+    surface[i] = dynamic[i] && std::sqrt(norm2) * inv_moment >= threshold;
+  }
+
+  // Whether i is bulk fluid, once every surface flag is known.
+  int8_t Bulk(int64_t i, const int32_t* neighbours, int64_t count) const {
+    bool near = false;
+    for (int64_t s = 0; s < count && !near; ++s) near = surface[neighbours[s]];
+    return dynamic[i] && !surface[i] && !near;
+  }
+};
+
+// A row's neighbours: up to its first padding slot.
+inline int64_t RowLength(const int32_t* row, int64_t k, int64_t n) {
+  int64_t count = 0;
+  while (count < k && row[count] < n) ++count;
+  return count;
+}
+
+template <typename T, int DIM>
 void FrameOne(const T* x, const int32_t* idx, const T* mass, const int8_t* dynamic, int64_t n,
               int64_t k, const Options& options, double moment_scale, double surface_offset,
               T* rho, T* phi, T* number, int8_t* bulk) {
-  const Kernel<T, DIM> kernel(options.h);
-  const T self_w = kernel.poly6 * kernel.h2 * kernel.h2 * kernel.h2;
-  const Walls<T, DIM> walls(options);
-  const T scale = walls.scale, inv_moment = static_cast<T>(1.0 / moment_scale);
-  const T threshold = static_cast<T>(surface_offset);
   std::vector<int8_t> surface(n);
+  const FrameTerms<T, DIM> terms(x, mass, dynamic, options, moment_scale, surface_offset, rho,
+                                 phi, number, surface.data());
   const int workers = jpbf::WorkerCount(n);
   jpbf::Barrier barrier(workers);
   jpbf::RunWorkers(workers, n, [&](int, int64_t first, int64_t last) {
     for (int64_t i = first; i < last; ++i) {
-      const T* xi = x + i * DIM;
       const int32_t* row = idx + i * k;
-      T sum = 0, cubes = 0, moment[DIM] = {};
-      for (int64_t s = 0; s < k; ++s) {
-        const int32_t j = row[s];
-        if (j >= n) break;  // padding
-        const T* xj = x + int64_t{j} * DIM;
-        T offset[DIM], r2 = 0;
-        for (int d = 0; d < DIM; ++d) {
-          offset[d] = xj[d] - xi[d];
-          r2 += offset[d] * offset[d];
-        }
-        const T u = std::max(kernel.h2 - r2, T(0));
-        const T u2 = u * u;
-        sum += mass[j] * (kernel.poly6 * u2 * u);
-        cubes += u2 * u;
-        for (int d = 0; d < DIM; ++d) moment[d] += offset[d] * u2;
-      }
-      T grad[DIM] = {};
-      const T wall = walls.Fraction(xi, grad);
-      rho[i] = mass[i] * self_w + sum;
-      phi[i] = wall;
-      number[i] = scale * (kernel.h2 * kernel.h2 * kernel.h2 + cubes) + wall;
-      T norm2 = 0;
-      for (int d = 0; d < DIM; ++d) {
-        const T m = moment[d] + grad[d] / (T(6) * scale);
-        norm2 += m * m;
-      }
-      surface[i] = dynamic[i] && std::sqrt(norm2) * inv_moment >= threshold;
+      terms.Sums(i, row, RowLength(row, k, n));
     }
     barrier.Wait();
     for (int64_t i = first; i < last; ++i) {
-      bool near = false;
       const int32_t* row = idx + i * k;
-      for (int64_t s = 0; s < k && !near; ++s) {
-        const int32_t j = row[s];
-        if (j >= n) break;
-        near = surface[j];
-      }
-      bulk[i] = dynamic[i] && !surface[i] && !near;
+      bulk[i] = terms.Bulk(i, row, RowLength(row, k, n));
+    }
+  });
+}
+
+// The same frame pass on neighbours it finds itself, on the search's cell grid (grid.h) and
+// in the search's order, so its sums are FrameOne's on the search's lists to the bit; with
+// no capacity to run out of, and without writing and reading back [N, K] lists.
+template <typename T, int DIM>
+void FrameSearchOne(const T* x, const T* mass, const int8_t* dynamic, int64_t n,
+                    const Options& options, const jpbf::Grid& grid, T h2, double moment_scale,
+                    double surface_offset, T* rho, T* phi, T* number, int8_t* bulk) {
+  const jpbf::CellSort<T, DIM> cells(x, n, grid);
+  const double reach = std::sqrt(static_cast<double>(h2)) * (1.0 + 1e-3);  // as the search's
+  std::vector<int8_t> surface(n);
+  const FrameTerms<T, DIM> terms(x, mass, dynamic, options, moment_scale, surface_offset, rho,
+                                 phi, number, surface.data());
+  const int workers = jpbf::WorkerCount(n);
+  jpbf::Barrier barrier(workers);
+  jpbf::RunWorkers(workers, n, [&](int, int64_t first, int64_t last) {
+    // This worker's sorted slots' neighbours, packed one after another, kept for the flags.
+    std::vector<int32_t> rows;
+    std::vector<T> distances;
+    std::vector<int64_t> counts(last - first);
+    int64_t at = 0;
+    for (int64_t p = first; p < last; ++p) {
+      const int64_t count = cells.Neighbours(p, h2, reach, rows, at, distances);
+      for (int64_t s = 0; s < count; ++s) rows[at + s] = cells.Particle(rows[at + s]);
+      terms.Sums(cells.Particle(p), rows.data() + at, count);
+      counts[p - first] = count;
+      at += count;
+    }
+    barrier.Wait();
+    at = 0;
+    for (int64_t p = first; p < last; ++p) {
+      const int64_t i = cells.Particle(p);
+      bulk[i] = terms.Bulk(i, rows.data() + at, counts[p - first]);
+      at += counts[p - first];
     }
   });
 }
@@ -1337,6 +1405,65 @@ ffi::Error FrameImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer
     for (int64_t b = 0; b < batch; ++b) {
       one(position.typed_data<T>() + b * n * dim, idx.typed_data<int32_t>() + b * n * k,
           mass.typed_data<T>() + b * n, dynamic.typed_data<int8_t>() + b * n, n, k, options,
+          moment_scale, surface_offset, rho->typed_data<T>() + b * n,
+          phi->typed_data<T>() + b * n, number->typed_data<T>() + b * n,
+          bulk->typed_data() + b * n);
+    }
+    return ffi::Error::Success();
+  };
+  if (type == ffi::F32) return run(0.0f);
+  if (type == ffi::F64) return run(0.0);
+  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+}
+
+ffi::Error FrameSearchImpl(ffi::AnyBuffer position, ffi::AnyBuffer mass, ffi::AnyBuffer dynamic,
+                           double h, double h2, ffi::Span<const double> lo,
+                           ffi::Span<const double> hi, ffi::Span<const double> cell_lo,
+                           ffi::Span<const double> cell_size, ffi::Span<const int64_t> cell_counts,
+                           double wall_scale, ffi::Span<const double> wall_offsets,
+                           ffi::Span<const double> wall_q2,
+                           ffi::Span<const double> wall_multiplicity,
+                           ffi::Span<const int64_t> wall_terms, double moment_scale,
+                           double surface_offset, ffi::Result<ffi::AnyBuffer> rho,
+                           ffi::Result<ffi::AnyBuffer> phi, ffi::Result<ffi::AnyBuffer> number,
+                           ffi::Result<ffi::Buffer<ffi::S8>> bulk) {
+  auto dims = position.dimensions();
+  if (dims.size() < 2) return ffi::Error::InvalidArgument("positions must be [..., N, dim]");
+  const int64_t n = dims[dims.size() - 2], dim = dims.back();
+  if (dim != 2 && dim != 3) return ffi::Error::InvalidArgument("dim must be 2 or 3");
+  const int64_t batch = n > 0 ? position.element_count() / (n * dim) : 0;
+  const size_t axes = static_cast<size_t>(dim);
+  if (lo.size() != axes || hi.size() != axes || cell_lo.size() != axes ||
+      cell_size.size() != axes || cell_counts.size() != axes) {
+    return ffi::Error::InvalidArgument("one box bound and one cell count and size per axis");
+  }
+  if (dynamic.element_type() != ffi::S8) return ffi::Error::InvalidArgument("dynamic must be int8");
+  const auto type = position.element_type();
+  if (mass.element_type() != type) return ffi::Error::InvalidArgument("mass must have the positions' dtype");
+  Options options{0, h, {0, 0, 0}, {0, 0, 0}, false, false, WallTable{}};
+  jpbf::Grid grid{static_cast<int>(dim), {0, 0, 0}, {1, 1, 1}, {1, 1, 1}};
+  for (int64_t d = 0; d < dim; ++d) {
+    if (cell_counts[d] < 1 || !(cell_size[d] > 0)) {
+      return ffi::Error::InvalidArgument("cell counts and sizes must be positive");
+    }
+    options.lo[d] = lo[d];
+    options.hi[d] = hi[d];
+    grid.lo[d] = cell_lo[d];
+    grid.size[d] = cell_size[d];
+    grid.counts[d] = cell_counts[d];
+  }
+  if (ffi::Error error = ReadWallTable(dim, 0.0, wall_scale, wall_offsets, wall_q2,
+                                       wall_multiplicity, wall_terms, &options.walls);
+      error.failure()) {
+    return error;
+  }
+  if (n == 0 || batch == 0) return ffi::Error::Success();
+  auto run = [&](auto zero) -> ffi::Error {
+    using T = decltype(zero);
+    auto one = dim == 2 ? FrameSearchOne<T, 2> : FrameSearchOne<T, 3>;
+    for (int64_t b = 0; b < batch; ++b) {
+      one(position.typed_data<T>() + b * n * dim, mass.typed_data<T>() + b * n,
+          dynamic.typed_data<int8_t>() + b * n, n, options, grid, static_cast<T>(h2),
           moment_scale, surface_offset, rho->typed_data<T>() + b * n,
           phi->typed_data<T>() + b * n, number->typed_data<T>() + b * n,
           bulk->typed_data() + b * n);
@@ -1520,6 +1647,30 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolveVjp, DensitySolveVjpImpl,
                                   .Ret<ffi::AnyBuffer>()   // cotangent of position
                                   .Ret<ffi::AnyBuffer>()   // of mass
                                   .Ret<ffi::AnyBuffer>());  // of params
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfFrameSearch, FrameSearchImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // position
+                                  .Arg<ffi::AnyBuffer>()  // mass
+                                  .Arg<ffi::AnyBuffer>()  // dynamic
+                                  .Attr<double>("h")
+                                  .Attr<double>("h2")
+                                  .Attr<ffi::Span<const double>>("lo")
+                                  .Attr<ffi::Span<const double>>("hi")
+                                  .Attr<ffi::Span<const double>>("cell_lo")
+                                  .Attr<ffi::Span<const double>>("cell_size")
+                                  .Attr<ffi::Span<const int64_t>>("cell_counts")
+                                  .Attr<double>("wall_scale")
+                                  .Attr<ffi::Span<const double>>("wall_offsets")
+                                  .Attr<ffi::Span<const double>>("wall_q2")
+                                  .Attr<ffi::Span<const double>>("wall_multiplicity")
+                                  .Attr<ffi::Span<const int64_t>>("wall_terms")
+                                  .Attr<double>("moment_scale")
+                                  .Attr<double>("surface_offset")
+                                  .Ret<ffi::AnyBuffer>()         // ρ without the walls
+                                  .Ret<ffi::AnyBuffer>()         // φ
+                                  .Ret<ffi::AnyBuffer>()         // number density
+                                  .Ret<ffi::Buffer<ffi::S8>>());  // bulk
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfFrame, FrameImpl,
                               ffi::Ffi::Bind()

@@ -1,0 +1,146 @@
+// The cell grid of jpbf's native neighbour search, shared by the search (neighbors.cc) and
+// the frame pass that searches for itself (pairs.cc).
+//
+// Particles are counting-sorted into cells (x fastest; any cell size, the caller picks it),
+// so the cells along x that a particle's reach [x - h, x + h] touches are one contiguous run
+// of the sorted order: one run per row of cells in the y-z plane, rows farther than h from
+// the particle dropped (3^(dim-1) runs at cells of h). The sort is one O(N + cells) pass.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+namespace jpbf {
+
+struct Grid {
+  int dim;
+  double lo[3];
+  double size[3];
+  int64_t counts[3];
+};
+
+// Clamped cell coordinate; positions outside the domain (or NaN) land in a border cell.
+// Monotone in x, so the cells of x - h and x + h bracket every neighbour's cell.
+inline int64_t CellCoordinate(double x, double lo, double size, int64_t count) {
+  double c = std::floor((x - lo) / size);
+  if (!(c >= 0.0)) return 0;
+  if (c > static_cast<double>(count - 1)) return count - 1;
+  return static_cast<int64_t>(c);
+}
+
+template <typename T, int DIM>
+class CellSort {
+ public:
+  // Counting sort by linear cell index (stable: equal cells keep index order).
+  CellSort(const T* x, int64_t n, const Grid& grid) : grid_(grid), order_(n) {
+    const int64_t n_cells = grid.counts[0] * (DIM > 1 ? grid.counts[1] : 1) *
+                            (DIM > 2 ? grid.counts[2] : 1);
+    std::vector<int64_t> cell(n);
+    start_.assign(n_cells + 1, 0);
+    for (int64_t i = 0; i < n; ++i) {
+      int64_t linear = 0, stride = 1;
+      for (int d = 0; d < DIM; ++d) {
+        linear += stride * CellCoordinate(x[i * DIM + d], grid.lo[d], grid.size[d], grid.counts[d]);
+        stride *= grid.counts[d];
+      }
+      cell[i] = linear;
+      ++start_[linear + 1];
+    }
+    for (int64_t c = 0; c < n_cells; ++c) start_[c + 1] += start_[c];
+    std::vector<int64_t> fill(start_.begin(), start_.end() - 1);
+    for (int d = 0; d < DIM; ++d) sorted_[d].resize(n);
+    for (int64_t i = 0; i < n; ++i) {
+      int64_t slot = fill[cell[i]]++;
+      order_[slot] = static_cast<int32_t>(i);
+      for (int d = 0; d < DIM; ++d) sorted_[d][slot] = x[i * DIM + d];
+    }
+  }
+
+  // The particle in sorted slot p.
+  int32_t Particle(int64_t p) const { return order_[p]; }
+
+  // Writes to hits[at...] the sorted slots of slot p's neighbours (|x_p − x_q|² < h2, q ≠ p),
+  // run by run, growing `hits` where it is too short (what lies beyond the count is
+  // scratch); `distances` is scratch. Candidates lie within `reach` of x_p along every axis:
+  // a hair over h, so that float rounding of a cell index can never drop a pair the distance
+  // test would accept. Returns how many.
+  int64_t Neighbours(int64_t p, T h2, double reach, std::vector<int32_t>& hits, int64_t at,
+                     std::vector<T>& distances) const {
+    const T* column[DIM];
+    T xi[DIM];
+    for (int d = 0; d < DIM; ++d) {
+      column[d] = sorted_[d].data();
+      xi[d] = column[d][p];
+    }
+    // Per axis, the cells that [x_i - reach, x_i + reach] touches.
+    int64_t c_lo[3] = {0, 0, 0}, c_hi[3] = {0, 0, 0};
+    for (int d = 0; d < DIM; ++d) {
+      c_lo[d] = CellCoordinate(xi[d] - reach, grid_.lo[d], grid_.size[d], grid_.counts[d]);
+      c_hi[d] = CellCoordinate(xi[d] + reach, grid_.lo[d], grid_.size[d], grid_.counts[d]);
+    }
+    // Rows (y, z) whose cells are farther than reach from x_i in the y-z plane are skipped
+    // (corner rows). Border cells reach to infinity.
+    auto gap = [&](int d, int64_t c) {
+      const double x = xi[d];
+      const double below = grid_.lo[d] + c * grid_.size[d], above = below + grid_.size[d];
+      if (x < below && c > 0) return below - x;
+      if (x > above && c < grid_.counts[d] - 1) return x - above;
+      return 0.0;
+    };
+    constexpr int kMaxRows = 64;  // rows of cells: up to 6^(dim-1) at cells down to h/2
+    int64_t runs[kMaxRows][2];
+    runs[0][0] = runs[0][1] = 0;  // the particle's own row of cells is always one
+    const int64_t cx = grid_.counts[0], cy = DIM > 1 ? grid_.counts[1] : 1;
+    int n_runs = 0;
+    int64_t candidates = 0;
+    for (int64_t z = c_lo[2]; z <= c_hi[2]; ++z) {
+      const double gz = DIM > 2 ? gap(2, z) : 0.0;
+      for (int64_t y = c_lo[1]; y <= c_hi[1]; ++y) {
+        const double gy = DIM > 1 ? gap(1, y) : 0.0;
+        if (gy * gy + gz * gz >= reach * reach) continue;
+        const int64_t base = (z * cy + y) * cx;
+        runs[n_runs][0] = start_[base + c_lo[0]];
+        runs[n_runs][1] = start_[base + c_hi[0] + 1];
+        candidates += runs[n_runs][1] - runs[n_runs][0];
+        ++n_runs;
+      }
+    }
+    if (static_cast<int64_t>(hits.size()) < at + candidates) {
+      hits.resize(std::max<int64_t>(2 * static_cast<int64_t>(hits.size()), at + candidates));
+    }
+    if (static_cast<int64_t>(distances.size()) < candidates) distances.resize(candidates);
+    int32_t* __restrict hit = hits.data() + at;
+    int64_t count = 0;
+    for (int r = 0; r < n_runs; ++r) {
+      const int64_t begin = runs[r][0], length = runs[r][1] - runs[r][0];
+      // Same arithmetic as the JAX backends (sum of squared differences in T), so a pair on
+      // the cut-off is decided the same way; one loop for a run's distances, which the
+      // compiler runs several candidates at a time, then one that keeps the hits
+      // (branch-free: most candidates fail).
+      T* __restrict d2 = distances.data();
+      for (int64_t t = 0; t < length; ++t) {
+        T sum = 0;
+        for (int d = 0; d < DIM; ++d) {
+          const T delta = xi[d] - column[d][begin + t];
+          sum += delta * delta;
+        }
+        d2[t] = sum;
+      }
+      for (int64_t t = 0; t < length; ++t) {
+        hit[count] = static_cast<int32_t>(begin + t);
+        count += (d2[t] < h2) & (begin + t != p);
+      }
+    }
+    return count;
+  }
+
+ private:
+  const Grid grid_;
+  std::vector<int64_t> start_;
+  std::vector<int32_t> order_;
+  std::vector<T> sorted_[DIM];  // one column per axis: the candidate loop vectorises
+};
+
+}  // namespace jpbf

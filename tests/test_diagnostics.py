@@ -174,6 +174,13 @@ def test_a_wall_one_particle_thick_is_named_unless_a_domain_wall_backs_it():
         assert scene_mod.thin_walls(jpbf.load(name).data) == [], name
 
 
+def _assert_checks_equal(compiled, pure):
+    for name in diagnostics.FrameChecks._fields:
+        assert float(getattr(compiled, name)) == pytest.approx(
+            float(getattr(pure, name)), rel=1e-10, abs=1e-13
+        ), name
+
+
 @pytest.mark.skipif(not native.available(), reason="native kernels not built")
 @pytest.mark.parametrize("dim", [2, 3])
 def test_the_compiled_frame_pass_equals_the_pure_density_and_checks(dim):
@@ -208,10 +215,7 @@ def test_the_compiled_frame_pass_equals_the_pure_density_and_checks(dim):
             position, lists, jnp.asarray(mass), dynamic, 1000.0, config
         )
         np.testing.assert_allclose(np.asarray(native_rho), rho, rtol=1e-12)
-        for name in diagnostics.FrameChecks._fields:
-            assert float(getattr(compiled, name)) == pytest.approx(
-                float(getattr(pure, name)), rel=1e-10, abs=1e-13
-            ), name
+        _assert_checks_equal(compiled, pure)
 
 
 @pytest.mark.skipif(not native.available(), reason="native kernels not built")
@@ -241,10 +245,7 @@ def test_the_compiled_frame_pass_on_two_threads_equals_the_pure_checks():
             jnp.asarray(x), lists, mass, dynamic, 1000.0, config
         )
         np.testing.assert_allclose(np.asarray(native_rho), np.asarray(rho), rtol=1e-12)
-        for name in diagnostics.FrameChecks._fields:
-            assert float(getattr(compiled, name)) == pytest.approx(
-                float(getattr(pure, name)), rel=1e-10, abs=1e-13
-            ), name
+        _assert_checks_equal(compiled, pure)
 
 
 @pytest.mark.skipif(not native.available(), reason="native kernels not built")

@@ -326,6 +326,31 @@ def density(position, idx, mass, *, h: float):
     return call(position, idx, mass, h=np.float64(h))
 
 
+def _frame_call(target, mass):
+    """The FFI call of a frame pass: ρ without the walls, φ, the number density, bulk."""
+    import jax
+
+    like_mass = jax.ShapeDtypeStruct(mass.shape, mass.dtype)
+    return jax.ffi.ffi_call(
+        target,
+        (like_mass, like_mass, like_mass, jax.ShapeDtypeStruct(mass.shape, np.int8)),
+        vmap_method="broadcast_all",
+    )
+
+
+def _frame_attributes(h, lo, hi, walls, moment_scale, surface_offset) -> dict:
+    attributes = _wall_attributes(walls)
+    del attributes["walls"], attributes["wall_margin"]
+    return dict(
+        h=np.float64(h),
+        lo=np.asarray(lo, np.float64),
+        hi=np.asarray(hi, np.float64),
+        moment_scale=np.float64(moment_scale),
+        surface_offset=np.float64(surface_offset),
+        **attributes,
+    )
+
+
 def frame(
     position, idx, mass, dynamic, *, h: float, lo, hi, walls: dict, moment_scale, surface_offset
 ):
@@ -333,32 +358,13 @@ def frame(
     walls' φ [..., N], the kernel number density [..., N] and the bulk flag [..., N] (int8).
     `walls` is a wall table as `density_solve` takes it (whichever wall mode runs: a
     diagnostic counts the ghost lattice); `dynamic` is int8. No derivative rule: a diagnostic."""
-    import jax
-
     _require()
-    attributes = _wall_attributes(walls)
-    del attributes["walls"], attributes["wall_margin"]
-    call = jax.ffi.ffi_call(
-        FRAME_TARGET,
-        (
-            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
-            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
-            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
-            jax.ShapeDtypeStruct(mass.shape, np.int8),
-        ),
-        vmap_method="broadcast_all",
-    )
-    return call(
+    return _frame_call(FRAME_TARGET, mass)(
         position,
         idx,
         mass,
         dynamic,
-        h=np.float64(h),
-        lo=np.asarray(lo, np.float64),
-        hi=np.asarray(hi, np.float64),
-        moment_scale=np.float64(moment_scale),
-        surface_offset=np.float64(surface_offset),
-        **attributes,
+        **_frame_attributes(h, lo, hi, walls, moment_scale, surface_offset),
     )
 
 
@@ -381,33 +387,14 @@ def frame_search(
     """`frame`'s sums on neighbours it finds itself, with `search`'s grid (`cell_lo`,
     `cell_size`, `counts`, `h2`) and in its order: `frame` on `search`'s lists to the bit,
     with no capacity to run out of (see pairs.cc's FrameSearchOne)."""
-    import jax
-
     _require()
-    attributes = _wall_attributes(walls)
-    del attributes["walls"], attributes["wall_margin"]
-    call = jax.ffi.ffi_call(
-        FRAME_SEARCH_TARGET,
-        (
-            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
-            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
-            jax.ShapeDtypeStruct(mass.shape, mass.dtype),
-            jax.ShapeDtypeStruct(mass.shape, np.int8),
-        ),
-        vmap_method="broadcast_all",
-    )
-    return call(
+    return _frame_call(FRAME_SEARCH_TARGET, mass)(
         position,
         mass,
         dynamic,
-        h=np.float64(h),
         h2=np.float64(h2),
-        lo=np.asarray(lo, np.float64),
-        hi=np.asarray(hi, np.float64),
         cell_lo=np.asarray(cell_lo, np.float64),
         cell_size=np.asarray(cell_size, np.float64),
         cell_counts=np.asarray(counts, np.int64),
-        moment_scale=np.float64(moment_scale),
-        surface_offset=np.float64(surface_offset),
-        **attributes,
+        **_frame_attributes(h, lo, hi, walls, moment_scale, surface_offset),
     )

@@ -1373,6 +1373,22 @@ void FrameSearchOne(const T* x, const T* mass, const int8_t* dynamic, int64_t n,
   });
 }
 
+// The frame passes' options: the box, and the walls' table whichever wall mode runs (a
+// diagnostic counts the ghost lattice).
+ffi::Error ReadFrameOptions(int64_t dim, double h, ffi::Span<const double> lo,
+                            ffi::Span<const double> hi, double wall_scale,
+                            ffi::Span<const double> wall_offsets, ffi::Span<const double> wall_q2,
+                            ffi::Span<const double> wall_multiplicity,
+                            ffi::Span<const int64_t> wall_terms, Options* options) {
+  *options = Options{0, h, {0, 0, 0}, {0, 0, 0}, false, false, WallTable{}};
+  for (int64_t d = 0; d < dim; ++d) {
+    options->lo[d] = lo[d];
+    options->hi[d] = hi[d];
+  }
+  return ReadWallTable(dim, 0.0, wall_scale, wall_offsets, wall_q2, wall_multiplicity,
+                       wall_terms, &options->walls);
+}
+
 ffi::Error FrameImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass,
                      ffi::AnyBuffer dynamic, double h, ffi::Span<const double> lo,
                      ffi::Span<const double> hi, double wall_scale,
@@ -1388,13 +1404,9 @@ ffi::Error FrameImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer
   const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
   const auto type = position.element_type();
   if (mass.element_type() != type) return ffi::Error::InvalidArgument("mass must have the positions' dtype");
-  Options options{0, h, {0, 0, 0}, {0, 0, 0}, false, false, WallTable{}};
-  for (int64_t d = 0; d < dim; ++d) {
-    options.lo[d] = lo[d];
-    options.hi[d] = hi[d];
-  }
-  if (ffi::Error error = ReadWallTable(dim, 0.0, wall_scale, wall_offsets, wall_q2,
-                                       wall_multiplicity, wall_terms, &options.walls);
+  Options options;
+  if (ffi::Error error = ReadFrameOptions(dim, h, lo, hi, wall_scale, wall_offsets, wall_q2,
+                                          wall_multiplicity, wall_terms, &options);
       error.failure()) {
     return error;
   }
@@ -1440,20 +1452,18 @@ ffi::Error FrameSearchImpl(ffi::AnyBuffer position, ffi::AnyBuffer mass, ffi::An
   if (dynamic.element_type() != ffi::S8) return ffi::Error::InvalidArgument("dynamic must be int8");
   const auto type = position.element_type();
   if (mass.element_type() != type) return ffi::Error::InvalidArgument("mass must have the positions' dtype");
-  Options options{0, h, {0, 0, 0}, {0, 0, 0}, false, false, WallTable{}};
   jpbf::Grid grid{static_cast<int>(dim), {0, 0, 0}, {1, 1, 1}, {1, 1, 1}};
   for (int64_t d = 0; d < dim; ++d) {
     if (cell_counts[d] < 1 || !(cell_size[d] > 0)) {
       return ffi::Error::InvalidArgument("cell counts and sizes must be positive");
     }
-    options.lo[d] = lo[d];
-    options.hi[d] = hi[d];
     grid.lo[d] = cell_lo[d];
     grid.size[d] = cell_size[d];
     grid.counts[d] = cell_counts[d];
   }
-  if (ffi::Error error = ReadWallTable(dim, 0.0, wall_scale, wall_offsets, wall_q2,
-                                       wall_multiplicity, wall_terms, &options.walls);
+  Options options;
+  if (ffi::Error error = ReadFrameOptions(dim, h, lo, hi, wall_scale, wall_offsets, wall_q2,
+                                          wall_multiplicity, wall_terms, &options);
       error.failure()) {
     return error;
   }
@@ -1577,6 +1587,24 @@ auto SolveAttributes(Binding binding) {
       .template Attr<ffi::Span<const int64_t>>("wall_terms");
 }
 
+// A frame pass's attributes after its box (and grid): the walls' table and the surface test,
+// then its outputs (ρ without the walls, φ, the number density, bulk), in its handlers' order.
+template <typename Binding>
+auto FrameTail(Binding binding) {
+  return std::move(binding)
+      .template Attr<double>("wall_scale")
+      .template Attr<ffi::Span<const double>>("wall_offsets")
+      .template Attr<ffi::Span<const double>>("wall_q2")
+      .template Attr<ffi::Span<const double>>("wall_multiplicity")
+      .template Attr<ffi::Span<const int64_t>>("wall_terms")
+      .template Attr<double>("moment_scale")
+      .template Attr<double>("surface_offset")
+      .template Ret<ffi::AnyBuffer>()
+      .template Ret<ffi::AnyBuffer>()
+      .template Ret<ffi::AnyBuffer>()
+      .template Ret<ffi::Buffer<ffi::S8>>();
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensity, DensityImpl,
@@ -1649,7 +1677,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolveVjp, DensitySolveVjpImpl,
                                   .Ret<ffi::AnyBuffer>());  // of params
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfFrameSearch, FrameSearchImpl,
-                              ffi::Ffi::Bind()
+                              FrameTail(ffi::Ffi::Bind()
                                   .Arg<ffi::AnyBuffer>()  // position
                                   .Arg<ffi::AnyBuffer>()  // mass
                                   .Arg<ffi::AnyBuffer>()  // dynamic
@@ -1659,36 +1687,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfFrameSearch, FrameSearchImpl,
                                   .Attr<ffi::Span<const double>>("hi")
                                   .Attr<ffi::Span<const double>>("cell_lo")
                                   .Attr<ffi::Span<const double>>("cell_size")
-                                  .Attr<ffi::Span<const int64_t>>("cell_counts")
-                                  .Attr<double>("wall_scale")
-                                  .Attr<ffi::Span<const double>>("wall_offsets")
-                                  .Attr<ffi::Span<const double>>("wall_q2")
-                                  .Attr<ffi::Span<const double>>("wall_multiplicity")
-                                  .Attr<ffi::Span<const int64_t>>("wall_terms")
-                                  .Attr<double>("moment_scale")
-                                  .Attr<double>("surface_offset")
-                                  .Ret<ffi::AnyBuffer>()         // ρ without the walls
-                                  .Ret<ffi::AnyBuffer>()         // φ
-                                  .Ret<ffi::AnyBuffer>()         // number density
-                                  .Ret<ffi::Buffer<ffi::S8>>());  // bulk
+                                  .Attr<ffi::Span<const int64_t>>("cell_counts")));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfFrame, FrameImpl,
-                              ffi::Ffi::Bind()
+                              FrameTail(ffi::Ffi::Bind()
                                   .Arg<ffi::AnyBuffer>()  // position
                                   .Arg<ffi::AnyBuffer>()  // idx
                                   .Arg<ffi::AnyBuffer>()  // mass
                                   .Arg<ffi::AnyBuffer>()  // dynamic
                                   .Attr<double>("h")
                                   .Attr<ffi::Span<const double>>("lo")
-                                  .Attr<ffi::Span<const double>>("hi")
-                                  .Attr<double>("wall_scale")
-                                  .Attr<ffi::Span<const double>>("wall_offsets")
-                                  .Attr<ffi::Span<const double>>("wall_q2")
-                                  .Attr<ffi::Span<const double>>("wall_multiplicity")
-                                  .Attr<ffi::Span<const int64_t>>("wall_terms")
-                                  .Attr<double>("moment_scale")
-                                  .Attr<double>("surface_offset")
-                                  .Ret<ffi::AnyBuffer>()         // ρ without the walls
-                                  .Ret<ffi::AnyBuffer>()         // φ
-                                  .Ret<ffi::AnyBuffer>()         // number density
-                                  .Ret<ffi::Buffer<ffi::S8>>());  // bulk
+                                  .Attr<ffi::Span<const double>>("hi")));

@@ -13,25 +13,20 @@ def _error(capsys, *argv):
     return code, err
 
 
-def _builds_every_builtin_scene(coarsen: float):
+# By default at twice each scene's spacing: sampling the mesh scenes at their own takes most
+# of a minute (that case runs in make test-slow).
+@pytest.mark.parametrize(
+    "coarsen", [2.0, pytest.param(1.0, marks=pytest.mark.slow)], ids=["coarse", "own-spacing"]
+)
+def test_every_builtin_scene_validates_and_builds(coarsen):
     names = jpbf.builtin_names()
     assert {"dam_break", "dam_break_2d", "hydrostatic", "drop"} <= set(names)
     for name in names:
         spacing = jpbf.load(name).data["particles"]["spacing"]
         scene = jpbf.load(name, {"particles.spacing": coarsen * spacing})
         built = jpbf.build(scene)
-        assert built.state.n_particles > 100
-        assert built.state.position.shape[1] == scene.dim
-
-
-def test_every_builtin_scene_validates_and_builds():
-    # At twice the spacing: sampling the mesh scenes at theirs takes most of a minute.
-    _builds_every_builtin_scene(2.0)
-
-
-@pytest.mark.slow
-def test_every_builtin_scene_builds_at_its_own_spacing():
-    _builds_every_builtin_scene(1.0)
+        assert built.state.n_particles > 100, name
+        assert built.state.position.shape[1] == scene.dim, name
 
 
 def test_lattice_centres_follow_the_documented_rule():

@@ -124,8 +124,13 @@ def main():
     def residuals():
         return native.density_solve_residuals(x, idx, state.mass, dynamic, params, **keywords)[1]
 
-    targets = dict(passes=passes, vjp=vjp, search=neighbours, xsph=xsph)
-    target = {**targets, "xsph-vjp": xsph_vjp}[args.target]
+    target = {
+        "passes": passes,
+        "vjp": vjp,
+        "search": neighbours,
+        "xsph": xsph,
+        "xsph-vjp": xsph_vjp,
+    }[args.target]
     calls = []
     for k, path in enumerate(args.libraries):
         library = ctypes.cdll.LoadLibrary(str(Path(path).resolve()))

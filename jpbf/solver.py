@@ -459,6 +459,16 @@ def with_pure_vjp_derivative(compiled_vjp, pure, differentiable):
     return function
 
 
+def _batch_in_front(args, dims):
+    """A vmap's arguments with the batch as their leading axis (broadcast where unbatched),
+    as the compiled calls take a batch."""
+    size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
+    return [
+        jnp.broadcast_to(a, (size, *jnp.shape(a))) if d is None else jnp.moveaxis(a, d, 0)
+        for a, d in zip(args, dims)
+    ]
+
+
 class CompiledTangent:
     """The tangent of a compiled call as a primitive linear in its tangents: forward mode
     evaluates it as the pure-JAX function's JVP, reverse mode transposes it with a compiled
@@ -532,11 +542,7 @@ class CompiledTangent:
         ]
 
     def _batch(self, args, dims, *, config, treedef, batch_dims):
-        size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
-        front = [
-            jnp.broadcast_to(a, (size, *jnp.shape(a))) if d is None else jnp.moveaxis(a, d, 0)
-            for a, d in zip(args, dims)
-        ]
+        front = _batch_in_front(args, dims)
         out = self.primitive.bind(*front, config=config, treedef=treedef, batch_dims=batch_dims + 1)
         return out, 0
 
@@ -597,13 +603,7 @@ def _kept_passes_abstract(*arrays, **params):
 
 
 def _kept_passes_batch(args, dims, **params):
-    # The library takes leading batch dimensions itself.
-    size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
-    front = [
-        jnp.broadcast_to(a, (size, *jnp.shape(a))) if d is None else jnp.moveaxis(a, d, 0)
-        for a, d in zip(args, dims)
-    ]
-    out = _kept_passes_p.bind(*front, **params)
+    out = _kept_passes_p.bind(*_batch_in_front(args, dims), **params)  # the library loops
     return out, [0] * len(out)
 
 

@@ -1139,7 +1139,7 @@ void XsphVjpOne(const T* x, const T* v, const int32_t* idx, const T* mass, const
                 const T* params, const T* out_bar, int64_t n, int64_t k, double h, T* x_bar,
                 T* v_bar, T* mass_bar, T* params_bar) {
   const Kernel<T, DIM> kernel(h);
-  const T rho0 = params[0], inv_rho0 = T(1) / rho0, viscosity = params[1];
+  const T inv_rho0 = T(1) / params[0], viscosity = params[1];
   const T poly6_slope = T(-6) * kernel.poly6;
   constexpr int kWidth = 2 * DIM + 1;  // per particle: x̄, v̄, m̄
   const int workers = jpbf::WorkerCount(n);
@@ -1155,6 +1155,7 @@ void XsphVjpOne(const T* x, const T* v, const int32_t* idx, const T* mass, const
       const T* xi = x + i * DIM;
       const T* vi = v + i * DIM;
       const T* oi = out_bar + i * DIM;
+      const T volume_i = mass[i] * inv_rho0;
       T* const mine_i = mine + i * kWidth;
       const int64_t m =
           VisitedPartners<VisitsFluidPair>(idx + i * k, k, n, i, dynamic, visited.data());
@@ -1173,7 +1174,7 @@ void XsphVjpOne(const T* x, const T* v, const int32_t* idx, const T* mass, const
         }
         const T u = std::max(kernel.h2 - r2, T(0));
         const T w = kernel.poly6 * u * u * u;
-        const T volume_i = mass[i] * inv_rho0, volume_j = mass[int64_t{j}] * inv_rho0;
+        const T volume_j = mass[j] * inv_rho0;
         const T to_i = viscosity * volume_j * w, to_j = viscosity * volume_i * w;
         T* const mine_j = mine + int64_t{j} * kWidth;
         for (int d = 0; d < DIM; ++d) {

@@ -125,25 +125,41 @@ def observation_target(obs: Observation, config, dt: float) -> Target:
     )
 
 
-def measured(sim, params: Params, state: State, neighbors, target: Target, checkpoint="step"):
+def measured(
+    sim, params: Params, state: State, neighbors, target: Target, checkpoint="step", count=None
+):
     """The target's operator at each observation step of a rollout from `state`: an array
     [T, ...] and the final neighbour lists. One scan over frames of the steps' common
-    divisor, each a checkpointed rollout, so memory grows with frames, not steps."""
+    divisor, each a checkpointed rollout, so memory grows with frames, not steps.
+
+    With `count` (may be traced), the frames after the `count`-th observation time are
+    not run (the values there repeat the last one computed): one compilation serves every
+    prefix of the target, where a static prefix compiles once per horizon."""
     steps = [int(s) for s in target.steps]
     every = math.gcd(*[s for s in steps if s > 0]) if any(steps) else 1
     frames = max(steps) // every
+    if count is not None:  # how many frames the first `count` times need
+        needed = jnp.asarray(np.asarray(steps) // every, jnp.int32)[count - 1]
 
     def observe(s):
         return target.operator(s.position, jnp.logical_not(s.static))
 
-    def frame(carry, _):
-        s, n = sim.rollout(params, *carry, every, checkpoint=checkpoint)
-        return (s, n), observe(s)
+    def rollout(carry):
+        return sim.rollout(params, *carry, every, checkpoint=checkpoint)
+
+    def frame(carry, k):
+        if count is None:
+            carry = rollout(carry)
+        else:
+            carry = jax.lax.cond(k < needed, rollout, lambda c: c, carry)
+        return carry, observe(carry[0])
 
     first = observe(state)
     if frames == 0:
         return first[None], neighbors
-    (_, final), values = jax.lax.scan(jax.checkpoint(frame), (state, neighbors), None, frames)
+    (_, final), values = jax.lax.scan(
+        jax.checkpoint(frame), (state, neighbors), jnp.arange(frames, dtype=jnp.int32)
+    )
     values = jnp.concatenate([first[None], values])
     return values[jnp.asarray(steps) // every], final
 
@@ -206,7 +222,7 @@ class Identification:
         self.low, self.high = np.array(lows), np.array(highs)
         self.evaluations = 0
         self.grow = 1.5
-        self._lists = {}
+        self._sized = None  # (slots, cells) the whole horizon needs at the start
 
     # -- parameters as flat vectors (log space for positive fields) --
 
@@ -219,13 +235,15 @@ class Identification:
 
     # -- neighbour lists sized by a forward run, grown on overflow --
 
-    def lists(self, x, count):
-        key = count
-        if key not in self._lists:
-            steps = int(self.target.steps[count - 1])
-            sized = self.sim.allocate_for(self.params_of(x), self.state, max(steps, 1))
-            self._lists[key] = (capacity(sized), cell_capacity(sized))
-        slots, cells = self._lists[key]
+    def lists(self):
+        """Lists for the whole horizon from the start, for every stage: one shape, so one
+        compilation of each loss serves every prefix (a prefix needs no more than the whole
+        run; the native passes stop at a row's padding, so spare slots cost them nothing)."""
+        if self._sized is None:
+            steps = int(self.target.steps[-1])
+            sized = self.sim.allocate_for(self.params_of(self.x0), self.state, max(steps, 1))
+            self._sized = (capacity(sized), cell_capacity(sized))
+        slots, cells = self._sized
         return self.sim.allocate(
             self.state, int(math.ceil(slots * self.grow)), int(math.ceil(cells * self.grow)) or None
         )
@@ -233,13 +251,18 @@ class Identification:
     def enlarge(self):
         self.grow *= 1.5
 
-    # -- losses, each compiled once per horizon and list capacity --
+    # -- losses, each compiled once per list capacity (the horizon is traced) --
 
-    def residuals(self, params, neighbors, count):
-        """([M] residuals over the scale, final lists) on the first `count` times."""
-        target = self.target.prefix(count)
-        got, final = measured(self.sim, params, self.state, neighbors, target)
-        return ((got - jnp.asarray(target.values, self.dtype)) / target.scale).ravel(), final
+    def residuals(self, params, neighbors, count=None):
+        """([T·M] residuals over the scale, final lists): those of the first `count` times
+        (may be traced) and zeros after them; every time's where `count` is None."""
+        target = self.target
+        got, final = measured(self.sim, params, self.state, neighbors, target, count=count)
+        r = (got - jnp.asarray(target.values, self.dtype)) / target.scale
+        if count is not None:
+            kept = jnp.arange(len(target.steps)) < count
+            r = jnp.where(kept.reshape((-1,) + (1,) * (r.ndim - 1)), r, 0)
+        return r.ravel(), final
 
     def loss_floor(self, loss: float, count: int) -> float:
         """How much the loss over `count` times moves from rounding alone, near `loss`:
@@ -251,8 +274,10 @@ class Identification:
         return e * e + 2 * e * math.sqrt(max(loss, 0.0))
 
     def loss_x(self, x, neighbors, count):
+        """(the mean square residual over the first `count` times, final lists)."""
         r, final = self.residuals(self.params_of(x), neighbors, count)
-        return jnp.mean(r**2), final
+        per_time = r.size // len(self.target.steps)
+        return jnp.sum(r**2) / (count * per_time), final
 
     @functools.cached_property
     def _batched(self):
@@ -260,7 +285,7 @@ class Identification:
 
         def batched(xs, neighbors):
             def one(x):
-                r, final = self.residuals(self.params_of(x), neighbors, total)
+                r, final = self.residuals(self.params_of(x), neighbors)
                 return jnp.mean(r.reshape(total, -1) ** 2, axis=1), jnp.any(overflowed(final))
 
             return jax.vmap(one)(xs)
@@ -272,7 +297,7 @@ class Identification:
         def checked(x, neighbors, count):
             return local.checked_value_and_grad(lambda y: self.loss_x(y, neighbors, count))(x)
 
-        return jax.jit(checked, static_argnums=2)
+        return jax.jit(checked)
 
     @functools.cached_property
     def _jacobian(self):
@@ -280,13 +305,14 @@ class Identification:
             of_x = lambda y: self.residuals(self.params_of(y), neighbors, count)[0]  # noqa: E731
             return of_x(x), jax.jacfwd(of_x)(x)
 
-        return jax.jit(jacobian, static_argnums=2)
+        return jax.jit(jacobian)
 
     def jacobian(self, x, count: int):
         """(residuals [M], their Jacobian [M, p] by forward mode) at the flat point `x` on
         the first `count` observation times; rows are time-major (M = count × values)."""
-        r, jac = self._jacobian(jnp.asarray(x, self.dtype), self.lists(self.x0, count), count)
-        return np.asarray(r, float), np.asarray(jac, float)
+        r, jac = self._jacobian(jnp.asarray(x, self.dtype), self.lists(), np.int32(count))
+        rows = count * (r.size // len(self.target.steps))  # the zeros after them dropped
+        return np.asarray(r[:rows], float), np.asarray(jac[:rows], float)
 
     def batch_profiles(self, xs, batch: int = 8) -> np.ndarray:
         """[len(xs), T] mean square residual at each observation time, over the whole
@@ -298,7 +324,7 @@ class Identification:
         out = np.full((len(xs), total), np.inf)
         todo = np.arange(len(xs))
         for _ in range(4):
-            neighbors = self.lists(self.x0, total)
+            neighbors = self.lists()
             again = []
             for i in range(0, len(todo), batch):
                 chunk = todo[i : i + batch]
@@ -326,11 +352,11 @@ class Identification:
         box = local.box_of(self.names, self.shapes, self.box)
         history, grad_norms = [], []
         for _ in range(6):
-            neighbors = self.lists(self.x0, count)
+            neighbors = self.lists()
             start = float(self.batch_losses(np.asarray(x, float)[None], count)[0])
             try:
                 result = local.minimize_flat(
-                    lambda y: self._checked(y, neighbors, count),
+                    lambda y: self._checked(y, neighbors, np.int32(count)),
                     np.asarray(x, float),
                     self.start,
                     self.names,

@@ -77,3 +77,48 @@ def test_standard_errors_are_infinite_where_the_values_do_not_determine_a_parame
     degenerate = np.stack([jac[:, 0], jac[:, 1], jac[:, 1]], axis=1)
     se = identify._standard_errors(degenerate, r)
     assert np.isfinite(se[0]) and np.all(np.isinf(se[1:]))
+
+
+def test_a_traced_horizon_gives_each_prefix_the_loss_gradient_and_jacobian_of_its_own(tmp_path):
+    # A float64 run of a small column observed by its front every 5 steps. The fit's loss,
+    # gradient and Jacobian over the first `count` times, from one compilation that serves
+    # every count (the frames after the prefix skipped), against those of the prefix as a
+    # target of its own (a static scan over its frames only).
+    import jax
+    import jax.numpy as jnp
+    from conftest import box_scene
+
+    import jpbf
+    from jpbf import observe
+    from jpbf.io import Trajectory
+
+    def column(viscosity):
+        raw = box_scene(2, steps=20, output={"save_every": 5}, physics={"viscosity": viscosity})
+        return jpbf.validate(raw)
+
+    run = tmp_path / "run.h5"
+    jpbf.run(column(0.08), run, progress=False)
+    with Trajectory(run) as traj:
+        front = observe.write(observe.measure(traj, "front"), tmp_path / "front.csv")
+    scene = column(0.03)
+    ident, _ = identify.prepare(front, scene, ["physics.viscosity"], precision="float64")
+    x, lists, times = jnp.asarray(ident.x0), ident.lists(), len(ident.target.steps)
+    assert times == 5
+    for count in (2, times):
+        prefix = ident.target.prefix(count)
+
+        def residuals(y):
+            got, _ = identify.measured(ident.sim, ident.params_of(y), ident.state, lists, prefix)
+            return ((got - jnp.asarray(prefix.values)) / prefix.scale).ravel()
+
+        value, grad, flags = ident._checked(x, lists, np.int32(count))
+        assert not bool(flags["overflowed"]) and not bool(flags["non_finite"])
+        expected, expected_grad = jax.value_and_grad(lambda y: jnp.mean(residuals(y) ** 2))(x)
+        assert float(value) == pytest.approx(float(expected), rel=1e-12)
+        np.testing.assert_allclose(np.asarray(grad), np.asarray(expected_grad), rtol=1e-9)
+        assert float(expected_grad[0]) != 0.0
+        if count < times:
+            r, jac = ident.jacobian(x, count)
+            np.testing.assert_allclose(r, np.asarray(residuals(x)), rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(jac, np.asarray(jax.jacfwd(residuals)(x)), rtol=1e-9)
+    assert ident._checked._cache_size() == 1 and ident._jacobian._cache_size() == 1

@@ -19,11 +19,16 @@
 
 Exit status: 0 done, 1 a run that could not go on (frames before it kept), 2 bad input (one
 line on stderr starting `error:`, nothing written), 130 interrupted.
+
+The command keeps XLA's compiled programs in a cache on disk (`$JPBF_CACHE_DIR`, by default
+`~/.cache/jpbf/xla`; `JPBF_CACHE_DIR=off` turns it off): a second run or fit of the same scene
+loads them instead of compiling again.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 EXIT_BAD_INPUT = 2
@@ -879,5 +884,27 @@ def main(argv=None) -> int:
         raise
 
 
+def compilation_cache_dir() -> str | None:
+    """Where the command keeps XLA's compiled programs, or None where the cache is off."""
+    where = os.environ.get("JPBF_CACHE_DIR")
+    if where is None:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        where = os.path.join(base, "jpbf", "xla")
+    return None if where in ("", "off") else where
+
+
+def console() -> int:
+    """The `jpbf` command: `main` with XLA's persistent compilation cache on (JAX keys each
+    program by its computation, the XLA flags and the backend, so an entry is never a
+    stale program). Programs compiling in under a quarter of a second are not kept."""
+    where = compilation_cache_dir()
+    if where is not None:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", where)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.25)
+    return main()
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console())

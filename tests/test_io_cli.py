@@ -402,3 +402,37 @@ def test_output_directory_without_permission_is_one_error_line(tmp_path, capsys)
     )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "permission denied" in err[0]
+
+
+def test_the_command_keeps_its_compiled_programs_and_a_second_run_is_the_same(
+    tmp_path, monkeypatch
+):
+    # Two runs of one scene through the command, sharing a compilation cache: the first
+    # writes its programs there, the second (which loads them) writes the same trajectory
+    # to the bit. JPBF_CACHE_DIR=off turns the cache off.
+    raw = box_scene(2, steps=20)
+    scene = tmp_path / "scene.toml"
+    scene.write_text(jpbf.scene.dump_toml(raw))
+    cache = tmp_path / "cache"
+
+    def run(out, where):
+        env = {**os.environ, "JPBF_CACHE_DIR": str(where)}
+        args = ["run", str(scene), "--out", str(out), "--quiet"]
+        done = subprocess.run(
+            [sys.executable, "-m", "jpbf.cli", *args], env=env, capture_output=True, text=True
+        )
+        assert done.returncode == 0, done.stderr
+        return jpbf.read(out)
+
+    first = run(tmp_path / "a.h5", cache)
+    kept = sorted(p.name for p in cache.iterdir())
+    assert any(name.startswith("jit_held_chunk") for name in kept), kept
+    second = run(tmp_path / "b.h5", cache)
+    np.testing.assert_array_equal(second["position"], first["position"])
+    np.testing.assert_array_equal(second["velocity"], first["velocity"])
+    assert sorted(p.name for p in cache.iterdir()) == kept
+    monkeypatch.setenv("JPBF_CACHE_DIR", "off")
+    assert cli.compilation_cache_dir() is None
+    monkeypatch.delenv("JPBF_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cli.compilation_cache_dir() == str(tmp_path / "jpbf" / "xla")

@@ -110,13 +110,26 @@ def pair_geometry(position, idx, config: Config) -> PairGeometry:
     w = kernels.poly6(r2, h, config.dim)
     scale = kernels.spiky_gradient_scale(r, h, config.dim)
     apart = r2 > tiny * tiny
-    i = jnp.arange(n, dtype=idx.dtype)[:, None]
-    fallback = _coincident_direction(i, j, config.dim)
-    # At r → 0 the spiky gradient keeps its full magnitude c h²: give it a direction.
+    coincident = valid & ~apart
+    # At r → 0 the spiky gradient keeps its full magnitude c h²: give it a direction. The
+    # direction's hash (three sines and cosines a slot) is computed only where some pair is
+    # coincident: on every slot it was most of a small scene's gradient. (Under vmap with a
+    # batched flag, the cond computes both branches, as the select did.)
     magnitude = -kernels.spiky_gradient_constant(config.dim, h) * h * h
+
+    def fallback():
+        i = jnp.arange(n, dtype=idx.dtype)[:, None]
+        return tuple(
+            jnp.where(coincident, magnitude * f, 0.0).astype(position.dtype)
+            for f in _coincident_direction(i, j, config.dim)
+        )
+
+    def none():
+        return tuple(jnp.zeros(idx.shape, position.dtype) for _ in range(config.dim))
+
+    fallback = jax.lax.cond(jnp.any(coincident), fallback, none)
     grad = tuple(
-        jnp.where(apart, scale * c, jnp.where(valid, magnitude * f, 0.0)).astype(position.dtype)
-        for c, f in zip(dx, fallback)
+        jnp.where(apart, scale * c, f).astype(position.dtype) for c, f in zip(dx, fallback)
     )
     return PairGeometry(j=j, valid=valid, w=w, grad=grad)
 

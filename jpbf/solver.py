@@ -39,6 +39,7 @@ import warnings
 from typing import NamedTuple
 
 import jax
+import jax.custom_batching
 import jax.extend
 import jax.interpreters.ad
 import jax.interpreters.batching
@@ -95,6 +96,18 @@ def _coincident_direction(i, j, dim):
     return (sign * ring * jnp.cos(angle), sign * ring * jnp.sin(angle), sign * z)
 
 
+@jax.custom_batching.custom_vmap
+def _any_in_batch(mask):
+    """jnp.any(mask); under vmap, any over the whole batch (unbatched), so that a cond on
+    it stays one cond rather than a select that runs both branches for every member."""
+    return jnp.any(mask)
+
+
+@_any_in_batch.def_vmap
+def _any_in_batch_vmap(axis_size, in_batched, mask):
+    return jnp.any(mask), False
+
+
 def pair_geometry(position, idx, config: Config) -> PairGeometry:
     """Kernel values and gradients for every neighbour slot."""
     h = config.kernel_radius
@@ -112,9 +125,8 @@ def pair_geometry(position, idx, config: Config) -> PairGeometry:
     apart = r2 > tiny * tiny
     coincident = valid & ~apart
     # At r → 0 the spiky gradient keeps its full magnitude c h²: give it a direction. The
-    # direction's hash (three sines and cosines a slot) is computed only where some pair is
-    # coincident: on every slot it was most of a small scene's gradient. (Under vmap with a
-    # batched flag, the cond computes both branches, as the select did.)
+    # direction's hash (sines and cosines a slot) is computed only where some pair is
+    # coincident: on every slot it was most of a small scene's gradient.
     magnitude = -kernels.spiky_gradient_constant(config.dim, h) * h * h
 
     def fallback():
@@ -127,7 +139,7 @@ def pair_geometry(position, idx, config: Config) -> PairGeometry:
     def none():
         return tuple(jnp.zeros(idx.shape, position.dtype) for _ in range(config.dim))
 
-    fallback = jax.lax.cond(jnp.any(coincident), fallback, none)
+    fallback = jax.lax.cond(_any_in_batch(coincident), fallback, none)
     grad = tuple(
         jnp.where(apart, scale * c, f).astype(position.dtype) for c, f in zip(dx, fallback)
     )

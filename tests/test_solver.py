@@ -148,6 +148,37 @@ def test_coincident_particles_separate():
     np.testing.assert_allclose(p.mean(0), np.asarray(x).mean(0), atol=1e-12)
 
 
+def test_pair_geometry_under_vmap_is_each_members_own_with_one_cond():
+    # One member has three coincident particles, the other none: under vmap the fallback
+    # direction is computed for both (one cond on the whole batch), and each member's kernel
+    # values and gradients equal its own, computed alone, to the bit.
+    config = Config(
+        dim=2,
+        iterations=4,
+        kernel_radius=H,
+        spacing=SPACING,
+        domain_min=(0.0, 0.0),
+        domain_max=(0.5, 0.5),
+    )
+    apart = jnp.asarray([[0.2, 0.2], [0.23, 0.2], [0.2, 0.23], [0.24, 0.24]], jnp.float32)
+    together = jnp.asarray([[0.2, 0.2]] * 3 + [[0.21, 0.2]], jnp.float32)
+    idx = jnp.asarray([[j for j in range(4) if j != i] for i in range(4)], jnp.int32)
+    geometry = lambda x: solver.pair_geometry(x, idx, config)  # noqa: E731
+    batched = jax.vmap(geometry)(jnp.stack([apart, together]))
+    for b, x in enumerate((apart, together)):
+        alone = geometry(x)
+        np.testing.assert_array_equal(np.asarray(batched.w[b]), np.asarray(alone.w))
+        for got, want in zip(batched.grad, alone.grad):
+            np.testing.assert_array_equal(np.asarray(got[b]), np.asarray(want))
+    # The coincident pairs got the fallback's full magnitude; the others none of it.
+    magnitude = np.hypot(*[np.asarray(g[1]) for g in batched.grad])
+    assert np.all(magnitude[:3, :2] > 0) and np.all(np.isfinite(magnitude))
+    # The hash's sines run inside the cond only, not on every slot of every member.
+    top = jax.make_jaxpr(jax.vmap(geometry))(jnp.stack([apart, together])).jaxpr.eqns
+    assert "cond" in [e.primitive.name for e in top]
+    assert "sin" not in [e.primitive.name for e in top] and "sin" in _primitives(geometry, apart)
+
+
 def _primitives(fn, *args):
     jaxpr = jax.make_jaxpr(fn)(*args)
     names = []

@@ -40,8 +40,12 @@ def command(*args, cache: str, checkout: str | None = None) -> float:
     if checkout:
         env["PYTHONPATH"] = os.pathsep.join([checkout, env.get("PYTHONPATH", "")])
     start = time.perf_counter()
-    done = subprocess.run(
-        [sys.executable, "-m", "jpbf.cli", *map(str, args)], env=env, capture_output=True, text=True
+    done = subprocess.run(  # in a neutral folder: `-m` puts the working folder first on the path
+        [sys.executable, "-m", "jpbf.cli", *map(str, args)],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=tempfile.gettempdir(),
     )
     seconds = time.perf_counter() - start
     if done.returncode != 0:

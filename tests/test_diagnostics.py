@@ -17,6 +17,9 @@ from jpbf.scene import lattice_box
 from jpbf.state import Config
 
 SPACING = 0.02
+# The references jitted: a compilation each, not one per operation.
+_wall_fraction = jax.jit(walls.wall_fraction, static_argnums=1)
+_frame_checks = jax.jit(diagnostics.frame_checks, static_argnums=5)
 
 
 def _box(dim, high=None):
@@ -44,9 +47,8 @@ def _checks(x, static=None):
     for i, row in enumerate(near):
         idx[i, : row.sum()] = np.flatnonzero(row)
     rho = np.sum(reference.poly6(d2, 2 * SPACING, dim), 1) * 1000.0 / config.lattice.kernel_sum
-    rho = rho + 1000.0 * np.asarray(walls.wall_fraction(position, config)[0])
-    checks = jax.jit(diagnostics.frame_checks, static_argnums=5)
-    return checks(
+    rho = rho + 1000.0 * np.asarray(_wall_fraction(position, config)[0])
+    return _frame_checks(
         position, jnp.asarray(idx), jnp.asarray(rho), jnp.asarray(~static), 1000.0, config
     )
 
@@ -203,11 +205,9 @@ def test_the_compiled_frame_pass_equals_the_pure_density_and_checks(dim):
     mass = np.full(len(x), 1000.0 / config.lattice.kernel_sum)
     position = jnp.asarray(x)
     rho = np.sum(reference.poly6(d2, 2 * SPACING, dim), 1) * mass[0]
-    rho = rho + 1000.0 * np.asarray(walls.wall_fraction(position, config)[0])
+    rho = rho + 1000.0 * np.asarray(_wall_fraction(position, config)[0])
     dynamic = jnp.asarray(~static)
-    pure = diagnostics.frame_checks(
-        position, jnp.asarray(idx), jnp.asarray(rho), dynamic, 1000.0, config
-    )
+    pure = _frame_checks(position, jnp.asarray(idx), jnp.asarray(rho), dynamic, 1000.0, config)
     assert 0.2 < float(pure.bulk_fraction) < 0.9  # both kinds of particle are there
     # On the lists, and finding the neighbours itself (idx None).
     for lists in (jnp.asarray(idx), None):
@@ -237,8 +237,9 @@ def test_the_compiled_frame_pass_on_two_threads_equals_the_pure_checks():
     state = jpbf.state.State(
         position=jnp.asarray(x), velocity=jnp.zeros_like(jnp.asarray(x)), mass=mass, static=~dynamic
     )
-    rho, _ = jpbf.solver.frame_density(state, lists, config, search, 1000.0)
-    pure = diagnostics.frame_checks(jnp.asarray(x), idx, rho, dynamic, 1000.0, config)
+    density = jax.jit(jpbf.solver.frame_density, static_argnums=(2, 3, 4))
+    rho, _ = density(state, lists, config, search, 1000.0)
+    pure = _frame_checks(jnp.asarray(x), idx, rho, dynamic, 1000.0, config)
     assert 0.5 < float(pure.bulk_fraction) < 1
     for lists in (idx, None):  # on the lists, and finding the neighbours itself
         native_rho, compiled = diagnostics.native_frame(

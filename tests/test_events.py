@@ -100,7 +100,8 @@ def test_events_name_real_groups():
 def test_gravity_turns_at_constant_rate_and_interpolates_magnitude():
     times = jnp.asarray([0.0, 1.0, 2.0])
     values = jnp.asarray([[0.0, -10.0], [10.0, 0.0], [0.0, 0.0]])
-    g = lambda t: np.asarray(ev.interpolate_gravity(times, values, jnp.asarray(t)))  # noqa: E731
+    interpolate = jax.jit(ev.interpolate_gravity)  # a compilation, not one per operation
+    g = lambda t: np.asarray(interpolate(times, values, jnp.asarray(t)))  # noqa: E731
     np.testing.assert_allclose(g(-1.0), [0, -10], atol=1e-12)  # held before the first key
     half = g(0.5)  # a quarter turn, half done: 45°, magnitude kept
     np.testing.assert_allclose(np.linalg.norm(half), 10.0, rtol=1e-12)
@@ -109,7 +110,7 @@ def test_gravity_turns_at_constant_rate_and_interpolates_magnitude():
     np.testing.assert_allclose(g(3.0), [0.0, 0.0], atol=1e-12)  # held after the last
     # Parallel keys of different magnitude: linear in magnitude.
     np.testing.assert_allclose(
-        ev.interpolate_gravity(
+        interpolate(
             jnp.asarray([0.0, 1.0]), jnp.asarray([[0.0, -5.0], [0.0, -15.0]]), jnp.asarray(0.25)
         ),
         [0.0, -7.5],

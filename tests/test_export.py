@@ -135,6 +135,8 @@ def test_xdmf_carries_the_surfaces_jpbf_mesh_wrote(run, tmp_path):
         export.export(path, "ply", surfaces=path.parent / "run_mesh")
 
 
+# The command's answers to bad input do not depend on the dimension: 3D in make test-slow.
+@pytest.mark.parametrize("run", [2, pytest.param(3, marks=pytest.mark.slow)], indirect=True)
 def test_bad_input_is_one_line_and_writes_nothing(run, tmp_path):
     _, path = run
     cli = [sys.executable, "-m", "jpbf.cli", "export"]

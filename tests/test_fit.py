@@ -14,7 +14,9 @@ def test_occupancy_grid_conserves_mass_and_matches_a_direct_sum():
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.uniform(0.2, 0.8, (50, 2)))
     static = jnp.zeros(50, bool).at[:5].set(True)
-    grid = losses.occupancy_grid(x, static, [0.0, 0.0], [1.0, 1.0], (20, 10), 0.05)
+    grid = jax.jit(
+        lambda p: losses.occupancy_grid(p, static, [0.0, 0.0], [1.0, 1.0], (20, 10), 0.05)
+    )(x)
     assert float(jnp.sum(grid)) == pytest.approx(45.0, rel=1e-9)
     cx = (np.arange(20) + 0.5) / 20
     cy = (np.arange(10) + 0.5) / 10
@@ -29,20 +31,23 @@ def test_occupancy_grid_conserves_mass_and_matches_a_direct_sum():
 def test_surge_front_and_height_field_approach_the_hard_values():
     x = jnp.asarray([[0.1, 0.2], [0.5, 0.3], [0.52, 0.1], [0.9, 0.05]])
     static = jnp.zeros(4, bool)
-    assert float(losses.surge_front(x, static, sharpness=1e4)) == pytest.approx(0.9, abs=1e-3)
+
+    def jitted(loss, *args, **kwargs):  # one compilation each, not one per operation
+        return jax.jit(lambda p: loss(p, static, *args, **kwargs))
+
+    assert float(jitted(losses.surge_front, sharpness=1e4)(x)) == pytest.approx(0.9, abs=1e-3)
     # Columns centred at 0.25 and 0.75, members within 0.2 of a centre: x = 0.1 in the first,
     # x = 0.9 in the second; x = 0.5 and 0.52 in neither.
-    heights = losses.height_field(x, static, [0.0, 0.0], [1.0, 1.0], (2,), 0.2, sharpness=1e4)
+    box = ([0.0, 0.0], [1.0, 1.0])
+    heights = jitted(losses.height_field, *box, (2,), 0.2, sharpness=1e4)(x)
     assert np.asarray(heights) == pytest.approx([0.2, 0.05], abs=2e-3)
-    wide = losses.height_field(x, static, [0.0, 0.0], [1.0, 1.0], (2,), 0.3, sharpness=1e4)
+    wide = jitted(losses.height_field, *box, (2,), 0.3, sharpness=1e4)(x)
     assert np.asarray(wide) == pytest.approx([0.3, 0.3], abs=2e-3)  # x = 0.5 now in both
-    empty = losses.height_field(x, static, [0.0, 0.0], [1.0, 1.0], (4,), 0.05)
+    empty = jitted(losses.height_field, *box, (4,), 0.05)(x)
     assert float(empty[2]) == 0.0 and np.all(
         np.isfinite(np.asarray(empty))
     )  # no particle near 0.625
-    grad = jax.grad(
-        lambda p: jnp.sum(losses.height_field(p, static, [0.0, 0.0], [1.0, 1.0], (4,), 0.2))
-    )(x)
+    grad = jax.jit(jax.grad(lambda p: jnp.sum(losses.height_field(p, static, *box, (4,), 0.2))))(x)
     assert np.all(np.isfinite(np.asarray(grad)))
 
 
@@ -110,7 +115,7 @@ def test_surge_front_loss_has_the_right_gradient_sign(synthetic):
         final, _ = sim.rollout(p, built.state, neighbors, steps)
         return losses.surge_front_loss(final.position, target.position, built.state.static)
 
-    assert float(jax.grad(loss)(jnp.asarray(0.5))) > 0
+    assert float(jax.jit(jax.grad(loss))(jnp.asarray(0.5))) > 0
 
 
 def _target_run(tmp_path, physics=None):

@@ -13,6 +13,9 @@ import jpbf
 from jpbf import neighbors as nbr
 
 STEPS = 10
+# Under pytest-xdist the module's tests stay on one worker: each problem and its reverse-mode
+# gradient are compiled once, not once on each worker.
+pytestmark = pytest.mark.xdist_group("gradients")
 
 
 @pytest.fixture(scope="module", params=["static_walls", "box_only"])
@@ -64,26 +67,31 @@ def reverse(problem):
     return grads
 
 
+@pytest.fixture(scope="module")
+def value(problem):
+    """The loss alone, jitted once per problem for every central difference."""
+    built, state, loss = problem
+    return jax.jit(lambda p, v: loss(p, v)[0])
+
+
 def _central(f, x, h):
     return (f(x + h) - f(x - h)) / (2 * h)
 
 
 @pytest.mark.parametrize("name", PARAMS)
-def test_parameter_gradients_match_central_differences(problem, reverse, name):
-    built, state, loss = problem
-    f = jax.jit(lambda p: loss(p, state.velocity)[0])
+def test_parameter_gradients_match_central_differences(problem, reverse, value, name):
+    built, state, _ = problem
     base = float(getattr(built.params, name))
     h = 1e-6 * max(abs(base), 1e-3)
-    fd = _central(lambda v: f(built.params.replace(**{name: v})), base, h)
+    fd = _central(lambda v: value(built.params.replace(**{name: v}), state.velocity), base, h)
     ad = float(getattr(reverse[0], name))
     assert np.isfinite(ad)
     assert ad == pytest.approx(float(fd), rel=2e-4, abs=1e-9 * max(1.0, abs(float(fd))))
 
 
-def test_gradients_match_at_nearby_parameter_values(problem):
+def test_gradients_match_at_nearby_parameter_values(problem, value):
     # A single point can hide a kink: check every parameter again at ±3 % of its value.
     built, state, loss = problem
-    f = jax.jit(lambda p: loss(p, state.velocity)[0])
     g = jax.jit(jax.grad(lambda p: loss(p, state.velocity)[0]))
     for scale in (0.97, 1.03):
         moved = built.params.replace(**{n: float(getattr(built.params, n)) * scale for n in PARAMS})
@@ -91,28 +99,34 @@ def test_gradients_match_at_nearby_parameter_values(problem):
         for name in PARAMS:
             base = float(getattr(moved, name))
             h = 1e-6 * max(abs(base), 1e-3)
-            fd = float(_central(lambda v: f(moved.replace(**{name: v})), base, h))
+            fd = float(
+                _central(lambda v: value(moved.replace(**{name: v}), state.velocity), base, h)
+            )
             assert float(getattr(grads, name)) == pytest.approx(
                 fd, rel=5e-4, abs=1e-9 * max(1.0, abs(fd))
             ), (scale, name)
 
 
-def test_gravity_and_initial_velocity_gradients_match_central_differences(problem, reverse):
-    built, state, loss = problem
-    f = jax.jit(lambda p, v: loss(p, v)[0])
+def test_gravity_and_initial_velocity_gradients_match_central_differences(problem, reverse, value):
+    built, state, _ = problem
     g = built.params.gravity
     for axis in range(2):
         e = jnp.zeros(2).at[axis].set(1.0)
         fd = _central(
-            lambda t: f(built.params.replace(gravity=g + t * e), state.velocity), 0.0, 1e-5
+            lambda t: value(built.params.replace(gravity=g + t * e), state.velocity), 0.0, 1e-5
         )
         assert float(reverse[0].gravity[axis]) == pytest.approx(float(fd), rel=2e-4, abs=1e-10)
     direction = jnp.asarray(np.random.default_rng(1).normal(size=state.velocity.shape))
     direction = jnp.where(state.static[:, None], 0.0, direction)
-    fd = _central(lambda t: f(built.params, state.velocity + t * direction), 0.0, 1e-6)
+    fd = _central(lambda t: value(built.params, state.velocity + t * direction), 0.0, 1e-6)
     assert float(jnp.sum(reverse[1] * direction)) == pytest.approx(float(fd), rel=2e-4)
 
 
+# The checkpointing modes and forward mode do not depend on which walls hold the water: the
+# box-only problem (no static particles) runs in make test-slow.
+@pytest.mark.parametrize(
+    "problem", ["static_walls", pytest.param("box_only", marks=pytest.mark.slow)], indirect=True
+)
 def test_checkpointing_modes_and_forward_mode_agree(problem, reverse):
     built, state, loss = problem
     for mode in (None, "nested"):
@@ -144,7 +158,7 @@ def test_differentiating_a_compiled_out_term_warns():
     def warnings_of(field):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            grad = jax.grad(loss)(jnp.float64(0.1), field)
+            grad = jax.jit(jax.grad(loss), static_argnums=1)(jnp.float64(0.1), field)
         return float(grad), [str(w.message) for w in caught]
 
     grad, said = warnings_of("vorticity")

@@ -113,12 +113,17 @@ def test_a_traced_horizon_gives_each_prefix_the_loss_gradient_and_jacobian_of_it
 
         value, grad, flags = ident._checked(x, lists, np.int32(count))
         assert not bool(flags["overflowed"]) and not bool(flags["non_finite"])
-        expected, expected_grad = jax.value_and_grad(lambda y: jnp.mean(residuals(y) ** 2))(x)
+        # The references jitted (a compilation each, not one per operation).
+        expected, expected_grad = jax.jit(
+            jax.value_and_grad(lambda y: jnp.mean(residuals(y) ** 2))
+        )(x)
         assert float(value) == pytest.approx(float(expected), rel=1e-12)
         np.testing.assert_allclose(np.asarray(grad), np.asarray(expected_grad), rtol=1e-9)
         assert float(expected_grad[0]) != 0.0
         if count < times:
             r, jac = ident.jacobian(x, count)
-            np.testing.assert_allclose(r, np.asarray(residuals(x)), rtol=1e-12, atol=1e-14)
-            np.testing.assert_allclose(jac, np.asarray(jax.jacfwd(residuals)(x)), rtol=1e-9)
+            np.testing.assert_allclose(r, np.asarray(jax.jit(residuals)(x)), rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(
+                jac, np.asarray(jax.jit(jax.jacfwd(residuals))(x)), rtol=1e-9
+            )
     assert ident._checked._cache_size() == 1 and ident._jacobian._cache_size() == 1

@@ -5,6 +5,7 @@ import sys
 import time
 
 import h5py
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -62,11 +63,11 @@ def test_stored_density_is_the_sph_density_of_the_stored_positions(complete_run)
     d2 = np.sum((x[:, None] - x[None]) ** 2, -1)
     brute = np.sum(data["mass"][None] * reference.poly6(d2, data["attrs"]["kernel_radius"], 2), 1)
     # Plus the walls' ghost lattice (jpbf.walls, tested against brute force in test_walls).
-    config = jpbf.build(jpbf.validate(jpbf.scene.parse(data["attrs"]["scene"]))).config
-    brute = brute + 1000.0 * np.asarray(walls.wall_fraction(jnp.asarray(x), config)[0])
+    built = jpbf.build(jpbf.validate(jpbf.scene.parse(data["attrs"]["scene"])))
+    wall_fraction = jax.jit(walls.wall_fraction, static_argnums=1)  # one compilation
+    brute = brute + 1000.0 * np.asarray(wall_fraction(jnp.asarray(x), built.config)[0])
     np.testing.assert_allclose(rho, brute, rtol=1e-10)
     # Every dataset comes back, the groups too: the scene's named boxes, masks over particles.
-    built = jpbf.build(jpbf.validate(jpbf.scene.parse(data["attrs"]["scene"])))
     assert data["groups"].keys() == built.groups.keys() and data["groups"]
     for name, mask in data["groups"].items():
         np.testing.assert_array_equal(mask, built.groups[name])

@@ -69,15 +69,27 @@ def test_one_native_pass_equals_numpy_brute_force(dim, unilateral):
     assert np.array_equal(moved[static], x[static])  # static particles never move
 
 
-@pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize("flags", [dict(), dict(scorr=False), dict(unilateral=False)])
+# Each switch is checked in 2D by default and in 3D (the same branches in the other
+# dimension's template instance) in make test-slow; the default terms in both.
+SLOW = pytest.mark.slow
+SWITCHES = [
+    pytest.param(2, dict(scorr=False), id="no-scorr-2"),
+    pytest.param(3, dict(scorr=False), id="no-scorr-3", marks=SLOW),
+    pytest.param(2, dict(unilateral=False), id="bilateral-2"),
+    pytest.param(3, dict(unilateral=False), id="bilateral-3", marks=SLOW),
+]
+DEFAULTS = [pytest.param(2, dict(), id="default-2"), pytest.param(3, dict(), id="default-3")]
+
+
+@pytest.mark.parametrize("dim, flags", DEFAULTS + SWITCHES)
 def test_native_passes_equal_pure_jax_in_float64(dim, flags):
     config, params, state, idx = _problem(dim, **flags)
+    native_passes, jax_passes = _passes(config, "native"), _passes(config, "jax")
     # A non-whole s_corr exponent takes the exp/log branch; 4 the multiplication one.
     for scorr_n in (4.0, 3.3):
         p = params.replace(scorr_n=scorr_n)
-        native_x = _passes(config, "native")(p, state.position, state, idx)
-        jax_x = _passes(config, "jax")(p, state.position, state, idx)
+        native_x = native_passes(p, state.position, state, idx)
+        jax_x = jax_passes(p, state.position, state, idx)
         np.testing.assert_allclose(native_x, jax_x, rtol=0, atol=1e-14)
         assert float(jnp.max(jnp.abs(jax_x - state.position))) > 1e-4
 
@@ -171,11 +183,25 @@ def _against_the_walls(state, config):
     return dataclasses.replace(state, position=shifted)
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+def _value_and_cotangents(function, primals, cotangent):
+    """`function`'s value at `primals` and the cotangents of its inputs, the forward and the
+    backward sweep in one compilation."""
+
+    def both(primals, cotangent):
+        value, pullback = jax.vjp(function, *primals)
+        return value, pullback(cotangent)
+
+    return jax.jit(both)(primals, cotangent)
+
+
 @pytest.mark.parametrize(
-    "flags",
-    [dict(), dict(scorr=False), dict(unilateral=False), dict(walls="projection")],
-    ids=["default", "no-scorr", "bilateral", "projection"],
+    "dim, flags",
+    DEFAULTS
+    + SWITCHES
+    + [
+        pytest.param(2, dict(walls="projection"), id="projection-2"),
+        pytest.param(3, dict(walls="projection"), id="projection-3", marks=SLOW),
+    ],
 )
 def test_compiled_vjp_equals_the_pure_jax_vjp_in_float64(dim, flags):
     """Reverse mode on the native backend runs the compiled VJP (pairs.cc's SolveVjpOne),
@@ -194,8 +220,7 @@ def test_compiled_vjp_equals_the_pure_jax_vjp_in_float64(dim, flags):
         def passes(x, mass, params):
             return function(config, x, idx, mass, dynamic, params)
 
-        _, pullback = jax.vjp(passes, state.position, state.mass, params)
-        return jax.jit(pullback)(cotangent)
+        return _value_and_cotangents(passes, (state.position, state.mass, params), cotangent)[1]
 
     native_bar, pure_bar = vjp("native"), vjp("jax")
     for got, want in zip(
@@ -250,11 +275,12 @@ def test_compiled_vjp_splits_over_threads_as_one_thread_does():
     cotangent = jnp.asarray(np.random.default_rng(4).normal(size=state.position.shape))
     bars = []
     for function in (solver._native_density_passes, solver.density_passes):
-        _, pullback = jax.vjp(
+        _, (bar,) = _value_and_cotangents(
             lambda x, function=function: function(config, x, idx, state.mass, dynamic, params),
-            state.position,
+            (state.position,),
+            cotangent,
         )
-        bars.append(jax.jit(pullback)(cotangent)[0])
+        bars.append(bar)
     np.testing.assert_allclose(bars[0], bars[1], rtol=1e-9, atol=1e-12 * float(jnp.max(bars[1])))
 
 
@@ -286,8 +312,9 @@ def test_a_checkpointed_gradient_runs_the_plain_passes_forward():
 def test_native_forward_mode_and_vmap():
     config, params, state, idx = _problem(2)
     loss = _loss(config, "native", state, idx)
-    reverse = jax.grad(loss)(params, state.position)
-    forward = jax.jacfwd(loss)(params, state.position)
+    gradient = jax.jit(jax.grad(loss))  # one compilation for every gradient taken alone below
+    reverse = gradient(params, state.position)
+    forward = jax.jit(jax.jacfwd(loss))(params, state.position)
     for name in ("relaxation", "scorr_k", "rest_density"):
         np.testing.assert_allclose(getattr(forward, name), getattr(reverse, name), rtol=1e-9)
     # vmap over parameters (the batch reaches the library as a leading dimension).
@@ -306,7 +333,7 @@ def test_native_forward_mode_and_vmap():
         values
     )
     for k, r in enumerate(values):
-        one = jax.grad(loss)(params.replace(relaxation=r), state.position)
+        one = gradient(params.replace(relaxation=r), state.position)
         np.testing.assert_allclose(batched_grad.rest_density[k], one.rest_density, rtol=1e-9)
 
 
@@ -334,21 +361,22 @@ def test_native_xsph_equals_pure_jax_and_its_gradients_central_differences(dim, 
         float(jnp.max(jnp.abs(values["jax"] - xsph_off(params, state.position, state, idx)))) > 1e-4
     )
 
-    def loss(backend):
-        fn = _velocity(config, backend)
-        return lambda p, x: jnp.sum(fn(p, x, state, idx) ** 3)
+    native_velocity = _velocity(config, "native")
+
+    def loss(p, x):
+        return jnp.sum(native_velocity(p, x, state, idx) ** 3)
 
     # Gradients against central differences of the native values (its tangent is the
     # pure-JAX one by construction, so comparing the two backends would prove nothing).
-    grads = jax.grad(loss("native"), argnums=(0, 1))(params, state.position)
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(params, state.position)
     c = float(params.viscosity)
     fd = (
-        float(loss("native")(params.replace(viscosity=c * (1 + 1e-6)), state.position))
-        - float(loss("native")(params.replace(viscosity=c * (1 - 1e-6)), state.position))
+        float(loss(params.replace(viscosity=c * (1 + 1e-6)), state.position))
+        - float(loss(params.replace(viscosity=c * (1 - 1e-6)), state.position))
     ) / (2e-6 * c)
     np.testing.assert_allclose(float(grads[0].viscosity), fd, rtol=1e-6)
     direction = _fluid_direction(state)
-    fd = _directional_fd(lambda x: loss("native")(params, x), state.position, direction, 1e-7)
+    fd = _directional_fd(lambda x: loss(params, x), state.position, direction, 1e-7)
     np.testing.assert_allclose(float(jnp.sum(grads[1] * direction)), fd, rtol=1e-5)
 
 
@@ -382,14 +410,11 @@ def test_compiled_xsph_vjp_equals_the_pure_jax_vjp_in_float64(dim, n):
     cotangent = jnp.asarray(np.random.default_rng(8).normal(size=state.position.shape))
     values, bars = {}, {}
     for backend in ("native", "jax"):
-        values[backend], pullback = jax.vjp(
+        values[backend], bars[backend] = _value_and_cotangents(
             _xsph_function(config, backend, idx, dynamic),
-            state.position,
-            velocity,
-            state.mass,
-            params,
+            (state.position, velocity, state.mass, params),
+            cotangent,
         )
-        bars[backend] = jax.jit(pullback)(cotangent)
     np.testing.assert_allclose(values["native"], values["jax"], rtol=0, atol=1e-13)
     assert float(jnp.max(jnp.abs(values["jax"]))) > 1e-3
     leaves = zip(*(jax.tree_util.tree_leaves(bars[b]) for b in ("native", "jax")))

@@ -8,6 +8,9 @@ from jpbf.state import Config
 
 H = 0.05
 BACKENDS = ["grid", "jax_md"]
+# Under pytest-xdist these tests and test_solver's stay on one worker: jax-md (seconds to
+# import) and the grid search's first compilations are paid for once.
+pytestmark = pytest.mark.xdist_group("neighbour_lists")
 
 
 def _config(dim, backend, dtype="float64"):
@@ -40,8 +43,17 @@ def _points(dim, n, seed):
     return x
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("dim", [2, 3])
+# jax-md (the reference backend, through the same wrapper in either dimension) in 3D by
+# default and in 2D in make test-slow; the grid backend in both.
+@pytest.mark.parametrize(
+    "dim, backend",
+    [
+        pytest.param(2, "grid", id="2-grid"),
+        pytest.param(3, "grid", id="3-grid"),
+        pytest.param(2, "jax_md", id="2-jax_md", marks=pytest.mark.slow),
+        pytest.param(3, "jax_md", id="3-jax_md"),
+    ],
+)
 def test_neighbor_list_equals_brute_force(dim, backend):
     x = _points(dim, 700 if dim == 3 else 400, seed=dim)
     search = nbr.make_search(_config(dim, backend))

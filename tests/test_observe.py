@@ -13,6 +13,11 @@ from jpbf.errors import ObservationError
 from jpbf.scene import dump_toml, lattice_box
 
 S = 0.02  # lattice spacing of the operator tests
+# The operators jitted (the spacing and the pixels static): a compilation each, not one for
+# each of their operations.
+_occupancy = jax.jit(observe.occupancy, static_argnums=(2, 3, 4, 5))
+_height = jax.jit(observe.height, static_argnums=2)
+_front = jax.jit(observe.front, static_argnums=2)
 
 
 def test_occupancy_integrates_each_particle_over_its_pixels():
@@ -23,7 +28,7 @@ def test_occupancy_integrates_each_particle_over_its_pixels():
     fluid = np.ones(30, bool)
     fluid[:4] = False
     origin, pixel, shape = (0.0, 0.0), 0.03, (10, 10)
-    got = np.asarray(observe.occupancy(jnp.asarray(x), jnp.asarray(fluid), S, origin, pixel, shape))
+    got = np.asarray(_occupancy(jnp.asarray(x), jnp.asarray(fluid), S, origin, pixel, shape))
     fine = 40
     u = (np.arange(fine) + 0.5) / fine * pixel
     want = np.zeros(shape)
@@ -38,9 +43,7 @@ def test_occupancy_integrates_each_particle_over_its_pixels():
     np.testing.assert_allclose(got, np.minimum(want, 1.0), atol=2e-4)
     # Inside a lattice block a pixel is covered exactly once.
     block = lattice_box([0.0, 0.0], [0.2, 0.2], S)
-    cover = observe.occupancy(
-        jnp.asarray(block), jnp.ones(len(block), bool), S, origin, 0.04, (5, 5)
-    )
+    cover = _occupancy(jnp.asarray(block), jnp.ones(len(block), bool), S, origin, 0.04, (5, 5))
     np.testing.assert_allclose(np.asarray(cover)[1:4, 1:4], 1.0, atol=2e-3)
 
 
@@ -48,19 +51,19 @@ def test_height_is_the_depth_of_a_lattice_column_and_the_front_its_edge():
     block = jnp.asarray(lattice_box([0.0, 0.0], [0.3, 0.16], S))
     fluid = jnp.ones(len(block), bool)
     columns = jnp.asarray([[0.05], [0.15], [0.25], [0.5]])
-    depth = np.asarray(observe.height(block, fluid, S, columns))
+    depth = np.asarray(_height(block, fluid, S, columns))
     np.testing.assert_allclose(depth[:3], 0.16, rtol=1e-3)
     assert depth[3] < 1e-12  # dry
     # A drop far ahead counts by its volume (s² over its width), not by its height.
     drop = jnp.concatenate([block, jnp.asarray([[0.5, 0.3]])])
-    wet = np.asarray(observe.height(drop, jnp.ones(len(drop), bool), S, columns))
+    wet = np.asarray(_height(drop, jnp.ones(len(drop), bool), S, columns))
     assert wet[3] == pytest.approx(S**2 / (0.7 * S * np.sqrt(2 * np.pi)), rel=1e-6)
     # A flat face: the column behind weighs e⁻⁴, so the soft edge is 2 % of s short.
-    assert float(observe.front(block, fluid, S)) == pytest.approx(0.3 - 0.0187 * S, abs=1e-4 * S)
+    assert float(_front(block, fluid, S)) == pytest.approx(0.3 - 0.0187 * S, abs=1e-4 * S)
     # Static particles are not fluid: they move neither the front nor the depth.
     fluid = fluid.at[-1].set(False)
-    assert float(observe.front(block, fluid, S)) == pytest.approx(0.3 - 0.0187 * S, abs=0.01 * S)
-    moved = jax.grad(lambda p: observe.front(p, fluid, S))(block)
+    assert float(_front(block, fluid, S)) == pytest.approx(0.3 - 0.0187 * S, abs=0.01 * S)
+    moved = jax.jit(jax.grad(lambda p: observe.front(p, fluid, S)))(block)
     assert np.all(np.isfinite(np.asarray(moved))) and float(moved[:, 0].sum()) == pytest.approx(1)
 
 

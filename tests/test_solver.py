@@ -13,6 +13,11 @@ from jpbf.state import Config, State, default_params
 
 SPACING = 0.02
 H = 2 * SPACING
+# Under pytest-xdist these tests and test_neighbors' stay on one worker: jax-md is imported
+# once (seconds), and the grid search's allocation, which runs its first update operation by
+# operation (each compiled for the lists' shapes), compiles those once for the tests that
+# share `_setup`'s lists.
+pytestmark = pytest.mark.xdist_group("neighbour_lists")
 
 
 def _setup(dim, backend="grid", **flags):
@@ -39,8 +44,18 @@ def _setup(dim, backend="grid", **flags):
     return config, params, state, nbr.neighbor_indices(neighbors)
 
 
-@pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize("unilateral,backend", [(True, "grid"), (False, "grid"), (True, "jax_md")])
+# The lists of jax-md (same format as the grid's) in 3D by default, in 2D in make test-slow.
+@pytest.mark.parametrize(
+    "dim, unilateral, backend",
+    [
+        pytest.param(2, True, "grid", id="True-grid-2"),
+        pytest.param(3, True, "grid", id="True-grid-3"),
+        pytest.param(2, False, "grid", id="False-grid-2"),
+        pytest.param(3, False, "grid", id="False-grid-3"),
+        pytest.param(2, True, "jax_md", id="True-jax_md-2", marks=pytest.mark.slow),
+        pytest.param(3, True, "jax_md", id="True-jax_md-3"),
+    ],
+)
 def test_one_iteration_equals_numpy_brute_force(dim, unilateral, backend):
     config, params, state, idx = _setup(dim, backend, unilateral=unilateral)
     x, m, static = (np.asarray(a) for a in (state.position, state.mass, state.static))
@@ -73,7 +88,10 @@ def test_velocity_update_equals_numpy_brute_force(dim):
     dt = float(params.dt)
     # v = (x* − x)/dt must reproduce state.velocity: take x = x* − dt v.
     before = state.position - dt * state.velocity
-    v = solver.update_velocity(before, state.position, idx, state, params, config)
+    # Jitted: one compilation instead of each of its operations compiled on its own.
+    v = jax.jit(lambda b, x: solver.update_velocity(b, x, idx, state, params, config))(
+        before, state.position
+    )
     ref = reference.xsph_and_vorticity(
         *(np.asarray(a) for a in (state.position, state.velocity, state.mass, state.static)),
         H,
@@ -92,9 +110,10 @@ def test_seeding_lattice_sits_at_rest_density(dim):
     built = jpbf.build(scene, dtype="float64")
     config, state = built.config, built.state
     idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
-    rho = np.asarray(
-        solver.density(solver.pair_geometry(state.position, idx, config), state.mass, config)
+    density = jax.jit(
+        lambda x: solver.density(solver.pair_geometry(x, idx, config), state.mass, config)
     )
+    rho = np.asarray(density(state.position))
     x = np.asarray(state.position)
     lo, hi = x.min(0) + config.kernel_radius, x.max(0) - config.kernel_radius
     interior = np.all((x > lo) & (x < hi), axis=1)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import trimesh
-from conftest import box_scene
+from conftest import box_scene, tank_scene
 
 import jpbf
 from jpbf import cli
@@ -129,15 +129,24 @@ def test_render_png_with_surface_and_bad_options(run3d, tmp_path, capsys, monkey
     reason="needs xvfb-run and polyscope (in the test extra; .ci/run installs xvfb)",
 )
 def test_view_opens_a_window_under_xvfb_and_g_unlocks_a_scene_with_events(tmp_path):
-    # bunny_container's schedule unlocks the shell at 1 s; `g` at frame 2 unlocks it now, and
-    # the schedule must not lock it again on the next step.
+    # A small 3D tank whose walls are one static group with a schedule that unlocks them at
+    # 1 s; `g` at frame 2 unlocks them now, and the schedule must not lock them again on the
+    # next step. (A built-in mesh scene would spend most of the test sampling its mesh.)
     import subprocess
     import sys
 
+    from jpbf import scene as sc
+
+    raw = tank_scene(3, spacing=0.02, depth=0.1, width=0.12, layers=2)
+    for box in raw["static"]:
+        box["name"] = "shell"
+    raw["events"] = [{"t": 1.0, "action": "unlock", "group": "shell"}]
+    scene = tmp_path / "tank.toml"
+    scene.write_text(sc.dump_toml(raw))
     shot = tmp_path / "view.png"
     argv = [
         "view",
-        "bunny_container",
+        str(scene),
         "--frames",
         "6",
         "--unlock-at",

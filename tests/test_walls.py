@@ -19,6 +19,8 @@ from jpbf.state import REFERENCE_DT, Config, State, default_params
 
 SPACING = 0.02
 H = 2 * SPACING
+# Jitted: a compilation for each shape, not one for each of its operations.
+_wall_fraction = jax.jit(walls.wall_fraction, static_argnums=1)
 
 
 def _config(dim, extent=(0.3, 0.24, 0.2), **changes):
@@ -46,7 +48,7 @@ def test_a_rest_lattice_filling_the_box_sums_to_rest_density_at_walls_and_corner
     x = lattice_box(config.domain_min, config.domain_max, SPACING)
     d2 = np.sum((x[:, None] - x[None]) ** 2, -1)
     fluid = np.sum(reference.poly6(d2, H, dim), 1) / config.lattice.kernel_sum
-    phi, _ = walls.wall_fraction(jnp.asarray(x), config)
+    phi, _ = _wall_fraction(jnp.asarray(x), config)
     ghosts = reference.wall_ghost_fraction(x, config.domain_min, config.domain_max, SPACING, H, dim)
     np.testing.assert_allclose(phi, ghosts, rtol=1e-12, atol=1e-15)  # brute-force mirrored lattice
     np.testing.assert_allclose(fluid + np.asarray(phi), 1.0, rtol=1e-12)
@@ -62,18 +64,16 @@ def test_a_rest_lattice_filling_the_box_sums_to_rest_density_at_walls_and_corner
             jnp.zeros(len(x), bool),
         )
         idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
-        moved = {
-            b: np.asarray(
-                solver.solve_density(
-                    state.position * 0.97 + 0.0003,
-                    idx,
-                    state,
-                    default_params(dim, "float64"),
-                    dataclasses.replace(config, pair_backend=b),
+
+        def moved(backend):
+            c = dataclasses.replace(config, pair_backend=backend)
+            return np.asarray(
+                jax.jit(lambda x, p: solver.solve_density(x, idx, state, p, c))(
+                    state.position * 0.97 + 0.0003, default_params(dim, "float64")
                 )
             )
-            for b in ("native", "jax")
-        }
+
+        moved = {b: moved(b) for b in ("native", "jax")}
         np.testing.assert_allclose(moved["native"], moved["jax"], rtol=1e-12, atol=1e-14)
 
 
@@ -83,7 +83,7 @@ def test_wall_term_off_the_lattice_equals_brute_force_ghost_rows(dim):
     rng = np.random.default_rng(1)
     x = 0.12 + rng.uniform(-0.01, 0.01, (40, dim))  # away from every wall but the low x one
     x[:, 0] = rng.uniform(0.0, 1.2 * H, 40)
-    phi, _ = walls.wall_fraction(jnp.asarray(x), config)
+    phi, _ = _wall_fraction(jnp.asarray(x), config)
     ghosts = reference.wall_ghost_fraction(x, config.domain_min, config.domain_max, SPACING, H, dim)
     np.testing.assert_allclose(phi, ghosts, rtol=1e-11, atol=1e-14)
     assert np.all(np.diff(np.asarray(phi)[np.argsort(x[:, 0])]) <= 1e-15)  # falls off with d
@@ -96,13 +96,13 @@ def test_wall_gradient_equals_central_differences_in_corners(dim):
     rng = np.random.default_rng(2)
     x = rng.uniform(0.0, 0.9 * (H - SPACING / 2), (30, dim))  # within reach of every low wall
     x[::2] = np.asarray(config.domain_max) - x[::2]  # and the high one
-    _, grad = walls.wall_fraction(jnp.asarray(x), config)
+    _, grad = _wall_fraction(jnp.asarray(x), config)
     step = 1e-6
     for a in range(dim):
         e = np.zeros(dim)
         e[a] = step
-        plus, _ = walls.wall_fraction(jnp.asarray(x + e), config)
-        minus, _ = walls.wall_fraction(jnp.asarray(x - e), config)
+        plus, _ = _wall_fraction(jnp.asarray(x + e), config)
+        minus, _ = _wall_fraction(jnp.asarray(x - e), config)
         np.testing.assert_allclose(
             grad[:, a], (np.asarray(plus) - np.asarray(minus)) / (2 * step), rtol=1e-6, atol=1e-6
         )
@@ -110,10 +110,9 @@ def test_wall_gradient_equals_central_differences_in_corners(dim):
 
 
 def _wall_problem(dim, dtype="float64", backend="jax"):
-    """Particles packed against the low walls (10 % over-dense), some static."""
-    config = _config(
-        dim, has_static=True, neighbor_backend="grid", pair_backend=backend, dtype=dtype
-    )
+    """Particles packed against the low walls (10 % over-dense), some static; their lists
+    from the default search (the backends are checked against brute force in test_neighbors)."""
+    config = _config(dim, has_static=True, pair_backend=backend, dtype=dtype)
     rng = np.random.default_rng(3)
     x = lattice_box([0.0] * dim, [0.1] * dim, SPACING) * 0.95
     x = x + rng.uniform(-0.002, 0.002, x.shape)
@@ -175,9 +174,17 @@ def test_walls_push_fluid_back_through_the_constraint(dim):
     np.testing.assert_array_equal(moved["boundary"][~dynamic], x[~dynamic])  # statics stay put
 
 
+# float32 in 3D (the float32 template instance of the 3D walls) in make test-slow.
 @pytest.mark.skipif(not native.available(), reason=str(native.unavailable_reason()))
-@pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize(
+    "dim, dtype",
+    [
+        pytest.param(2, "float32", id="float32-2"),
+        pytest.param(3, "float32", id="float32-3", marks=pytest.mark.slow),
+        pytest.param(2, "float64", id="float64-2"),
+        pytest.param(3, "float64", id="float64-3"),
+    ],
+)
 def test_native_passes_with_walls_equal_pure_jax(dim, dtype):
     config, params, state, idx = _wall_problem(dim, dtype, "native")
     pure = dataclasses.replace(config, pair_backend="jax")
@@ -188,10 +195,11 @@ def test_native_passes_with_walls_equal_pure_jax(dim, dtype):
         )
 
     tolerance = dict(rtol=1e-12, atol=1e-14) if dtype == "float64" else dict(rtol=1e-5, atol=2e-6)
-    np.testing.assert_allclose(run(config), run(pure), **tolerance)
-    assert np.max(np.abs(run(pure) - np.asarray(state.position))) > 1e-4  # it moved something
+    compiled, jax_passes = run(config), run(pure)
+    np.testing.assert_allclose(compiled, jax_passes, **tolerance)
+    assert np.max(np.abs(jax_passes - np.asarray(state.position))) > 1e-4  # it moved something
     off = dataclasses.replace(config, walls="projection")
-    assert np.max(np.abs(run(off) - run(config))) > 1e-4  # and the walls changed it
+    assert np.max(np.abs(run(off) - compiled)) > 1e-4  # and the walls changed it
 
 
 @pytest.mark.parametrize("backend", ["jax"] + (["native"] if native.available() else []))

@@ -121,16 +121,22 @@ def test_seeding_lattice_sits_at_rest_density(dim):
     np.testing.assert_allclose(rho[interior], 1000.0, rtol=1e-12)
 
 
-def test_lone_particle_and_zero_relaxation_stay_finite():
-    config = Config(
+def _box_2d(iterations, **changes):
+    """The 2D half-metre box of the small tests below, float64 unless told."""
+    fields = dict(
         dim=2,
-        iterations=3,
+        iterations=iterations,
         kernel_radius=H,
         spacing=SPACING,
         domain_min=(0.0, 0.0),
         domain_max=(0.5, 0.5),
         dtype="float64",
     )
+    return Config(**{**fields, **changes})
+
+
+def test_lone_particle_and_zero_relaxation_stay_finite():
+    config = _box_2d(3)
     params = default_params(2, "float64", relaxation=0.0)
     state = State(
         jnp.asarray([[0.1, 0.1], [0.4, 0.4]]),
@@ -144,15 +150,7 @@ def test_lone_particle_and_zero_relaxation_stay_finite():
 
 
 def test_coincident_particles_separate():
-    config = Config(
-        dim=2,
-        iterations=4,
-        kernel_radius=H,
-        spacing=SPACING,
-        domain_min=(0.0, 0.0),
-        domain_max=(0.5, 0.5),
-        dtype="float64",
-    )
+    config = _box_2d(4)
     params = default_params(2, "float64", gravity=[0.0, 0.0])
     x = jnp.asarray([[0.2, 0.2]] * 3 + [[0.21, 0.2]])
     mass = jnp.full(4, 1000.0 / config.lattice.kernel_sum)
@@ -171,14 +169,7 @@ def test_pair_geometry_under_vmap_is_each_members_own_with_one_cond():
     # One member has three coincident particles, the other none: under vmap the fallback
     # direction is computed for both (one cond on the whole batch), and each member's kernel
     # values and gradients equal its own, computed alone, to the bit.
-    config = Config(
-        dim=2,
-        iterations=4,
-        kernel_radius=H,
-        spacing=SPACING,
-        domain_min=(0.0, 0.0),
-        domain_max=(0.5, 0.5),
-    )
+    config = _box_2d(4, dtype="float32")
     apart = jnp.asarray([[0.2, 0.2], [0.23, 0.2], [0.2, 0.23], [0.24, 0.24]], jnp.float32)
     together = jnp.asarray([[0.2, 0.2]] * 3 + [[0.21, 0.2]], jnp.float32)
     idx = jnp.asarray([[j for j in range(4) if j != i] for i in range(4)], jnp.int32)
@@ -252,16 +243,7 @@ def test_switched_off_terms_are_not_in_the_compiled_step():
 
 def test_scene_without_static_particles_never_reads_the_static_mask():
     x, v, static = random_state(2, n=40, n_static=0)
-    config = Config(
-        dim=2,
-        iterations=2,
-        kernel_radius=H,
-        spacing=SPACING,
-        domain_min=(0.0, 0.0),
-        domain_max=(0.5, 0.5),
-        dtype="float64",
-        has_static=False,
-    )
+    config = _box_2d(2, has_static=False)
     search, fn = _step_fn(config)
     state = State(jnp.asarray(x), jnp.asarray(v), jnp.full(40, 0.1), jnp.asarray(static))
     neighbors = search.allocate(state.position)

@@ -17,6 +17,11 @@ from jpbf import motion
 from jpbf.scene import SceneError
 from jpbf.scene.meshes import transform_matrix
 
+# Under pytest-xdist the module's tests stay on one worker: building a scene with a motion
+# evaluates the keys operation by operation (each compiled for its shapes), and the paddle
+# scenes of equal shapes share those compilations.
+pytestmark = pytest.mark.xdist_group("motion")
+
 
 def _paddle_scene(keys, dim=2, steps=20, **extra):
     """A static paddle in a pool, moved by `keys`."""

@@ -27,6 +27,9 @@ STEPS, CHUNK, CAPACITY = 40, 20, 40
 # Energy bound: nothing in the tank can be faster than free fall from the column's top
 # (0.2 m: 1.98 m/s); 1.5× that.
 MAX_SPEED = 1.5 * np.sqrt(2 * 9.81 * 0.2)
+# Under pytest-xdist the module's tests stay on one worker, so that each Config's chunk is
+# compiled once for the whole module, not once on each worker.
+pytestmark = pytest.mark.xdist_group("stability")
 
 
 def tank(layers=1):

@@ -58,11 +58,17 @@ PARAMS = [
 
 
 @pytest.fixture(scope="module")
-def reverse(problem):
-    built, state, loss = problem
-    (value, nbrs), grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(
-        built.params, state.velocity
-    )
+def gradient(problem):
+    """Reverse mode with respect to the parameters and the initial velocity, jitted once per
+    problem."""
+    _, _, loss = problem
+    return jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))
+
+
+@pytest.fixture(scope="module")
+def reverse(problem, gradient):
+    built, state, _ = problem
+    (value, nbrs), grads = gradient(built.params, state.velocity)
     assert not bool(nbr.overflowed(nbrs))
     return grads
 
@@ -89,13 +95,12 @@ def test_parameter_gradients_match_central_differences(problem, reverse, value, 
     assert ad == pytest.approx(float(fd), rel=2e-4, abs=1e-9 * max(1.0, abs(float(fd))))
 
 
-def test_gradients_match_at_nearby_parameter_values(problem, value):
+def test_gradients_match_at_nearby_parameter_values(problem, gradient, value):
     # A single point can hide a kink: check every parameter again at ±3 % of its value.
-    built, state, loss = problem
-    g = jax.jit(jax.grad(lambda p: loss(p, state.velocity)[0]))
+    built, state, _ = problem
     for scale in (0.97, 1.03):
         moved = built.params.replace(**{n: float(getattr(built.params, n)) * scale for n in PARAMS})
-        grads = g(moved)
+        _, (grads, _) = gradient(moved, state.velocity)
         for name in PARAMS:
             base = float(getattr(moved, name))
             h = 1e-6 * max(abs(base), 1e-3)

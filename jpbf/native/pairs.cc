@@ -318,51 +318,66 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
   // a worker adds to particles beyond its own rows goes to its own copy of the per-particle
   // sums, added up by each particle's owner after a barrier.
   //
-  // The λ half stores each visited pair's ∇W_ij and s_corr's power (packed, padding takes
-  // no room) and its partner j for the Δp half (positions do not change in between). Kept
-  // per thread across calls, so that a step does not page in fresh memory.
+  // The pairs a row visits are found once, in the first pass: they are the same in every
+  // pass (the list and the flags do not change). The λ half stores each visited pair's ∇W_ij
+  // and s_corr for the Δp half (positions do not change in between): a row's pairs as
+  // columns, rows packed (padding takes no room). Kept per thread across calls, so that a step does not page in fresh
+  // memory.
   constexpr int kSlot = DIM + 1;
   constexpr int kSums = DIM + 2;  // per particle: ρ (less the self term), ∇_i C_i, Σ_j |∇_j C_i|²
+  // What a pair reads of its partner j, packed per particle so that one gather brings it:
+  // in the λ half the iterate and m_j, in the Δp half λ_j and m_j.
+  constexpr int kRecord = DIM + 1;
   thread_local std::vector<T> slot_buffer;
   thread_local std::vector<int32_t> partner_buffer;
   thread_local std::vector<int32_t> count_buffer;
   thread_local std::vector<T> sum_buffer;
-  thread_local std::vector<T> scratch;
+  thread_local std::vector<T> record_buffer;
   thread_local std::vector<T> lam_buffer;
   thread_local std::vector<T> wall_buffer;  // ∇φ_i of the current pass, for the Δp half
+  if (options.iterations == 0) {
+    std::memcpy(x_out, x_in, sizeof(T) * n * DIM);
+    return;
+  }
   if (walls_on && wall_buffer.size() < static_cast<size_t>(n * DIM)) wall_buffer.resize(n * DIM);
   if (slot_buffer.size() < static_cast<size_t>(n * k * kSlot)) slot_buffer.resize(n * k * kSlot);
   if (partner_buffer.size() < static_cast<size_t>(n * k)) partner_buffer.resize(n * k);
   if (count_buffer.size() < static_cast<size_t>(n)) count_buffer.resize(n);
-  if (scratch.size() < static_cast<size_t>(n * DIM)) scratch.resize(n * DIM);
-  if (lam_buffer.size() < static_cast<size_t>(n)) lam_buffer.resize(n);
+  if (record_buffer.size() < static_cast<size_t>(2 * n * kRecord)) {
+    record_buffer.resize(2 * n * kRecord);
+  }
+  if (lam_buffer.size() < static_cast<size_t>(2 * n)) lam_buffer.resize(2 * n);
   sum_buffer.assign(static_cast<size_t>(workers) * n * kSums, T(0));
   T* const wall_grad = wall_buffer.data();
   T* const slots = slot_buffer.data();
   int32_t* const partners = partner_buffer.data();
   int32_t* const counts = count_buffer.data();
   T* const sums = sum_buffer.data();
-  T* const lam = lam_buffer.data();
-  // Ping-pong between x_out and scratch so that the last pass writes x_out.
-  T* current = options.iterations % 2 ? scratch.data() : x_out;
-  T* next = options.iterations % 2 ? x_out : scratch.data();
-  std::memcpy(current, x_in, sizeof(T) * n * DIM);
-  if (options.iterations == 0) return;
+  T* const lam_mass = lam_buffer.data();  // [n][2]: λ_i, m_i
+  // The passes' iterates ping-pong between two arrays of records (position, mass).
+  T* const current = record_buffer.data();
+  T* const next = current + n * kRecord;
+  for (int64_t i = 0; i < n; ++i) {
+    for (int d = 0; d < DIM; ++d) current[i * kRecord + d] = x_in[i * DIM + d];
+    current[i * kRecord + DIM] = next[i * kRecord + DIM] = lam_mass[2 * i + 1] = mass[i];
+  }
   // s_corr's (W/W(Δq))^n by multiplication when n is a small whole number (n = 4 is the
   // paper's): exp and log per pair cost more than the rest of the pair.
   const int whole_n = (scorr_n == std::round(scorr_n) && scorr_n >= 1 && scorr_n <= 16)
                           ? static_cast<int>(scorr_n) : 0;
-  // s_corr,ij for m pairs (their W), in loops the compiler runs several pairs at a time.
-  auto tensile = [&](int64_t m, const T* __restrict w, T* __restrict out) {
+  // s_corr,ij for m pairs (their W), in loops the compiler runs several pairs at a time;
+  // `ratio` is scratch for W/W(Δq), divided once.
+  auto tensile = [&](int64_t m, const T* __restrict w, T* __restrict ratio, T* __restrict out) {
     if (whole_n == 0) {
       for (int64_t t = 0; t < m; ++t) {
         out[t] = w[t] > 0 ? scorr_scale * std::exp(scorr_n * std::log(w[t] / w_dq)) : T(0);
       }
       return;
     }
-    for (int64_t t = 0; t < m; ++t) out[t] = w[t] / w_dq;
+    for (int64_t t = 0; t < m; ++t) ratio[t] = w[t] / w_dq;
+    for (int64_t t = 0; t < m; ++t) out[t] = ratio[t];
     for (int e = 1; e < whole_n; ++e) {
-      for (int64_t t = 0; t < m; ++t) out[t] *= w[t] / w_dq;
+      for (int64_t t = 0; t < m; ++t) out[t] *= ratio[t];
     }
     for (int64_t t = 0; t < m; ++t) out[t] *= scorr_scale;
   };
@@ -373,53 +388,69 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
     T* const mine = sums + static_cast<int64_t>(worker) * n * kSums;
     T* const my_slots = slots + first * k * kSlot;  // this worker's rows, packed from here
     int32_t* const my_partners = partners + first * k;
-    std::vector<int32_t> neighbor(k);
     std::vector<T> diff_columns[DIM];
     for (int d = 0; d < DIM; ++d) diff_columns[d].resize(k);
     const T* diff[DIM];
     for (int d = 0; d < DIM; ++d) diff[d] = diff_columns[d].data();
-    std::vector<T> pair_r2(k), pair_w(k), pair_scale(k), pair_scorr(k);
+    std::vector<T> pair_r2(k), pair_w(k), pair_scale(k), pair_ratio(k);
     for (int64_t pass = 0; pass < options.iterations; ++pass) {
       // The pairs' parts of ρ, ∇C and Σ|∇_j C|², to both ends.
       T* slot = my_slots;
       int32_t* partner = my_partners;
       for (int64_t i = first; i < last; ++i) {
-        const T* xi = cur + i * DIM;
+        const T* xi = cur + i * kRecord;
         const int8_t dynamic_i = dynamic[i];
         // The row's pairs above i, then their geometry in one batch.
-        const int64_t m =
-            VisitedPartners<VisitsPair>(idx + i * k, k, n, i, dynamic, neighbor.data());
-        counts[i] = static_cast<int32_t>(m);
+        if (pass == 0) {
+          counts[i] = static_cast<int32_t>(
+              VisitedPartners<VisitsPair>(idx + i * k, k, n, i, dynamic, partner));
+        }
+        const int64_t m = counts[i];
+        const int32_t* const neighbor = partner;
+        partner += m;
         for (int64_t t = 0; t < m; ++t) {
-          const T* xj = cur + int64_t{neighbor[t]} * DIM;
+          const T* xj = cur + int64_t{neighbor[t]} * kRecord;
           for (int d = 0; d < DIM; ++d) diff_columns[d][t] = xi[d] - xj[d];
         }
         kernel.Geometry(m, diff, pair_r2.data(), pair_w.data(), pair_scale.data());
-        if (options.scorr) tensile(m, pair_w.data(), pair_scorr.data());
+        // The row's stored parts, a column each: ∇W_ij per axis, then s_corr (filled in
+        // batched loops; a coincident pair's ∇W after).
+        T* const columns = slot;
+        slot += m * kSlot;
+        for (int d = 0; d < DIM; ++d) {
+          T* __restrict column = columns + d * m;
+          for (int64_t t = 0; t < m; ++t) column[t] = pair_scale[t] * diff_columns[d][t];
+        }
+        int coincident = 0;
+        for (int64_t t = 0; t < m; ++t) coincident |= pair_r2[t] <= kernel.tiny2;
+        for (int64_t t = 0; coincident && t < m; ++t) {
+          if (pair_r2[t] <= kernel.tiny2) {
+            T g[DIM];
+            kernel.CoincidentGradient(static_cast<int32_t>(i), neighbor[t], g);
+            for (int d = 0; d < DIM; ++d) columns[d * m + t] = g[d];
+          }
+        }
+        if (options.scorr) tensile(m, pair_w.data(), pair_ratio.data(), columns + DIM * m);
         const T mass_i = mass[i], volume_i = mass_i * inv_rho0;
         T rho = 0, grad_i[DIM] = {}, norm_sq_j = 0;
         for (int64_t t = 0; t < m; ++t) {
           const int32_t j = neighbor[t];
-          T* g = slot;
-          slot += kSlot;
-          *partner++ = j;
-          if (pair_r2[t] > kernel.tiny2) {
-            for (int d = 0; d < DIM; ++d) g[d] = pair_scale[t] * diff_columns[d][t];
-          } else {
-            kernel.CoincidentGradient(static_cast<int32_t>(i), j, g);
-          }
+          T g[DIM];
+          for (int d = 0; d < DIM; ++d) g[d] = columns[d * m + t];
           const T w = pair_w[t];
-          const T volume_j = mass[j] * inv_rho0;
+          const T mass_j = cur[int64_t{j} * kRecord + DIM];
+          const T volume_j = mass_j * inv_rho0;
           T g2 = 0;
           for (int d = 0; d < DIM; ++d) g2 += g[d] * g[d];
-          rho += mass[j] * w;
+          rho += mass_j * w;
           for (int d = 0; d < DIM; ++d) grad_i[d] += volume_j * g[d];
-          if (dynamic[j]) norm_sq_j += volume_j * volume_j * g2;
+          // Branch-free (adds +0 for a static j): near static particles the flag follows
+          // no pattern.
+          norm_sq_j += T(dynamic[j] != 0) * (volume_j * volume_j * g2);
           T* to_j = mine + int64_t{j} * kSums;
           to_j[0] += mass_i * w;
           for (int d = 0; d < DIM; ++d) to_j[1 + d] -= volume_i * g[d];
           if (dynamic_i) to_j[DIM + 1] += volume_i * volume_i * g2;
-          if (options.scorr) g[DIM] = pair_scorr[t];
         }
         T* to_i = mine + i * kSums;
         to_i[0] += rho;
@@ -432,10 +463,10 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
         T total[kSums];
         TakeWorkerSums(sums, workers, n, kSums, i, kSums, total);
         if (!dynamic[i]) {
-          lam[i] = 0;
+          lam_mass[2 * i] = 0;
           continue;
         }
-        const T* xi = cur + i * DIM;
+        const T* xi = cur + i * kRecord;
         const T rho = mass[i] * self_w + total[0];
         T grad_i[DIM];
         for (int d = 0; d < DIM; ++d) grad_i[d] = total[1 + d];
@@ -453,10 +484,11 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
         const T unclamped = rho * inv_rho0 + wall_phi - T(1);
         T constraint = unclamped;
         if (options.unilateral) constraint = std::max(constraint, T(0));
-        lam[i] = denominator > 0 ? -constraint / denominator : T(0);
+        const T lam_i = denominator > 0 ? -constraint / denominator : T(0);
+        lam_mass[2 * i] = lam_i;
         if (keep) {
           T* v = keep->values + (pass * n + i) * (kValues + 2 * DIM);
-          v[0] = lam[i];
+          v[0] = lam_i;
           v[1] = constraint;
           v[2] = denominator;
           v[3] = !options.unilateral || unclamped > 0 ? T(1) : (unclamped == 0 ? T(0.5) : T(0));
@@ -474,14 +506,17 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
       const T* stored = my_slots;
       const int32_t* stored_partner = my_partners;
       for (int64_t i = first; i < last; ++i) {
-        const T lam_i = lam[i], mass_i = mass[i];
+        const T lam_i = lam_mass[2 * i], mass_i = mass[i];
         T delta[DIM] = {};
-        for (int32_t t = 0; t < counts[i]; ++t) {
+        const int64_t m = counts[i];
+        const T* const columns = stored;
+        stored += m * kSlot;
+        for (int64_t t = 0; t < m; ++t) {
           const int32_t j = *stored_partner++;
-          const T* g = stored;
-          stored += kSlot;
-          const T mass_j = mass[j];
-          const T shared = mass_j * lam_i + mass_i * lam[j];
+          T g[DIM + 1];
+          for (int d = 0; d <= DIM; ++d) g[d] = columns[d * m + t];
+          const T lam_j = lam_mass[2 * int64_t{j}], mass_j = lam_mass[2 * int64_t{j} + 1];
+          const T shared = mass_j * lam_i + mass_i * lam_j;
           T to_i = shared, to_j = shared;
           if (options.scorr) {
             to_i += mass_j * g[DIM];
@@ -500,9 +535,10 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
       }
       barrier.Wait();
       // x_i + Δp_i, then the box.
+      const bool last_pass = pass + 1 == options.iterations;
       for (int64_t i = first; i < last; ++i) {
-        const T* xi = cur + i * DIM;
-        T* out = nxt + i * DIM;
+        const T* xi = cur + i * kRecord;
+        T* out = last_pass ? x_out + i * DIM : nxt + i * kRecord;
         T delta[DIM];
         TakeWorkerSums(sums, workers, n, kSums, i, DIM, delta);
         if (keep) {
@@ -513,7 +549,7 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
           continue;
         }
         if (walls_on) {
-          for (int d = 0; d < DIM; ++d) delta[d] += lam[i] * wall_grad[i * DIM + d];
+          for (int d = 0; d < DIM; ++d) delta[d] += lam_mass[2 * i] * wall_grad[i * DIM + d];
         }
         for (int d = 0; d < DIM; ++d) out[d] = std::min(std::max(xi[d] + delta[d], lo[d]), hi[d]);
         if (keep) {
@@ -691,11 +727,13 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       StoredPair<T>* slot = my_pairs;
       int32_t* partner = my_partners;
       for (int64_t i = first; i < last; ++i) {
-        const int64_t count =
-            VisitedPartners<VisitsPair>(idx + i * k, k, n, i, dynamic, partner);
+        if (pass == passes - 1) {  // a row's pairs are the same in every pass
+          row_count[i] = static_cast<int32_t>(
+              VisitedPartners<VisitsPair>(idx + i * k, k, n, i, dynamic, partner));
+        }
+        const int64_t count = row_count[i];
         for (int64_t t = 0; t < count; ++t) *slot++ = measure(x, i, partner[t]);
         partner += count;
-        row_count[i] = static_cast<int32_t>(count);
         PairEnd<T, DIM>& end = ends[i];
         T* db = end.delta_bar;
         T* xb = x_bar.data() + i * DIM;

@@ -68,6 +68,34 @@ def test_native_equals_brute_force(dim, dtype):
     assert nbr.capacity(neighbors) == int(np.ceil(1.25 * most))
 
 
+def test_native_calls_at_once_from_two_threads_equal_one_call_alone():
+    """The compiled calls share a pool of helper threads; a call made while another holds it
+    runs on threads of its own. Two Python threads searching at once (the computation runs
+    without the GIL), each above the size that uses two workers, get the rows of one search."""
+    import threading
+
+    x = _hard_points(3, 6000, seed=7, dtype="float32")
+    search = nbr.make_search(_config(3, dtype="float32"))
+    lists = search.allocate(jnp.asarray(x))
+    update = jax.jit(search.update)
+    alone = np.asarray(update(lists, jnp.asarray(x)).idx)
+    rows = [[], []]
+
+    def searches(k):
+        for _ in range(20):
+            rows[k].append(np.asarray(update(lists, jnp.asarray(x)).idx))
+
+    threads = [threading.Thread(target=searches, args=(k,)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert not any(t.is_alive() for t in threads)
+    assert [len(r) for r in rows] == [20, 20]
+    for idx in rows[0] + rows[1]:
+        np.testing.assert_array_equal(idx, alone)
+
+
 @pytest.mark.parametrize("per_radius", [2, 3])
 def test_native_equals_brute_force_on_finer_cells(per_radius, monkeypatch):
     """The library reads the cells each particle's reach touches, whatever their size."""

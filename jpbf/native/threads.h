@@ -1,13 +1,19 @@
 // Worker threads for jpbf's native kernels: a count from JPBF_NATIVE_THREADS (default: the
-// hardware's), and a spinning barrier for kernels whose phases must not overlap.
+// hardware's), a pool of helper threads that the calls share, and a spinning barrier for
+// kernels whose phases must not overlap.
 #pragma once
 
 #include <algorithm>
 #include <atomic>
+#include <chrono>
+#include <condition_variable>
 #include <cstdint>
 #include <cstdlib>
+#include <mutex>
 #include <thread>
 #include <vector>
+
+#include <unistd.h>
 
 namespace jpbf {
 
@@ -45,14 +51,105 @@ class Barrier {
   std::atomic<int> generation_{0};
 };
 
+// Helper threads kept for the life of the process: RunWorkers hands them its ranges instead
+// of starting threads per call (a start and join cost 80-150 us here, a few per cent of a
+// 10k-particle step, which makes several calls). A helper that has finished spins a little
+// (yielding) for the next call, which in a step comes within microseconds, then sleeps.
+class Pool {
+ public:
+  // The process's pool (a new one after a fork: threads do not survive it).
+  static Pool& Get(int helpers) {
+    static std::mutex creating;
+    static Pool* pool = nullptr;
+    std::lock_guard<std::mutex> lock(creating);
+    if (pool == nullptr || pool->pid_ != getpid()) pool = new Pool(helpers);  // never freed
+    return *pool;
+  }
+
+  int helpers() const { return helpers_; }
+
+  // Runs call(context, w) on helper w for w in [1, workers) and returns once all have;
+  // false, without running anything, while another call holds the pool.
+  bool TryRun(int workers, void (*call)(const void*, int), const void* context,
+              void (*own)(const void*), const void* own_context) {
+    if (busy_.exchange(true, std::memory_order_acquire)) return false;
+    call_ = call;
+    context_ = context;
+    workers_ = workers;
+    pending_.store(helpers_, std::memory_order_relaxed);
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      generation_.fetch_add(1, std::memory_order_release);
+    }
+    wake_.notify_all();
+    own(own_context);
+    while (pending_.load(std::memory_order_acquire) != 0) std::this_thread::yield();
+    busy_.store(false, std::memory_order_release);
+    return true;
+  }
+
+ private:
+  explicit Pool(int helpers) : helpers_(helpers), pid_(getpid()) {
+    for (int w = 1; w <= helpers; ++w) std::thread([this, w] { Serve(w); }).detach();
+  }
+
+  void Serve(int index) {
+    uint64_t seen = 0;
+    for (;;) {
+      const auto give_up = std::chrono::steady_clock::now() + std::chrono::microseconds(200);
+      uint64_t now = generation_.load(std::memory_order_acquire);
+      while (now == seen && std::chrono::steady_clock::now() < give_up) {
+        std::this_thread::yield();
+        now = generation_.load(std::memory_order_acquire);
+      }
+      if (now == seen) {
+        std::unique_lock<std::mutex> lock(mutex_);
+        wake_.wait(lock, [&] { return generation_.load(std::memory_order_acquire) != seen; });
+        now = generation_.load(std::memory_order_acquire);
+      }
+      seen = now;
+      if (index < workers_) call_(context_, index);
+      pending_.fetch_sub(1, std::memory_order_release);
+    }
+  }
+
+  const int helpers_;
+  const pid_t pid_;
+  std::atomic<bool> busy_{false};
+  std::atomic<uint64_t> generation_{0};
+  std::atomic<int> pending_{0};
+  std::mutex mutex_;
+  std::condition_variable wake_;
+  // The job: written by the caller before the generation moves on, read by the helpers after.
+  void (*call_)(const void*, int) = nullptr;
+  const void* context_ = nullptr;
+  int workers_ = 0;
+};
+
 // Runs body(worker, first, last) on `workers` threads over [0, n) split into equal ranges
-// (the calling thread takes the first range) and waits for all of them.
+// (the calling thread takes the first range) and waits for all of them: on the pool's
+// helpers, or on threads of its own while another call holds the pool.
 template <typename Body>
 void RunWorkers(int workers, int64_t n, Body body) {
   if (workers <= 1) {
     body(0, int64_t{0}, n);
     return;
   }
+  struct Job {
+    Body* body;
+    int workers;
+    int64_t n;
+  } job{&body, workers, n};
+  auto range = [](const void* context, int w) {
+    const Job& j = *static_cast<const Job*>(context);
+    (*j.body)(w, j.n * w / j.workers, j.n * (w + 1) / j.workers);
+  };
+  auto own = [](const void* context) {
+    const Job& j = *static_cast<const Job*>(context);
+    (*j.body)(0, int64_t{0}, j.n / j.workers);
+  };
+  Pool& pool = Pool::Get(WorkerCount(int64_t{1} << 40) - 1);
+  if (workers - 1 <= pool.helpers() && pool.TryRun(workers, range, &job, own, &job)) return;
   std::vector<std::thread> threads;
   threads.reserve(workers - 1);
   for (int w = 1; w < workers; ++w) {

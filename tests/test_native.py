@@ -68,6 +68,45 @@ def test_native_equals_brute_force(dim, dtype):
     assert nbr.capacity(neighbors) == int(np.ceil(1.25 * most))
 
 
+def _in_cell_order(x, config):
+    """Each particle's position in the native grid's order: by linear cell (x fastest, cells
+    clamped to the grid as the library clamps them), then by index."""
+    counts, size = nbr.native_cell_grid(config)
+    cell = np.floor((x.astype(np.float64) - np.asarray(config.domain_min)) / np.asarray(size))
+    cell = np.clip(np.nan_to_num(cell, nan=0.0), 0, np.asarray(counts) - 1).astype(np.int64)
+    linear = cell[:, 0] + counts[0] * (cell[:, 1] + counts[1] * cell[:, 2])
+    rank = np.empty(len(x), np.int64)
+    rank[np.lexsort((np.arange(len(x)), linear))] = np.arange(len(x))
+    return rank
+
+
+def test_native_rows_list_neighbours_in_cell_order_and_truncate_to_their_first_k():
+    """Each pair is tested once and written to both rows; the rows are still each particle's
+    neighbours in the grid's order (what the frame pass, which searches for itself, relies
+    on), on two workers, and a list too short for them keeps each row's first K and reports
+    the true count."""
+    config = _config(3, dtype="float32")
+    x = _hard_points(3, 5000, seed=5, dtype="float32")
+    n = len(x)
+    rank = _in_cell_order(x, config)
+    h2 = np.float32(H * H)
+    expected = []
+    for i in range(n):  # brute force, summing squares in the backends' order
+        d2 = sum((x[i, d] - x[:, d]) ** 2 for d in range(3))
+        hits = np.flatnonzero((d2 < h2) & (np.arange(n) != i))
+        expected.append(hits[np.argsort(rank[hits])])
+    most = max(len(e) for e in expected)
+    search = nbr.make_search(config)
+    for k in (most, most // 2):
+        lists = search.allocate(jnp.asarray(x), capacity=k)
+        idx = np.asarray(lists.idx)
+        assert bool(lists.overflowed) == (k < most) and int(lists.max_count) == most
+        for i in range(n):
+            kept = expected[i][:k]
+            np.testing.assert_array_equal(idx[i, : len(kept)], kept)
+            assert np.all(idx[i, len(kept) :] == n)
+
+
 def test_native_calls_at_once_from_two_threads_equal_one_call_alone():
     """The compiled calls share a pool of helper threads; a call made while another holds it
     runs on threads of its own. Two Python threads searching at once (the computation runs

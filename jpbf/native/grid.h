@@ -61,13 +61,14 @@ class CellSort {
   // The particle in sorted slot p.
   int32_t Particle(int64_t p) const { return order_[p]; }
 
-  // Writes to hits[at...] the sorted slots of slot p's neighbours (|x_p − x_q|² < h2, q ≠ p),
-  // run by run, growing `hits` where it is too short (what lies beyond the count is
-  // scratch); `distances` is scratch. Candidates lie within `reach` of x_p along every axis:
-  // a hair over h, so that float rounding of a cell index can never drop a pair the distance
-  // test would accept. Returns how many.
+  // Writes to hits[at...] the sorted slots q ≥ `from` of slot p's neighbours
+  // (|x_p − x_q|² < h2, q ≠ p), in ascending order (runs come in the order of their cells),
+  // growing `hits` where it is too short (what lies beyond the count is scratch);
+  // `distances` is scratch. Candidates lie within `reach` of x_p along every axis: a hair
+  // over h, so that float rounding of a cell index can never drop a pair the distance test
+  // would accept. Returns how many.
   int64_t Neighbours(int64_t p, T h2, double reach, std::vector<int32_t>& hits, int64_t at,
-                     std::vector<T>& distances) const {
+                     std::vector<T>& distances, int64_t from = 0) const {
     const T* column[DIM];
     T xi[DIM];
     for (int d = 0; d < DIM; ++d) {
@@ -114,7 +115,8 @@ class CellSort {
     int32_t* __restrict hit = hits.data() + at;
     int64_t count = 0;
     for (int r = 0; r < n_runs; ++r) {
-      const int64_t begin = runs[r][0], length = runs[r][1] - runs[r][0];
+      const int64_t begin = std::max(runs[r][0], from), length = runs[r][1] - begin;
+      if (length <= 0) continue;
       // Same arithmetic as the JAX backends (sum of squared differences in T), so a pair on
       // the cut-off is decided the same way; one loop for a run's distances, which the
       // compiler runs several candidates at a time, then one that keeps the hits

@@ -55,9 +55,9 @@ class Barrier {
 // of starting threads per call (a start and join cost 80-150 us here, a few per cent of a
 // 10k-particle step, which makes several calls). A helper that has finished spins a little
 // (yielding) for the next call, which in a step comes within microseconds, then sleeps.
-class Pool {
+class __attribute__((visibility("hidden"))) Pool {  // one per library, not per process
  public:
-  // The process's pool (a new one after a fork: threads do not survive it).
+  // The library's pool (a new one after a fork: threads do not survive it).
   static Pool& Get(int helpers) {
     static std::mutex creating;
     static Pool* pool = nullptr;

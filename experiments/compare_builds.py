@@ -1,7 +1,7 @@
 """Two or more builds of jpbf's native library, timed against each other in one process.
 
     python experiments/compare_builds.py SPACING LIB.so [LIB.so ...] [--repeats 20]
-                                         [--target passes|vjp|search|xsph|xsph-vjp]
+                                         [--target passes|vjp|search|xsph|xsph-vjp|frame]
 
 Build each variant of jpbf/native/*.cc to its own shared object, e.g.
 
@@ -15,7 +15,8 @@ the benchmark block at SPACING, compressed 2 % and jittered so that the constrai
 float32. `passes` is the 4 density iterations (s_corr on); `vjp` their compiled VJP, on the
 residuals the first library's forward call kept and one random cotangent; `search` the
 neighbour search at the solver's capacity; `xsph` XSPH on random velocities, `xsph-vjp` its
-VJP (the positions' cotangent). The calls are interleaved so that every variant sees the
+VJP (the positions' cotangent); `frame` a frame's checks on the neighbours the pass finds
+itself (the density returned). The calls are interleaved so that every variant sees the
 same machine load. Prints the largest difference between the variants' outputs (0 for a
 change that only reorganises the arithmetic; float32 sums in another order differ by a few
 ulps) and each one's min and median ms. This is how the changes listed in
@@ -38,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_step import tank_scene  # noqa: E402
 
 import jpbf  # noqa: E402
-from jpbf import native, solver  # noqa: E402
+from jpbf import diagnostics, native, solver  # noqa: E402
 from jpbf import neighbors as nbr  # noqa: E402
 
 # Which library symbol each target's jpbf.native wrapper calls, by the module's name for it.
@@ -49,6 +50,7 @@ SYMBOLS = {
     "DENSITY_VJP_TARGET": "JpbfDensitySolveVjp",
     "XSPH_TARGET": "JpbfXsph",
     "XSPH_VJP_TARGET": "JpbfXsphVjp",
+    "FRAME_SEARCH_TARGET": "JpbfFrameSearch",
 }
 
 
@@ -76,7 +78,9 @@ def main():
     parser.add_argument("libraries", nargs="+")
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument(
-        "--target", choices=["passes", "vjp", "search", "xsph", "xsph-vjp"], default="passes"
+        "--target",
+        choices=["passes", "vjp", "search", "xsph", "xsph-vjp", "frame"],
+        default="passes",
     )
     args = parser.parse_args()
     built = jpbf.build(tank_scene(args.spacing), dtype="float32")
@@ -121,6 +125,9 @@ def main():
             x, velocity, idx, state.mass, dynamic, coefficients, cotangent, h=config.kernel_radius
         )[0]
 
+    def frame():  # the frame pass that finds its own neighbours: ρ with the walls
+        return diagnostics.native_frame(x, None, state.mass, dynamic, 1000.0, config)[0]
+
     def residuals():
         return native.density_solve_residuals(x, idx, state.mass, dynamic, params, **keywords)[1]
 
@@ -130,6 +137,7 @@ def main():
         "search": neighbours,
         "xsph": xsph,
         "xsph-vjp": xsph_vjp,
+        "frame": frame,
     }[args.target]
     calls = []
     for k, path in enumerate(args.libraries):

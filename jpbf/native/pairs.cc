@@ -1388,26 +1388,79 @@ void FrameSearchOne(const T* x, const T* mass, const int8_t* dynamic, int64_t n,
   const FrameTerms<T, DIM> terms(x, mass, dynamic, options, moment_scale, surface_offset, rho,
                                  phi, number, surface.data());
   const int workers = jpbf::WorkerCount(n);
+  // Each pair tested once, as in the search (neighbors.cc): every slot finds its neighbours
+  // above it and each worker counts what every slot receives; the rows, below then above in
+  // the grid's order, are laid out one after another (their lengths are known then) and
+  // filled; then each row is summed and flagged in that order, as searching both ways did.
+  std::vector<int32_t> received(static_cast<size_t>(workers) * n, 0);  // [workers][n]
+  std::vector<int32_t> write_at(static_cast<size_t>(workers) * n);     // [workers][n]
+  std::vector<int64_t> row_start(n + 1), worker_total(workers + 1, 0);
+  std::vector<int32_t> rows;  // every row, by sorted slot
   jpbf::Barrier barrier(workers);
-  jpbf::RunWorkers(workers, n, [&](int, int64_t first, int64_t last) {
-    // This worker's sorted slots' neighbours, packed one after another, kept for the flags.
-    std::vector<int32_t> rows;
+  jpbf::RunWorkers(workers, n, [&](int w, int64_t first, int64_t last) {
+    std::vector<int32_t> above, hits;  // this worker's slots' neighbours above them, packed
+    std::vector<int64_t> above_count(last - first);
     std::vector<T> distances;
-    std::vector<int64_t> counts(last - first);
-    int64_t at = 0;
+    int32_t* const mine = received.data() + static_cast<int64_t>(w) * n;
     for (int64_t p = first; p < last; ++p) {
-      const int64_t count = cells.Neighbours(p, h2, reach, rows, at, distances);
-      for (int64_t s = 0; s < count; ++s) rows[at + s] = cells.Particle(rows[at + s]);
-      terms.Sums(cells.Particle(p), rows.data() + at, count);
-      counts[p - first] = count;
-      at += count;
+      const int64_t count = cells.Neighbours(p, h2, reach, hits, 0, distances, p + 1);
+      above.insert(above.end(), hits.begin(), hits.begin() + count);
+      for (int64_t s = 0; s < count; ++s) ++mine[hits[s]];
+      above_count[p - first] = count;
     }
     barrier.Wait();
-    at = 0;
+    // Row lengths, and where each row starts: this worker's total, then an offset from the
+    // workers before it.
+    int64_t total = 0;
+    for (int64_t p = first; p < last; ++p) {
+      int64_t length = above_count[p - first];
+      for (int v = 0; v < workers; ++v) length += received[static_cast<int64_t>(v) * n + p];
+      row_start[p] = length;
+      total += length;
+    }
+    worker_total[w + 1] = total;
+    barrier.Wait();
+    if (w == 0) {
+      for (int v = 0; v < workers; ++v) worker_total[v + 1] += worker_total[v];
+      rows.resize(worker_total[workers]);
+      row_start[n] = worker_total[workers];
+    }
+    barrier.Wait();
+    int64_t at_row = worker_total[w];
+    for (int64_t p = first; p < last; ++p) {
+      const int64_t length = row_start[p];
+      row_start[p] = at_row;
+      at_row += length;
+    }
+    int32_t* const at = write_at.data() + static_cast<int64_t>(w) * n;
+    for (int64_t q = 0; q < n; ++q) {
+      int32_t before = 0;
+      for (int v = 0; v < w; ++v) before += received[static_cast<int64_t>(v) * n + q];
+      at[q] = before;
+    }
+    barrier.Wait();
+    const int32_t* from = above.data();
+    for (int64_t p = first; p < last; ++p) {
+      const int32_t particle = cells.Particle(p);
+      const int64_t count = above_count[p - first];
+      int64_t below = 0;
+      for (int v = 0; v < workers; ++v) below += received[static_cast<int64_t>(v) * n + p];
+      int32_t* row = rows.data() + row_start[p] + below;
+      for (int64_t s = 0; s < count; ++s) {
+        const int32_t q = from[s];
+        rows[row_start[q] + at[q]++] = particle;
+        row[s] = cells.Particle(q);
+      }
+      from += count;
+    }
+    barrier.Wait();
+    for (int64_t p = first; p < last; ++p) {
+      terms.Sums(cells.Particle(p), rows.data() + row_start[p], row_start[p + 1] - row_start[p]);
+    }
+    barrier.Wait();
     for (int64_t p = first; p < last; ++p) {
       const int64_t i = cells.Particle(p);
-      bulk[i] = terms.Bulk(i, rows.data() + at, counts[p - first]);
-      at += counts[p - first];
+      bulk[i] = terms.Bulk(i, rows.data() + row_start[p], row_start[p + 1] - row_start[p]);
     }
   });
 }

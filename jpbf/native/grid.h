@@ -145,4 +145,40 @@ class CellSort {
   std::vector<T> sorted_[DIM];  // one column per axis: the candidate loop vectorises
 };
 
+// Each pair once, for the search and the frame pass: every sorted slot finds its
+// neighbours above it (`Neighbours` from p + 1) and writes itself into their rows, so that a
+// row is its neighbours below, then above, in the grid's order. What a row receives is
+// counted per worker ([workers][n]): worker w writes into row q after the workers before it,
+// whose slots all lie below its own. Kept by the caller across calls (`Reset` per call).
+class Received {
+ public:
+  void Reset(int workers, int64_t n) {
+    workers_ = workers;
+    n_ = n;
+    counts_.assign(static_cast<size_t>(workers) * n, 0);
+    next_.resize(static_cast<size_t>(workers) * n);
+  }
+  // Worker w's slot is a neighbour below q (each worker counts before any writes).
+  void Count(int w, int32_t q) { ++counts_[w * n_ + q]; }
+  // Once all have counted: how many neighbours below it row q has.
+  int64_t Below(int64_t q) const { return Before(workers_, q); }
+  // Once all have counted, worker w's first slot in every row (worker w only).
+  void StartWriting(int w) {
+    for (int64_t q = 0; q < n_; ++q) next_[w * n_ + q] = Before(w, q);
+  }
+  // Where in row q worker w writes its next slot.
+  int32_t NextSlot(int w, int32_t q) { return next_[w * n_ + q]++; }
+
+ private:
+  int32_t Before(int w, int64_t q) const {
+    int32_t sum = 0;
+    for (int v = 0; v < w; ++v) sum += counts_[v * n_ + q];
+    return sum;
+  }
+
+  int workers_ = 0;
+  int64_t n_ = 0;
+  std::vector<int32_t> counts_, next_;
+};
+
 }  // namespace jpbf

@@ -33,44 +33,32 @@ int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int3
   const int32_t pad = static_cast<int32_t>(n);
   const double reach = std::sqrt(static_cast<double>(h2)) * (1.0 + 1e-3);
   const int workers = jpbf::WorkerCount(n);
-  // Each pair is tested once, from its lower sorted slot. A row in sorted order is the
-  // neighbours below its slot, then those above. So every slot first finds its neighbours
-  // above it, and each worker counts what every slot receives from its own slots; then every
-  // slot writes itself into the rows of its neighbours above (a worker's slots all lie below
-  // the next worker's, so it writes after what the workers before it write there), and its
-  // neighbours above after all its row receives. The rows are those of searching each slot's
-  // whole neighbourhood, to the bit, for half the distance tests.
+  // Each pair is tested once, from its lower sorted slot (grid.h's `Received`): every slot
+  // finds its neighbours above it, then writes itself into their rows and them after all
+  // its row receives. The rows are those of searching each slot's whole neighbourhood, to
+  // the bit, for half the distance tests.
   thread_local std::vector<int32_t> above_buffer;  // [n][k]: a slot's neighbours above it
   thread_local std::vector<int32_t> above_counts;  // [n], before truncation to k
-  thread_local std::vector<int32_t> received;      // [workers][n]: from each worker's slots
-  thread_local std::vector<int32_t> write_at;      // [workers][n]: where each worker writes
+  thread_local jpbf::Received received_buffer;
   if (above_buffer.size() < static_cast<size_t>(n * k)) above_buffer.resize(n * k);
   if (above_counts.size() < static_cast<size_t>(n)) above_counts.resize(n);
-  received.assign(static_cast<size_t>(workers) * n, 0);
-  write_at.resize(static_cast<size_t>(workers) * n);
+  received_buffer.Reset(workers, n);
   int32_t* const above = above_buffer.data();  // (thread_local: the workers take pointers)
   int32_t* const counts = above_counts.data();
-  int32_t* const from_worker = received.data();
-  int32_t* const writes = write_at.data();
+  jpbf::Received& received = received_buffer;
   std::vector<int32_t> most(workers, 0);
   jpbf::Barrier barrier(workers);
   jpbf::RunWorkers(workers, n, [&](int w, int64_t first, int64_t last) {
     std::vector<int32_t> hits;
     std::vector<T> distances;
-    int32_t* const mine = from_worker + static_cast<int64_t>(w) * n;
     for (int64_t p = first; p < last; ++p) {
       const int64_t count = cells.Neighbours(p, h2, reach, hits, 0, distances, p + 1);
       std::copy(hits.begin(), hits.begin() + std::min<int64_t>(count, k), above + p * k);
-      for (int64_t s = 0; s < count; ++s) ++mine[hits[s]];
+      for (int64_t s = 0; s < count; ++s) received.Count(w, hits[s]);
       counts[p] = static_cast<int32_t>(count);
     }
     barrier.Wait();
-    int32_t* const at = writes + static_cast<int64_t>(w) * n;
-    for (int64_t q = 0; q < n; ++q) {
-      int32_t before = 0;
-      for (int v = 0; v < w; ++v) before += from_worker[static_cast<int64_t>(v) * n + q];
-      at[q] = before;
-    }
+    received.StartWriting(w);
     int32_t local_most = 0;
     for (int64_t p = first; p < last; ++p) {
       const int32_t particle = cells.Particle(p);
@@ -82,11 +70,10 @@ int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int3
       }
       for (int64_t s = 0; s < count; ++s) {
         const int32_t q = row_above[s];
-        const int32_t slot = at[q]++;
+        const int32_t slot = received.NextSlot(w, q);
         if (slot < k) idx[static_cast<int64_t>(cells.Particle(q)) * k + slot] = particle;
       }
-      int64_t below = 0;
-      for (int v = 0; v < workers; ++v) below += from_worker[static_cast<int64_t>(v) * n + p];
+      const int64_t below = received.Below(p);
       int32_t* row = idx + static_cast<int64_t>(particle) * k;
       const int64_t end = std::min<int64_t>(below + count, k);
       for (int64_t s = below; s < end; ++s) row[s] = cells.Particle(row_above[s - below]);

@@ -1388,12 +1388,12 @@ void FrameSearchOne(const T* x, const T* mass, const int8_t* dynamic, int64_t n,
   const FrameTerms<T, DIM> terms(x, mass, dynamic, options, moment_scale, surface_offset, rho,
                                  phi, number, surface.data());
   const int workers = jpbf::WorkerCount(n);
-  // Each pair tested once, as in the search (neighbors.cc): every slot finds its neighbours
-  // above it and each worker counts what every slot receives; the rows, below then above in
-  // the grid's order, are laid out one after another (their lengths are known then) and
-  // filled; then each row is summed and flagged in that order, as searching both ways did.
-  std::vector<int32_t> received(static_cast<size_t>(workers) * n, 0);  // [workers][n]
-  std::vector<int32_t> write_at(static_cast<size_t>(workers) * n);     // [workers][n]
+  // Each pair tested once, as in the search (grid.h's `Received`); the rows, below then above
+  // in the grid's order, are laid out one after another (their lengths are known once every
+  // slot has counted) and filled; then each row is summed and flagged in that order, as
+  // searching both ways did.
+  jpbf::Received received;
+  received.Reset(workers, n);
   std::vector<int64_t> row_start(n + 1), worker_total(workers + 1, 0);
   std::vector<int32_t> rows;  // every row, by sorted slot
   jpbf::Barrier barrier(workers);
@@ -1401,11 +1401,10 @@ void FrameSearchOne(const T* x, const T* mass, const int8_t* dynamic, int64_t n,
     std::vector<int32_t> above, hits;  // this worker's slots' neighbours above them, packed
     std::vector<int64_t> above_count(last - first);
     std::vector<T> distances;
-    int32_t* const mine = received.data() + static_cast<int64_t>(w) * n;
     for (int64_t p = first; p < last; ++p) {
       const int64_t count = cells.Neighbours(p, h2, reach, hits, 0, distances, p + 1);
       above.insert(above.end(), hits.begin(), hits.begin() + count);
-      for (int64_t s = 0; s < count; ++s) ++mine[hits[s]];
+      for (int64_t s = 0; s < count; ++s) received.Count(w, hits[s]);
       above_count[p - first] = count;
     }
     barrier.Wait();
@@ -1413,8 +1412,7 @@ void FrameSearchOne(const T* x, const T* mass, const int8_t* dynamic, int64_t n,
     // workers before it.
     int64_t total = 0;
     for (int64_t p = first; p < last; ++p) {
-      int64_t length = above_count[p - first];
-      for (int v = 0; v < workers; ++v) length += received[static_cast<int64_t>(v) * n + p];
+      const int64_t length = above_count[p - first] + received.Below(p);
       row_start[p] = length;
       total += length;
     }
@@ -1432,23 +1430,16 @@ void FrameSearchOne(const T* x, const T* mass, const int8_t* dynamic, int64_t n,
       row_start[p] = at_row;
       at_row += length;
     }
-    int32_t* const at = write_at.data() + static_cast<int64_t>(w) * n;
-    for (int64_t q = 0; q < n; ++q) {
-      int32_t before = 0;
-      for (int v = 0; v < w; ++v) before += received[static_cast<int64_t>(v) * n + q];
-      at[q] = before;
-    }
+    received.StartWriting(w);
     barrier.Wait();
     const int32_t* from = above.data();
     for (int64_t p = first; p < last; ++p) {
       const int32_t particle = cells.Particle(p);
       const int64_t count = above_count[p - first];
-      int64_t below = 0;
-      for (int v = 0; v < workers; ++v) below += received[static_cast<int64_t>(v) * n + p];
-      int32_t* row = rows.data() + row_start[p] + below;
+      int32_t* row = rows.data() + row_start[p] + received.Below(p);
       for (int64_t s = 0; s < count; ++s) {
         const int32_t q = from[s];
-        rows[row_start[q] + at[q]++] = particle;
+        rows[row_start[q] + received.NextSlot(w, q)] = particle;
         row[s] = cells.Particle(q);
       }
       from += count;

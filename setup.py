@@ -86,8 +86,17 @@ native = Extension(
     sources=["jpbf/native/neighbors.cc", "jpbf/native/pairs.cc"],
     depends=["jpbf/native/grid.h", "jpbf/native/threads.h"],
     language="c++",
-    # -O3 but no -march: the wheel or editable build may run on another CPU.
-    extra_compile_args=["-O3", "-g0", "-std=c++17", "-pthread", "-fno-math-errno"]
+    # -O3 but no -march: the wheel or editable build may run on another CPU. No code here
+    # reads the floating-point exception flags: without -ftrapping-math the compiler may
+    # run loops with selects several values at a time (the results are the same).
+    extra_compile_args=[
+        "-O3",
+        "-g0",
+        "-std=c++17",
+        "-pthread",
+        "-fno-math-errno",
+        "-fno-trapping-math",
+    ]
     + (["-isystem", include] if include else []),
     extra_link_args=["-pthread"],
 )

@@ -5,7 +5,7 @@
 
 Build each variant of jpbf/native/*.cc to its own shared object, e.g.
 
-    g++ -O3 -std=c++17 -pthread -fno-math-errno -shared -fPIC \\
+    g++ -O3 -std=c++17 -pthread -fno-math-errno -fno-trapping-math -shared -fPIC \\
         -isystem "$(python -c 'import jax; print(jax.ffi.include_dir())')" \\
         jpbf/native/neighbors.cc jpbf/native/pairs.cc -o /tmp/variant.so
 

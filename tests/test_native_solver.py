@@ -233,6 +233,38 @@ def test_compiled_vjp_equals_the_pure_jax_vjp_in_float64(dim, flags):
         assert bool(jnp.any(near & dynamic))  # fluid within the walls' reach
 
 
+@pytest.mark.parametrize("scorr_n", [4.0, 3.3])
+def test_compiled_vjp_in_float32_matches_the_pure_jax_vjp_in_float64(scorr_n):
+    """The float32 build of the compiled VJP (its own float arithmetic, s_corr's logarithm
+    for n's cotangent included) against the pure-JAX VJP in float64, for a whole exponent
+    (the multiplication branch) and another (exp/log): every cotangent within float32's
+    reach of the float64 one."""
+    cotangents = {}
+    for dtype, function in (
+        ("float32", solver._native_density_passes),
+        ("float64", solver.density_passes),
+    ):
+        config, params, state, _ = _problem(3, dtype=dtype)
+        params = params.replace(scorr_n=jnp.asarray(scorr_n, dtype))
+        idx = nbr.neighbor_indices(nbr.make_search(config).allocate(state.position))
+        dynamic = solver.fluid_mask(state, config)
+        cotangent = jnp.asarray(np.random.default_rng(2).normal(size=state.position.shape), dtype)
+
+        def passes(x, mass, params, config=config, idx=idx, dynamic=dynamic, function=function):
+            return function(config, x, idx, mass, dynamic, params)
+
+        _, bars = _value_and_cotangents(passes, (state.position, state.mass, params), cotangent)
+        cotangents[dtype] = bars
+    got, want = cotangents["float32"], cotangents["float64"]
+    for name in ("scorr_n", "scorr_k", "scorr_dq", "relaxation", "rest_density"):
+        value, reference_value = float(getattr(got[2], name)), float(getattr(want[2], name))
+        assert abs(reference_value) > 0, name
+        np.testing.assert_allclose(value, reference_value, rtol=1e-4, err_msg=name)
+    for leaf_got, leaf_want in ((got[0], want[0]), (got[1], want[1])):
+        scale = float(jnp.max(jnp.abs(leaf_want)))
+        np.testing.assert_allclose(np.asarray(leaf_got, float), leaf_want, atol=1e-4 * scale)
+
+
 def test_derivatives_of_the_gradient_through_the_native_passes():
     """Forward over reverse (Hessian-vector products): the compiled VJP's own derivative is
     the pure-JAX VJP's, so the product equals the pure-JAX backend's."""

@@ -25,6 +25,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <limits>
 #include <utility>
 #include <vector>
 
@@ -585,17 +586,49 @@ inline T ClipSlope(T v, T lo, T hi) {
 // s_corr,ij = K (W/W(Δq))^n with its power.
 template <typename T, int DIM>
 struct PairTerms {
-  T r[DIM], u, w, g[DIM], scale, slope, s_corr, power;
+  T r[DIM], u, w, g[DIM], scale, slope, s_corr, power, ds_dw, log_ratio;
 };
 
 // What the backward pass stores of a pair between its phases: the parts with a square root,
-// a division or a power. The rest is rebuilt from the positions, which stay in cache, where
+// a division, a power or a logarithm. The rest is rebuilt from the positions, which stay in cache, where
 // storing it all made the pass bound by memory traffic (52 bytes a pair in 3D, 4× the
 // forward pass's; measured 1.4× slower at 10k particles).
 template <typename T>
 struct StoredPair {
   T scale, slope, power;
+  T ds_dw;      // ∂s_corr/∂W = n s_corr / W
+  T log_ratio;  // ln(W/W(Δq)), for n's cotangent
 };
+
+// ln x for finite x > 0 in float arithmetic that the compiler runs several values at a time
+// (std::log is one call per value): Cephes' logf, within 2 ulp for normal x. A subnormal x
+// gives a finite value of no meaning.
+inline float LogFloat(float x) {
+  int32_t bits;
+  std::memcpy(&bits, &x, sizeof bits);
+  int32_t exponent = ((bits >> 23) & 0xff) - 126;
+  bits = (bits & 0x007fffff) | 0x3f000000;  // the mantissa, in [0.5, 1)
+  float m;
+  std::memcpy(&m, &bits, sizeof m);
+  const bool low = m < 0.707106781186547524f;
+  exponent -= low ? 1 : 0;
+  m = low ? m + m - 1.0f : m - 1.0f;
+  const float z = m * m;
+  float y = 7.0376836292e-2f;
+  y = y * m - 1.1514610310e-1f;
+  y = y * m + 1.1676998740e-1f;
+  y = y * m - 1.2420140846e-1f;
+  y = y * m + 1.4249322787e-1f;
+  y = y * m - 1.6668057665e-1f;
+  y = y * m + 2.0000714765e-1f;
+  y = y * m - 2.4999993993e-1f;
+  y = y * m + 3.3333331174e-1f;
+  y = y * m * z;
+  const float e = static_cast<float>(exponent);
+  y += -2.12194440e-4f * e - 0.5f * z;
+  return m + y + 0.693359375f * e;
+}
+inline double LogFloat(double x) { return std::log(x); }
 
 // What the pair phases of the backward pass read of a pair's two ends, packed per particle
 // (one cache line in float32 3D) rather than gathered from eight arrays.
@@ -649,12 +682,6 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
   jpbf::Barrier barrier(workers);
   const int whole_n = (scorr_n == std::round(scorr_n) && scorr_n >= 1 && scorr_n <= 16)
                           ? static_cast<int>(scorr_n) : 0;
-  auto tensile_power = [&](T ratio) {
-    if (whole_n == 0) return std::exp(scorr_n * std::log(ratio));
-    T power = ratio;
-    for (int e = 1; e < whole_n; ++e) power *= ratio;
-    return power;
-  };
 
   // Each pass's pairs {i, j}, i < j, in the row of i (pairs of two static particles left
   // out; padding takes no room): their partner j and the stored parts, kept across calls
@@ -691,6 +718,8 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       p.slope = stored.slope;
       p.power = stored.power;
       p.s_corr = scorr_scale * stored.power;
+      p.ds_dw = stored.ds_dw;
+      p.log_ratio = stored.log_ratio;
       if (r2 > kernel.tiny2) {
         for (int d = 0; d < DIM; ++d) p.g[d] = p.scale * p.r[d];
       } else {
@@ -698,24 +727,70 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       }
       return p;
     };
-    // A pair's stored parts, computed.
-    auto measure = [&](const T* x, int64_t i, int32_t j) {
-      StoredPair<T> stored{0, 0, 0};
+    // A row's stored parts, for its m pairs with partners `partner`: in loops over the pairs
+    // without branches or calls, which the compiler runs several pairs at a time (their
+    // square roots, divisions and logarithms are most of the phase's cost).
+    std::vector<T> diff_columns[DIM];
+    for (int d = 0; d < DIM; ++d) diff_columns[d].resize(k);
+    std::vector<T> pair_r2(k), pair_w(k), pair_scale(k), pair_slope(k), pair_power(k),
+        pair_ds_dw(k), pair_log(k), pair_ratio(k);
+    auto measure_row = [&](const T* x, int64_t i, const int32_t* partner, int64_t m,
+                           StoredPair<T>* out) {
       const T* xi = x + i * DIM;
-      const T* xj = x + int64_t{j} * DIM;
-      T r2 = 0;
-      for (int d = 0; d < DIM; ++d) r2 += (xi[d] - xj[d]) * (xi[d] - xj[d]);
-      if (r2 > kernel.tiny2) {
-        const T r = std::sqrt(r2);
-        const T reach = std::max(h - r, T(0));
-        stored.scale = -spiky * reach * reach / r;
-        // S(r) = −c (h − r)²/r, S'(r) = c (h − r)(h + r)/r²; kept as S'/r.
-        stored.slope = spiky * reach * (h + r) / (r2 * r);
+      for (int d = 0; d < DIM; ++d) {
+        T* __restrict column = diff_columns[d].data();
+        for (int64_t t = 0; t < m; ++t) column[t] = xi[d] - x[int64_t{partner[t]} * DIM + d];
       }
-      const T u = std::max(kernel.h2 - r2, T(0));
-      const T w = kernel.poly6 * u * u * u;
-      if (options.scorr && w > 0) stored.power = tensile_power(w / w_dq);
-      return stored;
+      T* __restrict r2 = pair_r2.data();
+      T* __restrict w = pair_w.data();
+      T* __restrict scale = pair_scale.data();
+      T* __restrict slope = pair_slope.data();
+      T* __restrict power = pair_power.data();
+      T* __restrict ds_dw = pair_ds_dw.data();
+      T* __restrict log_ratio = pair_log.data();
+      const T* diff[DIM];
+      for (int d = 0; d < DIM; ++d) diff[d] = diff_columns[d].data();
+      kernel.Geometry(m, diff, r2, w, scale);  // ∇W's scale as the forward pass has it
+      const T tiny2 = kernel.tiny2, c = spiky, reach_h = h;
+      for (int64_t t = 0; t < m; ++t) {
+        // A coincident pair (r² ≤ tiny²) has a fixed ∇W: S and S' are 0.
+        const T apart = r2[t] > tiny2 ? T(1) : T(0);
+        const T r = std::sqrt(std::max(r2[t], tiny2));
+        const T inv_r = T(1) / r;
+        const T reach = std::max(reach_h - r, T(0));
+        // S(r) = −c (h − r)²/r, S'(r) = c (h − r)(h + r)/r²; kept as S'/r.
+        scale[t] *= apart;
+        slope[t] = apart * (c * reach * (reach_h + r) * (inv_r * inv_r * inv_r));
+      }
+      if (options.scorr) {
+        const T smallest = std::numeric_limits<T>::min(), n_scale = scorr_n * scorr_scale;
+        for (int64_t t = 0; t < m; ++t) {
+          const T tensile = w[t] > 0 ? T(1) : T(0);
+          const T ratio = std::max(w[t] / w_dq, smallest);
+          log_ratio[t] = tensile * LogFloat(ratio);
+          power[t] = ratio;
+        }
+        if (whole_n == 0) {
+          for (int64_t t = 0; t < m; ++t) power[t] = std::exp(scorr_n * std::log(power[t]));
+        } else {
+          T* __restrict ratio = pair_ratio.data();
+          for (int64_t t = 0; t < m; ++t) ratio[t] = power[t];
+          for (int e = 1; e < whole_n; ++e) {
+            for (int64_t t = 0; t < m; ++t) power[t] *= ratio[t];
+          }
+        }
+        // s = K (W/W(Δq))^n: ∂s/∂W = n s / W.
+        for (int64_t t = 0; t < m; ++t) {
+          const T tensile = w[t] > 0 ? T(1) : T(0);
+          power[t] *= tensile;
+          ds_dw[t] = tensile * n_scale * power[t] / std::max(w[t], smallest);
+        }
+      } else {
+        for (int64_t t = 0; t < m; ++t) power[t] = ds_dw[t] = log_ratio[t] = T(0);
+      }
+      for (int64_t t = 0; t < m; ++t) {
+        out[t] = StoredPair<T>{scale[t], slope[t], power[t], ds_dw[t], log_ratio[t]};
+      }
     };
 
     for (int64_t pass = passes - 1; pass >= 0; --pass) {
@@ -732,7 +807,8 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
               VisitedPartners<VisitsPair>(idx + i * k, k, n, i, dynamic, partner));
         }
         const int64_t count = row_count[i];
-        for (int64_t t = 0; t < count; ++t) *slot++ = measure(x, i, partner[t]);
+        measure_row(x, i, partner, count, slot);
+        slot += count;
         partner += count;
         PairEnd<T, DIM>& end = ends[i];
         T* db = end.delta_bar;
@@ -825,8 +901,7 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
             const Pair p = expand(i, j, *stored++);
             const T sc = p.s_corr;
             const bool tensile = options.scorr && p.w > 0;
-            // s = K (W/W(Δq))^n: ∂s/∂W = n s / W.
-            const T ds_dw = tensile ? scorr_n * sc / p.w : T(0);
+            const T ds_dw = p.ds_dw;
             T w_sum = 0, g_sum[DIM] = {}, s_sum = 0, m_j = 0, g2 = 0;
             for (int d = 0; d < DIM; ++d) g2 += p.g[d] * p.g[d];
             // The terms `owner` has in the pair, seen from its side (`sign` turns r and ∇W
@@ -865,7 +940,7 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
             if (end_j.dynamic != 0) owned(end_j, end_i, T(-1), m_j, m_i);
             if (tensile) {  // the cotangents of k, n and Δq
               my_params[2] += s_sum * (-h * h * p.power);
-              my_params[3] += s_sum * sc * std::log(p.w / w_dq);
+              my_params[3] += s_sum * sc * p.log_ratio;
               my_params[4] += s_sum * (-scorr_n * sc / w_dq) * dw_dq;
             }
             T rg = 0;

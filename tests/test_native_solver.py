@@ -131,6 +131,27 @@ def test_native_passes_separate_coincident_particles_and_keep_momentum():
     np.testing.assert_allclose(p, q, atol=1e-6)
 
 
+def test_compiled_vjp_with_coincident_particles_equals_the_pure_jax_vjp():
+    """Coincident pairs have a fixed ∇W (a hashed direction at full magnitude) and no slope:
+    the compiled VJP's cotangents there are the pure-JAX VJP's."""
+    config, params, state, _ = _problem(3)
+    a, b, c = np.flatnonzero(~np.asarray(state.static))[:3]  # three fluid particles
+    x = state.position.at[b].set(state.position[a]).at[c].set(state.position[a])
+    state = dataclasses.replace(state, position=x)
+    idx = nbr.neighbor_indices(nbr.make_search(config).allocate(x))
+    dynamic = solver.fluid_mask(state, config)
+    cotangent = jnp.asarray(np.random.default_rng(6).normal(size=x.shape))
+    bars = []
+    for function in (solver._native_density_passes, solver.density_passes):
+
+        def passes(x, mass, params, function=function):
+            return function(config, x, idx, mass, dynamic, params)
+
+        bars.append(_value_and_cotangents(passes, (x, state.mass, params), cotangent)[1])
+    for got, want in zip(*(jax.tree_util.tree_leaves(b) for b in bars)):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(want))))
+
+
 def _loss(config, backend, state, idx):
     passes = _passes(config, backend)
     target = state.position + 0.001

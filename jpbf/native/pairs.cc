@@ -586,7 +586,7 @@ inline T ClipSlope(T v, T lo, T hi) {
 // s_corr,ij = K (W/W(Δq))^n with its power.
 template <typename T, int DIM>
 struct PairTerms {
-  T r[DIM], u, w, g[DIM], scale, slope, s_corr, power, ds_dw, log_ratio;
+  T r[DIM], u, w, g[DIM], scale, slope, s_corr, power;
 };
 
 // What the backward pass stores of a pair between its phases: the parts with a square root,
@@ -638,6 +638,141 @@ struct alignas(64) PairEnd {
   T delta_bar[DIM];   // Δp̄ (0 for static)
   T grad_c_bar[DIM];  // ∇C̄
   T lam, rho_bar, sigma_bar, mass, dynamic;
+};
+
+// One row's pairs in phase D of the backward pass, as columns: what the pairs read of the
+// partner j and of the pair, and what each pair sends (its r̄_ij, both masses' cotangents and
+// its shares of the parameters' cotangents).
+template <typename T, int DIM>
+struct PairColumns {
+  std::vector<T> storage;
+  T* r[DIM];
+  T* g[DIM];
+  T* db[DIM];  // j's Δp̄
+  T* gb[DIM];  // j's ∇C̄
+  T *r2, *mass, *lam, *rho_bar, *sigma_bar, *dynamic;
+  T *scale, *slope, *power, *ds_dw, *log_ratio;
+  T* out_r[DIM];
+  T *out_m_i, *out_m_j, *out_rho0, *out_power, *out_log, *out_s;
+
+  explicit PairColumns(int64_t k) : storage(static_cast<size_t>(k) * (6 * DIM + 17)) {
+    T* next = storage.data();
+    auto take = [&]() {
+      T* column = next;
+      next += k;
+      return column;
+    };
+    for (int d = 0; d < DIM; ++d) {
+      r[d] = take();
+      g[d] = take();
+      db[d] = take();
+      gb[d] = take();
+      out_r[d] = take();
+    }
+    r2 = take(), mass = take(), lam = take(), rho_bar = take(), sigma_bar = take();
+    dynamic = take(), scale = take(), slope = take(), power = take(), ds_dw = take();
+    log_ratio = take(), out_m_i = take(), out_m_j = take(), out_rho0 = take();
+    out_power = take(), out_log = take(), out_s = take();
+  }
+
+  // Every pair's cotangents, for row i (`own`): the terms i owns (its ρ, ∇C, denominator and
+  // Δp) and those j owns (seen with r_ji = −r_ij, ∇W_ji = −∇W_ij). Both owners' shares are
+  // linear in W̄ and ∇W̄, so they are summed first and taken through the kernel's derivative
+  // once: r̄_ij = −6P u² W̄ r + S ḡ + (S'/r)(r·ḡ) r, W̄ = W̄_i + W̄_j, ḡ = ḡ_i − ḡ_j.
+  void Cotangents(int64_t m, const PairEnd<T, DIM>& own, T h2, T poly6, T poly6_slope,
+                  T inv_rho0, T scorr_scale) {
+    const T m_i = own.mass, lam_i = own.lam, rho_bar_i = own.rho_bar;
+    const T sigma_bar_i = own.sigma_bar, dynamic_i = own.dynamic;
+    T db_i[DIM], gb_i[DIM];
+    for (int d = 0; d < DIM; ++d) db_i[d] = own.delta_bar[d], gb_i[d] = own.grad_c_bar[d];
+    const T v_i = m_i * inv_rho0;
+    // Local pointers the compiler may take as not aliasing one another.
+    const T* __restrict r_x = r[0];
+    const T* __restrict r_y = r[DIM > 1 ? 1 : 0];
+    const T* __restrict r_z = r[DIM > 2 ? 2 : 0];
+    const T* __restrict g_x = g[0];
+    const T* __restrict g_y = g[DIM > 1 ? 1 : 0];
+    const T* __restrict g_z = g[DIM > 2 ? 2 : 0];
+    const T* __restrict db_x = db[0];
+    const T* __restrict db_y = db[DIM > 1 ? 1 : 0];
+    const T* __restrict db_z = db[DIM > 2 ? 2 : 0];
+    const T* __restrict gb_x = gb[0];
+    const T* __restrict gb_y = gb[DIM > 1 ? 1 : 0];
+    const T* __restrict gb_z = gb[DIM > 2 ? 2 : 0];
+    T* __restrict o_x = out_r[0];
+    T* __restrict o_y = out_r[DIM > 1 ? 1 : 0];
+    T* __restrict o_z = out_r[DIM > 2 ? 2 : 0];
+    const T* __restrict mass_ = mass;
+    const T* __restrict lam_ = lam;
+    const T* __restrict rho_bar_ = rho_bar;
+    const T* __restrict sigma_bar_ = sigma_bar;
+    const T* __restrict dynamic_ = dynamic;
+    const T* __restrict r2_ = r2;
+    const T* __restrict scale_ = scale;
+    const T* __restrict slope_ = slope;
+    const T* __restrict power_ = power;
+    const T* __restrict ds_dw_ = ds_dw;
+    const T* __restrict log_ratio_ = log_ratio;
+    T* __restrict out_m_i_ = out_m_i;
+    T* __restrict out_m_j_ = out_m_j;
+    T* __restrict out_rho0_ = out_rho0;
+    T* __restrict out_power_ = out_power;
+    T* __restrict out_log_ = out_log;
+    T* __restrict out_s_ = out_s;
+#pragma GCC ivdep  // the columns are distinct arrays
+    for (int64_t t = 0; t < m; ++t) {
+      const T gt[3] = {g_x[t], g_y[t], g_z[t]};
+      const T rt[3] = {r_x[t], r_y[t], r_z[t]};
+      const T dbt[3] = {db_x[t], db_y[t], db_z[t]};
+      const T gbt[3] = {gb_x[t], gb_y[t], gb_z[t]};
+      const T m_j = mass_[t], lam_j = lam_[t], v_j = m_j * inv_rho0;
+      const T sc = scorr_scale * power_[t], ds = ds_dw_[t];
+      T a_bar_i = 0, gg_i = 0, a_bar_j = 0, gg_j = 0, g2 = 0;
+      for (int d = 0; d < DIM; ++d) {
+        a_bar_i += db_i[d] * gt[d];
+        gg_i += gb_i[d] * gt[d];
+        a_bar_j += dbt[d] * gt[d];
+        gg_j += gbt[d] * gt[d];
+        g2 += gt[d] * gt[d];
+      }
+      a_bar_j = -a_bar_j;  // j's view: ∇W_ji = −∇W_ij
+      gg_j = -gg_j;
+      const T rho_bar_j = rho_bar_[t], sigma_bar_j = sigma_bar_[t], dynamic_j = dynamic_[t];
+      const T a_i = (m_j * lam_i + m_i * lam_j + m_j * sc) * inv_rho0;
+      const T a_j = (m_i * lam_j + m_j * lam_i + m_i * sc) * inv_rho0;
+      const T s_bar_i = m_j * a_bar_i * inv_rho0, s_bar_j = m_i * a_bar_j * inv_rho0;
+      const T sig_i = dynamic_j * sigma_bar_i * T(2) * v_j * v_j;
+      const T sig_j = dynamic_i * sigma_bar_j * T(2) * v_i * v_i;
+      const T w_sum = m_j * rho_bar_i + s_bar_i * ds + m_i * rho_bar_j + s_bar_j * ds;
+      const T s_sum = s_bar_i + s_bar_j;
+      const T u = std::max(h2 - r2_[t], T(0));
+      const T w = poly6 * u * u * u;
+      T g_sum[DIM];
+      for (int d = 0; d < DIM; ++d) {
+        g_sum[d] = (a_i * db_i[d] + v_j * gb_i[d]) + sig_i * gt[d] -
+                   (a_j * dbt[d] + v_i * gbt[d]) + sig_j * gt[d];
+      }
+      out_m_i_[t] = lam_j * a_bar_i * inv_rho0 + w * rho_bar_j + gg_j * inv_rho0 +
+                    (lam_j + sc) * a_bar_j * inv_rho0 +
+                    dynamic_i * sigma_bar_j * T(2) * m_i * g2 * inv_rho0 * inv_rho0;
+      out_m_j_[t] = w * rho_bar_i + gg_i * inv_rho0 + (lam_i + sc) * a_bar_i * inv_rho0 +
+                    dynamic_j * sigma_bar_i * T(2) * m_j * g2 * inv_rho0 * inv_rho0 +
+                    lam_i * a_bar_j * inv_rho0;
+      out_rho0_[t] = -(a_i * a_bar_i + a_j * a_bar_j) * inv_rho0;
+      out_power_[t] = s_sum * power_[t];
+      out_log_[t] = s_sum * sc * log_ratio_[t];
+      out_s_[t] = s_sum * sc;
+      T rg = 0;
+      for (int d = 0; d < DIM; ++d) rg += rt[d] * g_sum[d];
+      const T radial = poly6_slope * u * u * w_sum;
+      const T along = slope_[t] * rg;
+      T out[DIM];
+      for (int d = 0; d < DIM; ++d) out[d] = radial * rt[d] + scale_[t] * g_sum[d] + along * rt[d];
+      o_x[t] = out[0];
+      if (DIM > 1) o_y[t] = out[DIM > 1 ? 1 : 0];
+      if (DIM > 2) o_z[t] = out[DIM > 2 ? 2 : 0];
+    }
+  }
 };
 
 template <typename T, int DIM>
@@ -701,6 +836,7 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
     StoredPair<T>* const my_pairs = pair_slots + first * k;
     int32_t* const my_partners = partner_slots + first * k;
     T* const mine = parts.data() + worker * n * kPart;
+    PairColumns<T, DIM> col(k);
     using Pair = PairTerms<T, DIM>;
     // The pair's cheap parts from the positions, the stored ones from `stored`.
     auto expand = [&](int64_t i, int32_t j, const StoredPair<T>& stored) {
@@ -718,8 +854,6 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       p.slope = stored.slope;
       p.power = stored.power;
       p.s_corr = scorr_scale * stored.power;
-      p.ds_dw = stored.ds_dw;
-      p.log_ratio = stored.log_ratio;
       if (r2 > kernel.tiny2) {
         for (int d = 0; d < DIM; ++d) p.g[d] = p.scale * p.r[d];
       } else {
@@ -890,72 +1024,83 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       // −x̄_j, with both masses' cotangents. Both owners' shares are linear in W̄ and ∇W̄,
       // so they are summed first and taken through the kernel's derivative once:
       // r̄_ij = −6P u² W̄ r + S ḡ + (S'/r)(r·ḡ) r with W̄ = W̄_i + W̄_j, ḡ = ḡ_i − ḡ_j.
+      //
+      // A row's pairs are gathered into columns (j's terms, the pair's kernel parts), their
+      // cotangents computed by one loop without branches that the compiler runs several pairs
+      // at a time, and added up by a scalar one (vectorised sums would reorder them). Each
+      // owner's terms are computed whether or not it is dynamic: a static particle's Δp̄, ∇C̄,
+      // λ, ρ̄ and σ̄ are all 0, and so is every term it owns.
       {
         const StoredPair<T>* stored = my_pairs;
         const int32_t* partners = my_partners;
         for (int64_t i = first; i < last; ++i) {
-          T x_i[DIM] = {};
-          T m_i = dynamic[i] ? self_w * ends[i].rho_bar : T(0);
-          for (int32_t t = 0; t < row_count[i]; ++t) {
-            const int32_t j = *partners++;
-            const Pair p = expand(i, j, *stored++);
-            const T sc = p.s_corr;
-            const bool tensile = options.scorr && p.w > 0;
-            const T ds_dw = p.ds_dw;
-            T w_sum = 0, g_sum[DIM] = {}, s_sum = 0, m_j = 0, g2 = 0;
-            for (int d = 0; d < DIM; ++d) g2 += p.g[d] * p.g[d];
-            // The terms `owner` has in the pair, seen from its side (`sign` turns r and ∇W
-            // from the owner to `other`), added to W̄, ḡ (times `sign`), s̄ and both masses'
-            // and ρ0's cotangents.
-            auto owned = [&](const PairEnd<T, DIM>& own, const PairEnd<T, DIM>& oth, T sign,
-                             T& m_owner, T& m_other) {
-              const T* db = own.delta_bar;
-              const T* gb = own.grad_c_bar;
-              const T m_o = own.mass, m_x = oth.mass, lam_o = own.lam, lam_x = oth.lam;
-              T a_bar = 0, gg = 0;
-              for (int d = 0; d < DIM; ++d) {
-                a_bar += db[d] * p.g[d];
-                gg += gb[d] * p.g[d];
-              }
-              a_bar *= sign;
-              gg *= sign;
-              const T a = (m_x * lam_o + m_o * lam_x + m_x * sc) * inv_rho0;
-              const T s_bar = m_x * a_bar * inv_rho0;
-              w_sum += m_x * own.rho_bar + s_bar * ds_dw;
-              s_sum += s_bar;
-              const T v_x = m_x * inv_rho0;
-              const T sig = oth.dynamic * own.sigma_bar * T(2) * v_x * v_x;
-              // ḡ of the owner's view (∇W_view = sign ∇W_ij), added with `sign`.
-              for (int d = 0; d < DIM; ++d) {
-                g_sum[d] += sign * (a * db[d] + v_x * gb[d]) + sig * p.g[d];
-              }
-              m_owner += lam_x * a_bar * inv_rho0;
-              m_other += p.w * own.rho_bar + gg * inv_rho0 + (lam_o + sc) * a_bar * inv_rho0;
-              m_other += oth.dynamic * own.sigma_bar * T(2) * m_x * g2 * inv_rho0 * inv_rho0;
-              my_params[0] += -a * a_bar * inv_rho0;
-            };
-            const PairEnd<T, DIM>& end_i = ends[i];
+          const int64_t m = row_count[i];
+          const PairEnd<T, DIM>& end_i = ends[i];
+          // The row's columns: the pairs' geometry from the iterates and the stored parts.
+          for (int64_t t = 0; t < m; ++t) {
+            const int32_t j = partners[t];
             const PairEnd<T, DIM>& end_j = ends[j];
-            if (dynamic[i]) owned(end_i, end_j, T(1), m_i, m_j);
-            if (end_j.dynamic != 0) owned(end_j, end_i, T(-1), m_j, m_i);
-            if (tensile) {  // the cotangents of k, n and Δq
-              my_params[2] += s_sum * (-h * h * p.power);
-              my_params[3] += s_sum * sc * p.log_ratio;
-              my_params[4] += s_sum * (-scorr_n * sc / w_dq) * dw_dq;
-            }
-            T rg = 0;
-            for (int d = 0; d < DIM; ++d) rg += p.r[d] * g_sum[d];
-            T* x_j = mine + int64_t{j} * kPart;
             for (int d = 0; d < DIM; ++d) {
-              const T r_ij = poly6_slope * p.u * p.u * w_sum * p.r[d] + p.scale * g_sum[d] +
-                             p.slope * rg * p.r[d];
-              x_i[d] += r_ij;
-              x_j[d] -= r_ij;
+              col.r[d][t] = end_i.x[d] - end_j.x[d];
+              col.db[d][t] = end_j.delta_bar[d];
+              col.gb[d][t] = end_j.grad_c_bar[d];
             }
-            x_j[DIM] += m_j;
+            col.mass[t] = end_j.mass;
+            col.lam[t] = end_j.lam;
+            col.rho_bar[t] = end_j.rho_bar;
+            col.sigma_bar[t] = end_j.sigma_bar;
+            col.dynamic[t] = end_j.dynamic;
+            col.scale[t] = stored[t].scale;
+            col.slope[t] = stored[t].slope;
+            col.power[t] = stored[t].power;
+            col.ds_dw[t] = stored[t].ds_dw;
+            col.log_ratio[t] = stored[t].log_ratio;
+          }
+          // ∇W_ij = S r_ij, and a coincident pair's fixed one.
+          int coincident = 0;
+          for (int64_t t = 0; t < m; ++t) {
+            T r2 = 0;
+            for (int d = 0; d < DIM; ++d) r2 += col.r[d][t] * col.r[d][t];
+            col.r2[t] = r2;
+            coincident |= r2 <= kernel.tiny2;
+          }
+          for (int d = 0; d < DIM; ++d) {
+            for (int64_t t = 0; t < m; ++t) col.g[d][t] = col.scale[t] * col.r[d][t];
+          }
+          for (int64_t t = 0; coincident && t < m; ++t) {
+            if (col.r2[t] <= kernel.tiny2) {
+              T g[DIM];
+              kernel.CoincidentGradient(static_cast<int32_t>(i), partners[t], g);
+              for (int d = 0; d < DIM; ++d) col.g[d][t] = g[d];
+            }
+          }
+          col.Cotangents(m, end_i, kernel.h2, kernel.poly6, poly6_slope, inv_rho0, scorr_scale);
+          T x_i[DIM] = {};
+          T m_i = dynamic[i] ? self_w * end_i.rho_bar : T(0);
+          T sum_power = 0, sum_log = 0, sum_s = 0, sum_rho0 = 0;
+          for (int64_t t = 0; t < m; ++t) {
+            T* x_j = mine + int64_t{partners[t]} * kPart;
+            for (int d = 0; d < DIM; ++d) {
+              x_i[d] += col.out_r[d][t];
+              x_j[d] -= col.out_r[d][t];
+            }
+            x_j[DIM] += col.out_m_j[t];
+            m_i += col.out_m_i[t];
+            sum_rho0 += col.out_rho0[t];
+            sum_power += col.out_power[t];
+            sum_log += col.out_log[t];
+            sum_s += col.out_s[t];
+          }
+          my_params[0] += sum_rho0;
+          if (options.scorr) {  // the cotangents of k, n and Δq
+            my_params[2] += sum_power * (-h * h);
+            my_params[3] += sum_log;
+            my_params[4] += sum_s * (-scorr_n / w_dq) * dw_dq;
           }
           for (int d = 0; d < DIM; ++d) mine[i * kPart + d] += x_i[d];
           mine[i * kPart + DIM] += m_i;
+          stored += m;
+          partners += m;
         }
       }
       barrier.Wait();

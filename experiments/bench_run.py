@@ -81,7 +81,10 @@ def main():
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for save_every in args.save_every:
-            run_seconds(scene, LEAD, save_every, Path(tmp))  # compiles this chunk length
+            # Compile both chunk lengths the timed runs use: the short run's (min(save_every,
+            # LEAD) steps) and the long one's (min(save_every, LEAD + steps)).
+            run_seconds(scene, LEAD, save_every, Path(tmp))
+            run_seconds(scene, LEAD + save_every, save_every, Path(tmp))
             ratios, run_ms, step_ms = [], [], []
             for _ in range(args.repeats):
                 # The machine's speed drifts by up to 2x within minutes: each repeat's run is

@@ -655,7 +655,7 @@ struct PairColumns {
   T* out_r[DIM];
   T *out_m_i, *out_m_j, *out_rho0, *out_power, *out_log, *out_s;
 
-  explicit PairColumns(int64_t k) : storage(static_cast<size_t>(k) * (6 * DIM + 17)) {
+  explicit PairColumns(int64_t k) : storage(static_cast<size_t>(k) * (5 * DIM + 17)) {
     T* next = storage.data();
     auto take = [&]() {
       T* column = next;
@@ -686,47 +686,14 @@ struct PairColumns {
     T db_i[DIM], gb_i[DIM];
     for (int d = 0; d < DIM; ++d) db_i[d] = own.delta_bar[d], gb_i[d] = own.grad_c_bar[d];
     const T v_i = m_i * inv_rho0;
-    // Local pointers the compiler may take as not aliasing one another.
-    const T* __restrict r_x = r[0];
-    const T* __restrict r_y = r[DIM > 1 ? 1 : 0];
-    const T* __restrict r_z = r[DIM > 2 ? 2 : 0];
-    const T* __restrict g_x = g[0];
-    const T* __restrict g_y = g[DIM > 1 ? 1 : 0];
-    const T* __restrict g_z = g[DIM > 2 ? 2 : 0];
-    const T* __restrict db_x = db[0];
-    const T* __restrict db_y = db[DIM > 1 ? 1 : 0];
-    const T* __restrict db_z = db[DIM > 2 ? 2 : 0];
-    const T* __restrict gb_x = gb[0];
-    const T* __restrict gb_y = gb[DIM > 1 ? 1 : 0];
-    const T* __restrict gb_z = gb[DIM > 2 ? 2 : 0];
-    T* __restrict o_x = out_r[0];
-    T* __restrict o_y = out_r[DIM > 1 ? 1 : 0];
-    T* __restrict o_z = out_r[DIM > 2 ? 2 : 0];
-    const T* __restrict mass_ = mass;
-    const T* __restrict lam_ = lam;
-    const T* __restrict rho_bar_ = rho_bar;
-    const T* __restrict sigma_bar_ = sigma_bar;
-    const T* __restrict dynamic_ = dynamic;
-    const T* __restrict r2_ = r2;
-    const T* __restrict scale_ = scale;
-    const T* __restrict slope_ = slope;
-    const T* __restrict power_ = power;
-    const T* __restrict ds_dw_ = ds_dw;
-    const T* __restrict log_ratio_ = log_ratio;
-    T* __restrict out_m_i_ = out_m_i;
-    T* __restrict out_m_j_ = out_m_j;
-    T* __restrict out_rho0_ = out_rho0;
-    T* __restrict out_power_ = out_power;
-    T* __restrict out_log_ = out_log;
-    T* __restrict out_s_ = out_s;
 #pragma GCC ivdep  // the columns are distinct arrays
     for (int64_t t = 0; t < m; ++t) {
-      const T gt[3] = {g_x[t], g_y[t], g_z[t]};
-      const T rt[3] = {r_x[t], r_y[t], r_z[t]};
-      const T dbt[3] = {db_x[t], db_y[t], db_z[t]};
-      const T gbt[3] = {gb_x[t], gb_y[t], gb_z[t]};
-      const T m_j = mass_[t], lam_j = lam_[t], v_j = m_j * inv_rho0;
-      const T sc = scorr_scale * power_[t], ds = ds_dw_[t];
+      T gt[DIM], rt[DIM], dbt[DIM], gbt[DIM];
+      for (int d = 0; d < DIM; ++d) {
+        gt[d] = g[d][t], rt[d] = r[d][t], dbt[d] = db[d][t], gbt[d] = gb[d][t];
+      }
+      const T m_j = mass[t], lam_j = lam[t], v_j = m_j * inv_rho0;
+      const T sc = scorr_scale * power[t], ds = ds_dw[t];
       T a_bar_i = 0, gg_i = 0, a_bar_j = 0, gg_j = 0, g2 = 0;
       for (int d = 0; d < DIM; ++d) {
         a_bar_i += db_i[d] * gt[d];
@@ -737,7 +704,7 @@ struct PairColumns {
       }
       a_bar_j = -a_bar_j;  // j's view: ∇W_ji = −∇W_ij
       gg_j = -gg_j;
-      const T rho_bar_j = rho_bar_[t], sigma_bar_j = sigma_bar_[t], dynamic_j = dynamic_[t];
+      const T rho_bar_j = rho_bar[t], sigma_bar_j = sigma_bar[t], dynamic_j = dynamic[t];
       const T a_i = (m_j * lam_i + m_i * lam_j + m_j * sc) * inv_rho0;
       const T a_j = (m_i * lam_j + m_j * lam_i + m_i * sc) * inv_rho0;
       const T s_bar_i = m_j * a_bar_i * inv_rho0, s_bar_j = m_i * a_bar_j * inv_rho0;
@@ -745,32 +712,30 @@ struct PairColumns {
       const T sig_j = dynamic_i * sigma_bar_j * T(2) * v_i * v_i;
       const T w_sum = m_j * rho_bar_i + s_bar_i * ds + m_i * rho_bar_j + s_bar_j * ds;
       const T s_sum = s_bar_i + s_bar_j;
-      const T u = std::max(h2 - r2_[t], T(0));
+      const T u = std::max(h2 - r2[t], T(0));
       const T w = poly6 * u * u * u;
       T g_sum[DIM];
       for (int d = 0; d < DIM; ++d) {
         g_sum[d] = (a_i * db_i[d] + v_j * gb_i[d]) + sig_i * gt[d] -
                    (a_j * dbt[d] + v_i * gbt[d]) + sig_j * gt[d];
       }
-      out_m_i_[t] = lam_j * a_bar_i * inv_rho0 + w * rho_bar_j + gg_j * inv_rho0 +
+      out_m_i[t] = lam_j * a_bar_i * inv_rho0 + w * rho_bar_j + gg_j * inv_rho0 +
                     (lam_j + sc) * a_bar_j * inv_rho0 +
                     dynamic_i * sigma_bar_j * T(2) * m_i * g2 * inv_rho0 * inv_rho0;
-      out_m_j_[t] = w * rho_bar_i + gg_i * inv_rho0 + (lam_i + sc) * a_bar_i * inv_rho0 +
+      out_m_j[t] = w * rho_bar_i + gg_i * inv_rho0 + (lam_i + sc) * a_bar_i * inv_rho0 +
                     dynamic_j * sigma_bar_i * T(2) * m_j * g2 * inv_rho0 * inv_rho0 +
                     lam_i * a_bar_j * inv_rho0;
-      out_rho0_[t] = -(a_i * a_bar_i + a_j * a_bar_j) * inv_rho0;
-      out_power_[t] = s_sum * power_[t];
-      out_log_[t] = s_sum * sc * log_ratio_[t];
-      out_s_[t] = s_sum * sc;
+      out_rho0[t] = -(a_i * a_bar_i + a_j * a_bar_j) * inv_rho0;
+      out_power[t] = s_sum * power[t];
+      out_log[t] = s_sum * sc * log_ratio[t];
+      out_s[t] = s_sum * sc;
       T rg = 0;
       for (int d = 0; d < DIM; ++d) rg += rt[d] * g_sum[d];
       const T radial = poly6_slope * u * u * w_sum;
-      const T along = slope_[t] * rg;
-      T out[DIM];
-      for (int d = 0; d < DIM; ++d) out[d] = radial * rt[d] + scale_[t] * g_sum[d] + along * rt[d];
-      o_x[t] = out[0];
-      if (DIM > 1) o_y[t] = out[DIM > 1 ? 1 : 0];
-      if (DIM > 2) o_z[t] = out[DIM > 2 ? 2 : 0];
+      const T along = slope[t] * rg;
+      for (int d = 0; d < DIM; ++d) {
+        out_r[d][t] = radial * rt[d] + scale[t] * g_sum[d] + along * rt[d];
+      }
     }
   }
 };

@@ -254,7 +254,7 @@ def test_compiled_vjp_equals_the_pure_jax_vjp_in_float64(dim, flags):
         assert bool(jnp.any(near & dynamic))  # fluid within the walls' reach
 
 
-@pytest.mark.parametrize("scorr_n", [4.0, 3.3])
+@pytest.mark.parametrize("scorr_n", [4.0, pytest.param(3.3, marks=SLOW)])
 def test_compiled_vjp_in_float32_matches_the_pure_jax_vjp_in_float64(scorr_n):
     """The float32 build of the compiled VJP (its own float arithmetic, s_corr's logarithm
     for n's cotangent included) against the pure-JAX VJP in float64, for a whole exponent

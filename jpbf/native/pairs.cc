@@ -224,6 +224,26 @@ struct Kernel {
     }
   }
 
+  // ∇W_ij = scale · x_ij for the m pairs of row i with partners `partner`, one column per
+  // axis (`grad[d]`), and a coincident pair's (r² ≤ tiny²) fixed gradient in its place.
+  void GradientColumns(int64_t m, int32_t i, const int32_t* partner, const T* const* diff,
+                       const T* r2, const T* scale, T* const* grad) const {
+    for (int d = 0; d < DIM; ++d) {
+      T* __restrict column = grad[d];
+      const T* __restrict offset = diff[d];
+      for (int64_t t = 0; t < m; ++t) column[t] = scale[t] * offset[t];
+    }
+    int coincident = 0;
+    for (int64_t t = 0; t < m; ++t) coincident |= r2[t] <= tiny2;
+    for (int64_t t = 0; coincident && t < m; ++t) {
+      if (r2[t] <= tiny2) {
+        T g[DIM];
+        CoincidentGradient(i, partner[t], g);
+        for (int d = 0; d < DIM; ++d) grad[d][t] = g[d];
+      }
+    }
+  }
+
   // The gradient of a coincident pair (r² ≤ tiny²): full magnitude, hashed direction.
   inline void CoincidentGradient(int32_t i, int32_t j, T grad[DIM]) const {
     float direction[DIM];
@@ -418,19 +438,10 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
         // batched loops; a coincident pair's ∇W after).
         T* const columns = slot;
         slot += m * kSlot;
-        for (int d = 0; d < DIM; ++d) {
-          T* __restrict column = columns + d * m;
-          for (int64_t t = 0; t < m; ++t) column[t] = pair_scale[t] * diff_columns[d][t];
-        }
-        int coincident = 0;
-        for (int64_t t = 0; t < m; ++t) coincident |= pair_r2[t] <= kernel.tiny2;
-        for (int64_t t = 0; coincident && t < m; ++t) {
-          if (pair_r2[t] <= kernel.tiny2) {
-            T g[DIM];
-            kernel.CoincidentGradient(static_cast<int32_t>(i), neighbor[t], g);
-            for (int d = 0; d < DIM; ++d) columns[d * m + t] = g[d];
-          }
-        }
+        T* grad[DIM];
+        for (int d = 0; d < DIM; ++d) grad[d] = columns + d * m;
+        kernel.GradientColumns(m, static_cast<int32_t>(i), neighbor, diff, pair_r2.data(),
+                               pair_scale.data(), grad);
         if (options.scorr) tensile(m, pair_w.data(), pair_ratio.data(), columns + DIM * m);
         const T mass_i = mass[i], volume_i = mass_i * inv_rho0;
         T rho = 0, grad_i[DIM] = {}, norm_sq_j = 0;
@@ -831,7 +842,7 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
     // square roots, divisions and logarithms are most of the phase's cost).
     std::vector<T> diff_columns[DIM];
     for (int d = 0; d < DIM; ++d) diff_columns[d].resize(k);
-    std::vector<T> pair_r2(k), pair_w(k), pair_scale(k), pair_slope(k), pair_power(k),
+    std::vector<T> pair_w(k), pair_scale(k), pair_slope(k), pair_power(k),
         pair_ds_dw(k), pair_log(k), pair_ratio(k);
     auto measure_row = [&](const T* x, int64_t i, const int32_t* partner, int64_t m,
                            StoredPair<T>* out) {
@@ -840,7 +851,6 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
         T* __restrict column = diff_columns[d].data();
         for (int64_t t = 0; t < m; ++t) column[t] = xi[d] - x[int64_t{partner[t]} * DIM + d];
       }
-      T* __restrict r2 = pair_r2.data();
       T* __restrict w = pair_w.data();
       T* __restrict scale = pair_scale.data();
       T* __restrict slope = pair_slope.data();
@@ -849,17 +859,21 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       T* __restrict log_ratio = pair_log.data();
       const T* diff[DIM];
       for (int d = 0; d < DIM; ++d) diff[d] = diff_columns[d].data();
-      kernel.Geometry(m, diff, r2, w, scale);  // ∇W's scale as the forward pass has it
-      const T tiny2 = kernel.tiny2, c = spiky, reach_h = h;
+      const T tiny2 = kernel.tiny2, h2 = kernel.h2, poly6 = kernel.poly6, c = spiky, reach_h = h;
+#pragma GCC ivdep  // the columns are distinct arrays
       for (int64_t t = 0; t < m; ++t) {
+        T q = 0;
+        for (int d = 0; d < DIM; ++d) q += diff[d][t] * diff[d][t];
         // A coincident pair (r² ≤ tiny²) has a fixed ∇W: S and S' are 0.
-        const T apart = r2[t] > tiny2 ? T(1) : T(0);
-        const T r = std::sqrt(std::max(r2[t], tiny2));
+        const T apart = q > tiny2 ? T(1) : T(0);
+        const T r = std::sqrt(std::max(q, tiny2));
         const T inv_r = T(1) / r;
         const T reach = std::max(reach_h - r, T(0));
+        const T u = std::max(h2 - q, T(0));
         // S(r) = −c (h − r)²/r, S'(r) = c (h − r)(h + r)/r²; kept as S'/r.
-        scale[t] *= apart;
+        scale[t] = apart * (-c * reach * reach * inv_r);
         slope[t] = apart * (c * reach * (reach_h + r) * (inv_r * inv_r * inv_r));
+        w[t] = poly6 * u * u * u;
       }
       if (options.scorr) {
         const T smallest = std::numeric_limits<T>::min(), n_scale = scorr_n * scorr_scale;
@@ -1021,24 +1035,13 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
             col.ds_dw[t] = stored[t].ds_dw;
             col.log_ratio[t] = stored[t].log_ratio;
           }
-          // ∇W_ij = S r_ij, and a coincident pair's fixed one.
-          int coincident = 0;
           for (int64_t t = 0; t < m; ++t) {
             T r2 = 0;
             for (int d = 0; d < DIM; ++d) r2 += col.r[d][t] * col.r[d][t];
             col.r2[t] = r2;
-            coincident |= r2 <= kernel.tiny2;
           }
-          for (int d = 0; d < DIM; ++d) {
-            for (int64_t t = 0; t < m; ++t) col.g[d][t] = col.scale[t] * col.r[d][t];
-          }
-          for (int64_t t = 0; coincident && t < m; ++t) {
-            if (col.r2[t] <= kernel.tiny2) {
-              T g[DIM];
-              kernel.CoincidentGradient(static_cast<int32_t>(i), partners[t], g);
-              for (int d = 0; d < DIM; ++d) col.g[d][t] = g[d];
-            }
-          }
+          kernel.GradientColumns(m, static_cast<int32_t>(i), partners, col.r, col.r2, col.scale,
+                                 col.g);
           col.Cotangents(m, end_i, kernel.h2, kernel.poly6, poly6_slope, inv_rho0, scorr_scale);
           T x_i[DIM] = {};
           T m_i = dynamic[i] ? self_w * end_i.rho_bar : T(0);

@@ -148,6 +148,23 @@ def test_native_equals_brute_force_on_finer_cells(per_radius, monkeypatch):
     assert _as_sets(nbr.neighbor_indices(neighbors), len(x)) == _brute_force_in(x, H)
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_native_cut_off_is_strict_at_exactly_h(dtype):
+    """Pairs at exactly h are not neighbours, as in every backend: on a lattice of h/4 with h
+    a power of two every distance is exact, and many pairs lie on the cut-off (the runs of
+    candidates have every length, so every block and remainder of them is tried)."""
+    h = 2.0**-4
+    axis = np.arange(-0.2, 0.3, h / 4)
+    x = np.stack(np.meshgrid(axis, axis[:9], axis[:7], indexing="ij"), -1).reshape(-1, 3)
+    x = (np.round(x / (h / 4)) * (h / 4)).astype(dtype)
+    config = dataclasses.replace(_config(3, dtype=dtype), kernel_radius=h, spacing=h / 2)
+    neighbors = nbr.make_search(config).allocate(jnp.asarray(x))
+    expected = _brute_force_in(x, h)
+    d2 = np.sum((x[0] - x) ** 2, axis=1)
+    assert np.any(d2 == np.asarray(h * h, dtype))  # the lattice has pairs on the cut-off
+    assert _as_sets(nbr.neighbor_indices(neighbors), len(x)) == expected
+
+
 @pytest.mark.slow  # 18 s; the grid against jax-md runs by default in test_neighbors
 def test_native_grid_and_jax_md_agree_in_float32():
     x = jnp.asarray(_hard_points(3, 400, seed=7, dtype="float32"))

@@ -10,7 +10,12 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <type_traits>
 #include <vector>
+
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 
 namespace jpbf {
 
@@ -108,8 +113,10 @@ class CellSort {
         ++n_runs;
       }
     }
-    if (static_cast<int64_t>(hits.size()) < at + candidates) {
-      hits.resize(std::max<int64_t>(2 * static_cast<int64_t>(hits.size()), at + candidates));
+    // (A block of kLanes may write up to kLanes - 1 slots past the last hit.)
+    const int64_t needed = at + candidates + kLanes;
+    if (static_cast<int64_t>(hits.size()) < needed) {
+      hits.resize(std::max<int64_t>(2 * static_cast<int64_t>(hits.size()), needed));
     }
     if (static_cast<int64_t>(distances.size()) < candidates) distances.resize(candidates);
     int32_t* __restrict hit = hits.data() + at;
@@ -118,11 +125,12 @@ class CellSort {
       const int64_t begin = std::max(runs[r][0], from), length = runs[r][1] - begin;
       if (length <= 0) continue;
       // Same arithmetic as the JAX backends (sum of squared differences in T), so a pair on
-      // the cut-off is decided the same way; one loop for a run's distances, which the
-      // compiler runs several candidates at a time, then one that keeps the hits
-      // (branch-free: most candidates fail).
+      // the cut-off is decided the same way. Blocks of candidates first where the machine
+      // has them, then one loop for the rest's distances, which the compiler runs several
+      // candidates at a time, and one that keeps the hits (branch-free: most fail).
+      const int64_t blocked = KeepBlocks(xi, column, h2, p, begin, length, hit, count);
       T* __restrict d2 = distances.data();
-      for (int64_t t = 0; t < length; ++t) {
+      for (int64_t t = blocked; t < length; ++t) {
         T sum = 0;
         for (int d = 0; d < DIM; ++d) {
           const T delta = xi[d] - column[d][begin + t];
@@ -130,7 +138,7 @@ class CellSort {
         }
         d2[t] = sum;
       }
-      for (int64_t t = 0; t < length; ++t) {
+      for (int64_t t = blocked; t < length; ++t) {
         hit[count] = static_cast<int32_t>(begin + t);
         count += (d2[t] < h2) & (begin + t != p);
       }
@@ -139,6 +147,67 @@ class CellSort {
   }
 
  private:
+#if defined(__SSE2__)
+  static constexpr int kLanes = 4;
+  // For each 4-bit mask of kept lanes, the lanes kept, in order (the rest: don't care).
+  struct KeptLanes {
+    alignas(16) int32_t lanes[16][4];
+    int8_t count[16];
+    constexpr KeptLanes() : lanes(), count() {
+      for (int mask = 0; mask < 16; ++mask) {
+        int kept = 0;
+        for (int lane = 0; lane < 4; ++lane) {
+          if (mask & (1 << lane)) lanes[mask][kept++] = lane;
+        }
+        count[mask] = static_cast<int8_t>(kept);
+      }
+    }
+  };
+  static constexpr KeptLanes kKept{};
+
+  // Float candidates [begin, begin + length) four at a time: their squared distances, a
+  // mask of those kept, and the kept slots written in order with one store (a table turns
+  // the mask into lane numbers). The same sums and comparisons as the scalar loops, so the
+  // same pairs. Returns how many candidates it did (a multiple of 4; the rest are the
+  // caller's). Doubles: none.
+  static int64_t KeepBlocks(const T* xi, const T* const* column, T h2, int64_t p, int64_t begin,
+                            int64_t length, int32_t* __restrict hit, int64_t& count) {
+    if constexpr (!std::is_same_v<T, float>) {
+      return 0;
+    } else {
+      __m128 centre[DIM];
+      for (int d = 0; d < DIM; ++d) centre[d] = _mm_set1_ps(xi[d]);
+      const __m128 limit = _mm_set1_ps(h2);
+      const __m128i self = _mm_set1_epi32(static_cast<int32_t>(p));
+      __m128i slot = _mm_add_epi32(_mm_set1_epi32(static_cast<int32_t>(begin)),
+                                   _mm_setr_epi32(0, 1, 2, 3));
+      int64_t t = 0;
+      for (; t + 4 <= length; t += 4) {
+        __m128 sum = _mm_setzero_ps();
+        for (int d = 0; d < DIM; ++d) {
+          const __m128 delta = _mm_sub_ps(centre[d], _mm_loadu_ps(column[d] + begin + t));
+          sum = _mm_add_ps(sum, _mm_mul_ps(delta, delta));
+        }
+        const __m128 other = _mm_castsi128_ps(_mm_cmpeq_epi32(slot, self));
+        const int mask = _mm_movemask_ps(_mm_andnot_ps(other, _mm_cmplt_ps(sum, limit)));
+        const __m128i lanes =
+            _mm_load_si128(reinterpret_cast<const __m128i*>(kKept.lanes[mask]));
+        _mm_storeu_si128(reinterpret_cast<__m128i*>(hit + count),
+                         _mm_add_epi32(_mm_shuffle_epi32(slot, 0), lanes));
+        count += kKept.count[mask];
+        slot = _mm_add_epi32(slot, _mm_set1_epi32(4));
+      }
+      return t;
+    }
+  }
+#else
+  static constexpr int kLanes = 1;
+  static int64_t KeepBlocks(const T*, const T* const*, T, int64_t, int64_t, int64_t, int32_t*,
+                            int64_t&) {
+    return 0;
+  }
+#endif
+
   const Grid grid_;
   std::vector<int64_t> start_;
   std::vector<int32_t> order_;

@@ -9,6 +9,7 @@ with a warning and jpbf falls back to its pure-JAX search and pair passes.
 
 import importlib.util
 import os
+import platform
 import shutil
 import sys
 from pathlib import Path
@@ -37,11 +38,15 @@ class OptionalBuildExt(build_ext):
         super().run()
 
     def build_extension(self, ext):
+        # Each library's objects in a folder of its own: they share their sources.
+        shared_temp, self.build_temp = self.build_temp, os.path.join(self.build_temp, ext.name)
         try:
             super().build_extension(ext)
         except Exception as error:  # compiler missing or failing: keep the pure-JAX install
-            self._skip(f"{type(error).__name__}: {error}")
+            self._skip(f"{type(error).__name__}: {error}", ext.name)
             self._failed.add(ext.name)
+        finally:
+            self.build_temp = shared_temp
 
     # What the install copies (in place for editable installs): only what was built.
     def _built_only(self):
@@ -73,32 +78,38 @@ class OptionalBuildExt(build_ext):
         return []  # loaded with ctypes, not imported: no PyInit_ symbol
 
     @staticmethod
-    def _skip(why: str):
-        print(
-            f"warning: jpbf's native kernels not built ({why}); the pure-JAX backends still work",
-            file=sys.stderr,
+    def _skip(why: str, name: str = "jpbf.native._jpbf_native"):
+        what = (
+            "the pure-JAX backends still work"
+            if name == "jpbf.native._jpbf_native"
+            else "the build for every CPU still works"
         )
+        print(f"warning: {name} not built ({why}); {what}", file=sys.stderr)
 
 
 include = ffi_include_dir()
-native = Extension(
-    "jpbf.native._jpbf_native",
-    sources=["jpbf/native/neighbors.cc", "jpbf/native/pairs.cc"],
-    depends=["jpbf/native/grid.h", "jpbf/native/threads.h"],
-    language="c++",
-    # -O3 but no -march: the wheel or editable build may run on another CPU. No code here
-    # reads the floating-point exception flags: without -ftrapping-math the compiler may
-    # run loops with selects several values at a time (the results are the same).
-    extra_compile_args=[
-        "-O3",
-        "-g0",
-        "-std=c++17",
-        "-pthread",
-        "-fno-math-errno",
-        "-fno-trapping-math",
-    ]
-    + (["-isystem", include] if include else []),
-    extra_link_args=["-pthread"],
-)
+# -O3 but no -march: the wheel or editable build may run on another CPU. No code here reads
+# the floating-point exception flags: without -ftrapping-math the compiler may run loops with
+# selects several values at a time (the results are the same).
+compile_args = ["-O3", "-g0", "-std=c++17", "-pthread", "-fno-math-errno", "-fno-trapping-math"]
+compile_args += ["-isystem", include] if include else []
 
-setup(ext_modules=[native], cmdclass={"build_ext": OptionalBuildExt})
+
+def native_library(name: str, extra: list[str]) -> Extension:
+    return Extension(
+        f"jpbf.native.{name}",
+        sources=["jpbf/native/neighbors.cc", "jpbf/native/pairs.cc"],
+        depends=["jpbf/native/grid.h", "jpbf/native/threads.h"],
+        language="c++",
+        extra_compile_args=compile_args + extra,
+        extra_link_args=["-pthread"],
+    )
+
+
+libraries = [native_library("_jpbf_native", [])]
+if platform.machine().lower() in ("x86_64", "amd64"):
+    # The same sources for CPUs with AVX2, loaded where the CPU has it (jpbf/native). Without
+    # FMA contraction, so that every sum is rounded as in the build above: equal to the bit.
+    libraries.append(native_library("_jpbf_native_avx2", ["-mavx2", "-ffp-contract=off"]))
+
+setup(ext_modules=libraries, cmdclass={"build_ext": OptionalBuildExt})

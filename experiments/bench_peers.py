@@ -569,10 +569,13 @@ def main():
                     print(f"{'':9} {label:>32} {row[f'ratio_{mine}_over_{key}']:8.2f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    from bench_step import native_build
+
     meta = {
         "date": time.strftime("%Y-%m-%d"),
         "command": "python experiments/bench_peers.py " + " ".join(sys.argv[1:]),
         "cpus": os.cpu_count(),
+        "native_build": native_build(),
         "settle_steps": args.settle,
         "repeats": args.repeats,
         "rounds": args.rounds,

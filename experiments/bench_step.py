@@ -63,6 +63,13 @@ def tank_scene(spacing: float, backend: str = "auto", iterations: int = 4, pairs
     )
 
 
+def native_build() -> str | None:
+    """Which build of jpbf's compiled kernels this machine loads ("baseline", "avx2")."""
+    from jpbf import native
+
+    return native.build()
+
+
 def spacing_for(n: int) -> float:
     """The spacing that seeds about n particles in the block."""
     volume = BLOCK[0] * BLOCK[1] * BLOCK[2]
@@ -308,6 +315,7 @@ def main():
     meta = {
         "machine": platform.machine(),
         "cpus": os.cpu_count(),
+        "native_build": native_build(),
         "python": platform.python_version(),
         "settle_steps": args.settle,
         "scene": "tank 3x2x1 m, block 1x1.25x1 m, h = 2 spacing",

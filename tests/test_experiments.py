@@ -39,10 +39,14 @@ def test_bench_step_profiles_the_default_backends(tmp_path):
     assert 0 <= row["density_error_mean"] <= row["density_error_max"] < 1
 
 
-@pytest.mark.parametrize("target", ["passes", "vjp", "search", "xsph", "xsph-vjp"])
-def test_compare_builds_finds_a_library_equal_to_itself(target):
-    library = native.library_path()
-    printed = _run("compare_builds.py", 0.1, library, library, "--target", target, "--repeats", 1)
+@pytest.mark.parametrize("target", ["passes", "vjp", "search", "xsph", "xsph-vjp", "frame"])
+def test_the_avx2_build_equals_the_build_for_every_cpu_to_the_bit(target):
+    """compare_builds.py on the two builds jpbf ships (the library with itself where there is
+    no AVX2 build): every kernel's output equal to the bit, as the AVX2 build contracts no
+    sums into FMAs."""
+    baseline, avx2 = native.library_path("baseline"), native.library_path("avx2")
+    other = avx2 if avx2 is not None and native._cpu_has_avx2(baseline) else baseline
+    printed = _run("compare_builds.py", 0.1, baseline, other, "--target", target, "--repeats", 1)
     assert f"{target}; largest difference between the variants' outputs: 0\n" in printed
     assert printed.count(" ms, median ") == 2
 

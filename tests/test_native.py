@@ -316,8 +316,8 @@ def test_auto_prefers_native_on_cpu_and_explicit_choices_fail_clearly(monkeypatc
         nbr.resolve_backend("native", "gpu")
     with pytest.raises(ValueError, match="unknown neighbour backend"):
         nbr.resolve_backend("octree", "cpu")
-    monkeypatch.setattr(native, "library_path", lambda: None)
-    reason = native._load.__wrapped__()  # a checkout without the built library
+    monkeypatch.setattr(native, "library_path", lambda build="baseline": None)
+    reason, _ = native._load_build.__wrapped__()  # a checkout without the built library
     assert "not built" in reason
     monkeypatch.setattr(native, "available", lambda: False)
     monkeypatch.setattr(native, "unavailable_reason", lambda: reason)

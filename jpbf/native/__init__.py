@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,24 +25,66 @@ XSPH_VJP_TARGET = "jpbf_xsph_vjp"
 FRAME_DENSITY_TARGET = "jpbf_density"
 FRAME_TARGET = "jpbf_frame"
 FRAME_SEARCH_TARGET = "jpbf_frame_search"
-_LIBRARY_GLOB = "_jpbf_native*.so"
+# The library built for every CPU, and the same sources built for CPUs with AVX2 (x86-64
+# only; equal to the bit, as no sums are contracted into FMAs).
+_LIBRARY_GLOBS = {"baseline": "_jpbf_native.*so", "avx2": "_jpbf_native_avx2.*so"}
+# Which build to load: "auto" (AVX2 where the CPU has it and it was built), "baseline" or
+# "avx2"; for comparing them.
+BUILD_VARIABLE = "JPBF_NATIVE_BUILD"
 
 
-def library_path() -> Path | None:
-    """The built library next to this file, if there is one."""
-    found = sorted(Path(__file__).parent.glob(_LIBRARY_GLOB))
+def library_path(build: str = "baseline") -> Path | None:
+    """The built library (`build`: "baseline" or "avx2") next to this file, if there is one."""
+    found = sorted(Path(__file__).parent.glob(_LIBRARY_GLOBS[build]))
     return found[0] if found else None
 
 
-@functools.lru_cache(maxsize=1)
+def _cpu_has_avx2(baseline: Path) -> bool:
+    try:
+        return bool(ctypes.cdll.LoadLibrary(str(baseline)).JpbfCpuHasAvx2())
+    except (OSError, AttributeError):
+        return False
+
+
+def _chosen_path() -> tuple[Path | None, str]:
+    """(the library to load, which build it is), as `BUILD_VARIABLE` asks."""
+    wanted = os.environ.get(BUILD_VARIABLE, "auto")
+    if wanted not in ("auto", *_LIBRARY_GLOBS):
+        raise ValueError(f"{BUILD_VARIABLE} must be auto, baseline or avx2, not {wanted!r}")
+    baseline = library_path("baseline")
+    if wanted == "baseline" or baseline is None:
+        return baseline, "baseline"
+    avx2 = library_path("avx2")
+    if avx2 is not None and _cpu_has_avx2(baseline):
+        return avx2, "avx2"
+    if wanted == "avx2":
+        raise ValueError(f"{BUILD_VARIABLE}=avx2, but it was not built or this CPU lacks AVX2")
+    return baseline, "baseline"
+
+
+def build() -> str | None:
+    """Which build of the library runs ("baseline" or "avx2"); None where none loaded."""
+    return _load_build()[1]
+
+
 def _load() -> str | None:
-    """Load and register the FFI target once; the reason it failed, or None."""
-    path = library_path()
+    """Load and register the FFI targets once; the reason it failed, or None."""
+    return _load_build()[0]
+
+
+@functools.lru_cache(maxsize=1)
+def _load_build() -> tuple[str | None, str | None]:
+    """(None, the build loaded), or (the reason nothing loaded, None)."""
+    try:
+        path, chosen = _chosen_path()
+    except ValueError as error:  # the backends fall back to pure JAX: say so once
+        warnings.warn(f"{error}; jpbf's compiled kernels are off", stacklevel=2)
+        return str(error), None
     if path is None:
         return (
             "jpbf's compiled kernels were not built (no C++ compiler or jaxlib "
             "headers at install time?); reinstall with `pip install -e .`"
-        )
+        ), None
     try:
         import jax
 
@@ -75,8 +119,8 @@ def _load() -> str | None:
             FRAME_SEARCH_TARGET, jax.ffi.pycapsule(library.JpbfFrameSearch), platform="cpu"
         )
     except (OSError, AttributeError, RuntimeError, ValueError) as error:
-        return f"jpbf's compiled kernels at {path} could not be loaded: {error}"
-    return None
+        return f"jpbf's compiled kernels at {path} could not be loaded: {error}", None
+    return None, chosen
 
 
 def _require():

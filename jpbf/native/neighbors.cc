@@ -142,3 +142,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfNeighbors, NeighborsImpl,
                                   .Attr<double>("h2")
                                   .Ret<ffi::Buffer<ffi::S32>>()
                                   .Ret<ffi::Buffer<ffi::S32>>());
+
+// Whether this CPU (and its operating system) runs AVX2 code: jpbf/native/__init__.py asks
+// the library built for every CPU before it loads the one built with -mavx2.
+extern "C" int JpbfCpuHasAvx2() {
+#if defined(__x86_64__) || defined(__i386__)
+  __builtin_cpu_init();
+  return __builtin_cpu_supports("avx2") ? 1 : 0;
+#else
+  return 0;
+#endif
+}

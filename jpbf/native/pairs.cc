@@ -590,8 +590,10 @@ inline T ClipSlope(T v, T lo, T hi) {
 // (`Residuals`); the passes are undone in reverse, each in three phases over the particles
 // with a barrier between (each needs its neighbours' values of the one before): (A) the
 // pairs' kernel parts, and Δp's cotangent through the box's clip; (C) per particle the
-// cotangents of λ, C, the denominator, ∇C_i and ρ; (D) every pair's cotangent of r_ij. A pair (i, j) is in both rows, so the
-// terms owned by j are gathered from i's row with j's cotangents: no scatter, no atomics.
+// cotangents of λ, C, the denominator, ∇C_i and ρ; (D) every pair's cotangent of r_ij. Each
+// pair once, from the row of its lower index: what it sends to j goes to the worker's own
+// per-particle sums, added up by j's owner after a barrier.
+
 // One pair (i, j) of a pass in the backward pass: r_ij, u = (h² − r²)₊, W, ∇W, the spiky
 // scale S and its slope S'/r (0 for a coincident pair, whose ∇W is fixed), and
 // s_corr,ij = K (W/W(Δq))^n with its power.

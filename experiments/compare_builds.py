@@ -9,6 +9,9 @@ Build each variant of jpbf/native/*.cc to its own shared object, e.g.
         -isystem "$(python -c 'import jax; print(jax.ffi.include_dir())')" \\
         jpbf/native/neighbors.cc jpbf/native/pairs.cc -o /tmp/variant.so
 
+(add `-mavx2 -ffp-contract=off` for a variant of the AVX2 build jpbf loads where the CPU
+has AVX2; `jpbf.native.library_path("baseline"|"avx2")` gives the installed ones).
+
 Each library's target is registered under its own name and called through jpbf.native's own
 wrapper, with the attributes the solver passes (boundary walls included), on the same input:
 the benchmark block at SPACING, compressed 2 % and jittered so that the constraint acts,

@@ -136,3 +136,7 @@ def test_the_compiled_kernels_are_the_cpu_default_where_required():
     assert native.available(), native.unavailable_reason()
     assert solver.resolve_pair_backend("auto", "cpu") == "native"
     assert nbr.resolve_backend("auto", "cpu") == "native"
+    # A failed AVX2 build would leave only the build for every CPU: on a CPU with AVX2, the
+    # AVX2 build is the one that runs.
+    if native._cpu_has_avx2(native.library_path("baseline")):
+        assert native.build() == "avx2", native.library_path("avx2")

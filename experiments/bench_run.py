@@ -12,8 +12,10 @@ frame check), over the same --steps steps from the state after 20, with lists si
 beforehand so that nothing overflows, timed just before and just after each repeat (the
 better of the two). Each repeat's ratio is its run's time per step (long run minus short)
 over that compiled step; the median of --repeats is reported (the machine's speed drifts by
-up to 2x within minutes, so a best-of over minutes compares moments, not programs). Writes
-results/bench_run_<particles>.json.
+up to 2x within minutes, so a best-of over minutes compares moments, not programs). The
+same chunk is also timed with lists of the capacity a run starts with (`allocate_run`'s
+headroom): `headroom_ratio` is that over the chunk on lists sized to fit, what the spare
+slots alone cost. Writes results/bench_run_<particles>.json.
 """
 
 from __future__ import annotations
@@ -47,14 +49,18 @@ def run_seconds(scene, steps, save_every, folder):
     return time.perf_counter() - t0, summary
 
 
-def compiled_step(scene, steps):
+def compiled_step(scene, steps, headroom=False):
     """A function timing one run of the compiled chunk of `steps` steps (ms per step), and
-    the capacity its lists were sized to."""
+    the capacity of its lists: sized to fit those steps, or with `headroom` the larger of
+    that and what a run allocates on the scene's initial state (`allocate_run`)."""
     built = jpbf.build(scene, dtype="float32")
     sim = jpbf.simulator_for(built.config)
     frame = list(sim.frames(built.params, built.state, LEAD, LEAD))[-1]
     state = jax.tree_util.tree_map(jnp.asarray, frame.state)
     neighbors = sim.allocate_for(built.params, state, steps)
+    if headroom:
+        slots = max(nbr.capacity(neighbors), nbr.capacity(sim.allocate_run(built.state)))
+        neighbors = sim.allocate(state, slots, nbr.cell_capacity(neighbors) or None)
     first = jnp.asarray(LEAD, jnp.int32)
     compiled = sim._chunk.lower(built.params, state, neighbors, first, steps=steps).compile()
     out = jax.block_until_ready(compiled(built.params, state, neighbors, first))
@@ -78,6 +84,7 @@ def main():
     args = parser.parse_args()
     scene = tank_scene(spacing_for(args.particles))
     time_compiled, capacity = compiled_step(scene, args.steps)
+    time_roomy, run_capacity = compiled_step(scene, args.steps, headroom=True)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for save_every in args.save_every:
@@ -85,24 +92,28 @@ def main():
             # LEAD) steps) and the long one's (min(save_every, LEAD + steps)).
             run_seconds(scene, LEAD, save_every, Path(tmp))
             run_seconds(scene, LEAD + save_every, save_every, Path(tmp))
-            ratios, run_ms, step_ms = [], [], []
+            ratios, run_ms, step_ms, headroom = [], [], [], []
             for _ in range(args.repeats):
                 # The machine's speed drifts by up to 2x within minutes: each repeat's run is
                 # set against the compiled step timed just before and just after it.
-                before = time_compiled()
+                before, roomy_before = time_compiled(), time_roomy()
                 short = run_seconds(scene, LEAD, save_every, Path(tmp))[0]
                 long, summary = run_seconds(scene, LEAD + args.steps, save_every, Path(tmp))
                 step = min(before, time_compiled())
+                roomy = min(roomy_before, time_roomy())
                 run = 1000 * (long - short) / args.steps
                 ratios.append(run / step)
                 run_ms.append(run)
                 step_ms.append(step)
+                headroom.append(roomy / step)
             row = {
                 "save_every": save_every,
                 "ratio_median": float(np.median(ratios)),
                 "ratios": ratios,
                 "run_ms_per_step": run_ms,
                 "compiled_ms_per_step": step_ms,
+                "headroom_ratio_median": float(np.median(headroom)),
+                "headroom_ratios": headroom,
                 "reallocations": summary.reallocations,
                 "particles": summary.particles,
             }
@@ -111,7 +122,8 @@ def main():
                 f"save_every {save_every:4d}: {row['ratio_median']:.2f}x the compiled step "
                 f"(median of {args.repeats}: {', '.join(f'{r:.2f}' for r in ratios)}; "
                 f"run {min(run_ms):.2f}, step {min(step_ms):.2f} ms at best), "
-                f"{row['reallocations']} re-allocations",
+                f"{row['reallocations']} re-allocations; the step on the run's "
+                f"{run_capacity} slots: {row['headroom_ratio_median']:.2f}x",
                 flush=True,
             )
     report = {
@@ -120,6 +132,7 @@ def main():
         f"{len(__import__('os').sched_getaffinity(0))} cores",
         "steps": args.steps,
         "compiled_capacity": capacity,
+        "run_capacity": run_capacity,
         "rows": rows,
     }
     out = args.out or RESULTS / f"bench_run_{args.particles}.json"

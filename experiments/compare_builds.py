@@ -2,6 +2,7 @@
 
     python experiments/compare_builds.py SPACING LIB.so [LIB.so ...] [--repeats 20]
                                          [--target passes|vjp|search|xsph|xsph-vjp|frame]
+                                         [--capacity K]
 
 Build each variant of jpbf/native/*.cc to its own shared object, e.g.
 
@@ -17,14 +18,14 @@ wrapper, with the attributes the solver passes (boundary walls included), on the
 the benchmark block at SPACING, compressed 2 % and jittered so that the constraint acts,
 float32. `passes` is the 4 density iterations (s_corr on); `vjp` their compiled VJP, on the
 residuals the first library's forward call kept and one random cotangent; `search` the
-neighbour search at the solver's capacity; `xsph` XSPH on random velocities, `xsph-vjp` its
-VJP (the positions' cotangent); `frame` a frame's checks on the neighbours the pass finds
-itself (the density returned). The calls are interleaved so that every variant sees the
-same machine load. Prints the largest difference between the variants' outputs (0 for a
-change that only reorganises the arithmetic; float32 sums in another order differ by a few
-ulps) and each one's min and median ms. This is how the changes listed in
-docs/performance.md were measured: the machine's drift between processes is as large as
-most of them.
+neighbour search; `xsph` XSPH on random velocities, `xsph-vjp` its VJP (the positions'
+cotangent); `frame` a frame's checks on the neighbours the pass finds itself (the density
+returned). The lists have the solver's capacity, or --capacity slots a row. The calls are
+interleaved so that every variant sees the same machine load. Prints the largest difference
+between the variants' outputs (0 for a change that only reorganises the arithmetic; float32
+sums in another order differ by a few ulps) and each one's min and median ms. This is how
+the changes listed in docs/performance.md were measured: the machine's drift between
+processes is as large as most of them.
 """
 
 import argparse
@@ -85,6 +86,7 @@ def main():
         choices=["passes", "vjp", "search", "xsph", "xsph-vjp", "frame"],
         default="passes",
     )
+    parser.add_argument("--capacity", type=int, help="slots a row (default: the solver's)")
     args = parser.parse_args()
     built = jpbf.build(tank_scene(args.spacing), dtype="float32")
     config, state = built.config, built.state
@@ -95,7 +97,7 @@ def main():
     )
     x = jnp.asarray(x, jnp.float32)
     search = jpbf.Simulator(config).search
-    lists = search.allocate(x)
+    lists = search.allocate(x, args.capacity)
     idx = nbr.neighbor_indices(lists)
     params = solver._native_params(built.params, config, jnp.float32)
     dynamic = jnp.ones(state.mass.shape, jnp.int8)

@@ -61,6 +61,7 @@ def test_bench_run_sets_runs_against_the_compiled_step(tmp_path):
     # A run 10 steps longer than another can even read faster on a busy machine: the ratio's
     # value is noise at this size, only its presence is checked.
     assert math.isfinite(row["ratios"][0]) and row["compiled_ms_per_step"][0] > 0
+    assert math.isfinite(row["headroom_ratios"][0]) and row["headroom_ratios"][0] > 0
     assert row["reallocations"] >= 0
 
 

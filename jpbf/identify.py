@@ -238,7 +238,7 @@ class Identification:
     def lists(self):
         """Lists for the whole horizon from the start, for every stage: one shape, so one
         compilation of each loss serves every prefix (a prefix needs no more than the whole
-        run; the native passes stop at a row's padding, so spare slots cost them nothing)."""
+        run; the native passes stop at a row's padding, so spare slots cost them little)."""
         if self._sized is None:
             steps = int(self.target.steps[-1])
             sized = self.sim.allocate_for(self.params_of(self.x0), self.state, max(steps, 1))

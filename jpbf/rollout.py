@@ -272,9 +272,10 @@ class Simulator(Rollout):
 
     def allocate_run(self, state: State):
         """Lists for a host run (`frames`, `jpbf run`). The native backend gets twice the
-        slots the state needs: its passes stop at a row's first padding slot, so spare slots
-        cost only the search's writes, while a growth recompiles the chunk (about a second
-        at 10k particles) when an impact compresses the fluid. Others: `allocate`."""
+        slots the state needs: its passes stop at a row's first padding slot, so a spare
+        slot costs only its write and the rows lying farther apart (at 10k particles, 80
+        slots against 60 cost a step about 5 %), while a growth recompiles the chunk (about
+        a second at 10k particles) when an impact compresses the fluid. Others: `allocate`."""
         neighbors = self.allocate(state)
         if isinstance(self.search, nbr.NativeSearch):
             slots = nbr.capacity(neighbors)

@@ -461,17 +461,19 @@ def _pure_vjp(pure, differentiable, config, arguments, cotangent):
 
 
 def with_pure_vjp_derivative(compiled_vjp, pure, differentiable):
-    """`compiled_vjp(config, *arguments, extra, cotangent)`, the compiled VJP of `pure`
-    (cotangents of the arguments at `differentiable`), differentiated in turn (forward over
-    reverse: Hessian products) as the pure-JAX function's VJP."""
-    function = jax.custom_jvp(compiled_vjp, nondiff_argnums=(0,))
+    """`compiled_vjp(config, wanted, *arguments, extra, cotangent)`, the compiled VJP of
+    `pure` (cotangents of the arguments at `differentiable`; `wanted`, one bool each, says
+    which a caller uses, and the others may come back as zeros), differentiated in turn
+    (forward over reverse: Hessian products) as the pure-JAX function's VJP, which computes
+    them all."""
+    function = jax.custom_jvp(compiled_vjp, nondiff_argnums=(0, 1))
 
     def pure_vjp(config, *arguments_and_cotangent):
         *arguments, cotangent = arguments_and_cotangent
         return _pure_vjp(pure, differentiable, config, arguments, cotangent)
 
     @function.defjvp
-    def jvp(config, primals, tangents):
+    def jvp(config, wanted, primals, tangents):
         *arguments, _, cotangent = primals
         *t_arguments, _, t_cotangent = tangents
         _, tangent = jax.jvp(
@@ -479,7 +481,7 @@ def with_pure_vjp_derivative(compiled_vjp, pure, differentiable):
             (*arguments, cotangent),
             (*t_arguments, t_cotangent),
         )
-        return function(config, *primals), tangent
+        return function(config, wanted, *primals), tangent
 
     return function
 
@@ -500,11 +502,12 @@ class CompiledTangent:
     VJP, so that `grad` never differentiates the pure-JAX function.
 
     `pure(config, *arguments)` is what the compiled call computes; `compiled_vjp(config,
-    *arguments, extra, cotangent)` returns the cotangents of the arguments at `differentiable`
-    (positions in `arguments`; a Params tree counts as one) from `extra`, what the forward
-    call kept (or ()). The output is shaped like the first argument. The primitive takes the
-    leaves of (arguments, extra), then those of the tangents; `batch_dims` leading axes are a
-    vmap's batch.
+    wanted, *arguments, extra, cotangent)` returns the cotangents of the arguments at
+    `differentiable` (positions in `arguments`; a Params tree counts as one) from `extra`,
+    what the forward call kept (or ()); `wanted` (a bool per differentiable argument) says
+    which of them the transpose hands on, so that it may skip the others (zeros). The
+    output is shaped like the first argument. The primitive takes the leaves of (arguments,
+    extra), then those of the tangents; `batch_dims` leading axes are a vmap's batch.
     """
 
     def __init__(self, name: str, pure, compiled_vjp, differentiable: tuple):
@@ -557,11 +560,18 @@ class CompiledTangent:
         if any(ad.is_undefined_primal(a) for a in args[:n_primal]):
             raise NotImplementedError(f"{self.primitive.name} is linear in its tangents only")
         arguments, extra = jax.tree_util.tree_unflatten(treedef, args[:n_primal])
-        vjp = functools.partial(self.compiled_vjp, config)
+        linear = args[n_primal:]
+        # An argument's cotangent is wanted where one of its tangent's leaves is linear
+        # (a constant's tangent, zeros, is not): the others may be skipped.
+        wanted, at = [], 0
+        for k in self.differentiable:
+            size = len(jax.tree_util.tree_leaves(arguments[k]))
+            wanted.append(any(ad.is_undefined_primal(a) for a in linear[at : at + size]))
+            at += size
+        vjp = functools.partial(self.compiled_vjp, config, tuple(wanted))
         for _ in range(batch_dims):
             vjp = jax.vmap(vjp)
         bars = jax.tree_util.tree_leaves(vjp(*arguments, extra, cotangent))
-        linear = args[n_primal:]
         return [None] * n_primal + [
             bar if ad.is_undefined_primal(a) else None for bar, a in zip(bars, linear)
         ]
@@ -572,12 +582,16 @@ class CompiledTangent:
         return out, 0
 
 
-def _passes_vjp_body(config: Config, predicted, idx, mass, dynamic, params, kept, cotangent):
+def _passes_vjp_body(
+    config: Config, wanted, predicted, idx, mass, dynamic, params, kept, cotangent
+):
     """(cotangents of predicted, mass, params) by the compiled VJP, from what the forward
-    call `kept`."""
+    call `kept`; the masses' and the parameters' are zeros where `wanted` says they are not
+    used (their pair terms are a sixth of the VJP's time)."""
     from jpbf import native
 
     coefficients, unpack = jax.vjp(lambda p: _native_params(p, config, predicted.dtype), params)
+    _, mass_wanted, params_wanted = wanted
     predicted_bar, mass_bar, coefficients_bar = native.density_solve_vjp(
         idx,
         mass,
@@ -585,6 +599,8 @@ def _passes_vjp_body(config: Config, predicted, idx, mass, dynamic, params, kept
         coefficients,
         cotangent,
         kept,
+        mass_cotangent=mass_wanted,
+        params_cotangent=params_wanted,
         **_native_solve_keywords(config),
     )
     return predicted_bar, mass_bar, unpack(coefficients_bar)[0]
@@ -741,7 +757,9 @@ def _compiled_xsph(config: Config, predicted, velocity, idx, mass, dynamic, para
     )
 
 
-def _xsph_vjp_body(config: Config, predicted, velocity, idx, mass, dynamic, params, _, cotangent):
+def _xsph_vjp_body(
+    config: Config, wanted, predicted, velocity, idx, mass, dynamic, params, _, cotangent
+):
     from jpbf import native
 
     coefficients, unpack = jax.vjp(lambda p: _xsph_coefficients(p, velocity.dtype), params)

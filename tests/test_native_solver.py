@@ -254,6 +254,55 @@ def test_compiled_vjp_equals_the_pure_jax_vjp_in_float64(dim, flags):
         assert bool(jnp.any(near & dynamic))  # fluid within the walls' reach
 
 
+def test_the_compiled_vjp_skips_the_cotangents_nobody_differentiates():
+    """Where the masses (or the parameters too) are constants of the differentiated
+    function, the compiled VJP is told so and leaves their pair terms out: the positions'
+    cotangent (and the parameters' where they are differentiated) are those of the VJP
+    that computes everything, to the bit, and the kernel returns zeros for what it skipped."""
+    config, params, state, idx = _problem(3)
+    dynamic = solver.fluid_mask(state, config)
+    cotangent = jnp.asarray(np.random.default_rng(2).normal(size=state.position.shape))
+    passes = solver._native_density_passes
+
+    def gradient(function, primals):
+        both = jax.jit(lambda primals, c: jax.vjp(function, *primals)[1](c))
+        hlo = both.lower(primals, cotangent).compile().as_text()
+        (call,) = [line for line in hlo.splitlines() if native.DENSITY_VJP_TARGET in line]
+        return both(primals, cotangent), call
+
+    everything, call = gradient(
+        lambda x, m, p: passes(config, x, idx, m, dynamic, p), (state.position, state.mass, params)
+    )
+    assert "mass_cotangent = true" in call and "params_cotangent = true" in call
+    with_params, call = gradient(
+        lambda x, p: passes(config, x, idx, state.mass, dynamic, p), (state.position, params)
+    )
+    assert "mass_cotangent = false" in call and "params_cotangent = true" in call
+    only_positions, call = gradient(
+        lambda x: passes(config, x, idx, state.mass, dynamic, params), (state.position,)
+    )
+    assert "mass_cotangent = false" in call and "params_cotangent = false" in call
+    np.testing.assert_array_equal(with_params[0], everything[0])
+    np.testing.assert_array_equal(only_positions[0], everything[0])
+    for got, want in zip(
+        jax.tree_util.tree_leaves(with_params[1]), jax.tree_util.tree_leaves(everything[2])
+    ):
+        np.testing.assert_array_equal(got, want)
+    # The kernel itself: what it was told to skip comes back as zeros, the rest as before.
+    arrays = solver._native_solve_arguments(
+        config, state.position, idx, state.mass, dynamic, params
+    )
+    keywords = solver._native_solve_keywords(config)
+    _, kept = native.density_solve_residuals(*arrays, **keywords)
+    full = native.density_solve_vjp(*arrays[1:], cotangent, kept, **keywords)
+    bare = native.density_solve_vjp(
+        *arrays[1:], cotangent, kept, mass_cotangent=False, params_cotangent=False, **keywords
+    )
+    np.testing.assert_array_equal(bare[0], full[0])
+    assert float(jnp.max(jnp.abs(full[1]))) > 0 and float(jnp.max(jnp.abs(full[2]))) > 0
+    assert not np.any(np.asarray(bare[1])) and not np.any(np.asarray(bare[2]))
+
+
 @pytest.mark.parametrize("scorr_n", [4.0, pytest.param(3.3, marks=SLOW)])
 def test_compiled_vjp_in_float32_matches_the_pure_jax_vjp_in_float64(scorr_n):
     """The float32 build of the compiled VJP (its own float arithmetic, s_corr's logarithm

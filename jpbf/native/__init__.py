@@ -308,10 +308,23 @@ def density_solve_residuals(position, idx, mass, dynamic, params, **keywords):
     return out, tuple(kept)
 
 
-def density_solve_vjp(idx, mass, dynamic, params, cotangent, kept, **keywords):
+def density_solve_vjp(
+    idx,
+    mass,
+    dynamic,
+    params,
+    cotangent,
+    kept,
+    *,
+    mass_cotangent: bool = True,
+    params_cotangent: bool = True,
+    **keywords,
+):
     """The VJP of `density_solve` (the same keywords) from what `density_solve_residuals`
     kept: given the cotangent of its output positions, (cotangent of position, of mass, of
-    params), computed in compiled code (pairs.cc's SolveVjpOne)."""
+    params), computed in compiled code (pairs.cc's SolveVjpOne). Without `mass_cotangent`
+    or `params_cotangent` that cotangent is not computed (zeros come back), which saves
+    their pair terms; the positions' is the same to the bit."""
     import jax
 
     _require()
@@ -324,7 +337,17 @@ def density_solve_vjp(idx, mass, dynamic, params, cotangent, kept, **keywords):
         ),
         vmap_method="broadcast_all",
     )
-    return call(idx, mass, dynamic, params, cotangent, *kept, **_solve_attributes(**keywords))
+    return call(
+        idx,
+        mass,
+        dynamic,
+        params,
+        cotangent,
+        *kept,
+        mass_cotangent=bool(mass_cotangent),
+        params_cotangent=bool(params_cotangent),
+        **_solve_attributes(**keywords),
+    )
 
 
 def xsph(position, velocity, idx, mass, dynamic, params, *, h: float):

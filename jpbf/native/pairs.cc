@@ -692,6 +692,8 @@ struct PairColumns {
   // Δp) and those j owns (seen with r_ji = −r_ij, ∇W_ji = −∇W_ij). Both owners' shares are
   // linear in W̄ and ∇W̄, so they are summed first and taken through the kernel's derivative
   // once: r̄_ij = −6P u² W̄ r + S ḡ + (S'/r)(r·ḡ) r, W̄ = W̄_i + W̄_j, ḡ = ḡ_i − ḡ_j.
+  // The masses' and the parameters' shares only where they are wanted (kMass, kParams).
+  template <bool kMass, bool kParams>
   void Cotangents(int64_t m, const PairEnd<T, DIM>& own, T h2, T poly6, T poly6_slope,
                   T inv_rho0, T scorr_scale) {
     const T m_i = own.mass, lam_i = own.lam, rho_bar_i = own.rho_bar;
@@ -732,16 +734,20 @@ struct PairColumns {
         g_sum[d] = (a_i * db_i[d] + v_j * gb_i[d]) + sig_i * gt[d] -
                    (a_j * dbt[d] + v_i * gbt[d]) + sig_j * gt[d];
       }
-      out_m_i[t] = lam_j * a_bar_i * inv_rho0 + w * rho_bar_j + gg_j * inv_rho0 +
-                    (lam_j + sc) * a_bar_j * inv_rho0 +
-                    dynamic_i * sigma_bar_j * T(2) * m_i * g2 * inv_rho0 * inv_rho0;
-      out_m_j[t] = w * rho_bar_i + gg_i * inv_rho0 + (lam_i + sc) * a_bar_i * inv_rho0 +
-                    dynamic_j * sigma_bar_i * T(2) * m_j * g2 * inv_rho0 * inv_rho0 +
-                    lam_i * a_bar_j * inv_rho0;
-      out_rho0[t] = -(a_i * a_bar_i + a_j * a_bar_j) * inv_rho0;
-      out_power[t] = s_sum * power[t];
-      out_log[t] = s_sum * sc * log_ratio[t];
-      out_s[t] = s_sum * sc;
+      if constexpr (kMass) {
+        out_m_i[t] = lam_j * a_bar_i * inv_rho0 + w * rho_bar_j + gg_j * inv_rho0 +
+                      (lam_j + sc) * a_bar_j * inv_rho0 +
+                      dynamic_i * sigma_bar_j * T(2) * m_i * g2 * inv_rho0 * inv_rho0;
+        out_m_j[t] = w * rho_bar_i + gg_i * inv_rho0 + (lam_i + sc) * a_bar_i * inv_rho0 +
+                      dynamic_j * sigma_bar_i * T(2) * m_j * g2 * inv_rho0 * inv_rho0 +
+                      lam_i * a_bar_j * inv_rho0;
+      }
+      if constexpr (kParams) {
+        out_rho0[t] = -(a_i * a_bar_i + a_j * a_bar_j) * inv_rho0;
+        out_power[t] = s_sum * power[t];
+        out_log[t] = s_sum * sc * log_ratio[t];
+        out_s[t] = s_sum * sc;
+      }
       T rg = 0;
       for (int d = 0; d < DIM; ++d) rg += rt[d] * g_sum[d];
       const T radial = poly6_slope * u * u * w_sum;
@@ -753,10 +759,18 @@ struct PairColumns {
   }
 };
 
+// Which of the VJP's cotangents beside the positions' a caller wants: the masses' (m̄, 0
+// where not) and the parameters' (0 where not). Positions' are always computed, and are
+// the same either way.
+struct Wanted {
+  bool mass = true, params = true;
+};
+
 template <typename T, int DIM>
 void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const T* params,
                  int64_t n, int64_t k, const Options& options, const Residuals<const T>& kept,
-                 const T* y_bar, T* x_bar_out, T* mass_bar, T* params_bar) {
+                 const T* y_bar, const Wanted& wanted, T* x_bar_out, T* mass_bar,
+                 T* params_bar) {
   const Kernel<T, DIM> kernel(options.h);
   const T rho0 = params[0], scorr_k = params[2], scorr_n = params[3];
   const T inv_rho0 = T(1) / rho0;
@@ -816,6 +830,19 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
     T* const mine = parts.data() + worker * n * kPart;
     PairColumns<T, DIM> col(k);
     using Pair = PairTerms<T, DIM>;
+    auto cotangents = [&](PairColumns<T, DIM>& c, int64_t m, const PairEnd<T, DIM>& own) {
+      const T h2 = kernel.h2, poly6 = kernel.poly6;
+      if (wanted.mass && wanted.params) {
+        c.template Cotangents<true, true>(m, own, h2, poly6, poly6_slope, inv_rho0, scorr_scale);
+      } else if (wanted.mass) {
+        c.template Cotangents<true, false>(m, own, h2, poly6, poly6_slope, inv_rho0, scorr_scale);
+      } else if (wanted.params) {
+        c.template Cotangents<false, true>(m, own, h2, poly6, poly6_slope, inv_rho0, scorr_scale);
+      } else {
+        c.template Cotangents<false, false>(m, own, h2, poly6, poly6_slope, inv_rho0,
+                                            scorr_scale);
+      }
+    };
     // The pair's cheap parts from the positions, the stored ones from `stored`.
     auto expand = [&](int64_t i, int32_t j, const StoredPair<T>& stored) {
       Pair p;
@@ -879,11 +906,14 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
       }
       if (options.scorr) {
         const T smallest = std::numeric_limits<T>::min(), n_scale = scorr_n * scorr_scale;
-        for (int64_t t = 0; t < m; ++t) {
-          const T tensile = w[t] > 0 ? T(1) : T(0);
-          const T ratio = std::max(w[t] / w_dq, smallest);
-          log_ratio[t] = tensile * LogFloat(ratio);
-          power[t] = ratio;
+        for (int64_t t = 0; t < m; ++t) power[t] = std::max(w[t] / w_dq, smallest);
+        if (wanted.params) {  // for n's cotangent only
+          for (int64_t t = 0; t < m; ++t) {
+            const T tensile = w[t] > 0 ? T(1) : T(0);
+            log_ratio[t] = tensile * LogFloat(power[t]);
+          }
+        } else {
+          for (int64_t t = 0; t < m; ++t) log_ratio[t] = T(0);
         }
         if (whole_n == 0) {
           for (int64_t t = 0; t < m; ++t) power[t] = std::exp(scorr_n * std::log(power[t]));
@@ -1044,31 +1074,39 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
           }
           kernel.GradientColumns(m, static_cast<int32_t>(i), partners, col.r, col.r2, col.scale,
                                  col.g);
-          col.Cotangents(m, end_i, kernel.h2, kernel.poly6, poly6_slope, inv_rho0, scorr_scale);
+          cotangents(col, m, end_i);
           T x_i[DIM] = {};
-          T m_i = dynamic[i] ? self_w * end_i.rho_bar : T(0);
-          T sum_power = 0, sum_log = 0, sum_s = 0, sum_rho0 = 0;
           for (int64_t t = 0; t < m; ++t) {
             T* x_j = mine + int64_t{partners[t]} * kPart;
             for (int d = 0; d < DIM; ++d) {
               x_i[d] += col.out_r[d][t];
               x_j[d] -= col.out_r[d][t];
             }
-            x_j[DIM] += col.out_m_j[t];
-            m_i += col.out_m_i[t];
-            sum_rho0 += col.out_rho0[t];
-            sum_power += col.out_power[t];
-            sum_log += col.out_log[t];
-            sum_s += col.out_s[t];
-          }
-          my_params[0] += sum_rho0;
-          if (options.scorr) {  // the cotangents of k, n and Δq
-            my_params[2] += sum_power * (-h * h);
-            my_params[3] += sum_log;
-            my_params[4] += sum_s * (-scorr_n / w_dq) * dw_dq;
           }
           for (int d = 0; d < DIM; ++d) mine[i * kPart + d] += x_i[d];
-          mine[i * kPart + DIM] += m_i;
+          if (wanted.mass) {
+            T m_i = dynamic[i] ? self_w * end_i.rho_bar : T(0);
+            for (int64_t t = 0; t < m; ++t) {
+              mine[int64_t{partners[t]} * kPart + DIM] += col.out_m_j[t];
+              m_i += col.out_m_i[t];
+            }
+            mine[i * kPart + DIM] += m_i;
+          }
+          if (wanted.params) {
+            T sum_power = 0, sum_log = 0, sum_s = 0, sum_rho0 = 0;
+            for (int64_t t = 0; t < m; ++t) {
+              sum_rho0 += col.out_rho0[t];
+              sum_power += col.out_power[t];
+              sum_log += col.out_log[t];
+              sum_s += col.out_s[t];
+            }
+            my_params[0] += sum_rho0;
+            if (options.scorr) {  // the cotangents of k, n and Δq
+              my_params[2] += sum_power * (-h * h);
+              my_params[3] += sum_log;
+              my_params[4] += sum_s * (-scorr_n / w_dq) * dw_dq;
+            }
+          }
           stored += m;
           partners += m;
         }
@@ -1090,7 +1128,7 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
   for (int c = 0; c < 5; ++c) {
     T total = 0;
     for (int w = 0; w < workers; ++w) total += partial[w * 5 + c];
-    params_bar[c] = total;
+    params_bar[c] = wanted.params ? total : T(0);
   }
 }
 
@@ -1277,8 +1315,8 @@ ffi::Error DensitySolveVjpImpl(
     ffi::Span<const double> hi, bool unilateral, bool scorr, bool walls, double wall_margin,
     double wall_scale, ffi::Span<const double> wall_offsets, ffi::Span<const double> wall_q2,
     ffi::Span<const double> wall_multiplicity, ffi::Span<const int64_t> wall_terms,
-    ffi::Result<ffi::AnyBuffer> position_bar, ffi::Result<ffi::AnyBuffer> mass_bar,
-    ffi::Result<ffi::AnyBuffer> params_bar) {
+    bool mass_cotangent, bool params_cotangent, ffi::Result<ffi::AnyBuffer> position_bar,
+    ffi::Result<ffi::AnyBuffer> mass_bar, ffi::Result<ffi::AnyBuffer> params_bar) {
   Particles sizes;
   Options options;
   if (ffi::Error error = ReadSolveOptions(cotangent, idx, dynamic, iterations, h, lo, hi,
@@ -1296,6 +1334,7 @@ ffi::Error DensitySolveVjpImpl(
     }
   }
   const int64_t stride = kValues + 2 * dim;
+  const Wanted wanted{mass_cotangent, params_cotangent};
   auto run = [&](auto zero) -> ffi::Error {
     using T = decltype(zero);
     auto one = dim == 2 ? SolveVjpOne<T, 2> : SolveVjpOne<T, 3>;
@@ -1310,7 +1349,7 @@ ffi::Error DensitySolveVjpImpl(
                                     values.typed_data<T>() + b * iterations * n * stride};
       one(idx.typed_data<int32_t>() + b * n * k, mass.typed_data<T>() + b * n,
           dynamic.typed_data<int8_t>() + b * n, params.typed_data<T>() + b * 5, n, k, options,
-          kept, cotangent.typed_data<T>() + b * n * dim,
+          kept, cotangent.typed_data<T>() + b * n * dim, wanted,
           position_bar->typed_data<T>() + b * n * dim, mass_bar->typed_data<T>() + b * n, pb);
     }
     return ffi::Error::Success();
@@ -1945,6 +1984,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolveVjp, DensitySolveVjpImpl,
                                                   .Arg<ffi::AnyBuffer>()  // iterates
                                                   .Arg<ffi::AnyBuffer>()  // unclipped
                                                   .Arg<ffi::AnyBuffer>())  // values
+                                  .Attr<bool>("mass_cotangent")
+                                  .Attr<bool>("params_cotangent")
                                   .Ret<ffi::AnyBuffer>()   // cotangent of position
                                   .Ret<ffi::AnyBuffer>()   // of mass
                                   .Ret<ffi::AnyBuffer>());  // of params

@@ -60,6 +60,9 @@ def measure(n: int, backend: str, settle: int, repeats: int, budget: int) -> dic
         "compile_s": compile_s,
         "neighbor_capacity": nbr.capacity(neighbors),
         "device": jax.default_backend(),
+        "device_kind": jax.devices()[0].device_kind,
+        # The device allocator's high-water mark so far (GPU; None where it keeps none).
+        "device_peak_bytes": (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use"),
     }
 
 
@@ -78,7 +81,10 @@ def plot(rows, path: Path, slope: float):
     ax.loglog(n, ms[0] * n / n[0], "k--", lw=0.8, label="linear")
     ax.set_xlabel("particles")
     ax.set_ylabel("ms per step")
-    ax.set_title(f"3D dam break, {rows[0]['device']}, slope {slope:.2f}")
+    kind = rows[0].get("device_kind", rows[0]["device"])
+    ax.set_title(
+        f"3D dam break, {kind}, {time.strftime('%Y-%m-%d')}, slope {slope:.2f}", fontsize=9
+    )
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -102,10 +108,12 @@ def main():
         t0 = time.perf_counter()
         rows.append(measure(n, args.backend, args.settle, args.repeats, args.steps_budget))
         r = rows[-1]
+        peak = r["device_peak_bytes"]
         print(
             f"{r['particles']:8d} particles  {r['ms_per_step']:9.1f} ms/step  "
             f"compile {r['compile_s']:.1f} s  K {r['neighbor_capacity']}  "
-            f"({time.perf_counter() - t0:.0f} s)",
+            + (f"peak {peak / 2**20:.0f} MiB  " if peak else "")
+            + f"({time.perf_counter() - t0:.0f} s)",
             flush=True,
         )
     n = np.array([r["particles"] for r in rows], float)
@@ -120,7 +128,13 @@ def main():
     out.with_suffix(".json").write_text(
         json.dumps(
             {
-                "meta": {"cpus": os.cpu_count(), "settle_steps": args.settle, "slope": slope},
+                "meta": {
+                    "date": time.strftime("%Y-%m-%d"),
+                    "command": " ".join(sys.argv),
+                    "cpus": os.cpu_count(),
+                    "settle_steps": args.settle,
+                    "slope": slope,
+                },
                 "rows": rows,
             },
             indent=1,

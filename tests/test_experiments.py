@@ -4,6 +4,7 @@ did once). What they measure is not checked here, only that they measure it."""
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -73,3 +74,28 @@ def test_grad_memory_times_a_checkpointed_gradient(tmp_path):
     )  # fmt: skip
     (row,) = json.loads(out.read_text())
     assert row["step"] > 0 and row["step_s"] > 0 and row["forward_s"] > 0
+
+
+def test_the_gpu_benchmark_runs_here_on_the_cpu(tmp_path):
+    """`gpu_bench.sh` has had no GPU to run on: it must at least run end to end (on the CPU,
+    tiny sizes) and write a row per size with the device and its timing."""
+    out = tmp_path / "gpu"
+    done = subprocess.run(
+        ["bash", str(EXPERIMENTS / "gpu_bench.sh")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={
+            **os.environ,
+            "PYTHON": sys.executable,
+            "SIZES": "500 1000",
+            "STEPS_BUDGET": "4000",
+            "OUT": str(out),
+        },
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "no GPU visible to JAX; timing the CPU" in done.stdout
+    rows = json.loads(out.with_suffix(".json").read_text())["rows"]
+    assert [r["requested"] for r in rows] == [500, 1000]
+    assert all(r["device"] == "cpu" and r["ms_per_step"] > 0 for r in rows)
+    assert out.with_suffix(".png").stat().st_size > 0

@@ -20,7 +20,9 @@ float32. `passes` is the 4 density iterations (s_corr on); `vjp` their compiled 
 residuals the first library's forward call kept and one random cotangent; `search` the
 neighbour search; `xsph` XSPH on random velocities, `xsph-vjp` its VJP (the positions'
 cotangent); `frame` a frame's checks on the neighbours the pass finds itself (the density
-returned). The lists have the solver's capacity, or --capacity slots a row. The calls are
+returned). The lists have the solver's capacity, or --capacity slots a row. (`vjp` passes
+the VJP's `mass_cotangent` and `params_cotangent` attributes, which a library built from
+sources older than them does not take.) The calls are
 interleaved so that every variant sees the same machine load. Prints the largest difference
 between the variants' outputs (0 for a change that only reorganises the arithmetic; float32
 sums in another order differ by a few ulps) and each one's min and median ms. This is how

@@ -3,8 +3,8 @@
 # bench_step.py, float32, 4 iterations, dt 0.005, XSPH 0.01, the default backends: on GPU the
 # `grid` search and the pure-JAX pair passes, since the compiled `native` ones are CPU only).
 # Installs nothing: uses the venv's python (override with PYTHON=...), which must have jax
-# with CUDA (`pip install -e ".[cuda]"`). Under 5 minutes on an H100: few settle steps, one
-# compilation per size, about 2M particle-steps per timing (STEPS_BUDGET). Writes
+# with CUDA (`pip install -e ".[cuda]"`). Kept short (not yet timed on a GPU): few settle
+# steps, one compilation per size, about 2M particle-steps per timing (STEPS_BUDGET). Writes
 # experiments/results/gpu_scaling.{json,png} (OUT=... elsewhere).
 #
 #     experiments/gpu_bench.sh                 # SIZES="10000 50000 200000 1000000" by default

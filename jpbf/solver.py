@@ -21,7 +21,7 @@ s_corr and XSPH act once per step: their coefficients are scaled by (dt/REFERENC
 dt/REFERENCE_DT, so that refining dt converges (`Params`).
 
 Neighbour coordinates are gathered as scalar columns ([N+1] arrays, one per axis) rather
-than [N, K, dim] rows (2.3× faster on CPU, guide §5), and each iteration computes the pair
+than [N, K, dim] rows (2.3× faster on CPU), and each iteration computes the pair
 geometry once for both λ and Δp.
 
 On CPU (`Config.pair_backend`, default "auto") the constraint iterations, XSPH and the frame

@@ -88,6 +88,7 @@ def test_the_gpu_benchmark_runs_here_on_the_cpu(tmp_path):
         env={
             **os.environ,
             "PYTHON": sys.executable,
+            "JAX_PLATFORMS": "cpu",  # the CPU path even where a GPU is visible
             "SIZES": "500 1000",
             "STEPS_BUDGET": "4000",
             "OUT": str(out),

@@ -278,10 +278,25 @@ def test_the_compiled_vjp_skips_the_cotangents_nobody_differentiates():
         lambda x, p: passes(config, x, idx, state.mass, dynamic, p), (state.position, params)
     )
     assert "mass_cotangent = false" in call and "params_cotangent = true" in call
+    with_masses, call = gradient(
+        lambda x, m: passes(config, x, idx, m, dynamic, params), (state.position, state.mass)
+    )
+    assert "mass_cotangent = true" in call and "params_cotangent = false" in call
     only_positions, call = gradient(
         lambda x: passes(config, x, idx, state.mass, dynamic, params), (state.position,)
     )
     assert "mass_cotangent = false" in call and "params_cotangent = false" in call
+    np.testing.assert_array_equal(with_masses[0], everything[0])
+    np.testing.assert_array_equal(with_masses[1], everything[1])
+    # Under vmap (the batched kernel) as well.
+    pullback = jax.vmap(
+        lambda c: jax.vjp(
+            lambda x: passes(config, x, idx, state.mass, dynamic, params), state.position
+        )[1](c)[0]
+    )
+    batched = jax.jit(pullback)(jnp.stack([cotangent, 2 * cotangent]))
+    np.testing.assert_array_equal(batched[0], everything[0])
+    np.testing.assert_array_equal(batched[1], 2 * everything[0])
     np.testing.assert_array_equal(with_params[0], everything[0])
     np.testing.assert_array_equal(only_positions[0], everything[0])
     for got, want in zip(

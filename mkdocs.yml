@@ -9,6 +9,7 @@ nav:
   - Command line: cli.md
   - Scene files: scenes.md
   - Walls as boundaries: walls.md
+  - Bodies as boundaries: boundaries.md
   - Gradients: gradients.md
   - Fitting to observations: fitting.md
   - Sweeps and presets: sweeps.md

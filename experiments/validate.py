@@ -5,7 +5,8 @@
 1. Dam break: the 2D column (a = 0.25 m, 2a high, a 2 m tank so the front runs free) at two
    resolutions; the surge front Z = x/a against T = t·sqrt(2g/a), beside Martin & Moyce
    (1952) and Koshizuka & Oka (1996), with the RMS difference in Z over their points.
-2. Water at rest: a 2D tank of static walls filled 0.3 m deep, settled for 2 s; the density
+2. Water at rest: a 2D tank of static walls (implicit boxes, and particles) filled 0.3 m
+   deep, settled for 2 s; the density
    and λ profiles against depth (they should be flat: the constraint holds ρ = ρ0 at every
    depth, unlike weakly compressible SPH, whose density grows with pressure), and the
    free-surface height against the filled height.
@@ -25,7 +26,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jpbf  # noqa: E402
-from jpbf import solver, sweep  # noqa: E402
+from jpbf import bodies, solver, sweep, walls  # noqa: E402
 from jpbf.neighbors import neighbor_indices  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
@@ -56,7 +57,7 @@ def dam_break(spacings, duration):
     return out, mm, ko
 
 
-def water_at_rest(spacing, depth, seconds, iterations=4):
+def water_at_rest(spacing, depth, seconds, iterations=4, boundary="implicit"):
     t = 3 * spacing
     width = 0.3
     raw = {
@@ -66,9 +67,9 @@ def water_at_rest(spacing, depth, seconds, iterations=4):
         "particles": {"spacing": spacing},
         "fluid": [{"min": [t, t], "max": [t + width, t + depth]}],
         "static": [
-            {"min": [0.0, 0.0], "max": [width + 2 * t, t]},
-            {"min": [0.0, t], "max": [t, depth + 0.15 + t]},
-            {"min": [width + t, t], "max": [width + 2 * t, depth + 0.15 + t]},
+            {"min": [0.0, 0.0], "max": [width + 2 * t, t], "boundary": boundary},
+            {"min": [0.0, t], "max": [t, depth + 0.15 + t], "boundary": boundary},
+            {"min": [width + t, t], "max": [width + 2 * t, depth + 0.15 + t], "boundary": boundary},
         ],
         "solver": {"dt": 0.004, "iterations": iterations},
         "output": {"save_every": 50},
@@ -80,10 +81,16 @@ def water_at_rest(spacing, depth, seconds, iterations=4):
     state = jax.tree_util.tree_map(jnp.asarray, state)
     neighbors = sim.allocate(state)
     geometry = solver.pair_geometry(state.position, neighbor_indices(neighbors), built.config)
+    # The boundaries' ghost lattice counts in ρ and λ as in the step: the walls', the bodies'.
+    wall = walls.wall_fraction(state.position, built.config)
+    if built.config.bodies:
+        planes = bodies.frame_planes(built.params, state, built.config)
+        wall = bodies.boundary_terms(state.position, planes, built.config, wall)
     rho = solver.density(geometry, state.mass, built.config)
     lam = solver.constraint_multiplier(
-        geometry, rho, state.mass, state.dynamic, built.params, built.config
+        geometry, rho, state.mass, state.dynamic, built.params, built.config, wall
     )
+    rho = rho + built.params.rest_density * wall[0]
     fluid = np.asarray(state.dynamic)
     y = np.asarray(state.position)[fluid, 1] - t
     # The free surface: the mean height of the top layer (highest particle per column).
@@ -105,6 +112,7 @@ def water_at_rest(spacing, depth, seconds, iterations=4):
     return {
         "spacing": spacing,
         "iterations": iterations,
+        "boundary": boundary,
         "filled_depth": depth,
         "surface_height": surface,
         "surface_error_relative": surface / depth - 1,
@@ -126,7 +134,8 @@ def main():
     # The column is 30 (15 with --quick) particles deep: a fixed iteration count resolves less
     # of the deep hydrostatic load, so the profile is measured at two counts.
     rests = [
-        water_at_rest(0.02 if args.quick else 0.01, 0.3, 1.0 if args.quick else 2.0, it)
+        water_at_rest(0.02 if args.quick else 0.01, 0.3, 1.0 if args.quick else 2.0, it, kind)
+        for kind in ("implicit", "particles")
         for it in (4, 16)
     ]
     rest = rests[0]
@@ -139,7 +148,7 @@ def main():
         )
     for rest in rests:
         print(
-            f"water at rest, {rest['iterations']} iterations: surface "
+            f"water at rest, {rest['boundary']} walls, {rest['iterations']} iterations: surface "
             f"{rest['surface_height']:.4f} m for {rest['filled_depth']} m filled "
             f"({rest['surface_error_relative']:+.2%}); ρ/ρ0 bottom to top "
             + " ".join(f"{v:.4f}" for v in rest["density_profile"])
@@ -164,8 +173,8 @@ def main():
     fig.savefig(RESULTS / "validate_front.png", dpi=110)
 
     fig, (left, right) = plt.subplots(1, 2, figsize=(9, 4))
-    for rest, colour in zip(rests, "br"):
-        label = f"{rest['iterations']} iterations"
+    for rest, colour in zip(rests, ("tab:blue", "tab:red", "tab:cyan", "tab:orange")):
+        label = f"{rest['boundary']} walls, {rest['iterations']} iterations"
         left.plot(rest["density_profile"], rest["depth_centres"], "o-", color=colour, label=label)
         right.plot(rest["lambda_profile"], rest["depth_centres"], "o-", color=colour, label=label)
         for ax in (left, right):

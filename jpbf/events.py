@@ -124,7 +124,12 @@ def advance(state, position, velocity):
     """The state after a step: new position and velocity, one more step counted."""
     from jpbf.state import State
 
-    if state.step is None and state.schedule is None and state.motion_group is None:
+    if (
+        state.step is None
+        and state.schedule is None
+        and state.motion_group is None
+        and state.leaks is None
+    ):
         return State(position=position, velocity=velocity, mass=state.mass, static=state.static)
     step = None if state.step is None else state.step + 1
     return dataclasses.replace(state, position=position, velocity=velocity, step=step)

@@ -23,7 +23,9 @@ Layout (N particles, F frames, D = dim):
                            lattice's (1 at rest; above 1: the fluid compacts)
     /frames/bulk_fraction  [F] fluid particles counted as bulk, as a fraction of all fluid
     /frames/leaks          [F] int, fluid particles inside static regions or in pockets sealed
-                           off from where the fluid started (see `jpbf.diagnostics`)
+                           off from where the fluid started (see `jpbf.diagnostics`), plus,
+                           with implicit bodies, the fluid particles found inside a body or
+                           crossing one at each step since the frame before (`jpbf.bodies`)
     /frames/neighbor_capacity, /frames/cell_capacity
                            [F] int, the neighbour-list capacities a frame was computed with
 

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf import diagnostics, solver, walls
+from jpbf import bodies, diagnostics, solver, walls
 from jpbf import native as native_mod
 from jpbf import neighbors as nbr
 from jpbf.errors import NeighborOverflowError, NonFiniteError, SimulationError  # noqa: F401 (re-exported)
@@ -213,6 +213,9 @@ class Rollout:
     def _diagnostics_impl(self, params, state, neighbors):
         table = walls.wall_table(self.config.dim, self.config.spacing, self.config.kernel_radius)
         compiled = len(table.offsets) <= native_mod.MAX_WALL_ROWS  # the pass's ghost rows
+        # The compiled frame pass knows the walls, not the bodies: with bodies, the pure-JAX
+        # pass counts both.
+        compiled = compiled and not self.config.bodies
         if solver.pair_backend(self.config) == "native" and compiled:  # one pass, walls too
             if isinstance(self.search, nbr.NativeSearch):
                 # The pass finds the frame's neighbours itself: no list to write or overflow.
@@ -236,6 +239,9 @@ class Rollout:
             )
             return rho, checks, neighbors
         wall = walls.wall_fraction(state.position, self.config)  # for both: computed once
+        if self.config.bodies:
+            planes = bodies.frame_planes(params, state, self.config)
+            wall = bodies.boundary_terms(state.position, planes, self.config, wall)
         rho, neighbors = solver.frame_density(
             state, neighbors, self.config, self.search, params.rest_density, wall
         )

@@ -183,10 +183,17 @@ def run(
         built.state.position, built.state.static, built.config, changing
     )
     interrupts = _Interrupts()
+    # Implicit bodies count their own leaks in the step (`bodies.leak_mask`), summed in the
+    # state: a frame adds those of the steps since the one before.
+    body_leaks = [0 if state.leaks is None else int(state.leaks)]
 
     def record(frame):
         nonlocal written, reallocations
-        frame = dataclasses.replace(frame, leaks=leak_map.count(frame.state.position))
+        leaks = leak_map.count(frame.state.position)
+        if frame.state.leaks is not None:
+            leaks += int(frame.state.leaks) - body_leaks[0]
+            body_leaks[0] = int(frame.state.leaks)
+        frame = dataclasses.replace(frame, leaks=leaks)
         try:
             with interrupts.frame_write():
                 writer.append(frame)

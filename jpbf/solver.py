@@ -15,7 +15,9 @@ Static particles are entries of the same arrays: they count in every density and
 so fluid is pushed away from them, but they carry no constraint and never move.
 
 The domain's walls (`Config.walls = "boundary"`) add the rest lattice beyond them in closed
-form (`walls.wall_fraction`): φ_i to ρ_i/ρ0, ∇φ_i to ∇_i C_i and λ_i ∇φ_i to Δp_i.
+form (`walls.wall_fraction`): φ_i to ρ_i/ρ0, ∇φ_i to ∇_i C_i and λ_i ∇φ_i to Δp_i. Implicit
+bodies (`Config.bodies`) do the same through each particle's boundary plane for the step
+(`bodies.contact_planes`), which also keeps fluid outside them after every iteration.
 
 s_corr and XSPH act once per step: their coefficients are scaled by (dt/REFERENCE_DT)² and
 dt/REFERENCE_DT, so that refining dt converges (`Params`).
@@ -34,6 +36,7 @@ the pure-JAX VJP and central differences.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import warnings
 from typing import NamedTuple
@@ -47,7 +50,7 @@ import jax.interpreters.mlir
 import jax.numpy as jnp
 from jax._src.interpreters import partial_eval  # dce_rules, which have no public API
 
-from jpbf import events, kernels, motion, walls
+from jpbf import bodies, events, kernels, motion, walls
 from jpbf.neighbors import neighbor_indices
 from jpbf.state import PAIR_BACKENDS, REFERENCE_DT, Config, Params, State
 
@@ -323,31 +326,50 @@ def predict(state: State, params: Params, config: Config):
     return collide_box(state.position + params.dt * velocity, config, fluid_mask(state, config))
 
 
-def solve_density(predicted, idx, state: State, params: Params, config: Config):
+def solve_density(predicted, idx, state: State, params: Params, config: Config, planes=None):
     """`config.iterations` Jacobi passes of the density constraint on x*.
 
     On the `native` pair backend the passes run as one compiled call (jpbf/native/pairs.cc),
     differentiated in reverse mode by a compiled VJP and in forward mode through the pure-JAX
-    passes below (`_native_density_passes`).
+    passes below (`_native_density_passes`). With bodies (`planes`, a `bodies.Planes`) the
+    compiled call takes the planes too, and its derivatives are the pure-JAX passes'.
     """
     dynamic = fluid_mask(state, config)
+    if planes is not None:
+        packed = planes.packed()
+        if pair_backend(config) == "native":
+            return _native_body_passes(config, predicted, idx, state.mass, dynamic, params, packed)
+        return body_passes(config, predicted, idx, state.mass, dynamic, params, packed)
     if pair_backend(config) == "native":
         return _native_density_passes(config, predicted, idx, state.mass, dynamic, params)
     return density_passes(config, predicted, idx, state.mass, dynamic, params)
 
 
-def density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
-    """The constraint iterations in pure JAX: the reference, and the native path's derivative."""
+def density_passes(config: Config, predicted, idx, mass, dynamic, params: Params, planes=None):
+    """The constraint iterations in pure JAX: the reference, and the native path's derivative.
+    `planes`: [N, dim + 1] boundary planes of bodies (`bodies.Planes.packed`), or None."""
+    if planes is not None:
+        planes = bodies.Planes.unpacked(planes)
 
     def iteration(_, position):
         geometry = pair_geometry(position, idx, config)
         wall = boundary_walls(position, config)
+        if planes is not None:
+            wall = bodies.boundary_terms(position, planes, config, wall)
         rho = density(geometry, mass, config)
         lam = constraint_multiplier(geometry, rho, mass, dynamic, params, config, wall)
         delta = position_correction(geometry, lam, mass, dynamic, params, config, wall)
-        return collide_box(position + delta, config, dynamic)
+        position = position + delta
+        if planes is not None:
+            position = bodies.collide(position, planes, config, dynamic)
+        return collide_box(position, config, dynamic)
 
     return jax.lax.fori_loop(0, config.iterations, iteration, predicted)
+
+
+def body_passes(config: Config, predicted, idx, mass, dynamic, params: Params, planes):
+    """`density_passes` with bodies' planes (an argument of its own, for the custom JVP)."""
+    return density_passes(config, predicted, idx, mass, dynamic, params, planes)
 
 
 def fluid_mask(state: State, config: Config):
@@ -426,6 +448,26 @@ def _native_walls(config: Config):
         scale=table.scale,
         offsets=table.offsets,
         planes=table.plane_terms,
+    )
+
+
+def _compiled_body_passes(config: Config, predicted, idx, mass, dynamic, params, planes):
+    from jpbf import native
+
+    table = walls.wall_table(config.dim, config.spacing, config.kernel_radius)
+    keywords = _native_solve_keywords(config)
+    keywords["walls"] = dict(
+        margin=walls.margin(config),
+        scale=table.scale,
+        offsets=table.offsets,
+        planes=table.plane_terms,
+    )
+    return native.density_solve_bodies(
+        *_native_solve_arguments(config, predicted, idx, mass, dynamic, params),
+        planes,
+        **keywords,
+        wall_density=config.walls == "boundary",
+        body_margin=bodies.body_margin(config),
     )
 
 
@@ -708,6 +750,10 @@ def _native_density_passes_jvp(config, primals, tangents):
     return out, _passes_tangent(config, primals, kept, _chosen(tangents))
 
 
+# The compiled passes with bodies: values compiled, derivatives the pure-JAX passes'.
+_native_body_passes = with_pure_derivatives(_compiled_body_passes, body_passes)
+
+
 def update_velocity(position, predicted, idx, state: State, params: Params, config: Config):
     """v = (x* − x)/dt, then vorticity confinement and XSPH (each only if compiled in)."""
     velocity = _only_dynamic((predicted - position) / params.dt, state, config)
@@ -818,6 +864,7 @@ _TERM_FIELDS = (
     ("scorr", ("scorr_k", "scorr_n", "scorr_dq"), "s_corr (physics.scorr_k)"),
     ("vorticity", ("vorticity",), "vorticity confinement (physics.vorticity)"),
     ("xsph", ("viscosity",), "XSPH (physics.viscosity)"),
+    ("friction", ("friction",), "boundary friction (physics.friction)"),
 )
 
 
@@ -848,7 +895,8 @@ def warn_compiled_out(params: Params, config: Config) -> None:
     for flag, fields, term in _TERM_FIELDS:
         if not getattr(config, flag):
             for field in fields:
-                _compiled_out(field, term, getattr(params, field))
+                if getattr(params, field) is not None:
+                    _compiled_out(field, term, getattr(params, field))
 
 
 def _single_step(params: Params, state: State, neighbors, config: Config, search):
@@ -859,13 +907,26 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
         predicted = predict(state, params, config)
         # Moving groups where they will be: the constraint leaves static particles there.
         predicted, wall_velocity = motion.place(params, state, predicted, state.velocity, config)
+    planes = None
+    if config.bodies:
+        with jax.named_scope("bodies"):
+            planes = bodies.contact_planes(params, state, predicted, config)
+            dynamic = fluid_mask(state, config)
+            predicted = collide_box(
+                bodies.collide(predicted, planes, config, dynamic), config, dynamic
+            )
     with jax.named_scope("neighbors"):
         neighbors = search.update(neighbors, predicted)
         idx = neighbor_indices(neighbors)
     with jax.named_scope("solve_density"):
-        predicted = solve_density(predicted, idx, state, params, config)
+        predicted = solve_density(predicted, idx, state, params, config, planes)
+        if config.bodies:
+            predicted = collide_box(bodies.project_out(params, state, predicted, config), config)
     with jax.named_scope("update_velocity"):
         velocity = update_velocity(state.position, predicted, idx, state, params, config)
+        if config.friction:
+            change = bodies.friction_change(params, state, predicted, velocity, planes, config)
+            velocity = velocity + _only_dynamic(change, state, config)
     if config.motion:
         moved = motion.moving(state)
         velocity = jnp.where(moved[:, None], wall_velocity, velocity)
@@ -874,6 +935,9 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
         # Bit-exact: static particles keep the very positions they started with.
         predicted = jnp.where(state.dynamic[:, None], predicted, state.position)
     new_state = events.advance(state, predicted, velocity)
+    if config.bodies:
+        leaked = jnp.sum(bodies.leak_mask(params, state, predicted, config)).astype(jnp.int32)
+        new_state = dataclasses.replace(new_state, leaks=state.leaks + leaked)
     return new_state, neighbors
 
 

@@ -43,6 +43,8 @@ class State:
       motion_group: [N] int32, each particle's moving group (index into the Params motion
         keys; −1: none), only with `[[motion]]` (None otherwise). See `jpbf.motion`.
       motion_origin: [N, dim] the positions the particles were seeded at, m (or None).
+      leaks: [] int32, fluid particles counted entering or crossing an implicit body, summed
+        over the steps (`bodies.leak_mask`; only in scenes with bodies, None otherwise).
     """
 
     position: jax.Array
@@ -53,6 +55,7 @@ class State:
     schedule: "object | None" = None
     motion_group: jax.Array | None = None
     motion_origin: jax.Array | None = None
+    leaks: jax.Array | None = None
 
     @property
     def n_particles(self) -> int:
@@ -90,6 +93,9 @@ class Params:
       viscosity: XSPH c (dimensionless) at dt = `REFERENCE_DT`: v_i += c' Σ_j (m_j/ρ0)
         (v_j − v_i) W_ij with c' = c·dt/REFERENCE_DT, so the smoothing per unit time does not
         grow as dt is refined.
+      friction: boundary friction ν_b, m²/s, of the domain's walls and every implicit body:
+        v_i −= min(1, ν_b dt/h² φ_b) (v_i − v_b)_t (`bodies.friction_change`). None (as 0)
+        where a Params predates it.
       gravity_times: [K] s, the times of gravity keyframes (only with `Config.gravity_keys`;
         None otherwise, and `gravity` is then constant). See `events`.
       gravity_values: [K, dim] m/s², the gravity at those times (or None).
@@ -115,6 +121,7 @@ class Params:
     scorr_dq: jax.Array
     vorticity: jax.Array
     viscosity: jax.Array
+    friction: jax.Array | None = None
     gravity_times: jax.Array | None = None
     gravity_values: jax.Array | None = None
     motion_times: jax.Array | None = None
@@ -178,6 +185,9 @@ class Config:
       walls: "boundary" (the default: the domain's walls count in the density constraint as
         the rest lattice continued beyond them, and fluid is kept half a spacing inside; see
         `walls`) or "projection" (a clip onto the wall planes only).
+      bodies: the scene's implicit static bodies (`bodies.Body`: boxes and meshes as distance
+        fields; empty: none, and nothing of them is compiled in).
+      friction: whether boundary friction (`Params.friction`) is compiled in.
     """
 
     dim: int
@@ -201,6 +211,8 @@ class Config:
     substeps: int = 1
     max_speed: float = 0.0
     walls: Literal["boundary", "projection"] = "boundary"
+    bodies: tuple = ()
+    friction: bool = False
 
     @property
     def jnp_dtype(self):
@@ -265,6 +277,7 @@ PARAM_DEFAULTS = dict(
     scorr_dq=0.2,
     vorticity=0.0,
     viscosity=0.01,
+    friction=0.0,
 )
 # The step at which s_corr's k and XSPH's c are given (the default dt): at another dt they
 # are scaled so that their effect per unit time stays the same (see `Params`).

@@ -33,6 +33,8 @@ def tank_scene(dim=2, spacing=0.02, depth=0.2, width=0.2, layers=3, **solver):
             {"min": [t, t, width + t], "max": [width + t, domain[1], domain[2]]},
         ]
         fluid = [{"min": [t, t, t], "max": [t + width, t + depth, t + width]}]
+    for box in static:
+        box["boundary"] = "particles"
     return {
         "dim": dim,
         "steps": 100,

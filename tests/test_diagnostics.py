@@ -137,7 +137,9 @@ def test_run_warns_of_a_leak_in_one_line_and_not_of_an_unlocked_floor(tmp_path):
         "duration": 0.3,
         "domain": {"min": [0.0, 0.0], "max": [0.3, 0.5], "walls": "projection"},
         "particles": {"spacing": 0.01},
-        "static": [{"min": [0.0, 0.1], "max": [0.3, 0.13], "name": "floor"}],
+        "static": [
+            {"min": [0.0, 0.1], "max": [0.3, 0.13], "name": "floor", "boundary": "particles"}
+        ],
         "fluid": [{"min": [0.0, 0.13], "max": [0.3, 0.43]}],
         "solver": {"dt": 0.005, "iterations": 8},
         "output": {"save_every": 10},
@@ -166,10 +168,11 @@ def test_a_wall_one_particle_thick_is_named_unless_a_domain_wall_backs_it():
             }
         ).data
 
-    interior = {"min": [0.4, 0.0], "max": [0.41, 0.2], "name": "fence"}
-    lining = {"min": [0.59, 0.0], "max": [0.6, 0.2], "name": "lining"}
-    thick = {"min": [0.4, 0.0], "max": [0.42, 0.2], "name": "wall"}
-    (line,) = scene_mod.thin_walls(scene([interior, lining, thick]))
+    interior = {"min": [0.4, 0.0], "max": [0.41, 0.2], "name": "fence", "boundary": "particles"}
+    lining = {"min": [0.59, 0.0], "max": [0.6, 0.2], "name": "lining", "boundary": "particles"}
+    thick = {"min": [0.4, 0.0], "max": [0.42, 0.2], "name": "wall", "boundary": "particles"}
+    implicit = {"min": [0.3, 0.0], "max": [0.31, 0.2], "name": "field"}  # a field has no gaps
+    (line,) = scene_mod.thin_walls(scene([interior, lining, thick, implicit]))
     assert "'fence'" in line and "along x" in line
     assert len(scene_mod.thin_walls(scene([lining], walls="projection"))) == 1  # no ghosts behind
     for name in jpbf.builtin_names():

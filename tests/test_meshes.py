@@ -150,6 +150,7 @@ def test_an_obj_with_several_objects_gives_one_group_each_or_one_merged():
         scale=0.06,
         translation=[0.2, 0.05, 0.2],
         split=True,
+        boundary="particles",
     )
     built = jpbf.build(jpbf.validate(raw))
     names = sorted(built.groups)
@@ -181,7 +182,14 @@ def test_mesh_file_relative_to_the_scene_file_and_bad_keys(tmp_path):
 
 
 def test_fluid_in_a_container_never_overlaps_static_particles():
-    raw = _scene("bunny.ply", "container", name="bunny", scale=1.5, translation=[0.2, 0.0, 0.2])
+    raw = _scene(
+        "bunny.ply",
+        "container",
+        name="bunny",
+        scale=1.5,
+        translation=[0.2, 0.0, 0.2],
+        boundary="particles",
+    )
     raw["mesh"].append({**raw["mesh"][0], "role": "fluid", "name": "water"})
     raw["fluid"] = [
         {"min": [0.1, 0.05, 0.1], "max": [0.3, 0.12, 0.3], "name": "box"}
@@ -193,11 +201,13 @@ def test_fluid_in_a_container_never_overlaps_static_particles():
     assert built.groups["water"].sum() > 500 and built.groups["bunny"].sum() > 500
 
 
-def test_no_fluid_leaves_a_closed_container_after_settling():  # about 15 s
+@pytest.mark.parametrize("boundary", ["particles", "implicit"])
+def test_no_fluid_leaves_a_closed_container_after_settling(boundary):  # about 15 s
     """Water fills a sphere container whose mesh has a hole in its bottom; after 0.4 s of
     settling no fluid particle has crossed the shell: none lies more than half a spacing
     outside the sphere (its own half-width; the shell's first lattice layer lies 0 to 1
-    spacing outside). Measured: up to 0.16 spacings out, pressed into that layer."""
+    spacing outside). Measured: up to 0.16 spacings out, pressed into that layer. The
+    implicit container's field closes the hole where the winding number is ½."""
     _, holed = _holed_sphere(radius=0.06)
     holed.apply_translation([0.1, 0.1, 0.1])
     import os
@@ -212,7 +222,7 @@ def test_no_fluid_leaves_a_closed_container_after_settling():  # about 15 s
             "domain": {"min": [0.0, 0.0, 0.0], "max": [0.2, 0.2, 0.2]},
             "particles": {"spacing": SPACING},
             "mesh": [
-                {"file": path, "role": "container", "name": "shell"},
+                {"file": path, "role": "container", "name": "shell", "boundary": boundary},
                 {"file": path, "role": "fluid", "name": "water", "clip_max": [0.2, 0.12, 0.2]},
             ],
             "solver": {"dt": 0.004},

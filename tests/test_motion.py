@@ -36,6 +36,7 @@ def _paddle_scene(keys, dim=2, steps=20, **extra):
                 "name": "paddle",
                 "min": [0.2, 0.04] + [0.0] * (dim - 2),
                 "max": [0.24, 0.2] + [0.2] * (dim - 2),
+                "boundary": "particles",  # the paddle's particles are what is checked
             }
         ],
         "motion": [{"group": "paddle", "keys": keys, **extra}],
@@ -96,9 +97,9 @@ def test_fluid_is_carried_along_by_a_moving_tank():
         "particles": {"spacing": spacing},
         "fluid": [{"min": [0.04, 0.04], "max": [0.2, 0.12]}],
         "static": [
-            {"name": "tank", "min": [0.0, 0.0], "max": [0.24, 0.04]},
-            {"name": "tank", "min": [0.0, 0.04], "max": [0.04, 0.2]},
-            {"name": "tank", "min": [0.2, 0.04], "max": [0.24, 0.2]},
+            {"name": "tank", "min": [0.0, 0.0], "max": [0.24, 0.04], "boundary": "particles"},
+            {"name": "tank", "min": [0.0, 0.04], "max": [0.04, 0.2], "boundary": "particles"},
+            {"name": "tank", "min": [0.2, 0.04], "max": [0.24, 0.2], "boundary": "particles"},
         ],
         "motion": [
             {
@@ -268,11 +269,11 @@ def _moving_tank_raw():
         "particles": {"spacing": 0.01},
         "fluid": [{"min": [0.04, 0.04], "max": [0.2, 0.16]}],
         "static": [
-            {"name": "tank", "min": [0.02, 0.02], "max": [0.22, 0.04]},
-            {"name": "tank", "min": [0.02, 0.04], "max": [0.04, 0.2]},
-            {"name": "tank", "min": [0.2, 0.04], "max": [0.22, 0.2]},
+            {"name": "tank", "min": [0.02, 0.02], "max": [0.22, 0.04], "boundary": "particles"},
+            {"name": "tank", "min": [0.02, 0.04], "max": [0.04, 0.2], "boundary": "particles"},
+            {"name": "tank", "min": [0.2, 0.04], "max": [0.22, 0.2], "boundary": "particles"},
             # Five cells square: its inner cells are enclosed static cells of the leak map.
-            {"name": "stirrer", "min": [0.1, 0.07], "max": [0.15, 0.12]},
+            {"name": "stirrer", "min": [0.1, 0.07], "max": [0.15, 0.12], "boundary": "particles"},
         ],
         "motion": [
             {"group": "tank", "keys": [{"t": 0.0}, {"t": 0.6, "translation": [0.12, 0.0]}]},

@@ -35,8 +35,10 @@ def boxes(draw, lo, hi, spacing, prefix):
             corner.append(start)
             size.append(width)
         name = draw(st.sampled_from(["", f"{prefix}a", f"{prefix}b"]))  # equal names merge
+        boundary = {"boundary": "particles"} if prefix == "s" else {}  # the lattice's seeding
         out.append(
             {
+                **boundary,
                 "min": corner,
                 "max": [min(c + w, b) for c, w, b in zip(corner, size, hi)],
                 "name": name,

@@ -58,7 +58,7 @@ def test_overrides_reach_every_key_and_are_validated():
 
 def test_fluid_overlapping_static_is_removed():
     raw = box_scene(2)
-    raw["static"] = [{"min": [0.0, 0.0], "max": [0.1, 0.1]}]
+    raw["static"] = [{"min": [0.0, 0.0], "max": [0.1, 0.1], "boundary": "particles"}]
     built = jpbf.build(jpbf.validate(raw))
     x = np.asarray(built.state.position)
     static = np.asarray(built.state.static)

@@ -41,10 +41,10 @@ def tank(layers=1):
         "domain": {"min": [0.0, 0.0], "max": [W + 2 * t, H + t]},
         "particles": {"spacing": S},
         "fluid": [{"min": [t, t], "max": [t + 0.12, t + 0.2]}],
-        "static": [
-            {"min": [0.0, 0.0], "max": [W + 2 * t, t]},
-            {"min": [0.0, t], "max": [t, H + t]},
-            {"min": [W + t, t], "max": [W + 2 * t, H + t]},
+        "static": [  # particles: this module tests the static particles' limits
+            {"min": [0.0, 0.0], "max": [W + 2 * t, t], "boundary": "particles"},
+            {"min": [0.0, t], "max": [t, H + t], "boundary": "particles"},
+            {"min": [W + t, t], "max": [W + 2 * t, H + t], "boundary": "particles"},
         ],
         "solver": {"dt": 0.005},
         "output": {"save_every": CHUNK},
@@ -255,8 +255,12 @@ def _box(fluid, static=(), domain=(0.3, 0.3), offset=0.0, **solver):
             {"min": [offset + a, offset + b], "max": [offset + c, offset + d]}
             for a, b, c, d in fluid
         ],
-        "static": [
-            {"min": [offset + a, offset + b], "max": [offset + c, offset + d]}
+        "static": [  # particles: this module tests the static particles' limits
+            {
+                "min": [offset + a, offset + b],
+                "max": [offset + c, offset + d],
+                "boundary": "particles",
+            }
             for a, b, c, d in static
         ],
         "solver": {"dt": 0.005, **solver},
@@ -371,9 +375,9 @@ def channel(layers=1, **solver):
         "particles": {"spacing": 0.01},
         "fluid": [{"min": [0.1, 0.05], "max": [0.2, 0.15]}],
         "static": [
-            {"min": [0.4, 0.01], "max": [0.4 + 0.01 * layers, 0.19]},
-            {"min": [0.0, 0.0], "max": [0.6, 0.01]},
-            {"min": [0.0, 0.19], "max": [0.6, 0.2]},
+            {"min": [0.4, 0.01], "max": [0.4 + 0.01 * layers, 0.19], "boundary": "particles"},
+            {"min": [0.0, 0.0], "max": [0.6, 0.01], "boundary": "particles"},
+            {"min": [0.0, 0.19], "max": [0.6, 0.2], "boundary": "particles"},
         ],
         "solver": {"dt": 0.005, **solver},
         "physics": {"gravity": [0.0, 0.0]},

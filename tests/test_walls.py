@@ -283,7 +283,9 @@ def test_a_static_floor_spanning_a_box_holds_the_water():
             "duration": 0.3,
             "domain": {"min": [0.0, 0.0], "max": [0.3, 0.5], "walls": mode},
             "particles": {"spacing": 0.01},
-            "static": [{"min": [0.0, 0.1], "max": [0.3, 0.13], "name": "floor"}],
+            "static": [
+                {"min": [0.0, 0.1], "max": [0.3, 0.13], "name": "floor", "boundary": "particles"}
+            ],
             "fluid": [{"min": [0.0, 0.13], "max": [0.3, 0.43]}],
             "solver": {"dt": 0.005, "iterations": 8},
         }
@@ -297,7 +299,9 @@ def test_an_obstacle_standing_on_the_floor_is_not_undercut():
         raw = jpbf.scene.parse(jpbf.scene.builtin_text("dam_break_2d"))
         raw.update(duration=0.6)
         raw["domain"]["walls"] = mode
-        raw["static"] = [{"min": [0.5, 0.0], "max": [0.6, 0.1], "name": "block"}]
+        raw["static"] = [
+            {"min": [0.5, 0.0], "max": [0.6, 0.1], "name": "block", "boundary": "particles"}
+        ]
         raw["solver"]["dt"] = 0.002
         return raw
 

@@ -18,6 +18,7 @@ import numpy as np
 
 TARGET = "jpbf_neighbors"
 DENSITY_TARGET = "jpbf_density_solve"
+DENSITY_BODIES_TARGET = "jpbf_density_solve_bodies"
 DENSITY_VJP_TARGET = "jpbf_density_solve_vjp"
 DENSITY_RESIDUALS_TARGET = "jpbf_density_solve_residuals"
 XSPH_TARGET = "jpbf_xsph"
@@ -94,6 +95,11 @@ def _load_build() -> tuple[str | None, str | None]:
         )
         jax.ffi.register_ffi_target(
             DENSITY_TARGET, jax.ffi.pycapsule(library.JpbfDensitySolve), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            DENSITY_BODIES_TARGET,
+            jax.ffi.pycapsule(library.JpbfDensitySolveBodies),
+            platform="cpu",
         )
         jax.ffi.register_ffi_target(
             DENSITY_VJP_TARGET, jax.ffi.pycapsule(library.JpbfDensitySolveVjp), platform="cpu"
@@ -272,6 +278,50 @@ def density_solve(
         dynamic,
         params,
         **_solve_attributes(iterations, h, lo, hi, unilateral, scorr, walls),
+    )
+
+
+def density_solve_bodies(
+    position,
+    idx,
+    mass,
+    dynamic,
+    params,
+    planes,
+    *,
+    iterations: int,
+    h: float,
+    lo,
+    hi,
+    unilateral: bool,
+    scorr: bool,
+    walls: dict,
+    wall_density: bool,
+    body_margin: float,
+):
+    """`density_solve` with each particle's boundary plane `planes` [..., N, dim + 1]
+    (normal, offset: `bodies.Planes`): the plane's rest lattice enters the constraint and
+    fluid is kept `body_margin` on its side. `walls` is the wall table (always: the planes
+    use its one-wall terms); `wall_density` says whether the domain's walls count."""
+    import jax
+
+    _require()
+    call = jax.ffi.ffi_call(
+        DENSITY_BODIES_TARGET,
+        jax.ShapeDtypeStruct(position.shape, position.dtype),
+        vmap_method="broadcast_all",
+    )
+    attributes = _solve_attributes(iterations, h, lo, hi, unilateral, scorr, walls)
+    attributes["walls"] = bool(wall_density)
+    return call(
+        position,
+        idx,
+        mass,
+        dynamic,
+        params,
+        planes,
+        **attributes,
+        body_margin=np.float64(body_margin),
     )
 
 

@@ -43,7 +43,7 @@ constexpr double kCoincident = 1e-6;  // solver._COINCIDENT
 // The boundary walls' table (walls.WallTable): ghost-row offsets, and for each number c of
 // walls met at once the in-plane lattice (|q|², multiplicity) of the other dim − c axes.
 struct WallTable {
-  bool on = false;
+  bool on = false;  // the domain's walls count (the table may be read for bodies alone)
   double margin = 0, scale = 0;
   std::vector<double> offsets;
   std::vector<double> q2[3], multiplicity[3];
@@ -56,6 +56,12 @@ struct Options {
   bool unilateral;
   bool scorr;
   WallTable walls;
+  // Bodies (bodies.py): each particle's boundary plane n·x + c for each of `n_planes`
+  // bodies, [N, n_planes, dim + 1]; fluid is kept `body_margin` on each plane's side, and
+  // each plane's rest lattice enters like a wall's.
+  const void* planes = nullptr;
+  int64_t n_planes = 0;
+  double body_margin = 0;
 };
 
 constexpr int kMaxRows = 32;  // ghost rows per axis within reach (native.py checks)
@@ -138,6 +144,26 @@ struct Walls {
         if (c == count) break;
       }
     }
+  }
+
+  // φ of one plane at distance d (bodies.planar_fraction: the one-wall terms, d clamped at
+  // 0), and dφ/dd in `slope`.
+  T Planar(T d, T* slope) const {
+    T phi = 0, dphi = 0;
+    d = std::max(d, T(0));
+    for (int k = 0; k < n_offsets; ++k) {
+      const T z = d + offsets[k];
+      for (size_t q = 0; q < q2[0].size(); ++q) {
+        const T u = h2 - q2[0][q] - z * z;
+        if (u > 0) {
+          const T w = scale * multiplicity[0][q];
+          phi += w * u * u * u;
+          dphi += T(-6) * w * u * u * z;
+        }
+      }
+    }
+    *slope = dphi;
+    return phi;
   }
 
   // Returns φ(x); adds ∇φ(x) to grad: ∂(w u³)/∂x_a = −6 w u² z_a s_a.
@@ -331,6 +357,10 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
   }
   const bool walls_on = options.walls.on;
   const Walls<T, DIM> walls(options);
+  const T* const planes = static_cast<const T*>(options.planes);
+  const int64_t n_planes = options.n_planes;
+  const bool boundary_terms = walls_on || planes != nullptr;
+  const T body_margin = static_cast<T>(options.body_margin);
   const int workers = jpbf::WorkerCount(n);
 
   // Each pair {i, j} is visited once a pass, from the row of its lower index (pairs of two
@@ -360,7 +390,9 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
     std::memcpy(x_out, x_in, sizeof(T) * n * DIM);
     return;
   }
-  if (walls_on && wall_buffer.size() < static_cast<size_t>(n * DIM)) wall_buffer.resize(n * DIM);
+  if (boundary_terms && wall_buffer.size() < static_cast<size_t>(n * DIM)) {
+    wall_buffer.resize(n * DIM);
+  }
   if (slot_buffer.size() < static_cast<size_t>(n * k * kSlot)) slot_buffer.resize(n * k * kSlot);
   if (partner_buffer.size() < static_cast<size_t>(n * k)) partner_buffer.resize(n * k);
   if (count_buffer.size() < static_cast<size_t>(n)) count_buffer.resize(n);
@@ -484,10 +516,17 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
         for (int d = 0; d < DIM; ++d) grad_i[d] = total[1 + d];
         const T norm_sq_j = total[DIM + 1];
         T wall_phi = 0;
-        if (walls_on) {
+        if (boundary_terms) {
           T* gw = wall_grad + i * DIM;
           for (int d = 0; d < DIM; ++d) gw[d] = 0;
-          wall_phi = walls.Fraction(xi, gw);
+          if (walls_on) wall_phi = walls.Fraction(xi, gw);
+          for (int64_t b = 0; planes && b < n_planes; ++b) {  // φ_b(d) and φ_b'(d) n
+            const T* plane = planes + (i * n_planes + b) * (DIM + 1);
+            T distance = plane[DIM], slope;
+            for (int d = 0; d < DIM; ++d) distance += plane[d] * xi[d];
+            wall_phi += walls.Planar(distance, &slope);
+            for (int d = 0; d < DIM; ++d) gw[d] += slope * plane[d];
+          }
           for (int d = 0; d < DIM; ++d) grad_i[d] += gw[d];
         }
         T denominator = norm_sq_j;
@@ -560,8 +599,21 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
           for (int d = 0; d < DIM; ++d) out[d] = xi[d];
           continue;
         }
-        if (walls_on) {
+        if (boundary_terms) {
           for (int d = 0; d < DIM; ++d) delta[d] += lam_mass[2 * i] * wall_grad[i * DIM + d];
+        }
+        if (planes) {  // out of each body along its plane's normal in turn, then into the box
+          T moved[DIM];
+          for (int d = 0; d < DIM; ++d) moved[d] = xi[d] + delta[d];
+          for (int64_t b = 0; b < n_planes; ++b) {
+            const T* plane = planes + (i * n_planes + b) * (DIM + 1);
+            T distance = plane[DIM];
+            for (int d = 0; d < DIM; ++d) distance += plane[d] * moved[d];
+            const T push = std::max(body_margin - distance, T(0));
+            for (int d = 0; d < DIM; ++d) moved[d] += push * plane[d];
+          }
+          for (int d = 0; d < DIM; ++d) out[d] = std::min(std::max(moved[d], lo[d]), hi[d]);
+          continue;
         }
         for (int d = 0; d < DIM; ++d) out[d] = std::min(std::max(xi[d] + delta[d], lo[d]), hi[d]);
         if (keep) {
@@ -1262,6 +1314,57 @@ ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::An
   }
 }
 
+// The density solve with bodies (bodies.py): each particle's boundary plane of each body
+// [B..., N, P, dim + 1] as a further input, `body_margin` as an attribute. The wall table is always given (the
+// planes use its one-wall terms); `walls` says whether the domain's walls count.
+ffi::Error DensitySolveBodiesImpl(
+    ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass, ffi::AnyBuffer dynamic,
+    ffi::AnyBuffer params, ffi::AnyBuffer planes, int64_t iterations, double h,
+    ffi::Span<const double> lo, ffi::Span<const double> hi, bool unilateral, bool scorr,
+    bool walls, double wall_margin, double wall_scale, ffi::Span<const double> wall_offsets,
+    ffi::Span<const double> wall_q2, ffi::Span<const double> wall_multiplicity,
+    ffi::Span<const int64_t> wall_terms, double body_margin, ffi::Result<ffi::AnyBuffer> out) {
+  Particles sizes;
+  Options options;
+  if (ffi::Error error = ReadSolveOptions(position, idx, dynamic, iterations, h, lo, hi,
+                                          unilateral, scorr, true, wall_margin, wall_scale,
+                                          wall_offsets, wall_q2, wall_multiplicity, wall_terms,
+                                          &sizes, &options);
+      error.failure()) {
+    return error;
+  }
+  options.walls.on = walls;
+  options.body_margin = body_margin;
+  const int64_t batch = sizes.batch, n = sizes.n, dim = sizes.dim, k = sizes.k;
+  const auto type = position.element_type();
+  if (mass.element_type() != type || params.element_type() != type ||
+      planes.element_type() != type) {
+    return ffi::Error::InvalidArgument("mass, params and planes must have the positions' dtype");
+  }
+  if (n == 0 || batch == 0) return ffi::Error::Success();
+  const int64_t per = batch * n * (dim + 1);
+  if (planes.element_count() % static_cast<size_t>(per) != 0) {
+    return ffi::Error::InvalidArgument("planes must be [..., N, P, dim + 1]");
+  }
+  options.n_planes = static_cast<int64_t>(planes.element_count() / per);
+  auto run = [&](auto zero) -> ffi::Error {
+    using T = decltype(zero);
+    auto one = dim == 2 ? SolveOne<T, 2> : SolveOne<T, 3>;
+    for (int64_t b = 0; b < batch; ++b) {
+      Options member = options;
+      member.planes = planes.typed_data<T>() + b * n * options.n_planes * (dim + 1);
+      one(position.typed_data<T>() + b * n * dim, idx.typed_data<int32_t>() + b * n * k,
+          mass.typed_data<T>() + b * n, dynamic.typed_data<int8_t>() + b * n,
+          params.typed_data<T>() + b * 5, n, k, member, out->typed_data<T>() + b * n * dim,
+          nullptr);
+    }
+    return ffi::Error::Success();
+  };
+  if (type == ffi::F32) return run(0.0f);
+  if (type == ffi::F64) return run(0.0);
+  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+}
+
 // The density solve, keeping what its VJP needs (`Residuals`).
 ffi::Error DensitySolveResidualsImpl(
     ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass, ffi::AnyBuffer dynamic,
@@ -1952,6 +2055,17 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfXsphVjp, XsphVjpImpl,
                                   .Ret<ffi::AnyBuffer>()   // v̄
                                   .Ret<ffi::AnyBuffer>()   // m̄
                                   .Ret<ffi::AnyBuffer>());  // (ρ̄0, c̄)
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolveBodies, DensitySolveBodiesImpl,
+                              SolveAttributes(ffi::Ffi::Bind()
+                                                  .Arg<ffi::AnyBuffer>()  // position
+                                                  .Arg<ffi::AnyBuffer>()  // idx
+                                                  .Arg<ffi::AnyBuffer>()  // mass
+                                                  .Arg<ffi::AnyBuffer>()  // dynamic
+                                                  .Arg<ffi::AnyBuffer>()  // params
+                                                  .Arg<ffi::AnyBuffer>())  // planes
+                                  .Attr<double>("body_margin")
+                                  .Ret<ffi::AnyBuffer>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolve, DensitySolveImpl,
                               SolveAttributes(ffi::Ffi::Bind()

@@ -11,7 +11,13 @@ import numpy as np
 
 from jpbf import events, kernels
 from jpbf.errors import GeometryError, SceneError
-from jpbf.scene.meshes import load_meshes, mesh_particles, resolve_path, transform_matrix
+from jpbf.scene.meshes import (
+    load_meshes,
+    mesh_field,
+    mesh_particles,
+    resolve_path,
+    transform_matrix,
+)
 from jpbf.scene.schema import Scene, check_resolution
 from jpbf.state import (
     Config,
@@ -63,26 +69,89 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
     lattice = lattice_constants(
         data["dim"], data["particles"]["spacing"], data["solver"]["kernel_radius"]
     )
-    seeded = seed(data)
+    scene_bodies = bodies_of(data)
+    seeded = seed(data, scene_bodies)
     fluid_mass = data["physics"]["rest_density"] / lattice.kernel_sum
     mass = np.concatenate(
         [np.full(seeded.n_fluid, fluid_mass), static_masses(data, seeded, lattice)]
     )
-    config = config_of(data, dtype, has_static=bool(seeded.static.any()))
+    config = config_of(data, dtype, has_static=bool(seeded.static.any()), bodies=scene_bodies)
     params = params_of(data, dtype)
     state = State(
         position=jnp.asarray(seeded.positions, dtype),
         velocity=jnp.zeros(seeded.positions.shape, dtype),
         mass=jnp.asarray(mass, dtype),
         static=jnp.asarray(seeded.static),
+        leaks=jnp.asarray(0, jnp.int32) if scene_bodies else None,
     )
     if data.get("events") or data.get("gravity_keys") or data.get("motion"):
         state, params = attach_events(
             state, params, data, seeded.groups, fluid_mass, dtype, config.substeps
         )
     if data.get("motion"):
-        state, params = attach_motion(state, params, data, seeded.groups, dtype)
+        state, params = attach_motion(state, params, data, seeded.groups, dtype, scene_bodies)
     return Built(state=state, params=params, config=config, groups=seeded.groups)
+
+
+def bodies_of(data: dict) -> tuple:
+    """The scene's implicit bodies (`jpbf.bodies.Body`): every `[[static]]` box and every
+    container, obstacle or sheet mesh whose `boundary` is `implicit`, in that order."""
+    from jpbf import bodies as bodies_mod
+
+    moving = {entry["group"]: g for g, entry in enumerate(data.get("motion", []))}
+    found = []
+    for i, box in enumerate(data["static"]):
+        if box.get("boundary") == "implicit":
+            name = box["name"] or f"static{i}"
+            found.append(bodies_mod.box_body(name, box["min"], box["max"], moving.get(name, -1)))
+    spacing = data["particles"]["spacing"]
+    h = data["solver"]["kernel_radius"]
+    for i, entry in enumerate(data.get("mesh", [])):
+        if entry["role"] == "fluid" or entry["boundary"] != "implicit":
+            continue
+        label = f"mesh[{i}] ('{entry['file']}')"
+        name = entry["name"] or f"mesh{i}"
+        try:
+            path = resolve_path(entry["file"], None)
+            matrix = transform_matrix(entry["scale"], entry["rotation"], entry["translation"])
+            meshes = load_meshes(path, matrix, entry["object"])
+        except GeometryError as err:
+            raise SceneError(
+                f"{label}: {err}" if not str(err).startswith(label) else str(err)
+            ) from None
+        parts = (
+            [(f"{name}.{obj}", [m]) for obj, m in meshes]
+            if entry["split"]
+            else [(name, [m for _, m in meshes])]
+        )
+        default = 0.0 if entry["role"] == "sheet" else h
+        thickness = entry["thickness"] if entry["thickness"] is not None else default
+        cell = entry["map_cell"] or spacing
+        for group, members in parts:
+            field = mesh_field(
+                members, entry["role"] == "sheet", cell, thickness + h + 2 * cell, label
+            )
+            found.append(
+                bodies_mod.Body(
+                    name=group,
+                    shape="mesh",
+                    role=entry["role"],
+                    thickness=float(thickness),
+                    motion=moving.get(group, moving.get(name, -1)),
+                    field=field,
+                    bounds=(
+                        tuple(np.min([m.bounds[0] for m in members], axis=0).tolist()),
+                        tuple(np.max([m.bounds[1] for m in members], axis=0).tolist()),
+                    ),
+                    hull=tuple(
+                        tuple(p)
+                        for p in _hull_points(
+                            np.concatenate([m.vertices for m in members])
+                        ).tolist()
+                    ),
+                )
+            )
+    return tuple(found)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,11 +164,17 @@ class Seeded:
     n_fluid: int
 
 
-def seed(data: dict) -> Seeded:
+def seed(data: dict, scene_bodies: tuple = ()) -> Seeded:
     """Lattice points of every box and mesh; fluid overlapped by static particles dropped,
-    and kept half a spacing inside boundary walls."""
+    fluid within half a spacing of an implicit body dropped, and fluid kept half a spacing
+    inside boundary walls."""
     dim, spacing = data["dim"], data["particles"]["spacing"]
-    static_points = [lattice_box(b["min"], b["max"], spacing) for b in data["static"]]
+    static_points = [
+        lattice_box(b["min"], b["max"], spacing)
+        if b.get("boundary") != "implicit"
+        else np.zeros((0, dim))
+        for b in data["static"]
+    ]
     fluid_points = [lattice_box(b["min"], b["max"], spacing) for b in data["fluid"]]
     mesh_static, mesh_fluid = mesh_points(data) if data.get("mesh") else ([], [])
     static_points += [p for _, p in mesh_static]
@@ -113,6 +188,8 @@ def seed(data: dict) -> Seeded:
         tree = cKDTree(static_all)
         gap = 0.99 * spacing if data.get("mesh") else 0.5 * spacing
         fluid_points = [p[tree.query(p)[0] > gap] if len(p) else p for p in fluid_points]
+    if scene_bodies:
+        fluid_points = [_outside_bodies(p, scene_bodies, spacing) for p in fluid_points]
     fluid_all = np.concatenate(fluid_points) if fluid_points else np.zeros((0, dim))
     if data["domain"]["walls"] == "boundary" and len(fluid_all):
         # Boundary walls keep fluid half a spacing inside (the first lattice layer): a mesh
@@ -140,6 +217,20 @@ def seed(data: dict) -> Seeded:
     )
 
 
+def _outside_bodies(points: np.ndarray, scene_bodies: tuple, spacing: float) -> np.ndarray:
+    """The points at least half a spacing outside every body (where the collision response
+    keeps fluid: seeded closer, the first step would kick them out)."""
+    from jpbf import bodies as bodies_mod
+
+    if not len(points):
+        return points
+    keep = np.ones(len(points), bool)
+    for body in scene_bodies:
+        d, _ = bodies_mod.distance(body, jnp.asarray(points, jnp.float32), gradient=False)
+        keep &= np.asarray(d) >= 0.5 * spacing * (1 - 1e-3)
+    return points[keep]
+
+
 def _group_masks(labelled, n: int) -> dict:
     """name -> [n] mask from (default name, given name, points) in particle order; boxes
     sharing a name form one group."""
@@ -162,7 +253,7 @@ def static_masses(data: dict, seeded: Seeded, lattice) -> np.ndarray:
     return np.full(len(points), density / lattice.kernel_sum)
 
 
-def config_of(data: dict, dtype: str, has_static: bool) -> Config:
+def config_of(data: dict, dtype: str, has_static: bool, bodies: tuple = ()) -> Config:
     """The static configuration: what changes the compiled step."""
     solver, physics = data["solver"], data["physics"]
     return Config(
@@ -187,6 +278,8 @@ def config_of(data: dict, dtype: str, has_static: bool) -> Config:
         substeps=solver["substeps"],
         max_speed=solver["max_speed"],
         walls=data["domain"]["walls"],
+        bodies=tuple(bodies),
+        friction=physics["friction"] > 0,
     )
 
 
@@ -203,6 +296,7 @@ def params_of(data: dict, dtype: str) -> Params:
         scorr_dq=physics["scorr_dq"],
         vorticity=physics["vorticity"],
         viscosity=physics["viscosity"],
+        friction=physics["friction"],
     )
     return Params(**{k: jnp.asarray(v, dtype=dtype) for k, v in values.items()})
 
@@ -225,6 +319,8 @@ def mesh_points(data: dict):
     lo, hi = origin, np.asarray(data["domain"]["max"], float)
     static, fluid = [], []
     for i, entry in enumerate(data.get("mesh", [])):
+        if entry["role"] != "fluid" and entry["boundary"] == "implicit":
+            continue  # a distance field (`bodies_of`), no particles
         label = f"mesh[{i}] ('{entry['file']}')"
         name = entry["name"] or f"mesh{i}"
         try:
@@ -328,13 +424,40 @@ def attach_events(
 MAX_WALL_STEP = 0.3
 
 
-def attach_motion(state, params, data: dict, groups: dict, dtype: str):
+def _body_points(body) -> np.ndarray:
+    """The corners of a body's box, or a mesh's convex hull's vertices: what a rigid motion's
+    extremes are checked on."""
+    if body.shape == "box":
+        lo = np.asarray(body.center) - np.asarray(body.half)
+        hi = np.asarray(body.center) + np.asarray(body.half)
+    else:
+        return np.asarray(body.hull, float)
+    corners = np.asarray(list(np.ndindex(*([2] * len(lo)))), float)
+    return lo + corners * (hi - lo)
+
+
+def _centroid(group) -> np.ndarray:
+    """The volume-weighted centre of a group of bodies' bounding boxes (a box's is exact)."""
+    centres, volumes = [], []
+    for body in group:
+        corners = _body_points(body)
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
+        centres.append((lo + hi) / 2)
+        volumes.append(float(np.prod(hi - lo)))
+    return np.average(np.asarray(centres), axis=0, weights=np.asarray(volumes))
+
+
+def attach_motion(state, params, data: dict, groups: dict, dtype: str, scene_bodies=()):
     """Give a built State and Params the scene's `[[motion]]` (see `jpbf.motion`), with the
     moving groups placed at their pose at t = 0. Raises SceneError for a group that does not
-    exist, is not static, moves twice, leaves the domain or moves too fast for the step."""
+    exist, is not static, moves twice, leaves the domain or moves too fast for the step. A
+    group may name an implicit body (`bodies_of`): its field follows the motion."""
     from jpbf import motion as motion_mod
 
     entries = data["motion"]
+    by_name: dict = {}
+    for body in scene_bodies:
+        by_name.setdefault(body.name, []).append(body)
     names = list(groups)
     static = np.asarray(state.static)
     origin = np.asarray(state.position, float)
@@ -344,6 +467,16 @@ def attach_motion(state, params, data: dict, groups: dict, dtype: str):
     for g, entry in enumerate(entries):
         label = f"motion[{g}]"
         name = entry["group"]
+        if name in by_name:  # an implicit body: no particles to place
+            keys = entry["keys"]
+            t = [k["t"] for k in keys] + [np.inf] * (longest - len(keys))
+            keys = keys + [keys[-1]] * (longest - len(keys))
+            times.append(t)
+            moves.append([k["translation"] for k in keys])
+            turns.append([k["rotation"] for k in keys])
+            pivot = entry["pivot"] if entry["pivot"] is not None else _centroid(by_name[name])
+            pivots.append(pivot)
+            continue
         if name not in groups:
             raise SceneError(
                 f"{label}.group '{name}' is no group of this scene (groups: {', '.join(names)})"
@@ -377,13 +510,15 @@ def attach_motion(state, params, data: dict, groups: dict, dtype: str):
         motion_group=jnp.asarray(membership),
         motion_origin=jnp.asarray(origin, dtype),
     )
-    _check_motion(data, params, membership, origin)
+    _check_motion(data, params, membership, origin, by_name)
     placed = motion_mod.positions(params, state, jnp.asarray(0.0, dtype))
     moving = jnp.asarray(membership >= 0)[:, None]
     return dataclasses.replace(state, position=jnp.where(moving, placed, state.position)), params
 
 
-def _check_motion(data: dict, params, membership: np.ndarray, origin: np.ndarray) -> None:
+def _check_motion(
+    data: dict, params, membership: np.ndarray, origin: np.ndarray, by_name=None
+) -> None:
     """Every moving group inside the domain and slower than `MAX_WALL_STEP` spacings per
     (sub)step at every step of the run (checked on the hull of each group's particles)."""
     from jpbf import motion as motion_mod
@@ -401,7 +536,10 @@ def _check_motion(data: dict, params, membership: np.ndarray, origin: np.ndarray
     }
     t = np.arange(steps + 1) * dt
     for g, entry in enumerate(data["motion"]):
-        points = _hull_points(origin[membership == g])
+        if by_name and entry["group"] in by_name:
+            points = np.concatenate([_body_points(b) for b in by_name[entry["group"]]])
+        else:
+            points = _hull_points(origin[membership == g])
         relative = points - keys["motion_pivot"][g]
         rotations, moves = jax.vmap(motion_mod.pose, in_axes=(None, None, None, 0))(
             jnp.asarray(keys["motion_times"][g]),

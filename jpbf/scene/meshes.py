@@ -32,6 +32,7 @@ fixed x, then y, then z axes (extrinsic "xyz": R = Rz·Ry·Rx), then translated.
 from __future__ import annotations
 
 import dataclasses
+import os
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -564,3 +565,114 @@ def write_wine_bottle(path) -> None:
         lines += [f"f {a + offset} {b + offset} {c + offset}" for a, b, c in mesh.faces]
         offset += len(mesh.vertices)
     Path(path).write_text("\n".join(lines) + "\n")
+
+
+# ----------------------------------------------------------------------------- distance maps
+
+_FIELD_CACHE: dict = {}
+# Part of every cached field's key: raise it when the sampling changes.
+FIELD_VERSION = 5
+
+
+def field_cache_dir() -> Path:
+    """Where sampled distance fields are kept between runs (`JPBF_CACHE`, default
+    ~/.cache/jpbf/fields)."""
+    import os
+
+    root = os.environ.get("JPBF_CACHE") or Path.home() / ".cache" / "jpbf"
+    return Path(root) / "fields"
+
+
+def mesh_field(meshes, sheet: bool, cell: float, pad: float, label: str = "mesh"):
+    """The signed distance to a mesh's triangles, sampled on a grid of node
+    spacing `cell` over the mesh's bounds grown by `pad` (`jpbf.bodies.SampledField`).
+
+    libigl's `signed_distance` gives the distance and the closest points; the sign is the
+    fast generalised winding number's (open and non-watertight meshes close as in
+    `inside_grid`, `_close_holes`), or for a `sheet` the nearest face's pseudonormal (so it
+    flips across the sheet itself). Cached by a hash of the triangles, the sign and the
+    grid, in memory and on disk (`field_cache_dir`).
+    """
+    import trimesh
+
+    from jpbf.bodies import SampledField, field_digest
+
+    objects = [
+        m for m in (meshes if isinstance(meshes, (list, tuple)) else [meshes]) if len(m.faces)
+    ]
+    if not objects:
+        raise GeometryError(f"{label} has no triangles")
+    mesh = objects[0] if len(objects) == 1 else trimesh.util.concatenate(objects)
+    vertices = np.asarray(mesh.vertices, np.float64)
+    faces = np.asarray(mesh.faces, np.int64)
+    lo = vertices.min(axis=0) - pad
+    shape = tuple(int(c) for c in np.ceil((vertices.max(axis=0) + pad - lo) / cell) + 1)
+    digest = field_digest(FIELD_VERSION, vertices[faces], bool(sheet), float(cell), lo, shape)
+    if digest in _FIELD_CACHE:
+        return _FIELD_CACHE[digest]
+    path = field_cache_dir() / f"{digest}.npy"
+    values = None
+    if path.is_file():
+        try:
+            values = np.load(path)
+        except (OSError, ValueError):
+            values = None
+    if values is None or values.shape != shape:
+        values = _sample_signed_distance(vertices, faces, lo, cell, shape, sheet)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            temporary = path.with_suffix(f".{os.getpid()}.tmp.npy")
+            np.save(temporary, values)
+            temporary.replace(path)
+        except OSError:
+            pass  # a read-only home: the field is rebuilt next time
+    field = SampledField(tuple(float(v) for v in lo), float(cell), values, digest)
+    if len(_FIELD_CACHE) > 16:
+        _FIELD_CACHE.clear()
+    _FIELD_CACHE[digest] = field
+    return field
+
+
+def _sample_signed_distance(vertices, faces, lo, cell, shape, sheet: bool) -> np.ndarray:
+    import igl
+
+    axes = [lo[d] + cell * np.arange(shape[d]) for d in range(3)]
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    sign_type = (
+        igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL
+        if sheet
+        else igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER
+    )
+    signed, *_ = igl.signed_distance(points, vertices, faces, sign_type=sign_type)
+    signed = signed.reshape(shape)
+    if not sheet:
+        winding = igl.fast_winding_number(vertices, faces, points).reshape(shape)
+        signed = _close_holes(signed, cell, winding)
+    return signed.astype(np.float32)
+
+
+def _close_holes(signed, cell, winding):
+    """Where a mesh has holes, the winding number's sign flips across them, away from any
+    triangle: the distance to the triangles jumps there (−a to +a). The surface that closes
+    a hole is where the winding number w is ½; near it, nodes take the distance to it from
+    w's first-order expansion, (½ − w)/|∇w|, and farther from it the distance to the nearest
+    node of the other sign (a Euclidean distance transform, less half a cell), whichever is
+    smaller. Where the distance to the triangles agrees with the node distance to a cell
+    (at every triangle), it is kept."""
+    from scipy import ndimage
+
+    inside = signed < 0
+    to_other = np.where(
+        inside,
+        ndimage.distance_transform_edt(inside, sampling=cell),
+        ndimage.distance_transform_edt(~inside, sampling=cell),
+    )
+    to_other = np.maximum(to_other - 0.5 * cell, 0.0)
+    jump = np.abs(signed) > to_other + cell
+    if not jump.any():
+        return signed
+    slope = np.linalg.norm(np.stack(np.gradient(winding, cell), axis=-1), axis=-1)
+    to_lid = np.abs(0.5 - winding) / np.maximum(slope, 1e-12)
+    near_lid = to_lid < to_other + cell
+    magnitude = np.minimum(np.abs(signed), np.where(near_lid, to_lid, to_other))
+    return np.where(jump, np.where(inside, -magnitude, magnitude), signed)

@@ -163,12 +163,31 @@ TABLES: dict[str, dict[str, Key]] = {
             "XSPH c, dimensionless (0 switches it off)",
             non_negative=True,
         ),
+        "friction": Key(
+            "float",
+            PARAM_DEFAULTS["friction"],
+            "boundary friction ν_b of the domain's walls and implicit bodies, m²/s: each takes "
+            "min(1, ν_b dt/h² φ_b) of the tangential velocity relative to it per step (0 "
+            "switches it off; jpbf.bodies)",
+            non_negative=True,
+        ),
     },
     "output": {
         "save_every": Key("int", 10, "steps between saved frames", positive=True),
     },
 }
 BOX_LISTS = ("fluid", "static")
+BOUNDARIES = ("implicit", "particles")
+_BOUNDARY = Key(
+    "str",
+    "implicit",
+    "`implicit` (a distance field: the rest lattice beyond its surface in the density, "
+    "collision along its gradient; jpbf.bodies) or `particles` (a shell of static particles, "
+    "which events can unlock or disable)",
+    choices=BOUNDARIES,
+)
+# A [[static]] box: a box, and how it is a boundary.
+STATIC_BOX = {**TABLES["box"], "boundary": _BOUNDARY}
 
 # Arrays of tables for meshes, events and gravity keyframes (see `jpbf.scene.meshes` and `events`).
 # A resolved scene holds them only where they are given, so older scenes resolve (and store
@@ -184,9 +203,18 @@ LISTS: dict[str, dict[str, Key]] = {
         "role": Key(
             "str",
             _REQUIRED,
-            "`container` (closed shell of static particles around the inside), "
-            "`obstacle` (static skin inside the surface) or `fluid` (the inside filled)",
-            choices=("container", "obstacle", "fluid"),
+            "`container` (a closed shell around the inside), `obstacle` (the solid inside), "
+            "`sheet` (the surface itself, open meshes included; implicit only) or `fluid` "
+            "(the inside filled)",
+            choices=("container", "obstacle", "sheet", "fluid"),
+        ),
+        "boundary": _BOUNDARY,
+        "map_cell": Key(
+            "float",
+            None,
+            "node spacing of an implicit body's sampled distance field, m (default the "
+            "particle spacing)",
+            positive=True,
         ),
         "name": Key("str", "", "group name (default mesh0, mesh1, …)"),
         "scale": Key("float", 1.0, "uniform scale, applied first", positive=True),
@@ -205,8 +233,9 @@ LISTS: dict[str, dict[str, Key]] = {
         "thickness": Key(
             "float",
             None,
-            "shell thickness of a container or obstacle, m (default the kernel radius)",
-            positive=True,
+            "shell thickness of a container, a particle obstacle's skin or a sheet, m "
+            "(default the kernel radius; a sheet's 0)",
+            non_negative=True,
         ),
         "clip_min": Key(
             "vector",
@@ -395,9 +424,9 @@ def validate(raw: dict) -> Scene:
         entries = raw.get(group, [])
         if not isinstance(entries, list):
             raise SceneError(f"{group} must be an array of tables: write [[{group}]]")
+        keys = STATIC_BOX if group == "static" else TABLES["box"]
         data[group] = [
-            _resolve_table(f"{group}[{i}]", entry, TABLES["box"], dim)
-            for i, entry in enumerate(entries)
+            _resolve_table(f"{group}[{i}]", entry, keys, dim) for i, entry in enumerate(entries)
         ]
     for group, keys in LISTS.items():
         entries = raw.get(group, [])
@@ -482,6 +511,20 @@ def _check_lists(data: dict, dim: int) -> None:
             raise SceneError(f"mesh[{i}]: meshes need dim = 3")
         entry["rotation"] = entry["rotation"] or [0.0, 0.0, 0.0]
         entry["translation"] = entry["translation"] or [0.0, 0.0, 0.0]
+        if entry["role"] == "sheet" and entry["boundary"] != "implicit":
+            raise SceneError(f"mesh[{i}]: a sheet is an implicit boundary (boundary = implicit)")
+    bodies = {
+        e["name"] or f"{kind}{i}"
+        for kind in ("static", "mesh")
+        for i, e in enumerate(data.get(kind, []))
+        if e.get("boundary") == "implicit" and e.get("role", "obstacle") != "fluid"
+    }
+    for i, event in enumerate(data.get("events", [])):
+        if event["group"] in bodies:
+            raise SceneError(
+                f"events[{i}].group '{event['group']}' is an implicit boundary, which cannot "
+                'unlock or be disabled: give it boundary = "particles"'
+            )
     keys = data.get("gravity_keys", [])
     for i in range(1, len(keys)):
         if keys[i]["t"] <= keys[i - 1]["t"]:
@@ -585,6 +628,8 @@ def thin_walls(data: dict) -> list[str]:
     lined = data["domain"]["walls"] == "boundary"
     lines = []
     for i, box in enumerate(data["static"]):
+        if box.get("boundary") == "implicit":  # a distance field has no gaps
+            continue
         b_lo, b_hi = np.asarray(box["min"], float), np.asarray(box["max"], float)
         counts = np.floor((b_hi - b_lo) / spacing + 1e-6).astype(int)
         for axis in np.flatnonzero(counts == 1):

@@ -1,0 +1,394 @@
+"""Boundary friction (`physics.friction`, ν_b in m²/s) fitted to the 2D dam break's surge front.
+
+    python experiments/friction.py [--quick]
+
+The friction is a boundary viscosity (`bodies.friction_change`): each wall takes
+Δv_i = −min(1, ν_b dt/h² φ_b(d_i)) (v_i − v_b)_t, h the kernel radius (2 spacings) and φ_b the
+wall's rest-lattice fraction at the particle (0.49 at contact, 0.21 half a spacing out, 0 from
+1.5 spacings). The cap is per particle: a particle takes the whole of its tangential velocity
+where ν_b dt/h² φ_b ≥ 1, so that no value of ν_b makes the whole layer alike (the rows record
+ν_b dt/h² and the φ_b above which a particle is capped).
+
+The `dam_break_2d` column (a = 0.25 m, 2a high) in a 2.5 m tank (at 2 m the finer fronts reach
+the wall before Martin & Moyce's last point), at four resolutions with dt in proportion to the
+spacing (0.004 s at 0.025 m: dt/h² = 1.6, 3.2, 6.4, 12.8 s/m² coarse to fine), over a scan of
+ν_b (0, 0.01 … 1 m²/s, then halfway values either side of each best): the front Z = x/a
+against T = t·sqrt(2g/a) beside Martin & Moyce (1952, a = 1.125 in) and Koshizuka & Oka
+(1996), with the mean |ΔZ| and RMS over each series' points. Two fits, both against Martin &
+Moyce's mean |ΔZ|: (a) at the finest resolution, (b) summed over the resolutions; each is
+read against Koshizuka & Oka (held out) per resolution. Friction 0 and the fitted values are
+rerun in a batch of their own (the front can move with the batch's rounding: the repeat
+measures that noise), the fitted values again at ±1 % (how far the front moves for a change
+the fit cannot resolve), and at validate.py's fixed dt = 0.004 s. Writes results/friction.json
+and results/friction_front.png (--quick: results/friction_quick.*, two resolutions, two
+values).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jpbf import bodies, sweep
+from jpbf import scene as scene_mod
+
+RESULTS = Path(__file__).parent / "results"
+A, G, TANK = 0.25, 9.81, 2.5  # column width (m), gravity (m/s²), tank length (m)
+COARSE, COARSE_DT = 0.025, 0.004  # dt ∝ spacing from here: a fixed Courant number
+FRAME = 0.008  # s between the front's samples
+SERIES = {
+    "martin_moyce": sweep.load_front_data("martin_moyce_a1125.csv"),
+    "koshizuka_oka": sweep.load_front_data("koshizuka_oka_1996.csv"),
+}
+
+
+def dt_for(spacing: float) -> float:
+    return COARSE_DT * spacing / COARSE
+
+
+def wall_layer(spacing: float) -> dict:
+    """The kernel radius and the wall's φ_b at contact and half a spacing out, from the
+    built scene (`bodies.planar_fraction`)."""
+    built = scene_mod.build(scene_mod.load("dam_break_2d", {"particles.spacing": spacing}))
+    config = built.config
+    d = np.asarray([0.0, 0.5 * spacing], np.float32)
+    phi, _ = bodies.planar_fraction(d, config)
+    return {
+        "kernel_radius": float(config.kernel_radius),
+        "phi_contact": float(phi[0]),
+        "phi_half_spacing": float(phi[1]),
+    }
+
+
+def errors(T: np.ndarray, Z: np.ndarray, free: np.ndarray, data: np.ndarray) -> dict:
+    """Mean |ΔZ|, RMS and mean ΔZ (signed: > 0 ahead of the experiment) of the simulated
+    front (interpolated at the experiment's T) against one series, over its points in the
+    simulated range before the front reaches the far wall (`free`: as `sweep.front_error`,
+    whose RMS this repeats)."""
+    last = int(np.argmin(free)) if not free.all() else len(free)
+    T, Z = T[:last], Z[:last]
+    inside = (data[:, 0] >= T.min()) & (data[:, 0] <= T.max())
+    if last < 2 or inside.sum() < 2:
+        nan = float("nan")
+        return {
+            "mean_abs": nan,
+            "rms": nan,
+            "mean": nan,
+            "points": int(inside.sum()),
+            "of": len(data),
+        }
+    dZ = np.interp(data[inside, 0], T, Z) - data[inside, 1]
+    return {
+        "mean_abs": float(np.mean(np.abs(dZ))),
+        "rms": float(np.sqrt(np.mean(dZ**2))),
+        "mean": float(np.mean(dZ)),
+        "points": int(inside.sum()),
+        "of": len(data),
+    }
+
+
+def scan(spacing: float, frictions: list[float], duration: float, dt: float) -> list[dict]:
+    """One sweep over the friction at one resolution: a row per value."""
+    save_every = max(1, int(round(FRAME / dt)))
+    overrides = {
+        "particles.spacing": spacing,
+        "solver.dt": dt,
+        "domain.max": [TANK, 0.6],
+        "duration": duration,
+        "output.save_every": save_every,
+    }
+    results = sweep.sweep("dam_break_2d", [("physics.friction", frictions)], overrides, "float32")
+    x_end = TANK - 2 * spacing  # a kernel radius from the far wall, as sweep.front_error
+    layer = wall_layer(spacing)
+    rows = []
+    for r in results:
+        front = np.vstack([[0.0, A], r.front])
+        T = front[:, 0] * dt * np.sqrt(2 * G / A)
+        Z = front[:, 1] / A
+        free = front[:, 1] < x_end
+        friction = float(r.values["physics.friction"])
+        strength = friction * dt / layer["kernel_radius"] ** 2  # ν_b dt/h², per unit φ_b
+        rows.append(
+            {
+                "spacing": spacing,
+                "dt": dt,
+                "friction": friction,
+                "strength_per_unit_phi": strength,  # a particle's share: min(1, this × φ_b)
+                "capped_above_phi": 1.0 / strength if strength > 0 else None,
+                "capped_at_contact": strength * layer["phi_contact"] >= 1.0,
+                "capped_at_half_spacing": strength * layer["phi_half_spacing"] >= 1.0,
+                "particles": r.particles,
+                "steps": r.steps,
+                "status": r.status,
+                "failed_step": r.failed_step,
+                "density_error_mean": r.density_error_mean,
+                "density_error_max": r.density_error_max,
+                "wall_seconds": r.wall_seconds_per_simulated_second * r.simulated_seconds,
+                "T_at_tank_end": None if free.all() else float(T[np.argmin(free)]),
+                **{name: errors(T, Z, free, data) for name, data in SERIES.items()},
+                "T": np.round(T, 4).tolist(),
+                "Z": np.round(Z, 4).tolist(),
+            }
+        )
+        print(
+            f"spacing {spacing} dt {dt:g} friction {friction:g}: {r.status}, mean |dZ| "
+            f"M&M {rows[-1]['martin_moyce']['mean_abs']:.3f} K&O "
+            f"{rows[-1]['koshizuka_oka']['mean_abs']:.3f}, ρ error mean "
+            f"{r.density_error_mean:.4f} max {r.density_error_max:.3f}",
+            flush=True,
+        )
+    return rows
+
+
+def pick(rows, spacing, friction):
+    return next(r for r in rows if r["spacing"] == spacing and r["friction"] == friction)
+
+
+def best(rows, spacing=None, series="martin_moyce"):
+    """The friction of least mean |ΔZ| at one spacing, or summed over the spacings (None)."""
+    frictions = sorted({r["friction"] for r in rows})
+    spacings = [spacing] if spacing is not None else sorted({r["spacing"] for r in rows})
+    cost = [sum(pick(rows, s, f)[series]["mean_abs"] for s in spacings) for f in frictions]
+    return frictions[int(np.nanargmin(cost))]
+
+
+def between(values: list[float], b: float) -> list[float]:
+    """New values halfway (geometrically; arithmetically next to 0) between b and its
+    neighbours in the scan; beyond the scan's largest value, twice it."""
+    values = sorted(values)
+    i = values.index(b)
+    out = []
+    for j in (i - 1, i + 1):
+        if 0 <= j < len(values):
+            n = values[j]
+            out.append(round(0.5 * (b + n) if min(b, n) == 0 else float(np.sqrt(b * n)), 4))
+        elif j == len(values) and b > 0:
+            out.append(2 * b)
+    return [v for v in out if v not in values]
+
+
+def trend(rows, spacings, friction):
+    """Mean |ΔZ| per spacing (coarse to fine) at one friction, and whether it falls."""
+    out = {}
+    for name in SERIES:
+        e = [pick(rows, s, friction)[name]["mean_abs"] for s in spacings]
+        out[name] = {"mean_abs": e, "decreasing": bool(np.all(np.diff(e) < 0))}
+    return out
+
+
+def effect(rows, spacings, friction):
+    """Per spacing, the change in signed mean ΔZ from friction 0 to `friction` (what the
+    friction does to the front, apart from where the frictionless front is)."""
+    return {
+        name: {
+            str(s): pick(rows, s, friction)[name]["mean"] - pick(rows, s, 0.0)[name]["mean"]
+            for s in spacings
+        }
+        for name in SERIES
+    }
+
+
+def plot(report: dict, path: Path):
+    """Left: Z against T at each resolution, friction 0 and the fitted values, beside the two
+    series. Right: mean |ΔZ| against the friction per resolution."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows, spacings, frictions = report["rows"], report["spacings"], report["frictions"]
+    fitted, duration = report["summary"]["fitted_friction"], report["duration"]
+    summed = report["summary"]["fitted_friction_summed"]
+    shown = [(0.0, "--"), (fitted, "-")] + ([(summed, ":")] if summed != fitted else [])
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.8))
+    mm, ko = SERIES["martin_moyce"], SERIES["koshizuka_oka"]
+    left.plot(mm[:, 0], mm[:, 1], "ko", label="Martin & Moyce (1952), a = 1.125 in")
+    left.plot(ko[:, 0], ko[:, 1], "k^", mfc="none", label="Koshizuka & Oka (1996)")
+    colours = plt.cm.viridis(np.linspace(0, 0.85, len(spacings)))
+    for s, colour in zip(spacings, colours):
+        for f, style in shown:
+            r = pick(rows, s, f)
+            label = f"spacing {s} m ({r['particles']}), ν_b {f:g} m²/s"
+            left.plot(r["T"], r["Z"], style, color=colour, lw=1.2, label=label)
+    left.axhline(TANK / A, color="0.5", ls=":", lw=0.8)
+    left.set(
+        xlabel="T = t·sqrt(2g/a)",
+        ylabel="Z = z/a",
+        title="2D dam break surge front (dotted: tank end)",
+        xlim=(0, duration * np.sqrt(2 * G / A)),
+        ylim=(0.8, TANK / A + 0.3),
+    )
+    left.legend(fontsize=7)
+    for s, colour in zip(spacings, colours):
+        e_mm = [pick(rows, s, f)["martin_moyce"]["mean_abs"] for f in frictions]
+        e_ko = [pick(rows, s, f)["koshizuka_oka"]["mean_abs"] for f in frictions]
+        right.plot(frictions, e_mm, "o-", color=colour, label=f"spacing {s} m, M&M")
+        right.plot(frictions, e_ko, "^--", color=colour, mfc="none", label=f"spacing {s} m, K&O")
+    for s, colour in zip(spacings, colours):  # ±1 % about the fitted values: the noise
+        nudged = [r for r in report["nudged_rows"] if r["spacing"] == s]
+        for name, marker in (("martin_moyce", "x"), ("koshizuka_oka", "+")):
+            f = [r["friction"] for r in nudged]
+            e = [r[name]["mean_abs"] for r in nudged]
+            right.plot(f, e, marker, color=colour, ms=7, ls="none")
+    right.plot([], [], "kx", ls="none", label="±1 % of a fitted ν_b, M&M (+: K&O)")
+    right.axvline(fitted, color="0.5", ls="-", lw=0.8)
+    right.axvline(summed, color="0.5", ls=":", lw=0.8)
+    right.set_xscale("symlog", linthresh=0.01)
+    right.set_xlim(0, 1.3 * max(frictions))
+    layers = report["wall_layer"]
+    contact = ", ".join(  # ν_b above which a particle at contact takes all of v_t
+        f"{layers[str(x)]['kernel_radius'] ** 2 / (dt_for(x) * layers[str(x)]['phi_contact']):.2g}"
+        for x in spacings
+    )
+    right.set(
+        xlabel=f"physics.friction ν_b (m²/s); capped at contact from {contact}",
+        ylabel="mean |ΔZ| over the series' points",
+        title=f"front error against ν_b (fitted: finest {fitted:g}, summed {summed:g}: dotted)",
+    )
+    right.set_ylim(0, 1.45 * right.get_ylim()[1])
+    right.legend(fontsize=7, ncol=2, loc="upper center")
+    fig.text(0.01, 0.01, f"{report['command']}, {report['date']}, {report['hardware']}", fontsize=6)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.savefig(path, dpi=110)
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    if args.quick:
+        spacings, frictions, duration = [0.025, 0.0125], [0.0, 0.1], 0.3
+    else:
+        spacings = [0.025, 0.0125, 0.00625, 0.003125]
+        frictions = [0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0]
+        # Martin & Moyce end at T = 5.32 (t = 0.60 s): 0.65 s is T = 5.76.
+        duration = 0.65
+    rows = []
+    for s in spacings:
+        rows += scan(s, frictions, duration, dt_for(s))
+    finest = spacings[-1]
+    if not args.quick:  # refine the scan around both fits' bests
+        extra = sorted(set(between(frictions, best(rows, finest)) + between(frictions, best(rows))))
+        if extra:
+            for s in spacings:
+                rows += scan(s, extra, duration, dt_for(s))
+            frictions = sorted(frictions + extra)
+    fitted, summed = best(rows, finest), best(rows)
+    pair = sorted({0.0, fitted, summed})
+    repeat = []  # the same members in a batch of two: what the batch's rounding moves
+    for s in spacings:
+        repeat += scan(s, pair, duration, dt_for(s))
+    noise = {}  # repeat − scan, in mean |ΔZ|
+    for r in repeat:
+        scanned = pick(rows, r["spacing"], r["friction"])
+        noise.setdefault(str(r["spacing"]), {})[str(r["friction"])] = {
+            name: r[name]["mean_abs"] - scanned[name]["mean_abs"] for name in SERIES
+        }
+    nudged = sorted({round(f * k, 6) for f in pair if f > 0 for k in (0.99, 1.01)})
+    jitter = []  # the fitted values moved by ±1 %: how much of the scan's wiggle is noise
+    for s in spacings:
+        jitter += scan(s, nudged, duration, dt_for(s))
+    sensitivity = {}  # nudged − scanned, in mean |ΔZ|
+    for r in jitter:
+        f = next(f for f in pair if f > 0 and abs(r["friction"] / f - 1) < 0.02)
+        scanned = pick(rows, r["spacing"], f)
+        sensitivity.setdefault(str(r["spacing"]), {})[str(r["friction"])] = {
+            name: r[name]["mean_abs"] - scanned[name]["mean_abs"] for name in SERIES
+        }
+    fixed_dt = []  # validate.py's dt = 0.004 s at every resolution
+    for s in spacings[1:]:
+        fixed_dt += scan(s, pair, duration, COARSE_DT)
+
+    def held_out(f):  # both series' errors per spacing at one friction
+        return {name: {str(s): pick(rows, s, f)[name] for s in spacings} for name in SERIES}
+
+    summary = {
+        "criterion": "(a) least mean |dZ| against Martin & Moyce at the finest spacing",
+        "fitted_friction": fitted,
+        "criterion_summed": "(b) least sum over the spacings of mean |dZ| against Martin & Moyce",
+        "fitted_friction_summed": summed,
+        "finest_spacing": finest,
+        "best_per_spacing_martin_moyce": {str(s): best(rows, s) for s in spacings},
+        "best_per_spacing_koshizuka_oka": {
+            str(s): best(rows, s, "koshizuka_oka") for s in spacings
+        },
+        "best_summed_over_spacings_martin_moyce": summed,
+        "best_summed_over_spacings_koshizuka_oka": best(rows, None, "koshizuka_oka"),
+        "at_fitted": held_out(fitted),
+        "at_fitted_summed": held_out(summed),
+        "at_zero": held_out(0.0),
+        "refinement_at_fitted": trend(rows, spacings, fitted),
+        "refinement_at_fitted_summed": trend(rows, spacings, summed),
+        "refinement_at_zero": trend(rows, spacings, 0.0),
+        "effect_at_fitted_signed_mean": effect(rows, spacings, fitted),
+        "effect_at_fitted_summed_signed_mean": effect(rows, spacings, summed),
+        "batch_repeat_change_in_mean_abs": noise,
+        "one_percent_nudge_change_in_mean_abs": sensitivity,
+    }
+    date = subprocess.run(["date", "-u"], capture_output=True, text=True).stdout.strip()
+    report = {
+        "command": " ".join(["python experiments/friction.py", *sys.argv[1:]]),
+        "date": date,
+        "hardware": "2-core x86_64 CPU",
+        "runtime_seconds": time.perf_counter() - start,
+        "scene": f"dam_break_2d, domain.max = [{TANK}, 0.6], float32",
+        "duration": duration,
+        "dt_rule": f"dt = {COARSE_DT} s × spacing / {COARSE} m",
+        "friction_form": "dv_i = -min(1, nu_b dt/h^2 phi_b(d_i)) (v_i - v_b)_t per wall, "
+        "nu_b = physics.friction (m^2/s), h the kernel radius",
+        "wall_layer": {str(s): wall_layer(s) for s in spacings},
+        "spacings": spacings,
+        "frictions": frictions,
+        "summary": summary,
+        "rows": rows,
+        "batch_repeat_rows": repeat,
+        "nudged_rows": jitter,
+        "fixed_dt_rows": fixed_dt,
+    }
+    name = "friction_quick" if args.quick else "friction"
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / f"{name}.json").write_text(json.dumps(report, indent=1))
+
+    print("\nmean |dZ| / RMS against Martin & Moyce, Koshizuka & Oka (dt ∝ spacing):")
+    print(
+        f"{'spacing':>9} {'friction':>8} {'M&M':>22} {'K&O':>22}  points  T at tank end"
+        "  (mean |dZ|/RMS/signed mean)"
+    )
+    for r in sorted(rows, key=lambda r: (-r["spacing"], r["friction"])):
+        mm, ko = r["martin_moyce"], r["koshizuka_oka"]
+        print(
+            f"{r['spacing']:>9} {r['friction']:>8g} "
+            f"{mm['mean_abs']:>8.3f}/{mm['rms']:.3f}/{mm['mean']:+.3f} "
+            f"{ko['mean_abs']:>8.3f}/{ko['rms']:.3f}/{ko['mean']:+.3f}  "
+            f"{mm['points']}+{ko['points']}  "
+            f"{r['T_at_tank_end']}"
+        )
+    print(f"fitted friction {fitted} ({summary['criterion']})")
+    print(f"fitted friction {summed} ({summary['criterion_summed']})")
+    for key in (
+        "best_per_spacing_martin_moyce",
+        "best_per_spacing_koshizuka_oka",
+        "refinement_at_zero",
+        "refinement_at_fitted",
+        "refinement_at_fitted_summed",
+        "effect_at_fitted_signed_mean",
+        "effect_at_fitted_summed_signed_mean",
+        "batch_repeat_change_in_mean_abs",
+        "one_percent_nudge_change_in_mean_abs",
+    ):
+        print(key, json.dumps(summary[key]))
+    print(f"runtime {report['runtime_seconds']:.0f} s")
+
+    plot(report, RESULTS / f"{name}_front.png")
+    print(f"wrote {RESULTS / (name + '.json')} and {RESULTS / (name + '_front.png')}")
+
+
+if __name__ == "__main__":
+    main()

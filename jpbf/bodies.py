@@ -1,0 +1,543 @@
+"""Static bodies as implicit boundaries: a distance field per body, its rest lattice in the
+density constraint, collision along the field's gradient, friction, and a leak count.
+
+Every `[[static]]` box and every `[[mesh]]` container, obstacle or sheet is, by default
+(`boundary = "implicit"`), a distance field D(x) in the body's own frame (where it was
+seeded; `[[motion]]` moves the frame): D > 0 outside the body, D < 0 inside, |∇D| = 1.
+
+* Boxes: the exact signed distance of a box.
+* Meshes: the signed distance to the triangles, its sign from the generalised winding number
+  (libigl's `signed_distance`, so open and non-watertight meshes work; holes closed where the
+  winding number is ½), sampled once on a grid around the mesh (`SampledField`, cached by
+  the mesh's hash) and read by trilinear interpolation, its gradient the interpolant's. A
+  body is then made from the mesh's signed distance s: `obstacle` D = s (the solid
+  inside), `container` D = |s − t/2| − t/2 (a shell of thickness t outside the surface),
+  `sheet` D = |s| − t/2 (the surface itself, thickness t ≥ 0: an open sheet stays open; a
+  particle is held on the side it is on, `sheet_side`).
+
+Each step, every fluid particle takes one boundary plane from each body: the field is
+traced from the particle's position x toward its prediction x* (sphere tracing in the body's
+frame, which moves from its pose at t to its pose at t + dt), and the plane is the field's
+tangent plane where the trace stopped: d(y) = D(p) + n·(y − p) with n = ∇D(p). A particle
+can therefore not pass a body between two steps, however thin the body: the trace stops
+`margin` before the surface on the particle's own side. Within the step each plane stands
+for its body, as the domain's planes stand for the walls (`walls`), and the planes' terms
+add up:
+
+* the constraint: the rest lattice continued beyond the plane, C_i = ρ_i/ρ0 + φ_w + φ_b − 1
+  with φ_b = `planar_fraction`(d) (the one-wall term of `walls.WallTable`), ∇φ_b = φ_b'(d) n
+  in ∇_i C_i and λ_i ∇φ_b in Δp_i;
+* the collision response after each iteration: fluid is kept `margin` (half a spacing, the
+  first lattice layer) on its side of the plane, moved along n; after the iterations, the
+  true field pushes out along ∇D whatever the plane missed (a sharp edge, a hole's rim).
+
+Leaks are counted every step, independently of the response (`leak_mask`): a fluid particle
+that ends inside a body, or whose move passes through one (traced), is a leak.
+
+Taking the tangent plane once a step is exact on flat faces; on a curved surface of radius
+R it is off by δ²/2R for a move δ within the step (10⁻⁴ spacings for δ = 0.1 spacing and R
+= 14 spacings). At a convex edge or corner the half-space counts more lattice than the body
+holds, and in a concave corner of one body less (measured in docs/boundaries.md); where two
+bodies meet, their planes' sums overlap by the lattice beyond both.
+
+Friction (`Params.friction`, 0: compiled out): a boundary viscosity against the boundary's
+velocity, XSPH's form with the body's rest lattice as the neighbours, Δv_i = −min(1, ν_b dt/h²
+φ_b) (v_i − v_b)_t over the tangential part (the constraint owns the normal one), with ν_b =
+friction in m²/s: a shear stress across the kernel's layer, scaled so that a fitted value
+can carry over to other h and dt (docs/boundaries.md measures how far it does). The domain's
+walls each take their own φ, at rest (v = 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+BODY_ROLES = ("obstacle", "container", "sheet")
+# Sphere-tracing steps from x toward x* (each one evaluation of the field): a flat face is
+# reached in one, a curved one in two or three.
+TRACE_STEPS = 4
+# Where no body is near, the plane's offset: far beyond the kernel's reach.
+_FAR = 1e3
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SampledField:
+    """A signed distance and its gradient on a regular grid, in the body's frame.
+
+    Attributes:
+      origin: the grid's first node, m.
+      cell: the node spacing, m.
+      values: [*shape] float32: s at each node.
+      digest: a hash of the mesh and the grid (equality and hashing go by it, so that a
+        Config holding the field stays hashable and cheap to compare).
+    """
+
+    origin: tuple
+    cell: float
+    values: np.ndarray
+    digest: str
+
+    def __hash__(self):
+        return hash(self.digest)
+
+    def __eq__(self, other):
+        return isinstance(other, SampledField) and other.digest == self.digest
+
+    @property
+    def shape(self) -> tuple:
+        return self.values.shape
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.values.nbytes)
+
+
+@dataclasses.dataclass(frozen=True)
+class Body:
+    """One static body (static configuration: a Config holds a tuple of them).
+
+    Attributes:
+      name: the group name of the scene entry it came from.
+      shape: "box" (`center`, `half` in the body frame) or "mesh" (`field`).
+      role: "obstacle", "container" or "sheet": how the signed distance s becomes the
+        body's distance D (module docstring); a box is an obstacle.
+      thickness: t of a container or sheet, m.
+      motion: the index of its `[[motion]]` in the Params motion keys, −1 if it never moves.
+      center: a box's centre, m.
+      half: a box's half extents, m.
+      field: a mesh's `SampledField`.
+      bounds: a mesh's bounding box (low corner, high corner), m.
+      hull: a mesh's convex hull's vertices, m (where a motion's extremes are checked).
+    """
+
+    name: str
+    shape: str
+    role: str = "obstacle"
+    thickness: float = 0.0
+    motion: int = -1
+    center: tuple = ()
+    half: tuple = ()
+    field: SampledField | None = None
+    bounds: tuple = ()
+    hull: tuple = ()
+
+
+def box_body(name: str, box_min, box_max, motion: int = -1) -> Body:
+    lo, hi = np.asarray(box_min, float), np.asarray(box_max, float)
+    return Body(
+        name=name,
+        shape="box",
+        motion=motion,
+        center=tuple(float(v) for v in (lo + hi) / 2),
+        half=tuple(float(v) for v in (hi - lo) / 2),
+    )
+
+
+# ----------------------------------------------------------------------------- fields
+
+
+def box_distance(x, center, half):
+    """Signed distance [N] of points [N, dim] to a box, and its gradient [N, dim]."""
+    offset = x - jnp.asarray(center, x.dtype)
+    side = jnp.where(offset < 0, -1.0, 1.0).astype(x.dtype)
+    q = jnp.abs(offset) - jnp.asarray(half, x.dtype)
+    outside = jnp.maximum(q, 0.0)
+    outside_sq = jnp.sum(outside * outside, axis=1)
+    is_out = outside_sq > 0
+    norm = jnp.sqrt(jnp.where(is_out, outside_sq, 1.0))
+    deepest = jnp.max(q, axis=1)
+    distance = jnp.where(is_out, norm, deepest)
+    nearest_face = jax.nn.one_hot(jnp.argmax(q, axis=1), x.shape[1], dtype=x.dtype)
+    gradient = side * jnp.where(is_out[:, None], outside / norm[:, None], nearest_face)
+    return distance, gradient
+
+
+def sample_field(field: SampledField, x, gradient: bool = True):
+    """s [N] and ∇s [N, dim] of a `SampledField` at points [N, dim]: trilinear between
+    nodes, and the interpolant's own gradient (renormalised), so that a step along it
+    changes s as the field says; beyond the grid, s grows by the distance to it. Without
+    `gradient`, ∇s is None (not computed)."""
+    values = jnp.asarray(field.values, x.dtype)
+    shape = np.asarray(field.shape)
+    dim = x.shape[1]
+    origin = jnp.asarray(field.origin, x.dtype)
+    u = (x - origin) / field.cell
+    top = jnp.asarray(shape - 1, x.dtype)
+    inside = jnp.clip(u, 0.0, top)
+    beyond = (u - inside) * field.cell
+    base = jnp.minimum(jnp.floor(inside), top - 1).astype(jnp.int32)
+    frac = inside - base
+    s = jnp.zeros(x.shape[0], x.dtype)
+    slope = [jnp.zeros(x.shape[0], x.dtype) for _ in range(dim)]
+    for corner in np.ndindex(*([2] * dim)):
+        factors = [frac[:, d] if c else 1.0 - frac[:, d] for d, c in enumerate(corner)]
+        value = values[tuple(base[:, d] + c for d, c in enumerate(corner))]
+        weight = functools.reduce(lambda a, b: a * b, factors)
+        s = s + weight * value
+        if not gradient:
+            continue
+        for d, c in enumerate(corner):
+            others = [f for k, f in enumerate(factors) if k != d]
+            partial = functools.reduce(lambda a, b: a * b, others, 1.0)
+            slope[d] = slope[d] + (1.0 if c else -1.0) * partial * value
+    beyond_sq = jnp.sum(beyond * beyond, axis=1)
+    out = beyond_sq > 0  # the square root's derivative at 0 is infinite: take it of 1 there
+    gap = jnp.sqrt(jnp.where(out, beyond_sq, 1.0))
+    s = s + jnp.where(out, gap, 0.0)
+    if not gradient:
+        return s, None
+    gradient = jnp.stack(slope, axis=1) / field.cell
+    gradient = gradient + jnp.where(out[:, None], beyond / gap[:, None], 0.0)
+    length = jnp.sqrt(jnp.sum(gradient * gradient, axis=1, keepdims=True))
+    gradient = gradient / jnp.maximum(length, 1e-12)
+    return s, gradient
+
+
+def distance(body: Body, x, side=None, gradient: bool = True):
+    """The body's distance D [N] at points [N, dim] in its frame (< 0 inside), and ∇D (None
+    without `gradient`).
+
+    A sheet has two sides: given `side` [N] (±1, `sheet_side`), D is the distance from the
+    particle's own side, negative beyond the sheet, so that a sheet holds like a solid."""
+    if body.shape == "box":
+        d, grad = box_distance(x, body.center, body.half)
+        return d, grad if gradient else None
+    s, grad = sample_field(body.field, x, gradient)
+    if body.role == "obstacle":
+        return s, grad
+    middle = 0.5 * body.thickness if body.role == "container" else 0.0
+    if side is None:
+        side = jnp.where(s < middle, -1.0, 1.0).astype(x.dtype)
+    d = side * (s - middle) - 0.5 * body.thickness
+    return d, side[:, None] * grad if gradient else None
+
+
+def sheet_side(body: Body, start, end):
+    """[N] ±1, the side of a sheet a move start → end (body frame) is held on, or None for
+    a body that is not a sheet: the side it starts on, unless the sign of s flips between
+    the two ends where no continuous path through the sheet could (|s_a| + |s_b| > |b − a|:
+    beyond a sheet's edge, where the nearest face's sign flips across its plane, away from
+    it); then the new side."""
+    if body.shape != "mesh" or body.role != "sheet":
+        return None
+    s0, _ = sample_field(body.field, start, gradient=False)
+    s1, _ = sample_field(body.field, end, gradient=False)
+    side0 = jnp.where(s0 < 0, -1.0, 1.0).astype(start.dtype)
+    side1 = jnp.where(s1 < 0, -1.0, 1.0).astype(start.dtype)
+    length = jnp.sqrt(jnp.sum((end - start) ** 2, axis=1))
+    around = jnp.abs(s0) + jnp.abs(s1) > length + 1e-6
+    return jax.lax.stop_gradient(jnp.where((side1 != side0) & around, side1, side0))
+
+
+# ----------------------------------------------------------------------------- poses
+
+
+class Pose(NamedTuple):
+    """A rigid pose: world = pivot + move + rotation (x − pivot), x in the body's frame."""
+
+    rotation: jax.Array  # [dim, dim]
+    move: jax.Array  # [dim]
+    pivot: jax.Array  # [dim]
+
+    def to_body(self, world):
+        return self.pivot + (world - self.pivot - self.move) @ self.rotation
+
+    def to_world(self, x):
+        return self.pivot + self.move + (x - self.pivot) @ self.rotation.T
+
+    def direction_to_world(self, n):
+        return n @ self.rotation.T
+
+
+def pose(body: Body, params, t, dim: int, dtype) -> Pose | None:
+    """The body's pose at time t (None: it never moves)."""
+    if body.motion < 0:
+        return None
+    from jpbf import motion
+
+    g = body.motion
+    rotation, move = motion.pose(
+        params.motion_times[g], params.motion_translation[g], params.motion_rotation[g], t
+    )
+    return Pose(rotation.astype(dtype), move.astype(dtype), params.motion_pivot[g].astype(dtype))
+
+
+def _to_body(p: Pose | None, world):
+    return world if p is None else p.to_body(world)
+
+
+def step_time(params, state):
+    """t = step·dt of a state (0 for a scene that keeps no step count)."""
+    if state.step is None:
+        return jnp.zeros((), params.dt.dtype)
+    return state.step.astype(params.dt.dtype) * params.dt
+
+
+# ----------------------------------------------------------------------------- planes
+
+
+class Planes(NamedTuple):
+    """Each particle's boundary plane of each body for one step: d(y) = normal·y + offset
+    (world frame).
+
+    Attributes:
+      normal: [N, B, dim] unit normals, pointing out of the bodies.
+      offset: [N, B].
+    """
+
+    normal: jax.Array
+    offset: jax.Array
+
+    def packed(self):
+        """[N, B, dim + 1]: (normal, offset), as the compiled passes take them."""
+        return jnp.concatenate([self.normal, self.offset[..., None]], axis=-1)
+
+    @classmethod
+    def unpacked(cls, packed):
+        return cls(packed[..., :-1], packed[..., -1])
+
+    def distance(self, position):
+        """[N, B] each plane's d at positions [N, dim]."""
+        return jnp.sum(self.normal * position[:, None, :], axis=-1) + self.offset
+
+
+def trace(body: Body, start, end, margin: float, steps: int = TRACE_STEPS, side=None):
+    """Sphere tracing from `start` toward `end` [N, dim] (body frame): the last point of the
+    segment whose distance is still ≥ `margin` as far as `steps` evaluations find, never
+    past it (D is 1-Lipschitz). Returns (that point, its D, its ∇D)."""
+    delta = end - start
+    length = jnp.sqrt(jnp.sum(delta * delta, axis=1))
+    inverse = 1.0 / jnp.maximum(length, 1e-30)
+    s = jnp.zeros(start.shape[0], start.dtype)
+    for _ in range(steps):
+        point = start + s[:, None] * delta
+        d, _ = distance(body, point, side, gradient=False)
+        s = jnp.minimum(1.0, s + jnp.maximum(d - margin, 0.0) * inverse)
+    point = start + s[:, None] * delta
+    d, normal = distance(body, point, side)
+    return point, d, normal
+
+
+def contact_planes(params, state, predicted, config) -> Planes:
+    """Every particle's plane of every body (module docstring), at x* for the pose at
+    t + dt, traced from x at the pose at t."""
+    dtype = predicted.dtype
+    t = step_time(params, state)
+    margin = body_margin(config)
+    normals, offsets = [], []
+    for body in config.bodies:
+        before = pose(body, params, t, config.dim, dtype)
+        after = pose(body, params, t + params.dt, config.dim, dtype)
+        start = _to_body(before, state.position)
+        end = _to_body(after, predicted)
+        point, d, gradient = trace(body, start, end, margin, side=sheet_side(body, start, end))
+        at_end = d + jnp.sum(gradient * (end - point), axis=1)  # the plane's d at x*
+        world_normal = gradient if after is None else after.direction_to_world(gradient)
+        normals.append(world_normal)
+        offsets.append(at_end - jnp.sum(world_normal * predicted, axis=1))
+    return Planes(jnp.stack(normals, axis=1), jnp.stack(offsets, axis=1))
+
+
+def frame_planes(params, state, config, t=None) -> Planes:
+    """Every particle's tangent plane of every body at its own position, at time t (default
+    its step's): what a frame's density and checks count of the bodies."""
+    dtype = state.position.dtype
+    t = step_time(params, state) if t is None else t
+    normals, offsets = [], []
+    for body in config.bodies:
+        p = pose(body, params, t, config.dim, dtype)
+        d, gradient = distance(body, _to_body(p, state.position))
+        world_normal = gradient if p is None else p.direction_to_world(gradient)
+        normals.append(world_normal)
+        offsets.append(d - jnp.sum(world_normal * state.position, axis=1))
+    return Planes(jnp.stack(normals, axis=1), jnp.stack(offsets, axis=1))
+
+
+def project_out(params, state, position, config, rounds: int = 2):
+    """Dynamic positions at the step's end moved out of every body along ∇D to `margin`
+    (the true fields at the pose at t + dt, `rounds` times: a concave corner's second face
+    may need a second push). The iterations kept them on their planes' side; where a
+    surface is sharp (a hole's rim, an edge) the plane and the field part, and this closes
+    the gap."""
+    dtype = position.dtype
+    t = step_time(params, state) + params.dt
+    margin = body_margin(config)
+    dynamic = state.dynamic[:, None]
+    sides = []
+    for body in config.bodies:
+        before = pose(body, params, t - params.dt, config.dim, dtype)
+        start = _to_body(before, state.position)
+        end = _to_body(pose(body, params, t, config.dim, dtype), position)
+        sides.append(sheet_side(body, start, end))
+    for _ in range(rounds):
+        for body, side in zip(config.bodies, sides):
+            p = pose(body, params, t, config.dim, dtype)
+            d, gradient = distance(body, _to_body(p, position), side)
+            normal = gradient if p is None else p.direction_to_world(gradient)
+            push = jnp.maximum(margin - d, 0.0)
+            position = jnp.where(dynamic, position + push[:, None] * normal, position)
+    return position
+
+
+def body_margin(config) -> float:
+    """How far outside a body fluid is kept, m: half a spacing (the first lattice layer)."""
+    return 0.5 * config.spacing
+
+
+def planar_fraction(d, config):
+    """φ(d) and φ'(d) of planes at distances d [...] (clamped at 0): the rest lattice beyond
+    a plane as a fraction of ρ0, `walls.wall_fraction`'s one-wall term."""
+    from jpbf import walls
+
+    table = walls.wall_table(config.dim, config.spacing, config.kernel_radius)
+    d = jnp.maximum(d, 0.0)
+    q2 = jnp.asarray([q for q, _ in table.plane_terms[0]], d.dtype)
+    weight = table.scale * jnp.asarray([m for _, m in table.plane_terms[0]], d.dtype)
+    z = d[..., None, None] + jnp.asarray(table.offsets, d.dtype)[:, None]  # [..., R, 1]
+    u = jnp.maximum(table.h * table.h - q2 - z * z, 0.0)  # [..., R, Q]
+    phi = jnp.sum(weight * u * u * u, axis=(-2, -1))
+    slope = jnp.sum(-6.0 * weight * u * u * z, axis=(-2, -1))
+    return phi, slope
+
+
+def boundary_terms(position, planes: Planes, config, wall=None):
+    """(φ, ∇φ) of the walls (`wall`, or None) plus the bodies' planes at `position`: each
+    body its own plane, summed (two bodies meeting in a concave corner both count)."""
+    phi, slope = planar_fraction(planes.distance(position), config)  # [N, B]
+    grad = jnp.sum(slope[..., None] * planes.normal, axis=1)
+    phi = jnp.sum(phi, axis=1)
+    if wall is None:
+        return phi, grad
+    return wall[0] + phi, wall[1] + grad
+
+
+def collide(position, planes: Planes, config, dynamic=None):
+    """Dynamic positions moved along each body's plane's normal in turn to `body_margin` on
+    its side."""
+    moved = position
+    margin = body_margin(config)
+    for b in range(planes.offset.shape[1]):
+        normal = planes.normal[:, b]
+        gap = jnp.sum(normal * moved, axis=1) + planes.offset[:, b]
+        moved = moved + jnp.maximum(margin - gap, 0.0)[:, None] * normal
+    if dynamic is None or not config.has_static:
+        return moved
+    return jnp.where(dynamic[:, None], moved, position)
+
+
+# ----------------------------------------------------------------------------- friction
+
+
+def body_velocity(params, state, position, body: Body, config):
+    """[N, dim] the velocity of a body where each particle is, over the step (None for a
+    body that never moves)."""
+    t = step_time(params, state)
+    after = pose(body, params, t + params.dt, config.dim, position.dtype)
+    if after is None:
+        return None
+    before = pose(body, params, t, config.dim, position.dtype)
+    return (position - before.to_world(after.to_body(position))) / params.dt
+
+
+def _tangential(v, normal):
+    return v - jnp.sum(v * normal, axis=-1, keepdims=True) * normal
+
+
+def friction_change(params, state, position, velocity, planes, config):
+    """Δv [N, dim] of the boundary friction (module docstring) of the bodies' planes (None:
+    no bodies) and the domain's walls: each boundary b takes −min(1, ν_b dt/h² φ_b) of the
+    tangential velocity relative to it, ν_b = `Params.friction` (m²/s): a viscous stress
+    across the kernel's layer, so that one value holds as h and dt are refined."""
+    strength = params.friction * params.dt / config.kernel_radius**2
+    change = jnp.zeros_like(velocity)
+
+    def share(phi):  # at most the whole tangential velocity: a wall cannot reverse the flow
+        return jnp.minimum(strength * phi, 1.0)[:, None]
+
+    if planes is not None:
+        phi, _ = planar_fraction(planes.distance(position), config)  # [N, B]
+        for b, body in enumerate(config.bodies):
+            wall = body_velocity(params, state, position, body, config)
+            relative = velocity if wall is None else velocity - wall
+            change = change - share(phi[:, b]) * _tangential(relative, planes.normal[:, b])
+    if config.walls == "boundary":
+        lo = jnp.asarray(config.domain_min, position.dtype)
+        hi = jnp.asarray(config.domain_max, position.dtype)
+        for axis in range(config.dim):
+            normal = jnp.zeros((config.dim,), position.dtype).at[axis].set(1.0)
+            for gap in (position[:, axis] - lo[axis], hi[axis] - position[:, axis]):
+                phi, _ = planar_fraction(gap, config)
+                change = change - share(phi) * _tangential(velocity, normal)
+    return change
+
+
+# ----------------------------------------------------------------------------- leaks
+
+
+# Sphere-tracing steps of the leak count's crossing test (a grazing move converges slowest).
+LEAK_TRACE_STEPS = 8
+
+
+def _reaches_surface(body: Body, start, end, tolerance, side=None):
+    """[N] bool: sphere tracing from `start` toward `end` (margin 0) comes within
+    `tolerance` of the body's surface, or into it."""
+    point, d, _ = trace(body, start, end, 0.0, steps=LEAK_TRACE_STEPS, side=side)
+    return d <= tolerance
+
+
+def leak_mask(params, state, new_position, config):
+    """[N] bool: fluid particles that end a step inside a body (D < 0) or whose move passes
+    through one (a crossing test: a particle can jump a body thinner than its step and end
+    outside it). The move is taken as straight in the body's frame, from its pose at t to
+    its pose at t + dt. Only moves that can reach a surface (D(a) + D(b) ≤ |b − a|, D being
+    1-Lipschitz) are traced, and not at all in a step where there is none."""
+    from jpbf.solver import _any_in_batch
+
+    dtype = new_position.dtype
+    t = step_time(params, state)
+    tolerance = 1e-3 * config.spacing
+    leaked = jnp.zeros(new_position.shape[0], bool)
+    for body in config.bodies:
+        before = _to_body(pose(body, params, t, config.dim, dtype), state.position)
+        after = _to_body(pose(body, params, t + params.dt, config.dim, dtype), new_position)
+        side = sheet_side(body, before, after)
+        d_before, _ = distance(body, before, side, gradient=False)
+        d_after, _ = distance(body, after, side, gradient=False)
+        length = jnp.sqrt(jnp.sum((after - before) ** 2, axis=1))
+        candidate = state.dynamic & (d_before + d_after <= length + tolerance)
+        through = jax.lax.cond(
+            _any_in_batch(candidate),
+            lambda: candidate & _reaches_surface(body, before, after, tolerance, side),
+            lambda: jnp.zeros_like(candidate),
+        )
+        leaked = leaked | (d_after < 0) | through
+    return jax.lax.stop_gradient(leaked & state.dynamic)
+
+
+def inside_count(params, state, config, t=None):
+    """Fluid particles of a state inside any body (D < 0) at time t (default its step's)."""
+    t = step_time(params, state) if t is None else t
+    inside = jnp.zeros(state.position.shape[0], bool)
+    for body in config.bodies:
+        p = pose(body, params, t, config.dim, state.position.dtype)
+        inside = inside | (distance(body, _to_body(p, state.position), gradient=False)[0] < 0)
+    return jnp.sum(inside & state.dynamic)
+
+
+def field_digest(*parts) -> str:
+    """A digest of arrays and numbers (a mesh's triangles and its grid), for caching."""
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(
+            np.ascontiguousarray(part).tobytes()
+            if isinstance(part, np.ndarray)
+            else repr(part).encode()
+        )
+    return h.hexdigest()[:32]

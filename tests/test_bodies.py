@@ -1,0 +1,567 @@
+"""Implicit bodies (jpbf.bodies): distance fields against independent references, the plane's
+rest lattice against a brute-force ghost sum, the compiled passes against the pure-JAX ones,
+leaks counted by a crossing test, containers and sheets that hold water, and gradients
+through the bodies' poses and the friction against central differences."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jpbf import bodies, kernels, native, solver
+from jpbf.rollout import simulator_for
+from jpbf.scene import build, validate
+from jpbf.state import lattice_constants
+
+pytestmark = pytest.mark.xdist_group("bodies")
+
+
+def _scene(text: str):
+    import tomllib
+
+    return validate(tomllib.loads(text))
+
+
+BLOCK = """
+dim = 2
+steps = {steps}
+[domain]
+min = [0.0, 0.0]
+max = [0.6, 0.4]
+[particles]
+spacing = 0.02
+[[fluid]]
+min = [0.0, 0.0]
+max = [0.16, 0.24]
+[[static]]
+name = "block"
+min = [0.3, 0.0]
+max = [0.34, 0.1]
+boundary = "{boundary}"
+[solver]
+dt = 0.004
+iterations = 4
+[physics]
+viscosity = 0.01
+friction = {friction}
+[output]
+save_every = {steps}
+"""
+
+
+def block_scene(steps=10, boundary="implicit", friction=0.0):
+    return _scene(BLOCK.format(steps=steps, boundary=boundary, friction=friction))
+
+
+# ----------------------------------------------------------------------------- fields
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_box_distance_is_the_distance_to_the_box(dim):
+    """Against the distance to densely sampled points of the box's surface (outside) and to
+    its faces (inside), and the gradient against central differences."""
+    rng = np.random.default_rng(dim)
+    lo, hi = np.zeros(dim), np.asarray([0.3, 0.2, 0.1][:dim])
+    center, half = (lo + hi) / 2, (hi - lo) / 2
+    points = rng.uniform(-0.15, 0.45, (400, dim))
+    d, grad = bodies.box_distance(jnp.asarray(points), tuple(center), tuple(half))
+    d, grad = np.asarray(d), np.asarray(grad)
+    # Reference: the box's surface sampled on a fine grid of each face.
+    axes = [np.linspace(lo[k], hi[k], 61) for k in range(dim)]
+    surface = []
+    for k in range(dim):
+        for side in (lo[k], hi[k]):
+            grids = [axes[j] if j != k else np.asarray([side]) for j in range(dim)]
+            surface.append(np.stack(np.meshgrid(*grids, indexing="ij"), -1).reshape(-1, dim))
+    surface = np.concatenate(surface)
+    nearest = np.min(np.linalg.norm(points[:, None] - surface[None], axis=-1), axis=1)
+    inside = np.all((points > lo) & (points < hi), axis=1)
+    step = max(np.diff(axes[k])[0] for k in range(dim))
+    np.testing.assert_allclose(np.abs(d), nearest, atol=step)
+    np.testing.assert_array_equal(d < 0, inside)
+    eps = 1e-6
+    for k in range(dim):
+        e = np.zeros(dim)
+        e[k] = eps
+        up = np.asarray(bodies.box_distance(jnp.asarray(points + e), tuple(center), tuple(half))[0])
+        down = np.asarray(
+            bodies.box_distance(jnp.asarray(points - e), tuple(center), tuple(half))[0]
+        )
+        smooth = np.abs(up - down - 2 * eps * grad[:, k]) < 1e-3 * eps  # off ridges
+        assert smooth.mean() > 0.95
+        np.testing.assert_allclose(((up - down) / (2 * eps))[smooth], grad[smooth, k], atol=1e-6)
+
+
+def test_a_mesh_field_is_a_sphere_s_signed_distance(tmp_path, monkeypatch):
+    """libigl's field of an icosphere, read back by trilinear interpolation, against the
+    analytic distance |x − c| − r (to the mesh's chord error and the grid's)."""
+    import trimesh
+
+    from jpbf.scene.meshes import mesh_field
+
+    monkeypatch.setenv("JPBF_CACHE", str(tmp_path))
+    radius = 0.1
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    field = mesh_field([sphere], sheet=False, cell=0.01, pad=0.05)
+    assert list(tmp_path.glob("fields/*.npy")), "the field is cached on disk"
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.14, 0.14, (2000, 3))
+    s, grad = bodies.sample_field(field, jnp.asarray(points, jnp.float32))
+    exact = np.linalg.norm(points, axis=1) - radius
+    near = np.abs(exact) < 0.03
+    np.testing.assert_allclose(np.asarray(s)[near], exact[near], atol=1.5e-3)
+    radial = points / np.linalg.norm(points, axis=1, keepdims=True)
+    cosine = np.sum(np.asarray(grad)[near] * radial[near], axis=1)
+    assert cosine.min() > 0.98
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_plane_s_lattice_is_the_ghost_lattice_beyond_it(dim):
+    """φ(d) of `planar_fraction` against an explicit sum of W over the rest lattice continued
+    beyond a plane at distance d (rows at d + s/2 + k s), over the lattice kernel sum; its
+    slope against central differences."""
+    spacing, h = 0.01, 0.02
+    config = dataclasses.replace(block_scene_config(), dim=dim, spacing=spacing, kernel_radius=h)
+    lattice = lattice_constants(dim, spacing, h)
+    d = np.linspace(0.0, 0.025, 26)
+    phi, slope = bodies.planar_fraction(jnp.asarray(d), config)
+    reach = int(np.ceil(h / spacing)) + 1
+    expected = []
+    for distance in d:
+        total = 0.0
+        for q in itertools.product(range(-reach, reach + 1), repeat=dim - 1):
+            for k in range(reach + 1):
+                z = distance + (k + 0.5) * spacing
+                r2 = z * z + spacing**2 * sum(c * c for c in q)
+                if r2 < h * h:
+                    total += kernels.poly6_constant(dim, h) * (h * h - r2) ** 3
+        expected.append(total / lattice.kernel_sum)
+    np.testing.assert_allclose(np.asarray(phi), expected, rtol=1e-5, atol=1e-9)
+    eps = 1e-6
+    up = np.asarray(bodies.planar_fraction(jnp.asarray(d[1:-1] + eps), config)[0])
+    down = np.asarray(bodies.planar_fraction(jnp.asarray(d[1:-1] - eps), config)[0])
+    np.testing.assert_allclose(
+        np.asarray(slope)[1:-1], (up - down) / (2 * eps), rtol=1e-4, atol=1e-6
+    )
+    # A lattice particle half a spacing from the plane reads the full lattice: its fluid
+    # neighbours (its own row and the rows on its side) plus φ make 1.
+    own_side = 0.0
+    for q in itertools.product(range(-reach, reach + 1), repeat=dim - 1):
+        for k in range(reach + 1):
+            r2 = (k * spacing) ** 2 + spacing**2 * sum(c * c for c in q)
+            if r2 < h * h:
+                own_side += kernels.poly6_constant(dim, h) * (h * h - r2) ** 3
+    half = float(bodies.planar_fraction(jnp.asarray([0.5 * spacing]), config)[0][0])
+    assert own_side / lattice.kernel_sum + half == pytest.approx(1.0, rel=1e-6)
+
+
+def block_scene_config():
+    return build(block_scene()).config
+
+
+# ----------------------------------------------------------------------------- the passes
+
+
+@pytest.mark.skipif(not native.available(), reason="compiled kernels not built")
+def test_the_compiled_passes_with_bodies_equal_the_pure_jax_passes():
+    """One step of a column pressed against an implicit block, both pair backends."""
+    built = build(block_scene())
+    state = built.state
+    moved = state.position + jnp.asarray([0.15, 0.0], jnp.float32)
+    state = dataclasses.replace(state, position=moved, velocity=jnp.full_like(moved, 0.4))
+    outs = {}
+    for backend in ("native", "jax"):
+        config = dataclasses.replace(built.config, pair_backend=backend)
+        sim = simulator_for(config)
+        neighbors = sim.allocate(state)
+        out, _ = jax.jit(sim.step)(built.params, state, neighbors)
+        outs[backend] = np.asarray(out.position)
+    block = built.config.bodies[0]
+    d, _ = bodies.box_distance(jnp.asarray(outs["jax"]), block.center, block.half)
+    assert float(jnp.min(d)) >= 0.5 * 0.02 * (1 - 1e-4)  # the push reached the block
+    assert np.sum(np.asarray(d) < 0.03) > 5
+    np.testing.assert_allclose(outs["native"], outs["jax"], atol=2e-6)
+
+
+# ----------------------------------------------------------------------------- leaks
+
+
+def test_a_particle_across_a_thin_wall_is_counted():
+    """A move that jumps a wall thinner than itself ends outside it, and is a leak; a move
+    beside the wall, over its top or along it is not."""
+    config = build(block_scene()).config
+    params, state = build(block_scene()).params, build(block_scene()).state
+    start = np.asarray(
+        [[0.29, 0.05], [0.29, 0.05], [0.29, 0.15], [0.29, 0.05], [0.31, 0.11]], np.float32
+    )
+    end = np.asarray(
+        [[0.35, 0.05], [0.32, 0.05], [0.35, 0.15], [0.29, 0.08], [0.33, 0.11]], np.float32
+    )
+    n = len(start)
+    small = dataclasses.replace(
+        state,
+        position=jnp.asarray(start),
+        velocity=jnp.zeros((n, 2), jnp.float32),
+        mass=jnp.ones(n, jnp.float32),
+        static=jnp.zeros(n, bool),
+    )
+    leaked = np.asarray(bodies.leak_mask(params, small, jnp.asarray(end), config))
+    # through (both ends outside), into, over the top, along, over the top's margin
+    np.testing.assert_array_equal(leaked, [True, True, False, False, False])
+    inside = bodies.inside_count(
+        params, dataclasses.replace(small, position=jnp.asarray(end)), config
+    )
+    assert int(inside) == 1
+
+
+def test_every_move_through_a_body_is_counted():
+    """A column thrown 0.2 m to the right at a 4 cm block, from many starting offsets: the
+    leak count against a brute-force test of 2 000 points along each move."""
+    built = build(block_scene())
+    block = built.config.bodies[0]
+    base = np.asarray(built.state.position)
+    for shift in (0.06, 0.1, 0.13, 0.17):
+        start = base + np.asarray([shift, 0.0])
+        end = start + np.asarray([0.2, 0.03])
+        state = dataclasses.replace(built.state, position=jnp.asarray(start, jnp.float32))
+        leaked = np.asarray(
+            bodies.leak_mask(built.params, state, jnp.asarray(end, jnp.float32), built.config)
+        )
+        samples = start[:, None] + np.linspace(0, 1, 2000)[None, :, None] * (end - start)[:, None]
+        d, _ = bodies.box_distance(jnp.asarray(samples.reshape(-1, 2)), block.center, block.half)
+        through = (np.asarray(d).reshape(len(start), -1) < 0).any(axis=1)
+        started_inside = (
+            np.asarray(bodies.box_distance(jnp.asarray(start), block.center, block.half)[0]) < 0
+        )
+        assert through.sum() > 5
+        np.testing.assert_array_equal(leaked, through | started_inside, err_msg=str(shift))
+
+
+# ----------------------------------------------------------------------------- scenes
+
+SPHERE = """
+dim = 3
+duration = {duration}
+[domain]
+min = [0.0, 0.0, 0.0]
+max = [0.3, 0.3, 0.3]
+[particles]
+spacing = 0.02
+[[mesh]]
+file = "{file}"
+role = "container"
+name = "ball"
+translation = [0.15, 0.15, 0.15]
+[[mesh]]
+file = "{file}"
+role = "fluid"
+name = "water"
+translation = [0.15, 0.15, 0.15]
+clip_max = [0.3, 0.15, 0.3]
+[[gravity_keys]]
+t = 0.0
+value = [0.0, -9.81, 0.0]
+[[gravity_keys]]
+t = {turn}
+value = [8.5, 4.9, 0.0]
+[solver]
+dt = 0.004
+iterations = 4
+[output]
+save_every = 25
+"""
+
+
+@pytest.fixture(scope="module")
+def sphere_file(tmp_path_factory):
+    import trimesh
+
+    path = tmp_path_factory.mktemp("meshes") / "ball.obj"
+    trimesh.creation.icosphere(subdivisions=3, radius=0.12).export(path)
+    return path
+
+
+def _run(scene):
+    built = build(scene)
+    sim = simulator_for(built.config)
+    neighbors = sim.allocate_run(built.state)
+    frames = list(
+        sim.frames(built.params, built.state, scene.steps, scene.save_every, 0, neighbors)
+    )
+    return built, frames
+
+
+def test_a_closed_container_keeps_its_fluid_under_turning_gravity(sphere_file):
+    """A sphere half full, gravity turned 120° in 0.4 s: no fluid particle ever inside the
+    shell or beyond it, and none counted crossing."""
+    scene = _scene(SPHERE.format(file=sphere_file, duration=0.8, turn=0.4))
+    built, frames = _run(scene)
+    assert built.config.bodies and built.config.bodies[0].role == "container"
+    assert not np.asarray(built.state.static).any()  # a field, no particles
+    centre = np.asarray([0.15, 0.15, 0.15])
+    for frame in frames:
+        fluid = np.asarray(frame.state.position)
+        assert np.linalg.norm(fluid - centre, axis=1).max() < 0.12
+        assert int(bodies.inside_count(built.params, frame.state, built.config)) == 0
+    assert int(frames[-1].state.leaks) == 0
+    # The fluid did follow gravity round: its centroid moved toward +x.
+    assert np.asarray(frames[-1].state.position)[:, 0].mean() > centre[0] + 0.02
+
+
+TRAY = """
+dim = 3
+duration = 0.6
+[domain]
+min = [0.0, 0.0, 0.0]
+max = [0.3, 0.3, 0.3]
+[particles]
+spacing = 0.02
+[[mesh]]
+file = "{file}"
+role = "sheet"
+name = "tray"
+[[fluid]]
+min = [0.06, 0.12, 0.06]
+max = [0.24, 0.22, 0.24]
+[solver]
+dt = 0.004
+iterations = 4
+[output]
+save_every = 50
+"""
+
+
+def _tray(path):
+    """An open box of five zero-thickness rectangles (no lid): x, z in [0.04, 0.26], floor at
+    y = 0.1, walls to y = 0.26."""
+    import trimesh
+
+    lo, hi = np.asarray([0.04, 0.1, 0.04]), np.asarray([0.26, 0.26, 0.26])
+    box = trimesh.creation.box(bounds=[lo, hi])
+    top = box.triangles_center[:, 1] > hi[1] - 1e-9
+    tray = trimesh.Trimesh(box.vertices, box.faces[~top], process=False)
+    assert not tray.is_watertight
+    tray.export(path)
+
+
+def test_an_open_sheet_holds_water_and_stays_open(tmp_path):
+    """Water dropped into a tray made of one open sheet: none passes its floor or walls (a
+    crossing would be counted and would put fluid below the floor), and the tray has no lid
+    (fluid seeded above the rim is not dropped or pushed)."""
+    path = tmp_path / "tray.obj"
+    _tray(path)
+    scene = _scene(TRAY.format(file=path))
+    built, frames = _run(scene)
+    final = np.asarray(frames[-1].state.position)
+    assert len(final) == 81 * 5  # 9 x 5 x 9 seeded: nothing dropped, no lid in the way
+    assert final[:, 1].min() > 0.1  # above the floor
+    assert (np.abs(final[:, [0, 2]] - 0.15) < 0.11).all()  # inside the walls
+    assert int(frames[-1].state.leaks) == 0
+    # Fluid above the rim: a column dropped from there falls in (the top is open).
+    high = dataclasses.replace(
+        built.state,
+        position=built.state.position + jnp.asarray([0.0, 0.06, 0.0], jnp.float32),
+    )
+    sim = simulator_for(built.config)
+    neighbors = sim.allocate_run(high)
+    out, _ = sim.rollout(built.params, high, neighbors, 30, checkpoint=False)
+    assert np.asarray(out.position)[:, 1].max() < 0.26
+
+
+# ----------------------------------------------------------------------------- gradients
+
+MOVING = """
+dim = 2
+steps = 12
+[domain]
+min = [0.0, 0.0]
+max = [0.4, 0.3]
+[particles]
+spacing = 0.02
+[[fluid]]
+min = [0.0, 0.0]
+max = [0.14, 0.14]
+[[static]]
+name = "paddle"
+min = [0.16, 0.04]
+max = [0.2, 0.14]
+[[motion]]
+group = "paddle"
+[[motion.keys]]
+t = 0.0
+[[motion.keys]]
+t = 0.05
+translation = [-0.03, 0.0]
+rotation = [30.0]
+[solver]
+dt = 0.004
+iterations = 4
+[physics]
+friction = 0.05
+[output]
+save_every = 12
+"""
+
+
+def test_pose_and_friction_gradients_match_central_differences():
+    """d(mean x of the fluid after 12 steps)/d(key translation, key rotation, pivot,
+    friction), float64, against central differences of the same rollout."""
+    # float64 (the test session enables x64: conftest).
+    built = build(_scene(MOVING), dtype="float64")
+    config = dataclasses.replace(built.config, pair_backend="jax")
+    assert config.bodies and config.bodies[0].motion == 0 and config.friction
+    sim = simulator_for(config)
+    neighbors = sim.allocate(built.state, capacity=64)
+
+    def loss(params):
+        final, _ = sim.rollout(params, built.state, neighbors, 12, checkpoint=False)
+        fluid = ~built.state.static
+        return jnp.sum(jnp.where(fluid, final.position[:, 0], 0.0)) / jnp.sum(fluid)
+
+    grads = jax.jit(jax.grad(loss))(built.params)
+    f = jax.jit(loss)
+    checks = [
+        ("motion_translation", (0, 1, 0), 1e-4),
+        ("motion_rotation", (0, 1, 0), 1e-2),
+        ("motion_pivot", (0, 1), 1e-4),
+        ("friction", (), 1e-3),
+    ]
+    for name, index, eps in checks:
+        value = getattr(built.params, name)
+        plus = built.params.replace(**{name: value.at[index].add(eps)})
+        minus = built.params.replace(**{name: value.at[index].add(-eps)})
+        central = (f(plus) - f(minus)) / (2 * eps)
+        analytic = getattr(grads, name)[index]
+        assert abs(float(central)) > 1e-6, name  # the loss does depend on it
+        np.testing.assert_allclose(float(analytic), float(central), rtol=2e-3, err_msg=name)
+
+
+@pytest.mark.skipif(not native.available(), reason="compiled kernels not built")
+def test_the_native_path_s_gradient_with_bodies_is_the_pure_jax_one():
+    """With bodies the compiled passes take the pure-JAX passes' derivatives: the friction
+    gradient through a native run equals the pure-JAX run's."""
+    built = build(_scene(MOVING))
+    values = {}
+    for backend in ("native", "jax"):
+        config = dataclasses.replace(built.config, pair_backend=backend)
+        sim = simulator_for(config)
+        neighbors = sim.allocate(built.state, capacity=64)
+
+        def loss(params):
+            final, _ = sim.rollout(params, built.state, neighbors, 12)
+            return jnp.mean(final.position[:, 0])
+
+        values[backend] = jax.jit(jax.grad(loss))(built.params)
+    for name in ("friction", "motion_translation", "viscosity"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(values["native"], name)),
+            np.asarray(getattr(values["jax"], name)),
+            rtol=2e-3,
+            atol=1e-6,
+            err_msg=name,
+        )
+
+
+# ----------------------------------------------------------------------------- friction
+
+
+def test_friction_slows_a_flow_along_the_floor_and_not_a_resting_one():
+    """Friction takes tangential speed from fluid flowing along the floor (the dam break's
+    front is behind the frictionless one) and leaves water at rest at rest."""
+    fronts = {}
+    for friction in (0.0, 1.0):
+        built, frames = _run(block_scene(steps=20, friction=friction))
+        fronts[friction] = np.asarray(frames[-1].state.position)[:, 0].max()
+    assert fronts[0.0] < 0.29  # not yet at the block
+    assert fronts[1.0] < fronts[0.0] - 0.005
+    config = dataclasses.replace(build(block_scene(friction=0.1)).config, bodies=())
+    velocity = jnp.zeros((3, 2), jnp.float32)
+    position = jnp.asarray([[0.1, 0.01], [0.2, 0.15], [0.01, 0.2]], jnp.float32)
+    params = build(block_scene(friction=0.1)).params
+    state = build(block_scene()).state
+    change = bodies.friction_change(params, state, position, velocity, None, config)
+    np.testing.assert_array_equal(np.asarray(change), 0.0)
+    moving = jnp.asarray([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]], jnp.float32)
+    change = np.asarray(bodies.friction_change(params, state, position, moving, None, config))
+    assert change[0, 0] < 0 and change[0, 1] == 0  # along the floor: slowed, not lifted
+    assert change[1, 0] == 0  # far from every wall
+    assert change[2, 1] < 0 and change[2, 0] == 0  # along the left wall
+
+
+def test_solver_step_has_no_body_code_without_bodies():
+    """A scene without bodies compiles none of it (no trace, no planes, no leak count)."""
+    built = build(block_scene(boundary="particles"))
+    assert built.config.bodies == () and built.state.leaks is None
+    sim = simulator_for(built.config)
+    neighbors = sim.allocate(built.state)
+    text = str(jax.make_jaxpr(sim.step)(built.params, built.state, neighbors))
+    assert "bodies" not in text
+    assert solver.pair_backend(built.config) in ("native", "jax")
+
+
+DRUM = """
+dim = 3
+duration = 1.0
+[domain]
+min = [0.0, 0.0, 0.0]
+max = [0.24, 0.24, 0.12]
+[particles]
+spacing = 0.02
+[[mesh]]
+file = "{file}"
+role = "container"
+name = "drum"
+translation = [0.12, 0.12, 0.06]
+[[mesh]]
+file = "{file}"
+role = "fluid"
+name = "water"
+translation = [0.12, 0.12, 0.06]
+clip_max = [0.24, 0.12, 0.12]
+[[motion]]
+group = "drum"
+pivot = [0.12, 0.12, 0.06]
+[[motion.keys]]
+t = 0.0
+[[motion.keys]]
+t = 0.5
+rotation = [0.0, 0.0, 90.0]
+[[motion.keys]]
+t = 1.0
+rotation = [0.0, 0.0, 180.0]
+[solver]
+dt = 0.004
+iterations = 4
+[physics]
+friction = {friction}
+[output]
+save_every = 125
+"""
+
+
+def test_a_turning_drum_drags_its_water_round(tmp_path):
+    """A closed drum (a cylinder mesh, axis z) half full, turned at 0.5 rev/s for 1 s: with
+    friction the water turns with it (its mean angular velocity about the axis, in the drum's
+    sense; 10 % of the drum's after 1 s here), without friction barely; neither leaks."""
+    import trimesh
+
+    path = tmp_path / "drum.obj"
+    trimesh.creation.cylinder(radius=0.09, height=0.08, sections=48).export(path)
+    spin = {}
+    for friction in (0.0, 0.5):
+        built, frames = _run(_scene(DRUM.format(file=path, friction=friction)))
+        state = frames[-1].state
+        x = np.asarray(state.position)[:, :2] - 0.12
+        v = np.asarray(state.velocity)[:, :2]
+        omega = (x[:, 0] * v[:, 1] - x[:, 1] * v[:, 0]) / np.maximum(np.sum(x * x, axis=1), 1e-6)
+        spin[friction] = float(np.mean(omega))
+        assert int(state.leaks) == 0
+        assert np.linalg.norm(x, axis=1).max() < 0.09
+    drum = np.pi  # rad/s
+    assert spin[0.5] > 0.05 * drum, spin
+    assert spin[0.5] > 3 * abs(spin[0.0]), spin

@@ -112,18 +112,11 @@ def bodies_of(data: dict) -> tuple:
         label = f"mesh[{i}] ('{entry['file']}')"
         name = entry["name"] or f"mesh{i}"
         try:
-            path = resolve_path(entry["file"], None)
-            matrix = transform_matrix(entry["scale"], entry["rotation"], entry["translation"])
-            meshes = load_meshes(path, matrix, entry["object"])
+            parts = [(g, [m for _, m in members]) for g, members in mesh_groups(entry, i)]
         except GeometryError as err:
             raise SceneError(
                 f"{label}: {err}" if not str(err).startswith(label) else str(err)
             ) from None
-        parts = (
-            [(f"{name}.{obj}", [m]) for obj, m in meshes]
-            if entry["split"]
-            else [(name, [m for _, m in meshes])]
-        )
         default = 0.0 if entry["role"] == "sheet" else h
         thickness = entry["thickness"] if entry["thickness"] is not None else default
         cell = entry["map_cell"] or spacing
@@ -304,6 +297,18 @@ def params_of(data: dict, dtype: str) -> Params:
 # ----------------------------------------------------------------------------- TOML out
 
 
+def mesh_groups(entry: dict, i: int):
+    """A `[[mesh]]` entry's meshes, loaded and transformed, as [(group, [(object, mesh)])]:
+    one group per object named `NAME.OBJECT` with `split`, else one of them all."""
+    name = entry["name"] or f"mesh{i}"
+    path = resolve_path(entry["file"], None)
+    matrix = transform_matrix(entry["scale"], entry["rotation"], entry["translation"])
+    meshes = load_meshes(path, matrix, entry["object"])
+    if entry["split"]:
+        return [(f"{name}.{obj}", [(obj, m)]) for obj, m in meshes]
+    return [(name, meshes)]
+
+
 def mesh_points(data: dict):
     """The `[[mesh]]` entries of a resolved scene as ([(group, static points)],
     [(group, fluid points)]), on the lattice anchored at the domain's lower corner.
@@ -322,16 +327,8 @@ def mesh_points(data: dict):
         if entry["role"] != "fluid" and entry["boundary"] == "implicit":
             continue  # a distance field (`bodies_of`), no particles
         label = f"mesh[{i}] ('{entry['file']}')"
-        name = entry["name"] or f"mesh{i}"
         try:
-            path = resolve_path(entry["file"], None)
-            matrix = transform_matrix(entry["scale"], entry["rotation"], entry["translation"])
-            meshes = load_meshes(path, matrix, entry["object"])
-            parts = (
-                [(f"{name}.{obj}", [(obj, m)]) for obj, m in meshes]
-                if entry["split"]
-                else [(name, meshes)]
-            )
+            parts = mesh_groups(entry, i)
             thickness = entry["thickness"] if entry["thickness"] is not None else h
             for group, members in parts:
                 points = mesh_particles(

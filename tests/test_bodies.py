@@ -544,6 +544,7 @@ save_every = 125
 """
 
 
+@pytest.mark.slow  # two 3D runs of 250 steps with a moving mesh field (make test-slow)
 def test_a_turning_drum_drags_its_water_round(tmp_path):
     """A closed drum (a cylinder mesh, axis z) half full, turned at 0.5 rev/s for 1 s: with
     friction the water turns with it (its mean angular velocity about the axis, in the drum's

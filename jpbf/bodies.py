@@ -59,12 +59,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-BODY_ROLES = ("obstacle", "container", "sheet")
 # Sphere-tracing steps from x toward x* (each one evaluation of the field): a flat face is
 # reached in one, a curved one in two or three.
 TRACE_STEPS = 4
-# Where no body is near, the plane's offset: far beyond the kernel's reach.
-_FAR = 1e3
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -616,6 +616,39 @@ def speed_rows(quick: bool) -> list:
     return rows
 
 
+def drum_check_rows(quick: bool) -> list:
+    """The implicit drum without friction, 1 substep, 1 s: as the scene turns it, turned
+    the other way (the keys' angles negated), and not turned: the fluid's angular momentum
+    over the rigid rotation's (`drum_observer`) every 0.1 s."""
+    import copy
+
+    from jpbf.scene.schema import unresolved, validate
+
+    base = scene_of("drum", "implicit", {"duration": 1.0}, quick)
+    raw = unresolved(base.data)
+    reversed_raw = copy.deepcopy(raw)
+    for key in reversed_raw["motion"][0]["keys"]:
+        key["rotation"] = [0.0, 0.0, -key["rotation"][2]]
+    still_raw = copy.deepcopy(raw)
+    still_raw.pop("motion")
+    variants = {
+        "turned as the scene (counter-clockwise)": base,
+        "turned the other way": validate(reversed_raw),
+        "not turned": validate(still_raw),
+    }
+    observe = drum_observer()
+    rows = []
+    for label, scene in variants.items():
+        built = build(scene)
+        sim = simulator_for(built.config)
+        every = 5 if quick else 25
+        frames = list(sim.frames(built.params, built.state, scene.steps, every))
+        series = [(round(f.time, 3), round(observe(f)["momentum_ratio"], 4)) for f in frames]
+        rows.append(dict(variant=label, momentum_ratio=series))
+        print(f"drum check, {label}: {series}", flush=True)
+    return rows
+
+
 # ----------------------------------------------------------------------------- 2. rest height
 
 
@@ -999,6 +1032,18 @@ def tables(result: dict) -> str:
                 rows,
             )  # fmt: skip
         )
+    if "drum_check" in result:
+        times = [t for t, _ in result["drum_check"][0]["momentum_ratio"]]
+        out.append(
+            _table(
+                ["implicit drum, friction 0, 1 substep"]
+                + [f"L / L_rigid at {t:g} s" for t in times],
+                [
+                    [r["variant"]] + [v for _, v in r["momentum_ratio"]]
+                    for r in result["drum_check"]
+                ],
+            )
+        )
     if "open_tank" in result:
         out.append(
             _table(
@@ -1131,8 +1176,8 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--only",
         default="",
-        help="comma-separated sections: leaks,speed,drum,tank,rest,first,maps (merged into "
-        "an existing boundaries.json; the reruns are listed in it)",
+        help="comma-separated sections: leaks,drum,drum_check,tank,rest,first,maps,speed "
+        "(merged into an existing boundaries.json; the reruns are listed in it)",
     )
     parser.add_argument(
         "--tables", action="store_true", help="print the tables of boundaries.json and stop"
@@ -1230,6 +1275,8 @@ def main(argv=None) -> int:
             print("   drum:", row["rotation"], flush=True)
         result["drum"] = drum_rows
         picture_drum(snaps, out / "boundaries_drum.png")
+    if want("drum_check"):
+        result["drum_check"] = drum_check_rows(quick)
     if want("tank"):
         tank_rows = []
         tank_runs = [(k, 1) for k in ("sheet", "container", "lattice")]

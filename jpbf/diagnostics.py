@@ -214,7 +214,8 @@ def changing_groups(groups: dict, data: dict, n: int) -> np.ndarray:
     name (their static cells change during the run: `LeakMap` leaves them out)."""
     changing = np.zeros(n, bool)
     for entry in (data.get("events") or []) + (data.get("motion") or []):
-        changing |= np.asarray(groups[entry["group"]])
+        if entry["group"] in groups:  # an implicit body moving has no particles here
+            changing |= np.asarray(groups[entry["group"]])
     return changing
 
 

@@ -566,3 +566,14 @@ def test_a_turning_drum_drags_its_water_round(tmp_path):
     drum = np.pi  # rad/s
     assert spin[0.5] > 0.05 * drum, spin
     assert spin[0.5] > 3 * abs(spin[0.0]), spin
+
+
+def test_jpbf_run_runs_a_scene_whose_motion_moves_an_implicit_body(tmp_path):
+    """`wine_bottle`'s bottle is an implicit body on a motion: the run's leak map has no
+    particles of it to leave out, and the run completes with its frames' leak counts."""
+    import jpbf
+
+    scene = jpbf.load("wine_bottle", {"duration": 0.008, "output.save_every": 2})
+    summary = jpbf.run(scene, tmp_path / "wine.h5", progress=False)
+    assert summary.frames_written == 2  # steps 0 and 2
+    assert jpbf.read(tmp_path / "wine.h5")["leaks"].max() == 0

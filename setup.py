@@ -98,7 +98,7 @@ compile_args += ["-isystem", include] if include else []
 def native_library(name: str, extra: list[str]) -> Extension:
     return Extension(
         f"jpbf.native.{name}",
-        sources=["jpbf/native/neighbors.cc", "jpbf/native/pairs.cc"],
+        sources=["jpbf/native/neighbors.cc", "jpbf/native/pairs.cc", "jpbf/native/fields.cc"],
         depends=["jpbf/native/grid.h", "jpbf/native/threads.h"],
         language="c++",
         extra_compile_args=compile_args + extra,

@@ -172,17 +172,16 @@ LEAK_TRACE_STEPS = 8
 def move_leaks(body, lparams, dim, t0, t1, before, after, dynamic, erode, tolerance):
     """[N] bool: `bodies.leak_mask`'s test for one body, with the body's distance taken as
     D + `erode` (0: the body itself; spacing/2: only what goes deeper than half a spacing
-    into it, or through it, counts). The trace is a `lax.fori_loop` (the same steps and
-    arithmetic as `bodies.trace`, which compiles its unrolled loop into much slower code)."""
+    into it, or through it, counts). The trace takes `bodies.trace`'s steps with the eroded
+    distance."""
     dtype = before.dtype
     p0 = bodies.pose(body, lparams, t0, dim, dtype)
     p1 = bodies.pose(body, lparams, t1, dim, dtype)
     a = before if p0 is None else p0.to_body(before)
     b = after if p1 is None else p1.to_body(after)
-    side = bodies.sheet_side(body, a, b)  # a sheet: D from the side the move is held on
 
     def field(x):
-        return bodies.distance(body, x, side, gradient=False)[0] + erode
+        return bodies.distance(body, x, gradient=False)[0] + erode
 
     d_before, d_after = field(a), field(b)
     delta = b - a

@@ -12,8 +12,8 @@ seeded; `[[motion]]` moves the frame): D > 0 outside the body, D < 0 inside, |�
   the mesh's hash) and read by trilinear interpolation, its gradient the interpolant's. A
   body is then made from the mesh's signed distance s: `obstacle` D = s (the solid
   inside), `container` D = |s − t/2| − t/2 (a shell of thickness t outside the surface),
-  `sheet` D = |s| − t/2 (the surface itself, thickness t ≥ 0: an open sheet stays open; a
-  particle is held on the side it is on, `sheet_side`).
+  `sheet` D = |s| − t/2 (the surface itself, thickness t ≥ 0, fluid held on either side: an
+  open sheet stays open).
 
 Each step, every fluid particle takes one boundary plane from each body: the field is
 traced from the particle's position x toward its prediction x* (sphere tracing in the body's
@@ -66,7 +66,7 @@ TRACE_STEPS = 4
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class SampledField:
-    """A signed distance and its gradient on a regular grid, in the body's frame.
+    """A signed distance on a regular grid, in the body's frame.
 
     Attributes:
       origin: the grid's first node, m.
@@ -74,12 +74,17 @@ class SampledField:
       values: [*shape] float32: s at each node.
       digest: a hash of the mesh and the grid (equality and hashing go by it, so that a
         Config holding the field stays hashable and cheap to compare).
+      unsigned_cells: [*(shape − 1)] uint8, or None: cells whose corners are read as |s|.
+        An open sheet's sign (the nearest face's pseudonormal) flips across the planes of
+        its open edges, away from the sheet, where |s| does not vanish; interpolating the
+        signed values there would put a false surface in the cell.
     """
 
     origin: tuple
     cell: float
     values: np.ndarray
     digest: str
+    unsigned_cells: np.ndarray | None = None
 
     def __hash__(self):
         return hash(self.digest)
@@ -93,7 +98,8 @@ class SampledField:
 
     @property
     def nbytes(self) -> int:
-        return int(self.values.nbytes)
+        flags = 0 if self.unsigned_cells is None else self.unsigned_cells.nbytes
+        return int(self.values.nbytes + flags)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,11 +162,21 @@ def box_distance(x, center, half):
     return distance, gradient
 
 
-def sample_field(field: SampledField, x, gradient: bool = True):
+def sample_field(field: SampledField, x, gradient: bool = True, compiled: bool = False):
     """s [N] and ∇s [N, dim] of a `SampledField` at points [N, dim]: trilinear between
-    nodes, and the interpolant's own gradient (renormalised), so that a step along it
-    changes s as the field says; beyond the grid, s grows by the distance to it. Without
-    `gradient`, ∇s is None (not computed)."""
+    nodes (|s| at a flagged cell's corners), and the interpolant's own gradient
+    (renormalised), so that a step along it changes s as the field says; beyond the grid,
+    |s| grows by the distance to it. Without `gradient`, ∇s is None.
+
+    `compiled`: the values from jpbf/native/fields.cc (the same formulas), the derivatives
+    from this function's pure-JAX form."""
+    if compiled:
+        s, grad = _compiled_sample(field, x)
+        return s, grad if gradient else None
+    return _pure_sample(field, x, gradient)
+
+
+def _pure_sample(field: SampledField, x, gradient: bool = True):
     values = jnp.asarray(field.values, x.dtype)
     shape = np.asarray(field.shape)
     dim = x.shape[1]
@@ -171,11 +187,17 @@ def sample_field(field: SampledField, x, gradient: bool = True):
     beyond = (u - inside) * field.cell
     base = jnp.minimum(jnp.floor(inside), top - 1).astype(jnp.int32)
     frac = inside - base
+    absolute = None
+    if field.unsigned_cells is not None:
+        flags = jnp.asarray(field.unsigned_cells)
+        absolute = flags[tuple(base[:, d] for d in range(dim))] != 0
     s = jnp.zeros(x.shape[0], x.dtype)
     slope = [jnp.zeros(x.shape[0], x.dtype) for _ in range(dim)]
     for corner in np.ndindex(*([2] * dim)):
         factors = [frac[:, d] if c else 1.0 - frac[:, d] for d, c in enumerate(corner)]
         value = values[tuple(base[:, d] + c for d, c in enumerate(corner))]
+        if absolute is not None:
+            value = jnp.where(absolute, jnp.abs(value), value)
         weight = functools.reduce(lambda a, b: a * b, factors)
         s = s + weight * value
         if not gradient:
@@ -187,50 +209,60 @@ def sample_field(field: SampledField, x, gradient: bool = True):
     beyond_sq = jnp.sum(beyond * beyond, axis=1)
     out = beyond_sq > 0  # the square root's derivative at 0 is infinite: take it of 1 there
     gap = jnp.sqrt(jnp.where(out, beyond_sq, 1.0))
-    s = s + jnp.where(out, gap, 0.0)
+    sign = jnp.where(s < 0, -1.0, 1.0).astype(x.dtype)
+    s = s + jnp.where(out, sign * gap, 0.0)
     if not gradient:
         return s, None
     gradient = jnp.stack(slope, axis=1) / field.cell
-    gradient = gradient + jnp.where(out[:, None], beyond / gap[:, None], 0.0)
+    gradient = gradient + jnp.where(out[:, None], sign[:, None] * beyond / gap[:, None], 0.0)
     length = jnp.sqrt(jnp.sum(gradient * gradient, axis=1, keepdims=True))
     gradient = gradient / jnp.maximum(length, 1e-12)
     return s, gradient
 
 
-def distance(body: Body, x, side=None, gradient: bool = True):
-    """The body's distance D [N] at points [N, dim] in its frame (< 0 inside), and ∇D (None
-    without `gradient`).
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _compiled_sample(field: SampledField, x):
+    from jpbf import native
 
-    A sheet has two sides: given `side` [N] (±1, `sheet_side`), D is the distance from the
-    particle's own side, negative beyond the sheet, so that a sheet holds like a solid."""
+    dtype = np.dtype(x.dtype)
+    flags = field.unsigned_cells
+    return native.sample_field(
+        np.asarray(field.values, dtype),
+        np.zeros((0,), np.uint8) if flags is None else np.asarray(flags, np.uint8),
+        x,
+        origin=field.origin,
+        cell=field.cell,
+    )
+
+
+@_compiled_sample.defjvp
+def _compiled_sample_jvp(field, primals, tangents):
+    _, tangent = jax.jvp(functools.partial(_pure_sample, field), primals, tangents)
+    return _compiled_sample(field, *primals), tangent
+
+
+def distance(body: Body, x, gradient: bool = True, compiled: bool = False):
+    """The body's distance D [N] at points [N, dim] in its frame (< 0 inside), and ∇D (None
+    without `gradient`). A sheet's D = |s| − t/2 is the distance from the sheet on either
+    side: fluid on each side is held there."""
     if body.shape == "box":
         d, grad = box_distance(x, body.center, body.half)
         return d, grad if gradient else None
-    s, grad = sample_field(body.field, x, gradient)
+    s, grad = sample_field(body.field, x, gradient, compiled)
     if body.role == "obstacle":
         return s, grad
     middle = 0.5 * body.thickness if body.role == "container" else 0.0
-    if side is None:
-        side = jnp.where(s < middle, -1.0, 1.0).astype(x.dtype)
+    side = jnp.where(s < middle, -1.0, 1.0).astype(x.dtype)
     d = side * (s - middle) - 0.5 * body.thickness
     return d, side[:, None] * grad if gradient else None
 
 
-def sheet_side(body: Body, start, end):
-    """[N] ±1, the side of a sheet a move start → end (body frame) is held on, or None for
-    a body that is not a sheet: the side it starts on, unless the sign of s flips between
-    the two ends where no continuous path through the sheet could (|s_a| + |s_b| > |b − a|:
-    beyond a sheet's edge, where the nearest face's sign flips across its plane, away from
-    it); then the new side."""
-    if body.shape != "mesh" or body.role != "sheet":
-        return None
-    s0, _ = sample_field(body.field, start, gradient=False)
-    s1, _ = sample_field(body.field, end, gradient=False)
-    side0 = jnp.where(s0 < 0, -1.0, 1.0).astype(start.dtype)
-    side1 = jnp.where(s1 < 0, -1.0, 1.0).astype(start.dtype)
-    length = jnp.sqrt(jnp.sum((end - start) ** 2, axis=1))
-    around = jnp.abs(s0) + jnp.abs(s1) > length + 1e-6
-    return jax.lax.stop_gradient(jnp.where((side1 != side0) & around, side1, side0))
+def compiled_fields(config) -> bool:
+    """Whether the bodies' fields are read by the compiled sampler (the native pair
+    backend's platform)."""
+    from jpbf.solver import pair_backend
+
+    return pair_backend(config) == "native"
 
 
 # ----------------------------------------------------------------------------- poses
@@ -305,22 +337,56 @@ class Planes(NamedTuple):
         return jnp.sum(self.normal * position[:, None, :], axis=-1) + self.offset
 
 
-def trace(body: Body, start, end, margin: float, steps: int = TRACE_STEPS, side=None):
+def trace(body: Body, start, end, margin: float, steps: int = TRACE_STEPS, compiled=False):
     """Sphere tracing from `start` toward `end` [N, dim] (body frame): the last point of the
     segment whose distance is still ≥ `margin` as far as `steps` evaluations find, never
-    past it (D is 1-Lipschitz). Returns (that point, its D, its ∇D)."""
+    past it (D is 1-Lipschitz). Returns (that point, its D, its ∇D). `compiled`: a mesh's
+    trace runs in jpbf/native/fields.cc, its derivatives this function's pure-JAX form."""
+    if compiled and body.shape == "mesh":
+        return _compiled_trace(body, float(margin), int(steps), start, end)
+    return _pure_trace(body, float(margin), int(steps), start, end)
+
+
+def _pure_trace(body: Body, margin: float, steps: int, start, end):
     delta = end - start
     length = jnp.sqrt(jnp.sum(delta * delta, axis=1))
     inverse = 1.0 / jnp.maximum(length, 1e-30)
 
     def advance(_, s):  # a fori_loop, not unrolled: 7.6x faster to run, quicker to compile
-        d, _ = distance(body, start + s[:, None] * delta, side, gradient=False)
+        d, _ = distance(body, start + s[:, None] * delta, gradient=False)
         return jnp.minimum(1.0, s + jnp.maximum(d - margin, 0.0) * inverse)
 
     s = jax.lax.fori_loop(0, steps, advance, jnp.zeros(start.shape[0], start.dtype))
     point = start + s[:, None] * delta
-    d, normal = distance(body, point, side)
+    d, normal = distance(body, point)
     return point, d, normal
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _compiled_trace(body: Body, margin: float, steps: int, start, end):
+    from jpbf import native
+
+    dtype = np.dtype(start.dtype)
+    flags = body.field.unsigned_cells
+    absolute = body.role != "obstacle"
+    middle = 0.5 * body.thickness if body.role == "container" else 0.0
+    return native.trace_field(
+        np.asarray(body.field.values, dtype),
+        np.zeros((0,), np.uint8) if flags is None else np.asarray(flags, np.uint8),
+        start,
+        end,
+        origin=body.field.origin,
+        cell=body.field.cell,
+        margin=margin,
+        steps=steps,
+        role=(absolute, middle, 0.5 * body.thickness),
+    )
+
+
+@_compiled_trace.defjvp
+def _compiled_trace_jvp(body, margin, steps, primals, tangents):
+    _, tangent = jax.jvp(functools.partial(_pure_trace, body, margin, steps), primals, tangents)
+    return _compiled_trace(body, margin, steps, *primals), tangent
 
 
 def contact_planes(params, state, predicted, config) -> Planes:
@@ -329,13 +395,14 @@ def contact_planes(params, state, predicted, config) -> Planes:
     dtype = predicted.dtype
     t = step_time(params, state)
     margin = body_margin(config)
+    compiled = compiled_fields(config)
     normals, offsets = [], []
     for body in config.bodies:
         before = pose(body, params, t, config.dim, dtype)
         after = pose(body, params, t + params.dt, config.dim, dtype)
         start = _to_body(before, state.position)
         end = _to_body(after, predicted)
-        point, d, gradient = trace(body, start, end, margin, side=sheet_side(body, start, end))
+        point, d, gradient = trace(body, start, end, margin, compiled=compiled)
         at_end = d + jnp.sum(gradient * (end - point), axis=1)  # the plane's d at x*
         world_normal = gradient if after is None else after.direction_to_world(gradient)
         normals.append(world_normal)
@@ -348,10 +415,11 @@ def frame_planes(params, state, config, t=None) -> Planes:
     its step's): what a frame's density and checks count of the bodies."""
     dtype = state.position.dtype
     t = step_time(params, state) if t is None else t
+    compiled = compiled_fields(config)
     normals, offsets = [], []
     for body in config.bodies:
         p = pose(body, params, t, config.dim, dtype)
-        d, gradient = distance(body, _to_body(p, state.position))
+        d, gradient = distance(body, _to_body(p, state.position), compiled=compiled)
         world_normal = gradient if p is None else p.direction_to_world(gradient)
         normals.append(world_normal)
         offsets.append(d - jnp.sum(world_normal * state.position, axis=1))
@@ -367,17 +435,12 @@ def project_out(params, state, position, config, rounds: int = 2):
     dtype = position.dtype
     t = step_time(params, state) + params.dt
     margin = body_margin(config)
+    compiled = compiled_fields(config)
     dynamic = state.dynamic[:, None]
-    sides = []
-    for body in config.bodies:
-        before = pose(body, params, t - params.dt, config.dim, dtype)
-        start = _to_body(before, state.position)
-        end = _to_body(pose(body, params, t, config.dim, dtype), position)
-        sides.append(sheet_side(body, start, end))
     for _ in range(rounds):
-        for body, side in zip(config.bodies, sides):
+        for body in config.bodies:
             p = pose(body, params, t, config.dim, dtype)
-            d, gradient = distance(body, _to_body(p, position), side)
+            d, gradient = distance(body, _to_body(p, position), compiled=compiled)
             normal = gradient if p is None else p.direction_to_world(gradient)
             push = jnp.maximum(margin - d, 0.0)
             position = jnp.where(dynamic, position + push[:, None] * normal, position)
@@ -483,10 +546,10 @@ def friction_change(params, state, position, velocity, planes, config):
 LEAK_TRACE_STEPS = 8
 
 
-def _reaches_surface(body: Body, start, end, tolerance, side=None):
+def _reaches_surface(body: Body, start, end, tolerance, compiled=False):
     """[N] bool: sphere tracing from `start` toward `end` (margin 0) comes within
     `tolerance` of the body's surface, or into it."""
-    point, d, _ = trace(body, start, end, 0.0, steps=LEAK_TRACE_STEPS, side=side)
+    point, d, _ = trace(body, start, end, 0.0, steps=LEAK_TRACE_STEPS, compiled=compiled)
     return d <= tolerance
 
 
@@ -501,18 +564,18 @@ def leak_mask(params, state, new_position, config):
     dtype = new_position.dtype
     t = step_time(params, state)
     tolerance = 1e-3 * config.spacing
+    compiled = compiled_fields(config)
     leaked = jnp.zeros(new_position.shape[0], bool)
     for body in config.bodies:
         before = _to_body(pose(body, params, t, config.dim, dtype), state.position)
         after = _to_body(pose(body, params, t + params.dt, config.dim, dtype), new_position)
-        side = sheet_side(body, before, after)
-        d_before, _ = distance(body, before, side, gradient=False)
-        d_after, _ = distance(body, after, side, gradient=False)
+        d_before, _ = distance(body, before, gradient=False, compiled=compiled)
+        d_after, _ = distance(body, after, gradient=False, compiled=compiled)
         length = jnp.sqrt(jnp.sum((after - before) ** 2, axis=1))
         candidate = state.dynamic & (d_before + d_after <= length + tolerance)
         through = jax.lax.cond(
             _any_in_batch(candidate),
-            lambda: candidate & _reaches_surface(body, before, after, tolerance, side),
+            lambda: candidate & _reaches_surface(body, before, after, tolerance, compiled),
             lambda: jnp.zeros_like(candidate),
         )
         leaked = leaked | (d_after < 0) | through
@@ -522,10 +585,12 @@ def leak_mask(params, state, new_position, config):
 def inside_count(params, state, config, t=None):
     """Fluid particles of a state inside any body (D < 0) at time t (default its step's)."""
     t = step_time(params, state) if t is None else t
+    compiled = compiled_fields(config)
     inside = jnp.zeros(state.position.shape[0], bool)
     for body in config.bodies:
         p = pose(body, params, t, config.dim, state.position.dtype)
-        inside = inside | (distance(body, _to_body(p, state.position), gradient=False)[0] < 0)
+        x = _to_body(p, state.position)
+        inside = inside | (distance(body, x, gradient=False, compiled=compiled)[0] < 0)
     return jnp.sum(inside & state.dynamic)
 
 

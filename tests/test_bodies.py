@@ -120,6 +120,144 @@ def test_a_mesh_field_is_a_sphere_s_signed_distance(tmp_path, monkeypatch):
     assert cosine.min() > 0.98
 
 
+def _distance_to_triangles(points, triangles, chunk=256):
+    """Brute force: each point's distance [P] to the nearest of the triangles [T, 3, 3]
+    (the plane where the projection falls inside, else the nearest edge)."""
+    a, b, c = (triangles[:, k][None] for k in range(3))
+    normal = np.cross(b - a, c - a)
+    normal = normal / np.linalg.norm(normal, axis=-1, keepdims=True)
+
+    def segment(p, u, v):
+        t = np.clip(np.sum((p - u) * (v - u), -1) / np.sum((v - u) ** 2, -1), 0.0, 1.0)
+        return np.linalg.norm(p - (u + t[..., None] * (v - u)), axis=-1)
+
+    out = []
+    for start in range(0, len(points), chunk):
+        p = points[start : start + chunk, None, :]
+        height = np.sum((p - a) * normal, -1)
+        q = p - height[..., None] * normal
+        inside = np.ones(height.shape, bool)
+        for u, v in ((a, b), (b, c), (c, a)):
+            inside &= np.sum(np.cross(v - u, q - u) * normal, -1) >= 0
+        edges = np.minimum(np.minimum(segment(p, a, b), segment(p, b, c)), segment(p, c, a))
+        out.append(np.where(inside, np.abs(height), edges).min(axis=1))
+    return np.concatenate(out)
+
+
+def test_an_open_mesh_s_field_has_the_distance_to_its_triangles(tmp_path, monkeypatch):
+    """Beside an open mesh (a sphere with its cap cut away) the winding number is neither 0
+    nor 1: the field's |s| is still the distance to the nearest triangle (brute force over
+    the triangles), away from the lid that closes the hole."""
+    import trimesh
+
+    from jpbf.scene.meshes import mesh_field
+
+    monkeypatch.setenv("JPBF_CACHE", str(tmp_path))
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    keep = sphere.triangles_center[:, 2] < 0.06
+    cup = trimesh.Trimesh(sphere.vertices, sphere.faces[keep], process=False)
+    field = mesh_field([cup], sheet=False, cell=0.005, pad=0.03)
+    axes = [field.origin[d] + field.cell * np.arange(field.shape[d]) for d in range(3)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    rng = np.random.default_rng(1)
+    picked = nodes[rng.choice(len(nodes), 3000, replace=False)]
+    exact = _distance_to_triangles(picked, np.asarray(cup.triangles))
+    edges = cup.edges_sorted[trimesh.grouping.group_rows(cup.edges_sorted, require_count=1)]
+    rim = cup.vertices[np.unique(edges)][:, 2].min()
+    nearer = exact + 2 * field.cell < rim - picked[:, 2]  # nearer a triangle than the lid
+    picked, exact = picked[nearer], exact[nearer]
+    assert len(picked) > 1000
+    s, _ = bodies.sample_field(field, jnp.asarray(picked, jnp.float32), gradient=False)
+    np.testing.assert_allclose(np.abs(np.asarray(s)), exact, atol=1e-5)
+
+
+def test_a_sheet_s_field_has_no_surface_where_there_is_no_sheet(tmp_path, monkeypatch):
+    """Above an open tray's rim, where the nearest face's sign flips across the plane of a
+    wall, and beyond the sampled grid, D never falls below the distance to the triangles
+    (less the interpolation's error): no false surface for fluid to rest on."""
+    import trimesh
+
+    from jpbf.scene.meshes import mesh_field
+
+    monkeypatch.setenv("JPBF_CACHE", str(tmp_path))
+    _tray(tmp_path / "tray.obj")
+    tray = trimesh.load(tmp_path / "tray.obj", process=False)
+    field = mesh_field([tray], sheet=True, cell=0.005, pad=0.02)
+    assert field.unsigned_cells is not None and field.unsigned_cells.any()
+    body = bodies.Body(name="tray", shape="mesh", role="sheet", field=field)
+    rng = np.random.default_rng(2)
+    above = np.stack(  # across the walls' planes x = 0.04 and 0.26, above the rim (y = 0.26)
+        [rng.uniform(0.0, 0.3, 4000), rng.uniform(0.265, 0.32, 4000), rng.uniform(0.0, 0.3, 4000)],
+        axis=1,
+    )
+    below = np.stack(  # under the floor, beyond the grid (it ends 0.02 below it)
+        [rng.uniform(0.0, 0.3, 500), rng.uniform(0.0, 0.07, 500), rng.uniform(0.0, 0.3, 500)],
+        axis=1,
+    )
+    points = np.concatenate([above, below])
+    exact = _distance_to_triangles(points, np.asarray(tray.triangles))
+    for compiled in [False, True] if native.available() else [False]:
+        d, _ = bodies.distance(body, jnp.asarray(points, jnp.float32), compiled=compiled)
+        assert (np.asarray(d) > exact - 0.5 * field.cell).all()
+
+
+@pytest.mark.skipif(not native.available(), reason="compiled kernels not built")
+def test_the_compiled_field_reads_and_traces_equal_the_pure_jax_ones(tmp_path, monkeypatch):
+    """jpbf/native/fields.cc against `bodies.sample_field` and `bodies.trace` (pure JAX), on
+    a container, a holed container and a sheet, at points inside, outside and beyond the
+    grid; under vmap with one side unbatched; and their derivatives (the pure-JAX ones by
+    construction, at the compiled call's inputs)."""
+    import trimesh
+
+    from jpbf.scene.meshes import mesh_field
+
+    monkeypatch.setenv("JPBF_CACHE", str(tmp_path))
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    cup = trimesh.Trimesh(
+        sphere.vertices, sphere.faces[sphere.triangles_center[:, 2] < 0.06], process=False
+    )
+    _tray(tmp_path / "tray.obj")
+    tray = trimesh.load(tmp_path / "tray.obj", process=False)
+    cases = [
+        ("container", 0.01, mesh_field([sphere], sheet=False, cell=0.01, pad=0.03)),
+        ("container", 0.0, mesh_field([cup], sheet=False, cell=0.01, pad=0.03)),
+        ("sheet", 0.0, mesh_field([tray], sheet=True, cell=0.01, pad=0.02)),
+    ]
+    rng = np.random.default_rng(3)
+    for role, thickness, field in cases:
+        body = bodies.Body(name="b", shape="mesh", role=role, thickness=thickness, field=field)
+        lo = np.asarray(field.origin)
+        hi = lo + field.cell * (np.asarray(field.shape) - 1)
+        start = jnp.asarray(rng.uniform(lo - 0.03, hi + 0.03, (3000, 3)), jnp.float32)
+        end = start + jnp.asarray(rng.normal(0.0, 0.01, start.shape), jnp.float32)
+        pure = bodies.sample_field(field, start)
+        compiled = bodies.sample_field(field, start, compiled=True)
+        np.testing.assert_allclose(compiled[0], pure[0], atol=1e-6)
+        np.testing.assert_allclose(compiled[1], pure[1], atol=2e-5)
+        for margin, steps in [(0.005, 4), (0.0, 8)]:
+            a = bodies.trace(body, start, end, margin, steps)
+            b = bodies.trace(body, start, end, margin, steps, compiled=True)
+            np.testing.assert_allclose(b[0], a[0], atol=1e-6)
+            np.testing.assert_allclose(b[1], a[1], atol=1e-6)
+            if margin > 0:  # at margin 0 a trace may end on a sheet, where ∇D's side is moot
+                np.testing.assert_allclose(b[2], a[2], atol=2e-5)
+        batched = jax.vmap(lambda e: bodies.trace(body, start, e, 0.005, compiled=True)[0])(
+            jnp.stack([end, end + 0.002])
+        )
+        np.testing.assert_allclose(
+            batched[1], bodies.trace(body, start, end + 0.002, 0.005)[0], atol=1e-6
+        )
+
+        def loss(x, compiled):
+            point, d, normal = bodies.trace(body, x, end, 0.005, compiled=compiled)
+            s, g = bodies.sample_field(field, x, compiled=compiled)
+            return jnp.sum(jnp.sin(30.0 * point)) + jnp.sum(d * normal[:, 0]) + jnp.sum(s * g[:, 1])
+
+        np.testing.assert_allclose(
+            jax.grad(loss)(start, True), jax.grad(loss)(start, False), rtol=1e-4, atol=1e-3
+        )
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_the_plane_s_lattice_is_the_ghost_lattice_beyond_it(dim):
     """φ(d) of `planar_fraction` against an explicit sum of W over the rest lattice continued

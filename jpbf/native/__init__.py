@@ -26,6 +26,8 @@ XSPH_VJP_TARGET = "jpbf_xsph_vjp"
 FRAME_DENSITY_TARGET = "jpbf_density"
 FRAME_TARGET = "jpbf_frame"
 FRAME_SEARCH_TARGET = "jpbf_frame_search"
+SAMPLE_FIELD_TARGET = "jpbf_sample_field"
+TRACE_FIELD_TARGET = "jpbf_trace_field"
 # The library built for every CPU, and the same sources built for CPUs with AVX2 (x86-64
 # only; equal to the bit, as no sums are contracted into FMAs).
 _LIBRARY_GLOBS = {"baseline": "_jpbf_native.*so", "avx2": "_jpbf_native_avx2.*so"}
@@ -123,6 +125,12 @@ def _load_build() -> tuple[str | None, str | None]:
         )
         jax.ffi.register_ffi_target(
             FRAME_SEARCH_TARGET, jax.ffi.pycapsule(library.JpbfFrameSearch), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            SAMPLE_FIELD_TARGET, jax.ffi.pycapsule(library.JpbfSampleField), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            TRACE_FIELD_TARGET, jax.ffi.pycapsule(library.JpbfTraceField), platform="cpu"
         )
     except (OSError, AttributeError, RuntimeError, ValueError) as error:
         return f"jpbf's compiled kernels at {path} could not be loaded: {error}", None
@@ -441,6 +449,55 @@ def density(position, idx, mass, *, h: float):
         vmap_method="broadcast_all",
     )
     return call(position, idx, mass, h=np.float64(h))
+
+
+def sample_field(values, unsigned_cells, x, *, origin, cell: float):
+    """A sampled distance field's s [...] and renormalised gradient [..., dim] at points
+    [..., dim] (fields.cc; `jpbf.bodies.sample_field` is the reference). `values` and
+    `unsigned_cells` (uint8 per cell, or an empty array) are the field's, never batched."""
+    import jax
+
+    _require()
+    call = jax.ffi.ffi_call(
+        SAMPLE_FIELD_TARGET,
+        (jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), jax.ShapeDtypeStruct(x.shape, x.dtype)),
+        vmap_method="expand_dims",
+    )
+    return call(
+        values, unsigned_cells, x, origin=np.asarray(origin, np.float64), cell=np.float64(cell)
+    )
+
+
+def trace_field(values, unsigned_cells, start, end, *, origin, cell, margin, steps, role):
+    """Sphere tracing of a sampled field's body along moves start → end [..., dim]
+    (fields.cc; `jpbf.bodies.trace` is the reference): (point, D, ∇D). `role`: (absolute,
+    middle, half_thickness), how D comes from s."""
+    import jax
+
+    _require()
+    absolute, middle, half_thickness = role
+    call = jax.ffi.ffi_call(
+        TRACE_FIELD_TARGET,
+        (
+            jax.ShapeDtypeStruct(start.shape, start.dtype),
+            jax.ShapeDtypeStruct(start.shape[:-1], start.dtype),
+            jax.ShapeDtypeStruct(start.shape, start.dtype),
+        ),
+        vmap_method="expand_dims",
+    )
+    return call(
+        values,
+        unsigned_cells,
+        start,
+        end,
+        origin=np.asarray(origin, np.float64),
+        cell=np.float64(cell),
+        margin=np.float64(margin),
+        steps=np.int64(steps),
+        absolute=np.int64(absolute),
+        middle=np.float64(middle),
+        half_thickness=np.float64(half_thickness),
+    )
 
 
 def _frame_call(target, mass):

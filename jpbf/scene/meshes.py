@@ -32,6 +32,7 @@ fixed x, then y, then z axes (extrinsic "xyz": R = Rz·Ry·Rx), then translated.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 from importlib import resources
 from pathlib import Path
@@ -571,7 +572,7 @@ def write_wine_bottle(path) -> None:
 
 _FIELD_CACHE: dict = {}
 # Part of every cached field's key: raise it when the sampling changes.
-FIELD_VERSION = 5
+FIELD_VERSION = 6
 
 
 def field_cache_dir() -> Path:
@@ -626,7 +627,8 @@ def mesh_field(meshes, sheet: bool, cell: float, pad: float, label: str = "mesh"
             temporary.replace(path)
         except OSError:
             pass  # a read-only home: the field is rebuilt next time
-    field = SampledField(tuple(float(v) for v in lo), float(cell), values, digest)
+    flags = unsigned_cells(values, cell) if sheet else None
+    field = SampledField(tuple(float(v) for v in lo), float(cell), values, digest, flags)
     if len(_FIELD_CACHE) > 16:
         _FIELD_CACHE.clear()
     _FIELD_CACHE[digest] = field
@@ -643,12 +645,33 @@ def _sample_signed_distance(vertices, faces, lo, cell, shape, sheet: bool) -> np
         if sheet
         else igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER
     )
-    signed, *_ = igl.signed_distance(points, vertices, faces, sign_type=sign_type)
-    signed = signed.reshape(shape)
+    signed, _, closest, *_ = igl.signed_distance(points, vertices, faces, sign_type=sign_type)
+    # The winding-number sign comes as (1 − 2w)·d: where w is neither 0 nor 1 (near a hole,
+    # or beside an open mesh) that shrinks |s|. The distance is the closest point's.
+    magnitude = np.linalg.norm(points - closest, axis=1)
+    signed = np.where(signed < 0, -magnitude, magnitude).reshape(shape)
     if not sheet:
         winding = igl.fast_winding_number(vertices, faces, points).reshape(shape)
         signed = _close_holes(signed, cell, winding)
     return signed.astype(np.float32)
+
+
+def unsigned_cells(values, cell) -> np.ndarray:
+    """[*(shape − 1)] uint8: the cells of a sheet's field whose corners are to be read as
+    |s|. Two nodes of opposite sign whose distances add up to more than the segment between
+    them (|s_a| + |s_b| > |a − b|) cannot lie across the sheet itself: the sign flipped
+    across the plane of an open edge, and interpolating there would put a surface where
+    there is none."""
+    dim = values.ndim
+    cells = tuple(n - 1 for n in values.shape)
+    corners = list(itertools.product((0, 1), repeat=dim))
+    view = [values[tuple(slice(c, c + n) for c, n in zip(corner, cells))] for corner in corners]
+    flagged = np.zeros(cells, bool)
+    for i, j in itertools.combinations(range(len(corners)), 2):
+        length = cell * np.sqrt(sum((a - b) ** 2 for a, b in zip(corners[i], corners[j])))
+        opposite = (view[i] < 0) != (view[j] < 0)
+        flagged |= opposite & (np.abs(view[i]) + np.abs(view[j]) > 1.01 * length)
+    return flagged.astype(np.uint8)
 
 
 def _close_holes(signed, cell, winding):

@@ -1,0 +1,285 @@
+// A body's sampled distance field read at many points (`JpbfSampleField`): the trilinear
+// (bilinear in 2D) interpolant, its own gradient, and the extension beyond the grid; and the
+// sphere trace along moves that reads it (`JpbfTraceField`). The same interpolant and trace
+// as `jpbf.bodies.sample_field` and `jpbf.bodies.trace` (the pure-JAX references, which also
+// give these calls their derivatives), the interpolant evaluated as nested lerps: equal to
+// rounding.
+//
+// Inputs: values [*shape] (float32 or float64), the field's nodes; unsigned_cells, one byte per
+// cell ([*(shape - 1)], or empty): where set, the cell's corners are read as |s| (the false sign
+// flips of an open sheet's field, `jpbf.scene.meshes.unsigned_cells`); points [..., dim] in the
+// field's dtype. Attributes: origin (dim numbers) and cell.
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+// One field: its nodes, flags and grid, and the strides of its nodes and cells.
+template <typename T, int D>
+struct Field {
+  const T* values;
+  const uint8_t* unsigned_cells;  // or null
+  const int64_t* shape;
+  const double* origin;
+  double cell;
+  int64_t stride[D], cell_stride[D];
+  T inverse_cell;
+
+  Field(const T* values, const uint8_t* unsigned_cells, const int64_t* shape,
+        const double* origin, double cell)
+      : values(values), unsigned_cells(unsigned_cells), shape(shape), origin(origin),
+        cell(cell), inverse_cell(T(1) / T(cell)) {  // multiplications: divisions were slow
+    stride[D - 1] = 1;
+    cell_stride[D - 1] = 1;
+    for (int d = D - 2; d >= 0; --d) {
+      stride[d] = stride[d + 1] * shape[d + 1];
+      cell_stride[d] = cell_stride[d + 1] * (shape[d + 1] - 1);
+    }
+  }
+
+  // s at p, and (with `want_gradient`) the renormalised gradient into g.
+  T Sample(const T* p, bool want_gradient, T* g) const {
+    T frac[D], beyond[D];
+    int64_t base[D];
+    for (int d = 0; d < D; ++d) {
+      const T u = (p[d] - T(origin[d])) * inverse_cell;
+      const T top = T(shape[d] - 1);
+      const T inside = std::fmin(std::fmax(u, T(0)), top);
+      beyond[d] = (u - inside) * T(cell);
+      // inside ≥ 0: truncation is the floor (std::floor is a library call without SSE4.1)
+      const int64_t cell_index = static_cast<int64_t>(inside);
+      base[d] = cell_index < shape[d] - 2 ? cell_index : shape[d] - 2;
+      frac[d] = inside - T(base[d]);
+    }
+    int64_t first = 0, first_cell = 0;
+    for (int d = 0; d < D; ++d) {
+      first += base[d] * stride[d];
+      first_cell += base[d] * cell_stride[d];
+    }
+    const bool absolute = unsigned_cells != nullptr && unsigned_cells[first_cell] != 0;
+    auto at = [&](int64_t offset) {
+      const T value = values[first + offset];
+      return absolute ? std::fabs(value) : value;
+    };
+    T s, slope[D];
+    if constexpr (D == 3) {  // lerps along z, then y, then x; the slopes from the same terms
+      const T fz = frac[2], fy = frac[1], fx = frac[0];
+      const int64_t sx = stride[0], sy = stride[1];
+      const T v000 = at(0), v001 = at(1), v010 = at(sy), v011 = at(sy + 1);
+      const T v100 = at(sx), v101 = at(sx + 1), v110 = at(sx + sy), v111 = at(sx + sy + 1);
+      const T z00 = v000 + fz * (v001 - v000), z01 = v010 + fz * (v011 - v010);
+      const T z10 = v100 + fz * (v101 - v100), z11 = v110 + fz * (v111 - v110);
+      const T y0 = z00 + fy * (z01 - z00), y1 = z10 + fy * (z11 - z10);
+      s = y0 + fx * (y1 - y0);
+      slope[0] = y1 - y0;
+      slope[1] = (z01 - z00) + fx * ((z11 - z10) - (z01 - z00));
+      const T d00 = v001 - v000, d01 = v011 - v010, d10 = v101 - v100, d11 = v111 - v110;
+      const T e0 = d00 + fy * (d01 - d00), e1 = d10 + fy * (d11 - d10);
+      slope[2] = e0 + fx * (e1 - e0);
+    } else {
+      const T fy = frac[1], fx = frac[0];
+      const int64_t sx = stride[0];
+      const T v00 = at(0), v01 = at(1), v10 = at(sx), v11 = at(sx + 1);
+      const T y0 = v00 + fy * (v01 - v00), y1 = v10 + fy * (v11 - v10);
+      s = y0 + fx * (y1 - y0);
+      slope[0] = y1 - y0;
+      slope[1] = (v01 - v00) + fx * ((v11 - v10) - (v01 - v00));
+    }
+    T beyond_sq = 0;
+    for (int d = 0; d < D; ++d) beyond_sq += beyond[d] * beyond[d];
+    const T sign = s < 0 ? T(-1) : T(1);
+    T gap = 0;
+    if (beyond_sq > 0) {  // beyond the grid: |s| grows by the distance to it
+      gap = std::sqrt(beyond_sq);
+      s += sign * gap;
+    }
+    if (!want_gradient) return s;
+    for (int d = 0; d < D; ++d) g[d] = slope[d] * inverse_cell;
+    if (beyond_sq > 0)
+      for (int d = 0; d < D; ++d) g[d] += sign * beyond[d] / gap;
+    T length_sq = 0;
+    for (int d = 0; d < D; ++d) length_sq += g[d] * g[d];
+    const T scale = T(1) / std::fmax(std::sqrt(length_sq), T(1e-12));
+    for (int d = 0; d < D; ++d) g[d] *= scale;
+    return s;
+  }
+};
+
+// How a body's distance D comes from the field's s (`jpbf.bodies.distance`): an obstacle's
+// D = s; a container's or a sheet's D = |s − middle| − half_thickness, its gradient turned
+// to point away from the middle surface.
+template <typename T>
+struct Role {
+  bool absolute;
+  T middle, half_thickness;
+
+  T Distance(T s, int dim, T* g) const {
+    if (!absolute) return s;
+    const T side = s < middle ? T(-1) : T(1);
+    if (g != nullptr)
+      for (int d = 0; d < dim; ++d) g[d] *= side;
+    return side * (s - middle) - half_thickness;
+  }
+};
+
+template <typename T, int D>
+void SampleAll(const Field<T, D>& field, const T* x, int64_t count, T* s_out, T* grad_out) {
+  for (int64_t i = 0; i < count; ++i) s_out[i] = field.Sample(x + i * D, true, grad_out + i * D);
+}
+
+// Sphere tracing from start toward end (`jpbf.bodies.trace`): `steps` advances of the
+// fraction s by max(D − margin, 0)/|end − start|, capped at 1; a point whose s reached 1
+// stops early (its later advances add nothing). Then D and ∇D at the last point.
+template <typename T, int D>
+void TraceAll(const Field<T, D>& field, const Role<T>& role, const T* start, int64_t starts,
+              const T* end, int64_t ends, T margin, int64_t steps, T* point_out, T* d_out,
+              T* normal_out) {
+  const int64_t count = starts > ends ? starts : ends;  // one side may be unbatched
+  for (int64_t i = 0; i < count; ++i) {
+    const T* a = start + (i % starts) * D;
+    const T* b = end + (i % ends) * D;
+    T delta[D], length_sq = 0;
+    for (int d = 0; d < D; ++d) {
+      delta[d] = b[d] - a[d];
+      length_sq += delta[d] * delta[d];
+    }
+    const T inverse = T(1) / std::fmax(std::sqrt(length_sq), T(1e-30));
+    T s = 0, p[D];
+    for (int64_t k = 0; k < steps && s < T(1); ++k) {
+      for (int d = 0; d < D; ++d) p[d] = a[d] + s * delta[d];
+      const T distance = role.Distance(field.Sample(p, false, nullptr), D, nullptr);
+      s = std::fmin(T(1), s + std::fmax(distance - margin, T(0)) * inverse);
+    }
+    T* q = point_out + i * D;
+    for (int d = 0; d < D; ++d) q[d] = a[d] + s * delta[d];
+    T* g = normal_out + i * D;
+    d_out[i] = role.Distance(field.Sample(q, true, g), D, g);
+  }
+}
+
+// The arguments both calls share, read and checked: the field's grid and flags.
+struct FieldArguments {
+  int64_t dim = 0, shape[3] = {0, 0, 0};
+  const uint8_t* flags = nullptr;
+};
+
+ffi::Error ReadField(const ffi::AnyBuffer& values, const ffi::AnyBuffer& unsigned_cells,
+                     const ffi::AnyBuffer& x, ffi::Span<const double> origin,
+                     FieldArguments* out) {
+  const int64_t dim = static_cast<int64_t>(origin.size());
+  if (dim != 2 && dim != 3) return ffi::Error::InvalidArgument("a field is 2D or 3D");
+  const auto x_dims = x.dimensions();
+  if (x_dims.size() < 1 || x_dims.back() != dim)
+    return ffi::Error::InvalidArgument("points must be [..., dim]");
+  const auto v_dims = values.dimensions();
+  if (static_cast<int64_t>(v_dims.size()) < dim)
+    return ffi::Error::InvalidArgument("values must end in the grid's shape");
+  int64_t nodes = 1, cells = 1;
+  for (int64_t d = 0; d < dim; ++d) {
+    out->shape[d] = v_dims[v_dims.size() - dim + d];
+    if (out->shape[d] < 2) return ffi::Error::InvalidArgument("a field needs two nodes per axis");
+    nodes *= out->shape[d];
+    cells *= out->shape[d] - 1;
+  }
+  if (static_cast<int64_t>(values.element_count()) != nodes)
+    return ffi::Error::InvalidArgument("one field for all points (not batched)");
+  if (unsigned_cells.element_count() != 0) {
+    if (unsigned_cells.element_type() != ffi::U8)
+      return ffi::Error::InvalidArgument("unsigned_cells must be uint8");
+    if (static_cast<int64_t>(unsigned_cells.element_count()) != cells)
+      return ffi::Error::InvalidArgument("unsigned_cells must hold one byte per cell");
+    out->flags = reinterpret_cast<const uint8_t*>(unsigned_cells.untyped_data());
+  }
+  if (values.element_type() != x.element_type())
+    return ffi::Error::InvalidArgument("values must have the points' dtype");
+  if (x.element_type() != ffi::F32 && x.element_type() != ffi::F64)
+    return ffi::Error::InvalidArgument("points must be float32 or float64");
+  out->dim = dim;
+  return ffi::Error::Success();
+}
+
+ffi::Error SampleFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
+                           ffi::AnyBuffer x, ffi::Span<const double> origin, double cell,
+                           ffi::Result<ffi::AnyBuffer> s, ffi::Result<ffi::AnyBuffer> grad) {
+  FieldArguments f;
+  if (ffi::Error error = ReadField(values, unsigned_cells, x, origin, &f); error.failure())
+    return error;
+  const int64_t count = static_cast<int64_t>(x.element_count()) / f.dim;
+  auto run = [&](auto zero) {
+    using T = decltype(zero);
+    if (f.dim == 2)
+      SampleAll(Field<T, 2>(values.typed_data<T>(), f.flags, f.shape, origin.begin(), cell),
+                x.typed_data<T>(), count, s->typed_data<T>(), grad->typed_data<T>());
+    else
+      SampleAll(Field<T, 3>(values.typed_data<T>(), f.flags, f.shape, origin.begin(), cell),
+                x.typed_data<T>(), count, s->typed_data<T>(), grad->typed_data<T>());
+    return ffi::Error::Success();
+  };
+  return x.element_type() == ffi::F32 ? run(0.0f) : run(0.0);
+}
+
+ffi::Error TraceFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
+                          ffi::AnyBuffer start, ffi::AnyBuffer end,
+                          ffi::Span<const double> origin, double cell, double margin,
+                          int64_t steps, int64_t absolute, double middle, double half_thickness,
+                          ffi::Result<ffi::AnyBuffer> point, ffi::Result<ffi::AnyBuffer> d,
+                          ffi::Result<ffi::AnyBuffer> normal) {
+  FieldArguments f;
+  if (ffi::Error error = ReadField(values, unsigned_cells, start, origin, &f); error.failure())
+    return error;
+  const int64_t starts = static_cast<int64_t>(start.element_count()) / f.dim;
+  const int64_t ends = static_cast<int64_t>(end.element_count()) / f.dim;
+  // Under vmap one of the two may come unbatched (a leading 1): it is the same for all.
+  if (end.element_type() != start.element_type() || starts == 0 || ends == 0 ||
+      (starts > ends ? starts % ends : ends % starts) != 0)
+    return ffi::Error::InvalidArgument("start and end must match");
+  auto run = [&](auto zero) {
+    using T = decltype(zero);
+    const Role<T> role{absolute != 0, T(middle), T(half_thickness)};
+    auto go = [&](const auto& field) {
+      TraceAll(field, role, start.typed_data<T>(), starts, end.typed_data<T>(), ends,
+               T(margin), steps, point->typed_data<T>(), d->typed_data<T>(),
+               normal->typed_data<T>());
+    };
+    if (f.dim == 2)
+      go(Field<T, 2>(values.typed_data<T>(), f.flags, f.shape, origin.begin(), cell));
+    else
+      go(Field<T, 3>(values.typed_data<T>(), f.flags, f.shape, origin.begin(), cell));
+    return ffi::Error::Success();
+  };
+  return start.element_type() == ffi::F32 ? run(0.0f) : run(0.0);
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfSampleField, SampleFieldImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // values
+                                  .Arg<ffi::AnyBuffer>()  // unsigned_cells (or empty)
+                                  .Arg<ffi::AnyBuffer>()  // x
+                                  .Attr<ffi::Span<const double>>("origin")
+                                  .Attr<double>("cell")
+                                  .Ret<ffi::AnyBuffer>()   // s
+                                  .Ret<ffi::AnyBuffer>());  // gradient
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfTraceField, TraceFieldImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // values
+                                  .Arg<ffi::AnyBuffer>()  // unsigned_cells (or empty)
+                                  .Arg<ffi::AnyBuffer>()  // start
+                                  .Arg<ffi::AnyBuffer>()  // end
+                                  .Attr<ffi::Span<const double>>("origin")
+                                  .Attr<double>("cell")
+                                  .Attr<double>("margin")
+                                  .Attr<int64_t>("steps")
+                                  .Attr<int64_t>("absolute")
+                                  .Attr<double>("middle")
+                                  .Attr<double>("half_thickness")
+                                  .Ret<ffi::AnyBuffer>()   // point
+                                  .Ret<ffi::AnyBuffer>()   // D
+                                  .Ret<ffi::AnyBuffer>());  // ∇D

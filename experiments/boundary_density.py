@@ -1,4 +1,5 @@
-"""How well one tangent plane's rest lattice stands for a body's: at a face, an edge, a corner
+"""How well one tangent plane's rest lattice stands for a body's, and a box's lattice cells
+(`bodies.box_fraction`) for a box's: at a face, an edge, a corner
 and a curved surface.
 
     python experiments/boundary_density.py
@@ -9,8 +10,9 @@ neighbours plus the body's share φ. The exact share is the lattice continued in
 `bodies.planar_fraction` of the particle's distance, as if the body were the half-space
 beyond its tangent plane (one plane per body: two bodies meeting in a corner give two).
 For each place the table gives the planar φ against the exact one, and the ρ/ρ0 the
-particle would read (fluid neighbours outside the body + planar φ). 3D, spacing 0.01 m,
-h = 0.02 m. Writes results/boundary_density.json.
+particle would read (fluid neighbours outside the body + planar φ); where the place is made
+of `[[static]]` boxes, also the boxes' own share (`box_phi`), which the step uses for boxes.
+3D, spacing 0.01 m, h = 0.02 m. Writes results/boundary_density.json.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ def share(point, inside):
 
 
 def main():
-    config = Config(DIM, 4, H, SPACING, (0.0,) * DIM, (1.0,) * DIM)
+    config = Config(DIM, 4, H, SPACING, (-2.0,) * DIM, (2.0,) * DIM)
     # A box body [0, 1]³ shifted so that the lattice continues into it: faces at x = 0 etc.
     # The fluid particle sits at distance d (the first layer: half a spacing) outside.
     rows = []
@@ -103,8 +105,28 @@ def main():
         [half, half, 0.3],
         (half, half),
     )
+
+    # The same places as `[[static]]` boxes (`bodies.box_fraction`, the lattice cells inside
+    # each box), where the place is made of boxes: each box's share, summed.
+    def box(lo, hi):
+        return bodies.box_body("box", lo, hi)
+
+    far = 1.0
+    boxes = {
+        "face": [box((-far, -far, -far), (0.0, far, far))],
+        "convex edge": [box((-far, -far, -far), (0.0, 0.0, far))],
+        "convex corner": [box((-far, -far, -far), (0.0, 0.0, 0.0))],
+        "concave edge of two bodies (two planes)": [
+            box((-far, -far, -far), (0.0, far, far)),
+            box((0.0, -far, -far), (far, 0.0, far)),  # the floor begins where the wall ends
+        ],
+    }
     for name, (inside, point, d) in places.items():
         exact, fluid = share(np.asarray(point, float), inside)
+        in_boxes = None
+        if name in boxes:
+            at = jnp.asarray([point], jnp.float64)
+            in_boxes = float(sum(bodies.box_fraction(b, at, config)[0][0] for b in boxes[name]))
         distances = jnp.atleast_1d(jnp.asarray(d))
         planar = float(jnp.sum(bodies.planar_fraction(distances, config)[0]))
         d = float(distances[0])
@@ -116,11 +138,13 @@ def main():
                 "planar_phi": planar,
                 "density_with_exact": fluid + exact,
                 "density_with_planar": fluid + planar,
+                "box_phi": in_boxes,
             }
         )
         print(
             f"{name:48s} d = {d / SPACING:.2f} s: φ exact {exact:.4f}, planar {planar:.4f}; "
             f"ρ/ρ0 with planar φ {fluid + planar:.4f}"
+            + ("" if in_boxes is None else f"; boxes' φ {in_boxes:.4f}")
         )
     RESULTS.mkdir(exist_ok=True)
     report = {

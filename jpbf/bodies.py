@@ -26,7 +26,9 @@ add up:
 
 * the constraint: the rest lattice continued beyond the plane, C_i = ρ_i/ρ0 + φ_w + φ_b − 1
   with φ_b = `planar_fraction`(d) (the one-wall term of `walls.WallTable`), ∇φ_b = φ_b'(d) n
-  in ∇_i C_i and λ_i ∇φ_b in Δp_i;
+  in ∇_i C_i and λ_i ∇φ_b in Δp_i. A box counts its own lattice cells instead
+  (`box_fraction`, exact at its edges and corners), through a density plane of its own
+  whose φ and direction are the box's at x* (`plane_roles`);
 * the collision response after each iteration: fluid is kept `margin` (half a spacing, the
   first lattice layer) on its side of the plane, moved along n; after the iterations, the
   true field pushes out along ∇D whatever the plane missed (a sharp edge, a hole's rim).
@@ -36,9 +38,9 @@ that ends inside a body, or whose move passes through one (traced), is a leak.
 
 Taking the tangent plane once a step is exact on flat faces; on a curved surface of radius
 R it is off by δ²/2R for a move δ within the step (10⁻⁴ spacings for δ = 0.1 spacing and R
-= 14 spacings). At a convex edge or corner the half-space counts more lattice than the body
-holds, and in a concave corner of one body less (measured in docs/boundaries.md); where two
-bodies meet, their planes' sums overlap by the lattice beyond both.
+= 14 spacings). At a mesh's convex edge or corner the half-space counts more lattice than
+the body holds, and in a concave corner of one body less (measured in docs/boundaries.md);
+where two meshes meet, their planes' sums overlap by the lattice beyond both.
 
 Friction (`Params.friction`, 0: compiled out): a boundary viscosity against the boundary's
 velocity, XSPH's form with the body's rest lattice as the neighbours, Δv_i = −min(1, ν_b dt/h²
@@ -53,6 +55,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import itertools
 from typing import NamedTuple
 
 import jax
@@ -313,19 +316,19 @@ def step_time(params, state):
 
 
 class Planes(NamedTuple):
-    """Each particle's boundary plane of each body for one step: d(y) = normal·y + offset
-    (world frame).
+    """Each particle's boundary planes for one step, d(y) = normal·y + offset (world frame),
+    in the order and with the roles `plane_roles` gives.
 
     Attributes:
-      normal: [N, B, dim] unit normals, pointing out of the bodies.
-      offset: [N, B].
+      normal: [N, P, dim] unit normals, pointing out of the bodies.
+      offset: [N, P].
     """
 
     normal: jax.Array
     offset: jax.Array
 
     def packed(self):
-        """[N, B, dim + 1]: (normal, offset), as the compiled passes take them."""
+        """[N, P, dim + 1]: (normal, offset), as the compiled passes take them."""
         return jnp.concatenate([self.normal, self.offset[..., None]], axis=-1)
 
     @classmethod
@@ -333,7 +336,7 @@ class Planes(NamedTuple):
         return cls(packed[..., :-1], packed[..., -1])
 
     def distance(self, position):
-        """[N, B] each plane's d at positions [N, dim]."""
+        """[N, P] each plane's d at positions [N, dim]."""
         return jnp.sum(self.normal * position[:, None, :], axis=-1) + self.offset
 
 
@@ -389,6 +392,152 @@ def _compiled_trace_jvp(body, margin, steps, primals, tangents):
     return _compiled_trace(body, margin, steps, *primals), tangent
 
 
+# What a plane does (bits): keep fluid on its side, and count its rest lattice.
+COLLIDE, DENSITY = 1, 2
+
+
+def plane_roles(config) -> tuple:
+    """The role of each of a step's planes (`Planes`' second axis): every body's traced
+    plane, in order, then one density plane per box (`box_fraction`). A mesh's traced plane
+    does both; a box's traced plane only collides."""
+    traced = tuple(COLLIDE if b.shape == "box" else COLLIDE | DENSITY for b in config.bodies)
+    return traced + tuple(DENSITY for b in config.bodies if b.shape == "box")
+
+
+def density_plane_of(config) -> tuple:
+    """For each body, the index of the plane that carries its density."""
+    out, extra = [], len(config.bodies)
+    for index, body in enumerate(config.bodies):
+        if body.shape == "box":
+            out.append(extra)
+            extra += 1
+        else:
+            out.append(index)
+    return tuple(out)
+
+
+def _cell_fractions(y, lo, hi, spacing):
+    """The fraction [...] of the lattice cell [y − s/2, y + s/2] inside [lo, hi] along one
+    axis, and its derivative in y."""
+    top = jnp.minimum(y + 0.5 * spacing, hi)
+    bottom = jnp.maximum(y - 0.5 * spacing, lo)
+    overlap = top - bottom
+    inside = overlap > 0
+    slope = (y + 0.5 * spacing < hi).astype(y.dtype) - (y - 0.5 * spacing > lo).astype(y.dtype)
+    return jnp.where(inside, overlap, 0.0) / spacing, jnp.where(inside, slope, 0.0) / spacing
+
+
+def _lattice_offsets(dim: int, spacing: float, h: float):
+    """The rest lattice's points within h of a particle (itself included) as integer offsets
+    [J, dim], and each one's density as a fraction of ρ0 [J] (they sum to 1)."""
+    from jpbf import walls
+
+    table = walls.wall_table(dim, spacing, h)
+    reach = int(np.ceil(h / spacing))
+    offsets = np.asarray(
+        [
+            q
+            for q in itertools.product(range(-reach, reach + 1), repeat=dim)
+            if sum(c * c for c in q) * spacing * spacing < h * h
+        ],
+        np.int64,
+    )
+    weight = table.scale * (h * h - spacing * spacing * np.sum(offsets**2, axis=1)) ** 3
+    return offsets, weight
+
+
+def box_fraction(body: Body, x, config):
+    """φ [N] and ∇φ [N, dim] of a box at points [N, dim] in its frame: the rest lattice
+    around each particle (its own, aligned with the box's axes) continued into the box, each
+    lattice point weighted by the fraction of its cell inside the box: a density map in the
+    sense of Koschier & Bender (2017), summed on the lattice.
+
+    On a face it depends on the distance d alone, not on where along the face the particle
+    is; at the lattice's distances (d = s/2, 3s/2, …) it is the walls' one-wall term, and
+    linear in d between them. It holds no more than the box: at a convex edge or corner the
+    cells beyond the box count nothing (the tangent plane counted the whole half-space, 3×
+    the box diagonal to an edge).
+    A seed on a lattice reads ρ/ρ0 + φ ≤ 1 beside it (= 1 where the lattice meets the faces
+    at half a spacing), so it starts at rest. A static box is clipped to the domain, whose
+    walls count what lies beyond them."""
+    spacing, h = config.spacing, config.kernel_radius
+    offsets, weight = _lattice_offsets(config.dim, spacing, h)
+    lo = np.asarray(body.center) - np.asarray(body.half)
+    hi = np.asarray(body.center) + np.asarray(body.half)
+    if body.motion < 0:
+        lo = np.maximum(lo, config.domain_min)
+        hi = np.minimum(hi, config.domain_max)
+    reach = int(np.ceil(h / spacing))
+    rows = jnp.arange(-reach, reach + 1, dtype=x.dtype) * spacing
+    fraction, slope = [], []
+    for a in range(config.dim):  # each axis's fractions at the 2·reach + 1 lattice rows
+        f, g = _cell_fractions(x[:, a, None] + rows, float(lo[a]), float(hi[a]), spacing)
+        column = offsets[:, a] + reach
+        fraction.append(f[:, column])  # [N, J]
+        slope.append(g[:, column])
+    weight = jnp.asarray(weight, x.dtype)
+    product = functools.reduce(lambda a, b: a * b, fraction)
+    phi = jnp.sum(weight * product, axis=1)
+    grad = []
+    for a in range(config.dim):
+        others = functools.reduce(
+            lambda u, v: u * v, [f for k, f in enumerate(fraction) if k != a], 1.0
+        )
+        grad.append(jnp.sum(weight * others * slope[a], axis=1))
+    return phi, jnp.stack(grad, axis=1)
+
+
+@functools.lru_cache(maxsize=16)
+def _planar_table(dim: int, spacing: float, h: float):
+    """φ(d) of a plane on a grid of d over [0, h − s/2] (φ = 0 beyond), float64."""
+    from jpbf import walls
+
+    table = walls.wall_table(dim, spacing, h)
+    d = np.linspace(0.0, h - 0.5 * spacing, 513)
+    z = d[:, None, None] + np.asarray(table.offsets)[:, None]
+    q2 = np.asarray([q for q, _ in table.plane_terms[0]])
+    m = np.asarray([c for _, c in table.plane_terms[0]])
+    phi = np.sum(table.scale * m * np.maximum(h * h - q2 - z * z, 0.0) ** 3, axis=(1, 2))
+    return d, phi
+
+
+def planar_distance(target, config):
+    """The distance d [...] at which a plane's φ(d) is `target` (0 at or above φ(0), h − s/2
+    at or below 0): a lookup, then two Newton steps on `planar_fraction` (which carry the
+    derivative, 1/φ'(d))."""
+    d_grid, phi_grid = _planar_table(config.dim, config.spacing, config.kernel_radius)
+    far = float(d_grid[-1])
+    guess = jnp.interp(
+        jax.lax.stop_gradient(target),
+        jnp.asarray(phi_grid[::-1], target.dtype),
+        jnp.asarray(d_grid[::-1], target.dtype),
+    )
+    top = float(phi_grid[0])
+    live = (target > 0) & (target < top)
+    d = guess
+    for _ in range(2):
+        phi, slope = planar_fraction(d, config)
+        falling = live & (slope < 0)
+        step = jnp.where(falling, (phi - target) / jnp.where(falling, slope, -1.0), 0.0)
+        d = jnp.clip(d - step, 0.0, far)
+    return jnp.where(target <= 0, far, jnp.where(target >= top, 0.0, d))
+
+
+def _density_plane(body: Body, p: Pose | None, position, config, fallback):
+    """A box's density as a plane (normal [N, dim], offset [N]) at `position` (world): the
+    plane through whose `planar_fraction` the box's `box_fraction` and its direction are
+    read at that point (its slope there is the plane's: exact on a face, first order at an
+    edge within the step). Where the box is out of reach, `fallback` (its traced normal)."""
+    phi, grad = box_fraction(body, _to_body(p, position), config)
+    grad = grad if p is None else p.direction_to_world(grad)
+    square = jnp.sum(grad * grad, axis=1, keepdims=True)
+    reached = square > 0  # exactly 0 where no cell of the box is in reach
+    length = jnp.sqrt(jnp.where(reached, square, 1.0))  # (√ has no derivative at 0)
+    normal = jnp.where(reached, -grad / length, fallback)
+    d = planar_distance(phi, config)
+    return normal, d - jnp.sum(normal * position, axis=1)
+
+
 def contact_planes(params, state, predicted, config) -> Planes:
     """Every particle's plane of every body (module docstring), at x* for the pose at
     t + dt, traced from x at the pose at t."""
@@ -407,6 +556,12 @@ def contact_planes(params, state, predicted, config) -> Planes:
         world_normal = gradient if after is None else after.direction_to_world(gradient)
         normals.append(world_normal)
         offsets.append(at_end - jnp.sum(world_normal * predicted, axis=1))
+    for b, body in enumerate(config.bodies):
+        if body.shape == "box":
+            after = pose(body, params, t + params.dt, config.dim, dtype)
+            normal, offset = _density_plane(body, after, predicted, config, normals[b])
+            normals.append(normal)
+            offsets.append(offset)
     return Planes(jnp.stack(normals, axis=1), jnp.stack(offsets, axis=1))
 
 
@@ -423,6 +578,12 @@ def frame_planes(params, state, config, t=None) -> Planes:
         world_normal = gradient if p is None else p.direction_to_world(gradient)
         normals.append(world_normal)
         offsets.append(d - jnp.sum(world_normal * state.position, axis=1))
+    for b, body in enumerate(config.bodies):
+        if body.shape == "box":
+            p = pose(body, params, t, config.dim, dtype)
+            normal, offset = _density_plane(body, p, state.position, config, normals[b])
+            normals.append(normal)
+            offsets.append(offset)
     return Planes(jnp.stack(normals, axis=1), jnp.stack(offsets, axis=1))
 
 
@@ -469,9 +630,13 @@ def planar_fraction(d, config):
 
 
 def boundary_terms(position, planes: Planes, config, wall=None):
-    """(φ, ∇φ) of the walls (`wall`, or None) plus the bodies' planes at `position`: each
-    body its own plane, summed (two bodies meeting in a concave corner both count)."""
-    phi, slope = planar_fraction(planes.distance(position), config)  # [N, B]
+    """(φ, ∇φ) of the walls (`wall`, or None) plus the bodies' density planes at
+    `position`: each body its own, summed (two bodies meeting in a concave corner both
+    count)."""
+    counted = np.asarray([r & DENSITY != 0 for r in plane_roles(config)])
+    phi, slope = planar_fraction(planes.distance(position), config)  # [N, P]
+    phi = jnp.where(counted, phi, 0.0)
+    slope = jnp.where(counted, slope, 0.0)
     grad = jnp.sum(slope[..., None] * planes.normal, axis=1)
     phi = jnp.sum(phi, axis=1)
     if wall is None:
@@ -484,7 +649,9 @@ def collide(position, planes: Planes, config, dynamic=None):
     its side."""
     moved = position
     margin = body_margin(config)
-    for b in range(planes.offset.shape[1]):
+    for b, role in enumerate(plane_roles(config)):
+        if not role & COLLIDE:
+            continue
         normal = planes.normal[:, b]
         gap = jnp.sum(normal * moved, axis=1) + planes.offset[:, b]
         moved = moved + jnp.maximum(margin - gap, 0.0)[:, None] * normal
@@ -523,11 +690,11 @@ def friction_change(params, state, position, velocity, planes, config):
         return jnp.minimum(strength * phi, 1.0)[:, None]
 
     if planes is not None:
-        phi, _ = planar_fraction(planes.distance(position), config)  # [N, B]
-        for b, body in enumerate(config.bodies):
+        phi, _ = planar_fraction(planes.distance(position), config)  # [N, P]
+        for b, (body, density) in enumerate(zip(config.bodies, density_plane_of(config))):
             wall = body_velocity(params, state, position, body, config)
             relative = velocity if wall is None else velocity - wall
-            change = change - share(phi[:, b]) * _tangential(relative, planes.normal[:, b])
+            change = change - share(phi[:, density]) * _tangential(relative, planes.normal[:, b])
     if config.walls == "boundary":
         lo = jnp.asarray(config.domain_min, position.dtype)
         hi = jnp.asarray(config.domain_max, position.dtype)

@@ -468,6 +468,7 @@ def _compiled_body_passes(config: Config, predicted, idx, mass, dynamic, params,
         **keywords,
         wall_density=config.walls == "boundary",
         body_margin=bodies.body_margin(config),
+        plane_roles=bodies.plane_roles(config),
     )
 
 

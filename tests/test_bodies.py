@@ -302,6 +302,110 @@ def block_scene_config():
     return build(block_scene()).config
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_box_s_density_is_its_lattice_cells_inside_it(dim):
+    """`box_fraction` against an independent sum: each rest-lattice point around a particle
+    weighted by the fraction of its cell inside the box, the fraction counted on a 256-point
+    subgrid per axis of the cell; its gradient against central differences; on a face, the
+    same wherever the particle sits along it and the plane's φ at lattice distances; and
+    the inverse of the plane's φ."""
+    spacing, h = 0.01, 0.02
+    config = dataclasses.replace(
+        block_scene_config(),
+        dim=dim,
+        spacing=spacing,
+        kernel_radius=h,
+        domain_min=(0.0,) * dim,
+        domain_max=(1.0,) * dim,
+    )
+    lattice = lattice_constants(dim, spacing, h)
+    center, half = (0.3,) * dim, (0.023, 0.04, 0.031)[:dim]
+    body = bodies.box_body("box", np.subtract(center, half), np.add(center, half))
+    rng = np.random.default_rng(4)
+    x = rng.uniform(np.subtract(center, half) - h, np.add(center, half) + h, (60, dim))
+    sub = (np.arange(256) + 0.5) / 256 - 0.5  # the cell's subgrid, in spacings
+    lo, hi = np.subtract(center, half), np.add(center, half)
+    reach = int(np.ceil(h / spacing))
+    expected = []
+    for point in x:
+        total = 0.0
+        for q in itertools.product(range(-reach, reach + 1), repeat=dim):
+            r2 = spacing**2 * sum(c * c for c in q)
+            if r2 >= h * h:
+                continue
+            site = point + spacing * np.asarray(q)
+            inside = 1.0
+            for a in range(dim):
+                y = site[a] + spacing * sub
+                inside *= np.mean((y > lo[a]) & (y < hi[a]))
+            total += kernels.poly6_constant(dim, h) * (h * h - r2) ** 3 * inside
+        expected.append(total / lattice.kernel_sum)
+    phi, grad = bodies.box_fraction(body, jnp.asarray(x), config)
+    # the subgrid counts a cell's overlap to 1/512 of it per axis; the weights sum to 1
+    np.testing.assert_allclose(np.asarray(phi), expected, atol=dim / 512)
+    eps = 1e-7
+    for a in range(dim):
+        step = np.zeros(dim)
+        step[a] = eps
+        up = np.asarray(bodies.box_fraction(body, jnp.asarray(x + step), config)[0])
+        down = np.asarray(bodies.box_fraction(body, jnp.asarray(x - step), config)[0])
+        np.testing.assert_allclose(np.asarray(grad)[:, a], (up - down) / (2 * eps), atol=1e-5)
+    # Beside the face y = hi, far from its edges: the same wherever along the face, and the
+    # plane's φ where the particle is a lattice distance from the face (s/2, 3s/2).
+    d = np.asarray([0.5, 1.5, 0.2, 0.8, 1.1]) * spacing
+    along = rng.uniform(-0.005, 0.005, (4, len(d), dim))
+    face = np.asarray(center) + along
+    face[..., 1] = hi[1] + d
+    on_face = np.asarray(bodies.box_fraction(body, jnp.asarray(face.reshape(-1, dim)), config)[0])
+    on_face = on_face.reshape(4, len(d))
+    np.testing.assert_allclose(on_face, np.broadcast_to(on_face[0], on_face.shape), atol=1e-12)
+    planar = np.asarray(bodies.planar_fraction(jnp.asarray(d), config)[0])
+    np.testing.assert_allclose(on_face[0, :2], planar[:2], atol=1e-12)
+    target = jnp.asarray(np.linspace(0.0, float(planar[0]), 40))
+    back = bodies.planar_fraction(bodies.planar_distance(target, config), config)[0]
+    np.testing.assert_allclose(np.asarray(back), np.asarray(target), atol=1e-9)
+
+
+BOX_SEED = """
+dim = 3
+steps = 1
+[domain]
+min = [0.0, 0.0, 0.0]
+max = [0.12, 0.1, 0.12]
+[particles]
+spacing = 0.01
+[[fluid]]
+min = [0.0, 0.0, 0.0]
+max = [0.12, 0.08, 0.12]
+[[static]]
+name = "box"
+min = [{lo}, 0.0, {lo}]
+max = [{hi}, {top}, {hi}]
+[solver]
+dt = {dt}
+iterations = 4
+[output]
+save_every = 1
+"""
+
+
+@pytest.mark.parametrize("shift", [0.0, 0.37])
+def test_water_seeded_at_rest_around_a_box_is_moved_by_gravity_alone(shift):
+    """A lattice seed around a box standing on the floor, the box on the lattice's lines and
+    moved off them by 0.37 spacings: after one step no fluid is faster than 2 g dt, at dt
+    4·10⁻³ s and at 2.5·10⁻⁴ s, where any excess density of the boundary would show 16x
+    larger."""
+    for dt in (4e-3, 2.5e-4):
+        d = shift * 0.01
+        scene = _scene(BOX_SEED.format(lo=0.04 + d, hi=0.08 + d, top=0.05 + d, dt=dt))
+        built = build(scene)
+        sim = simulator_for(built.config)
+        neighbors = sim.allocate_run(built.state)
+        out, _ = sim.rollout(built.params, built.state, neighbors, 1, checkpoint=False)
+        speed = np.linalg.norm(np.asarray(out.velocity), axis=1)
+        assert speed.max() < 2 * 9.81 * dt, (dt, speed.max() / (9.81 * dt))
+
+
 # ----------------------------------------------------------------------------- the passes
 
 
@@ -563,10 +667,14 @@ def test_pose_and_friction_gradients_match_central_differences():
 
     grads = jax.jit(jax.grad(loss))(built.params)
     f = jax.jit(loss)
+    # A box's density weights lattice cells by their fraction inside it: piecewise linear
+    # in the positions, so a central difference must stay within one piece (at 1e-4 m it
+    # spans kinks and is off by 0.3 %; at 1e-6 and 1e-7 m it agrees to 1e-9; the rotation
+    # likewise at 1e-3 degrees, not at 1e-2).
     checks = [
-        ("motion_translation", (0, 1, 0), 1e-4),
-        ("motion_rotation", (0, 1, 0), 1e-2),
-        ("motion_pivot", (0, 1), 1e-4),
+        ("motion_translation", (0, 1, 0), 1e-6),
+        ("motion_rotation", (0, 1, 0), 1e-3),
+        ("motion_pivot", (0, 1), 1e-6),
         ("friction", (), 1e-3),
     ]
     for name, index, eps in checks:

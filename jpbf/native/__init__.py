@@ -306,9 +306,11 @@ def density_solve_bodies(
     walls: dict,
     wall_density: bool,
     body_margin: float,
+    plane_roles,
 ):
-    """`density_solve` with each particle's boundary plane `planes` [..., N, dim + 1]
-    (normal, offset: `bodies.Planes`): the plane's rest lattice enters the constraint and
+    """`density_solve` with each particle's boundary planes `planes` [..., N, P, dim + 1]
+    (normal, offset: `bodies.Planes`) and what each does, `plane_roles` (P bits,
+    `bodies.COLLIDE`, `bodies.DENSITY`): a plane's rest lattice enters the constraint,
     fluid is kept `body_margin` on its side. `walls` is the wall table (always: the planes
     use its one-wall terms); `wall_density` says whether the domain's walls count."""
     import jax
@@ -330,6 +332,7 @@ def density_solve_bodies(
         planes,
         **attributes,
         body_margin=np.float64(body_margin),
+        plane_roles=np.asarray(plane_roles, np.int64),
     )
 
 

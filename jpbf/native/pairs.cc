@@ -56,11 +56,12 @@ struct Options {
   bool unilateral;
   bool scorr;
   WallTable walls;
-  // Bodies (bodies.py): each particle's boundary plane n·x + c for each of `n_planes`
-  // bodies, [N, n_planes, dim + 1]; fluid is kept `body_margin` on each plane's side, and
-  // each plane's rest lattice enters like a wall's.
+  // Bodies (bodies.py): each particle's boundary planes n·x + c, [N, n_planes, dim + 1],
+  // and what each plane does (`plane_roles`, bits): kCollide, fluid is kept `body_margin` on
+  // its side; kDensity, its rest lattice enters like a wall's.
   const void* planes = nullptr;
   int64_t n_planes = 0;
+  const int64_t* plane_roles = nullptr;
   double body_margin = 0;
 };
 
@@ -359,6 +360,8 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
   const Walls<T, DIM> walls(options);
   const T* const planes = static_cast<const T*>(options.planes);
   const int64_t n_planes = options.n_planes;
+  const int64_t* const plane_roles = options.plane_roles;
+  constexpr int64_t kCollide = 1, kDensity = 2;
   const bool boundary_terms = walls_on || planes != nullptr;
   const T body_margin = static_cast<T>(options.body_margin);
   const int workers = jpbf::WorkerCount(n);
@@ -521,6 +524,7 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
           for (int d = 0; d < DIM; ++d) gw[d] = 0;
           if (walls_on) wall_phi = walls.Fraction(xi, gw);
           for (int64_t b = 0; planes && b < n_planes; ++b) {  // φ_b(d) and φ_b'(d) n
+            if (!(plane_roles[b] & kDensity)) continue;
             const T* plane = planes + (i * n_planes + b) * (DIM + 1);
             T distance = plane[DIM], slope;
             for (int d = 0; d < DIM; ++d) distance += plane[d] * xi[d];
@@ -606,6 +610,7 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
           T moved[DIM];
           for (int d = 0; d < DIM; ++d) moved[d] = xi[d] + delta[d];
           for (int64_t b = 0; b < n_planes; ++b) {
+            if (!(plane_roles[b] & kCollide)) continue;
             const T* plane = planes + (i * n_planes + b) * (DIM + 1);
             T distance = plane[DIM];
             for (int d = 0; d < DIM; ++d) distance += plane[d] * moved[d];
@@ -1314,8 +1319,8 @@ ffi::Error DensitySolveImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::An
   }
 }
 
-// The density solve with bodies (bodies.py): each particle's boundary plane of each body
-// [B..., N, P, dim + 1] as a further input, `body_margin` as an attribute. The wall table is always given (the
+// The density solve with bodies (bodies.py): each particle's boundary planes [B..., N, P,
+// dim + 1] as a further input, `body_margin` and `plane_roles` (P) as attributes. The wall table is always given (the
 // planes use its one-wall terms); `walls` says whether the domain's walls count.
 ffi::Error DensitySolveBodiesImpl(
     ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass, ffi::AnyBuffer dynamic,
@@ -1323,7 +1328,8 @@ ffi::Error DensitySolveBodiesImpl(
     ffi::Span<const double> lo, ffi::Span<const double> hi, bool unilateral, bool scorr,
     bool walls, double wall_margin, double wall_scale, ffi::Span<const double> wall_offsets,
     ffi::Span<const double> wall_q2, ffi::Span<const double> wall_multiplicity,
-    ffi::Span<const int64_t> wall_terms, double body_margin, ffi::Result<ffi::AnyBuffer> out) {
+    ffi::Span<const int64_t> wall_terms, double body_margin,
+    ffi::Span<const int64_t> plane_roles, ffi::Result<ffi::AnyBuffer> out) {
   Particles sizes;
   Options options;
   if (ffi::Error error = ReadSolveOptions(position, idx, dynamic, iterations, h, lo, hi,
@@ -1347,6 +1353,10 @@ ffi::Error DensitySolveBodiesImpl(
     return ffi::Error::InvalidArgument("planes must be [..., N, P, dim + 1]");
   }
   options.n_planes = static_cast<int64_t>(planes.element_count() / per);
+  if (static_cast<int64_t>(plane_roles.size()) != options.n_planes) {
+    return ffi::Error::InvalidArgument("plane_roles must give one role per plane");
+  }
+  options.plane_roles = plane_roles.begin();
   auto run = [&](auto zero) -> ffi::Error {
     using T = decltype(zero);
     auto one = dim == 2 ? SolveOne<T, 2> : SolveOne<T, 3>;
@@ -2065,6 +2075,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolveBodies, DensitySolveBodiesImpl,
                                                   .Arg<ffi::AnyBuffer>()  // params
                                                   .Arg<ffi::AnyBuffer>())  // planes
                                   .Attr<double>("body_margin")
+                                  .Attr<ffi::Span<const int64_t>>("plane_roles")
                                   .Ret<ffi::AnyBuffer>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfDensitySolve, DensitySolveImpl,

@@ -720,9 +720,13 @@ def rest_rows(quick: bool) -> list:
 
 def first_step_rows(quick: bool) -> list:
     """max |v| / (g dt) of fluid seeded at rest beside a body, after one step."""
+    # The box as seeded (its faces on the lattice's lines) and moved 0.37 spacings off them.
+    off = {"static.0.min": [0.0637, 0.0, 0.0637], "static.0.max": [0.1037, 0.0637, 0.1037]}
     cases = [
         ("box_seed", "implicit", "box obstacle (implicit)"),
         ("box_seed", "lattice", "box obstacle (particles, lattice)"),
+        ("box_seed", "implicit", "box obstacle off the lattice (implicit)", off),
+        ("box_seed", "lattice", "box obstacle off the lattice (particles, lattice)", off),
         ("mesh_tank", "implicit", "mesh container (implicit)"),
         ("mesh_tank", "lattice", "mesh container (particles, lattice)"),
         ("open_tank", "sheet", "open tank, sheet (implicit)"),
@@ -731,9 +735,9 @@ def first_step_rows(quick: bool) -> list:
         ("wall_tank", "none", "domain walls only"),
     ]
     rows = []
-    for name, kind, label in cases:
+    for name, kind, label, *extra in cases:
         for dt in (4e-3, 2.5e-4):
-            scene = scene_of(name, kind, {"solver.dt": dt, "steps": 1})
+            scene = scene_of(name, kind, {"solver.dt": dt, "steps": 1, **(extra or [{}])[0]})
             built = build(scene)
             sim = simulator_for(built.config)
             neighbors = sim.allocate_run(built.state)

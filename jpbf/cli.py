@@ -18,7 +18,8 @@
                     [--precision float64] [--steps N] [--set ...] --out FIT.json
 
 Exit status: 0 done, 1 a run that could not go on (frames before it kept), 2 bad input (one
-line on stderr starting `error:`, nothing written), 130 interrupted.
+line on stderr starting `error:`, nothing written), 128 + the signal's number interrupted (130
+for Ctrl-C, SIGINT; 143 for SIGTERM).
 
 The command keeps XLA's compiled programs in a cache on disk (`$JPBF_CACHE_DIR`, by default
 `~/.cache/jpbf/xla`; `JPBF_CACHE_DIR=off` turns it off): a second run or fit of the same scene
@@ -597,10 +598,23 @@ def cmd_scenes(args) -> int:
         raise UsageError(
             f"unexpected argument '{args.name}'; did you mean `jpbf scenes show {args.name}`?"
         )
-    for name in scene_mod.builtin_names():
-        first = scene_mod.builtin_text(name).splitlines()[0].lstrip("# ")
-        print(f"{name:16s} {first}")
+    names = scene_mod.builtin_names()
+    width = max(len(name) for name in names)
+    for name in names:
+        print(f"{name:{width}s}  {_scene_summary(scene_mod.builtin_text(name))}")
     return 0
+
+
+def _scene_summary(text: str) -> str:
+    """A built-in scene's first sentence: its leading comment block, lines joined."""
+    lines = []
+    for line in text.splitlines():
+        if not line.startswith("#"):
+            break
+        lines.append(line.lstrip("#").strip())
+    words = " ".join(lines)
+    end = words.find(". ")
+    return words if end < 0 else words[: end + 1]
 
 
 def cmd_info(args) -> int:
@@ -864,13 +878,16 @@ def main(argv=None) -> int:
     except UsageError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
+        from jpbf.errors import Interrupted
+
+        name = err.name if isinstance(err, Interrupted) else "SIGINT"
         print(
-            "error: interrupted; the trajectory keeps every frame written "
+            f"error: interrupted ({name}); the trajectory keeps every frame written "
             "(finish it with `jpbf run SCENE --resume FILE`)",
             file=sys.stderr,
         )
-        return EXIT_INTERRUPTED
+        return 128 + err.signum if isinstance(err, Interrupted) else EXIT_INTERRUPTED
     except Exception as err:  # noqa: BLE001 - every failure becomes one line
         from jpbf.errors import ObservationError, SceneError, SimulationError, TrajectoryError
 

@@ -251,11 +251,12 @@ def warnings(series: dict) -> list[str]:
             "smaller dt hold it closer"
         )
     elif last_number < 1.0 - NUMBER_DENSITY_TOLERANCE or last_expansion > EXPANSION_TOLERANCE:
+        lowest = 1.0 - NUMBER_DENSITY_TOLERANCE
         lines.append(
             f"the bulk fluid ends under-dense: number density {last_number:.3f} × the rest "
-            f"lattice's, mean expansion {last_expansion:.2%} (tolerances "
-            f"{NUMBER_DENSITY_TOLERANCE:.0%}, {EXPANSION_TOLERANCE:.0%}); the unilateral "
-            "constraint leaves stretched fluid under-dense, solver.constraint = "
-            '"bilateral" holds it at ρ0 (at more compression)'
+            f"lattice's (off below {lowest:.2f}), mean expansion {last_expansion:.2%} (off "
+            f"above {EXPANSION_TOLERANCE:.0%}); the unilateral constraint leaves stretched "
+            'fluid under-dense, solver.constraint = "bilateral" holds it at ρ0 (at more '
+            "compression)"
         )
     return lines

@@ -22,6 +22,17 @@ class ObservationError(ValueError):
     """An observation file (front, height, occupancy) that cannot be used."""
 
 
+class Interrupted(KeyboardInterrupt):
+    """A run stopped by a signal (SIGINT, SIGTERM): the command exits with 128 + its number."""
+
+    def __init__(self, signum: int):
+        import signal
+
+        self.signum = int(signum)
+        self.name = signal.Signals(self.signum).name
+        super().__init__(self.name)
+
+
 class SimulationError(RuntimeError):
     """A run that cannot go on."""
 

@@ -157,14 +157,19 @@ class TrajectoryWriter:
             file.close()
             raise TrajectoryError(f"'{path}' is already complete; nothing to resume")
         frames = file["frames"]
-        count = complete_frames(file)
-        if count == 0:
-            file.close()
-            raise TrajectoryError(f"'{path}' holds no frame to resume from")
+        count = complete_frames(file)  # 0: killed before its first frame; it starts over
         for name in ("step", *_PER_FRAME):
             frames[name].resize(count, axis=0)
         file.attrs["error"] = ""
         return cls(file)
+
+    def frame_count(self) -> int:
+        """The frames written so far."""
+        return int(self.file["frames"]["step"].shape[0])
+
+    def series(self, name: str) -> np.ndarray:
+        """One per-frame series ([F]: `density_error_mean`, `leaks`, ...) of the frames so far."""
+        return np.asarray(self.file["frames"][name][: self.frame_count()])
 
     def last_frame(self):
         """(step, position, velocity, neighbor_capacity, cell_capacity) of the last frame."""

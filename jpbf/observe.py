@@ -267,6 +267,35 @@ def _header(path) -> tuple:
         raise ObservationError(f"'{path}' is neither a CSV observation nor HDF5") from None
 
 
+def _numbers(path, header) -> np.ndarray:
+    """The CSV's rows under its header as a [rows, columns] float array; a row of the wrong
+    length or a field that is not a number is named by its line and column."""
+    rows = []
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.reader(f)
+        next(reader, None)
+        for fields in reader:
+            if not any(field.strip() for field in fields):
+                continue  # a blank line
+            line = reader.line_num
+            if len(fields) != len(header):
+                raise ObservationError(
+                    f"'{path}' is not a table of numbers: line {line} has {len(fields)} "
+                    f"values for the {len(header)} columns ({', '.join(header)})"
+                )
+            row = []
+            for name, field in zip(header, fields):
+                try:
+                    row.append(float(field))
+                except ValueError:
+                    raise ObservationError(
+                        f"'{path}' is not a table of numbers: line {line}, column {name}: "
+                        f"{field.strip()!r}"
+                    ) from None
+            rows.append(row)
+    return np.asarray(rows, float).reshape(len(rows), len(header))
+
+
 def read(path) -> Observation:
     """An observation file (front or height CSV, occupancy HDF5), checked."""
     kind = file_kind(path)
@@ -275,10 +304,7 @@ def read(path) -> Observation:
     if kind == "occupancy":
         return _read_occupancy(path)
     header = _header(path)
-    try:
-        table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    except ValueError as err:
-        raise ObservationError(f"'{path}': not a table of numbers ({err})") from None
+    table = _numbers(path, header)
     if table.shape[0] == 0:
         raise ObservationError(f"'{path}' has no rows")
     if not np.all(np.isfinite(table)):

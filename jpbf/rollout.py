@@ -28,6 +28,13 @@ from jpbf.errors import NeighborOverflowError, NonFiniteError, SimulationError  
 from jpbf.state import Config, Params, State
 
 
+def frame_time(step, dt) -> float:
+    """t = step · dt in seconds as the scene gave dt: the float32 dt's shortest decimal (0.004,
+    not 0.004000000189989805), so that frame 750 of dt 0.004 is at 3.0 s, not 3.000000142."""
+    decimal = float(np.format_float_positional(np.asarray(dt)[()], unique=True, trim="-"))
+    return round(int(step) * decimal, 12)
+
+
 @dataclasses.dataclass(frozen=True)
 class Frame:
     """One saved frame, on the host.
@@ -324,7 +331,7 @@ class Simulator(Rollout):
         host = jax.tree_util.tree_map(np.asarray, state)
         return Frame(
             step=int(step),
-            time=float(step) * float(params.dt),
+            time=frame_time(step, params.dt),
             state=host,
             density=np.asarray(rho),
             density_error_mean=float(checks.density_error_mean),

@@ -14,7 +14,7 @@ import numpy as np
 
 from jpbf import diagnostics
 from jpbf import scene as scene_mod
-from jpbf.errors import SimulationError, WriteError
+from jpbf.errors import Interrupted, SimulationError, WriteError
 from jpbf.io import TrajectoryError, TrajectoryWriter, stored_run
 from jpbf.rollout import simulator_for
 
@@ -59,7 +59,7 @@ class _Interrupts:
         if self.writing:
             self.pending = signum
             return
-        raise KeyboardInterrupt(f"signal {signum}")
+        raise Interrupted(signum)
 
     @contextmanager
     def installed(self):
@@ -84,7 +84,17 @@ class _Interrupts:
         finally:
             self.writing = False
         if self.pending is not None:
-            raise KeyboardInterrupt(f"signal {self.pending}")
+            raise Interrupted(self.pending)
+
+
+def _stopped_by(err: BaseException) -> str:
+    """What stopped a run, for the file: the signal's name, SIGINT for a KeyboardInterrupt
+    raised otherwise (Ctrl-C with no handler installed), else the exception's class."""
+    if isinstance(err, Interrupted):
+        return err.name
+    if isinstance(err, KeyboardInterrupt):
+        return "SIGINT"
+    return err.__class__.__name__
 
 
 class _Progress:
@@ -160,11 +170,15 @@ def run(
                 "--set options and --precision"
             )
         writer = TrajectoryWriter.reopen(out)
+    if resume and writer.frame_count() > 0:
         start_step, position, velocity, capacity, cell_capacity = writer.last_frame()
         from jpbf import events
 
         state = events.resumed(state, position, velocity, start_step, built.config)
         neighbors = sim.allocate(state, capacity, cell_capacity or None)
+    elif resume:  # killed before its first frame: the same file, started over
+        start_step = 0
+        neighbors = sim.allocate_run(state)
     else:
         writer = TrajectoryWriter.create(out, scene, built, precision, force=force)
         start_step = 0
@@ -178,6 +192,11 @@ def run(
     bar = _Progress(scene.steps, start_step, progress)
     errors_mean, errors_max, reallocations, written, compile_seconds = [], [], 0, 0, None
     checks = {"leaks": [], "number_density": [], "expansion_mean": []}
+    if resume:  # the summary covers the whole run, the frames before the resume too
+        errors_mean += list(writer.series("density_error_mean"))
+        errors_max += list(writer.series("density_error_max"))
+        for name, values in checks.items():
+            values += list(writer.series(name))
     changing = diagnostics.changing_groups(built.groups, scene.data, len(built.state.static))
     leak_map = diagnostics.LeakMap.build(
         built.state.position, built.state.static, built.config, changing
@@ -210,7 +229,7 @@ def run(
 
     try:
         with interrupts.installed():
-            if not resume:
+            if start_step == 0 and writer.frame_count() == 0:
                 record(sim.frame_of(params, state, neighbors, 0))
             t_chunk = time.perf_counter()
             for frame in sim.frames(
@@ -230,7 +249,7 @@ def run(
                 raise
         raise
     except BaseException as err:
-        writer.finish(complete=False, error=f"interrupted: {err.__class__.__name__}")
+        writer.finish(complete=False, error=f"interrupted: {_stopped_by(err)}")
         raise
     finally:
         bar.close()

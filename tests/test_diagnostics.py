@@ -78,6 +78,13 @@ def test_compacted_and_inflated_fluid_is_seen_and_warned_about():
         }
     )
     assert len(lines) == 1 and "under-dense" in lines[0]  # one line for both figures
+    # Each figure with its own bound, beside it.
+    low = 1.0 - diagnostics.NUMBER_DENSITY_TOLERANCE
+    assert (
+        f"{float(stretched.number_density):.3f} × the rest lattice's (off below {low:.2f})"
+        in (lines[0])
+    )
+    assert f"(off above {diagnostics.EXPANSION_TOLERANCE:.0%})" in lines[0]
     assert (
         len(diagnostics.warnings({"expansion_mean": [0.0, float(stretched.expansion_mean)]})) == 1
     )

@@ -93,3 +93,35 @@ def test_the_command_line_page_shows_every_command_and_option():
         for action in sub._actions:
             for option in action.option_strings:
                 assert option in page, (name, option)
+
+
+def _commands_in_docs():
+    """Every `jpbf ...` line of a code block in the docs and the README (continuation lines
+    joined), as (page, command)."""
+    pages = sorted((ROOT / "docs").rglob("*.md")) + [ROOT / "README.md"]
+    for page in pages:
+        for block in re.findall(r"```[a-z]*\n(.*?)```", page.read_text(), re.S):
+            for line in block.replace("\\\n", " ").splitlines():
+                line = re.split(r"\s+#", line)[0].strip().removeprefix("$ ")
+                if line.startswith("jpbf "):
+                    yield page.relative_to(ROOT), line
+
+
+def test_every_command_the_docs_show_parses():
+    """Each command the docs tell a reader to type is one the command line accepts (its
+    arguments parsed by `jpbf.cli`'s own parser; nothing runs)."""
+    import shlex
+
+    from jpbf import cli
+
+    parser = cli._parser()
+    shown = list(_commands_in_docs())
+    assert len(shown) > 5
+    for page, line in shown:
+        words = [w for w in shlex.split(line)[1:] if w not in ("\\",)]
+        if any(re.search(r"<|\.\.\.|…|[A-Z]{2,}|\|", w) for w in words):
+            continue  # a template (`jpbf run SCENE --out RUN.h5`), not a command
+        try:
+            parser.parse_args(words)
+        except (SystemExit, cli.UsageError) as error:
+            pytest.fail(f"{page}: `{line}` is not a command jpbf accepts ({error})")

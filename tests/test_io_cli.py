@@ -132,6 +132,41 @@ def test_interrupted_run_resumes_to_the_uninterrupted_result(
         np.testing.assert_array_equal(resumed[name], reference[name])
 
 
+def test_a_resumed_run_s_summary_covers_the_whole_run(
+    complete_run, small_scene, tmp_path, monkeypatch
+):
+    """The density errors a resumed run reports are over all its frames, as the
+    uninterrupted run's are, not over the resumed part alone."""
+    _, reference = complete_run
+    out = tmp_path / "part.h5"
+    restore = _interrupt_at_append(monkeypatch, 4)
+    with pytest.raises(KeyboardInterrupt):
+        jpbf.run(small_scene, out, precision="float64", progress=False)
+    restore()
+    resumed = jpbf.run(small_scene, out, precision="float64", progress=False, resume=True)
+    assert resumed.density_error_mean == pytest.approx(reference.density_error_mean, rel=1e-12)
+    assert resumed.density_error_max == reference.density_error_max
+
+
+def test_a_run_killed_before_its_first_frame_resumes_from_the_start(
+    complete_run, small_scene, tmp_path, monkeypatch
+):
+    """A file that holds no frame yet (the run was killed while compiling) is finished by
+    --resume from step 0, to the uninterrupted run's frames."""
+    full, _ = complete_run
+    out = tmp_path / "empty.h5"
+    restore = _interrupt_at_append(monkeypatch, 1)
+    with pytest.raises(KeyboardInterrupt):
+        jpbf.run(small_scene, out, precision="float64", progress=False)
+    restore()
+    assert len(jpbf.read(out)["step"]) == 0
+    jpbf.run(small_scene, out, precision="float64", progress=False, resume=True)
+    resumed, reference = jpbf.read(out), jpbf.read(full)
+    assert resumed["attrs"]["complete"]
+    assert list(resumed["step"]) == list(reference["step"])
+    np.testing.assert_array_equal(resumed["position"], reference["position"])
+
+
 def test_resume_refuses_another_scene(small_scene, tmp_path, monkeypatch):
     out = tmp_path / "other.h5"
     raw = box_scene(2)
@@ -177,13 +212,15 @@ def test_killed_cli_run_leaves_a_readable_file_that_resumes(tmp_path, sig):
     if sig == signal.SIGKILL:  # no handler runs: the file holds what the last flush wrote
         assert proc.returncode == -signal.SIGKILL
     else:
-        assert proc.returncode == 130, seen + err
-        assert "interrupted" in err
+        assert proc.returncode == 128 + sig, seen + err  # 130 for SIGINT, 143 for SIGTERM
+        assert f"interrupted ({signal.Signals(sig).name})" in err
     info = subprocess.run(
         [sys.executable, "-m", "jpbf.cli", "info", str(out)], capture_output=True, text=True
     )
     assert info.returncode == 0 and "complete    False" in info.stdout
     partial = jpbf.read(out)
+    if sig != signal.SIGKILL:  # the file says what stopped it
+        assert partial["attrs"]["error"] == f"interrupted: {signal.Signals(sig).name}"
     assert 50 <= partial["step"][-1] < 250
     done = subprocess.run(
         [sys.executable, "-m", "jpbf.cli", *args[:-2], "--resume", str(out)],

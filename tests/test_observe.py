@@ -125,6 +125,9 @@ BAD = [
     ("time,x,height\n0.0,0.1,-0.2\n", "negative"),
     ("t,front\n0.0,0.1\n", "not an observation"),
     ("time,front\n0.0,abc\n", "not a table of numbers"),
+    ("time,front\n0.0,0.1\n0.1,0.2,0.3\n", "line 3 has 3 values for the 2 columns"),
+    ("time,front\n0.0,0.1\n0.1\n", "line 3 has 1 values for the 2 columns"),
+    ("time,front\n0.0,0.1\n0.1,x\n", "line 3, column front: 'x'"),
 ]
 
 
@@ -138,6 +141,7 @@ def test_a_bad_observation_file_gets_one_error_line(tmp_path, capsys, text, expe
     assert cli.main([*argv, "--out", str(tmp_path / "f.json")]) == 2
     err = capsys.readouterr().err
     assert expected in err and len(err.strip().splitlines()) == 1
+    assert "usecols" not in err  # the reader's own words, not a library's advice
     assert not (tmp_path / "f.json").exists()
 
 

@@ -368,3 +368,15 @@ def test_run_with_duration_and_preset_runs_what_they_say(tmp_path):
     assert float(data["attrs"]["dt"]) == keys["solver.dt"]
     assert data["time"][-1] == pytest.approx(0.02)  # the duration, at the preset's dt
     assert data["step"][-1] == round(0.02 / keys["solver.dt"])
+
+
+def test_frame_times_are_the_scene_s_steps_times_its_dt():
+    """dt = 0.004 s is a float32 in Params; frame 750 is at 3.0 s, as the scene says, not at
+    750 times the float32 (3.000000142 s)."""
+    from jpbf.rollout import frame_time
+
+    dt = np.float32(0.004)
+    assert float(dt) * 750 != 3.0  # what the float32 alone gives
+    assert frame_time(750, dt) == 3.0
+    assert frame_time(25, jnp.asarray(0.004, jnp.float32)) == 0.1
+    assert frame_time(3, np.float64(1.0 / 3.0)) == pytest.approx(1.0, abs=1e-12)

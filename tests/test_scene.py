@@ -82,6 +82,7 @@ BAD = [
     ),
     ({"sovler": {"dt": 0.1}}, "unknown key 'sovler' \\(did you mean 'solver'\\?\\)"),
     ({"output": {"save_every": True}}, "output.save_every must be an integer"),
+    ({"physics": {"scorr_dq": 1.0}}, "physics.scorr_dq must be below 1"),
 ]
 
 
@@ -95,6 +96,23 @@ def test_bad_scene_values_are_rejected_with_the_key_named(change, message):
             raw[key] = value
     with pytest.raises(jpbf.SceneError, match=message):
         jpbf.build(jpbf.validate(raw))
+
+
+def test_a_2d_motion_key_takes_its_angle_as_a_number_or_a_list_of_one():
+    """`rotation = 15.0` in a 2D key (one angle about z) means the same as `[15.0]`; in 3D a
+    number is still an error (three angles)."""
+    number, listed = box_scene(2), box_scene(2)
+    for raw, angle in ((number, 15.0), (listed, [15.0])):
+        raw["static"] = [{"name": "paddle", "min": [0.3, 0.0], "max": [0.34, 0.1]}]
+        raw["motion"] = [{"group": "paddle", "keys": [{"t": 0.0}, {"t": 0.1, "rotation": angle}]}]
+    a, b = jpbf.validate(number), jpbf.validate(listed)
+    assert a.data["motion"] == b.data["motion"]
+    assert a.data["motion"][0]["keys"][1]["rotation"] == [15.0]
+    three = box_scene(3)
+    three["static"] = [{"name": "paddle", "min": [0.3, 0.0, 0.0], "max": [0.34, 0.1, 0.1]}]
+    three["motion"] = [{"group": "paddle", "keys": [{"t": 0.0}, {"t": 0.1, "rotation": 15.0}]}]
+    with pytest.raises(jpbf.SceneError, match="rotation"):
+        jpbf.validate(three)
 
 
 def _write(tmp_path, text):
@@ -169,6 +187,13 @@ def test_scenes_lists_and_shows(capsys):
     assert cli.main(["scenes"]) == 0
     listing = capsys.readouterr().out
     assert "dam_break_2d" in listing and "hydrostatic" in listing
+    rows = listing.splitlines()
+    assert len(rows) == len(sc.builtin_names())
+    # Every description starts in one column and is a whole sentence (not the first line of
+    # a wrapped comment).
+    starts = {len(row) - len(row.split(None, 1)[1]) for row in rows}
+    assert len(starts) == 1, rows
+    assert all(row.rstrip().endswith((".", ")")) for row in rows), rows
     assert cli.main(["scenes", "show", "drop"]) == 0
     shown = capsys.readouterr().out
     assert jpbf.validate(sc.parse(shown)).dim == 3

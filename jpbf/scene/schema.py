@@ -149,7 +149,10 @@ TABLES: dict[str, dict[str, Key]] = {
         ),
         "scorr_n": Key("float", PARAM_DEFAULTS["scorr_n"], "s_corr exponent n", positive=True),
         "scorr_dq": Key(
-            "float", PARAM_DEFAULTS["scorr_dq"], "s_corr Δq as a fraction of h", positive=True
+            "float",
+            PARAM_DEFAULTS["scorr_dq"],
+            "s_corr Δq as a fraction of h, in (0, 1): s_corr divides by W(Δq), which is 0 at h",
+            positive=True,
         ),
         "vorticity": Key(
             "float",
@@ -294,7 +297,7 @@ MOTION_KEYS: dict[str, Key] = {
         None,
         "degrees about the pivot: Euler angles about the fixed x, then y, then z axes in 3D "
         "(as [[mesh]]; interpolated by slerp, along the shorter arc), one angle about z in 2D "
-        "(interpolated linearly); default none",
+        "(a number or a list of one; interpolated linearly); default none",
     ),
 }
 
@@ -451,6 +454,11 @@ def validate(raw: dict) -> Scene:
             f"solver.kernel_radius ({solver['kernel_radius']}) "
             f"must exceed particles.spacing ({spacing})"
         )
+    if physics["scorr_dq"] >= 1.0:
+        raise SceneError(
+            f"physics.scorr_dq must be below 1 (a fraction of h; s_corr divides by W(Δq), "
+            f"which is 0 at h), got {physics['scorr_dq']}"
+        )
     if physics["gravity"] is None:
         physics["gravity"] = [0.0, -9.81, 0.0][:dim] if dim == 3 else [0.0, -9.81]
     if physics["static_rest_density"] is None:
@@ -550,6 +558,9 @@ def _resolve_motion(i: int, raw, dim: int) -> dict:
     resolved = []
     for k, key in enumerate(keys):
         path = f"{label}.keys[{k}]"
+        angle = key.get("rotation") if isinstance(key, dict) else None
+        if dim == 2 and isinstance(angle, (int, float)) and not isinstance(angle, bool):
+            key = {**key, "rotation": [angle]}  # 2D: one angle, as a number or a list of one
         key = _resolve_table(path, key, MOTION_KEYS, None)
         _zero_or_sized(key, "translation", dim, f"{dim} components (dim = {dim})", path)
         angles = "3 angles in 3D" if dim == 3 else "1 angle in 2D"

@@ -135,9 +135,10 @@ def test_native_calls_at_once_from_two_threads_equal_one_call_alone():
         np.testing.assert_array_equal(idx, alone)
 
 
-@pytest.mark.parametrize("per_radius", [2, 3])
+@pytest.mark.parametrize("per_radius", [2, 3, 4])
 def test_native_equals_brute_force_on_finer_cells(per_radius, monkeypatch):
-    """The library reads the cells each particle's reach touches, whatever their size."""
+    """The library reads the cells each particle's reach touches, whatever their size (at
+    h/4, up to 100 rows of cells, more than the 64 it keeps on the stack)."""
     monkeypatch.setattr(nbr, "_NATIVE_CELLS_PER_RADIUS", per_radius)
     x = _hard_points(3, 500, seed=11, dtype="float32")
     counts, size = nbr.native_cell_grid(_config(3))

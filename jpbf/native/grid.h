@@ -95,8 +95,17 @@ class CellSort {
       if (x > above && c < grid_.counts[d] - 1) return x - above;
       return 0.0;
     };
-    constexpr int kMaxRows = 64;  // rows of cells: up to 6^(dim-1) at cells down to h/2
-    int64_t runs[kMaxRows][2];
+    // Rows of cells: up to 6^(dim-1) at cells down to h/2, on the stack; more (smaller
+    // cells) on the heap, so that no cell size writes past the array.
+    constexpr int kMaxRows = 64;
+    int64_t stack_runs[kMaxRows][2];
+    std::vector<int64_t> heap_runs;
+    int64_t (*runs)[2] = stack_runs;
+    const int64_t rows = (DIM > 1 ? c_hi[1] - c_lo[1] + 1 : 1) * (DIM > 2 ? c_hi[2] - c_lo[2] + 1 : 1);
+    if (rows > kMaxRows) {
+      heap_runs.resize(2 * rows);
+      runs = reinterpret_cast<int64_t(*)[2]>(heap_runs.data());
+    }
     runs[0][0] = runs[0][1] = 0;  // the particle's own row of cells is always one
     const int64_t cx = grid_.counts[0], cy = DIM > 1 ? grid_.counts[1] : 1;
     int n_runs = 0;

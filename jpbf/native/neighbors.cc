@@ -40,6 +40,7 @@ int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int3
   thread_local std::vector<int32_t> above_buffer;  // [n][k]: a slot's neighbours above it
   thread_local std::vector<int32_t> above_counts;  // [n], before truncation to k
   thread_local jpbf::Received received_buffer;
+  const jpbf::ScratchTrim trim(above_buffer, above_counts);
   if (above_buffer.size() < static_cast<size_t>(n * k)) above_buffer.resize(n * k);
   if (above_counts.size() < static_cast<size_t>(n)) above_counts.resize(n);
   received_buffer.Reset(workers, n);

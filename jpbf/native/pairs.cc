@@ -389,6 +389,8 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
   thread_local std::vector<T> record_buffer;
   thread_local std::vector<T> lam_buffer;
   thread_local std::vector<T> wall_buffer;  // ∇φ_i of the current pass, for the Δp half
+  const jpbf::ScratchTrim trim(slot_buffer, partner_buffer, count_buffer, sum_buffer,
+                               record_buffer, lam_buffer, wall_buffer);
   if (options.iterations == 0) {
     std::memcpy(x_out, x_in, sizeof(T) * n * DIM);
     return;
@@ -872,6 +874,7 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
   // like the forward pass's buffers.
   thread_local std::vector<StoredPair<T>> pair_buffer;
   thread_local std::vector<int32_t> partner_buffer;
+  const jpbf::ScratchTrim trim(pair_buffer, partner_buffer);
   if (pair_buffer.size() < static_cast<size_t>(n * k)) pair_buffer.resize(n * k);
   if (partner_buffer.size() < static_cast<size_t>(n * k)) partner_buffer.resize(n * k);
   std::vector<int32_t> row_count(n);

@@ -11,11 +11,39 @@
 #include <cstdlib>
 #include <mutex>
 #include <thread>
+#include <tuple>
 #include <vector>
 
 #include <unistd.h>
 
 namespace jpbf {
+
+// Scratch buffers are kept per calling thread between calls, so that a step does not page in
+// fresh memory; one larger than this is released when its call ends (a million particles at
+// K = 60 would otherwise keep gigabytes per thread that ever called).
+constexpr size_t kKeptScratchBytes = size_t(64) << 20;
+
+// Releases the buffers given (std::vector) that exceed kKeptScratchBytes when it goes out of
+// scope: declare it after them, at the top of the call.
+template <typename... Buffers>
+class ScratchTrim {
+ public:
+  explicit ScratchTrim(Buffers&... buffers) : buffers_(buffers...) {}
+  ~ScratchTrim() {
+    std::apply([](auto&... buffer) { (Trim(buffer), ...); }, buffers_);
+  }
+  ScratchTrim(const ScratchTrim&) = delete;
+  ScratchTrim& operator=(const ScratchTrim&) = delete;
+
+ private:
+  template <typename Buffer>
+  static void Trim(Buffer& buffer) {
+    if (buffer.capacity() * sizeof(typename Buffer::value_type) > kKeptScratchBytes) {
+      Buffer().swap(buffer);
+    }
+  }
+  std::tuple<Buffers&...> buffers_;
+};
 
 inline int WorkerCount(int64_t n) {
   static const int configured = [] {

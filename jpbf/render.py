@@ -133,6 +133,18 @@ def _points_per_metre(ax, dim, centre, extent):
     return math.sqrt(squared / 2.0) / step * to_points
 
 
+def _axis_ticks(ax, extents) -> None:
+    """Ticks on a 3D axes' x, y, z at round numbers, fewer on a short axis (its share of the
+    longest): six on the longest, two at least, so that a thin axis's labels do not run
+    into each other."""
+    from matplotlib.ticker import MaxNLocator
+
+    longest = float(np.max(extents))
+    for axis, extent in zip((ax.xaxis, ax.yaxis, ax.zaxis), extents):
+        bins = max(2, int(round(5 * float(extent) / longest)))
+        axis.set_major_locator(MaxNLocator(bins, steps=[1, 2, 2.5, 5, 10]))
+
+
 def draw(traj, k: int, style: Style = Style(), limits=None, surface_method: str = "sph"):
     """A matplotlib Figure of frame `k` of an open `Trajectory`; `limits` (colour) override
     `style.clim` (a video passes its own)."""
@@ -211,6 +223,7 @@ def draw(traj, k: int, style: Style = Style(), limits=None, surface_method: str 
         ax.set_ylim(lo[2], hi[2])
         ax.set_zlim(lo[1], hi[1])
         ax.set_box_aspect(np.maximum(hi - lo, 1e-3)[order])
+        _axis_ticks(ax, (hi - lo)[order])
         elev, azim = style.camera or DEFAULT_CAMERA
         ax.view_init(elev=elev, azim=azim)
     if sc is not None:

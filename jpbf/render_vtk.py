@@ -89,13 +89,53 @@ def _spheres(x, radius, scalars=None, lut=None, color=(0.6, 0.6, 0.6), opacity=1
 
 
 def _lookup(limits):
+    """viridis over `limits`, as the matplotlib engine colours (perceptually uniform: a
+    rainbow's bands read as features that are not there)."""
     import vtk
+    from matplotlib import colormaps
 
+    colours = colormaps["viridis"](np.linspace(0.0, 1.0, 256))
     lut = vtk.vtkLookupTable()
-    lut.SetHueRange(0.667, 0.0)  # blue to red
+    lut.SetNumberOfTableValues(len(colours))
     lut.SetRange(*limits)
     lut.Build()
+    for i, colour in enumerate(colours):
+        lut.SetTableValue(i, *colour)
     return lut
+
+
+def bar_ticks(limits) -> np.ndarray:
+    """The colour bar's labels: round numbers within `limits` (matplotlib's locator)."""
+    from matplotlib.ticker import MaxNLocator
+
+    lo, hi = limits
+    ticks = MaxNLocator(5, steps=[1, 2, 2.5, 5, 10]).tick_values(lo, hi)
+    return ticks[(ticks >= lo - 1e-9 * abs(hi - lo)) & (ticks <= hi + 1e-9 * abs(hi - lo))]
+
+
+def _bar(lut, label, limits):
+    """A colour bar with plain labels at round numbers and a legible title."""
+    import vtk
+
+    bar = vtk.vtkScalarBarActor()
+    bar.SetLookupTable(lut)
+    bar.SetTitle(label)
+    ticks = vtk.vtkDoubleArray()
+    for value in bar_ticks(limits):
+        ticks.InsertNextValue(float(value))
+    bar.SetUseCustomLabels(True)
+    bar.SetCustomLabels(ticks)
+    bar.SetLabelFormat("%g")
+    for text in (bar.GetTitleTextProperty(), bar.GetLabelTextProperty()):
+        text.SetColor(0, 0, 0)
+        text.SetBold(False)
+        text.SetItalic(False)
+        text.SetShadow(False)
+    bar.GetTitleTextProperty().SetFontSize(18)
+    bar.GetLabelTextProperty().SetFontSize(14)
+    bar.SetUnconstrainedFontSize(True)
+    bar.SetWidth(0.1)
+    return bar
 
 
 def render_frame_vtk(traj, k: int, png, style: Style = Style()) -> Path:
@@ -114,7 +154,8 @@ def render_frame_vtk(traj, k: int, png, style: Style = Style()) -> Path:
     dim = int(attrs["dim"])
     value, label = _values(frame, attrs, style.color)
     fluid, static = ~static & active, static & active
-    lut = _lookup(style.clim or colour_limits(value[fluid]))
+    limits = style.clim or colour_limits(value[fluid])
+    lut = _lookup(limits)
     radius = 0.5 * float(attrs["spacing"])
     renderer = vtk.vtkRenderer()
     renderer.SetBackground(1.0, 1.0, 1.0)
@@ -144,13 +185,7 @@ def render_frame_vtk(traj, k: int, png, style: Style = Style()) -> Path:
         renderer.AddActor(actor)
     elif fluid.any():
         renderer.AddActor(_spheres(x[fluid], radius, value[fluid], lut))
-        bar = vtk.vtkScalarBarActor()
-        bar.SetLookupTable(lut)
-        bar.SetTitle(label)
-        bar.GetTitleTextProperty().SetColor(0, 0, 0)
-        bar.GetLabelTextProperty().SetColor(0, 0, 0)
-        bar.SetWidth(0.08)
-        renderer.AddViewProp(bar)
+        renderer.AddViewProp(_bar(lut, label, limits))
     box = vtk.vtkOutlineSource()
     lo, hi = list(attrs["domain_min"]), list(attrs["domain_max"])
     box.SetBounds(lo[0], hi[0], lo[1], hi[1], *(lo[2], hi[2]) if dim == 3 else (0.0, 0.0))
@@ -163,7 +198,7 @@ def render_frame_vtk(traj, k: int, png, style: Style = Style()) -> Path:
     text = vtk.vtkTextActor()
     text.SetInput(title_text(style.title, attrs, frame, k))
     text.GetTextProperty().SetColor(0, 0, 0)
-    text.GetTextProperty().SetFontSize(20)
+    text.GetTextProperty().SetFontSize(24)
     text.SetPosition(10, 10)
     renderer.AddViewProp(text)
     camera = renderer.GetActiveCamera()

@@ -2,6 +2,12 @@
 float32 paths are exercised by making their arrays float32 explicitly (and by the CLI tests,
 which run in a fresh process with JAX's default precision)."""
 
+import os
+
+# The compiled kernels' tests of work split between threads need two threads, whatever the
+# runner's cores (a one-core runner would run them on one). Set before jpbf loads them.
+os.environ.setdefault("JPBF_NATIVE_THREADS", "2")
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)

@@ -220,3 +220,23 @@ def test_the_vtk_engine_renders_offscreen(run, tmp_path):
     assert len(np.unique(pixels[:, :3], axis=0)) > 20  # shaded particles, not a blank frame
     video = render("--mp4", str(tmp_path / "v.mp4"))
     assert video.returncode == 2 and "--engine matplotlib" in video.stderr
+
+
+def test_the_vtk_engine_colours_by_viridis_with_round_labels():
+    """The VTK engine's colour table is matplotlib's viridis, end to end, and the colour bar
+    is labelled at round numbers inside the limits (not 3.17, 2.38, …)."""
+    from matplotlib import colormaps
+
+    from jpbf import render_vtk
+
+    if not render_vtk.available():
+        pytest.skip(render_vtk.unavailable_reason())
+    lut = render_vtk._lookup((0.0, 3.17))
+    viridis = colormaps["viridis"]
+    for value in (0.0, 1.0, 2.5, 3.17):
+        rgb = [0.0, 0.0, 0.0]
+        lut.GetColor(value, rgb)
+        np.testing.assert_allclose(rgb, viridis(value / 3.17)[:3], atol=1.5 / 255)
+    ticks = render_vtk.bar_ticks((0.0, 3.17))
+    assert len(ticks) >= 3 and ticks.min() >= 0.0 and ticks.max() <= 3.17
+    np.testing.assert_allclose(ticks * 2, np.round(ticks * 2))  # halves or whole numbers

@@ -124,15 +124,32 @@ def test_requested_capacities_are_kept(backend):
     assert nbr.capacity(search.update(neighbors, x * 0.9)) == 37
 
 
+def _native_build_possible() -> bool:
+    """Whether this machine can build the compiled kernels: a C++ compiler and jaxlib's XLA
+    FFI headers (what setup.py needs)."""
+    import importlib.util
+    import shutil
+    import sysconfig
+    from pathlib import Path
+
+    compiler = (sysconfig.get_config_var("CXX") or "c++").split()[0]
+    spec = importlib.util.find_spec("jaxlib")
+    if spec is None or not spec.submodule_search_locations:
+        return False
+    headers = Path(list(spec.submodule_search_locations)[0]) / "include/xla/ffi/api/ffi.h"
+    return bool(shutil.which(compiler) or shutil.which("c++")) and headers.is_file()
+
+
 def test_the_compiled_kernels_are_the_cpu_default_where_required():
-    # Where the kernels must exist (JPBF_REQUIRE_NATIVE=1, as .ci/run sets), a failed build
-    # fails here, instead of every native test skipping while `auto` falls back to pure JAX.
+    # Wherever the kernels can be built (a C++ compiler and jaxlib's headers), or must be
+    # (JPBF_REQUIRE_NATIVE=1, as .ci/run sets), a failed build fails here, instead of every
+    # native test skipping while `auto` falls back to pure JAX.
     import os
 
     from jpbf import native, solver
 
-    if os.environ.get("JPBF_REQUIRE_NATIVE") != "1":
-        pytest.skip("JPBF_REQUIRE_NATIVE is not set")
+    if os.environ.get("JPBF_REQUIRE_NATIVE") != "1" and not _native_build_possible():
+        pytest.skip("no C++ compiler or jaxlib headers here: the kernels cannot be built")
     assert native.available(), native.unavailable_reason()
     assert solver.resolve_pair_backend("auto", "cpu") == "native"
     assert nbr.resolve_backend("auto", "cpu") == "native"

@@ -141,3 +141,36 @@ def test_render_frame_writes_the_style_size(run2d, tmp_path):
     with jpbf.Trajectory(run2d) as traj:
         png = render_frame(traj, 0, tmp_path / "a.png", Style(size=(333, 211), dpi=77))
     assert iio.imread(png).shape[:2] == (211, 333)
+
+
+def test_3d_tick_labels_do_not_run_into_each_other(tmp_path):
+    """A 3D run in a thin domain (0.6 × 0.3 × 0.06 m): on every axis the tick labels drawn
+    do not overlap (they read "0.000.050.150.20.25" when each axis took six ticks)."""
+    from matplotlib.transforms import Bbox
+
+    raw = {
+        "dim": 3,
+        "steps": 2,
+        "domain": {"min": [0.0, 0.0, 0.0], "max": [0.6, 0.3, 0.06]},
+        "particles": {"spacing": 0.02},
+        "fluid": [{"min": [0.0, 0.0, 0.0], "max": [0.2, 0.1, 0.06]}],
+        "output": {"save_every": 2},
+    }
+    path = tmp_path / "thin.h5"
+    jpbf.run(jpbf.validate(raw), path, progress=False)
+    with jpbf.Trajectory(path) as traj:
+        fig = draw(traj, 0, Style(size=(640, 400)))
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    ax = fig.axes[0]
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        boxes = [
+            label.get_window_extent(renderer)
+            for label in axis.get_ticklabels()
+            if label.get_visible() and label.get_text()
+        ]
+        assert len(boxes) >= 2
+        for i, a in enumerate(boxes):
+            for b in boxes[i + 1 :]:
+                overlap = Bbox.intersection(a, b)
+                assert overlap is None or overlap.width * overlap.height < 1.0, axis

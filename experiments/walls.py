@@ -160,7 +160,16 @@ def static_floor(walls, seconds=0.5, dt=0.005, iterations=8):
         "duration": seconds,
         "domain": {"min": [0.0, 0.0, 0.0], "max": [0.4, 0.6, 0.2], "walls": walls},
         "particles": {"spacing": spacing},
-        "static": [{"min": [0.0, 0.1, 0.0], "max": [0.4, 0.16, 0.2], "name": "floor"}],
+        # A shell of static particles: what the domain's walls are measured against here
+        # (implicit bodies: experiments/boundaries.py).
+        "static": [
+            {
+                "min": [0.0, 0.1, 0.0],
+                "max": [0.4, 0.16, 0.2],
+                "name": "floor",
+                "boundary": "particles",
+            }
+        ],
         "fluid": [{"min": [0.0, 0.16, 0.0], "max": [0.4, 0.46, 0.2]}],
         "solver": {"dt": dt, "iterations": iterations},
     }
@@ -184,7 +193,9 @@ def obstacle_on_floor(walls, dt=0.004, substeps=1, seconds=1.0):
     raw = jpbf.scene.parse(jpbf.scene.builtin_text("dam_break_2d"))
     raw.update(duration=seconds)
     raw["domain"]["walls"] = walls
-    raw["static"] = [{"min": [0.5, 0.0], "max": [0.6, 0.1], "name": "block"}]
+    raw["static"] = [  # static particles, as above
+        {"min": [0.5, 0.0], "max": [0.6, 0.1], "name": "block", "boundary": "particles"}
+    ]
     raw["solver"].update(dt=dt, substeps=substeps)
     built, frames, leaks = leak_series(raw)
     fluid = ~np.asarray(built.state.static)

@@ -55,7 +55,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
-import itertools
 from typing import NamedTuple
 
 import jax
@@ -431,18 +430,13 @@ def _lattice_offsets(dim: int, spacing: float, h: float):
     """The rest lattice's points within h of a particle (itself included) as integer offsets
     [J, dim], and each one's density as a fraction of ρ0 [J] (they sum to 1)."""
     from jpbf import walls
+    from jpbf.state import lattice_points
 
-    table = walls.wall_table(dim, spacing, h)
-    reach = int(np.ceil(h / spacing))
-    offsets = np.asarray(
-        [
-            q
-            for q in itertools.product(range(-reach, reach + 1), repeat=dim)
-            if sum(c * c for c in q) * spacing * spacing < h * h
-        ],
-        np.int64,
-    )
-    weight = table.scale * (h * h - spacing * spacing * np.sum(offsets**2, axis=1)) ** 3
+    points = lattice_points(dim, spacing, h)
+    r2 = np.sum(points**2, axis=1)
+    inside = r2 < h * h
+    offsets = np.rint(points[inside] / spacing).astype(np.int64)
+    weight = walls.wall_table(dim, spacing, h).scale * (h * h - r2[inside]) ** 3
     return offsets, weight
 
 

@@ -346,12 +346,13 @@ def machine():
     }
 
 
-def caption(report):
-    m = report["machine"]
-    return (
-        f"python experiments/walls.py, {m['date']}, {m['cores']}-core {m['cpu']} CPU, "
-        f"jax {m['jax']}"
-    )
+def caption(report, parts):
+    """The command, date and machine of the run that measured `parts` (a partial run's
+    own, `report["runs"]`, where one reran them)."""
+    runs = report.get("runs", {})
+    m = next((runs[p] for p in parts if p in runs), report["machine"])
+    command = m.get("command", "python experiments/walls.py")
+    return f"{command}, {m['date']}, {m['cores']}-core {m['cpu']} CPU, jax {m['jax']}"
 
 
 def plot(report):
@@ -388,7 +389,7 @@ def plot(report):
         for ax in (left, right):
             ax.set_xticks(xs, names, fontsize=7)
             ax.legend(fontsize=8)
-        fig.suptitle(caption(report), fontsize=8)
+        fig.suptitle(caption(report, ("rest",)), fontsize=8)
         fig.tight_layout()
         fig.savefig(FIGURES / "walls_rest.png", dpi=110)
     if "front" in report or "dt_convergence" in report:
@@ -436,15 +437,18 @@ def plot(report):
             right.minorticks_off()
             right.set(xlabel="dt (s)", title="refining dt at a fixed duration")
             right.legend(fontsize=7)
-        fig.suptitle(caption(report), fontsize=8)
+        fig.suptitle(caption(report, ("front", "dt")), fontsize=8)
         fig.tight_layout()
         fig.savefig(FIGURES / "walls_front_dt.png", dpi=110)
+
+
+ALL_PARTS = ("rest", "floor", "obstacle", "front", "cost", "dt")
 
 
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--only", default="rest,floor,obstacle,front,cost,dt")
+    parser.add_argument("--only", default=",".join(ALL_PARTS))
     parser.add_argument("--plot-only", action="store_true", help="plot results/walls.json again")
     args = parser.parse_args()
     if args.plot_only:
@@ -518,7 +522,11 @@ def main():
             f"boundary {c['ms_per_step']['boundary']:.1f} ms (×{c['ratio']:.3f})",
             flush=True,
         )
-    report["machine"] = machine()
+    # Each part keeps the command and date that measured it; `machine` is the last full run's.
+    for part in parts:
+        report.setdefault("runs", {})[part] = machine()
+    if parts == set(ALL_PARTS) or "machine" not in report:
+        report["machine"] = machine()
     (RESULTS / "walls.json").write_text(json.dumps(report, indent=1))
     plot(report)
 

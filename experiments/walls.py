@@ -350,8 +350,9 @@ def caption(report, parts):
     """The command, date and machine of the run that measured `parts` (a partial run's
     own, `report["runs"]`, where one reran them)."""
     runs = report.get("runs", {})
-    m = next((runs[p] for p in parts if p in runs), report["machine"])
-    command = m.get("command", "python experiments/walls.py")
+    own = [runs[p] for p in parts if p in runs]
+    m = own[0] if own else report["machine"]
+    command = m["command"] if own else "python experiments/walls.py"
     return f"{command}, {m['date']}, {m['cores']}-core {m['cpu']} CPU, jax {m['jax']}"
 
 

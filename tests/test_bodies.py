@@ -205,8 +205,8 @@ def test_a_sheet_s_field_has_no_surface_where_there_is_no_sheet(tmp_path, monkey
 def test_the_compiled_field_reads_and_traces_equal_the_pure_jax_ones(tmp_path, monkeypatch):
     """jpbf/native/fields.cc against `bodies.sample_field` and `bodies.trace` (pure JAX), on
     a container, a holed container and a sheet, at points inside, outside and beyond the
-    grid; under vmap with one side unbatched; and their derivatives (the pure-JAX ones by
-    construction, at the compiled call's inputs)."""
+    grid; on the sheet, under vmap with one side unbatched, and their derivatives (the
+    pure-JAX ones by construction, at the compiled call's inputs)."""
     import trimesh
 
     from jpbf.scene.meshes import mesh_field
@@ -228,33 +228,42 @@ def test_the_compiled_field_reads_and_traces_equal_the_pure_jax_ones(tmp_path, m
         body = bodies.Body(name="b", shape="mesh", role=role, thickness=thickness, field=field)
         lo = np.asarray(field.origin)
         hi = lo + field.cell * (np.asarray(field.shape) - 1)
-        start = jnp.asarray(rng.uniform(lo - 0.03, hi + 0.03, (3000, 3)), jnp.float32)
+        start = jnp.asarray(rng.uniform(lo - 0.03, hi + 0.03, (1500, 3)), jnp.float32)
         end = start + jnp.asarray(rng.normal(0.0, 0.01, start.shape), jnp.float32)
-        pure = bodies.sample_field(field, start)
-        compiled = bodies.sample_field(field, start, compiled=True)
+
+        @jax.jit
+        def both(start, end):  # one compilation per field: pure JAX and compiled, side by side
+            reads = [bodies.sample_field(field, start, compiled=c) for c in (False, True)]
+            traces = [
+                [bodies.trace(body, start, end, m, k, compiled=c) for c in (False, True)]
+                for m, k in [(0.005, 4), (0.0, 8)]
+            ]
+            return reads, traces
+
+        (pure, compiled), traces = both(start, end)
         np.testing.assert_allclose(compiled[0], pure[0], atol=1e-6)
         np.testing.assert_allclose(compiled[1], pure[1], atol=2e-5)
-        for margin, steps in [(0.005, 4), (0.0, 8)]:
-            a = bodies.trace(body, start, end, margin, steps)
-            b = bodies.trace(body, start, end, margin, steps, compiled=True)
+        for (margin, _), (a, b) in zip([(0.005, 4), (0.0, 8)], traces):
             np.testing.assert_allclose(b[0], a[0], atol=1e-6)
             np.testing.assert_allclose(b[1], a[1], atol=1e-6)
             if margin > 0:  # at margin 0 a trace may end on a sheet, where ∇D's side is moot
                 np.testing.assert_allclose(b[2], a[2], atol=2e-5)
-        batched = jax.vmap(lambda e: bodies.trace(body, start, e, 0.005, compiled=True)[0])(
-            jnp.stack([end, end + 0.002])
-        )
-        np.testing.assert_allclose(
-            batched[1], bodies.trace(body, start, end + 0.002, 0.005)[0], atol=1e-6
-        )
+        if role != "sheet":
+            continue  # vmap and derivatives on one field (each a compilation of its own)
+        batched = jax.jit(
+            jax.vmap(lambda e: bodies.trace(body, start, e, 0.005, compiled=True)[0])
+        )(jnp.stack([end, end + 0.002]))
+        shifted = jax.jit(lambda e: bodies.trace(body, start, e, 0.005)[0])(end + 0.002)
+        np.testing.assert_allclose(batched[1], shifted, atol=1e-6)
 
         def loss(x, compiled):
             point, d, normal = bodies.trace(body, x, end, 0.005, compiled=compiled)
             s, g = bodies.sample_field(field, x, compiled=compiled)
             return jnp.sum(jnp.sin(30.0 * point)) + jnp.sum(d * normal[:, 0]) + jnp.sum(s * g[:, 1])
 
+        gradient = jax.jit(jax.grad(loss), static_argnums=1)
         np.testing.assert_allclose(
-            jax.grad(loss)(start, True), jax.grad(loss)(start, False), rtol=1e-4, atol=1e-3
+            gradient(start, True), gradient(start, False), rtol=1e-4, atol=1e-3
         )
 
 

@@ -829,7 +829,8 @@ def cmd_view(args) -> int:
         raise UsageError(str(err)) from None
     print(
         f"{drawn.frames} frames drawn; {drawn.static} particles static at the end, the fastest "
-        f"that started static at {drawn.fastest_formerly_static:.3g} m/s"
+        f"that started static at {drawn.fastest_formerly_static:.3g} m/s; "
+        f"implicit bodies drawn: {drawn.bodies}"
         + (f"; wrote {args.screenshot}" if args.screenshot else "")
     )
     return 0

@@ -2,7 +2,9 @@
 
 Controls (the seed's, in a polyscope window): the "gravity angle" slider turns gravity about
 the z axis (the mouse drags it), `g` (or the button) unlocks every static group so it falls
-and becomes fluid, space pauses. Gravity and the static mask are traced arrays, so neither
+and becomes fluid, space pauses. The domain's box is drawn as an outline, implicit bodies as
+surfaces (a box's faces, a mesh's field at s = 0) that follow their motion, and the window
+says what the fluid's colours mean. Gravity and the static mask are traced arrays, so neither
 recompiles the step. polyscope is optional (`pip install polyscope`); without it, or
 without a display, the command answers with one error line.
 """
@@ -28,6 +30,7 @@ class ViewSummary:
     frames: int
     static: int
     fastest_formerly_static: float
+    bodies: int = 0
 
 
 def _polyscope():
@@ -42,6 +45,51 @@ def _polyscope():
     except ImportError:
         raise ViewError("jpbf view needs polyscope: pip install polyscope") from None
     return ps, psim
+
+
+_BOX_EDGES = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+
+
+def box_outline(lo, hi):
+    """The 8 corners [8, 3] and 12 edges [12, 2] of a box."""
+    corners = np.asarray(
+        [[(hi if (c >> d) & 1 else lo)[d] for d in range(3)] for c in range(8)], float
+    )
+    return corners, np.asarray(_BOX_EDGES, int)
+
+
+def body_surface(body):
+    """A body's surface in its own frame as (vertices [V, 3], faces [F, 3]): a box's 12
+    triangles, a mesh's sampled field at s = 0 by marching cubes (a sheet's at |s| = a
+    third of a cell, a thin shell around it)."""
+    if body.shape == "box":
+        lo = np.subtract(body.center, body.half)
+        hi = np.add(body.center, body.half)
+        corners, _ = box_outline(lo, hi)
+        quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+        faces = [t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))]
+        return corners, np.asarray(faces, int)
+    from skimage.measure import marching_cubes
+
+    field = body.field
+    values = np.asarray(field.values, float)
+    level = 0.0
+    if body.role == "sheet":
+        values, level = np.abs(values), field.cell / 3
+    vertices, faces, _, _ = marching_cubes(values, level=level)
+    return np.asarray(field.origin) + field.cell * vertices, faces
+
+
+def _pose_matrix(p):
+    """The 4 × 4 transform of a `bodies.Pose` (None: the identity)."""
+    matrix = np.eye(4)
+    if p is None:
+        return matrix
+    rotation = np.asarray(p.rotation, float)
+    pivot, move = np.asarray(p.pivot, float), np.asarray(p.move, float)
+    matrix[:3, :3] = rotation
+    matrix[:3, 3] = pivot + move - rotation @ pivot
+    return matrix
 
 
 def view(
@@ -72,6 +120,23 @@ def view(
         ) from None
     ps.set_up_dir("y_up")
     ps.set_ground_plane_mode("none")
+    corners, edges = box_outline(
+        np.asarray(built.config.domain_min), np.asarray(built.config.domain_max)
+    )
+    ps.register_curve_network("domain", corners, edges, radius=0.002, color=(0.3, 0.3, 0.3))
+    from jpbf import bodies as bodies_mod
+
+    surfaces = []
+    for k, body in enumerate(built.config.bodies):
+        vertices, faces = body_surface(body)
+        surface = ps.register_surface_mesh(
+            f"body {k}: {body.name or body.shape}",
+            vertices,
+            faces,
+            color=(0.65, 0.65, 0.65),
+            transparency=0.4,
+        )
+        surfaces.append((body, surface))
     sim = simulator_for(built.config)
     params, state = built.params, built.state
     neighbors = sim.allocate(state)
@@ -95,7 +160,14 @@ def view(
         static = np.asarray(ui["state"].static)
         fluid = ps.register_point_cloud("fluid", x[~static], radius=0.004, color=(0.15, 0.45, 0.95))
         speed = np.linalg.norm(np.asarray(ui["state"].velocity)[~static], axis=1)
-        fluid.add_scalar_quantity("speed", speed, enabled=True, cmap="viridis")
+        ui["top"] = float(speed.max()) if speed.size else 0.0
+        fluid.add_scalar_quantity(
+            "speed", speed, enabled=True, cmap="viridis", vminmax=(0.0, max(ui["top"], 1e-6))
+        )
+        t = bodies_mod.step_time(ui["params"], ui["state"])
+        for body, surface in surfaces:
+            p = bodies_mod.pose(body, ui["params"], t, 3, ui["state"].position.dtype)
+            surface.set_transform(_pose_matrix(p))
         if static.any():
             ps.register_point_cloud(
                 "static", x[static], radius=0.003, color=(0.6, 0.6, 0.6), transparency=0.35
@@ -113,6 +185,10 @@ def view(
         ui["unlocked"] = True
 
     def callback():
+        psim.TextUnformatted(
+            f"fluid coloured by speed (viridis): 0 to {ui.get('top', 0.0):.3g} m/s; "
+            "grey: static particles and bodies; lines: the domain"
+        )
         changed, ui["angle"] = psim.SliderFloat("gravity angle (deg)", ui["angle"], -180.0, 180.0)
         if changed:
             a = math.radians(ui["angle"])
@@ -153,4 +229,5 @@ def view(
         frames=ui["frame"],
         static=int(np.asarray(final.static).sum()),
         fastest_formerly_static=float(speed[was_static].max()) if was_static.any() else 0.0,
+        bodies=len(surfaces),
     )

@@ -168,3 +168,68 @@ def test_view_opens_a_window_under_xvfb_and_g_unlocks_a_scene_with_events(tmp_pa
 
     image = iio.imread(shot)
     assert image.shape[0] > 100 and image[..., :3].std() > 5  # something was drawn
+
+
+@pytest.mark.skipif(
+    not __import__("shutil").which("xvfb-run")
+    or __import__("importlib").util.find_spec("polyscope") is None,
+    reason="needs xvfb-run and polyscope (in the test extra; .ci/run installs xvfb)",
+)
+def test_view_draws_the_domain_and_implicit_bodies_that_follow_their_motion(tmp_path):
+    """A tank of implicit boxes, one of them turning by keys: every body is drawn (as a
+    surface), with the domain's outline; a box's surface and the moved pose are checked
+    apart from the window (`body_surface`, `_pose_matrix` against `bodies.Pose`)."""
+    import subprocess
+    import sys
+
+    import jax.numpy as jnp
+
+    from jpbf import bodies
+    from jpbf import scene as sc
+    from jpbf.view import _pose_matrix, body_surface, box_outline
+
+    raw = tank_scene(3, spacing=0.02, depth=0.1, width=0.12, layers=2)
+    for box in raw["static"]:
+        box["boundary"] = "implicit"
+    lo = raw["fluid"][0]["min"]
+    raw["static"].append(  # a paddle standing in the water, turning about its centre
+        {
+            "name": "paddle",
+            "min": [lo[0] + 0.04, lo[1], lo[2] + 0.04],
+            "max": [lo[0] + 0.06, lo[1] + 0.06, lo[2] + 0.08],
+            "boundary": "implicit",
+        }
+    )
+    raw["motion"] = [
+        {"group": "paddle", "keys": [{"t": 0.0}, {"t": 0.1, "rotation": [0.0, 0.0, 20.0]}]}
+    ]
+    scene = tmp_path / "tank.toml"
+    scene.write_text(sc.dump_toml(raw))
+    run = subprocess.run(
+        ["xvfb-run", "-a", "-s", "-screen 0 800x600x24", sys.executable, "-m", "jpbf.cli"]
+        + ["view", str(scene), "--frames", "4", "--screenshot", str(tmp_path / "v.png")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "implicit bodies drawn: 6" in run.stdout, run.stdout
+    # The pieces the window uses: a box's surface holds its corners, the outline has 12 edges
+    # of one axis each, and the pose matrix moves points as the pose does.
+    body = bodies.box_body("b", (0.0, 0.1, 0.2), (0.3, 0.4, 0.5))
+    vertices, faces = body_surface(body)
+    assert faces.shape == (12, 3) and np.ptp(vertices, axis=0).tolist() == pytest.approx([0.3] * 3)
+    corners, edges = box_outline(np.zeros(3), np.ones(3))
+    assert len(edges) == 12
+    assert all(np.count_nonzero(corners[a] != corners[b]) == 1 for a, b in edges)
+    angle = np.radians(30.0)
+    rotation = np.array(
+        [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1.0]]
+    )
+    pose = bodies.Pose(
+        jnp.asarray(rotation), jnp.asarray([0.1, 0.0, 0.0]), jnp.asarray([0.2, 0.3, 0.0])
+    )
+    points = np.random.default_rng(0).uniform(0, 1, (5, 3))
+    matrix = _pose_matrix(pose)
+    moved = points @ matrix[:3, :3].T + matrix[:3, 3]
+    np.testing.assert_allclose(moved, np.asarray(pose.to_world(jnp.asarray(points))), atol=1e-12)

@@ -222,18 +222,22 @@ def _pure_sample(field: SampledField, x, gradient: bool = True):
     return s, gradient
 
 
+def _field_arrays(field: SampledField, dtype):
+    """A field's nodes in `dtype` and its unsigned-cell flags (empty: none), as the compiled
+    calls take them."""
+    flags = field.unsigned_cells
+    return (
+        np.asarray(field.values, np.dtype(dtype)),
+        np.zeros((0,), np.uint8) if flags is None else np.asarray(flags, np.uint8),
+    )
+
+
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
 def _compiled_sample(field: SampledField, x):
     from jpbf import native
 
-    dtype = np.dtype(x.dtype)
-    flags = field.unsigned_cells
     return native.sample_field(
-        np.asarray(field.values, dtype),
-        np.zeros((0,), np.uint8) if flags is None else np.asarray(flags, np.uint8),
-        x,
-        origin=field.origin,
-        cell=field.cell,
+        *_field_arrays(field, x.dtype), x, origin=field.origin, cell=field.cell
     )
 
 
@@ -368,13 +372,10 @@ def _pure_trace(body: Body, margin: float, steps: int, start, end):
 def _compiled_trace(body: Body, margin: float, steps: int, start, end):
     from jpbf import native
 
-    dtype = np.dtype(start.dtype)
-    flags = body.field.unsigned_cells
     absolute = body.role != "obstacle"
     middle = 0.5 * body.thickness if body.role == "container" else 0.0
     return native.trace_field(
-        np.asarray(body.field.values, dtype),
-        np.zeros((0,), np.uint8) if flags is None else np.asarray(flags, np.uint8),
+        *_field_arrays(body.field, start.dtype),
         start,
         end,
         origin=body.field.origin,
@@ -532,6 +533,19 @@ def _density_plane(body: Body, p: Pose | None, position, config, fallback):
     return normal, d - jnp.sum(normal * position, axis=1)
 
 
+def _with_density_planes(params, t, position, config, normals, offsets) -> Planes:
+    """The bodies' traced planes (`normals`, `offsets`, one per body) and after them each
+    box's density plane at `position` for its pose at time t (`plane_roles`' order)."""
+    normals, offsets = list(normals), list(offsets)
+    for b, body in enumerate(config.bodies):
+        if body.shape == "box":
+            p = pose(body, params, t, config.dim, position.dtype)
+            normal, offset = _density_plane(body, p, position, config, normals[b])
+            normals.append(normal)
+            offsets.append(offset)
+    return Planes(jnp.stack(normals, axis=1), jnp.stack(offsets, axis=1))
+
+
 def contact_planes(params, state, predicted, config) -> Planes:
     """Every particle's plane of every body (module docstring), at x* for the pose at
     t + dt, traced from x at the pose at t."""
@@ -550,13 +564,7 @@ def contact_planes(params, state, predicted, config) -> Planes:
         world_normal = gradient if after is None else after.direction_to_world(gradient)
         normals.append(world_normal)
         offsets.append(at_end - jnp.sum(world_normal * predicted, axis=1))
-    for b, body in enumerate(config.bodies):
-        if body.shape == "box":
-            after = pose(body, params, t + params.dt, config.dim, dtype)
-            normal, offset = _density_plane(body, after, predicted, config, normals[b])
-            normals.append(normal)
-            offsets.append(offset)
-    return Planes(jnp.stack(normals, axis=1), jnp.stack(offsets, axis=1))
+    return _with_density_planes(params, t + params.dt, predicted, config, normals, offsets)
 
 
 def frame_planes(params, state, config, t=None) -> Planes:
@@ -572,13 +580,7 @@ def frame_planes(params, state, config, t=None) -> Planes:
         world_normal = gradient if p is None else p.direction_to_world(gradient)
         normals.append(world_normal)
         offsets.append(d - jnp.sum(world_normal * state.position, axis=1))
-    for b, body in enumerate(config.bodies):
-        if body.shape == "box":
-            p = pose(body, params, t, config.dim, dtype)
-            normal, offset = _density_plane(body, p, state.position, config, normals[b])
-            normals.append(normal)
-            offsets.append(offset)
-    return Planes(jnp.stack(normals, axis=1), jnp.stack(offsets, axis=1))
+    return _with_density_planes(params, t, state.position, config, normals, offsets)
 
 
 def project_out(params, state, position, config, rounds: int = 2):

@@ -914,13 +914,14 @@ def compilation_cache_dir() -> str | None:
 def console() -> int:
     """The `jpbf` command: `main` with XLA's persistent compilation cache on (JAX keys each
     program by its computation, the XLA flags and the backend, so an entry is never a
-    stale program). Programs compiling in under a quarter of a second are not kept."""
+    stale program). Every program is kept, however quick to compile: a threshold on compile
+    time kept a program near it in one run and not in the next, as the machine's load went."""
     where = compilation_cache_dir()
     if where is not None:
         import jax
 
         jax.config.update("jax_compilation_cache_dir", where)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.25)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return main()
 
 

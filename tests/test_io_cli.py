@@ -113,15 +113,20 @@ def _interrupt_at_append(monkeypatch, n):
     return lambda: monkeypatch.setattr(jpbf.TrajectoryWriter, "append", append)
 
 
+def _run_interrupted(monkeypatch, scene, out, at: int):
+    """Run `scene` into `out` (float64) with the `at`-th frame write interrupted."""
+    restore = _interrupt_at_append(monkeypatch, at)
+    with pytest.raises(KeyboardInterrupt):
+        jpbf.run(scene, out, precision="float64", progress=False)
+    restore()
+
+
 def test_interrupted_run_resumes_to_the_uninterrupted_result(
     complete_run, small_scene, tmp_path, monkeypatch
 ):
     full, _ = complete_run
     out = tmp_path / "part.h5"
-    restore = _interrupt_at_append(monkeypatch, 4)
-    with pytest.raises(KeyboardInterrupt):
-        jpbf.run(small_scene, out, precision="float64", progress=False)
-    restore()
+    _run_interrupted(monkeypatch, small_scene, out, at=4)
     partial = jpbf.read(out)
     assert partial["attrs"]["complete"] == False and list(partial["step"]) == [0, 10, 20]  # noqa: E712
     jpbf.run(small_scene, out, precision="float64", progress=False, resume=True)
@@ -139,10 +144,7 @@ def test_a_resumed_run_s_summary_covers_the_whole_run(
     uninterrupted run's are, not over the resumed part alone."""
     _, reference = complete_run
     out = tmp_path / "part.h5"
-    restore = _interrupt_at_append(monkeypatch, 4)
-    with pytest.raises(KeyboardInterrupt):
-        jpbf.run(small_scene, out, precision="float64", progress=False)
-    restore()
+    _run_interrupted(monkeypatch, small_scene, out, at=4)
     resumed = jpbf.run(small_scene, out, precision="float64", progress=False, resume=True)
     assert resumed.density_error_mean == pytest.approx(reference.density_error_mean, rel=1e-12)
     assert resumed.density_error_max == reference.density_error_max
@@ -155,10 +157,7 @@ def test_a_run_killed_before_its_first_frame_resumes_from_the_start(
     --resume from step 0, to the uninterrupted run's frames."""
     full, _ = complete_run
     out = tmp_path / "empty.h5"
-    restore = _interrupt_at_append(monkeypatch, 1)
-    with pytest.raises(KeyboardInterrupt):
-        jpbf.run(small_scene, out, precision="float64", progress=False)
-    restore()
+    _run_interrupted(monkeypatch, small_scene, out, at=1)
     assert len(jpbf.read(out)["step"]) == 0
     jpbf.run(small_scene, out, precision="float64", progress=False, resume=True)
     resumed, reference = jpbf.read(out), jpbf.read(full)
@@ -172,10 +171,7 @@ def test_resume_refuses_another_scene(small_scene, tmp_path, monkeypatch):
     raw = box_scene(2)
     raw["steps"] = 60
     raw["solver"]["iterations"] = 2
-    restore = _interrupt_at_append(monkeypatch, 3)
-    with pytest.raises(KeyboardInterrupt):
-        jpbf.run(jpbf.validate(raw), out, precision="float64", progress=False)
-    restore()
+    _run_interrupted(monkeypatch, jpbf.validate(raw), out, at=3)
     with pytest.raises(jpbf.TrajectoryError, match="another scene"):
         jpbf.run(small_scene, out, precision="float64", progress=False, resume=True)
 

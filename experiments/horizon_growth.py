@@ -15,6 +15,7 @@ Writes results/horizon_growth.json and a PNG beside it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -51,7 +52,8 @@ def mean_x_series(sim, state, neighbors, steps, every):
 def measure(particles, steps, every, dtype):
     spacing = (0.4 * 0.8 * 0.6 / particles) ** (1 / 3)
     built = jpbf.build(jpbf.load("dam_break", {"particles.spacing": spacing}), dtype=dtype)
-    sim = jpbf.Simulator(built.config)
+    # Forward mode: the compiled calls take the pure-JAX JVP.
+    sim = jpbf.Simulator(dataclasses.replace(built.config, derivatives="forward"))
     params = built.params
     neighbors = sim.allocate_for(params, built.state, steps)
     series = mean_x_series(sim, built.state, neighbors, steps, every)

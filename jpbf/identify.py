@@ -253,11 +253,13 @@ class Identification:
 
     # -- losses, each compiled once per list capacity (the horizon is traced) --
 
-    def residuals(self, params, neighbors, count=None):
+    def residuals(self, params, neighbors, count=None, sim=None):
         """([T·M] residuals over the scale, final lists): those of the first `count` times
-        (may be traced) and zeros after them; every time's where `count` is None."""
+        (may be traced) and zeros after them; every time's where `count` is None. `sim`:
+        another Simulator of the same scene (default this fit's)."""
         target = self.target
-        got, final = measured(self.sim, params, self.state, neighbors, target, count=count)
+        sim = self.sim if sim is None else sim
+        got, final = measured(sim, params, self.state, neighbors, target, count=count)
         r = (got - jnp.asarray(target.values, self.dtype)) / target.scale
         if count is not None:
             kept = jnp.arange(len(target.steps)) < count
@@ -301,8 +303,16 @@ class Identification:
 
     @functools.cached_property
     def _jacobian(self):
+        # Forward mode: p tangents through the rollout, where reverse mode would take one
+        # pass per residual; the compiled calls then take the pure-JAX JVP.
+        from jpbf.rollout import simulator_for
+
+        forward = simulator_for(dataclasses.replace(self.sim.config, derivatives="forward"))
+
         def jacobian(x, neighbors, count):
-            of_x = lambda y: self.residuals(self.params_of(y), neighbors, count)[0]  # noqa: E731
+            def of_x(y):
+                return self.residuals(self.params_of(y), neighbors, count, sim=forward)[0]
+
             return of_x(x), jax.jacfwd(of_x)(x)
 
         return jax.jit(jacobian)

@@ -28,10 +28,11 @@ geometry once for both λ and Δp.
 
 On CPU (`Config.pair_backend`, default "auto") the constraint iterations, XSPH and the frame
 density run as compiled C++ (jpbf/native/pairs.cc, 4–5× faster per step): the same formulas
-in the same precision. The pure-JAX functions here remain the reference and give the frame
-density's derivatives (`with_pure_derivatives`) and the forward mode of the iterations and
-XSPH; their reverse mode is a compiled VJP of its own (`CompiledTangent`), checked against
-the pure-JAX VJP and central differences.
+in the same precision. The pure-JAX functions here remain the reference. The compiled calls
+take their derivatives as `jpbf.native.autodiff` says: the iterations and XSPH by compiled
+VJPs of their own (reverse mode, checked against the pure-JAX VJP and central differences)
+or, with `Config.derivatives = "forward"`, by the pure-JAX JVP; the frame density and the
+passes with bodies by the pure-JAX JVP in both modes.
 """
 
 from __future__ import annotations
@@ -43,14 +44,10 @@ from typing import NamedTuple
 
 import jax
 import jax.custom_batching
-import jax.extend
-import jax.interpreters.ad
-import jax.interpreters.batching
-import jax.interpreters.mlir
 import jax.numpy as jnp
-from jax._src.interpreters import partial_eval  # dce_rules, which have no public API
 
 from jpbf import bodies, events, kernels, motion, walls
+from jpbf.native import autodiff
 from jpbf.neighbors import neighbor_indices
 from jpbf.state import PAIR_BACKENDS, REFERENCE_DT, Config, Params, State
 
@@ -330,9 +327,10 @@ def solve_density(predicted, idx, state: State, params: Params, config: Config, 
     """`config.iterations` Jacobi passes of the density constraint on x*.
 
     On the `native` pair backend the passes run as one compiled call (jpbf/native/pairs.cc),
-    differentiated in reverse mode by a compiled VJP and in forward mode through the pure-JAX
-    passes below (`_native_density_passes`). With bodies (`planes`, a `bodies.Planes`) the
-    compiled call takes the planes too, and its derivatives are the pure-JAX passes'.
+    differentiated in reverse mode by a compiled VJP, or (`Config.derivatives = "forward"`)
+    in forward mode through the pure-JAX passes below (`_native_density_passes`). With
+    bodies (`planes`, a `bodies.Planes`) the compiled call takes the planes too, and its
+    derivatives are the pure-JAX passes'.
     """
     dynamic = fluid_mask(state, config)
     if planes is not None:
@@ -398,24 +396,6 @@ def _native_params(params: Params, config: Config, dtype):
     return jnp.stack(
         [params.rest_density, epsilon, scorr_strength(params), params.scorr_n, params.scorr_dq]
     ).astype(dtype)
-
-
-def with_pure_derivatives(compiled, pure):
-    """`compiled(config, *arrays)` for values, with the derivatives of `pure(config, *arrays)`.
-
-    The compiled (FFI) calls have no derivative rule of their own; this gives them the
-    tangent of the pure-JAX function they implement, linearised at the same inputs, so
-    `grad` (which transposes it), `jacfwd`, `vmap` and checkpointing all work. Tested equal
-    to the pure-JAX derivatives and against finite differences (tests/test_native_solver.py).
-    """
-    function = jax.custom_jvp(compiled, nondiff_argnums=(0,))
-
-    @function.defjvp
-    def jvp(config, primals, tangents):
-        _, tangent = jax.jvp(functools.partial(pure, config), primals, tangents)
-        return function(config, *primals), tangent
-
-    return function
 
 
 def _native_solve_arguments(config: Config, predicted, idx, mass, dynamic, params: Params):
@@ -484,147 +464,6 @@ def _native_solve_keywords(config: Config) -> dict:
     )
 
 
-def _zero_tangent(a):
-    """The tangent a differentiable function takes for an input that is not differentiated."""
-    if jnp.issubdtype(a.dtype, jnp.inexact):
-        return jnp.zeros_like(a)
-    return jnp.zeros(a.shape, jax.dtypes.float0)
-
-
-def _pure_vjp(pure, differentiable, config, arguments, cotangent):
-    """`pure(config, *arguments)`'s VJP: the cotangents of the arguments at `differentiable`."""
-
-    def restricted(*chosen):
-        full = list(arguments)
-        for k, value in zip(differentiable, chosen):
-            full[k] = value
-        return pure(config, *full)
-
-    return jax.vjp(restricted, *(arguments[k] for k in differentiable))[1](cotangent)
-
-
-def with_pure_vjp_derivative(compiled_vjp, pure, differentiable):
-    """`compiled_vjp(config, wanted, *arguments, extra, cotangent)`, the compiled VJP of
-    `pure` (cotangents of the arguments at `differentiable`; `wanted`, one bool each, says
-    which a caller uses, and the others may come back as zeros), differentiated in turn
-    (forward over reverse: Hessian products) as the pure-JAX function's VJP, which computes
-    them all."""
-    function = jax.custom_jvp(compiled_vjp, nondiff_argnums=(0, 1))
-
-    def pure_vjp(config, *arguments_and_cotangent):
-        *arguments, cotangent = arguments_and_cotangent
-        return _pure_vjp(pure, differentiable, config, arguments, cotangent)
-
-    @function.defjvp
-    def jvp(config, wanted, primals, tangents):
-        *arguments, _, cotangent = primals
-        *t_arguments, _, t_cotangent = tangents
-        _, tangent = jax.jvp(
-            functools.partial(pure_vjp, config),
-            (*arguments, cotangent),
-            (*t_arguments, t_cotangent),
-        )
-        return function(config, wanted, *primals), tangent
-
-    return function
-
-
-def _batch_in_front(args, dims):
-    """A vmap's arguments with the batch as their leading axis (broadcast where unbatched),
-    as the compiled calls take a batch."""
-    size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
-    return [
-        jnp.broadcast_to(a, (size, *jnp.shape(a))) if d is None else jnp.moveaxis(a, d, 0)
-        for a, d in zip(args, dims)
-    ]
-
-
-class CompiledTangent:
-    """The tangent of a compiled call as a primitive linear in its tangents: forward mode
-    evaluates it as the pure-JAX function's JVP, reverse mode transposes it with a compiled
-    VJP, so that `grad` never differentiates the pure-JAX function.
-
-    `pure(config, *arguments)` is what the compiled call computes; `compiled_vjp(config,
-    wanted, *arguments, extra, cotangent)` returns the cotangents of the arguments at
-    `differentiable` (positions in `arguments`; a Params tree counts as one) from `extra`,
-    what the forward call kept (or ()); `wanted` (a bool per differentiable argument) says
-    which of them the transpose hands on, so that it may skip the others (zeros). The
-    output is shaped like the first argument. The primitive takes the leaves of (arguments,
-    extra), then those of the tangents; `batch_dims` leading axes are a vmap's batch.
-    """
-
-    def __init__(self, name: str, pure, compiled_vjp, differentiable: tuple):
-        self.pure, self.compiled_vjp, self.differentiable = pure, compiled_vjp, differentiable
-        self.primitive = jax.extend.core.Primitive(name)
-        self.primitive.def_impl(self._impl)
-        self.primitive.def_abstract_eval(
-            lambda *args, **_: jax.core.ShapedArray(args[0].shape, args[0].dtype)
-        )
-        mlir = jax.interpreters.mlir
-        mlir.register_lowering(self.primitive, mlir.lower_fun(self._impl, multiple_results=False))
-        jax.interpreters.ad.primitive_transposes[self.primitive] = self._transpose
-        jax.interpreters.batching.primitive_batchers[self.primitive] = self._batch
-
-    def __call__(self, config: Config, arguments, extra, tangents):
-        """The tangent at `arguments` in the direction `tangents` (one per differentiable
-        argument, in order)."""
-        leaves, treedef = jax.tree_util.tree_flatten((tuple(arguments), tuple(extra)))
-        return self.primitive.bind(
-            *leaves,
-            *jax.tree_util.tree_leaves(tuple(tangents)),
-            config=config,
-            treedef=treedef,
-            batch_dims=0,
-        )
-
-    def _impl(self, *args, config, treedef, batch_dims):
-        n_primal = treedef.num_leaves
-
-        def tangent(*args):
-            arguments, _ = jax.tree_util.tree_unflatten(treedef, args[:n_primal])
-            linear = iter(args[n_primal:])
-            tangents = tuple(
-                jax.tree_util.tree_map(lambda _: next(linear), a)
-                if k in self.differentiable
-                else jax.tree_util.tree_map(_zero_tangent, a)
-                for k, a in enumerate(arguments)
-            )
-            return jax.jvp(functools.partial(self.pure, config), arguments, tangents)[1]
-
-        for _ in range(batch_dims):
-            tangent = jax.vmap(tangent)
-        return tangent(*args)
-
-    def _transpose(self, cotangent, *args, config, treedef, batch_dims):
-        ad = jax.interpreters.ad
-        n_primal = treedef.num_leaves
-        if type(cotangent) is ad.Zero:
-            return [None] * len(args)
-        if any(ad.is_undefined_primal(a) for a in args[:n_primal]):
-            raise NotImplementedError(f"{self.primitive.name} is linear in its tangents only")
-        arguments, extra = jax.tree_util.tree_unflatten(treedef, args[:n_primal])
-        linear = args[n_primal:]
-        # An argument's cotangent is wanted where one of its tangent's leaves is linear
-        # (a constant's tangent, zeros, is not): the others may be skipped.
-        wanted, at = [], 0
-        for k in self.differentiable:
-            size = len(jax.tree_util.tree_leaves(arguments[k]))
-            wanted.append(any(ad.is_undefined_primal(a) for a in linear[at : at + size]))
-            at += size
-        vjp = functools.partial(self.compiled_vjp, config, tuple(wanted))
-        for _ in range(batch_dims):
-            vjp = jax.vmap(vjp)
-        bars = jax.tree_util.tree_leaves(vjp(*arguments, extra, cotangent))
-        return [None] * n_primal + [
-            bar if ad.is_undefined_primal(a) else None for bar, a in zip(bars, linear)
-        ]
-
-    def _batch(self, args, dims, *, config, treedef, batch_dims):
-        front = _batch_in_front(args, dims)
-        out = self.primitive.bind(*front, config=config, treedef=treedef, batch_dims=batch_dims + 1)
-        return out, 0
-
-
 def _passes_vjp_body(
     config: Config, wanted, predicted, idx, mass, dynamic, params, kept, cotangent
 ):
@@ -649,110 +488,34 @@ def _passes_vjp_body(
     return predicted_bar, mass_bar, unpack(coefficients_bar)[0]
 
 
-# The passes' differentiable arguments (predicted, idx, mass, dynamic, params): x, m, params.
-_PASSES_DIFFERENTIABLE = (0, 2, 4)
-_compiled_passes_vjp = with_pure_vjp_derivative(
-    _passes_vjp_body, density_passes, _PASSES_DIFFERENTIABLE
-)
-# The passes' tangent: reverse mode by pairs.cc's SolveVjpOne from what the forward kept.
-_passes_tangent = CompiledTangent(
-    "jpbf_density_passes_tangent",
-    density_passes,
-    _compiled_passes_vjp,
-    _PASSES_DIFFERENTIABLE,
-)
-
-
-# The compiled passes and what their VJP needs, as a primitive of its own: where the kept
-# arrays go unused, as in the forward sweep of a step-checkpointed gradient (which keeps
-# only each step's input and recomputes the rest on the way back), dead-code elimination
-# swaps in the plain passes, which do not write them.
-_kept_passes_p = jax.extend.core.Primitive("jpbf_kept_density_passes")
-_kept_passes_p.multiple_results = True
-
-
-def _kept_passes_call(*arrays, config: Config, keep: bool):
+def _compiled_kept_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
+    """The compiled passes, also returning what their VJP needs (pairs.cc's kept arrays)."""
     from jpbf import native
 
-    if not keep:
-        return [native.density_solve(*arrays, **_native_solve_keywords(config))]
-    out, kept = native.density_solve_residuals(*arrays, **_native_solve_keywords(config))
-    return [out, *kept]
+    return native.density_solve_residuals(
+        *_native_solve_arguments(config, predicted, idx, mass, dynamic, params),
+        **_native_solve_keywords(config),
+    )
 
 
-def _kept_passes_abstract(*arrays, **params):
-    shapes = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays]
-    out = jax.eval_shape(functools.partial(_kept_passes_call, **params), *shapes)
-    return [jax.core.ShapedArray(o.shape, o.dtype) for o in out]
-
-
-def _kept_passes_batch(args, dims, **params):
-    out = _kept_passes_p.bind(*_batch_in_front(args, dims), **params)  # the library loops
-    return out, [0] * len(out)
-
-
-def _kept_passes_dce(used_outputs, eqn):
-    if not any(used_outputs):
-        return [False] * len(eqn.invars), None
-    if eqn.params["keep"] and not any(used_outputs[1:]):
-        eqn = partial_eval.new_jaxpr_eqn(
-            eqn.invars,
-            eqn.outvars[:1],
-            eqn.primitive,
-            dict(eqn.params, keep=False),
-            eqn.effects,
-            eqn.source_info,
-            eqn.ctx,
-        )
-    return [True] * len(eqn.invars), eqn
-
-
-_kept_passes_p.def_impl(_kept_passes_call)
-_kept_passes_p.def_abstract_eval(_kept_passes_abstract)
-jax.interpreters.mlir.register_lowering(
-    _kept_passes_p, jax.interpreters.mlir.lower_fun(_kept_passes_call, multiple_results=True)
+# The passes' differentiable arguments (predicted, idx, mass, dynamic, params): x, m, params.
+_PASSES_DIFFERENTIABLE = (0, 2, 4)
+# The compiled passes: reverse mode by pairs.cc's SolveVjpOne from what the forward call
+# kept, or (Config.derivatives = "forward") forward mode by the pure-JAX passes' JVP.
+_native_density_passes = autodiff.dispatch(
+    reverse=autodiff.with_compiled_vjp(
+        _compiled_density_passes,
+        _compiled_kept_passes,
+        _passes_vjp_body,
+        density_passes,
+        _PASSES_DIFFERENTIABLE,
+    ),
+    forward=autodiff.with_pure_derivatives(_compiled_density_passes, density_passes),
 )
-jax.interpreters.batching.primitive_batchers[_kept_passes_p] = _kept_passes_batch
-partial_eval.dce_rules[_kept_passes_p] = _kept_passes_dce
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _kept_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
-    """The compiled passes and what their VJP needs: (positions, kept arrays). Differentiable
-    in the positions (for derivatives of derivatives); the kept arrays count as constants."""
-    arrays = _native_solve_arguments(config, predicted, idx, mass, dynamic, params)
-    out, *kept = _kept_passes_p.bind(*arrays, config=config, keep=True)
-    return out, tuple(kept)
-
-
-@_kept_passes.defjvp
-def _kept_passes_jvp(config, primals, tangents):
-    out, kept = _kept_passes(config, *primals)
-    still = tuple(jnp.zeros_like(a) for a in kept)
-    return (out, kept), (_passes_tangent(config, primals, kept, _chosen(tangents)), still)
-
-
-def _chosen(tangents, differentiable=_PASSES_DIFFERENTIABLE):
-    return tuple(tangents[k] for k in differentiable)
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _native_density_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
-    """The compiled passes; forward mode through the pure-JAX passes' JVP, reverse mode
-    through the compiled VJP (`_passes_tangent`), derivatives of the VJP through the
-    pure-JAX VJP's."""
-    return _compiled_density_passes(config, predicted, idx, mass, dynamic, params)
-
-
-@_native_density_passes.defjvp
-def _native_density_passes_jvp(config, primals, tangents):
-    # The passes once, keeping what the VJP needs (unused by forward mode).
-    out, kept = _kept_passes(config, *primals)
-    return out, _passes_tangent(config, primals, kept, _chosen(tangents))
 
 
 # The compiled passes with bodies: values compiled, derivatives the pure-JAX passes'.
-_native_body_passes = with_pure_derivatives(_compiled_body_passes, body_passes)
+_native_body_passes = autodiff.with_pure_derivatives(_compiled_body_passes, body_passes)
 
 
 def update_velocity(position, predicted, idx, state: State, params: Params, config: Config):
@@ -823,28 +586,20 @@ def _xsph_vjp_body(
     return x_bar, v_bar, mass_bar, unpack(coefficients_bar)[0]
 
 
+def _compiled_xsph_kept(config: Config, *arguments):
+    return _compiled_xsph(config, *arguments), ()  # its VJP needs nothing kept
+
+
 # XSPH's differentiable arguments (predicted, velocity, idx, mass, dynamic, params).
 _XSPH_DIFFERENTIABLE = (0, 1, 3, 5)
-# XSPH's tangent: reverse mode by pairs.cc's XsphVjpOne.
-_xsph_tangent = CompiledTangent(
-    "jpbf_xsph_tangent",
-    _pure_xsph,
-    with_pure_vjp_derivative(_xsph_vjp_body, _pure_xsph, _XSPH_DIFFERENTIABLE),
-    _XSPH_DIFFERENTIABLE,
+# The compiled XSPH: reverse mode by pairs.cc's XsphVjpOne, or forward mode by the pure-JAX
+# JVP.
+_native_xsph = autodiff.dispatch(
+    reverse=autodiff.with_compiled_vjp(
+        _compiled_xsph, _compiled_xsph_kept, _xsph_vjp_body, _pure_xsph, _XSPH_DIFFERENTIABLE
+    ),
+    forward=autodiff.with_pure_derivatives(_compiled_xsph, _pure_xsph),
 )
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _native_xsph(config: Config, predicted, velocity, idx, mass, dynamic, params: Params):
-    """The compiled XSPH; forward mode through the pure-JAX JVP, reverse mode through the
-    compiled VJP."""
-    return _compiled_xsph(config, predicted, velocity, idx, mass, dynamic, params)
-
-
-@_native_xsph.defjvp
-def _native_xsph_jvp(config, primals, tangents):
-    tangent = _xsph_tangent(config, primals, (), _chosen(tangents, _XSPH_DIFFERENTIABLE))
-    return _native_xsph(config, *primals), tangent
 
 
 def step(params: Params, state: State, neighbors, config: Config, search):
@@ -967,7 +722,7 @@ def _compiled_density(config: Config, position, idx, mass):
     return native.density(position, idx, mass, h=config.kernel_radius)
 
 
-_native_density = with_pure_derivatives(_compiled_density, _pure_density)
+_native_density = autodiff.with_pure_derivatives(_compiled_density, _pure_density)
 
 
 def density_error(rho, rest_density, dynamic):

@@ -174,9 +174,12 @@ class Config:
       neighbor_capacity_multiplier: slack of the neighbour list over what allocation measured.
       pair_backend: how the density-constraint iterations run: "auto" (the default: `native`
         on CPU where it was built, else `jax`), "native" (all iterations in one compiled C++
-        call through jax.ffi, CPU only; reverse mode by a compiled VJP, forward mode by the
-        pure-JAX passes' tangent) or "jax"; see
-        `solver.resolve_pair_backend`.
+        call through jax.ffi, CPU only) or "jax"; see `solver.resolve_pair_backend`.
+      derivatives: which derivatives the compiled calls give (`jpbf.native.autodiff`):
+        "reverse" (the default: `grad` and `vjp` by compiled VJPs; `jvp` and `jacfwd`
+        raise) or "forward" (`jvp` and `jacfwd` by the pure-JAX JVP; `grad` works too, by
+        that JVP transposed, slower). Without compiled calls (pair_backend "jax") both
+        modes work either way.
       dtype: "float32" or "float64", used for every floating-point array.
       substeps: each step is `substeps` full PBF steps of dt/substeps (1: off). Against
         tunnelling through thin static walls; see experiments/stability.py.
@@ -207,6 +210,7 @@ class Config:
     neighbor_backend: NeighborBackend = "auto"
     neighbor_capacity_multiplier: float = 1.25
     pair_backend: PairBackend = "auto"
+    derivatives: Literal["reverse", "forward"] = "reverse"
     dtype: str = "float32"
     substeps: int = 1
     max_speed: float = 0.0

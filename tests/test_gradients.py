@@ -30,12 +30,17 @@ def problem(request):
     fluid = ~np.asarray(built.state.static)
     velocity = np.where(fluid[:, None], rng.normal(0, 0.2, built.state.velocity.shape), 0.0)
     state = dataclasses.replace(built.state, velocity=jnp.asarray(velocity))
-    sim = jpbf.simulator_for(built.config)
-    neighbors = sim.allocate_for(built.params, state, STEPS)
+    sims = {
+        mode: jpbf.simulator_for(dataclasses.replace(built.config, derivatives=mode))
+        for mode in ("reverse", "forward")
+    }
+    neighbors = sims["reverse"].allocate_for(built.params, state, STEPS)
 
-    def loss(params, velocity, checkpoint="step"):
+    def loss(params, velocity, checkpoint="step", derivatives="reverse"):
         start = dataclasses.replace(state, velocity=velocity)
-        final, nbrs = sim.rollout(params, start, neighbors, STEPS, checkpoint=checkpoint)
+        final, nbrs = sims[derivatives].rollout(
+            params, start, neighbors, STEPS, checkpoint=checkpoint
+        )
         w = jnp.asarray(fluid, final.position.dtype)
         value = jnp.sum(w * final.position[:, 1] ** 2) + 0.01 * jnp.sum(
             w[:, None] * final.velocity**2
@@ -138,8 +143,11 @@ def test_checkpointing_modes_and_forward_mode_agree(problem, reverse):
         grads = jax.jit(jax.grad(lambda p: loss(p, state.velocity, mode)[0]))(built.params)
         for name in PARAMS:
             np.testing.assert_allclose(getattr(grads, name), getattr(reverse[0], name), rtol=1e-9)
-    # Forward mode (jacfwd over every field) equals reverse mode.
-    forward = jax.jit(jax.jacfwd(lambda p: loss(p, state.velocity)[0]))(built.params)
+    # Forward mode (jacfwd over every field, the compiled calls' pure-JAX JVP) equals
+    # reverse mode (their compiled VJPs).
+    forward = jax.jit(jax.jacfwd(lambda p: loss(p, state.velocity, derivatives="forward")[0]))(
+        built.params
+    )
     for name in PARAMS + ["gravity"]:
         np.testing.assert_allclose(getattr(forward, name), getattr(reverse[0], name), rtol=1e-8)
 

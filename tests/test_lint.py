@@ -1,5 +1,6 @@
 """The code passes ruff (its configuration is in pyproject.toml: lines of at most 100)."""
 
+import re
 import shutil
 import subprocess
 import sys
@@ -21,3 +22,19 @@ def test_the_code_passes_ruff():
         cwd=ROOT,
     )
     assert done.returncode == 0, done.stdout[-3000:]
+
+
+# JAX's internals and its semi-public transformation modules change between releases; the
+# package's derivative rules use jax.custom_jvp / custom_vjp / jax.ffi only
+# (jpbf/native/autodiff.py).
+PRIVATE_JAX = re.compile(r"jax\._src|jax\.interpreters|jax\.core\b|jax\.extend|jaxlib\.")
+
+
+def test_the_package_uses_public_jax_only():
+    found = [
+        f"{path.relative_to(ROOT)}:{number}: {line.strip()}"
+        for path in sorted((ROOT / "jpbf").rglob("*.py"))
+        for number, line in enumerate(path.read_text().splitlines(), 1)
+        if PRIVATE_JAX.search(line)
+    ]
+    assert not found, "\n".join(found)

@@ -351,8 +351,9 @@ def test_compiled_vjp_in_float32_matches_the_pure_jax_vjp_in_float64(scorr_n):
 
 
 def test_derivatives_of_the_gradient_through_the_native_passes():
-    """Forward over reverse (Hessian-vector products): the compiled VJP's own derivative is
-    the pure-JAX VJP's, so the product equals the pure-JAX backend's."""
+    """Reverse over reverse (Hessian-vector products, the gradient of the gradient's
+    component along a direction): the compiled VJP's own derivative is the pure-JAX VJP's,
+    so the product equals the pure-JAX backend's."""
     config, params, state, idx = _problem(2)
     direction = _fluid_direction(state)
     products = {}
@@ -360,9 +361,7 @@ def test_derivatives_of_the_gradient_through_the_native_passes():
         loss = _loss(config, backend, state, idx)
         gradient = jax.grad(loss, argnums=1)
         products[backend] = jax.jit(
-            lambda x, gradient=gradient: jax.jvp(lambda x: gradient(params, x), (x,), (direction,))[
-                1
-            ]
+            jax.grad(lambda x, gradient=gradient: jnp.vdot(gradient(params, x), direction))
         )(state.position)
     scale = float(jnp.max(jnp.abs(products["jax"])))
     assert scale > 0
@@ -401,10 +400,12 @@ def test_compiled_vjp_splits_over_threads_as_one_thread_does():
     np.testing.assert_allclose(bars[0], bars[1], rtol=1e-9, atol=1e-12 * float(jnp.max(bars[1])))
 
 
-def test_a_checkpointed_gradient_runs_the_plain_passes_forward():
-    """Under `jax.checkpoint` the forward sweep needs only the positions: dead-code
-    elimination swaps the passes that keep what the VJP needs for the plain ones, and the
-    backward sweep keeps them once. The gradient is the one without checkpointing."""
+def test_a_checkpointed_gradient_recomputes_the_passes_once():
+    """Under `jax.checkpoint` the forward sweep keeps only the positions: the passes run
+    there (as the call that also writes what the VJP needs, an opaque call JAX cannot split,
+    about 5 % dearer than the plain one in the dam break) and once more on the way
+    back, whose kept arrays the compiled VJP reads. Without checkpointing they run once.
+    The gradient is the one without checkpointing."""
     config, params, state, idx = _problem(2)
     passes = _passes(config, "native")
 
@@ -419,7 +420,7 @@ def test_a_checkpointed_gradient_runs_the_plain_passes_forward():
         return [text.count(f'custom_call_target="{name}"') for name in calls], grad
 
     counts, grad = targets(True)
-    assert counts == [1, 1, 1]
+    assert counts == [0, 2, 1]
     assert targets(False)[0] == [0, 1, 1]
     np.testing.assert_allclose(
         grad(state.position, True), grad(state.position, False), rtol=1e-12, atol=0
@@ -431,7 +432,11 @@ def test_native_forward_mode_and_vmap():
     loss = _loss(config, "native", state, idx)
     gradient = jax.jit(jax.grad(loss))  # one compilation for every gradient taken alone below
     reverse = gradient(params, state.position)
-    forward = jax.jit(jax.jacfwd(loss))(params, state.position)
+    # Forward mode takes the pure-JAX JVP (Config.derivatives), reverse mode the compiled VJP.
+    with pytest.raises(TypeError, match="forward-mode"):
+        jax.jacfwd(loss)(params, state.position)
+    forward_loss = _loss(dataclasses.replace(config, derivatives="forward"), "native", state, idx)
+    forward = jax.jit(jax.jacfwd(forward_loss))(params, state.position)
     for name in ("relaxation", "scorr_k", "rest_density"):
         np.testing.assert_allclose(getattr(forward, name), getattr(reverse, name), rtol=1e-9)
     # vmap over parameters (the batch reaches the library as a leading dimension).
@@ -566,7 +571,7 @@ def test_vmap_of_the_gradient_through_the_native_xsph():
 
 
 def test_derivatives_of_the_gradient_through_the_native_xsph():
-    """Forward over reverse through the compiled XSPH: its VJP's derivative is the pure-JAX
+    """Reverse over reverse through the compiled XSPH: its VJP's derivative is the pure-JAX
     VJP's, so Hessian-vector products equal the pure-JAX backend's."""
     config, params, state, idx, velocity = _xsph_problem(2)
     dynamic = solver.fluid_mask(state, config)
@@ -578,7 +583,7 @@ def test_derivatives_of_the_gradient_through_the_native_xsph():
             lambda x, xsph=xsph: jnp.sum(xsph(x, velocity, state.mass, params) ** 3)
         )
         products[backend] = jax.jit(
-            lambda x, gradient=gradient: jax.jvp(gradient, (x,), (direction,))[1]
+            jax.grad(lambda x, gradient=gradient: jnp.vdot(gradient(x), direction))
         )(state.position)
     scale = float(jnp.max(jnp.abs(products["jax"])))
     assert scale > 0

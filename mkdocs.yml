@@ -25,6 +25,7 @@ nav:
       - Containers, events and surfaces: tutorials/04_containers.ipynb
       - Validation: tutorials/05_validation.ipynb
       - Inverse design of a pour: tutorials/06_inverse_design.ipynb
+  - Architecture: architecture.md
   - API reference: api.md
 theme:
   name: mkdocs

@@ -26,7 +26,7 @@ W ten windows long).
 
 SPlisHSPlasH: differences that remain: it samples the tank walls with boundary particles
 (Akinci 2012) and uses the cubic spline kernel; jpbf's walls are the rest lattice beyond them
-in closed form (jpbf.walls) and it uses poly6/spiky. SPlisHSPlasH needs LD_PRELOAD of the
+in closed form (jpbf.physics.walls) and it uses poly6/spiky. SPlisHSPlasH needs LD_PRELOAD of the
 system libGLdispatch.so.0 even headless, and OMP_WAIT_POLICY=passive (spinning OpenMP threads
 otherwise steal the second core).
 
@@ -358,7 +358,7 @@ def run_jpbf(spacing: float, args) -> dict:
     import jax.numpy as jnp
 
     import jpbf
-    from jpbf import neighbors as nbr
+    from jpbf.physics import neighbors as nbr
 
     sys.path.insert(0, str(HERE))
     from bench_step import _time_chunk, tank_scene
@@ -375,7 +375,7 @@ def run_jpbf(spacing: float, args) -> dict:
     compile_s, best, all_ms, out, neighbors = _time_chunk(
         sim, built.params, state, neighbors, args.steps_at(spacing), args.repeats
     )
-    from jpbf import solver
+    from jpbf.physics import solver
 
     return {
         "program": f"jpbf ({nbr.resolve_backend(built.config.neighbor_backend)} neighbours, "
@@ -435,7 +435,7 @@ def jpbf_density_error(positions, spacing: float) -> float:
     import numpy as np
 
     import jpbf
-    from jpbf import solver, walls
+    from jpbf.physics import solver, walls
 
     sys.path.insert(0, str(HERE))
     from bench_step import tank_scene

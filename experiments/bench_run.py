@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jpbf
-from jpbf import neighbors as nbr
+from jpbf.physics import neighbors as nbr
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_step import spacing_for, tank_scene  # noqa: E402

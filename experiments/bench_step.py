@@ -116,7 +116,7 @@ def _time_chunk(sim, params, state, neighbors, steps, repeats):
     import jax
     import jax.numpy as jnp
 
-    from jpbf import neighbors as nbr
+    from jpbf.physics import neighbors as nbr
 
     start = jnp.asarray(0, jnp.int32)
     t0 = time.perf_counter()
@@ -156,8 +156,8 @@ def one(
     import numpy as np
 
     import jpbf
-    from jpbf import neighbors as nbr
-    from jpbf import solver
+    from jpbf.physics import neighbors as nbr
+    from jpbf.physics import solver
 
     backend, pairs = _split(combination)
     built = jpbf.build(tank_scene(spacing, backend, pairs=pairs), dtype="float32")

@@ -1,4 +1,4 @@
-"""Implicit boundaries (`jpbf.bodies`) against shells of static particles: leaks, speed,
+"""Implicit boundaries (`jpbf.physics.bodies`) against shells of static particles: leaks, speed,
 rest height, the first step's kick, the distance maps' cost, and pictures.
 
 For each scene of experiments/scenes/boundaries/ (and the built-in wine_bottle) the same
@@ -38,11 +38,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf import bodies, diagnostics
-from jpbf import neighbors as nbr
-from jpbf.rollout import simulator_for
+from jpbf.physics import bodies, diagnostics
+from jpbf.physics import neighbors as nbr
 from jpbf.scene import build, load
 from jpbf.scene import meshes as meshes_mod
+from jpbf.simulate.rollout import simulator_for
 
 HERE = Path(__file__).resolve().parent
 SCENES = HERE / "scenes" / "boundaries"

@@ -28,8 +28,8 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from jpbf import bodies, kernels  # noqa: E402
-from jpbf.state import Config, lattice_constants  # noqa: E402
+from jpbf.physics import bodies, kernels  # noqa: E402
+from jpbf.physics.state import Config, lattice_constants  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 SPACING, H, DIM = 0.01, 0.02, 3

@@ -45,8 +45,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_step import tank_scene  # noqa: E402
 
 import jpbf  # noqa: E402
-from jpbf import diagnostics, native, solver  # noqa: E402
-from jpbf import neighbors as nbr  # noqa: E402
+from jpbf import native
+from jpbf.physics import diagnostics, solver  # noqa: E402
+from jpbf.physics import neighbors as nbr  # noqa: E402
 
 # Which library symbol each target's jpbf.native wrapper calls, by the module's name for it.
 SYMBOLS = {

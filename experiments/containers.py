@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 import jpbf
-from jpbf import diagnostics
+from jpbf.physics import diagnostics
 from jpbf.scene import meshes
 
 SCENE_TRANSLATION = {"wine_bottle_gravity": np.array([0.3, 0.04, 0.15])}

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 import jpbf
-from jpbf import identify, observe, sweep
+from jpbf.inverse import identify, observe
+from jpbf.studies import sweep
 
 RESULTS = Path(__file__).parent / "results"
 A, G = 0.25, 9.81

@@ -7,7 +7,7 @@ Problems (experiments/scenes/): `dam_break_small` (the 2D dam break of
 experiments/identify.py, 200 particles), `column_block` (a 2D column of 192 against a static
 block) and `column_3d` (a 3D column of 300 in a box); 60 steps of 4 ms, a frame every 10
 steps. The values in each scene are hidden; a target run (float32) is observed as positions,
-front, height and occupancy (`jpbf.observe`), and each observation is fitted from a start
+front, height and occupancy (`jpbf.inverse.observe`), and each observation is fitted from a start
 3× too low: XSPH c and vorticity ε jointly ("pair"), relaxation ε, s_corr k, c and ε jointly
 ("four"), or each of c and ε alone ("single"). Then (`--part noise`) the standard errors are
 checked against the spread of repeated fits over independent noise draws. Writes
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 import jpbf
-from jpbf import identify, observe
+from jpbf.inverse import identify, observe
 from jpbf.io import Trajectory
 
 HERE = Path(__file__).parent
@@ -50,7 +50,7 @@ def hidden_values(problem, keys):
 
 
 def _default(key):
-    from jpbf.state import PARAM_DEFAULTS
+    from jpbf.physics.state import PARAM_DEFAULTS
 
     return PARAM_DEFAULTS[key.split(".")[1]]
 

@@ -35,8 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from jpbf import bodies, sweep
 from jpbf import scene as scene_mod
+from jpbf.physics import bodies
+from jpbf.studies import sweep
 
 RESULTS = Path(__file__).parent / "results"
 A, G, TANK = 0.25, 9.81, 2.5  # column width (m), gravity (m/s²), tank length (m)

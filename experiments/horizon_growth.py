@@ -27,8 +27,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jpbf  # noqa: E402
-from jpbf import identify  # noqa: E402
-from jpbf.neighbors import overflowed  # noqa: E402
+from jpbf.inverse import identify  # noqa: E402
+from jpbf.physics.neighbors import overflowed  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 

@@ -27,7 +27,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jpbf  # noqa: E402
-from jpbf import fit, losses  # noqa: E402
+from jpbf.inverse import fit, losses  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 HIDDEN = {"relaxation": 0.2, "scorr_k": 0.02, "vorticity": 0.05, "viscosity": 0.05}
@@ -62,7 +62,7 @@ def make_problem(spacing, frames):
     neighbors = sim.allocate(
         built.state,
         max(neighbors.idx.shape[1], bigger.idx.shape[1]) + 4,
-        jpbf.neighbors.cell_capacity(bigger) + 4,
+        jpbf.physics.neighbors.cell_capacity(bigger) + 4,
     )
     observed, _ = jax.jit(lambda p: sim.trajectory(p, built.state, neighbors, frames, EVERY))(
         hidden

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jpbf
-from jpbf import neighbors as nbr
+from jpbf.physics import neighbors as nbr
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results"
@@ -160,7 +160,7 @@ def random_search(pour: Pour, rollouts: int, batch: int, seed: int, batched=None
 
 def render(pour: Pour, angles, path: Path):
     from jpbf import io
-    from jpbf import render as render_mod
+    from jpbf.viz import render as render_mod
 
     overrides = {f"motion.0.keys.{k}.rotation": [float(a)] for k, a in zip(range(1, 5), angles)}
     scene = pour.scene.with_overrides({**overrides, "output.save_every": 4})

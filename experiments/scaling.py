@@ -30,12 +30,12 @@ def measure(n: int, backend: str, settle: int, repeats: int, budget: int) -> dic
     import jax.numpy as jnp
 
     import jpbf
-    from jpbf import neighbors as nbr
+    from jpbf.physics import neighbors as nbr
 
     sys.path.insert(0, str(HERE))
     from bench_step import _time_chunk, spacing_for, tank_scene
 
-    from jpbf import solver
+    from jpbf.physics import solver
 
     built = jpbf.build(tank_scene(spacing_for(n), backend), dtype="float32")
     sim = jpbf.Simulator(built.config)

@@ -1,4 +1,4 @@
-"""Surface reconstruction: jpbf.surface (SPH colour field and distance field, marching cubes
+"""Surface reconstruction: jpbf.io.surface (SPH colour field and distance field, marching cubes
 from scikit-image) against splashsurf (`pysplashsurf`, Rust) on the same frames.
 
     python experiments/surface_bench.py TRAJECTORY.h5 [--frames SPEC] [--out results.json]
@@ -46,7 +46,7 @@ def main():
     import trimesh  # noqa: F401
 
     from jpbf.io import Trajectory
-    from jpbf.surface import fluid_positions, parse_frames, reconstruct
+    from jpbf.io.surface import fluid_positions, parse_frames, reconstruct
 
     ap = argparse.ArgumentParser()
     ap.add_argument("trajectory")

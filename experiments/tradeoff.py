@@ -3,7 +3,7 @@
     python experiments/tradeoff.py [--quick]
 
 The 2D dam break (column a = 0.25 m wide, 2a high, in a 2 m tank so the front runs free) is
-simulated for --duration seconds by `jpbf.sweep` over a grid of solver.iterations ×
+simulated for --duration seconds by `jpbf.studies.sweep` over a grid of solver.iterations ×
 solver.dt × particles.spacing, in float32, plus float64 at the middle settings. Accuracy,
 three ways:
   * incompressibility: mean over frames of the mean compression max(ρ/ρ0 − 1, 0);
@@ -27,7 +27,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
-from jpbf import sweep  # noqa: E402
+from jpbf.studies import sweep  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 ERRORS = ("density_error_mean", "reference_distance", "front_error")

@@ -26,8 +26,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jpbf  # noqa: E402
-from jpbf import bodies, solver, sweep, walls  # noqa: E402
-from jpbf.neighbors import neighbor_indices  # noqa: E402
+from jpbf.physics import bodies, solver, walls  # noqa: E402
+from jpbf.physics.neighbors import neighbor_indices  # noqa: E402
+from jpbf.studies import sweep  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 import jpbf
-from jpbf import sweep
-from jpbf.state import REFERENCE_DT
+from jpbf.physics.state import REFERENCE_DT
+from jpbf.studies import sweep
 
 sys.path.insert(0, str(Path(__file__).parent))  # bench_step's scene, for the cost part
 
@@ -143,7 +143,7 @@ def surface_height(x, spacing):
 
 def leak_series(raw, steps_per_frame=5):
     """Leaks (`diagnostics.LeakMap`) in every frame of a raw scene, and the fluid count."""
-    from jpbf import diagnostics
+    from jpbf.physics import diagnostics
 
     built, frames = run_scene(raw, save_every=steps_per_frame)
     leak_map = diagnostics.LeakMap.build(built.state.position, built.state.static, built.config)

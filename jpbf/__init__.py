@@ -2,8 +2,13 @@
 
 __version__ = "0.1.0"
 
+from jpbf.inverse.fit import fit_trajectory
+from jpbf.inverse.identify import identify
+from jpbf.inverse.observe import Observation
 from jpbf.io import Trajectory, TrajectoryError, TrajectoryWriter, read
-from jpbf.rollout import (
+from jpbf.physics.state import Config, Params, State, default_params, lattice_constants
+from jpbf.scene import Built, Scene, SceneError, build, builtin_names, load, validate
+from jpbf.simulate.rollout import (
     Frame,
     NeighborOverflowError,
     NonFiniteError,
@@ -12,9 +17,8 @@ from jpbf.rollout import (
     Simulator,
     simulator_for,
 )
-from jpbf.runner import RunSummary, enable_float64, run
-from jpbf.scene import Built, Scene, SceneError, build, builtin_names, load, validate
-from jpbf.state import Config, Params, State, default_params, lattice_constants
+from jpbf.simulate.runner import RunSummary, enable_float64, run
+from jpbf.studies.sweep import sweep
 
 __all__ = [
     "Built",
@@ -22,6 +26,7 @@ __all__ = [
     "Frame",
     "NeighborOverflowError",
     "NonFiniteError",
+    "Observation",
     "Params",
     "Rollout",
     "RunSummary",
@@ -37,10 +42,13 @@ __all__ = [
     "builtin_names",
     "default_params",
     "enable_float64",
+    "fit_trajectory",
+    "identify",
     "lattice_constants",
     "load",
     "read",
     "run",
     "simulator_for",
+    "sweep",
     "validate",
 ]

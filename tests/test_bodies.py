@@ -1,5 +1,5 @@
-"""Implicit bodies (jpbf.bodies): distance fields against independent references, the plane's
-rest lattice against a brute-force ghost sum, the compiled passes against the pure-JAX ones,
+"""Implicit bodies (jpbf.physics.bodies): distance fields against independent references, the
+plane's rest lattice against a brute-force ghost sum, the compiled passes against the pure-JAX ones,
 leaks counted by a crossing test, containers and sheets that hold water, and gradients
 through the bodies' poses and the friction against central differences."""
 
@@ -13,10 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jpbf import bodies, kernels, native, solver
-from jpbf.rollout import simulator_for
+from jpbf import native
+from jpbf.physics import bodies, kernels, solver
+from jpbf.physics.state import lattice_constants
 from jpbf.scene import build, validate
-from jpbf.state import lattice_constants
+from jpbf.simulate.rollout import simulator_for
 
 pytestmark = pytest.mark.xdist_group("bodies")
 

@@ -1,4 +1,4 @@
-"""Per-frame checks beyond the density error (`jpbf.diagnostics`): the bulk number density,
+"""Per-frame checks beyond the density error (`jpbf.physics.diagnostics`): the bulk number density,
 expansion, free-surface detection and the leak count, and the one-line warnings of a run."""
 
 import dataclasses
@@ -11,10 +11,11 @@ import reference
 from conftest import tank_scene
 
 import jpbf
-from jpbf import diagnostics, native, walls
+from jpbf import native
 from jpbf import scene as scene_mod
+from jpbf.physics import diagnostics, walls
+from jpbf.physics.state import Config
 from jpbf.scene import lattice_box
-from jpbf.state import Config
 
 SPACING = 0.02
 # The references jitted: a compilation each, not one per operation.
@@ -239,15 +240,15 @@ def test_the_compiled_frame_pass_on_two_threads_equals_the_pure_checks():
     config = dataclasses.replace(
         _box(2, (0.8, 1.0)), kernel_radius=0.02, spacing=0.01, pair_backend="native"
     )
-    search = jpbf.neighbors.make_search(config)
+    search = jpbf.physics.neighbors.make_search(config)
     lists = search.allocate(jnp.asarray(x))
-    idx = jpbf.neighbors.neighbor_indices(lists)
+    idx = jpbf.physics.neighbors.neighbor_indices(lists)
     mass = jnp.full(len(x), 1000.0 / config.lattice.kernel_sum)
     dynamic = jnp.ones(len(x), bool)
-    state = jpbf.state.State(
+    state = jpbf.physics.state.State(
         position=jnp.asarray(x), velocity=jnp.zeros_like(jnp.asarray(x)), mass=mass, static=~dynamic
     )
-    density = jax.jit(jpbf.solver.frame_density, static_argnums=(2, 3, 4))
+    density = jax.jit(jpbf.physics.solver.frame_density, static_argnums=(2, 3, 4))
     rho, _ = density(state, lists, config, search, 1000.0)
     pure = _frame_checks(jnp.asarray(x), idx, rho, dynamic, 1000.0, config)
     assert 0.5 < float(pure.bulk_fraction) < 1
@@ -279,10 +280,10 @@ def test_the_frame_pass_that_searches_is_the_pass_on_the_native_lists_to_the_bit
     position = jnp.asarray(x)
     mass = jnp.full(len(x), 1000.0 / config.lattice.kernel_sum, jnp.float32)
     dynamic = jnp.asarray(rng.uniform(size=len(x)) > 0.1)
-    search = jpbf.neighbors.make_search(config)
-    full = jpbf.neighbors.neighbor_indices(search.allocate(position))
+    search = jpbf.physics.neighbors.make_search(config)
+    full = jpbf.physics.neighbors.neighbor_indices(search.allocate(position))
     short = search.update(search.allocate(position, 4), position)
-    assert bool(jpbf.neighbors.overflowed(short))
+    assert bool(jpbf.physics.neighbors.overflowed(short))
 
     def frame(lists):
         sums = jax.jit(diagnostics.native_frame, static_argnums=5)(
@@ -294,5 +295,5 @@ def test_the_frame_pass_that_searches_is_the_pass_on_the_native_lists_to_the_bit
     for a, b in zip(searched, on_lists):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert float(np.std(np.asarray(searched[0]))) > 1.0  # densities differ: a jittered block
-    truncated = frame(jpbf.neighbors.neighbor_indices(short))
+    truncated = frame(jpbf.physics.neighbors.neighbor_indices(short))
     assert float(np.max(np.abs(np.asarray(truncated[0]) - np.asarray(searched[0])))) > 10.0

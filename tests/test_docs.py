@@ -33,10 +33,10 @@ def test_docs_build_strict(tmp_path):
     assert len(modules) > 10
     for name in [
         *modules,
-        "jpbf.rollout.Simulator",
-        "jpbf.fit.fit",
-        "jpbf.fit.shooting_loss",
-        "jpbf.sweep.sweep",
+        "jpbf.simulate.rollout.Simulator",
+        "jpbf.inverse.fit.fit",
+        "jpbf.inverse.fit.shooting_loss",
+        "jpbf.studies.sweep.sweep",
         "jpbf.io.Trajectory",
         "jpbf.scene.loading.load",
         "jpbf.scene.build.build",

@@ -9,7 +9,7 @@ import pytest
 from conftest import box_scene, tank_scene
 
 import jpbf
-from jpbf import events as ev
+from jpbf.physics import events as ev
 
 
 def _tank_with_events(events, **extra):
@@ -155,7 +155,7 @@ def test_gradient_through_gravity_keyframes_matches_finite_differences():
 
     values = built.params.gravity_values
     (value, nbrs), grad = jax.jit(jax.value_and_grad(loss, has_aux=True))(values)
-    assert not bool(jpbf.neighbors.overflowed(nbrs))
+    assert not bool(jpbf.physics.neighbors.overflowed(nbrs))
     grad = np.asarray(grad)
     assert np.abs(grad).max() > 1e-5
     f = jax.jit(lambda v: loss(v)[0])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import jpbf
-from jpbf import export
+from jpbf.io import export
 
 # VTK's I/O modules only: the readers need no rendering libraries (a bare CI machine).
 pytest.importorskip("vtkmodules")
@@ -160,7 +160,8 @@ def test_a_run_keeps_its_xdmf_up_to_date(tmp_path, monkeypatch):
     """`jpbf run --xdmf`: the .xmf is rewritten after every block of frames written (here
     every frame, with no wait), holds each time the frames then complete, and at the end
     reads like an export of the finished file."""
-    from jpbf import io, runner
+    from jpbf import io
+    from jpbf.simulate import runner
 
     seen = []
     original = export.LiveXdmf.__call__
@@ -198,7 +199,7 @@ def _no_wait(init):
 def test_the_vtk_engine_renders_offscreen(run, tmp_path):
     """`jpbf render --engine vtk` (where VTK renders without a display): a PNG of the asked
     size with the particles in it (not one colour), static and fluid drawn."""
-    from jpbf import render_vtk
+    from jpbf.viz import render_vtk
 
     if not render_vtk.available():
         pytest.skip(render_vtk.unavailable_reason())
@@ -227,7 +228,7 @@ def test_the_vtk_engine_colours_by_viridis_with_round_labels():
     is labelled at round numbers inside the limits (not 3.17, 2.38, …)."""
     from matplotlib import colormaps
 
-    from jpbf import render_vtk
+    from jpbf.viz import render_vtk
 
     if not render_vtk.available():
         pytest.skip(render_vtk.unavailable_reason())

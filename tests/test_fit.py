@@ -7,7 +7,7 @@ import pytest
 from conftest import box_scene
 
 import jpbf
-from jpbf import fit, losses
+from jpbf.inverse import fit, losses
 
 
 def test_occupancy_grid_conserves_mass_and_matches_a_direct_sum():
@@ -309,13 +309,13 @@ def test_shooting_windows_equal_separate_rollouts(synthetic):
     )
     observed = observed + 1e-3  # a non-zero loss
     starts = [states[0], states[window]]
-    batched = jpbf.rollout.stack(starts)
+    batched = jpbf.simulate.rollout.stack(starts)
     lists = fit.allocate_windows(sim, params, starts, window * every)
     frame_loss = lambda x, y: losses.position_loss(x, y, built.state.static)  # noqa: E731
     value, final = jax.jit(fit.shooting_loss(sim, frame_loss, batched, lists, observed, every))(
         params
     )
-    assert not bool(jnp.any(jpbf.neighbors.overflowed(final)))
+    assert not bool(jnp.any(jpbf.physics.neighbors.overflowed(final)))
     expected = np.mean(
         [
             float(frame_loss(states[1 + w * window + f].position, observed[w, f]))

@@ -10,7 +10,7 @@ import pytest
 from conftest import tank_scene
 
 import jpbf
-from jpbf import neighbors as nbr
+from jpbf.physics import neighbors as nbr
 
 STEPS = 10
 # Under pytest-xdist the module's tests stay on one worker: each problem and its reverse-mode

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from jpbf import identify
+from jpbf.inverse import identify
 
 
 def test_growth_recovers_an_exponential_rate_and_ignores_the_early_times():
@@ -89,7 +89,7 @@ def test_a_traced_horizon_gives_each_prefix_the_loss_gradient_and_jacobian_of_it
     from conftest import box_scene
 
     import jpbf
-    from jpbf import observe
+    from jpbf.inverse import observe
     from jpbf.io import Trajectory
 
     def column(viscosity):

@@ -12,7 +12,8 @@ import pytest
 from conftest import box_scene
 
 import jpbf
-from jpbf import cli, walls
+from jpbf import cli
+from jpbf.physics import walls
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +63,7 @@ def test_stored_density_is_the_sph_density_of_the_stored_positions(complete_run)
     x, rho = data["position"][-1], data["density"][-1]
     d2 = np.sum((x[:, None] - x[None]) ** 2, -1)
     brute = np.sum(data["mass"][None] * reference.poly6(d2, data["attrs"]["kernel_radius"], 2), 1)
-    # Plus the walls' ghost lattice (jpbf.walls, tested against brute force in test_walls).
+    # Plus the walls' ghost lattice (jpbf.physics.walls, tested against brute force in test_walls).
     built = jpbf.build(jpbf.validate(jpbf.scene.parse(data["attrs"]["scene"])))
     wall_fraction = jax.jit(walls.wall_fraction, static_argnums=1)  # one compilation
     brute = brute + 1000.0 * np.asarray(wall_fraction(jnp.asarray(x), built.config)[0])

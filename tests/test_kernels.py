@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from jpbf import kernels
+from jpbf.physics import kernels
 
 H = 0.04
 

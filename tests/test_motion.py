@@ -1,4 +1,4 @@
-"""Static groups on a prescribed rigid motion (`[[motion]]`, `jpbf.motion`): the motion
+"""Static groups on a prescribed rigid motion (`[[motion]]`, `jpbf.physics.motion`): the motion
 against SciPy's rotations, fluid carried by a moving tank, gradients with respect to the keys
 against central differences, and one clear error for each bad motion."""
 
@@ -13,7 +13,7 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 import jpbf
-from jpbf import motion
+from jpbf.physics import motion
 from jpbf.scene import SceneError
 from jpbf.scene.meshes import transform_matrix
 
@@ -139,7 +139,7 @@ def test_gradients_with_respect_to_the_keys_and_pivot_match_central_differences(
     sim = jpbf.Simulator(built.config)
     fluid = jnp.asarray(~np.asarray(built.state.static))
     neighbors = sim.allocate_for(built.params, built.state, steps=scene.steps)
-    neighbors = sim.allocate(built.state, 2 * jpbf.neighbors.capacity(neighbors))
+    neighbors = sim.allocate(built.state, 2 * jpbf.physics.neighbors.capacity(neighbors))
 
     def loss(translation, rotation, pivot):
         params = dataclasses.replace(
@@ -162,7 +162,7 @@ def test_gradients_with_respect_to_the_keys_and_pivot_match_central_differences(
     for shift in (0.0, 1.5):  # two nearby rotations of the last key
         args = (base[0], base[1].at[0, 1, 0].add(shift), base[2])
         (_, nbrs), grads = gradient(*args)
-        assert not bool(jpbf.neighbors.overflowed(nbrs))
+        assert not bool(jpbf.physics.neighbors.overflowed(nbrs))
         checked = [
             (0, (0, 1, 0), 1e-6),
             (0, (0, 1, 1), 1e-6),

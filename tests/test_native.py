@@ -12,8 +12,8 @@ from test_neighbors import H, _as_sets, _points
 
 import jpbf
 from jpbf import native
-from jpbf import neighbors as nbr
-from jpbf.state import Config
+from jpbf.physics import neighbors as nbr
+from jpbf.physics.state import Config
 
 if not native.available():
     print(f"native neighbour search unavailable: {native.unavailable_reason()}")

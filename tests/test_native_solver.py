@@ -11,9 +11,10 @@ import pytest
 import reference
 from conftest import random_state
 
-from jpbf import native, solver
-from jpbf import neighbors as nbr
-from jpbf.state import Config, State, default_params
+from jpbf import native
+from jpbf.physics import neighbors as nbr
+from jpbf.physics import solver
+from jpbf.physics.state import Config, State, default_params
 
 pytestmark = pytest.mark.skipif(not native.available(), reason=str(native.unavailable_reason()))
 
@@ -664,7 +665,7 @@ def test_constants_the_compiled_kernels_share_with_python():
     import re
     from pathlib import Path
 
-    from jpbf import kernels
+    from jpbf.physics import kernels
 
     source = (Path(native.__file__).parent / "pairs.cc").read_text()
     assert float(re.search(r"kCoincident = ([0-9.e+-]+);", source).group(1)) == solver._COINCIDENT

@@ -3,8 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jpbf import neighbors as nbr
-from jpbf.state import Config
+from jpbf.physics import neighbors as nbr
+from jpbf.physics.state import Config
 
 H = 0.05
 BACKENDS = ["grid", "jax_md"]
@@ -146,7 +146,8 @@ def test_the_compiled_kernels_are_the_cpu_default_where_required():
     # native test skipping while `auto` falls back to pure JAX.
     import os
 
-    from jpbf import native, solver
+    from jpbf import native
+    from jpbf.physics import solver
 
     if os.environ.get("JPBF_REQUIRE_NATIVE") != "1" and not _native_build_possible():
         pytest.skip("no C++ compiler or jaxlib headers here: the kernels cannot be built")

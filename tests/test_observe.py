@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from conftest import box_scene
 
-from jpbf import cli, observe
+from jpbf import cli
 from jpbf.errors import ObservationError
+from jpbf.inverse import observe
 from jpbf.scene import dump_toml, lattice_box
 
 S = 0.02  # lattice spacing of the operator tests
@@ -206,7 +207,7 @@ def test_a_parameter_that_does_not_move_the_observation_is_reported_not_identifi
 def test_standard_errors_match_the_spread_of_fits_over_noise_draws(target, tmp_path):
     # Eight occupancy observations of one run, each with its own noise draw; c fitted alone
     # from each. The Gauss–Newton standard error should match the fits' spread within 2×.
-    from jpbf import identify
+    from jpbf.inverse import identify
     from jpbf.io import Trajectory
     from jpbf.scene import load
 

@@ -13,9 +13,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import jpbf
-from jpbf import neighbors as nbr
-from jpbf import solver
-from jpbf.state import Config, State, default_params
+from jpbf.physics import neighbors as nbr
+from jpbf.physics import solver
+from jpbf.physics.state import Config, State, default_params
 
 SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow])
 finite = dict(allow_nan=False, allow_infinity=False)

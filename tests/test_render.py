@@ -9,7 +9,7 @@ import pytest
 
 import jpbf
 from jpbf import cli
-from jpbf.render import Style, colour_limits, draw, render_frame, video_timing
+from jpbf.viz.render import Style, colour_limits, draw, render_frame, video_timing
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import pytest
 from conftest import box_scene, tank_scene
 
 import jpbf
-from jpbf import neighbors as nbr
-from jpbf.state import PARAM_DEFAULTS
+from jpbf.physics import neighbors as nbr
+from jpbf.physics.state import PARAM_DEFAULTS
 
 
 def test_water_at_rest_settles(settled_tank2d):
@@ -140,7 +140,7 @@ def test_nan_run_keeps_every_frame_before_it(tmp_path, monkeypatch):
         return chunk(params, state, neighbors, first_step, count, steps=steps)
 
     sim._held_chunk = faulty
-    monkeypatch.setattr(jpbf.runner, "simulator_for", lambda config: sim)
+    monkeypatch.setattr(jpbf.simulate.runner, "simulator_for", lambda config: sim)
     out = tmp_path / "nan.h5"
     with pytest.raises(jpbf.NonFiniteError, match="at step 21"):
         jpbf.run(scene, out, precision="float64", progress=False)
@@ -275,7 +275,8 @@ def test_builtin_3d_hydrostatic_tank_settles():
 
 
 def _faulty_simulator(scene, monkeypatch, after_step=20):
-    """A simulator whose velocities turn NaN after `after_step`, used by `jpbf.runner.run`."""
+    """A simulator whose velocities turn NaN after `after_step`, used by
+    `jpbf.simulate.runner.run`."""
     built = jpbf.build(scene, dtype="float32")
     sim = jpbf.Simulator(built.config)
     chunk = sim._held_chunk
@@ -286,7 +287,7 @@ def _faulty_simulator(scene, monkeypatch, after_step=20):
         return chunk(params, state, neighbors, first_step, count, steps=steps)
 
     sim._held_chunk = faulty
-    monkeypatch.setattr(jpbf.runner, "simulator_for", lambda config: sim)
+    monkeypatch.setattr(jpbf.simulate.runner, "simulator_for", lambda config: sim)
 
 
 def test_cli_exit_status_1_on_a_nan_and_the_frames_before_it_kept(tmp_path, monkeypatch, capsys):
@@ -344,7 +345,8 @@ def test_lists_that_cannot_be_repaired_raise_neighbor_overflow_error():
 
 
 def test_run_with_duration_and_preset_runs_what_they_say(tmp_path):
-    from jpbf import cli, presets
+    from jpbf import cli
+    from jpbf.scene import presets
 
     out = tmp_path / "p.h5"
     argv = [
@@ -373,7 +375,7 @@ def test_run_with_duration_and_preset_runs_what_they_say(tmp_path):
 def test_frame_times_are_the_scene_s_steps_times_its_dt():
     """dt = 0.004 s is a float32 in Params; frame 750 is at 3.0 s, as the scene says, not at
     750 times the float32 (3.000000142 s)."""
-    from jpbf.rollout import frame_time
+    from jpbf.simulate.rollout import frame_time
 
     dt = np.float32(0.004)
     assert float(dt) * 750 != 3.0  # what the float32 alone gives

@@ -7,9 +7,9 @@ import reference
 from conftest import box_scene, random_state
 
 import jpbf
-from jpbf import neighbors as nbr
-from jpbf import solver
-from jpbf.state import Config, State, default_params
+from jpbf.physics import neighbors as nbr
+from jpbf.physics import solver
+from jpbf.physics.state import Config, State, default_params
 
 SPACING = 0.02
 H = 2 * SPACING

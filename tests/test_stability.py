@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 import jpbf
-from jpbf import neighbors as nbr
-from jpbf import solver
+from jpbf.physics import neighbors as nbr
+from jpbf.physics import solver
+from jpbf.physics.state import PARAM_DEFAULTS
 from jpbf.scene import apply_overrides
-from jpbf.state import PARAM_DEFAULTS
 
 S = 0.02  # spacing; h = 2 S
 W, H = 0.4, 0.3  # tank interior
@@ -425,12 +425,17 @@ def test_seeded_lattice_beside_static_walls_starts_at_rest_at_any_dt():
     assert first_step_speed(2.5e-4, "akinci") > 10 * first_step_speed(4e-3, "lattice")
 
 
-def _primitives(fn, *args):
+def _primitives(fn, *args, backward=False):
+    """The primitives' names in `fn`'s jaxpr, nested ones too; with `backward`, a custom
+    VJP's name carries its backward function's (the compiled calls have custom VJPs too)."""
     names = []
 
     def walk(jaxpr):
         for eqn in jaxpr.eqns:
-            names.append(eqn.primitive.name)
+            name = eqn.primitive.name
+            if backward and "bwd" in eqn.params:
+                name = f"{name}:{eqn.params['bwd']}"
+            names.append(name)
             for sub in jax.extend.core.jaxprs_in_params(eqn.params):
                 walk(sub)
 
@@ -528,8 +533,14 @@ def test_switched_off_clip_is_not_in_the_rollout():
     built = built_tank()
     sim = jpbf.simulator_for(built.config)
     neighbors = sim.allocate(built.state, capacity=CAPACITY, cell_capacity=CAPACITY)
-    off = _primitives(lambda p: sim.rollout(p, built.state, neighbors, 2)[0].position, built.params)
-    on = _primitives(
-        lambda p: sim.rollout(p, built.state, neighbors, 2, clip=1.0)[0].position, built.params
+    off = _primitives(
+        lambda p: sim.rollout(p, built.state, neighbors, 2)[0].position,
+        built.params,
+        backward=True,
     )
-    assert not any("custom_vjp" in n for n in off) and any("custom_vjp" in n for n in on)
+    on = _primitives(
+        lambda p: sim.rollout(p, built.state, neighbors, 2, clip=1.0)[0].position,
+        built.params,
+        backward=True,
+    )
+    assert not any("_clip_backward" in n for n in off) and any("_clip_backward" in n for n in on)

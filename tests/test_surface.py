@@ -7,7 +7,7 @@ from conftest import box_scene, tank_scene
 
 import jpbf
 from jpbf import cli
-from jpbf import surface as sf
+from jpbf.io import surface as sf
 
 
 def _lattice(n, spacing):
@@ -184,9 +184,9 @@ def test_view_draws_the_domain_and_implicit_bodies_that_follow_their_motion(tmp_
 
     import jax.numpy as jnp
 
-    from jpbf import bodies
     from jpbf import scene as sc
-    from jpbf.view import _pose_matrix, body_surface, box_outline
+    from jpbf.physics import bodies
+    from jpbf.viz.view import _pose_matrix, body_surface, box_outline
 
     raw = tank_scene(3, spacing=0.02, depth=0.1, width=0.12, layers=2)
     for box in raw["static"]:

@@ -15,7 +15,7 @@ from conftest import box_scene
 
 import jpbf
 from jpbf import scene as sc
-from jpbf import sweep
+from jpbf.studies import sweep
 
 STEPS, EVERY = 20, 10
 
@@ -168,12 +168,13 @@ def test_sharded_across_four_host_devices_equals_one_device(scene_file, tmp_path
         import json, jax
         jax.config.update("jax_enable_x64", True)
         import numpy as np
-        from jpbf import sweep, scene as sc
+        from jpbf.studies import sweep
+        from jpbf import scene as sc
         import jpbf
         assert len(jax.devices()) == 4
         built = jpbf.build(sc.load({scene_file!r}), dtype="float64")
         params = [built.params.replace(viscosity=v) for v in (0.0, 0.05, 0.1)]
-        placed = sweep._shard(jpbf.rollout.stack(params + params[:1]), jax.devices())
+        placed = sweep._shard(jpbf.simulate.rollout.stack(params + params[:1]), jax.devices())
         devices = len(placed.viscosity.sharding.device_set)
         four = sweep.run_group(built.config, params, [built.state] * 3, {STEPS}, {EVERY})
         one = sweep.run_group(
@@ -200,7 +201,8 @@ def test_sharded_across_four_host_devices_equals_one_device(scene_file, tmp_path
 
 
 def test_presets_trade_cost_for_compression_and_apply_before_set(capsys, tmp_path):
-    from jpbf import cli, presets
+    from jpbf import cli
+    from jpbf.scene import presets
 
     known = presets.presets()
     assert {"fast", "balanced", "accurate"} <= set(known)
@@ -309,7 +311,7 @@ import jax
 jax.config.update("jax_cpu_collectives_implementation", "gloo")
 jax.distributed.initialize(sys.argv[1], num_processes=int(sys.argv[2]), process_id=int(sys.argv[3]))
 jax.config.update("jax_enable_x64", True)
-from jpbf import sweep
+from jpbf.studies import sweep
 results = sweep.sweep(sys.argv[4], sweep.parse_grid([sys.argv[5]]), precision="float64",
                       devices=jax.devices())
 if jax.process_index() == 0:

@@ -1,4 +1,4 @@
-"""The domain's walls as boundaries of the density constraint (`jpbf.walls`): the wall term
+"""The domain's walls as boundaries of the density constraint (`jpbf.physics.walls`): the wall term
 against brute-force ghost lattices and finite differences, the compiled passes against the
 pure-JAX ones, and the physics it is for: rest height in a box, no leak past a floor or under
 an obstacle, and dt refinement that converges."""
@@ -12,10 +12,11 @@ import pytest
 import reference
 
 import jpbf
-from jpbf import diagnostics, native, solver, walls
-from jpbf import neighbors as nbr
+from jpbf import native
+from jpbf.physics import diagnostics, solver, walls
+from jpbf.physics import neighbors as nbr
+from jpbf.physics.state import REFERENCE_DT, Config, State, default_params
 from jpbf.scene import lattice_box
-from jpbf.state import REFERENCE_DT, Config, State, default_params
 
 SPACING = 0.02
 H = 2 * SPACING

@@ -13,7 +13,7 @@ each particle scans the 27 cells around it into a fixed-capacity list, rebuilt e
 global atomics in the loops: the peak bucket and list sizes are kept per cell and per
 particle and reduced only when asked (`capacity_report`).
 
-The same formulas as jpbf/solver.py (3D, no static particles, no vorticity):
+The same formulas as jpbf/physics/solver.py (3D, no static particles, no vorticity):
 
     x* = clamp(x + dt (v + dt g))                                        predict, box
     neighbours: |x*_i − x*_j| < h, found once on x* and kept for the whole step
@@ -42,7 +42,7 @@ import math
 import numpy as np
 import taichi as ti
 
-COINCIDENT = 1e-6  # jpbf.solver._COINCIDENT
+COINCIDENT = 1e-6  # jpbf.physics.solver._COINCIDENT
 
 
 @ti.data_oriented
@@ -151,8 +151,8 @@ class TaichiPBF:
 
     @ti.func
     def coincident_direction(self, i, j):
-        """jpbf.solver._coincident_direction: a unit vector from a hash of the unordered pair,
-        flipped for (j, i)."""
+        """jpbf.physics.solver._coincident_direction: a unit vector from a hash of the unordered
+        pair, flipped for (j, i)."""
         lo = ti.cast(ti.min(i, j), ti.f32)
         hi = ti.cast(ti.max(i, j), ti.f32)
         u = ti.sin(lo * 12.9898 + hi * 78.233) * 43758.5453

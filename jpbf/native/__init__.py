@@ -456,7 +456,7 @@ def density(position, idx, mass, *, h: float):
 
 def sample_field(values, unsigned_cells, x, *, origin, cell: float):
     """A sampled distance field's s [...] and renormalised gradient [..., dim] at points
-    [..., dim] (fields.cc; `jpbf.bodies.sample_field` is the reference). `values` and
+    [..., dim] (fields.cc; `jpbf.physics.bodies.sample_field` is the reference). `values` and
     `unsigned_cells` (uint8 per cell, or an empty array) are the field's, never batched."""
     import jax
 
@@ -473,7 +473,7 @@ def sample_field(values, unsigned_cells, x, *, origin, cell: float):
 
 def trace_field(values, unsigned_cells, start, end, *, origin, cell, margin, steps, role):
     """Sphere tracing of a sampled field's body along moves start → end [..., dim]
-    (fields.cc; `jpbf.bodies.trace` is the reference): (point, D, ∇D). `role`: (absolute,
+    (fields.cc; `jpbf.physics.bodies.trace` is the reference): (point, D, ∇D). `role`: (absolute,
     middle, half_thickness), how D comes from s."""
     import jax
 

@@ -31,16 +31,18 @@ import jax.numpy as jnp
 DERIVATIVES = ("reverse", "forward")
 
 
-def with_pure_derivatives(compiled, pure):
-    """`compiled(config, *arrays)` for values, with the derivatives of `pure(config, *arrays)`:
-    forward mode by its JVP, reverse mode by that JVP transposed. `vmap` and checkpointing
-    pass through."""
-    function = jax.custom_jvp(compiled, nondiff_argnums=(0,))
+def with_pure_derivatives(compiled, pure, static: int = 1):
+    """`compiled(*fixed, *arrays)` for values, with the derivatives of `pure(*fixed,
+    *arrays)`: forward mode by its JVP, reverse mode by that JVP transposed. The first
+    `static` arguments (a Config, a body) are hashable and not differentiated. `vmap` and
+    checkpointing pass through."""
+    function = jax.custom_jvp(compiled, nondiff_argnums=tuple(range(static)))
 
     @function.defjvp
-    def jvp(config, primals, tangents):
-        _, tangent = jax.jvp(functools.partial(pure, config), primals, tangents)
-        return function(config, *primals), tangent
+    def jvp(*arguments):
+        *fixed, primals, tangents = arguments
+        _, tangent = jax.jvp(functools.partial(pure, *fixed), primals, tangents)
+        return function(*fixed, *primals), tangent
 
     return function
 

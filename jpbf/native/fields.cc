@@ -1,7 +1,7 @@
 // A body's sampled distance field read at many points (`JpbfSampleField`): the trilinear
 // (bilinear in 2D) interpolant, its own gradient, and the extension beyond the grid; and the
 // sphere trace along moves that reads it (`JpbfTraceField`). The same interpolant and trace
-// as `jpbf.bodies.sample_field` and `jpbf.bodies.trace` (the pure-JAX references, which also
+// as `jpbf.physics.bodies.sample_field` and `jpbf.physics.bodies.trace` (the pure-JAX references, which also
 // give these calls their derivatives), the interpolant evaluated as nested lerps: equal to
 // rounding.
 //
@@ -110,7 +110,7 @@ struct Field {
   }
 };
 
-// How a body's distance D comes from the field's s (`jpbf.bodies.distance`): an obstacle's
+// How a body's distance D comes from the field's s (`jpbf.physics.bodies.distance`): an obstacle's
 // D = s; a container's or a sheet's D = |s − middle| − half_thickness, its gradient turned
 // to point away from the middle surface.
 template <typename T>
@@ -132,7 +132,7 @@ void SampleAll(const Field<T, D>& field, const T* x, int64_t count, T* s_out, T*
   for (int64_t i = 0; i < count; ++i) s_out[i] = field.Sample(x + i * D, true, grad_out + i * D);
 }
 
-// Sphere tracing from start toward end (`jpbf.bodies.trace`): `steps` advances of the
+// Sphere tracing from start toward end (`jpbf.physics.bodies.trace`): `steps` advances of the
 // fraction s by max(D − margin, 0)/|end − start|, capped at 1; a point whose s reached 1
 // stops early (its later advances add nothing). Then D and ∇D at the last point.
 template <typename T, int D>

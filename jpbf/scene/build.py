@@ -9,8 +9,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf import events, kernels
 from jpbf.errors import GeometryError, SceneError
+from jpbf.physics import events, kernels
+from jpbf.physics.state import (
+    Config,
+    Params,
+    State,
+    lattice_constants,
+)
 from jpbf.scene.meshes import (
     load_meshes,
     mesh_field,
@@ -19,12 +25,6 @@ from jpbf.scene.meshes import (
     transform_matrix,
 )
 from jpbf.scene.schema import Scene, check_resolution
-from jpbf.state import (
-    Config,
-    Params,
-    State,
-    lattice_constants,
-)
 
 
 def lattice_box(box_min, box_max, spacing) -> np.ndarray:
@@ -94,9 +94,9 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
 
 
 def bodies_of(data: dict) -> tuple:
-    """The scene's implicit bodies (`jpbf.bodies.Body`): every `[[static]]` box and every
+    """The scene's implicit bodies (`jpbf.physics.bodies.Body`): every `[[static]]` box and every
     container, obstacle or sheet mesh whose `boundary` is `implicit`, in that order."""
-    from jpbf import bodies as bodies_mod
+    from jpbf.physics import bodies as bodies_mod
 
     moving = {entry["group"]: g for g, entry in enumerate(data.get("motion", []))}
     found = []
@@ -213,7 +213,7 @@ def seed(data: dict, scene_bodies: tuple = ()) -> Seeded:
 def _outside_bodies(points: np.ndarray, scene_bodies: tuple, spacing: float) -> np.ndarray:
     """The points at least half a spacing outside every body (where the collision response
     keeps fluid: seeded closer, the first step would kick them out)."""
-    from jpbf import bodies as bodies_mod
+    from jpbf.physics import bodies as bodies_mod
 
     if not len(points):
         return points
@@ -445,11 +445,11 @@ def _centroid(group) -> np.ndarray:
 
 
 def attach_motion(state, params, data: dict, groups: dict, dtype: str, scene_bodies=()):
-    """Give a built State and Params the scene's `[[motion]]` (see `jpbf.motion`), with the
+    """Give a built State and Params the scene's `[[motion]]` (see `jpbf.physics.motion`), with the
     moving groups placed at their pose at t = 0. Raises SceneError for a group that does not
     exist, is not static, moves twice, leaves the domain or moves too fast for the step. A
     group may name an implicit body (`bodies_of`): its field follows the motion."""
-    from jpbf import motion as motion_mod
+    from jpbf.physics import motion as motion_mod
 
     entries = data["motion"]
     by_name: dict = {}
@@ -518,7 +518,7 @@ def _check_motion(
 ) -> None:
     """Every moving group inside the domain and slower than `MAX_WALL_STEP` spacings per
     (sub)step at every step of the run (checked on the hull of each group's particles)."""
-    from jpbf import motion as motion_mod
+    from jpbf.physics import motion as motion_mod
 
     solver = data["solver"]
     substeps = max(1, solver["substeps"])

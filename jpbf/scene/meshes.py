@@ -586,7 +586,7 @@ def field_cache_dir() -> Path:
 
 def mesh_field(meshes, sheet: bool, cell: float, pad: float, label: str = "mesh"):
     """The signed distance to a mesh's triangles, sampled on a grid of node
-    spacing `cell` over the mesh's bounds grown by `pad` (`jpbf.bodies.SampledField`).
+    spacing `cell` over the mesh's bounds grown by `pad` (`jpbf.physics.bodies.SampledField`).
 
     libigl's `signed_distance` gives the distance and the closest points; the sign is the
     fast generalised winding number's (open and non-watertight meshes close as in
@@ -596,7 +596,7 @@ def mesh_field(meshes, sheet: bool, cell: float, pad: float, label: str = "mesh"
     """
     import trimesh
 
-    from jpbf.bodies import SampledField, field_digest
+    from jpbf.physics.bodies import SampledField, field_digest
 
     objects = [
         m for m in (meshes if isinstance(meshes, (list, tuple)) else [meshes]) if len(m.faces)

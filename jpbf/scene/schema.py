@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from jpbf.errors import SceneError
-from jpbf.state import (
+from jpbf.physics.state import (
     NEIGHBOR_BACKENDS,
     PAIR_BACKENDS,
     PARAM_DEFAULTS,
@@ -171,7 +171,7 @@ TABLES: dict[str, dict[str, Key]] = {
             PARAM_DEFAULTS["friction"],
             "boundary friction ν_b of the domain's walls and implicit bodies, m²/s: each takes "
             "min(1, ν_b dt/h² φ_b) of the tangential velocity relative to it per step (0 "
-            "switches it off; jpbf.bodies)",
+            "switches it off; jpbf.physics.bodies)",
             non_negative=True,
         ),
     },
@@ -185,8 +185,8 @@ _BOUNDARY = Key(
     "str",
     "implicit",
     "`implicit` (a distance field: the rest lattice beyond its surface in the density, "
-    "collision along its gradient; jpbf.bodies) or `particles` (a shell of static particles, "
-    "which events can unlock or disable)",
+    "collision along its gradient; jpbf.physics.bodies) or `particles` (a shell of static "
+    "particles, which events can unlock or disable)",
     choices=BOUNDARIES,
 )
 # A [[static]] box: a box, and how it is a boundary.

@@ -28,9 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf import neighbors as nbr
-from jpbf import solver, walls
-from jpbf.state import Config, lattice_points
+from jpbf.physics import neighbors as nbr
+from jpbf.physics import solver, walls
+from jpbf.physics.state import Config, lattice_points
 
 # A neighbourhood offset above this fraction of h marks a free-surface particle.
 SURFACE_OFFSET = 0.1

@@ -7,7 +7,7 @@ particles are grey (in 3D faint, so the fluid inside a container shows), particl
 event has disabled are not drawn, and the domain's walls are outlined. A marker is one
 particle spacing across at the scale the view draws the domain, so a fluid at rest reads as a
 continuum at any image size. With `surface=True` (3D), the fluid's surface from
-`jpbf.surface.reconstruct` is drawn instead of the fluid particles, shaded by its normals.
+`jpbf.io.surface.reconstruct` is drawn instead of the fluid particles, shaded by its normals.
 The camera (3D) is matplotlib's elevation/azimuth in degrees, y up.
 
 Videos play in simulated time unless a frame rate is given: a trajectory saved every 0.02 s
@@ -153,7 +153,7 @@ def draw(traj, k: int, style: Style = Style(), limits=None, surface_method: str 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from jpbf.surface import flags
+    from jpbf.io.surface import flags
 
     frame = traj.frame(k)
     attrs = traj.attrs
@@ -198,7 +198,7 @@ def draw(traj, k: int, style: Style = Style(), limits=None, surface_method: str 
         if style.surface and fluid.any():
             from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-            from jpbf.surface import reconstruct
+            from jpbf.io.surface import reconstruct
 
             mesh = reconstruct(
                 x[fluid],

@@ -3,7 +3,7 @@
 Fluid particles are shaded spheres half a spacing in radius, coloured by speed or density
 (ρ/ρ0) with a colour bar; static particles are grey spheres, half transparent, so the fluid
 inside a container shows; with `Style.surface` (3D) the fluid's surface
-(`jpbf.surface.reconstruct`) is drawn lit instead of its particles. The domain's box is
+(`jpbf.io.surface.reconstruct`) is drawn lit instead of its particles. The domain's box is
 outlined. VTK renders without a display through EGL or OSMesa where its wheel finds them;
 where it cannot render, `available()` says why and `jpbf render` keeps to matplotlib.
 """
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jpbf.render import Style, _values, colour_limits, title_text
+from jpbf.viz.render import Style, _values, colour_limits, title_text
 
 
 @functools.lru_cache(maxsize=1)
@@ -143,7 +143,7 @@ def render_frame_vtk(traj, k: int, png, style: Style = Style()) -> Path:
     says (its camera and dpi are matplotlib's and left alone)."""
     import vtk
 
-    from jpbf.surface import flags
+    from jpbf.io.surface import flags
 
     if not available():
         raise RuntimeError(unavailable_reason())
@@ -164,7 +164,7 @@ def render_frame_vtk(traj, k: int, png, style: Style = Style()) -> Path:
     if style.surface and dim == 3 and fluid.any():
         from vtk.util.numpy_support import numpy_to_vtkIdTypeArray
 
-        from jpbf.surface import reconstruct
+        from jpbf.io.surface import reconstruct
 
         mesh = reconstruct(
             x[fluid], float(attrs["spacing"]), kernel_radius=float(attrs["kernel_radius"])

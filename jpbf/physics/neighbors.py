@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpbf import native
-from jpbf.state import NEIGHBOR_BACKENDS, Config
+from jpbf.physics.state import NEIGHBOR_BACKENDS, Config
 
 
 def _jax_md():

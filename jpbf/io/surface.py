@@ -47,8 +47,8 @@ def _grid(points, margin, cell):
 
 def colour_field(points, spacing, kernel_radius=None, cell=None):
     """SPH colour field on a grid: (field [nx, ny, nz], origin [3], cell)."""
-    from jpbf import kernels
-    from jpbf.state import lattice_constants
+    from jpbf.physics import kernels
+    from jpbf.physics.state import lattice_constants
 
     h = float(kernel_radius or 2.0 * spacing)
     cell = float(cell or 0.5 * spacing)
@@ -133,8 +133,8 @@ def fluid_positions(traj, k: int):
 
 def flags(traj, time: float):
     """(static, active) of a trajectory's particles at `time`, from its scene's events."""
-    from jpbf import events as ev
     from jpbf import scene as scene_mod
+    from jpbf.physics import events as ev
 
     static = traj.static
     try:

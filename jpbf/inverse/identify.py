@@ -38,11 +38,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf import fit as local
 from jpbf.errors import GradientError, ObservationError, SceneError
-from jpbf.neighbors import capacity, cell_capacity, overflowed
-from jpbf.observe import UNITS, Observation, Operator
-from jpbf.state import Params, State
+from jpbf.inverse import fit as local
+from jpbf.inverse.observe import UNITS, Observation, Operator
+from jpbf.physics.neighbors import capacity, cell_capacity, overflowed
+from jpbf.physics.state import Params, State
 
 # Parameter boxes, in the scene's units, where `--bounds` names none. Relative to the start
 # for the two whose scale is the scene's own.
@@ -305,7 +305,7 @@ class Identification:
     def _jacobian(self):
         # Forward mode: p tangents through the rollout, where reverse mode would take one
         # pass per residual; the compiled calls then take the pure-JAX JVP.
-        from jpbf.rollout import simulator_for
+        from jpbf.simulate.rollout import simulator_for
 
         forward = simulator_for(dataclasses.replace(self.sim.config, derivatives="forward"))
 
@@ -842,10 +842,10 @@ def prepare(
     the observation noise's standard deviation, where known; `steps` fits the times up to
     that step only.
     """
-    from jpbf import observe
     from jpbf import scene as scene_mod
+    from jpbf.inverse import observe
     from jpbf.io import Trajectory
-    from jpbf.rollout import simulator_for
+    from jpbf.simulate.rollout import simulator_for
 
     local.check_keys(scene, keys)
     kind = observe.file_kind(target_path)

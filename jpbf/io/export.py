@@ -50,7 +50,7 @@ def export(path, format: str, out=None, force: bool = False, surfaces=None) -> P
     """Write trajectory `path` as `format` (see the module docstring) to `out` (default:
     beside it), with the surface meshes in folder `surfaces` (xdmf; default: `jpbf mesh`'s
     folder where it exists). Returns the path written."""
-    from jpbf.surface import default_mesh_folder
+    from jpbf.io.surface import default_mesh_folder
 
     if format not in FORMATS:
         raise ExportError(f"unknown export format {format!r}: choose from {', '.join(FORMATS)}")

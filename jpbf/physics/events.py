@@ -122,7 +122,7 @@ def config_flag(config, name: str) -> bool:
 
 def advance(state, position, velocity):
     """The state after a step: new position and velocity, one more step counted."""
-    from jpbf.state import State
+    from jpbf.physics.state import State
 
     if (
         state.step is None

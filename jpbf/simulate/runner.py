@@ -12,11 +12,11 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jpbf import diagnostics
 from jpbf import scene as scene_mod
 from jpbf.errors import Interrupted, SimulationError, WriteError
 from jpbf.io import TrajectoryError, TrajectoryWriter, stored_run
-from jpbf.rollout import simulator_for
+from jpbf.physics import diagnostics
+from jpbf.simulate.rollout import simulator_for
 
 
 @dataclasses.dataclass
@@ -151,7 +151,7 @@ def run(
     xdmf: bool = False,
 ) -> RunSummary:
     """Simulate `scene` into the trajectory file `out`, or finish it with `resume`. With
-    `xdmf`, an XDMF file beside it (`jpbf.export`) is rewritten after each block of frames
+    `xdmf`, an XDMF file beside it (`jpbf.io.export`) is rewritten after each block of frames
     written, so ParaView can follow the run.
 
     Frames are written as they come. Whatever stops the run (an error, Ctrl-C, SIGTERM)
@@ -172,7 +172,7 @@ def run(
         writer = TrajectoryWriter.reopen(out)
     if resume and writer.frame_count() > 0:
         start_step, position, velocity, capacity, cell_capacity = writer.last_frame()
-        from jpbf import events
+        from jpbf.physics import events
 
         state = events.resumed(state, position, velocity, start_step, built.config)
         neighbors = sim.allocate(state, capacity, cell_capacity or None)
@@ -185,7 +185,7 @@ def run(
         neighbors = sim.allocate_run(state)
 
     if xdmf:
-        from jpbf.export import LiveXdmf
+        from jpbf.io.export import LiveXdmf
 
         writer.on_flush = LiveXdmf(out)
     t_start = time.perf_counter()

@@ -23,9 +23,9 @@ Layout (N particles, F frames, D = dim):
                            lattice's (1 at rest; above 1: the fluid compacts)
     /frames/bulk_fraction  [F] fluid particles counted as bulk, as a fraction of all fluid
     /frames/leaks          [F] int, fluid particles inside static regions or in pockets sealed
-                           off from where the fluid started (see `jpbf.diagnostics`), plus,
+                           off from where the fluid started (see `jpbf.physics.diagnostics`), plus,
                            with implicit bodies, the fluid particles found inside a body or
-                           crossing one at each step since the frame before (`jpbf.bodies`)
+                           crossing one at each step since the frame before (`jpbf.physics.bodies`)
     /frames/neighbor_capacity, /frames/cell_capacity
                            [F] int, the neighbour-list capacities a frame was computed with
 
@@ -46,7 +46,7 @@ import numpy as np
 from jpbf.errors import TrajectoryError
 
 if TYPE_CHECKING:  # only a type: the file layout needs nothing of the simulator
-    from jpbf.rollout import Frame
+    from jpbf.simulate.rollout import Frame
 
 FORMAT = "jpbf-trajectory"
 FORMAT_VERSION = 2  # 2: walls in the density, expansion, number density, bulk, leaks
@@ -367,7 +367,8 @@ class Trajectory:
     def static_at(self, time: float) -> tuple[np.ndarray, np.ndarray]:
         """([N] static, [N] active) masks at `time` (s): the stored scene's events replayed
         on the host, since the file stores the initial mask (`/particles/static`) only."""
-        from jpbf import events, scene
+        from jpbf import scene
+        from jpbf.physics import events
 
         data = scene.parse(self.attrs["scene"])
         return events.static_at(

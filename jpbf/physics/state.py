@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf import kernels
+from jpbf.physics import kernels
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -41,7 +41,7 @@ class State:
       schedule: `events.Schedule` of the scene's events (None without events); `static` and
         `mass` are then the values the schedule gives for `step`.
       motion_group: [N] int32, each particle's moving group (index into the Params motion
-        keys; −1: none), only with `[[motion]]` (None otherwise). See `jpbf.motion`.
+        keys; −1: none), only with `[[motion]]` (None otherwise). See `jpbf.physics.motion`.
       motion_origin: [N, dim] the positions the particles were seeded at, m (or None).
       leaks: [] int32, fluid particles counted entering or crossing an implicit body, summed
         over the steps (`bodies.leak_mask`; only in scenes with bodies, None otherwise).
@@ -100,7 +100,7 @@ class Params:
         None otherwise, and `gravity` is then constant). See `events`.
       gravity_values: [K, dim] m/s², the gravity at those times (or None).
       motion_times: [G, K] s, the key times of each moving group (only with `Config.motion`;
-        None otherwise). See `jpbf.motion`.
+        None otherwise). See `jpbf.physics.motion`.
       motion_translation: [G, K, dim] m, each key's translation from where the group was
         seeded.
       motion_rotation: [G, K, 3] (3D; [G, K, 1] in 2D) degrees, each key's rotation about
@@ -164,7 +164,7 @@ class Config:
         not built into the step.
       events: whether the scene has `[[events]]` (State then carries `step` and `schedule`).
       gravity_keys: whether gravity follows keyframes (`Params.gravity_times/values`).
-      motion: whether static groups follow prescribed motions (`jpbf.motion`).
+      motion: whether static groups follow prescribed motions (`jpbf.physics.motion`).
       unilateral: resist compression only, C = max(ρ/ρ0 − 1, 0) (measured calmer at rest than
         the paper's bilateral C; see experiments/static_boundary.py).
       neighbor_backend: "auto" (the default: the fastest valid backend, `native` on CPU where

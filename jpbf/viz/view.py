@@ -105,9 +105,9 @@ def view(
     ps, psim = _polyscope()
     import jax.numpy as jnp
 
-    from jpbf import events
     from jpbf import scene as scene_mod
-    from jpbf.rollout import simulator_for
+    from jpbf.physics import events
+    from jpbf.simulate.rollout import simulator_for
 
     built = scene_mod.build(scene)
     if built.config.dim != 3:
@@ -124,7 +124,7 @@ def view(
         np.asarray(built.config.domain_min), np.asarray(built.config.domain_max)
     )
     ps.register_curve_network("domain", corners, edges, radius=0.002, color=(0.3, 0.3, 0.3))
-    from jpbf import bodies as bodies_mod
+    from jpbf.physics import bodies as bodies_mod
 
     surfaces = []
     for k, body in enumerate(built.config.bodies):
@@ -207,7 +207,7 @@ def view(
         if not ui["paused"]:
             for _ in range(steps_per_frame):
                 ui["state"], ui["neighbors"] = step(ui["params"], ui["state"], ui["neighbors"])
-            from jpbf.neighbors import overflowed
+            from jpbf.physics.neighbors import overflowed
 
             if bool(overflowed(ui["neighbors"])):
                 ui["neighbors"] = sim.allocate(ui["state"])

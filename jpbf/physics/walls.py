@@ -40,7 +40,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf import kernels
+from jpbf.physics import kernels
 
 WALL_MODES = ("boundary", "projection")
 
@@ -80,7 +80,7 @@ def _plane_lattice(dims: int, spacing: float, h: float) -> tuple[tuple[float, in
 @functools.lru_cache(maxsize=64)
 def wall_table(dim: int, spacing: float, h: float) -> WallTable:
     """The WallTable of a rest lattice of `spacing` with kernel radius `h`."""
-    from jpbf.state import lattice_constants
+    from jpbf.physics.state import lattice_constants
 
     offsets = []
     k = 0

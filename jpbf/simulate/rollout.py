@@ -21,11 +21,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf import bodies, diagnostics, solver, walls
 from jpbf import native as native_mod
-from jpbf import neighbors as nbr
 from jpbf.errors import NeighborOverflowError, NonFiniteError, SimulationError  # noqa: F401 (re-exported)
-from jpbf.state import Config, Params, State
+from jpbf.physics import bodies, diagnostics, solver, walls
+from jpbf.physics import neighbors as nbr
+from jpbf.physics.state import Config, Params, State
 
 
 def frame_time(step, dt) -> float:

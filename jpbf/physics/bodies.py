@@ -61,6 +61,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jpbf.native import autodiff
+
 # Sphere-tracing steps from x toward x* (each one evaluation of the field): a flat face is
 # reached in one, a curved one in two or three.
 TRACE_STEPS = 4
@@ -232,8 +234,7 @@ def _field_arrays(field: SampledField, dtype):
     )
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _compiled_sample(field: SampledField, x):
+def _compiled_sample_call(field: SampledField, x):
     from jpbf import native
 
     return native.sample_field(
@@ -241,10 +242,8 @@ def _compiled_sample(field: SampledField, x):
     )
 
 
-@_compiled_sample.defjvp
-def _compiled_sample_jvp(field, primals, tangents):
-    _, tangent = jax.jvp(functools.partial(_pure_sample, field), primals, tangents)
-    return _compiled_sample(field, *primals), tangent
+# The compiled read; its derivatives are the pure-JAX trilinear read's.
+_compiled_sample = autodiff.with_pure_derivatives(_compiled_sample_call, _pure_sample)
 
 
 def distance(body: Body, x, gradient: bool = True, compiled: bool = False):
@@ -266,7 +265,7 @@ def distance(body: Body, x, gradient: bool = True, compiled: bool = False):
 def compiled_fields(config) -> bool:
     """Whether the bodies' fields are read by the compiled sampler (the native pair
     backend's platform)."""
-    from jpbf.solver import pair_backend
+    from jpbf.physics.solver import pair_backend
 
     return pair_backend(config) == "native"
 
@@ -295,7 +294,7 @@ def pose(body: Body, params, t, dim: int, dtype) -> Pose | None:
     """The body's pose at time t (None: it never moves)."""
     if body.motion < 0:
         return None
-    from jpbf import motion
+    from jpbf.physics import motion
 
     g = body.motion
     rotation, move = motion.pose(
@@ -368,8 +367,7 @@ def _pure_trace(body: Body, margin: float, steps: int, start, end):
     return point, d, normal
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
-def _compiled_trace(body: Body, margin: float, steps: int, start, end):
+def _compiled_trace_call(body: Body, margin: float, steps: int, start, end):
     from jpbf import native
 
     absolute = body.role != "obstacle"
@@ -386,10 +384,8 @@ def _compiled_trace(body: Body, margin: float, steps: int, start, end):
     )
 
 
-@_compiled_trace.defjvp
-def _compiled_trace_jvp(body, margin, steps, primals, tangents):
-    _, tangent = jax.jvp(functools.partial(_pure_trace, body, margin, steps), primals, tangents)
-    return _compiled_trace(body, margin, steps, *primals), tangent
+# The compiled sphere tracing; its derivatives are the pure-JAX tracing's.
+_compiled_trace = autodiff.with_pure_derivatives(_compiled_trace_call, _pure_trace, static=3)
 
 
 # What a plane does (bits): keep fluid on its side, and count its rest lattice.
@@ -430,8 +426,8 @@ def _cell_fractions(y, lo, hi, spacing):
 def _lattice_offsets(dim: int, spacing: float, h: float):
     """The rest lattice's points within h of a particle (itself included) as integer offsets
     [J, dim], and each one's density as a fraction of ρ0 [J] (they sum to 1)."""
-    from jpbf import walls
-    from jpbf.state import lattice_points
+    from jpbf.physics import walls
+    from jpbf.physics.state import lattice_points
 
     points = lattice_points(dim, spacing, h)
     r2 = np.sum(points**2, axis=1)
@@ -485,7 +481,7 @@ def box_fraction(body: Body, x, config):
 @functools.lru_cache(maxsize=16)
 def _planar_table(dim: int, spacing: float, h: float):
     """φ(d) of a plane on a grid of d over [0, h − s/2] (φ = 0 beyond), float64."""
-    from jpbf import walls
+    from jpbf.physics import walls
 
     table = walls.wall_table(dim, spacing, h)
     d = np.linspace(0.0, h - 0.5 * spacing, 513)
@@ -612,7 +608,7 @@ def body_margin(config) -> float:
 def planar_fraction(d, config):
     """φ(d) and φ'(d) of planes at distances d [...] (clamped at 0): the rest lattice beyond
     a plane as a fraction of ρ0, `walls.wall_fraction`'s one-wall term."""
-    from jpbf import walls
+    from jpbf.physics import walls
 
     table = walls.wall_table(config.dim, config.spacing, config.kernel_radius)
     d = jnp.maximum(d, 0.0)
@@ -722,7 +718,7 @@ def leak_mask(params, state, new_position, config):
     outside it). The move is taken as straight in the body's frame, from its pose at t to
     its pose at t + dt. Only moves that can reach a surface (D(a) + D(b) ≤ |b − a|, D being
     1-Lipschitz) are traced, and not at all in a step where there is none."""
-    from jpbf.solver import _any_in_batch
+    from jpbf.physics.solver import _any_in_batch
 
     dtype = new_position.dtype
     t = step_time(params, state)

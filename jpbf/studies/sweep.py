@@ -29,11 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jpbf import neighbors as nbr
 from jpbf import scene as scene_mod
-from jpbf.rollout import simulator_for, stack
+from jpbf.physics import neighbors as nbr
+from jpbf.physics.state import State
 from jpbf.scene import SceneError
-from jpbf.state import State
+from jpbf.simulate.rollout import simulator_for, stack
 
 MAX_REALLOCATIONS = 6
 COLUMNS = (
@@ -374,10 +374,10 @@ def front_error(
 
 def occupancy_distance(a_state, b_state, config) -> float:
     """Relative L1 distance (0 to 2) of the fluid occupancy fields of two states, each particle
-    splatted as a Gaussian of width h on cells of h (`jpbf.losses.occupancy_grid`): a
+    splatted as a Gaussian of width h on cells of h (`jpbf.inverse.losses.occupancy_grid`): a
     correspondence-free distance, valid across resolutions and time steps. The splat keeps
     the lattice's discreteness (a particle moving to the next cell) from dominating it."""
-    from jpbf.losses import occupancy_grid
+    from jpbf.inverse.losses import occupancy_grid
 
     lo, hi = np.asarray(config.domain_min, float), np.asarray(config.domain_max, float)
     cells = tuple(

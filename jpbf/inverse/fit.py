@@ -24,9 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpbf.errors import GradientError, SceneError, SimulationError  # noqa: F401 (re-exported)
-from jpbf.neighbors import overflowed
-from jpbf.rollout import stack
-from jpbf.state import Params, State
+from jpbf.physics.neighbors import overflowed
+from jpbf.physics.state import Params, State
+from jpbf.simulate.rollout import stack
 
 SIGNED = {"gravity"}  # every other Params field is positive
 
@@ -280,7 +280,7 @@ def shooting_loss(sim, frame_loss, starts: State, neighbors, observed, every: in
 def allocate_windows(sim, params, starts: list[State], steps: int, grow: float = 1.0):
     """Neighbour lists for each window start, all with the largest capacities any window's
     forward run needed (times `grow`), stacked for `shooting_loss`'s vmap."""
-    from jpbf.neighbors import capacity, cell_capacity
+    from jpbf.physics.neighbors import capacity, cell_capacity
 
     sized = [sim.allocate_for(params, s, steps) for s in starts]
     slots = int(np.ceil(grow * max(capacity(n) for n in sized)))
@@ -336,10 +336,10 @@ def fit_trajectory(
     target's stored positions and velocities at its start. Overflow during the fit is repaired
     (lists grown 1.5×, the fit carried on from the last values) and counted in info.
     """
-    from jpbf import losses as L
     from jpbf import scene as scene_mod
+    from jpbf.inverse import losses as L
     from jpbf.io import Trajectory
-    from jpbf.rollout import simulator_for
+    from jpbf.simulate.rollout import simulator_for
 
     check_keys(scene, keys)
     if loss_name not in LOSSES:

@@ -46,10 +46,10 @@ import jax
 import jax.custom_batching
 import jax.numpy as jnp
 
-from jpbf import bodies, events, kernels, motion, walls
 from jpbf.native import autodiff
-from jpbf.neighbors import neighbor_indices
-from jpbf.state import PAIR_BACKENDS, REFERENCE_DT, Config, Params, State
+from jpbf.physics import bodies, events, kernels, motion, walls
+from jpbf.physics.neighbors import neighbor_indices
+from jpbf.physics.state import PAIR_BACKENDS, REFERENCE_DT, Config, Params, State
 
 # Distances below this fraction of h count as coincident (direction undefined, gradient 0).
 _COINCIDENT = 1e-6

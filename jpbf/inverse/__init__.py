@@ -1,0 +1,2 @@
+"""Inverse problems: observation operators (`observe`), losses on trajectories (`losses`),
+fitting parameters to observations (`identify`, `fit`)."""

@@ -1,0 +1,2 @@
+"""Studies over many runs: batched parameter sweeps and validation against experiments
+(`sweep`)."""

@@ -16,6 +16,7 @@ nav:
   - Validation: validation.md
   - Solver and stability: solver.md
   - Performance: performance.md
+  - How the speed came about: performance_history.md
   - Trajectory files: trajectory.md
   - ParaView and Blender: export.md
   - Tutorials (notebooks):

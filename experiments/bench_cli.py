@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from provenance import provenance
 
 HERE = Path(__file__).parent
 SCENE = HERE / "scenes" / "dam_break_small.toml"
@@ -111,6 +112,7 @@ def main():
         line = ", ".join(f"{s} {v['best_s']:.1f} / {v['median_s']:.1f} s" for s, v in by.items())
         print(f"jpbf {job} (best / median): {line}")
     record = {
+        "provenance": provenance(),
         "date": time.strftime("%Y-%m-%d"),
         "command": " ".join(sys.argv),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores",

@@ -52,6 +52,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from provenance import provenance
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 TANK = (3.0, 2.0, 1.0)
@@ -572,6 +574,7 @@ def main():
     from bench_step import native_build
 
     meta = {
+        "provenance": provenance(),
         "date": time.strftime("%Y-%m-%d"),
         "command": "python experiments/bench_peers.py " + " ".join(sys.argv[1:]),
         "cpus": os.cpu_count(),

@@ -37,6 +37,7 @@ from jpbf.physics import neighbors as nbr
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_step import spacing_for, tank_scene  # noqa: E402
+from provenance import provenance  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 LEAD = 20
@@ -127,6 +128,7 @@ def main():
                 flush=True,
             )
     report = {
+        "provenance": provenance(),
         "date": time.strftime("%Y-%m-%d"),
         "machine": f"{platform.machine()}, {jax.device_count()} device(s), "
         f"{len(__import__('os').sched_getaffinity(0))} cores",

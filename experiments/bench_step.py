@@ -35,6 +35,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from provenance import provenance
+
 TANK = (3.0, 2.0, 1.0)
 BLOCK = (1.0, 1.25, 1.0)  # 20 × 25 × 20 = 10 000 particles at spacing 0.05
 
@@ -313,6 +315,7 @@ def main():
                 rows.append(_run_one(args, spacing, steps, backend, state_path))
     print_rows(rows)
     meta = {
+        "provenance": provenance(),
         "machine": platform.machine(),
         "cpus": os.cpu_count(),
         "native_build": native_build(),

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+from provenance import provenance
 
 import jpbf
 
@@ -113,7 +114,7 @@ def main():
         print(f"{steps:6d} " + " ".join(f"{row[m]:8.0f}" for m in args.modes) + timing, flush=True)
     out = Path(args.out)
     out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps(rows, indent=1))
+    out.write_text(json.dumps({"provenance": provenance(), "rows": rows}, indent=1))
     if args.time:
         plot(rows, args.modes, out.with_suffix(".png"))
 

@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from provenance import provenance
+
 HERE = Path(__file__).resolve().parent
 
 
@@ -129,6 +131,7 @@ def main():
         json.dumps(
             {
                 "meta": {
+                    "provenance": provenance(),
                     "date": time.strftime("%Y-%m-%d"),
                     "command": " ".join(sys.argv),
                     "cpus": os.cpu_count(),

@@ -1,6 +1,7 @@
-"""Shared fixtures. float64 is switched on for the session so references can be exact;
-float32 paths are exercised by making their arrays float32 explicitly (and by the CLI tests,
-which run in a fresh process with JAX's default precision)."""
+"""Shared fixtures. float64 is switched on for the session so references can be exact. A
+float32 test runs with it off, as a user's run does (`float32_without_x64`): one marked
+`float32`, or parametrized with "float32" (the CLI tests run in a fresh process with JAX's
+default precision anyway)."""
 
 import os
 
@@ -16,6 +17,32 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import jpbf  # noqa: E402
+
+
+def _is_float32(value) -> bool:
+    if isinstance(value, str):
+        return value == "float32"
+    return value is np.float32 or (isinstance(value, np.dtype) and value == np.float32)
+
+
+def _runs_in_float32(item) -> bool:
+    if item.get_closest_marker("float64"):
+        return False
+    if item.get_closest_marker("float32"):
+        return True
+    params = getattr(getattr(item, "callspec", None), "params", {})
+    return any(_is_float32(value) for value in params.values())
+
+
+@pytest.fixture(autouse=True)
+def float32_without_x64(request):
+    """float32 tests without jax_enable_x64, so that a Python float or a NumPy float64 that
+    promotes a float32 array shows as it would in a user's process."""
+    if not _runs_in_float32(request.node):
+        yield
+        return
+    with jax.enable_x64(False):
+        yield
 
 
 def tank_scene(dim=2, spacing=0.02, depth=0.2, width=0.2, layers=3, **solver):

@@ -98,6 +98,7 @@ def test_the_box_distance_is_the_distance_to_the_box(dim):
         np.testing.assert_allclose(((up - down) / (2 * eps))[smooth], grad[smooth, k], atol=1e-6)
 
 
+@pytest.mark.float32
 def test_a_mesh_field_is_a_sphere_s_signed_distance(tmp_path, monkeypatch):
     """libigl's field of an icosphere, read back by trilinear interpolation, against the
     analytic distance |x − c| − r (to the mesh's chord error and the grid's)."""
@@ -145,6 +146,7 @@ def _distance_to_triangles(points, triangles, chunk=256):
     return np.concatenate(out)
 
 
+@pytest.mark.float32
 def test_an_open_mesh_s_field_has_the_distance_to_its_triangles(tmp_path, monkeypatch):
     """Beside an open mesh (a sphere with its cap cut away) the winding number is neither 0
     nor 1: the field's |s| is still the distance to the nearest triangle (brute force over
@@ -172,6 +174,7 @@ def test_an_open_mesh_s_field_has_the_distance_to_its_triangles(tmp_path, monkey
     np.testing.assert_allclose(np.abs(np.asarray(s)), exact, atol=1e-5)
 
 
+@pytest.mark.float32
 def test_a_sheet_s_field_has_no_surface_where_there_is_no_sheet(tmp_path, monkeypatch):
     """Above an open tray's rim, where the nearest face's sign flips across the plane of a
     wall, and beyond the sampled grid, D never falls below the distance to the triangles
@@ -202,6 +205,7 @@ def test_a_sheet_s_field_has_no_surface_where_there_is_no_sheet(tmp_path, monkey
         assert (np.asarray(d) > exact - 0.5 * field.cell).all()
 
 
+@pytest.mark.float32
 @pytest.mark.skipif(not native.available(), reason="compiled kernels not built")
 def test_the_compiled_field_reads_and_traces_equal_the_pure_jax_ones(tmp_path, monkeypatch):
     """jpbf/native/fields.cc against `bodies.sample_field` and `bodies.trace` (pure JAX), on
@@ -419,6 +423,7 @@ def test_water_seeded_at_rest_around_a_box_is_moved_by_gravity_alone(shift):
 # ----------------------------------------------------------------------------- the passes
 
 
+@pytest.mark.float32
 @pytest.mark.skipif(not native.available(), reason="compiled kernels not built")
 def test_the_compiled_passes_with_bodies_equal_the_pure_jax_passes():
     """One step of a column pressed against an implicit block, both pair backends."""
@@ -443,6 +448,7 @@ def test_the_compiled_passes_with_bodies_equal_the_pure_jax_passes():
 # ----------------------------------------------------------------------------- leaks
 
 
+@pytest.mark.float32
 def test_a_particle_across_a_thin_wall_is_counted():
     """A move that jumps a wall thinner than itself ends outside it, and is a leak; a move
     beside the wall, over its top or along it is not."""
@@ -471,6 +477,7 @@ def test_a_particle_across_a_thin_wall_is_counted():
     assert int(inside) == 1
 
 
+@pytest.mark.float32
 def test_every_move_through_a_body_is_counted():
     """A column thrown 0.2 m to the right at a 4 cm block, from many starting offsets: the
     leak count against a brute-force test of 2 000 points along each move."""
@@ -601,6 +608,7 @@ def _tray(path):
     tray.export(path)
 
 
+@pytest.mark.float32
 def test_an_open_sheet_holds_water_and_stays_open(tmp_path):
     """Water dropped into a tray made of one open sheet: none passes its floor or walls (a
     crossing would be counted and would put fluid below the floor), and the tray has no lid
@@ -726,6 +734,7 @@ def test_the_native_path_s_gradient_with_bodies_is_the_pure_jax_one():
 # ----------------------------------------------------------------------------- friction
 
 
+@pytest.mark.float32
 def test_friction_slows_a_flow_along_the_floor_and_not_a_resting_one():
     """Friction takes tangential speed from fluid flowing along the floor (the dam break's
     front is behind the frictionless one) and leaves water at rest at rest."""

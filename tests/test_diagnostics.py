@@ -260,6 +260,7 @@ def test_the_compiled_frame_pass_on_two_threads_equals_the_pure_checks():
         _assert_checks_equal(compiled, pure)
 
 
+@pytest.mark.float32
 @pytest.mark.skipif(not native.available(), reason="native kernels not built")
 def test_the_frame_pass_that_searches_is_the_pass_on_the_native_lists_to_the_bit():
     """A frame's pass finds its neighbours itself on the native search's grid and in its

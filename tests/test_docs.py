@@ -37,7 +37,7 @@ def test_docs_build_strict(tmp_path):
         "jpbf.inverse.fit.fit",
         "jpbf.inverse.fit.shooting_loss",
         "jpbf.studies.sweep.sweep",
-        "jpbf.io.Trajectory",
+        "jpbf.io.trajectory.Trajectory",
         "jpbf.scene.loading.load",
         "jpbf.scene.build.build",
     ]:

@@ -72,8 +72,10 @@ def test_grad_memory_times_a_checkpointed_gradient(tmp_path):
         "grad_memory.py", "--particles", 300, "--steps", 3, "--modes", "step", "--time",
         "--repeats", 1, "--out", out,
     )  # fmt: skip
-    (row,) = json.loads(out.read_text())
+    report = json.loads(out.read_text())
+    (row,) = report["rows"]
     assert row["step"] > 0 and row["step_s"] > 0 and row["forward_s"] > 0
+    assert set(report["provenance"]) >= {"date", "commit", "build", "cpu", "command"}
 
 
 def test_the_gpu_benchmark_runs_here_on_the_cpu(tmp_path):

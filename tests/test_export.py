@@ -70,6 +70,7 @@ def test_vtk_reads_what_the_trajectory_holds(run, format, reader):
         assert out.stat().st_size < 0.1 * path.stat().st_size
 
 
+@pytest.mark.float32
 def test_ply_frames_read_back_with_trimesh(run):
     trimesh = pytest.importorskip("trimesh")
     dim, path = run

@@ -312,6 +312,7 @@ def test_several_groups_move_each_by_its_own_keys(tmp_path):
     np.testing.assert_allclose(last["position"][stirrer], expected, atol=1e-12)
 
 
+@pytest.mark.float32
 def test_equal_keys_hold_in_float32():
     """Two keys with the same rotation (a pure translation, a hold, the padding of a shorter
     key list) give that rotation exactly, also in float32, where their dot product rounds to

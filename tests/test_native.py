@@ -80,6 +80,7 @@ def _in_cell_order(x, config):
     return rank
 
 
+@pytest.mark.float32
 def test_native_rows_list_neighbours_in_cell_order_and_truncate_to_their_first_k():
     """Each pair is tested once and written to both rows; the rows are still each particle's
     neighbours in the grid's order (what the frame pass, which searches for itself, relies
@@ -107,6 +108,7 @@ def test_native_rows_list_neighbours_in_cell_order_and_truncate_to_their_first_k
             assert np.all(idx[i, len(kept) :] == n)
 
 
+@pytest.mark.float32
 def test_native_calls_at_once_from_two_threads_equal_one_call_alone():
     """The compiled calls share a pool of helper threads; a call made while another holds it
     runs on threads of its own. Two Python threads searching at once (the computation runs
@@ -135,6 +137,7 @@ def test_native_calls_at_once_from_two_threads_equal_one_call_alone():
         np.testing.assert_array_equal(idx, alone)
 
 
+@pytest.mark.float32
 @pytest.mark.parametrize("per_radius", [2, 3, 4])
 def test_native_equals_brute_force_on_finer_cells(per_radius, monkeypatch):
     """The library reads the cells each particle's reach touches, whatever their size (at
@@ -166,6 +169,7 @@ def test_native_cut_off_is_strict_at_exactly_h(dtype):
     assert _as_sets(nbr.neighbor_indices(neighbors), len(x)) == expected
 
 
+@pytest.mark.float32
 @pytest.mark.slow  # 18 s; the grid against jax-md runs by default in test_neighbors
 def test_native_grid_and_jax_md_agree_in_float32():
     x = jnp.asarray(_hard_points(3, 400, seed=7, dtype="float32"))

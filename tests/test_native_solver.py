@@ -95,6 +95,7 @@ def test_native_passes_equal_pure_jax_in_float64(dim, flags):
         assert float(jnp.max(jnp.abs(jax_x - state.position))) > 1e-4
 
 
+@pytest.mark.float32
 def test_native_passes_match_pure_jax_in_float32_and_without_static():
     config, params, state, idx = _problem(3, dtype="float32", iterations=4)
     config = dataclasses.replace(config, has_static=False)

@@ -72,6 +72,7 @@ def test_neighbor_list_equals_brute_force(dim, backend):
     assert _as_sets(nbr.neighbor_indices(updated), len(y)) == _brute_force(y, H)
 
 
+@pytest.mark.float32
 def test_grid_and_jax_md_agree_in_float32():
     x = jnp.asarray(_points(3, 900, seed=7), jnp.float32)
     sets = []

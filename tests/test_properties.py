@@ -310,6 +310,7 @@ def states(draw):
     )
 
 
+@pytest.mark.float32
 @settings(max_examples=30, **SETTINGS)
 @given(
     states(), st.floats(1e-4, 0.02), st.floats(0.0, 10.0), st.floats(0.0, 1.0), st.floats(0.0, 1.0)
@@ -330,6 +331,7 @@ def test_one_step_from_any_state_is_finite_inside_and_keeps_static_particles(
     assert np.array_equal(x[static], np.asarray(state.position)[static]) and not np.any(v[static])
 
 
+@pytest.mark.float32
 def test_the_property_step_compiles_once_for_any_params_and_state():
     step, neighbors = compiled_step()
     rng = np.random.default_rng(1)

@@ -239,6 +239,7 @@ def test_grad_in_3d_with_every_term_on_is_finite_for_every_parameter():
     assert float(jnp.abs(g_params.vorticity)) > 0 and float(jnp.abs(g_params.viscosity)) > 0
 
 
+@pytest.mark.float32
 def test_small_3d_tank_keeps_its_walls_and_its_water():
     raw = tank_scene(3, spacing=0.025, depth=0.1, width=0.1)
     built = jpbf.build(jpbf.validate(raw))  # float32, the default precision
@@ -331,6 +332,7 @@ def test_cli_exit_status_1_when_the_disk_fills_mid_run(tmp_path, monkeypatch, ca
     assert list(data["step"]) == [0, 10] and data["attrs"]["complete"] == False  # noqa: E712
 
 
+@pytest.mark.float32
 def test_lists_that_cannot_be_repaired_raise_neighbor_overflow_error():
     raw = box_scene(2)
     raw["physics"] = {"gravity": [0.0, -3000.0]}  # packs the fluid far denser than at rest

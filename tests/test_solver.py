@@ -165,6 +165,7 @@ def test_coincident_particles_separate():
     np.testing.assert_allclose(p.mean(0), np.asarray(x).mean(0), atol=1e-12)
 
 
+@pytest.mark.float32
 def test_pair_geometry_under_vmap_is_each_members_own_with_one_cond():
     # One member has three coincident particles, the other none: under vmap the fallback
     # direction is computed for both (one cond on the whole batch), and each member's kernel

@@ -232,6 +232,7 @@ def test_dense_packing_overflows_the_lists_and_is_repaired():
     assert sum(f.reallocations for f in frames) >= 1 and frames[-1].neighbor_capacity > CAPACITY
 
 
+@pytest.mark.float32
 def test_everything_at_one_point_is_refused_or_repaired():
     # 60 fluid particles on one point: every list holds all of them; either repaired or refused.
     built = built_tank()
@@ -286,6 +287,7 @@ def test_lone_particle_falls_freely(lone, relaxation):
     assert frames[-1].state.velocity[0, 1] == pytest.approx(-g * dt * k, rel=1e-4)
 
 
+@pytest.mark.float32
 @pytest.mark.parametrize("walls", ["boundary", "projection"])
 def test_particle_exactly_on_the_walls_and_corner_stays_there(walls):
     """On the walls' planes for projection walls; half a spacing inside them (where boundary
@@ -319,6 +321,7 @@ def test_no_particles_at_all_is_a_scene_error():
         jpbf.validate(_box([]))
 
 
+@pytest.mark.float32
 def test_everything_static_never_moves():
     # The fluid box lies inside the static one, so the static particles replace it: no fluid.
     built = jpbf.build(
@@ -331,6 +334,7 @@ def test_everything_static_never_moves():
     assert frames[-1].density_error_mean == 0.0 and frames[-1].density_error_max == 0.0
 
 
+@pytest.mark.float32
 def test_fluid_filling_the_whole_box_stays_calm():
     built = jpbf.build(jpbf.validate(_box([(0.0, 0.0, 0.3, 0.3)])), dtype="float32")
     frames = simulate(built)
@@ -408,6 +412,7 @@ def test_fast_impact_tunnels_through_a_thin_wall_and_the_remedies_stop_it():
     assert passed_through(5.0, max_speed=0.25) == 0  # the fluid is slowed to 1 m/s instead
 
 
+@pytest.mark.float32
 def test_seeded_lattice_beside_static_walls_starts_at_rest_at_any_dt():
     # Lattice masses: the seed sits at ρ0 against static particles, so the first step moves
     # the fluid by gravity alone (g dt). Akinci masses make the wall's faces heavier: the seed
@@ -443,6 +448,7 @@ def _primitives(fn, *args, backward=False):
     return names
 
 
+@pytest.mark.float32
 def test_switched_off_remedies_are_not_in_the_compiled_step():
     built = jpbf.build(jpbf.validate(channel()), dtype="float32")
     counts = {}

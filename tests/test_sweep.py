@@ -229,6 +229,7 @@ def test_presets_trade_cost_for_compression_and_apply_before_set(capsys, tmp_pat
     assert "unknown preset 'quick'" in capsys.readouterr().err
 
 
+@pytest.mark.float32
 def test_the_reference_takes_physical_keys_only(scene_file, monkeypatch):
     # A grid over substeps must not give the reference the member's substeps (a member at
     # dt 0.004 with 4 substeps would be its own reference), while viscosity is the problem.
@@ -286,6 +287,7 @@ def test_sweep_progress_off_a_terminal_is_a_line_per_tenth(scene_file, tmp_path,
     assert 5 <= len(lines) <= 11, lines  # one group, a chunk per step: a line every 4 steps
 
 
+@pytest.mark.float32
 def test_a_member_whose_lists_cannot_be_repaired_is_marked_overflow(scene_file, monkeypatch):
     # No repair allowed: the member under 300 g packs denser than its lists hold; the other
     # member of the same batch is untouched by it.

@@ -38,7 +38,11 @@ def commit() -> str:
         return done.stdout.strip() if done.returncode == 0 else ""
 
     head = git("rev-parse", "--short=12", "HEAD") or "unknown"
-    changed = git("status", "--porcelain", "--untracked-files=no", "--", "jpbf", "experiments")
+    # Results written by this or an earlier run of the batch are not code changes.
+    changed = git(
+        "status", "--porcelain", "--untracked-files=no", "--", "jpbf", "experiments",
+        ":!experiments/results",
+    )  # fmt: skip
     return head + ("+changes" if changed else "")
 
 

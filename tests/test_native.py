@@ -2,6 +2,8 @@
 its overflow repair, vmap and gradients through a rollout that uses it."""
 
 import dataclasses
+import os
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -135,6 +137,44 @@ def test_native_calls_at_once_from_two_threads_equal_one_call_alone():
     assert [len(r) for r in rows] == [20, 20]
     for idx in rows[0] + rows[1]:
         np.testing.assert_array_equal(idx, alone)
+
+
+def test_scratch_released_after_every_call_gives_the_same_rows(tmp_path):
+    """The kernels' scratch is borrowed from a capped process-wide pool: with the cap at 0
+    (JPBF_NATIVE_SCRATCH_MB=0) every buffer is released when its call ends and allocated
+    afresh by the next, and the rows are the same as with buffers reused."""
+    import subprocess
+    import sys
+
+    x = _hard_points(3, 6000, seed=7, dtype="float64")
+    search = nbr.make_search(_config(3, dtype="float64"))
+    update = jax.jit(search.update)
+    lists = search.allocate(jnp.asarray(x))
+    reused = [np.asarray(update(lists, jnp.asarray(x)).idx) for _ in range(2)]
+    np.save(tmp_path / "x.npy", x)
+    script = (
+        "import sys, numpy as np, jax; jax.config.update('jax_enable_x64', True)\n"
+        "sys.path.insert(0, sys.argv[2])\n"
+        "import jax.numpy as jnp, test_native as t\n"
+        "from jpbf.physics import neighbors as nbr\n"
+        "x = np.load(sys.argv[1] + '/x.npy')\n"
+        "search = nbr.make_search(t._config(3, dtype='float64'))\n"
+        "lists = search.allocate(jnp.asarray(x))\n"
+        "rows = [np.asarray(jax.jit(search.update)(lists, jnp.asarray(x)).idx) for _ in range(2)]\n"
+        "np.save(sys.argv[1] + '/rows.npy', np.stack(rows))\n"
+    )
+    env = {**os.environ, "JPBF_NATIVE_SCRATCH_MB": "0"}
+    done = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path), str(Path(__file__).parent)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    released = np.load(tmp_path / "rows.npy")
+    for rows in (*released, reused[1]):
+        np.testing.assert_array_equal(rows, reused[0])
 
 
 @pytest.mark.float32

@@ -230,6 +230,9 @@ class CellSort {
 // whose slots all lie below its own. Kept by the caller across calls (`Reset` per call).
 class Received {
  public:
+  size_t CapacityBytes() const {
+    return counts_.capacity() * sizeof(int32_t) + next_.capacity() * sizeof(int32_t);
+  }
   void Reset(int workers, int64_t n) {
     workers_ = workers;
     n_ = n;
@@ -258,5 +261,8 @@ class Received {
   int64_t n_ = 0;
   std::vector<int32_t> counts_, next_;
 };
+
+// What a borrowed `Received` holds (threads.h's `Scratch`).
+inline size_t ScratchBytes(const Received& received) { return received.CapacityBytes(); }
 
 }  // namespace jpbf

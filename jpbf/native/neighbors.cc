@@ -37,14 +37,13 @@ int32_t SearchOne(const T* x, int64_t n, int64_t k, const Grid& grid, T h2, int3
   // finds its neighbours above it, then writes itself into their rows and them after all
   // its row receives. The rows are those of searching each slot's whole neighbourhood, to
   // the bit, for half the distance tests.
-  thread_local std::vector<int32_t> above_buffer;  // [n][k]: a slot's neighbours above it
-  thread_local std::vector<int32_t> above_counts;  // [n], before truncation to k
-  thread_local jpbf::Received received_buffer;
-  const jpbf::ScratchTrim trim(above_buffer, above_counts);
+  JPBF_SCRATCH(std::vector<int32_t>, above_buffer);  // [n][k]: a slot's neighbours above it
+  JPBF_SCRATCH(std::vector<int32_t>, above_counts);  // [n], before truncation to k
+  JPBF_SCRATCH(jpbf::Received, received_buffer);
   if (above_buffer.size() < static_cast<size_t>(n * k)) above_buffer.resize(n * k);
   if (above_counts.size() < static_cast<size_t>(n)) above_counts.resize(n);
   received_buffer.Reset(workers, n);
-  int32_t* const above = above_buffer.data();  // (thread_local: the workers take pointers)
+  int32_t* const above = above_buffer.data();  // (borrowed: the workers take pointers)
   int32_t* const counts = above_counts.data();
   jpbf::Received& received = received_buffer;
   std::vector<int32_t> most(workers, 0);

@@ -382,15 +382,13 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
   // What a pair reads of its partner j, packed per particle so that one gather brings it:
   // in the λ half the iterate and m_j, in the Δp half λ_j and m_j.
   constexpr int kRecord = DIM + 1;
-  thread_local std::vector<T> slot_buffer;
-  thread_local std::vector<int32_t> partner_buffer;
-  thread_local std::vector<int32_t> count_buffer;
-  thread_local std::vector<T> sum_buffer;
-  thread_local std::vector<T> record_buffer;
-  thread_local std::vector<T> lam_buffer;
-  thread_local std::vector<T> wall_buffer;  // ∇φ_i of the current pass, for the Δp half
-  const jpbf::ScratchTrim trim(slot_buffer, partner_buffer, count_buffer, sum_buffer,
-                               record_buffer, lam_buffer, wall_buffer);
+  JPBF_SCRATCH(std::vector<T>, slot_buffer);
+  JPBF_SCRATCH(std::vector<int32_t>, partner_buffer);
+  JPBF_SCRATCH(std::vector<int32_t>, count_buffer);
+  JPBF_SCRATCH(std::vector<T>, sum_buffer);
+  JPBF_SCRATCH(std::vector<T>, record_buffer);
+  JPBF_SCRATCH(std::vector<T>, lam_buffer);
+  JPBF_SCRATCH(std::vector<T>, wall_buffer);  // ∇φ_i of the current pass, for the Δp half
   if (options.iterations == 0) {
     std::memcpy(x_out, x_in, sizeof(T) * n * DIM);
     return;
@@ -872,13 +870,12 @@ void SolveVjpOne(const int32_t* idx, const T* mass, const int8_t* dynamic, const
   // Each pass's pairs {i, j}, i < j, in the row of i (pairs of two static particles left
   // out; padding takes no room): their partner j and the stored parts, kept across calls
   // like the forward pass's buffers.
-  thread_local std::vector<StoredPair<T>> pair_buffer;
-  thread_local std::vector<int32_t> partner_buffer;
-  const jpbf::ScratchTrim trim(pair_buffer, partner_buffer);
+  JPBF_SCRATCH(std::vector<StoredPair<T>>, pair_buffer);
+  JPBF_SCRATCH(std::vector<int32_t>, partner_buffer);
   if (pair_buffer.size() < static_cast<size_t>(n * k)) pair_buffer.resize(n * k);
   if (partner_buffer.size() < static_cast<size_t>(n * k)) partner_buffer.resize(n * k);
   std::vector<int32_t> row_count(n);
-  StoredPair<T>* const pair_slots = pair_buffer.data();  // thread_local: not in the workers
+  StoredPair<T>* const pair_slots = pair_buffer.data();  // borrowed: not in the workers
   int32_t* const partner_slots = partner_buffer.data();
 
   jpbf::RunWorkers(workers, n, [&](int worker, int64_t first, int64_t last) {

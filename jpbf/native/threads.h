@@ -18,32 +18,78 @@
 
 namespace jpbf {
 
-// Scratch buffers are kept per calling thread between calls, so that a step does not page in
-// fresh memory; one larger than this is released when its call ends (a million particles at
-// K = 60 would otherwise keep gigabytes per thread that ever called).
-constexpr size_t kKeptScratchBytes = size_t(64) << 20;
+// Scratch memory of the kernels, shared by the process. Each call site keeps a pool of idle
+// buffers: a call borrows one, grows it as it needs, and gives it back when it ends, so that
+// a step reuses the last step's memory whichever thread calls (XLA may call from any of its
+// threads; a buffer freed and allocated again each call is paged in afresh, 2.3× the step at
+// 100k particles), and a pool holds one buffer per call that ran at once. What the pools
+// keep idle is capped, JPBF_NATIVE_SCRATCH_MB (default a quarter of the physical memory): a
+// buffer given back past the cap is released.
+inline size_t ScratchCapBytes() {
+  static const size_t bytes = [] {
+    if (const char* env = std::getenv("JPBF_NATIVE_SCRATCH_MB")) {
+      const long long mb = std::atoll(env);
+      return static_cast<size_t>(mb > 0 ? mb : 0) << 20;
+    }
+    const long pages = sysconf(_SC_PHYS_PAGES), page = sysconf(_SC_PAGESIZE);
+    return pages > 0 && page > 0 ? static_cast<size_t>(pages) * page / 4 : size_t(1) << 30;
+  }();
+  return bytes;
+}
 
-// Releases the buffers given (std::vector) that exceed kKeptScratchBytes when it goes out of
-// scope: declare it after them, at the top of the call.
-template <typename... Buffers>
-class ScratchTrim {
+inline std::atomic<size_t>& IdleScratchBytes() {
+  static std::atomic<size_t> bytes{0};
+  return bytes;
+}
+
+template <typename U>
+size_t ScratchBytes(const std::vector<U>& buffer) {
+  return buffer.capacity() * sizeof(U);
+}
+
+// One borrowed buffer of call site `Site` (`JPBF_SCRATCH` names it by its line).
+template <typename Buffer, int Site>
+class Scratch {
  public:
-  explicit ScratchTrim(Buffers&... buffers) : buffers_(buffers...) {}
-  ~ScratchTrim() {
-    std::apply([](auto&... buffer) { (Trim(buffer), ...); }, buffers_);
-  }
-  ScratchTrim(const ScratchTrim&) = delete;
-  ScratchTrim& operator=(const ScratchTrim&) = delete;
-
- private:
-  template <typename Buffer>
-  static void Trim(Buffer& buffer) {
-    if (buffer.capacity() * sizeof(typename Buffer::value_type) > kKeptScratchBytes) {
-      Buffer().swap(buffer);
+  Scratch() {
+    std::lock_guard<std::mutex> lock(Mutex());
+    auto& idle = Idle();
+    if (!idle.empty()) {
+      buffer = std::move(idle.back());
+      idle.pop_back();
+      IdleScratchBytes() -= ScratchBytes(buffer);
     }
   }
-  std::tuple<Buffers&...> buffers_;
+  ~Scratch() {
+    const size_t bytes = ScratchBytes(buffer);
+    std::lock_guard<std::mutex> lock(Mutex());
+    if (IdleScratchBytes() + bytes <= ScratchCapBytes()) {
+      IdleScratchBytes() += bytes;
+      Idle().push_back(std::move(buffer));
+    }  // else `buffer` is released here
+  }
+  Scratch(const Scratch&) = delete;
+  Scratch& operator=(const Scratch&) = delete;
+
+  Buffer buffer;
+
+ private:
+  static std::vector<Buffer>& Idle() {
+    static std::vector<Buffer> idle;
+    return idle;
+  }
+  static std::mutex& Mutex() {
+    static std::mutex mutex;
+    return mutex;
+  }
 };
+
+// `JPBF_SCRATCH(std::vector<float>, name);` declares `name`, a buffer borrowed for the call.
+#define JPBF_SCRATCH_JOIN(a, b) a##b
+#define JPBF_SCRATCH_NAME(a, b) JPBF_SCRATCH_JOIN(a, b)
+#define JPBF_SCRATCH(type, name)                                                        \
+  ::jpbf::Scratch<type, __LINE__> JPBF_SCRATCH_NAME(name##_scratch_, __LINE__);        \
+  type& name = JPBF_SCRATCH_NAME(name##_scratch_, __LINE__).buffer
 
 inline int WorkerCount(int64_t n) {
   static const int configured = [] {

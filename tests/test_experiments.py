@@ -5,6 +5,7 @@ did once). What they measure is not checked here, only that they measure it."""
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -102,3 +103,22 @@ def test_the_gpu_benchmark_runs_here_on_the_cpu(tmp_path):
     assert [r["requested"] for r in rows] == [500, 1000]
     assert all(r["device"] == "cpu" and r["ms_per_step"] > 0 for r in rows)
     assert out.with_suffix(".png").stat().st_size > 0
+
+
+def test_the_performance_page_is_its_results_files():
+    """docs/performance.md is written from the benchmarks' results files: it must say what
+    they hold, and each of them must carry its provenance (date, commit, build, CPU)."""
+    done = subprocess.run(
+        [sys.executable, str(EXPERIMENTS / "performance_page.py"), "--check"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    page = (EXPERIMENTS.parent / "docs" / "performance.md").read_text()
+    cited = sorted(set(re.findall(r"experiments/results/([\w.]+\.json)", page)))
+    assert len(cited) >= 7
+    for name in cited:
+        report = json.loads((EXPERIMENTS / "results" / name).read_text())
+        record = report.get("provenance") or report["meta"]["provenance"]
+        assert {"date", "commit", "build", "cpu", "command"} <= set(record), name

@@ -13,6 +13,7 @@
 #include <cstdint>
 #include <vector>
 
+#include "threads.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -127,9 +128,13 @@ struct Role {
   }
 };
 
+// The points split over the kernels' worker threads (threads.h; one below a few thousand).
 template <typename T, int D>
 void SampleAll(const Field<T, D>& field, const T* x, int64_t count, T* s_out, T* grad_out) {
-  for (int64_t i = 0; i < count; ++i) s_out[i] = field.Sample(x + i * D, true, grad_out + i * D);
+  jpbf::RunWorkers(jpbf::WorkerCount(count), count, [&](int, int64_t first, int64_t last) {
+    for (int64_t i = first; i < last; ++i)
+      s_out[i] = field.Sample(x + i * D, true, grad_out + i * D);
+  });
 }
 
 // Sphere tracing from start toward end (`jpbf.physics.bodies.trace`): `steps` advances of the
@@ -140,26 +145,28 @@ void TraceAll(const Field<T, D>& field, const Role<T>& role, const T* start, int
               const T* end, int64_t ends, T margin, int64_t steps, T* point_out, T* d_out,
               T* normal_out) {
   const int64_t count = starts > ends ? starts : ends;  // one side may be unbatched
-  for (int64_t i = 0; i < count; ++i) {
-    const T* a = start + (i % starts) * D;
-    const T* b = end + (i % ends) * D;
-    T delta[D], length_sq = 0;
-    for (int d = 0; d < D; ++d) {
-      delta[d] = b[d] - a[d];
-      length_sq += delta[d] * delta[d];
+  jpbf::RunWorkers(jpbf::WorkerCount(count), count, [&](int, int64_t first, int64_t last) {
+    for (int64_t i = first; i < last; ++i) {
+      const T* a = start + (i % starts) * D;
+      const T* b = end + (i % ends) * D;
+      T delta[D], length_sq = 0;
+      for (int d = 0; d < D; ++d) {
+        delta[d] = b[d] - a[d];
+        length_sq += delta[d] * delta[d];
+      }
+      const T inverse = T(1) / std::fmax(std::sqrt(length_sq), T(1e-30));
+      T s = 0, p[D];
+      for (int64_t k = 0; k < steps && s < T(1); ++k) {
+        for (int d = 0; d < D; ++d) p[d] = a[d] + s * delta[d];
+        const T distance = role.Distance(field.Sample(p, false, nullptr), D, nullptr);
+        s = std::fmin(T(1), s + std::fmax(distance - margin, T(0)) * inverse);
+      }
+      T* q = point_out + i * D;
+      for (int d = 0; d < D; ++d) q[d] = a[d] + s * delta[d];
+      T* g = normal_out + i * D;
+      d_out[i] = role.Distance(field.Sample(q, true, g), D, g);
     }
-    const T inverse = T(1) / std::fmax(std::sqrt(length_sq), T(1e-30));
-    T s = 0, p[D];
-    for (int64_t k = 0; k < steps && s < T(1); ++k) {
-      for (int d = 0; d < D; ++d) p[d] = a[d] + s * delta[d];
-      const T distance = role.Distance(field.Sample(p, false, nullptr), D, nullptr);
-      s = std::fmin(T(1), s + std::fmax(distance - margin, T(0)) * inverse);
-    }
-    T* q = point_out + i * D;
-    for (int d = 0; d < D; ++d) q[d] = a[d] + s * delta[d];
-    T* g = normal_out + i * D;
-    d_out[i] = role.Distance(field.Sample(q, true, g), D, g);
-  }
+  });
 }
 
 // The arguments both calls share, read and checked: the field's grid and flags.

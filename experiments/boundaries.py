@@ -667,12 +667,18 @@ def rest_height(frames_positions, floor: float, spacing: float) -> dict:
 def rest_rows(quick: bool) -> list:
     rows = []
     for iterations in (8, 32):
-        for name, kind in (
-            ("mesh_tank", "implicit"),
-            ("mesh_tank", "lattice"),
-            ("wall_tank", "walls"),
+        # The mesh's map at the default cell (the spacing) and at half of it: the trilinear
+        # map reads the concave edges' distance short by up to a quarter of its cell.
+        for name, kind, cell in (
+            ("mesh_tank", "implicit", None),
+            ("mesh_tank", "implicit", 0.5),
+            ("mesh_tank", "lattice", None),
+            ("wall_tank", "walls", None),
         ):
             extra = {"solver.iterations": iterations}
+            if cell is not None:
+                spacing = load(scene_source(name)).data["particles"]["spacing"]
+                extra["mesh.0.map_cell"] = cell * spacing
             scene = scene_of(name, kind if kind != "walls" else "none", extra, quick)
             built = build(scene)
             keep_after = 0.5 * scene.steps * scene.dt  # average over the last half
@@ -692,7 +698,7 @@ def rest_rows(quick: bool) -> list:
             measured = rest_height(kept, floor, spacing)
             row = dict(
                 scene=name,
-                kind=kind,
+                kind=kind if cell is None else f"{kind}, map cell s/{round(1 / cell)}",
                 iterations=iterations,
                 seconds=scene.steps * scene.dt,
                 averaged_from_s=keep_after,

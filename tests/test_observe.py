@@ -180,9 +180,15 @@ def test_jpbf_fit_recovers_viscosity_from_an_occupancy_file_from_a_start_3x_off(
     assert document["values"]["physics.viscosity"] == pytest.approx(0.08, rel=0.1)
     assert document["success"], document["reason"]
     assert document["stages"]["design"]["points"] == 16
-    error = document["standard_errors"]["viscosity"]
+    # FIT.json keys its standard errors as its values, and gives a reason only where a check
+    # fails.
+    assert set(document["standard_errors"]) == set(document["values"])
+    error = document["standard_errors"]["physics.viscosity"]
     assert 0 < error["relative"] < 0.1
     assert error["value"] == pytest.approx(document["values"]["physics.viscosity"], rel=1e-12)
+    checks = document["checks"]
+    assert all("why" not in c for c in checks.values() if c["ok"]), checks
+    assert set(checks["identifiable"]["relative_standard_errors"]) == {"physics.viscosity"}
 
 
 def test_a_parameter_that_does_not_move_the_observation_is_reported_not_identifiable(

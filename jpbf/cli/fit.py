@@ -140,14 +140,19 @@ def cmd_fit(args) -> int:
             report=lambda line: print(line, flush=True),
         )
         document.update(described)
+        keyed = _scene_keys(ident.names, keys)
+        checks = result.checks
+        for name in ("relative_standard_errors", "sensitivity_per_10_percent"):
+            per = checks["identifiable"][name]
+            checks["identifiable"][name] = {keyed(k): v for k, v in per.items()}
         document.update(
             values=dict(zip(keys, result.values.values())),
-            standard_errors=result.standard_errors,
+            standard_errors={keyed(k): e for k, e in result.standard_errors.items()},
             loss=result.loss,
             loss_rms=result.rms,
             success=result.success,
             reason=result.reason,
-            checks=result.checks,
+            checks=checks,
             fitted_steps=result.stages["fitted_steps"],
             loss_history=result.stages.pop("loss_history"),
             grad_norm_history=result.stages.pop("grad_norm_history"),
@@ -162,7 +167,7 @@ def cmd_fit(args) -> int:
     shown = ", ".join(f"{k}={v}" for k, v in document["values"].items())
     if "loss_rms" in document:
         errors = ", ".join(
-            f"{k} ±{e['relative']:.2g}"
+            f"{k} ±{e['relative']:.1%}"
             for k, e in document["standard_errors"].items()
             if "relative" in e
         )
@@ -197,6 +202,18 @@ def cmd_fit(args) -> int:
         )
         return EXIT_FAILED
     return 0
+
+
+def _scene_keys(names, keys):
+    """A Params field's flat name ("viscosity", "gravity[1]") as the scene key it was fitted
+    under ("physics.viscosity", "physics.gravity[1]"): FIT.json keys everything as `values`."""
+    key_of = dict(zip(names, keys))
+
+    def keyed(flat: str) -> str:
+        base, bracket, rest = flat.partition("[")
+        return key_of.get(base, base) + bracket + rest
+
+    return keyed
 
 
 def _bounds(items) -> dict:

@@ -747,6 +747,9 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
         **rates,
         **predictable(steps, per_time[-1], rates.get("growth_per_step")),
     }
+    for check in checks.values():  # a reason only where a check fails
+        if check["ok"]:
+            check.pop("why", None)
     return checks, errors
 
 

@@ -37,6 +37,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from provenance import provenance
 
 from jpbf.physics import bodies, diagnostics
 from jpbf.physics import neighbors as nbr
@@ -1215,6 +1216,7 @@ def main(argv=None) -> int:
         + (f" --scenes {args.scenes}" if args.scenes else ""),
         date=subprocess.run(["date", "-u"], capture_output=True, text=True).stdout.strip(),
         hardware=HARDWARE,
+        provenance=provenance(),
         machine=platform.machine(),
         cpus=os.cpu_count(),
         jax=jax.__version__,
@@ -1320,7 +1322,7 @@ def main(argv=None) -> int:
     if only and path.is_file():  # a section rerun: merged into the full run's file
         merged = json.loads(path.read_text())
         runs = merged.setdefault("reruns", [])
-        runs.append({k: result[k] for k in ("command", "date", "total_seconds")})
+        runs.append({k: result[k] for k in ("command", "date", "total_seconds", "provenance")})
         for key, value in result.items():
             if key in runs[-1]:
                 continue

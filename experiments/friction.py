@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from provenance import provenance
 
 from jpbf import scene as scene_mod
 from jpbf.physics import bodies
@@ -338,6 +339,7 @@ def main():
         "command": " ".join(["python experiments/friction.py", *sys.argv[1:]]),
         "date": date,
         "hardware": "2-core x86_64 CPU",
+        "provenance": provenance(),
         "runtime_seconds": time.perf_counter() - start,
         "scene": f"dam_break_2d, domain.max = [{TANK}, 0.6], float32",
         "duration": duration,

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from provenance import provenance
 
 import jpbf
 
@@ -115,6 +116,7 @@ def main():
     report = {
         "command": "python experiments/moving_walls.py",
         "date": time.strftime("%Y-%m-%d"),
+        "provenance": provenance(),
         "machine": platform.machine(),
         "rows": rows,
     }

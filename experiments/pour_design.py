@@ -40,6 +40,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from provenance import provenance
 
 import jpbf
 from jpbf.physics import neighbors as nbr
@@ -245,6 +246,7 @@ def main():
         "command": "python experiments/pour_design.py "
         + " ".join(f"--{k} {v}" for k, v in vars(args).items() if v not in (False, None)),
         "date": time.strftime("%Y-%m-%d"),
+        "provenance": provenance(),
         "machine": f"{platform.machine()}, 2 cores",
         "particles": int(pour.built.state.n_particles),
         "wine_particles": int(np.sum(pour.built.groups["wine"])),

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from provenance import provenance
 
 import jpbf
 
@@ -146,6 +147,7 @@ def main():
             for k, v in vars(args).items()
         ),
         "date": time.strftime("%Y-%m-%d"),
+        "provenance": provenance(),
         "machine": platform.machine(),
         "rows": rows,
     }

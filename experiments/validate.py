@@ -24,6 +24,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from provenance import provenance  # noqa: E402
 
 import jpbf  # noqa: E402
 from jpbf.physics import bodies, solver, walls  # noqa: E402
@@ -140,7 +141,7 @@ def main():
         for it in (4, 16)
     ]
     rest = rests[0]
-    report = {"dam_break": front, "water_at_rest": rests}
+    report = {"provenance": provenance(), "dam_break": front, "water_at_rest": rests}
     (RESULTS / "validate.json").write_text(json.dumps(report, indent=1))
     for s, f in front.items():
         print(

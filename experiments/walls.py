@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from provenance import provenance
 
 import jpbf
 from jpbf.physics.state import REFERENCE_DT
@@ -338,6 +339,7 @@ def step_cost(spacing=0.05, steps=20, repeats=5, settle=50):
 
 def machine():
     return {
+        "provenance": provenance(),
         "date": time.strftime("%Y-%m-%d"),
         "cpu": platform.processor() or platform.machine(),
         "cores": os.cpu_count(),

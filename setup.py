@@ -95,11 +95,16 @@ compile_args = ["-O3", "-g0", "-std=c++17", "-pthread", "-fno-math-errno", "-fno
 compile_args += ["-isystem", include] if include else []
 
 
+# One file per kernel: the search, the density passes and their VJP, XSPH, the frame's pass,
+# the bodies' fields (pairs.h holds what the pair kernels share).
+SOURCES = ("neighbors", "passes", "passes_vjp", "xsph", "frame", "fields")
+
+
 def native_library(name: str, extra: list[str]) -> Extension:
     return Extension(
         f"jpbf.native.{name}",
-        sources=["jpbf/native/neighbors.cc", "jpbf/native/pairs.cc", "jpbf/native/fields.cc"],
-        depends=["jpbf/native/grid.h", "jpbf/native/threads.h"],
+        sources=[f"jpbf/native/{name}.cc" for name in SOURCES],
+        depends=[f"jpbf/native/{name}.h" for name in ("grid", "threads", "pairs")],
         language="c++",
         extra_compile_args=compile_args + extra,
         extra_link_args=["-pthread"],

@@ -8,7 +8,7 @@ Build each variant of jpbf/native/*.cc to its own shared object, e.g.
 
     g++ -O3 -std=c++17 -pthread -fno-math-errno -fno-trapping-math -shared -fPIC \\
         -isystem "$(python -c 'import jax; print(jax.ffi.include_dir())')" \\
-        jpbf/native/neighbors.cc jpbf/native/pairs.cc -o /tmp/variant.so
+        jpbf/native/{neighbors,passes,passes_vjp,xsph,frame,fields}.cc -o /tmp/variant.so
 
 (add `-mavx2 -ffp-contract=off` for a variant of the AVX2 build jpbf loads where the CPU
 has AVX2; `jpbf.native.library_path("baseline"|"avx2")` gives the installed ones).

@@ -1,4 +1,4 @@
-"""The compiled density-constraint iterations (`pair_backend = "native"`, pairs.cc) against
+"""The compiled density-constraint iterations (`pair_backend = "native"`, passes.cc) against
 the NumPy brute-force reference and the pure-JAX passes: values, derivatives (reverse, forward,
 finite differences), vmap, static particles, coincident pairs and switched-off terms."""
 
@@ -227,7 +227,7 @@ def _value_and_cotangents(function, primals, cotangent):
     ],
 )
 def test_compiled_vjp_equals_the_pure_jax_vjp_in_float64(dim, flags):
-    """Reverse mode on the native backend runs the compiled VJP (pairs.cc's SolveVjpOne),
+    """Reverse mode on the native backend runs the compiled VJP (passes_vjp.cc's SolveVjpOne),
     written apart from the pure-JAX passes that JAX differentiates: the cotangents of the
     positions, the masses and every parameter agree, with static particles, s_corr and the
     walls' φ in play."""
@@ -524,7 +524,7 @@ def _xsph_function(config, backend, idx, dynamic):
     "dim, n", [(2, None), (3, None), (2, 4900)], ids=["2D", "3D", "2D-two-threads"]
 )
 def test_compiled_xsph_vjp_equals_the_pure_jax_vjp_in_float64(dim, n):
-    """Reverse mode through the compiled XSPH runs its own compiled VJP (pairs.cc's
+    """Reverse mode through the compiled XSPH runs its own compiled VJP (xsph.cc's
     XsphVjpOne), each pair of fluid particles once: the cotangents of the positions, the
     velocities, the masses and every parameter equal the pure-JAX VJP's, with static
     particles among the neighbours; at 4 900 particles (two threads, pairs across them) too."""
@@ -668,7 +668,7 @@ def test_constants_the_compiled_kernels_share_with_python():
 
     from jpbf.physics import kernels
 
-    source = (Path(native.__file__).parent / "pairs.cc").read_text()
+    source = (Path(native.__file__).parent / "pairs.h").read_text()
     assert float(re.search(r"kCoincident = ([0-9.e+-]+);", source).group(1)) == solver._COINCIDENT
     for dim in (2, 3):
         r = 0.3 * H

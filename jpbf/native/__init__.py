@@ -1,6 +1,6 @@
 """jpbf's compiled kernels, called through `jax.ffi` on CPU: the neighbour search
 (neighbors.cc), the density-constraint iterations, XSPH and a frame's density and checks
-(pairs.cc).
+(passes.cc, passes_vjp.cc, xsph.cc, frame.cc; pairs.h).
 
 The shared library is built at install time (setup.py). Loading it is lazy and never
 raises: `available()` says whether it loaded, `unavailable_reason()` says why not.
@@ -204,7 +204,7 @@ def search(position, capacity: int, lo, cell_size, counts, h2: float):
     )
 
 
-# Ghost rows per wall the compiled passes hold (pairs.cc's kMaxRows / 2).
+# Ghost rows per wall the compiled passes hold (pairs.h's kMaxRows / 2).
 MAX_WALL_ROWS = 16
 
 
@@ -264,7 +264,7 @@ def density_solve(
     scorr: bool,
     walls: dict | None = None,
 ):
-    """`iterations` PBF density passes on `position` [..., N, dim] (see pairs.cc).
+    """`iterations` PBF density passes on `position` [..., N, dim] (see passes.cc).
 
     `params` is [..., 5]: (ρ0, ε, s_corr k, s_corr n, s_corr Δq/h) in the positions' dtype;
     `dynamic` is int8. `walls` (None: projection walls) holds a `walls.WallTable`'s
@@ -337,7 +337,7 @@ def density_solve_bodies(
 
 
 # Per particle and pass, what the forward call keeps for the VJP beside the positions:
-# λ, C, the denominator, the unilateral max's slope, ρ, Σ_j |∇_j C_i|² (pairs.cc's kValues),
+# λ, C, the denominator, the unilateral max's slope, ρ, Σ_j |∇_j C_i|² (pairs.h's kValues),
 # then ∇_i C_i and ∇φ_i.
 KEPT_VALUES = 6
 
@@ -383,7 +383,7 @@ def density_solve_vjp(
 ):
     """The VJP of `density_solve` (the same keywords) from what `density_solve_residuals`
     kept: given the cotangent of its output positions, (cotangent of position, of mass, of
-    params), computed in compiled code (pairs.cc's SolveVjpOne). Without `mass_cotangent`
+    params), computed in compiled code (passes_vjp.cc's SolveVjpOne). Without `mass_cotangent`
     or `params_cotangent` that cotangent is not computed (zeros come back), which saves
     their pair terms; the positions' is the same to the bit."""
     import jax
@@ -412,7 +412,7 @@ def density_solve_vjp(
 
 
 def xsph(position, velocity, idx, mass, dynamic, params, *, h: float):
-    """XSPH velocity change c Σ_j V_j W_ij (v_j − v_i) [..., N, dim] (see pairs.cc);
+    """XSPH velocity change c Σ_j V_j W_ij (v_j − v_i) [..., N, dim] (see xsph.cc);
     `params` is [..., 2] = (ρ0, c). No derivative rule: solver.py gives it one."""
     import jax
 
@@ -427,7 +427,7 @@ def xsph(position, velocity, idx, mass, dynamic, params, *, h: float):
 
 def xsph_vjp(position, velocity, idx, mass, dynamic, params, cotangent, *, h: float):
     """The VJP of `xsph`: given the cotangent of its output, (cotangent of position, of
-    velocity, of mass, of params), computed in compiled code (pairs.cc's XsphVjpOne)."""
+    velocity, of mass, of params), computed in compiled code (xsph.cc's XsphVjpOne)."""
     import jax
 
     _require()
@@ -441,7 +441,7 @@ def xsph_vjp(position, velocity, idx, mass, dynamic, params, cotangent, *, h: fl
 
 
 def density(position, idx, mass, *, h: float):
-    """SPH density m_i W(0) + Σ_j m_j W_ij [..., N] (see pairs.cc). No derivative rule:
+    """SPH density m_i W(0) + Σ_j m_j W_ij [..., N] (see frame.cc). No derivative rule:
     solver.py gives it one."""
     import jax
 
@@ -531,7 +531,7 @@ def _frame_attributes(h, lo, hi, walls, moment_scale, surface_offset) -> dict:
 def frame(
     position, idx, mass, dynamic, *, h: float, lo, hi, walls: dict, moment_scale, surface_offset
 ):
-    """A frame's sums in one pass (see pairs.cc's FrameOne): ρ without the walls [..., N], the
+    """A frame's sums in one pass (see frame.cc's FrameOne): ρ without the walls [..., N], the
     walls' φ [..., N], the kernel number density [..., N] and the bulk flag [..., N] (int8).
     `walls` is a wall table as `density_solve` takes it (whichever wall mode runs: a
     diagnostic counts the ghost lattice); `dynamic` is int8. No derivative rule: a diagnostic."""
@@ -563,7 +563,7 @@ def frame_search(
 ):
     """`frame`'s sums on neighbours it finds itself, with `search`'s grid (`cell_lo`,
     `cell_size`, `counts`, `h2`) and in its order: `frame` on `search`'s lists to the bit,
-    with no capacity to run out of (see pairs.cc's FrameSearchOne)."""
+    with no capacity to run out of (see frame.cc's FrameSearchOne)."""
     _require()
     return _frame_call(FRAME_SEARCH_TARGET, mass)(
         position,

@@ -1,5 +1,5 @@
 // The cell grid of jpbf's native neighbour search, shared by the search (neighbors.cc) and
-// the frame pass that searches for itself (pairs.cc).
+// the frame pass that searches for itself (passes.cc, passes_vjp.cc, xsph.cc, frame.cc; pairs.h).
 //
 // Particles are counting-sorted into cells (x fastest; any cell size, the caller picks it),
 // so the cells along x that a particle's reach [x - h, x + h] touches are one contiguous run

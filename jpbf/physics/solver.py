@@ -27,12 +27,12 @@ than [N, K, dim] rows (2.3× faster on CPU), and each iteration computes the pai
 geometry once for both λ and Δp.
 
 On CPU (`Config.pair_backend`, default "auto") the constraint iterations, XSPH and the frame
-density run as compiled C++ (jpbf/native/pairs.cc, 4–5× faster per step): the same formulas
-in the same precision. The pure-JAX functions here remain the reference. The compiled calls
-take their derivatives as `jpbf.native.autodiff` says: the iterations and XSPH by compiled
-VJPs of their own (reverse mode, checked against the pure-JAX VJP and central differences)
-or, with `Config.derivatives = "forward"`, by the pure-JAX JVP; the frame density and the
-passes with bodies by the pure-JAX JVP in both modes.
+density run as compiled C++ (jpbf/native/passes.cc, xsph.cc, frame.cc; 4–5× faster per
+step): the same formulas in the same precision. The pure-JAX functions here remain the
+reference. The compiled calls take their derivatives as `jpbf.native.autodiff` says: the
+iterations and XSPH by compiled VJPs of their own (reverse mode, checked against the
+pure-JAX VJP and central differences) or, with `Config.derivatives = "forward"`, by the
+pure-JAX JVP; the frame density and the passes with bodies by the pure-JAX JVP in both modes.
 """
 
 from __future__ import annotations
@@ -326,7 +326,7 @@ def predict(state: State, params: Params, config: Config):
 def solve_density(predicted, idx, state: State, params: Params, config: Config, planes=None):
     """`config.iterations` Jacobi passes of the density constraint on x*.
 
-    On the `native` pair backend the passes run as one compiled call (jpbf/native/pairs.cc),
+    On the `native` pair backend the passes run as one compiled call (jpbf/native/passes.cc),
     differentiated in reverse mode by a compiled VJP, or (`Config.derivatives = "forward"`)
     in forward mode through the pure-JAX passes below (`_native_density_passes`). With
     bodies (`planes`, a `bodies.Planes`) the compiled call takes the planes too, and its
@@ -489,7 +489,7 @@ def _passes_vjp_body(
 
 
 def _compiled_kept_passes(config: Config, predicted, idx, mass, dynamic, params: Params):
-    """The compiled passes, also returning what their VJP needs (pairs.cc's kept arrays)."""
+    """The compiled passes, also returning what their VJP needs (passes.cc's kept arrays)."""
     from jpbf import native
 
     return native.density_solve_residuals(
@@ -500,7 +500,7 @@ def _compiled_kept_passes(config: Config, predicted, idx, mass, dynamic, params:
 
 # The passes' differentiable arguments (predicted, idx, mass, dynamic, params): x, m, params.
 _PASSES_DIFFERENTIABLE = (0, 2, 4)
-# The compiled passes: reverse mode by pairs.cc's SolveVjpOne from what the forward call
+# The compiled passes: reverse mode by passes_vjp.cc's SolveVjpOne from what the forward call
 # kept, or (Config.derivatives = "forward") forward mode by the pure-JAX passes' JVP.
 _native_density_passes = autodiff.dispatch(
     reverse=autodiff.with_compiled_vjp(
@@ -592,7 +592,7 @@ def _compiled_xsph_kept(config: Config, *arguments):
 
 # XSPH's differentiable arguments (predicted, velocity, idx, mass, dynamic, params).
 _XSPH_DIFFERENTIABLE = (0, 1, 3, 5)
-# The compiled XSPH: reverse mode by pairs.cc's XsphVjpOne, or forward mode by the pure-JAX
+# The compiled XSPH: reverse mode by xsph.cc's XsphVjpOne, or forward mode by the pure-JAX
 # JVP.
 _native_xsph = autodiff.dispatch(
     reverse=autodiff.with_compiled_vjp(

@@ -79,6 +79,15 @@ def test_standard_errors_are_infinite_where_the_values_do_not_determine_a_parame
     assert np.isfinite(se[0]) and np.all(np.isinf(se[1:]))
 
 
+def test_standard_errors_of_a_jacobian_that_is_not_finite_are_infinite():
+    # Forward mode through a rollout can give a non-finite Jacobian where the loss is finite:
+    # no standard error may come out of it (an SVD of it would not even converge).
+    jac = np.arange(12.0).reshape(6, 2) + 1.0
+    assert np.all(np.isfinite(identify._standard_errors(jac, np.ones(6))))
+    jac[2, 1] = np.nan
+    assert np.all(np.isinf(identify._standard_errors(jac, np.ones(6))))
+
+
 def test_a_traced_horizon_gives_each_prefix_the_loss_gradient_and_jacobian_of_its_own(tmp_path):
     # A float64 run of a small column observed by its front every 5 steps. The fit's loss,
     # gradient and Jacobian over the first `count` times, from one compilation that serves
@@ -128,3 +137,39 @@ def test_a_traced_horizon_gives_each_prefix_the_loss_gradient_and_jacobian_of_it
                 jac, np.asarray(jax.jit(jax.jacrev(residuals))(x)), rtol=1e-9
             )
     assert ident._checked._cache_size() == 1 and ident._jacobian._cache_size() == 1
+
+
+def test_a_local_fit_that_steps_where_the_rollout_is_not_finite_stops_there(tmp_path):
+    """A step of L-BFGS-B to values whose rollout is not finite ends that local fit at the
+    last values it accepted (finite, and said in its message), instead of ending the whole
+    fit with an error."""
+    import jax.numpy as jnp
+    from conftest import box_scene
+
+    import jpbf
+    from jpbf.inverse import observe
+    from jpbf.io import Trajectory
+
+    def column(viscosity):
+        raw = box_scene(2, steps=20, output={"save_every": 5}, physics={"viscosity": viscosity})
+        return jpbf.validate(raw)
+
+    run = tmp_path / "run.h5"
+    jpbf.run(column(0.08), run, progress=False)
+    with Trajectory(run) as traj:
+        front = observe.write(observe.measure(traj, "front"), tmp_path / "front.csv")
+    ident, _ = identify.prepare(front, column(0.03), ["physics.viscosity"], precision="float64")
+    real = ident._checked
+    cliff = float(ident.x0[0]) + 0.3  # log c: the rollout "fails" above 1.35× the start
+
+    def checked(y, neighbors, count):
+        value, grad, flags = real(y, neighbors, count)
+        failed = jnp.asarray(y)[0] > cliff
+        return value, grad, dict(flags, non_finite=flags["non_finite"] | failed)
+
+    ident.__dict__["_checked"] = checked
+    count = len(ident.target.steps)
+    x, result = ident.local_fit(np.asarray(ident.x0, float), count, 20)
+    assert not result.success and "not finite" in result.message
+    assert x[0] <= cliff and np.isfinite(x[0])
+    assert result.evaluations > 0

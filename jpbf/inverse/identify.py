@@ -358,7 +358,9 @@ class Identification:
 
     def local_fit(self, x, count, max_iterations):
         """L-BFGS-B from `x` on the first `count` observation times; overflow repaired by
-        larger lists, carried on from the last accepted values. Returns (x, FitResult)."""
+        larger lists, carried on from the last accepted values; a step to values whose
+        rollout is not finite ends the fit at the last accepted values (success False, the
+        message says where). Returns (x, FitResult)."""
         box = local.box_of(self.names, self.shapes, self.box)
         history, grad_norms = [], []
         for _ in range(6):
@@ -376,6 +378,8 @@ class Identification:
                     scale=start if np.isfinite(start) and start > 0 else 1.0,
                 )
             except GradientError as err:
+                if err.reason == "non_finite":
+                    return self._stopped(err, history, grad_norms)
                 if err.reason != "overflowed":
                     raise
                 history += err.loss_history
@@ -388,6 +392,21 @@ class Identification:
             result.loss_history[:0], result.grad_norm_history[:0] = history, grad_norms
             return local._flatten(result.params, self.names)[0], result
         raise GradientError("overflowed", self.params_of(x), "neighbour lists kept overflowing")
+
+    def _stopped(self, err: GradientError, history, grad_norms):
+        """(x, FitResult) at the last values a local fit accepted before an evaluation
+        that was not finite."""
+        self.evaluations += err.evaluations
+        x = local._flatten(err.last_accepted, self.names)[0]
+        return x, local.FitResult(
+            values=self.values_of(x),
+            params=err.last_accepted,
+            loss_history=history + err.loss_history,
+            grad_norm_history=grad_norms + err.grad_norm_history,
+            success=False,
+            message=f"stopped before an evaluation that was not finite ({err})",
+            evaluations=err.evaluations,
+        )
 
 
 # The default horizon stages: fractions of the observation times, shortest first.
@@ -550,7 +569,10 @@ def identify(
             accepted = stage
     count, x = accepted["count"], accepted["x"]
     checks, errors = _checks(ident, x, accepted["loss"], count, accepted["smooth"])
-    checks["converged"] = {"ok": True, "message": accepted["result"].message}
+    message = accepted["result"].message
+    checks["converged"] = {"ok": not message.startswith("stopped"), "message": message}
+    if not checks["converged"]["ok"]:
+        checks["converged"]["why"] = message
     failed = [c["why"] for c in checks.values() if not c["ok"] and "why" in c]
     target = ident.target
     stages["fitted_steps"] = int(steps[count - 1])
@@ -669,6 +691,16 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
         if target.noise
         else (0.1 * target.scale, f"a tenth of the observation's spread {target.scale:.3g}")
     )
+    # Forward mode through the rollout (the pure-JAX JVP) can fail where reverse mode does
+    # not (a derivative of a coincident pair's distance): then nothing is known of the
+    # errors.
+    finite = bool(np.all(np.isfinite(jac)) and np.all(np.isfinite(r)))
+    checks["jacobian"] = {
+        "ok": finite,
+        "why": f"the residuals' Jacobian over {steps} steps is not finite: no standard errors",
+    }
+    if not finite:  # the diagnostics below read what is finite of it
+        jac = np.where(np.isfinite(jac), jac, 0.0)
     checks["residual"] = {
         "ok": rms <= limit,
         "rms": rms,
@@ -696,7 +728,7 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
     # clipped at occupancy 0 and 1 or at a dry column is smaller than its nominal size.)
     names = _flat_names(ident)
     gram = jac.T @ jac
-    se = _standard_errors(jac, r)
+    se = _standard_errors(jac, r) if finite else np.full(p, inf)
     errors, relative = {}, {}
     for j, name in enumerate(names):
         if _positive(ident, j):
@@ -757,9 +789,10 @@ def _standard_errors(jac, r) -> np.ndarray:
     """Gauss–Newton standard errors, sqrt(diag(σ² (JᵀJ)⁻¹)) with σ² = |r|²/(M − p); infinite
     for a parameter the observed values do not determine: M ≤ p (as many unknowns as
     values), or a direction of parameters that leaves them unchanged (J rank-deficient),
-    where a pseudo-inverse would report an error as small as the residual."""
+    where a pseudo-inverse would report an error as small as the residual; all infinite
+    where J or r is not finite."""
     m, p = jac.shape
-    if m <= p:
+    if m <= p or not (np.all(np.isfinite(jac)) and np.all(np.isfinite(r))):
         return np.full(p, inf)
     sigma2 = float(np.sum(r**2) / (m - p))
     scale = np.linalg.norm(jac, axis=0)

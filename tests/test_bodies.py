@@ -572,6 +572,37 @@ def test_a_closed_container_keeps_its_fluid_under_turning_gravity(sphere_file):
     assert np.asarray(frames[-1].state.position)[:, 0].mean() > centre[0] + 0.02
 
 
+@pytest.mark.float32
+def test_the_compiled_leak_count_is_the_reference_s(sphere_file):
+    """The leak count of a mesh body in one compiled call (fields.cc's LeakAll) against the
+    pure-JAX test (two reads and a sphere trace) on moves in, out, through the shell and
+    beside it: the same particles counted, and some of every kind."""
+    scene = _scene(SPHERE.format(file=sphere_file, duration=0.8, turn=0.4))
+    built = build(scene)
+    rng = np.random.default_rng(3)
+    n = 4000
+    centre = np.full(3, 0.15)
+    start = centre + rng.uniform(-0.14, 0.14, (n, 3))
+    end = start + rng.normal(0.0, 0.03, (n, 3))
+    state = dataclasses.replace(
+        built.state,
+        position=jnp.asarray(start, jnp.float32),
+        velocity=jnp.zeros((n, 3), jnp.float32),
+        mass=jnp.ones(n, jnp.float32),
+        static=jnp.zeros(n, bool),
+    )
+    end = jnp.asarray(end, jnp.float32)
+    masks = {}
+    for backend in ("native", "jax"):
+        config = dataclasses.replace(built.config, pair_backend=backend)
+        assert bodies.compiled_fields(config) == (backend == "native")
+        masks[backend] = np.asarray(bodies.leak_mask(built.params, state, end, config))
+    np.testing.assert_array_equal(masks["native"], masks["jax"])
+    radius = np.linalg.norm(np.asarray(end) - centre, axis=1)
+    inside_at_end = masks["jax"] & (np.abs(radius - 0.12) < 0.02)
+    assert 20 < masks["jax"].sum() < n - 20 and inside_at_end.sum() > 5
+
+
 TRAY = """
 dim = 3
 duration = 0.6

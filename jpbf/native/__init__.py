@@ -28,6 +28,7 @@ FRAME_TARGET = "jpbf_frame"
 FRAME_SEARCH_TARGET = "jpbf_frame_search"
 SAMPLE_FIELD_TARGET = "jpbf_sample_field"
 TRACE_FIELD_TARGET = "jpbf_trace_field"
+LEAK_FIELD_TARGET = "jpbf_leak_field"
 # The library built for every CPU, and the same sources built for CPUs with AVX2 (x86-64
 # only; equal to the bit, as no sums are contracted into FMAs).
 _LIBRARY_GLOBS = {"baseline": "_jpbf_native.*so", "avx2": "_jpbf_native_avx2.*so"}
@@ -125,6 +126,9 @@ def _load_build() -> tuple[str | None, str | None]:
         )
         jax.ffi.register_ffi_target(
             FRAME_SEARCH_TARGET, jax.ffi.pycapsule(library.JpbfFrameSearch), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            LEAK_FIELD_TARGET, jax.ffi.pycapsule(library.JpbfLeakField), platform="cpu"
         )
         jax.ffi.register_ffi_target(
             SAMPLE_FIELD_TARGET, jax.ffi.pycapsule(library.JpbfSampleField), platform="cpu"
@@ -468,6 +472,34 @@ def sample_field(values, unsigned_cells, x, *, origin, cell: float):
     )
     return call(
         values, unsigned_cells, x, origin=np.asarray(origin, np.float64), cell=np.float64(cell)
+    )
+
+
+def leak_field(values, unsigned_cells, before, after, *, origin, cell, tolerance, steps, role):
+    """The leak count's test of one body along moves before → after [..., dim] (fields.cc;
+    `jpbf.physics.bodies.leak_mask`'s reference path): uint8 [...], 1 where the move ends
+    inside the body or passes through it. `role` as `trace_field`'s."""
+    import jax
+
+    _require()
+    absolute, middle, half_thickness = role
+    call = jax.ffi.ffi_call(
+        LEAK_FIELD_TARGET,
+        jax.ShapeDtypeStruct(before.shape[:-1], np.uint8),
+        vmap_method="expand_dims",
+    )
+    return call(
+        values,
+        unsigned_cells,
+        before,
+        after,
+        origin=np.asarray(origin, np.float64),
+        cell=np.float64(cell),
+        tolerance=np.float64(tolerance),
+        steps=np.int64(steps),
+        absolute=np.int64(absolute),
+        middle=np.float64(middle),
+        half_thickness=np.float64(half_thickness),
     )
 
 

@@ -169,6 +169,43 @@ void TraceAll(const Field<T, D>& field, const Role<T>& role, const T* start, int
   });
 }
 
+// The leak count's test for one body (`jpbf.physics.bodies.leak_mask`), per move before →
+// after: leaked where D(after) < 0, or where the move can reach the surface (D(before) +
+// D(after) ≤ |after − before| + tolerance, D being 1-Lipschitz) and sphere tracing from
+// before toward after (margin 0, `steps` advances) ends within `tolerance` of it. One call
+// for what the reference does in two reads, a select and a trace.
+template <typename T, int D>
+void LeakAll(const Field<T, D>& field, const Role<T>& role, const T* before, const T* after,
+             int64_t count, T tolerance, int64_t steps, uint8_t* out) {
+  jpbf::RunWorkers(jpbf::WorkerCount(count), count, [&](int, int64_t first, int64_t last) {
+    for (int64_t i = first; i < last; ++i) {
+      const T* a = before + i * D;
+      const T* b = after + i * D;
+      const T d_after = role.Distance(field.Sample(b, false, nullptr), D, nullptr);
+      const T d_before = role.Distance(field.Sample(a, false, nullptr), D, nullptr);
+      T delta[D], length_sq = 0;
+      for (int d = 0; d < D; ++d) {
+        delta[d] = b[d] - a[d];
+        length_sq += delta[d] * delta[d];
+      }
+      const T length = std::sqrt(length_sq);
+      bool through = false;
+      if (d_before + d_after <= length + tolerance) {  // as TraceAll with margin 0
+        const T inverse = T(1) / std::fmax(length, T(1e-30));
+        T s = 0, p[D];
+        for (int64_t k = 0; k < steps && s < T(1); ++k) {
+          for (int d = 0; d < D; ++d) p[d] = a[d] + s * delta[d];
+          const T distance = role.Distance(field.Sample(p, false, nullptr), D, nullptr);
+          s = std::fmin(T(1), s + std::fmax(distance, T(0)) * inverse);
+        }
+        for (int d = 0; d < D; ++d) p[d] = a[d] + s * delta[d];
+        through = role.Distance(field.Sample(p, false, nullptr), D, nullptr) <= tolerance;
+      }
+      out[i] = (d_after < 0 || through) ? 1 : 0;
+    }
+  });
+}
+
 // The arguments both calls share, read and checked: the field's grid and flags.
 struct FieldArguments {
   int64_t dim = 0, shape[3] = {0, 0, 0};
@@ -262,6 +299,38 @@ ffi::Error TraceFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
   return start.element_type() == ffi::F32 ? run(0.0f) : run(0.0);
 }
 
+ffi::Error LeakFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
+                         ffi::AnyBuffer before, ffi::AnyBuffer after,
+                         ffi::Span<const double> origin, double cell, double tolerance,
+                         int64_t steps, int64_t absolute, double middle, double half_thickness,
+                         ffi::Result<ffi::AnyBuffer> leaked) {
+  FieldArguments f;
+  if (ffi::Error error = ReadField(values, unsigned_cells, before, origin, &f); error.failure())
+    return error;
+  const int64_t count = static_cast<int64_t>(before.element_count()) / f.dim;
+  if (after.element_type() != before.element_type() ||
+      static_cast<int64_t>(after.element_count()) != count * f.dim)
+    return ffi::Error::InvalidArgument("before and after must match");
+  if (leaked->element_type() != ffi::U8 ||
+      static_cast<int64_t>(leaked->element_count()) != count)
+    return ffi::Error::InvalidArgument("leaked must be uint8, one per point");
+  uint8_t* out = reinterpret_cast<uint8_t*>(leaked->untyped_data());
+  auto run = [&](auto zero) {
+    using T = decltype(zero);
+    const Role<T> role{absolute != 0, T(middle), T(half_thickness)};
+    auto go = [&](const auto& field) {
+      LeakAll(field, role, before.typed_data<T>(), after.typed_data<T>(), count, T(tolerance),
+              steps, out);
+    };
+    if (f.dim == 2)
+      go(Field<T, 2>(values.typed_data<T>(), f.flags, f.shape, origin.begin(), cell));
+    else
+      go(Field<T, 3>(values.typed_data<T>(), f.flags, f.shape, origin.begin(), cell));
+    return ffi::Error::Success();
+  };
+  return before.element_type() == ffi::F32 ? run(0.0f) : run(0.0);
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfSampleField, SampleFieldImpl,
@@ -290,3 +359,18 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfTraceField, TraceFieldImpl,
                                   .Ret<ffi::AnyBuffer>()   // point
                                   .Ret<ffi::AnyBuffer>()   // D
                                   .Ret<ffi::AnyBuffer>());  // ∇D
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfLeakField, LeakFieldImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // values
+                                  .Arg<ffi::AnyBuffer>()  // unsigned_cells (or empty)
+                                  .Arg<ffi::AnyBuffer>()  // before
+                                  .Arg<ffi::AnyBuffer>()  // after
+                                  .Attr<ffi::Span<const double>>("origin")
+                                  .Attr<double>("cell")
+                                  .Attr<double>("tolerance")
+                                  .Attr<int64_t>("steps")
+                                  .Attr<int64_t>("absolute")
+                                  .Attr<double>("middle")
+                                  .Attr<double>("half_thickness")
+                                  .Ret<ffi::AnyBuffer>());  // leaked, uint8

@@ -367,11 +367,16 @@ def _pure_trace(body: Body, margin: float, steps: int, start, end):
     return point, d, normal
 
 
+def _trace_role(body: Body) -> tuple:
+    """How a compiled call takes D from the field's s: (absolute, middle, half thickness)."""
+    absolute = body.role != "obstacle"
+    middle = 0.5 * body.thickness if body.role == "container" else 0.0
+    return absolute, middle, 0.5 * body.thickness
+
+
 def _compiled_trace_call(body: Body, margin: float, steps: int, start, end):
     from jpbf import native
 
-    absolute = body.role != "obstacle"
-    middle = 0.5 * body.thickness if body.role == "container" else 0.0
     return native.trace_field(
         *_field_arrays(body.field, start.dtype),
         start,
@@ -380,7 +385,7 @@ def _compiled_trace_call(body: Body, margin: float, steps: int, start, end):
         cell=body.field.cell,
         margin=margin,
         steps=steps,
-        role=(absolute, middle, 0.5 * body.thickness),
+        role=_trace_role(body),
     )
 
 
@@ -728,6 +733,9 @@ def leak_mask(params, state, new_position, config):
     for body in config.bodies:
         before = _to_body(pose(body, params, t, config.dim, dtype), state.position)
         after = _to_body(pose(body, params, t + params.dt, config.dim, dtype), new_position)
+        if compiled and body.field is not None:  # the same test in one compiled call
+            leaked = leaked | _compiled_leaks(body, before, after, tolerance)
+            continue
         d_before, _ = distance(body, before, gradient=False, compiled=compiled)
         d_after, _ = distance(body, after, gradient=False, compiled=compiled)
         length = jnp.sqrt(jnp.sum((after - before) ** 2, axis=1))
@@ -739,6 +747,23 @@ def leak_mask(params, state, new_position, config):
         )
         leaked = leaked | (d_after < 0) | through
     return jax.lax.stop_gradient(leaked & state.dynamic)
+
+
+def _compiled_leaks(body: Body, before, after, tolerance):
+    """`leak_mask`'s test of one mesh body in compiled code (fields.cc's LeakAll): [N] bool."""
+    from jpbf import native
+
+    field = body.field
+    return native.leak_field(
+        *_field_arrays(field, before.dtype),
+        before,
+        after,
+        origin=field.origin,
+        cell=field.cell,
+        tolerance=tolerance,
+        steps=LEAK_TRACE_STEPS,
+        role=_trace_role(body),
+    ).astype(bool)
 
 
 def inside_count(params, state, config, t=None):

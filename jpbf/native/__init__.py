@@ -475,6 +475,20 @@ def sample_field(values, unsigned_cells, x, *, origin, cell: float):
     )
 
 
+def _move_attributes(origin, cell, steps, role) -> dict:
+    """The attributes the field calls along moves share: the grid, the trace's advances, and
+    `role` = (absolute, middle, half_thickness), how D comes from s."""
+    absolute, middle, half_thickness = role
+    return dict(
+        origin=np.asarray(origin, np.float64),
+        cell=np.float64(cell),
+        steps=np.int64(steps),
+        absolute=np.int64(absolute),
+        middle=np.float64(middle),
+        half_thickness=np.float64(half_thickness),
+    )
+
+
 def leak_field(values, unsigned_cells, before, after, *, origin, cell, tolerance, steps, role):
     """The leak count's test of one body along moves before → after [..., dim] (fields.cc;
     `jpbf.physics.bodies.leak_mask`'s reference path): uint8 [...], 1 where the move ends
@@ -482,7 +496,6 @@ def leak_field(values, unsigned_cells, before, after, *, origin, cell, tolerance
     import jax
 
     _require()
-    absolute, middle, half_thickness = role
     call = jax.ffi.ffi_call(
         LEAK_FIELD_TARGET,
         jax.ShapeDtypeStruct(before.shape[:-1], np.uint8),
@@ -493,13 +506,8 @@ def leak_field(values, unsigned_cells, before, after, *, origin, cell, tolerance
         unsigned_cells,
         before,
         after,
-        origin=np.asarray(origin, np.float64),
-        cell=np.float64(cell),
         tolerance=np.float64(tolerance),
-        steps=np.int64(steps),
-        absolute=np.int64(absolute),
-        middle=np.float64(middle),
-        half_thickness=np.float64(half_thickness),
+        **_move_attributes(origin, cell, steps, role),
     )
 
 
@@ -510,7 +518,6 @@ def trace_field(values, unsigned_cells, start, end, *, origin, cell, margin, ste
     import jax
 
     _require()
-    absolute, middle, half_thickness = role
     call = jax.ffi.ffi_call(
         TRACE_FIELD_TARGET,
         (
@@ -525,13 +532,8 @@ def trace_field(values, unsigned_cells, start, end, *, origin, cell, margin, ste
         unsigned_cells,
         start,
         end,
-        origin=np.asarray(origin, np.float64),
-        cell=np.float64(cell),
         margin=np.float64(margin),
-        steps=np.int64(steps),
-        absolute=np.int64(absolute),
-        middle=np.float64(middle),
-        half_thickness=np.float64(half_thickness),
+        **_move_attributes(origin, cell, steps, role),
     )
 
 

@@ -137,6 +137,21 @@ void SampleAll(const Field<T, D>& field, const T* x, int64_t count, T* s_out, T*
   });
 }
 
+// One move's sphere trace from a along delta (`TraceAll`, `LeakAll`): the fraction s reached
+// after `steps` advances of max(D − margin, 0)/|delta|, capped at 1 (early out at 1).
+template <typename T, int D>
+T TraceFraction(const Field<T, D>& field, const Role<T>& role, const T* a, const T* delta,
+                T length, T margin, int64_t steps) {
+  const T inverse = T(1) / std::fmax(length, T(1e-30));
+  T s = 0, p[D];
+  for (int64_t k = 0; k < steps && s < T(1); ++k) {
+    for (int d = 0; d < D; ++d) p[d] = a[d] + s * delta[d];
+    const T distance = role.Distance(field.Sample(p, false, nullptr), D, nullptr);
+    s = std::fmin(T(1), s + std::fmax(distance - margin, T(0)) * inverse);
+  }
+  return s;
+}
+
 // Sphere tracing from start toward end (`jpbf.physics.bodies.trace`): `steps` advances of the
 // fraction s by max(D − margin, 0)/|end − start|, capped at 1; a point whose s reached 1
 // stops early (its later advances add nothing). Then D and ∇D at the last point.
@@ -154,13 +169,7 @@ void TraceAll(const Field<T, D>& field, const Role<T>& role, const T* start, int
         delta[d] = b[d] - a[d];
         length_sq += delta[d] * delta[d];
       }
-      const T inverse = T(1) / std::fmax(std::sqrt(length_sq), T(1e-30));
-      T s = 0, p[D];
-      for (int64_t k = 0; k < steps && s < T(1); ++k) {
-        for (int d = 0; d < D; ++d) p[d] = a[d] + s * delta[d];
-        const T distance = role.Distance(field.Sample(p, false, nullptr), D, nullptr);
-        s = std::fmin(T(1), s + std::fmax(distance - margin, T(0)) * inverse);
-      }
+      const T s = TraceFraction(field, role, a, delta, std::sqrt(length_sq), margin, steps);
       T* q = point_out + i * D;
       for (int d = 0; d < D; ++d) q[d] = a[d] + s * delta[d];
       T* g = normal_out + i * D;
@@ -191,13 +200,8 @@ void LeakAll(const Field<T, D>& field, const Role<T>& role, const T* before, con
       const T length = std::sqrt(length_sq);
       bool through = false;
       if (d_before + d_after <= length + tolerance) {  // as TraceAll with margin 0
-        const T inverse = T(1) / std::fmax(length, T(1e-30));
-        T s = 0, p[D];
-        for (int64_t k = 0; k < steps && s < T(1); ++k) {
-          for (int d = 0; d < D; ++d) p[d] = a[d] + s * delta[d];
-          const T distance = role.Distance(field.Sample(p, false, nullptr), D, nullptr);
-          s = std::fmin(T(1), s + std::fmax(distance, T(0)) * inverse);
-        }
+        const T s = TraceFraction(field, role, a, delta, length, T(0), steps);
+        T p[D];
         for (int d = 0; d < D; ++d) p[d] = a[d] + s * delta[d];
         through = role.Distance(field.Sample(p, false, nullptr), D, nullptr) <= tolerance;
       }

@@ -670,13 +670,18 @@ def rest_rows(quick: bool) -> list:
     for iterations in (8, 32):
         # The mesh's map at the default cell (the spacing) and at half of it: the trilinear
         # map reads the concave edges' distance short by up to a quarter of its cell.
-        for name, kind, cell in (
-            ("mesh_tank", "implicit", None),
-            ("mesh_tank", "implicit", 0.5),
-            ("mesh_tank", "lattice", None),
-            ("wall_tank", "walls", None),
+        # The mesh's density by its map (the default) and by its tangent plane.
+        for name, kind, cell, density in (
+            ("mesh_tank", "implicit", None, "map"),
+            ("mesh_tank", "implicit", 0.5, "map"),
+            ("mesh_tank", "implicit", None, "plane"),
+            ("mesh_tank", "implicit", 0.5, "plane"),
+            ("mesh_tank", "lattice", None, None),
+            ("wall_tank", "walls", None, None),
         ):
             extra = {"solver.iterations": iterations}
+            if density is not None:
+                extra["mesh.0.density"] = density
             if cell is not None:
                 spacing = load(scene_source(name)).data["particles"]["spacing"]
                 extra["mesh.0.map_cell"] = cell * spacing
@@ -699,7 +704,9 @@ def rest_rows(quick: bool) -> list:
             measured = rest_height(kept, floor, spacing)
             row = dict(
                 scene=name,
-                kind=kind if cell is None else f"{kind}, map cell s/{round(1 / cell)}",
+                kind=kind
+                + ("" if density is None else f", density {density}")
+                + ("" if cell is None else f", map cell s/{round(1 / cell)}"),
                 iterations=iterations,
                 seconds=scene.steps * scene.dt,
                 averaged_from_s=keep_after,
@@ -712,7 +719,8 @@ def rest_rows(quick: bool) -> list:
                 error_mean2=measured["height_mean2"] / filled - 1.0,
             )
             print(
-                f"rest {name:>10} {kind:>8} it {iterations:2d}: fluid {row['fluid']} height "
+                f"rest {name:>10} {row['kind']:>32} it {iterations:2d}: fluid {row['fluid']} "
+                f"height "
                 f"p95 {row['height_p95']:.4f} ({row['error_p95']:+.2%}) 2·mean "
                 f"{row['height_mean2']:.4f} ({row['error_mean2']:+.2%}) "
                 f"{row['steps_per_s']:.1f} steps/s",

@@ -28,7 +28,9 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from jpbf.physics import bodies, kernels  # noqa: E402
+from provenance import provenance  # noqa: E402
+
+from jpbf.physics import bodies, density_maps, kernels  # noqa: E402
 from jpbf.physics.state import Config, lattice_constants  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
@@ -52,6 +54,23 @@ def share(point, inside):
     s = lattice_constants(DIM, SPACING, H).kernel_sum
     mask = inside(points)
     return float(np.sum(w[mask]) / s), float(np.sum(w[~mask]) / s)
+
+
+# The density map's node spacings (the default for a mesh at this spacing is 0.005 m).
+MAP_CELLS = (0.01, 0.005)
+
+
+def map_phi(distance, point, cell, config):
+    """φ of a density map (`density_maps`) built from D on a grid around `point` whose
+    nodes sit 0.37 cells off it (a mesh's grid is not aligned with the lattice)."""
+    n = int(np.ceil(2 * (H + 4 * cell) / cell)) + 1
+    origin = point - (n // 2 + 0.37) * cell
+    axes = [origin[a] + cell * np.arange(n) for a in range(DIM)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+    delta = density_maps.density_distance(distance(grid), cell, DIM, SPACING, H)
+    field = bodies.SampledField(tuple(origin), cell, delta, "place")
+    read, _ = bodies.sample_field(field, jnp.asarray([point]))
+    return float(bodies.planar_fraction(read, config)[0][0])
 
 
 def main():
@@ -121,8 +140,31 @@ def main():
             box((0.0, -far, -far), (far, 0.0, far)),  # the floor begins where the wall ends
         ],
     }
+    distances = {  # each place's body distance D, for its density map
+        "face": lambda g: g[..., 0],
+        "convex edge": lambda g: np.where(
+            (g[..., 0] > 0) | (g[..., 1] > 0),
+            np.hypot(np.maximum(g[..., 0], 0), np.maximum(g[..., 1], 0)),
+            np.maximum(g[..., 0], g[..., 1]),
+        ),
+        "convex corner": lambda g: np.where(
+            np.any(g > 0, axis=-1), np.linalg.norm(np.maximum(g, 0), axis=-1), g.max(-1)
+        ),
+        "concave edge (the fluid in a corner of two walls)": lambda g: np.minimum(
+            g[..., 0], g[..., 1]
+        ),
+        "concave corner (three walls)": lambda g: g.min(-1),
+        "sphere r = 5 spacings, outside": lambda g: np.linalg.norm(g, axis=-1) - radius,
+        "sphere r = 5 spacings, inside (a container)": lambda g: (
+            radius - np.linalg.norm(g, axis=-1)
+        ),
+    }
     for name, (inside, point, d) in places.items():
         exact, fluid = share(np.asarray(point, float), inside)
+        mapped = {}
+        if name in distances:
+            for cell in MAP_CELLS:
+                mapped[cell] = map_phi(distances[name], np.asarray(point, float), cell, config)
         in_boxes = None
         if name in boxes:
             at = jnp.asarray([point], jnp.float64)
@@ -139,16 +181,20 @@ def main():
                 "density_with_exact": fluid + exact,
                 "density_with_planar": fluid + planar,
                 "box_phi": in_boxes,
+                "map_phi": {str(c): v for c, v in mapped.items()} or None,
+                "density_with_map": {str(c): fluid + v for c, v in mapped.items()} or None,
             }
         )
         print(
             f"{name:48s} d = {d / SPACING:.2f} s: φ exact {exact:.4f}, planar {planar:.4f}; "
             f"ρ/ρ0 with planar φ {fluid + planar:.4f}"
             + ("" if in_boxes is None else f"; boxes' φ {in_boxes:.4f}")
+            + "".join(f"; map at {c} m: φ {v:.4f}, ρ/ρ0 {fluid + v:.4f}" for c, v in mapped.items())
         )
     RESULTS.mkdir(exist_ok=True)
     report = {
         "command": "python experiments/boundary_density.py",
+        "provenance": provenance(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "spacing": SPACING,
         "kernel_radius": H,

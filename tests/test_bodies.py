@@ -312,6 +312,74 @@ def test_the_plane_s_lattice_is_the_ghost_lattice_beyond_it(dim):
     assert own_side / lattice.kernel_sum + half == pytest.approx(1.0, rel=1e-6)
 
 
+# Places around a body (its distance D as a function of a point, the body as a predicate on
+# points) and a fluid particle half a spacing off its surface (√2 or √3 times at a convex edge
+# or corner); the first layer of the rest lattice.
+_HALF = 0.005
+DENSITY_PLACES = {
+    "face": (lambda g: g[..., 0], lambda p: p[:, 0] < 0, [_HALF, 0.03, 0.03]),
+    "convex edge": (
+        lambda g: np.where(
+            (g[..., 0] > 0) | (g[..., 1] > 0),
+            np.hypot(np.maximum(g[..., 0], 0), np.maximum(g[..., 1], 0)),
+            np.maximum(g[..., 0], g[..., 1]),
+        ),
+        lambda p: (p[:, 0] < 0) & (p[:, 1] < 0),
+        [_HALF, _HALF, 0.03],
+    ),
+    "convex corner": (
+        lambda g: np.where(
+            np.any(g > 0, axis=-1), np.linalg.norm(np.maximum(g, 0), axis=-1), g.max(-1)
+        ),
+        lambda p: np.all(p < 0, axis=1),
+        [_HALF] * 3,
+    ),
+    "concave edge": (
+        lambda g: np.minimum(g[..., 0], g[..., 1]),
+        lambda p: (p[:, 0] < 0) | (p[:, 1] < 0),
+        [_HALF, _HALF, 0.03],
+    ),
+    "concave corner": (lambda g: g.min(-1), lambda p: np.any(p < 0, axis=1), [_HALF] * 3),
+}
+
+
+@pytest.mark.parametrize("cell", [0.01, 0.005])
+def test_a_density_map_counts_a_body_s_edges_and_corners(cell):
+    """A fluid particle of the rest lattice beside a face, a convex or concave edge or
+    corner reads ρ0 within 4 % with the body's density map (`density_maps`), where the one
+    tangent plane is off by up to 29 %: its fluid neighbours (the lattice outside the body,
+    brute force) plus the map's φ. The map is built from D on a grid not aligned with the
+    lattice (its nodes 0.37 cells off), as a mesh's is."""
+    from jpbf.physics import density_maps
+
+    spacing, h = 0.01, 0.02
+    config = dataclasses.replace(block_scene_config(), dim=3, spacing=spacing, kernel_radius=h)
+    lattice = lattice_constants(3, spacing, h)
+    reach = int(np.ceil(h / spacing)) + 1
+    offsets = spacing * np.asarray(list(itertools.product(range(-reach, reach + 1), repeat=3)))
+    plane_errors = {}
+    for name, (distance, inside, point) in DENSITY_PLACES.items():
+        point = np.asarray(point)
+        neighbours = point + offsets
+        r2 = np.sum(offsets**2, axis=1)
+        w = np.where(r2 < h * h, kernels.poly6_constant(3, h) * (h * h - r2) ** 3, 0.0)
+        fluid = np.sum(w[~inside(neighbours)]) / lattice.kernel_sum
+        n = int(np.ceil(2 * (h + 4 * cell) / cell)) + 1
+        origin = point - (n // 2 + 0.37) * cell
+        axes = [origin[a] + cell * np.arange(n) for a in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+        delta = density_maps.density_distance(distance(grid), cell, 3, spacing, h)
+        field = bodies.SampledField(tuple(origin), cell, delta, name)
+        read, _ = bodies.sample_field(field, jnp.asarray([point]))
+        phi = float(bodies.planar_fraction(read, config)[0][0])
+        assert fluid + phi == pytest.approx(1.0, abs=0.04), name
+        d = jnp.asarray([max(float(distance(point[None])[0]), 0.0)])
+        plane_errors[name] = fluid + float(bodies.planar_fraction(d, config)[0][0]) - 1.0
+    # On the face the map is the plane; at a concave edge and corner the plane is far off.
+    assert plane_errors["face"] == pytest.approx(0.0, abs=1e-6)
+    assert plane_errors["concave edge"] < -0.15 and plane_errors["concave corner"] < -0.25
+
+
 def block_scene_config():
     return build(block_scene()).config
 

@@ -120,6 +120,8 @@ class Body:
       center: a box's centre, m.
       half: a box's half extents, m.
       field: a mesh's `SampledField`.
+      density: a container's or obstacle's density map (`density_maps`, a `SampledField`
+        of δ), or None: its traced plane counts its density.
       bounds: a mesh's bounding box (low corner, high corner), m.
       hull: a mesh's convex hull's vertices, m (where a motion's extremes are checked).
     """
@@ -132,6 +134,7 @@ class Body:
     center: tuple = ()
     half: tuple = ()
     field: SampledField | None = None
+    density: SampledField | None = None
     bounds: tuple = ()
     hull: tuple = ()
 
@@ -260,6 +263,15 @@ def distance(body: Body, x, gradient: bool = True, compiled: bool = False):
     side = jnp.where(s < middle, -1.0, 1.0).astype(x.dtype)
     d = side * (s - middle) - 0.5 * body.thickness
     return d, side[:, None] * grad if gradient else None
+
+
+def body_distance_values(s: np.ndarray, role: str, thickness: float) -> np.ndarray:
+    """`distance`'s D from a mesh's signed distance s at grid nodes (NumPy, float64)."""
+    s = np.asarray(s, np.float64)
+    if role == "obstacle":
+        return s
+    middle = 0.5 * thickness if role == "container" else 0.0
+    return np.abs(s - middle) - 0.5 * thickness
 
 
 def compiled_fields(config) -> bool:
@@ -397,19 +409,25 @@ _compiled_trace = autodiff.with_pure_derivatives(_compiled_trace_call, _pure_tra
 COLLIDE, DENSITY = 1, 2
 
 
+def has_density_plane(body: Body) -> bool:
+    """Whether a body's density comes through a density plane of its own (a box's cells, a
+    mesh's density map) rather than through its traced plane."""
+    return body.shape == "box" or body.density is not None
+
+
 def plane_roles(config) -> tuple:
     """The role of each of a step's planes (`Planes`' second axis): every body's traced
-    plane, in order, then one density plane per box (`box_fraction`). A mesh's traced plane
-    does both; a box's traced plane only collides."""
-    traced = tuple(COLLIDE if b.shape == "box" else COLLIDE | DENSITY for b in config.bodies)
-    return traced + tuple(DENSITY for b in config.bodies if b.shape == "box")
+    plane, in order, then one density plane per box (`box_fraction`) or mapped mesh
+    (`density_maps`). A traced plane without a density plane of its body does both."""
+    traced = tuple(COLLIDE if has_density_plane(b) else COLLIDE | DENSITY for b in config.bodies)
+    return traced + tuple(DENSITY for b in config.bodies if has_density_plane(b))
 
 
 def density_plane_of(config) -> tuple:
     """For each body, the index of the plane that carries its density."""
     out, extra = [], len(config.bodies)
     for index, body in enumerate(config.bodies):
-        if body.shape == "box":
+        if has_density_plane(body):
             out.append(extra)
             extra += 1
         else:
@@ -534,14 +552,29 @@ def _density_plane(body: Body, p: Pose | None, position, config, fallback):
     return normal, d - jnp.sum(normal * position, axis=1)
 
 
+def _mapped_density_plane(body: Body, p: Pose | None, position, config, fallback):
+    """A mapped mesh's density as a plane at `position` (world): δ and ∇δ of its map
+    (`density_maps`), the plane whose `planar_fraction` counts the body's lattice there.
+    Where the map is flat (nothing in reach, or more than a plane can hold), `fallback`."""
+    delta, grad = sample_field(
+        body.density, _to_body(p, position), compiled=compiled_fields(config)
+    )
+    grad = grad if p is None else p.direction_to_world(grad)
+    reached = jnp.sum(grad * grad, axis=1, keepdims=True) > 0.5
+    normal = jnp.where(reached, grad, fallback)
+    return normal, delta - jnp.sum(normal * position, axis=1)
+
+
 def _with_density_planes(params, t, position, config, normals, offsets) -> Planes:
     """The bodies' traced planes (`normals`, `offsets`, one per body) and after them each
-    box's density plane at `position` for its pose at time t (`plane_roles`' order)."""
+    box's or mapped mesh's density plane at `position` for its pose at time t
+    (`plane_roles`' order)."""
     normals, offsets = list(normals), list(offsets)
     for b, body in enumerate(config.bodies):
-        if body.shape == "box":
+        if has_density_plane(body):
             p = pose(body, params, t, config.dim, position.dtype)
-            normal, offset = _density_plane(body, p, position, config, normals[b])
+            plane = _density_plane if body.shape == "box" else _mapped_density_plane
+            normal, offset = plane(body, p, position, config, normals[b])
             normals.append(normal)
             offsets.append(offset)
     return Planes(jnp.stack(normals, axis=1), jnp.stack(offsets, axis=1))

@@ -18,6 +18,7 @@ from jpbf.physics.state import (
     lattice_constants,
 )
 from jpbf.scene.meshes import (
+    density_field,
     load_meshes,
     mesh_field,
     mesh_particles,
@@ -119,11 +120,15 @@ def bodies_of(data: dict) -> tuple:
             ) from None
         default = 0.0 if entry["role"] == "sheet" else h
         thickness = entry["thickness"] if entry["thickness"] is not None else default
-        cell = entry["map_cell"] or spacing
+        # Half a spacing by default: at a concave edge the trilinear read of a field at
+        # the spacing falls to a quarter spacing where the lattice is half a spacing off.
+        cell = entry["map_cell"] or 0.5 * spacing
         for group, members in parts:
             field = mesh_field(
                 members, entry["role"] == "sheet", cell, thickness + h + 2 * cell, label
             )
+            mapped = entry["role"] != "sheet" and entry["density"] == "map"
+            density = density_field(field, entry["role"], thickness, spacing, h) if mapped else None
             found.append(
                 bodies_mod.Body(
                     name=group,
@@ -132,6 +137,7 @@ def bodies_of(data: dict) -> tuple:
                     thickness=float(thickness),
                     motion=moving.get(group, moving.get(name, -1)),
                     field=field,
+                    density=density,
                     bounds=(
                         tuple(np.min([m.bounds[0] for m in members], axis=0).tolist()),
                         tuple(np.max([m.bounds[1] for m in members], axis=0).tolist()),

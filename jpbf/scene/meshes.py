@@ -620,19 +620,58 @@ def mesh_field(meshes, sheet: bool, cell: float, pad: float, label: str = "mesh"
             values = None
     if values is None or values.shape != shape:
         values = _sample_signed_distance(vertices, faces, lo, cell, shape, sheet)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            temporary = path.with_suffix(f".{os.getpid()}.tmp.npy")
-            np.save(temporary, values)
-            temporary.replace(path)
-        except OSError:
-            pass  # a read-only home: the field is rebuilt next time
+        _save_quietly(path, values)
     flags = unsigned_cells(values, cell) if sheet else None
     field = SampledField(tuple(float(v) for v in lo), float(cell), values, digest, flags)
     if len(_FIELD_CACHE) > 16:
         _FIELD_CACHE.clear()
     _FIELD_CACHE[digest] = field
     return field
+
+
+def density_field(field, role: str, thickness: float, spacing: float, h: float):
+    """A mesh body's density map (`jpbf.physics.density_maps`) on its distance field's grid,
+    as a `SampledField` of δ; cached beside the distance field."""
+    from jpbf.physics import density_maps
+    from jpbf.physics.bodies import SampledField, body_distance_values, field_digest
+
+    digest = field_digest(
+        "density",
+        density_maps.MAP_VERSION,
+        field.digest,
+        role,
+        float(thickness),
+        float(spacing),
+        float(h),
+    )
+    if digest in _FIELD_CACHE:
+        return _FIELD_CACHE[digest]
+    path = field_cache_dir() / f"{digest}.npy"
+    values = None
+    if path.is_file():
+        try:
+            values = np.load(path)
+        except (OSError, ValueError):
+            values = None
+    if values is None or values.shape != field.shape:
+        distance = body_distance_values(field.values, role, thickness)
+        values = density_maps.density_distance(
+            distance, field.cell, field.values.ndim, spacing, h
+        ).astype(np.float32)
+        _save_quietly(path, values)
+    density = SampledField(field.origin, field.cell, values, digest)
+    _FIELD_CACHE[digest] = density
+    return density
+
+
+def _save_quietly(path: Path, values: np.ndarray) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary = path.with_suffix(f".{os.getpid()}.tmp.npy")
+        np.save(temporary, values)
+        temporary.replace(path)
+    except OSError:
+        pass  # a read-only home: the field is rebuilt next time
 
 
 def _sample_signed_distance(vertices, faces, lo, cell, shape, sheet: bool) -> np.ndarray:

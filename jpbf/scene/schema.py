@@ -212,11 +212,19 @@ LISTS: dict[str, dict[str, Key]] = {
             choices=("container", "obstacle", "sheet", "fluid"),
         ),
         "boundary": _BOUNDARY,
+        "density": Key(
+            "str",
+            "map",
+            "how an implicit container or obstacle counts its rest lattice in the density: "
+            "`map` (its density map, exact at edges and corners) or `plane` (the tangent "
+            "plane's, exact on faces only); a sheet always counts its plane",
+            choices=("map", "plane"),
+        ),
         "map_cell": Key(
             "float",
             None,
-            "node spacing of an implicit body's sampled distance field, m (default the "
-            "particle spacing)",
+            "node spacing of an implicit body's sampled distance field and density map, m "
+            "(default half the particle spacing)",
             positive=True,
         ),
         "name": Key("str", "", "group name (default mesh0, mesh1, …)"),

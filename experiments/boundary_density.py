@@ -140,7 +140,7 @@ def main():
             box((0.0, -far, -far), (far, 0.0, far)),  # the floor begins where the wall ends
         ],
     }
-    distances = {  # each place's body distance D, for its density map
+    body_distances = {  # each place's body distance D, for its density map
         "face": lambda g: g[..., 0],
         "convex edge": lambda g: np.where(
             (g[..., 0] > 0) | (g[..., 1] > 0),
@@ -162,9 +162,9 @@ def main():
     for name, (inside, point, d) in places.items():
         exact, fluid = share(np.asarray(point, float), inside)
         mapped = {}
-        if name in distances:
+        if name in body_distances:
             for cell in MAP_CELLS:
-                mapped[cell] = map_phi(distances[name], np.asarray(point, float), cell, config)
+                mapped[cell] = map_phi(body_distances[name], np.asarray(point, float), cell, config)
         in_boxes = None
         if name in boxes:
             at = jnp.asarray([point], jnp.float64)

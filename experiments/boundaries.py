@@ -668,14 +668,14 @@ def rest_height(frames_positions, floor: float, spacing: float) -> dict:
 def rest_rows(quick: bool) -> list:
     rows = []
     for iterations in (8, 32):
-        # The mesh's map at the default cell (the spacing) and at half of it: the trilinear
-        # map reads the concave edges' distance short by up to a quarter of its cell.
-        # The mesh's density by its map (the default) and by its tangent plane.
+        # The mesh's fields at the default cell (half a spacing) and at the spacing (the
+        # trilinear field reads the concave edges' distance short by up to a quarter of its
+        # cell), its density by its map (the default) and by its tangent plane.
         for name, kind, cell, density in (
             ("mesh_tank", "implicit", None, "map"),
-            ("mesh_tank", "implicit", 0.5, "map"),
+            ("mesh_tank", "implicit", 1.0, "map"),
             ("mesh_tank", "implicit", None, "plane"),
-            ("mesh_tank", "implicit", 0.5, "plane"),
+            ("mesh_tank", "implicit", 1.0, "plane"),
             ("mesh_tank", "lattice", None, None),
             ("wall_tank", "walls", None, None),
         ):
@@ -706,7 +706,7 @@ def rest_rows(quick: bool) -> list:
                 scene=name,
                 kind=kind
                 + ("" if density is None else f", density {density}")
-                + ("" if cell is None else f", map cell s/{round(1 / cell)}"),
+                + ("" if cell is None else f", map cell {cell:g} s"),
                 iterations=iterations,
                 seconds=scene.steps * scene.dt,
                 averaged_from_s=keep_after,
@@ -803,6 +803,9 @@ def map_rows(quick: bool, scratch: str | None) -> list:
             start = time.perf_counter()
             field = meshes_mod.mesh_field(members, False, cell, thickness + h + 2 * cell, "bunny")
             seconds = time.perf_counter() - start
+            start = time.perf_counter()
+            density = meshes_mod.density_field(field, "container", thickness, 0.5 * h, h)
+            density_seconds = time.perf_counter() - start
         rows.append(
             dict(
                 map_cell=cell,
@@ -810,10 +813,13 @@ def map_rows(quick: bool, scratch: str | None) -> list:
                 nodes=int(np.prod(field.shape)),
                 nbytes=field.nbytes,
                 build_s=round(seconds, 2),
+                density_nbytes=density.nbytes,
+                density_build_s=round(density_seconds, 2),
             )
         )
         print(
-            f"map cell {cell}: {field.shape} {field.nbytes / 2**20:.1f} MiB {seconds:.1f} s",
+            f"map cell {cell}: {field.shape} {field.nbytes / 2**20:.1f} MiB {seconds:.1f} s, "
+            f"density map {density.nbytes / 2**20:.1f} MiB {density_seconds:.1f} s",
             flush=True,
         )
     meshes_mod._FIELD_CACHE.clear()
@@ -1141,7 +1147,15 @@ def tables(result: dict) -> str:
     if "maps" in result:
         out.append(
             _table(
-                ["map_cell (m)", "grid", "nodes", "MiB", "build (s)"],
+                [
+                    "map_cell (m)",
+                    "grid",
+                    "nodes",
+                    "MiB",
+                    "build (s)",
+                    "density map MiB",
+                    "build (s)",
+                ],
                 [
                     [
                         f"{r['map_cell']:g}",
@@ -1149,6 +1163,8 @@ def tables(result: dict) -> str:
                         r["nodes"],
                         f"{r['nbytes'] / 2**20:.2f}",
                         r["build_s"],
+                        f"{r.get('density_nbytes', 0) / 2**20:.2f}",
+                        r.get("density_build_s", "–"),
                     ]
                     for r in result["maps"]
                 ],

@@ -471,6 +471,32 @@ save_every = 1
 """
 
 
+def test_overlapping_boxes_count_their_lattice_once():
+    """An L of two `[[static]]` boxes that overlap (a floor [0.2, 0.4] × [0, 0.04] and a
+    wall [0.36, 0.4] × [0, 0.2]) counts, at points all round it, what the same L cut into two
+    boxes that only touch counts (their cells add exactly); without the overlap's correction
+    the corner would count twice."""
+    text = BLOCK.format(steps=1, boundary="implicit", friction=0.0).replace(
+        'name = "block"\nmin = [0.3, 0.0]\nmax = [0.34, 0.1]',
+        'name = "floor"\nmin = [0.2, 0.0]\nmax = [0.4, 0.04]\nboundary = "implicit"\n'
+        '[[static]]\nname = "wall"\nmin = [0.36, 0.0]\nmax = [0.4, 0.2]',
+    )
+    config = build(_scene(text)).config
+    assert [b.name for b in config.bodies] == ["floor", "wall"]
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.uniform([0.15, 0.0], [0.45, 0.25], size=(400, 2)))
+    counted = sum(bodies.box_fraction(b, x, config)[0] for b in config.bodies)
+    cut = [
+        bodies.box_body("a", (0.2, 0.0), (0.36, 0.04)),
+        bodies.box_body("b", (0.36, 0.0), (0.4, 0.2)),
+    ]
+    expected = sum(bodies.box_fraction(b, x, config)[0] for b in cut)
+    np.testing.assert_allclose(np.asarray(counted), np.asarray(expected), atol=1e-12)
+    plain = [dataclasses.replace(b, overlaps=()) for b in config.bodies]
+    doubled = sum(bodies.box_fraction(b, x, config)[0] for b in plain)
+    assert float(jnp.max(doubled - expected)) > 0.1  # the corner, counted twice
+
+
 @pytest.mark.parametrize("shift", [0.0, 0.37])
 def test_water_seeded_at_rest_around_a_box_is_moved_by_gravity_alone(shift):
     """A lattice seed around a box standing on the floor, the box on the lattice's lines and
@@ -767,11 +793,19 @@ save_every = 12
 """
 
 
-def test_pose_and_friction_gradients_match_central_differences():
+@pytest.mark.parametrize("law", ["viscous", "drag"])
+def test_pose_and_friction_gradients_match_central_differences(law):
     """d(mean x of the fluid after 12 steps)/d(key translation, key rotation, pivot,
-    friction), float64, against central differences of the same rollout."""
+    friction), float64, against central differences of the same rollout (the pose
+    through the viscous law's scene; the drag law's friction alone)."""
     # float64 (the test session enables x64: conftest).
-    built = build(_scene(MOVING), dtype="float64")
+    text = (
+        MOVING
+        if law == "viscous"
+        else MOVING.replace("friction = 0.05", 'friction = 0.05\nfriction_law = "drag"')
+    )
+    built = build(_scene(text), dtype="float64")
+    assert built.config.friction_law == law
     config = dataclasses.replace(built.config, pair_backend="jax")
     assert config.bodies and config.bodies[0].motion == 0 and config.friction
     sim = simulator_for(config)
@@ -794,6 +828,8 @@ def test_pose_and_friction_gradients_match_central_differences():
         ("motion_pivot", (0, 1), 1e-6),
         ("friction", (), 1e-3),
     ]
+    if law == "drag":
+        checks = checks[-1:]
     for name, index, eps in checks:
         value = getattr(built.params, name)
         plus = built.params.replace(**{name: value.at[index].add(eps)})
@@ -855,6 +891,31 @@ def test_friction_slows_a_flow_along_the_floor_and_not_a_resting_one():
     assert change[0, 0] < 0 and change[0, 1] == 0  # along the floor: slowed, not lifted
     assert change[1, 0] == 0  # far from every wall
     assert change[2, 1] < 0 and change[2, 0] == 0  # along the left wall
+
+
+@pytest.mark.parametrize("spacing", [0.02, 0.01])
+def test_the_drag_law_takes_the_wall_s_stress_at_any_spacing(spacing):
+    """A 2D lattice block sliding at u along the floor, out of reach of every other wall:
+    the drag law's momentum taken in one step, Σ m Δv / dt, is the wall shear stress
+    ρ0 C_f u² over the block's length, at two spacings."""
+    text = (
+        BLOCK.format(steps=1, boundary="implicit", friction=0.01)
+        .replace("friction = 0.01", 'friction = 0.01\nfriction_law = "drag"')
+        .replace("spacing = 0.02", f"spacing = {spacing}")
+    )
+    built = build(_scene(text))
+    config = dataclasses.replace(built.config, bodies=())
+    length, u = 0.2, 0.5
+    columns = np.arange(round(length / spacing)) * spacing + 0.2 + spacing / 2
+    rows = (np.arange(6) + 0.5) * spacing  # beyond the floor's reach from the third row
+    position = jnp.asarray(np.stack(np.meshgrid(columns, rows, indexing="ij"), -1).reshape(-1, 2))
+    velocity = jnp.zeros_like(position).at[:, 0].set(u)
+    change = bodies.friction_change(built.params, built.state, position, velocity, None, config)
+    mass = float(built.state.mass[0])
+    taken = -mass * float(jnp.sum(change[:, 0])) / float(built.params.dt)
+    stress = 1000.0 * 0.01 * u * u * length
+    assert taken == pytest.approx(stress, rel=0.02)
+    assert float(jnp.max(jnp.abs(change[:, 1]))) == 0.0  # along the floor only
 
 
 def test_solver_step_has_no_body_code_without_bodies():

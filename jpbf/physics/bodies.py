@@ -55,6 +55,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import itertools
 from typing import NamedTuple
 
 import jax
@@ -124,6 +125,10 @@ class Body:
         of δ), or None: its traced plane counts its density.
       bounds: a mesh's bounding box (low corner, high corner), m.
       hull: a mesh's convex hull's vertices, m (where a motion's extremes are checked).
+      overlaps: a box's corrections for the later boxes it overlaps (with the same motion),
+        as (sign, low corner, high corner) boxes in its frame: its density counts the box
+        less what later boxes count (inclusion–exclusion over their intersections with it),
+        so that overlapping boxes count their lattice once (`box_overlaps`).
     """
 
     name: str
@@ -137,6 +142,41 @@ class Body:
     density: SampledField | None = None
     bounds: tuple = ()
     hull: tuple = ()
+    overlaps: tuple = ()
+
+
+# Inclusion–exclusion over the later boxes a box overlaps: 2^k terms.
+MAX_OVERLAPPING_BOXES = 6
+
+
+def box_overlaps(boxes: list) -> list:
+    """`Body.overlaps` for each of a scene's boxes, in order: for box A and the set L of the
+    later boxes with A's motion that overlap it, the terms of A \\ ∪L = Σ_{S ⊆ L} (−1)^|S|
+    A ∩ ⋂S beyond A itself (each an axis-aligned box, empty ones left out)."""
+    out = []
+    for i, a in enumerate(boxes):
+        lo_a = np.asarray(a.center) - np.asarray(a.half)
+        hi_a = np.asarray(a.center) + np.asarray(a.half)
+        later = []
+        for b in boxes[i + 1 :]:
+            lo = np.maximum(lo_a, np.asarray(b.center) - np.asarray(b.half))
+            hi = np.minimum(hi_a, np.asarray(b.center) + np.asarray(b.half))
+            if b.motion == a.motion and np.all(hi > lo):
+                later.append((lo, hi))
+        if len(later) > MAX_OVERLAPPING_BOXES:
+            raise ValueError(
+                f"static box '{a.name}' overlaps {len(later)} later boxes (at most "
+                f"{MAX_OVERLAPPING_BOXES}): merge them"
+            )
+        terms = []
+        for k in range(1, len(later) + 1):
+            for subset in itertools.combinations(later, k):
+                lo = np.max([c[0] for c in subset], axis=0)
+                hi = np.min([c[1] for c in subset], axis=0)
+                if np.all(hi > lo):
+                    terms.append((float((-1) ** k), tuple(lo.tolist()), tuple(hi.tolist())))
+        out.append(tuple(terms))
+    return out
 
 
 def box_body(name: str, box_min, box_max, motion: int = -1) -> Body:
@@ -474,13 +514,22 @@ def box_fraction(body: Body, x, config):
     A seed on a lattice reads ρ/ρ0 + φ ≤ 1 beside it (= 1 where the lattice meets the faces
     at half a spacing), so it starts at rest. A static box is clipped to the domain, whose
     walls count what lies beyond them."""
-    spacing, h = config.spacing, config.kernel_radius
-    offsets, weight = _lattice_offsets(config.dim, spacing, h)
     lo = np.asarray(body.center) - np.asarray(body.half)
     hi = np.asarray(body.center) + np.asarray(body.half)
-    if body.motion < 0:
-        lo = np.maximum(lo, config.domain_min)
-        hi = np.minimum(hi, config.domain_max)
+    phi, grad = 0.0, 0.0
+    for sign, low, high in ((1.0, lo, hi), *body.overlaps):  # overlaps: counted once
+        if body.motion < 0:
+            low = np.maximum(low, config.domain_min)
+            high = np.minimum(high, config.domain_max)
+        term, slope = _cell_sum(x, np.asarray(low), np.asarray(high), config)
+        phi, grad = phi + sign * term, grad + sign * slope
+    return phi, grad
+
+
+def _cell_sum(x, lo, hi, config):
+    """`box_fraction`'s φ and ∇φ of one box [lo, hi]."""
+    spacing, h = config.spacing, config.kernel_radius
+    offsets, weight = _lattice_offsets(config.dim, spacing, h)
     reach = int(np.ceil(h / spacing))
     rows = jnp.arange(-reach, reach + 1, dtype=x.dtype) * spacing
     fraction, slope = [], []
@@ -710,30 +759,66 @@ def _tangential(v, normal):
 
 def friction_change(params, state, position, velocity, planes, config):
     """Δv [N, dim] of the boundary friction (module docstring) of the bodies' planes (None:
-    no bodies) and the domain's walls: each boundary b takes −min(1, ν_b dt/h² φ_b) of the
-    tangential velocity relative to it, ν_b = `Params.friction` (m²/s): a viscous stress
-    across the kernel's layer, so that one value holds as h and dt are refined."""
-    strength = params.friction * params.dt / config.kernel_radius**2
+    no bodies) and the domain's walls, each boundary b taking a share of the tangential
+    velocity u relative to it (at most all of it: a wall cannot reverse the flow), by
+    `Config.friction_law` with the coefficient `Params.friction`:
+
+    * "viscous": min(1, ν_b dt/h² φ_b), ν_b in m²/s: a viscous stress across the kernel's
+      layer;
+    * "drag": min(1, C_f dt |u| |φ_b'| / Φ), C_f dimensionless: a wall shear stress
+      τ = ρ C_f |u| u shared among the layers by the boundary's density gradient, Φ = s Σ_k
+      |φ_b'((k + ½) s)| (`wall_layers`), so that on the rest lattice the layers' forces add
+      up to τ per unit area whatever the spacing.
+    """
+    drag = config.friction_law == "drag"
     change = jnp.zeros_like(velocity)
 
-    def share(phi):  # at most the whole tangential velocity: a wall cannot reverse the flow
-        return jnp.minimum(strength * phi, 1.0)[:, None]
+    def taken(phi, slope, u):
+        if drag:
+            square = jnp.sum(u * u, axis=1)
+            moving = square > 0  # (√ has no derivative at 0)
+            speed = jnp.where(moving, jnp.sqrt(jnp.where(moving, square, 1.0)), 0.0)
+            rate = params.friction * params.dt * speed * jnp.abs(slope) / wall_layers(config)
+        else:
+            rate = params.friction * params.dt / config.kernel_radius**2 * phi
+        return jnp.minimum(rate, 1.0)[:, None] * u
 
     if planes is not None:
-        phi, _ = planar_fraction(planes.distance(position), config)  # [N, P]
+        phi, slope = planar_fraction(planes.distance(position), config)  # [N, P]
         for b, (body, density) in enumerate(zip(config.bodies, density_plane_of(config))):
             wall = body_velocity(params, state, position, body, config)
             relative = velocity if wall is None else velocity - wall
-            change = change - share(phi[:, density]) * _tangential(relative, planes.normal[:, b])
+            u = _tangential(relative, planes.normal[:, b])
+            change = change - taken(phi[:, density], slope[:, density], u)
     if config.walls == "boundary":
         lo = jnp.asarray(config.domain_min, position.dtype)
         hi = jnp.asarray(config.domain_max, position.dtype)
         for axis in range(config.dim):
             normal = jnp.zeros((config.dim,), position.dtype).at[axis].set(1.0)
             for gap in (position[:, axis] - lo[axis], hi[axis] - position[:, axis]):
-                phi, _ = planar_fraction(gap, config)
-                change = change - share(phi) * _tangential(velocity, normal)
+                phi, slope = planar_fraction(gap, config)
+                change = change - taken(phi, slope, _tangential(velocity, normal))
     return change
+
+
+def wall_layers(config) -> float:
+    """Φ = s Σ_k |φ'((k + ½) s)| of a wall (float64): the sum of its density gradient over the
+    rest lattice's layers, which the drag law divides its stress by."""
+    _, slope = _planar_slope_at_layers(config.dim, config.spacing, config.kernel_radius)
+    return float(config.spacing * np.sum(np.abs(slope)))
+
+
+@functools.lru_cache(maxsize=16)
+def _planar_slope_at_layers(dim: int, spacing: float, h: float):
+    from jpbf.physics import walls
+
+    table = walls.wall_table(dim, spacing, h)
+    d = (np.arange(int(np.ceil(h / spacing)) + 1) + 0.5) * spacing
+    q2 = np.asarray([q for q, _ in table.plane_terms[0]])
+    m = np.asarray([c for _, c in table.plane_terms[0]])
+    z = d[:, None, None] + np.asarray(table.offsets)[:, None]
+    u = np.maximum(h * h - q2 - z * z, 0.0)
+    return d, np.sum(-6.0 * table.scale * m * u * u * z, axis=(1, 2))
 
 
 # ----------------------------------------------------------------------------- leaks

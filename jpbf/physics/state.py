@@ -93,9 +93,10 @@ class Params:
       viscosity: XSPH c (dimensionless) at dt = `REFERENCE_DT`: v_i += c' Σ_j (m_j/ρ0)
         (v_j − v_i) W_ij with c' = c·dt/REFERENCE_DT, so the smoothing per unit time does not
         grow as dt is refined.
-      friction: boundary friction ν_b, m²/s, of the domain's walls and every implicit body:
-        v_i −= min(1, ν_b dt/h² φ_b) (v_i − v_b)_t (`bodies.friction_change`). None (as 0)
-        where a Params predates it.
+      friction: boundary friction of the domain's walls and every implicit body, by
+        `Config.friction_law`: ν_b in m²/s ("viscous", v_i −= min(1, ν_b dt/h² φ_b)
+        (v_i − v_b)_t) or C_f, dimensionless ("drag", a wall shear stress ρ C_f |u| u;
+        `bodies.friction_change`). None (as 0) where a Params predates it.
       gravity_times: [K] s, the times of gravity keyframes (only with `Config.gravity_keys`;
         None otherwise, and `gravity` is then constant). See `events`.
       gravity_values: [K, dim] m/s², the gravity at those times (or None).
@@ -191,6 +192,8 @@ class Config:
       bodies: the scene's implicit static bodies (`bodies.Body`: boxes and meshes as distance
         fields; empty: none, and nothing of them is compiled in).
       friction: whether boundary friction (`Params.friction`) is compiled in.
+      friction_law: "viscous" (a boundary viscosity ν_b) or "drag" (a wall shear stress
+        coefficient C_f); `bodies.friction_change`.
     """
 
     dim: int
@@ -217,6 +220,7 @@ class Config:
     walls: Literal["boundary", "projection"] = "boundary"
     bodies: tuple = ()
     friction: bool = False
+    friction_law: Literal["viscous", "drag"] = "viscous"
 
     @property
     def jnp_dtype(self):

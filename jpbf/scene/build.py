@@ -105,6 +105,11 @@ def bodies_of(data: dict) -> tuple:
         if box.get("boundary") == "implicit":
             name = box["name"] or f"static{i}"
             found.append(bodies_mod.box_body(name, box["min"], box["max"], moving.get(name, -1)))
+    try:
+        overlaps = bodies_mod.box_overlaps(found)
+    except ValueError as err:
+        raise SceneError(f"[[static]]: {err}") from None
+    found = [dataclasses.replace(b, overlaps=o) for b, o in zip(found, overlaps)]
     spacing = data["particles"]["spacing"]
     h = data["solver"]["kernel_radius"]
     for i, entry in enumerate(data.get("mesh", [])):
@@ -279,6 +284,7 @@ def config_of(data: dict, dtype: str, has_static: bool, bodies: tuple = ()) -> C
         walls=data["domain"]["walls"],
         bodies=tuple(bodies),
         friction=physics["friction"] > 0,
+        friction_law=physics["friction_law"],
     )
 
 

@@ -169,10 +169,18 @@ TABLES: dict[str, dict[str, Key]] = {
         "friction": Key(
             "float",
             PARAM_DEFAULTS["friction"],
-            "boundary friction ν_b of the domain's walls and implicit bodies, m²/s: each takes "
-            "min(1, ν_b dt/h² φ_b) of the tangential velocity relative to it per step (0 "
-            "switches it off; jpbf.physics.bodies)",
+            "boundary friction of the domain's walls and implicit bodies, by `friction_law`: "
+            "ν_b in m²/s (`viscous`: each takes min(1, ν_b dt/h² φ_b) of the tangential "
+            "velocity relative to it per step) or C_f (`drag`: a wall shear stress ρ C_f |u| u); "
+            "0 switches it off (jpbf.physics.bodies)",
             non_negative=True,
+        ),
+        "friction_law": Key(
+            "str",
+            "viscous",
+            "`viscous` (a boundary viscosity ν_b) or `drag` (a wall shear stress coefficient "
+            "C_f, the same stress per unit area at any spacing)",
+            choices=("viscous", "drag"),
         ),
     },
     "output": {

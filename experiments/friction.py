@@ -95,7 +95,9 @@ def errors(T: np.ndarray, Z: np.ndarray, free: np.ndarray, data: np.ndarray) -> 
     }
 
 
-def scan(spacing: float, frictions: list[float], duration: float, dt: float) -> list[dict]:
+def scan(
+    spacing: float, frictions: list[float], duration: float, dt: float, law: str = "viscous"
+) -> list[dict]:
     """One sweep over the friction at one resolution: a row per value."""
     save_every = max(1, int(round(FRAME / dt)))
     overrides = {
@@ -104,6 +106,7 @@ def scan(spacing: float, frictions: list[float], duration: float, dt: float) -> 
         "domain.max": [TANK, 0.6],
         "duration": duration,
         "output.save_every": save_every,
+        "physics.friction_law": law,
     }
     results = sweep.sweep("dam_break_2d", [("physics.friction", frictions)], overrides, "float32")
     x_end = TANK - 2 * spacing  # a kernel radius from the far wall, as sweep.front_error
@@ -260,11 +263,73 @@ def plot(report: dict, path: Path):
     fig.savefig(path, dpi=110)
 
 
+def drag_scan(start: float) -> None:
+    """`--law drag`: the drag law's C_f over the four resolutions, the scan alone, and the
+    frictionless front with the solver's resolution knobs changed (iterations ∝ 1/spacing,
+    XSPH c ∝ 1/spacing², which keeps c h²/dt, and s_corr off): what moves the front as the
+    spacing is refined. Writes results/friction_drag.json."""
+    spacings = [0.025, 0.0125, 0.00625, 0.003125]
+    values = [0.0, 0.003, 0.01, 0.03, 0.06, 0.12, 0.25, 0.5]
+    duration = 0.65
+    rows = []
+    for s in spacings:
+        rows += scan(s, values, duration, dt_for(s), law="drag")
+    knobs = {
+        "iterations proportional to 1/spacing": lambda s: {
+            "solver.iterations": int(round(4 * COARSE / s))
+        },
+        "XSPH c proportional to 1/spacing^2": lambda s: {
+            "physics.viscosity": 0.01 * (COARSE / s) ** 2
+        },
+        "s_corr off": lambda s: {"physics.scorr_k": 0.0},
+    }
+    base = []
+    for label, change in knobs.items():
+        for s in spacings:
+            dt = dt_for(s)
+            overrides = {
+                "particles.spacing": s,
+                "solver.dt": dt,
+                "domain.max": [TANK, 0.6],
+                "duration": duration,
+                "output.save_every": max(1, int(round(FRAME / dt))),
+                **change(s),
+            }
+            (r,) = sweep.sweep("dam_break_2d", [("physics.friction", [0.0])], overrides, "float32")
+            front = np.vstack([[0.0, A], r.front])
+            T = front[:, 0] * dt * np.sqrt(2 * G / A)
+            free = front[:, 1] < TANK - 2 * s
+            row = {"knob": label, "spacing": s, **change(s)}
+            row.update({n: errors(T, front[:, 1] / A, free, d) for n, d in SERIES.items()})
+            base.append(row)
+            print(f"{label}, spacing {s}: M&M {row['martin_moyce']['mean_abs']:.3f}", flush=True)
+    report = {
+        "command": " ".join(["python experiments/friction.py", *sys.argv[1:]]),
+        "provenance": provenance(),
+        "runtime_seconds": time.perf_counter() - start,
+        "scene": f"dam_break_2d, domain.max = [{TANK}, 0.6], float32",
+        "duration": duration,
+        "dt_rule": f"dt = {COARSE_DT} s × spacing / {COARSE} m",
+        "friction_form": "drag: dv_i = -min(1, C_f dt |u| |phi_b'(d_i)| / Phi) u_t per wall, "
+        "C_f = physics.friction, Phi = s sum_k |phi_b'((k + 1/2) s)|",
+        "rows": rows,
+        "frictionless_with_knobs": base,
+    }
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "friction_drag.json").write_text(json.dumps(report, indent=1))
+    print(f"wrote {RESULTS / 'friction_drag.json'}")
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument(
+        "--law", default="viscous", choices=("viscous", "drag"), help="drag: the drag scan"
+    )
     args = parser.parse_args()
     start = time.perf_counter()
+    if args.law == "drag":
+        return drag_scan(start)
     if args.quick:
         spacings, frictions, duration = [0.025, 0.0125], [0.0, 0.1], 0.3
     else:

@@ -514,6 +514,55 @@ def test_water_seeded_at_rest_around_a_box_is_moved_by_gravity_alone(shift):
         assert speed.max() < 2 * 9.81 * dt, (dt, speed.max() / (9.81 * dt))
 
 
+MESH_TANK = """
+dim = 3
+steps = 1
+[domain]
+min = [0.0, 0.0, 0.0]
+max = [0.2, 0.2, 0.2]
+[particles]
+spacing = 0.02
+[[mesh]]
+file = "{file}"
+role = "container"
+[[fluid]]
+min = [0.05, 0.05, 0.05]
+max = [0.15, 0.13, 0.15]
+[solver]
+dt = {dt}
+iterations = 4
+[output]
+save_every = 1
+"""
+
+
+def test_water_seeded_in_a_mesh_tank_is_moved_by_gravity_alone(tmp_path, monkeypatch):
+    """A lattice seed filling a box mesh (a container: concave edges and corners, its
+    density by its map) is settled at build: after one step no fluid is faster than 2 g dt
+    at dt 2.5·10⁻⁴ s; unsettled, the map's small excess beside the edges pushes it faster."""
+    import trimesh
+
+    from jpbf.physics import solver as solver_mod
+
+    monkeypatch.setenv("JPBF_CACHE", str(tmp_path / "cache"))
+    path = tmp_path / "tank.obj"
+    trimesh.creation.box(bounds=[[0.05, 0.05, 0.05], [0.15, 0.2, 0.15]]).export(path)
+    dt = 2.5e-4
+    scene = _scene(MESH_TANK.format(file=path, dt=dt))
+
+    def first_speed():
+        built = build(scene)
+        assert built.config.bodies[0].density is not None
+        sim = simulator_for(built.config)
+        neighbors = sim.allocate_run(built.state)
+        out, _ = sim.rollout(built.params, built.state, neighbors, 1, checkpoint=False)
+        return float(np.linalg.norm(np.asarray(out.velocity), axis=1).max()) / (9.81 * dt)
+
+    assert first_speed() < 2.0
+    monkeypatch.setattr(solver_mod, "settle", lambda params, state, config: state)
+    assert first_speed() > 4.0
+
+
 # ----------------------------------------------------------------------------- the passes
 
 

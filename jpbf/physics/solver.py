@@ -697,6 +697,36 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
     return new_state, neighbors
 
 
+# Rounds of `Config.iterations` passes that settle a seed (`settle`): the excess density a
+# boundary's map counts beside a lattice seed (under 1 %) falls below 10⁻⁶ of ρ0.
+SETTLE_ROUNDS = 16
+
+
+def settle(params: Params, state: State, config: Config, rounds: int = SETTLE_ROUNDS) -> State:
+    """The seed's fluid positions projected onto the density constraint against the
+    walls and bodies (no gravity, no s_corr; velocities stay 0), `rounds` times
+    `config.iterations` passes on one neighbour list. A seed on the lattice beside a body
+    whose density map follows the continuum rather than the lattice (`density_maps`) reads
+    slightly over-dense in places; unsettled, the first step would turn that push into a
+    speed of push/dt."""
+    from jpbf.physics import neighbors as nbr
+
+    search = nbr.make_search(config)
+    idx = neighbor_indices(search.allocate(state.position))
+    quiet = params.replace(scorr_k=jnp.zeros_like(params.scorr_k))
+
+    @jax.jit
+    def settled(position):
+        def round_(_, x):
+            s = dataclasses.replace(state, position=x)
+            planes = bodies.frame_planes(quiet, s, config) if config.bodies else None
+            return solve_density(x, idx, s, quiet, config, planes)
+
+        return jax.lax.fori_loop(0, rounds, round_, position)
+
+    return dataclasses.replace(state, position=settled(state.position))
+
+
 def frame_density(state: State, neighbors, config: Config, search, rest_density, wall=None):
     """SPH density at the state's own positions: self included, static neighbours too, and
     the walls' ghost lattice ρ0 φ whichever wall mode runs (with projection walls the

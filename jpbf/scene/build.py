@@ -91,6 +91,12 @@ def build(scene: Scene, dtype: str = "float32") -> Built:
         )
     if data.get("motion"):
         state, params = attach_motion(state, params, data, seeded.groups, dtype, scene_bodies)
+    if any(b.density is not None for b in scene_bodies):
+        # A density map counts the continuum, not the seed's lattice: settle the seed
+        # against it so that it starts at rest (docs/boundaries.md, "The first step").
+        from jpbf.physics import solver
+
+        state = solver.settle(params, state, config)
     return Built(state=state, params=params, config=config, groups=seeded.groups)
 
 

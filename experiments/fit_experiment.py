@@ -37,7 +37,7 @@ def front_rms(scene, data, steps):
     rows = []  # front_error puts the initial front (x = a at T = 0) first
     for frame in sim.frames(built.params, built.state, steps, 1):
         fluid = ~np.asarray(frame.state.static)
-        rows.append((frame.step, sweep.fluid_edge(frame.state.position[fluid, 0], spacing)))
+        rows.append((frame.step, observe.front_edge(frame.state.position[fluid, 0], spacing)))
     wall = built.config.domain_max[0] - built.config.kernel_radius
     return sweep.front_error(np.array(rows), float(built.params.dt), A, G, 0.0, data, wall)
 

@@ -78,19 +78,7 @@ def make_problem(spacing, frames):
 
 
 def loss_fn(name, built, sim, neighbors, observed, frames, window=None, states=None):
-    lo, hi = built.config.domain_min, built.config.domain_max
-    h = built.config.kernel_radius
-    cells = (int(round((hi[0] - lo[0]) / h)), int(round((hi[1] - lo[1]) / h)))
-    static = built.state.static
-
-    def frame_loss(x, y):
-        if name == "positions":
-            return losses.position_loss(x, y, static) / h**2
-        if name == "occupancy":
-            return losses.occupancy_loss(x, y, static, lo, hi, cells, h)
-        if name == "height":
-            return losses.height_field_loss(x, y, static, lo, hi, (cells[0],), h, 1) / h**2
-        return losses.surge_front_loss(x, y, static, 0) / h**2
+    frame_loss = losses.frame_loss_for(name, built.config, built.state.static)
 
     if window is None:
 

@@ -31,6 +31,7 @@ import numpy as np
 from provenance import provenance
 
 import jpbf
+from jpbf.inverse import observe
 from jpbf.physics.state import REFERENCE_DT
 from jpbf.studies import sweep
 
@@ -237,7 +238,7 @@ def dam_front(walls, dt=0.004, duration=0.45, spacing=0.01, per_step=False, save
     built, frames = run_scene(raw, save_every=every)
     fluid = ~np.asarray(built.state.static)
     front = np.array(
-        [[f.step, sweep.fluid_edge(f.state.position[fluid, 0], spacing)] for f in frames]
+        [[f.step, observe.front_edge(f.state.position[fluid, 0], spacing)] for f in frames]
     )
     a, g = 0.25, 9.81
     mm, ko = (

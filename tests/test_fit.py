@@ -7,15 +7,15 @@ import pytest
 from conftest import box_scene
 
 import jpbf
-from jpbf.inverse import fit, losses
+from jpbf.inverse import fit, losses, observe
 
 
-def test_occupancy_grid_conserves_mass_and_matches_a_direct_sum():
+def test_cell_occupancy_conserves_mass_and_matches_a_direct_sum():
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.uniform(0.2, 0.8, (50, 2)))
     static = jnp.zeros(50, bool).at[:5].set(True)
     grid = jax.jit(
-        lambda p: losses.occupancy_grid(p, static, [0.0, 0.0], [1.0, 1.0], (20, 10), 0.05)
+        lambda p: observe.cell_occupancy(p, static, [0.0, 0.0], [1.0, 1.0], (20, 10), 0.05)
     )(x)
     assert float(jnp.sum(grid)) == pytest.approx(45.0, rel=1e-9)
     cx = (np.arange(20) + 0.5) / 20
@@ -28,27 +28,30 @@ def test_occupancy_grid_conserves_mass_and_matches_a_direct_sum():
     np.testing.assert_allclose(grid, direct, rtol=1e-10)
 
 
-def test_surge_front_and_height_field_approach_the_hard_values():
-    x = jnp.asarray([[0.1, 0.2], [0.5, 0.3], [0.52, 0.1], [0.9, 0.05]])
-    static = jnp.zeros(4, bool)
-
-    def jitted(loss, *args, **kwargs):  # one compilation each, not one per operation
-        return jax.jit(lambda p: loss(p, static, *args, **kwargs))
-
-    assert float(jitted(losses.surge_front, sharpness=1e4)(x)) == pytest.approx(0.9, abs=1e-3)
-    # Columns centred at 0.25 and 0.75, members within 0.2 of a centre: x = 0.1 in the first,
-    # x = 0.9 in the second; x = 0.5 and 0.52 in neither.
-    box = ([0.0, 0.0], [1.0, 1.0])
-    heights = jitted(losses.height_field, *box, (2,), 0.2, sharpness=1e4)(x)
-    assert np.asarray(heights) == pytest.approx([0.2, 0.05], abs=2e-3)
-    wide = jitted(losses.height_field, *box, (2,), 0.3, sharpness=1e4)(x)
-    assert np.asarray(wide) == pytest.approx([0.3, 0.3], abs=2e-3)  # x = 0.5 now in both
-    empty = jitted(losses.height_field, *box, (4,), 0.05)(x)
-    assert float(empty[2]) == 0.0 and np.all(
-        np.isfinite(np.asarray(empty))
-    )  # no particle near 0.625
-    grad = jax.jit(jax.grad(lambda p: jnp.sum(losses.height_field(p, static, *box, (4,), 0.2))))(x)
-    assert np.all(np.isfinite(np.asarray(grad)))
+def test_the_fit_s_losses_are_the_observation_operators():
+    """Each frame loss of `fit_trajectory` compares what the observation operator of its
+    kind (`observe.Operator`, the one `jpbf observe` writes) reads on the two runs: 0 for the
+    same positions, and for a shifted column the operators' own difference, directly."""
+    raw = box_scene(2, spacing=0.02)
+    raw["fluid"] = [{"min": [0.0, 0.0], "max": [0.12, 0.16]}]
+    built = jpbf.build(jpbf.validate(raw), dtype="float64")
+    config, static = built.config, built.state.static
+    x = built.state.position
+    y = x.at[:, 0].add(0.013)
+    fluid = ~static
+    h = config.kernel_radius
+    for name in ("occupancy", "height", "front"):
+        frame_loss = losses.frame_loss_for(name, config, static)
+        op = observe.Operator.over(name, config.domain_min, config.domain_max, config.spacing, h)
+        assert float(frame_loss(x, x)) == 0.0
+        a, b = np.asarray(op(x, fluid)), np.asarray(op(y, fluid))
+        direct = np.mean((a - b) ** 2)
+        direct = direct / np.mean(b**2) if name == "occupancy" else direct / h**2
+        assert float(frame_loss(x, y)) == pytest.approx(direct, rel=1e-12), name
+        assert direct > 0, name
+    # The front is the foremost fluid edge, 0.12 m, and 0.013 m further for the shifted run.
+    front = observe.Operator.over("front", config.domain_min, config.domain_max, 0.02, h)
+    assert float(front(y, fluid) - front(x, fluid)) == pytest.approx(0.013, abs=1e-9)
 
 
 @pytest.fixture(scope="module")
@@ -89,16 +92,11 @@ def test_fit_recovers_gravity_from_occupancy_without_correspondence(synthetic):
     built, sim, neighbors, steps, _ = synthetic
     hidden = built.params.replace(gravity=[0.5, -7.0])
     target, _ = jax.jit(lambda p: sim.rollout(p, built.state, neighbors, steps))(hidden)
-    lo, hi = built.config.domain_min, built.config.domain_max
+    frame_loss = losses.frame_loss_for("occupancy", built.config, built.state.static)
 
     def loss(params):
         final, _ = sim.rollout(params, built.state, neighbors, steps)
-        return (
-            losses.occupancy_loss(
-                final.position, target.position, built.state.static, lo, hi, (30, 20), 0.02
-            )
-            * 1e3
-        )
+        return frame_loss(final.position, target.position) * 1e3
 
     result = fit.fit(
         loss, built.params.replace(gravity=[0.0, -9.81]), ["gravity"], max_iterations=40
@@ -106,14 +104,16 @@ def test_fit_recovers_gravity_from_occupancy_without_correspondence(synthetic):
     np.testing.assert_allclose(result.values["gravity"], [0.5, -7.0], atol=0.15)
 
 
-def test_surge_front_loss_has_the_right_gradient_sign(synthetic):
+def test_the_front_loss_has_the_right_gradient_sign(synthetic):
     built, sim, neighbors, steps, target = synthetic
+
+    frame_loss = losses.frame_loss_for("front", built.config, built.state.static)
 
     # A front further ahead than the target's: stronger +x gravity must increase the loss.
     def loss(gx):
         p = built.params.replace(gravity=jnp.stack([gx, built.params.gravity[1]]))
         final, _ = sim.rollout(p, built.state, neighbors, steps)
-        return losses.surge_front_loss(final.position, target.position, built.state.static)
+        return frame_loss(final.position, target.position)
 
     assert float(jax.jit(jax.grad(loss))(jnp.asarray(0.5))) > 0
 

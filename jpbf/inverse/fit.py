@@ -24,9 +24,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpbf.errors import GradientError, SceneError, SimulationError  # noqa: F401 (re-exported)
+from jpbf.inverse.losses import LOSSES  # noqa: F401 (the losses fit_trajectory compares)
 from jpbf.physics.neighbors import overflowed
 from jpbf.physics.state import Params, State
-from jpbf.simulate.rollout import stack
+from jpbf.simulate.rollout import GROWTH, HEADROOM, stack
 
 SIGNED = {"gravity"}  # every other Params field is positive
 
@@ -255,7 +256,6 @@ SCENE_KEYS = {
     "physics.vorticity": "vorticity",
     "physics.viscosity": "viscosity",
 }
-LOSSES = ("positions", "occupancy", "height", "front")
 
 
 def shooting_loss(sim, frame_loss, starts: State, neighbors, observed, every: int):
@@ -277,15 +277,11 @@ def shooting_loss(sim, frame_loss, starts: State, neighbors, observed, every: in
     return loss
 
 
-def allocate_windows(sim, params, starts: list[State], steps: int, grow: float = 1.0):
+def allocate_windows(sim, params, starts: list[State], steps: int, scale: float = HEADROOM):
     """Neighbour lists for each window start, all with the largest capacities any window's
-    forward run needed (times `grow`), stacked for `shooting_loss`'s vmap."""
-    from jpbf.physics.neighbors import capacity, cell_capacity
-
-    sized = [sim.allocate_for(params, s, steps) for s in starts]
-    slots = int(np.ceil(grow * max(capacity(n) for n in sized)))
-    cells = int(np.ceil(grow * max(cell_capacity(n) for n in sized))) or None
-    return stack([sim.allocate(s, slots, cells) for s in starts])  # exactly these capacities
+    forward run needed, times `scale` (`Simulator.allocate_horizon`), stacked for
+    `shooting_loss`'s vmap."""
+    return sim.allocate_horizon(starts, sim.horizon_capacities(params, starts, steps), scale)
 
 
 def check_keys(scene, keys) -> None:
@@ -334,7 +330,7 @@ def fit_trajectory(
 
     `window` (frames): multiple shooting, each window of that many frames restarted from the
     target's stored positions and velocities at its start. Overflow during the fit is repaired
-    (lists grown 1.5×, the fit carried on from the last values) and counted in info.
+    (lists grown `rollout.GROWTH`×, the fit carried on from the last values) and counted in info.
     """
     from jpbf import scene as scene_mod
     from jpbf.inverse import losses as L
@@ -378,28 +374,15 @@ def fit_trajectory(
     observed = jnp.asarray(target[1 : frames + 1], dtype).reshape(
         windows, window, *target.shape[1:]
     )
-    lo, hi = np.asarray(built.config.domain_min), np.asarray(built.config.domain_max)
-    h = built.config.kernel_radius
-    cells = tuple(int(max(2, round((hi[d] - lo[d]) / h))) for d in range(built.config.dim))
     up = (
         int(np.argmax(np.abs(np.asarray(built.params.gravity))))
         if np.any(np.asarray(built.params.gravity))
         else 1
     )
-    fluid_static = built.state.static
-
-    def frame_loss(x, y):
-        if loss_name == "positions":
-            return L.position_loss(x, y, fluid_static) / h**2
-        if loss_name == "occupancy":
-            return L.occupancy_loss(x, y, fluid_static, lo, hi, cells, h)
-        if loss_name == "height":
-            columns = tuple(c for d, c in enumerate(cells) if d != up)
-            return L.height_field_loss(x, y, fluid_static, lo, hi, columns, h, up) / h**2
-        return L.surge_front_loss(x, y, fluid_static, axis=0) / h**2
+    frame_loss = L.frame_loss_for(loss_name, built.config, built.state.static, up)
 
     names = [SCENE_KEYS[k] for k in keys]
-    params, grow, reallocations = built.params, 1.0, 0
+    params, grow, reallocations = built.params, HEADROOM, 0
     history, grad_norms, evaluations = [], [], 0
     while True:
         neighbors = allocate_windows(sim, params, starts, window * every, grow)
@@ -418,11 +401,11 @@ def fit_trajectory(
         except GradientError as err:
             if err.reason != "overflowed" or reallocations >= 6:
                 raise
-            # Repair: lists 1.5× larger, and carry on from the last accepted values.
+            # Repair: lists GROWTH× larger, and carry on from the last accepted values.
             history += err.loss_history
             grad_norms += err.grad_norm_history
             evaluations += err.evaluations
-            params, grow, reallocations = err.last_accepted, grow * 1.5, reallocations + 1
+            params, grow, reallocations = err.last_accepted, grow * GROWTH, reallocations + 1
             continue
         break
     result.loss_history[:0], result.grad_norm_history[:0] = history, grad_norms

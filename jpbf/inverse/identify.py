@@ -41,8 +41,9 @@ import numpy as np
 from jpbf.errors import GradientError, ObservationError, SceneError
 from jpbf.inverse import fit as local
 from jpbf.inverse.observe import UNITS, Observation, Operator
-from jpbf.physics.neighbors import capacity, cell_capacity, overflowed
+from jpbf.physics.neighbors import overflowed
 from jpbf.physics.state import Params, State
+from jpbf.simulate.rollout import GROWTH, HEADROOM
 
 # Parameter boxes, in the scene's units, where `--bounds` names none. Relative to the start
 # for the two whose scale is the scene's own.
@@ -221,7 +222,7 @@ class Identification:
             highs += [high] * size
         self.low, self.high = np.array(lows), np.array(highs)
         self.evaluations = 0
-        self.grow = 1.5
+        self.grow = HEADROOM
         self._sized = None  # (slots, cells) the whole horizon needs at the start
 
     # -- parameters as flat vectors (log space for positive fields) --
@@ -240,16 +241,12 @@ class Identification:
         compilation of each loss serves every prefix (a prefix needs no more than the whole
         run; the native passes stop at a row's padding, so spare slots cost them little)."""
         if self._sized is None:
-            steps = int(self.target.steps[-1])
-            sized = self.sim.allocate_for(self.params_of(self.x0), self.state, max(steps, 1))
-            self._sized = (capacity(sized), cell_capacity(sized))
-        slots, cells = self._sized
-        return self.sim.allocate(
-            self.state, int(math.ceil(slots * self.grow)), int(math.ceil(cells * self.grow)) or None
-        )
+            steps = max(int(self.target.steps[-1]), 1)
+            self._sized = self.sim.horizon_capacities(self.params_of(self.x0), self.state, steps)
+        return self.sim.allocate_horizon(self.state, self._sized, self.grow)
 
     def enlarge(self):
-        self.grow *= 1.5
+        self.grow *= GROWTH
 
     # -- losses, each compiled once per list capacity (the horizon is traced) --
 

@@ -87,6 +87,30 @@ class Operator:
     origin: tuple = ()
     pixel: float = 0.0
     shape: tuple = ()
+    up: int = 1
+
+    @classmethod
+    def over(cls, kind: str, lo, hi, spacing: float, pixel: float, up: int = 1) -> "Operator":
+        """The operator of `kind` over a domain [lo, hi]: occupancy pixels of side `pixel`
+        from lo, height columns `pixel` apart over the axes other than `up` (their centres
+        from lo + pixel/2)."""
+        if kind not in KINDS:
+            raise ObservationError(
+                f"unknown observation kind '{kind}'; choose one of {', '.join(KINDS)}"
+            )
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        dim = len(lo)
+        if kind == "height":
+            axes = [np.arange(lo[d] + pixel / 2, hi[d], pixel) for d in range(dim) if d != up]
+            columns = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, dim - 1)
+            return cls(kind, float(spacing), columns=tuple(map(tuple, columns)), up=up)
+        if kind == "occupancy":
+            counts = [int(np.ceil((hi[d] - lo[d]) / pixel - 1e-9)) for d in range(dim)]
+            origin = tuple(float(v) for v in lo)
+            return cls(
+                kind, float(spacing), origin=origin, pixel=float(pixel), shape=tuple(counts[::-1])
+            )
+        return cls(kind, float(spacing))
 
     @classmethod
     def of(cls, obs: Observation, spacing: float) -> "Operator":
@@ -103,7 +127,7 @@ class Operator:
         if self.kind == "front":
             return front(position, fluid, self.spacing)
         if self.kind == "height":
-            return height(position, fluid, self.spacing, jnp.asarray(self.columns))
+            return height(position, fluid, self.spacing, jnp.asarray(self.columns), self.up)
         if self.kind == "occupancy":
             return occupancy(position, fluid, self.spacing, self.origin, self.pixel, self.shape)
         raise ObservationError(f"unknown observation kind '{self.kind}'")
@@ -126,7 +150,7 @@ def front(position, fluid, spacing):
     return value + spacing / 2
 
 
-def height(position, fluid, spacing, columns):
+def height(position, fluid, spacing, columns, up: int = 1):
     """The fluid's depth at each of `columns` [C, dim − 1] (x, or x and z), m: its volume per
     unit floor area there, each particle's volume s^dim spread as a Gaussian of standard
     deviation 0.7 s over the floor (so a lattice reads its depth to 10⁻⁴, whatever x).
@@ -135,7 +159,7 @@ def height(position, fluid, spacing, columns):
     the drop's height.
     """
     dim = position.shape[1]
-    horizontal = [0] if dim == 2 else [0, 2]
+    horizontal = [d for d in range(dim) if d != up]
     sigma = 0.7 * spacing
     spread = 1.0
     for k, d in enumerate(horizontal):
@@ -161,6 +185,30 @@ def occupancy(position, fluid, spacing, origin, pixel, shape):
     weight = fluid.astype(position.dtype)
     spec = "nx,ny,n->yx" if dim == 2 else "nx,ny,nz,n->zyx"
     return jnp.minimum(jnp.einsum(spec, *factors, weight), 1.0)
+
+
+def front_edge(x: np.ndarray, spacing: float) -> float:
+    """`front` as its τ goes to 0, on the host: the foremost fluid x [N] plus half a
+    spacing (the front of saved frames, as sweeps and experiments read it)."""
+    return float(np.max(x, initial=-np.inf)) + 0.5 * spacing
+
+
+def cell_occupancy(position, static, lo, hi, cells, width):
+    """Fluid occupancy on a grid of `cells` per axis over [lo, hi]: each fluid particle
+    spreads a Gaussian of standard deviation `width` (m), normalised over the cell centres
+    (a correspondence-free comparison of two runs, `jpbf.studies.sweep`)."""
+    dim = position.shape[1]
+    w = jnp.asarray(jnp.logical_not(static), position.dtype)
+    axes = [lo[d] + (hi[d] - lo[d]) * (jnp.arange(cells[d]) + 0.5) / cells[d] for d in range(dim)]
+    # Separable: one [N, cells_d] factor per axis, combined by an einsum.
+    factors = [
+        jnp.exp(-0.5 * ((position[:, d : d + 1] - axes[d][None, :]) / width) ** 2)
+        for d in range(dim)
+    ]
+    factors = [f / jnp.maximum(jnp.sum(f, axis=1, keepdims=True), 1e-30) for f in factors]
+    letters = "abc"[:dim]
+    spec = ",".join(f"n{c}" for c in letters) + ",n->" + letters
+    return jnp.einsum(spec, *factors, w)
 
 
 def measure(traj, kind: str, pixel: float | None = None, columns=None) -> Observation:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Iterator
 
 import jax
@@ -26,6 +27,15 @@ from jpbf.errors import NeighborOverflowError, NonFiniteError, SimulationError  
 from jpbf.physics import bodies, diagnostics, solver, walls
 from jpbf.physics import neighbors as nbr
 from jpbf.physics.state import Config, Params, State
+
+# The one list-sizing policy. A host run (`frames`, `jpbf run`, sweeps) starts from
+# `allocate_run` and repairs an overflow on the spot (`search.grow`: what overflowed, 1.5×,
+# and the chunk redone). A differentiated run (`jpbf.inverse`) cannot grow its lists inside
+# the trace: they are sized by forward runs over its horizon (`horizon_capacities`), given
+# HEADROOM for parameters away from where they were sized (`allocate_horizon`), and an
+# overflow grows them by GROWTH and resumes from the last accepted values.
+HEADROOM = 1.5
+GROWTH = 1.5
 
 
 def frame_time(step, dt) -> float:
@@ -317,6 +327,23 @@ class Simulator(Rollout):
         for frame in self.frames(params, state, steps, save_every, neighbors=neighbors):
             slots, cells = max(slots, frame.neighbor_capacity), max(cells, frame.cell_capacity)
         return self.allocate(state, slots, cells or None)
+
+    def horizon_capacities(self, params: Params, starts, steps: int) -> tuple[int, int]:
+        """(slots, cells): the largest capacities the forward runs of `steps` steps from
+        each of `starts` (a State or a list of them) needed (`allocate_for`)."""
+        starts = starts if isinstance(starts, (list, tuple)) else [starts]
+        sized = [self.allocate_for(params, s, steps) for s in starts]
+        return max(nbr.capacity(n) for n in sized), max(nbr.cell_capacity(n) for n in sized)
+
+    def allocate_horizon(self, starts, capacities: tuple[int, int], scale: float = HEADROOM):
+        """Lists for a differentiated run (whose lists cannot grow inside the trace) from
+        each of `starts`: `capacities` (`horizon_capacities`) times `scale`, exactly; one
+        list for one State, a stack along a leading axis for a list of them (`vmap`)."""
+        slots = int(math.ceil(scale * capacities[0]))
+        cells = int(math.ceil(scale * capacities[1])) or None
+        if isinstance(starts, (list, tuple)):
+            return stack([self.allocate(s, slots, cells) for s in starts])
+        return self.allocate(starts, slots, cells)
 
     def frame_of(
         self, params: Params, state: State, neighbors, step: int, reallocations: int = 0

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpbf import scene as scene_mod
+from jpbf.inverse.observe import front_edge
 from jpbf.physics import neighbors as nbr
 from jpbf.physics.state import State
 from jpbf.scene import SceneError
@@ -283,7 +284,7 @@ def run_group(
         step += length
         x = _host(state.position)[..., 0]
         for i in range(size):
-            fronts[i].append((step, fluid_edge(x[i][fluid[i]], config.spacing)))
+            fronts[i].append((step, front_edge(x[i][fluid[i]], config.spacing)))
         if progress is not None:
             progress(step, steps)
     results, final = [], _host(state)
@@ -337,12 +338,6 @@ def column_width(scene: scene_mod.Scene) -> float | None:
     return float(a)
 
 
-def fluid_edge(x: np.ndarray, spacing: float) -> float:
-    """The surge front: the fluid's edge, the foremost particle's x plus half a spacing (a
-    particle stands for a cell of its spacing, as the filled column's edge x0 + a does)."""
-    return float(np.max(x, initial=-np.inf)) + 0.5 * spacing
-
-
 def front_error(
     front: np.ndarray,
     dt: float,
@@ -356,7 +351,7 @@ def front_error(
     lie in the simulated time range before the front reaches `x_end` (the far wall).
 
     `front` rows are (step, front x) after each saved chunk, the front being the fluid's edge
-    (`fluid_edge`); the initial front (x0 + a at T = 0) is prepended."""
+    (`observe.front_edge`); the initial front (x0 + a at T = 0) is prepended."""
     front = np.vstack([[0.0, x0 + a], front])
     T = front[:, 0] * dt * math.sqrt(2 * g / a)
     Z = (front[:, 1] - x0) / a
@@ -374,10 +369,10 @@ def front_error(
 
 def occupancy_distance(a_state, b_state, config) -> float:
     """Relative L1 distance (0 to 2) of the fluid occupancy fields of two states, each particle
-    splatted as a Gaussian of width h on cells of h (`jpbf.inverse.losses.occupancy_grid`): a
+    splatted as a Gaussian of width h on cells of h (`jpbf.inverse.observe.cell_occupancy`): a
     correspondence-free distance, valid across resolutions and time steps. The splat keeps
     the lattice's discreteness (a particle moving to the next cell) from dominating it."""
-    from jpbf.inverse.losses import occupancy_grid
+    from jpbf.inverse.observe import cell_occupancy
 
     lo, hi = np.asarray(config.domain_min, float), np.asarray(config.domain_max, float)
     cells = tuple(
@@ -386,7 +381,7 @@ def occupancy_distance(a_state, b_state, config) -> float:
 
     def field(state):
         grid = np.asarray(
-            occupancy_grid(
+            cell_occupancy(
                 jnp.asarray(
                     state.position, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
                 ),

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import box_scene, tank_scene
+from skimage.measure import marching_cubes
 
 import jpbf
 from jpbf import cli
@@ -39,6 +40,37 @@ def test_a_ball_of_particles_gives_a_ball():
     radius = np.linalg.norm(mesh.vertices, axis=1)
     assert radius.std() < 0.1 * spacing * 4  # round, not blocky
     assert abs(radius.mean() - 0.08) < spacing
+
+
+def _pool(seed, layers, drop, jitter, spacing=0.01):
+    """A resting pool `layers` particles deep, 30 × 30 wide: `drop` of its lattice points
+    taken out at random, the rest moved by Gaussian noise of `jitter` spacings."""
+    rng = np.random.default_rng(seed)
+    across = (np.arange(30) + 0.5) * spacing
+    deep = (np.arange(layers) + 0.5) * spacing
+    points = np.stack(np.meshgrid(across, deep, across, indexing="ij"), -1).reshape(-1, 3)
+    points = points[rng.random(len(points)) > drop]
+    return points + rng.normal(0.0, jitter * spacing, points.shape)
+
+
+def test_a_thin_irregular_pool_gives_one_surface_without_holes():
+    """Pools one to three particles deep, thinned and jittered as a settled splash is: one
+    closed surface with no hole through it (Euler number 2), each particle weighted by its
+    own volume (`particle_volumes`, as splashsurf weighs them); droplets apart are allowed.
+    With every particle given the rest lattice's volume the thin pools tear open. (Thinned
+    by a fifth and jittered by a quarter spacing, three layers still open a hole.)"""
+    torn = 0
+    for layers, drop, jitter in ((1, 0.0, 0.1), (2, 0.1, 0.15), (3, 0.1, 0.2)):
+        for seed in range(2):
+            points = _pool(seed, layers, drop, jitter)
+            mesh = sf.reconstruct(points, 0.01).mesh
+            parts = mesh.split(only_watertight=False)
+            assert mesh.is_watertight and all(p.euler_number == 2 for p in parts), (layers, seed)
+            assert max(len(p.faces) for p in parts) > 0.99 * len(mesh.faces)  # one pool
+            field, origin, cell = sf.colour_field(points, 0.01, volumes="lattice")
+            vertices, faces, _, _ = marching_cubes(field, 0.5, spacing=(cell, cell, cell))
+            torn += trimesh.Trimesh(vertices, faces, process=True).euler_number != 2
+    assert torn >= 4
 
 
 def test_frames_spec():

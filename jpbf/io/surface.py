@@ -2,10 +2,13 @@
 
 Two fields, both of the fluid particles only (static ones are walls, not water):
 
-* `"sph"` (the default): the SPH colour field c(x) = Σ_j V W_poly6(x − x_j, h) with V = 1/S,
-  S the kernel sum of the rest lattice, so c = 1 inside fluid at rest and falls to 0 over one
-  kernel radius outside; the surface is c = 1/2, about half a spacing beyond the outer particle
-  centres (a lattice block of n³ particles gives a box of about (n·spacing)³).
+* `"sph"` (the default): the SPH colour field c(x) = Σ_j V_j W_poly6(x − x_j, h) with each
+  particle's own volume V_j = 1/Σ_k W_jk (`particle_volumes`, as splashsurf weighs its
+  particles by m_j/ρ_j): 1/S inside fluid at rest (S the rest lattice's kernel sum), so c = 1
+  there and falls to 0 over one kernel radius outside, and larger where the fluid is thin or
+  sparse, so a pool one or two particles deep still reads c ≈ 1 and closes (with 1/S for
+  every particle it tore open); the surface is c = 1/2, about half a spacing beyond the outer
+  particle centres (a lattice block of n³ particles gives a box of about (n·spacing)³).
 * `"distance"`: the seed's field, distance to the nearest particle minus a particle radius
   (0.75 spacing by default) from a k-d tree (scipy); the surface is the union of balls, bumpy
   at the particle scale, and cheap.
@@ -45,14 +48,34 @@ def _grid(points, margin, cell):
     return lo, shape
 
 
-def colour_field(points, spacing, kernel_radius=None, cell=None):
-    """SPH colour field on a grid: (field [nx, ny, nz], origin [3], cell)."""
+def particle_volumes(points, h):
+    """Each particle's volume 1 / Σ_k W(x_j − x_k) (its own number density's inverse, self
+    included), as splashsurf weighs its particles: 1/S inside fluid at rest, larger where
+    the fluid is thin or sparse, so that a sheet a particle or two thick still reads c ≈ 1."""
+    from scipy.spatial import cKDTree
+
+    from jpbf.physics import kernels
+
+    pairs = cKDTree(points).sparse_distance_matrix(cKDTree(points), h, output_type="coo_matrix")
+    r2 = pairs.data**2
+    w = kernels.poly6_constant(3, h) * (h * h - r2) ** 3
+    density = np.bincount(pairs.row, weights=w, minlength=len(points))
+    density += kernels.poly6_constant(3, h) * h**6  # self (distance 0 is not stored)
+    return 1.0 / density
+
+
+def colour_field(points, spacing, kernel_radius=None, cell=None, volumes="particles"):
+    """SPH colour field on a grid: (field [nx, ny, nz], origin [3], cell). `volumes`:
+    "particles" (`particle_volumes`, the default) or "lattice" (1/S for every particle)."""
     from jpbf.physics import kernels
     from jpbf.physics.state import lattice_constants
 
     h = float(kernel_radius or 2.0 * spacing)
     cell = float(cell or 0.5 * spacing)
-    volume = 1.0 / lattice_constants(3, float(spacing), h).kernel_sum
+    if volumes == "particles":
+        volume = particle_volumes(points, h)
+    else:
+        volume = np.full(len(points), 1.0 / lattice_constants(3, float(spacing), h).kernel_sum)
     origin, shape = _grid(points, h + 2 * cell, cell)
     field = np.zeros(int(np.prod(shape)))
     reach = int(np.ceil(h / cell))
@@ -73,7 +96,8 @@ def colour_field(points, spacing, kernel_radius=None, cell=None):
         ).astype(np.float32)
         r2 = np.einsum("mok,mok->mo", rel, rel) * np.float32(cell * cell)
         inside = r2 < h * h
-        weights = constant * (h * h - r2[inside]) ** 3 * volume
+        share = np.broadcast_to(volume[start : start + 4096, None], inside.shape)[inside]
+        weights = constant * (h * h - r2[inside]) ** 3 * share
         flat = nodes[inside] @ strides
         field += np.bincount(flat, weights=weights, minlength=field.size)
     return field.reshape(shape), origin, cell

@@ -2,6 +2,7 @@
 from scikit-image) against splashsurf (`pysplashsurf`, Rust) on the same frames.
 
     python experiments/surface_bench.py TRAJECTORY.h5 [--frames SPEC] [--out results.json]
+    python experiments/surface_bench.py --pools
 
 Reports, per frame and method: wall time, vertices, faces, watertight (trimesh), volume
 against N·spacing³. splashsurf is not a jpbf dependency: `pip install pysplashsurf` into
@@ -42,6 +43,85 @@ def splashsurf(points, spacing):
     return trimesh.Trimesh(vertices, faces, process=True), seconds
 
 
+def splashsurf_defaults(points, spacing):
+    """splashsurf at its command line's defaults, the particle radius half a spacing:
+    smoothing length 2 radii (a compact support of 2 spacings), cubes of half a radius, and
+    an iso-surface threshold of 0.6."""
+    import pysplashsurf
+    import trimesh
+
+    result = pysplashsurf.reconstruct_surface(
+        np.ascontiguousarray(points, np.float64),
+        particle_radius=0.5 * spacing,
+        rest_density=1000.0,
+        smoothing_length=2.0,
+        cube_size=0.5,
+        iso_surface_threshold=0.6,
+        multi_threading=True,
+    )
+    mesh = result.mesh
+    return trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=True)
+
+
+def pool(seed, layers, drop, jitter, spacing=0.01):
+    """A resting pool `layers` particles deep, 30 × 30 wide, `drop` of its lattice points
+    taken out at random and the rest moved by Gaussian noise of `jitter` spacings (the
+    pools of tests/test_surface.py)."""
+    rng = np.random.default_rng(seed)
+    across = (np.arange(30) + 0.5) * spacing
+    deep = (np.arange(layers) + 0.5) * spacing
+    points = np.stack(np.meshgrid(across, deep, across, indexing="ij"), -1).reshape(-1, 3)
+    points = points[rng.random(len(points)) > drop]
+    return points + rng.normal(0.0, jitter * spacing, points.shape)
+
+
+def pools(out):
+    """`--pools`: thin irregular pools through jpbf's colour field (each particle its own
+    volume, and every particle the lattice's) and splashsurf at its defaults: the Euler
+    number (2: one closed surface with no hole), the pieces, the volume over N s³."""
+    import datetime
+
+    from provenance import provenance
+
+    from jpbf.io.surface import colour_field, reconstruct
+
+    spacing, rows = 0.01, []
+
+    def described(mesh, points):
+        parts = mesh.split(only_watertight=False)
+        return dict(
+            euler=int(mesh.euler_number),
+            pieces=len(parts),
+            holes=int(sum(max(0, (2 - p.euler_number) // 2) for p in parts)),
+            volume_ratio=round(abs(float(mesh.volume)) / (len(points) * spacing**3), 3),
+        )
+
+    for layers, drop, jitter in ((1, 0.0, 0.1), (2, 0.1, 0.15), (3, 0.1, 0.2), (3, 0.2, 0.25)):
+        for seed in range(4):
+            import trimesh
+            from skimage.measure import marching_cubes
+
+            points = pool(seed, layers, drop, jitter, spacing)
+            field, origin, cell = colour_field(points, spacing, volumes="lattice")
+            vertices, faces, _, _ = marching_cubes(field, 0.5, spacing=(cell,) * 3)
+            lattice = trimesh.Trimesh(vertices, faces, process=True)
+            row = dict(layers=layers, dropped=drop, jitter=jitter, seed=seed)
+            row["jpbf"] = described(reconstruct(points, spacing).mesh, points)
+            row["jpbf, lattice volumes"] = described(lattice, points)
+            row["splashsurf defaults"] = described(splashsurf_defaults(points, spacing), points)
+            rows.append(row)
+            print(row, flush=True)
+    report = {
+        "command": "python experiments/surface_bench.py --pools",
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "provenance": provenance(),
+        "rows": rows,
+    }
+    with open(out, "w") as f:
+        json.dump(report, f, indent=1)
+    print(f"wrote {out}")
+
+
 def main():
     import trimesh  # noqa: F401
 
@@ -49,10 +129,15 @@ def main():
     from jpbf.io.surface import fluid_positions, parse_frames, reconstruct
 
     ap = argparse.ArgumentParser()
-    ap.add_argument("trajectory")
+    ap.add_argument("trajectory", nargs="?")
+    ap.add_argument("--pools", action="store_true", help="thin pools: holes against splashsurf")
     ap.add_argument("--frames", default="::5")
     ap.add_argument("--out", default="experiments/results/surface_bench.json")
     args = ap.parse_args()
+    if args.pools:
+        return pools("experiments/results/surface_pools.json")
+    if args.trajectory is None:
+        ap.error("a trajectory is needed (or --pools)")
     try:
         import pysplashsurf  # noqa: F401
 

@@ -711,20 +711,19 @@ def settle(params: Params, state: State, config: Config, rounds: int = SETTLE_RO
     speed of push/dt."""
     from jpbf.physics import neighbors as nbr
 
-    search = nbr.make_search(config)
-    idx = neighbor_indices(search.allocate(state.position))
+    idx = neighbor_indices(nbr.make_search(config).allocate(state.position))
     quiet = params.replace(scorr_k=jnp.zeros_like(params.scorr_k))
+    return dataclasses.replace(state, position=_settled(quiet, state, idx, config, rounds))
 
-    @jax.jit
-    def settled(position):
-        def round_(_, x):
-            s = dataclasses.replace(state, position=x)
-            planes = bodies.frame_planes(quiet, s, config) if config.bodies else None
-            return solve_density(x, idx, s, quiet, config, planes)
 
-        return jax.lax.fori_loop(0, rounds, round_, position)
+@functools.partial(jax.jit, static_argnames=("config", "rounds"))
+def _settled(params: Params, state: State, idx, config: Config, rounds: int):
+    def round_(_, x):
+        s = dataclasses.replace(state, position=x)
+        planes = bodies.frame_planes(params, s, config) if config.bodies else None
+        return solve_density(x, idx, s, params, config, planes)
 
-    return dataclasses.replace(state, position=settled(state.position))
+    return jax.lax.fori_loop(0, rounds, round_, state.position)
 
 
 def frame_density(state: State, neighbors, config: Config, search, rest_density, wall=None):

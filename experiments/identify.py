@@ -25,6 +25,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from provenance import provenance  # noqa: E402
 
 import jpbf  # noqa: E402
 from jpbf.inverse import fit, losses  # noqa: E402
@@ -226,6 +227,9 @@ def main():
     fig.savefig(RESULTS / "identify_horizon.png", dpi=100)
 
     report["seconds"] = time.perf_counter() - t0
+    report["provenance"] = provenance(
+        "python experiments/identify.py" + (" --quick" if args.quick else "")
+    )
     (RESULTS / "identify.json").write_text(json.dumps(report, indent=1))
     print(f"wrote {RESULTS / 'identify.json'} in {report['seconds']:.0f} s")
 

@@ -173,3 +173,28 @@ def test_a_local_fit_that_steps_where_the_rollout_is_not_finite_stops_there(tmp_
     assert not result.success and "not finite" in result.message
     assert x[0] <= cliff and np.isfinite(x[0])
     assert result.evaluations > 0
+
+
+def test_a_longer_stage_may_not_trade_away_the_earlier_horizon_s_fit():
+    """`earlier_fit` on a stand-in fit: a result whose loss on the accepted stage's horizon
+    rises by less than three sampling spreads of that loss (√(2/M), M residuals) is taken,
+    one that rises by more is refused; a known observation noise sets the level where it is
+    larger than the accepted loss."""
+    import types
+
+    from jpbf.inverse import identify as ident_mod
+
+    def stand_in(loss_there, noise=None):
+        target = types.SimpleNamespace(values=np.zeros((10, 20)), noise=noise, scale=1.0)
+        return types.SimpleNamespace(
+            target=target,
+            batch_losses=lambda xs, count: np.full(len(xs), loss_there),
+            loss_floor=lambda loss, count: 0.0,
+        )
+
+    accepted = {"count": 10, "loss": 1e-3}  # 200 residuals: √(2/M) = 0.1, allowed 1.3e-3
+    assert ident_mod.earlier_fit(stand_in(1.2e-3), accepted, [0.0])["ok"]
+    refused = ident_mod.earlier_fit(stand_in(2e-3), accepted, [0.0])
+    assert not refused["ok"] and refused["allowed"] == pytest.approx(1.3e-3)
+    # Noise of 0.1 (of the scale): level 1e-2, allowed 1e-3 + 3e-2 · 0.1 = 4e-3.
+    assert ident_mod.earlier_fit(stand_in(2e-3, noise=0.1), accepted, [0.0])["ok"]

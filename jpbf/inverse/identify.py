@@ -12,7 +12,9 @@ In the order `identify` runs them:
    small changes decorrelate it, the loss is rough, and a local fit stops in any basin.
 3. **Local fits** (L-BFGS-B on value and gradient, `fit.minimize_flat`) from the best few
    design points on that horizon; the best is then refitted on each longer stage while the
-   landscape stays smooth there (continuation).
+   landscape stays smooth there and its result still fits the stage before within that
+   stage's noise (`earlier_fit`): a continuation may add what a longer horizon sees, not
+   trade away what the shorter one had fitted.
 4. **Standard errors** from the Gauss–Newton approximation: cov = σ² (JᵀJ)⁻¹, J the
    residuals' Jacobian (forward mode) at the result and σ² = |r|²/(M − p).
 5. **Checks**: the residual against the noise (or a tenth of the observation's spread), a
@@ -553,13 +555,18 @@ def identify(
             good = [t for t in tried if t["smooth"]["ok"]]
             stage = min(good or tried, key=lambda t: t["loss"])
             result, y = stage["result"], stage["x"]
+            stage["earlier"] = earlier_fit(ident, accepted, y)
             stages["continuation"].append(_stage_record(ident, stage, steps))
+            why = (
+                "rough" if not stage["smooth"]["ok"]
+                else "worse on the earlier horizon" if not stage["earlier"]["ok"]
+                else ""
+            )  # fmt: skip
             say(
                 f"horizon {steps[count - 1]} steps: loss {stage['loss']:.4g} at "
-                f"{_shown(ident.values_of(y))}"
-                + ("" if stage["smooth"]["ok"] else " (rough: not taken)")
+                f"{_shown(ident.values_of(y))}" + (f" ({why}: not taken)" if why else "")
             )
-            if not stage["smooth"]["ok"]:
+            if why:
                 break
             history += result.loss_history
             grad_norms += result.grad_norm_history
@@ -589,6 +596,26 @@ def identify(
     )
 
 
+def earlier_fit(ident: Identification, accepted: dict, y) -> dict:
+    """Does a longer stage's result `y` fit the accepted stage's horizon as well as the
+    accepted values do, within that horizon's noise? A continuation may only add what the
+    longer horizon sees, not trade away what the shorter one had fitted.
+
+    The accepted loss L over M residuals is its noise where the observation's noise is not
+    known (or the noise's own (σ/scale)² where it is, if larger): a mean of M squared
+    residuals at the noise level has a relative spread √(2/M), so `y` may add at most three
+    of those, plus the rounding's floor (`loss_floor`)."""
+    count = accepted["count"]
+    before = float(accepted["loss"])
+    after = float(ident.batch_losses(np.asarray([y], float), count)[0])
+    residuals = count * max(1, int(np.prod(np.shape(ident.target.values)[1:])))
+    level = before
+    if ident.target.noise:
+        level = max(level, (ident.target.noise / ident.target.scale) ** 2)
+    allowed = before + 3 * level * math.sqrt(2 / residuals) + ident.loss_floor(before, count)
+    return {"ok": bool(after <= allowed), "loss": after, "allowed": allowed, "count": count}
+
+
 def _stage_record(ident, stage, steps) -> dict:
     return {
         "steps": int(steps[stage["count"] - 1]),
@@ -599,6 +626,7 @@ def _stage_record(ident, stage, steps) -> dict:
         "restarts": stage["restarts"],
         "from": stage.get("from", "design"),
         "smooth": stage["smooth"],
+        **({"earlier_horizon": stage["earlier"]} if "earlier" in stage else {}),
     }
 
 

@@ -27,8 +27,9 @@ add up:
 * the constraint: the rest lattice continued beyond the plane, C_i = ρ_i/ρ0 + φ_w + φ_b − 1
   with φ_b = `planar_fraction`(d) (the one-wall term of `walls.WallTable`), ∇φ_b = φ_b'(d) n
   in ∇_i C_i and λ_i ∇φ_b in Δp_i. A box counts its own lattice cells instead
-  (`box_fraction`, exact at its edges and corners), through a density plane of its own
-  whose φ and direction are the box's at x* (`plane_roles`);
+  (`box_fraction`, exact at its edges and corners), and a mesh container or obstacle its
+  density map (`density_maps`, the kernel's share of the body), each through a density
+  plane of its own whose φ and direction are the body's at x* (`plane_roles`);
 * the collision response after each iteration: fluid is kept `margin` (half a spacing, the
   first lattice layer) on its side of the plane, moved along n; after the iterations, the
   true field pushes out along ∇D whatever the plane missed (a sharp edge, a hole's rim).
@@ -38,9 +39,11 @@ that ends inside a body, or whose move passes through one (traced), is a leak.
 
 Taking the tangent plane once a step is exact on flat faces; on a curved surface of radius
 R it is off by δ²/2R for a move δ within the step (10⁻⁴ spacings for δ = 0.1 spacing and R
-= 14 spacings). At a mesh's convex edge or corner the half-space counts more lattice than
-the body holds, and in a concave corner of one body less (measured in docs/boundaries.md);
-where two meshes meet, their planes' sums overlap by the lattice beyond both.
+= 14 spacings). Counted by the tangent plane (`density = "plane"`), a mesh's convex edge or
+corner would hold more lattice than the body does and a concave corner of one body less;
+the density map counts both (measured in docs/boundaries.md). Where two bodies meet, their
+shares overlap by the lattice beyond both (overlapping boxes with one motion excepted:
+`box_overlaps`).
 
 Friction (`Params.friction`, 0: compiled out): a boundary viscosity against the boundary's
 velocity, XSPH's form with the body's rest lattice as the neighbours, Δv_i = −min(1, ν_b dt/h²

@@ -198,3 +198,34 @@ def test_a_longer_stage_may_not_trade_away_the_earlier_horizon_s_fit():
     assert not refused["ok"] and refused["allowed"] == pytest.approx(1.3e-3)
     # Noise of 0.1 (of the scale): level 1e-2, allowed 1e-3 + 3e-2 · 0.1 = 4e-3.
     assert ident_mod.earlier_fit(stand_in(2e-3, noise=0.1), accepted, [0.0])["ok"]
+
+
+def test_success_needs_the_horizon_stages_to_agree_within_their_errors():
+    """`stage_agreement` on a stand-in fit of one positive parameter, each stage's errors
+    from its own residuals (50 of them, Gauss–Newton): stages 0.5 standard errors apart
+    agree, 10 apart do not (and say so); apart by 4·10⁻⁵ in log value with errors of 10⁻¹⁰,
+    as a noiseless fit at the rounding's floor, they agree."""
+    import types
+
+    from jpbf.inverse import identify as ident_mod
+
+    def stand_in(noise):
+        rng = np.random.default_rng(0)
+        r = noise * rng.standard_normal(50)
+        return types.SimpleNamespace(
+            names=["viscosity"],
+            shapes=[()],
+            jacobian=lambda x, count: (r, np.ones((50, 1))),
+        )
+
+    steps = np.arange(1, 11) * 5
+
+    def stages(delta):
+        return [{"x": np.array([0.0]), "count": 3}, {"x": np.array([delta]), "count": 10}]
+
+    fit = stand_in(0.01)  # standard error 0.01/√50 per stage, 2·10⁻³ for the pair
+    assert ident_mod.stage_agreement(fit, stages(1e-3), steps)["ok"]
+    parted = ident_mod.stage_agreement(fit, stages(0.02), steps)
+    assert not parted["ok"] and "viscosity" in parted["why"] and "15 steps" in parted["why"]
+    assert parted["z"]["15 steps"]["viscosity"] > 5
+    assert ident_mod.stage_agreement(stand_in(1e-9), stages(4e-5), steps)["ok"]

@@ -529,6 +529,7 @@ def identify(
     history = list(accepted["result"].loss_history)
     grad_norms = list(accepted["result"].grad_norm_history)
     stages["continuation"] = [_stage_record(ident, accepted, steps)]
+    taken = [accepted]
     if accepted["smooth"]["ok"]:
         for count in [c for c in counts if c > first]:
             # From the basin carried on, and from the design's best point on this horizon:
@@ -571,8 +572,10 @@ def identify(
             history += result.loss_history
             grad_norms += result.grad_norm_history
             accepted = stage
+            taken.append(stage)
     count, x = accepted["count"], accepted["x"]
     checks, errors = _checks(ident, x, accepted["loss"], count, accepted["smooth"])
+    checks["stages_agree"] = stage_agreement(ident, taken, steps)
     message = accepted["result"].message
     checks["converged"] = {"ok": not message.startswith("stopped"), "message": message}
     if not checks["converged"]["ok"]:
@@ -594,6 +597,47 @@ def identify(
         evaluations=ident.evaluations - evaluations,
         seconds=clock.perf_counter() - t0,
     )
+
+
+def stage_agreement(
+    ident: Identification, taken: list, steps, limit: float = 2.0, close: float = 1e-3
+) -> dict:
+    """Do the continuation stages that were taken agree within their standard errors? Each
+    earlier stage's values against the last one's, parameter by parameter (log space for
+    positive ones): |Δ| over √(se_a² + se_b²), each stage's Gauss–Newton errors on its own
+    horizon. A fit whose stages part by more than `limit` of those has changed its answer
+    with the horizon, and its last answer is not to be trusted on its own errors. Values
+    within `close` (0.1 % of a positive value) agree whatever their errors: a noiseless
+    observation fitted to the rounding's floor has errors of 10⁻⁵ and below, which measure
+    the rounding, not the answer."""
+    if len(taken) < 2:
+        return {"ok": True, "z": {}}
+    names = _flat_names(ident)
+
+    def errors(stage):
+        r, jac = ident.jacobian(stage["x"], stage["count"])
+        return _standard_errors(np.asarray(jac), np.asarray(r))
+
+    last = taken[-1]
+    last_se = errors(last)
+    z, parted = {}, []
+    for stage in taken[:-1]:
+        se = errors(stage)
+        delta = np.abs(np.asarray(last["x"], float) - np.asarray(stage["x"], float))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            score = np.where(delta > 0, delta / np.hypot(se, last_se), 0.0)
+        label = f"{int(steps[stage['count'] - 1])} steps"
+        z[label] = dict(zip(names, np.nan_to_num(score, posinf=inf).tolist()))
+        parted += [
+            f"{n} {score[j]:.1f} standard errors apart at {label}"
+            for j, n in enumerate(names)
+            if score[j] > limit
+            and delta[j] > close * (1.0 if _positive(ident, j) else max(abs(last["x"][j]), 1e-12))
+        ]
+    out = {"ok": not parted, "z": z, "against": f"{int(steps[last['count'] - 1])} steps"}
+    if parted:
+        out["why"] = "the horizon stages disagree: " + "; ".join(parted)
+    return out
 
 
 def earlier_fit(ident: Identification, accepted: dict, y) -> dict:

@@ -1,6 +1,7 @@
 """The fit's horizon arithmetic and its landscape test, on functions with known answers."""
 
 import math
+import types
 
 import numpy as np
 import pytest
@@ -180,9 +181,6 @@ def test_a_longer_stage_may_not_trade_away_the_earlier_horizon_s_fit():
     rises by less than three sampling spreads of that loss (√(2/M), M residuals) is taken,
     one that rises by more is refused; a known observation noise sets the level where it is
     larger than the accepted loss."""
-    import types
-
-    from jpbf.inverse import identify as ident_mod
 
     def stand_in(loss_there, noise=None):
         target = types.SimpleNamespace(values=np.zeros((10, 20)), noise=noise, scale=1.0)
@@ -193,11 +191,11 @@ def test_a_longer_stage_may_not_trade_away_the_earlier_horizon_s_fit():
         )
 
     accepted = {"count": 10, "loss": 1e-3}  # 200 residuals: √(2/M) = 0.1, allowed 1.3e-3
-    assert ident_mod.earlier_fit(stand_in(1.2e-3), accepted, [0.0])["ok"]
-    refused = ident_mod.earlier_fit(stand_in(2e-3), accepted, [0.0])
+    assert identify.earlier_fit(stand_in(1.2e-3), accepted, [0.0])["ok"]
+    refused = identify.earlier_fit(stand_in(2e-3), accepted, [0.0])
     assert not refused["ok"] and refused["allowed"] == pytest.approx(1.3e-3)
     # Noise of 0.1 (of the scale): level 1e-2, allowed 1e-3 + 3e-2 · 0.1 = 4e-3.
-    assert ident_mod.earlier_fit(stand_in(2e-3, noise=0.1), accepted, [0.0])["ok"]
+    assert identify.earlier_fit(stand_in(2e-3, noise=0.1), accepted, [0.0])["ok"]
 
 
 def test_success_needs_the_horizon_stages_to_agree_within_their_errors():
@@ -205,9 +203,6 @@ def test_success_needs_the_horizon_stages_to_agree_within_their_errors():
     from its own residuals (50 of them, Gauss–Newton): stages 0.5 standard errors apart
     agree, 10 apart do not (and say so); apart by 4·10⁻⁵ in log value with errors of 10⁻¹⁰,
     as a noiseless fit at the rounding's floor, they agree."""
-    import types
-
-    from jpbf.inverse import identify as ident_mod
 
     def stand_in(noise):
         rng = np.random.default_rng(0)
@@ -224,8 +219,8 @@ def test_success_needs_the_horizon_stages_to_agree_within_their_errors():
         return [{"x": np.array([0.0]), "count": 3}, {"x": np.array([delta]), "count": 10}]
 
     fit = stand_in(0.01)  # standard error 0.01/√50 per stage, 2·10⁻³ for the pair
-    assert ident_mod.stage_agreement(fit, stages(1e-3), steps)["ok"]
-    parted = ident_mod.stage_agreement(fit, stages(0.02), steps)
+    assert identify.stage_agreement(fit, stages(1e-3), steps)["ok"]
+    parted = identify.stage_agreement(fit, stages(0.02), steps)
     assert not parted["ok"] and "viscosity" in parted["why"] and "15 steps" in parted["why"]
     assert parted["z"]["15 steps"]["viscosity"] > 5
-    assert ident_mod.stage_agreement(stand_in(1e-9), stages(4e-5), steps)["ok"]
+    assert identify.stage_agreement(stand_in(1e-9), stages(4e-5), steps)["ok"]

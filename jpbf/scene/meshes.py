@@ -612,13 +612,8 @@ def mesh_field(meshes, sheet: bool, cell: float, pad: float, label: str = "mesh"
     if digest in _FIELD_CACHE:
         return _FIELD_CACHE[digest]
     path = field_cache_dir() / f"{digest}.npy"
-    values = None
-    if path.is_file():
-        try:
-            values = np.load(path)
-        except (OSError, ValueError):
-            values = None
-    if values is None or values.shape != shape:
+    values = _load_quietly(path, shape)
+    if values is None:
         values = _sample_signed_distance(vertices, faces, lo, cell, shape, sheet)
         _save_quietly(path, values)
     flags = unsigned_cells(values, cell) if sheet else None
@@ -647,13 +642,8 @@ def density_field(field, role: str, thickness: float, spacing: float, h: float):
     if digest in _FIELD_CACHE:
         return _FIELD_CACHE[digest]
     path = field_cache_dir() / f"{digest}.npy"
-    values = None
-    if path.is_file():
-        try:
-            values = np.load(path)
-        except (OSError, ValueError):
-            values = None
-    if values is None or values.shape != field.shape:
+    values = _load_quietly(path, field.shape)
+    if values is None:
         distance = body_distance_values(field.values, role, thickness)
         values = density_maps.density_distance(
             distance, field.cell, field.values.ndim, spacing, h
@@ -662,6 +652,17 @@ def density_field(field, role: str, thickness: float, spacing: float, h: float):
     density = SampledField(field.origin, field.cell, values, digest)
     _FIELD_CACHE[digest] = density
     return density
+
+
+def _load_quietly(path: Path, shape: tuple) -> np.ndarray | None:
+    """A cached grid of `shape`, or None where there is none (or it is unreadable)."""
+    if not path.is_file():
+        return None
+    try:
+        values = np.load(path)
+    except (OSError, ValueError):
+        return None
+    return values if values.shape == shape else None
 
 
 def _save_quietly(path: Path, values: np.ndarray) -> None:

@@ -17,6 +17,7 @@ nav:
   - Solver and stability: solver.md
   - Performance: performance.md
   - How the speed came about: performance_history.md
+  - How the boundaries came about: boundaries_history.md
   - Trajectory files: trajectory.md
   - ParaView and Blender: export.md
   - Tutorials (notebooks):

@@ -260,9 +260,7 @@ ffi::Error FrameImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer
     }
     return ffi::Error::Success();
   };
-  if (type == ffi::F32) return run(0.0f);
-  if (type == ffi::F64) return run(0.0);
-  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+  return ByPrecision(type, run);
 }
 
 ffi::Error FrameSearchImpl(ffi::AnyBuffer position, ffi::AnyBuffer mass, ffi::AnyBuffer dynamic,
@@ -317,9 +315,7 @@ ffi::Error FrameSearchImpl(ffi::AnyBuffer position, ffi::AnyBuffer mass, ffi::An
     }
     return ffi::Error::Success();
   };
-  if (type == ffi::F32) return run(0.0f);
-  if (type == ffi::F64) return run(0.0);
-  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+  return ByPrecision(type, run);
 }
 
 ffi::Error DensityImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass, double h,
@@ -338,9 +334,7 @@ ffi::Error DensityImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuff
     }
     return ffi::Error::Success();
   };
-  if (type == ffi::F32) return run(0.0f);
-  if (type == ffi::F64) return run(0.0);
-  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+  return ByPrecision(type, run);
 }
 
 }  // namespace

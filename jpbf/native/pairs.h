@@ -458,4 +458,12 @@ auto FrameTail(Binding binding) {
       .template Ret<ffi::Buffer<ffi::S8>>();
 }
 
+// The FFI handlers' dispatch on the positions' precision: `run(T{})` for float32 or float64.
+template <typename Run>
+ffi::Error ByPrecision(ffi::DataType type, Run&& run) {
+  if (type == ffi::F32) return run(0.0f);
+  if (type == ffi::F64) return run(0.0);
+  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+}
+
 }  // namespace jpbf_pairs

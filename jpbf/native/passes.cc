@@ -402,9 +402,7 @@ ffi::Error DensitySolveBodiesImpl(
     }
     return ffi::Error::Success();
   };
-  if (type == ffi::F32) return run(0.0f);
-  if (type == ffi::F64) return run(0.0);
-  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+  return ByPrecision(type, run);
 }
 
 // The density solve, keeping what its VJP needs (`Residuals`).
@@ -446,9 +444,7 @@ ffi::Error DensitySolveResidualsImpl(
     }
     return ffi::Error::Success();
   };
-  if (type == ffi::F32) return run(0.0f);
-  if (type == ffi::F64) return run(0.0);
-  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+  return ByPrecision(type, run);
 }
 
 }  // namespace

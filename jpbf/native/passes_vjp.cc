@@ -611,9 +611,7 @@ ffi::Error DensitySolveVjpImpl(
     }
     return ffi::Error::Success();
   };
-  if (type == ffi::F32) return run(0.0f);
-  if (type == ffi::F64) return run(0.0);
-  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+  return ByPrecision(type, run);
 }
 
 }  // namespace

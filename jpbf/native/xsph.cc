@@ -150,9 +150,7 @@ ffi::Error XsphImpl(ffi::AnyBuffer position, ffi::AnyBuffer velocity, ffi::AnyBu
     }
     return ffi::Error::Success();
   };
-  if (type == ffi::F32) return run(0.0f);
-  if (type == ffi::F64) return run(0.0);
-  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+  return ByPrecision(type, run);
 }
 
 ffi::Error XsphVjpImpl(ffi::AnyBuffer position, ffi::AnyBuffer velocity, ffi::AnyBuffer idx,
@@ -184,9 +182,7 @@ ffi::Error XsphVjpImpl(ffi::AnyBuffer position, ffi::AnyBuffer velocity, ffi::An
     }
     return ffi::Error::Success();
   };
-  if (type == ffi::F32) return run(0.0f);
-  if (type == ffi::F64) return run(0.0);
-  return ffi::Error::InvalidArgument("positions must be float32 or float64");
+  return ByPrecision(type, run);
 }
 
 }  // namespace

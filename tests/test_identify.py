@@ -89,13 +89,9 @@ def test_standard_errors_of_a_jacobian_that_is_not_finite_are_infinite():
     assert np.all(np.isinf(identify._standard_errors(jac, np.ones(6))))
 
 
-def test_a_traced_horizon_gives_each_prefix_the_loss_gradient_and_jacobian_of_its_own(tmp_path):
-    # A float64 run of a small column observed by its front every 5 steps. The fit's loss,
-    # gradient and Jacobian over the first `count` times, from one compilation that serves
-    # every count (the frames after the prefix skipped), against those of the prefix as a
-    # target of its own (a static scan over its frames only).
-    import jax
-    import jax.numpy as jnp
+def _front_fit(tmp_path):
+    """The identification of XSPH c (started at 0.03) from the front of a small 2D column run
+    at c = 0.08 (20 steps, a frame every 5), float64."""
     from conftest import box_scene
 
     import jpbf
@@ -110,8 +106,19 @@ def test_a_traced_horizon_gives_each_prefix_the_loss_gradient_and_jacobian_of_it
     jpbf.run(column(0.08), run, progress=False)
     with Trajectory(run) as traj:
         front = observe.write(observe.measure(traj, "front"), tmp_path / "front.csv")
-    scene = column(0.03)
-    ident, _ = identify.prepare(front, scene, ["physics.viscosity"], precision="float64")
+    ident, _ = identify.prepare(front, column(0.03), ["physics.viscosity"], precision="float64")
+    return ident
+
+
+def test_a_traced_horizon_gives_each_prefix_the_loss_gradient_and_jacobian_of_its_own(tmp_path):
+    # A float64 run of a small column observed by its front every 5 steps. The fit's loss,
+    # gradient and Jacobian over the first `count` times, from one compilation that serves
+    # every count (the frames after the prefix skipped), against those of the prefix as a
+    # target of its own (a static scan over its frames only).
+    import jax
+    import jax.numpy as jnp
+
+    ident = _front_fit(tmp_path)
     x, lists, times = jnp.asarray(ident.x0), ident.lists(), len(ident.target.steps)
     assert times == 5
     for count in (2, times):
@@ -145,21 +152,8 @@ def test_a_local_fit_that_steps_where_the_rollout_is_not_finite_stops_there(tmp_
     last values it accepted (finite, and said in its message), instead of ending the whole
     fit with an error."""
     import jax.numpy as jnp
-    from conftest import box_scene
 
-    import jpbf
-    from jpbf.inverse import observe
-    from jpbf.io import Trajectory
-
-    def column(viscosity):
-        raw = box_scene(2, steps=20, output={"save_every": 5}, physics={"viscosity": viscosity})
-        return jpbf.validate(raw)
-
-    run = tmp_path / "run.h5"
-    jpbf.run(column(0.08), run, progress=False)
-    with Trajectory(run) as traj:
-        front = observe.write(observe.measure(traj, "front"), tmp_path / "front.csv")
-    ident, _ = identify.prepare(front, column(0.03), ["physics.viscosity"], precision="float64")
+    ident = _front_fit(tmp_path)
     real = ident._checked
     cliff = float(ident.x0[0]) + 0.3  # log c: the rollout "fails" above 1.35× the start
 

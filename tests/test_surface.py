@@ -1,5 +1,8 @@
 """Surfaces (marching cubes on particle fields), `jpbf mesh`, and `jpbf render --png/--mp4`."""
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -9,6 +12,9 @@ from skimage.measure import marching_cubes
 import jpbf
 from jpbf import cli
 from jpbf.io import surface as sf
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import surface_bench  # noqa: E402  (the pools it measures against splashsurf)
 
 
 def _lattice(n, spacing):
@@ -42,17 +48,6 @@ def test_a_ball_of_particles_gives_a_ball():
     assert abs(radius.mean() - 0.08) < spacing
 
 
-def _pool(seed, layers, drop, jitter, spacing=0.01):
-    """A resting pool `layers` particles deep, 30 × 30 wide: `drop` of its lattice points
-    taken out at random, the rest moved by Gaussian noise of `jitter` spacings."""
-    rng = np.random.default_rng(seed)
-    across = (np.arange(30) + 0.5) * spacing
-    deep = (np.arange(layers) + 0.5) * spacing
-    points = np.stack(np.meshgrid(across, deep, across, indexing="ij"), -1).reshape(-1, 3)
-    points = points[rng.random(len(points)) > drop]
-    return points + rng.normal(0.0, jitter * spacing, points.shape)
-
-
 def test_a_thin_irregular_pool_gives_one_surface_without_holes():
     """Pools one to three particles deep, thinned and jittered as a settled splash is: one
     closed surface with no hole through it (Euler number 2), each particle weighted by its
@@ -62,7 +57,7 @@ def test_a_thin_irregular_pool_gives_one_surface_without_holes():
     torn = 0
     for layers, drop, jitter in ((1, 0.0, 0.1), (2, 0.1, 0.15), (3, 0.1, 0.2)):
         for seed in range(2):
-            points = _pool(seed, layers, drop, jitter)
+            points = surface_bench.pool(seed, layers, drop, jitter)
             mesh = sf.reconstruct(points, 0.01).mesh
             parts = mesh.split(only_watertight=False)
             assert mesh.is_watertight and all(p.euler_number == 2 for p in parts), (layers, seed)

@@ -591,6 +591,32 @@ def test_the_compiled_passes_with_bodies_equal_the_pure_jax_passes():
 # ----------------------------------------------------------------------------- leaks
 
 
+@pytest.mark.skipif(not native.available(), reason="compiled kernels not built")
+def test_the_compiled_frame_checks_count_the_bodies_as_the_pure_ones_do():
+    """A frame's density and checks beside an implicit block: the compiled frame pass (the
+    bodies' φ handed to it) against the pure-JAX density and checks (float64), on a column
+    pressed against the block so that the block's lattice counts in many neighbourhoods."""
+    built = build(block_scene(), dtype="float64")
+    state = built.state
+    moved = state.position + jnp.asarray([0.15, 0.0])
+    state = dataclasses.replace(state, position=moved)
+    frames = {}
+    for backend in ("native", "jax"):
+        sim = simulator_for(dataclasses.replace(built.config, pair_backend=backend))
+        frames[backend] = jax.jit(sim._diagnostics_impl)(built.params, state, sim.allocate(state))
+    (rho, checks, _), (pure_rho, pure_checks, _) = frames["native"], frames["jax"]
+    np.testing.assert_allclose(np.asarray(rho), np.asarray(pure_rho), rtol=1e-10)
+    for name in ("density_error_mean", "density_error_max", "expansion_mean", "number_density"):
+        assert float(getattr(checks, name)) == pytest.approx(
+            float(getattr(pure_checks, name)), rel=1e-9, abs=1e-12
+        ), name
+    assert float(checks.bulk_fraction) == float(pure_checks.bulk_fraction)
+    # The block counts: without its φ the frame would read the particles beside it lighter.
+    planes = bodies.frame_planes(built.params, state, built.config)
+    phi, _ = bodies.boundary_terms(state.position, planes, built.config)
+    assert np.sum(np.asarray(phi) > 0.05) > 5
+
+
 @pytest.mark.float32
 def test_a_particle_across_a_thin_wall_is_counted():
     """A move that jumps a wall thinner than itself ends outside it, and is a leak; a move

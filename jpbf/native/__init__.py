@@ -563,26 +563,53 @@ def _frame_attributes(h, lo, hi, walls, moment_scale, surface_offset) -> dict:
 
 
 def frame(
-    position, idx, mass, dynamic, *, h: float, lo, hi, walls: dict, moment_scale, surface_offset
+    position,
+    idx,
+    mass,
+    dynamic,
+    planes=None,
+    *,
+    h: float,
+    lo,
+    hi,
+    walls: dict,
+    moment_scale,
+    surface_offset,
+    plane_roles=(),
 ):
     """A frame's sums in one pass (see frame.cc's FrameOne): ρ without the walls [..., N], the
-    walls' φ [..., N], the kernel number density [..., N] and the bulk flag [..., N] (int8).
-    `walls` is a wall table as `density_solve` takes it (whichever wall mode runs: a
-    diagnostic counts the ghost lattice); `dynamic` is int8. No derivative rule: a diagnostic."""
+    walls' and bodies' φ [..., N], the kernel number density [..., N] and the bulk flag
+    [..., N] (int8). `walls` is a wall table as `density_solve` takes it (whichever wall mode
+    runs: a diagnostic counts the ghost lattice); `dynamic` is int8; `planes`, None or the
+    bodies' packed planes [..., N, P, dim + 1] with `plane_roles` (P bits): those with the
+    density bit count their lattice as the density passes do. No derivative rule: a
+    diagnostic."""
     _require()
+    planes, roles = _frame_planes(planes, plane_roles, position.dtype)
     return _frame_call(FRAME_TARGET, mass)(
         position,
         idx,
         mass,
         dynamic,
+        planes,
+        plane_roles=roles,
         **_frame_attributes(h, lo, hi, walls, moment_scale, surface_offset),
     )
+
+
+def _frame_planes(planes, plane_roles, dtype):
+    """A frame pass's planes operand and roles attribute (an empty array and none without
+    bodies)."""
+    if planes is None:
+        return np.zeros((0,), np.dtype(dtype)), np.zeros((0,), np.int64)
+    return planes, np.asarray(plane_roles, np.int64)
 
 
 def frame_search(
     position,
     mass,
     dynamic,
+    planes=None,
     *,
     h: float,
     lo,
@@ -594,15 +621,19 @@ def frame_search(
     cell_size,
     counts,
     h2: float,
+    plane_roles=(),
 ):
     """`frame`'s sums on neighbours it finds itself, with `search`'s grid (`cell_lo`,
     `cell_size`, `counts`, `h2`) and in its order: `frame` on `search`'s lists to the bit,
     with no capacity to run out of (see frame.cc's FrameSearchOne)."""
     _require()
+    planes, roles = _frame_planes(planes, plane_roles, position.dtype)
     return _frame_call(FRAME_SEARCH_TARGET, mass)(
         position,
         mass,
         dynamic,
+        planes,
+        plane_roles=roles,
         h2=np.float64(h2),
         cell_lo=np.asarray(cell_lo, np.float64),
         cell_size=np.asarray(cell_size, np.float64),

@@ -40,22 +40,28 @@ void DensityOne(const T* x, const int32_t* idx, const T* mass, int64_t n, int64_
 // where |Σ_j (x_j − x_i) u² + ∇φ_i / (6 scale)| / moment_scale ≥ surface_offset, and bulk fluid
 // is fluid neither at a surface nor next to one (a second phase, after every flag is known).
 // The walls' table is always given: the diagnostic counts the ghost lattice whichever wall
-// mode the constraint runs.
+// mode the constraint runs. `planes` (or null): each particle's boundary planes of the bodies,
+// [N, n_planes, DIM + 1] (bodies.Planes); those whose role has the density bit add their
+// φ_b(d) and φ_b'(d) n to the walls' (bodies.boundary_terms), as the density passes do.
 template <typename T, int DIM>
 struct FrameTerms {
   const T* x;
   const T* mass;
   const int8_t* dynamic;
+  const T* planes;
+  const int64_t n_planes;
+  const int64_t* plane_roles;
   const Kernel<T, DIM> kernel;
   const Walls<T, DIM> walls;
   const T self_w, scale, inv_moment, threshold;
   T *rho, *phi, *number;
   int8_t* surface;
 
-  FrameTerms(const T* x, const T* mass, const int8_t* dynamic, const Options& options,
-             double moment_scale, double surface_offset, T* rho, T* phi, T* number,
-             int8_t* surface)
-      : x(x), mass(mass), dynamic(dynamic), kernel(options.h), walls(options),
+  FrameTerms(const T* x, const T* mass, const int8_t* dynamic, const T* planes,
+             const Options& options, double moment_scale, double surface_offset, T* rho, T* phi,
+             T* number, int8_t* surface)
+      : x(x), mass(mass), dynamic(dynamic), planes(planes), n_planes(options.n_planes),
+        plane_roles(options.plane_roles), kernel(options.h), walls(options),
         self_w(kernel.poly6 * kernel.h2 * kernel.h2 * kernel.h2), scale(walls.scale),
         inv_moment(static_cast<T>(1.0 / moment_scale)),
         threshold(static_cast<T>(surface_offset)), rho(rho), phi(phi), number(number),
@@ -80,7 +86,15 @@ struct FrameTerms {
       for (int d = 0; d < DIM; ++d) moment[d] += offset[d] * u2;
     }
     T grad[DIM] = {};
-    const T wall = walls.Fraction(xi, grad);
+    T wall = walls.Fraction(xi, grad);
+    for (int64_t b = 0; planes && b < n_planes; ++b) {  // φ_b(d) and φ_b'(d) n
+      if (!(plane_roles[b] & kDensity)) continue;
+      const T* plane = planes + (i * n_planes + b) * (DIM + 1);
+      T distance = plane[DIM], slope;
+      for (int d = 0; d < DIM; ++d) distance += plane[d] * xi[d];
+      wall += walls.Planar(distance, &slope);
+      for (int d = 0; d < DIM; ++d) grad[d] += slope * plane[d];
+    }
     rho[i] = mass[i] * self_w + sum;
     phi[i] = wall;
     number[i] = scale * (kernel.h2 * kernel.h2 * kernel.h2 + cubes) + wall;
@@ -108,12 +122,12 @@ inline int64_t RowLength(const int32_t* row, int64_t k, int64_t n) {
 }
 
 template <typename T, int DIM>
-void FrameOne(const T* x, const int32_t* idx, const T* mass, const int8_t* dynamic, int64_t n,
-              int64_t k, const Options& options, double moment_scale, double surface_offset,
+void FrameOne(const T* x, const int32_t* idx, const T* mass, const int8_t* dynamic,
+              const T* planes, int64_t n, int64_t k, const Options& options, double moment_scale, double surface_offset,
               T* rho, T* phi, T* number, int8_t* bulk) {
   std::vector<int8_t> surface(n);
-  const FrameTerms<T, DIM> terms(x, mass, dynamic, options, moment_scale, surface_offset, rho,
-                                 phi, number, surface.data());
+  const FrameTerms<T, DIM> terms(x, mass, dynamic, planes, options, moment_scale, surface_offset,
+                                 rho, phi, number, surface.data());
   const int workers = jpbf::WorkerCount(n);
   jpbf::Barrier barrier(workers);
   jpbf::RunWorkers(workers, n, [&](int, int64_t first, int64_t last) {
@@ -133,14 +147,14 @@ void FrameOne(const T* x, const int32_t* idx, const T* mass, const int8_t* dynam
 // in the search's order, so its sums are FrameOne's on the search's lists to the bit; with
 // no capacity to run out of, and without writing and reading back [N, K] lists.
 template <typename T, int DIM>
-void FrameSearchOne(const T* x, const T* mass, const int8_t* dynamic, int64_t n,
+void FrameSearchOne(const T* x, const T* mass, const int8_t* dynamic, const T* planes, int64_t n,
                     const Options& options, const jpbf::Grid& grid, T h2, double moment_scale,
                     double surface_offset, T* rho, T* phi, T* number, int8_t* bulk) {
   const jpbf::CellSort<T, DIM> cells(x, n, grid);
   const double reach = std::sqrt(static_cast<double>(h2)) * (1.0 + 1e-3);  // as the search's
   std::vector<int8_t> surface(n);
-  const FrameTerms<T, DIM> terms(x, mass, dynamic, options, moment_scale, surface_offset, rho,
-                                 phi, number, surface.data());
+  const FrameTerms<T, DIM> terms(x, mass, dynamic, planes, options, moment_scale, surface_offset,
+                                 rho, phi, number, surface.data());
   const int workers = jpbf::WorkerCount(n);
   // Each pair tested once, as in the search (grid.h's `Received`); the rows, below then above
   // in the grid's order, are laid out one after another (their lengths are known once every
@@ -226,12 +240,32 @@ ffi::Error ReadFrameOptions(int64_t dim, double h, ffi::Span<const double> lo,
                        wall_terms, &options->walls);
 }
 
+// A frame pass's body planes: [..., N, P, dim + 1] in the positions' dtype with one role each,
+// or empty (no bodies: P = 0).
+ffi::Error ReadPlanes(const ffi::AnyBuffer& planes, ffi::Span<const int64_t> plane_roles,
+                      ffi::DataType type, int64_t batch, int64_t n, int64_t dim,
+                      Options* options) {
+  options->n_planes = 0;
+  options->plane_roles = plane_roles.begin();
+  if (planes.element_count() == 0) return ffi::Error::Success();
+  if (planes.element_type() != type)
+    return ffi::Error::InvalidArgument("planes must have the positions' dtype");
+  const int64_t per = batch * n * (dim + 1);
+  if (per == 0 || planes.element_count() % static_cast<size_t>(per) != 0)
+    return ffi::Error::InvalidArgument("planes must be [..., N, P, dim + 1]");
+  options->n_planes = static_cast<int64_t>(planes.element_count() / per);
+  if (static_cast<int64_t>(plane_roles.size()) != options->n_planes)
+    return ffi::Error::InvalidArgument("plane_roles must give one role per plane");
+  return ffi::Error::Success();
+}
+
 ffi::Error FrameImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer mass,
-                     ffi::AnyBuffer dynamic, double h, ffi::Span<const double> lo,
+                     ffi::AnyBuffer dynamic, ffi::AnyBuffer planes, double h, ffi::Span<const double> lo,
                      ffi::Span<const double> hi, double wall_scale,
                      ffi::Span<const double> wall_offsets, ffi::Span<const double> wall_q2,
                      ffi::Span<const double> wall_multiplicity, ffi::Span<const int64_t> wall_terms,
-                     double moment_scale, double surface_offset, ffi::Result<ffi::AnyBuffer> rho,
+                     double moment_scale, double surface_offset, ffi::Span<const int64_t> plane_roles,
+                     ffi::Result<ffi::AnyBuffer> rho,
                      ffi::Result<ffi::AnyBuffer> phi, ffi::Result<ffi::AnyBuffer> number,
                      ffi::Result<ffi::Buffer<ffi::S8>> bulk) {
   Particles sizes;
@@ -247,13 +281,20 @@ ffi::Error FrameImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer
       error.failure()) {
     return error;
   }
+  if (ffi::Error error = ReadPlanes(planes, plane_roles, type, batch, n, dim, &options);
+      error.failure()) {
+    return error;
+  }
   if (n == 0 || batch == 0) return ffi::Error::Success();
   auto run = [&](auto zero) -> ffi::Error {
     using T = decltype(zero);
     auto one = dim == 2 ? FrameOne<T, 2> : FrameOne<T, 3>;
     for (int64_t b = 0; b < batch; ++b) {
+      const T* body_planes = options.n_planes == 0 ? nullptr
+          : planes.typed_data<T>() + b * n * options.n_planes * (dim + 1);
       one(position.typed_data<T>() + b * n * dim, idx.typed_data<int32_t>() + b * n * k,
-          mass.typed_data<T>() + b * n, dynamic.typed_data<int8_t>() + b * n, n, k, options,
+          mass.typed_data<T>() + b * n, dynamic.typed_data<int8_t>() + b * n, body_planes, n, k,
+          options,
           moment_scale, surface_offset, rho->typed_data<T>() + b * n,
           phi->typed_data<T>() + b * n, number->typed_data<T>() + b * n,
           bulk->typed_data() + b * n);
@@ -264,14 +305,15 @@ ffi::Error FrameImpl(ffi::AnyBuffer position, ffi::AnyBuffer idx, ffi::AnyBuffer
 }
 
 ffi::Error FrameSearchImpl(ffi::AnyBuffer position, ffi::AnyBuffer mass, ffi::AnyBuffer dynamic,
-                           double h, double h2, ffi::Span<const double> lo,
+                           ffi::AnyBuffer planes, double h, double h2, ffi::Span<const double> lo,
                            ffi::Span<const double> hi, ffi::Span<const double> cell_lo,
                            ffi::Span<const double> cell_size, ffi::Span<const int64_t> cell_counts,
                            double wall_scale, ffi::Span<const double> wall_offsets,
                            ffi::Span<const double> wall_q2,
                            ffi::Span<const double> wall_multiplicity,
                            ffi::Span<const int64_t> wall_terms, double moment_scale,
-                           double surface_offset, ffi::Result<ffi::AnyBuffer> rho,
+                           double surface_offset, ffi::Span<const int64_t> plane_roles,
+                           ffi::Result<ffi::AnyBuffer> rho,
                            ffi::Result<ffi::AnyBuffer> phi, ffi::Result<ffi::AnyBuffer> number,
                            ffi::Result<ffi::Buffer<ffi::S8>> bulk) {
   auto dims = position.dimensions();
@@ -302,13 +344,19 @@ ffi::Error FrameSearchImpl(ffi::AnyBuffer position, ffi::AnyBuffer mass, ffi::An
       error.failure()) {
     return error;
   }
+  if (ffi::Error error = ReadPlanes(planes, plane_roles, type, batch, n, dim, &options);
+      error.failure()) {
+    return error;
+  }
   if (n == 0 || batch == 0) return ffi::Error::Success();
   auto run = [&](auto zero) -> ffi::Error {
     using T = decltype(zero);
     auto one = dim == 2 ? FrameSearchOne<T, 2> : FrameSearchOne<T, 3>;
     for (int64_t b = 0; b < batch; ++b) {
+      const T* body_planes = options.n_planes == 0 ? nullptr
+          : planes.typed_data<T>() + b * n * options.n_planes * (dim + 1);
       one(position.typed_data<T>() + b * n * dim, mass.typed_data<T>() + b * n,
-          dynamic.typed_data<int8_t>() + b * n, n, options, grid, static_cast<T>(h2),
+          dynamic.typed_data<int8_t>() + b * n, body_planes, n, options, grid, static_cast<T>(h2),
           moment_scale, surface_offset, rho->typed_data<T>() + b * n,
           phi->typed_data<T>() + b * n, number->typed_data<T>() + b * n,
           bulk->typed_data() + b * n);
@@ -352,6 +400,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfFrameSearch, FrameSearchImpl,
                                   .Arg<ffi::AnyBuffer>()  // position
                                   .Arg<ffi::AnyBuffer>()  // mass
                                   .Arg<ffi::AnyBuffer>()  // dynamic
+                                  .Arg<ffi::AnyBuffer>()  // the bodies' planes (or empty)
                                   .Attr<double>("h")
                                   .Attr<double>("h2")
                                   .Attr<ffi::Span<const double>>("lo")
@@ -366,6 +415,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfFrame, FrameImpl,
                                   .Arg<ffi::AnyBuffer>()  // idx
                                   .Arg<ffi::AnyBuffer>()  // mass
                                   .Arg<ffi::AnyBuffer>()  // dynamic
+                                  .Arg<ffi::AnyBuffer>()  // the bodies' planes (or empty)
                                   .Attr<double>("h")
                                   .Attr<ffi::Span<const double>>("lo")
                                   .Attr<ffi::Span<const double>>("hi")));

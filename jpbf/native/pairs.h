@@ -70,6 +70,9 @@ struct Options {
   double body_margin = 0;
 };
 
+// The plane roles' bits (bodies.COLLIDE, bodies.DENSITY).
+constexpr int64_t kCollide = 1, kDensity = 2;
+
 constexpr int kMaxRows = 32;  // ghost rows per axis within reach (native.py checks)
 
 // φ(x) and ∇φ(x) of walls.wall_fraction: inclusion–exclusion over the axes whose walls are
@@ -440,8 +443,8 @@ auto SolveAttributes(Binding binding) {
       .template Attr<ffi::Span<const int64_t>>("wall_terms");
 }
 
-// A frame pass's attributes after its box (and grid): the walls' table and the surface test,
-// then its outputs (ρ without the walls, φ, the number density, bulk), in its handlers' order.
+// A frame pass's attributes after its box (and grid): the walls' table, the surface test and
+// the body planes' roles, then its outputs (ρ without the walls, φ, the number density, bulk), in its handlers' order.
 template <typename Binding>
 auto FrameTail(Binding binding) {
   return std::move(binding)
@@ -452,6 +455,7 @@ auto FrameTail(Binding binding) {
       .template Attr<ffi::Span<const int64_t>>("wall_terms")
       .template Attr<double>("moment_scale")
       .template Attr<double>("surface_offset")
+      .template Attr<ffi::Span<const int64_t>>("plane_roles")
       .template Ret<ffi::AnyBuffer>()
       .template Ret<ffi::AnyBuffer>()
       .template Ret<ffi::AnyBuffer>()

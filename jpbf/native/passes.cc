@@ -30,7 +30,6 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
   const T* const planes = static_cast<const T*>(options.planes);
   const int64_t n_planes = options.n_planes;
   const int64_t* const plane_roles = options.plane_roles;
-  constexpr int64_t kCollide = 1, kDensity = 2;
   const bool boundary_terms = walls_on || planes != nullptr;
   const T body_margin = static_cast<T>(options.body_margin);
   const int workers = jpbf::WorkerCount(n);

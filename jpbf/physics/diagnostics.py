@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jpbf.physics import bodies, solver, walls
 from jpbf.physics import neighbors as nbr
-from jpbf.physics import solver, walls
 from jpbf.physics.state import Config, lattice_points
 
 # A neighbourhood offset above this fraction of h marks a free-surface particle.
@@ -109,10 +109,12 @@ def checks_of(rho, number, bulk, dynamic, rest_density) -> FrameChecks:
     )
 
 
-def native_frame(position, idx, mass, dynamic, rest_density, config: Config):
+def native_frame(position, idx, mass, dynamic, rest_density, config: Config, planes=None):
     """The frame density [N] (walls included) and `FrameChecks` in one compiled pass over
     the pairs (`jpbf.native.frame`): what `solver.frame_density` and `frame_checks` compute,
     without their dense per-particle wall broadcasts. A diagnostic: no derivatives flow.
+    `planes`: the bodies' `bodies.Planes` at the positions (`bodies.frame_planes`), whose
+    density planes the pass counts as `bodies.boundary_terms` does, or None.
     `idx` None: the pass finds the neighbours itself (`jpbf.native.frame_search`), on the
     native search's grid and in its order, so the sums are those on the native search's
     lists to the bit, with no list to write and none to overflow."""
@@ -131,12 +133,16 @@ def native_frame(position, idx, mass, dynamic, rest_density, config: Config):
         surface_offset=SURFACE_OFFSET,
     )
     flags = dynamic.astype(jnp.int8)
+    if planes is not None:
+        common["plane_roles"] = bodies.plane_roles(config)
+        planes = jax.lax.stop_gradient(planes.packed())
     if idx is None:
         counts, size = nbr.native_cell_grid(config)
         sums = native.frame_search(
             position,
             mass,
             flags,
+            planes,
             **common,
             cell_lo=config.domain_min,
             cell_size=size,
@@ -144,7 +150,7 @@ def native_frame(position, idx, mass, dynamic, rest_density, config: Config):
             h2=h**2,
         )
     else:
-        sums = native.frame(position, idx, mass, flags, **common)
+        sums = native.frame(position, idx, mass, flags, planes, **common)
     rho, phi, number, bulk = sums
     rho = rho + rest_density * phi
     return rho, checks_of(rho, number, bulk.astype(bool), dynamic, rest_density)

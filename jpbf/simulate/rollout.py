@@ -230,29 +230,24 @@ class Rollout:
     def _diagnostics_impl(self, params, state, neighbors):
         table = walls.wall_table(self.config.dim, self.config.spacing, self.config.kernel_radius)
         compiled = len(table.offsets) <= native_mod.MAX_WALL_ROWS  # the pass's ghost rows
-        # The compiled frame pass knows the walls, not the bodies: with bodies, the pure-JAX
-        # pass counts both.
-        compiled = compiled and not self.config.bodies
         if solver.pair_backend(self.config) == "native" and compiled:  # one pass, walls too
-            if isinstance(self.search, nbr.NativeSearch):
-                # The pass finds the frame's neighbours itself: no list to write or overflow.
-                rho, checks = diagnostics.native_frame(
-                    state.position,
-                    None,
-                    state.mass,
-                    state.dynamic,
-                    params.rest_density,
-                    self.config,
-                )
-                return rho, checks, neighbors
-            neighbors = self.search.update(neighbors, state.position)
+            planes = None
+            if self.config.bodies:  # counted in the pass, as the density passes count them
+                planes = bodies.frame_planes(params, state, self.config)
+            idx = None
+            if not isinstance(self.search, nbr.NativeSearch):
+                neighbors = self.search.update(neighbors, state.position)
+                idx = nbr.neighbor_indices(neighbors)
+            # With the native search the pass finds the frame's neighbours itself: no list
+            # to write or overflow.
             rho, checks = diagnostics.native_frame(
                 state.position,
-                nbr.neighbor_indices(neighbors),
+                idx,
                 state.mass,
                 state.dynamic,
                 params.rest_density,
                 self.config,
+                planes,
             )
             return rho, checks, neighbors
         wall = walls.wall_fraction(state.position, self.config)  # for both: computed once

@@ -564,9 +564,10 @@ def combined(**observers):
 def speed_rows(quick: bool) -> list:
     """Steps per second of a scene's implicit run, its particle-shell run (lattice) and the
     same fluid particles with the bodies taken away (`plain_box`), each a `Simulator.frames`
-    loop over the first `steps` steps after a compiling warm-up, in three interleaved
-    rounds (the median kept: the machine is shared)."""
-    steps, every, rounds = (10, 5, 2) if quick else (100, 10, 3)
+    loop over the first `steps` steps after a compiling warm-up, in five interleaved
+    rounds (the median kept, and the ratio of the fastest rounds beside it: the machine is
+    shared)."""
+    steps, every, rounds = (10, 5, 2) if quick else (100, 10, 5)
     cases = [("bunny_container", 1), ("bunny_container", 2), ("sphere_slosh", 1), ("mesh_tank", 1)]
     rows = []
     for name, sub in cases:
@@ -605,6 +606,9 @@ def speed_rows(quick: bool) -> list:
         row["implicit_over_plain"] = round(row["variants"]["implicit"]["ms_per_step"] / plain, 2)
         row["particles_over_plain"] = round(
             row["variants"]["particles (lattice)"]["ms_per_step"] / plain, 2
+        )
+        row["implicit_over_plain_fastest"] = round(
+            min(seconds["implicit"]) / min(seconds["plain box"]), 2
         )
         print(
             f"speed {name} sub {sub}: "
@@ -1029,6 +1033,11 @@ def tables(result: dict) -> str:
                     r["implicit_over_plain"],
                 ]
             )
+            if "implicit_over_plain_fastest" in r:
+                rows.append(
+                    [r["scene"], r["substeps"], "the same, fastest rounds", "", "",
+                     r["implicit_over_plain_fastest"]]
+                )  # fmt: skip
         out.append(_table(["scene", "substeps", "run", "fluid", "static", "ms/step"], rows))
     if "drum" in result:
         rows = []

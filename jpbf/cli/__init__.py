@@ -16,6 +16,9 @@
                     [--design sobol|lhs|grid] [--design-points N] [--starts K]
                     [--horizons F,F] [--noise S] [--loss NAME] [--window F]
                     [--precision float64] [--steps N] [--set ...] --out FIT.json
+    jpbf design SCENE --vars KEY=LO,HI [--vars ...] --objective inside|calm --group G
+                      [--region LO..,HI..] [--window N] [--method M,M] [--seconds S]
+                      [--rollouts R] [--seeds K] [--batch B] [--set ...] --out DESIGN.json
 
 Exit status: 0 done, 1 a run that could not go on (frames before it kept), 2 bad input (one
 line on stderr starting `error:`, nothing written), 128 + the signal's number interrupted (130
@@ -31,7 +34,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jpbf.cli import export, fit, info, mesh, observe, render, run, scenes, sweep, view
+from jpbf.cli import design, export, fit, info, mesh, observe, render, run, scenes, sweep, view
 from jpbf.cli.common import (
     EXIT_BAD_INPUT,
     EXIT_FAILED,
@@ -68,6 +71,7 @@ def _parser() -> argparse.ArgumentParser:
     view.add_parser(sub)
     fit.add_parser(sub)
     observe.add_parser(sub)
+    design.add_parser(sub)
     return p
 
 
@@ -82,6 +86,7 @@ COMMANDS = {
     "view": view.cmd_view,
     "fit": fit.cmd_fit,
     "observe": observe.cmd_observe,
+    "design": design.cmd_design,
 }
 
 

@@ -1,0 +1,252 @@
+"""Design optimisation at equal wall time: the gradient estimators of `jpbf.inverse.design`
+against random search and CMA-ES, every method from several seeds on three problems of 12
+or more design variables.
+
+    python experiments/design.py [--problems steer,pour,slosh] [--seconds 60] [--seeds 5]
+                                 [--methods mixed,smoothed,clipped,random,cma] [--small]
+
+Problems (scenes written here, small enough for a 2-core CPU):
+
+- steer: a 2D blob of water (0.1 × 0.1 m, spacing 1 cm, 100 particles) in a 0.6 × 0.3 m
+  box, pushed by the x component of 12 gravity keys (0.05 s apart, ±6 m/s²) into a band
+  0.35–0.5 m from the left wall at 0.6 s (the band is mid-box: it must be pushed and braked).
+- pour: `experiments/scenes/pour_2d.toml` (1.2 s, 240 steps of 2 substeps), its bottle turned
+  by 12 keys 0.1 s apart, key k within ±9° of the scene's schedule −12.5·k° (so that
+  neighbouring keys stay within the wall-speed limit): the wine in the glass at the end.
+- slosh: a 2D tank of implicit walls (0.5 m long, water 0.1 m deep, spacing 2 cm) pushed
+  3 cm in 0.2 s, then moved by 12 translation keys (0.1 s apart, ±2.5 cm): the water's least
+  kinetic energy over the last 20 steps (0.2 s) at 1.6 s.
+
+Each method gets --seconds of wall time per seed (compiling excluded, the calls shared by
+all methods compiled once). Writes results/design.json and results/design.png (the best so
+far against wall time, every method and seed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+from provenance import provenance
+
+import jpbf
+from jpbf.inverse import design
+
+HERE = Path(__file__).parent
+RESULTS = HERE / "results"
+
+STEER = """
+name = "steer_2d"
+dim = 2
+duration = 0.6
+[domain]
+min = [0.0, 0.0]
+max = [0.6, 0.3]
+[particles]
+spacing = 0.01
+[[fluid]]
+name = "water"
+min = [0.0, 0.0]
+max = [0.1, 0.1]
+[solver]
+dt = 0.01
+iterations = 3
+[output]
+save_every = 10
+"""
+
+SLOSH = """
+name = "slosh_2d"
+dim = 2
+duration = 1.6
+[domain]
+min = [0.0, 0.0]
+max = [0.7, 0.3]
+[particles]
+spacing = 0.02
+[[fluid]]
+name = "water"
+min = [0.1, 0.04]
+max = [0.6, 0.14]
+[[static]]
+name = "tank"
+min = [0.06, 0.0]
+max = [0.64, 0.04]
+[[static]]
+name = "tank"
+min = [0.06, 0.04]
+max = [0.1, 0.25]
+[[static]]
+name = "tank"
+min = [0.6, 0.04]
+max = [0.64, 0.25]
+[solver]
+dt = 0.01
+iterations = 3
+[output]
+save_every = 10
+[[motion]]
+group = "tank"
+[[motion.keys]]
+t = 0.0
+translation = [0.0, 0.0]
+"""
+
+
+def steer_problem(small: bool):
+    data = tomllib.loads(STEER)
+    data["gravity_keys"] = [{"t": 0.05 * k, "value": [0.0, -9.81]} for k in range(13)]
+    scene = jpbf.scene.validate(data)
+    built = jpbf.build(scene)
+    variables = design.parse_variables(["gravity_keys.1-12.value.0=-6,6"])
+    objective = design.Inside(built.groups["water"], (0.35, 0.0), (0.5, 0.3))
+    return design.Problem(built, variables, objective, scene.steps)
+
+
+def pour_problem(small: bool):
+    data = tomllib.loads((HERE / "scenes" / "pour_2d.toml").read_text())
+    data["duration"] = 1.2
+    times = [0.1 * k for k in range(13)]
+    data["motion"][0]["keys"] = [{"t": t, "rotation": [-12.5 * k]} for k, t in enumerate(times)]
+    scene = jpbf.scene.validate(data)
+    built = jpbf.build(scene)
+    # Key k within ±9° of the scene's −12.5·k°: neighbouring keys 0.1 s apart differ by at
+    # most 30.5°, within the wall-speed limit at the bottle's farthest point.
+    variables = [
+        design.Variable(f"motion.0.keys.{k}.rotation", -12.5 * k - 9.0, -12.5 * k + 9.0)
+        for k in range(1, 13)
+    ]
+    glass = design.Inside(built.groups["wine"], (0.44, 0.0), (0.74, 0.15))
+    return design.Problem(built, variables, glass, scene.steps)
+
+
+def slosh_problem(small: bool):
+    data = tomllib.loads(SLOSH)
+    keys = [{"t": 0.0, "translation": [0.0, 0.0]}, {"t": 0.2, "translation": [0.03, 0.0]}]
+    keys += [{"t": 0.2 + 0.1 * k, "translation": [0.03, 0.0]} for k in range(1, 13)]
+    data["motion"][0]["keys"] = keys
+    scene = jpbf.scene.validate(data)
+    built = jpbf.build(scene)
+    variables = design.parse_variables(["motion.0.keys.2-13.translation.0=0.005,0.055"])
+    calm = design.Calm(built.groups["water"], window=20)
+    return design.Problem(built, variables, calm, scene.steps)
+
+
+PROBLEMS = {"steer": steer_problem, "pour": pour_problem, "slosh": slosh_problem}
+
+
+def summary(histories, methods) -> dict:
+    """Per method: the median over seeds of the best at the end, and every seed's."""
+    out = {}
+    for method in methods:
+        bests = [h.best[-1] for h in histories if h.method == method and h.best]
+        out[method] = dict(median=float(np.median(bests)), seeds=bests)
+    return out
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(result["problems"])
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
+    colours = plt.get_cmap("tab10")
+    for ax, name in zip(axes[0], names):
+        problem = result["problems"][name]
+        for m, method in enumerate(result["methods"]):
+            for k, run in enumerate(r for r in problem["runs"] if r["method"] == method):
+                ax.step(
+                    run["seconds"],
+                    run["best"],
+                    where="post",
+                    color=colours(m),
+                    alpha=0.8,
+                    lw=1,
+                    label=method if k == 0 else None,
+                )
+        ax.axhline(problem["scene_design"], color="0.5", ls=":", lw=1, label="scene's design")
+        ax.set_title(f"{name}: {problem['variables']} variables", fontsize=9)
+        ax.set_xlabel("wall time, s (compiling excluded)")
+        ax.set_ylabel(problem["objective"], fontsize=8)
+    axes[0][0].legend(fontsize=7)
+    fig.text(
+        0.01, 0.005, f"{result['command']}, {result['date']}, {result['hardware']}", fontsize=6
+    )
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.savefig(path, dpi=120)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--problems", default="steer,pour,slosh")
+    parser.add_argument("--methods", default="mixed,smoothed,clipped,random,cma")
+    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--small", action="store_true", help="a smoke run")
+    parser.add_argument("--out", default=str(RESULTS / "design.json"))
+    args = parser.parse_args(argv)
+    methods = args.methods.split(",")
+    command = "python experiments/design.py " + " ".join(
+        f"--{k} {v}" for k, v in vars(args).items() if v not in (False, None) and k != "out"
+    )
+    result = dict(
+        command=command,
+        date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        hardware=f"{platform.machine()} CPU, 2 cores",
+        provenance=provenance(),
+        methods=methods,
+        seconds=args.seconds,
+        problems={},
+    )
+    for name in args.problems.split(","):
+        problem = PROBLEMS[name](args.small)
+        evaluators = design.Evaluators(problem)
+        t0 = time.perf_counter()
+        start = float(evaluators.values(problem.start[None])[0][0])
+        print(
+            f"{name}: {problem.dims} variables, {problem.steps} steps, "
+            f"{problem.built.state.n_particles} particles, scene's design {start:.4f}",
+            flush=True,
+        )
+        histories = []
+        for seed in range(args.seeds):
+            for method in methods:
+                h = design.optimise(
+                    problem, method, args.seconds, None, seed, args.batch, evaluators=evaluators
+                )
+                histories.append(h)
+                print(
+                    f"  {method:9s} seed {seed}: best {h.best[-1]:.4f}, {len(h.value)} rollouts"
+                    f" (compile {h.compile_seconds:.1f} s)",
+                    flush=True,
+                )
+        result["problems"][name] = dict(
+            variables=problem.dims,
+            steps=problem.steps,
+            particles=int(problem.built.state.n_particles),
+            objective=type(problem.objective).__name__,
+            scene_design=start,
+            summary=summary(histories, methods),
+            runs=[h.as_dict() for h in histories],
+            seconds_total=round(time.perf_counter() - t0, 1),
+        )
+        for method, s in result["problems"][name]["summary"].items():
+            print(f"  {method:9s} median best {s['median']:.4f}", flush=True)
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=1, default=float) + "\n")
+    plot(result, Path(args.out).with_suffix(".png"))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,253 @@
+"""Design optimisation (jpbf.inverse.design): variables mapped onto the scene and back, the
+gradient estimators against analytic smoothed gradients, the exact gradient through a rollout
+against central differences, the harness's budgets and records, and `jpbf design` end to end."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jpbf.cli import main
+from jpbf.errors import SceneError
+from jpbf.inverse import design
+from jpbf.scene import build, validate
+
+pytestmark = pytest.mark.xdist_group("design")
+
+STEER = """
+name = "steer"
+dim = 2
+steps = {steps}
+[domain]
+min = [0.0, 0.0]
+max = [0.4, 0.2]
+[particles]
+spacing = 0.02
+[[fluid]]
+name = "water"
+min = [0.0, 0.0]
+max = [0.1, 0.1]
+[solver]
+dt = 0.01
+iterations = 2
+[output]
+save_every = 10
+[[gravity_keys]]
+t = 0.0
+value = [0.0, -9.81]
+[[gravity_keys]]
+t = 0.1
+value = [0.0, -9.81]
+[[gravity_keys]]
+t = 0.2
+value = [0.0, -9.81]
+[[gravity_keys]]
+t = 0.3
+value = [0.0, -9.81]
+"""
+
+TARGET = ((0.25, 0.0), (0.4, 0.2))
+
+
+def _scene(steps=40, overrides=None):
+    data = tomllib.loads(STEER.format(steps=steps))
+    scene = validate(data)
+    return scene.with_overrides(overrides) if overrides else scene
+
+
+def _problem(steps=40, dtype="float32", keys="gravity_keys.1-3.value.0=-6,6"):
+    scene = _scene(steps)
+    built = build(scene, dtype=dtype)
+    objective = design.Inside(built.groups["water"], *TARGET)
+    return design.Problem(built, design.parse_variables([keys]), objective, scene.steps)
+
+
+@pytest.fixture(scope="module")
+def steer():
+    problem = _problem()
+    return problem, design.Evaluators(problem)
+
+
+# ----------------------------------------------------------------------------- variables
+
+
+def test_variables_expand_ranges_and_refuse_bad_text():
+    got = design.parse_variables(["motion.0.keys.1-3.rotation=-150,0", "physics.viscosity=0,1"])
+    assert [v.key for v in got] == [
+        "motion.0.keys.1.rotation",
+        "motion.0.keys.2.rotation",
+        "motion.0.keys.3.rotation",
+        "physics.viscosity",
+    ]
+    assert (got[0].low, got[0].high) == (-150.0, 0.0)
+    for bad in ("physics.viscosity", "physics.viscosity=1,0", "a=1,x", "g.3-1.v=0,1"):
+        with pytest.raises(SceneError):
+            design.parse_variables([bad])
+    with pytest.raises(SceneError, match="twice"):
+        design.parse_variables(["physics.viscosity=0,1", "physics.viscosity=0,2"])
+
+
+def test_a_variable_outside_the_scene_is_one_clear_error():
+    params = build(_scene()).params
+    assert design.locate("gravity_keys.2.value.0", params) == ("gravity_values", (2, 0))
+    assert design.locate("physics.viscosity", params) == ("viscosity", ())
+    for key, words in [
+        ("gravity_keys.4.value.0", "outside"),
+        ("motion.0.keys.1.rotation", "no motion"),
+        ("physics.nothing", "no design variable"),
+        ("gravity_keys.x.value.0", "whole numbers"),
+    ]:
+        with pytest.raises(SceneError, match=words):
+            design.locate(key, params)
+
+
+def test_a_design_s_overrides_give_the_scene_that_scores_it(steer):
+    """u → Params for the rollout, and u → the scene overrides `jpbf design` prints: the
+    scene built from those overrides, at its own values, scores what u scored."""
+    problem, evaluators = steer
+    start_params = problem.params(jnp.asarray(problem.start, jnp.float32))
+    np.testing.assert_allclose(
+        np.asarray(start_params.gravity_values), np.asarray(problem.built.params.gravity_values)
+    )
+    u = np.array([0.9, 0.2, 0.65])
+    value = evaluators.values(u[None])[0][0]
+    overrides = problem.overrides(u)
+    assert set(overrides) == {f"gravity_keys.{k}.value" for k in (1, 2, 3)}
+    assert overrides["gravity_keys.1.value"][0] == pytest.approx(-6 + 0.9 * 12, rel=1e-6)
+    again = design.Problem(
+        build(_scene(overrides=overrides)),
+        problem.variables,
+        problem.objective,
+        problem.steps,
+    )
+    assert again.start == pytest.approx(u, abs=1e-6)
+    # to float32's rounding over 40 steps, batched against one at a time
+    assert float(again.value(jnp.asarray(again.start, jnp.float32))[0]) == pytest.approx(
+        value, abs=1e-5
+    )
+
+
+# ----------------------------------------------------------------------------- estimators
+
+
+def test_both_estimators_are_unbiased_for_the_smoothed_gradient():
+    """f(u) = Σ sin(ω u): the Gaussian-smoothed gradient is ω cos(ω u) e^(−ω²σ²/2). The
+    first-order (mean of exact gradients) and zeroth-order (values only) estimates over many
+    samples match it within four of their own standard errors, and the zeroth-order one is
+    the noisier."""
+    rng = np.random.default_rng(0)
+    omega, sigma, u = 7.0, 0.1, np.array([0.3, 0.55, 0.8])
+    z = rng.standard_normal((20000, 3))
+    x = u + sigma * z
+    values = np.sum(np.sin(omega * x), axis=1)
+    gradients = omega * np.cos(omega * x)
+    truth = omega * np.cos(omega * u) * np.exp(-0.5 * (omega * sigma) ** 2)
+    g1, v1 = design.first_order(gradients)
+    g0, v0 = design.zeroth_order(values, z, sigma)
+    assert np.all(np.abs(g1 - truth) < 4 * np.sqrt(v1 / 3))
+    assert np.all(np.abs(g0 - truth) < 4 * np.sqrt(v0 / 3))
+    assert v0 > 3 * v1
+
+
+def test_the_mixed_estimate_leans_on_the_less_noisy_one_and_drops_a_biased_gradient():
+    """A linear f: the exact gradients do not vary, so α = 1. A step f (gradient 0 almost
+    everywhere, its smoothed gradient not): the first-order estimate is biased, far outside
+    the zeroth-order one's confidence, so α = 0 and the estimate is the zeroth-order one."""
+    rng = np.random.default_rng(1)
+    sigma, u = 0.05, np.array([0.5, 0.5])
+    z = rng.standard_normal((64, 2))
+    x = u + sigma * z
+    slope = np.array([2.0, -1.0])
+    g, alpha = design.mixed(np.tile(slope, (64, 1)), x @ slope, z, sigma)
+    assert alpha == pytest.approx(1.0)
+    np.testing.assert_allclose(g, slope)
+    steps = (x[:, 0] > 0.5).astype(float)
+    g, alpha = design.mixed(np.zeros((64, 2)), steps, z, sigma)
+    assert alpha == 0.0
+    # The smoothed step's gradient along u0 is the Gaussian's density at 0 over σ: 7.98.
+    assert g[0] == pytest.approx(1 / (np.sqrt(2 * np.pi) * sigma), rel=0.35)
+
+
+# ----------------------------------------------------------------------------- through a rollout
+
+
+def test_the_exact_design_gradient_matches_central_differences():
+    """d(objective)/du through 30 steps of the steered blob (float64), against central
+    differences of the same rollout."""
+    with jax.enable_x64(True):
+        problem = _problem(steps=30, dtype="float64")
+        u = np.array([0.7, 0.6, 0.4])
+        grad = jax.grad(lambda v: problem.value(v)[0])(jnp.asarray(u))
+        value = jax.jit(lambda v: problem.value(v)[0])
+        eps = 1e-4
+        for k in range(3):
+            step = np.zeros(3)
+            step[k] = eps
+            fd = (float(value(jnp.asarray(u + step))) - float(value(jnp.asarray(u - step)))) / (
+                2 * eps
+            )
+            assert float(grad[k]) == pytest.approx(fd, rel=2e-3, abs=1e-6), k
+        assert float(jnp.max(jnp.abs(grad))) > 1e-3  # the objective moves with the design
+
+
+@pytest.mark.parametrize("method", design.METHODS)
+def test_every_method_keeps_its_budget_and_its_best_so_far(steer, method):
+    """Each method evaluates no more than its rollouts, records the running best of what it
+    evaluated, and returns the design that scored it."""
+    problem, evaluators = steer
+    history = design.optimise(problem, method, rollouts=12, seed=3, evaluators=evaluators)
+    assert 1 <= len(history.value) <= 12
+    values = np.asarray(history.value)
+    assert np.all(np.isfinite(values))
+    np.testing.assert_array_equal(history.best, np.maximum.accumulate(values))
+    again = evaluators.values(history.best_design[None])[0][0]
+    assert again == pytest.approx(history.best[-1], abs=1e-6)
+    assert np.all((history.best_design >= 0) & (history.best_design <= 1))
+
+
+def test_the_smoothed_ascent_improves_on_the_scene_s_design(steer):
+    """From the scene's gravity (straight down), the mixed estimator's ascent moves the blob
+    toward the target: its best of 24 rollouts beats the start by a clear margin."""
+    problem, evaluators = steer
+    start = evaluators.values(problem.start[None])[0][0]
+    history = design.optimise(
+        problem, "mixed", rollouts=24, seed=0, evaluators=evaluators, learning_rate=0.1
+    )
+    assert history.best[-1] > start + 0.05
+
+
+# ----------------------------------------------------------------------------- the command
+
+
+def test_jpbf_design_writes_the_best_design_and_refuses_bad_input(tmp_path, capsys):
+    path = tmp_path / "steer.toml"
+    path.write_text(STEER.format(steps=20))
+    out = tmp_path / "design.json"
+    common = [
+        "design", str(path), "--vars", "gravity_keys.1-3.value.0=-6,6",
+        "--objective", "inside", "--group", "water",
+    ]  # fmt: skip
+    code = main(
+        common
+        + ["--region", "0.25,0,0.4,0.2", "--method", "random,cma", "--rollouts", "8"]
+        + ["--out", str(out)]
+    )
+    assert code == 0
+    document = json.loads(out.read_text())
+    assert {r["method"] for r in document["runs"]} == {"random", "cma"}
+    best = document["best"]
+    assert best["objective"] == max(max(r["best"]) for r in document["runs"])
+    assert set(best["overrides"]) == {f"gravity_keys.{k}.value" for k in (1, 2, 3)}
+    assert "run it: jpbf run" in capsys.readouterr().out
+    for extra, words in [
+        (["--region", "0.25,0,0.4"], "--region expects 4 numbers"),
+        (["--region", "0.25,0,0.4,0.2", "--method", "newton"], "--method: unknown newton"),
+    ]:
+        code = main(common + extra + ["--rollouts", "4", "--out", str(tmp_path / "x.json")])
+        err = capsys.readouterr().err
+        assert code == 2 and words in err and len(err.strip().splitlines()) == 1

@@ -3,7 +3,7 @@ against random search and CMA-ES, every method from several seeds on three probl
 or more design variables.
 
     python experiments/design.py [--problems steer,pour,slosh] [--seconds 60] [--seeds 5]
-                                 [--methods mixed,smoothed,clipped,random,cma] [--small]
+                                 [--methods mixed,mixed_clipped,smoothed,clipped,random,cma]
 
 Problems (scenes written here, small enough for a 2-core CPU):
 
@@ -137,6 +137,11 @@ def slosh_problem(small: bool):
     return design.Problem(built, variables, calm, scene.steps)
 
 
+LABELS = {
+    "Inside": "fraction inside at the end (best so far)",
+    "Calm": "−½|v|² over the last 20 steps, J/kg (best so far)",
+}
+
 PROBLEMS = {"steer": steer_problem, "pour": pour_problem, "slosh": slosh_problem}
 
 
@@ -174,7 +179,11 @@ def plot(result: dict, path: Path) -> None:
         ax.axhline(problem["scene_design"], color="0.5", ls=":", lw=1, label="scene's design")
         ax.set_title(f"{name}: {problem['variables']} variables", fontsize=9)
         ax.set_xlabel("wall time, s (compiling excluded)")
-        ax.set_ylabel(problem["objective"], fontsize=8)
+        ax.set_ylabel(LABELS[problem["objective"]], fontsize=8)
+        # From a little below the scene's design: the first draws' worst values say little.
+        finals = [r["best"][-1] for r in problem["runs"]]
+        low = min(problem["scene_design"], min(finals))
+        ax.set_ylim(low - 0.25 * (max(finals) - low), max(finals) + 0.1 * (max(finals) - low))
     axes[0][0].legend(fontsize=7)
     fig.text(
         0.01, 0.005, f"{result['command']}, {result['date']}, {result['hardware']}", fontsize=6
@@ -186,13 +195,17 @@ def plot(result: dict, path: Path) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--problems", default="steer,pour,slosh")
-    parser.add_argument("--methods", default="mixed,smoothed,clipped,random,cma")
+    parser.add_argument("--methods", default="mixed,mixed_clipped,smoothed,clipped,random,cma")
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--small", action="store_true", help="a smoke run")
     parser.add_argument("--out", default=str(RESULTS / "design.json"))
+    parser.add_argument("--replot", action="store_true", help="the picture from --out only")
     args = parser.parse_args(argv)
+    if args.replot:
+        plot(json.loads(Path(args.out).read_text()), Path(args.out).with_suffix(".png"))
+        return 0
     methods = args.methods.split(",")
     command = "python experiments/design.py " + " ".join(
         f"--{k} {v}" for k, v in vars(args).items() if v not in (False, None) and k != "out"

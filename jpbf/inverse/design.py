@@ -2,8 +2,10 @@
 objective over a rollout, by gradient estimators that survive chaos and by gradient-free
 baselines, all run by one harness and charged by wall time.
 
+    scene = jpbf.load("pour.toml"); built = jpbf.build(scene)
     problem = Problem(built, parse_variables(["motion.0.keys.1-12.rotation=-150,0"]),
-                      Inside(built.groups["wine"], lo=(0.44, 0.0), hi=(0.74, 0.15)))
+                      Inside(built.groups["wine"], lo=(0.44, 0.0), hi=(0.74, 0.15)),
+                      steps=scene.steps)
     history = optimise(problem, "mixed", seconds=120, seed=0)
 
 A design is a point u of the unit cube, one coordinate per `Variable` (its value is
@@ -24,6 +26,9 @@ Methods (`METHODS`), each charged the rollouts it runs:
   α-order estimator of Suh et al. 2022, "Do Differentiable Simulators Give Better Policy
   Gradients?": where the flow is chaotic or discontinuous the exact gradient is biased or
   has a huge variance, and the zeroth-order estimate is not);
+- "mixed_clipped": the same with the clipped gradients of "clipped" as the first-order
+  samples (biased, but of far smaller variance than the exact ones through a chaotic flow;
+  the bias test still guards the mix);
 - "random": designs drawn uniformly in the box, `batch` at a time;
 - "cma": CMA-ES (the `cma` package) in the box, a population of `batch`.
 
@@ -47,8 +52,8 @@ from jpbf.physics import neighbors as nbr
 from jpbf.physics.state import Params, State
 from jpbf.simulate.rollout import simulator_for
 
-METHODS = ("exact", "clipped", "smoothed", "zeroth", "mixed", "random", "cma")
-GRADIENT_METHODS = ("exact", "clipped", "smoothed", "zeroth", "mixed")
+METHODS = ("exact", "clipped", "smoothed", "zeroth", "mixed", "mixed_clipped", "random", "cma")
+GRADIENT_METHODS = ("exact", "clipped", "smoothed", "zeroth", "mixed", "mixed_clipped")
 
 # The scene keys of parameters a design may set (`Params` fields; vectors take a component).
 PARAMETER_KEYS = {
@@ -416,7 +421,7 @@ def optimise(
     if method in ("random", "cma", "zeroth"):
         evaluators.values(warm)
     else:
-        evaluators.gradients(warm, clipped=method == "clipped")
+        evaluators.gradients(warm, clipped=method in ("clipped", "mixed_clipped"))
     history.compile_seconds = time.perf_counter() - t0
 
     start_clock = time.perf_counter()
@@ -460,7 +465,9 @@ def optimise(
                 values, over = evaluators.values(designs)
                 grads = None
             else:
-                values, over, grads = evaluators.gradients(designs)
+                values, over, grads = evaluators.gradients(
+                    designs, clipped=method == "mixed_clipped"
+                )
             history.record(start_clock, designs, values, over)
             keep = ~over & np.isfinite(values)
             if keep.sum() < 2:

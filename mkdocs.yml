@@ -12,6 +12,7 @@ nav:
   - Bodies as boundaries: boundaries.md
   - Gradients: gradients.md
   - Fitting to observations: fitting.md
+  - Design optimisation: design.md
   - Sweeps and presets: sweeps.md
   - Validation: validation.md
   - Solver and stability: solver.md
@@ -26,7 +27,7 @@ nav:
       - Sweeps and the speed–accuracy trade: tutorials/03_sweeps_and_tradeoffs.ipynb
       - Containers, events and surfaces: tutorials/04_containers.ipynb
       - Validation: tutorials/05_validation.ipynb
-      - Inverse design of a pour: tutorials/06_inverse_design.ipynb
+      - Inverse design: tutorials/06_inverse_design.ipynb
   - Architecture: architecture.md
   - API reference: api.md
 theme:

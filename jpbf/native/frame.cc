@@ -87,14 +87,8 @@ struct FrameTerms {
     }
     T grad[DIM] = {};
     T wall = walls.Fraction(xi, grad);
-    for (int64_t b = 0; planes && b < n_planes; ++b) {  // φ_b(d) and φ_b'(d) n
-      if (!(plane_roles[b] & kDensity)) continue;
-      const T* plane = planes + (i * n_planes + b) * (DIM + 1);
-      T distance = plane[DIM], slope;
-      for (int d = 0; d < DIM; ++d) distance += plane[d] * xi[d];
-      wall += walls.Planar(distance, &slope);
-      for (int d = 0; d < DIM; ++d) grad[d] += slope * plane[d];
-    }
+    if (planes) walls.AddPlanes(xi, planes + i * n_planes * (DIM + 1), n_planes, plane_roles,
+                                &wall, grad);
     rho[i] = mass[i] * self_w + sum;
     phi[i] = wall;
     number[i] = scale * (kernel.h2 * kernel.h2 * kernel.h2 + cubes) + wall;

@@ -175,6 +175,21 @@ struct Walls {
     return phi;
   }
 
+  // The bodies' density planes at x (bodies.boundary_terms): adds each plane's φ_b(d) to
+  // *phi and φ_b'(d) n to grad, in the planes' order. `planes`: x's n_planes planes
+  // (n, c), each [DIM + 1]; only those whose role has the kDensity bit count.
+  void AddPlanes(const T* x, const T* planes, int64_t n_planes, const int64_t* roles, T* phi,
+                 T grad[DIM]) const {
+    for (int64_t b = 0; b < n_planes; ++b) {
+      if (!(roles[b] & kDensity)) continue;
+      const T* plane = planes + b * (DIM + 1);
+      T distance = plane[DIM], slope;
+      for (int d = 0; d < DIM; ++d) distance += plane[d] * x[d];
+      *phi += Planar(distance, &slope);
+      for (int d = 0; d < DIM; ++d) grad[d] += slope * plane[d];
+    }
+  }
+
   // Returns φ(x); adds ∇φ(x) to grad: ∂(w u³)/∂x_a = −6 w u² z_a s_a.
   T Fraction(const T* x, T grad[DIM]) const {
     T phi = 0;

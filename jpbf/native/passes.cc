@@ -191,13 +191,9 @@ void SolveOne(const T* x_in, const int32_t* idx, const T* mass, const int8_t* dy
           T* gw = wall_grad + i * DIM;
           for (int d = 0; d < DIM; ++d) gw[d] = 0;
           if (walls_on) wall_phi = walls.Fraction(xi, gw);
-          for (int64_t b = 0; planes && b < n_planes; ++b) {  // φ_b(d) and φ_b'(d) n
-            if (!(plane_roles[b] & kDensity)) continue;
-            const T* plane = planes + (i * n_planes + b) * (DIM + 1);
-            T distance = plane[DIM], slope;
-            for (int d = 0; d < DIM; ++d) distance += plane[d] * xi[d];
-            wall_phi += walls.Planar(distance, &slope);
-            for (int d = 0; d < DIM; ++d) gw[d] += slope * plane[d];
+          if (planes) {  // φ_b(d) and φ_b'(d) n
+            walls.AddPlanes(xi, planes + i * n_planes * (DIM + 1), n_planes, plane_roles,
+                            &wall_phi, gw);
           }
           for (int d = 0; d < DIM; ++d) grad_i[d] += gw[d];
         }

@@ -255,7 +255,8 @@ def main(argv=None) -> int:
             print(f"  {method:9s} median best {s['median']:.4f}", flush=True)
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=1, default=float) + "\n")
+        # Compact: the histories hold every evaluated design (thousands a run).
+        out.write_text(json.dumps(result, default=float, separators=(",", ":")) + "\n")
     plot(result, Path(args.out).with_suffix(".png"))
     print(f"wrote {args.out}")
     return 0

@@ -154,7 +154,7 @@ def cmd_design(args) -> int:
         best=dict(
             method=winner.method,
             seed=winner.seed,
-            objective=winner.best[-1],
+            objective=winner.as_dict()["best"][-1],  # as its run records it
             values=dict(zip([v.key for v in variables], problem.values_of(winner.best_design))),
             overrides=overrides,
         ),

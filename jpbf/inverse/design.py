@@ -353,16 +353,21 @@ class History:
             self.best.append(best)
 
     def as_dict(self) -> dict:
+        """The history as JSON-ready lists (values to 7 significant digits, times to ms)."""
         return dict(
             method=self.method,
             seed=self.seed,
             compile_seconds=round(self.compile_seconds, 2),
             seconds=[round(s, 3) for s in self.seconds],
-            value=self.value,
-            best=self.best,
+            value=_significant(self.value),
+            best=_significant(self.best),
             best_design=None if self.best_design is None else self.best_design.tolist(),
-            alphas=self.alphas,
+            alphas=_significant(self.alphas),
         )
+
+
+def _significant(values, digits: int = 7) -> list:
+    return [float(f"{v:.{digits}g}") for v in values]
 
 
 class Evaluators:

@@ -28,11 +28,11 @@ RESULTS = Path(__file__).parent / "results"
 ORIGINAL = (bodies.leak_mask, bodies.project_out, solver._native_body_passes)
 
 
-def _no_leaks(params, state, new_position, config):
+def _no_leaks(params, state, new_position, config, reach=None):
     return jnp.zeros(new_position.shape[0], bool)
 
 
-def _no_push(params, state, position, config, rounds=2):
+def _no_push(params, state, position, config, rounds=2, reach=None):
     return position
 
 

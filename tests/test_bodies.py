@@ -17,7 +17,7 @@ from jpbf import native
 from jpbf.physics import bodies, kernels, solver
 from jpbf.physics.state import lattice_constants
 from jpbf.scene import build, validate
-from jpbf.simulate.rollout import simulator_for
+from jpbf.simulate.rollout import Simulator, simulator_for
 
 pytestmark = pytest.mark.xdist_group("bodies")
 
@@ -770,6 +770,66 @@ def test_the_compiled_leak_count_is_the_reference_s(sphere_file):
     radius = np.linalg.norm(np.asarray(end) - centre, axis=1)
     inside_at_end = masks["jax"] & (np.abs(radius - 0.12) < 0.02)
     assert 20 < masks["jax"].sum() < n - 20 and inside_at_end.sum() > 5
+
+
+@pytest.mark.float32
+@pytest.mark.skipif(not native.available(), reason="compiled kernels not built")
+def test_the_reads_a_trace_s_floor_skips_would_find_nothing(sphere_file):
+    """The push out and the leak test after the passes read a mesh only where the trace's
+    floor (`bodies.Reach`) leaves a push or a leak possible: on moves in, out, through and
+    beside the shell, they move and count exactly the particles the full reads do, and the
+    floors skip most of them."""
+    scene = _scene(SPHERE.format(file=sphere_file, duration=0.8, turn=0.4))
+    built = build(scene)
+    config, params = built.config, built.params
+    assert bodies.gated(config.bodies[0], config)
+    rng = np.random.default_rng(5)
+    n = 4000
+    centre = np.full(3, 0.15)
+    start = centre + rng.uniform(-0.14, 0.14, (n, 3))
+    predicted = start + rng.normal(0.0, 0.02, (n, 3))
+    final = predicted + rng.normal(0.0, 0.001, (n, 3))  # what the passes move
+    state = dataclasses.replace(
+        built.state,
+        position=jnp.asarray(start, jnp.float32),
+        velocity=jnp.zeros((n, 3), jnp.float32),
+        mass=jnp.ones(n, jnp.float32),
+        static=jnp.zeros(n, bool),
+    )
+    predicted, final = jnp.asarray(predicted, jnp.float32), jnp.asarray(final, jnp.float32)
+    _, reach = bodies.contact_planes(params, state, predicted, config)
+    floor = np.asarray(reach.floor(0, final))
+    skipped = floor >= bodies.body_margin(config)
+    assert 0.2 < skipped.mean() < 0.95
+    full = np.asarray(bodies.project_out(params, state, final, config))
+    gated = np.asarray(bodies.project_out(params, state, final, config, reach=reach))
+    np.testing.assert_array_equal(gated, full)
+    assert (np.abs(full - np.asarray(final)).max(axis=1) > 0).sum() > 50  # some were pushed
+    full = np.asarray(bodies.leak_mask(params, state, final, config))
+    gated = np.asarray(bodies.leak_mask(params, state, final, config, reach))
+    np.testing.assert_array_equal(gated, full)
+    assert 20 < full.sum() < n - 20
+
+
+@pytest.mark.float32
+@pytest.mark.skipif(not native.available(), reason="compiled kernels not built")
+def test_a_run_with_the_floors_is_the_run_without_them_to_the_bit(sphere_file, monkeypatch):
+    """The sphere under turning gravity for 50 steps, its reads gated by the trace's floors
+    and not: the same positions, velocities and leak count, bit for bit."""
+    scene = _scene(SPHERE.format(file=sphere_file, duration=0.2, turn=0.1))
+    built = build(scene)
+    runs = {}
+    for label in ("gated", "full"):
+        if label == "full":
+            monkeypatch.setattr(bodies, "gated", lambda body, config: False)
+        sim = Simulator(built.config)  # its own compilation, traced with the patch
+        last = list(sim.frames(built.params, built.state, scene.steps, scene.steps))[-1]
+        runs[label] = last.state
+    for field in ("position", "velocity"):
+        np.testing.assert_array_equal(
+            getattr(runs["gated"], field), getattr(runs["full"], field)
+        )
+    assert int(runs["gated"].leaks) == int(runs["full"].leaks)
 
 
 TRAY = """

@@ -458,10 +458,20 @@ def density(position, idx, mass, *, h: float):
     return call(position, idx, mass, h=np.float64(h))
 
 
-def sample_field(values, unsigned_cells, x, *, origin, cell: float):
+def _active_flags(active, points):
+    """`active` [...] bool as the field calls take it: uint8, or empty (every point)."""
+    import jax.numpy as jnp
+
+    if active is None:
+        return np.zeros((0,), np.uint8)
+    return jnp.broadcast_to(active, points.shape[:-1]).astype(jnp.uint8)
+
+
+def sample_field(values, unsigned_cells, x, *, origin, cell: float, active=None):
     """A sampled distance field's s [...] and renormalised gradient [..., dim] at points
     [..., dim] (fields.cc; `jpbf.physics.bodies.sample_field` is the reference). `values` and
-    `unsigned_cells` (uint8 per cell, or an empty array) are the field's, never batched."""
+    `unsigned_cells` (uint8 per cell, or an empty array) are the field's, never batched.
+    `active` [...] bool (None: all): the points read; the others get s = 0 and ∇s = 0."""
     import jax
 
     _require()
@@ -471,7 +481,12 @@ def sample_field(values, unsigned_cells, x, *, origin, cell: float):
         vmap_method="expand_dims",
     )
     return call(
-        values, unsigned_cells, x, origin=np.asarray(origin, np.float64), cell=np.float64(cell)
+        values,
+        unsigned_cells,
+        x,
+        _active_flags(active, x),
+        origin=np.asarray(origin, np.float64),
+        cell=np.float64(cell),
     )
 
 
@@ -489,10 +504,13 @@ def _move_attributes(origin, cell, steps, role) -> dict:
     )
 
 
-def leak_field(values, unsigned_cells, before, after, *, origin, cell, tolerance, steps, role):
+def leak_field(
+    values, unsigned_cells, before, after, *, origin, cell, tolerance, steps, role, active=None
+):
     """The leak count's test of one body along moves before → after [..., dim] (fields.cc;
     `jpbf.physics.bodies.leak_mask`'s reference path): uint8 [...], 1 where the move ends
-    inside the body or passes through it. `role` as `trace_field`'s."""
+    inside the body or passes through it. `role` as `trace_field`'s. `active` [...] bool
+    (None: all): the moves tested; the others read 0."""
     import jax
 
     _require()
@@ -506,6 +524,7 @@ def leak_field(values, unsigned_cells, before, after, *, origin, cell, tolerance
         unsigned_cells,
         before,
         after,
+        _active_flags(active, before),
         tolerance=np.float64(tolerance),
         **_move_attributes(origin, cell, steps, role),
     )

@@ -8,7 +8,9 @@
 // Inputs: values [*shape] (float32 or float64), the field's nodes; unsigned_cells, one byte per
 // cell ([*(shape - 1)], or empty): where set, the cell's corners are read as |s| (the false sign
 // flips of an open sheet's field, `jpbf.scene.meshes.unsigned_cells`); points [..., dim] in the
-// field's dtype. Attributes: origin (dim numbers) and cell.
+// field's dtype; active (the reads and the leak test), one byte per point or empty: where 0,
+// the point is not read (a bound already answers it). Attributes: origin (dim numbers) and
+// cell.
 #include <cmath>
 #include <cstdint>
 #include <vector>
@@ -128,12 +130,28 @@ struct Role {
   }
 };
 
+// Which points a call reads: all, or where `flags` (one byte per point, repeating when the
+// points are batched and the flags are not) is set. A point not read gets 0 (s, ∇s) or 0
+// (leaked): the caller knows its answer already (`jpbf.physics.bodies.Reach`).
+struct Active {
+  const uint8_t* flags = nullptr;  // null: every point
+  int64_t count = 1;
+  bool operator()(int64_t i) const { return flags == nullptr || flags[i % count] != 0; }
+};
+
 // The points split over the kernels' worker threads (threads.h; one below a few thousand).
 template <typename T, int D>
-void SampleAll(const Field<T, D>& field, const T* x, int64_t count, T* s_out, T* grad_out) {
+void SampleAll(const Field<T, D>& field, const T* x, int64_t count, const Active& active,
+               T* s_out, T* grad_out) {
   jpbf::RunWorkers(jpbf::WorkerCount(count), count, [&](int, int64_t first, int64_t last) {
-    for (int64_t i = first; i < last; ++i)
-      s_out[i] = field.Sample(x + i * D, true, grad_out + i * D);
+    for (int64_t i = first; i < last; ++i) {
+      if (active(i)) {
+        s_out[i] = field.Sample(x + i * D, true, grad_out + i * D);
+      } else {
+        s_out[i] = T(0);
+        for (int d = 0; d < D; ++d) grad_out[i * D + d] = T(0);
+      }
+    }
   });
 }
 
@@ -185,9 +203,13 @@ void TraceAll(const Field<T, D>& field, const Role<T>& role, const T* start, int
 // for what the reference does in two reads, a select and a trace.
 template <typename T, int D>
 void LeakAll(const Field<T, D>& field, const Role<T>& role, const T* before, const T* after,
-             int64_t count, T tolerance, int64_t steps, uint8_t* out) {
+             int64_t count, const Active& active, T tolerance, int64_t steps, uint8_t* out) {
   jpbf::RunWorkers(jpbf::WorkerCount(count), count, [&](int, int64_t first, int64_t last) {
     for (int64_t i = first; i < last; ++i) {
+      if (!active(i)) {
+        out[i] = 0;
+        continue;
+      }
       const T* a = before + i * D;
       const T* b = after + i * D;
       const T d_after = role.Distance(field.Sample(b, false, nullptr), D, nullptr);
@@ -251,21 +273,35 @@ ffi::Error ReadField(const ffi::AnyBuffer& values, const ffi::AnyBuffer& unsigne
   return ffi::Error::Success();
 }
 
+// `active`: empty (every point), or uint8, one per point (or per point of one batch member).
+ffi::Error ReadActive(const ffi::AnyBuffer& active, int64_t count, Active* out) {
+  if (active.element_count() == 0) return ffi::Error::Success();
+  const int64_t flags = static_cast<int64_t>(active.element_count());
+  if (active.element_type() != ffi::U8 || count % flags != 0)
+    return ffi::Error::InvalidArgument("active must be uint8, one per point");
+  out->flags = reinterpret_cast<const uint8_t*>(active.untyped_data());
+  out->count = flags;
+  return ffi::Error::Success();
+}
+
 ffi::Error SampleFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
-                           ffi::AnyBuffer x, ffi::Span<const double> origin, double cell,
+                           ffi::AnyBuffer x, ffi::AnyBuffer active_flags,
+                           ffi::Span<const double> origin, double cell,
                            ffi::Result<ffi::AnyBuffer> s, ffi::Result<ffi::AnyBuffer> grad) {
   FieldArguments f;
   if (ffi::Error error = ReadField(values, unsigned_cells, x, origin, &f); error.failure())
     return error;
   const int64_t count = static_cast<int64_t>(x.element_count()) / f.dim;
+  Active active;
+  if (ffi::Error error = ReadActive(active_flags, count, &active); error.failure()) return error;
   auto run = [&](auto zero) {
     using T = decltype(zero);
     if (f.dim == 2)
       SampleAll(Field<T, 2>(values.typed_data<T>(), f.flags, f.shape, origin.begin(), cell),
-                x.typed_data<T>(), count, s->typed_data<T>(), grad->typed_data<T>());
+                x.typed_data<T>(), count, active, s->typed_data<T>(), grad->typed_data<T>());
     else
       SampleAll(Field<T, 3>(values.typed_data<T>(), f.flags, f.shape, origin.begin(), cell),
-                x.typed_data<T>(), count, s->typed_data<T>(), grad->typed_data<T>());
+                x.typed_data<T>(), count, active, s->typed_data<T>(), grad->typed_data<T>());
     return ffi::Error::Success();
   };
   return x.element_type() == ffi::F32 ? run(0.0f) : run(0.0);
@@ -304,7 +340,7 @@ ffi::Error TraceFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
 }
 
 ffi::Error LeakFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
-                         ffi::AnyBuffer before, ffi::AnyBuffer after,
+                         ffi::AnyBuffer before, ffi::AnyBuffer after, ffi::AnyBuffer active_flags,
                          ffi::Span<const double> origin, double cell, double tolerance,
                          int64_t steps, int64_t absolute, double middle, double half_thickness,
                          ffi::Result<ffi::AnyBuffer> leaked) {
@@ -318,13 +354,15 @@ ffi::Error LeakFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
   if (leaked->element_type() != ffi::U8 ||
       static_cast<int64_t>(leaked->element_count()) != count)
     return ffi::Error::InvalidArgument("leaked must be uint8, one per point");
+  Active active;
+  if (ffi::Error error = ReadActive(active_flags, count, &active); error.failure()) return error;
   uint8_t* out = reinterpret_cast<uint8_t*>(leaked->untyped_data());
   auto run = [&](auto zero) {
     using T = decltype(zero);
     const Role<T> role{absolute != 0, T(middle), T(half_thickness)};
     auto go = [&](const auto& field) {
-      LeakAll(field, role, before.typed_data<T>(), after.typed_data<T>(), count, T(tolerance),
-              steps, out);
+      LeakAll(field, role, before.typed_data<T>(), after.typed_data<T>(), count, active,
+              T(tolerance), steps, out);
     };
     if (f.dim == 2)
       go(Field<T, 2>(values.typed_data<T>(), f.flags, f.shape, origin.begin(), cell));
@@ -342,6 +380,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfSampleField, SampleFieldImpl,
                                   .Arg<ffi::AnyBuffer>()  // values
                                   .Arg<ffi::AnyBuffer>()  // unsigned_cells (or empty)
                                   .Arg<ffi::AnyBuffer>()  // x
+                                  .Arg<ffi::AnyBuffer>()  // active (or empty)
                                   .Attr<ffi::Span<const double>>("origin")
                                   .Attr<double>("cell")
                                   .Ret<ffi::AnyBuffer>()   // s
@@ -370,6 +409,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfLeakField, LeakFieldImpl,
                                   .Arg<ffi::AnyBuffer>()  // unsigned_cells (or empty)
                                   .Arg<ffi::AnyBuffer>()  // before
                                   .Arg<ffi::AnyBuffer>()  // after
+                                  .Arg<ffi::AnyBuffer>()  // active (or empty)
                                   .Attr<ffi::Span<const double>>("origin")
                                   .Attr<double>("cell")
                                   .Attr<double>("tolerance")

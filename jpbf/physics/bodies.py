@@ -33,6 +33,8 @@ add up:
 * the collision response after each iteration: fluid is kept `margin` (half a spacing, the
   first lattice layer) on its side of the plane, moved along n; after the iterations, the
   true field pushes out along ∇D whatever the plane missed (a sharp edge, a hole's rim).
+  The trace's last D bounds D anywhere near it (`Reach`), so these reads and the leak test
+  skip the particles the bound already answers (most of them, away from the walls).
 
 Leaks are counted every step, independently of the response (`leak_mask`): a fluid particle
 that ends inside a body, or whose move passes through one (traced), is a leak.
@@ -202,7 +204,7 @@ def box_distance(x, center, half):
     side = jnp.where(offset < 0, -1.0, 1.0).astype(x.dtype)
     q = jnp.abs(offset) - jnp.asarray(half, x.dtype)
     outside = jnp.maximum(q, 0.0)
-    outside_sq = jnp.sum(outside * outside, axis=1)
+    outside_sq = _dot(outside, outside)
     is_out = outside_sq > 0
     norm = jnp.sqrt(jnp.where(is_out, outside_sq, 1.0))
     deepest = jnp.max(q, axis=1)
@@ -212,16 +214,22 @@ def box_distance(x, center, half):
     return distance, gradient
 
 
-def sample_field(field: SampledField, x, gradient: bool = True, compiled: bool = False):
+def sample_field(
+    field: SampledField, x, gradient: bool = True, compiled: bool = False, active=None
+):
     """s [N] and ∇s [N, dim] of a `SampledField` at points [N, dim]: trilinear between
     nodes (|s| at a flagged cell's corners), and the interpolant's own gradient
     (renormalised), so that a step along it changes s as the field says; beyond the grid,
     |s| grows by the distance to it. Without `gradient`, ∇s is None.
 
     `compiled`: the values from jpbf/native/fields.cc (the same formulas), the derivatives
-    from this function's pure-JAX form."""
+    from this function's pure-JAX form. `active` [N] bool (compiled only; None: all): the
+    points read, the others left unread (s and ∇s 0) for a caller that knows their answer."""
     if compiled:
-        s, grad = _compiled_sample(field, x)
+        if active is None:
+            s, grad = _compiled_sample(field, x)
+        else:
+            s, grad = _compiled_masked_sample(field, x, active)
         return s, grad if gradient else None
     return _pure_sample(field, x, gradient)
 
@@ -292,20 +300,45 @@ def _compiled_sample_call(field: SampledField, x):
 _compiled_sample = autodiff.with_pure_derivatives(_compiled_sample_call, _pure_sample)
 
 
-def distance(body: Body, x, gradient: bool = True, compiled: bool = False):
+def _compiled_masked_call(field: SampledField, x, active):
+    from jpbf import native
+
+    return native.sample_field(
+        *_field_arrays(field, x.dtype), x, origin=field.origin, cell=field.cell, active=active
+    )
+
+
+def _pure_masked_sample(field: SampledField, x, active):
+    s, grad = _pure_sample(field, x)
+    return jnp.where(active, s, 0.0), jnp.where(active[:, None], grad, 0.0)
+
+
+_compiled_masked_sample = autodiff.with_pure_derivatives(_compiled_masked_call, _pure_masked_sample)
+
+
+def distance(body: Body, x, gradient: bool = True, compiled: bool = False, active=None):
     """The body's distance D [N] at points [N, dim] in its frame (< 0 inside), and ∇D (None
     without `gradient`). A sheet's D = |s| − t/2 is the distance from the sheet on either
-    side: fluid on each side is held there."""
+    side: fluid on each side is held there. `active` (None: all) as `sample_field`'s: the
+    points left unread get D = `UNREAD` and ∇D = 0."""
     if body.shape == "box":
         d, grad = box_distance(x, body.center, body.half)
         return d, grad if gradient else None
-    s, grad = sample_field(body.field, x, gradient, compiled)
+    s, grad = sample_field(body.field, x, gradient, compiled, active)
     if body.role == "obstacle":
-        return s, grad
-    middle = 0.5 * body.thickness if body.role == "container" else 0.0
-    side = jnp.where(s < middle, -1.0, 1.0).astype(x.dtype)
-    d = side * (s - middle) - 0.5 * body.thickness
-    return d, side[:, None] * grad if gradient else None
+        d = s
+    else:
+        middle = 0.5 * body.thickness if body.role == "container" else 0.0
+        side = jnp.where(s < middle, -1.0, 1.0).astype(x.dtype)
+        d = side * (s - middle) - 0.5 * body.thickness
+        grad = side[:, None] * grad if gradient else None
+    if active is not None and compiled:
+        d = jnp.where(active, d, UNREAD)
+    return d, grad
+
+
+# D of a point a gated read left unread (`Reach`): beyond any margin or kernel.
+UNREAD = 1e30
 
 
 def body_distance_values(s: np.ndarray, role: str, thickness: float) -> np.ndarray:
@@ -369,6 +402,16 @@ def step_time(params, state):
     return state.step.astype(params.dt.dtype) * params.dt
 
 
+def _dot(a, b, keepdims: bool = False):
+    """Σ_k a_k b_k over the last axis (a few components), written out: XLA's CPU reduction
+    of a 2- or 3-long axis is a separate kernel costing 10 μs at 4 000 particles, where the
+    sum of products fuses into the elementwise work around it."""
+    total = functools.reduce(
+        lambda x, y: x + y, [a[..., k] * b[..., k] for k in range(a.shape[-1])]
+    )
+    return total[..., None] if keepdims else total
+
+
 # ----------------------------------------------------------------------------- planes
 
 
@@ -394,7 +437,7 @@ class Planes(NamedTuple):
 
     def distance(self, position):
         """[N, P] each plane's d at positions [N, dim]."""
-        return jnp.sum(self.normal * position[:, None, :], axis=-1) + self.offset
+        return _dot(self.normal, position[:, None, :]) + self.offset
 
 
 def trace(body: Body, start, end, margin: float, steps: int = TRACE_STEPS, compiled=False):
@@ -409,7 +452,7 @@ def trace(body: Body, start, end, margin: float, steps: int = TRACE_STEPS, compi
 
 def _pure_trace(body: Body, margin: float, steps: int, start, end):
     delta = end - start
-    length = jnp.sqrt(jnp.sum(delta * delta, axis=1))
+    length = jnp.sqrt(_dot(delta, delta))
     inverse = 1.0 / jnp.maximum(length, 1e-30)
 
     def advance(_, s):  # a fori_loop, not unrolled: 7.6x faster to run, quicker to compile
@@ -596,12 +639,12 @@ def _density_plane(body: Body, p: Pose | None, position, config, fallback):
     edge within the step). Where the box is out of reach, `fallback` (its traced normal)."""
     phi, grad = box_fraction(body, _to_body(p, position), config)
     grad = grad if p is None else p.direction_to_world(grad)
-    square = jnp.sum(grad * grad, axis=1, keepdims=True)
+    square = _dot(grad, grad, keepdims=True)
     reached = square > 0  # exactly 0 where no cell of the box is in reach
     length = jnp.sqrt(jnp.where(reached, square, 1.0))  # (√ has no derivative at 0)
     normal = jnp.where(reached, -grad / length, fallback)
     d = planar_distance(phi, config)
-    return normal, d - jnp.sum(normal * position, axis=1)
+    return normal, d - _dot(normal, position)
 
 
 def _mapped_density_plane(body: Body, p: Pose | None, position, config, fallback):
@@ -612,9 +655,9 @@ def _mapped_density_plane(body: Body, p: Pose | None, position, config, fallback
         body.density, _to_body(p, position), compiled=compiled_fields(config)
     )
     grad = grad if p is None else p.direction_to_world(grad)
-    reached = jnp.sum(grad * grad, axis=1, keepdims=True) > 0.5
+    reached = _dot(grad, grad, keepdims=True) > 0.5
     normal = jnp.where(reached, grad, fallback)
-    return normal, delta - jnp.sum(normal * position, axis=1)
+    return normal, delta - _dot(normal, position)
 
 
 def _with_density_planes(params, t, position, config, normals, offsets) -> Planes:
@@ -632,25 +675,60 @@ def _with_density_planes(params, t, position, config, normals, offsets) -> Plane
     return Planes(jnp.stack(normals, axis=1), jnp.stack(offsets, axis=1))
 
 
-def contact_planes(params, state, predicted, config) -> Planes:
+class Reach(NamedTuple):
+    """Where each particle's trace of each body stopped in a step (`point` [N, dim], the
+    body's frame) and D there (`d` [N]), one entry per body (None where a body's reads are
+    not gated, `gated`). A sampled field's D changes by at most `lipschitz` per unit length
+    (the multilinear interpolant of a distance's nodes, plus 1 beyond the grid), so D ≥
+    `floor` anywhere: the step's reads after the passes skip the particles a floor already
+    answers, exactly."""
+
+    point: tuple
+    d: tuple
+
+    def floor(self, b: int, x):
+        """[N] a lower bound on body b's D at points x [N, dim] (its frame)."""
+        away = x - self.point[b]
+        gap = jnp.sqrt(_dot(away, away))
+        return jax.lax.stop_gradient(self.d[b] - lipschitz(x.shape[1]) * gap)
+
+
+def lipschitz(dim: int) -> float:
+    """A bound on |∇D| of a sampled field: √dim within the grid, where each axis's slope is
+    a mean of node differences no steeper than the distance between the nodes, and 1 more
+    for the extension beyond it."""
+    return float(np.sqrt(dim)) + 1.0
+
+
+def gated(body: Body, config) -> bool:
+    """Whether a body's reads after the passes skip what `Reach` answers: a mesh read by
+    compiled code, without unsigned cells (whose |s| breaks the Lipschitz bound)."""
+    return body.shape == "mesh" and compiled_fields(config) and body.field.unsigned_cells is None
+
+
+def contact_planes(params, state, predicted, config) -> tuple[Planes, Reach]:
     """Every particle's plane of every body (module docstring), at x* for the pose at
-    t + dt, traced from x at the pose at t."""
+    t + dt, traced from x at the pose at t, and where the traces stopped (`Reach`)."""
     dtype = predicted.dtype
     t = step_time(params, state)
     margin = body_margin(config)
     compiled = compiled_fields(config)
-    normals, offsets = [], []
+    normals, offsets, points, ds = [], [], [], []
     for body in config.bodies:
         before = pose(body, params, t, config.dim, dtype)
         after = pose(body, params, t + params.dt, config.dim, dtype)
         start = _to_body(before, state.position)
         end = _to_body(after, predicted)
         point, d, gradient = trace(body, start, end, margin, compiled=compiled)
-        at_end = d + jnp.sum(gradient * (end - point), axis=1)  # the plane's d at x*
+        at_end = d + _dot(gradient, end - point)  # the plane's d at x*
         world_normal = gradient if after is None else after.direction_to_world(gradient)
         normals.append(world_normal)
-        offsets.append(at_end - jnp.sum(world_normal * predicted, axis=1))
-    return _with_density_planes(params, t + params.dt, predicted, config, normals, offsets)
+        offsets.append(at_end - _dot(world_normal, predicted))
+        kept = gated(body, config)
+        points.append(point if kept else None)
+        ds.append(d if kept else None)
+    planes = _with_density_planes(params, t + params.dt, predicted, config, normals, offsets)
+    return planes, Reach(tuple(points), tuple(ds))
 
 
 def frame_planes(params, state, config, t=None) -> Planes:
@@ -665,28 +743,46 @@ def frame_planes(params, state, config, t=None) -> Planes:
         d, gradient = distance(body, _to_body(p, state.position), compiled=compiled)
         world_normal = gradient if p is None else p.direction_to_world(gradient)
         normals.append(world_normal)
-        offsets.append(d - jnp.sum(world_normal * state.position, axis=1))
+        offsets.append(d - _dot(world_normal, state.position))
     return _with_density_planes(params, t, state.position, config, normals, offsets)
 
 
-def project_out(params, state, position, config, rounds: int = 2):
+def project_out(params, state, position, config, rounds: int = 2, reach: Reach | None = None):
     """Dynamic positions at the step's end moved out of every body along ∇D to `margin`
     (the true fields at the pose at t + dt, `rounds` times: a concave corner's second face
     may need a second push). The iterations kept them on their planes' side; where a
     surface is sharp (a hole's rim, an edge) the plane and the field part, and this closes
-    the gap."""
+    the gap.
+
+    A gated body's field is read only where a push can come of it: in the first round
+    where `reach`'s floor is under the margin, later where the particle moved since the
+    body's last read (elsewhere the push is 0, as a read would find)."""
     dtype = position.dtype
     t = step_time(params, state) + params.dt
     margin = body_margin(config)
     compiled = compiled_fields(config)
     dynamic = state.dynamic[:, None]
-    for _ in range(rounds):
-        for body in config.bodies:
+    slack = 1e-3 * config.spacing  # the floor's own rounding
+    moved_since = [None] * len(config.bodies)  # since each body's last read
+    for round_ in range(rounds):
+        for b, body in enumerate(config.bodies):
             p = pose(body, params, t, config.dim, dtype)
-            d, gradient = distance(body, _to_body(p, position), compiled=compiled)
+            x = _to_body(p, position)
+            active = None
+            if gated(body, config):
+                if round_ > 0:
+                    active = moved_since[b]
+                elif reach is not None:
+                    active = reach.floor(b, x) < margin + slack
+            d, gradient = distance(body, x, compiled=compiled, active=active)
             normal = gradient if p is None else p.direction_to_world(gradient)
             push = jnp.maximum(margin - d, 0.0)
             position = jnp.where(dynamic, position + push[:, None] * normal, position)
+            pushed = jax.lax.stop_gradient(push > 0) & state.dynamic
+            moved_since[b] = pushed
+            moved_since = [
+                m if c == b or m is None else m | pushed for c, m in enumerate(moved_since)
+            ]
     return position
 
 
@@ -735,7 +831,7 @@ def collide(position, planes: Planes, config, dynamic=None):
         if not role & COLLIDE:
             continue
         normal = planes.normal[:, b]
-        gap = jnp.sum(normal * moved, axis=1) + planes.offset[:, b]
+        gap = _dot(normal, moved) + planes.offset[:, b]
         moved = moved + jnp.maximum(margin - gap, 0.0)[:, None] * normal
     if dynamic is None or not config.has_static:
         return moved
@@ -757,7 +853,7 @@ def body_velocity(params, state, position, body: Body, config):
 
 
 def _tangential(v, normal):
-    return v - jnp.sum(v * normal, axis=-1, keepdims=True) * normal
+    return v - _dot(v, normal, keepdims=True) * normal
 
 
 def friction_change(params, state, position, velocity, planes, config):
@@ -838,12 +934,14 @@ def _reaches_surface(body: Body, start, end, tolerance, compiled=False):
     return d <= tolerance
 
 
-def leak_mask(params, state, new_position, config):
+def leak_mask(params, state, new_position, config, reach: Reach | None = None):
     """[N] bool: fluid particles that end a step inside a body (D < 0) or whose move passes
     through one (a crossing test: a particle can jump a body thinner than its step and end
     outside it). The move is taken as straight in the body's frame, from its pose at t to
     its pose at t + dt. Only moves that can reach a surface (D(a) + D(b) ≤ |b − a|, D being
-    1-Lipschitz) are traced, and not at all in a step where there is none."""
+    1-Lipschitz) are traced, and not at all in a step where there is none. A gated body
+    with `reach` tests only the moves whose floors (`Reach.floor`, at both ends) leave a
+    leak possible."""
     from jpbf.physics.solver import _any_in_batch
 
     dtype = new_position.dtype
@@ -855,11 +953,22 @@ def leak_mask(params, state, new_position, config):
         before = _to_body(pose(body, params, t, config.dim, dtype), state.position)
         after = _to_body(pose(body, params, t + params.dt, config.dim, dtype), new_position)
         if compiled and body.field is not None:  # the same test in one compiled call
-            leaked = leaked | _compiled_leaks(body, before, after, tolerance)
+            active = None
+            if reach is not None and gated(body, config):
+                b = config.bodies.index(body)
+                low_before, low_after = reach.floor(b, before), reach.floor(b, after)
+                move = after - before
+                length = jnp.sqrt(_dot(move, move))
+                slack = 1e-3 * config.spacing
+                active = state.dynamic & (
+                    (low_after < slack) | (low_before + low_after <= length + tolerance + slack)
+                )
+            leaked = leaked | _compiled_leaks(body, before, after, tolerance, active)
             continue
         d_before, _ = distance(body, before, gradient=False, compiled=compiled)
         d_after, _ = distance(body, after, gradient=False, compiled=compiled)
-        length = jnp.sqrt(jnp.sum((after - before) ** 2, axis=1))
+        move = after - before
+        length = jnp.sqrt(_dot(move, move))
         candidate = state.dynamic & (d_before + d_after <= length + tolerance)
         through = jax.lax.cond(
             _any_in_batch(candidate),
@@ -870,8 +979,9 @@ def leak_mask(params, state, new_position, config):
     return jax.lax.stop_gradient(leaked & state.dynamic)
 
 
-def _compiled_leaks(body: Body, before, after, tolerance):
-    """`leak_mask`'s test of one mesh body in compiled code (fields.cc's LeakAll): [N] bool."""
+def _compiled_leaks(body: Body, before, after, tolerance, active=None):
+    """`leak_mask`'s test of one mesh body in compiled code (fields.cc's LeakAll): [N] bool,
+    False where `active` (None: all) is."""
     from jpbf import native
 
     field = body.field
@@ -884,6 +994,7 @@ def _compiled_leaks(body: Body, before, after, tolerance):
         tolerance=tolerance,
         steps=LEAK_TRACE_STEPS,
         role=_trace_role(body),
+        active=active,
     ).astype(bool)
 
 

@@ -663,10 +663,10 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
         predicted = predict(state, params, config)
         # Moving groups where they will be: the constraint leaves static particles there.
         predicted, wall_velocity = motion.place(params, state, predicted, state.velocity, config)
-    planes = None
+    planes = reach = None
     if config.bodies:
         with jax.named_scope("bodies"):
-            planes = bodies.contact_planes(params, state, predicted, config)
+            planes, reach = bodies.contact_planes(params, state, predicted, config)
             dynamic = fluid_mask(state, config)
             predicted = collide_box(
                 bodies.collide(predicted, planes, config, dynamic), config, dynamic
@@ -677,7 +677,8 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
     with jax.named_scope("solve_density"):
         predicted = solve_density(predicted, idx, state, params, config, planes)
         if config.bodies:
-            predicted = collide_box(bodies.project_out(params, state, predicted, config), config)
+            pushed = bodies.project_out(params, state, predicted, config, reach=reach)
+            predicted = collide_box(pushed, config)
     with jax.named_scope("update_velocity"):
         velocity = update_velocity(state.position, predicted, idx, state, params, config)
         if config.friction:
@@ -692,7 +693,8 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
         predicted = jnp.where(state.dynamic[:, None], predicted, state.position)
     new_state = events.advance(state, predicted, velocity)
     if config.bodies:
-        leaked = jnp.sum(bodies.leak_mask(params, state, predicted, config)).astype(jnp.int32)
+        leaks = bodies.leak_mask(params, state, predicted, config, reach)
+        leaked = jnp.sum(leaks).astype(jnp.int32)
         new_state = dataclasses.replace(new_state, leaks=state.leaks + leaked)
     return new_state, neighbors
 

@@ -826,9 +826,7 @@ def test_a_run_with_the_floors_is_the_run_without_them_to_the_bit(sphere_file, m
         last = list(sim.frames(built.params, built.state, scene.steps, scene.steps))[-1]
         runs[label] = last.state
     for field in ("position", "velocity"):
-        np.testing.assert_array_equal(
-            getattr(runs["gated"], field), getattr(runs["full"], field)
-        )
+        np.testing.assert_array_equal(getattr(runs["gated"], field), getattr(runs["full"], field))
     assert int(runs["gated"].leaks) == int(runs["full"].leaks)
 
 

@@ -564,10 +564,11 @@ def combined(**observers):
 def speed_rows(quick: bool) -> list:
     """Steps per second of a scene's implicit run, its particle-shell run (lattice) and the
     same fluid particles with the bodies taken away (`plain_box`), each a `Simulator.frames`
-    loop over the first `steps` steps after a compiling warm-up, in five interleaved
-    rounds (the median kept, and the ratio of the fastest rounds beside it: the machine is
-    shared)."""
-    steps, every, rounds = (10, 5, 2) if quick else (100, 10, 5)
+    loop over the first `steps` steps after a compiling warm-up, in nine interleaved
+    rounds (the median kept, the median of each round's own ratio, and the ratio of the
+    fastest rounds beside it: the machine is shared, and a round's kinds run within a
+    second of each other)."""
+    steps, every, rounds = (10, 5, 2) if quick else (100, 10, 9)
     cases = [("bunny_container", 1), ("bunny_container", 2), ("sphere_slosh", 1), ("mesh_tank", 1)]
     rows = []
     for name, sub in cases:
@@ -610,6 +611,8 @@ def speed_rows(quick: bool) -> list:
         row["implicit_over_plain_fastest"] = round(
             min(seconds["implicit"]) / min(seconds["plain box"]), 2
         )
+        paired = np.asarray(seconds["implicit"]) / np.asarray(seconds["plain box"])
+        row["implicit_over_plain_paired"] = round(float(np.median(paired)), 2)
         print(
             f"speed {name} sub {sub}: "
             + ", ".join(f"{k} {v['ms_per_step']} ms" for k, v in row["variants"].items())
@@ -1037,6 +1040,11 @@ def tables(result: dict) -> str:
                 rows.append(
                     [r["scene"], r["substeps"], "the same, fastest rounds", "", "",
                      r["implicit_over_plain_fastest"]]
+                )  # fmt: skip
+            if "implicit_over_plain_paired" in r:
+                rows.append(
+                    [r["scene"], r["substeps"], "the same, median of the rounds' ratios", "",
+                     "", r["implicit_over_plain_paired"]]
                 )  # fmt: skip
         out.append(_table(["scene", "substeps", "run", "fluid", "static", "ms/step"], rows))
     if "drum" in result:

@@ -159,6 +159,8 @@ struct Walls {
   // 0), and dφ/dd in `slope`.
   T Planar(T d, T* slope) const {
     T phi = 0, dphi = 0;
+    *slope = 0;
+    if (d >= h) return 0;  // every row at z ≥ d ≥ h (the offsets are ≥ 0): no term
     d = std::max(d, T(0));
     for (int k = 0; k < n_offsets; ++k) {
       const T z = d + offsets[k];

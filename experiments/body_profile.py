@@ -1,7 +1,9 @@
 """Where an implicit container's compiled step goes: the chunk of `--steps` steps with parts
 of the bodies' work switched off (the leak count, the push out after the passes, the planes'
-terms in the passes), against the same fluid in a plain box. Every variant is compiled
-first (each traced with its part replaced), then timed in `--rounds` interleaved rounds.
+terms in the passes) or ungated (the push out and the leak test reading every particle, not
+only those the trace's floor leaves in reach), against the same fluid in a plain box. Every
+variant is compiled first (each traced with its part replaced), then timed in `--rounds`
+interleaved rounds.
 
     python experiments/body_profile.py [--scene bunny_container] [--steps 40] [--rounds 7]
 
@@ -25,7 +27,7 @@ from jpbf.physics import bodies, solver
 from jpbf.simulate.rollout import Simulator
 
 RESULTS = Path(__file__).parent / "results"
-ORIGINAL = (bodies.leak_mask, bodies.project_out, solver._native_body_passes)
+ORIGINAL = (bodies.leak_mask, bodies.project_out, solver._native_body_passes, bodies.gated)
 
 
 def _no_leaks(params, state, new_position, config, reach=None):
@@ -40,18 +42,23 @@ def _plain_passes(config, x, idx, mass, dynamic, params, planes):
     return solver._native_density_passes(config, x, idx, mass, dynamic, params)
 
 
-def compiled(built, steps, leaks=True, push=True, plane_terms=True):
+def _ungated(body, config):
+    return False
+
+
+def compiled(built, steps, leaks=True, push=True, plane_terms=True, floors=True):
     """The compiled chunk, traced with the parts switched off that are False."""
     bodies.leak_mask = ORIGINAL[0] if leaks else _no_leaks
     bodies.project_out = ORIGINAL[1] if push else _no_push
     solver._native_body_passes = ORIGINAL[2] if plane_terms else _plain_passes
+    bodies.gated = ORIGINAL[3] if floors else _ungated
     try:
         sim = Simulator(built.config)
         neighbors = sim.allocate_run(built.state)
         chunk = jax.jit(lambda p, s, n: sim.rollout(p, s, n, steps, checkpoint=False))
         jax.block_until_ready(chunk(built.params, built.state, neighbors))
     finally:
-        bodies.leak_mask, bodies.project_out, solver._native_body_passes = ORIGINAL
+        bodies.leak_mask, bodies.project_out, solver._native_body_passes, bodies.gated = ORIGINAL
     return lambda: jax.block_until_ready(chunk(built.params, built.state, neighbors))
 
 
@@ -67,6 +74,7 @@ def main():
     variants = {
         "plain box": compiled(plain, steps),
         "implicit": compiled(implicit, steps),
+        "without the trace's floors": compiled(implicit, steps, floors=False),
         "no leak count": compiled(implicit, steps, leaks=False),
         "no push after the passes": compiled(implicit, steps, push=False),
         "no planes' terms in the passes": compiled(implicit, steps, plane_terms=False),

@@ -16,49 +16,65 @@ from jpbf.scene import dump_toml, lattice_box
 S = 0.02  # lattice spacing of the operator tests
 # The operators jitted (the spacing and the pixels static): a compilation each, not one for
 # each of their operations.
-_occupancy = jax.jit(observe.occupancy, static_argnums=(2, 3, 4, 5))
-_height = jax.jit(observe.height, static_argnums=2)
+_occupancy = jax.jit(observe.occupancy, static_argnums=(2, 3, 4, 5, 6))
+_height = jax.jit(observe.height, static_argnums=(2, 4, 5))
 _front = jax.jit(observe.front, static_argnums=2)
 
 
-def test_occupancy_integrates_each_particle_over_its_pixels():
-    # Brute force: each particle's Gaussian (σ = s/2, volume s²) integrated over each pixel
-    # by a fine midpoint rule, summed, clipped to 1.
+def _cells_over_pixels(x, spacing, pixel, shape, fine=2000):
+    """Brute force: each particle's cell (side s) against each pixel by a fine midpoint
+    rule, summed over the particles: [ny, nx]."""
+    u = (np.arange(fine) + 0.5) / fine * pixel
+    want = np.zeros(shape)
+    for p in x:
+        inside_x = np.abs(np.arange(shape[1])[:, None] * pixel + u - p[0]) < spacing / 2
+        inside_y = np.abs(np.arange(shape[0])[:, None] * pixel + u - p[1]) < spacing / 2
+        want += np.outer(inside_y.mean(axis=1), inside_x.mean(axis=1))
+    return want
+
+
+def test_occupancy_is_the_cells_volume_in_each_pixel():
     rng = np.random.default_rng(0)
     x = rng.uniform(0.05, 0.25, (30, 2))
     fluid = np.ones(30, bool)
     fluid[:4] = False
     origin, pixel, shape = (0.0, 0.0), 0.03, (10, 10)
     got = np.asarray(_occupancy(jnp.asarray(x), jnp.asarray(fluid), S, origin, pixel, shape))
-    fine = 40
-    u = (np.arange(fine) + 0.5) / fine * pixel
-    want = np.zeros(shape)
-    sigma = S / 2
+    want = _cells_over_pixels(x[fluid], S, pixel, shape)
+    np.testing.assert_allclose(got, np.minimum(want, 1.0), atol=1e-3)
+    # Through a blur: the cells rasterised finely, blurred by a sampled Gaussian, then
+    # averaged over each pixel.
+    from scipy import ndimage
+
+    fine = 150
+    cell = pixel / fine
+    grid = (np.arange(shape[0] * fine) + 0.5) * cell, (np.arange(shape[1] * fine) + 0.5) * cell
+    image = np.zeros((len(grid[0]), len(grid[1])))
     for p in x[fluid]:
-        for iy in range(shape[0]):
-            for ix in range(shape[1]):
-                gx = np.exp(-0.5 * ((ix * pixel + u - p[0]) / sigma) ** 2).sum()
-                gy = np.exp(-0.5 * ((iy * pixel + u - p[1]) / sigma) ** 2).sum()
-                norm = (pixel / fine) ** 2 / (2 * np.pi * sigma**2)
-                want[iy, ix] += gx * gy * norm * S**2 / pixel**2
-    np.testing.assert_allclose(got, np.minimum(want, 1.0), atol=2e-4)
+        image += np.outer(np.abs(grid[1] - p[1]) < S / 2, np.abs(grid[0] - p[0]) < S / 2)
+    psf = 0.012
+    blurred = ndimage.gaussian_filter(image, psf / cell, mode="constant", truncate=6.0)
+    want = blurred.reshape(shape[0], fine, shape[1], fine).mean(axis=(1, 3))
+    got = _occupancy(jnp.asarray(x), jnp.asarray(fluid), S, origin, pixel, shape, psf)
+    np.testing.assert_allclose(np.asarray(got), np.minimum(want, 1.0), atol=3e-3)
     # Inside a lattice block a pixel is covered exactly once.
     block = lattice_box([0.0, 0.0], [0.2, 0.2], S)
     cover = _occupancy(jnp.asarray(block), jnp.ones(len(block), bool), S, origin, 0.04, (5, 5))
-    np.testing.assert_allclose(np.asarray(cover)[1:4, 1:4], 1.0, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(cover)[:5, :5], 1.0, atol=1e-5)
 
 
 def test_height_is_the_depth_of_a_lattice_column_and_the_front_its_edge():
     block = jnp.asarray(lattice_box([0.0, 0.0], [0.3, 0.16], S))
     fluid = jnp.ones(len(block), bool)
     columns = jnp.asarray([[0.05], [0.15], [0.25], [0.5]])
-    depth = np.asarray(_height(block, fluid, S, columns))
-    np.testing.assert_allclose(depth[:3], 0.16, rtol=1e-3)
+    width = 0.03
+    depth = np.asarray(_height(block, fluid, S, columns, 1, width))
+    np.testing.assert_allclose(depth[:3], 0.16, rtol=1e-5)
     assert depth[3] < 1e-12  # dry
-    # A drop far ahead counts by its volume (s² over its width), not by its height.
+    # A drop far ahead counts by its volume (s² over the column's width), not its height.
     drop = jnp.concatenate([block, jnp.asarray([[0.5, 0.3]])])
-    wet = np.asarray(_height(drop, jnp.ones(len(drop), bool), S, columns))
-    assert wet[3] == pytest.approx(S**2 / (0.7 * S * np.sqrt(2 * np.pi)), rel=1e-6)
+    wet = np.asarray(_height(drop, jnp.ones(len(drop), bool), S, columns, 1, width))
+    assert wet[3] == pytest.approx(S**2 / width, rel=1e-5)
     # A flat face: the column behind weighs e⁻⁴, so the soft edge is 2 % of s short.
     assert float(_front(block, fluid, S)) == pytest.approx(0.3 - 0.0187 * S, abs=1e-4 * S)
     # Static particles are not fluid: they move neither the front nor the depth.
@@ -118,6 +134,142 @@ def test_observe_writes_each_kind_and_read_gets_it_back(target, tmp_path, kind, 
     )
     if kind == "occupancy":
         assert observe.read(noisy).noise == 0.01
+
+
+STEP_SCENE = """
+dim = 2
+steps = 60
+[domain]
+min = [0.0, 0.0]
+max = [1.0, 0.6]
+[particles]
+spacing = 0.02
+[[fluid]]
+min = [0.0, 0.0]
+max = [0.2, 0.4]
+[[static]]
+min = [0.35, 0.0]
+max = [0.45, 0.08]
+[solver]
+dt = 0.004
+iterations = 4
+[physics]
+viscosity = 0.05
+vorticity = 0.03
+[output]
+save_every = 6
+"""
+
+
+class Camera:
+    """What a lab's program writes, by the layouts of docs/fitting.md and without jpbf's
+    operators: the water as the particles' cells (side s) rasterised on a grid of `fine`
+    samples a pixel, blurred by a sampled Gaussian where the camera has one, then averaged
+    over pixels (occupancy), summed over columns (height) or searched for its furthest wet
+    sample (front)."""
+
+    def __init__(self, lo, hi, spacing, pixel, fine=20):
+        self.lo, self.spacing, self.pixel = np.asarray(lo, float), spacing, pixel
+        self.shape = tuple(int(round((h - a) / pixel)) for a, h in zip(lo, hi))[::-1]  # ny, nx
+        self.cell = pixel / fine
+        self.fine = fine
+        self.x = self.lo[0] + (np.arange(self.shape[1] * fine) + 0.5) * self.cell
+        self.y = self.lo[1] + (np.arange(self.shape[0] * fine) + 0.5) * self.cell
+
+    def water(self, positions):
+        """[ny·fine, nx·fine] the water's volume fraction at each sample."""
+        image = np.zeros((len(self.y), len(self.x)))
+        half = self.spacing / 2
+        for px, py in positions:
+            i0, i1 = np.searchsorted(self.x, [px - half, px + half])
+            j0, j1 = np.searchsorted(self.y, [py - half, py + half])
+            image[j0:j1, i0:i1] += 1.0
+        return image
+
+    def occupancy(self, positions, psf=0.0):
+        from scipy import ndimage
+
+        image = self.water(positions)
+        if psf:
+            image = ndimage.gaussian_filter(image, psf / self.cell, mode="constant", truncate=6)
+        ny, nx = self.shape
+        return np.minimum(image.reshape(ny, self.fine, nx, self.fine).mean(axis=(1, 3)), 1.0)
+
+    def heights(self, positions):
+        """Depths at the pixel columns' centres, each over its pixel's width."""
+        depth = self.water(positions).sum(axis=0) * self.cell  # per sample column
+        return depth.reshape(-1, self.fine).mean(axis=1)
+
+    def front(self, positions):
+        wet = np.flatnonzero(self.water(positions).any(axis=0))
+        return self.x[wet.max()] + self.cell / 2
+
+
+@pytest.fixture(scope="module")
+def step_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("step")
+    scene = root / "step.toml"
+    scene.write_text(STEP_SCENE)
+    run = root / "step.h5"
+    assert cli.main(["run", str(scene), "--out", str(run), "--quiet"]) == 0
+    return root, run
+
+
+def test_files_a_camera_writes_read_as_the_operators_do_at_the_truth(step_run):
+    """The column released against a step, observed by an independent writer (`Camera`,
+    pixels of two spacings, written with h5py and csv): at the truth the operators read
+    occupancy within 0.01 pixel fraction RMS (with and without a blur), heights within 1 %
+    of the column's height, the front within 1 % of its travel."""
+    import h5py
+
+    from jpbf.io import Trajectory
+
+    root, run = step_run
+    with Trajectory(run) as traj:
+        spacing = float(traj.attrs["spacing"])
+        lo, hi = np.asarray(traj.attrs["domain_min"]), np.asarray(traj.attrs["domain_max"])
+        time = np.asarray(traj.series("time"), float)
+        frames = [
+            np.asarray(x, float)[~traj.static_at(float(t))[0]]
+            for x, t in zip(traj.series("position"), time)
+        ]
+    camera = Camera(lo, hi, spacing, 2 * spacing)
+    residual = {}
+    for psf in (0.0, spacing):
+        path = root / f"camera_{psf}.h5"
+        with h5py.File(path, "w") as f:
+            f["occupancy"] = np.stack([camera.occupancy(x, psf) for x in frames])
+            f["time"] = time
+            f.attrs["origin"], f.attrs["pixel"] = lo, 2 * spacing
+            if psf:
+                f.attrs["psf"] = psf
+        residual[f"occupancy psf {psf}"] = (path, 0.01)
+    columns = camera.x.reshape(-1, camera.fine).mean(axis=1)
+    path = root / "camera_height.csv"
+    with open(path, "w") as f:
+        f.write("time,x,height\n")
+        for t, x in zip(time, frames):
+            f.writelines(
+                f"{float(t)!r},{float(c)!r},{float(h)!r}\n"
+                for c, h in zip(columns, camera.heights(x))
+            )
+    residual["height"] = (path, 0.01 * 0.4)
+    path = root / "camera_front.csv"
+    path.write_text(
+        "time,front\n"
+        + "".join(f"{float(t)!r},{float(camera.front(x))!r}\n" for t, x in zip(time, frames))
+    )
+    fronts = [camera.front(x) for x in frames]
+    residual["front"] = (path, 0.01 * (max(fronts) - min(fronts)))
+    for label, (path, bound) in residual.items():
+        obs = observe.read(path)
+        operator = jax.jit(observe.Operator.of(obs, spacing).__call__)
+        got = np.stack(
+            [np.asarray(operator(jnp.asarray(x), jnp.ones(len(x), bool))) for x in frames]
+        )
+        rms = float(np.sqrt(np.mean((got - obs.values) ** 2)))
+        assert rms <= bound, (label, rms, bound)
+        assert np.abs(obs.values).max() > 10 * bound  # the file holds something to miss
 
 
 BAD = [

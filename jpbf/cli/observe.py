@@ -22,6 +22,12 @@ def add_parser(sub) -> None:
         help="occupancy pixel side, or the spacing of height positions, m (default: h)",
     )
     observe.add_argument(
+        "--psf",
+        type=float,
+        default=0.0,
+        help="occupancy: the camera's Gaussian blur, its standard deviation in m (default 0)",
+    )
+    observe.add_argument(
         "--noise", type=float, default=0.0, help="Gaussian noise's standard deviation to add"
     )
     observe.add_argument("--seed", type=int, default=0, help="of the noise")
@@ -38,7 +44,7 @@ def cmd_observe(args) -> int:
     if out.suffix.lower() not in (suffix, ".hdf5" if suffix == ".h5" else suffix):
         raise UsageError(f"a {args.kind} observation is {suffix}: '{out}' must end in {suffix}")
     with Trajectory(args.trajectory) as traj:
-        obs = observe.measure(traj, args.kind, args.pixel)
+        obs = observe.measure(traj, args.kind, args.pixel, psf=args.psf)
     obs = observe.with_noise(obs, args.noise, args.seed)
     observe.write(obs, out, force=True)
     shape = "x".join(map(str, obs.values.shape[1:])) or "1"

@@ -5,19 +5,25 @@ Three kinds, each a file a lab can write without jpbf (layouts in docs/fitting.m
 
 * front – CSV with header `time,front` (s, m): the largest x the fluid reaches;
 * height – CSV with header `time,x,height` (2D) or `time,x,z,height` (3D) (s, m, m): the
-  water's height at positions x (and z), every position at every time;
+  water's depth at positions x (and z), every position at every time: its cross-section per
+  unit width over a column as wide as the positions are apart (a camera's water line where
+  the column is wet from the floor up);
 * occupancy – HDF5 with `occupancy` [T, ny, nx] (2D) or [T, nz, ny, nx] (3D), the fraction of
   each pixel covered by fluid in [0, 1], row index growing with y; `time` [T] (s); attributes
-  `origin` (m, the low corner of pixel 0, in x, y, z order) and `pixel` (m, the side).
+  `origin` (m, the low corner of pixel 0, in x, y, z order), `pixel` (m, the side) and,
+  optionally, `psf` (m): the standard deviation of the camera's Gaussian blur (absent or 0:
+  none).
 
-`Operator` is the observation operator: a smooth function of the fluid positions that the fit
-compares with a file. Each fluid particle stands for a cell of its spacing s. The front is
-a soft maximum of x (a weighted mean with weights e^{x/τ}, τ = s/4, so the foremost particle
-dominates and the weights move smoothly) plus s/2, the cell's edge. Height and occupancy
-spread each particle's volume as a Gaussian: the height is the depth (volume per floor area)
-at each position (standard deviation 0.7 s), the occupancy that volume integrated over each
-pixel exactly (erf; standard deviation s/2). `jpbf observe` applies the same operator to a
-trajectory's frames, so a synthetic observation and the fit share one definition.
+`Operator` is the observation operator: the function of the fluid positions that the fit
+compares with a file, and what `jpbf observe` writes. Each fluid particle stands for the
+water of its cell, the cube of side s (its spacing) about it, as the rest lattice tiles the
+water. Occupancy is the cells' volume in each pixel over the pixel's (through the file's
+blur, where it has one), clipped to 1; height is the cells' volume over a column's floor
+area; the front is a soft maximum of x (a weighted mean with weights e^{x/τ}, τ = s/4: the
+foremost particle dominates and the weights move smoothly, 0.03–0.11 s short of the hard
+maximum on a dam break) plus s/2, the cell's edge. Each is exact per axis (the overlap of
+intervals, or its integral against the blur), so a program that rasterises the cells finely
+writes the same file (`tests/test_observe.py` has one).
 """
 
 from __future__ import annotations
@@ -50,6 +56,7 @@ class Observation:
       origin: occupancy only: [dim] the low corner of pixel 0 (x, y, z order), m.
       pixel: occupancy only: the pixel side, m.
       noise: the standard deviation of noise added by `jpbf observe`, where known.
+      psf: occupancy only: the standard deviation of the camera's Gaussian blur, m (0: none).
     """
 
     kind: str
@@ -59,6 +66,7 @@ class Observation:
     origin: np.ndarray | None = None
     pixel: float | None = None
     noise: float | None = None
+    psf: float = 0.0
 
     @property
     def dim(self) -> int | None:
@@ -78,7 +86,8 @@ class Operator:
     values (jittable, differentiable). Hashable, so it can be a static argument.
 
     `columns` (height) and `origin`, `pixel`, `shape` (occupancy, shape as stored: [ny, nx]
-    or [nz, ny, nx]) as in `Observation`.
+    or [nz, ny, nx]), `psf` as in `Observation`; `width` (height) the columns' width, m
+    (`column_width`).
     """
 
     kind: str
@@ -88,6 +97,8 @@ class Operator:
     pixel: float = 0.0
     shape: tuple = ()
     up: int = 1
+    width: float = 0.0
+    psf: float = 0.0
 
     @classmethod
     def over(cls, kind: str, lo, hi, spacing: float, pixel: float, up: int = 1) -> "Operator":
@@ -103,7 +114,8 @@ class Operator:
         if kind == "height":
             axes = [np.arange(lo[d] + pixel / 2, hi[d], pixel) for d in range(dim) if d != up]
             columns = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, dim - 1)
-            return cls(kind, float(spacing), columns=tuple(map(tuple, columns)), up=up)
+            columns = tuple(map(tuple, columns))
+            return cls(kind, float(spacing), columns=columns, up=up, width=float(pixel))
         if kind == "occupancy":
             counts = [int(np.ceil((hi[d] - lo[d]) / pixel - 1e-9)) for d in range(dim)]
             origin = tuple(float(v) for v in lo)
@@ -114,23 +126,52 @@ class Operator:
 
     @classmethod
     def of(cls, obs: Observation, spacing: float) -> "Operator":
+        columns = None if obs.columns is None else np.asarray(obs.columns, float)
         return cls(
             obs.kind,
             float(spacing),
-            columns=() if obs.columns is None else tuple(map(tuple, np.asarray(obs.columns))),
+            columns=() if columns is None else tuple(map(tuple, columns)),
             origin=() if obs.origin is None else tuple(float(v) for v in obs.origin),
             pixel=float(obs.pixel or 0.0),
             shape=tuple(obs.values.shape[1:]),
+            width=0.0 if columns is None else column_width(columns, spacing),
+            psf=float(obs.psf or 0.0),
         )
 
     def __call__(self, position, fluid):
         if self.kind == "front":
             return front(position, fluid, self.spacing)
         if self.kind == "height":
-            return height(position, fluid, self.spacing, jnp.asarray(self.columns), self.up)
+            columns = jnp.asarray(self.columns, position.dtype)
+            return height(position, fluid, self.spacing, columns, self.up, self.width)
         if self.kind == "occupancy":
-            return occupancy(position, fluid, self.spacing, self.origin, self.pixel, self.shape)
+            return occupancy(
+                position, fluid, self.spacing, self.origin, self.pixel, self.shape, self.psf
+            )
         raise ObservationError(f"unknown observation kind '{self.kind}'")
+
+
+def column_width(columns: np.ndarray, spacing: float) -> float:
+    """The width of a height file's columns, m: the smallest distance between two of its
+    positions along an axis (they tile the floor), or two spacings where all lie on one."""
+    gaps = [np.diff(np.unique(columns[:, k])) for k in range(columns.shape[1])]
+    gaps = np.concatenate([g[g > 1e-12] for g in gaps]) if gaps else np.zeros(0)
+    return float(gaps.min()) if gaps.size else 2.0 * float(spacing)
+
+
+def _cell_share(x, edges, spacing, psf: float = 0.0):
+    """[N, E − 1] the length of each particle's cell [x − s/2, x + s/2] within each interval
+    [edges_k, edges_k+1], seen through a Gaussian blur of standard deviation `psf` (0: the
+    plain overlap): ∫ over the interval of the cell convolved with the blur, exactly."""
+    lo, hi = edges[None, :-1], edges[None, 1:]
+    if psf <= 0:
+        return jnp.maximum(jnp.minimum(x + spacing / 2, hi) - jnp.maximum(x - spacing / 2, lo), 0.0)
+
+    def ramp(a):  # ∫_{-∞}^{a} Φ(t/σ) dt, the blurred ramp
+        return a * ndtr(a / psf) + psf * jnp.exp(-0.5 * (a / psf) ** 2) / np.sqrt(2 * np.pi)
+
+    half = spacing / 2
+    return ramp(hi - x + half) - ramp(hi - x - half) - ramp(lo - x + half) + ramp(lo - x - half)
 
 
 def _soft_top(values, weights, tau):
@@ -150,38 +191,38 @@ def front(position, fluid, spacing):
     return value + spacing / 2
 
 
-def height(position, fluid, spacing, columns, up: int = 1):
-    """The fluid's depth at each of `columns` [C, dim − 1] (x, or x and z), m: its volume per
-    unit floor area there, each particle's volume s^dim spread as a Gaussian of standard
-    deviation 0.7 s over the floor (so a lattice reads its depth to 10⁻⁴, whatever x).
-    Where the water is compact and stands on the floor this is its free surface's height;
-    a splash counts by its volume, so a drop flying over a dry column does not make it read
-    the drop's height.
-    """
+def height(position, fluid, spacing, columns, up: int = 1, width: float | None = None):
+    """The fluid's depth at each of `columns` [C, dim − 1] (x, or x and z), m: the volume of
+    the particles' cells over a column of side `width` (default two spacings) about each
+    position, per unit floor area. A lattice reads its depth exactly wherever the column is
+    wet; a splash counts by its volume, so a drop flying over a dry column makes it read
+    the drop's volume over the column, not the drop's height."""
     dim = position.shape[1]
+    width = 2.0 * spacing if not width else float(width)
     horizontal = [d for d in range(dim) if d != up]
-    sigma = 0.7 * spacing
-    spread = 1.0
+    share = spacing * fluid.astype(position.dtype)[None]
     for k, d in enumerate(horizontal):
-        offset = (position[None, :, d] - columns[:, k : k + 1]) / sigma
-        spread = spread * jnp.exp(-0.5 * offset**2) / (sigma * jnp.sqrt(2 * jnp.pi))
-    return jnp.sum(spread * fluid.astype(position.dtype)[None], axis=1) * spacing**dim
+        edges = jnp.stack([columns[:, k] - width / 2, columns[:, k] + width / 2], axis=1)
+        overlap = jnp.maximum(
+            jnp.minimum(position[None, :, d] + spacing / 2, edges[:, 1:])
+            - jnp.maximum(position[None, :, d] - spacing / 2, edges[:, :1]),
+            0.0,
+        )
+        share = share * overlap / width
+    return jnp.sum(share, axis=1)
 
 
-def occupancy(position, fluid, spacing, origin, pixel, shape):
-    """Fraction of each pixel covered by fluid, [ny, nx] or [nz, ny, nx], clipped to 1.
-
-    Each fluid particle's volume s^dim is spread as a Gaussian of standard deviation s/2 and
-    integrated over each pixel exactly, per axis (erf), so a full lattice covers a pixel 1.
-    """
+def occupancy(position, fluid, spacing, origin, pixel, shape, psf: float = 0.0):
+    """Fraction of each pixel covered by fluid, [ny, nx] or [nz, ny, nx], clipped to 1: the
+    volume of the particles' cells in the pixel over the pixel's, each cell seen through a
+    Gaussian blur of standard deviation `psf` (m; 0: none). Exact per axis, so a full
+    lattice covers a pixel 1."""
     dim = position.shape[1]
     counts = shape[::-1]  # stored [.., y, x]: counts per axis in x, y, z order
-    sigma = spacing / 2
     factors = []
     for d in range(dim):
         edges = origin[d] + pixel * jnp.arange(counts[d] + 1, dtype=position.dtype)
-        cdf = ndtr((edges[None, :] - position[:, d : d + 1]) / sigma)
-        factors.append((cdf[:, 1:] - cdf[:, :-1]) * (spacing / pixel))
+        factors.append(_cell_share(position[:, d : d + 1], edges, spacing, psf) / pixel)
     weight = fluid.astype(position.dtype)
     spec = "nx,ny,n->yx" if dim == 2 else "nx,ny,nz,n->zyx"
     return jnp.minimum(jnp.einsum(spec, *factors, weight), 1.0)
@@ -211,11 +252,14 @@ def cell_occupancy(position, static, lo, hi, cells, width):
     return jnp.einsum(spec, *factors, w)
 
 
-def measure(traj, kind: str, pixel: float | None = None, columns=None) -> Observation:
+def measure(
+    traj, kind: str, pixel: float | None = None, columns=None, psf: float = 0.0
+) -> Observation:
     """`kind` measured on every frame of a trajectory (`io.Trajectory`), with `Operator`.
 
     `pixel` (m) is the occupancy pixel or the spacing of height columns (default: the kernel
-    radius); `columns` overrides the height positions ([C] x, or [C, 2] x and z).
+    radius); `columns` overrides the height positions ([C] x, or [C, 2] x and z); `psf` (m)
+    the occupancy's blur.
     """
     if kind not in KINDS:
         raise ObservationError(
@@ -243,8 +287,14 @@ def measure(traj, kind: str, pixel: float | None = None, columns=None) -> Observ
         )
     elif kind == "occupancy":
         counts = [int(np.ceil((hi[d] - lo[d]) / pixel - 1e-9)) for d in range(dim)]
+        if psf < 0:
+            raise ObservationError(f"--psf must be at least 0, got {psf}")
         base = dataclasses.replace(
-            base, origin=lo, pixel=pixel, values=np.zeros((len(time), *counts[::-1]))
+            base,
+            origin=lo,
+            pixel=pixel,
+            values=np.zeros((len(time), *counts[::-1])),
+            psf=float(psf),
         )
     operator = jax.jit(Operator.of(base, spacing).__call__)
     values = []
@@ -393,6 +443,7 @@ def _read_occupancy(path) -> Observation:
         origin = np.asarray(file.attrs["origin"], float).reshape(-1)
         pixel = float(file.attrs["pixel"])
         noise = float(file.attrs["noise"]) if "noise" in file.attrs else None
+        psf = float(file.attrs["psf"]) if "psf" in file.attrs else 0.0
     if values.ndim not in (3, 4) or values.shape[0] != len(time):
         raise ObservationError(
             f"'{path}': occupancy {values.shape} must be [T, ny, nx] or [T, nz, ny, nx] with "
@@ -400,10 +451,12 @@ def _read_occupancy(path) -> Observation:
         )
     if len(origin) != values.ndim - 1 or pixel <= 0:
         raise ObservationError(f"'{path}': origin needs {values.ndim - 1} values and pixel > 0")
+    if not np.isfinite(psf) or psf < 0:
+        raise ObservationError(f"'{path}': psf must be a blur's standard deviation ≥ 0 (m)")
     if not np.all(np.isfinite(values)) or values.min() < 0 or values.max() > 1:
         raise ObservationError(f"'{path}': occupancy must be finite fractions in [0, 1]")
     _check_times(path, time)
-    return Observation("occupancy", time, values, origin=origin, pixel=pixel, noise=noise)
+    return Observation("occupancy", time, values, origin=origin, pixel=pixel, noise=noise, psf=psf)
 
 
 def _check_times(path, time):
@@ -427,6 +480,8 @@ def write(obs: Observation, path, force: bool = False) -> Path:
             file.attrs["origin"], file.attrs["pixel"] = obs.origin, obs.pixel
             if obs.noise is not None:
                 file.attrs["noise"] = obs.noise
+            if obs.psf:
+                file.attrs["psf"] = obs.psf
     else:
         with open(tmp, "w", newline="") as f:
             out = csv.writer(f)

@@ -926,6 +926,30 @@ save_every = 12
 """
 
 
+def test_forward_mode_through_a_block_scene_is_finite_and_central_differences():
+    """Water resting on the floor beside a box: the wall clamps a bottom particle's
+    prediction back onto itself, a move of exactly 0, which the body's trace takes the
+    length of. Forward mode through 8 steps (in a scan, as `jpbf fit` runs it) of
+    d(mean x)/d(XSPH c) is finite and agrees with central differences (float64)."""
+    built = build(block_scene(steps=8), dtype="float64")
+    config = dataclasses.replace(built.config, derivatives="forward")
+    sim = simulator_for(config)
+    neighbors = sim.allocate(built.state, capacity=64)
+
+    def mean_x(c):
+        final, _ = sim.rollout(
+            built.params.replace(viscosity=c), built.state, neighbors, 8, checkpoint=False
+        )
+        return jnp.mean(final.position[:, 0])
+
+    c = built.params.viscosity
+    _, tangent = jax.jit(lambda c: jax.jvp(mean_x, (c,), (jnp.ones_like(c),)))(c)
+    f, eps = jax.jit(mean_x), 1e-4
+    central = (f(c + eps) - f(c - eps)) / (2 * eps)
+    assert np.isfinite(float(tangent)) and abs(float(central)) > 1e-7
+    np.testing.assert_allclose(float(tangent), float(central), rtol=1e-3)
+
+
 @pytest.mark.parametrize("law", ["viscous", "drag"])
 def test_pose_and_friction_gradients_match_central_differences(law):
     """d(mean x of the fluid after 12 steps)/d(key translation, key rotation, pivot,

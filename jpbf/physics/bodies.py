@@ -273,7 +273,7 @@ def _pure_sample(field: SampledField, x, gradient: bool = True):
         return s, None
     gradient = jnp.stack(slope, axis=1) / field.cell
     gradient = gradient + jnp.where(out[:, None], sign[:, None] * beyond / gap[:, None], 0.0)
-    length = jnp.sqrt(jnp.sum(gradient * gradient, axis=1, keepdims=True))
+    length = _norm(gradient, keepdims=True)
     gradient = gradient / jnp.maximum(length, 1e-12)
     return s, gradient
 
@@ -402,6 +402,14 @@ def step_time(params, state):
     return state.step.astype(params.dt.dtype) * params.dt
 
 
+def _norm(v, keepdims: bool = False):
+    """|v| over the last axis, its derivative 0 rather than NaN where v = 0 (a particle on
+    the floor, whose prediction the wall clamps back onto itself, moves by exactly 0)."""
+    square = _dot(v, v, keepdims)
+    positive = square > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, square, 1.0)), 0.0)
+
+
 def _dot(a, b, keepdims: bool = False):
     """Σ_k a_k b_k over the last axis (a few components), written out: XLA's CPU reduction
     of a 2- or 3-long axis is a separate kernel costing 10 μs at 4 000 particles, where the
@@ -452,8 +460,9 @@ def trace(body: Body, start, end, margin: float, steps: int = TRACE_STEPS, compi
 
 def _pure_trace(body: Body, margin: float, steps: int, start, end):
     delta = end - start
-    length = jnp.sqrt(_dot(delta, delta))
-    inverse = 1.0 / jnp.maximum(length, 1e-30)
+    length = _norm(delta)
+    moving = length > 0  # a move of 0 stays put whatever the fraction (and 1/0's tangent is NaN)
+    inverse = jnp.where(moving, 1.0 / jnp.where(moving, length, 1.0), 0.0)
 
     def advance(_, s):  # a fori_loop, not unrolled: 7.6x faster to run, quicker to compile
         d, _ = distance(body, start + s[:, None] * delta, gradient=False)
@@ -688,8 +697,7 @@ class Reach(NamedTuple):
 
     def floor(self, b: int, x):
         """[N] a lower bound on body b's D at points x [N, dim] (its frame)."""
-        away = x - self.point[b]
-        gap = jnp.sqrt(_dot(away, away))
+        gap = _norm(jax.lax.stop_gradient(x - self.point[b]))
         return jax.lax.stop_gradient(self.d[b] - lipschitz(x.shape[1]) * gap)
 
 
@@ -957,8 +965,7 @@ def leak_mask(params, state, new_position, config, reach: Reach | None = None):
             if reach is not None and gated(body, config):
                 b = config.bodies.index(body)
                 low_before, low_after = reach.floor(b, before), reach.floor(b, after)
-                move = after - before
-                length = jnp.sqrt(_dot(move, move))
+                length = _norm(after - before)
                 slack = 1e-3 * config.spacing
                 active = state.dynamic & (
                     (low_after < slack) | (low_before + low_after <= length + tolerance + slack)
@@ -967,8 +974,7 @@ def leak_mask(params, state, new_position, config, reach: Reach | None = None):
             continue
         d_before, _ = distance(body, before, gradient=False, compiled=compiled)
         d_after, _ = distance(body, after, gradient=False, compiled=compiled)
-        move = after - before
-        length = jnp.sqrt(_dot(move, move))
+        length = _norm(after - before)
         candidate = state.dynamic & (d_before + d_after <= length + tolerance)
         through = jax.lax.cond(
             _any_in_batch(candidate),

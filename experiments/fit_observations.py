@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from provenance import provenance
 
 import jpbf
 from jpbf.inverse import identify, observe
@@ -208,6 +209,7 @@ def main():
 
     def save():
         out["date"] = time.strftime("%Y-%m-%d")
+        out["provenance"] = provenance()
         RESULTS.mkdir(exist_ok=True)
         path.write_text(json.dumps(out, indent=1, default=float))
 

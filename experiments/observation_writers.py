@@ -7,7 +7,8 @@ s) on 20 samples a pixel and writes, by the layouts of docs/fitting.md: occupanc
 cells' volume per pixel (the layout's definition), through a sampled Gaussian blur of one
 spacing, and as the cells' union (a silhouette camera, which sees the gaps between particles
 as dry); heights as the cells' depth per column; the front as the furthest wet sample. Two
-runs: the column against a step of `tests/test_observe.py` (2 cm) and the built-in 2D dam
+runs: the column against a step (scenes/column_step.toml, 2 cm; `tests/test_observe.py`
+runs this writer on it) and the built-in 2D dam
 break (1 cm), pixels of two spacings. Reports the RMS residual of `observe.Operator` on the
 same frames, over all pixels and over the wet ones. Writes results/observation_writers.json.
 """
@@ -29,29 +30,7 @@ from jpbf.inverse import observe
 from jpbf.io import Trajectory
 
 RESULTS = Path(__file__).parent / "results"
-STEP = """
-dim = 2
-steps = 60
-[domain]
-min = [0.0, 0.0]
-max = [1.0, 0.6]
-[particles]
-spacing = 0.02
-[[fluid]]
-min = [0.0, 0.0]
-max = [0.2, 0.4]
-[[static]]
-min = [0.35, 0.0]
-max = [0.45, 0.08]
-[solver]
-dt = 0.004
-iterations = 4
-[physics]
-viscosity = 0.05
-vorticity = 0.03
-[output]
-save_every = 6
-"""
+STEP = Path(__file__).parent / "scenes" / "column_step.toml"
 
 
 class Camera:
@@ -155,10 +134,8 @@ def residuals(run) -> dict:
 def main() -> int:
     result = {"provenance": provenance()}
     with tempfile.TemporaryDirectory() as tmp:
-        scene = Path(tmp) / "step.toml"
-        scene.write_text(STEP)
         for name, source, extra in (
-            ("step, 2 cm", str(scene), []),
+            ("step, 2 cm", str(STEP), []),
             ("dam_break_2d, 1 cm", "dam_break_2d", ["--set", "duration=0.6"]),
         ):
             run = Path(tmp) / "run.h5"

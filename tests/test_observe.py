@@ -1,6 +1,8 @@
 """Observation files and operators against independent references, and `jpbf fit` from them."""
 
 import json
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -136,90 +138,35 @@ def test_observe_writes_each_kind_and_read_gets_it_back(target, tmp_path, kind, 
         assert observe.read(noisy).noise == 0.01
 
 
-STEP_SCENE = """
-dim = 2
-steps = 60
-[domain]
-min = [0.0, 0.0]
-max = [1.0, 0.6]
-[particles]
-spacing = 0.02
-[[fluid]]
-min = [0.0, 0.0]
-max = [0.2, 0.4]
-[[static]]
-min = [0.35, 0.0]
-max = [0.45, 0.08]
-[solver]
-dt = 0.004
-iterations = 4
-[physics]
-viscosity = 0.05
-vorticity = 0.03
-[output]
-save_every = 6
-"""
+EXPERIMENTS = Path(__file__).parent.parent / "experiments"
 
 
-class Camera:
-    """What a lab's program writes, by the layouts of docs/fitting.md and without jpbf's
-    operators: the water as the particles' cells (side s) rasterised on a grid of `fine`
-    samples a pixel, blurred by a sampled Gaussian where the camera has one, then averaged
-    over pixels (occupancy), summed over columns (height) or searched for its furthest wet
-    sample (front)."""
-
-    def __init__(self, lo, hi, spacing, pixel, fine=20):
-        self.lo, self.spacing, self.pixel = np.asarray(lo, float), spacing, pixel
-        self.shape = tuple(int(round((h - a) / pixel)) for a, h in zip(lo, hi))[::-1]  # ny, nx
-        self.cell = pixel / fine
-        self.fine = fine
-        self.x = self.lo[0] + (np.arange(self.shape[1] * fine) + 0.5) * self.cell
-        self.y = self.lo[1] + (np.arange(self.shape[0] * fine) + 0.5) * self.cell
-
-    def water(self, positions):
-        """[ny·fine, nx·fine] the water's volume fraction at each sample."""
-        image = np.zeros((len(self.y), len(self.x)))
-        half = self.spacing / 2
-        for px, py in positions:
-            i0, i1 = np.searchsorted(self.x, [px - half, px + half])
-            j0, j1 = np.searchsorted(self.y, [py - half, py + half])
-            image[j0:j1, i0:i1] += 1.0
-        return image
-
-    def occupancy(self, positions, psf=0.0):
-        from scipy import ndimage
-
-        image = self.water(positions)
-        if psf:
-            image = ndimage.gaussian_filter(image, psf / self.cell, mode="constant", truncate=6)
-        ny, nx = self.shape
-        return np.minimum(image.reshape(ny, self.fine, nx, self.fine).mean(axis=(1, 3)), 1.0)
-
-    def heights(self, positions):
-        """Depths at the pixel columns' centres, each over its pixel's width."""
-        depth = self.water(positions).sum(axis=0) * self.cell  # per sample column
-        return depth.reshape(-1, self.fine).mean(axis=1)
-
-    def front(self, positions):
-        wet = np.flatnonzero(self.water(positions).any(axis=0))
-        return self.x[wet.max()] + self.cell / 2
+def _camera_class():
+    """The independent writer of experiments/observation_writers.py (no jpbf operator in
+    it)."""
+    sys.path.insert(0, str(EXPERIMENTS))
+    try:
+        from observation_writers import Camera
+    finally:
+        sys.path.remove(str(EXPERIMENTS))
+    return Camera
 
 
 @pytest.fixture(scope="module")
 def step_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("step")
-    scene = root / "step.toml"
-    scene.write_text(STEP_SCENE)
+    scene = EXPERIMENTS / "scenes" / "column_step.toml"
     run = root / "step.h5"
     assert cli.main(["run", str(scene), "--out", str(run), "--quiet"]) == 0
     return root, run
 
 
 def test_files_a_camera_writes_read_as_the_operators_do_at_the_truth(step_run):
-    """The column released against a step, observed by an independent writer (`Camera`,
-    pixels of two spacings, written with h5py and csv): at the truth the operators read
-    occupancy within 0.01 pixel fraction RMS (with and without a blur), heights within 1 %
-    of the column's height, the front within 1 % of its travel."""
+    """The column released against a step (experiments/scenes/column_step.toml), observed by
+    an independent writer (`Camera`, pixels of two spacings, written with h5py and csv): at
+    the truth the operators read occupancy within 0.01 pixel fraction RMS (with and without
+    a blur), heights within 1 % of the column's height, the front within 1 % of its
+    travel."""
     import h5py
 
     from jpbf.io import Trajectory
@@ -233,7 +180,7 @@ def test_files_a_camera_writes_read_as_the_operators_do_at_the_truth(step_run):
             np.asarray(x, float)[~traj.static_at(float(t))[0]]
             for x, t in zip(traj.series("position"), time)
         ]
-    camera = Camera(lo, hi, spacing, 2 * spacing)
+    camera = _camera_class()(lo, hi, spacing, 2 * spacing)
     residual = {}
     for psf in (0.0, spacing):
         path = root / f"camera_{psf}.h5"

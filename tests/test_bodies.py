@@ -741,6 +741,18 @@ def test_a_closed_container_keeps_its_fluid_under_turning_gravity(sphere_file):
     assert np.asarray(frames[-1].state.position)[:, 0].mean() > centre[0] + 0.02
 
 
+def _fluid_at(state, positions):
+    """`state` with fluid particles at `positions` [n, 3], at rest (float32)."""
+    n = len(positions)
+    return dataclasses.replace(
+        state,
+        position=jnp.asarray(positions, jnp.float32),
+        velocity=jnp.zeros((n, 3), jnp.float32),
+        mass=jnp.ones(n, jnp.float32),
+        static=jnp.zeros(n, bool),
+    )
+
+
 @pytest.mark.float32
 def test_the_compiled_leak_count_is_the_reference_s(sphere_file):
     """The leak count of a mesh body in one compiled call (fields.cc's LeakAll) against the
@@ -753,13 +765,7 @@ def test_the_compiled_leak_count_is_the_reference_s(sphere_file):
     centre = np.full(3, 0.15)
     start = centre + rng.uniform(-0.14, 0.14, (n, 3))
     end = start + rng.normal(0.0, 0.03, (n, 3))
-    state = dataclasses.replace(
-        built.state,
-        position=jnp.asarray(start, jnp.float32),
-        velocity=jnp.zeros((n, 3), jnp.float32),
-        mass=jnp.ones(n, jnp.float32),
-        static=jnp.zeros(n, bool),
-    )
+    state = _fluid_at(built.state, start)
     end = jnp.asarray(end, jnp.float32)
     masks = {}
     for backend in ("native", "jax"):
@@ -789,13 +795,7 @@ def test_the_reads_a_trace_s_floor_skips_would_find_nothing(sphere_file):
     start = centre + rng.uniform(-0.14, 0.14, (n, 3))
     predicted = start + rng.normal(0.0, 0.02, (n, 3))
     final = predicted + rng.normal(0.0, 0.001, (n, 3))  # what the passes move
-    state = dataclasses.replace(
-        built.state,
-        position=jnp.asarray(start, jnp.float32),
-        velocity=jnp.zeros((n, 3), jnp.float32),
-        mass=jnp.ones(n, jnp.float32),
-        static=jnp.zeros(n, bool),
-    )
+    state = _fluid_at(built.state, start)
     predicted, final = jnp.asarray(predicted, jnp.float32), jnp.asarray(final, jnp.float32)
     _, reach = bodies.contact_planes(params, state, predicted, config)
     floor = np.asarray(reach.floor(0, final))

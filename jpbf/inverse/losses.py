@@ -10,9 +10,11 @@ writes and `jpbf fit` reads), applied to both runs' positions:
 * "height": the fluid's depth over columns the kernel radius apart, along gravity's axis;
 * "front": the surge front along x.
 
-Smoothness: the operators are smooth in the positions; the rollout itself is not everywhere
-(box projection, the unilateral clamp), so a loss is smooth only where no particle crosses a
-wall or a clamp under a small parameter change.
+Smoothness: the operators are continuous in the positions, the front smooth, height and
+occupancy piecewise linear (the overlaps of the particles' cells with columns and pixels);
+the rollout itself is not smooth everywhere (box projection, the unilateral clamp), so a loss
+is smooth only where no particle crosses a wall, a clamp or a pixel's edge under a small
+parameter change.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """Standard errors against the spread of repeated fits: XSPH c and vorticity ε fitted
-jointly from `--draws` observations of one target run, each with its own noise draw.
+jointly (`--fit pair`) or c alone (`--fit c`) from `--draws` observations of one target run,
+each with its own noise draw.
 
-    python experiments/fit_spread.py [--problems ...] [--kinds ...] [--draws 16]
+    python experiments/fit_spread.py [--fit pair|c] [--problems ...] [--kinds ...] [--draws 16]
 
 Problems (experiments/scenes/): `column_step` (a 2D column released against a step),
 `dam_break_small` and `column_block`; each target run (float32, the hidden values in the
@@ -32,7 +33,7 @@ from jpbf.io import Trajectory
 RESULTS = Path(__file__).parent / "results"
 PROBLEMS = ("column_step", "dam_break_small", "column_block")
 NOISE = {"occupancy": 0.01, "height": 0.002}
-KEYS = ["physics.viscosity", "physics.vorticity"]
+FITS = {"pair": ["physics.viscosity", "physics.vorticity"], "c": ["physics.viscosity"]}
 STEPS = 30
 
 
@@ -57,7 +58,7 @@ def spread_of(fits, keys):
     return out
 
 
-def run(problem, kind, draws, tmp):
+def run(problem, kind, draws, tmp, keys):
     target = tmp / f"{problem}.h5"
     if not target.exists():
         jpbf.run(jpbf.load(str(fo.scene_file(problem))), target, force=True, progress=False)
@@ -68,7 +69,7 @@ def run(problem, kind, draws, tmp):
         path = tmp / f"{problem}_{kind}_{seed}.{'h5' if kind == 'occupancy' else 'csv'}"
         observe.write(observe.with_noise(clean, NOISE[kind], seed), path, force=True)
         row = {"kind": kind, "seed": seed}
-        row |= fo.fit(problem, path, KEYS, NOISE[kind], STEPS, horizons=(1.0,))
+        row |= fo.fit(problem, path, keys, NOISE[kind], STEPS, horizons=(1.0,))
         fo.show(row)
         fits.append(row)
     claimed = [f for f in fits if f["success"]]
@@ -79,8 +80,9 @@ def run(problem, kind, draws, tmp):
         steps=STEPS,
         draws=draws,
         successes=len(claimed),
-        claimed=spread_of(claimed, KEYS),
-        all=spread_of(fits, KEYS),
+        keys=keys,
+        claimed=spread_of(claimed, keys),
+        all=spread_of(fits, keys),
         fits=fits,
     )
     for label in ("claimed", "all"):
@@ -97,12 +99,14 @@ def run(problem, kind, draws, tmp):
 
 def markdown(result) -> str:
     lines = [
-        "| problem | observation | noise | success | parameter | spread (claimed) | mean standard"
-        " error (claimed) | ratio | spread / ratio over all draws | bias of the mean (claimed) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| problem | observation | fitted | noise | success | parameter | spread (claimed) | mean"
+        " standard error (claimed) | ratio | spread / ratio over all draws | bias of the mean"
+        " (claimed) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in result["checks"]:
-        for key in KEYS:
+        r.setdefault("keys", FITS["pair"])
+        for key in r["keys"]:
             c, a = r["claimed"].get(key), r["all"].get(key)
             claimed = (
                 f"{c['spread']:.1%} | {c['standard_error_mean']:.1%} | {c['ratio']:.2f} |"
@@ -110,8 +114,10 @@ def markdown(result) -> str:
                 else "– | – | – |"
             )
             every = f"{a['spread']:.1%} / {a['ratio']:.2f}" if a else "–"
+            fitted = ", ".join(fo.short(k) for k in r["keys"])
             lines.append(
-                f"| {r['problem']} | {r['kind']} | {r['noise']:g} | {r['successes']}/{r['draws']}"
+                f"| {r['problem']} | {r['kind']} | {fitted} | {r['noise']:g} | "
+                f"{r['successes']}/{r['draws']}"
                 f" | {fo.short(key)} | {claimed} {every} | "
                 + (f"{c['bias']:+.1%}" if c else "–")
                 + " |"
@@ -124,6 +130,7 @@ def main():
     parser.add_argument("--problems", nargs="+", choices=PROBLEMS, default=list(PROBLEMS))
     parser.add_argument("--kinds", nargs="+", choices=tuple(NOISE), default=list(NOISE))
     parser.add_argument("--draws", type=int, default=16)
+    parser.add_argument("--fit", choices=tuple(FITS), default="pair")
     parser.add_argument("--table", action="store_true", help="print the table, run nothing")
     args = parser.parse_args()
     out = RESULTS / "fit_spread.json"
@@ -131,12 +138,22 @@ def main():
         print(markdown(json.loads(out.read_text())))
         return
     t0 = time.perf_counter()
-    checks = []
+    result = json.loads(out.read_text()) if out.exists() else {"checks": []}
+    runs = result.setdefault("runs", [])
+    if "provenance" in result:  # a file from before runs were listed
+        runs.insert(0, {"provenance": result.pop("provenance"), "seconds": result.pop("seconds")})
+    keys = FITS[args.fit]
     with tempfile.TemporaryDirectory() as tmp:
         for problem in args.problems:
             for kind in args.kinds:
-                checks.append(run(problem, kind, args.draws, Path(tmp)))
-    result = {"provenance": provenance(), "seconds": time.perf_counter() - t0, "checks": checks}
+                check = run(problem, kind, args.draws, Path(tmp), keys)
+                same = (problem, kind, keys)
+                result["checks"] = [
+                    c
+                    for c in result["checks"]
+                    if (c["problem"], c["kind"], c.get("keys", FITS["pair"])) != same
+                ] + [check]
+    runs.append({"provenance": provenance(), "seconds": time.perf_counter() - t0})
     RESULTS.mkdir(exist_ok=True)
     out.write_text(json.dumps(result, indent=1, default=float))
     print(markdown(result))

@@ -368,3 +368,43 @@ def test_jpbf_fit_with_each_correspondence_free_loss_moves_gravity_to_the_truth(
     assert document["loss_history"][-1] < 0.1 * document["loss_history"][0]
     g_y = document["values"]["physics.gravity"][1]
     assert abs(g_y + 9.81) < 0.25 * abs(-6.0 + 9.81), g_y
+
+
+@pytest.mark.float32
+def test_the_step_scene_front_fit_finds_the_truth_or_says_it_did_not(tmp_path, capsys):
+    """A new user's fit: the column released against a step (c = 0.05, ε = 0.03 hidden,
+    100 steps), observed with `jpbf observe --as front` and fitted with `jpbf fit` from
+    ε = 0.01. A fit that says `success` has every value within three standard errors (and
+    0.5 %) of the truth, and no continuation stage it took worsened the earlier horizon's fit
+    beyond its noise; a stage that did is recorded as refused."""
+    import json
+    from pathlib import Path
+
+    from jpbf import cli
+
+    scene = Path(__file__).parent.parent / "experiments" / "scenes" / "column_step.toml"
+    longer = ["--set", "steps=100", "--set", "output.save_every=5"]
+    truth, front, out = tmp_path / "truth.h5", tmp_path / "front.csv", tmp_path / "fit.json"
+    assert cli.main(["run", str(scene), "--out", str(truth), "--quiet", *longer]) == 0
+    assert cli.main(["observe", str(truth), "--as", "front", "--out", str(front)]) == 0
+    argv = ["fit", str(front), "--scene", str(scene), "--params"]
+    argv += ["physics.viscosity,physics.vorticity", "--set", "physics.vorticity=0.01"]
+    assert cli.main([*argv, *longer, "--out", str(out)]) == 0, capsys.readouterr().out
+    document = json.loads(out.read_text())
+    hidden = {"physics.viscosity": 0.05, "physics.vorticity": 0.03}
+    taken = [
+        s
+        for s in document["stages"]["continuation"]
+        if s["steps"] <= document["stages"]["fitted_steps"]
+    ]
+    for stage in document["stages"]["continuation"]:
+        earlier = stage.get("earlier_horizon")
+        if earlier is not None and stage in taken:
+            assert earlier["ok"], stage
+    if document["success"]:
+        for key, truth_value in hidden.items():
+            value = document["values"][key]
+            error = document["standard_errors"][key]["standard_error"]
+            assert abs(value - truth_value) <= max(3 * error, 0.005 * truth_value), key
+    else:
+        assert document["reason"]

@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from provenance import provenance
 
 import jpbf
 from jpbf.physics import diagnostics
@@ -122,7 +123,7 @@ def main():
             + (f", {r['poured']} out of the bottle" if "poured" in r else "")
         )
     out = Path(__file__).parent / "results" / "containers.json"
-    out.write_text(json.dumps(rows, indent=1))
+    out.write_text(json.dumps({"provenance": provenance(), "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from provenance import provenance
 
 import jpbf
 from jpbf.inverse import identify, observe
@@ -91,6 +92,7 @@ def main():
     out["date"] = time.strftime("%Y-%m-%d")
     RESULTS.mkdir(exist_ok=True)
     name = "_".join(k.split(".")[1] for k in keys)
+    out["provenance"] = provenance()
     (RESULTS / f"fit_experiment_{name}.json").write_text(json.dumps(out, indent=1, default=float))
 
 

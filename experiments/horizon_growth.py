@@ -25,6 +25,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from provenance import provenance  # noqa: E402
 
 import jpbf  # noqa: E402
 from jpbf.inverse import identify  # noqa: E402
@@ -115,6 +116,7 @@ def main():
         )
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / "horizon_growth.json"
+    report["provenance"] = provenance()
     out.write_text(json.dumps(report, indent=1))
     plot(report, out.with_suffix(".png"))
     print(f"wrote {out}")

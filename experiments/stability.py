@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from provenance import provenance
 
 RESULTS = Path(__file__).parent / "results"
 G = 9.81
@@ -263,6 +264,7 @@ def main():
             precision="float32",
             results=results,
         )
+        document["provenance"] = provenance()
         (RESULTS / "stability.json").write_text(json.dumps(document, indent=1))
         (RESULTS / "stability.md").write_text(markdown(results))
         plot(results, RESULTS / "stability.png")
@@ -276,7 +278,8 @@ def main():
             rows += tunnelling(
                 speeds, (0.005,), layers=(1, 2), remedies=remedies, static_mass=static_mass
             )
-        (RESULTS / "tunnelling.json").write_text(json.dumps(rows, indent=1))
+        tunnel_rows = {"provenance": provenance(), "rows": rows}
+        (RESULTS / "tunnelling.json").write_text(json.dumps(tunnel_rows, indent=1))
     print(f"{time.perf_counter() - start:.0f} s")
 
 

@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from provenance import provenance
 
 import jpbf
 
@@ -126,7 +127,7 @@ def main():
         )
     out = Path(__file__).parent / "results" / "static_boundary.json"
     out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps(rows, indent=1))
+    out.write_text(json.dumps({"provenance": provenance(), "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":

@@ -73,6 +73,7 @@ class Camera:
 
 
 def frames_of(run):
+    """(spacing, domain low and high corners, frame times, each frame's fluid positions)."""
     with Trajectory(run) as traj:
         spacing = float(traj.attrs["spacing"])
         lo, hi = np.asarray(traj.attrs["domain_min"]), np.asarray(traj.attrs["domain_max"])

@@ -141,15 +141,15 @@ def test_observe_writes_each_kind_and_read_gets_it_back(target, tmp_path, kind, 
 EXPERIMENTS = Path(__file__).parent.parent / "experiments"
 
 
-def _camera_class():
-    """The independent writer of experiments/observation_writers.py (no jpbf operator in
-    it)."""
+def _writers():
+    """experiments/observation_writers.py: the independent writer (`Camera`, no jpbf
+    operator in it) and its reading of a trajectory's fluid (`frames_of`)."""
     sys.path.insert(0, str(EXPERIMENTS))
     try:
-        from observation_writers import Camera
+        import observation_writers
     finally:
         sys.path.remove(str(EXPERIMENTS))
-    return Camera
+    return observation_writers
 
 
 @pytest.fixture(scope="module")
@@ -169,18 +169,10 @@ def test_files_a_camera_writes_read_as_the_operators_do_at_the_truth(step_run):
     travel."""
     import h5py
 
-    from jpbf.io import Trajectory
-
     root, run = step_run
-    with Trajectory(run) as traj:
-        spacing = float(traj.attrs["spacing"])
-        lo, hi = np.asarray(traj.attrs["domain_min"]), np.asarray(traj.attrs["domain_max"])
-        time = np.asarray(traj.series("time"), float)
-        frames = [
-            np.asarray(x, float)[~traj.static_at(float(t))[0]]
-            for x, t in zip(traj.series("position"), time)
-        ]
-    camera = _camera_class()(lo, hi, spacing, 2 * spacing)
+    writers = _writers()
+    spacing, lo, hi, time, frames = writers.frames_of(run)
+    camera = writers.Camera(lo, hi, spacing, 2 * spacing)
     residual = {}
     for psf in (0.0, spacing):
         path = root / f"camera_{psf}.h5"

@@ -74,6 +74,7 @@ def fit(problem, target_path, keys, noise=None, steps=None, **kwargs):
         },
         "success": result.success,
         "reason": result.reason,
+        "stages_agree": result.checks.get("stages_agree"),
         "fitted_steps": result.stages["fitted_steps"],
         "first_stage_steps": result.stages.get("design", {}).get("steps"),
         "growth_per_step": result.checks["horizon"].get("growth_per_step"),

@@ -798,7 +798,7 @@ def test_the_reads_a_trace_s_floor_skips_would_find_nothing(sphere_file):
     state = _fluid_at(built.state, start)
     predicted, final = jnp.asarray(predicted, jnp.float32), jnp.asarray(final, jnp.float32)
     _, reach = bodies.contact_planes(params, state, predicted, config)
-    floor = np.asarray(reach.floor(0, final))
+    floor = np.asarray(reach.floor(0, final, config.spacing))
     skipped = floor >= bodies.body_margin(config)
     assert 0.2 < skipped.mean() < 0.95
     full = np.asarray(bodies.project_out(params, state, final, config))

@@ -226,10 +226,7 @@ def sample_field(
     from this function's pure-JAX form. `active` [N] bool (compiled only; None: all): the
     points read, the others left unread (s and ∇s 0) for a caller that knows their answer."""
     if compiled:
-        if active is None:
-            s, grad = _compiled_sample(field, x)
-        else:
-            s, grad = _compiled_masked_sample(field, x, active)
+        s, grad = _compiled_sample(field, x, active)
         return s, grad if gradient else None
     return _pure_sample(field, x, gradient)
 
@@ -288,19 +285,7 @@ def _field_arrays(field: SampledField, dtype):
     )
 
 
-def _compiled_sample_call(field: SampledField, x):
-    from jpbf import native
-
-    return native.sample_field(
-        *_field_arrays(field, x.dtype), x, origin=field.origin, cell=field.cell
-    )
-
-
-# The compiled read; its derivatives are the pure-JAX trilinear read's.
-_compiled_sample = autodiff.with_pure_derivatives(_compiled_sample_call, _pure_sample)
-
-
-def _compiled_masked_call(field: SampledField, x, active):
+def _compiled_sample_call(field: SampledField, x, active=None):
     from jpbf import native
 
     return native.sample_field(
@@ -308,12 +293,20 @@ def _compiled_masked_call(field: SampledField, x, active):
     )
 
 
-def _pure_masked_sample(field: SampledField, x, active):
+def _pure_read(field: SampledField, x, active=None):
+    """`_pure_sample` with its gradient, 0 where `active` (None: all) is False: what the
+    compiled read returns."""
     s, grad = _pure_sample(field, x)
+    if active is None:
+        return s, grad
     return jnp.where(active, s, 0.0), jnp.where(active[:, None], grad, 0.0)
 
 
-_compiled_masked_sample = autodiff.with_pure_derivatives(_compiled_masked_call, _pure_masked_sample)
+# The compiled read; its derivatives are the pure-JAX trilinear read's.
+_compiled_sample = autodiff.with_pure_derivatives(_compiled_sample_call, _pure_read)
+
+# D of a point a gated read left unread (`Reach`): beyond any margin or kernel.
+UNREAD = 1e30
 
 
 def distance(body: Body, x, gradient: bool = True, compiled: bool = False, active=None):
@@ -335,10 +328,6 @@ def distance(body: Body, x, gradient: bool = True, compiled: bool = False, activ
     if active is not None and compiled:
         d = jnp.where(active, d, UNREAD)
     return d, grad
-
-
-# D of a point a gated read left unread (`Reach`): beyond any margin or kernel.
-UNREAD = 1e30
 
 
 def body_distance_values(s: np.ndarray, role: str, thickness: float) -> np.ndarray:
@@ -695,10 +684,12 @@ class Reach(NamedTuple):
     point: tuple
     d: tuple
 
-    def floor(self, b: int, x):
-        """[N] a lower bound on body b's D at points x [N, dim] (its frame)."""
+    def floor(self, b: int, x, spacing: float):
+        """[N] a lower bound on body b's D at points x [N, dim] (its frame), less a
+        thousandth of a spacing for its own rounding."""
         gap = _norm(jax.lax.stop_gradient(x - self.point[b]))
-        return jax.lax.stop_gradient(self.d[b] - lipschitz(x.shape[1]) * gap)
+        bound = self.d[b] - lipschitz(x.shape[1]) * gap - 1e-3 * spacing
+        return jax.lax.stop_gradient(bound)
 
 
 def lipschitz(dim: int) -> float:
@@ -770,7 +761,6 @@ def project_out(params, state, position, config, rounds: int = 2, reach: Reach |
     margin = body_margin(config)
     compiled = compiled_fields(config)
     dynamic = state.dynamic[:, None]
-    slack = 1e-3 * config.spacing  # the floor's own rounding
     moved_since = [None] * len(config.bodies)  # since each body's last read
     for round_ in range(rounds):
         for b, body in enumerate(config.bodies):
@@ -781,7 +771,7 @@ def project_out(params, state, position, config, rounds: int = 2, reach: Reach |
                 if round_ > 0:
                     active = moved_since[b]
                 elif reach is not None:
-                    active = reach.floor(b, x) < margin + slack
+                    active = reach.floor(b, x, config.spacing) < margin
             d, gradient = distance(body, x, compiled=compiled, active=active)
             normal = gradient if p is None else p.direction_to_world(gradient)
             push = jnp.maximum(margin - d, 0.0)
@@ -957,18 +947,17 @@ def leak_mask(params, state, new_position, config, reach: Reach | None = None):
     tolerance = 1e-3 * config.spacing
     compiled = compiled_fields(config)
     leaked = jnp.zeros(new_position.shape[0], bool)
-    for body in config.bodies:
+    for b, body in enumerate(config.bodies):
         before = _to_body(pose(body, params, t, config.dim, dtype), state.position)
         after = _to_body(pose(body, params, t + params.dt, config.dim, dtype), new_position)
         if compiled and body.field is not None:  # the same test in one compiled call
             active = None
             if reach is not None and gated(body, config):
-                b = config.bodies.index(body)
-                low_before, low_after = reach.floor(b, before), reach.floor(b, after)
+                low_before = reach.floor(b, before, config.spacing)
+                low_after = reach.floor(b, after, config.spacing)
                 length = _norm(after - before)
-                slack = 1e-3 * config.spacing
                 active = state.dynamic & (
-                    (low_after < slack) | (low_before + low_after <= length + tolerance + slack)
+                    (low_after < 0) | (low_before + low_after <= length + tolerance)
                 )
             leaked = leaked | _compiled_leaks(body, before, after, tolerance, active)
             continue

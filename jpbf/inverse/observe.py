@@ -159,11 +159,11 @@ def column_width(columns: np.ndarray, spacing: float) -> float:
     return float(gaps.min()) if gaps.size else 2.0 * float(spacing)
 
 
-def _cell_share(x, edges, spacing, psf: float = 0.0):
-    """[N, E − 1] the length of each particle's cell [x − s/2, x + s/2] within each interval
-    [edges_k, edges_k+1], seen through a Gaussian blur of standard deviation `psf` (0: the
-    plain overlap): ∫ over the interval of the cell convolved with the blur, exactly."""
-    lo, hi = edges[None, :-1], edges[None, 1:]
+def _cell_share(x, lo, hi, spacing, psf: float = 0.0):
+    """[N, K] the length of each particle's cell [x − s/2, x + s/2] (x [N, 1]) within each
+    interval [lo_k, hi_k] ([1, K] or [K]), seen through a Gaussian blur of standard
+    deviation `psf` (0: the plain overlap): ∫ over the interval of the cell convolved with
+    the blur, exactly."""
     if psf <= 0:
         return jnp.maximum(jnp.minimum(x + spacing / 2, hi) - jnp.maximum(x - spacing / 2, lo), 0.0)
 
@@ -200,16 +200,11 @@ def height(position, fluid, spacing, columns, up: int = 1, width: float | None =
     dim = position.shape[1]
     width = 2.0 * spacing if not width else float(width)
     horizontal = [d for d in range(dim) if d != up]
-    share = spacing * fluid.astype(position.dtype)[None]
+    share = spacing * fluid.astype(position.dtype)[:, None]  # [N, C]
     for k, d in enumerate(horizontal):
-        edges = jnp.stack([columns[:, k] - width / 2, columns[:, k] + width / 2], axis=1)
-        overlap = jnp.maximum(
-            jnp.minimum(position[None, :, d] + spacing / 2, edges[:, 1:])
-            - jnp.maximum(position[None, :, d] - spacing / 2, edges[:, :1]),
-            0.0,
-        )
-        share = share * overlap / width
-    return jnp.sum(share, axis=1)
+        lo, hi = columns[:, k] - width / 2, columns[:, k] + width / 2
+        share = share * _cell_share(position[:, d : d + 1], lo, hi, spacing) / width
+    return jnp.sum(share, axis=0)
 
 
 def occupancy(position, fluid, spacing, origin, pixel, shape, psf: float = 0.0):
@@ -222,7 +217,8 @@ def occupancy(position, fluid, spacing, origin, pixel, shape, psf: float = 0.0):
     factors = []
     for d in range(dim):
         edges = origin[d] + pixel * jnp.arange(counts[d] + 1, dtype=position.dtype)
-        factors.append(_cell_share(position[:, d : d + 1], edges, spacing, psf) / pixel)
+        share = _cell_share(position[:, d : d + 1], edges[:-1], edges[1:], spacing, psf)
+        factors.append(share / pixel)
     weight = fluid.astype(position.dtype)
     spec = "nx,ny,n->yx" if dim == 2 else "nx,ny,nz,n->zyx"
     return jnp.minimum(jnp.einsum(spec, *factors, weight), 1.0)

@@ -257,19 +257,46 @@ def measure(
     radius); `columns` overrides the height positions ([C] x, or [C, 2] x and z); `psf` (m)
     the occupancy's blur.
     """
+    attrs = traj.attrs
+    time = np.asarray(traj.series("time"), float)
+    fluid = [~traj.static_at(float(t))[0] for t in time]
+    return measure_frames(
+        kind,
+        time,
+        traj.series("position"),
+        fluid,
+        spacing=float(attrs["spacing"]),
+        domain=(attrs["domain_min"], attrs["domain_max"]),
+        pixel=float(pixel or attrs["kernel_radius"]),
+        columns=columns,
+        psf=psf,
+    )
+
+
+def measure_frames(
+    kind: str,
+    time,
+    positions,
+    fluid,
+    spacing: float,
+    domain,
+    pixel: float,
+    columns=None,
+    psf: float = 0.0,
+) -> Observation:
+    """`kind` measured with `Operator` on frames of positions from any source: `time` [T] (s),
+    `positions` [T][N, dim], `fluid` [T][N] (bool: the particles that are water), particles
+    of `spacing` (m) in the domain `domain` = (low corner, high corner). `pixel`, `columns`
+    and `psf` as in `measure` (`pixel` required)."""
     if kind not in KINDS:
         raise ObservationError(
             f"unknown observation kind '{kind}'; choose one of {', '.join(KINDS)}"
         )
-    attrs = traj.attrs
-    spacing = float(attrs["spacing"])
-    lo, hi = np.asarray(attrs["domain_min"], float), np.asarray(attrs["domain_max"], float)
+    lo, hi = (np.asarray(corner, float) for corner in domain)
     dim = len(lo)
-    pixel = float(pixel or attrs["kernel_radius"])
     if pixel <= 0:
         raise ObservationError(f"--pixel must be positive, got {pixel}")
-    time = np.asarray(traj.series("time"), float)
-    positions = traj.series("position")
+    time = np.asarray(time, float)
     base = Observation(kind, time, np.zeros((len(time),)))
     if kind == "height":
         if columns is None:
@@ -293,10 +320,9 @@ def measure(
             psf=float(psf),
         )
     operator = jax.jit(Operator.of(base, spacing).__call__)
-    values = []
-    for k, t in enumerate(time):
-        static, _ = traj.static_at(float(t))
-        values.append(np.asarray(operator(jnp.asarray(positions[k]), jnp.asarray(~static))))
+    values = [
+        np.asarray(operator(jnp.asarray(x), jnp.asarray(wet))) for x, wet in zip(positions, fluid)
+    ]
     return dataclasses.replace(base, values=np.asarray(values, float))
 
 

@@ -8,8 +8,10 @@
   the bottle below its shoulder (radially outside the glass's outer profile, or under its
   base) the first time they were outside it, i.e. not out of the neck;
 
-each with `particles.static_mass` lattice and akinci, and with the trajectory's own leak
-check (`leaks`, the most in any frame) and `jpbf run`'s warnings beside.
+the bunny as its scene has it (a particle shell, which unlocks into fluid), the glass as an
+implicit body (its scene's default) and as a particle shell; each shell with
+`particles.static_mass` lattice and akinci, and with the trajectory's own leak check
+(`leaks`, the most in any frame) beside.
 
     python experiments/containers.py      # table; writes results/containers.json
 """
@@ -28,8 +30,11 @@ from jpbf.scene import meshes
 SCENE_TRANSLATION = {"wine_bottle_gravity": np.array([0.3, 0.04, 0.15])}
 
 
-def frames_of(name: str, static_mass: str, duration: float):
-    scene = jpbf.load(name, {"particles.static_mass": static_mass, "duration": duration})
+def frames_of(name: str, static_mass: str, duration: float, boundary: str | None = None):
+    overrides = {"particles.static_mass": static_mass, "duration": duration}
+    if boundary:
+        overrides["mesh.0.boundary"] = boundary
+    scene = jpbf.load(name, overrides)
     built = jpbf.build(scene)
     sim = jpbf.simulator_for(built.config)
     every = scene.data["output"]["save_every"]
@@ -73,6 +78,7 @@ def bunny(static_mass: str) -> dict:
             through = max(through, int(np.sum(distance > thickness)))
     return {
         "scene": "bunny_container",
+        "boundary": scene.data["mesh"][0]["boundary"],
         "static_mass": static_mass,
         "seconds": 0.99,
         "fluid": int(fluid.sum()),
@@ -82,8 +88,8 @@ def bunny(static_mass: str) -> dict:
     }
 
 
-def bottle(static_mass: str) -> dict:
-    scene, built, frames, checks = frames_of("wine_bottle_gravity", static_mass, 2.0)
+def bottle(static_mass: str, boundary: str) -> dict:
+    scene, built, frames, checks = frames_of("wine_bottle_gravity", static_mass, 2.0, boundary)
     glass, _ = meshes.bottle_profiles()
     outer = glass[1 : np.argmax(glass[:, 1]) + 1]  # up the outside, from the base's rim to the lip
     shoulder = 0.6 - 0.15
@@ -103,7 +109,8 @@ def bottle(static_mass: str) -> dict:
     through_wall = int(np.sum(first_exit < shoulder))
     return {
         "scene": "wine_bottle_gravity",
-        "static_mass": static_mass,
+        "boundary": boundary,
+        "static_mass": static_mass if boundary == "particles" else None,
         "seconds": 2.0,
         "fluid": int(fluid.sum()),
         "through_shell": through_wall,
@@ -113,11 +120,14 @@ def bottle(static_mass: str) -> dict:
 
 
 def main():
-    rows = [f(mass) for f in (bunny, bottle) for mass in ("lattice", "akinci")]
+    rows = [bunny(mass) for mass in ("lattice", "akinci")]
+    rows += [bottle("lattice", "implicit")]
+    rows += [bottle(mass, "particles") for mass in ("lattice", "akinci")]
     for r in rows:
         into = f"{r['into_shell']} more than half a spacing into it, " if "into_shell" in r else ""
         print(
-            f"{r['scene']:>16} {r['static_mass']:>8}: {into}{r['through_shell']} of {r['fluid']} "
+            f"{r['scene']:>19} {r['boundary']:>9} {r['static_mass'] or '':>7}: {into}"
+            f"{r['through_shell']} of {r['fluid']} "
             "through the shell, "
             f"leak check {r['leak_check']}"
             + (f", {r['poured']} out of the bottle" if "poured" in r else "")

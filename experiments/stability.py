@@ -4,7 +4,8 @@ many particles tunnel through a thin static wall against impact speed and dt.
     python experiments/stability.py [--quick] [--part dt|tunnel|both]
 
 Part `dt`: the 2D dam break (column 0.25 × 0.5 m in a 1 × 0.6 m tank) in a tank of static
-particles (floor and both walls, 3 layers, Akinci masses), float32, 0.3 s simulated
+boxes (floor and both walls, 3 layers thick, implicit bodies: the default), float32, 0.3 s
+simulated
 for every dt of a ladder, climbed until the first unstable dt. A run is *stable* when
   * it finishes (no NaN/Inf, no neighbour overflow left unrepaired),
   * no fluid particle gets behind the floor or a wall,
@@ -12,7 +13,8 @@ for every dt of a ladder, climbed until the first unstable dt. A run is *stable*
   * no particle is faster than 1.5 √(2 g · 0.5 m) (falling the column's height) and the
     mean kinetic energy per mass never exceeds g · (the column's initial mean height).
 Part `tunnel`: a 0.1 × 0.1 m block (spacing 0.01, no gravity) fired at a static wall 1 or 2
-layers thick in a channel of static floor and ceiling; counts the particles behind the wall.
+layers thick in a channel of static floor and ceiling, the three as implicit bodies and as
+particle shells (lattice and Akinci masses); counts the particles behind the wall.
 
 Writes experiments/results/stability.{json,md,png} and tunnelling.json.
 """
@@ -117,7 +119,9 @@ def dt_ladder(spacing: float, iterations: int, ladder) -> dict:
     )
 
 
-def tunnelling(speeds, dts, layers=(1, 2), remedies=({},), static_mass="lattice") -> list:
+def tunnelling(
+    speeds, dts, layers=(1, 2), remedies=({},), boundary="implicit", static_mass="lattice"
+) -> list:
     import jax.numpy as jnp
 
     import jpbf
@@ -132,9 +136,12 @@ def tunnelling(speeds, dts, layers=(1, 2), remedies=({},), static_mass="lattice"
                 "particles": {"spacing": 0.01, "static_mass": static_mass},
                 "fluid": [{"min": [0.1, 0.05], "max": [0.2, 0.15]}],
                 "static": [
-                    {"min": [0.4, 0.01], "max": [0.4 + 0.01 * n_layers, 0.19]},
-                    {"min": [0.0, 0.0], "max": [0.6, 0.01]},
-                    {"min": [0.0, 0.19], "max": [0.6, 0.2]},
+                    {"min": lo, "max": hi, "boundary": boundary}
+                    for lo, hi in (
+                        ([0.4, 0.01], [0.4 + 0.01 * n_layers, 0.19]),
+                        ([0.0, 0.0], [0.6, 0.01]),
+                        ([0.0, 0.19], [0.6, 0.2]),
+                    )
                 ],
                 "solver": {"dt": 0.005, **remedy},
                 "physics": {"gravity": [0.0, 0.0]},
@@ -156,7 +163,8 @@ def tunnelling(speeds, dts, layers=(1, 2), remedies=({},), static_mass="lattice"
                 out.append(
                     dict(
                         layers=n_layers,
-                        static_mass=static_mass,
+                        boundary=boundary,
+                        static_mass=static_mass if boundary == "particles" else None,
                         remedy=remedy,
                         dt=dt,
                         speeds=list(speeds),
@@ -165,7 +173,8 @@ def tunnelling(speeds, dts, layers=(1, 2), remedies=({},), static_mass="lattice"
                     )
                 )
                 print(
-                    f"  {static_mass} layers={n_layers} {remedy} dt={dt}: passed {row} of "
+                    f"  {boundary} {static_mass if boundary == 'particles' else ''} "
+                    f"layers={n_layers} {remedy} dt={dt}: passed {row} of "
                     f"{int(fluid.sum())}",
                     flush=True,
                 )
@@ -273,11 +282,14 @@ def main():
         speeds, dts = (1.0, 2.0, 5.0, 10.0, 20.0), (0.001, 0.002, 0.005)
         remedies = ({"substeps": 4}, {"substeps": 16}, {"max_speed": 0.25})
         rows = []
-        for static_mass in ("lattice", "akinci"):
-            rows += tunnelling(speeds, dts, static_mass=static_mass)
-            rows += tunnelling(
-                speeds, (0.005,), layers=(1, 2), remedies=remedies, static_mass=static_mass
-            )
+        for boundary, static_mass in (
+            ("implicit", None),
+            ("particles", "lattice"),
+            ("particles", "akinci"),
+        ):
+            kind = dict(boundary=boundary, static_mass=static_mass or "lattice")
+            rows += tunnelling(speeds, dts, **kind)
+            rows += tunnelling(speeds, (0.005,), layers=(1, 2), remedies=remedies, **kind)
         tunnel_rows = {"provenance": provenance(), "rows": rows}
         (RESULTS / "tunnelling.json").write_text(json.dumps(tunnel_rows, indent=1))
     print(f"{time.perf_counter() - start:.0f} s")

@@ -41,10 +41,13 @@ def tank_scene(
         "domain": {"min": [0.0, 0.0], "max": [0.3 + 2 * t, 0.5]},
         "particles": {"spacing": S, "static_mass": static_mass},
         "fluid": [{"min": [t, t], "max": [t + 0.3, t + 0.3]}],
-        "static": [
-            {"min": [0.0, 0.0], "max": [0.3 + 2 * t, t]},
-            {"min": [0.0, t], "max": [t, 0.5]},
-            {"min": [0.3 + t, t], "max": [0.3 + 2 * t, 0.5]},
+        "static": [  # particle shells: their masses are what this measures
+            {"min": lo, "max": hi, "boundary": "particles"}
+            for lo, hi in (
+                ([0.0, 0.0], [0.3 + 2 * t, t]),
+                ([0.0, t], [t, 0.5]),
+                ([0.3 + t, t], [0.3 + 2 * t, 0.5]),
+            )
         ],
         "solver": {"dt": dt, "iterations": 4, "constraint": constraint},
         "output": {"save_every": 25},

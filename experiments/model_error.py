@@ -57,7 +57,11 @@ def _peer_scene(spec: dict, models: Path) -> dict:
     starting positions, so only its particle count has to match."""
     s = spec["spacing"]
     (x0, y0), (x1, y1) = spec["fluid"]
-    lo, hi = spec["domain"]
+    # Its walls one spacing from the first particles' centres, as its own examples seed a
+    # block (jpbf's lattice ends half a spacing from a wall): the tank half a spacing wider
+    # each way, so that the seed is at rest.
+    lo = [c - s / 2 for c in spec["domain"][0]]
+    hi = [c + s / 2 for c in spec["domain"][1]]
     # SPlisHSPlasH seeds about (length - radius) / spacing particles along an edge
     # (experiments/bench_peers.py): a block (n + 3/4) spacings long seeds n.
     n = [round((x1 - x0) / s), round((y1 - y0) / s)]

@@ -124,6 +124,7 @@ def pools(out):
 
 def main():
     import trimesh  # noqa: F401
+    from provenance import provenance
 
     from jpbf.io import Trajectory
     from jpbf.io.surface import fluid_positions, parse_frames, reconstruct
@@ -194,7 +195,8 @@ def main():
             f"vertices {s['mean_vertices']:.0f}  volume/(N·s³) {s['mean_volume_ratio']:.3f}"
         )
     with open(args.out, "w") as f:
-        json.dump({"trajectory": args.trajectory, "rows": rows, "summary": summary}, f, indent=1)
+        report = {"trajectory": args.trajectory, "rows": rows, "summary": summary}
+        json.dump(report | {"provenance": provenance()}, f, indent=1)
 
 
 if __name__ == "__main__":

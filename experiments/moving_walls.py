@@ -5,9 +5,9 @@ what `solver.substeps` buys.
                                        [--boundaries implicit particles]
 
 2D, spacing 1 cm, dt 5 ms, 4 iterations: a static plate (1 or 2 lattice layers thick,
-from the floor to above the water; an implicit body or a particle shell) stands at the
-left of a pool 0.15 m deep and is driven
-right at a constant speed v from the start (a motion with two keys) for 0.4 m of travel
+from the floor to the ceiling, so that no splash goes over it; an implicit body or a
+particle shell) stands at the left of a pool 0.15 m deep and is driven right at a constant
+speed v from the start (a motion with two keys) for 0.4 m of travel
 (v = 0: 1 s at rest, what the pressure alone pushes through). Fluid is
 only ahead of it, so every fluid particle found behind the plate (left of its back face)
 came through it. v is given as the plate's travel per step in spacings, v·dt/s; each row
@@ -34,7 +34,7 @@ import jpbf
 build_module = importlib.import_module("jpbf.scene.build")
 
 RESULTS = Path(__file__).parent / "results"
-SPACING, DT, DEPTH, TRAVEL, X0 = 0.01, 0.005, 0.15, 0.4, 0.05
+SPACING, DT, DEPTH, TRAVEL, X0, HEIGHT = 0.01, 0.005, 0.15, 0.4, 0.05, 0.6
 
 
 def plate_scene(step_spacings: float, layers: int, substeps: int, boundary: str):
@@ -44,14 +44,14 @@ def plate_scene(step_spacings: float, layers: int, substeps: int, boundary: str)
     raw = {
         "dim": 2,
         "steps": int(round(duration / DT)),
-        "domain": {"min": [0.0, 0.0], "max": [1.0, 0.6], "walls": "boundary"},
+        "domain": {"min": [0.0, 0.0], "max": [1.0, HEIGHT], "walls": "boundary"},
         "particles": {"spacing": SPACING},
         "fluid": [{"min": [x0 + layers * SPACING, 0.0], "max": [1.0, DEPTH]}],
         "static": [
             {
                 "name": "plate",
                 "min": [x0, 0.0],
-                "max": [x0 + layers * SPACING, 0.5],
+                "max": [x0 + layers * SPACING, HEIGHT],  # to the ceiling: no splash goes over
                 "boundary": boundary,
             }
         ],

@@ -26,6 +26,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
+from provenance import provenance  # noqa: E402
 
 from jpbf.studies import sweep  # noqa: E402
 
@@ -255,7 +256,13 @@ def main():
     presets = derive_presets(rows)
     (RESULTS / "tradeoff.json").write_text(
         json.dumps(
-            {"rows": rows, "presets": presets, "overrides": overrides, "reference": reference},
+            {
+                "provenance": provenance(),
+                "rows": rows,
+                "presets": presets,
+                "overrides": overrides,
+                "reference": reference,
+            },
             indent=1,
             default=float,
         )

@@ -408,3 +408,31 @@ def test_the_step_scene_front_fit_finds_the_truth_or_says_it_did_not(tmp_path, c
             assert abs(value - truth_value) <= max(3 * error, 0.005 * truth_value), key
     else:
         assert document["reason"]
+
+
+@pytest.mark.slow  # a float64 fit of 580 particles over up to 80 steps: about 3 minutes
+def test_the_dam_break_occupancy_fit_keeps_its_sharp_long_horizons(tmp_path):
+    """Notebook 02 at full size: c and ε hidden at 0.05 in the 2D dam break, observed as
+    occupancy with noise 0.002 and fitted from 3.3× too low. Its 60-step horizon's landscape
+    is a sharp well at the hidden values (5× and 1.6× the centre's loss 10–20 % away), which
+    a parabola does not follow: that stage and the 80-step one must be taken, not thrown away
+    for a 30-step answer 8 % and 28 % off. A fit whose stages disagree does not claim success."""
+    from jpbf.inverse import identify
+    from jpbf.io import Trajectory
+
+    hidden = {"physics.viscosity": 0.05, "physics.vorticity": 0.05}
+    base = {"particles.spacing": 0.02, "steps": 80, "output.save_every": 10}
+    run = tmp_path / "hidden.h5"
+    jpbf.run(jpbf.load("dam_break_2d", base | hidden), run, precision="float64", progress=False)
+    with Trajectory(run) as traj:
+        clean = observe.measure(traj, "occupancy")
+    path = observe.write(observe.with_noise(clean, 0.002, seed=1), tmp_path / "occupancy.h5")
+    start = {k: 0.015 for k in hidden}
+    scene = jpbf.load("dam_break_2d", base | start)
+    ident, _ = identify.prepare(path, scene, list(hidden), precision="float64")
+    result = identify.identify(ident)
+    assert result.stages["fitted_steps"] == 80, result.stages["continuation"]
+    for key in hidden:
+        value = float(np.ravel(result.values[key.split(".")[1]])[0])
+        assert abs(value / hidden[key] - 1) < 0.01, (key, value)
+    assert not result.success or result.checks["stages_agree"]["ok"]

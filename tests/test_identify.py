@@ -64,6 +64,41 @@ def test_smoothness_tells_smooth_rough_flat_and_not_a_minimum(signed):
     assert np.sum((off["lower"] - at - 0.15) ** 2) < np.sum(0.15**2 * 2)
 
 
+class _Observed(_Quadratic):
+    """`_Quadratic` with an observation of known noise σ and scale (the loss is r²/scale²)."""
+
+    def __init__(self, loss, noise, scale=1.0):
+        super().__init__(loss)
+        self.target = types.SimpleNamespace(noise=noise, scale=scale)
+
+
+def test_a_sharp_well_at_the_noise_is_smooth_and_a_dip_above_it_is_not(signed):
+    """Past the chaos horizon the loss around the answer is a dip narrower than the probes
+    (the centre at the noise, every probe 10–20 % away far above it): no parabola follows it,
+    and it is the answer, not roughness. The same dip with residuals ten times the noise is
+    a dip in a rough landscape, and stays rough."""
+    at = np.array([1.0, 2.0])
+
+    def dip(level):
+        # level at the centre, 9 × level from 1 % away on: a point dip.
+        return lambda x: level * (1 + 8 * min(1.0, np.max(np.abs(x - at)) / 0.01))
+
+    sharp = identify.smoothness(_Observed(dip(1e-4), noise=0.01), at, [1])[1]
+    assert max(sharp["parabola_misfit"]) > 0.2  # the parabola alone would call it rough
+    assert sharp["ok"] and sharp["well"] == [True, True] and sharp["local_minimum"]
+    above = identify.smoothness(_Observed(dip(1e-2), noise=0.01), at, [1])[1]  # RMS 0.1
+    assert not above["ok"] and above["well"] == [False, False]
+    unknown = identify.smoothness(_Quadratic(dip(1e-4)), at, [1])[1]  # noise not known
+    assert not unknown["ok"]
+    # A dip of less than a quarter above the centre is not a well, at the noise or not.
+    shallow = identify.smoothness(
+        _Observed(lambda x: 1e-4 * (1 + 0.2 * min(1.0, np.max(np.abs(x - at)) / 0.01)), 0.01),
+        at,
+        [1],
+    )[1]
+    assert shallow["well"] == [False, False]
+
+
 def test_standard_errors_are_infinite_where_the_values_do_not_determine_a_parameter():
     rng = np.random.default_rng(0)
     jac = rng.normal(size=(50, 2))

@@ -678,6 +678,10 @@ def _shown(values: dict) -> str:
     return ", ".join(f"{k}={np.round(v, 6).tolist()}" for k, v in values.items())
 
 
+# A fit's RMS residual may be this many times the observation's known noise.
+RESIDUAL_NOISES = 2.0
+
+
 def smoothness(ident: Identification, x, counts, relative: float = 0.1) -> dict:
     """Is the loss smooth around `x`, for each prefix count in `counts`? -> {count: verdict}.
 
@@ -685,7 +689,12 @@ def smoothness(ident: Identification, x, counts, relative: float = 0.1) -> dict:
     float32's noise): a smooth loss is close to the parabola through the five values
     (within a fifth of their range); on a rough, chaotic horizon small changes decorrelate
     the flow and the five values scatter. Also a local minimum: neither ±δ is lower.
-    One vmapped batch serves every count.
+
+    A sharp well passes too: where the centre's residual is within the observation's noise
+    (the residual check's bound) and every probe lies a quarter or more above it. Past the
+    horizon where small changes decorrelate the flow, the loss around the answer is a dip
+    narrower than δ, which no parabola follows; a dip elsewhere in a rough landscape has
+    residuals above the noise. One vmapped batch serves every count.
     """
     x = np.asarray(x, float)
     probes = []
@@ -703,7 +712,8 @@ def smoothness(ident: Identification, x, counts, relative: float = 0.1) -> dict:
     for count in counts:
         losses = profiles[:, :count].mean(axis=1)
         floor = ident.loss_floor(losses[0], count)
-        misfits, flat, lower = [], [], False
+        at_noise = _within_noise(ident, losses[0])
+        misfits, flat, wells, lower = [], [], [], False
         for j in range(len(x)):
             v = np.array([losses[0], *losses[1 + 4 * j : 5 + 4 * j]])
             spread = float(np.ptp(v))
@@ -712,20 +722,31 @@ def smoothness(ident: Identification, x, counts, relative: float = 0.1) -> dict:
             # A loss that moves no more than the rounding does: this horizon does not see
             # the parameter (yet); it does not make the landscape rough.
             flat.append(bool(spread <= floor))
+            wells.append(bool(at_noise and np.min(v[1:]) > 1.25 * v[0] + floor))
             lower |= bool(min(v[2], v[3]) < v[0] * (1 - 1e-3) - floor)
-        # Smooth: every parameter the horizon sees lies on its parabola, and it sees one.
-        ok = not all(flat) and all(m <= 0.2 or f for m, f in zip(misfits, flat))
+        # Smooth: every parameter the horizon sees lies on its parabola or in a sharp well
+        # at the noise, and it sees one.
+        ok = not all(flat) and all(m <= 0.2 or f or w for m, f, w in zip(misfits, flat, wells))
         out[count] = {
             "ok": ok,
             "local_minimum": not lower,
             "parabola_misfit": misfits,
             "flat": flat,
+            "well": wells,
             "loss": float(losses[0]),
         }
         lowest = int(np.argmin(losses))
         if lowest > 0 and losses[lowest] < losses[0] * (1 - 1e-3) - floor:
             out[count]["lower"] = probes[lowest - 1]  # where a restart goes; not reported
     return out
+
+
+def _within_noise(ident: Identification, loss: float) -> bool:
+    """Whether a loss's RMS residual is within twice the observation's known noise (the
+    residual check's bound, `_checks`); False where the noise is not known."""
+    target = getattr(ident, "target", None)
+    noise = getattr(target, "noise", None)
+    return bool(noise) and math.sqrt(max(loss, 0.0)) * target.scale <= RESIDUAL_NOISES * noise
 
 
 def _settled(ident: Identification, x, count: int, max_iterations: int, restarts: int = 3):
@@ -756,7 +777,7 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
     checks = {}
     # The residual: at the noise where it is known, else a tenth of the observation's spread.
     limit, against = (
-        (2.0 * target.noise, f"twice the noise {target.noise:.3g}")
+        (RESIDUAL_NOISES * target.noise, f"twice the noise {target.noise:.3g}")
         if target.noise
         else (0.1 * target.scale, f"a tenth of the observation's spread {target.scale:.3g}")
     )

@@ -410,7 +410,7 @@ def test_the_step_scene_front_fit_finds_the_truth_or_says_it_did_not(tmp_path, c
         assert document["reason"]
 
 
-@pytest.mark.slow  # a float64 fit of 580 particles over up to 80 steps: about 3 minutes
+@pytest.mark.slow  # a float64 fit over up to 80 steps: about a minute on 2 cores
 def test_the_dam_break_occupancy_fit_keeps_its_sharp_long_horizons(tmp_path):
     """Notebook 02 at full size: c and ε hidden at 0.05 in the 2D dam break, observed as
     occupancy with noise 0.002 and fitted from 3.3× too low. Its 60-step horizon's landscape

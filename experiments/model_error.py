@@ -21,8 +21,9 @@ target's own spacing:
 Each target is observed with `--draws` noise draws (occupancy 0.01, heights 2 mm), each
 fitted by `fit_observations.fit` from a start 3× too low over the first `--steps` steps (one
 horizon), c and ε jointly (`pair`) or c alone (`c`). Reported per target, kind, fit and
-parameter: the mean relative error (the bias), the mean relative standard error, their
-ratio, and how many fits claimed success. Writes results/model_error.json.
+parameter: the bias (the mean of log fitted / hidden), the mean relative standard error,
+their ratio, how many fits claimed success and how many saw residuals above twice the
+noise. Writes results/model_error.json.
 """
 
 from __future__ import annotations
@@ -245,15 +246,24 @@ def observations(time_of, frames, spacing, built, steps):
 
 
 def summary(fits, keys):
-    out = {"successes": sum(f["success"] for f in fits), "fits": len(fits)}
+    """Per key: the bias (mean log of fitted over hidden), its spread over the draws, the
+    mean standard error (relative, so of the log) and the bias over it; and how many fits
+    claimed success and how many had residuals above twice the noise (the model error the
+    fit itself sees)."""
+    out = {
+        "successes": sum(f["success"] for f in fits),
+        "fits": len(fits),
+        "residual_above_noise": sum("stalled" in (f["reason"] or "") for f in fits),
+    }
     for key in keys:
-        relative = np.array([f["relative_errors"][key] for f in fits])
+        logs = np.log1p(np.array([f["relative_errors"][key] for f in fits]))
         errors = np.array([f["standard_errors"][key] for f in fits], float)
         mean_error = float(np.mean(errors)) if np.all(np.isfinite(errors)) else math.inf
-        bias = float(np.mean(relative))
+        bias = float(np.mean(logs))
         out[key] = dict(
             bias=bias,
-            spread=float(np.std(relative, ddof=1)) if len(fits) > 1 else None,
+            bias_relative=math.expm1(bias),
+            spread=float(np.std(logs, ddof=1)) if len(fits) > 1 else None,
             standard_error_mean=mean_error,
             bias_over_standard_error=abs(bias) / mean_error if mean_error > 0 else math.inf,
         )
@@ -263,21 +273,26 @@ def summary(fits, keys):
 def markdown(result) -> str:
     import fit_observations as fo
 
+    def cell(summary, key):
+        if key not in summary:
+            return "–"
+        k = summary[key]
+        error = k["standard_error_mean"]
+        shown = f"{error:.0%}" if error < 10 else "> 1000 %"
+        return f"{k['bias_relative']:+.0%}, {shown} ({k['bias_over_standard_error']:.1f})"
+
     lines = [
-        "| target | observation | fitted | success | parameter | bias (mean relative error) |"
-        " spread | mean standard error | bias / standard error |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| target | observation | fitted | success | residual above twice the noise |"
+        " c: bias, mean standard error (bias / standard error, in log) | ε: the same |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in result["rows"]:
         s = row["summary"]
-        for key in row["keys"]:
-            k = s[key]
-            spread = f"{k['spread']:.1%}" if k["spread"] is not None else "–"
-            lines.append(
-                f"| {row['target']} | {row['kind']} | {', '.join(fo.short(x) for x in row['keys'])}"
-                f" | {s['successes']}/{s['fits']} | {fo.short(key)} | {k['bias']:+.1%} | {spread}"
-                f" | {k['standard_error_mean']:.1%} | {k['bias_over_standard_error']:.1f} |"
-            )
+        lines.append(
+            f"| {row['target']} | {row['kind']} | {', '.join(fo.short(x) for x in row['keys'])}"
+            f" | {s['successes']}/{s['fits']} | {s['residual_above_noise']}/{s['fits']} | "
+            f"{cell(s, 'physics.viscosity')} | {cell(s, 'physics.vorticity')} |"
+        )
     return "\n".join(lines)
 
 

@@ -122,3 +122,41 @@ def test_the_performance_page_is_its_results_files():
         report = json.loads((EXPERIMENTS / "results" / name).read_text())
         record = report.get("provenance") or report["meta"]["provenance"]
         assert {"date", "commit", "build", "cpu", "command"} <= set(record), name
+
+
+def _provenance_of(report) -> dict:
+    """A results file's record of the run that wrote it (the last run's, where it keeps a list)."""
+    if isinstance(report, dict):
+        for holder in (report, report.get("meta"), report.get("machine")):
+            if isinstance(holder, dict) and isinstance(holder.get("provenance"), dict):
+                return holder["provenance"]
+        runs = report.get("runs")
+        if isinstance(runs, list) and runs and isinstance(runs[-1], dict):
+            return runs[-1].get("provenance") or {}
+    return {}
+
+
+def test_every_results_file_the_docs_cite_says_when_where_and_from_which_code():
+    """A figure on a docs page comes from a results file; the file must say its date, the
+    command, the commit, the build and the CPU. Cited as `results/NAME.json` (or `.png`,
+    `.{json,png}`, `.*`), or by its script, `python experiments/NAME.py`, where that script
+    writes results/NAME.json or results/NAME_*.json."""
+    docs = EXPERIMENTS.parent / "docs"
+    results = EXPERIMENTS / "results"
+    cited = {}
+    for page in sorted(docs.glob("*.md")):
+        text = page.read_text()
+        stems = set(re.findall(r"results/(\w+)\.(?:json|png|md|mp4|\{|\*)", text))
+        stems |= set(re.findall(r"python experiments/(\w+)\.py", text))
+        for stem in stems:  # NAME.json, or the NAME_*.json a script writes by its options
+            for path in results.glob(f"{stem}*.json"):
+                if path.stem == stem or path.stem.startswith(f"{stem}_"):
+                    cited.setdefault(path.name, []).append(page.name)
+    assert len(cited) >= 20
+    missing = {}
+    for name, pages in sorted(cited.items()):
+        record = _provenance_of(json.loads((results / name).read_text()))
+        lacking = {"date", "commit", "build", "cpu", "command"} - set(record)
+        if lacking:
+            missing[name] = (sorted(lacking), pages)
+    assert not missing, missing

@@ -6,8 +6,9 @@ default precision anyway)."""
 import os
 
 # The compiled kernels' tests of work split between threads need two threads, whatever the
-# runner's cores (a one-core runner would run them on one). Set before jpbf loads them.
-os.environ.setdefault("JPBF_NATIVE_THREADS", "2")
+# runner's cores or an inherited setting (a one-core runner would run them on one). Set
+# before jpbf loads them.
+os.environ["JPBF_NATIVE_THREADS"] = "2"
 
 import jax  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""Meshes to particles: inside tests, fills, shells, scenes (jpbf.geometry)."""
+"""Meshes to particles: inside tests, fills, shells, scenes (jpbf.scene.meshes)."""
 
 import numpy as np
 import pytest

@@ -81,6 +81,11 @@ BAD = [
         "unknown key 'solver.relaxtion' \\(did you mean 'relaxation'\\?\\)",
     ),
     ({"sovler": {"dt": 0.1}}, "unknown key 'sovler' \\(did you mean 'solver'\\?\\)"),
+    # A word near no valid key gets the list, not the nearest ('keys' would mislead).
+    (
+        {"motion": [{"bodies": "a", "keys": [{"t": 0.0}]}]},
+        "unknown key 'motion\\[0\\].bodies' \\(valid: group, keys, pivot\\)",
+    ),
     ({"output": {"save_every": True}}, "output.save_every must be an integer"),
     ({"physics": {"scorr_dq": 1.0}}, "physics.scorr_dq must be below 1"),
 ]

@@ -354,6 +354,7 @@ def test_float32_far_from_the_origin_is_refused_at_build():
     jpbf.build(scene, dtype="float64")  # float64 resolves it
 
 
+@pytest.mark.float32
 def test_float32_ten_metres_from_the_origin_matches_the_origin():
     def mean_height(offset):
         built = jpbf.build(

@@ -260,3 +260,17 @@ def test_view_draws_the_domain_and_implicit_bodies_that_follow_their_motion(tmp_
     matrix = _pose_matrix(pose)
     moved = points @ matrix[:3, :3].T + matrix[:3, 3]
     np.testing.assert_allclose(moved, np.asarray(pose.to_world(jnp.asarray(points))), atol=1e-12)
+
+
+def test_the_viewer_s_floor_is_the_domain_s_bottom_face():
+    from jpbf.viz.view import floor_quad
+
+    floor, faces = floor_quad((0.0, 0.1, 0.2), (1.0, 0.6, 0.3))
+    assert np.all(floor[:, 1] == 0.1) and faces.shape == (2, 3)
+    assert sorted(map(tuple, floor[:, [0, 2]])) == [(0, 0.2), (0, 0.3), (1, 0.2), (1, 0.3)]
+    # The two triangles cover the face once: their areas add up to the face's.
+    area = sum(
+        0.5 * np.linalg.norm(np.cross(floor[b] - floor[a], floor[c] - floor[a]))
+        for a, b, c in faces
+    )
+    assert area == pytest.approx(1.0 * 0.1)

@@ -319,8 +319,12 @@ MOTION_KEYS: dict[str, Key] = {
 
 
 def _hint(name: str, valid) -> str:
-    close = difflib.get_close_matches(name, list(valid), n=1, cutoff=0.0)
-    return f" (did you mean '{close[0]}'?)" if close else ""
+    """The nearest valid name where one is close (a misspelling), else all of them: a name
+    far from every valid one is a different word, and its nearest would mislead."""
+    close = difflib.get_close_matches(name, list(valid), n=1)
+    if close:
+        return f" (did you mean '{close[0]}'?)"
+    return f" (valid: {', '.join(sorted(valid))})" if valid else ""
 
 
 def _check_value(path: str, key: Key, value, dim: int | None):

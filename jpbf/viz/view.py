@@ -58,6 +58,17 @@ def box_outline(lo, hi):
     return corners, np.asarray(_BOX_EDGES, int)
 
 
+def floor_quad(lo, hi, up: int = 1):
+    """The domain's floor as a surface: its 4 corners [4, 3] at lo[up] and 2 faces [2, 3]."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    a, b = [d for d in range(3) if d != up]
+    corners = np.repeat(lo[None], 4, axis=0)
+    for k, (da, db) in enumerate(((0, 0), (1, 0), (1, 1), (0, 1))):
+        corners[k, a] = hi[a] if da else lo[a]
+        corners[k, b] = hi[b] if db else lo[b]
+    return corners, np.asarray([(0, 1, 2), (0, 2, 3)], int)
+
+
 def body_surface(body):
     """A body's surface in its own frame as (vertices [V, 3], faces [F, 3]): a box's 12
     triangles, a mesh's sampled field at s = 0 by marching cubes (a sheet's at |s| = a
@@ -124,6 +135,8 @@ def view(
         np.asarray(built.config.domain_min), np.asarray(built.config.domain_max)
     )
     ps.register_curve_network("domain", corners, edges, radius=0.002, color=(0.3, 0.3, 0.3))
+    floor, floor_faces = floor_quad(built.config.domain_min, built.config.domain_max)
+    ps.register_surface_mesh("floor", floor, floor_faces, color=(0.8, 0.78, 0.74))
     from jpbf.physics import bodies as bodies_mod
 
     surfaces = []
@@ -187,7 +200,7 @@ def view(
     def callback():
         psim.TextUnformatted(
             f"fluid coloured by speed (viridis): 0 to {ui.get('top', 0.0):.3g} m/s; "
-            "grey: static particles and bodies; lines: the domain"
+            "grey: static particles and bodies; lines: the domain; beige: its floor"
         )
         changed, ui["angle"] = psim.SliderFloat("gravity angle (deg)", ui["angle"], -180.0, 180.0)
         if changed:

@@ -2,6 +2,7 @@
 back with VTK's own readers (the `vtk` wheel) and trimesh; positions, fields and times equal
 the trajectory's. Bad input is one error line and writes nothing."""
 
+import os
 import subprocess
 import sys
 
@@ -209,10 +210,14 @@ def test_the_vtk_engine_renders_offscreen(run, tmp_path):
 
     def render(*args):
         command = [sys.executable, "-m", "jpbf.cli", "render", str(path), "--engine", "vtk"]
-        return subprocess.run(command + list(args), capture_output=True, text=True)
+        # As a user's shell has it: no window class chosen (this process's probe may have).
+        env = {k: v for k, v in os.environ.items() if k != "VTK_DEFAULT_OPENGL_WINDOW"}
+        return subprocess.run(command + list(args), capture_output=True, text=True, env=env)
 
     done = render("--size", "320x200", "--png", str(png))
     assert done.returncode == 0, done.stderr
+    if not os.environ.get("DISPLAY"):  # no display: no warning about one (EGL asked first)
+        assert "X server" not in done.stderr, done.stderr
     reader = vtkPNGReader()
     reader.SetFileName(str(png))
     reader.Update()

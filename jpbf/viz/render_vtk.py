@@ -11,6 +11,7 @@ where it cannot render, `available()` says why and `jpbf render` keeps to matplo
 from __future__ import annotations
 
 import functools
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -19,19 +20,35 @@ import numpy as np
 
 from jpbf.viz.render import Style, _values, colour_limits, title_text
 
+_PROBE = (
+    "import vtk; w = vtk.vtkRenderWindow(); w.SetOffScreenRendering(1); w.SetSize(8, 8); "
+    "w.AddRenderer(vtk.vtkRenderer()); w.Render(); print('ok')"
+)
+# Without a display VTK's default window tries X first and warns "bad X server connection"
+# before it falls back: EGL is asked for directly where it renders.
+_WINDOW = "VTK_DEFAULT_OPENGL_WINDOW"
+
+
+def _probe(env: dict) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=60, env=env
+    )
+
 
 @functools.lru_cache(maxsize=1)
 def unavailable_reason() -> str | None:
     """None where VTK renders offscreen here; else why not (one line). Tried in a child
-    process: a renderer without a display can abort the process that asks."""
-    probe = (
-        "import vtk; w = vtk.vtkRenderWindow(); w.SetOffScreenRendering(1); w.SetSize(8, 8); "
-        "w.AddRenderer(vtk.vtkRenderer()); w.Render(); print('ok')"
-    )
+    process: a renderer without a display can abort the process that asks. Without a
+    display, and unless the user chose a window class, EGL is tried first and kept where it
+    renders (`_WINDOW` set for this process)."""
     try:
-        done = subprocess.run(
-            [sys.executable, "-c", probe], capture_output=True, text=True, timeout=60
-        )
+        if not os.environ.get("DISPLAY") and _WINDOW not in os.environ:
+            egl = dict(os.environ, **{_WINDOW: "vtkEGLRenderWindow"})
+            done = _probe(egl)
+            if done.returncode == 0 and "ok" in done.stdout and not done.stderr.strip():
+                os.environ[_WINDOW] = "vtkEGLRenderWindow"
+                return None
+        done = _probe(dict(os.environ))
     except (OSError, subprocess.TimeoutExpired) as err:
         return f"VTK could not be started: {err}"
     if done.returncode or "ok" not in done.stdout:

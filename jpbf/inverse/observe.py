@@ -285,9 +285,9 @@ def measure_frames(
     psf: float = 0.0,
 ) -> Observation:
     """`kind` measured with `Operator` on frames of positions from any source: `time` [T] (s),
-    `positions` [T][N, dim], `fluid` [T][N] (bool: the particles that are water), particles
-    of `spacing` (m) in the domain `domain` = (low corner, high corner). `pixel`, `columns`
-    and `psf` as in `measure` (`pixel` required)."""
+    `positions` (T arrays [N, dim]), `fluid` (T arrays [N], bool: the particles that are
+    water), particles of `spacing` (m) in the domain `domain` = (low corner, high corner).
+    `pixel`, `columns` and `psf` as in `measure` (`pixel` required)."""
     if kind not in KINDS:
         raise ObservationError(
             f"unknown observation kind '{kind}'; choose one of {', '.join(KINDS)}"

@@ -88,6 +88,54 @@ def test_existing_output_is_never_overwritten_without_force(complete_run, small_
     assert out.read_bytes() == before
 
 
+def test_a_file_another_run_is_writing_is_not_overwritten_even_with_force(
+    complete_run, small_scene, tmp_path, capsys
+):
+    """HDF5 truncates a file it creates before it checks the file's lock: a second `--force`
+    run on the path a running one writes destroyed the first run's frames and then failed.
+    The second run must refuse, in one line, and leave the file whole."""
+    from jpbf.io import Trajectory
+
+    out = tmp_path / "busy.h5"
+    out.write_bytes(complete_run[0].read_bytes())
+    with Trajectory(out) as traj:
+        before = np.asarray(traj.series("position"))
+    holder = subprocess.Popen(  # a running writer: holds the file open to write, locked
+        [
+            sys.executable,
+            "-c",
+            f"import h5py, time; f = h5py.File({str(out)!r}, 'a'); print('open', flush=True); "
+            "time.sleep(60)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "open"
+        with pytest.raises(jpbf.errors.TrajectoryError, match="being written by another run"):
+            jpbf.run(small_scene, out, precision="float64", progress=False, force=True)
+        code = cli.main(["run", "dam_break_2d", "--out", str(out), "--force", "--steps", "2"])
+        err = capsys.readouterr().err
+        assert code == 2 and "being written by another run" in err and len(err.splitlines()) == 1
+    finally:
+        holder.kill()
+        holder.wait()
+    with Trajectory(out) as traj:  # every frame still there (the holder's open flag aside)
+        np.testing.assert_array_equal(np.asarray(traj.series("position")), before)
+
+
+def test_a_damaged_trajectory_is_one_error_line(complete_run, tmp_path, capsys):
+    """A file whose metadata is damaged (h5py raises RuntimeError reading it, not OSError)."""
+    out = tmp_path / "damaged.h5"
+    data = bytearray(complete_run[0].read_bytes())
+    heap = data.find(b"HEAP")  # the root group's local heap: its names become unreadable
+    data[heap : heap + 4] = b"XXXX"
+    out.write_bytes(bytes(data))
+    code = cli.main(["info", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+
+
 def test_info_and_render(complete_run, tmp_path, capsys):
     out, _ = complete_run
     assert cli.main(["info", str(out)]) == 0

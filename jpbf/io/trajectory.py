@@ -96,6 +96,8 @@ class TrajectoryWriter:
         path = Path(path)
         if path.exists() and not force:
             raise FileExistsError(f"'{path}' exists; pass --force to overwrite it")
+        if path.exists():
+            _refuse_if_being_written(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         file = h5py.File(path, "w")
         a = file.attrs
@@ -259,6 +261,22 @@ def complete_frames(file: h5py.File) -> int:
     return count
 
 
+def _refuse_if_being_written(path: Path) -> None:
+    """Raise TrajectoryError where another run holds `path` open to write. HDF5 truncates a
+    file it is asked to create before it checks the file's lock, so overwriting a file that
+    a running simulation writes would destroy that run's frames and then fail; asking for the
+    lock without truncating first (mode r+) leaves them whole. A file HDF5 cannot open at all
+    is overwritten, as asked."""
+    try:
+        h5py.File(path, "r+").close()
+    except (OSError, RuntimeError) as err:
+        if "lock" in str(err).lower():
+            raise TrajectoryError(
+                f"'{path}' is being written by another run; wait for it to end or write "
+                "elsewhere (--out)"
+            ) from None
+
+
 def check(path) -> None:
     """Raise TrajectoryError unless `path` is a jpbf trajectory of a version we read."""
     path = Path(path)
@@ -290,9 +308,9 @@ def check(path) -> None:
                 if name not in file:
                     raise TrajectoryError(f"'{path}' lacks /{name}: truncated or damaged")
             _check_shapes(file, path)
-    except OSError as err:
+    except (OSError, RuntimeError) as err:  # h5py raises RuntimeError for damaged metadata
         raise TrajectoryError(
-            f"'{path}' is not a readable HDF5 file ({err.__class__.__name__})"
+            f"'{path}' is not a readable HDF5 file ({err.__class__.__name__}): damaged"
         ) from None
 
 

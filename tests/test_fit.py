@@ -436,3 +436,15 @@ def test_the_dam_break_occupancy_fit_keeps_its_sharp_long_horizons(tmp_path):
         value = float(np.ravel(result.values[key.split(".")[1]])[0])
         assert abs(value / hidden[key] - 1) < 0.01, (key, value)
     assert not result.success or result.checks["stages_agree"]["ok"]
+
+
+def test_a_fit_keeps_scorr_dq_below_one_whatever_bounds_it_is_given():
+    """s_corr divides by W(Δq h), 0 at Δq = 1: a fit with no bounds, or bounds past 1, must
+    still stop below it (the scene check refuses Δq ≥ 1 for the same reason)."""
+    for bounds in (None, {"scorr_dq": (0.1, 2.0)}):
+        ((low, high),) = fit.box_of(["scorr_dq"], [()], bounds)
+        assert high == pytest.approx(np.log(0.999))
+    ((low, high),) = fit.box_of(["scorr_dq"], [()], {"scorr_dq": (0.1, 0.5)})
+    assert (low, high) == pytest.approx((np.log(0.1), np.log(0.5)))
+    ((low, high),) = fit.box_of(["viscosity"], [()], None)  # other fields: as given
+    assert low is None and high is None

@@ -149,11 +149,20 @@ def fit(
     )
 
 
+# Where a field stops meaning anything, whatever bounds a fit is given: s_corr divides by
+# W(Δq h), which is 0 at Δq = 1 (the scene check's own limit).
+PHYSICAL_LIMITS = {"scorr_dq": (None, 0.999)}
+
+
 def box_of(names, shapes, bounds: dict | None) -> list:
-    """L-BFGS-B's per-entry bounds in the flat coordinates (log for positive fields)."""
+    """L-BFGS-B's per-entry bounds in the flat coordinates (log for positive fields), each
+    within the field's `PHYSICAL_LIMITS`."""
     box = []
     for name, shape in zip(names, shapes):
         low, high = (bounds or {}).get(name, (None, None))
+        floor, ceiling = PHYSICAL_LIMITS.get(name, (None, None))
+        low = floor if low is None else low if floor is None else max(low, floor)
+        high = ceiling if high is None else high if ceiling is None else min(high, ceiling)
         if name not in SIGNED:
             low = None if low is None else np.log(low)
             high = None if high is None else np.log(high)

@@ -174,3 +174,34 @@ def test_3d_tick_labels_do_not_run_into_each_other(tmp_path):
             for b in boxes[i + 1 :]:
                 overlap = Bbox.intersection(a, b)
                 assert overlap is None or overlap.width * overlap.height < 1.0, axis
+
+
+def test_implicit_bodies_are_drawn_where_their_motion_has_taken_them(tmp_path):
+    """A static box is an implicit body (no particles): the picture draws it, filled grey, at
+    the pose of the frame's time, and nothing where it was at the start."""
+    scene = jpbf.validate(
+        {
+            "dim": 2,
+            "steps": 20,
+            "domain": {"min": [0.0, 0.0], "max": [1.0, 0.5]},
+            "particles": {"spacing": 0.02},
+            "fluid": [{"min": [0.0, 0.0], "max": [0.1, 0.1]}],
+            "static": [{"name": "plate", "min": [0.5, 0.1], "max": [0.6, 0.2]}],
+            "motion": [
+                {"group": "plate", "keys": [{"t": 0.0}, {"t": 0.1, "translation": [0.1, 0.0]}]}
+            ],
+            "solver": {"dt": 0.005},
+            "output": {"save_every": 20},
+        }
+    )
+    path = tmp_path / "plate.h5"
+    jpbf.run(scene, path, progress=False)
+    with jpbf.Trajectory(path) as traj:
+        assert not traj.frame(1)["position"].shape[0] > 25  # the plate has no particles
+        fig = draw(traj, 1, Style(size=(800, 400), dpi=100))  # t = 0.1 s: moved by 0.1 m
+    ax = fig.axes[0]
+    pixels = _pixels(fig)
+    inside_now = pixels[_to_pixel(fig, ax, (0.66, 0.15))]  # in the box at t = 0.1 only
+    where_it_was = pixels[_to_pixel(fig, ax, (0.53, 0.15))]  # in the box at t = 0 only
+    assert np.all(np.abs(inside_now - 209) <= 3), inside_now  # matplotlib's "0.82" grey
+    assert np.all(where_it_was >= 250), where_it_was  # background

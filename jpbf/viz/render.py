@@ -154,6 +154,7 @@ def draw(traj, k: int, style: Style = Style(), limits=None, surface_method: str 
     import matplotlib.pyplot as plt
 
     from jpbf.io.surface import flags
+    from jpbf.viz.bodies import shapes_at
 
     frame = traj.frame(k)
     attrs = traj.attrs
@@ -173,10 +174,16 @@ def draw(traj, k: int, style: Style = Style(), limits=None, surface_method: str 
         lo, hi = x.min(axis=0), x.max(axis=0)
     colour = dict(cmap="viridis", vmin=limits[0], vmax=limits[1], linewidths=0)
     scatters, sc = [], None
+    shapes = shapes_at(attrs, float(frame["time"]), step=2)
     if dim == 2:
         ax = fig.add_subplot(111)
         for a, b in _box_edges(lo, hi):
             ax.plot(*np.c_[a, b], color="0.25", lw=1.2, solid_capstyle="projecting")
+        for polygons in shapes:  # implicit bodies: filled where closed, their outline drawn
+            for polygon in polygons:
+                if np.allclose(polygon[0], polygon[-1]) or len(polygon) == 4:
+                    ax.fill(*polygon.T, color="0.82", zorder=0.5, lw=0)
+                ax.plot(*np.r_[polygon, polygon[:1]].T, color="0.45", lw=0.8, zorder=0.6)
         scatters.append(ax.scatter(*x[static].T, c="0.6", marker="s", linewidths=0))
         sc = ax.scatter(*x[fluid].T, c=value[fluid], **colour)
         scatters.append(sc)
@@ -195,6 +202,15 @@ def draw(traj, k: int, style: Style = Style(), limits=None, surface_method: str 
         scatters.append(
             ax.scatter(*x[static][:, order].T, c="0.45", alpha=0.12, linewidths=0, depthshade=False)
         )
+        if shapes:  # implicit bodies: their surfaces, grey and see-through
+            from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+            for vertices, faces in shapes:
+                ax.add_collection3d(
+                    Poly3DCollection(
+                        vertices[faces][:, :, order], facecolors=(0.55, 0.55, 0.55, 0.12), lw=0
+                    )
+                )
         if style.surface and fluid.any():
             from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 

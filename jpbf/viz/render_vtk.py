@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jpbf.viz.bodies import shapes_at
 from jpbf.viz.render import Style, _values, colour_limits, title_text
 
 _PROBE = (
@@ -155,6 +156,47 @@ def _bar(lut, label, limits):
     return bar
 
 
+def _surface(vertices, faces, color):
+    """A lit triangle mesh's actor."""
+    import vtk
+    from vtk.util.numpy_support import numpy_to_vtkIdTypeArray
+
+    data = _points(vertices)
+    cells = vtk.vtkCellArray()
+    flat = np.c_[np.full(len(faces), 3), faces].astype(np.int64).ravel()
+    cells.SetCells(len(faces), numpy_to_vtkIdTypeArray(flat, deep=True))
+    data.SetPolys(cells)
+    normals = vtk.vtkPolyDataNormals()
+    normals.SetInputData(data)
+    mapper = vtk.vtkPolyDataMapper()
+    mapper.SetInputConnection(normals.GetOutputPort())
+    actor = vtk.vtkActor()
+    actor.SetMapper(mapper)
+    actor.GetProperty().SetColor(*color)
+    return actor
+
+
+def _outline(polygon):
+    """A closed 2D polygon's outline (z = 0), grey."""
+    import vtk
+
+    data = _points(np.r_[polygon, polygon[:1]])
+    line = vtk.vtkPolyLine()
+    line.GetPointIds().SetNumberOfIds(len(polygon) + 1)
+    for i in range(len(polygon) + 1):
+        line.GetPointIds().SetId(i, i)
+    cells = vtk.vtkCellArray()
+    cells.InsertNextCell(line)
+    data.SetLines(cells)
+    mapper = vtk.vtkPolyDataMapper()
+    mapper.SetInputData(data)
+    actor = vtk.vtkActor()
+    actor.SetMapper(mapper)
+    actor.GetProperty().SetColor(0.45, 0.45, 0.45)
+    actor.GetProperty().SetLineWidth(2.0)
+    return actor
+
+
 def render_frame_vtk(traj, k: int, png, style: Style = Style()) -> Path:
     """Draw frame `k` of an open `Trajectory` to `png` through VTK, offscreen, as `style`
     says (its camera and dpi are matplotlib's and left alone)."""
@@ -178,26 +220,21 @@ def render_frame_vtk(traj, k: int, png, style: Style = Style()) -> Path:
     renderer.SetBackground(1.0, 1.0, 1.0)
     if static.any():
         renderer.AddActor(_spheres(x[static], radius, opacity=0.3))
+    for shape in shapes_at(attrs, float(frame["time"])):  # implicit bodies, grey
+        if dim == 3:
+            actor = _surface(*shape, color=(0.6, 0.6, 0.6))
+            actor.GetProperty().SetOpacity(0.3)
+            renderer.AddActor(actor)
+        else:
+            for polygon in shape:
+                renderer.AddActor(_outline(polygon))
     if style.surface and dim == 3 and fluid.any():
-        from vtk.util.numpy_support import numpy_to_vtkIdTypeArray
-
         from jpbf.io.surface import reconstruct
 
         mesh = reconstruct(
             x[fluid], float(attrs["spacing"]), kernel_radius=float(attrs["kernel_radius"])
         ).mesh
-        data = _points(mesh.vertices)
-        faces = np.c_[np.full(len(mesh.faces), 3), mesh.faces].astype(np.int64).ravel()
-        cells = vtk.vtkCellArray()
-        cells.SetCells(len(mesh.faces), numpy_to_vtkIdTypeArray(faces, deep=True))
-        data.SetPolys(cells)
-        normals = vtk.vtkPolyDataNormals()
-        normals.SetInputData(data)
-        mapper = vtk.vtkPolyDataMapper()
-        mapper.SetInputConnection(normals.GetOutputPort())
-        actor = vtk.vtkActor()
-        actor.SetMapper(mapper)
-        actor.GetProperty().SetColor(0.2, 0.45, 0.9)
+        actor = _surface(mesh.vertices, mesh.faces, color=(0.2, 0.45, 0.9))
         actor.GetProperty().SetSpecular(0.4)
         renderer.AddActor(actor)
     elif fluid.any():

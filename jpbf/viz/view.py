@@ -17,6 +17,9 @@ import os
 
 import numpy as np
 
+from jpbf.viz.bodies import body_surface, box_outline
+from jpbf.viz.bodies import pose_matrix as _pose_matrix
+
 
 class ViewError(RuntimeError):
     """The viewer cannot start here (one line)."""
@@ -47,17 +50,6 @@ def _polyscope():
     return ps, psim
 
 
-_BOX_EDGES = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
-
-
-def box_outline(lo, hi):
-    """The 8 corners [8, 3] and 12 edges [12, 2] of a box."""
-    corners = np.asarray(
-        [[(hi if (c >> d) & 1 else lo)[d] for d in range(3)] for c in range(8)], float
-    )
-    return corners, np.asarray(_BOX_EDGES, int)
-
-
 def floor_quad(lo, hi, up: int = 1):
     """The domain's floor as a surface: its 4 corners [4, 3] at lo[up] and 2 faces [2, 3]."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
@@ -67,40 +59,6 @@ def floor_quad(lo, hi, up: int = 1):
         corners[k, a] = hi[a] if da else lo[a]
         corners[k, b] = hi[b] if db else lo[b]
     return corners, np.asarray([(0, 1, 2), (0, 2, 3)], int)
-
-
-def body_surface(body):
-    """A body's surface in its own frame as (vertices [V, 3], faces [F, 3]): a box's 12
-    triangles, a mesh's sampled field at s = 0 by marching cubes (a sheet's at |s| = a
-    third of a cell, a thin shell around it)."""
-    if body.shape == "box":
-        lo = np.subtract(body.center, body.half)
-        hi = np.add(body.center, body.half)
-        corners, _ = box_outline(lo, hi)
-        quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-        faces = [t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))]
-        return corners, np.asarray(faces, int)
-    from skimage.measure import marching_cubes
-
-    field = body.field
-    values = np.asarray(field.values, float)
-    level = 0.0
-    if body.role == "sheet":
-        values, level = np.abs(values), field.cell / 3
-    vertices, faces, _, _ = marching_cubes(values, level=level)
-    return np.asarray(field.origin) + field.cell * vertices, faces
-
-
-def _pose_matrix(p):
-    """The 4 × 4 transform of a `bodies.Pose` (None: the identity)."""
-    matrix = np.eye(4)
-    if p is None:
-        return matrix
-    rotation = np.asarray(p.rotation, float)
-    pivot, move = np.asarray(p.pivot, float), np.asarray(p.move, float)
-    matrix[:3, :3] = rotation
-    matrix[:3, 3] = pivot + move - rotation @ pivot
-    return matrix
 
 
 def view(

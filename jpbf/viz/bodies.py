@@ -109,6 +109,12 @@ def stored_bodies(attrs) -> tuple:
         return (), None, None
 
 
+@functools.lru_cache(maxsize=16)
+def _surface_of(body, step: int):
+    """`body_surface`, once per body (a video draws the same body every frame)."""
+    return body_surface(body, step)
+
+
 def shapes_at(attrs, t: float, step: int = 1) -> list:
     """Each stored implicit body at time t, in the world: (vertices [V, 3], faces [F, 3]) in
     3D (marching cubes every `step`-th cell), a list of polygons [K, 2] in 2D."""
@@ -119,7 +125,7 @@ def shapes_at(attrs, t: float, step: int = 1) -> list:
     for body in found:
         pose = bodies_mod.pose(body, params, t, dim, params.dt.dtype)
         if dim == 3:
-            vertices, faces = body_surface(body, step)
+            vertices, faces = _surface_of(body, step)
             shapes.append((to_world(pose, vertices), faces))
         else:
             shapes.append([to_world(pose, polygon) for polygon in body_outlines(body)])

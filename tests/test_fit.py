@@ -448,3 +448,5 @@ def test_a_fit_keeps_scorr_dq_below_one_whatever_bounds_it_is_given():
     assert (low, high) == pytest.approx((np.log(0.1), np.log(0.5)))
     ((low, high),) = fit.box_of(["viscosity"], [()], None)  # other fields: as given
     assert low is None and high is None
+    with pytest.raises(fit.SceneError, match="scorr_dq"):  # a box wholly past it: one line
+        fit.box_of(["scorr_dq"], [()], {"scorr_dq": (1.2, 2.0)})

@@ -65,11 +65,12 @@ def test_smoothness_tells_smooth_rough_flat_and_not_a_minimum(signed):
 
 
 class _Observed(_Quadratic):
-    """`_Quadratic` with an observation of known noise σ and scale (the loss is r²/scale²)."""
+    """`_Quadratic` with an observation of known noise σ and scale (the loss is r²/scale²),
+    100 values a time."""
 
     def __init__(self, loss, noise, scale=1.0):
         super().__init__(loss)
-        self.target = types.SimpleNamespace(noise=noise, scale=scale)
+        self.target = types.SimpleNamespace(noise=noise, scale=scale, values=np.zeros((1, 100)))
 
 
 def test_a_sharp_well_at_the_noise_is_smooth_and_a_dip_above_it_is_not(signed):
@@ -90,6 +91,14 @@ def test_a_sharp_well_at_the_noise_is_smooth_and_a_dip_above_it_is_not(signed):
     assert not above["ok"] and above["well"] == [False, False]
     unknown = identify.smoothness(_Quadratic(dip(1e-4)), at, [1])[1]  # noise not known
     assert not unknown["ok"]
+    # Twice the noise's loss (RMS 1.4 σ): more than 100 residuals of noise alone leave.
+    misfit = identify.smoothness(_Observed(dip(2e-4), noise=0.01), at, [1])[1]
+    assert misfit["well"] == [False, False]
+    # Probes that overflowed read +inf: no evidence of a well.
+    blind = identify.smoothness(
+        _Observed(lambda x: 1e-4 if np.allclose(x, at) else np.inf, noise=0.01), at, [1]
+    )[1]
+    assert blind["well"] == [False, False] and not blind["ok"]
     # A dip of less than a quarter above the centre is not a well, at the noise or not.
     shallow = identify.smoothness(
         _Observed(lambda x: 1e-4 * (1 + 0.2 * min(1.0, np.max(np.abs(x - at)) / 0.01)), 0.01),

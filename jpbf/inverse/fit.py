@@ -154,15 +154,26 @@ def fit(
 PHYSICAL_LIMITS = {"scorr_dq": (None, 0.999)}
 
 
+def within_limits(name: str, low, high) -> tuple:
+    """(low, high) clipped to the field's `PHYSICAL_LIMITS` (None: unbounded); a box that
+    lies wholly outside them is one error line."""
+    floor, ceiling = PHYSICAL_LIMITS.get(name, (None, None))
+    low = floor if low is None else low if floor is None else max(low, floor)
+    high = ceiling if high is None else high if ceiling is None else min(high, ceiling)
+    if low is not None and high is not None and not low < high:
+        raise SceneError(
+            f"bounds for {name} lie outside where it means anything ({floor} to {ceiling})"
+        )
+    return low, high
+
+
 def box_of(names, shapes, bounds: dict | None) -> list:
     """L-BFGS-B's per-entry bounds in the flat coordinates (log for positive fields), each
     within the field's `PHYSICAL_LIMITS`."""
     box = []
     for name, shape in zip(names, shapes):
         low, high = (bounds or {}).get(name, (None, None))
-        floor, ceiling = PHYSICAL_LIMITS.get(name, (None, None))
-        low = floor if low is None else low if floor is None else max(low, floor)
-        high = ceiling if high is None else high if ceiling is None else min(high, ceiling)
+        low, high = within_limits(name, low, high)
         if name not in SIGNED:
             low = None if low is None else np.log(low)
             high = None if high is None else np.log(high)
@@ -299,11 +310,9 @@ def check_keys(scene, keys) -> None:
 
     for key in keys:
         if key not in SCENE_KEYS:
-            close = difflib.get_close_matches(key, list(SCENE_KEYS), n=1, cutoff=0.0)
-            raise SceneError(
-                f"cannot fit '{key}' (did you mean '{close[0]}'?); "
-                f"fittable: {', '.join(SCENE_KEYS)}"
-            )
+            close = difflib.get_close_matches(key, list(SCENE_KEYS), n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            raise SceneError(f"cannot fit '{key}'{hint}; fittable: {', '.join(SCENE_KEYS)}")
         section, name = key.split(".")
         value = scene.data[section][name]
         if SCENE_KEYS[key] not in SIGNED and value <= 0:

@@ -690,11 +690,11 @@ def smoothness(ident: Identification, x, counts, relative: float = 0.1) -> dict:
     (within a fifth of their range); on a rough, chaotic horizon small changes decorrelate
     the flow and the five values scatter. Also a local minimum: neither ±δ is lower.
 
-    A sharp well passes too: where the centre's residual is within the observation's noise
-    (the residual check's bound) and every probe lies a quarter or more above it. Past the
-    horizon where small changes decorrelate the flow, the loss around the answer is a dip
-    narrower than δ, which no parabola follows; a dip elsewhere in a rough landscape has
-    residuals above the noise. One vmapped batch serves every count.
+    A sharp well passes too: where the centre's loss is what the observation's known noise
+    alone leaves (`_at_the_noise`) and every probe, finite, lies a quarter or more above
+    it. Past the horizon where small changes decorrelate the flow, the loss around the
+    answer is a dip narrower than δ, which no parabola follows; a dip elsewhere in a rough
+    landscape has residuals above the noise. One vmapped batch serves every count.
     """
     x = np.asarray(x, float)
     probes = []
@@ -712,7 +712,7 @@ def smoothness(ident: Identification, x, counts, relative: float = 0.1) -> dict:
     for count in counts:
         losses = profiles[:, :count].mean(axis=1)
         floor = ident.loss_floor(losses[0], count)
-        at_noise = _within_noise(ident, losses[0])
+        at_noise = _at_the_noise(ident, losses[0], count)
         misfits, flat, wells, lower = [], [], [], False
         for j in range(len(x)):
             v = np.array([losses[0], *losses[1 + 4 * j : 5 + 4 * j]])
@@ -722,7 +722,8 @@ def smoothness(ident: Identification, x, counts, relative: float = 0.1) -> dict:
             # A loss that moves no more than the rounding does: this horizon does not see
             # the parameter (yet); it does not make the landscape rough.
             flat.append(bool(spread <= floor))
-            wells.append(bool(at_noise and np.min(v[1:]) > 1.25 * v[0] + floor))
+            finite = bool(np.all(np.isfinite(v)))  # an overflowed probe reads +inf
+            wells.append(bool(at_noise and finite and np.min(v[1:]) > 1.25 * v[0] + floor))
             lower |= bool(min(v[2], v[3]) < v[0] * (1 - 1e-3) - floor)
         # Smooth: every parameter the horizon sees lies on its parabola or in a sharp well
         # at the noise, and it sees one.
@@ -741,12 +742,18 @@ def smoothness(ident: Identification, x, counts, relative: float = 0.1) -> dict:
     return out
 
 
-def _within_noise(ident: Identification, loss: float) -> bool:
-    """Whether a loss's RMS residual is within twice the observation's known noise (the
-    residual check's bound, `_checks`); False where the noise is not known."""
+def _at_the_noise(ident: Identification, loss: float, count: int) -> bool:
+    """Whether a loss over `count` times is what the observation's known noise alone leaves:
+    its mean square residual within three of its own standard deviations (σ²√(2/M) over M
+    residuals) of σ². False where the noise is not known."""
     target = getattr(ident, "target", None)
     noise = getattr(target, "noise", None)
-    return bool(noise) and math.sqrt(max(loss, 0.0)) * target.scale <= RESIDUAL_NOISES * noise
+    if not noise:
+        return False
+    values = getattr(target, "values", None)
+    residuals = count * max(1, int(np.prod(np.shape(values)[1:]))) if values is not None else count
+    level = (noise / target.scale) ** 2
+    return bool(loss <= level * (1 + 3 * math.sqrt(2 / residuals)))
 
 
 def _settled(ident: Identification, x, count: int, max_iterations: int, restarts: int = 3):
@@ -1003,6 +1010,7 @@ def prepare(
         low, high = (bounds or {}).get(key) or default_bounds(key, getattr(built.params, name))
         if not low < high or (name not in local.SIGNED and low <= 0):
             raise SceneError(f"--bounds {key}={low},{high}: need 0 < low < high")
+        low, high = local.within_limits(name, low, high)  # the design samples this box too
         start = np.atleast_1d(np.asarray(getattr(built.params, name), float))
         if np.any(start < low) or np.any(start > high):
             raise SceneError(

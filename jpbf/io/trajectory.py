@@ -270,10 +270,10 @@ def _refuse_if_being_written(path: Path) -> None:
     try:
         h5py.File(path, "r+").close()
     except (OSError, RuntimeError) as err:
-        if "lock" in str(err).lower():
+        if "unable to lock file" in str(err):  # HDF5's words, whatever the path says
             raise TrajectoryError(
-                f"'{path}' is being written by another run; wait for it to end or write "
-                "elsewhere (--out)"
+                f"'{path}' is being written by another run (another process holds its lock); "
+                "wait for it to end or write elsewhere (--out)"
             ) from None
 
 

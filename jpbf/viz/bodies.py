@@ -85,28 +85,40 @@ def to_world(pose, points: np.ndarray) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=4)
-def _stored(scene_toml: str):
-    from jpbf.scene.build import build
+def _stored(scene_toml: str, precision: str):
+    """(bodies, params, dim), or none where the scene cannot be built again; either kept,
+    so that a video does not retry a failed build on every frame."""
+    import warnings
+
+    from jpbf.errors import GeometryError, SceneError
+    from jpbf.scene.build import bodies_of, build
     from jpbf.scene.loading import parse
     from jpbf.scene.schema import validate
 
-    built = build(validate(parse(scene_toml, "the trajectory's scene")))
+    try:
+        scene = validate(parse(scene_toml, "the trajectory's scene"))
+        if not bodies_of(scene.data):  # particle shells only: the particles draw them
+            return (), None, None
+        built = build(scene, dtype=precision)
+    except (SceneError, GeometryError, OSError) as err:
+        warnings.warn(f"the implicit bodies are not drawn: {err}", stacklevel=3)
+        return (), None, None
     return built.config.bodies, built.params, built.config.dim
 
 
 def stored_bodies(attrs) -> tuple:
     """(bodies, params, dim) of the scene a trajectory stored (its `scene` attribute), built
-    once per scene; no bodies where it has none or the scene cannot be built again (a mesh
-    file moved since: a picture then shows the particles alone)."""
-    scene = attrs.get("scene") if hasattr(attrs, "get") else None
-    if isinstance(scene, bytes):
-        scene = scene.decode()
-    if not scene or ("[[static]]" not in scene and "[[mesh]]" not in scene):
+    once per scene at the trajectory's precision; no bodies where it has none, or where the
+    scene cannot be built again (a mesh file moved since: a picture then shows the particles
+    alone, and a warning says why)."""
+
+    def text(value):
+        return value.decode() if isinstance(value, bytes) else value
+
+    scene = text(attrs.get("scene")) if hasattr(attrs, "get") else None
+    if not scene:
         return (), None, None
-    try:
-        return _stored(scene)
-    except Exception:  # noqa: BLE001 - a picture without bodies rather than no picture
-        return (), None, None
+    return _stored(scene, text(attrs.get("precision")) or "float32")
 
 
 @functools.lru_cache(maxsize=16)

@@ -42,13 +42,15 @@ def unavailable_reason() -> str | None:
     process: a renderer without a display can abort the process that asks. Without a
     display, and unless the user chose a window class, EGL is tried first and kept where it
     renders (`_WINDOW` set for this process)."""
-    try:
-        if not os.environ.get("DISPLAY") and _WINDOW not in os.environ:
-            egl = dict(os.environ, **{_WINDOW: "vtkEGLRenderWindow"})
-            done = _probe(egl)
+    if not os.environ.get("DISPLAY") and _WINDOW not in os.environ:
+        try:  # where EGL fails, the default chain is tried below as before
+            done = _probe(dict(os.environ, **{_WINDOW: "vtkEGLRenderWindow"}))
             if done.returncode == 0 and "ok" in done.stdout and not done.stderr.strip():
                 os.environ[_WINDOW] = "vtkEGLRenderWindow"
                 return None
+        except (OSError, subprocess.TimeoutExpired):
+            pass
+    try:
         done = _probe(dict(os.environ))
     except (OSError, subprocess.TimeoutExpired) as err:
         return f"VTK could not be started: {err}"

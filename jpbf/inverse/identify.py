@@ -652,7 +652,7 @@ def earlier_fit(ident: Identification, accepted: dict, y) -> dict:
     count = accepted["count"]
     before = float(accepted["loss"])
     after = float(ident.batch_losses(np.asarray([y], float), count)[0])
-    residuals = count * max(1, int(np.prod(np.shape(ident.target.values)[1:])))
+    residuals = _residual_count(ident.target, count)
     level = before
     if ident.target.noise:
         level = max(level, (ident.target.noise / ident.target.scale) ** 2)
@@ -742,6 +742,13 @@ def smoothness(ident: Identification, x, counts, relative: float = 0.1) -> dict:
     return out
 
 
+def _residual_count(target, count: int) -> int:
+    """M: the residuals over the first `count` observation times (values a time × times)."""
+    values = getattr(target, "values", None)
+    per_time = 1 if values is None else max(1, int(np.prod(np.shape(values)[1:])))
+    return count * per_time
+
+
 def _at_the_noise(ident: Identification, loss: float, count: int) -> bool:
     """Whether a loss over `count` times is what the observation's known noise alone leaves:
     its mean square residual within three of its own standard deviations (σ²√(2/M) over M
@@ -750,8 +757,7 @@ def _at_the_noise(ident: Identification, loss: float, count: int) -> bool:
     noise = getattr(target, "noise", None)
     if not noise:
         return False
-    values = getattr(target, "values", None)
-    residuals = count * max(1, int(np.prod(np.shape(values)[1:]))) if values is not None else count
+    residuals = _residual_count(target, count)
     level = (noise / target.scale) ** 2
     return bool(loss <= level * (1 + 3 * math.sqrt(2 / residuals)))
 

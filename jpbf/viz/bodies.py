@@ -77,11 +77,8 @@ def body_outlines(body) -> list:
 
 def to_world(pose, points: np.ndarray) -> np.ndarray:
     """Points [K, dim] of a body's frame at a pose (None: where they are)."""
-    if pose is None:
-        return np.asarray(points, float)
-    rotation = np.asarray(pose.rotation, float)
-    pivot, move = np.asarray(pose.pivot, float), np.asarray(pose.move, float)
-    return pivot + move + (np.asarray(points, float) - pivot) @ rotation.T
+    points = np.asarray(points, float)
+    return points if pose is None else np.asarray(pose.to_world(points), float)
 
 
 @functools.lru_cache(maxsize=4)

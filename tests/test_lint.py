@@ -25,8 +25,8 @@ def test_the_code_passes_ruff():
 
 
 # JAX's internals and its semi-public transformation modules change between releases; the
-# package's derivative rules use jax.custom_jvp / custom_vjp / jax.ffi only
-# (jpbf/native/autodiff.py).
+# package's custom rules use jax.custom_jvp / custom_vjp / custom_vmap / jax.ffi only, all
+# in jpbf/native/autodiff.py.
 PRIVATE_JAX = re.compile(r"jax\._src|jax\.interpreters|jax\.core\b|jax\.extend|jaxlib\.")
 
 
@@ -38,3 +38,19 @@ def test_the_package_uses_public_jax_only():
         if PRIVATE_JAX.search(line)
     ]
     assert not found, "\n".join(found)
+
+
+CUSTOM_RULE = re.compile(r"custom_jvp|custom_vjp|custom_vmap|\.defjvp|\.defvjp|\.def_vmap")
+RULES_MODULE = ROOT / "jpbf" / "native" / "autodiff.py"
+
+
+def test_every_custom_transformation_rule_lives_in_one_module():
+    found = [
+        f"{path.relative_to(ROOT)}:{number}: {line.strip()}"
+        for path in sorted((ROOT / "jpbf").rglob("*.py"))
+        if path != RULES_MODULE
+        for number, line in enumerate(path.read_text().splitlines(), 1)
+        if CUSTOM_RULE.search(line) and not line.lstrip().startswith("#")
+    ]
+    assert not found, "\n".join(found)
+    assert CUSTOM_RULE.search(RULES_MODULE.read_text())

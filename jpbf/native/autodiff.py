@@ -1,4 +1,9 @@
-"""Derivative rules for the compiled (FFI) calls, on JAX's public API only.
+"""Every custom transformation rule of the package, on JAX's public API only
+(`jax.custom_jvp`, `jax.custom_vjp`, `jax.custom_batching.custom_vmap`): the derivatives of
+the compiled (FFI) calls, a gradient clip, a warning on a derivative that is zero by
+construction, and a batching rule for a branch's condition.
+
+The compiled calls:
 
 An FFI call has no derivative of its own. Each compiled call implements a pure-JAX function
 (the reference), and takes its derivatives in one of two ways:
@@ -24,8 +29,10 @@ traced for one of them.
 from __future__ import annotations
 
 import functools
+import warnings
 
 import jax
+import jax.custom_batching
 import jax.numpy as jnp
 
 DERIVATIVES = ("reverse", "forward")
@@ -151,3 +158,64 @@ def dispatch(reverse, forward):
         return chosen(config, *arguments)
 
     return function
+
+
+# ----------------------------------------------------------------------------- other rules
+
+
+@jax.custom_vjp
+def clip_gradient(tree, max_norm):
+    """The identity, whose reverse-mode gradient is scaled down to a global norm ≤ `max_norm`.
+
+    Over long horizons the gradient through many steps grows (docs/gradients.md: |dL/dc| ×4000
+    from 10 to 50 steps); clipping it at every step bounds that growth, at the price of no longer
+    being the exact gradient. Integer and bool leaves pass untouched; `max_norm` gets no gradient.
+    """
+    return tree
+
+
+def _clip_forward(tree, max_norm):
+    return tree, max_norm
+
+
+def _clip_backward(max_norm, g):
+    floats = [x for x in jax.tree_util.tree_leaves(g) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    norm = jnp.sqrt(sum(jnp.sum(x * x) for x in floats))
+    scale = jnp.minimum(1.0, max_norm / jnp.maximum(norm, jnp.finfo(max_norm.dtype).tiny))
+    scaled = jax.tree_util.tree_map(
+        lambda x: x * scale if jnp.issubdtype(x.dtype, jnp.inexact) else x, g
+    )
+    return scaled, jnp.zeros_like(max_norm)
+
+
+clip_gradient.defvjp(_clip_forward, _clip_backward)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def warn_if_differentiated(message: str, value):
+    """The identity on `value`, warning `message` when a derivative with respect to it is
+    traced (a derivative the caller knows to be zero: a term compiled out)."""
+    return value
+
+
+def _warn_if_differentiated_jvp(message, primals, tangents):
+    # Called only while tracing a derivative; a symbolic zero means `value` is not what is
+    # being differentiated.
+    if not isinstance(tangents[0], jax.custom_derivatives.SymbolicZero):
+        warnings.warn(message, stacklevel=2)
+    return primals[0], tangents[0]
+
+
+warn_if_differentiated.defjvp(_warn_if_differentiated_jvp, symbolic_zeros=True)
+
+
+@jax.custom_batching.custom_vmap
+def any_in_batch(mask):
+    """jnp.any(mask); under vmap, any over the whole batch (unbatched), so that a cond on
+    it stays one cond rather than a select that runs both branches for every member."""
+    return jnp.any(mask)
+
+
+@any_in_batch.def_vmap
+def _any_in_batch_vmap(axis_size, in_batched, mask):
+    return jnp.any(mask), False

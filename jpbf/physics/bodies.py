@@ -940,8 +940,6 @@ def leak_mask(params, state, new_position, config, reach: Reach | None = None):
     1-Lipschitz) are traced, and not at all in a step where there is none. A gated body
     with `reach` tests only the moves whose floors (`Reach.floor`, at both ends) leave a
     leak possible."""
-    from jpbf.physics.solver import _any_in_batch
-
     dtype = new_position.dtype
     t = step_time(params, state)
     tolerance = 1e-3 * config.spacing
@@ -966,7 +964,7 @@ def leak_mask(params, state, new_position, config, reach: Reach | None = None):
         length = _norm(after - before)
         candidate = state.dynamic & (d_before + d_after <= length + tolerance)
         through = jax.lax.cond(
-            _any_in_batch(candidate),
+            autodiff.any_in_batch(candidate),
             lambda: candidate & _reaches_surface(body, before, after, tolerance, compiled),
             lambda: jnp.zeros_like(candidate),
         )

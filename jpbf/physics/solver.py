@@ -39,11 +39,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import warnings
 from typing import NamedTuple
 
 import jax
-import jax.custom_batching
 import jax.numpy as jnp
 
 from jpbf.native import autodiff
@@ -96,18 +94,6 @@ def _coincident_direction(i, j, dim):
     return (sign * ring * jnp.cos(angle), sign * ring * jnp.sin(angle), sign * z)
 
 
-@jax.custom_batching.custom_vmap
-def _any_in_batch(mask):
-    """jnp.any(mask); under vmap, any over the whole batch (unbatched), so that a cond on
-    it stays one cond rather than a select that runs both branches for every member."""
-    return jnp.any(mask)
-
-
-@_any_in_batch.def_vmap
-def _any_in_batch_vmap(axis_size, in_batched, mask):
-    return jnp.any(mask), False
-
-
 def pair_geometry(position, idx, config: Config) -> PairGeometry:
     """Kernel values and gradients for every neighbour slot."""
     h = config.kernel_radius
@@ -139,7 +125,7 @@ def pair_geometry(position, idx, config: Config) -> PairGeometry:
     def none():
         return tuple(jnp.zeros(idx.shape, position.dtype) for _ in range(config.dim))
 
-    fallback = jax.lax.cond(_any_in_batch(coincident), fallback, none)
+    fallback = jax.lax.cond(autodiff.any_in_batch(coincident), fallback, none)
     grad = tuple(
         jnp.where(apart, scale * c, f).astype(position.dtype) for c, f in zip(dx, fallback)
     )
@@ -624,27 +610,6 @@ _TERM_FIELDS = (
 )
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _compiled_out(field, term, value):
-    return value
-
-
-def _compiled_out_jvp(field, term, primals, tangents):
-    # Called only while tracing a derivative; a symbolic zero means this field is not the
-    # one being differentiated.
-    if not isinstance(tangents[0], jax.custom_derivatives.SymbolicZero):
-        warnings.warn(
-            f"the derivative with respect to Params.{field} is zero: the scene compiled "
-            f"{term} out (its value was 0); build it with a non-zero value to "
-            "differentiate it",
-            stacklevel=2,
-        )
-    return primals[0], tangents[0]
-
-
-_compiled_out.defjvp(_compiled_out_jvp, symbolic_zeros=True)
-
-
 def warn_compiled_out(params: Params, config: Config) -> None:
     """Warn when a derivative is taken with respect to a term's Params field that this Config
     compiled out (its derivative is exactly zero). Free at run time: the result is unused."""
@@ -652,7 +617,12 @@ def warn_compiled_out(params: Params, config: Config) -> None:
         if not getattr(config, flag):
             for field in fields:
                 if getattr(params, field) is not None:
-                    _compiled_out(field, term, getattr(params, field))
+                    autodiff.warn_if_differentiated(
+                        f"the derivative with respect to Params.{field} is zero: the scene "
+                        f"compiled {term} out (its value was 0); build it with a non-zero "
+                        "value to differentiate it",
+                        getattr(params, field),
+                    )
 
 
 def _single_step(params: Params, state: State, neighbors, config: Config, search):

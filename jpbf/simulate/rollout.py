@@ -24,6 +24,7 @@ import numpy as np
 
 from jpbf import native as native_mod
 from jpbf.errors import NeighborOverflowError, NonFiniteError, SimulationError  # noqa: F401 (re-exported)
+from jpbf.native.autodiff import clip_gradient  # noqa: F401 (re-exported)
 from jpbf.physics import bodies, diagnostics, solver, walls
 from jpbf.physics import neighbors as nbr
 from jpbf.physics.state import Config, Params, State
@@ -428,34 +429,6 @@ class Simulator(Rollout):
             if step < steps:
                 pending = launch(state, neighbors, step, min(save_every, steps - step))
             yield self._to_frame(params, state, neighbors, rho, checks, step, reallocations)
-
-
-@jax.custom_vjp
-def clip_gradient(tree, max_norm):
-    """The identity, whose reverse-mode gradient is scaled down to a global norm ≤ `max_norm`.
-
-    Over long horizons the gradient through many steps grows (docs/gradients.md: |dL/dc| ×4000
-    from 10 to 50 steps); clipping it at every step bounds that growth, at the price of no longer
-    being the exact gradient. Integer and bool leaves pass untouched; `max_norm` gets no gradient.
-    """
-    return tree
-
-
-def _clip_forward(tree, max_norm):
-    return tree, max_norm
-
-
-def _clip_backward(max_norm, g):
-    floats = [x for x in jax.tree_util.tree_leaves(g) if jnp.issubdtype(x.dtype, jnp.inexact)]
-    norm = jnp.sqrt(sum(jnp.sum(x * x) for x in floats))
-    scale = jnp.minimum(1.0, max_norm / jnp.maximum(norm, jnp.finfo(max_norm.dtype).tiny))
-    scaled = jax.tree_util.tree_map(
-        lambda x: x * scale if jnp.issubdtype(x.dtype, jnp.inexact) else x, g
-    )
-    return scaled, jnp.zeros_like(max_norm)
-
-
-clip_gradient.defvjp(_clip_forward, _clip_backward)
 
 
 def stack(trees):

@@ -96,9 +96,15 @@ def errors(T: np.ndarray, Z: np.ndarray, free: np.ndarray, data: np.ndarray) -> 
 
 
 def scan(
-    spacing: float, frictions: list[float], duration: float, dt: float, law: str = "viscous"
+    spacing: float,
+    frictions: list[float],
+    duration: float,
+    dt: float,
+    law: str = "viscous",
+    extra: dict | None = None,
 ) -> list[dict]:
-    """One sweep over the friction at one resolution: a row per value."""
+    """One sweep over the friction at one resolution: a row per value (`extra`: more scene
+    overrides, recorded in each row)."""
     save_every = max(1, int(round(FRAME / dt)))
     overrides = {
         "particles.spacing": spacing,
@@ -107,6 +113,7 @@ def scan(
         "duration": duration,
         "output.save_every": save_every,
         "physics.friction_law": law,
+        **(extra or {}),
     }
     results = sweep.sweep("dam_break_2d", [("physics.friction", frictions)], overrides, "float32")
     x_end = TANK - 2 * spacing  # a kernel radius from the far wall, as sweep.front_error
@@ -123,6 +130,7 @@ def scan(
             {
                 "spacing": spacing,
                 "dt": dt,
+                **(extra or {}),
                 "friction": friction,
                 "strength_per_unit_phi": strength,  # a particle's share: min(1, this × φ_b)
                 "capped_above_phi": 1.0 / strength if strength > 0 else None,
@@ -320,16 +328,181 @@ def drag_scan(start: float) -> None:
     print(f"wrote {RESULTS / 'friction_drag.json'}")
 
 
+def xsph_kinematic_viscosity(c: float, spacing: float) -> float:
+    """The kinematic viscosity (m²/s) of XSPH at c on the 2D rest lattice: Δv_i =
+    c' Σ_j V_j W_ij (v_j − v_i) with c' = c dt/REFERENCE_DT is, for a smooth v, the
+    diffusion ∂v/∂t = ν ∇²v with ν = (c/REFERENCE_DT) M₂/(2·dim), M₂ = Σ_j V_j W_ij |x_ij|²."""
+    from jpbf.physics import kernels
+    from jpbf.physics.state import REFERENCE_DT
+
+    h = 2.0 * spacing  # the scene's kernel radius
+    k = np.arange(-3, 4)
+    x = np.stack(np.meshgrid(k, k, indexing="ij"), -1).reshape(-1, 2) * spacing
+    r2 = np.sum(x * x, axis=1)
+    w = np.asarray(kernels.poly6(r2, h, 2))
+    m2 = float(np.sum(spacing**2 * w * r2))
+    return c / REFERENCE_DT * m2 / (2 * 2)
+
+
+# The drag law with a bulk viscosity of fixed ν: XSPH c = BULK_C0 × (COARSE/spacing)² (c
+# h²/dt at c' = c dt/REFERENCE_DT is then the same at every spacing).
+BULK_C0 = (0.02, 0.04, 0.08)
+BULK_CF = (0.0, 0.03, 0.06, 0.12, 0.25, 0.5)
+
+
+def bulk_c(c0: float, spacing: float) -> float:
+    return c0 * (COARSE / spacing) ** 2
+
+
+def bulk_scan(start: float) -> None:
+    """`--law bulk`: the drag law's C_f with XSPH at a fixed kinematic viscosity (an eddy
+    viscosity that carries the wall's drag into the flow), over the four resolutions: the
+    pair (ν, C_f) of least mean |ΔZ| against Martin & Moyce summed over the spacings, read
+    against Koshizuka & Oka (held out) and by its trend with refinement. Writes
+    results/friction_bulk.json and results/friction_bulk.png."""
+    spacings = [0.025, 0.0125, 0.00625, 0.003125]
+    duration = 0.65
+    rows = []
+    for c0 in BULK_C0:
+        for s in spacings:
+            extra = {"physics.viscosity": bulk_c(c0, s)}
+            for r in scan(s, list(BULK_CF), duration, dt_for(s), law="drag", extra=extra):
+                r["bulk_c0"] = c0
+                r["kinematic_viscosity"] = xsph_kinematic_viscosity(bulk_c(c0, s), s)
+                rows.append(r)
+
+    def at(c0, cf, s):
+        return next(
+            r for r in rows if r["bulk_c0"] == c0 and r["friction"] == cf and r["spacing"] == s
+        )
+
+    def summed(c0, cf, series="martin_moyce"):
+        return sum(at(c0, cf, s)[series]["mean_abs"] for s in spacings)
+
+    pairs = [(c0, cf) for c0 in BULK_C0 for cf in BULK_CF]
+    fitted = min(pairs, key=lambda p: summed(*p))
+    finest = min(pairs, key=lambda p: at(*p, spacings[-1])["martin_moyce"]["mean_abs"])
+
+    def reading(pair):
+        out = {"bulk_c0": pair[0], "drag_cf": pair[1]}
+        for name in SERIES:
+            e = [at(*pair, s)[name]["mean_abs"] for s in spacings]
+            out[name] = {
+                "mean_abs": e,
+                "signed_mean": [at(*pair, s)[name]["mean"] for s in spacings],
+                "decreasing": bool(np.all(np.diff(e) < 0)),
+                "within_0.15": [x <= 0.15 for x in e],
+            }
+        return out
+
+    report = {
+        "command": " ".join(["python experiments/friction.py", *sys.argv[1:]]),
+        "provenance": provenance(),
+        "runtime_seconds": time.perf_counter() - start,
+        "scene": f"dam_break_2d, domain.max = [{TANK}, 0.6], float32",
+        "duration": duration,
+        "dt_rule": f"dt = {COARSE_DT} s × spacing / {COARSE} m",
+        "bulk_rule": f"physics.viscosity = c0 × ({COARSE} m / spacing)², c0 in {list(BULK_C0)}",
+        "kinematic_viscosity": {
+            str(c0): xsph_kinematic_viscosity(bulk_c(c0, COARSE), COARSE) for c0 in BULK_C0
+        },
+        "fit": "least sum over the spacings of mean |dZ| against Martin & Moyce",
+        "fitted": reading(fitted),
+        "fitted_at_finest": reading(finest),
+        "per_c0_best": {
+            str(c0): reading((c0, min(BULK_CF, key=lambda cf: summed(c0, cf)))) for c0 in BULK_C0
+        },
+        "spacings": spacings,
+        "rows": rows,
+    }
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "friction_bulk.json").write_text(json.dumps(report, indent=1))
+    print(json.dumps({k: report[k] for k in ("kinematic_viscosity", "fitted", "per_c0_best")}))
+    plot_bulk(report, RESULTS / "friction_bulk.png")
+    print(f"wrote {RESULTS / 'friction_bulk.json'} and {RESULTS / 'friction_bulk.png'}")
+
+
+def plot_bulk(report: dict, path: Path) -> None:
+    """Left: the front at the fitted (ν, C_f) and frictionless at each spacing, beside the
+    two series. Right: mean |ΔZ| against the spacing, each ν at its best C_f."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows, spacings = report["rows"], report["spacings"]
+    fit = report["fitted"]
+
+    def at(c0, cf, s):
+        return next(
+            r for r in rows if r["bulk_c0"] == c0 and r["friction"] == cf and r["spacing"] == s
+        )
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.8))
+    mm, ko = SERIES["martin_moyce"], SERIES["koshizuka_oka"]
+    left.plot(mm[:, 0], mm[:, 1], "ko", label="Martin & Moyce (1952), a = 1.125 in")
+    left.plot(ko[:, 0], ko[:, 1], "k^", mfc="none", label="Koshizuka & Oka (1996)")
+    colours = plt.cm.viridis(np.linspace(0, 0.85, len(spacings)))
+    nu = report["kinematic_viscosity"][str(fit["bulk_c0"])]
+    for s, colour in zip(spacings, colours):
+        r = at(fit["bulk_c0"], fit["drag_cf"], s)
+        label = f"spacing {s} m ({r['particles']}): ν {nu:.2g} m²/s, C_f {fit['drag_cf']:g}"
+        left.plot(r["T"], r["Z"], "-", color=colour, lw=1.2, label=label)
+        r0 = at(fit["bulk_c0"], 0.0, s)
+        left.plot(r0["T"], r0["Z"], "--", color=colour, lw=0.9)
+    left.plot([], [], "k--", lw=0.9, label="the same ν, no wall drag")
+    left.set(
+        xlabel="T = t·sqrt(2g/a)",
+        ylabel="Z = z/a",
+        title="2D dam break surge front",
+        xlim=(0, 5.6),
+        ylim=(0.8, 8.0),
+    )
+    left.legend(fontsize=7)
+    styles = dict(zip(report["per_c0_best"], ("o-", "s-", "D-")))
+    for key, best in report["per_c0_best"].items():
+        nu = report["kinematic_viscosity"][key]
+        label = f"ν {nu:.2g} m²/s, best C_f {best['drag_cf']:g}: Martin & Moyce"
+        right.plot(spacings, best["martin_moyce"]["mean_abs"], styles[key], label=label)
+    right.plot(
+        spacings, fit["koshizuka_oka"]["mean_abs"], "k^--", mfc="none",
+        label="fitted pair: Koshizuka & Oka (held out)",
+    )  # fmt: skip
+    right.axhline(0.15, color="0.5", ls=":", lw=0.8, label="0.15")
+    right.set_xscale("log")
+    right.invert_xaxis()
+    right.set(
+        xlabel="spacing (m), finer to the right",
+        ylabel="mean |ΔZ| over the series' points",
+        title="front error against resolution",
+        ylim=(0, None),
+    )
+    right.legend(fontsize=7)
+    p = report["provenance"]
+    fig.text(
+        0.01, 0.01,
+        f"{report['command']}, {p['date']}, commit {p['commit']}, {p['cores']}-core {p['cpu']}",
+        fontsize=6,
+    )  # fmt: skip
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.savefig(path, dpi=110)
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
     parser.add_argument(
-        "--law", default="viscous", choices=("viscous", "drag"), help="drag: the drag scan"
+        "--law",
+        default="viscous",
+        choices=("viscous", "drag", "bulk"),
+        help="drag: the drag scan; bulk: the drag law with a fixed bulk (XSPH) viscosity",
     )
     args = parser.parse_args()
     start = time.perf_counter()
     if args.law == "drag":
         return drag_scan(start)
+    if args.law == "bulk":
+        return bulk_scan(start)
     if args.quick:
         spacings, frictions, duration = [0.025, 0.0125], [0.0, 0.1], 0.3
     else:

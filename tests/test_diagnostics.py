@@ -164,13 +164,13 @@ def test_run_warns_of_a_leak_in_one_line_and_not_of_an_unlocked_floor(tmp_path):
 
 
 def test_a_wall_one_particle_thick_is_named_unless_a_domain_wall_backs_it():
-    def scene(static, walls="boundary"):
+    def scene(static, walls="boundary", static_mass="lattice"):
         return jpbf.validate(
             {
                 "dim": 2,
                 "steps": 1,
                 "domain": {"min": [0.0, 0.0], "max": [0.6, 0.2], "walls": walls},
-                "particles": {"spacing": 0.01},
+                "particles": {"spacing": 0.01, "static_mass": static_mass},
                 "fluid": [{"min": [0.1, 0.05], "max": [0.2, 0.15]}],
                 "static": static,
             }
@@ -183,6 +183,9 @@ def test_a_wall_one_particle_thick_is_named_unless_a_domain_wall_backs_it():
     (line,) = scene_mod.thin_walls(scene([interior, lining, thick, implicit]))
     assert "'fence'" in line and "along x" in line
     assert len(scene_mod.thin_walls(scene([lining], walls="projection"))) == 1  # no ghosts behind
+    # Akinci masses hold one layer as well as two (docs/solver.md): the remedy is not named
+    # as a fault.
+    assert scene_mod.thin_walls(scene([interior], static_mass="akinci")) == []
     for name in jpbf.builtin_names():
         assert scene_mod.thin_walls(jpbf.load(name).data) == [], name
 

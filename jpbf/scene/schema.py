@@ -653,7 +653,10 @@ def thin_walls(data: dict) -> list[str]:
     """One line for each `[[static]]` box one particle thick along an axis where no domain
     wall stands behind it. With lattice masses such a wall is porous to an impact: the fluid
     squeezes between its particles (`docs/solver.md`). Behind a face on a boundary wall the
-    walls' ghost lattice continues it, so a one-layer lining of the domain is complete."""
+    walls' ghost lattice continues it, so a one-layer lining of the domain is complete. Akinci
+    masses, heavier at a wall's faces, hold one layer as well as two: none is named then."""
+    if data["particles"].get("static_mass") == "akinci":
+        return []
     spacing = data["particles"]["spacing"]
     lo, hi = np.asarray(data["domain"]["min"], float), np.asarray(data["domain"]["max"], float)
     lined = data["domain"]["walls"] == "boundary"
@@ -671,8 +674,8 @@ def thin_walls(data: dict) -> list[str]:
                 name = box["name"] or f"static{i}"
                 lines.append(
                     f"static box '{name}' is one particle thick along {'xyz'[axis]}: fluid that "
-                    "hits it can pass; give it two layers (or particles.static_mass = "
-                    '"akinci", or smaller steps)'
+                    'hits it can pass; give it two layers, boundary = "implicit" (a distance '
+                    'field has no gaps) or particles.static_mass = "akinci"'
                 )
                 break
     return lines

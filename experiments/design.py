@@ -13,6 +13,8 @@ Problems (scenes written here, small enough for a 2-core CPU):
 - pour: `experiments/scenes/pour_2d.toml` (1.2 s, 240 steps of 2 substeps), its bottle turned
   by 12 keys 0.1 s apart, key k within ±9° of the scene's schedule −12.5·k° (so that
   neighbouring keys stay within the wall-speed limit): the wine in the glass at the end.
+- pour3d: `experiments/scenes/pour_3d.toml` (192 particles at spacing 2 cm, implicit boxes,
+  240 steps of 2 substeps), its bottle turned about z by 12 keys as the 2D pour's.
 - slosh: a 2D tank of implicit walls (0.5 m long, water 0.1 m deep, spacing 2 cm) pushed
   3 cm in 0.2 s, then moved by 12 translation keys (0.1 s apart, ±2.5 cm): the water's least
   kinetic energy over the last 20 steps (0.2 s) at 1.6 s.
@@ -125,6 +127,23 @@ def pour_problem(small: bool):
     return design.Problem(built, variables, glass, scene.steps)
 
 
+def pour3d_problem(small: bool):
+    data = tomllib.loads((HERE / "scenes" / "pour_3d.toml").read_text())
+    times = [0.1 * k for k in range(13)]
+    data["motion"][0]["keys"] = [
+        {"t": t, "rotation": [0.0, 0.0, -12.5 * k]} for k, t in enumerate(times)
+    ]
+    scene = jpbf.scene.validate(data)
+    built = jpbf.build(scene)
+    # As the 2D pour: key k about z within ±9° of the scene's −12.5·k°.
+    variables = [
+        design.Variable(f"motion.0.keys.{k}.rotation.2", -12.5 * k - 9.0, -12.5 * k + 9.0)
+        for k in range(1, 13)
+    ]
+    glass = design.Inside(built.groups["wine"], (0.44, 0.0, 0.0), (0.74, 0.15, 0.16))
+    return design.Problem(built, variables, glass, scene.steps)
+
+
 def slosh_problem(small: bool):
     data = tomllib.loads(SLOSH)
     keys = [{"t": 0.0, "translation": [0.0, 0.0]}, {"t": 0.2, "translation": [0.03, 0.0]}]
@@ -142,7 +161,12 @@ LABELS = {
     "Calm": "−½|v|² over the last 20 steps, J/kg (best so far)",
 }
 
-PROBLEMS = {"steer": steer_problem, "pour": pour_problem, "slosh": slosh_problem}
+PROBLEMS = {
+    "steer": steer_problem,
+    "pour": pour_problem,
+    "pour3d": pour3d_problem,
+    "slosh": slosh_problem,
+}
 
 
 def summary(histories, methods) -> dict:

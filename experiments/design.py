@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import textwrap
 import time
 import tomllib
 from pathlib import Path
@@ -209,10 +210,10 @@ def plot(result: dict, path: Path) -> None:
         low = min(problem["scene_design"], min(finals))
         ax.set_ylim(low - 0.25 * (max(finals) - low), max(finals) + 0.1 * (max(finals) - low))
     axes[0][0].legend(fontsize=7)
-    fig.text(
-        0.01, 0.005, f"{result['command']}, {result['date']}, {result['hardware']}", fontsize=6
-    )
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    footer = f"{result['command']}, {result['date']}, {result['hardware']}"
+    lines = textwrap.wrap(footer, 95 * len(names))  # a narrow figure takes it in lines
+    fig.text(0.01, 0.005, "\n".join(lines), fontsize=6)
+    fig.tight_layout(rect=(0, 0.03 * len(lines), 1, 1))
     fig.savefig(path, dpi=120)
 
 

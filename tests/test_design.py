@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import tomllib
+import types
 
 import jax
 import jax.numpy as jnp
@@ -219,6 +220,39 @@ def test_the_smoothed_ascent_improves_on_the_scene_s_design(steer):
         problem, "mixed", rollouts=24, seed=0, evaluators=evaluators, learning_rate=0.1
     )
     assert history.best[-1] > start + 0.05
+
+
+class _Quadratic:
+    """f(u) = −Σ (u − 0.7)² in 12 dimensions and its exact gradient, as `Evaluators` gives
+    them: a smooth problem, where a gradient must pay."""
+
+    def values(self, designs):
+        designs = np.atleast_2d(designs)
+        return -np.sum((designs - 0.7) ** 2, axis=1), np.zeros(len(designs), bool)
+
+    def gradients(self, designs, clipped=False):
+        values, over = self.values(designs)
+        return values, over, -2.0 * (np.atleast_2d(designs) - 0.7)
+
+
+def test_a_gradient_injected_into_cma_es_pays_on_a_smooth_problem():
+    """At 100 evaluations from u = 0.2, CMA-ES with the gradient's candidate in each
+    generation ends far closer to the optimum than plain CMA-ES, by the median of 5 seeds
+    (the gradient rollouts count among the evaluations)."""
+    problem = types.SimpleNamespace(start=np.full(12, 0.2), dims=12)
+
+    def median_best(method):
+        return np.median(
+            [
+                design.optimise(
+                    problem, method, rollouts=100, seed=s, evaluators=_Quadratic()
+                ).best[-1]
+                for s in range(5)
+            ]
+        )
+
+    plain, injected = median_best("cma"), median_best("cma_gradient")
+    assert injected > 0.1 * plain  # both negative: a tenth of the plain one's distance
 
 
 # ----------------------------------------------------------------------------- the command

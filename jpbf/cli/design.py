@@ -41,8 +41,9 @@ def add_parser(sub) -> None:
     design.add_argument(
         "--method",
         default="mixed",
-        help="comma-separated: exact, clipped, smoothed, zeroth, mixed, mixed_clipped, random, cma "
-        "(default mixed; several are run one after another at the same budget)",
+        help="comma-separated: exact, clipped, smoothed, zeroth, mixed, mixed_clipped, random, "
+        "cma, cma_gradient (default mixed; several are run one after another at the same "
+        "budget)",
     )
     design.add_argument("--seconds", type=float, help="wall time per method and seed")
     design.add_argument("--rollouts", type=int, help="evaluated designs per method and seed")

@@ -30,7 +30,11 @@ Methods (`METHODS`), each charged the rollouts it runs:
   samples (biased, but of far smaller variance than the exact ones through a chaotic flow;
   the bias test still guards the mix);
 - "random": designs drawn uniformly in the box, `batch` at a time;
-- "cma": CMA-ES (the `cma` package) in the box, a population of `batch`.
+- "cma": CMA-ES (the `cma` package) in the box, a population of `batch`;
+- "cma_gradient": the same, each generation's population given one candidate along the
+  clipped gradient at the distribution's mean (one gradient rollout a generation, injected
+  as Hansen 2011, "Injecting External Solutions Into CMA-ES", describes: CMA-ES scales the
+  direction to its own step and adapts to it when it pays).
 
 The gradient methods step with Adam in the unit cube, projected onto it. Every design any
 method evaluates counts toward its best so far.
@@ -52,7 +56,17 @@ from jpbf.physics import neighbors as nbr
 from jpbf.physics.state import Params, State
 from jpbf.simulate.rollout import simulator_for
 
-METHODS = ("exact", "clipped", "smoothed", "zeroth", "mixed", "mixed_clipped", "random", "cma")
+METHODS = (
+    "exact",
+    "clipped",
+    "smoothed",
+    "zeroth",
+    "mixed",
+    "mixed_clipped",
+    "random",
+    "cma",
+    "cma_gradient",
+)
 GRADIENT_METHODS = ("exact", "clipped", "smoothed", "zeroth", "mixed", "mixed_clipped")
 
 # The scene keys of parameters a design may set (`Params` fields; vectors take a component).
@@ -413,7 +427,7 @@ def optimise(
     if seconds is None and rollouts is None:
         raise ValueError("give a budget: seconds, rollouts or both")
     evaluators = evaluators or Evaluators(problem, clip)
-    if method == "cma":
+    if method in ("cma", "cma_gradient"):
         import cma  # imported before the clock starts
     rng = np.random.default_rng(seed)
     history = History(method, seed)
@@ -425,6 +439,9 @@ def optimise(
     warm = np.repeat(u0[None], width, axis=0)
     if method in ("random", "cma", "zeroth"):
         evaluators.values(warm)
+    elif method == "cma_gradient":
+        evaluators.values(warm)
+        evaluators.gradients(u0[None], clipped=True)
     else:
         evaluators.gradients(warm, clipped=method in ("clipped", "mixed_clipped"))
     history.compile_seconds = time.perf_counter() - t0
@@ -442,10 +459,20 @@ def optimise(
             values, over = evaluators.values(designs)
             history.record(start_clock, designs, values, over)
         return history
-    if method == "cma":
+    if method in ("cma", "cma_gradient"):
         options = {"bounds": [0.0, 1.0], "popsize": batch, "seed": seed + 1, "verbose": -9}
         es = cma.CMAEvolutionStrategy(u0, 0.3, options)
         while not spent():
+            if method == "cma_gradient":
+                mean = np.clip(np.asarray(es.mean, float), 0.0, 1.0)
+                value, over, grads = evaluators.gradients(mean[None], clipped=True)
+                history.record(start_clock, mean[None], value, over)
+                g = grads[0]
+                norm = float(np.linalg.norm(g))
+                if not over[0] and np.isfinite(norm) and norm > 0:
+                    es.inject([mean + g / norm])  # a direction: CMA-ES sets its length
+                if spent():
+                    break
             designs = np.asarray(es.ask())
             values, over = evaluators.values(designs)
             history.record(start_clock, designs, values, over)

@@ -271,6 +271,18 @@ def plot(report: dict, path: Path):
     fig.savefig(path, dpi=110)
 
 
+def _run_record(start: float, duration: float) -> dict:
+    """What a scan's results file says of its run: command, provenance, time, scene."""
+    return {
+        "command": " ".join(["python experiments/friction.py", *sys.argv[1:]]),
+        "provenance": provenance(),
+        "runtime_seconds": time.perf_counter() - start,
+        "scene": f"dam_break_2d, domain.max = [{TANK}, 0.6], float32",
+        "duration": duration,
+        "dt_rule": f"dt = {COARSE_DT} s × spacing / {COARSE} m",
+    }
+
+
 def drag_scan(start: float) -> None:
     """`--law drag`: the drag law's C_f over the four resolutions, the scan alone, and the
     frictionless front with the solver's resolution knobs changed (iterations ∝ 1/spacing,
@@ -312,12 +324,7 @@ def drag_scan(start: float) -> None:
             base.append(row)
             print(f"{label}, spacing {s}: M&M {row['martin_moyce']['mean_abs']:.3f}", flush=True)
     report = {
-        "command": " ".join(["python experiments/friction.py", *sys.argv[1:]]),
-        "provenance": provenance(),
-        "runtime_seconds": time.perf_counter() - start,
-        "scene": f"dam_break_2d, domain.max = [{TANK}, 0.6], float32",
-        "duration": duration,
-        "dt_rule": f"dt = {COARSE_DT} s × spacing / {COARSE} m",
+        **_run_record(start, duration),
         "friction_form": "drag: dv_i = -min(1, C_f dt |u| |phi_b'(d_i)| / Phi) u_t per wall, "
         "C_f = physics.friction, Phi = s sum_k |phi_b'((k + 1/2) s)|",
         "rows": rows,
@@ -396,12 +403,7 @@ def bulk_scan(start: float) -> None:
         return out
 
     report = {
-        "command": " ".join(["python experiments/friction.py", *sys.argv[1:]]),
-        "provenance": provenance(),
-        "runtime_seconds": time.perf_counter() - start,
-        "scene": f"dam_break_2d, domain.max = [{TANK}, 0.6], float32",
-        "duration": duration,
-        "dt_rule": f"dt = {COARSE_DT} s × spacing / {COARSE} m",
+        **_run_record(start, duration),
         "bulk_rule": f"physics.viscosity = c0 × ({COARSE} m / spacing)², c0 in {list(BULK_C0)}",
         "kinematic_viscosity": {
             str(c0): xsph_kinematic_viscosity(bulk_c(c0, COARSE), COARSE) for c0 in BULK_C0

@@ -1093,7 +1093,7 @@ duration = 1.0
 min = [0.0, 0.0, 0.0]
 max = [0.24, 0.24, 0.12]
 [particles]
-spacing = 0.02
+spacing = 0.01
 [[mesh]]
 file = "{file}"
 role = "container"
@@ -1128,9 +1128,13 @@ save_every = 125
 
 @pytest.mark.slow  # two 3D runs of 250 steps with a moving mesh field (make test-slow)
 def test_a_turning_drum_drags_its_water_round(tmp_path):
-    """A closed drum (a cylinder mesh, axis z) half full, turned at 0.5 rev/s for 1 s: with
-    friction the water turns with it (its mean angular velocity about the axis, in the drum's
-    sense; 10 % of the drum's after 1 s here), without friction barely; neither leaks."""
+    """A closed drum (a cylinder mesh, axis z, 9 spacings in radius) half full, turned at
+    0.5 rev/s for 1 s: with friction the water turns with it, without friction barely; neither
+    leaks. The turn is the water's angular momentum about the axis over Σ r² (the rigid
+    rotation's, docs/boundaries.md's L / L_rigid times the drum's rate): about 0.4 of the
+    drum's with friction, 0.06 without. A mean of each particle's own angular velocity
+    would weigh the particles near the axis by 1/r². At 4.5 spacings a radius the
+    frictionless drum itself carries the water at about 0.3 of a rigid rotation."""
     import trimesh
 
     path = tmp_path / "drum.obj"
@@ -1141,8 +1145,8 @@ def test_a_turning_drum_drags_its_water_round(tmp_path):
         state = frames[-1].state
         x = np.asarray(state.position)[:, :2] - 0.12
         v = np.asarray(state.velocity)[:, :2]
-        omega = (x[:, 0] * v[:, 1] - x[:, 1] * v[:, 0]) / np.maximum(np.sum(x * x, axis=1), 1e-6)
-        spin[friction] = float(np.mean(omega))
+        momentum = np.sum(x[:, 0] * v[:, 1] - x[:, 1] * v[:, 0])
+        spin[friction] = float(momentum / np.sum(x * x))  # rad/s
         assert int(state.leaks) == 0
         assert np.linalg.norm(x, axis=1).max() < 0.09
     drum = np.pi  # rad/s

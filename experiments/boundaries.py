@@ -656,6 +656,30 @@ def drum_check_rows(quick: bool) -> list:
     return rows
 
 
+def drum_resolution_rows(quick: bool) -> list:
+    """The implicit drum, 1 substep, 1 s, without friction and at ν_b = 0.5, at three
+    spacings (10, 7 and 5 a radius): the fluid's angular momentum over the rigid rotation's
+    (`drum_observer`) at 0.5 and 1 s. What a frictionless field wall carries at coarse
+    resolution."""
+    observe = drum_observer()
+    rows = []
+    for spacing in (0.01, 0.0143, 0.02):
+        for friction in (0.0, 0.5):
+            extra = {"duration": 1.0, "particles.spacing": spacing, "physics.friction": friction}
+            scene = scene_of("drum", "implicit", extra, quick)
+            built = build(scene)
+            sim = simulator_for(built.config)
+            every = 5 if quick else 125
+            frames = list(sim.frames(built.params, built.state, scene.steps, every))
+            series = [(round(f.time, 3), round(observe(f)["momentum_ratio"], 4)) for f in frames]
+            fluid = int(np.sum(~np.asarray(built.state.static)))
+            rows.append(
+                dict(spacing=spacing, friction=friction, fluid=fluid, momentum_ratio=series)
+            )
+            print(f"drum resolution {spacing} friction {friction}: {series}", flush=True)
+    return rows
+
+
 # ----------------------------------------------------------------------------- 2. rest height
 
 
@@ -1227,7 +1251,8 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--only",
         default="",
-        help="comma-separated sections: leaks,drum,drum_check,tank,rest,first,maps,speed "
+        help="comma-separated sections: leaks,drum,drum_check,drum_resolution,tank,rest,first,"
+        "maps,speed "
         "(merged into an existing boundaries.json; the reruns are listed in it)",
     )
     parser.add_argument(
@@ -1329,6 +1354,8 @@ def main(argv=None) -> int:
         picture_drum(snaps, out / "boundaries_drum.png")
     if want("drum_check"):
         result["drum_check"] = drum_check_rows(quick)
+    if want("drum_resolution"):
+        result["drum_resolution"] = drum_resolution_rows(quick)
     if want("tank"):
         tank_rows = []
         tank_runs = [(k, 1) for k in ("sheet", "container", "lattice")]

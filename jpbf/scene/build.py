@@ -526,9 +526,20 @@ def attach_motion(state, params, data: dict, groups: dict, dtype: str, scene_bod
         motion_origin=jnp.asarray(origin, dtype),
     )
     _check_motion(data, params, membership, origin, by_name)
-    placed = motion_mod.positions(params, state, jnp.asarray(0.0, dtype))
+    placed = jax.jit(motion_mod.positions)(params, state, jnp.asarray(0.0, dtype))  # one compile
     moving = jnp.asarray(membership >= 0)[:, None]
     return dataclasses.replace(state, position=jnp.where(moving, placed, state.position)), params
+
+
+@jax.jit
+def _poses_over_time(times, translations, rotations, t):
+    """A motion's (rotation, move) at every time of `t`: one compiled call, where the same
+    vmap run op by op compiled each of its operations (seconds for a scene with motion)."""
+    from jpbf.physics import motion as motion_mod
+
+    return jax.vmap(motion_mod.pose, in_axes=(None, None, None, 0))(
+        times, translations, rotations, t
+    )
 
 
 def _check_motion(
@@ -536,7 +547,6 @@ def _check_motion(
 ) -> None:
     """Every moving group inside the domain and slower than `MAX_WALL_STEP` spacings per
     (sub)step at every step of the run (checked on the hull of each group's particles)."""
-    from jpbf.physics import motion as motion_mod
 
     solver = data["solver"]
     substeps = max(1, solver["substeps"])
@@ -556,7 +566,7 @@ def _check_motion(
         else:
             points = _hull_points(origin[membership == g])
         relative = points - keys["motion_pivot"][g]
-        rotations, moves = jax.vmap(motion_mod.pose, in_axes=(None, None, None, 0))(
+        rotations, moves = _poses_over_time(
             jnp.asarray(keys["motion_times"][g]),
             jnp.asarray(keys["motion_translation"][g]),
             jnp.asarray(keys["motion_rotation"][g]),

@@ -235,8 +235,10 @@ def _outside_bodies(points: np.ndarray, scene_bodies: tuple, spacing: float) -> 
     if not len(points):
         return points
     keep = np.ones(len(points), bool)
+    # Compiled once a body: op by op, a mesh's sampling compiled each of its operations.
+    distance = jax.jit(bodies_mod.distance, static_argnums=0, static_argnames="gradient")
     for body in scene_bodies:
-        d, _ = bodies_mod.distance(body, jnp.asarray(points, jnp.float32), gradient=False)
+        d, _ = distance(body, jnp.asarray(points, jnp.float32), gradient=False)
         keep &= np.asarray(d) >= 0.5 * spacing * (1 - 1e-3)
     return points[keep]
 

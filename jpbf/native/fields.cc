@@ -22,6 +22,17 @@ namespace ffi = xla::ffi;
 
 namespace {
 
+// max and min as jnp.maximum and jnp.minimum take them (a NaN propagates), inlined: std::fmax
+// and std::fmin are library calls here (no -ffinite-math-only), seven of them a read.
+template <typename T>
+inline T Max(T a, T b) {
+  return a < b ? b : a;
+}
+template <typename T>
+inline T Min(T a, T b) {
+  return b < a ? b : a;
+}
+
 // One field: its nodes, flags and grid, and the strides of its nodes and cells.
 template <typename T, int D>
 struct Field {
@@ -45,14 +56,15 @@ struct Field {
     }
   }
 
-  // s at p, and (with `want_gradient`) the renormalised gradient into g.
-  T Sample(const T* p, bool want_gradient, T* g) const {
+  // s at p, and (with `want_gradient`) the renormalised gradient into g. Inlined into each
+  // loop: called, a read cost 1.6x (its latency chains could not overlap the next point's).
+  __attribute__((always_inline)) T Sample(const T* p, bool want_gradient, T* g) const {
     T frac[D], beyond[D];
     int64_t base[D];
     for (int d = 0; d < D; ++d) {
       const T u = (p[d] - T(origin[d])) * inverse_cell;
       const T top = T(shape[d] - 1);
-      const T inside = std::fmin(std::fmax(u, T(0)), top);
+      const T inside = Min(Max(u, T(0)), top);
       beyond[d] = (u - inside) * T(cell);
       // inside ≥ 0: truncation is the floor (std::floor is a library call without SSE4.1)
       const int64_t cell_index = static_cast<int64_t>(inside);
@@ -102,13 +114,14 @@ struct Field {
       s += sign * gap;
     }
     if (!want_gradient) return s;
-    for (int d = 0; d < D; ++d) g[d] = slope[d] * inverse_cell;
+    T grad[D];  // in registers, `g` written once: building it in place stalled on reloads
+    for (int d = 0; d < D; ++d) grad[d] = slope[d] * inverse_cell;
     if (beyond_sq > 0)
-      for (int d = 0; d < D; ++d) g[d] += sign * beyond[d] / gap;
+      for (int d = 0; d < D; ++d) grad[d] += sign * beyond[d] / gap;
     T length_sq = 0;
-    for (int d = 0; d < D; ++d) length_sq += g[d] * g[d];
-    const T scale = T(1) / std::fmax(std::sqrt(length_sq), T(1e-12));
-    for (int d = 0; d < D; ++d) g[d] *= scale;
+    for (int d = 0; d < D; ++d) length_sq += grad[d] * grad[d];
+    const T scale = T(1) / Max(std::sqrt(length_sq), T(1e-12));
+    for (int d = 0; d < D; ++d) g[d] = grad[d] * scale;
     return s;
   }
 };
@@ -160,12 +173,12 @@ void SampleAll(const Field<T, D>& field, const T* x, int64_t count, const Active
 template <typename T, int D>
 T TraceFraction(const Field<T, D>& field, const Role<T>& role, const T* a, const T* delta,
                 T length, T margin, int64_t steps) {
-  const T inverse = T(1) / std::fmax(length, T(1e-30));
+  const T inverse = T(1) / Max(length, T(1e-30));
   T s = 0, p[D];
   for (int64_t k = 0; k < steps && s < T(1); ++k) {
     for (int d = 0; d < D; ++d) p[d] = a[d] + s * delta[d];
     const T distance = role.Distance(field.Sample(p, false, nullptr), D, nullptr);
-    s = std::fmin(T(1), s + std::fmax(distance - margin, T(0)) * inverse);
+    s = Min(T(1), s + Max(distance - margin, T(0)) * inverse);
   }
   return s;
 }

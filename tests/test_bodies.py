@@ -6,6 +6,7 @@ through the bodies' poses and the friction against central differences."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 
 import jax
@@ -1163,3 +1164,61 @@ def test_jpbf_run_runs_a_scene_whose_motion_moves_an_implicit_body(tmp_path):
     summary = jpbf.run(scene, tmp_path / "wine.h5", progress=False)
     assert summary.frames_written == 2  # steps 0 and 2
     assert jpbf.read(tmp_path / "wine.h5")["leaks"].max() == 0
+
+
+@pytest.mark.float32
+@pytest.mark.skipif(not native.available(), reason="compiled kernels not built")
+def test_the_fused_contact_read_is_the_trace_and_the_map_s_read(sphere_file, monkeypatch):
+    """fields.cc's ContactAll (a body's trace and its density map's read at the move's end in
+    one pass) against the two compiled calls it stands for, to the bit, on moves in, out,
+    through and beside a sphere's shell, and under vmap with the start unbatched; its
+    derivatives the pure-JAX pair's; and 30 steps of the sphere under turning gravity with
+    it and without it, bit for bit."""
+    scene = _scene(SPHERE.format(file=sphere_file, duration=0.12, turn=0.06))
+    built = build(scene)
+    body = built.config.bodies[0]
+    assert bodies.fused_contact(body, compiled=True)
+    rng = np.random.default_rng(7)
+    n = 4000
+    start = np.full(3, 0.15) + rng.uniform(-0.14, 0.14, (n, 3))
+    end = jnp.asarray(start + rng.normal(0.0, 0.02, (n, 3)), jnp.float32)
+    start = jnp.asarray(start, jnp.float32)
+    margin, steps = 0.005, bodies.TRACE_STEPS
+
+    def fused(a, b):
+        return bodies._compiled_contact(body, margin, steps, a, b)
+
+    def separate(a, b):
+        point, d, normal = bodies.trace(body, a, b, margin, steps, compiled=True)
+        return (point, d, normal, *bodies.sample_field(body.density, b, compiled=True))
+
+    for f, s in zip(jax.jit(fused)(start, end), jax.jit(separate)(start, end)):
+        np.testing.assert_array_equal(f, s)
+    shifted = jnp.stack([end, end + 0.002])
+    batched = jax.jit(jax.vmap(lambda b: fused(start, b)[3]))(shifted)
+    np.testing.assert_array_equal(batched[1], jax.jit(separate)(start, end + 0.002)[3])
+
+    def loss(x, compiled):
+        contact = (
+            fused if compiled else functools.partial(bodies._pure_contact, body, margin, steps)
+        )
+        point, d, normal, delta, slope = contact(x, end)
+        return (
+            jnp.sum(jnp.sin(30.0 * point))
+            + jnp.sum(d * normal[:, 0])
+            + jnp.sum(delta * slope[:, 1])
+        )
+
+    gradient = jax.jit(jax.grad(loss), static_argnums=1)
+    np.testing.assert_allclose(gradient(start, True), gradient(start, False), rtol=1e-4, atol=1e-3)
+
+    runs = {}
+    for label in ("fused", "separate"):
+        if label == "separate":
+            monkeypatch.setattr(bodies, "fused_contact", lambda body, compiled: False)
+        sim = Simulator(built.config)  # its own compilation, traced with the patch
+        runs[label] = list(sim.frames(built.params, built.state, scene.steps, scene.steps))[-1]
+    for field in ("position", "velocity"):
+        np.testing.assert_array_equal(
+            getattr(runs["fused"].state, field), getattr(runs["separate"].state, field)
+        )

@@ -29,6 +29,7 @@ FRAME_SEARCH_TARGET = "jpbf_frame_search"
 SAMPLE_FIELD_TARGET = "jpbf_sample_field"
 TRACE_FIELD_TARGET = "jpbf_trace_field"
 LEAK_FIELD_TARGET = "jpbf_leak_field"
+CONTACT_FIELD_TARGET = "jpbf_contact_field"
 # The library built for every CPU, and the same sources built for CPUs with AVX2 (x86-64
 # only; equal to the bit, as no sums are contracted into FMAs).
 _LIBRARY_GLOBS = {"baseline": "_jpbf_native.*so", "avx2": "_jpbf_native_avx2.*so"}
@@ -129,6 +130,9 @@ def _load_build() -> tuple[str | None, str | None]:
         )
         jax.ffi.register_ffi_target(
             LEAK_FIELD_TARGET, jax.ffi.pycapsule(library.JpbfLeakField), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            CONTACT_FIELD_TARGET, jax.ffi.pycapsule(library.JpbfContactField), platform="cpu"
         )
         jax.ffi.register_ffi_target(
             SAMPLE_FIELD_TARGET, jax.ffi.pycapsule(library.JpbfSampleField), platform="cpu"
@@ -505,12 +509,26 @@ def _move_attributes(origin, cell, steps, role) -> dict:
 
 
 def leak_field(
-    values, unsigned_cells, before, after, *, origin, cell, tolerance, steps, role, active=None
+    values,
+    unsigned_cells,
+    before,
+    after,
+    *,
+    origin,
+    cell,
+    tolerance,
+    steps,
+    role,
+    active=None,
+    reach=None,
 ):
     """The leak count's test of one body along moves before → after [..., dim] (fields.cc;
     `jpbf.physics.bodies.leak_mask`'s reference path): uint8 [...], 1 where the move ends
     inside the body or passes through it. `role` as `trace_field`'s. `active` [...] bool
-    (None: all): the moves tested; the others read 0."""
+    (None: all): the moves tested; the others read 0. `reach` (None, or (point [..., dim],
+    d [...], lipschitz, slack)): where each move's trace last read the field, which bounds D
+    from below (`jpbf.physics.bodies.Reach.floor`); the moves whose bounds at both ends leave
+    no room to reach the surface read 0 untested."""
     import jax
 
     _require()
@@ -519,13 +537,58 @@ def leak_field(
         jax.ShapeDtypeStruct(before.shape[:-1], np.uint8),
         vmap_method="expand_dims",
     )
+    empty = np.zeros((0,), before.dtype)
+    point, d, lipschitz, slack = (empty, empty, 0.0, 0.0) if reach is None else reach
     return call(
         values,
         unsigned_cells,
         before,
         after,
         _active_flags(active, before),
+        jax.lax.stop_gradient(point),
+        jax.lax.stop_gradient(d),
         tolerance=np.float64(tolerance),
+        lipschitz=np.float64(lipschitz),
+        slack=np.float64(slack),
+        **_move_attributes(origin, cell, steps, role),
+    )
+
+
+def contact_field(
+    values,
+    unsigned_cells,
+    density_values,
+    density_cells,
+    start,
+    end,
+    *,
+    origin,
+    cell,
+    margin,
+    steps,
+    role,
+):
+    """`trace_field`'s trace and a density map's read at `end` in one call (fields.cc): (point,
+    D, ∇D, δ, ∇δ). The map (`density_values`, `density_cells`) must lie on the distance's
+    grid (`origin`, `cell`, its shape)."""
+    import jax
+
+    _require()
+    like_points = jax.ShapeDtypeStruct(start.shape, start.dtype)
+    like_values = jax.ShapeDtypeStruct(start.shape[:-1], start.dtype)
+    call = jax.ffi.ffi_call(
+        CONTACT_FIELD_TARGET,
+        (like_points, like_values, like_points, like_values, like_points),
+        vmap_method="expand_dims",
+    )
+    return call(
+        values,
+        unsigned_cells,
+        density_values,
+        density_cells,
+        start,
+        end,
+        margin=np.float64(margin),
         **_move_attributes(origin, cell, steps, role),
     )
 

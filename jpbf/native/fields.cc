@@ -1,6 +1,7 @@
 // A body's sampled distance field read at many points (`JpbfSampleField`): the trilinear
 // (bilinear in 2D) interpolant, its own gradient, and the extension beyond the grid; and the
-// sphere trace along moves that reads it (`JpbfTraceField`). The same interpolant and trace
+// sphere trace along moves that reads it (`JpbfTraceField`), with a density map's read at the
+// moves' ends (`JpbfContactField`). The same interpolant and trace
 // as `jpbf.physics.bodies.sample_field` and `jpbf.physics.bodies.trace` (the pure-JAX references, which also
 // give these calls their derivatives), the interpolant evaluated as nested lerps: equal to
 // rounding.
@@ -13,6 +14,7 @@
 // cell.
 #include <cmath>
 #include <cstdint>
+#include <type_traits>
 #include <vector>
 
 #include "threads.h"
@@ -36,6 +38,7 @@ inline T Min(T a, T b) {
 // One field: its nodes, flags and grid, and the strides of its nodes and cells.
 template <typename T, int D>
 struct Field {
+  static constexpr int kDim = D;
   const T* values;
   const uint8_t* unsigned_cells;  // or null
   const int64_t* shape;
@@ -56,10 +59,17 @@ struct Field {
     }
   }
 
-  // s at p, and (with `want_gradient`) the renormalised gradient into g. Inlined into each
-  // loop: called, a read cost 1.6x (its latency chains could not overlap the next point's).
-  __attribute__((always_inline)) T Sample(const T* p, bool want_gradient, T* g) const {
+  // Where a point falls: its cell's first node and cell, the fractions within it, and how far
+  // beyond the grid it lies along each axis.
+  struct Location {
+    int64_t first, first_cell;
     T frac[D], beyond[D];
+  };
+
+  __attribute__((always_inline)) Location Locate(const T* p) const {
+    Location where;
+    T* frac = where.frac;
+    T* beyond = where.beyond;
     int64_t base[D];
     for (int d = 0; d < D; ++d) {
       const T u = (p[d] - T(origin[d])) * inverse_cell;
@@ -71,12 +81,29 @@ struct Field {
       base[d] = cell_index < shape[d] - 2 ? cell_index : shape[d] - 2;
       frac[d] = inside - T(base[d]);
     }
-    int64_t first = 0, first_cell = 0;
+    where.first = 0;
+    where.first_cell = 0;
     for (int d = 0; d < D; ++d) {
-      first += base[d] * stride[d];
-      first_cell += base[d] * cell_stride[d];
+      where.first += base[d] * stride[d];
+      where.first_cell += base[d] * cell_stride[d];
     }
-    const bool absolute = unsigned_cells != nullptr && unsigned_cells[first_cell] != 0;
+    return where;
+  }
+
+  // s at p, and (with `want_gradient`) the renormalised gradient into g. Inlined into each
+  // loop: called, a read cost 1.6x (its latency chains could not overlap the next point's).
+  __attribute__((always_inline)) T Sample(const T* p, bool want_gradient, T* g) const {
+    return Interpolate(Locate(p), want_gradient, g);
+  }
+
+  // `Sample` at a point already located, on this field's grid or one with the same shape,
+  // origin and cell (a body's density map beside its distance).
+  __attribute__((always_inline)) T Interpolate(const Location& where, bool want_gradient,
+                                               T* g) const {
+    const T* frac = where.frac;
+    const T* beyond = where.beyond;
+    const int64_t first = where.first;
+    const bool absolute = unsigned_cells != nullptr && unsigned_cells[where.first_cell] != 0;
     auto at = [&](int64_t offset) {
       const T value = values[first + offset];
       return absolute ? std::fabs(value) : value;
@@ -209,6 +236,67 @@ void TraceAll(const Field<T, D>& field, const Role<T>& role, const T* start, int
   });
 }
 
+// A body's contact read in one pass (`jpbf.physics.bodies.contact_planes`): `TraceAll`'s
+// trace toward end, and its density map's δ and ∇δ at end (`density`, on the same grid). Where
+// the trace reached end itself, the map is read at the location the trace's last read found.
+template <typename T, int D>
+void ContactAll(const Field<T, D>& field, const Field<T, D>& density, const Role<T>& role,
+                const T* start, int64_t starts, const T* end, int64_t ends, T margin,
+                int64_t steps, T* point_out, T* d_out, T* normal_out, T* delta_out,
+                T* delta_grad_out) {
+  const int64_t count = starts > ends ? starts : ends;
+  jpbf::RunWorkers(jpbf::WorkerCount(count), count, [&](int, int64_t first, int64_t last) {
+    for (int64_t i = first; i < last; ++i) {
+      const T* a = start + (i % starts) * D;
+      const T* b = end + (i % ends) * D;
+      T delta[D], length_sq = 0;
+      for (int d = 0; d < D; ++d) {
+        delta[d] = b[d] - a[d];
+        length_sq += delta[d] * delta[d];
+      }
+      const T s = TraceFraction(field, role, a, delta, std::sqrt(length_sq), margin, steps);
+      T* q = point_out + i * D;
+      bool at_end = true;
+      for (int d = 0; d < D; ++d) {
+        q[d] = a[d] + s * delta[d];
+        at_end = at_end && q[d] == b[d];
+      }
+      const auto where = field.Locate(q);
+      T* g = normal_out + i * D;
+      d_out[i] = role.Distance(field.Interpolate(where, true, g), D, g);
+      T* h = delta_grad_out + i * D;
+      delta_out[i] = at_end ? density.Interpolate(where, true, h) : density.Sample(b, true, h);
+    }
+  });
+}
+
+// Lower bounds on D from where each point's trace last read the field (`jpbf.physics.bodies.Reach`):
+// D(x) ≥ d − lipschitz·|x − point| − slack. With no reach given (`point` null), none.
+template <typename T, int D>
+struct Floors {
+  const T* point = nullptr;
+  const T* d = nullptr;
+  int64_t count = 1;  // repeating when the moves are batched and the reach is not
+  T lipschitz = 0, slack = 0;
+
+  T At(int64_t i, const T* x) const {
+    const T* p = point + (i % count) * D;
+    T gap_sq = 0;
+    for (int k = 0; k < D; ++k) gap_sq += (x[k] - p[k]) * (x[k] - p[k]);
+    return d[i % count] - lipschitz * std::sqrt(gap_sq) - slack;
+  }
+
+  // Whether the floors at both ends of the move a → b leave it room to reach the surface
+  // (as `LeakAll`'s own test, on the bounds): where not, no read could find a leak.
+  bool LeakPossible(int64_t i, const T* a, const T* b, T tolerance) const {
+    if (point == nullptr) return true;
+    T length_sq = 0;
+    for (int k = 0; k < D; ++k) length_sq += (b[k] - a[k]) * (b[k] - a[k]);
+    const T low_after = At(i, b);
+    return low_after < 0 || At(i, a) + low_after <= std::sqrt(length_sq) + tolerance;
+  }
+};
+
 // The leak count's test for one body (`jpbf.physics.bodies.leak_mask`), per move before →
 // after: leaked where D(after) < 0, or where the move can reach the surface (D(before) +
 // D(after) ≤ |after − before| + tolerance, D being 1-Lipschitz) and sphere tracing from
@@ -216,15 +304,16 @@ void TraceAll(const Field<T, D>& field, const Role<T>& role, const T* start, int
 // for what the reference does in two reads, a select and a trace.
 template <typename T, int D>
 void LeakAll(const Field<T, D>& field, const Role<T>& role, const T* before, const T* after,
-             int64_t count, const Active& active, T tolerance, int64_t steps, uint8_t* out) {
+             int64_t count, const Active& active, const Floors<T, D>& floors, T tolerance,
+             int64_t steps, uint8_t* out) {
   jpbf::RunWorkers(jpbf::WorkerCount(count), count, [&](int, int64_t first, int64_t last) {
     for (int64_t i = first; i < last; ++i) {
-      if (!active(i)) {
+      const T* a = before + i * D;
+      const T* b = after + i * D;
+      if (!active(i) || !floors.LeakPossible(i, a, b, tolerance)) {
         out[i] = 0;
         continue;
       }
-      const T* a = before + i * D;
-      const T* b = after + i * D;
       const T d_after = role.Distance(field.Sample(b, false, nullptr), D, nullptr);
       const T d_before = role.Distance(field.Sample(a, false, nullptr), D, nullptr);
       T delta[D], length_sq = 0;
@@ -352,11 +441,56 @@ ffi::Error TraceFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
   return start.element_type() == ffi::F32 ? run(0.0f) : run(0.0);
 }
 
+ffi::Error ContactFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
+                            ffi::AnyBuffer density_values, ffi::AnyBuffer density_cells,
+                            ffi::AnyBuffer start, ffi::AnyBuffer end,
+                            ffi::Span<const double> origin, double cell, double margin,
+                            int64_t steps, int64_t absolute, double middle,
+                            double half_thickness, ffi::Result<ffi::AnyBuffer> point,
+                            ffi::Result<ffi::AnyBuffer> d, ffi::Result<ffi::AnyBuffer> normal,
+                            ffi::Result<ffi::AnyBuffer> delta,
+                            ffi::Result<ffi::AnyBuffer> delta_grad) {
+  FieldArguments f, m;
+  if (ffi::Error error = ReadField(values, unsigned_cells, start, origin, &f); error.failure())
+    return error;
+  if (ffi::Error error = ReadField(density_values, density_cells, start, origin, &m);
+      error.failure())
+    return error;
+  for (int64_t k = 0; k < f.dim; ++k)
+    if (m.shape[k] != f.shape[k])
+      return ffi::Error::InvalidArgument("the density map must be on the distance's grid");
+  const int64_t starts = static_cast<int64_t>(start.element_count()) / f.dim;
+  const int64_t ends = static_cast<int64_t>(end.element_count()) / f.dim;
+  if (end.element_type() != start.element_type() || starts == 0 || ends == 0 ||
+      (starts > ends ? starts % ends : ends % starts) != 0)
+    return ffi::Error::InvalidArgument("start and end must match");
+  auto run = [&](auto zero) {
+    using T = decltype(zero);
+    const Role<T> role{absolute != 0, T(middle), T(half_thickness)};
+    auto go = [&](const auto& field, const auto& map) {
+      ContactAll(field, map, role, start.typed_data<T>(), starts, end.typed_data<T>(), ends,
+                 T(margin), steps, point->typed_data<T>(), d->typed_data<T>(),
+                 normal->typed_data<T>(), delta->typed_data<T>(), delta_grad->typed_data<T>());
+    };
+    const T* v = values.typed_data<T>();
+    const T* w = density_values.typed_data<T>();
+    if (f.dim == 2)
+      go(Field<T, 2>(v, f.flags, f.shape, origin.begin(), cell),
+         Field<T, 2>(w, m.flags, m.shape, origin.begin(), cell));
+    else
+      go(Field<T, 3>(v, f.flags, f.shape, origin.begin(), cell),
+         Field<T, 3>(w, m.flags, m.shape, origin.begin(), cell));
+    return ffi::Error::Success();
+  };
+  return start.element_type() == ffi::F32 ? run(0.0f) : run(0.0);
+}
+
 ffi::Error LeakFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
                          ffi::AnyBuffer before, ffi::AnyBuffer after, ffi::AnyBuffer active_flags,
+                         ffi::AnyBuffer reach_point, ffi::AnyBuffer reach_d,
                          ffi::Span<const double> origin, double cell, double tolerance,
                          int64_t steps, int64_t absolute, double middle, double half_thickness,
-                         ffi::Result<ffi::AnyBuffer> leaked) {
+                         double lipschitz, double slack, ffi::Result<ffi::AnyBuffer> leaked) {
   FieldArguments f;
   if (ffi::Error error = ReadField(values, unsigned_cells, before, origin, &f); error.failure())
     return error;
@@ -369,12 +503,29 @@ ffi::Error LeakFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
     return ffi::Error::InvalidArgument("leaked must be uint8, one per point");
   Active active;
   if (ffi::Error error = ReadActive(active_flags, count, &active); error.failure()) return error;
+  const int64_t reached = static_cast<int64_t>(reach_d.element_count());
+  if (reached != 0 &&
+      (reach_d.element_type() != before.element_type() ||
+       reach_point.element_type() != before.element_type() || count % reached != 0 ||
+       static_cast<int64_t>(reach_point.element_count()) != reached * f.dim))
+    return ffi::Error::InvalidArgument("reach_point and reach_d must be one per point");
+  if (reached == 0 && reach_point.element_count() != 0)
+    return ffi::Error::InvalidArgument("reach_point without reach_d");
   uint8_t* out = reinterpret_cast<uint8_t*>(leaked->untyped_data());
   auto run = [&](auto zero) {
     using T = decltype(zero);
     const Role<T> role{absolute != 0, T(middle), T(half_thickness)};
     auto go = [&](const auto& field) {
-      LeakAll(field, role, before.typed_data<T>(), after.typed_data<T>(), count, active,
+      constexpr int D = std::remove_reference_t<decltype(field)>::kDim;
+      Floors<T, D> floors;
+      if (reached != 0) {
+        floors.point = reach_point.typed_data<T>();
+        floors.d = reach_d.typed_data<T>();
+        floors.count = reached;
+        floors.lipschitz = T(lipschitz);
+        floors.slack = T(slack);
+      }
+      LeakAll(field, role, before.typed_data<T>(), after.typed_data<T>(), count, active, floors,
               T(tolerance), steps, out);
     };
     if (f.dim == 2)
@@ -416,6 +567,27 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfTraceField, TraceFieldImpl,
                                   .Ret<ffi::AnyBuffer>()   // D
                                   .Ret<ffi::AnyBuffer>());  // ∇D
 
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfContactField, ContactFieldImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // values
+                                  .Arg<ffi::AnyBuffer>()  // unsigned_cells (or empty)
+                                  .Arg<ffi::AnyBuffer>()  // the density map's values
+                                  .Arg<ffi::AnyBuffer>()  // its unsigned_cells (or empty)
+                                  .Arg<ffi::AnyBuffer>()  // start
+                                  .Arg<ffi::AnyBuffer>()  // end
+                                  .Attr<ffi::Span<const double>>("origin")
+                                  .Attr<double>("cell")
+                                  .Attr<double>("margin")
+                                  .Attr<int64_t>("steps")
+                                  .Attr<int64_t>("absolute")
+                                  .Attr<double>("middle")
+                                  .Attr<double>("half_thickness")
+                                  .Ret<ffi::AnyBuffer>()   // point
+                                  .Ret<ffi::AnyBuffer>()   // D
+                                  .Ret<ffi::AnyBuffer>()   // ∇D
+                                  .Ret<ffi::AnyBuffer>()   // δ at end
+                                  .Ret<ffi::AnyBuffer>());  // ∇δ at end
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfLeakField, LeakFieldImpl,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::AnyBuffer>()  // values
@@ -423,6 +595,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfLeakField, LeakFieldImpl,
                                   .Arg<ffi::AnyBuffer>()  // before
                                   .Arg<ffi::AnyBuffer>()  // after
                                   .Arg<ffi::AnyBuffer>()  // active (or empty)
+                                  .Arg<ffi::AnyBuffer>()  // reach_point (or empty)
+                                  .Arg<ffi::AnyBuffer>()  // reach_d (or empty)
                                   .Attr<ffi::Span<const double>>("origin")
                                   .Attr<double>("cell")
                                   .Attr<double>("tolerance")
@@ -430,4 +604,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfLeakField, LeakFieldImpl,
                                   .Attr<int64_t>("absolute")
                                   .Attr<double>("middle")
                                   .Attr<double>("half_thickness")
+                                  .Attr<double>("lipschitz")
+                                  .Attr<double>("slack")
                                   .Ret<ffi::AnyBuffer>());  // leaked, uint8

@@ -489,6 +489,50 @@ def _compiled_trace_call(body: Body, margin: float, steps: int, start, end):
 _compiled_trace = autodiff.with_pure_derivatives(_compiled_trace_call, _pure_trace, static=3)
 
 
+def fused_contact(body: Body, compiled: bool) -> bool:
+    """Whether a body's trace and its density map's read run as one compiled call: a mesh
+    read by compiled code whose map lies on its distance's grid (as `density_maps` builds
+    it)."""
+    density = body.density
+    return (
+        compiled
+        and body.shape == "mesh"
+        and density is not None
+        and density.shape == body.field.shape
+        and density.origin == body.field.origin
+        and density.cell == body.field.cell
+    )
+
+
+def _pure_contact(body: Body, margin: float, steps: int, start, end):
+    """`trace` toward `end` and the density map's δ, ∇δ at `end` (body frame)."""
+    point, d, normal = _pure_trace(body, margin, steps, start, end)
+    delta, grad = _pure_sample(body.density, end)
+    return point, d, normal, delta, grad
+
+
+def _compiled_contact_call(body: Body, margin: float, steps: int, start, end):
+    from jpbf import native
+
+    field, density = body.field, body.density
+    return native.contact_field(
+        *_field_arrays(field, start.dtype),
+        *_field_arrays(density, start.dtype),
+        start,
+        end,
+        origin=field.origin,
+        cell=field.cell,
+        margin=margin,
+        steps=steps,
+        role=_trace_role(body),
+    )
+
+
+# The trace and the map's read in one compiled call (one pass over the particles, the map
+# read where the trace's last read found the cell); derivatives the pure-JAX pair's.
+_compiled_contact = autodiff.with_pure_derivatives(_compiled_contact_call, _pure_contact, static=3)
+
+
 # What a plane does (bits): keep fluid on its side, and count its rest lattice.
 COLLIDE, DENSITY = 1, 2
 
@@ -645,29 +689,36 @@ def _density_plane(body: Body, p: Pose | None, position, config, fallback):
     return normal, d - _dot(normal, position)
 
 
-def _mapped_density_plane(body: Body, p: Pose | None, position, config, fallback):
+def _mapped_density_plane(body: Body, p: Pose | None, position, config, fallback, read=None):
     """A mapped mesh's density as a plane at `position` (world): δ and ∇δ of its map
     (`density_maps`), the plane whose `planar_fraction` counts the body's lattice there.
-    Where the map is flat (nothing in reach, or more than a plane can hold), `fallback`."""
-    delta, grad = sample_field(
-        body.density, _to_body(p, position), compiled=compiled_fields(config)
-    )
+    Where the map is flat (nothing in reach, or more than a plane can hold), `fallback`.
+    `read`: (δ, ∇δ) at `position` (body frame) where a fused call read them already."""
+    if read is None:
+        read = sample_field(body.density, _to_body(p, position), compiled=compiled_fields(config))
+    delta, grad = read
     grad = grad if p is None else p.direction_to_world(grad)
     reached = _dot(grad, grad, keepdims=True) > 0.5
     normal = jnp.where(reached, grad, fallback)
     return normal, delta - _dot(normal, position)
 
 
-def _with_density_planes(params, t, position, config, normals, offsets) -> Planes:
+def _with_density_planes(params, t, position, config, normals, offsets, reads=None) -> Planes:
     """The bodies' traced planes (`normals`, `offsets`, one per body) and after them each
     box's or mapped mesh's density plane at `position` for its pose at time t
-    (`plane_roles`' order)."""
+    (`plane_roles`' order). `reads`: body index → its map's (δ, ∇δ) at `position`, read
+    already."""
     normals, offsets = list(normals), list(offsets)
+    reads = reads or {}
     for b, body in enumerate(config.bodies):
         if has_density_plane(body):
             p = pose(body, params, t, config.dim, position.dtype)
-            plane = _density_plane if body.shape == "box" else _mapped_density_plane
-            normal, offset = plane(body, p, position, config, normals[b])
+            if body.shape == "box":
+                normal, offset = _density_plane(body, p, position, config, normals[b])
+            else:
+                normal, offset = _mapped_density_plane(
+                    body, p, position, config, normals[b], reads.get(b)
+                )
             normals.append(normal)
             offsets.append(offset)
     return Planes(jnp.stack(normals, axis=1), jnp.stack(offsets, axis=1))
@@ -687,9 +738,15 @@ class Reach(NamedTuple):
     def floor(self, b: int, x, spacing: float):
         """[N] a lower bound on body b's D at points x [N, dim] (its frame), less a
         thousandth of a spacing for its own rounding."""
-        gap = _norm(jax.lax.stop_gradient(x - self.point[b]))
-        bound = self.d[b] - lipschitz(x.shape[1]) * gap - 1e-3 * spacing
-        return jax.lax.stop_gradient(bound)
+        point, d, slope, slack = self.bounds(b, spacing)
+        gap = _norm(jax.lax.stop_gradient(x - point))
+        return jax.lax.stop_gradient(d - slope * gap - slack)
+
+    def bounds(self, b: int, spacing: float) -> tuple:
+        """(point, d, slope, slack) of body b: `floor`'s D(x) ≥ d − slope·|x − point| − slack,
+        as the compiled leak test takes it."""
+        point = self.point[b]
+        return point, self.d[b], lipschitz(point.shape[1]), 1e-3 * spacing
 
 
 def lipschitz(dim: int) -> float:
@@ -712,13 +769,18 @@ def contact_planes(params, state, predicted, config) -> tuple[Planes, Reach]:
     t = step_time(params, state)
     margin = body_margin(config)
     compiled = compiled_fields(config)
-    normals, offsets, points, ds = [], [], [], []
-    for body in config.bodies:
+    normals, offsets, points, ds, reads = [], [], [], [], {}
+    for b, body in enumerate(config.bodies):
         before = pose(body, params, t, config.dim, dtype)
         after = pose(body, params, t + params.dt, config.dim, dtype)
         start = _to_body(before, state.position)
         end = _to_body(after, predicted)
-        point, d, gradient = trace(body, start, end, margin, compiled=compiled)
+        if fused_contact(body, compiled):
+            point, d, gradient, *reads[b] = _compiled_contact(
+                body, float(margin), TRACE_STEPS, start, end
+            )
+        else:
+            point, d, gradient = trace(body, start, end, margin, compiled=compiled)
         at_end = d + _dot(gradient, end - point)  # the plane's d at x*
         world_normal = gradient if after is None else after.direction_to_world(gradient)
         normals.append(world_normal)
@@ -726,7 +788,7 @@ def contact_planes(params, state, predicted, config) -> tuple[Planes, Reach]:
         kept = gated(body, config)
         points.append(point if kept else None)
         ds.append(d if kept else None)
-    planes = _with_density_planes(params, t + params.dt, predicted, config, normals, offsets)
+    planes = _with_density_planes(params, t + params.dt, predicted, config, normals, offsets, reads)
     return planes, Reach(tuple(points), tuple(ds))
 
 
@@ -949,15 +1011,10 @@ def leak_mask(params, state, new_position, config, reach: Reach | None = None):
         before = _to_body(pose(body, params, t, config.dim, dtype), state.position)
         after = _to_body(pose(body, params, t + params.dt, config.dim, dtype), new_position)
         if compiled and body.field is not None:  # the same test in one compiled call
-            active = None
+            floors = None
             if reach is not None and gated(body, config):
-                low_before = reach.floor(b, before, config.spacing)
-                low_after = reach.floor(b, after, config.spacing)
-                length = _norm(after - before)
-                active = state.dynamic & (
-                    (low_after < 0) | (low_before + low_after <= length + tolerance)
-                )
-            leaked = leaked | _compiled_leaks(body, before, after, tolerance, active)
+                floors = reach.bounds(b, config.spacing)  # applied in the call
+            leaked = leaked | _compiled_leaks(body, before, after, tolerance, state.dynamic, floors)
             continue
         d_before, _ = distance(body, before, gradient=False, compiled=compiled)
         d_after, _ = distance(body, after, gradient=False, compiled=compiled)
@@ -972,9 +1029,11 @@ def leak_mask(params, state, new_position, config, reach: Reach | None = None):
     return jax.lax.stop_gradient(leaked & state.dynamic)
 
 
-def _compiled_leaks(body: Body, before, after, tolerance, active=None):
+def _compiled_leaks(body: Body, before, after, tolerance, active=None, floors=None):
     """`leak_mask`'s test of one mesh body in compiled code (fields.cc's LeakAll): [N] bool,
-    False where `active` (None: all) is."""
+    False where `active` (None: all) is not, and where `floors` (`Reach.bounds`, or None)
+    leave no leak possible: the floors at both ends of a move, D(b) ≥ f_b and D(a) ≥ f_a,
+    with f_b ≥ 0 and f_a + f_b > |b − a| + tolerance."""
     from jpbf import native
 
     field = body.field
@@ -988,6 +1047,7 @@ def _compiled_leaks(body: Body, before, after, tolerance, active=None):
         steps=LEAK_TRACE_STEPS,
         role=_trace_role(body),
         active=active,
+        reach=floors,
     ).astype(bool)
 
 

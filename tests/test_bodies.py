@@ -1168,12 +1168,14 @@ def test_jpbf_run_runs_a_scene_whose_motion_moves_an_implicit_body(tmp_path):
 
 @pytest.mark.float32
 @pytest.mark.skipif(not native.available(), reason="compiled kernels not built")
-def test_the_fused_contact_read_is_the_trace_and_the_map_s_read(sphere_file, monkeypatch):
+def test_the_fused_body_calls_are_the_calls_they_stand_for(sphere_file, monkeypatch):
     """fields.cc's ContactAll (a body's trace and its density map's read at the move's end in
     one pass) against the two compiled calls it stands for, to the bit, on moves in, out,
     through and beside a sphere's shell, and under vmap with the start unbatched; its
-    derivatives the pure-JAX pair's; and 30 steps of the sphere under turning gravity with
-    it and without it, bit for bit."""
+    derivatives the pure-JAX pair's; PushAll (both rounds of the push out in one call, with
+    and without the trace's floors) against the rounds of reads it stands for, to the bit,
+    and its derivative the pure-JAX rounds'; and 30 steps of the sphere under turning
+    gravity with the fused calls and without them, bit for bit."""
     scene = _scene(SPHERE.format(file=sphere_file, duration=0.12, turn=0.06))
     built = build(scene)
     body = built.config.bodies[0]
@@ -1212,10 +1214,34 @@ def test_the_fused_contact_read_is_the_trace_and_the_map_s_read(sphere_file, mon
     gradient = jax.jit(jax.grad(loss), static_argnums=1)
     np.testing.assert_allclose(gradient(start, True), gradient(start, False), rtol=1e-4, atol=1e-3)
 
+    config, params = built.config, built.params
+    assert bodies.fused_push(config)
+    state = _fluid_at(built.state, np.asarray(start))
+    _, reach = bodies.contact_planes(params, state, end, config)
+    final = end + jnp.asarray(rng.normal(0.0, 0.001, end.shape), jnp.float32)
+
+    def push(x, fused, floors):
+        with monkeypatch.context() as patch:
+            patch.setattr(bodies, "fused_push", lambda config: fused)
+            return bodies.project_out(params, state, x, config, reach=reach if floors else None)
+
+    pushes = {
+        (f, g): jax.jit(push, static_argnums=(1, 2))(final, f, g) for f in (0, 1) for g in (0, 1)
+    }
+    for key, pushed in pushes.items():
+        np.testing.assert_array_equal(pushed, pushes[(0, 0)], err_msg=str(key))
+    assert (np.abs(np.asarray(pushes[(0, 0)] - final)).max(axis=1) > 0).sum() > 50
+    push_loss = lambda x, fused: jnp.sum(jnp.sin(30.0 * push(x, fused, True)))  # noqa: E731
+    push_gradient = jax.jit(jax.grad(push_loss), static_argnums=1)
+    np.testing.assert_allclose(
+        push_gradient(final, True), push_gradient(final, False), rtol=1e-4, atol=1e-3
+    )
+
     runs = {}
     for label in ("fused", "separate"):
         if label == "separate":
             monkeypatch.setattr(bodies, "fused_contact", lambda body, compiled: False)
+            monkeypatch.setattr(bodies, "fused_push", lambda config: False)
         sim = Simulator(built.config)  # its own compilation, traced with the patch
         runs[label] = list(sim.frames(built.params, built.state, scene.steps, scene.steps))[-1]
     for field in ("position", "velocity"):

@@ -30,6 +30,7 @@ SAMPLE_FIELD_TARGET = "jpbf_sample_field"
 TRACE_FIELD_TARGET = "jpbf_trace_field"
 LEAK_FIELD_TARGET = "jpbf_leak_field"
 CONTACT_FIELD_TARGET = "jpbf_contact_field"
+PUSH_FIELD_TARGET = "jpbf_push_field"
 # The library built for every CPU, and the same sources built for CPUs with AVX2 (x86-64
 # only; equal to the bit, as no sums are contracted into FMAs).
 _LIBRARY_GLOBS = {"baseline": "_jpbf_native.*so", "avx2": "_jpbf_native_avx2.*so"}
@@ -133,6 +134,9 @@ def _load_build() -> tuple[str | None, str | None]:
         )
         jax.ffi.register_ffi_target(
             CONTACT_FIELD_TARGET, jax.ffi.pycapsule(library.JpbfContactField), platform="cpu"
+        )
+        jax.ffi.register_ffi_target(
+            PUSH_FIELD_TARGET, jax.ffi.pycapsule(library.JpbfPushField), platform="cpu"
         )
         jax.ffi.register_ffi_target(
             SAMPLE_FIELD_TARGET, jax.ffi.pycapsule(library.JpbfSampleField), platform="cpu"
@@ -551,6 +555,41 @@ def leak_field(
         lipschitz=np.float64(lipschitz),
         slack=np.float64(slack),
         **_move_attributes(origin, cell, steps, role),
+    )
+
+
+def push_field(
+    values, unsigned_cells, x, *, origin, cell, margin, rounds, role, dynamic=None, reach=None
+):
+    """The push out of a body that never moves (fields.cc; `jpbf.physics.bodies.project_out`
+    is the reference): points x [..., dim], `rounds` times moved along ∇D to D = `margin`
+    where D is less. `dynamic` [...] bool (None: all): the points that move. `reach` as
+    `leak_field`'s: the first round reads only where its bound leaves a push possible."""
+    import jax
+
+    _require()
+    call = jax.ffi.ffi_call(
+        PUSH_FIELD_TARGET, jax.ShapeDtypeStruct(x.shape, x.dtype), vmap_method="expand_dims"
+    )
+    empty = np.zeros((0,), x.dtype)
+    point, d, lipschitz, slack = (empty, empty, 0.0, 0.0) if reach is None else reach
+    absolute, middle, half_thickness = role
+    return call(
+        values,
+        unsigned_cells,
+        x,
+        _active_flags(dynamic, x),
+        jax.lax.stop_gradient(point),
+        jax.lax.stop_gradient(d),
+        origin=np.asarray(origin, np.float64),
+        cell=np.float64(cell),
+        margin=np.float64(margin),
+        rounds=np.int64(rounds),
+        absolute=np.int64(absolute),
+        middle=np.float64(middle),
+        half_thickness=np.float64(half_thickness),
+        lipschitz=np.float64(lipschitz),
+        slack=np.float64(slack),
     )
 
 

@@ -1,7 +1,8 @@
 // A body's sampled distance field read at many points (`JpbfSampleField`): the trilinear
 // (bilinear in 2D) interpolant, its own gradient, and the extension beyond the grid; and the
 // sphere trace along moves that reads it (`JpbfTraceField`), with a density map's read at the
-// moves' ends (`JpbfContactField`). The same interpolant and trace
+// moves' ends (`JpbfContactField`), the push out of a body along ∇D (`JpbfPushField`) and the
+// leak count's test (`JpbfLeakField`). The same interpolant and trace
 // as `jpbf.physics.bodies.sample_field` and `jpbf.physics.bodies.trace` (the pure-JAX references, which also
 // give these calls their derivatives), the interpolant evaluated as nested lerps: equal to
 // rounding.
@@ -297,6 +298,30 @@ struct Floors {
   }
 };
 
+// The push out after the passes of a body that never moves (`jpbf.physics.bodies.project_out`
+// with one body): `rounds` times, each dynamic point with D < margin moved along ∇D to the
+// margin. The first round reads only where the floors leave a push possible (D ≥ floor ≥ margin
+// pushes nothing), a later one only the points the round before pushed.
+template <typename T, int D>
+void PushAll(const Field<T, D>& field, const Role<T>& role, const T* x, int64_t count,
+             const Active& dynamic, const Floors<T, D>& floors, T margin, int64_t rounds,
+             T* out) {
+  jpbf::RunWorkers(jpbf::WorkerCount(count), count, [&](int, int64_t first, int64_t last) {
+    for (int64_t i = first; i < last; ++i) {
+      T* p = out + i * D;
+      for (int d = 0; d < D; ++d) p[d] = x[i * D + d];
+      bool read = dynamic(i) && (floors.point == nullptr || floors.At(i, p) < margin);
+      for (int64_t r = 0; r < rounds && read; ++r) {
+        T g[D];
+        const T distance = role.Distance(field.Sample(p, true, g), D, g);
+        const T push = Max(margin - distance, T(0));
+        for (int d = 0; d < D; ++d) p[d] = p[d] + push * g[d];
+        read = push > 0;
+      }
+    }
+  });
+}
+
 // The leak count's test for one body (`jpbf.physics.bodies.leak_mask`), per move before →
 // after: leaked where D(after) < 0, or where the move can reach the surface (D(before) +
 // D(after) ≤ |after − before| + tolerance, D being 1-Lipschitz) and sphere tracing from
@@ -485,6 +510,51 @@ ffi::Error ContactFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells
   return start.element_type() == ffi::F32 ? run(0.0f) : run(0.0);
 }
 
+ffi::Error PushFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells, ffi::AnyBuffer x,
+                         ffi::AnyBuffer dynamic_flags, ffi::AnyBuffer reach_point,
+                         ffi::AnyBuffer reach_d, ffi::Span<const double> origin, double cell,
+                         double margin, int64_t rounds, int64_t absolute, double middle,
+                         double half_thickness, double lipschitz, double slack,
+                         ffi::Result<ffi::AnyBuffer> pushed) {
+  FieldArguments f;
+  if (ffi::Error error = ReadField(values, unsigned_cells, x, origin, &f); error.failure())
+    return error;
+  const int64_t count = static_cast<int64_t>(x.element_count()) / f.dim;
+  if (pushed->element_type() != x.element_type() || pushed->element_count() != x.element_count())
+    return ffi::Error::InvalidArgument("pushed must be like x");
+  Active dynamic;
+  if (ffi::Error error = ReadActive(dynamic_flags, count, &dynamic); error.failure()) return error;
+  const int64_t reached = static_cast<int64_t>(reach_d.element_count());
+  if (reached != 0 &&
+      (reach_d.element_type() != x.element_type() ||
+       reach_point.element_type() != x.element_type() || count % reached != 0 ||
+       static_cast<int64_t>(reach_point.element_count()) != reached * f.dim))
+    return ffi::Error::InvalidArgument("reach_point and reach_d must be one per point");
+  auto run = [&](auto zero) {
+    using T = decltype(zero);
+    const Role<T> role{absolute != 0, T(middle), T(half_thickness)};
+    auto go = [&](const auto& field) {
+      constexpr int D = std::remove_reference_t<decltype(field)>::kDim;
+      Floors<T, D> floors;
+      if (reached != 0) {
+        floors.point = reach_point.typed_data<T>();
+        floors.d = reach_d.typed_data<T>();
+        floors.count = reached;
+        floors.lipschitz = T(lipschitz);
+        floors.slack = T(slack);
+      }
+      PushAll(field, role, x.typed_data<T>(), count, dynamic, floors, T(margin), rounds,
+              pushed->typed_data<T>());
+    };
+    if (f.dim == 2)
+      go(Field<T, 2>(values.typed_data<T>(), f.flags, f.shape, origin.begin(), cell));
+    else
+      go(Field<T, 3>(values.typed_data<T>(), f.flags, f.shape, origin.begin(), cell));
+    return ffi::Error::Success();
+  };
+  return x.element_type() == ffi::F32 ? run(0.0f) : run(0.0);
+}
+
 ffi::Error LeakFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
                          ffi::AnyBuffer before, ffi::AnyBuffer after, ffi::AnyBuffer active_flags,
                          ffi::AnyBuffer reach_point, ffi::AnyBuffer reach_d,
@@ -587,6 +657,25 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfContactField, ContactFieldImpl,
                                   .Ret<ffi::AnyBuffer>()   // ∇D
                                   .Ret<ffi::AnyBuffer>()   // δ at end
                                   .Ret<ffi::AnyBuffer>());  // ∇δ at end
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfPushField, PushFieldImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // values
+                                  .Arg<ffi::AnyBuffer>()  // unsigned_cells (or empty)
+                                  .Arg<ffi::AnyBuffer>()  // x
+                                  .Arg<ffi::AnyBuffer>()  // dynamic, uint8 (or empty: all)
+                                  .Arg<ffi::AnyBuffer>()  // reach_point (or empty)
+                                  .Arg<ffi::AnyBuffer>()  // reach_d (or empty)
+                                  .Attr<ffi::Span<const double>>("origin")
+                                  .Attr<double>("cell")
+                                  .Attr<double>("margin")
+                                  .Attr<int64_t>("rounds")
+                                  .Attr<int64_t>("absolute")
+                                  .Attr<double>("middle")
+                                  .Attr<double>("half_thickness")
+                                  .Attr<double>("lipschitz")
+                                  .Attr<double>("slack")
+                                  .Ret<ffi::AnyBuffer>());  // the pushed points
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JpbfLeakField, LeakFieldImpl,
                               ffi::Ffi::Bind()

@@ -822,6 +822,12 @@ def project_out(params, state, position, config, rounds: int = 2, reach: Reach |
     t = step_time(params, state) + params.dt
     margin = body_margin(config)
     compiled = compiled_fields(config)
+    if fused_push(config):
+        body = config.bodies[0]
+        point = d = slope = slack = None
+        if reach is not None and gated(body, config):
+            point, d, slope, slack = reach.bounds(0, config.spacing)
+        return _compiled_push(body, margin, rounds, slope, slack, position, state.dynamic, point, d)
     dynamic = state.dynamic[:, None]
     moved_since = [None] * len(config.bodies)  # since each body's last read
     for round_ in range(rounds):
@@ -844,6 +850,52 @@ def project_out(params, state, position, config, rounds: int = 2, reach: Reach |
                 m if c == b or m is None else m | pushed for c, m in enumerate(moved_since)
             ]
     return position
+
+
+def fused_push(config) -> bool:
+    """Whether `project_out` runs as one compiled call: one mesh body, read by compiled
+    code, that never moves (its frame the world's)."""
+    return (
+        compiled_fields(config)
+        and len(config.bodies) == 1
+        and config.bodies[0].shape == "mesh"
+        and config.bodies[0].motion < 0
+    )
+
+
+def _pure_push(body: Body, margin, rounds, slope, slack, position, dynamic, point, d):
+    """`project_out` of one body that never moves, every point read (the floors, D ≥ d −
+    slope·|x − point| − slack, only skip reads that push nothing): what the compiled push
+    computes."""
+    del slope, slack, point, d
+    for _ in range(rounds):
+        d, gradient = distance(body, position)
+        push = jnp.maximum(margin - d, 0.0)
+        position = jnp.where(dynamic[:, None], position + push[:, None] * gradient, position)
+    return position
+
+
+def _compiled_push_call(body: Body, margin, rounds, slope, slack, position, dynamic, point, d):
+    from jpbf import native
+
+    reach = None if point is None else (point, d, slope, slack)
+    return native.push_field(
+        *_field_arrays(body.field, position.dtype),
+        position,
+        origin=body.field.origin,
+        cell=body.field.cell,
+        margin=margin,
+        rounds=rounds,
+        role=_trace_role(body),
+        dynamic=dynamic,
+        reach=reach,
+    )
+
+
+# Both rounds of the push out in one compiled call (one output for the velocity, XSPH and
+# leak test to read, where XLA had copied the rounds' elementwise work into each of them);
+# derivatives the pure-JAX rounds'.
+_compiled_push = autodiff.with_pure_derivatives(_compiled_push_call, _pure_push, static=5)
 
 
 def body_margin(config) -> float:

@@ -623,6 +623,78 @@ def speed_rows(quick: bool) -> list:
     return rows
 
 
+def pair_count(state, h: float) -> int:
+    """Fluid pairs within the kernel radius h of a state (what the passes' work goes by)."""
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(state.position)[~np.asarray(state.static)]
+    return len(cKDTree(x).query_pairs(h))
+
+
+def same_state_rows(quick: bool) -> list:
+    """The implicit run against the plain box from the same states: the implicit scene run
+    for `steps`, and from its states every `every` steps (the seed first) `chunk` steps of
+    each (`Simulator.frames`, one frame at the end), in interleaved rounds. From the seed the
+    plain box's fluid spreads on its floor and holds half the implicit run's pairs by step
+    75 (`speed_rows`' ratio weighs that flow as much as the bodies); over a short chunk from
+    one state the two runs do the same pair work, and their ratio is the bodies' cost."""
+    steps, every, chunk, rounds = (10, 5, 2, 2) if quick else (100, 25, 10, 7)
+    cases = [("bunny_container", 1), ("bunny_container", 2), ("sphere_slosh", 1), ("mesh_tank", 1)]
+    rows = []
+    for name, sub in cases:
+        extra = {"solver.substeps": sub, "steps": steps, "output.save_every": every}
+        implicit = build(scene_of(name, "implicit", extra))
+        plain = plain_box(implicit)
+        sims = {
+            "implicit": simulator_for(implicit.config),
+            "plain box": simulator_for(plain.config),
+        }
+        frames = sims["implicit"].frames(implicit.params, implicit.state, steps, every)
+        starts = [(0, implicit.state)] + [(f.step, f.state) for f in frames][:-1]
+        h = implicit.config.kernel_radius
+        row = dict(scene=name, substeps=sub, chunk=chunk, rounds=rounds, starts=[])
+        for step, start in starts:
+            states = {"implicit": start, "plain box": dataclasses.replace(start, leaks=None)}
+            for label, sim in sims.items():  # compile (once per config) and count the pairs
+                last = list(sim.frames(implicit.params, states[label], chunk, chunk))[-1]
+                states[label + " end"] = last.state
+            seconds = {k: [] for k in sims}
+            for _ in range(rounds):
+                for label, sim in sims.items():
+                    neighbors = sim.allocate_run(states[label])
+                    begin = time.perf_counter()
+                    for _frame in sim.frames(
+                        implicit.params, states[label], chunk, chunk, 0, neighbors
+                    ):
+                        pass
+                    seconds[label].append(time.perf_counter() - begin)
+            paired = np.asarray(seconds["implicit"]) / np.asarray(seconds["plain box"])
+            row["starts"].append(
+                dict(
+                    step=int(step),
+                    ms_per_step={
+                        k: round(1e3 * float(np.median(v)) / chunk, 3) for k, v in seconds.items()
+                    },
+                    implicit_over_plain=round(float(np.median(paired)), 3),
+                    pairs={k: pair_count(states[k + " end"], h) for k in sims},
+                )
+            )
+        row["implicit_over_plain_mean"] = round(
+            float(np.mean([r["implicit_over_plain"] for r in row["starts"]])), 3
+        )
+        print(
+            f"same states {name} sub {sub}: implicit/plain "
+            + ", ".join(f"step {r['step']} {r['implicit_over_plain']}" for r in row["starts"])
+            + f"; mean {row['implicit_over_plain_mean']}; pairs "
+            + ", ".join(
+                f"{r['pairs']['implicit']}/{r['pairs']['plain box']}" for r in row["starts"]
+            ),
+            flush=True,
+        )
+        rows.append(row)
+    return rows
+
+
 def drum_check_rows(quick: bool) -> list:
     """The implicit drum without friction, 1 substep, 1 s: as the scene turns it, turned
     the other way (the keys' angles negated), and not turned: the fluid's angular momentum
@@ -1252,7 +1324,7 @@ def main(argv=None) -> int:
         "--only",
         default="",
         help="comma-separated sections: leaks,drum,drum_check,drum_resolution,tank,rest,first,"
-        "maps,speed "
+        "maps,speed,same_states "
         "(merged into an existing boundaries.json; the reruns are listed in it)",
     )
     parser.add_argument(
@@ -1385,6 +1457,8 @@ def main(argv=None) -> int:
         result["maps"] = map_rows(quick, args.scratch)
     if want("speed"):
         result["speed"] = speed_rows(quick)
+    if want("same_states"):
+        result["speed_same_states"] = same_state_rows(quick)
     result["total_seconds"] = round(time.perf_counter() - started, 1)
     path = out / "boundaries.json"
     if only and path.is_file():  # a section rerun: merged into the full run's file

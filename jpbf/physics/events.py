@@ -192,7 +192,14 @@ def gravity(params, state, config):
     if not config_flag(config, "gravity_keys"):
         return params.gravity
     t = state.step.astype(params.dt.dtype) * params.dt
-    return interpolate_gravity(params.gravity_times, params.gravity_values, t)
+
+    def keyed():
+        return interpolate_gravity(params.gravity_times, params.gravity_values, t)
+
+    # One vector a step, computed apart (XLA fuses nothing across a conditional; CPU XLA drops
+    # optimization barriers before fusing): fused into the per-particle work after it, the
+    # keys' slerp, an atan2, a cos and a sin, ran for every particle's every component.
+    return jax.lax.cond(t >= 0, keyed, lambda: jnp.zeros_like(params.gravity_values[0]))
 
 
 # ----------------------------------------------------------------------------- host side

@@ -638,7 +638,7 @@ def same_state_rows(quick: bool) -> list:
     plain box's fluid spreads on its floor and holds half the implicit run's pairs by step
     75 (`speed_rows`' ratio weighs that flow as much as the bodies); over a short chunk from
     one state the two runs do the same pair work, and their ratio is the bodies' cost."""
-    steps, every, chunk, rounds = (10, 5, 2, 2) if quick else (100, 25, 10, 7)
+    steps, every, chunk, rounds = (10, 5, 2, 2) if quick else (100, 25, 10, 15)
     cases = [("bunny_container", 1), ("bunny_container", 2), ("sphere_slosh", 1), ("mesh_tank", 1)]
     rows = []
     for name, sub in cases:

@@ -585,20 +585,23 @@ def speed_rows(quick: bool) -> list:
             sim = simulator_for(built.config)
             list(sim.frames(built.params, built.state, every, every))
         seconds = {k: [] for k in variants}
+        last = {}
         for _ in range(rounds):
             for label, built in variants.items():
                 sim = simulator_for(built.config)
                 neighbors = sim.allocate_run(built.state)
                 start = time.perf_counter()
-                for _frame in sim.frames(built.params, built.state, steps, every, 0, neighbors):
+                for frame in sim.frames(built.params, built.state, steps, every, 0, neighbors):
                     pass
                 seconds[label].append(time.perf_counter() - start)
+                last[label] = frame.state
         row = dict(scene=name, substeps=sub, steps=steps, rounds=rounds, variants={})
         for label, built in variants.items():
             median = float(np.median(seconds[label]))
             row["variants"][label] = dict(
                 fluid=fluid_count(built),
                 static=int(np.asarray(built.state.static).sum()),
+                pairs_at_end=pair_count(last[label], built.config.kernel_radius),
                 steps_per_s=round(steps / median, 2),
                 ms_per_step=round(1e3 * median / steps, 2),
                 seconds=[round(x, 3) for x in seconds[label]],

@@ -11,8 +11,9 @@ speed v from the start (a motion with two keys) for 0.4 m of travel
 (v = 0: 1 s at rest, what the pressure alone pushes through). Fluid is
 only ahead of it, so every fluid particle found behind the plate (left of its back face)
 came through it. v is given as the plate's travel per step in spacings, v·dt/s; each row
-is one run, also beyond the speed a scene accepts (`scene.build.MAX_WALL_STEP`, set from
-these rows). Writes results/moving_walls.json and results/moving_walls.md.
+is one run, also beyond the speed a scene accepts (`scene.build.MAX_WALL_STEP` for particle
+shells, `MAX_BODY_STEP` for implicit bodies, set from these rows). Writes
+results/moving_walls.json and results/moving_walls.md.
 """
 
 from __future__ import annotations
@@ -78,11 +79,12 @@ def tunnelled(step_spacings: float, layers: int, substeps: int, boundary: str) -
     except jpbf.scene.SceneError as err:
         refused = str(err)
     # Measured beyond the scene's speed limit too: the limit is set from these rows.
-    limit, build_module.MAX_WALL_STEP = build_module.MAX_WALL_STEP, float("inf")
+    limits = build_module.MAX_WALL_STEP, build_module.MAX_BODY_STEP
+    build_module.MAX_WALL_STEP = build_module.MAX_BODY_STEP = float("inf")
     try:
         built = jpbf.build(scene)
     finally:
-        build_module.MAX_WALL_STEP = limit
+        build_module.MAX_WALL_STEP, build_module.MAX_BODY_STEP = limits
     plate = built.groups.get("plate")
     fluid = ~np.asarray(built.state.static)
     speed = step_spacings * SPACING / DT
@@ -109,7 +111,7 @@ def tunnelled(step_spacings: float, layers: int, substeps: int, boundary: str) -
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--speeds", type=float, nargs="+", default=[0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0]
+        "--speeds", type=float, nargs="+", default=[0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0, 4.0]
     )
     parser.add_argument("--layers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--substeps", type=int, nargs="+", default=[1, 2, 4])

@@ -212,6 +212,32 @@ def test_a_bad_motion_is_one_clear_error(change, message):
     assert message in str(error.value) and "\n" not in str(error.value)
 
 
+@pytest.mark.parametrize(
+    "boundary, spacings, refused",
+    [("particles", 0.25, False), ("particles", 0.5, True), ("implicit", 0.5, False)]
+    + [("implicit", 0.95, False), ("implicit", 1.5, True)],
+)
+def test_a_motion_s_speed_limit_is_the_one_its_boundary_holds(boundary, spacings, refused):
+    """A particle paddle may travel 0.3 spacings a step (faster, fluid tunnels through a
+    shell), an implicit one a spacing (its trace holds up to 4, but the fluid it shoves piles
+    up): the scene refuses what is faster, naming the substeps that would do."""
+    raw = tomllib.loads(_paddle_scene([{"t": 0.0}]).to_toml())
+    raw["static"][0]["boundary"] = boundary
+    dt = raw["solver"]["dt"]
+    step = spacings * raw["particles"]["spacing"]  # m a step
+    raw["motion"][0]["keys"] = [{"t": 0.0}, {"t": 10 * dt, "translation": [10 * step, 0.0]}]
+    scene = jpbf.validate(raw)
+    if not refused:
+        jpbf.build(scene)
+        return
+    with pytest.raises(SceneError) as error:
+        jpbf.build(scene)
+    limit = 0.3 if boundary == "particles" else 1.0
+    needed = int(np.ceil(spacings / limit - 1e-9))
+    assert f"at most {limit:g}" in str(error.value)
+    assert f"set solver.substeps to {needed}" in str(error.value)
+
+
 def test_the_sloshing_tank_sloshes_at_the_first_mode_of_linear_theory():
     """`sloshing_tank` (1 000 particles, shaken at f1 for two periods), s_corr off: after the
     shaking the surface at the left wall crosses its mean at the first mode's frequency of

@@ -439,6 +439,12 @@ def attach_events(
 # and 64 of 2 820 particles at 1; the wine bottle's three-layer glass, turning at up to 0.44
 # spacings per step, let 9 of 4 212 through, none at 2 substeps.
 MAX_WALL_STEP = 0.3
+# An implicit body may travel this many: its field is traced along each particle's move in
+# its frame, and in the same runs a one-spacing implicit plate let nothing through up to 4
+# spacings per step; but the fluid it shoves piles up faster than the iterations hold it
+# (mean density error at the runs' end 4.4 % at 0.3 spacings per step, 6.7 % at 1, 10 % at
+# 2, 36 % at 3).
+MAX_BODY_STEP = 1.0
 
 
 def _body_points(body) -> np.ndarray:
@@ -548,7 +554,8 @@ def _check_motion(
     data: dict, params, membership: np.ndarray, origin: np.ndarray, by_name=None
 ) -> None:
     """Every moving group inside the domain and slower than `MAX_WALL_STEP` spacings per
-    (sub)step at every step of the run (checked on the hull of each group's particles)."""
+    (sub)step at every step of the run, `MAX_BODY_STEP` for an implicit body (checked on the
+    hull of each group's particles, or its bodies' corners)."""
 
     solver = data["solver"]
     substeps = max(1, solver["substeps"])
@@ -563,7 +570,8 @@ def _check_motion(
     }
     t = np.arange(steps + 1) * dt
     for g, entry in enumerate(data["motion"]):
-        if by_name and entry["group"] in by_name:
+        implicit = bool(by_name) and entry["group"] in by_name
+        if implicit:
             points = np.concatenate([_body_points(b) for b in by_name[entry["group"]]])
         else:
             points = _hull_points(origin[membership == g])
@@ -593,13 +601,19 @@ def _check_motion(
                 f"t = {t[k]:.4g} s (axis {'xyz'[axis]}): enlarge the domain or change the keys"
             )
         travel = np.linalg.norm(np.diff(path, axis=0), axis=-1).max(axis=1) / spacing
-        if len(travel) and travel.max() > MAX_WALL_STEP:
+        limit = MAX_BODY_STEP if implicit else MAX_WALL_STEP
+        if len(travel) and travel.max() > limit:
             k = int(np.argmax(travel))
-            needed = int(np.ceil(substeps * travel[k] / MAX_WALL_STEP))
+            needed = int(np.ceil(substeps * travel[k] / limit))
+            why = (
+                "or the fluid it shoves piles up faster than the iterations hold it"
+                if implicit
+                else "or fluid tunnels through it"
+            )
             raise SceneError(
                 f"motion[{g}] moves group '{entry['group']}' {travel[k]:.2f} spacings in one "
-                f"step at t = {t[k]:.4g} s (at most {MAX_WALL_STEP:g}, or fluid tunnels through "
-                f"it): set solver.substeps to {needed} or slow the motion"
+                f"step at t = {t[k]:.4g} s (at most {limit:g}, {why}): set solver.substeps "
+                f"to {needed} or slow the motion"
             )
 
 

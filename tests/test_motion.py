@@ -214,8 +214,8 @@ def test_a_bad_motion_is_one_clear_error(change, message):
 
 @pytest.mark.parametrize(
     "boundary, spacings, refused",
-    [("particles", 0.25, False), ("particles", 0.5, True), ("implicit", 0.5, False)]
-    + [("implicit", 0.95, False), ("implicit", 1.5, True)],
+    [("particles", 0.3, False), ("particles", 0.5, True), ("implicit", 0.5, False)]
+    + [("implicit", 1.0, False), ("implicit", 1.5, True)],
 )
 def test_a_motion_s_speed_limit_is_the_one_its_boundary_holds(boundary, spacings, refused):
     """A particle paddle may travel 0.3 spacings a step (faster, fluid tunnels through a

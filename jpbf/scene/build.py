@@ -602,7 +602,7 @@ def _check_motion(
             )
         travel = np.linalg.norm(np.diff(path, axis=0), axis=-1).max(axis=1) / spacing
         limit = MAX_BODY_STEP if implicit else MAX_WALL_STEP
-        if len(travel) and travel.max() > limit * (1.0 + 1e-6):  # (the limit itself is rounded)
+        if len(travel) and travel.max() > limit * (1.0 + 1e-3):  # (the poses are float32)
             k = int(np.argmax(travel))
             needed = int(np.ceil(substeps * travel[k] / limit))
             why = (

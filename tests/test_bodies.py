@@ -1169,7 +1169,7 @@ def test_jpbf_run_runs_a_scene_whose_motion_moves_an_implicit_body(tmp_path):
 @pytest.mark.float32
 @pytest.mark.skipif(not native.available(), reason="compiled kernels not built")
 def test_the_fused_body_calls_are_the_calls_they_stand_for(sphere_file, monkeypatch):
-    """fields.cc's ContactAll (a body's trace and its density map's read at the move's end in
+    """fields.cc's contact read (a body's trace and its density map's read at the move's end in
     one pass) against the two compiled calls it stands for, to the bit, on moves in, out,
     through and beside a sphere's shell, and under vmap with the start unbatched; its
     derivatives the pure-JAX pair's; PushAll (both rounds of the push out in one call, with

@@ -541,21 +541,32 @@ def leak_field(
         jax.ShapeDtypeStruct(before.shape[:-1], np.uint8),
         vmap_method="expand_dims",
     )
-    empty = np.zeros((0,), before.dtype)
-    point, d, lipschitz, slack = (empty, empty, 0.0, 0.0) if reach is None else reach
+    point, d, bound = _reach_arguments(reach, before.dtype)
     return call(
         values,
         unsigned_cells,
         before,
         after,
         _active_flags(active, before),
-        jax.lax.stop_gradient(point),
-        jax.lax.stop_gradient(d),
+        point,
+        d,
         tolerance=np.float64(tolerance),
-        lipschitz=np.float64(lipschitz),
-        slack=np.float64(slack),
+        **bound,
         **_move_attributes(origin, cell, steps, role),
     )
+
+
+def _reach_arguments(reach, dtype):
+    """`reach` (None, or (point, d, lipschitz, slack)) as the field calls take it: the two
+    arrays (empty: none; not differentiated) and the bound's attributes."""
+    import jax
+
+    if reach is None:
+        empty = np.zeros((0,), dtype)
+        return empty, empty, dict(lipschitz=np.float64(0.0), slack=np.float64(0.0))
+    point, d, lipschitz, slack = reach
+    bound = dict(lipschitz=np.float64(lipschitz), slack=np.float64(slack))
+    return jax.lax.stop_gradient(point), jax.lax.stop_gradient(d), bound
 
 
 def push_field(
@@ -571,25 +582,19 @@ def push_field(
     call = jax.ffi.ffi_call(
         PUSH_FIELD_TARGET, jax.ShapeDtypeStruct(x.shape, x.dtype), vmap_method="expand_dims"
     )
-    empty = np.zeros((0,), x.dtype)
-    point, d, lipschitz, slack = (empty, empty, 0.0, 0.0) if reach is None else reach
-    absolute, middle, half_thickness = role
+    point, d, bound = _reach_arguments(reach, x.dtype)
+    attributes = _move_attributes(origin, cell, rounds, role)
+    attributes["rounds"] = attributes.pop("steps")
     return call(
         values,
         unsigned_cells,
         x,
         _active_flags(dynamic, x),
-        jax.lax.stop_gradient(point),
-        jax.lax.stop_gradient(d),
-        origin=np.asarray(origin, np.float64),
-        cell=np.float64(cell),
+        point,
+        d,
         margin=np.float64(margin),
-        rounds=np.int64(rounds),
-        absolute=np.int64(absolute),
-        middle=np.float64(middle),
-        half_thickness=np.float64(half_thickness),
-        lipschitz=np.float64(lipschitz),
-        slack=np.float64(slack),
+        **bound,
+        **attributes,
     )
 
 

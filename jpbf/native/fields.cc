@@ -213,39 +213,16 @@ T TraceFraction(const Field<T, D>& field, const Role<T>& role, const T* a, const
 
 // Sphere tracing from start toward end (`jpbf.physics.bodies.trace`): `steps` advances of the
 // fraction s by max(D − margin, 0)/|end − start|, capped at 1; a point whose s reached 1
-// stops early (its later advances add nothing). Then D and ∇D at the last point.
+// stops early (its later advances add nothing). Then D and ∇D at the last point. With a
+// `density` map (on the same grid, or null), its δ and ∇δ at end too, in the same pass
+// (`jpbf.physics.bodies.contact_planes`): where the trace reached end itself, read at the
+// location the trace's last read found.
 template <typename T, int D>
-void TraceAll(const Field<T, D>& field, const Role<T>& role, const T* start, int64_t starts,
-              const T* end, int64_t ends, T margin, int64_t steps, T* point_out, T* d_out,
-              T* normal_out) {
+void TraceAll(const Field<T, D>& field, const Field<T, D>* density, const Role<T>& role,
+              const T* start, int64_t starts, const T* end, int64_t ends, T margin,
+              int64_t steps, T* point_out, T* d_out, T* normal_out, T* delta_out = nullptr,
+              T* delta_grad_out = nullptr) {
   const int64_t count = starts > ends ? starts : ends;  // one side may be unbatched
-  jpbf::RunWorkers(jpbf::WorkerCount(count), count, [&](int, int64_t first, int64_t last) {
-    for (int64_t i = first; i < last; ++i) {
-      const T* a = start + (i % starts) * D;
-      const T* b = end + (i % ends) * D;
-      T delta[D], length_sq = 0;
-      for (int d = 0; d < D; ++d) {
-        delta[d] = b[d] - a[d];
-        length_sq += delta[d] * delta[d];
-      }
-      const T s = TraceFraction(field, role, a, delta, std::sqrt(length_sq), margin, steps);
-      T* q = point_out + i * D;
-      for (int d = 0; d < D; ++d) q[d] = a[d] + s * delta[d];
-      T* g = normal_out + i * D;
-      d_out[i] = role.Distance(field.Sample(q, true, g), D, g);
-    }
-  });
-}
-
-// A body's contact read in one pass (`jpbf.physics.bodies.contact_planes`): `TraceAll`'s
-// trace toward end, and its density map's δ and ∇δ at end (`density`, on the same grid). Where
-// the trace reached end itself, the map is read at the location the trace's last read found.
-template <typename T, int D>
-void ContactAll(const Field<T, D>& field, const Field<T, D>& density, const Role<T>& role,
-                const T* start, int64_t starts, const T* end, int64_t ends, T margin,
-                int64_t steps, T* point_out, T* d_out, T* normal_out, T* delta_out,
-                T* delta_grad_out) {
-  const int64_t count = starts > ends ? starts : ends;
   jpbf::RunWorkers(jpbf::WorkerCount(count), count, [&](int, int64_t first, int64_t last) {
     for (int64_t i = first; i < last; ++i) {
       const T* a = start + (i % starts) * D;
@@ -265,8 +242,9 @@ void ContactAll(const Field<T, D>& field, const Field<T, D>& density, const Role
       const auto where = field.Locate(q);
       T* g = normal_out + i * D;
       d_out[i] = role.Distance(field.Interpolate(where, true, g), D, g);
+      if (density == nullptr) continue;
       T* h = delta_grad_out + i * D;
-      delta_out[i] = at_end ? density.Interpolate(where, true, h) : density.Sample(b, true, h);
+      delta_out[i] = at_end ? density->Interpolate(where, true, h) : density->Sample(b, true, h);
     }
   });
 }
@@ -411,6 +389,35 @@ ffi::Error ReadActive(const ffi::AnyBuffer& active, int64_t count, Active* out) 
   return ffi::Error::Success();
 }
 
+// `reach_point` [..., dim] and `reach_d` [...] (`Floors`), or both empty: one per point (or
+// per point of one batch member), in the points' dtype.
+ffi::Error ReadReach(const ffi::AnyBuffer& point, const ffi::AnyBuffer& d, const ffi::AnyBuffer& x,
+                     int64_t count, int64_t dim) {
+  const int64_t reached = static_cast<int64_t>(d.element_count());
+  if (reached == 0) {
+    if (point.element_count() == 0) return ffi::Error::Success();
+    return ffi::Error::InvalidArgument("reach_point without reach_d");
+  }
+  if (d.element_type() != x.element_type() || point.element_type() != x.element_type() ||
+      count % reached != 0 || static_cast<int64_t>(point.element_count()) != reached * dim)
+    return ffi::Error::InvalidArgument("reach_point and reach_d must be one per point");
+  return ffi::Error::Success();
+}
+
+template <typename T, int D>
+Floors<T, D> FloorsOf(const ffi::AnyBuffer& point, const ffi::AnyBuffer& d, double lipschitz,
+                      double slack) {
+  Floors<T, D> floors;
+  if (d.element_count() != 0) {
+    floors.point = point.typed_data<T>();
+    floors.d = d.typed_data<T>();
+    floors.count = static_cast<int64_t>(d.element_count());
+    floors.lipschitz = T(lipschitz);
+    floors.slack = T(slack);
+  }
+  return floors;
+}
+
 ffi::Error SampleFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
                            ffi::AnyBuffer x, ffi::AnyBuffer active_flags,
                            ffi::Span<const double> origin, double cell,
@@ -453,9 +460,9 @@ ffi::Error TraceFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
     using T = decltype(zero);
     const Role<T> role{absolute != 0, T(middle), T(half_thickness)};
     auto go = [&](const auto& field) {
-      TraceAll(field, role, start.typed_data<T>(), starts, end.typed_data<T>(), ends,
-               T(margin), steps, point->typed_data<T>(), d->typed_data<T>(),
-               normal->typed_data<T>());
+      TraceAll(field, static_cast<decltype(&field)>(nullptr), role, start.typed_data<T>(),
+               starts, end.typed_data<T>(), ends, T(margin), steps, point->typed_data<T>(),
+               d->typed_data<T>(), normal->typed_data<T>());
     };
     if (f.dim == 2)
       go(Field<T, 2>(values.typed_data<T>(), f.flags, f.shape, origin.begin(), cell));
@@ -493,9 +500,9 @@ ffi::Error ContactFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells
     using T = decltype(zero);
     const Role<T> role{absolute != 0, T(middle), T(half_thickness)};
     auto go = [&](const auto& field, const auto& map) {
-      ContactAll(field, map, role, start.typed_data<T>(), starts, end.typed_data<T>(), ends,
-                 T(margin), steps, point->typed_data<T>(), d->typed_data<T>(),
-                 normal->typed_data<T>(), delta->typed_data<T>(), delta_grad->typed_data<T>());
+      TraceAll(field, &map, role, start.typed_data<T>(), starts, end.typed_data<T>(), ends,
+               T(margin), steps, point->typed_data<T>(), d->typed_data<T>(),
+               normal->typed_data<T>(), delta->typed_data<T>(), delta_grad->typed_data<T>());
     };
     const T* v = values.typed_data<T>();
     const T* w = density_values.typed_data<T>();
@@ -524,25 +531,14 @@ ffi::Error PushFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells, f
     return ffi::Error::InvalidArgument("pushed must be like x");
   Active dynamic;
   if (ffi::Error error = ReadActive(dynamic_flags, count, &dynamic); error.failure()) return error;
-  const int64_t reached = static_cast<int64_t>(reach_d.element_count());
-  if (reached != 0 &&
-      (reach_d.element_type() != x.element_type() ||
-       reach_point.element_type() != x.element_type() || count % reached != 0 ||
-       static_cast<int64_t>(reach_point.element_count()) != reached * f.dim))
-    return ffi::Error::InvalidArgument("reach_point and reach_d must be one per point");
+  if (ffi::Error error = ReadReach(reach_point, reach_d, x, count, f.dim); error.failure())
+    return error;
   auto run = [&](auto zero) {
     using T = decltype(zero);
     const Role<T> role{absolute != 0, T(middle), T(half_thickness)};
     auto go = [&](const auto& field) {
       constexpr int D = std::remove_reference_t<decltype(field)>::kDim;
-      Floors<T, D> floors;
-      if (reached != 0) {
-        floors.point = reach_point.typed_data<T>();
-        floors.d = reach_d.typed_data<T>();
-        floors.count = reached;
-        floors.lipschitz = T(lipschitz);
-        floors.slack = T(slack);
-      }
+      const auto floors = FloorsOf<T, D>(reach_point, reach_d, lipschitz, slack);
       PushAll(field, role, x.typed_data<T>(), count, dynamic, floors, T(margin), rounds,
               pushed->typed_data<T>());
     };
@@ -573,28 +569,15 @@ ffi::Error LeakFieldImpl(ffi::AnyBuffer values, ffi::AnyBuffer unsigned_cells,
     return ffi::Error::InvalidArgument("leaked must be uint8, one per point");
   Active active;
   if (ffi::Error error = ReadActive(active_flags, count, &active); error.failure()) return error;
-  const int64_t reached = static_cast<int64_t>(reach_d.element_count());
-  if (reached != 0 &&
-      (reach_d.element_type() != before.element_type() ||
-       reach_point.element_type() != before.element_type() || count % reached != 0 ||
-       static_cast<int64_t>(reach_point.element_count()) != reached * f.dim))
-    return ffi::Error::InvalidArgument("reach_point and reach_d must be one per point");
-  if (reached == 0 && reach_point.element_count() != 0)
-    return ffi::Error::InvalidArgument("reach_point without reach_d");
+  if (ffi::Error error = ReadReach(reach_point, reach_d, before, count, f.dim); error.failure())
+    return error;
   uint8_t* out = reinterpret_cast<uint8_t*>(leaked->untyped_data());
   auto run = [&](auto zero) {
     using T = decltype(zero);
     const Role<T> role{absolute != 0, T(middle), T(half_thickness)};
     auto go = [&](const auto& field) {
       constexpr int D = std::remove_reference_t<decltype(field)>::kDim;
-      Floors<T, D> floors;
-      if (reached != 0) {
-        floors.point = reach_point.typed_data<T>();
-        floors.d = reach_d.typed_data<T>();
-        floors.count = reached;
-        floors.lipschitz = T(lipschitz);
-        floors.slack = T(slack);
-      }
+      const auto floors = FloorsOf<T, D>(reach_point, reach_d, lipschitz, slack);
       LeakAll(field, role, before.typed_data<T>(), after.typed_data<T>(), count, active, floors,
               T(tolerance), steps, out);
     };

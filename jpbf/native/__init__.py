@@ -615,52 +615,31 @@ def contact_field(
     """`trace_field`'s trace and a density map's read at `end` in one call (fields.cc): (point,
     D, ∇D, δ, ∇δ). The map (`density_values`, `density_cells`) must lie on the distance's
     grid (`origin`, `cell`, its shape)."""
-    import jax
-
-    _require()
-    like_points = jax.ShapeDtypeStruct(start.shape, start.dtype)
-    like_values = jax.ShapeDtypeStruct(start.shape[:-1], start.dtype)
-    call = jax.ffi.ffi_call(
-        CONTACT_FIELD_TARGET,
-        (like_points, like_values, like_points, like_values, like_points),
-        vmap_method="expand_dims",
-    )
-    return call(
-        values,
-        unsigned_cells,
-        density_values,
-        density_cells,
-        start,
-        end,
-        margin=np.float64(margin),
-        **_move_attributes(origin, cell, steps, role),
-    )
+    fields = (values, unsigned_cells, density_values, density_cells)
+    attributes = _move_attributes(origin, cell, steps, role)
+    return _traced(CONTACT_FIELD_TARGET, fields, start, end, margin, attributes, mapped=True)
 
 
 def trace_field(values, unsigned_cells, start, end, *, origin, cell, margin, steps, role):
     """Sphere tracing of a sampled field's body along moves start → end [..., dim]
     (fields.cc; `jpbf.physics.bodies.trace` is the reference): (point, D, ∇D). `role`: (absolute,
     middle, half_thickness), how D comes from s."""
+    attributes = _move_attributes(origin, cell, steps, role)
+    return _traced(TRACE_FIELD_TARGET, (values, unsigned_cells), start, end, margin, attributes)
+
+
+def _traced(target, fields, start, end, margin, attributes, mapped=False):
+    """A trace call: (point, D, ∇D), and (δ, ∇δ) of a density map where `mapped`."""
     import jax
 
     _require()
-    call = jax.ffi.ffi_call(
-        TRACE_FIELD_TARGET,
-        (
-            jax.ShapeDtypeStruct(start.shape, start.dtype),
-            jax.ShapeDtypeStruct(start.shape[:-1], start.dtype),
-            jax.ShapeDtypeStruct(start.shape, start.dtype),
-        ),
-        vmap_method="expand_dims",
+    like_points = jax.ShapeDtypeStruct(start.shape, start.dtype)
+    like_values = jax.ShapeDtypeStruct(start.shape[:-1], start.dtype)
+    outputs = (like_points, like_values, like_points) + (
+        (like_values, like_points) if mapped else ()
     )
-    return call(
-        values,
-        unsigned_cells,
-        start,
-        end,
-        margin=np.float64(margin),
-        **_move_attributes(origin, cell, steps, role),
-    )
+    call = jax.ffi.ffi_call(target, outputs, vmap_method="expand_dims")
+    return call(*fields, start, end, margin=np.float64(margin), **attributes)
 
 
 def _frame_call(target, mass):

@@ -81,6 +81,12 @@ def fit(problem, target_path, keys, noise=None, steps=None, **kwargs):
         "evaluations": result.evaluations,
         "seconds": time.perf_counter() - t0,
         "loss": result.loss,
+        # Each continuation stage taken: its horizon, values and loss (the mean squared
+        # residual over the values' scale, so √loss is the residual's relative RMS).
+        "stages": [
+            {"steps": st["steps"], "values": st["values"], "loss": st["loss"]}
+            for st in result.stages.get("continuation", [])
+        ],
     }
 
 

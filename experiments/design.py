@@ -4,6 +4,7 @@ or more design variables.
 
     python experiments/design.py [--problems steer,pour,slosh] [--seconds 60] [--seeds 5]
                                  [--methods mixed,mixed_clipped,smoothed,clipped,random,cma]
+    python experiments/design.py --problems steer --variance 64   # the estimators' variances
 
 Problems (scenes written here, small enough for a 2-core CPU):
 
@@ -217,6 +218,36 @@ def plot(result: dict, path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
+def estimator_variances(problem, samples: int, sigma: float, seed: int = 0) -> dict:
+    """At the scene's design u0 of one problem: `samples` designs u0 + σz (z standard normal,
+    box units), their exact and clipped gradients and their values; the first-order estimates
+    (mean gradient) and the zeroth-order one (`design.zeroth_order`) with the variances of
+    their means, the weight `design.mixed` gives the first-order part, and the gradients'
+    norms."""
+    rng = np.random.default_rng(seed)
+    noise = rng.standard_normal((samples, problem.dims))
+    designs = problem.start[None] + sigma * noise
+    evaluators = design.Evaluators(problem)
+    values, _, exact = evaluators.gradients(designs)
+    _, _, clipped = evaluators.gradients(designs, clipped=True)
+    g0, v0 = design.zeroth_order(values, noise, sigma)
+    out = dict(samples=samples, sigma=sigma, seed=seed, zeroth_order_variance=v0)
+    out["zeroth_order_norm"] = float(np.linalg.norm(g0))
+    for label, grads in (("exact", exact), ("clipped", clipped)):
+        g1, v1 = design.first_order(grads)
+        _, alpha = design.mixed(grads, values, noise, sigma)
+        norms = np.linalg.norm(grads, axis=1)
+        out[label] = dict(
+            first_order_variance=v1,
+            first_order_norm=float(np.linalg.norm(g1)),
+            mixed_alpha=alpha,
+            norms_min=float(norms.min()),
+            norms_median=float(np.median(norms)),
+            norms_max=float(norms.max()),
+        )
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--problems", default="steer,pour,slosh")
@@ -227,9 +258,26 @@ def main(argv=None) -> int:
     parser.add_argument("--small", action="store_true", help="a smoke run")
     parser.add_argument("--out", default=str(RESULTS / "design.json"))
     parser.add_argument("--replot", action="store_true", help="the picture from --out only")
+    parser.add_argument(
+        "--variance",
+        type=int,
+        default=0,
+        help="only this many gradients at σ = 0.05 about each problem's scene design: the "
+        "estimators' variances (results/design_variance.json)",
+    )
     args = parser.parse_args(argv)
     if args.replot:
         plot(json.loads(Path(args.out).read_text()), Path(args.out).with_suffix(".png"))
+        return 0
+    if args.variance:
+        result = dict(provenance=provenance(), problems={})
+        for name in args.problems.split(","):
+            row = estimator_variances(PROBLEMS[name](args.small), args.variance, 0.05)
+            result["problems"][name] = row
+            print(name, json.dumps(row), flush=True)
+        out = RESULTS / "design_variance.json"
+        out.write_text(json.dumps(result, indent=1, default=float) + "\n")
+        print(f"wrote {out}")
         return 0
     methods = args.methods.split(",")
     command = "python experiments/design.py " + " ".join(

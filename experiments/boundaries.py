@@ -490,6 +490,37 @@ def plain_box(built):
     return dataclasses.replace(built, config=config, state=state)
 
 
+def resting_box(built, scene):
+    """The same number of fluid particles (to within a row) at rest in a plain box: a lattice
+    block as deep as the scene's fluid at its seed on a square footprint, the rest in a part
+    layer on top, the domain's walls around it (twice the block's depth high), under the
+    scene's own gravity, solver and physics. Beside `plain_box`, whose fluid leaves its
+    container's shape and spreads, this fluid holds its depth and its neighbourhoods, as
+    the container's does."""
+    from jpbf.scene.schema import unresolved, validate
+
+    s = float(built.config.spacing)
+    dim = built.config.dim
+    x = np.asarray(built.state.position)[~np.asarray(built.state.static)]
+    n = fluid_count(built)
+    layers = max(1, round(float(x[:, 1].max() - x[:, 1].min()) / s) + 1)
+    side = max(1, int((n / layers) ** (1.0 / (dim - 1))))
+    per_layer = side ** (dim - 1)
+    full = n // per_layer
+    rows = round((n - full * per_layer) / (side if dim == 3 else 1))  # a part layer on top
+    raw = unresolved(scene.data)
+    for key in ("mesh", "static", "fluid", "motion", "events"):
+        raw.pop(key, None)
+    width, depth = side * s, full * s
+    raw["name"] = f"{raw['name']}_resting_box"
+    raw["domain"] = dict(min=[0.0] * dim, max=[width, 2 * depth, width][:dim])
+    raw["fluid"] = [dict(name="water", min=[0.0] * dim, max=[width, depth, width][:dim])]
+    if rows:
+        top = [width, depth + s, rows * s] if dim == 3 else [rows * s, depth + s]
+        raw["fluid"].append(dict(name="top", min=[0.0, depth, 0.0][:dim], max=top))
+    return build(validate(raw))
+
+
 # ----------------------------------------------------------------------------- observers
 
 
@@ -578,6 +609,7 @@ def speed_rows(quick: bool) -> list:
             "implicit": implicit,
             "particles (lattice)": build(scene_of(name, "lattice", extra)),
             "plain box": plain_box(implicit),
+            "resting box": resting_box(implicit, scene_of(name, "implicit", extra)),
         }
         if name == "mesh_tank":
             variants["wall tank"] = build(scene_of("wall_tank", "none", extra))
@@ -616,6 +648,8 @@ def speed_rows(quick: bool) -> list:
         )
         paired = np.asarray(seconds["implicit"]) / np.asarray(seconds["plain box"])
         row["implicit_over_plain_paired"] = round(float(np.median(paired)), 2)
+        resting = np.asarray(seconds["implicit"]) / np.asarray(seconds["resting box"])
+        row["implicit_over_resting_paired"] = round(float(np.median(resting)), 2)
         print(
             f"speed {name} sub {sub}: "
             + ", ".join(f"{k} {v['ms_per_step']} ms" for k, v in row["variants"].items())

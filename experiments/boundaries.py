@@ -1179,6 +1179,11 @@ def tables(result: dict) -> str:
                     [r["scene"], r["substeps"], "the same, median of the rounds' ratios", "",
                      "", r["implicit_over_plain_paired"]]
                 )  # fmt: skip
+            if "implicit_over_resting_paired" in r:
+                rows.append(
+                    [r["scene"], r["substeps"], "implicit / resting box, the rounds' median", "",
+                     "", r["implicit_over_resting_paired"]]
+                )  # fmt: skip
         out.append(_table(["scene", "substeps", "run", "fluid", "static", "ms/step"], rows))
     if "drum" in result:
         rows = []

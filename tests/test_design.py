@@ -255,6 +255,51 @@ def test_a_gradient_injected_into_cma_es_pays_on_a_smooth_problem():
     assert injected > 0.1 * plain  # both negative: a tenth of the plain one's distance
 
 
+class _TwoHills:
+    """f(u) = ½ exp(−|u − 0.2|²/0.02) + exp(−|u − 0.8|²/0.02) in 2 dimensions: from u = 0.2,
+    a local ascent stays on the lower hill; the higher one is reached only from elsewhere.
+    Records every design it is given."""
+
+    def __init__(self):
+        self.designs = []
+
+    def _parts(self, designs):
+        designs = np.atleast_2d(designs)
+        self.designs.extend(designs.tolist())
+        low = 0.5 * np.exp(-np.sum((designs - 0.2) ** 2, axis=1) / 0.02)
+        high = np.exp(-np.sum((designs - 0.8) ** 2, axis=1) / 0.02)
+        return designs, low, high
+
+    def values(self, designs):
+        _, low, high = self._parts(designs)
+        return low + high, np.zeros(len(low), bool)
+
+    def gradients(self, designs, clipped=False):
+        designs, low, high = self._parts(designs)
+        grad = -(low[:, None] * (designs - 0.2) + high[:, None] * (designs - 0.8)) / 0.01
+        return low + high, np.zeros(len(low), bool), grad
+
+
+def test_restarts_leave_a_stalled_ascent_for_another_basin():
+    """From the lower hill's top the clipped ascent stays there; `restarts` begins there too,
+    then draws new starts and reaches the higher hill within 200 rollouts, by the median of
+    5 seeds."""
+    problem = types.SimpleNamespace(start=np.full(2, 0.2), dims=2)
+    plain = design.optimise(problem, "clipped", rollouts=200, seed=0, evaluators=_TwoHills())
+    assert plain.best[-1] == pytest.approx(0.5, abs=1e-3)
+    bests = []
+    for seed in range(5):
+        hills = _TwoHills()
+        history = design.optimise(
+            problem, "restarts", rollouts=200, seed=seed, evaluators=hills, patience=5
+        )
+        evaluated = np.asarray(hills.designs[1:])  # after the warm-up call
+        np.testing.assert_allclose(evaluated[0], 0.2)
+        assert np.max(np.abs(evaluated[1:6] - 0.2)) < 0.1  # the first ascent stays put
+        bests.append(history.best[-1])
+    assert np.median(bests) > 0.99
+
+
 # ----------------------------------------------------------------------------- the command
 
 

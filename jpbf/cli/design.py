@@ -41,9 +41,9 @@ def add_parser(sub) -> None:
     design.add_argument(
         "--method",
         default="mixed",
-        help="comma-separated: exact, clipped, smoothed, zeroth, mixed, mixed_clipped, random, "
-        "cma, cma_gradient (default mixed; several are run one after another at the same "
-        "budget)",
+        help="comma-separated: exact, clipped, restarts, smoothed, zeroth, mixed, "
+        "mixed_clipped, random, cma, cma_gradient (default mixed; several are run one after "
+        "another at the same budget)",
     )
     design.add_argument("--seconds", type=float, help="wall time per method and seed")
     design.add_argument("--rollouts", type=int, help="evaluated designs per method and seed")
@@ -52,6 +52,12 @@ def add_parser(sub) -> None:
     design.add_argument("--sigma", type=float, default=0.05, help="smoothing, box units")
     design.add_argument("--learning-rate", type=float, default=0.05, help="Adam's, box units")
     design.add_argument("--clip", type=float, default=1.0, help="clipped: per-step clip")
+    design.add_argument(
+        "--patience",
+        type=int,
+        default=20,
+        help="restarts: steps without a new best before an ascent restarts",
+    )
     design.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="scene overrides"
     )
@@ -129,6 +135,7 @@ def cmd_design(args) -> int:
                 args.learning_rate,
                 args.clip,
                 evaluators,
+                patience=args.patience,
             )
             runs.append(history)
             best = history.best[-1] if history.best else float("nan")

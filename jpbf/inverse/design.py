@@ -17,6 +17,11 @@ Methods (`METHODS`), each charged the rollouts it runs:
 - "clipped": the same with the gradient clipped where it flows back into each step's state
   (`Simulator.rollout(clip=...)`: not the exact gradient, but one that does not grow with the
   chaos of many steps);
+- "restarts": the clipped ascent, restarted from a design drawn uniformly in the box once
+  an ascent has gone `patience` steps without a new best of its own (the first from the
+  scene's design): through a flow that many basins share, one ascent climbs its basin's
+  local optimum within a few hundred steps, and the restarts spend the rest of the budget
+  on other basins;
 - "smoothed": the first-order estimate of the gradient of the Gaussian-smoothed objective
   E[f(u + σz)]: the mean of the exact gradients at `batch` perturbed designs, vmapped;
 - "zeroth": the zeroth-order estimate of the same gradient from the same perturbed designs'
@@ -59,6 +64,7 @@ from jpbf.simulate.rollout import simulator_for
 METHODS = (
     "exact",
     "clipped",
+    "restarts",
     "smoothed",
     "zeroth",
     "mixed",
@@ -67,7 +73,9 @@ METHODS = (
     "cma",
     "cma_gradient",
 )
-GRADIENT_METHODS = ("exact", "clipped", "smoothed", "zeroth", "mixed", "mixed_clipped")
+GRADIENT_METHODS = (
+    "exact", "clipped", "restarts", "smoothed", "zeroth", "mixed", "mixed_clipped",
+)  # fmt: skip
 
 # The scene keys of parameters a design may set (`Params` fields; vectors take a component).
 PARAMETER_KEYS = {
@@ -419,6 +427,7 @@ def optimise(
     clip: float = 1.0,
     evaluators: Evaluators | None = None,
     start=None,
+    patience: int = 20,
 ) -> History:
     """Run one method until `seconds` of wall time (compiling excluded) or `rollouts`
     evaluated designs, whichever comes first. Returns its `History`."""
@@ -433,7 +442,8 @@ def optimise(
     history = History(method, seed)
     u0 = np.array(problem.start if start is None else start, float)
     n = problem.dims
-    width = 1 if method in ("exact", "clipped") else batch
+    single = method in ("exact", "clipped", "restarts")  # one design a step
+    width = 1 if single else batch
     # Compile (and warm) the calls this method uses before the clock starts.
     t0 = time.perf_counter()
     warm = np.repeat(u0[None], width, axis=0)
@@ -443,7 +453,7 @@ def optimise(
         evaluators.values(warm)
         evaluators.gradients(u0[None], clipped=True)
     else:
-        evaluators.gradients(warm, clipped=method in ("clipped", "mixed_clipped"))
+        evaluators.gradients(warm, clipped=method in ("clipped", "restarts", "mixed_clipped"))
     history.compile_seconds = time.perf_counter() - t0
 
     start_clock = time.perf_counter()
@@ -483,12 +493,23 @@ def optimise(
     u, m, v = u0.copy(), np.zeros(n), np.zeros(n)
     beta1, beta2 = 0.9, 0.999
     step = 0
+    run_best, since_best = -np.inf, 0  # `restarts`: this ascent's best, steps since it rose
     while not spent():
-        if method in ("exact", "clipped"):
-            values, over, grads = evaluators.gradients(u[None], clipped=method == "clipped")
+        if single:
+            values, over, grads = evaluators.gradients(u[None], clipped=method != "exact")
             history.record(start_clock, u[None], values, over)
             g = grads[0]
-            if over[0] or not np.all(np.isfinite(g)):
+            failed = over[0] or not np.all(np.isfinite(g))
+            if method == "restarts":
+                if not failed and values[0] > run_best:
+                    run_best, since_best = float(values[0]), 0
+                else:
+                    since_best += 1
+                if failed or since_best >= patience:  # a new ascent from a random design
+                    u, m, v = rng.uniform(0.0, 1.0, n), np.zeros(n), np.zeros(n)
+                    step, run_best, since_best = 0, -np.inf, 0
+                    continue
+            elif failed:
                 break
         else:
             noise = rng.standard_normal((batch, n))

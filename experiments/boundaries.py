@@ -792,6 +792,15 @@ def drum_resolution_rows(quick: bool) -> list:
 # ----------------------------------------------------------------------------- 2. rest height
 
 
+# The mesh tank moved down onto the domain's floor: its inside from y = 0, the shell of its
+# floor beyond the domain's (its density map leaves that lattice to the floor's wall).
+TANK_ON_THE_FLOOR = {
+    "mesh.0.translation": [0.0, -0.05, 0.0],
+    "fluid.0.min": [0.05, 0.0, 0.05],
+    "fluid.0.max": [0.15, 0.1, 0.15],
+}
+
+
 def rest_height(frames_positions, floor: float, spacing: float) -> dict:
     y = np.concatenate([x[:, 1] for x in frames_positions]) - floor
     heights_p95 = [
@@ -811,15 +820,18 @@ def rest_rows(quick: bool) -> list:
         # The mesh's fields at the default cell (half a spacing) and at the spacing (the
         # trilinear field reads the concave edges' distance short by up to a quarter of its
         # cell), its density by its map (the default) and by its tangent plane.
-        for name, kind, cell, density in (
+        for name, kind, cell, density, *standing in (
             ("mesh_tank", "implicit", None, "map"),
             ("mesh_tank", "implicit", 1.0, "map"),
             ("mesh_tank", "implicit", None, "plane"),
             ("mesh_tank", "implicit", 1.0, "plane"),
             ("mesh_tank", "lattice", None, None),
             ("wall_tank", "walls", None, None),
+            ("mesh_tank", "implicit", None, "map", "on the floor"),
         ):
             extra = {"solver.iterations": iterations}
+            if standing:  # the tank moved down onto the domain's floor (`first_step_rows`)
+                extra.update(TANK_ON_THE_FLOOR)
             if density is not None:
                 extra["mesh.0.density"] = density
             if cell is not None:
@@ -836,7 +848,7 @@ def rest_rows(quick: bool) -> list:
 
             timed = timed_frames(built, scene.steps, scene.save_every, observe)
             kept = [x for x in timed["observations"] if x is not None]
-            floor = 0.05
+            floor = 0.0 if standing else 0.05
             spacing = scene.data["particles"]["spacing"]
             # The depth the seeded fluid fills on the lattice: N s³ over the tank's floor
             # (0.1 m with all ten layers; less where seeding dropped particles).
@@ -846,7 +858,8 @@ def rest_rows(quick: bool) -> list:
                 scene=name,
                 kind=kind
                 + ("" if density is None else f", density {density}")
-                + ("" if cell is None else f", map cell {cell:g} s"),
+                + ("" if cell is None else f", map cell {cell:g} s")
+                + ("".join(f", {w}" for w in standing)),
                 iterations=iterations,
                 seconds=scene.steps * scene.dt,
                 averaged_from_s=keep_after,
@@ -877,6 +890,7 @@ def first_step_rows(quick: bool) -> list:
     """max |v| / (g dt) of fluid seeded at rest beside a body, after one step."""
     # The box as seeded (its faces on the lattice's lines) and moved 0.37 spacings off them.
     off = {"static.0.min": [0.0637, 0.0, 0.0637], "static.0.max": [0.1037, 0.0637, 0.1037]}
+
     cases = [
         ("box_seed", "implicit", "box obstacle (implicit)"),
         ("box_seed", "lattice", "box obstacle (particles, lattice)"),
@@ -884,6 +898,7 @@ def first_step_rows(quick: bool) -> list:
         ("box_seed", "lattice", "box obstacle off the lattice (particles, lattice)", off),
         ("mesh_tank", "implicit", "mesh container (implicit)"),
         ("mesh_tank", "lattice", "mesh container (particles, lattice)"),
+        ("mesh_tank", "implicit", "mesh container on the floor (implicit)", TANK_ON_THE_FLOOR),
         ("open_tank", "sheet", "open tank, sheet (implicit)"),
         ("open_tank", "container", "open tank, container (implicit)"),
         ("open_tank", "lattice", "open tank, container (particles, lattice)"),

@@ -381,6 +381,51 @@ def test_a_density_map_counts_a_body_s_edges_and_corners(cell):
     assert plane_errors["concave edge"] < -0.15 and plane_errors["concave corner"] < -0.25
 
 
+def test_a_body_s_density_map_leaves_the_lattice_beyond_the_walls_to_them():
+    """A body standing on the domain's floor: a wall x < 0 reaching below the floor y = 0,
+    and a floor face under the floor. A rest-lattice particle in the corner (half a spacing
+    from both) reads its fluid neighbours, the floor's ghost lattice and the map's φ; the map
+    built with the domain (`density_distance(..., domain=)`) takes the body's share beyond the
+    floor off its own, so the sum is 1 within 2 % (it reads 1.8 % under), where the map of
+    the whole body counts the corner's lattice beyond both twice (3 % over). A body that lies
+    wholly below the floor then counts nothing, where its whole map counts the floor's
+    lattice a second time."""
+    from jpbf.physics import density_maps
+
+    spacing, h, cell = 0.01, 0.02, 0.005
+    config = dataclasses.replace(block_scene_config(), dim=3, spacing=spacing, kernel_radius=h)
+    lattice = lattice_constants(3, spacing, h)
+    reach = int(np.ceil(h / spacing)) + 1
+    offsets = spacing * np.asarray(list(itertools.product(range(-reach, reach + 1), repeat=3)))
+    r2 = np.sum(offsets**2, axis=1)
+    w = np.where(r2 < h * h, kernels.poly6_constant(3, h) * (h * h - r2) ** 3, 0.0)
+    domain = ((-1.0, 0.0, -1.0), (1.0, 1.0, 1.0))
+
+    def reading(distance, point, **elsewhere):
+        n = int(np.ceil(2 * (h + 4 * cell) / cell)) + 1
+        origin = point - (n // 2 + 0.37) * cell
+        axes = [origin[a] + cell * np.arange(n) for a in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+        delta = density_maps.density_distance(
+            distance(grid), cell, 3, spacing, h, tuple(origin), **elsewhere
+        )
+        field = bodies.SampledField(tuple(origin), cell, delta, "body")
+        read, _ = bodies.sample_field(field, jnp.asarray([point]))
+        return float(bodies.planar_fraction(read, config)[0][0])
+
+    floor = float(bodies.planar_fraction(jnp.asarray([_HALF]), config)[0][0])
+    corner = np.asarray([_HALF, _HALF, 0.03])
+    neighbours = corner + offsets
+    fluid = np.sum(w[(neighbours[:, 0] > 0) & (neighbours[:, 1] > 0)]) / lattice.kernel_sum
+    wall = lambda g: g[..., 0]  # noqa: E731
+    assert fluid + floor + reading(wall, corner, domain=domain) == pytest.approx(1.0, abs=0.02)
+    assert fluid + floor + reading(wall, corner) > 1.02
+    under = lambda g: g[..., 1]  # noqa: E731  (the body is y < 0: all beyond the floor)
+    point = np.asarray([0.03, _HALF, 0.03])
+    assert reading(under, point, domain=domain) == pytest.approx(0.0, abs=1e-9)
+    assert reading(under, point) == pytest.approx(floor, abs=1e-3)
+
+
 def block_scene_config():
     return build(block_scene()).config
 
@@ -561,6 +606,47 @@ def test_water_seeded_in_a_mesh_tank_is_moved_by_gravity_alone(tmp_path, monkeyp
 
     assert first_speed() < 2.0
     monkeypatch.setattr(solver_mod, "settle", lambda params, state, config: state)
+    assert first_speed() > 4.0
+
+
+def test_water_in_a_mesh_tank_standing_on_the_floor_is_moved_by_gravity_alone(
+    tmp_path, monkeypatch
+):
+    """The same tank standing on the domain's floor (its inside from y = 0, its floor's
+    shell beyond the domain's), at spacing 0.01 m: the map leaves the lattice beyond the
+    floor to the floor's wall, so after one step no fluid is faster than 2 g dt at dt
+    2.5·10⁻⁴ s (1.4; at spacing 0.02 m 2.1); the tank's whole map, counting that lattice a
+    second time, pushes the bottom layer far faster (45)."""
+    import importlib
+
+    import trimesh
+
+    monkeypatch.setenv("JPBF_CACHE", str(tmp_path / "cache"))
+    path = tmp_path / "tank.obj"
+    trimesh.creation.box(bounds=[[0.05, 0.0, 0.05], [0.15, 0.15, 0.15]]).export(path)
+    dt = 2.5e-4
+    text = MESH_TANK.format(file=path, dt=dt).replace("spacing = 0.02", "spacing = 0.01")
+    text = text.replace(
+        "min = [0.05, 0.05, 0.05]\nmax = [0.15, 0.13, 0.15]",
+        "min = [0.05, 0.0, 0.05]\nmax = [0.15, 0.08, 0.15]",
+    )
+    scene = _scene(text)
+
+    def first_speed():
+        built = build(scene)
+        sim = simulator_for(built.config)
+        neighbors = sim.allocate_run(built.state)
+        out, _ = sim.rollout(built.params, built.state, neighbors, 1, checkpoint=False)
+        return float(np.linalg.norm(np.asarray(out.velocity), axis=1).max()) / (9.81 * dt)
+
+    assert first_speed() < 2.0
+    building = importlib.import_module("jpbf.scene.build")
+    whole = building.density_field
+    monkeypatch.setattr(
+        building,
+        "density_field",
+        lambda field, role, t, s, h, *elsewhere: whole(field, role, t, s, h),
+    )
     assert first_speed() > 4.0
 
 

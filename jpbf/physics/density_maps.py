@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 # Part of every cached map's key: raise it when the map changes.
-MAP_VERSION = 1
+MAP_VERSION = 2
 
 # The occupancy grid's node spacing, in particle spacings: the integrals' error falls as its
 # square.
@@ -62,10 +62,61 @@ def _occupancy(d, cell):
     return np.clip(0.5 - d / cell, 0.0, 1.0)
 
 
-def density_distance(distance: np.ndarray, cell: float, dim: int, spacing: float, h: float):
-    """δ [*shape] at the nodes of a grid (node spacing `cell`) on which the body's distance
-    D [*shape] was sampled (module docstring). The grid must reach h beyond the body's
-    surface wherever fluid can be."""
+def _counted_elsewhere(shape, origin, cell, domain, boxes) -> np.ndarray:
+    """[*shape] what a body leaves to other boundaries, on a grid of node spacing `cell`
+    from `origin`: the region outside the domain (its walls count the lattice beyond them)
+    and inside the given boxes (each counts its own cells), smoothed one cell wide as
+    `_occupancy` is. Separable per axis, so no coordinate array of the grid is formed."""
+    dim = len(shape)
+    axes = [origin[d] + cell * np.arange(shape[d]) for d in range(dim)]
+
+    def inside(lo, hi):
+        out = np.ones(shape)
+        for d in range(dim):
+            w = np.clip(0.5 + (axes[d] - lo[d]) / cell, 0, 1)
+            w = w * np.clip(0.5 + (hi[d] - axes[d]) / cell, 0, 1)
+            out = out * w.reshape([-1 if a == d else 1 for a in range(dim)])
+        return out
+
+    kept = inside(*domain) if domain is not None else np.ones(shape)
+    for lo, hi in boxes:
+        kept = kept * (1.0 - inside(lo, hi))
+    return 1.0 - kept
+
+
+def _half_space(d, marginal, z, fine_cell):
+    """I_H(d): the kernel's marginal along one axis against a half-space's occupancy."""
+    out = np.zeros_like(d)
+    for weight, offset in zip(marginal, z):
+        out += weight * _occupancy(d - offset, fine_cell)
+    return out
+
+
+def density_distance(
+    distance: np.ndarray,
+    cell: float,
+    dim: int,
+    spacing: float,
+    h: float,
+    origin=None,
+    domain=None,
+    boxes=(),
+):
+    """δ [*shape] at the nodes of a grid (node spacing `cell`, first node at `origin`) on
+    which the body's distance D [*shape] was sampled (module docstring). The grid must reach
+    h beyond the body's surface wherever fluid can be.
+
+    A body that does not move may leave part of itself to other boundaries: `domain`, the
+    (lo, hi) corners of walls that count the lattice beyond them, and `boxes`, static boxes
+    that count their own cells. The body's share of the common part E is taken off its own
+    at the body's ratio: φ = c(D) (I_B − I_{B∩E}), with c(d) = φ_plane(d)/I_H(d) the plane's
+    lattice sum over its integral. Exact where the two surfaces coincide (a container's floor
+    on the domain's floor counts nothing); where they meet square (its wall standing on the
+    floor) the common part lies further off than D and c(D) takes too much of it: the corner
+    reads 1.8 % under ρ0 (`tests/test_bodies.py`), where the whole body's map read 3 % over;
+    so a
+    container standing on the floor, or a mesh beside a box, counts their common lattice
+    once."""
     from scipy import signal
 
     from jpbf.physics import bodies
@@ -74,22 +125,30 @@ def density_distance(distance: np.ndarray, cell: float, dim: int, spacing: float
     fine_cell = cell / refine
     fine = _linear_upsample(np.asarray(distance, np.float64), refine)
     kernel = _kernel(dim, h, fine_cell)
-    share = signal.fftconvolve(_occupancy(fine, fine_cell), kernel, mode="same")
-    share = share[tuple(slice(None, None, refine) for _ in range(dim))]
+    occupancy = _occupancy(fine, fine_cell)
+    coarse = tuple(slice(None, None, refine) for _ in range(dim))
+    share = signal.fftconvolve(occupancy, kernel, mode="same")[coarse]
 
-    # I_H(d): the kernel's marginal along one axis against a half-space's occupancy.
     marginal = np.sum(kernel, axis=tuple(range(1, dim)))
     z = (np.arange(marginal.size) - marginal.size // 2) * fine_cell
-    d = np.maximum(np.asarray(distance, np.float64), 0.0)
-    half_space = np.zeros_like(d)
-    for weight, offset in zip(marginal, z):
-        half_space += weight * _occupancy(d[...] - offset, fine_cell)
-
     table_d, table_phi = bodies._planar_table(dim, spacing, h)
-    plane_phi = np.interp(d, table_d, table_phi, right=0.0)
-    reached = half_space > 1e-9
-    ratio = np.where(reached, share / np.where(reached, half_space, 1.0), 0.0)
-    phi = plane_phi * ratio
+
+    def per_integral(d):
+        """c(d) = φ_plane(d) / I_H(d): the lattice's sum over the continuum's integral."""
+        half_space = _half_space(d, marginal, z, fine_cell)
+        reached = half_space > 1e-9
+        plane_phi = np.interp(d, table_d, table_phi, right=0.0)
+        return np.where(reached, plane_phi / np.where(reached, half_space, 1.0), 0.0)
+
+    d = np.maximum(np.asarray(distance, np.float64), 0.0)
+    phi = per_integral(d) * share
+    if domain is not None or boxes:
+        elsewhere = _counted_elsewhere(fine.shape, origin, fine_cell, domain, boxes)
+        # The common part, area-exact where the two surfaces coincide (the smoothed
+        # indicators' minimum), taken off at the body's own lattice-over-integral ratio.
+        both = np.minimum(occupancy, elsewhere)
+        common = signal.fftconvolve(both, kernel, mode="same")[coarse]
+        phi = np.maximum(phi - per_integral(d) * common, 0.0)
     far = float(table_d[-1])
     # φ is decreasing in d along the table: invert it (0 at or above the top).
     delta = np.interp(phi, table_phi[::-1], table_d[::-1], left=far, right=0.0)

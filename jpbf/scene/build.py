@@ -118,6 +118,15 @@ def bodies_of(data: dict) -> tuple:
     found = [dataclasses.replace(b, overlaps=o) for b, o in zip(found, overlaps)]
     spacing = data["particles"]["spacing"]
     h = data["solver"]["kernel_radius"]
+    # What a mesh's density map leaves to others where the mesh does not move: the lattice
+    # beyond the domain's walls (when they count it) and the static boxes' own cells.
+    walls = data["domain"]["walls"] == "boundary"
+    elsewhere = (
+        (data["domain"]["min"], data["domain"]["max"]) if walls else None,
+        tuple(
+            (np.subtract(b.center, b.half), np.add(b.center, b.half)) for b in found if b.motion < 0
+        ),
+    )
     for i, entry in enumerate(data.get("mesh", [])):
         if entry["role"] == "fluid" or entry["boundary"] != "implicit":
             continue
@@ -139,14 +148,21 @@ def bodies_of(data: dict) -> tuple:
                 members, entry["role"] == "sheet", cell, thickness + h + 2 * cell, label
             )
             mapped = entry["role"] != "sheet" and entry["density"] == "map"
-            density = density_field(field, entry["role"], thickness, spacing, h) if mapped else None
+            motion = moving.get(group, moving.get(name, -1))
+            density = (
+                density_field(
+                    field, entry["role"], thickness, spacing, h, *elsewhere if motion < 0 else ()
+                )
+                if mapped
+                else None
+            )
             found.append(
                 bodies_mod.Body(
                     name=group,
                     shape="mesh",
                     role=entry["role"],
                     thickness=float(thickness),
-                    motion=moving.get(group, moving.get(name, -1)),
+                    motion=motion,
                     field=field,
                     density=density,
                     bounds=(

@@ -624,12 +624,17 @@ def mesh_field(meshes, sheet: bool, cell: float, pad: float, label: str = "mesh"
     return field
 
 
-def density_field(field, role: str, thickness: float, spacing: float, h: float):
+def density_field(
+    field, role: str, thickness: float, spacing: float, h: float, domain=None, boxes=()
+):
     """A mesh body's density map (`jpbf.physics.density_maps`) on its distance field's grid,
-    as a `SampledField` of δ; cached beside the distance field."""
+    as a `SampledField` of δ; cached beside the distance field. `domain` and `boxes`: what a
+    body that does not move leaves to the walls and to static boxes (`density_distance`)."""
     from jpbf.physics import density_maps
     from jpbf.physics.bodies import SampledField, body_distance_values, field_digest
 
+    domain = None if domain is None else tuple(tuple(map(float, c)) for c in domain)
+    boxes = tuple(tuple(tuple(map(float, c)) for c in box) for box in boxes)
     digest = field_digest(
         "density",
         density_maps.MAP_VERSION,
@@ -638,6 +643,7 @@ def density_field(field, role: str, thickness: float, spacing: float, h: float):
         float(thickness),
         float(spacing),
         float(h),
+        *(() if domain is None and not boxes else (domain, boxes)),
     )
     if digest in _FIELD_CACHE:
         return _FIELD_CACHE[digest]
@@ -646,7 +652,7 @@ def density_field(field, role: str, thickness: float, spacing: float, h: float):
     if values is None:
         distance = body_distance_values(field.values, role, thickness)
         values = density_maps.density_distance(
-            distance, field.cell, field.values.ndim, spacing, h
+            distance, field.cell, field.values.ndim, spacing, h, field.origin, domain, boxes
         ).astype(np.float32)
         _save_quietly(path, values)
     density = SampledField(field.origin, field.cell, values, digest)

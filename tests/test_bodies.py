@@ -704,6 +704,32 @@ def test_the_compiled_frame_checks_count_the_bodies_as_the_pure_ones_do():
     assert np.sum(np.asarray(phi) > 0.05) > 5
 
 
+def test_a_substepped_frame_counts_a_moving_body_where_it_is():
+    """With 2 substeps a state's step count is in substeps: its frame (density, checks)
+    counts a moving block at the block's pose at the frame's time, as the same state's frame
+    in a scene of one step of dt/2 does, not at twice that time."""
+    moving = BLOCK.format(steps=40, boundary="implicit", friction=0.0).replace(
+        "[solver]",
+        '[[motion]]\ngroup = "block"\n[[motion.keys]]\nt = 0.0\n[[motion.keys]]\nt = 1.0\n'
+        "translation = [-0.25, 0.0]\n[solver]\nsubsteps = 2",
+    )
+    built = build(_scene(moving))
+    assert built.config.substeps == 2
+    sim = simulator_for(built.config)
+    state = list(sim.frames(built.params, built.state, 40, 40))[-1].state  # t = 0.16 s
+    assert int(state.step) == 80
+    rho, _, _ = jax.jit(sim._diagnostics_impl)(built.params, state, sim.allocate(state))
+    single = dataclasses.replace(built.config, substeps=1)
+    half = built.params.replace(dt=built.params.dt / 2)
+    reference = simulator_for(single)
+    rho_1, _, _ = jax.jit(reference._diagnostics_impl)(half, state, reference.allocate(state))
+    np.testing.assert_allclose(np.asarray(rho), np.asarray(rho_1), rtol=1e-6)
+    # The block is in the fluid's reach: at twice the time it would count elsewhere.
+    early = bodies.frame_planes(built.params, state, built.config, t=jnp.asarray(0.32))
+    here = bodies.frame_planes(built.params, state, built.config)
+    assert float(jnp.max(jnp.abs(early.offset - here.offset))) > 0.01
+
+
 @pytest.mark.float32
 def test_a_particle_across_a_thin_wall_is_counted():
     """A move that jumps a wall thinner than itself ends outside it, and is a leak; a move

@@ -385,10 +385,17 @@ def _to_body(p: Pose | None, world):
 
 
 def step_time(params, state):
-    """t = step·dt of a state (0 for a scene that keeps no step count)."""
+    """t = step·dt of a state (0 for a scene that keeps no step count), with the params a
+    (sub)step runs with: the step count is in substeps."""
     if state.step is None:
         return jnp.zeros((), params.dt.dtype)
     return state.step.astype(params.dt.dtype) * params.dt
+
+
+def frame_time(params, state, config):
+    """t of a state between steps, from the scene's params, whose dt is the whole step's:
+    the state's step count is in substeps of dt/substeps."""
+    return step_time(params, state) / config.substeps
 
 
 def _norm(v, keepdims: bool = False):
@@ -794,9 +801,10 @@ def contact_planes(params, state, predicted, config) -> tuple[Planes, Reach]:
 
 def frame_planes(params, state, config, t=None) -> Planes:
     """Every particle's tangent plane of every body at its own position, at time t (default
-    its step's): what a frame's density and checks count of the bodies."""
+    the state's, `frame_time`: `params` are the scene's, between steps): what a frame's
+    density and checks count of the bodies."""
     dtype = state.position.dtype
-    t = step_time(params, state) if t is None else t
+    t = frame_time(params, state, config) if t is None else t
     compiled = compiled_fields(config)
     normals, offsets = [], []
     for body in config.bodies:

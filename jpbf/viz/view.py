@@ -135,7 +135,7 @@ def view(
         fluid.add_scalar_quantity(
             "speed", speed, enabled=True, cmap="viridis", vminmax=(0.0, max(ui["top"], 1e-6))
         )
-        t = bodies_mod.step_time(ui["params"], ui["state"])
+        t = bodies_mod.frame_time(ui["params"], ui["state"], built.config)
         for body, surface in surfaces:
             p = bodies_mod.pose(body, ui["params"], t, 3, ui["state"].position.dtype)
             surface.set_transform(_pose_matrix(p))

@@ -84,14 +84,6 @@ def _counted_elsewhere(shape, origin, cell, domain, boxes) -> np.ndarray:
     return 1.0 - kept
 
 
-def _half_space(d, marginal, z, fine_cell):
-    """I_H(d): the kernel's marginal along one axis against a half-space's occupancy."""
-    out = np.zeros_like(d)
-    for weight, offset in zip(marginal, z):
-        out += weight * _occupancy(d - offset, fine_cell)
-    return out
-
-
 def density_distance(
     distance: np.ndarray,
     cell: float,
@@ -114,9 +106,8 @@ def density_distance(
     on the domain's floor counts nothing); where they meet square (its wall standing on the
     floor) the common part lies further off than D and c(D) takes too much of it: the corner
     reads 1.8 % under ρ0 (`tests/test_bodies.py`), where the whole body's map read 3 % over;
-    so a
-    container standing on the floor, or a mesh beside a box, counts their common lattice
-    once."""
+    so a container standing on the floor, or a mesh beside a box, counts their common
+    lattice once."""
     from scipy import signal
 
     from jpbf.physics import bodies
@@ -126,29 +117,27 @@ def density_distance(
     fine = _linear_upsample(np.asarray(distance, np.float64), refine)
     kernel = _kernel(dim, h, fine_cell)
     occupancy = _occupancy(fine, fine_cell)
-    coarse = tuple(slice(None, None, refine) for _ in range(dim))
-    share = signal.fftconvolve(occupancy, kernel, mode="same")[coarse]
+    if domain is not None or boxes:
+        # Less the common part: the smoothed indicators' minimum, area-exact where the two
+        # surfaces coincide.
+        elsewhere = _counted_elsewhere(fine.shape, origin, fine_cell, domain, boxes)
+        occupancy = occupancy - np.minimum(occupancy, elsewhere)
+    share = signal.fftconvolve(occupancy, kernel, mode="same")
+    share = share[tuple(slice(None, None, refine) for _ in range(dim))]
 
+    # I_H(d): the kernel's marginal along one axis against a half-space's occupancy.
     marginal = np.sum(kernel, axis=tuple(range(1, dim)))
     z = (np.arange(marginal.size) - marginal.size // 2) * fine_cell
-    table_d, table_phi = bodies._planar_table(dim, spacing, h)
-
-    def per_integral(d):
-        """c(d) = φ_plane(d) / I_H(d): the lattice's sum over the continuum's integral."""
-        half_space = _half_space(d, marginal, z, fine_cell)
-        reached = half_space > 1e-9
-        plane_phi = np.interp(d, table_d, table_phi, right=0.0)
-        return np.where(reached, plane_phi / np.where(reached, half_space, 1.0), 0.0)
-
     d = np.maximum(np.asarray(distance, np.float64), 0.0)
-    phi = per_integral(d) * share
-    if domain is not None or boxes:
-        elsewhere = _counted_elsewhere(fine.shape, origin, fine_cell, domain, boxes)
-        # The common part, area-exact where the two surfaces coincide (the smoothed
-        # indicators' minimum), taken off at the body's own lattice-over-integral ratio.
-        both = np.minimum(occupancy, elsewhere)
-        common = signal.fftconvolve(both, kernel, mode="same")[coarse]
-        phi = np.maximum(phi - per_integral(d) * common, 0.0)
+    half_space = np.zeros_like(d)
+    for weight, offset in zip(marginal, z):
+        half_space += weight * _occupancy(d[...] - offset, fine_cell)
+
+    table_d, table_phi = bodies._planar_table(dim, spacing, h)
+    plane_phi = np.interp(d, table_d, table_phi, right=0.0)
+    reached = half_space > 1e-9
+    ratio = np.where(reached, share / np.where(reached, half_space, 1.0), 0.0)
+    phi = np.maximum(plane_phi * ratio, 0.0)
     far = float(table_d[-1])
     # φ is decreasing in d along the table: invert it (0 at or above the top).
     delta = np.interp(phi, table_phi[::-1], table_d[::-1], left=far, right=0.0)

@@ -68,6 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpbf.native import autodiff
+from jpbf.physics.state import frame_time, step_time  # noqa: F401  (bodies.step_time)
 
 # Sphere-tracing steps from x toward x* (each one evaluation of the field): a flat face is
 # reached in one, a curved one in two or three.
@@ -382,20 +383,6 @@ def pose(body: Body, params, t, dim: int, dtype) -> Pose | None:
 
 def _to_body(p: Pose | None, world):
     return world if p is None else p.to_body(world)
-
-
-def step_time(params, state):
-    """t = step·dt of a state (0 for a scene that keeps no step count), with the params a
-    (sub)step runs with: the step count is in substeps."""
-    if state.step is None:
-        return jnp.zeros((), params.dt.dtype)
-    return state.step.astype(params.dt.dtype) * params.dt
-
-
-def frame_time(params, state, config):
-    """t of a state between steps, from the scene's params, whose dt is the whole step's:
-    the state's step count is in substeps of dt/substeps."""
-    return step_time(params, state) / config.substeps
 
 
 def _norm(v, keepdims: bool = False):

@@ -36,6 +36,8 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from jpbf.physics.state import step_time
+
 ACTIONS = ("unlock", "enable", "disable")
 UNLOCK, ENABLE, DISABLE = range(3)
 
@@ -191,7 +193,7 @@ def gravity(params, state, config):
     constant `params.gravity`."""
     if not config_flag(config, "gravity_keys"):
         return params.gravity
-    t = state.step.astype(params.dt.dtype) * params.dt
+    t = step_time(params, state)
 
     def keyed():
         return interpolate_gravity(params.gravity_times, params.gravity_values, t)

@@ -34,6 +34,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jpbf.physics.state import step_time
+
 
 def euler_quaternion(degrees):
     """Unit quaternions (w, x, y, z) [..., 4] of extrinsic x-y-z Euler angles [..., 3] in
@@ -145,7 +147,7 @@ def place(params, state, position, velocity, config):
     velocity (x(t + dt) − x(t))/dt, t = step·dt (identity without `[[motion]]`)."""
     if not getattr(config, "motion", False):
         return position, velocity
-    t = state.step.astype(params.dt.dtype) * params.dt
+    t = step_time(params, state)
     here, there = positions(params, state, t), positions(params, state, t + params.dt)
     mask = moving(state)[:, None]
     position = jnp.where(mask, there.astype(position.dtype), position)

@@ -231,6 +231,20 @@ class Config:
         return lattice_constants(self.dim, self.spacing, self.kernel_radius)
 
 
+def step_time(params: Params, state: State):
+    """t = step·dt of a state (0 for a scene that keeps no step count), with the params a
+    (sub)step runs with: the step count is in substeps."""
+    if state.step is None:
+        return jnp.zeros((), params.dt.dtype)
+    return state.step.astype(params.dt.dtype) * params.dt
+
+
+def frame_time(params: Params, state: State, config: Config):
+    """t of a state between steps, from the scene's params, whose dt is the whole step's:
+    the state's step count is in substeps of dt/substeps."""
+    return step_time(params, state) / config.substeps
+
+
 @dataclasses.dataclass(frozen=True)
 class LatticeConstants:
     """Kernel sums over an infinite cubic lattice (float64), which calibrate the fluid.

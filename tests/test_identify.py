@@ -124,6 +124,45 @@ def test_standard_errors_are_infinite_where_the_values_do_not_determine_a_parame
     assert np.isfinite(se[0]) and np.all(np.isinf(se[1:]))
 
 
+def test_standard_errors_of_clipped_observations_match_the_spread_over_noise_draws():
+    # An observation clipped as occupancy is, to [0, 1]: a ramp θ·g, half of whose values
+    # sit at 0 or 1, with Gaussian noise added and clipped again. θ fitted by least squares
+    # (Gauss–Newton to convergence) from 400 draws: the spread of the fits against the
+    # standard errors. The clipped values carry less than the noise and no information, so
+    # the residual's variance under-states the noise on the values that decide θ; with the
+    # known noise the errors match the spread (the Monte Carlo reference).
+    rng = np.random.default_rng(1)
+    g = np.linspace(-1.0, 3.0, 200)
+    theta, noise = 0.8, 0.05
+
+    def model(t):
+        u = t * g
+        return np.clip(u, 0, 1), np.where((u > 0) & (u < 1), g, 0.0)[:, None]
+
+    fits, known, residual_only = [], [], []
+    for _ in range(400):
+        y = np.clip(model(theta)[0] + rng.normal(0, noise, g.size), 0, 1)
+        t = 0.5
+        for _ in range(50):
+            f, jac = model(t)
+            t -= float(jac[:, 0] @ (f - y) / (jac[:, 0] @ jac[:, 0]))
+        f, jac = model(t)
+        fits.append(t)
+        known.append(identify._standard_errors(jac, f - y, noise)[0])
+        residual_only.append(identify._standard_errors(jac, f - y)[0])
+    spread = float(np.std(fits, ddof=1))
+    assert 0.9 < spread / np.mean(known) < 1.1, (spread, np.mean(known))
+    # What the residual alone claims: a clipped value keeps half the noise's mean square, so
+    # with 69 % of them clipped the residual reads 0.8 of the noise (0.74 in this draw), and
+    # the errors are about 1.25× too small (the ratio's Monte Carlo error here: 3.5 %).
+    assert spread / np.mean(residual_only) > 1.15, (spread, np.mean(residual_only))
+    # Where the residual is the larger (a model error, or noise under-stated), it is kept.
+    r = rng.normal(0, 3 * noise, g.size)
+    assert identify._standard_errors(model(theta)[1], r, noise)[0] == pytest.approx(
+        identify._standard_errors(model(theta)[1], r)[0]
+    )
+
+
 def test_standard_errors_of_a_jacobian_that_is_not_finite_are_infinite():
     # Forward mode through a rollout can give a non-finite Jacobian where the loss is finite:
     # no standard error may come out of it (an SVD of it would not even converge).

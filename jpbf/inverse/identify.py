@@ -615,8 +615,8 @@ def stage_agreement(
     names = _flat_names(ident)
 
     def errors(stage):
-        r, jac = ident.jacobian(stage["x"], stage["count"])
-        return _standard_errors(np.asarray(jac), np.asarray(r))
+        r, jac = (np.asarray(a) for a in ident.jacobian(stage["x"], stage["count"]))
+        return _standard_errors(jac, r, _noise_in_residuals(getattr(ident, "target", None)))
 
     last = taken[-1]
     last_se = errors(last)
@@ -827,11 +827,11 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
         ),
     }
     # Gauss–Newton standard errors, in log space for positive fields (relative errors), with
-    # σ² the residual's variance over M − p degrees of freedom. (Not the nominal noise: noise
-    # clipped at occupancy 0 and 1 or at a dry column is smaller than its nominal size.)
+    # σ² the residual's variance over M − p degrees of freedom or the known noise's, the
+    # larger (`_standard_errors` says why).
     names = _flat_names(ident)
     gram = jac.T @ jac
-    se = _standard_errors(jac, r) if finite else np.full(p, inf)
+    se = _standard_errors(jac, r, _noise_in_residuals(target)) if finite else np.full(p, inf)
     errors, relative = {}, {}
     for j, name in enumerate(names):
         if _positive(ident, j):
@@ -888,16 +888,23 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
     return checks, errors
 
 
-def _standard_errors(jac, r) -> np.ndarray:
-    """Gauss–Newton standard errors, sqrt(diag(σ² (JᵀJ)⁻¹)) with σ² = |r|²/(M − p); infinite
-    for a parameter the observed values do not determine: M ≤ p (as many unknowns as
-    values), or a direction of parameters that leaves them unchanged (J rank-deficient),
-    where a pseudo-inverse would report an error as small as the residual; all infinite
-    where J or r is not finite."""
+def _standard_errors(jac, r, noise: float | None = None) -> np.ndarray:
+    """Gauss–Newton standard errors, sqrt(diag(σ² (JᵀJ)⁻¹)) with σ² = |r|²/(M − p), or the
+    known noise's σ² (`noise`, in the residuals' units) where that is larger; infinite for a
+    parameter the observed values do not determine: M ≤ p (as many unknowns as values), or a
+    direction of parameters that leaves them unchanged (J rank-deficient), where a
+    pseudo-inverse would report an error as small as the residual; all infinite where J or r
+    is not finite.
+
+    Why the larger: an error is set by the noise on the values that move with the
+    parameters (J's rows), partly covered pixels and wet columns, which carry the whole
+    noise. The residual's variance averages in the values the noise was clipped on (dry and
+    full pixels, dry columns), whose rows of J are zero: on an occupancy observation half of
+    whose pixels are clipped it reads the noise 0.7 times its size."""
     m, p = jac.shape
     if m <= p or not (np.all(np.isfinite(jac)) and np.all(np.isfinite(r))):
         return np.full(p, inf)
-    sigma2 = float(np.sum(r**2) / (m - p))
+    sigma2 = max(float(np.sum(r**2) / (m - p)), float(noise or 0.0) ** 2)
     scale = np.linalg.norm(jac, axis=0)
     scale = np.where(scale > 0, scale, 1.0)
     _, sv, vt = np.linalg.svd(jac / scale, full_matrices=False)
@@ -908,6 +915,12 @@ def _standard_errors(jac, r) -> np.ndarray:
     with np.errstate(invalid="ignore"):  # 0 · ∞ where a parameter is outside a null direction
         variance = np.where(weights > 1e-12, weights * inverse, 0.0).sum(axis=1)
     return np.sqrt(sigma2 * variance) / scale
+
+
+def _noise_in_residuals(target) -> float | None:
+    """The observation's known noise in the residuals' units (over the values' scale)."""
+    noise = getattr(target, "noise", None)
+    return noise / target.scale if noise else None
 
 
 def predictable(steps: int, sensitivity: float, rate: float | None) -> dict:

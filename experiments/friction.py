@@ -1,6 +1,6 @@
 """Boundary friction (`physics.friction`, ν_b in m²/s) fitted to the 2D dam break's surge front.
 
-    python experiments/friction.py [--quick]
+    python experiments/friction.py [--quick] [--law viscous|drag|bulk|refine]
 
 The friction is a boundary viscosity (`bodies.friction_change`): each wall takes
 Δv_i = −min(1, ν_b dt/h² φ_b(d_i)) (v_i − v_b)_t, h the kernel radius (2 spacings) and φ_b the
@@ -424,6 +424,113 @@ def bulk_scan(start: float) -> None:
     print(f"wrote {RESULTS / 'friction_bulk.json'} and {RESULTS / 'friction_bulk.png'}")
 
 
+# The pairs of the bulk scan carried to a fifth, finer resolution: each ν's best C_f and its
+# neighbours (c0 at 0.025 m, C_f), and the frictionless scene.
+REFINE_PAIRS = {0.04: (0.06, 0.12, 0.25), 0.08: (0.03, 0.06)}
+REFINE_SPACINGS = (0.025, 0.0125, 0.00625, 0.003125, 0.0015625)
+
+
+def refine_scan(start: float) -> None:
+    """`--law refine`: the bulk scan's best pairs over five resolutions, the finest 51 200
+    particles: whether refinement carries each front toward the experiment, and the pair fitted
+    at the finest spacing (the least discretisation error) read at every coarser one. Writes
+    results/friction_refine.json and results/friction_refine.png."""
+    duration, rows = 0.65, []
+    for s in REFINE_SPACINGS:
+        for r in scan(s, [0.0], duration, dt_for(s), law="drag"):
+            rows.append(r | {"bulk_c0": None, "kinematic_viscosity": None})
+        for c0, frictions in REFINE_PAIRS.items():
+            extra = {"physics.viscosity": bulk_c(c0, s)}
+            for r in scan(s, list(frictions), duration, dt_for(s), law="drag", extra=extra):
+                nu = xsph_kinematic_viscosity(bulk_c(c0, s), s)
+                rows.append(r | {"bulk_c0": c0, "kinematic_viscosity": nu})
+        print(f"spacing {s}: done at {time.perf_counter() - start:.0f} s", flush=True)
+
+    pairs = [(None, 0.0)] + [(c0, cf) for c0, cfs in REFINE_PAIRS.items() for cf in cfs]
+
+    def reading(pair):
+        c0, cf = pair
+        out = {"bulk_c0": c0, "drag_cf": cf}
+        for name in SERIES:
+            at = [
+                next(r for r in rows if (r["bulk_c0"], r["friction"], r["spacing"]) == (c0, cf, s))
+                for s in REFINE_SPACINGS
+            ]
+            e = [r[name]["mean_abs"] for r in at]
+            out[name] = {
+                "mean_abs": e,
+                "signed_mean": [r[name]["mean"] for r in at],
+                "decreasing": bool(np.all(np.diff(e) < 0)),
+                "within_0.15": [x <= 0.15 for x in e],
+            }
+        return out
+
+    readings = [reading(p) for p in pairs]
+    finest = min(readings[1:], key=lambda r: r["martin_moyce"]["mean_abs"][-1])
+    report = {
+        **_run_record(start, duration),
+        "bulk_rule": f"physics.viscosity = c0 × ({COARSE} m / spacing)²; frictionless: the "
+        "scene's c = 0.01",
+        "kinematic_viscosity": {
+            str(c0): xsph_kinematic_viscosity(bulk_c(c0, COARSE), COARSE) for c0 in REFINE_PAIRS
+        },
+        "fit": "least mean |dZ| against Martin & Moyce at the finest spacing",
+        "fitted_at_finest": finest,
+        "readings": readings,
+        "spacings": list(REFINE_SPACINGS),
+        "rows": rows,
+    }
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "friction_refine.json").write_text(json.dumps(report, indent=1))
+    for r in readings:
+        print(
+            f"c0 {r['bulk_c0']}, C_f {r['drag_cf']}: M&M "
+            + " ".join(f"{x:.3f}" for x in r["martin_moyce"]["mean_abs"])
+            + " | K&O "
+            + " ".join(f"{x:.3f}" for x in r["koshizuka_oka"]["mean_abs"]),
+            flush=True,
+        )
+    plot_refine(report, RESULTS / "friction_refine.png")
+    print(f"wrote {RESULTS / 'friction_refine.json'} and {RESULTS / 'friction_refine.png'}")
+
+
+def plot_refine(report: dict, path: Path) -> None:
+    """Mean |ΔZ| against the spacing for every pair, against each series."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    spacings = report["spacings"]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), sharey=True)
+    colours = plt.cm.viridis(np.linspace(0, 0.85, len(report["readings"]) - 1))
+    titles = {"martin_moyce": "against Martin & Moyce (fitted)", "koshizuka_oka":
+              "against Koshizuka & Oka (held out)"}  # fmt: skip
+    for ax, (name, title) in zip(axes, titles.items()):
+        for k, r in enumerate(report["readings"]):
+            if r["bulk_c0"] is None:
+                label, style, colour = "no wall friction, the scene's c = 0.01", "k--", None
+            else:
+                nu = report["kinematic_viscosity"][str(r["bulk_c0"])]
+                label, style = f"ν {nu:.2g} m²/s, C_f {r['drag_cf']:g}", "o-"
+                colour = colours[k - 1]
+            ax.plot(spacings, r[name]["mean_abs"], style, color=colour, label=label)
+        ax.axhline(0.15, color="0.5", ls=":", lw=0.8, label="0.15")
+        ax.set_xscale("log")
+        ax.invert_xaxis()
+        ax.set(xlabel="spacing (m), finer to the right", title=title, ylim=(0, None))
+    axes[0].set_ylabel("mean |ΔZ| over the series' points")
+    axes[0].legend(fontsize=7)
+    p = report["provenance"]
+    fig.text(
+        0.01, 0.01,
+        f"{report['command']}, {p['date']}, commit {p['commit']}, {p['cores']}-core {p['cpu']}",
+        fontsize=6,
+    )  # fmt: skip
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.savefig(path, dpi=110)
+
+
 def plot_bulk(report: dict, path: Path) -> None:
     """Left: the front at the fitted (ν, C_f) and frictionless at each spacing, beside the
     two series. Right: mean |ΔZ| against the spacing, each ν at its best C_f."""
@@ -496,8 +603,9 @@ def main():
     parser.add_argument(
         "--law",
         default="viscous",
-        choices=("viscous", "drag", "bulk"),
-        help="drag: the drag scan; bulk: the drag law with a fixed bulk (XSPH) viscosity",
+        choices=("viscous", "drag", "bulk", "refine"),
+        help="drag: the drag scan; bulk: the drag law with a fixed bulk (XSPH) viscosity; "
+        "refine: the bulk scan's best pairs over five resolutions",
     )
     args = parser.parse_args()
     start = time.perf_counter()
@@ -505,6 +613,8 @@ def main():
         return drag_scan(start)
     if args.law == "bulk":
         return bulk_scan(start)
+    if args.law == "refine":
+        return refine_scan(start)
     if args.quick:
         spacings, frictions, duration = [0.025, 0.0125], [0.0, 0.1], 0.3
     else:

@@ -151,6 +151,7 @@ def noise_check(problem, run, tmp, draws, sigma, steps):
         "spread_relative": float(np.std(np.log(values), ddof=1)),
         "standard_error_relative_mean": float(errors.mean()),
         "standard_error_relative_median": float(np.median(errors)),
+        "provenance": provenance(),  # the file's own is its last run's, of whichever part
     }
     print(
         f"noise {sigma}: spread of fitted c {check['spread_relative']:.2%} (of log c), "

@@ -509,7 +509,7 @@ def plot_refine(report: dict, path: Path) -> None:
     for ax, (name, title) in zip(axes, titles.items()):
         for k, r in enumerate(report["readings"]):
             if r["bulk_c0"] is None:
-                label, style, colour = "no wall friction, the scene's c = 0.01", "k--", None
+                label, style, colour = "no wall friction, the scene's c = 0.01", "--", "k"
             else:
                 nu = report["kinematic_viscosity"][str(r["bulk_c0"])]
                 label, style = f"ν {nu:.2g} m²/s, C_f {r['drag_cf']:g}", "o-"
@@ -518,7 +518,12 @@ def plot_refine(report: dict, path: Path) -> None:
         ax.axhline(0.15, color="0.5", ls=":", lw=0.8, label="0.15")
         ax.set_xscale("log")
         ax.invert_xaxis()
-        ax.set(xlabel="spacing (m), finer to the right", title=title, ylim=(0, None))
+        ax.minorticks_off()
+        particles = [report["rows"][[r["spacing"] for r in report["rows"]].index(s)]["particles"]
+                     for s in spacings]  # fmt: skip
+        ax.set_xticks(spacings, [f"{s * 1000:g} mm\n{n}" for s, n in zip(spacings, particles)])
+        ax.set(xlabel="spacing, and fluid particles (finer to the right)", title=title)
+        ax.set_ylim(0, None)
     axes[0].set_ylabel("mean |ΔZ| over the series' points")
     axes[0].legend(fontsize=7)
     p = report["provenance"]
@@ -607,12 +612,16 @@ def main():
         help="drag: the drag scan; bulk: the drag law with a fixed bulk (XSPH) viscosity; "
         "refine: the bulk scan's best pairs over five resolutions",
     )
+    parser.add_argument("--replot", action="store_true", help="--law refine: plot its file")
     args = parser.parse_args()
     start = time.perf_counter()
     if args.law == "drag":
         return drag_scan(start)
     if args.law == "bulk":
         return bulk_scan(start)
+    if args.law == "refine" and args.replot:  # the figure again from the results file
+        report = json.loads((RESULTS / "friction_refine.json").read_text())
+        return plot_refine(report, RESULTS / "friction_refine.png")
     if args.law == "refine":
         return refine_scan(start)
     if args.quick:

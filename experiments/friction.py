@@ -494,6 +494,18 @@ def refine_scan(start: float) -> None:
     print(f"wrote {RESULTS / 'friction_refine.json'} and {RESULTS / 'friction_refine.png'}")
 
 
+def _save_with_footer(fig, report: dict, path: Path) -> None:
+    """The figure saved with its run's command, date, commit and machine along the bottom."""
+    p = report["provenance"]
+    fig.text(
+        0.01, 0.01,
+        f"{report['command']}, {p['date']}, commit {p['commit']}, {p['cores']}-core {p['cpu']}",
+        fontsize=6,
+    )  # fmt: skip
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.savefig(path, dpi=110)
+
+
 def plot_refine(report: dict, path: Path) -> None:
     """Mean |ΔZ| against the spacing for every pair, against each series."""
     import matplotlib
@@ -526,14 +538,7 @@ def plot_refine(report: dict, path: Path) -> None:
         ax.set_ylim(0, None)
     axes[0].set_ylabel("mean |ΔZ| over the series' points")
     axes[0].legend(fontsize=7)
-    p = report["provenance"]
-    fig.text(
-        0.01, 0.01,
-        f"{report['command']}, {p['date']}, commit {p['commit']}, {p['cores']}-core {p['cpu']}",
-        fontsize=6,
-    )  # fmt: skip
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
-    fig.savefig(path, dpi=110)
+    _save_with_footer(fig, report, path)
 
 
 def plot_bulk(report: dict, path: Path) -> None:
@@ -592,14 +597,7 @@ def plot_bulk(report: dict, path: Path) -> None:
         ylim=(0, None),
     )
     right.legend(fontsize=7)
-    p = report["provenance"]
-    fig.text(
-        0.01, 0.01,
-        f"{report['command']}, {p['date']}, commit {p['commit']}, {p['cores']}-core {p['cpu']}",
-        fontsize=6,
-    )  # fmt: skip
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
-    fig.savefig(path, dpi=110)
+    _save_with_footer(fig, report, path)
 
 
 def main():

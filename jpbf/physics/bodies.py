@@ -381,6 +381,35 @@ def pose(body: Body, params, t, dim: int, dtype) -> Pose | None:
     return Pose(rotation.astype(dtype), move.astype(dtype), params.motion_pivot[g].astype(dtype))
 
 
+def poses_at(params, t, config, dtype) -> tuple:
+    """Every body's pose at time t (None for a body that never moves), each motion group's
+    evaluated once: the bodies of one group share it, and so does every use of it in a step
+    (a reverse pass then carries the motion keys' cotangents back through one evaluation,
+    not one per body and use)."""
+    by_group: dict = {}
+    out = []
+    for body in config.bodies:
+        if body.motion >= 0 and body.motion not in by_group:
+            by_group[body.motion] = pose(body, params, t, config.dim, dtype)
+        out.append(by_group.get(body.motion))
+    return tuple(out)
+
+
+class StepPoses(NamedTuple):
+    """The bodies' poses over one step: at its start t and at t + dt (`poses_at`)."""
+
+    before: tuple
+    after: tuple
+
+
+def step_poses(params, state, config, dtype=None) -> StepPoses:
+    dtype = state.position.dtype if dtype is None else dtype
+    t = step_time(params, state)
+    return StepPoses(
+        poses_at(params, t, config, dtype), poses_at(params, t + params.dt, config, dtype)
+    )
+
+
 def _to_body(p: Pose | None, world):
     return world if p is None else p.to_body(world)
 
@@ -697,16 +726,16 @@ def _mapped_density_plane(body: Body, p: Pose | None, position, config, fallback
     return normal, delta - _dot(normal, position)
 
 
-def _with_density_planes(params, t, position, config, normals, offsets, reads=None) -> Planes:
+def _with_density_planes(poses, position, config, normals, offsets, reads=None) -> Planes:
     """The bodies' traced planes (`normals`, `offsets`, one per body) and after them each
-    box's or mapped mesh's density plane at `position` for its pose at time t
-    (`plane_roles`' order). `reads`: body index → its map's (δ, ∇δ) at `position`, read
-    already."""
+    box's or mapped mesh's density plane at `position` for its pose in `poses` (one per
+    body, `poses_at`; `plane_roles`' order). `reads`: body index → its map's (δ, ∇δ) at
+    `position`, read already."""
     normals, offsets = list(normals), list(offsets)
     reads = reads or {}
     for b, body in enumerate(config.bodies):
         if has_density_plane(body):
-            p = pose(body, params, t, config.dim, position.dtype)
+            p = poses[b]
             if body.shape == "box":
                 normal, offset = _density_plane(body, p, position, config, normals[b])
             else:
@@ -756,17 +785,16 @@ def gated(body: Body, config) -> bool:
     return body.shape == "mesh" and compiled_fields(config) and body.field.unsigned_cells is None
 
 
-def contact_planes(params, state, predicted, config) -> tuple[Planes, Reach]:
-    """Every particle's plane of every body (module docstring), at x* for the pose at
-    t + dt, traced from x at the pose at t, and where the traces stopped (`Reach`)."""
-    dtype = predicted.dtype
-    t = step_time(params, state)
+def contact_planes(params, state, predicted, config, poses: StepPoses | None = None):
+    """(every particle's plane of every body (module docstring), at x* for the pose at
+    t + dt, traced from x at the pose at t; where the traces stopped, `Reach`). `poses`:
+    the step's (`step_poses`), computed here if not given."""
+    poses = step_poses(params, state, config, predicted.dtype) if poses is None else poses
     margin = body_margin(config)
     compiled = compiled_fields(config)
     normals, offsets, points, ds, reads = [], [], [], [], {}
     for b, body in enumerate(config.bodies):
-        before = pose(body, params, t, config.dim, dtype)
-        after = pose(body, params, t + params.dt, config.dim, dtype)
+        before, after = poses.before[b], poses.after[b]
         start = _to_body(before, state.position)
         end = _to_body(after, predicted)
         if fused_contact(body, compiled):
@@ -782,7 +810,7 @@ def contact_planes(params, state, predicted, config) -> tuple[Planes, Reach]:
         kept = gated(body, config)
         points.append(point if kept else None)
         ds.append(d if kept else None)
-    planes = _with_density_planes(params, t + params.dt, predicted, config, normals, offsets, reads)
+    planes = _with_density_planes(poses.after, predicted, config, normals, offsets, reads)
     return planes, Reach(tuple(points), tuple(ds))
 
 
@@ -793,17 +821,25 @@ def frame_planes(params, state, config, t=None) -> Planes:
     dtype = state.position.dtype
     t = frame_time(params, state, config) if t is None else t
     compiled = compiled_fields(config)
+    poses = poses_at(params, t, config, dtype)
     normals, offsets = [], []
-    for body in config.bodies:
-        p = pose(body, params, t, config.dim, dtype)
+    for body, p in zip(config.bodies, poses):
         d, gradient = distance(body, _to_body(p, state.position), compiled=compiled)
         world_normal = gradient if p is None else p.direction_to_world(gradient)
         normals.append(world_normal)
         offsets.append(d - _dot(world_normal, state.position))
-    return _with_density_planes(params, t, state.position, config, normals, offsets)
+    return _with_density_planes(poses, state.position, config, normals, offsets)
 
 
-def project_out(params, state, position, config, rounds: int = 2, reach: Reach | None = None):
+def project_out(
+    params,
+    state,
+    position,
+    config,
+    rounds: int = 2,
+    reach: Reach | None = None,
+    poses: StepPoses | None = None,
+):
     """Dynamic positions at the step's end moved out of every body along ∇D to `margin`
     (the true fields at the pose at t + dt, `rounds` times: a concave corner's second face
     may need a second push). The iterations kept them on their planes' side; where a
@@ -812,9 +848,8 @@ def project_out(params, state, position, config, rounds: int = 2, reach: Reach |
 
     A gated body's field is read only where a push can come of it: in the first round
     where `reach`'s floor is under the margin, later where the particle moved since the
-    body's last read (elsewhere the push is 0, as a read would find)."""
-    dtype = position.dtype
-    t = step_time(params, state) + params.dt
+    body's last read (elsewhere the push is 0, as a read would find). `poses`: the step's
+    (`step_poses`), computed here if not given."""
     margin = body_margin(config)
     compiled = compiled_fields(config)
     if fused_push(config):
@@ -823,11 +858,12 @@ def project_out(params, state, position, config, rounds: int = 2, reach: Reach |
         if reach is not None and gated(body, config):
             point, d, slope, slack = reach.bounds(0, config.spacing)
         return _compiled_push(body, margin, rounds, slope, slack, position, state.dynamic, point, d)
+    after = (step_poses(params, state, config, position.dtype) if poses is None else poses).after
     dynamic = state.dynamic[:, None]
     moved_since = [None] * len(config.bodies)  # since each body's last read
     for round_ in range(rounds):
         for b, body in enumerate(config.bodies):
-            p = pose(body, params, t, config.dim, dtype)
+            p = after[b]
             x = _to_body(p, position)
             active = None
             if gated(body, config):
@@ -948,14 +984,11 @@ def collide(position, planes: Planes, config, dynamic=None):
 # ----------------------------------------------------------------------------- friction
 
 
-def body_velocity(params, state, position, body: Body, config):
-    """[N, dim] the velocity of a body where each particle is, over the step (None for a
-    body that never moves)."""
-    t = step_time(params, state)
-    after = pose(body, params, t + params.dt, config.dim, position.dtype)
+def body_velocity(params, position, before: Pose | None, after: Pose | None):
+    """[N, dim] the velocity of a body where each particle is, over the step from its pose
+    `before` to `after` (None for a body that never moves)."""
     if after is None:
         return None
-    before = pose(body, params, t, config.dim, position.dtype)
     return (position - before.to_world(after.to_body(position))) / params.dt
 
 
@@ -963,7 +996,7 @@ def _tangential(v, normal):
     return v - _dot(v, normal, keepdims=True) * normal
 
 
-def friction_change(params, state, position, velocity, planes, config):
+def friction_change(params, state, position, velocity, planes, config, poses=None):
     """Δv [N, dim] of the boundary friction (module docstring) of the bodies' planes (None:
     no bodies) and the domain's walls, each boundary b taking a share of the tangential
     velocity u relative to it (at most all of it: a wall cannot reverse the flow), by
@@ -975,6 +1008,8 @@ def friction_change(params, state, position, velocity, planes, config):
       τ = ρ C_f |u| u shared among the layers by the boundary's density gradient, Φ = s Σ_k
       |φ_b'((k + ½) s)| (`wall_layers`), so that on the rest lattice the layers' forces add
       up to τ per unit area whatever the spacing.
+
+    `poses`: the step's (`step_poses`), computed here if not given.
     """
     drag = config.friction_law == "drag"
     change = jnp.zeros_like(velocity)
@@ -991,8 +1026,9 @@ def friction_change(params, state, position, velocity, planes, config):
 
     if planes is not None:
         phi, slope = planar_fraction(planes.distance(position), config)  # [N, P]
-        for b, (body, density) in enumerate(zip(config.bodies, density_plane_of(config))):
-            wall = body_velocity(params, state, position, body, config)
+        poses = step_poses(params, state, config, position.dtype) if poses is None else poses
+        for b, density in enumerate(density_plane_of(config)):
+            wall = body_velocity(params, position, poses.before[b], poses.after[b])
             relative = velocity if wall is None else velocity - wall
             u = _tangential(relative, planes.normal[:, b])
             change = change - taken(phi[:, density], slope[:, density], u)
@@ -1041,22 +1077,21 @@ def _reaches_surface(body: Body, start, end, tolerance, compiled=False):
     return d <= tolerance
 
 
-def leak_mask(params, state, new_position, config, reach: Reach | None = None):
+def leak_mask(params, state, new_position, config, reach: Reach | None = None, poses=None):
     """[N] bool: fluid particles that end a step inside a body (D < 0) or whose move passes
     through one (a crossing test: a particle can jump a body thinner than its step and end
     outside it). The move is taken as straight in the body's frame, from its pose at t to
     its pose at t + dt. Only moves that can reach a surface (D(a) + D(b) ≤ |b − a|, D being
     1-Lipschitz) are traced, and not at all in a step where there is none. A gated body
     with `reach` tests only the moves whose floors (`Reach.floor`, at both ends) leave a
-    leak possible."""
-    dtype = new_position.dtype
-    t = step_time(params, state)
+    leak possible. `poses`: the step's (`step_poses`), computed here if not given."""
+    poses = step_poses(params, state, config, new_position.dtype) if poses is None else poses
     tolerance = 1e-3 * config.spacing
     compiled = compiled_fields(config)
     leaked = jnp.zeros(new_position.shape[0], bool)
     for b, body in enumerate(config.bodies):
-        before = _to_body(pose(body, params, t, config.dim, dtype), state.position)
-        after = _to_body(pose(body, params, t + params.dt, config.dim, dtype), new_position)
+        before = _to_body(poses.before[b], state.position)
+        after = _to_body(poses.after[b], new_position)
         if compiled and body.field is not None:  # the same test in one compiled call
             floors = None
             if reach is not None and gated(body, config):
@@ -1103,8 +1138,7 @@ def inside_count(params, state, config, t=None):
     t = step_time(params, state) if t is None else t
     compiled = compiled_fields(config)
     inside = jnp.zeros(state.position.shape[0], bool)
-    for body in config.bodies:
-        p = pose(body, params, t, config.dim, state.position.dtype)
+    for body, p in zip(config.bodies, poses_at(params, t, config, state.position.dtype)):
         x = _to_body(p, state.position)
         inside = inside | (distance(body, x, gradient=False, compiled=compiled)[0] < 0)
     return jnp.sum(inside & state.dynamic)

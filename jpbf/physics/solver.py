@@ -633,10 +633,11 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
         predicted = predict(state, params, config)
         # Moving groups where they will be: the constraint leaves static particles there.
         predicted, wall_velocity = motion.place(params, state, predicted, state.velocity, config)
-    planes = reach = None
+    planes = reach = poses = None
     if config.bodies:
         with jax.named_scope("bodies"):
-            planes, reach = bodies.contact_planes(params, state, predicted, config)
+            poses = bodies.step_poses(params, state, config, predicted.dtype)  # one per group
+            planes, reach = bodies.contact_planes(params, state, predicted, config, poses)
             dynamic = fluid_mask(state, config)
             predicted = collide_box(
                 bodies.collide(predicted, planes, config, dynamic), config, dynamic
@@ -647,12 +648,14 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
     with jax.named_scope("solve_density"):
         predicted = solve_density(predicted, idx, state, params, config, planes)
         if config.bodies:
-            pushed = bodies.project_out(params, state, predicted, config, reach=reach)
+            pushed = bodies.project_out(params, state, predicted, config, reach=reach, poses=poses)
             predicted = collide_box(pushed, config)
     with jax.named_scope("update_velocity"):
         velocity = update_velocity(state.position, predicted, idx, state, params, config)
         if config.friction:
-            change = bodies.friction_change(params, state, predicted, velocity, planes, config)
+            change = bodies.friction_change(
+                params, state, predicted, velocity, planes, config, poses
+            )
             velocity = velocity + _only_dynamic(change, state, config)
     if config.motion:
         moved = motion.moving(state)
@@ -663,7 +666,7 @@ def _single_step(params: Params, state: State, neighbors, config: Config, search
         predicted = jnp.where(state.dynamic[:, None], predicted, state.position)
     new_state = events.advance(state, predicted, velocity)
     if config.bodies:
-        leaks = bodies.leak_mask(params, state, predicted, config, reach)
+        leaks = bodies.leak_mask(params, state, predicted, config, reach, poses)
         leaked = jnp.sum(leaks).astype(jnp.int32)
         new_state = dataclasses.replace(new_state, leaks=state.leaks + leaked)
     return new_state, neighbors

@@ -3,9 +3,9 @@ the primitives a rollout step traces to (forward, and the gradient's forward and
 scans; inner loops counted times their length), and the median wall time of a forward
 rollout and of a clipped gradient at one design (the scene's), after compiling.
 
-    python experiments/design_cost.py [--problems slosh,steer] [--rounds 7]
+    python experiments/design_cost.py [--problems slosh,steer] [--rounds 7] [--out FILE]
 
-Writes results/design_cost.json. The primitive counts are the jaxpr's, before XLA fuses
+Writes results/design_cost.json (or --out). The primitive counts are the jaxpr's, before XLA fuses
 them: on a CPU a backward pass of many small operations is bound by their number.
 """
 
@@ -100,10 +100,11 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--problems", default="slosh,steer")
     parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--out", default=str(RESULTS / "design_cost.json"))
     args = parser.parse_args()
     rows = [measure(name, args.rounds) for name in args.problems.split(",")]
-    RESULTS.mkdir(exist_ok=True)
-    out = RESULTS / "design_cost.json"
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"provenance": provenance(), "problems": rows}, indent=1))
     print(f"wrote {out}")
 

@@ -403,6 +403,7 @@ class StepPoses(NamedTuple):
 
 
 def step_poses(params, state, config, dtype=None) -> StepPoses:
+    """The bodies' poses at the step's start and end, each group's evaluated once."""
     dtype = state.position.dtype if dtype is None else dtype
     t = step_time(params, state)
     return StepPoses(

@@ -21,8 +21,12 @@ Problems (scenes written here, small enough for a 2-core CPU):
   kinetic energy over the last 20 steps (0.2 s) at 1.6 s.
 
 Each method gets --seconds of wall time per seed (compiling excluded, the calls shared by
-all methods compiled once). Writes results/design.json and results/design.png (the best so
-far against wall time, every method and seed).
+all methods compiled once). Then each run's best design, and CMA-ES's final mean, is
+assessed: scored over --assess starts whose fluid is moved by 1e-4 spacings
+(`Evaluators.assess`), since through these flows one rollout is one draw of a chaotic
+spread and the best of many draws is partly luck. Writes results/design.json and
+results/design.png (the best so far against wall time, every method and seed, and the
+assessed scores at the budget's end).
 """
 
 from __future__ import annotations
@@ -171,12 +175,19 @@ PROBLEMS = {
 }
 
 
-def summary(histories, methods) -> dict:
-    """Per method: the median over seeds of the best at the end, and every seed's."""
+def summary(runs: list[dict], methods) -> dict:
+    """Per method: the median over seeds of the best at the end and every seed's; where the
+    runs were assessed, the same of the assessed means of their best designs (and of
+    CMA-ES's final means)."""
     out = {}
     for method in methods:
-        bests = [h.best[-1] for h in histories if h.method == method and h.best]
+        mine = [r for r in runs if r["method"] == method and r["best"]]
+        bests = [r["best"][-1] for r in mine]
         out[method] = dict(median=float(np.median(bests)), seeds=bests)
+        for key in ("assessed", "assessed_mean_design"):
+            means = [r[key]["mean"] for r in mine if r.get(key)]
+            if means:
+                out[method][key] = dict(median=float(np.median(means)), seeds=means)
     return out
 
 
@@ -202,12 +213,30 @@ def plot(result: dict, path: Path) -> None:
                     lw=1,
                     label=method if k == 0 else None,
                 )
+            # Where assessed: each run's best design as it scores over perturbed starts,
+            # drawn at the budget's end (a best of many draws is partly luck).
+            assessed = [
+                r["assessed"]["mean"]
+                for r in problem["runs"]
+                if r["method"] == method and r.get("assessed")
+            ]
+            if assessed:
+                ax.plot(
+                    np.full(len(assessed), result["seconds"] * (1.03 + 0.025 * m)),
+                    assessed,
+                    "o",
+                    ms=3.5,
+                    mfc="none",
+                    color=colours(m),
+                    label="best designs, assessed" if m == 0 else None,
+                )
         ax.axhline(problem["scene_design"], color="0.5", ls=":", lw=1, label="scene's design")
         ax.set_title(f"{name}: {problem['variables']} variables", fontsize=9)
         ax.set_xlabel("wall time, s (compiling excluded)")
         ax.set_ylabel(LABELS[problem["objective"]], fontsize=8)
         # From a little below the scene's design: the first draws' worst values say little.
         finals = [r["best"][-1] for r in problem["runs"]]
+        finals += [r["assessed"]["mean"] for r in problem["runs"] if r.get("assessed")]
         low = min(problem["scene_design"], min(finals))
         ax.set_ylim(low - 0.25 * (max(finals) - low), max(finals) + 0.1 * (max(finals) - low))
     axes[0][0].legend(fontsize=7)
@@ -259,6 +288,13 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=str(RESULTS / "design.json"))
     parser.add_argument("--replot", action="store_true", help="the picture from --out only")
     parser.add_argument(
+        "--assess",
+        type=int,
+        default=16,
+        help="score each run's best design (and CMA-ES's final mean) over this many starts "
+        "whose fluid is moved by 1e-4 spacings (0: not at all)",
+    )
+    parser.add_argument(
         "--variance",
         type=int,
         default=0,
@@ -302,30 +338,40 @@ def main(argv=None) -> int:
             f"{problem.built.state.n_particles} particles, scene's design {start:.4f}",
             flush=True,
         )
-        histories = []
+        runs = []
         for seed in range(args.seeds):
             for method in methods:
                 h = design.optimise(
                     problem, method, args.seconds, None, seed, args.batch, evaluators=evaluators
                 )
-                histories.append(h)
-                print(
-                    f"  {method:9s} seed {seed}: best {h.best[-1]:.4f}, {len(h.value)} rollouts"
-                    f" (compile {h.compile_seconds:.1f} s)",
-                    flush=True,
-                )
+                run = h.as_dict()
+                line = f"  {method:9s} seed {seed}: best {h.best[-1]:.4f}, {len(h.value)} rollouts"
+                if args.assess and h.best_design is not None:
+                    run["assessed"] = evaluators.assess(h.best_design, args.assess).as_dict()
+                    line += f", assessed {run['assessed']['mean']:.4f}"
+                if args.assess and h.mean_design is not None:
+                    mean = evaluators.assess(h.mean_design, args.assess).as_dict()
+                    run["assessed_mean_design"] = mean
+                    line += f" (its mean {mean['mean']:.4f})"
+                runs.append(run)
+                print(line + f" (compile {h.compile_seconds:.1f} s)", flush=True)
         result["problems"][name] = dict(
             variables=problem.dims,
             steps=problem.steps,
             particles=int(problem.built.state.n_particles),
             objective=type(problem.objective).__name__,
             scene_design=start,
-            summary=summary(histories, methods),
-            runs=[h.as_dict() for h in histories],
+            summary=summary(runs, methods),
+            assessment=dict(draws=args.assess, jitter_spacings=1e-4) if args.assess else None,
+            runs=runs,
             seconds_total=round(time.perf_counter() - t0, 1),
         )
         for method, s in result["problems"][name]["summary"].items():
-            print(f"  {method:9s} median best {s['median']:.4f}", flush=True)
+            line = f"  {method:9s} median best {s['median']:.4f}"
+            for key in ("assessed", "assessed_mean_design"):
+                if key in s:
+                    line += f", {key.replace('_', ' ')} {s[key]['median']:.4f}"
+            print(line, flush=True)
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         # Compact: the histories hold every evaluated design (thousands a run).

@@ -300,6 +300,44 @@ def test_restarts_leave_a_stalled_ascent_for_another_basin():
     assert np.median(bests) > 0.99
 
 
+# ----------------------------------------------------------------------------- assessment
+
+
+def test_an_assessment_scores_the_design_it_is_given_and_moves_only_the_fluid(steer):
+    """Offsets of zero give every draw the design's own value (and no spread); offsets move
+    the fluid's start alone: moving the static particles' rows changes nothing, moving the
+    fluid's does."""
+    problem, evaluators = steer
+    u = np.full(problem.dims, 0.7)
+    own = evaluators.values(u[None])[0][0]
+    still = evaluators.assess(u, draws=4, jitter=0.0)
+    np.testing.assert_allclose(still.values, own, atol=1e-6)
+    assert still.standard_error == 0.0 and still.mean == pytest.approx(own, abs=1e-6)
+    moved = evaluators.assess(u, draws=4, jitter=0.3)
+    assert moved.values.shape == (4,) and np.all(np.isfinite(moved.values))
+    assert np.ptp(moved.values) > 1e-4  # the starts differ, so do the draws
+
+    data = tomllib.loads(STEER.format(steps=20))
+    data["static"] = [
+        dict(name="block", min=[0.1, 0.0], max=[0.16, 0.06], boundary="particles")
+    ]  # fmt: skip
+    built = build(validate(data))
+    objective = design.Inside(built.groups["water"], *TARGET)
+    blocked = design.Problem(
+        built, design.parse_variables(["gravity_keys.1-3.value.0=-6,6"]), objective, 20
+    )
+    static = np.asarray(built.state.static)
+    assert static.any() and not static.all()
+    u = jnp.asarray(np.full(blocked.dims, 0.9), jnp.float32)
+    value = jax.jit(lambda offset: blocked.value(u, None, offset)[0])
+    plain = value(jnp.zeros(built.state.position.shape, jnp.float32))
+    shove = 0.5 * built.config.spacing
+    on_static = jnp.where(jnp.asarray(static)[:, None], shove, 0.0).astype(jnp.float32)
+    on_fluid = jnp.where(jnp.asarray(static)[:, None], 0.0, shove).astype(jnp.float32)
+    assert float(value(on_static)) == float(plain)
+    assert abs(float(value(on_fluid)) - float(plain)) > 1e-4
+
+
 # ----------------------------------------------------------------------------- the command
 
 
@@ -314,7 +352,7 @@ def test_jpbf_design_writes_the_best_design_and_refuses_bad_input(tmp_path, caps
     code = main(
         common
         + ["--region", "0.25,0,0.4,0.2", "--method", "random,cma", "--rollouts", "8"]
-        + ["--out", str(out)]
+        + ["--assess", "0", "--out", str(out)]
     )
     assert code == 0
     document = json.loads(out.read_text())
@@ -323,9 +361,24 @@ def test_jpbf_design_writes_the_best_design_and_refuses_bad_input(tmp_path, caps
     assert best["objective"] == max(max(r["best"]) for r in document["runs"])
     assert set(best["overrides"]) == {f"gravity_keys.{k}.value" for k in (1, 2, 3)}
     assert "run it: jpbf run" in capsys.readouterr().out
+    # Assessed (the default), the winner is the run whose best design scores best over the
+    # perturbed starts, and the file says so.
+    out = tmp_path / "assessed.json"
+    code = main(
+        common
+        + ["--region", "0.25,0,0.4,0.2", "--method", "random,cma", "--rollouts", "8"]
+        + ["--assess", "4", "--out", str(out)]
+    )
+    assert code == 0
+    document = json.loads(out.read_text())
+    scores = [r["assessed"]["mean"] for r in document["runs"]]
+    assert all(len(r["assessed"]["values"]) == 4 for r in document["runs"])
+    assert document["best"]["assessed"]["mean"] == max(scores)
+    assert "assessed" in capsys.readouterr().out
     for extra, words in [
         (["--region", "0.25,0,0.4"], "--region expects 4 numbers"),
         (["--region", "0.25,0,0.4,0.2", "--method", "newton"], "--method: unknown newton"),
+        (["--region", "0.25,0,0.4,0.2", "--assess", "1"], "--assess must be 0"),
     ]:
         code = main(common + extra + ["--rollouts", "4", "--out", str(tmp_path / "x.json")])
         err = capsys.readouterr().err

@@ -59,6 +59,13 @@ def add_parser(sub) -> None:
         help="restarts: steps without a new best before an ascent restarts",
     )
     design.add_argument(
+        "--assess",
+        type=int,
+        default=16,
+        help="score each run's best design over this many starts whose fluid is moved by "
+        "1e-4 spacings, and pick the winner by that mean (0: by the best single rollout)",
+    )
+    design.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="scene overrides"
     )
     design.add_argument("--out", required=True, help="the result (JSON)")
@@ -95,6 +102,8 @@ def cmd_design(args) -> int:
     import sys
     import time
 
+    import numpy as np
+
     from jpbf.inverse import design
     from jpbf.scene import build, load
 
@@ -110,6 +119,8 @@ def cmd_design(args) -> int:
         raise UsageError("give a budget: --seconds, --rollouts or both")
     if args.batch < 2:
         raise UsageError("--batch must be at least 2")
+    if args.assess < 0 or args.assess == 1:
+        raise UsageError("--assess must be 0 (off) or at least 2 starts")
     scene = load(args.scene, _set_values(args.set))
     built = build(scene)
     variables = design.parse_variables(args.vars)
@@ -121,7 +132,7 @@ def cmd_design(args) -> int:
         f"{scene.data.get('name', 'scene')}: {problem.dims} variables, {scene.steps} steps, "
         f"{built.state.n_particles} particles; the scene's design scores {start_value:.4g}"
     )
-    runs = []
+    runs, assessed = [], {}
     for seed in range(args.seeds):
         for method in methods:
             history = design.optimise(
@@ -139,15 +150,24 @@ def cmd_design(args) -> int:
             )
             runs.append(history)
             best = history.best[-1] if history.best else float("nan")
-            print(
+            line = (
                 f"  {method:9s} seed {seed}: best {best:.4g} after {len(history.value)} "
                 f"rollouts, {history.seconds[-1] if history.seconds else 0:.1f} s "
                 f"(+{history.compile_seconds:.1f} s compiling)"
             )
+            if args.assess and history.best_design is not None:
+                score = evaluators.assess(history.best_design, args.assess)
+                assessed[id(history)] = score
+                line += f"; assessed {score.mean:.4g} ± {score.standard_error:.2g}"
+            print(line)
     finished = [h for h in runs if h.best_design is not None]
     if not finished:
         raise UsageError("no design was evaluated within the budget; raise --seconds")
-    winner = max(finished, key=lambda h: h.best[-1])
+    if assessed:  # through a chaotic flow the best single rollout is partly luck
+        scored = [h for h in finished if np.isfinite(assessed[id(h)].mean)]
+        winner = max(scored or finished, key=lambda h: assessed[id(h)].mean)
+    else:
+        winner = max(finished, key=lambda h: h.best[-1])
     overrides = problem.overrides(winner.best_design)
     document = dict(
         scene=scene.data.get("name", "scene"),
@@ -165,13 +185,18 @@ def cmd_design(args) -> int:
             objective=winner.as_dict()["best"][-1],  # as its run records it
             values=dict(zip([v.key for v in variables], problem.values_of(winner.best_design))),
             overrides=overrides,
+            assessed=assessed[id(winner)].as_dict() if assessed else None,
         ),
-        runs=[h.as_dict() for h in runs],
+        runs=[
+            h.as_dict() | ({"assessed": assessed[id(h)].as_dict()} if id(h) in assessed else {})
+            for h in runs
+        ],
     )
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(document, indent=1, default=float))
     os.replace(tmp, out)  # atomic: a reader never sees half a file
-    print(f"best {winner.best[-1]:.4g} ({winner.method}, seed {winner.seed}) -> {out}")
+    score = f", assessed {assessed[id(winner)].mean:.4g}" if assessed else ""
+    print(f"best {winner.best[-1]:.4g}{score} ({winner.method}, seed {winner.seed}) -> {out}")
     print(f"run it: jpbf run {args.scene} {_set_options(overrides)}")
     return 0
 

@@ -43,6 +43,11 @@ Methods (`METHODS`), each charged the rollouts it runs:
 
 The gradient methods step with Adam in the unit cube, projected onto it. Every design any
 method evaluates counts toward its best so far.
+
+Through a chaotic flow one rollout is one draw: a start moved by a ten-thousandth of a
+spacing scores differently, and the best of a thousand draws is partly luck, more so the
+more designs a method evaluates. `Evaluators.assess` scores a design over many such starts;
+compare methods by their best designs' assessed means, not by their best single rollouts.
 """
 
 from __future__ import annotations
@@ -267,12 +272,18 @@ class Problem:
             changed[field] = current.at[index].set(value.astype(current.dtype))
         return dataclasses.replace(params, **changed)
 
-    def value(self, u, clip=None):
-        """(objective, overflowed) of design u; `clip`, the rollout's per-step gradient clip."""
+    def value(self, u, clip=None, offset=None):
+        """(objective, overflowed) of design u; `clip`, the rollout's per-step gradient clip;
+        `offset`, [N, dim] metres added to the fluid's starting positions (static particles
+        stay), for `Evaluators.assess`."""
         params = self.params(u)
         spacing = self.built.config.spacing
+        state = self.built.state
+        if offset is not None:
+            moved = jnp.where(state.dynamic[:, None], offset.astype(state.position.dtype), 0.0)
+            state = dataclasses.replace(state, position=state.position + moved)
         state, lists = self.sim.rollout(
-            params, self.built.state, self.neighbors, self.steps - self.window + 1, clip=clip
+            params, state, self.neighbors, self.steps - self.window + 1, clip=clip
         )
         total = self.objective(state, spacing)
         if self.window > 1:
@@ -359,6 +370,7 @@ class History:
     value: list = dataclasses.field(default_factory=list)
     best: list = dataclasses.field(default_factory=list)
     best_design: np.ndarray | None = None
+    mean_design: np.ndarray | None = None  # CMA-ES: its distribution's mean at the end
     alphas: list = dataclasses.field(default_factory=list)
     compile_seconds: float = 0.0
 
@@ -384,12 +396,35 @@ class History:
             value=_significant(self.value),
             best=_significant(self.best),
             best_design=None if self.best_design is None else self.best_design.tolist(),
+            mean_design=None if self.mean_design is None else self.mean_design.tolist(),
             alphas=_significant(self.alphas),
         )
 
 
 def _significant(values, digits: int = 7) -> list:
     return [float(f"{v:.{digits}g}") for v in values]
+
+
+@dataclasses.dataclass(frozen=True)
+class Assessment:
+    """One design's objective over starts whose fluid is moved by a tiny random offset:
+    through a chaotic flow a single rollout is one draw of many, and the best of thousands
+    of draws is partly luck. `mean` is what the design scores; `standard_error`, of that
+    mean; `values`, every draw's (NaN where the lists overflowed)."""
+
+    mean: float
+    standard_error: float
+    values: np.ndarray
+    jitter: float  # the offsets' standard deviation, in spacings
+
+    def as_dict(self) -> dict:
+        return dict(
+            mean=float(f"{self.mean:.7g}"),
+            standard_error=float(f"{self.standard_error:.3g}"),
+            draws=len(self.values),
+            jitter_spacings=self.jitter,
+            values=_significant(self.values),
+        )
 
 
 class Evaluators:
@@ -401,6 +436,9 @@ class Evaluators:
         dtype = problem.built.params.dt.dtype
         self.dtype = dtype
         self._values = jax.jit(jax.vmap(problem.value))
+        self._perturbed = jax.jit(
+            jax.vmap(lambda u, offset: problem.value(u, None, offset), in_axes=(None, 0))
+        )
         grad = jax.value_and_grad(lambda u, c: problem.value(u, c), has_aux=True)
         self._exact = jax.jit(jax.vmap(lambda u: grad(u, None)))
         self._clipped = jax.jit(jax.vmap(lambda u: grad(u, jnp.asarray(clip, dtype))))
@@ -413,6 +451,28 @@ class Evaluators:
         call = self._clipped if clipped else self._exact
         (value, over), grad = call(jnp.asarray(designs, self.dtype))
         return np.asarray(value, float), np.asarray(over, bool), np.asarray(grad, float)
+
+    def assess(self, u, draws: int = 16, jitter: float = 1e-4, seed: int = 0) -> Assessment:
+        """Design u's objective from `draws` starts, the fluid's positions moved by normal
+        offsets of `jitter` spacings (far below any tolerance a design is built to, above
+        float32's rounding). The same seed gives every design the same starts, so that two
+        designs' assessments differ by the designs, not by the draws."""
+        state = self.problem.built.state
+        rng = np.random.default_rng(seed)
+        scale = jitter * self.problem.built.config.spacing
+        chunk = min(draws, 8)  # a few starts at a time: memory bounded, one compilation
+        padded = -(-draws // chunk) * chunk
+        offsets = scale * rng.standard_normal((padded, *state.position.shape))
+        u = jnp.asarray(np.clip(u, 0.0, 1.0), self.dtype)
+        values = []
+        for k in range(0, padded, chunk):
+            value, over = self._perturbed(u, jnp.asarray(offsets[k : k + chunk], self.dtype))
+            values += [np.nan if o else float(v) for v, o in zip(value, over)]
+        values = np.array(values[:draws])
+        kept = values[np.isfinite(values)]
+        mean = float(kept.mean()) if kept.size else float("nan")
+        error = float(kept.std(ddof=1) / np.sqrt(kept.size)) if kept.size > 1 else float("nan")
+        return Assessment(mean, error, values, jitter)
 
 
 def optimise(
@@ -488,6 +548,7 @@ def optimise(
             history.record(start_clock, designs, values, over)
             worst = np.nanmin(values[~over]) if np.any(~over) else 0.0
             es.tell(list(designs), [-(v if np.isfinite(v) else worst) for v in values])
+        history.mean_design = np.clip(np.asarray(es.mean, float), 0.0, 1.0)
         return history
     # Gradient ascent with Adam, projected onto the cube.
     u, m, v = u0.copy(), np.zeros(n), np.zeros(n)

@@ -163,6 +163,75 @@ def test_standard_errors_of_clipped_observations_match_the_spread_over_noise_dra
     )
 
 
+def test_the_bootstrap_spread_matches_refits_where_the_loss_is_rough():
+    # A rough loss, as through a chaotic rollout: a linear model g·t plus a wiggle b·sin(ωt)
+    # in a direction h the data cannot tell from noise. The wiggle makes the model steep at
+    # every point, so the Gauss–Newton error is small; the least-squares fit still jumps
+    # from wiggle to wiggle with the noise. The Monte Carlo reference: 400 noise draws about
+    # the truth, each fitted by least squares over a fine grid. The bootstrap, from each
+    # of 40 of those fits alone, must match their spread; Gauss–Newton does not. Without
+    # the wiggle all three agree.
+    rng = np.random.default_rng(4)
+    m, t0, noise = 200, 0.3, 0.2
+    g = rng.normal(0, 1, m) / math.sqrt(m)
+    h = rng.normal(0, 1, m)
+    h -= (h @ g) / (g @ g) * g
+    h /= np.linalg.norm(h)
+    grid = np.linspace(-1.5, 2.1, 7201)
+    for b, gauss_newton_ratio in ((0.1, (1.25, np.inf)), (0.0, (0.9, 1.1))):
+
+        def model(t, b=b):
+            return 0.5 + g * t + b * h * np.sin(40 * t), (g + 40 * b * h * np.cos(40 * t))[:, None]
+
+        table = np.array([model(t)[0] for t in grid])
+        fits, gauss_newton, boot = [], [], []
+        for i in range(400):
+            y = model(t0)[0] + rng.normal(0, noise, m)
+            t = grid[np.argmin(np.sum((table - y) ** 2, axis=1))]
+            f, jac = model(t)
+            se = identify._standard_errors(jac, f - y, noise)[0]
+            fits.append(t)
+            gauss_newton.append(se)
+            if i < 40:
+                step = 8 * se / 16
+                for _ in range(4):  # widened while refits reach the edge, as a fit does
+                    offsets = step * np.arange(-16, 17)
+                    predictions = np.array([model(t + d)[0] for d in offsets])
+                    out = identify.bootstrap_spread(predictions, offsets, 16, noise, seed=i)
+                    if out["at_edge"] <= 0.01:
+                        break
+                    step *= 2
+                boot.append(out["spread"])
+        spread = float(np.std(fits, ddof=1))
+        low, high = gauss_newton_ratio
+        assert low < spread / np.mean(gauss_newton) < high, (b, spread, np.mean(gauss_newton))
+        assert 0.85 < np.mean(boot) / spread < 1.15, (b, spread, np.mean(boot))
+
+
+def test_the_bootstrap_clips_its_synthetic_observations_as_the_observation_is():
+    # A clipped ramp (as occupancy: a covered fraction in [0, 1], noise added, clipped
+    # again). Refits to synthetic observations clipped as the real ones are scatter as fits
+    # to 800 real noise draws about the truth (the Monte Carlo reference), and share their
+    # bias: clipped noise is biased near 0 and 1, and so are the fits. Unclipped synthetic
+    # noise would miss the bias (its shift is 0).
+    rng = np.random.default_rng(6)
+    g = np.linspace(-1.0, 3.0, 200)
+    theta, noise, draws = 0.8, 0.15, 800
+    grid = np.linspace(0.4, 1.3, 9001)
+    table = np.clip(grid[:, None] * g, 0, 1)
+    fits = []
+    for _ in range(draws):
+        y = np.clip(np.clip(theta * g, 0, 1) + rng.normal(0, noise, g.size), 0, 1)
+        fits.append(grid[np.argmin(np.sum((table - y) ** 2, axis=1))])
+    offsets = 0.012 * np.arange(-16, 17)
+    predictions = np.clip((theta + offsets)[:, None] * g, 0, 1)
+    out = identify.bootstrap_spread(predictions, offsets, 16, noise, (0.0, 1.0), draws)
+    spread, bias = float(np.std(fits, ddof=1)), float(np.mean(fits)) - theta
+    assert 0.85 < out["spread"] / spread < 1.15, (out, spread)
+    assert out["at_edge"] == 0.0 and bias < -4 * spread / math.sqrt(draws)
+    assert abs(out["shift"] - bias) < 3 * math.sqrt(2 / draws) * spread, (out, bias)
+
+
 def test_standard_errors_of_a_jacobian_that_is_not_finite_are_infinite():
     # Forward mode through a rollout can give a non-finite Jacobian where the loss is finite:
     # no standard error may come out of it (an SVD of it would not even converge).

@@ -832,6 +832,12 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
     names = _flat_names(ident)
     gram = jac.T @ jac
     se = _standard_errors(jac, r, _noise_in_residuals(target)) if finite else np.full(p, inf)
+    # One parameter: also the spread of refits to noise drawn about the fitted prediction
+    # (`bootstrap_spread`), which sees how the observation bends over the errors' range;
+    # the error is the larger of the two.
+    boot = _bootstrap(ident, x, r, count, se) if finite and p == 1 else None
+    if boot is not None:
+        se = np.maximum(se, boot["spread"])
     errors, relative = {}, {}
     for j, name in enumerate(names):
         if _positive(ident, j):
@@ -841,6 +847,8 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
         else:
             errors[name] = {"value": float(x[j]), "standard_error": float(se[j])}
             relative[name] = float(se[j] / max(abs(x[j]), 1e-12))
+        if boot is not None:
+            errors[name]["bootstrap"] = {k: v for k, v in boot.items() if k != "spread"}
     # Identifiable: each value known to 10 % (one standard error) from this observation.
     # Also reported: how much a 10 % change moves the observation (RMS, in its spread).
     sensitivity = np.linalg.norm(jac, axis=0) * np.log(1.1) / math.sqrt(m)
@@ -915,6 +923,73 @@ def _standard_errors(jac, r, noise: float | None = None) -> np.ndarray:
     with np.errstate(invalid="ignore"):  # 0 · ∞ where a parameter is outside a null direction
         variance = np.where(weights > 1e-12, weights * inverse, 0.0).sum(axis=1)
     return np.sqrt(sigma2 * variance) / scale
+
+
+def bootstrap_spread(
+    predictions, offsets, fitted: int, sigma: float, clip=None, draws: int = 400, seed: int = 0
+) -> dict:
+    """The spread of one parameter refitted to synthetic observations, each the fitted
+    prediction plus normal noise of `sigma`, clipped to `clip` (low, high) as the
+    observation's values are, refitted by least squares over a grid of the parameter.
+    `predictions` [G, M] are the model's values at the grid's points, `offsets` [G] the
+    points' offsets from the fit (evenly spaced), `fitted` the grid's index of the fit.
+
+    A parametric bootstrap (Efron & Tibshirani 1993, ch. 6) over a grid: where the
+    observation bends over the range the errors span (a side on which the loss is flat,
+    pixels that fill up or empty), refits scatter further than the Gauss–Newton error of
+    the linear model says. Returns the refits' standard deviation (`spread`), their mean
+    offset from the fit (`shift`) and the fraction that ended on the grid's edge
+    (`at_edge`: the spread is then a lower bound)."""
+    predictions = np.asarray(predictions, float)
+    offsets = np.asarray(offsets, float)
+    rng = np.random.default_rng(seed)
+    synthetic = predictions[fitted] + rng.normal(0.0, sigma, (draws, predictions.shape[1]))
+    if clip is not None:
+        synthetic = np.clip(synthetic, *clip)
+    # Each refit's loss over the grid, |p_g − y_b|², less the |y_b|² all points share.
+    loss = np.sum(predictions**2, axis=1)[:, None] - 2 * predictions @ synthetic.T
+    best = np.argmin(loss, axis=0)
+    refit = offsets[best].copy()
+    inner = (best > 0) & (best < len(offsets) - 1)
+    k, cols = best[inner], np.nonzero(inner)[0]
+    a, b, c = loss[k - 1, cols], loss[k, cols], loss[k + 1, cols]
+    curve = a - 2 * b + c
+    with np.errstate(invalid="ignore", divide="ignore"):  # the parabola's vertex
+        vertex = np.where(curve > 0, 0.5 * (a - c) / curve, 0.0)
+    refit[inner] += np.clip(vertex, -0.5, 0.5) * (offsets[1] - offsets[0])
+    return {
+        "spread": float(np.std(refit, ddof=1)),
+        "shift": float(np.mean(refit)),
+        "at_edge": float(np.mean(~inner)),
+        "draws": draws,
+    }
+
+
+def _bootstrap(ident: Identification, x, r, count: int, se) -> dict | None:
+    """`bootstrap_spread` of a one-parameter fit at `x` (log space for a positive field):
+    a grid of 33 points over ±8 Gauss–Newton errors (at least ±0.02), cut at the box, twice
+    as wide (up to ±1) while more than 1 % of the refits end on its edge; the noise the known
+    one or the residual's, the larger (`_standard_errors`). None where no grid can be laid
+    (an infinite error, a zero noise, a rollout that is not finite)."""
+    target = ident.target
+    sigma2 = max(float(np.sum(r**2) / max(r.size - 1, 1)), (_noise_in_residuals(target) or 0) ** 2)
+    if not np.isfinite(se[0]) or sigma2 == 0.0:
+        return None
+    observed = np.asarray(target.values[:count], float).ravel()
+    clip = {"occupancy": (0.0, 1.0), "height": (0.0, inf)}.get(target.kind)
+    step, out = max(8 * float(se[0]), 0.02) / 16, None
+    while step <= 1 / 16 and (out is None or out["at_edge"] > 0.01):
+        offsets = step * np.arange(-16, 17)
+        offsets = offsets[(x[0] + offsets >= ident.low[0]) & (x[0] + offsets <= ident.high[0])]
+        rows = [ident.jacobian(np.array([x[0] + d]), count)[0] for d in offsets]
+        predictions = observed + np.asarray(rows) * target.scale
+        if len(offsets) < 3 or not np.all(np.isfinite(predictions)):
+            return out
+        fitted = int(np.argmin(np.abs(offsets)))
+        sigma = math.sqrt(sigma2) * target.scale
+        out = bootstrap_spread(predictions, offsets, fitted, sigma, clip) | {"width": 16 * step}
+        step *= 2
+    return out
 
 
 def _noise_in_residuals(target) -> float | None:

@@ -349,13 +349,13 @@ def test_jpbf_design_writes_the_best_design_and_refuses_bad_input(tmp_path, caps
         "design", str(path), "--vars", "gravity_keys.1-3.value.0=-6,6",
         "--objective", "inside", "--group", "water",
     ]  # fmt: skip
-    code = main(
-        common
-        + ["--region", "0.25,0,0.4,0.2", "--method", "random,cma", "--rollouts", "8"]
-        + ["--assess", "0", "--out", str(out)]
-    )
-    assert code == 0
-    document = json.loads(out.read_text())
+
+    def designed(assess, out):
+        options = ["--region", "0.25,0,0.4,0.2", "--method", "random,cma", "--rollouts", "8"]
+        assert main(common + options + ["--assess", assess, "--out", str(out)]) == 0
+        return json.loads(out.read_text())
+
+    document = designed("0", out)
     assert {r["method"] for r in document["runs"]} == {"random", "cma"}
     best = document["best"]
     assert best["objective"] == max(max(r["best"]) for r in document["runs"])
@@ -363,14 +363,7 @@ def test_jpbf_design_writes_the_best_design_and_refuses_bad_input(tmp_path, caps
     assert "run it: jpbf run" in capsys.readouterr().out
     # Assessed (the default), the winner is the run whose best design scores best over the
     # perturbed starts, and the file says so.
-    out = tmp_path / "assessed.json"
-    code = main(
-        common
-        + ["--region", "0.25,0,0.4,0.2", "--method", "random,cma", "--rollouts", "8"]
-        + ["--assess", "4", "--out", str(out)]
-    )
-    assert code == 0
-    document = json.loads(out.read_text())
+    document = designed("4", tmp_path / "assessed.json")
     scores = [r["assessed"]["mean"] for r in document["runs"]]
     assert all(len(r["assessed"]["values"]) == 4 for r in document["runs"])
     assert document["best"]["assessed"]["mean"] == max(scores)

@@ -837,6 +837,7 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
     # the error is the larger of the two.
     boot = _bootstrap(ident, x, r, count, se) if finite and p == 1 else None
     if boot is not None:
+        boot["gauss_newton"] = float(se[0])  # both in log space for a positive field
         se = np.maximum(se, boot["spread"])
     errors, relative = {}, {}
     for j, name in enumerate(names):
@@ -848,7 +849,7 @@ def _checks(ident: Identification, x, loss: float, count: int, smooth: dict):
             errors[name] = {"value": float(x[j]), "standard_error": float(se[j])}
             relative[name] = float(se[j] / max(abs(x[j]), 1e-12))
         if boot is not None:
-            errors[name]["bootstrap"] = {k: v for k, v in boot.items() if k != "spread"}
+            errors[name]["bootstrap"] = boot
     # Identifiable: each value known to 10 % (one standard error) from this observation.
     # Also reported: how much a 10 % change moves the observation (RMS, in its spread).
     sensitivity = np.linalg.norm(jac, axis=0) * np.log(1.1) / math.sqrt(m)
@@ -969,8 +970,9 @@ def _bootstrap(ident: Identification, x, r, count: int, se) -> dict | None:
     """`bootstrap_spread` of a one-parameter fit at `x` (log space for a positive field):
     a grid of 33 points over ±8 Gauss–Newton errors (at least ±0.02), cut at the box, twice
     as wide (up to ±1) while more than 1 % of the refits end on its edge; the noise the known
-    one or the residual's, the larger (`_standard_errors`). None where no grid can be laid
-    (an infinite error, a zero noise, a rollout that is not finite)."""
+    one or the residual's, the larger (`_standard_errors`). None where no grid is laid: an
+    error beyond ±1/8 (the value is not identifiable to 10 % anyway), a zero noise, a
+    rollout that is not finite."""
     target = ident.target
     sigma2 = max(float(np.sum(r**2) / max(r.size - 1, 1)), (_noise_in_residuals(target) or 0) ** 2)
     if not np.isfinite(se[0]) or sigma2 == 0.0:

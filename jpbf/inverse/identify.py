@@ -979,18 +979,24 @@ def _bootstrap(ident: Identification, x, r, count: int, se) -> dict | None:
         return None
     observed = np.asarray(target.values[:count], float).ravel()
     clip = {"occupancy": (0.0, 1.0), "height": (0.0, inf)}.get(target.kind)
-    step, out = max(8 * float(se[0]), 0.02) / 16, None
-    while step <= 1 / 16 and (out is None or out["at_edge"] > 0.01):
-        offsets = step * np.arange(-16, 17)
-        offsets = offsets[(x[0] + offsets >= ident.low[0]) & (x[0] + offsets <= ident.high[0])]
-        rows = [ident.jacobian(np.array([x[0] + d]), count)[0] for d in offsets]
-        predictions = observed + np.asarray(rows) * target.scale
-        if len(offsets) < 3 or not np.all(np.isfinite(predictions)):
+    base = max(8 * float(se[0]), 0.02) / 16
+    sigma = math.sqrt(sigma2) * target.scale
+    rows = {}  # residuals by offset in steps of `base`: a wider grid reuses every other point
+    scale, out = 1, None
+    while scale * base <= 1 / 16 and (out is None or out["at_edge"] > 0.01):
+        keys = [scale * k for k in range(-16, 17)]
+        keys = [k for k in keys if ident.low[0] <= x[0] + k * base <= ident.high[0]]
+        for k in keys:
+            if k not in rows:
+                rows[k] = ident.jacobian(np.array([x[0] + k * base]), count)[0]
+        offsets = base * np.array(keys, float)
+        predictions = observed + np.asarray([rows[k] for k in keys]) * target.scale
+        if len(keys) < 3 or not np.all(np.isfinite(predictions)):
             return out
         fitted = int(np.argmin(np.abs(offsets)))
-        sigma = math.sqrt(sigma2) * target.scale
-        out = bootstrap_spread(predictions, offsets, fitted, sigma, clip) | {"width": 16 * step}
-        step *= 2
+        out = bootstrap_spread(predictions, offsets, fitted, sigma, clip)
+        out["width"] = 16 * scale * base
+        scale *= 2
     return out
 
 

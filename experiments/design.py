@@ -5,6 +5,7 @@ or more design variables.
     python experiments/design.py [--problems steer,pour,slosh] [--seconds 60] [--seeds 5]
                                  [--methods mixed,mixed_clipped,smoothed,clipped,random,cma]
     python experiments/design.py --problems steer --variance 64   # the estimators' variances
+    python experiments/design.py --directions 16   # does the gradient point uphill?
 
 Problems (scenes written here, small enough for a 2-core CPU):
 
@@ -277,6 +278,51 @@ def estimator_variances(problem, samples: int, sigma: float, seed: int = 0) -> d
     return out
 
 
+def gradient_directions(
+    problem, draws: int, nearby: int = 4, radius: float = 0.01, random: int = 4, seed: int = 0
+) -> dict:
+    """Whether a gradient at the scene's design u0 says where the objective rises, judged by
+    the objective as `Evaluators.assess` scores it (over `draws` perturbed starts):
+
+    - the exact and the clipped gradient at u0 and at `nearby` designs u0 + radius·z (box
+      units): the cosines between u0's and theirs (a gradient that carries information is
+      nearly the same a hundredth of the box away);
+    - the assessed change of the objective a step t along +ĝ and −ĝ (ĝ the unit gradient at
+      u0), and along ± `random` random unit directions, for t = 0.03 and 0.1: uphill, +ĝ
+      gains and −ĝ loses, more than a random direction does."""
+    rng = np.random.default_rng(seed)
+    u0 = problem.start
+    designs = np.clip(u0[None] + radius * rng.standard_normal((nearby + 1, problem.dims)), 0, 1)
+    designs[0] = u0
+    evaluators = design.Evaluators(problem)
+    base = evaluators.assess(u0, draws)
+    out = dict(draws=draws, radius=radius, nearby=nearby, scene_design=base.as_dict())
+
+    def change(direction, t):
+        return [
+            evaluators.assess(np.clip(u0 + sign * t * direction, 0, 1), draws).mean - base.mean
+            for sign in (1.0, -1.0)
+        ]
+
+    steps = (0.03, 0.1)
+    for label, clipped in (("exact", False), ("clipped", True)):
+        _, over, grads = evaluators.gradients(designs, clipped=clipped)
+        norms = np.linalg.norm(grads, axis=1)
+        unit = grads / np.where(norms > 0, norms, 1.0)[:, None]
+        out[label] = dict(
+            norm=float(norms[0]),
+            cosines_nearby=[float(c) for c in unit[1:] @ unit[0]],
+            overflowed=bool(np.any(over)),
+            along={f"{t:g}": dict(zip(("plus", "minus"), change(unit[0], t))) for t in steps},
+        )
+    directions = rng.standard_normal((random, problem.dims))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    out["random"] = {
+        f"{t:g}": [dict(zip(("plus", "minus"), change(d, t))) for d in directions] for t in steps
+    }
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--problems", default="steer,pour,slosh")
@@ -301,6 +347,13 @@ def main(argv=None) -> int:
         help="only this many gradients at σ = 0.05 about each problem's scene design: the "
         "estimators' variances (results/design_variance.json)",
     )
+    parser.add_argument(
+        "--directions",
+        type=int,
+        default=0,
+        help="only: does the gradient at each problem's scene design point uphill, judged by "
+        "designs assessed over this many starts (results/design_directions.json)",
+    )
     args = parser.parse_args(argv)
     if args.replot:
         plot(json.loads(Path(args.out).read_text()), Path(args.out).with_suffix(".png"))
@@ -312,6 +365,23 @@ def main(argv=None) -> int:
             result["problems"][name] = row
             print(name, json.dumps(row), flush=True)
         out = RESULTS / "design_variance.json"
+        out.write_text(json.dumps(result, indent=1, default=float) + "\n")
+        print(f"wrote {out}")
+        return 0
+    if args.directions:
+        result = dict(
+            command=f"python experiments/design.py --problems {args.problems} "
+            f"--directions {args.directions}",
+            date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            hardware=f"{platform.machine()} CPU, 2 cores",
+            provenance=provenance(),
+            problems={},
+        )
+        for name in args.problems.split(","):
+            row = gradient_directions(PROBLEMS[name](args.small), args.directions)
+            result["problems"][name] = row
+            print(name, json.dumps(row, default=float), flush=True)
+        out = RESULTS / "design_directions.json"
         out.write_text(json.dumps(result, indent=1, default=float) + "\n")
         print(f"wrote {out}")
         return 0

@@ -38,22 +38,6 @@ RESULTS = Path(__file__).parent / "results"
 KEY = "physics.viscosity"
 
 
-def refit_offsets(predictions, offsets, synthetic):
-    """Each synthetic observation's least-squares grid point, refined by a parabola (as
-    `identify.bootstrap_spread` refits)."""
-    loss = np.sum(predictions**2, axis=1)[:, None] - 2 * predictions @ synthetic.T
-    best = np.argmin(loss, axis=0)
-    refit = offsets[best].copy()
-    inner = (best > 0) & (best < len(offsets) - 1)
-    k, cols = best[inner], np.nonzero(inner)[0]
-    a, b, c = loss[k - 1, cols], loss[k, cols], loss[k + 1, cols]
-    curve = a - 2 * b + c
-    with np.errstate(invalid="ignore", divide="ignore"):
-        vertex = np.where(curve > 0, 0.5 * (a - c) / curve, 0.0)
-    refit[inner] += np.clip(vertex, -0.5, 0.5) * (offsets[1] - offsets[0])
-    return refit, ~inner
-
-
 def belt(predictions, offsets, fitted, sigma, clip, draws=400, seed=0):
     """Per grid point: the refits' mean offset, spread, central 68 % range and the fraction
     on the grid's edge, from synthetic observations drawn at that point (the same noise
@@ -62,7 +46,7 @@ def belt(predictions, offsets, fitted, sigma, clip, draws=400, seed=0):
     rows = []
     for g in range(len(offsets)):
         synthetic = np.clip(predictions[g] + noise, *clip)
-        refit, edge = refit_offsets(predictions, offsets, synthetic)
+        refit, inner = identify.refit_on_grid(predictions, offsets, synthetic)
         low, high = np.quantile(refit, [0.1587, 0.8413])
         rows.append(
             dict(
@@ -71,7 +55,7 @@ def belt(predictions, offsets, fitted, sigma, clip, draws=400, seed=0):
                 spread=float(refit.std(ddof=1)),
                 low=float(low),
                 high=float(high),
-                at_edge=float(edge.mean()),
+                at_edge=float(1.0 - inner.mean()),
                 holds_fit=bool(low <= offsets[fitted] <= high),
             )
         )

@@ -947,8 +947,22 @@ def bootstrap_spread(
     synthetic = predictions[fitted] + rng.normal(0.0, sigma, (draws, predictions.shape[1]))
     if clip is not None:
         synthetic = np.clip(synthetic, *clip)
+    refit, inner = refit_on_grid(predictions, offsets, synthetic)
+    return {
+        "spread": float(np.std(refit, ddof=1)),
+        "shift": float(np.mean(refit)),
+        "at_edge": float(np.mean(~inner)),
+        "draws": draws,
+    }
+
+
+def refit_on_grid(predictions, offsets, observations):
+    """Least-squares refits of one parameter over a grid: for each row of `observations`
+    [B, M], the offset (of `offsets` [G], evenly spaced) whose prediction (`predictions`
+    [G, M]) is nearest, refined by the parabola through it and its neighbours. Returns the
+    refits [B] and whether each fell inside the grid's edges [B]."""
     # Each refit's loss over the grid, |p_g − y_b|², less the |y_b|² all points share.
-    loss = np.sum(predictions**2, axis=1)[:, None] - 2 * predictions @ synthetic.T
+    loss = np.sum(predictions**2, axis=1)[:, None] - 2 * predictions @ observations.T
     best = np.argmin(loss, axis=0)
     refit = offsets[best].copy()
     inner = (best > 0) & (best < len(offsets) - 1)
@@ -958,12 +972,7 @@ def bootstrap_spread(
     with np.errstate(invalid="ignore", divide="ignore"):  # the parabola's vertex
         vertex = np.where(curve > 0, 0.5 * (a - c) / curve, 0.0)
     refit[inner] += np.clip(vertex, -0.5, 0.5) * (offsets[1] - offsets[0])
-    return {
-        "spread": float(np.std(refit, ddof=1)),
-        "shift": float(np.mean(refit)),
-        "at_edge": float(np.mean(~inner)),
-        "draws": draws,
-    }
+    return refit, inner
 
 
 def _bootstrap(ident: Identification, x, r, count: int, se) -> dict | None:

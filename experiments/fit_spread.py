@@ -3,6 +3,7 @@ jointly (`--fit pair`) or c alone (`--fit c`) from `--draws` observations of one
 each with its own noise draw.
 
     python experiments/fit_spread.py [--fit pair|c] [--problems ...] [--kinds ...] [--draws 16]
+                                     [--noise occupancy=0.005]
 
 Problems (experiments/scenes/): `column_step` (a 2D column released against a step),
 `dam_break_small` and `column_block`; each target run (float32, the hidden values in the
@@ -58,7 +59,7 @@ def spread_of(fits, keys):
     return out
 
 
-def run(problem, kind, draws, tmp, keys):
+def run(problem, kind, draws, tmp, keys, noise):
     target = tmp / f"{problem}.h5"
     if not target.exists():
         jpbf.run(jpbf.load(str(fo.scene_file(problem))), target, force=True, progress=False)
@@ -67,16 +68,16 @@ def run(problem, kind, draws, tmp, keys):
     fits = []
     for seed in range(draws):
         path = tmp / f"{problem}_{kind}_{seed}.{'h5' if kind == 'occupancy' else 'csv'}"
-        observe.write(observe.with_noise(clean, NOISE[kind], seed), path, force=True)
+        observe.write(observe.with_noise(clean, noise, seed), path, force=True)
         row = {"kind": kind, "seed": seed}
-        row |= fo.fit(problem, path, keys, NOISE[kind], STEPS, horizons=(1.0,))
+        row |= fo.fit(problem, path, keys, noise, STEPS, horizons=(1.0,))
         fo.show(row)
         fits.append(row)
     claimed = [f for f in fits if f["success"]]
     summary = dict(
         problem=problem,
         kind=kind,
-        noise=NOISE[kind],
+        noise=noise,
         steps=STEPS,
         draws=draws,
         successes=len(claimed),
@@ -131,8 +132,19 @@ def main():
     parser.add_argument("--kinds", nargs="+", choices=tuple(NOISE), default=list(NOISE))
     parser.add_argument("--draws", type=int, default=16)
     parser.add_argument("--fit", choices=tuple(FITS), default="pair")
+    parser.add_argument(
+        "--noise",
+        action="append",
+        default=[],
+        metavar="KIND=SIGMA",
+        help="another noise for a kind (default occupancy=0.01, height=0.002)",
+    )
     parser.add_argument("--table", action="store_true", help="print the table, run nothing")
     args = parser.parse_args()
+    noises = dict(NOISE)
+    for item in args.noise:
+        kind, value = item.split("=")
+        noises[kind] = float(value)
     out = RESULTS / "fit_spread.json"
     if args.table:
         print(markdown(json.loads(out.read_text())))
@@ -143,19 +155,20 @@ def main():
     if "provenance" in result:  # a file from before runs were listed
         runs.insert(0, {"provenance": result.pop("provenance"), "seconds": result.pop("seconds")})
     keys = FITS[args.fit]
+    runs.append({"provenance": provenance(), "seconds": None})
+    RESULTS.mkdir(exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         for problem in args.problems:
             for kind in args.kinds:
-                check = run(problem, kind, args.draws, Path(tmp), keys)
-                same = (problem, kind, keys)
+                check = run(problem, kind, args.draws, Path(tmp), keys, noises[kind])
+                same = (problem, kind, keys, noises[kind])
                 result["checks"] = [
                     c
                     for c in result["checks"]
-                    if (c["problem"], c["kind"], c.get("keys", FITS["pair"])) != same
+                    if (c["problem"], c["kind"], c.get("keys", FITS["pair"]), c["noise"]) != same
                 ] + [check]
-    runs.append({"provenance": provenance(), "seconds": time.perf_counter() - t0})
-    RESULTS.mkdir(exist_ok=True)
-    out.write_text(json.dumps(result, indent=1, default=float))
+                runs[-1]["seconds"] = time.perf_counter() - t0
+                out.write_text(json.dumps(result, indent=1, default=float))  # each as it ends
     print(markdown(result))
     print(f"wrote {out}")
 

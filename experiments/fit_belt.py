@@ -63,21 +63,17 @@ def belt(predictions, offsets, fitted, sigma, clip, draws=400, seed=0):
 
 
 def grid_about(ident, result, count):
-    """The bootstrap's final grid about the fit: (offsets, predictions, σ, fitted index)."""
+    """The bootstrap's final grid about the fit: (the fit's x, offsets, predictions, σ, the
+    fit's index, the observation's χ² at each point)."""
     x = np.array([math.log(float(np.ravel(result.values[KEY.split(".")[1]])[0]))])
     boot = next(iter(result.standard_errors.values()))["bootstrap"]
-    base = boot["width"] / 16
-    r, _ = ident.jacobian(x, count)
-    noise = identify._noise_in_residuals(ident.target) or 0.0
-    sigma2 = max(float(np.sum(r**2) / max(r.size - 1, 1)), noise**2)
-    keys = [k for k in range(-16, 17) if ident.low[0] <= x[0] + k * base <= ident.high[0]]
+    sigma = identify.bootstrap_noise(ident.target, ident.jacobian(x, count)[0])
+    step = boot["width"] / 16
+    offsets, predictions = identify.grid_predictions(ident, x, count, step, range(-16, 17))
     observed = np.asarray(ident.target.values[:count], float).ravel()
-    rows = [ident.jacobian(np.array([x[0] + k * base]), count)[0] for k in keys]
-    predictions = observed + np.asarray(rows) * ident.target.scale
-    offsets = base * np.array(keys, float)
-    chi2 = np.sum(np.asarray(rows) ** 2, axis=1) / sigma2
+    chi2 = np.sum((predictions - observed) ** 2, axis=1) / sigma**2
     fitted = int(np.argmin(np.abs(offsets)))
-    return x[0], offsets, predictions, math.sqrt(sigma2) * ident.target.scale, fitted, chi2
+    return x[0], offsets, predictions, sigma, fitted, chi2
 
 
 def main():

@@ -983,30 +983,45 @@ def _bootstrap(ident: Identification, x, r, count: int, se) -> dict | None:
     error beyond ±1/8 (the value is not identifiable to 10 % anyway), a zero noise, a
     rollout that is not finite."""
     target = ident.target
-    sigma2 = max(float(np.sum(r**2) / max(r.size - 1, 1)), (_noise_in_residuals(target) or 0) ** 2)
-    if not np.isfinite(se[0]) or sigma2 == 0.0:
+    sigma = bootstrap_noise(target, r)
+    if not np.isfinite(se[0]) or sigma == 0.0:
         return None
-    observed = np.asarray(target.values[:count], float).ravel()
     clip = {"occupancy": (0.0, 1.0), "height": (0.0, inf)}.get(target.kind)
     base = max(8 * float(se[0]), 0.02) / 16
-    sigma = math.sqrt(sigma2) * target.scale
     rows = {}  # residuals by offset in steps of `base`: a wider grid reuses every other point
     scale, out = 1, None
     while scale * base <= 1 / 16 and (out is None or out["at_edge"] > 0.01):
-        keys = [scale * k for k in range(-16, 17)]
-        keys = [k for k in keys if ident.low[0] <= x[0] + k * base <= ident.high[0]]
-        for k in keys:
-            if k not in rows:
-                rows[k] = ident.jacobian(np.array([x[0] + k * base]), count)[0]
-        offsets = base * np.array(keys, float)
-        predictions = observed + np.asarray([rows[k] for k in keys]) * target.scale
-        if len(keys) < 3 or not np.all(np.isfinite(predictions)):
+        steps = [scale * k for k in range(-16, 17)]
+        offsets, predictions = grid_predictions(ident, x, count, base, steps, rows)
+        if len(offsets) < 3 or not np.all(np.isfinite(predictions)):
             return out
         fitted = int(np.argmin(np.abs(offsets)))
         out = bootstrap_spread(predictions, offsets, fitted, sigma, clip)
         out["width"] = 16 * scale * base
         scale *= 2
     return out
+
+
+def bootstrap_noise(target, r) -> float:
+    """The noise of a bootstrap's synthetic observations, in the observation's units: the
+    known one or the residual's `r` (over the values' scale), the larger
+    (`_standard_errors`)."""
+    sigma2 = max(float(np.sum(r**2) / max(r.size - 1, 1)), (_noise_in_residuals(target) or 0) ** 2)
+    return math.sqrt(sigma2) * target.scale
+
+
+def grid_predictions(ident: Identification, x, count: int, step: float, keys, rows=None):
+    """(offsets [G], predictions [G, M]) of a one-parameter fit on the grid x + k·step for
+    k in `keys` (those inside the box), over the first `count` observation times. `rows`, a
+    dict by k, keeps the residuals already computed."""
+    rows = {} if rows is None else rows
+    keys = [k for k in keys if ident.low[0] <= x[0] + k * step <= ident.high[0]]
+    for k in keys:
+        if k not in rows:
+            rows[k] = ident.jacobian(np.array([x[0] + k * step]), count)[0]
+    observed = np.asarray(ident.target.values[:count], float).ravel()
+    residuals = np.asarray([rows[k] for k in keys] or np.zeros((0, observed.size)))
+    return step * np.array(keys, float), observed + residuals * ident.target.scale
 
 
 def _noise_in_residuals(target) -> float | None:

@@ -1,5 +1,9 @@
 """Losses against brute-force references, and parameter identification from synthetic targets."""
 
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -371,7 +375,7 @@ def test_jpbf_fit_with_each_correspondence_free_loss_moves_gravity_to_the_truth(
 
 
 @pytest.mark.float32
-def test_the_step_scene_front_fit_finds_the_truth_or_says_it_did_not(tmp_path, capsys):
+def test_the_step_scene_front_fit_finds_the_truth_or_says_it_did_not(tmp_path):
     """A new user's fit: the column released against a step (c = 0.05, ε = 0.03 hidden,
     100 steps), observed with `jpbf observe --as front` and fitted with `jpbf fit` from
     ε = 0.01. A fit that says `success` has every value within three standard errors (and
@@ -389,7 +393,17 @@ def test_the_step_scene_front_fit_finds_the_truth_or_says_it_did_not(tmp_path, c
     assert cli.main(["observe", str(truth), "--as", "front", "--out", str(front)]) == 0
     argv = ["fit", str(front), "--scene", str(scene), "--params"]
     argv += ["physics.viscosity,physics.vorticity", "--set", "physics.vorticity=0.01"]
-    assert cli.main([*argv, *longer, "--out", str(out)]) == 0, capsys.readouterr().out
+    # The fit runs in a process of its own with XLA's default compiler options: it runs
+    # hundreds of evaluations, which the test session's cheap-compile options slow 2× overall.
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    done = subprocess.run(
+        [sys.executable, "-m", "jpbf.cli", *argv, *longer, "--out", str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     document = json.loads(out.read_text())
     hidden = {"physics.viscosity": 0.05, "physics.vorticity": 0.03}
     taken = [

@@ -330,6 +330,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--every", type=int, default=20, help="truncated: steps per window")
     parser.add_argument("--small", action="store_true", help="a smoke run")
     parser.add_argument("--out", default=str(RESULTS / "design.json"))
     parser.add_argument("--replot", action="store_true", help="the picture from --out only")
@@ -396,11 +397,12 @@ def main(argv=None) -> int:
         provenance=provenance(),
         methods=methods,
         seconds=args.seconds,
+        every=args.every,
         problems={},
     )
     for name in args.problems.split(","):
         problem = PROBLEMS[name](args.small)
-        evaluators = design.Evaluators(problem)
+        evaluators = design.Evaluators(problem, every=args.every)
         t0 = time.perf_counter()
         start = float(evaluators.values(problem.start[None])[0][0])
         print(

@@ -196,6 +196,96 @@ def test_the_exact_design_gradient_matches_central_differences():
         assert float(jnp.max(jnp.abs(grad))) > 1e-3  # the objective moves with the design
 
 
+def _flight_landing(x, v, face, g=9.81, dt=1e-5):
+    """Where and when a particle's free flight from x with velocity v first crosses the
+    height `face` going down, by small explicit steps (a reference for the critic)."""
+    x, v, t = np.array(x, float), np.array(v, float), 0.0
+    while not (x[1] <= face and v[1] <= 0.0):
+        v[1] -= g * dt
+        x += v * dt
+        t += dt
+    return x[0], t
+
+
+def test_the_inside_critic_counts_what_its_free_flight_lands_in_the_box_in_time():
+    """A particle's share of the critic, against its flight integrated in small steps: 1
+    where it is inside the box, or lands in the box's upper face within the time left; 0
+    where it lands beside the box or too late."""
+    lo, hi = (0.5, 0.0), (0.7, 0.1)
+    starts = [  # (position, velocity)
+        ((0.1, 0.5), (1.0, 0.0)),  # lands short of the box
+        ((0.1, 0.5), (1.5, 0.0)),  # lands inside it
+        ((0.1, 0.5), (1.0, 2.0)),  # thrown up, lands inside it later
+        ((0.1, 0.5), (3.0, 0.0)),  # flies over it
+        ((0.6, 0.05), (0.0, 0.0)),  # inside already
+    ]
+    for remaining in (2.0, 0.2):
+        for k, (x, v) in enumerate(starts):
+            state = types.SimpleNamespace(
+                position=jnp.asarray([x], jnp.float64), velocity=jnp.asarray([v], jnp.float64)
+            )
+            critic = design.Inside(np.array([True]), lo, hi, width=1e-4)
+            got = float(critic.critic(state, 0.01, remaining, np.array([0.0, -9.81])))
+            if lo[0] < x[0] < hi[0] and lo[1] < x[1] < hi[1]:
+                expected = 1.0
+            else:
+                landing, when = _flight_landing(x, v, hi[1])
+                expected = float(lo[0] < landing < hi[0] and when < remaining)
+            assert got == pytest.approx(expected, abs=1e-3), (k, remaining, got)
+
+
+def test_the_truncated_gradient_is_each_window_s_own_against_central_differences():
+    """The "truncated" surrogate's gradient (float64, 30 steps in windows of 10) against the
+    sum over windows of central differences of the critic at each window's end, each rolled
+    from the window's start state with that state held fixed; its objective is the plain
+    rollout's."""
+    with jax.enable_x64(True):
+        scene = _scene(30)
+        built = build(scene, dtype="float64")
+        objective = design.Inside(built.groups["water"], (0.25, 0.0), (0.4, 0.05))
+        variables = design.parse_variables(["gravity_keys.1-3.value.0=-6,6"])
+        problem = design.Problem(built, variables, objective, scene.steps)
+        u = np.array([0.7, 0.6, 0.4])
+        every, spacing = 10, built.config.spacing
+        gravity = np.asarray(built.params.gravity)
+        grad, (value, over) = jax.grad(
+            lambda v: problem.truncated(jnp.asarray(v), every), has_aux=True
+        )(jnp.asarray(u))
+        assert not bool(over)
+        assert float(value) == pytest.approx(float(problem.value(jnp.asarray(u))[0]), abs=1e-9)
+
+        @jax.jit
+        def window_read(v, state, lists, end):
+            state, _ = problem.sim.rollout(problem.params(v), state, lists, every)
+            remaining = (problem.steps - end) * built.params.dt
+            return objective.critic(state, spacing, remaining, gravity)
+
+        starts, carry = [], (built.state, problem.neighbors)
+        for k in range(3):
+            starts.append(carry)
+            carry = problem.sim.rollout(problem.params(jnp.asarray(u)), *carry, every)
+        eps, fd = 1e-5, np.zeros(3)
+        for j in range(3):
+            step = np.zeros(3)
+            step[j] = eps
+            for k, (state, lists) in enumerate(starts):
+                end = (k + 1) * every
+                up = window_read(jnp.asarray(u + step), state, lists, end)
+                down = window_read(jnp.asarray(u - step), state, lists, end)
+                fd[j] += (float(up) - float(down)) / (2 * eps)
+        np.testing.assert_allclose(np.asarray(grad), fd, rtol=2e-3, atol=1e-6)
+        assert np.max(np.abs(fd)) > 1e-3  # the critic moves with the design
+
+
+def test_an_objective_without_a_critic_refuses_the_truncated_method():
+    built = build(_scene(20))
+    calm = design.Calm(built.groups["water"], window=5)
+    variables = design.parse_variables(["gravity_keys.1-3.value.0=-6,6"])
+    problem = design.Problem(built, variables, calm, 20)
+    with pytest.raises(SceneError, match="no critic"):
+        problem.truncated(jnp.asarray(problem.start), 10)
+
+
 @pytest.mark.parametrize("method", design.METHODS)
 def test_every_method_keeps_its_budget_and_its_best_so_far(steer, method):
     """Each method evaluates no more than its rollouts, records the running best of what it
@@ -372,6 +462,7 @@ def test_jpbf_design_writes_the_best_design_and_refuses_bad_input(tmp_path, caps
         (["--region", "0.25,0,0.4"], "--region expects 4 numbers"),
         (["--region", "0.25,0,0.4,0.2", "--method", "newton"], "--method: unknown newton"),
         (["--region", "0.25,0,0.4,0.2", "--assess", "1"], "--assess must be 0"),
+        (["--region", "0.25,0,0.4,0.2", "--every", "0"], "--every must be at least 1"),
     ]:
         code = main(common + extra + ["--rollouts", "4", "--out", str(tmp_path / "x.json")])
         err = capsys.readouterr().err

@@ -41,7 +41,7 @@ def add_parser(sub) -> None:
     design.add_argument(
         "--method",
         default="mixed",
-        help="comma-separated: exact, clipped, restarts, smoothed, zeroth, mixed, "
+        help="comma-separated: exact, clipped, restarts, truncated, smoothed, zeroth, mixed, "
         "mixed_clipped, random, cma, cma_gradient (default mixed; several are run one after "
         "another at the same budget)",
     )
@@ -52,6 +52,9 @@ def add_parser(sub) -> None:
     design.add_argument("--sigma", type=float, default=0.05, help="smoothing, box units")
     design.add_argument("--learning-rate", type=float, default=0.05, help="Adam's, box units")
     design.add_argument("--clip", type=float, default=1.0, help="clipped: per-step clip")
+    design.add_argument(
+        "--every", type=int, default=20, help="truncated: steps per window (inside only)"
+    )
     design.add_argument(
         "--patience",
         type=int,
@@ -121,12 +124,14 @@ def cmd_design(args) -> int:
         raise UsageError("--batch must be at least 2")
     if args.assess < 0 or args.assess == 1:
         raise UsageError("--assess must be 0 (off) or at least 2 starts")
+    if args.every < 1:
+        raise UsageError("--every must be at least 1 step")
     scene = load(args.scene, _set_values(args.set))
     built = build(scene)
     variables = design.parse_variables(args.vars)
     objective = _objective(args, built, scene.data["dim"])
     problem = design.Problem(built, variables, objective, scene.steps)
-    evaluators = design.Evaluators(problem, args.clip)
+    evaluators = design.Evaluators(problem, args.clip, args.every)
     start_value = float(evaluators.values(problem.start[None])[0][0])
     print(
         f"{scene.data.get('name', 'scene')}: {problem.dims} variables, {scene.steps} steps, "

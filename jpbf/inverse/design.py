@@ -22,6 +22,14 @@ Methods (`METHODS`), each charged the rollouts it runs:
   scene's design): through a flow that many basins share, one ascent climbs its basin's
   local optimum within a few hundred steps, and the restarts spend the rest of the budget
   on other basins;
+- "truncated": ascent along a truncated gradient with a critic: the rollout in windows of
+  `every` steps, the state's gradient stopped at each window's start, and the sum over the
+  windows of the gradient of the objective's critic at each window's end (an estimate of
+  the objective from the state there: for `Inside`, the particles inside and those whose
+  free flight lands in the box in the time left). Each window sees how the design moves
+  the fluid within it, too few steps for the flow's chaos to grow; the critic carries that
+  to the end (short horizons and a value function, as Xu et al. 2022, "Accelerated Policy
+  Learning with Parallel Differentiable Simulation", with the critic given, not learned);
 - "smoothed": the first-order estimate of the gradient of the Gaussian-smoothed objective
   E[f(u + σz)]: the mean of the exact gradients at `batch` perturbed designs, vmapped;
 - "zeroth": the zeroth-order estimate of the same gradient from the same perturbed designs'
@@ -70,6 +78,7 @@ METHODS = (
     "exact",
     "clipped",
     "restarts",
+    "truncated",
     "smoothed",
     "zeroth",
     "mixed",
@@ -79,7 +88,7 @@ METHODS = (
     "cma_gradient",
 )
 GRADIENT_METHODS = (
-    "exact", "clipped", "restarts", "smoothed", "zeroth", "mixed", "mixed_clipped",
+    "exact", "clipped", "restarts", "truncated", "smoothed", "zeroth", "mixed", "mixed_clipped",
 )  # fmt: skip
 
 # The scene keys of parameters a design may set (`Params` fields; vectors take a component).
@@ -196,13 +205,46 @@ class Inside:
     window: int = 1
 
     def __call__(self, state: State, spacing: float):
+        return self._share(self._inside(state.position, spacing, range(len(self.lo))))
+
+    def _inside(self, x, spacing, axes):
+        """[N] soft indicators of x inside the box along `axes` (columns of x)."""
         w = self.width or spacing
-        x = state.position
         inside = jnp.ones(x.shape[0], x.dtype)
-        for d, (a, b) in enumerate(zip(self.lo, self.hi)):
+        for d in axes:
+            a, b = self.lo[d], self.hi[d]
             inside = inside * jax.nn.sigmoid((x[:, d] - a) / w) * jax.nn.sigmoid((b - x[:, d]) / w)
+        return inside
+
+    def _share(self, per_particle):
         group = jnp.asarray(self.group)
-        return jnp.sum(jnp.where(group, inside, 0.0)) / jnp.sum(group)
+        return jnp.sum(jnp.where(group, per_particle, 0.0)) / jnp.sum(group)
+
+    def critic(self, state: State, spacing: float, remaining, gravity):
+        """What the objective will read, estimated from `state` with `remaining` seconds to
+        go: the particles inside now, and of the others those whose free flight under the
+        constant `gravity` ([dim], along one axis) crosses the box's upper face, inside its
+        bounds, within the time left (each counted softly: the face's logistic steps, and
+        the landing time's over the time a particle takes to fall one step width from rest).
+        It ignores walls and the fluid's own pressure in flight."""
+        gravity = np.asarray(gravity, float)
+        up = int(np.argmax(np.abs(gravity)))
+        g, sign = abs(float(gravity[up])), -float(np.sign(gravity[up]))
+        if g == 0.0:
+            raise SceneError("the truncated method's critic needs gravity")
+        w = self.width or spacing
+        x, v = state.position, state.velocity
+        inside = self._inside(x, spacing, range(x.shape[1]))
+        face = self.hi[up] if sign > 0 else self.lo[up]
+        height = sign * (x[:, up] - face)  # above the face, against gravity
+        rise = sign * v[:, up]
+        flight = (rise + jnp.sqrt(rise**2 + 2 * g * jnp.maximum(height, 0.0) + 1e-12)) / g
+        others = [d for d in range(x.shape[1]) if d != up]
+        landing = x.at[:, others].add(v[:, others] * flight[:, None])
+        lands = self._inside(landing, spacing, others) * jax.nn.sigmoid(height / w)
+        lag = float(np.sqrt(2.0 * w / g))
+        lands = lands * jax.nn.sigmoid((remaining - flight) / lag)
+        return self._share(inside + (1.0 - inside) * lands)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -277,7 +319,6 @@ class Problem:
         `offset`, [N, dim] metres added to the fluid's starting positions (static particles
         stay), for `Evaluators.assess`."""
         params = self.params(u)
-        spacing = self.built.config.spacing
         state = self.built.state
         if offset is not None:
             moved = jnp.where(state.dynamic[:, None], offset.astype(state.position.dtype), 0.0)
@@ -285,6 +326,41 @@ class Problem:
         state, lists = self.sim.rollout(
             params, state, self.neighbors, self.steps - self.window + 1, clip=clip
         )
+        return self._read(params, state, lists)
+
+    def truncated(self, u, every: int):
+        """(surrogate, (objective, overflowed)) of design u, for the "truncated" method: the
+        rollout in windows of `every` steps, each starting from a state whose gradient is
+        stopped, and the surrogate the sum of the objective's critic at each window's end;
+        its gradient is the sum of each window's own. The objective is the rollout's."""
+        critic = getattr(self.objective, "critic", None)
+        if critic is None:
+            raise SceneError(f"{type(self.objective).__name__} has no critic for 'truncated'")
+        params = self.params(u)
+        spacing, gravity = self.built.config.spacing, np.asarray(self.built.params.gravity)
+        span = self.steps - self.window + 1
+        windows, rest = divmod(span, every)
+
+        def window(carry, k, length):
+            state, lists = carry
+            state = jax.tree_util.tree_map(jax.lax.stop_gradient, state)
+            state, lists = self.sim.rollout(params, state, lists, length)
+            remaining = (self.steps - jnp.minimum(k * every + length, span)) * params.dt
+            return (state, lists), critic(state, spacing, remaining, gravity)
+
+        carry = (self.built.state, self.neighbors)
+        carry, reads = jax.lax.scan(
+            lambda c, k: window(c, k, every), carry, jnp.arange(windows, dtype=jnp.int32)
+        )
+        surrogate = jnp.sum(reads)
+        if rest:
+            carry, read = window(carry, windows, rest)
+            surrogate = surrogate + read
+        return surrogate, self._read(params, *carry)
+
+    def _read(self, params, state, lists):
+        """(objective, overflowed) from the state at step `steps − window + 1`."""
+        spacing = self.built.config.spacing
         total = self.objective(state, spacing)
         if self.window > 1:
 
@@ -431,7 +507,7 @@ class Evaluators:
     """The jitted, vmapped calls one problem's methods share (compiled once per batch size):
     values of a batch of designs, and values and gradients of a batch."""
 
-    def __init__(self, problem: Problem, clip: float = 1.0):
+    def __init__(self, problem: Problem, clip: float = 1.0, every: int = 20):
         self.problem = problem
         dtype = problem.built.params.dt.dtype
         self.dtype = dtype
@@ -442,13 +518,17 @@ class Evaluators:
         grad = jax.value_and_grad(lambda u, c: problem.value(u, c), has_aux=True)
         self._exact = jax.jit(jax.vmap(lambda u: grad(u, None)))
         self._clipped = jax.jit(jax.vmap(lambda u: grad(u, jnp.asarray(clip, dtype))))
+        surrogate = jax.grad(lambda u: problem.truncated(u, every), has_aux=True)
+        self._truncated = jax.jit(jax.vmap(lambda u: surrogate(u)[::-1]))
 
     def values(self, designs):
         value, over = self._values(jnp.asarray(designs, self.dtype))
         return np.asarray(value, float), np.asarray(over, bool)
 
-    def gradients(self, designs, clipped: bool = False):
-        call = self._clipped if clipped else self._exact
+    def gradients(self, designs, clipped: bool = False, truncated: bool = False):
+        """(values, overflowed, gradients) of a batch of designs: the exact gradients, the
+        clipped ones, or (`truncated`) those of the "truncated" method's surrogate."""
+        call = self._truncated if truncated else self._clipped if clipped else self._exact
         (value, over), grad = call(jnp.asarray(designs, self.dtype))
         return np.asarray(value, float), np.asarray(over, bool), np.asarray(grad, float)
 
@@ -488,21 +568,26 @@ def optimise(
     evaluators: Evaluators | None = None,
     start=None,
     patience: int = 20,
+    every: int = 20,
 ) -> History:
     """Run one method until `seconds` of wall time (compiling excluded) or `rollouts`
-    evaluated designs, whichever comes first. Returns its `History`."""
+    evaluated designs, whichever comes first. Returns its `History`. `every`: the
+    "truncated" method's window in steps (with `evaluators` given, theirs)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, not {method!r}")
     if seconds is None and rollouts is None:
         raise ValueError("give a budget: seconds, rollouts or both")
-    evaluators = evaluators or Evaluators(problem, clip)
+    evaluators = evaluators or Evaluators(problem, clip, every)
     if method in ("cma", "cma_gradient"):
         import cma  # imported before the clock starts
     rng = np.random.default_rng(seed)
     history = History(method, seed)
     u0 = np.array(problem.start if start is None else start, float)
     n = problem.dims
-    single = method in ("exact", "clipped", "restarts")  # one design a step
+    single = method in ("exact", "clipped", "restarts", "truncated")  # one design a step
+    kind = dict(clipped=method in ("clipped", "restarts", "mixed_clipped"))
+    if method == "truncated":
+        kind = dict(truncated=True)
     width = 1 if single else batch
     # Compile (and warm) the calls this method uses before the clock starts.
     t0 = time.perf_counter()
@@ -513,7 +598,7 @@ def optimise(
         evaluators.values(warm)
         evaluators.gradients(u0[None], clipped=True)
     else:
-        evaluators.gradients(warm, clipped=method in ("clipped", "restarts", "mixed_clipped"))
+        evaluators.gradients(warm, **kind)
     history.compile_seconds = time.perf_counter() - t0
 
     start_clock = time.perf_counter()
@@ -557,7 +642,7 @@ def optimise(
     run_best, since_best = -np.inf, 0  # `restarts`: this ascent's best, steps since it rose
     while not spent():
         if single:
-            values, over, grads = evaluators.gradients(u[None], clipped=method != "exact")
+            values, over, grads = evaluators.gradients(u[None], **kind)
             history.record(start_clock, u[None], values, over)
             g = grads[0]
             failed = over[0] or not np.all(np.isfinite(g))
@@ -579,9 +664,7 @@ def optimise(
                 values, over = evaluators.values(designs)
                 grads = None
             else:
-                values, over, grads = evaluators.gradients(
-                    designs, clipped=method == "mixed_clipped"
-                )
+                values, over, grads = evaluators.gradients(designs, **kind)
             history.record(start_clock, designs, values, over)
             keep = ~over & np.isfinite(values)
             if keep.sum() < 2:

@@ -279,14 +279,21 @@ def estimator_variances(problem, samples: int, sigma: float, seed: int = 0) -> d
 
 
 def gradient_directions(
-    problem, draws: int, nearby: int = 4, radius: float = 0.01, random: int = 4, seed: int = 0
+    problem,
+    draws: int,
+    nearby: int = 4,
+    radius: float = 0.01,
+    random: int = 4,
+    seed: int = 0,
+    every: int = 20,
 ) -> dict:
     """Whether a gradient at the scene's design u0 says where the objective rises, judged by
     the objective as `Evaluators.assess` scores it (over `draws` perturbed starts):
 
-    - the exact and the clipped gradient at u0 and at `nearby` designs u0 + radius·z (box
-      units): the cosines between u0's and theirs (a gradient that carries information is
-      nearly the same a hundredth of the box away);
+    - the exact, the clipped and (where the objective has a critic) the truncated gradient
+      at u0 and at `nearby` designs u0 + radius·z (box units): the cosines between u0's and
+      theirs (a gradient that carries information is nearly the same a hundredth of the box
+      away);
     - the assessed change of the objective a step t along +ĝ and −ĝ (ĝ the unit gradient at
       u0), and along ± `random` random unit directions, for t = 0.03 and 0.1: uphill, +ĝ
       gains and −ĝ loses, more than a random direction does."""
@@ -294,7 +301,7 @@ def gradient_directions(
     u0 = problem.start
     designs = np.clip(u0[None] + radius * rng.standard_normal((nearby + 1, problem.dims)), 0, 1)
     designs[0] = u0
-    evaluators = design.Evaluators(problem)
+    evaluators = design.Evaluators(problem, every=every)
     base = evaluators.assess(u0, draws)
     out = dict(draws=draws, radius=radius, nearby=nearby, scene_design=base.as_dict())
 
@@ -305,8 +312,11 @@ def gradient_directions(
         ]
 
     steps = (0.03, 0.1)
-    for label, clipped in (("exact", False), ("clipped", True)):
-        _, over, grads = evaluators.gradients(designs, clipped=clipped)
+    kinds = {"exact": {}, "clipped": dict(clipped=True)}
+    if hasattr(problem.objective, "critic"):
+        kinds["truncated"] = dict(truncated=True)
+    for label, kind in kinds.items():
+        _, over, grads = evaluators.gradients(designs, **kind)
         norms = np.linalg.norm(grads, axis=1)
         unit = grads / np.where(norms > 0, norms, 1.0)[:, None]
         out[label] = dict(
@@ -379,10 +389,11 @@ def main(argv=None) -> int:
             problems={},
         )
         for name in args.problems.split(","):
-            row = gradient_directions(PROBLEMS[name](args.small), args.directions)
+            row = gradient_directions(PROBLEMS[name](args.small), args.directions, every=args.every)
             result["problems"][name] = row
             print(name, json.dumps(row, default=float), flush=True)
-        out = RESULTS / "design_directions.json"
+        default = args.out == parser.get_default("out")
+        out = RESULTS / "design_directions.json" if default else Path(args.out)
         out.write_text(json.dumps(result, indent=1, default=float) + "\n")
         print(f"wrote {out}")
         return 0

@@ -319,20 +319,25 @@ class Problem:
         `offset`, [N, dim] metres added to the fluid's starting positions (static particles
         stay), for `Evaluators.assess`."""
         params = self.params(u)
-        state = self.built.state
-        if offset is not None:
-            moved = jnp.where(state.dynamic[:, None], offset.astype(state.position.dtype), 0.0)
-            state = dataclasses.replace(state, position=state.position + moved)
         state, lists = self.sim.rollout(
-            params, state, self.neighbors, self.steps - self.window + 1, clip=clip
+            params, self._start(offset), self.neighbors, self.steps - self.window + 1, clip=clip
         )
         return self._read(params, state, lists)
 
-    def truncated(self, u, every: int):
+    def _start(self, offset=None):
+        """The scene's state, its fluid moved by `offset` ([N, dim] metres, or None)."""
+        state = self.built.state
+        if offset is None:
+            return state
+        moved = jnp.where(state.dynamic[:, None], offset.astype(state.position.dtype), 0.0)
+        return dataclasses.replace(state, position=state.position + moved)
+
+    def truncated(self, u, every: int, offset=None):
         """(surrogate, (objective, overflowed)) of design u, for the "truncated" method: the
         rollout in windows of `every` steps, each starting from a state whose gradient is
         stopped, and the surrogate the sum of the objective's critic at each window's end;
-        its gradient is the sum of each window's own. The objective is the rollout's."""
+        its gradient is the sum of each window's own. The objective is the rollout's.
+        `offset` as for `value`."""
         critic = getattr(self.objective, "critic", None)
         if critic is None:
             raise SceneError(f"{type(self.objective).__name__} has no critic for 'truncated'")
@@ -348,7 +353,7 @@ class Problem:
             remaining = (self.steps - jnp.minimum(k * every + length, span)) * params.dt
             return (state, lists), critic(state, spacing, remaining, gravity)
 
-        carry = (self.built.state, self.neighbors)
+        carry = (self._start(offset), self.neighbors)
         carry, reads = jax.lax.scan(
             lambda c, k: window(c, k, every), carry, jnp.arange(windows, dtype=jnp.int32)
         )

@@ -337,10 +337,13 @@ class Problem:
         rollout in windows of `every` steps, each starting from a state whose gradient is
         stopped, and the surrogate the sum of the objective's critic at each window's end;
         its gradient is the sum of each window's own. The objective is the rollout's.
-        `offset` as for `value`."""
+        `offset` as for `value`. The critic flies particles under the scene's constant
+        gravity (`physics.gravity`), whatever gravity keys do."""
         critic = getattr(self.objective, "critic", None)
         if critic is None:
             raise SceneError(f"{type(self.objective).__name__} has no critic for 'truncated'")
+        if every < 1:
+            raise ValueError(f"a window must be at least one step, not {every}")
         params = self.params(u)
         spacing, gravity = self.built.config.spacing, np.asarray(self.built.params.gravity)
         span = self.steps - self.window + 1

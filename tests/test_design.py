@@ -16,6 +16,7 @@ import pytest
 from jpbf.cli import main
 from jpbf.errors import SceneError
 from jpbf.inverse import design
+from jpbf.physics import events
 from jpbf.scene import build, validate
 
 pytestmark = pytest.mark.xdist_group("design")
@@ -207,71 +208,89 @@ def _flight_landing(x, v, face, g=9.81, dt=1e-5):
     return x[0], t
 
 
-def test_the_inside_critic_counts_what_its_free_flight_lands_in_the_box_in_time():
+# The critic's frames: (gravity, where a 2D vector (x, y) lies, given the frame's third
+# coordinate c, the box's corners), the same flights in 2D falling along −y, mirrored to
+# fall along +y, and in 3D falling along −z (the positions at y = 0.3, the velocities 0).
+CRITIC_FRAMES = {
+    "2d": ((0.0, -9.81), lambda x, y, c: (x, y), ((0.5, 0.0), (0.7, 0.1))),
+    "2d_up": ((0.0, 9.81), lambda x, y, c: (x, -y), ((0.5, -0.1), (0.7, 0.0))),
+    "3d": ((0.0, 0.0, -9.81), lambda x, y, c: (x, c, y), ((0.5, 0.2, 0.0), (0.7, 0.4, 0.1))),
+}
+
+
+@pytest.mark.parametrize("frame", CRITIC_FRAMES)
+def test_the_inside_critic_counts_what_its_free_flight_lands_in_the_box_in_time(frame):
     """A particle's share of the critic, against its flight integrated in small steps: 1
     where it is inside the box, or lands in the box's upper face within the time left; 0
-    where it lands beside the box or too late."""
-    lo, hi = (0.5, 0.0), (0.7, 0.1)
-    starts = [  # (position, velocity)
+    where it lands beside the box or too late; whichever way gravity points."""
+    gravity, place, (lo, hi) = CRITIC_FRAMES[frame]
+    starts = [  # (position, velocity) in the 2D frame falling along −y
         ((0.1, 0.5), (1.0, 0.0)),  # lands short of the box
         ((0.1, 0.5), (1.5, 0.0)),  # lands inside it
         ((0.1, 0.5), (1.0, 2.0)),  # thrown up, lands inside it later
         ((0.1, 0.5), (3.0, 0.0)),  # flies over it
         ((0.6, 0.05), (0.0, 0.0)),  # inside already
     ]
+    critic = design.Inside(np.array([True]), lo, hi, width=1e-4)
     for remaining in (2.0, 0.2):
         for k, (x, v) in enumerate(starts):
             state = types.SimpleNamespace(
-                position=jnp.asarray([x], jnp.float64), velocity=jnp.asarray([v], jnp.float64)
+                position=jnp.asarray([place(*x, 0.3)], jnp.float64),
+                velocity=jnp.asarray([place(*v, 0.0)], jnp.float64),
             )
-            critic = design.Inside(np.array([True]), lo, hi, width=1e-4)
-            got = float(critic.critic(state, 0.01, remaining, np.array([0.0, -9.81])))
-            if lo[0] < x[0] < hi[0] and lo[1] < x[1] < hi[1]:
+            got = float(critic.critic(state, 0.01, remaining, np.array(gravity)))
+            if 0.5 < x[0] < 0.7 and 0.0 < x[1] < 0.1:
                 expected = 1.0
             else:
-                landing, when = _flight_landing(x, v, hi[1])
-                expected = float(lo[0] < landing < hi[0] and when < remaining)
+                landing, when = _flight_landing(x, v, 0.1)
+                expected = float(0.5 < landing < 0.7 and when < remaining)
             assert got == pytest.approx(expected, abs=1e-3), (k, remaining, got)
 
 
-def test_the_truncated_gradient_is_each_window_s_own_against_central_differences():
-    """The "truncated" surrogate's gradient (float64, 30 steps in windows of 10) against the
-    sum over windows of central differences of the critic at each window's end, each rolled
-    from the window's start state with that state held fixed; its objective is the plain
-    rollout's."""
+@pytest.mark.parametrize("steps, every, window", [(30, 10, 1), (25, 10, 3)])
+def test_the_truncated_gradient_is_each_window_s_own_against_central_differences(
+    steps, every, window
+):
+    """The "truncated" surrogate's gradient (float64) against the sum over windows of
+    central differences of the critic at each window's end, each rolled from the window's
+    start state with that state held fixed: windows of `every` steps up to the objective's
+    window, the last one shorter; its objective is the plain rollout's."""
     with jax.enable_x64(True):
-        scene = _scene(30)
+        scene = _scene(steps)
         built = build(scene, dtype="float64")
-        objective = design.Inside(built.groups["water"], (0.25, 0.0), (0.4, 0.05))
+        objective = design.Inside(built.groups["water"], (0.25, 0.0), (0.4, 0.05), window=window)
         variables = design.parse_variables(["gravity_keys.1-3.value.0=-6,6"])
         problem = design.Problem(built, variables, objective, scene.steps)
         u = np.array([0.7, 0.6, 0.4])
-        every, spacing = 10, built.config.spacing
-        gravity = np.asarray(built.params.gravity)
+        spacing, fall = built.config.spacing, problem.fall()
         grad, (value, over) = jax.grad(
             lambda v: problem.truncated(jnp.asarray(v), every), has_aux=True
         )(jnp.asarray(u))
         assert not bool(over)
         assert float(value) == pytest.approx(float(problem.value(jnp.asarray(u))[0]), abs=1e-9)
 
-        @jax.jit
-        def window_read(v, state, lists, end):
-            state, _ = problem.sim.rollout(problem.params(v), state, lists, every)
-            remaining = (problem.steps - end) * built.params.dt
-            return objective.critic(state, spacing, remaining, gravity)
+        def window_read(v, state, lists, length, end):
+            params = problem.params(v)
+            state, _ = problem.sim.rollout(params, state, lists, length)
+            remaining = (steps - end) * built.params.dt
+            gravity = events.gravity(params, state, built.config)
+            return objective.critic(state, spacing, remaining, gravity, fall)
 
-        starts, carry = [], (built.state, problem.neighbors)
-        for k in range(3):
-            starts.append(carry)
-            carry = problem.sim.rollout(problem.params(jnp.asarray(u)), *carry, every)
+        span = steps - window + 1
+        lengths = [every] * (span // every) + ([span % every] if span % every else [])
+        starts, carry, end = [], (built.state, problem.neighbors), 0
+        for length in lengths:
+            end += length
+            starts.append((carry, length, end))
+            carry = problem.sim.rollout(problem.params(jnp.asarray(u)), *carry, length)
+        read = jax.jit(window_read, static_argnums=(3, 4))
         eps, fd = 1e-5, np.zeros(3)
         for j in range(3):
             step = np.zeros(3)
             step[j] = eps
-            for k, (state, lists) in enumerate(starts):
-                end = (k + 1) * every
-                up = window_read(jnp.asarray(u + step), state, lists, end)
-                down = window_read(jnp.asarray(u - step), state, lists, end)
+            for (state, lists), length, end in starts:
+                up = read(jnp.asarray(u + step), state, lists, length, end)
+                down = read(jnp.asarray(u - step), state, lists, length, end)
                 fd[j] += (float(up) - float(down)) / (2 * eps)
         np.testing.assert_allclose(np.asarray(grad), fd, rtol=2e-3, atol=1e-6)
         assert np.max(np.abs(fd)) > 1e-3  # the critic moves with the design
@@ -463,6 +482,7 @@ def test_jpbf_design_writes_the_best_design_and_refuses_bad_input(tmp_path, caps
         (["--region", "0.25,0,0.4,0.2", "--method", "newton"], "--method: unknown newton"),
         (["--region", "0.25,0,0.4,0.2", "--assess", "1"], "--assess must be 0"),
         (["--region", "0.25,0,0.4,0.2", "--every", "0"], "--every must be at least 1"),
+        (["--objective", "calm", "--method", "truncated"], "calm has none"),
     ]:
         code = main(common + extra + ["--rollouts", "4", "--out", str(tmp_path / "x.json")])
         err = capsys.readouterr().err

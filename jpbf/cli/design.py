@@ -130,6 +130,10 @@ def cmd_design(args) -> int:
     built = build(scene)
     variables = design.parse_variables(args.vars)
     objective = _objective(args, built, scene.data["dim"])
+    if "truncated" in methods and not hasattr(objective, "critic"):
+        raise UsageError(
+            f"--method truncated needs an objective with a critic ({args.objective} has none)"
+        )
     problem = design.Problem(built, variables, objective, scene.steps)
     evaluators = design.Evaluators(problem, args.clip, args.every)
     start_value = float(evaluators.values(problem.start[None])[0][0])

@@ -70,6 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpbf.errors import SceneError
+from jpbf.physics import events
 from jpbf.physics import neighbors as nbr
 from jpbf.physics.state import Params, State
 from jpbf.simulate.rollout import simulator_for
@@ -208,43 +209,54 @@ class Inside:
         return self._share(self._inside(state.position, spacing, range(len(self.lo))))
 
     def _inside(self, x, spacing, axes):
-        """[N] soft indicators of x inside the box along `axes` (columns of x)."""
+        """[N] soft indicators of x inside the box along `axes` (x's columns, in order)."""
         w = self.width or spacing
         inside = jnp.ones(x.shape[0], x.dtype)
-        for d in axes:
+        for j, d in enumerate(axes):
             a, b = self.lo[d], self.hi[d]
-            inside = inside * jax.nn.sigmoid((x[:, d] - a) / w) * jax.nn.sigmoid((b - x[:, d]) / w)
+            inside = inside * jax.nn.sigmoid((x[:, j] - a) / w) * jax.nn.sigmoid((b - x[:, j]) / w)
         return inside
 
     def _share(self, per_particle):
         group = jnp.asarray(self.group)
         return jnp.sum(jnp.where(group, per_particle, 0.0)) / jnp.sum(group)
 
-    def critic(self, state: State, spacing: float, remaining, gravity):
+    def critic(self, state: State, spacing: float, remaining, gravity, fall=None):
         """What the objective will read, estimated from `state` with `remaining` seconds to
-        go: the particles inside now, and of the others those whose free flight under the
-        constant `gravity` ([dim], along one axis) crosses the box's upper face, inside its
-        bounds, within the time left (each counted softly: the face's logistic steps, and
-        the landing time's over the time a particle takes to fall one step width from rest).
-        It ignores walls and the fluid's own pressure in flight."""
-        gravity = np.asarray(gravity, float)
-        up = int(np.argmax(np.abs(gravity)))
-        g, sign = abs(float(gravity[up])), -float(np.sign(gravity[up]))
-        if g == 0.0:
-            raise SceneError("the truncated method's critic needs gravity")
+        go: the particles inside now, and of the others, those above the box whose free
+        flight under the constant `gravity` ([dim], may be traced) comes down through the
+        box's upper face inside its bounds within the time left (each counted softly: the
+        face's logistic steps, and the landing time's over the time a particle takes to fall
+        one step width from rest). `fall`, (axis, sign) of gravity's main component
+        (`fall_direction`; from `gravity` itself where None). It ignores walls and the
+        fluid's own pressure in flight."""
+        axis, sign = fall_direction(gravity) if fall is None else fall
         w = self.width or spacing
         x, v = state.position, state.velocity
+        a = jnp.asarray(gravity, x.dtype)
         inside = self._inside(x, spacing, range(x.shape[1]))
-        face = self.hi[up] if sign > 0 else self.lo[up]
-        height = sign * (x[:, up] - face)  # above the face, against gravity
-        rise = sign * v[:, up]
+        g = jnp.maximum(sign * a[axis], 1e-6)  # the fall's acceleration, > 0
+        face = self.hi[axis] if sign < 0 else self.lo[axis]  # the face gravity falls onto
+        height = -sign * (x[:, axis] - face)  # above the face, against gravity
+        rise = -sign * v[:, axis]
         flight = (rise + jnp.sqrt(rise**2 + 2 * g * jnp.maximum(height, 0.0) + 1e-12)) / g
-        others = [d for d in range(x.shape[1]) if d != up]
-        landing = x.at[:, others].add(v[:, others] * flight[:, None])
+        others = [d for d in range(x.shape[1]) if d != axis]
+        t = flight[:, None]
+        landing = x[:, others] + v[:, others] * t + 0.5 * a[jnp.asarray(others)] * t**2
         lands = self._inside(landing, spacing, others) * jax.nn.sigmoid(height / w)
-        lag = float(np.sqrt(2.0 * w / g))
+        lag = jnp.sqrt(2.0 * w / g)
         lands = lands * jax.nn.sigmoid((remaining - flight) / lag)
         return self._share(inside + (1.0 - inside) * lands)
+
+
+def fall_direction(gravity) -> tuple[int, float]:
+    """(axis, sign) of the largest component of `gravity` ([dim], or [K, dim] keys): the
+    axis a critic's free flight falls along, and gravity's sign on it."""
+    values = np.atleast_2d(np.asarray(gravity, float))
+    row, axis = np.unravel_index(int(np.argmax(np.abs(values))), values.shape)
+    if values[row, axis] == 0.0:
+        raise SceneError("the truncated method's critic needs gravity")
+    return int(axis), float(np.sign(values[row, axis]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -337,15 +349,17 @@ class Problem:
         rollout in windows of `every` steps, each starting from a state whose gradient is
         stopped, and the surrogate the sum of the objective's critic at each window's end;
         its gradient is the sum of each window's own. The objective is the rollout's.
-        `offset` as for `value`. The critic flies particles under the scene's constant
-        gravity (`physics.gravity`), whatever gravity keys do."""
+        `offset` as for `value`. The critic flies particles under the gravity of the step
+        after each window (gravity keys included), along the axis of the scene's largest
+        gravity component."""
         critic = getattr(self.objective, "critic", None)
         if critic is None:
             raise SceneError(f"{type(self.objective).__name__} has no critic for 'truncated'")
         if every < 1:
             raise ValueError(f"a window must be at least one step, not {every}")
         params = self.params(u)
-        spacing, gravity = self.built.config.spacing, np.asarray(self.built.params.gravity)
+        spacing, config = self.built.config.spacing, self.built.config
+        fall = self.fall()
         span = self.steps - self.window + 1
         windows, rest = divmod(span, every)
 
@@ -354,7 +368,8 @@ class Problem:
             state = jax.tree_util.tree_map(jax.lax.stop_gradient, state)
             state, lists = self.sim.rollout(params, state, lists, length)
             remaining = (self.steps - jnp.minimum(k * every + length, span)) * params.dt
-            return (state, lists), critic(state, spacing, remaining, gravity)
+            gravity = events.gravity(params, state, config)
+            return (state, lists), critic(state, spacing, remaining, gravity, fall)
 
         carry = (self._start(offset), self.neighbors)
         carry, reads = jax.lax.scan(
@@ -365,6 +380,12 @@ class Problem:
             carry, read = window(carry, windows, rest)
             surrogate = surrogate + read
         return surrogate, self._read(params, *carry)
+
+    def fall(self) -> tuple[int, float]:
+        """`fall_direction` of the scene's gravity, its keys included."""
+        params = self.built.params
+        keys = [] if params.gravity_values is None else [np.asarray(params.gravity_values)]
+        return fall_direction(np.vstack([np.atleast_2d(np.asarray(params.gravity)), *keys]))
 
     def _read(self, params, state, lists):
         """(objective, overflowed) from the state at step `steps − window + 1`."""
@@ -705,7 +726,7 @@ def compare(
 ) -> list[History]:
     """Every method from every seed on one problem at the same wall-time budget, sharing
     the compiled calls."""
-    evaluators = Evaluators(problem, options.pop("clip", 1.0))
+    evaluators = Evaluators(problem, options.pop("clip", 1.0), options.get("every", 20))
     out = []
     for seed in seeds:
         for method in methods:

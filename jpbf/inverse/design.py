@@ -230,6 +230,12 @@ class Inside:
         one step width from rest). `fall`, (axis, sign) of gravity's main component
         (`fall_direction`; from `gravity` itself where None). It ignores walls and the
         fluid's own pressure in flight."""
+        inside, lands, _ = self.landing(state, spacing, remaining, gravity, fall)
+        return self._share(inside + (1.0 - inside) * lands)
+
+    def landing(self, state: State, spacing: float, remaining, gravity, fall=None):
+        """`critic`'s parts, per particle ([N] each): soft inside now, soft landing in the
+        box in time, and the free flight's time to the box's upper face (s)."""
         axis, sign = fall_direction(gravity) if fall is None else fall
         w = self.width or spacing
         x, v = state.position, state.velocity
@@ -242,11 +248,11 @@ class Inside:
         flight = (rise + jnp.sqrt(rise**2 + 2 * g * jnp.maximum(height, 0.0) + 1e-12)) / g
         others = [d for d in range(x.shape[1]) if d != axis]
         t = flight[:, None]
-        landing = x[:, others] + v[:, others] * t + 0.5 * a[jnp.asarray(others)] * t**2
-        lands = self._inside(landing, spacing, others) * jax.nn.sigmoid(height / w)
+        touchdown = x[:, others] + v[:, others] * t + 0.5 * a[jnp.asarray(others)] * t**2
+        lands = self._inside(touchdown, spacing, others) * jax.nn.sigmoid(height / w)
         lag = jnp.sqrt(2.0 * w / g)
         lands = lands * jax.nn.sigmoid((remaining - flight) / lag)
-        return self._share(inside + (1.0 - inside) * lands)
+        return inside, lands, flight
 
 
 def fall_direction(gravity) -> tuple[int, float]:

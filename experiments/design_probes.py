@@ -1,0 +1,167 @@
+"""Three variations of the truncated ascent on the 2D pour, against CMA-ES in the same run:
+what was tried to close the gap between them, and what it gave.
+
+    python experiments/design_probes.py [--seconds 20] [--seeds 5] [--small]
+
+- `random_start`: random search for the first quarter of the budget, then the truncated
+  ascent from the best design it found (a seed now moves the ascent's start);
+- `cma_polish`: CMA-ES for the first 60 % of the budget, then the truncated ascent from its
+  best design (does the gradient add to what CMA-ES found?);
+- `clear_flight`: the truncated ascent with a critic that knows the walls: a particle's
+  landing counts only where its free flight passes no static particle closer than half a
+  spacing (its path sampled at 48 points against a distance field of the static particles
+  on a grid of one spacing). The plain critic credits wine that moves toward the glass
+  inside the bottle, as if the bottle's wall were not there.
+
+Each run's best design is assessed over 16 starts whose fluid is moved by 1e-4 spacings,
+as in `experiments/design.py`. Writes results/design_probes.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from design import pour_problem
+from provenance import provenance
+
+from jpbf.inverse import design
+
+RESULTS = Path(__file__).parent / "results"
+PATH_POINTS = 48
+
+
+@dataclasses.dataclass(frozen=True)
+class ClearFlight(design.Inside):
+    """`Inside`, whose critic counts a landing only along a flight clear of the walls."""
+
+    static: np.ndarray | None = None  # [S] indices of the static particles
+    cells: np.ndarray | None = None  # [C, dim] grid nodes, one spacing apart
+    shape: tuple = ()
+    origin: tuple = ()
+
+    def critic(self, state, spacing, remaining, gravity, fall=None):
+        inside, lands, flight = self.landing(state, spacing, remaining, gravity, fall)
+        x, v = state.position, state.velocity
+        a = jnp.asarray(gravity, x.dtype)
+        fractions = jnp.arange(1, PATH_POINTS + 1, dtype=x.dtype) / PATH_POINTS
+        tau = (flight[:, None] * fractions)[..., None]  # [N, P, 1]
+        path = x[:, None, :] + v[:, None, :] * tau + 0.5 * a * tau**2
+        walls = jax.lax.stop_gradient(x[jnp.asarray(self.static)])
+        cells = jnp.asarray(self.cells, x.dtype)
+        field = jnp.sqrt(jnp.min(jnp.sum((cells[:, None] - walls[None]) ** 2, -1), 1))
+        clearance = bilinear(field.reshape(self.shape), (path - jnp.asarray(self.origin)) / spacing)
+        clear = jnp.prod(jax.nn.sigmoid((clearance - 0.5 * spacing) / (0.25 * spacing)), axis=1)
+        return self._share(inside + (1.0 - inside) * lands * clear)
+
+
+def bilinear(grid, q):
+    """grid [A, B] read at fractional indices q [..., 2] (clamped to the grid)."""
+    q = jnp.clip(q, 0.0, jnp.asarray(grid.shape, q.dtype) - 1.001)
+    i = jnp.floor(q).astype(jnp.int32)
+    f = q - i
+    at = lambda di, dj: grid[i[..., 0] + di, i[..., 1] + dj]  # noqa: E731
+    return (1 - f[..., 0]) * ((1 - f[..., 1]) * at(0, 0) + f[..., 1] * at(0, 1)) + f[..., 0] * (
+        (1 - f[..., 1]) * at(1, 0) + f[..., 1] * at(1, 1)
+    )
+
+
+def clear_flight_problem(problem: design.Problem) -> design.Problem:
+    """The same pour, its objective's critic aware of the static particles."""
+    config, glass = problem.built.config, problem.objective
+    lo, hi, s = np.asarray(config.domain_min), np.asarray(config.domain_max), config.spacing
+    shape = tuple(int(n) for n in np.floor((hi - lo) / s + 1e-9).astype(int) + 1)
+    axes = [lo[d] + s * np.arange(shape[d]) for d in range(2)]
+    cells = np.stack([c.ravel() for c in np.meshgrid(*axes, indexing="ij")], 1)
+    static = np.flatnonzero(np.asarray(problem.built.state.static))
+    objective = ClearFlight(glass.group, glass.lo, glass.hi, static=static, cells=cells,
+                            shape=shape, origin=tuple(lo))  # fmt: skip
+    return design.Problem(problem.built, problem.variables, objective, problem.steps)
+
+
+def staged(problem, evaluators, first, fraction, seconds, seed):
+    """`first` ("random" or "cma") for `fraction` of the budget, then the truncated ascent
+    from its best design for the rest: (the best design of either, rollouts of each)."""
+    h1 = design.optimise(problem, first, fraction * seconds, seed=seed, evaluators=evaluators)
+    h2 = design.optimise(problem, "truncated", (1 - fraction) * seconds, seed=seed,
+                         evaluators=evaluators, start=h1.best_design)  # fmt: skip
+    best = h2.best_design if h2.best[-1] > h1.best[-1] else h1.best_design
+    return best, max(h1.best[-1], h2.best[-1]), (len(h1.value), len(h2.value))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--small", action="store_true", help="a smoke run")
+    parser.add_argument("--out", default=str(RESULTS / "design_probes.json"))
+    args = parser.parse_args(argv)
+    problem = pour_problem(args.small)
+    walled = clear_flight_problem(problem)
+    plain, clear = design.Evaluators(problem), design.Evaluators(walled)
+    u0 = np.asarray(problem.start, float)
+    plain.values(np.repeat(u0[None], 4, axis=0))
+    for evaluators in (plain, clear):
+        evaluators.gradients(u0[None], truncated=True)
+    runs = {name: [] for name in ("cma", "random_start", "cma_polish", "clear_flight")}
+    for seed in range(args.seeds):
+        for name in runs:
+            if name == "cma":
+                h = design.optimise(problem, "cma", args.seconds, seed=seed, evaluators=plain)
+                best, value, counts = h.best_design, h.best[-1], (len(h.value),)
+            elif name == "clear_flight":
+                h = design.optimise(walled, "truncated", args.seconds, seed=seed, evaluators=clear)
+                best, value, counts = h.best_design, h.best[-1], (len(h.value),)
+            else:
+                first, fraction = ("random", 0.25) if name == "random_start" else ("cma", 0.6)
+                best, value, counts = staged(problem, plain, first, fraction, args.seconds, seed)
+            assessed = plain.assess(best).as_dict()
+            runs[name].append(
+                dict(
+                    seed=seed,
+                    best=float(value),
+                    rollouts=counts,
+                    assessed=assessed,
+                    design=np.asarray(best).tolist(),
+                )  # fmt: skip
+            )
+            print(f"{name:13s} seed {seed}: best {value:.4f}, rollouts {counts}, "
+                  f"assessed {assessed['mean']:.4f}", flush=True)  # fmt: skip
+    summary = {
+        name: dict(
+            median_assessed=float(np.median([r["assessed"]["mean"] for r in rs])),
+            assessed=[r["assessed"]["mean"] for r in rs],
+            median_best=float(np.median([r["best"] for r in rs])),
+        )
+        for name, rs in runs.items()
+    }
+    for name, s in summary.items():
+        print(f"{name:13s} median assessed {s['median_assessed']:.4f} "
+              f"(best single {s['median_best']:.4f})")  # fmt: skip
+    command = "python experiments/design_probes.py " + " ".join(
+        sys.argv[1:] if argv is None else argv
+    )
+    result = dict(
+        command=command.strip(),
+        date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        hardware=f"{platform.machine()} CPU, 2 cores",
+        provenance=provenance(),
+        seconds=args.seconds,
+        summary=summary,
+        runs=runs,
+    )
+    Path(args.out).write_text(json.dumps(result, indent=1, default=float) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

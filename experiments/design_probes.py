@@ -10,7 +10,8 @@ what was tried to close the gap between them, and what it gave.
 - `clear_flight`: the truncated ascent with a critic that knows the walls: a particle's
   landing counts only where its free flight passes no static particle closer than half a
   spacing (its path sampled at 48 points against a distance field of the static particles
-  on a grid of one spacing). The plain critic credits wine that moves toward the glass
+  on a grid of one spacing; the closest point of the path, through one logistic step a
+  quarter spacing wide). The plain critic credits wine that moves toward the glass
   inside the bottle, as if the bottle's wall were not there.
 
 Each run's best design is assessed over 16 starts whose fluid is moved by 1e-4 spacings,
@@ -22,6 +23,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
 import sys
 import time
@@ -59,7 +61,8 @@ class ClearFlight(design.Inside):
         cells = jnp.asarray(self.cells, x.dtype)
         field = jnp.sqrt(jnp.min(jnp.sum((cells[:, None] - walls[None]) ** 2, -1), 1))
         clearance = bilinear(field.reshape(self.shape), (path - jnp.asarray(self.origin)) / spacing)
-        clear = jnp.prod(jax.nn.sigmoid((clearance - 0.5 * spacing) / (0.25 * spacing)), axis=1)
+        closest = jnp.min(clearance, axis=1)
+        clear = jax.nn.sigmoid((closest - 0.5 * spacing) / (0.25 * spacing))
         return self._share(inside + (1.0 - inside) * lands * clear)
 
 
@@ -89,12 +92,13 @@ def clear_flight_problem(problem: design.Problem) -> design.Problem:
 
 def staged(problem, evaluators, first, fraction, seconds, seed):
     """`first` ("random" or "cma") for `fraction` of the budget, then the truncated ascent
-    from its best design for the rest: (the best design of either, rollouts of each)."""
+    from its best design for the rest: (the best design of either, its value, rollouts of
+    each, the first stage's best)."""
     h1 = design.optimise(problem, first, fraction * seconds, seed=seed, evaluators=evaluators)
     h2 = design.optimise(problem, "truncated", (1 - fraction) * seconds, seed=seed,
                          evaluators=evaluators, start=h1.best_design)  # fmt: skip
     best = h2.best_design if h2.best[-1] > h1.best[-1] else h1.best_design
-    return best, max(h1.best[-1], h2.best[-1]), (len(h1.value), len(h2.value))
+    return best, max(h1.best[-1], h2.best[-1]), (len(h1.value), len(h2.value)), h1.best[-1]
 
 
 def main(argv=None) -> int:
@@ -114,6 +118,7 @@ def main(argv=None) -> int:
     runs = {name: [] for name in ("cma", "random_start", "cma_polish", "clear_flight")}
     for seed in range(args.seeds):
         for name in runs:
+            first_best = None  # the staged methods' first stage's best
             if name == "cma":
                 h = design.optimise(problem, "cma", args.seconds, seed=seed, evaluators=plain)
                 best, value, counts = h.best_design, h.best[-1], (len(h.value),)
@@ -122,18 +127,22 @@ def main(argv=None) -> int:
                 best, value, counts = h.best_design, h.best[-1], (len(h.value),)
             else:
                 first, fraction = ("random", 0.25) if name == "random_start" else ("cma", 0.6)
-                best, value, counts = staged(problem, plain, first, fraction, args.seconds, seed)
+                best, value, counts, first_best = staged(
+                    problem, plain, first, fraction, args.seconds, seed
+                )
             assessed = plain.assess(best).as_dict()
             runs[name].append(
                 dict(
                     seed=seed,
                     best=float(value),
+                    first_stage_best=first_best,
                     rollouts=counts,
                     assessed=assessed,
                     design=np.asarray(best).tolist(),
                 )  # fmt: skip
             )
-            print(f"{name:13s} seed {seed}: best {value:.4f}, rollouts {counts}, "
+            staged_from = "" if first_best is None else f" (first stage {first_best:.4f})"
+            print(f"{name:13s} seed {seed}: best {value:.4f}{staged_from}, rollouts {counts}, "
                   f"assessed {assessed['mean']:.4f}", flush=True)  # fmt: skip
     summary = {
         name: dict(
@@ -146,14 +155,14 @@ def main(argv=None) -> int:
     for name, s in summary.items():
         print(f"{name:13s} median assessed {s['median_assessed']:.4f} "
               f"(best single {s['median_best']:.4f})")  # fmt: skip
-    command = "python experiments/design_probes.py " + " ".join(
-        sys.argv[1:] if argv is None else argv
+    command = " ".join(
+        ["python experiments/design_probes.py", *(sys.argv[1:] if argv is None else argv)]
     )
     result = dict(
-        command=command.strip(),
+        command=command,
         date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        hardware=f"{platform.machine()} CPU, 2 cores",
-        provenance=provenance(),
+        hardware=f"{platform.machine()} CPU, {os.cpu_count()} cores",
+        provenance=provenance(command),
         seconds=args.seconds,
         summary=summary,
         runs=runs,

@@ -2,6 +2,7 @@
 what was tried to close the gap between them, and what it gave.
 
     python experiments/design_probes.py [--seconds 20] [--seeds 5] [--small]
+    python experiments/design_probes.py --critics   # both critics along the scene's design
 
 - `random_start`: random search for the first quarter of the budget, then the truncated
   ascent from the best design it found (a seed now moves the ascent's start);
@@ -36,6 +37,7 @@ from design import pour_problem
 from provenance import provenance
 
 from jpbf.inverse import design
+from jpbf.physics import events
 
 RESULTS = Path(__file__).parent / "results"
 PATH_POINTS = 48
@@ -101,15 +103,54 @@ def staged(problem, evaluators, first, fraction, seconds, seed):
     return best, max(h1.best[-1], h2.best[-1]), (len(h1.value), len(h2.value)), h1.best[-1]
 
 
+def critic_reads(problem: design.Problem, walled: design.Problem) -> list[dict]:
+    """Along the scene's design, at each window's end (20 steps): the plain critic's read,
+    the wall-aware one's, and the share inside the glass now."""
+    params = problem.params(jnp.asarray(problem.start, problem.built.state.position.dtype))
+    state, lists = problem.built.state, problem.neighbors
+    config, fall = problem.built.config, problem.fall()
+    rows = []
+    for k in range(problem.steps // 20):
+        state, lists = problem.sim.rollout(params, state, lists, 20)
+        remaining = (problem.steps - 20 * (k + 1)) * params.dt
+        gravity = events.gravity(params, state, config)
+        spacing = config.spacing
+
+        def read(p):
+            return float(p.objective.critic(state, spacing, remaining, gravity, fall))
+
+        inside, _, _ = problem.objective.landing(state, spacing, remaining, gravity, fall)
+        share = float(problem.objective._share(inside))
+        time_s = round(20 * (k + 1) * float(params.dt), 4)
+        rows.append(dict(t=time_s, plain=read(problem), walls=read(walled), inside=share))
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--small", action="store_true", help="a smoke run")
     parser.add_argument("--out", default=str(RESULTS / "design_probes.json"))
+    parser.add_argument(
+        "--critics", action="store_true",
+        help="only both critics at each window's end along the scene's design "
+        "(results/design_probes_critics.json)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     problem = pour_problem(args.small)
     walled = clear_flight_problem(problem)
+    if args.critics:
+        command = "python experiments/design_probes.py --critics"
+        rows = critic_reads(problem, walled)
+        for row in rows:
+            print(f"t {row['t']:.2f} s: plain {row['plain']:.3f}, knowing the walls "
+                  f"{row['walls']:.3f}, inside {row['inside']:.3f}")  # fmt: skip
+        out = RESULTS / "design_probes_critics.json"
+        out.write_text(json.dumps(dict(command=command, provenance=provenance(command),
+                                       windows=rows), indent=1) + "\n")  # fmt: skip
+        print(f"wrote {out}")
+        return 0
     plain, clear = design.Evaluators(problem), design.Evaluators(walled)
     u0 = np.asarray(problem.start, float)
     plain.values(np.repeat(u0[None], 4, axis=0))

@@ -37,7 +37,7 @@ from design import pour_problem
 from provenance import provenance
 
 from jpbf.inverse import design
-from jpbf.physics import events
+from jpbf.physics import bodies, events
 
 RESULTS = Path(__file__).parent / "results"
 PATH_POINTS = 48
@@ -62,21 +62,13 @@ class ClearFlight(design.Inside):
         walls = jax.lax.stop_gradient(x[jnp.asarray(self.static)])
         cells = jnp.asarray(self.cells, x.dtype)
         field = jnp.sqrt(jnp.min(jnp.sum((cells[:, None] - walls[None]) ** 2, -1), 1))
-        clearance = bilinear(field.reshape(self.shape), (path - jnp.asarray(self.origin)) / spacing)
+        # The project's grid read (trilinear in 3D, bilinear here), on a field of this state.
+        grid = bodies.SampledField(self.origin, spacing, field.reshape(self.shape), digest="")
+        clearance, _ = bodies.sample_field(grid, path.reshape(-1, 2), gradient=False)
+        clearance = clearance.reshape(path.shape[:2])
         closest = jnp.min(clearance, axis=1)
         clear = jax.nn.sigmoid((closest - 0.5 * spacing) / (0.25 * spacing))
         return self._share(inside + (1.0 - inside) * lands * clear)
-
-
-def bilinear(grid, q):
-    """grid [A, B] read at fractional indices q [..., 2] (clamped to the grid)."""
-    q = jnp.clip(q, 0.0, jnp.asarray(grid.shape, q.dtype) - 1.001)
-    i = jnp.floor(q).astype(jnp.int32)
-    f = q - i
-    at = lambda di, dj: grid[i[..., 0] + di, i[..., 1] + dj]  # noqa: E731
-    return (1 - f[..., 0]) * ((1 - f[..., 1]) * at(0, 0) + f[..., 1] * at(0, 1)) + f[..., 0] * (
-        (1 - f[..., 1]) * at(1, 0) + f[..., 1] * at(1, 1)
-    )
 
 
 def clear_flight_problem(problem: design.Problem) -> design.Problem:
